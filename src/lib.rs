@@ -1,0 +1,10 @@
+//! `groundstation`: flies Crazyflie quadrotors through cluttered rooms with Neural
+//! Navigation Functions (Neural-NF).
+//!
+//! A value travels scene → mesh → fem → features → model → solve → field at planning
+//! time, and mocap → control → link at flight time, with `sim` standing in for the
+//! outside world. Each stage is a module named after it; see the README for the map.
+
+pub mod field;
+pub mod mesh;
+pub mod scene;
