@@ -1,6 +1,23 @@
 //! Navigation fields: the planner's product that flight consumes.
 //!
-//! Holds V = −log z and the policy u on a mesh, answers point queries.
+//! Owns the [`Field`] artifact: a mesh of the inflated free space with the
+//! navigation function V = −log z at its nodes, its gradient and the policy
+//! u = −K ∇V, plus the provenance (scene hash, model id, operator variant). It is
+//! written to disk by `plan` and read back by `fly`, `field export` and
+//! `field query`. Point queries locate the triangle holding the point in
+//! O(log n) with an R*-tree and interpolate barycentrically; a point outside
+//! the meshed free space is an explicit [`FieldQuery::Outside`] with its distance
+//! to free space, never a panic or a silent zero.
+
+use std::io::Write;
+use std::path::Path;
+
+use rstar::primitives::Line;
+use rstar::{PointDistance, RTree, RTreeObject, AABB};
+use thiserror::Error;
+
+use crate::mesh::Mesh;
+use crate::scene::Goal;
 
 /// The answer to a field query at a point of the plane.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -21,9 +38,506 @@ pub enum FieldQuery {
     },
 }
 
-/// Anything that answers navigation queries in the plane: a planned [`crate::field`]
-/// artifact in flight, or an analytic field in tests.
+/// Anything that answers navigation queries in the plane: a planned [`Field`]
+/// in flight, or an analytic field in tests.
 pub trait NavigationField: Send + Sync {
     /// Evaluates the field at `point` (metres, world frame).
     fn query(&self, point: [f64; 2]) -> FieldQuery;
+}
+
+/// File magic of a field artifact: 8 bytes, then a little-endian u32 format version.
+pub const FIELD_MAGIC: &[u8; 8] = b"GSFIELD\0";
+/// Current field file format version; bumped on any layout change.
+pub const FIELD_FORMAT_VERSION: u32 = 1;
+/// Largest field file `Field::load` accepts (guards against hostile sizes).
+pub const MAX_FIELD_FILE_BYTES: u64 = 1 << 30;
+
+/// Errors from reading, writing or checking a field artifact.
+#[derive(Debug, Error)]
+pub enum FieldError {
+    /// The file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// File path.
+        path: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// The file is not a field artifact or is damaged.
+    #[error("{path}: not a groundstation field file: {reason}")]
+    Format {
+        /// File path.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The file was written by another format version.
+    #[error("{path}: field format version {found}, this build reads version {expected}: re-run `groundstation plan`")]
+    Version {
+        /// File path.
+        path: String,
+        /// Version in the file.
+        found: u32,
+        /// Version this build reads.
+        expected: u32,
+    },
+    /// The arrays do not fit together (corrupted or hand-edited file).
+    #[error("inconsistent field: {0}")]
+    Inconsistent(String),
+}
+
+/// Provenance of a field: what it was planned from.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FieldProvenance {
+    /// Scene name.
+    pub scene_name: String,
+    /// SHA-256 (hex) of the scene file the field was planned from.
+    pub scene_sha256: String,
+    /// Identifier of the coefficient model (e.g. `unlearned-pde(k=1,c=4)`).
+    pub model_id: String,
+    /// Operator variant (`diagonal` or `whitney`).
+    pub variant: String,
+    /// Goal condition (`forcing` or `dirichlet`).
+    pub goal_condition: String,
+    /// Version of groundstation that planned it.
+    pub groundstation_version: String,
+}
+
+/// The stored part of a field (everything but the search index).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+struct FieldData {
+    provenance: FieldProvenance,
+    goal: Goal,
+    mesh: Mesh,
+    value: Vec<f64>,
+    conductivity: Vec<f64>,
+    running_cost: Vec<f64>,
+    grad_node: Vec<[f64; 2]>,
+    goal_node: Vec<bool>,
+}
+
+/// A planned navigation field on a mesh, with an index for point queries.
+#[derive(Debug, Clone)]
+pub struct Field {
+    data: FieldData,
+    triangles: RTree<TriangleEntry>,
+    boundary: RTree<Line<[f64; 2]>>,
+}
+
+impl Field {
+    /// Builds a field from nodal values on a mesh.
+    ///
+    /// `value` is V at the nodes, `conductivity` and `running_cost` the nodal k and c
+    /// the planner used; the nodal gradient is the area-weighted mean of the P1
+    /// gradients of the triangles around each node (a continuous interpolant for
+    /// control), and the policy is u = −k ∇V.
+    pub fn new(
+        provenance: FieldProvenance,
+        goal: Goal,
+        mesh: Mesh,
+        value: Vec<f64>,
+        conductivity: Vec<f64>,
+        running_cost: Vec<f64>,
+    ) -> Result<Self, FieldError> {
+        let grad_node = nodal_gradients(&mesh, &value);
+        let goal_node = mesh
+            .nodes
+            .iter()
+            .map(|p| dist(*p, goal.position) <= goal.radius_m)
+            .collect();
+        Self::from_data(FieldData {
+            provenance,
+            goal,
+            mesh,
+            value,
+            conductivity,
+            running_cost,
+            grad_node,
+            goal_node,
+        })
+    }
+
+    fn from_data(data: FieldData) -> Result<Self, FieldError> {
+        check_consistent(&data)?;
+        let mesh = &data.mesh;
+        let entries = (0..mesh.triangles.len())
+            .map(|t| TriangleEntry::new(t as u32, mesh.corners(t)))
+            .collect();
+        let lines = mesh
+            .edges
+            .iter()
+            .zip(&mesh.boundary_edge)
+            .filter(|(_, &b)| b)
+            .map(|(e, _)| Line::new(mesh.nodes[e[0] as usize], mesh.nodes[e[1] as usize]))
+            .collect();
+        Ok(Self {
+            triangles: RTree::bulk_load(entries),
+            boundary: RTree::bulk_load(lines),
+            data,
+        })
+    }
+
+    /// Writes the field to `path` (magic, version, then a postcard payload).
+    pub fn save(&self, path: &Path) -> Result<(), FieldError> {
+        let io = |source| FieldError::Io { path: path.display().to_string(), source };
+        let payload = postcard::to_stdvec(&self.data).map_err(|e| FieldError::Format {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        // Write to a sibling temp file, then rename: a crash never leaves half a field.
+        let tmp = path.with_extension("field.partial");
+        {
+            let mut f = std::fs::File::create(&tmp).map_err(io)?;
+            f.write_all(FIELD_MAGIC).map_err(io)?;
+            f.write_all(&FIELD_FORMAT_VERSION.to_le_bytes()).map_err(io)?;
+            f.write_all(&payload).map_err(io)?;
+            f.sync_all().map_err(io)?;
+        }
+        std::fs::rename(&tmp, path).map_err(io)
+    }
+
+    /// Reads a field written by [`Field::save`], checking its format and consistency.
+    pub fn load(path: &Path) -> Result<Self, FieldError> {
+        let label = path.display().to_string();
+        let io = |source| FieldError::Io { path: label.clone(), source };
+        let len = std::fs::metadata(path).map_err(io)?.len();
+        if len > MAX_FIELD_FILE_BYTES {
+            return Err(FieldError::Format {
+                path: label,
+                reason: format!("{len} bytes is larger than any field this build writes"),
+            });
+        }
+        let bytes = std::fs::read(path).map_err(io)?;
+        Self::from_bytes(&bytes, &label)
+    }
+
+    /// Decodes a field from the bytes of a field file; `label` names it in errors.
+    pub fn from_bytes(bytes: &[u8], label: &str) -> Result<Self, FieldError> {
+        let format = |reason: &str| FieldError::Format {
+            path: label.to_string(),
+            reason: reason.to_string(),
+        };
+        if bytes.is_empty() {
+            return Err(format("the file is empty"));
+        }
+        if bytes.len() < 12 || &bytes[..8] != FIELD_MAGIC {
+            return Err(format("missing the GSFIELD header"));
+        }
+        let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+        if version != FIELD_FORMAT_VERSION {
+            return Err(FieldError::Version {
+                path: label.to_string(),
+                found: version,
+                expected: FIELD_FORMAT_VERSION,
+            });
+        }
+        let data: FieldData = postcard::from_bytes(&bytes[12..])
+            .map_err(|e| format(&format!("damaged payload ({e})")))?;
+        Self::from_data(data).map_err(|e| format(&e.to_string()))
+    }
+
+    /// Where the field came from.
+    pub fn provenance(&self) -> &FieldProvenance {
+        &self.data.provenance
+    }
+
+    /// The goal disk the field leads to.
+    pub fn goal(&self) -> Goal {
+        self.data.goal
+    }
+
+    /// The mesh the field lives on.
+    pub fn mesh(&self) -> &Mesh {
+        &self.data.mesh
+    }
+
+    /// Nodal navigation function V.
+    pub fn value(&self) -> &[f64] {
+        &self.data.value
+    }
+
+    /// Nodal conductivity k.
+    pub fn conductivity(&self) -> &[f64] {
+        &self.data.conductivity
+    }
+
+    /// Nodal running cost c.
+    pub fn running_cost(&self) -> &[f64] {
+        &self.data.running_cost
+    }
+
+    /// Nodal gradient ∇V (area-weighted mean of the adjacent triangles' P1 gradients).
+    pub fn grad_node(&self) -> &[[f64; 2]] {
+        &self.data.grad_node
+    }
+
+    /// Nodal policy u = −k ∇V.
+    pub fn policy_node(&self, i: usize) -> [f64; 2] {
+        let k = self.data.conductivity[i];
+        let g = self.data.grad_node[i];
+        [-k * g[0], -k * g[1]]
+    }
+
+    /// True for nodes inside the goal disk.
+    pub fn goal_node(&self) -> &[bool] {
+        &self.data.goal_node
+    }
+
+    /// The triangle holding `point` and its barycentric coordinates, if any.
+    pub fn locate(&self, point: [f64; 2]) -> Option<(usize, [f64; 3])> {
+        self.triangles
+            .locate_at_point(&point)
+            .map(|t| (t.index as usize, t.barycentric(point)))
+    }
+
+    /// Distance from `point` to the nearest boundary edge of the mesh, metres.
+    pub fn distance_to_boundary_m(&self, point: [f64; 2]) -> f64 {
+        self.boundary
+            .nearest_neighbor(&point)
+            .map_or(f64::INFINITY, |l| l.distance_2(&point).sqrt())
+    }
+}
+
+impl NavigationField for Field {
+    fn query(&self, point: [f64; 2]) -> FieldQuery {
+        if !(point[0].is_finite() && point[1].is_finite()) {
+            return FieldQuery::Outside { distance_m: f64::INFINITY };
+        }
+        let Some((t, bary)) = self.locate(point) else {
+            return FieldQuery::Outside { distance_m: self.distance_to_boundary_m(point) };
+        };
+        let tri = self.data.mesh.triangles[t];
+        let mut value = 0.0;
+        let mut grad = [0.0; 2];
+        let mut policy = [0.0; 2];
+        for (w, &v) in bary.iter().zip(&tri) {
+            let v = v as usize;
+            let g = self.data.grad_node[v];
+            let k = self.data.conductivity[v];
+            value += w * self.data.value[v];
+            grad[0] += w * g[0];
+            grad[1] += w * g[1];
+            policy[0] -= w * k * g[0];
+            policy[1] -= w * k * g[1];
+        }
+        FieldQuery::Inside { value, grad_value: grad, policy }
+    }
+}
+
+/// P1 gradient of nodal values `f` on triangle `t`.
+pub fn triangle_gradient(mesh: &Mesh, t: usize, f: &[f64]) -> [f64; 2] {
+    let [a, b, c] = mesh.corners(t);
+    let tri = mesh.triangles[t];
+    let (fa, fb, fc) = (f[tri[0] as usize], f[tri[1] as usize], f[tri[2] as usize]);
+    let area2 = crate::mesh::signed_area2(a, b, c);
+    // ∇f = Σ f_i ∇λ_i, with ∇λ_i = perp(opposite edge) / 2A.
+    let gx = fa * (b[1] - c[1]) + fb * (c[1] - a[1]) + fc * (a[1] - b[1]);
+    let gy = fa * (c[0] - b[0]) + fb * (a[0] - c[0]) + fc * (b[0] - a[0]);
+    [gx / area2, gy / area2]
+}
+
+/// Area-weighted mean of the P1 gradients of the triangles around each node.
+pub fn nodal_gradients(mesh: &Mesh, f: &[f64]) -> Vec<[f64; 2]> {
+    let mut acc = vec![[0.0; 2]; mesh.nodes.len()];
+    let mut weight = vec![0.0; mesh.nodes.len()];
+    for t in 0..mesh.triangles.len() {
+        let g = triangle_gradient(mesh, t, f);
+        let a = mesh.area(t);
+        for &v in &mesh.triangles[t] {
+            let v = v as usize;
+            acc[v][0] += a * g[0];
+            acc[v][1] += a * g[1];
+            weight[v] += a;
+        }
+    }
+    acc.iter()
+        .zip(&weight)
+        .map(|(g, &w)| if w > 0.0 { [g[0] / w, g[1] / w] } else { [0.0, 0.0] })
+        .collect()
+}
+
+fn check_consistent(d: &FieldData) -> Result<(), FieldError> {
+    let n = d.mesh.nodes.len();
+    let bad = |what: &str| Err(FieldError::Inconsistent(what.to_string()));
+    if n == 0 || d.mesh.triangles.is_empty() {
+        return bad("the mesh is empty");
+    }
+    for (name, len) in [
+        ("value", d.value.len()),
+        ("conductivity", d.conductivity.len()),
+        ("running_cost", d.running_cost.len()),
+        ("grad_node", d.grad_node.len()),
+        ("goal_node", d.goal_node.len()),
+        ("boundary_node", d.mesh.boundary_node.len()),
+    ] {
+        if len != n {
+            return Err(FieldError::Inconsistent(format!(
+                "{name} has {len} entries for {n} nodes"
+            )));
+        }
+    }
+    let ne = d.mesh.edges.len();
+    if d.mesh.boundary_edge.len() != ne || d.mesh.triangle_edges.len() != d.mesh.triangles.len() {
+        return bad("edge tables do not match the mesh");
+    }
+    if d.mesh.triangles.iter().flatten().any(|&v| v as usize >= n)
+        || d.mesh.edges.iter().flatten().any(|&v| v as usize >= n)
+        || d.mesh.triangle_edges.iter().flatten().any(|&e| e as usize >= ne)
+    {
+        return bad("an index points past the end of the mesh");
+    }
+    let finite = |x: &f64| x.is_finite();
+    if !d.mesh.nodes.iter().flatten().all(finite)
+        || !d.value.iter().all(finite)
+        || !d.grad_node.iter().flatten().all(finite)
+    {
+        return bad("a node position, value or gradient is not finite");
+    }
+    if !d.conductivity.iter().chain(&d.running_cost).all(|&x| x.is_finite() && x > 0.0) {
+        return bad("a coefficient is not a positive finite number");
+    }
+    if (0..d.mesh.triangles.len()).any(|t| !(d.mesh.area(t) > 0.0)) {
+        return bad("a triangle is degenerate or clockwise");
+    }
+    Ok(())
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// A mesh triangle in the R*-tree: its index, corners and bounding box.
+#[derive(Debug, Clone)]
+struct TriangleEntry {
+    index: u32,
+    corners: [[f64; 2]; 3],
+    envelope: AABB<[f64; 2]>,
+}
+
+/// Barycentric tolerance: points this far outside an edge (relative) still count
+/// as inside, so that points on shared edges and vertices are always located.
+const BARY_TOL: f64 = 1e-12;
+
+impl TriangleEntry {
+    fn new(index: u32, corners: [[f64; 2]; 3]) -> Self {
+        let envelope = AABB::from_points(corners.iter());
+        Self { index, corners, envelope }
+    }
+
+    fn barycentric(&self, p: [f64; 2]) -> [f64; 3] {
+        let [a, b, c] = self.corners;
+        let area2 = crate::mesh::signed_area2(a, b, c);
+        let l0 = crate::mesh::signed_area2(p, b, c) / area2;
+        let l1 = crate::mesh::signed_area2(a, p, c) / area2;
+        [l0, l1, 1.0 - l0 - l1]
+    }
+}
+
+impl RTreeObject for TriangleEntry {
+    type Envelope = AABB<[f64; 2]>;
+    fn envelope(&self) -> Self::Envelope {
+        self.envelope
+    }
+}
+
+impl PointDistance for TriangleEntry {
+    fn distance_2(&self, point: &[f64; 2]) -> f64 {
+        if self.contains_point(point) {
+            return 0.0;
+        }
+        let [a, b, c] = self.corners;
+        [(a, b), (b, c), (c, a)]
+            .iter()
+            .map(|&(p, q)| Line::new(p, q).distance_2(point))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    fn contains_point(&self, point: &[f64; 2]) -> bool {
+        self.barycentric(*point).iter().all(|&l| l >= -BARY_TOL)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn square_mesh(n: usize) -> Mesh {
+        let mut nodes = Vec::new();
+        for j in 0..=n {
+            for i in 0..=n {
+                nodes.push([i as f64 / n as f64, j as f64 / n as f64]);
+            }
+        }
+        let id = |i: usize, j: usize| (j * (n + 1) + i) as u32;
+        let mut tris = Vec::new();
+        for j in 0..n {
+            for i in 0..n {
+                tris.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+                tris.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+            }
+        }
+        Mesh::from_triangles(nodes, tris).expect("valid grid")
+    }
+
+    fn linear_field(n: usize) -> Field {
+        let mesh = square_mesh(n);
+        // V = 2x + 3y is reproduced exactly by P1 interpolation.
+        let value: Vec<f64> = mesh.nodes.iter().map(|p| 2.0 * p[0] + 3.0 * p[1]).collect();
+        let nn = mesh.nodes.len();
+        let prov = FieldProvenance {
+            scene_name: "unit".into(),
+            scene_sha256: String::new(),
+            model_id: "test".into(),
+            variant: "diagonal".into(),
+            goal_condition: "forcing".into(),
+            groundstation_version: "test".into(),
+        };
+        let goal = Goal { position: [0.0, 0.0], radius_m: 0.1 };
+        Field::new(prov, goal, mesh, value, vec![2.0; nn], vec![1.0; nn]).expect("consistent")
+    }
+
+    #[test]
+    fn query_reproduces_linear_fields_and_their_policy() {
+        let f = linear_field(8);
+        for p in [[0.3, 0.7], [0.0, 0.0], [1.0, 1.0], [0.5, 0.5], [0.125, 0.9]] {
+            match f.query(p) {
+                FieldQuery::Inside { value, grad_value, policy } => {
+                    assert!((value - (2.0 * p[0] + 3.0 * p[1])).abs() < 1e-12);
+                    assert!((grad_value[0] - 2.0).abs() < 1e-9 && (grad_value[1] - 3.0).abs() < 1e-9);
+                    assert!((policy[0] + 4.0).abs() < 1e-9 && (policy[1] + 6.0).abs() < 1e-9);
+                }
+                FieldQuery::Outside { .. } => panic!("{p:?} is inside the unit square"),
+            }
+        }
+    }
+
+    #[test]
+    fn query_outside_reports_distance_to_free_space() {
+        let f = linear_field(4);
+        match f.query([1.5, 0.5]) {
+            FieldQuery::Outside { distance_m } => assert!((distance_m - 0.5).abs() < 1e-12),
+            other => panic!("expected outside, got {other:?}"),
+        }
+        assert!(matches!(f.query([f64::NAN, 0.0]), FieldQuery::Outside { .. }));
+    }
+
+    #[test]
+    fn save_load_round_trips_and_rejects_damage() {
+        let f = linear_field(4);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("a.field");
+        f.save(&path).expect("save");
+        let g = Field::load(&path).expect("load");
+        assert_eq!(g.data, f.data);
+        let bytes = std::fs::read(&path).expect("read");
+        assert!(Field::from_bytes(&bytes[..bytes.len() / 2], "x").is_err());
+        assert!(Field::from_bytes(b"", "x").is_err());
+        assert!(Field::from_bytes(b"{\"json\": true}", "x").is_err());
+        let mut wrong_version = bytes.clone();
+        wrong_version[8] = 99;
+        assert!(matches!(
+            Field::from_bytes(&wrong_version, "x"),
+            Err(FieldError::Version { found: 99, .. })
+        ));
+    }
 }
