@@ -2,6 +2,14 @@
 //!
 //! Takes a free-space polygon set; hands on a [`Mesh`]: nodes, counter-clockwise
 //! triangles, unique edges and boundary flags, which `fem` turns into operators.
+//! [`generate`] builds one from a `geo` polygon set (the scene's configuration space)
+//! with every cotangent weight nonnegative; [`Mesh::quality`] checks that.
+
+mod generate;
+mod quality;
+
+pub use generate::{generate, MeshOptions, DEFAULT_MAX_EDGE_M, DEFAULT_MIN_ANGLE_DEG};
+pub use quality::{MeshQuality, COT_TOLERANCE};
 
 use thiserror::Error;
 

@@ -1,0 +1,238 @@
+//! Mesh generation: a constrained Delaunay triangulation of a polygon set, refined by
+//! spade (Ruppert/Chew) to an angle bound and an edge length, with every cotangent
+//! weight nonnegative.
+
+use std::collections::{HashMap, HashSet};
+
+use geo::{Area, LineString, MultiPolygon};
+use spade::handles::{FixedFaceHandle, InnerTag};
+use spade::{
+    AngleLimit, ConstrainedDelaunayTriangulation, Point2, RefinementParameters, Triangulation,
+};
+
+use super::{Mesh, MeshError, COT_TOLERANCE};
+
+/// How finely to mesh.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MeshOptions {
+    /// Target longest edge, metres (default 0.05). Boundary segments are split to at
+    /// most this length and no triangle is larger than the equilateral one of this edge.
+    pub max_edge_m: f64,
+    /// Smallest angle refinement aims for, degrees (default 28; spade terminates
+    /// reliably up to about 30). Acute corners of the input itself stay as they are.
+    pub min_angle_deg: f64,
+}
+
+/// Default [`MeshOptions::max_edge_m`], metres.
+pub const DEFAULT_MAX_EDGE_M: f64 = 0.05;
+/// Default [`MeshOptions::min_angle_deg`], degrees.
+pub const DEFAULT_MIN_ANGLE_DEG: f64 = 28.0;
+/// How many times encroached boundary edges left by spade are split by hand and the
+/// triangulation refined again before giving up.
+const MAX_ENCROACHMENT_ROUNDS: usize = 8;
+
+impl Default for MeshOptions {
+    fn default() -> Self {
+        Self {
+            max_edge_m: DEFAULT_MAX_EDGE_M,
+            min_angle_deg: DEFAULT_MIN_ANGLE_DEG,
+        }
+    }
+}
+
+type Cdt = ConstrainedDelaunayTriangulation<Point2<f64>>;
+
+/// Meshes `space` (exteriors and holes of every polygon) with triangles whose edges
+/// are about `opts.max_edge_m` long, angles at least about `opts.min_angle_deg`
+/// (except at acute input corners), every interior edge locally Delaunay and every
+/// boundary edge's opposite angle at most 90°: all cotangent weights are >= 0.
+pub fn generate(space: &MultiPolygon<f64>, opts: &MeshOptions) -> Result<Mesh, MeshError> {
+    if !(opts.max_edge_m.is_finite() && opts.max_edge_m > 0.0) {
+        return Err(MeshError::Triangulation(format!(
+            "max_edge_m must be positive and finite, got {}",
+            opts.max_edge_m
+        )));
+    }
+    if !(opts.min_angle_deg >= 0.0 && opts.min_angle_deg <= 34.0) {
+        return Err(MeshError::Triangulation(format!(
+            "min_angle_deg must lie in [0, 34], got {}",
+            opts.min_angle_deg
+        )));
+    }
+    let (mut vertices, mut constraints) = boundary_loops(space, opts.max_edge_m);
+    if constraints.is_empty() {
+        return Err(MeshError::Triangulation(
+            "the space to mesh is empty".into(),
+        ));
+    }
+    let max_area = 0.25 * 3f64.sqrt() * opts.max_edge_m * opts.max_edge_m;
+    // Room for the interior nodes (about two triangles of max_area per node, and
+    // refinement makes them smaller) plus boundary splits.
+    let budget = (8.0 * space.unsigned_area() / max_area) as usize + 20 * vertices.len() + 1000;
+    for _ in 0..MAX_ENCROACHMENT_ROUNDS {
+        let mut conflict = None;
+        let mut cdt = Cdt::try_bulk_load_cdt(vertices.clone(), constraints.clone(), |e| {
+            conflict.get_or_insert(e);
+        })
+        .map_err(|e| MeshError::Triangulation(format!("{e:?}")))?;
+        if let Some([a, b]) = conflict {
+            return Err(MeshError::Triangulation(format!(
+                "boundary segments cross near {:?} - {:?}",
+                vertices[a], vertices[b]
+            )));
+        }
+        let result = cdt.refine(
+            RefinementParameters::new()
+                .with_angle_limit(AngleLimit::from_deg(opts.min_angle_deg))
+                .with_max_allowed_area(max_area)
+                .with_max_additional_vertices(budget)
+                .exclude_outer_faces(true),
+        );
+        if !result.refinement_complete {
+            return Err(MeshError::Triangulation(format!(
+                "refinement ran out of its {budget} extra vertices"
+            )));
+        }
+        let excluded: HashSet<FixedFaceHandle<InnerTag>> =
+            result.excluded_faces.into_iter().collect();
+        let encroached = encroached_constraints(&cdt, &excluded);
+        if encroached.is_empty() {
+            let (nodes, triangles) = inner_triangles(&cdt, &excluded);
+            return Mesh::from_triangles(nodes, triangles);
+        }
+        (vertices, constraints) = split_constraints(&cdt, &encroached);
+    }
+    Err(MeshError::Triangulation(format!(
+        "boundary edges still encroached after {MAX_ENCROACHMENT_ROUNDS} rounds of splitting"
+    )))
+}
+
+/// Every ring of `space`, resampled so no segment exceeds `max_edge`, as deduplicated
+/// vertices and constraint edges.
+fn boundary_loops(space: &MultiPolygon<f64>, max_edge: f64) -> (Vec<Point2<f64>>, Vec<[usize; 2]>) {
+    let mut vertices = Vec::new();
+    let mut index: HashMap<(u64, u64), usize> = HashMap::new();
+    let mut constraints = Vec::new();
+    let mut id = |x: f64, y: f64, vertices: &mut Vec<Point2<f64>>| {
+        *index.entry((x.to_bits(), y.to_bits())).or_insert_with(|| {
+            vertices.push(Point2::new(x, y));
+            vertices.len() - 1
+        })
+    };
+    let rings = space
+        .0
+        .iter()
+        .flat_map(|p| std::iter::once(p.exterior()).chain(p.interiors()));
+    for ring in rings {
+        let ring_ids = resample(ring, max_edge)
+            .into_iter()
+            .map(|[x, y]| id(x, y, &mut vertices))
+            .collect::<Vec<_>>();
+        let n = ring_ids.len();
+        if n < 3 {
+            continue;
+        }
+        for k in 0..n {
+            let (a, b) = (ring_ids[k], ring_ids[(k + 1) % n]);
+            if a != b {
+                constraints.push([a, b]);
+            }
+        }
+    }
+    (vertices, constraints)
+}
+
+/// The open ring's points with each segment split evenly into pieces <= max_edge.
+fn resample(ring: &LineString<f64>, max_edge: f64) -> Vec<[f64; 2]> {
+    let mut out = Vec::new();
+    for line in ring.lines() {
+        let (a, b) = (line.start, line.end);
+        let length = (b.x - a.x).hypot(b.y - a.y);
+        let pieces = (length / max_edge).ceil().max(1.0) as usize;
+        for j in 0..pieces {
+            let t = j as f64 / pieces as f64;
+            out.push([a.x + t * (b.x - a.x), a.y + t * (b.y - a.y)]);
+        }
+    }
+    out
+}
+
+/// cot of the angle at `o` in triangle (a, o, b).
+fn cot_at(o: Point2<f64>, a: Point2<f64>, b: Point2<f64>) -> f64 {
+    let (u, v) = ([a.x - o.x, a.y - o.y], [b.x - o.x, b.y - o.y]);
+    (u[0] * v[0] + u[1] * v[1]) / (u[0] * v[1] - u[1] * v[0]).abs()
+}
+
+/// Constraint edges whose inner-side opposite angle exceeds 90°.
+fn encroached_constraints(
+    cdt: &Cdt,
+    excluded: &HashSet<FixedFaceHandle<InnerTag>>,
+) -> Vec<[usize; 2]> {
+    let mut out = Vec::new();
+    for face in cdt.inner_faces() {
+        if excluded.contains(&face.fix()) {
+            continue;
+        }
+        for edge in face.adjacent_edges() {
+            if !edge.as_undirected().data().is_constraint_edge() {
+                continue;
+            }
+            let Some(o) = edge.opposite_vertex() else {
+                continue;
+            };
+            if cot_at(o.position(), edge.from().position(), edge.to().position()) < -COT_TOLERANCE {
+                out.push([edge.from().fix().index(), edge.to().fix().index()]);
+            }
+        }
+    }
+    out
+}
+
+/// All vertices and constraint edges of `cdt`, with each edge in `split` replaced by
+/// its two halves.
+fn split_constraints(cdt: &Cdt, split: &[[usize; 2]]) -> (Vec<Point2<f64>>, Vec<[usize; 2]>) {
+    let mut vertices: Vec<Point2<f64>> = cdt.vertices().map(|v| v.position()).collect();
+    let to_split: HashSet<[usize; 2]> = split.iter().map(|&[a, b]| [a.min(b), a.max(b)]).collect();
+    let mut constraints = Vec::new();
+    for edge in cdt.undirected_edges() {
+        if !edge.data().is_constraint_edge() {
+            continue;
+        }
+        let [a, b] = edge.vertices().map(|v| v.fix().index());
+        if to_split.contains(&[a.min(b), a.max(b)]) {
+            let (pa, pb) = (vertices[a], vertices[b]);
+            vertices.push(Point2::new(0.5 * (pa.x + pb.x), 0.5 * (pa.y + pb.y)));
+            let m = vertices.len() - 1;
+            constraints.push([a, m]);
+            constraints.push([m, b]);
+        } else {
+            constraints.push([a, b]);
+        }
+    }
+    (vertices, constraints)
+}
+
+/// The inner faces as a compact node list and triangles.
+fn inner_triangles(
+    cdt: &Cdt,
+    excluded: &HashSet<FixedFaceHandle<InnerTag>>,
+) -> (Vec<[f64; 2]>, Vec<[u32; 3]>) {
+    let mut renumber: HashMap<usize, u32> = HashMap::new();
+    let mut nodes = Vec::new();
+    let mut triangles = Vec::new();
+    for face in cdt.inner_faces() {
+        if excluded.contains(&face.fix()) {
+            continue;
+        }
+        let tri = face.vertices().map(|v| {
+            *renumber.entry(v.fix().index()).or_insert_with(|| {
+                let p = v.position();
+                nodes.push([p.x, p.y]);
+                (nodes.len() - 1) as u32
+            })
+        });
+        triangles.push(tri);
+    }
+    (nodes, triangles)
+}
