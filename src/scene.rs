@@ -342,3 +342,76 @@ impl ClearanceMap for Scene {
         geometry::clearance(self, point)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! Seeded starts must be reproducible and obey their constraints; a rigid motion
+    //! must carry the whole scene (clearance is invariant under it).
+
+    use super::*;
+    use geo::Area;
+
+    fn case1() -> Scene {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml");
+        Scene::load(&path).expect("case1 ships")
+    }
+
+    #[test]
+    fn random_starts_are_seeded_and_obey_their_constraints() {
+        let scene = case1();
+        let starts = scene.random_starts(40, 7, 1.0);
+        assert_eq!(starts.len(), 40);
+        assert_eq!(starts, scene.random_starts(40, 7, 1.0));
+        assert_ne!(starts, scene.random_starts(40, 8, 1.0));
+        let space = scene.config_space();
+        let goal = geo::Point::new(scene.goal.position[0], scene.goal.position[1]);
+        let part = space
+            .0
+            .iter()
+            .find(|p| p.contains(&goal))
+            .expect("goal part");
+        for p in &starts {
+            assert!(scene.clearance_m(*p) >= scene.inflation_m());
+            assert!((p[0] - goal.x()).hypot(p[1] - goal.y()) >= 1.0);
+            assert!(part.contains(&geo::Point::new(p[0], p[1])));
+        }
+    }
+
+    #[test]
+    fn random_starts_gives_up_when_nothing_is_far_enough() {
+        assert!(case1().random_starts(3, 1, 100.0).is_empty());
+    }
+
+    #[test]
+    fn default_edge_is_a_hundredth_of_the_arena_diagonal() {
+        let scene = case1();
+        assert!((scene.default_max_edge_m() - 0.05).abs() < 1e-12);
+        let mut fixed = scene.clone();
+        fixed.mesh.max_edge_m = Some(0.03);
+        assert_eq!(fixed.default_max_edge_m(), 0.03);
+    }
+
+    #[test]
+    fn transformed_scene_moves_every_coordinate_rigidly() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
+        for name in ["case2", "train-circle-rect-1"] {
+            let scene = Scene::load(&dir.join(format!("{name}.toml"))).expect("ships");
+            let (angle, shift) = (0.7, [3.0, -1.5]);
+            let moved = scene.transformed(angle, shift);
+            moved.validate().expect("still valid");
+            let (s, c) = f64::sin_cos(angle);
+            for p in scene.random_starts(30, 3, 0.0) {
+                let q = [
+                    c * p[0] - s * p[1] + shift[0],
+                    s * p[0] + c * p[1] + shift[1],
+                ];
+                assert!((scene.clearance_m(p) - moved.clearance_m(q)).abs() < 1e-12);
+            }
+            let (a, b) = (
+                scene.config_space().unsigned_area(),
+                moved.config_space().unsigned_area(),
+            );
+            assert!((a - b).abs() < 1e-3 * a, "{name}: area {a} vs {b}");
+        }
+    }
+}

@@ -221,3 +221,155 @@ pub(crate) fn clearance(scene: &Scene, p: Point2) -> f64 {
         .map(|o| obstacle_signed_distance(o, p))
         .fold(-polygon_signed_distance(p, &scene.arena), f64::min)
 }
+
+#[cfg(test)]
+mod tests {
+    //! The polygonized shapes must cover the true ones by at most the chord tolerance,
+    //! and the clearance must be the exact distance: both are checked against the
+    //! closed-form distance on boundaries sampled densely.
+
+    use super::*;
+    use crate::scene::ClearanceMap;
+
+    fn shipped() -> Vec<Scene> {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
+        [
+            "case1",
+            "case2",
+            "train-circle-rect-1",
+            "train-circle-rect-2",
+            "train-circle-rect-3",
+        ]
+        .iter()
+        .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("ships"))
+        .collect()
+    }
+
+    /// Points every `step` metres along every ring of `space`.
+    fn boundary_samples(space: &MultiPolygon<f64>, step: f64) -> Vec<Point2> {
+        let mut out = Vec::new();
+        for poly in &space.0 {
+            for ring in std::iter::once(poly.exterior()).chain(poly.interiors()) {
+                for line in ring.lines() {
+                    let len = (line.end.x - line.start.x).hypot(line.end.y - line.start.y);
+                    let n = (len / step).ceil().max(1.0) as usize;
+                    for j in 0..n {
+                        let t = j as f64 / n as f64;
+                        out.push([
+                            line.start.x + t * (line.end.x - line.start.x),
+                            line.start.y + t * (line.end.y - line.start.y),
+                        ]);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn config_space_boundary_keeps_the_inflation_within_the_chord_tolerance() {
+        for scene in shipped() {
+            let r = scene.inflation_m();
+            for p in boundary_samples(&scene.config_space(), 2e-3) {
+                let c = scene.clearance_m(p);
+                assert!(c >= r - 1e-9, "{}: {p:?} clearance {c} < {r}", scene.name);
+                assert!(
+                    c <= r + CHORD_TOLERANCE_M,
+                    "{}: {p:?} clearance {c} > {r} + tol",
+                    scene.name
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn free_space_boundary_lies_on_the_true_walls_within_the_chord_tolerance() {
+        for scene in shipped() {
+            for p in boundary_samples(&scene.free_space(), 2e-3) {
+                let c = scene.clearance_m(p);
+                // The boolean operations snap to a grid of about a nanometre.
+                assert!(c >= -1e-8, "{}: {p:?} at {c}", scene.name);
+                assert!(
+                    c <= CHORD_TOLERANCE_M + 1e-8,
+                    "{}: {p:?} at {c}",
+                    scene.name
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn circle_polygon_covers_the_disk_within_the_tolerance() {
+        for r in [0.01, 0.1524, 0.25, 2.0] {
+            let poly = circle_polygon([0.3, -0.2], r);
+            for c in poly.exterior().coords() {
+                let d = (c.x - 0.3).hypot(c.y + 0.2);
+                assert!(
+                    d > r && d <= r + CHORD_TOLERANCE_M,
+                    "vertex at {d} for r = {r}"
+                );
+            }
+            for line in poly.exterior().lines() {
+                let mid = [
+                    0.5 * (line.start.x + line.end.x),
+                    0.5 * (line.start.y + line.end.y),
+                ];
+                assert!((mid[0] - 0.3).hypot(mid[1] + 0.2) >= r);
+            }
+        }
+    }
+
+    #[test]
+    fn rectangle_distance_matches_closed_form() {
+        let rect = Obstacle::Rectangle {
+            center: [1.0, 2.0],
+            size_m: [0.4, 0.2],
+            angle_deg: 90.0,
+        };
+        // Rotated by 90°: spans x in [0.9, 1.1], y in [1.8, 2.2].
+        let cases = [
+            ([1.0, 2.0], -0.1),
+            ([1.3, 2.0], 0.2),
+            ([1.0, 2.5], 0.3),
+            ([1.4, 2.6], 0.5),
+            ([1.05, 2.15], -0.05),
+        ];
+        for (p, want) in cases {
+            let got = obstacle_signed_distance(&rect, p);
+            assert!((got - want).abs() < 1e-12, "{p:?}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn polygon_distance_is_negative_inside_a_concave_polygon() {
+        // An L: the notch point (0.75, 0.75) is outside, 0.25 from both inner edges;
+        // (1.5, 1.5) is nearest to the inner corner's far ends.
+        let l = [
+            [0.0, 0.0],
+            [1.0, 0.0],
+            [1.0, 0.5],
+            [0.5, 0.5],
+            [0.5, 1.0],
+            [0.0, 1.0],
+        ];
+        assert!((polygon_signed_distance([0.75, 0.75], &l) - 0.25).abs() < 1e-12);
+        assert!((polygon_signed_distance([1.5, 1.5], &l) - 0.5f64.hypot(1.0)).abs() < 1e-12);
+        assert!((polygon_signed_distance([0.25, 0.25], &l) + 0.25).abs() < 1e-12);
+        assert!((polygon_signed_distance([0.75, 0.25], &l) + 0.25).abs() < 1e-12);
+        assert!((polygon_signed_distance([2.0, 0.0], &l) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn clearance_is_the_nearest_of_walls_and_obstacles() {
+        let mut scene = shipped().remove(0);
+        scene.obstacles = vec![Obstacle::Circle {
+            center: [0.0, 0.0],
+            radius_m: 0.5,
+        }];
+        // Arena x in [-2, 2], y in [-1.5, 1.5].
+        assert!((scene.clearance_m([1.0, 0.0]) - 0.5).abs() < 1e-12);
+        assert!((scene.clearance_m([1.8, 0.0]) - 0.2).abs() < 1e-12);
+        assert!((scene.clearance_m([0.0, 0.0]) + 0.5).abs() < 1e-12);
+        assert!((scene.clearance_m([2.5, 0.0]) + 0.5).abs() < 1e-12);
+    }
+}
