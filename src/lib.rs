@@ -5,6 +5,7 @@
 //! time, and mocap → control → link at flight time, with `sim` standing in for the
 //! outside world. Each stage is a module named after it; see the README for the map.
 
+pub mod eigen;
 pub mod fem;
 pub mod field;
 pub mod mesh;
