@@ -571,13 +571,13 @@ pub fn sparse_matvec(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use faer::Mat;
 
     /// A small irregular mesh: a perturbed 4×3 grid of a 3×2 rectangle, alternating
     /// diagonals, so no two triangles are congruent.
-    fn irregular_mesh() -> Mesh {
+    pub(crate) fn irregular_mesh() -> Mesh {
         let (nx, ny) = (5usize, 4usize);
         let mut nodes = Vec::new();
         for j in 0..ny {

@@ -10,3 +10,4 @@ pub mod fem;
 pub mod field;
 pub mod mesh;
 pub mod scene;
+pub mod solve;

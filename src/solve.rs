@@ -1,0 +1,652 @@
+//! The global elliptic solve: desirability `z` from coefficient fields, and the value
+//! `V = −log z` with the range over which it can be trusted.
+//!
+//! Takes nodal conductivity `k` and running cost `c` (from `model`) and a goal condition
+//! on a mesh; hands on a [`Solution`] (nodal `z`, `V`, a per-node trust mask, timings)
+//! to `field`. The system `A(k, c) z = b_G` of paper eq. (discrete_desirability) is
+//! refilled into a fixed sparsity pattern and factored by a sparse Cholesky whose
+//! symbolic analysis (fill-reducing ordering, elimination tree) is done once per mesh
+//! in [`Solver::new`]; each [`Solver::solve`] is a numeric refactor and triangular
+//! solves. [`Solver::adjoint`] and [`Solver::coefficient_gradients`] reuse the factor to
+//! differentiate a loss through the solve.
+//!
+//! Dynamic range. `z` decays like `exp(−√(c/k)·distance)`, so over a room it can span
+//! hundreds of orders of magnitude, and `V = −log z` is meaningful only where `z` is
+//! resolved. After the solve (improved by [`REFINEMENT_STEPS`] steps of iterative
+//! refinement) the solver bounds the error of each entry a posteriori: with `r = b − A ẑ`
+//! and the rounding of that residual, `ρ = |r| + γ (|A| |ẑ| + |b|)`, the error is
+//! `|z − ẑ| ≤ A⁻¹ ρ` componentwise whenever `A⁻¹ ≥ 0`, which holds for the
+//! [`Variant::Diagonal`] M-matrix (for [`Variant::Whitney`] it is an estimate, to which
+//! the last refinement correction is added). A node is *trusted* when that bound is below
+//! [`TRUST_RELATIVE_ERROR`] of `ẑ` and `ẑ` is above [`MIN_RESOLVED_Z`] (below which the
+//! residual's own products approach the subnormal range); untrusted nodes get
+//! `V = +∞`, never a logarithm of rounding noise.
+
+use std::time::Instant;
+
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::linalg::cholesky::llt::factor::LltRegularization;
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
+    SymmetricOrdering,
+};
+use faer::{Conj, MatMut, Par, Side};
+use thiserror::Error;
+
+use crate::fem::{sparse_matvec, FemError, Operators, Variant};
+use crate::mesh::Mesh;
+use crate::scene::Goal;
+
+/// Iterative-refinement steps after the first triangular solve (each: one residual and
+/// one solve). Two recover full working accuracy for the Whitney variant, whose factor
+/// error is only normwise small.
+pub const REFINEMENT_STEPS: usize = 2;
+
+/// A node is trusted when its a-posteriori error bound is at most this fraction of `z`,
+/// so that `V = −log z` there is accurate to about this absolute amount.
+pub const TRUST_RELATIVE_ERROR: f64 = 1e-6;
+
+/// Smallest `z` (relative to nothing: absolute) that is ever trusted. Below it the
+/// products `A_ij z_j` of the residual come within a few hundred orders of the
+/// subnormal range, where rounding stops being relative. `−ln(1e-280) ≈ 645`.
+pub const MIN_RESOLVED_Z: f64 = 1e-280;
+
+/// Errors from the elliptic solve.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum SolveError {
+    /// A coefficient is not finite and strictly positive.
+    #[error("{field} at node {node} is {value}; coefficients must be finite and > 0")]
+    InvalidCoefficient {
+        /// `"k"` or `"c"`.
+        field: &'static str,
+        /// Node index.
+        node: usize,
+        /// The offending value.
+        value: f64,
+    },
+    /// A coefficient array does not match the mesh.
+    #[error(transparent)]
+    Fem(#[from] FemError),
+    /// The goal disk has a non-finite centre or a negative or non-finite radius.
+    #[error("goal at {position:?} with radius {radius_m} m is not a valid disk")]
+    InvalidGoal {
+        /// Centre, metres.
+        position: [f64; 2],
+        /// Radius, metres.
+        radius_m: f64,
+    },
+    /// The mesh has no nodes.
+    #[error("the mesh has no nodes")]
+    EmptyMesh,
+    /// The symbolic analysis of the system pattern failed.
+    #[error("symbolic Cholesky analysis failed: {0}")]
+    Symbolic(String),
+    /// The numeric Cholesky factorization met a non-positive pivot.
+    #[error("the system matrix is not numerically positive definite: {0}")]
+    NotPositiveDefinite(String),
+    /// A resolved (trusted-accuracy) entry of `z` is not positive, so `V = −log z` is
+    /// undefined there. Cannot happen for [`Variant::Diagonal`].
+    #[error("z = {z:e} at node {node} is resolved but not positive")]
+    NonPositive {
+        /// Node index.
+        node: usize,
+        /// The computed desirability.
+        z: f64,
+    },
+    /// An adjoint or gradient was asked for before any successful solve.
+    #[error("no factorization yet: call Solver::solve first")]
+    NotFactored,
+}
+
+/// How the goal region enters the problem.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GoalCondition {
+    /// Goal-forced problem (the paper's experiments): `b_G = M0 χ_G / (1ᵀ M0 χ_G)`, the
+    /// variant's mass (lumped for `Diagonal`, consistent for `Whitney`) applied to the
+    /// indicator of the goal nodes, normalised to total 1: a unit source spread
+    /// uniformly over the goal disk, whatever its area or mesh resolution.
+    Forcing {
+        /// The goal disk.
+        goal: Goal,
+    },
+    /// Absorbing goal (the optimal-control form): `z = 1` on the goal nodes, which are
+    /// eliminated (their rows and columns replaced by the identity, keeping the matrix
+    /// symmetric and the pattern unchanged).
+    Dirichlet {
+        /// The goal disk.
+        goal: Goal,
+    },
+}
+
+impl GoalCondition {
+    /// The goal disk.
+    pub fn goal(&self) -> Goal {
+        match *self {
+            Self::Forcing { goal } | Self::Dirichlet { goal } => goal,
+        }
+    }
+}
+
+/// The result of one solve.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solution {
+    /// Desirability at each node (dimensionless up to the forcing's scale).
+    pub z: Vec<f64>,
+    /// `V_i = −ln(z_i / z_ref)` with `z_ref` the largest `z` over the goal nodes, so the
+    /// best goal node has `V = 0` (for `Dirichlet`, `z_ref = 1` and `V = −ln z`);
+    /// `+∞` at untrusted nodes.
+    pub value: Vec<f64>,
+    /// True where `z` is resolved to [`TRUST_RELATIVE_ERROR`] and above
+    /// [`MIN_RESOLVED_Z`].
+    pub trusted: Vec<bool>,
+    /// Nodes inside the goal disk (or the nearest node(s) when none lies inside).
+    pub goal_nodes: Vec<u32>,
+    /// Wall time of refilling `A` and the numeric factorization, milliseconds.
+    pub factor_ms: f64,
+    /// Wall time of the solves, refinement and error bound, milliseconds.
+    pub solve_ms: f64,
+}
+
+/// The numeric factor and its symbolic analysis.
+struct Factor {
+    symbolic: SymbolicCholesky<usize>,
+    l_values: Vec<f64>,
+    par: Par,
+    ready: bool,
+}
+
+impl Factor {
+    fn scratch(&self) -> StackReq {
+        let factor = self
+            .symbolic
+            .factorize_numeric_llt_scratch::<f64>(self.par, Default::default());
+        let solve = self.symbolic.solve_in_place_scratch::<f64>(1, self.par);
+        StackReq::or(factor, solve)
+    }
+
+    fn solve_in_place(&self, x: &mut [f64], stack: &mut MemStack) {
+        let n = x.len();
+        LltRef::new(&self.symbolic, &self.l_values).solve_in_place_with_conj(
+            Conj::No,
+            MatMut::from_column_major_slice_mut(x, n, 1),
+            self.par,
+            stack,
+        );
+    }
+}
+
+/// The elliptic-solve pipeline stage for one mesh: operators, the pattern of `A`, the
+/// symbolic Cholesky, and scratch.
+pub struct Solver {
+    ops: Operators,
+    nodes: Vec<[f64; 2]>,
+    variant: Variant,
+    factor: Factor,
+    stack: MemBuffer,
+    /// `A(k, c)` of the current factor, on the pattern.
+    a_values: Vec<f64>,
+    /// The factored matrix: `A` with eliminated goal rows and columns.
+    system_values: Vec<f64>,
+    /// Coefficients of the current factor.
+    k: Vec<f64>,
+    c: Vec<f64>,
+    /// Nodes eliminated by a Dirichlet goal in the current factor.
+    eliminated: Vec<bool>,
+}
+
+impl Solver {
+    /// Assembles the operators of `mesh` and analyses the sparsity of `A` once.
+    pub fn new(mesh: &Mesh, variant: Variant) -> Result<Self, SolveError> {
+        let n = mesh.node_count();
+        if n == 0 {
+            return Err(SolveError::EmptyMesh);
+        }
+        let ops = Operators::assemble(mesh);
+        let pattern = ops.system_pattern();
+        let symbolic = factorize_symbolic_cholesky(
+            pattern.symbolic().as_ref(),
+            Side::Lower,
+            SymmetricOrdering::Amd,
+            CholeskySymbolicParams::default(),
+        )
+        .map_err(|e| SolveError::Symbolic(format!("{e:?}")))?;
+        let nnz = pattern.nnz();
+        let factor = Factor {
+            l_values: vec![0.0; symbolic.len_val()],
+            symbolic,
+            par: Par::Seq,
+            ready: false,
+        };
+        let stack = MemBuffer::new(factor.scratch());
+        Ok(Self {
+            ops,
+            nodes: mesh.nodes.clone(),
+            variant,
+            factor,
+            stack,
+            a_values: vec![0.0; nnz],
+            system_values: vec![0.0; nnz],
+            k: Vec::new(),
+            c: Vec::new(),
+            eliminated: vec![false; n],
+        })
+    }
+
+    /// Uses `par` for factorization and solves (default `Par::Seq`).
+    pub fn with_parallelism(mut self, par: Par) -> Self {
+        self.factor.par = par;
+        self.stack = MemBuffer::new(self.factor.scratch());
+        self
+    }
+
+    /// The geometric operators of the mesh.
+    pub fn operators(&self) -> &Operators {
+        &self.ops
+    }
+
+    /// The discretization variant.
+    pub fn variant(&self) -> Variant {
+        self.variant
+    }
+
+    /// Refactors `A(k, c)` (nodal, finite, > 0) and solves for the goal condition.
+    pub fn solve(
+        &mut self,
+        k: &[f64],
+        c: &[f64],
+        goal: &GoalCondition,
+    ) -> Result<Solution, SolveError> {
+        let n = self.nodes.len();
+        check_coefficient("k", k, n)?;
+        check_coefficient("c", c, n)?;
+        let goal_nodes = goal_nodes(&self.nodes, &goal.goal())?;
+        let started = Instant::now();
+        self.refactor(k, c, goal, &goal_nodes)?;
+        let factor_ms = started.elapsed().as_secs_f64() * 1e3;
+
+        let started = Instant::now();
+        let b = self.right_hand_side(goal, &goal_nodes);
+        let (z, error_bound) = self.refined_solve(&b);
+        let (value, trusted) = self.value_and_trust(&z, &error_bound, &goal_nodes)?;
+        Ok(Solution {
+            z,
+            value,
+            trusted,
+            goal_nodes,
+            factor_ms,
+            solve_ms: started.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    fn refactor(
+        &mut self,
+        k: &[f64],
+        c: &[f64],
+        goal: &GoalCondition,
+        goal_nodes: &[u32],
+    ) -> Result<(), SolveError> {
+        self.factor.ready = false;
+        self.ops
+            .fill_system(self.variant, k, c, &mut self.a_values)?;
+        self.k.clear();
+        self.k.extend_from_slice(k);
+        self.c.clear();
+        self.c.extend_from_slice(c);
+        self.system_values.copy_from_slice(&self.a_values);
+        self.eliminated.fill(false);
+        if let GoalCondition::Dirichlet { .. } = goal {
+            for &g in goal_nodes {
+                self.eliminated[g as usize] = true;
+            }
+            let pattern = self.ops.system_pattern().symbolic();
+            let (col_ptr, row_idx) = (pattern.col_ptr(), pattern.row_idx());
+            for col in 0..self.nodes.len() {
+                for slot in col_ptr[col]..col_ptr[col + 1] {
+                    let row = row_idx[slot];
+                    if self.eliminated[row] || self.eliminated[col] {
+                        self.system_values[slot] = if row == col { 1.0 } else { 0.0 };
+                    }
+                }
+            }
+        }
+        let pattern = self.ops.system_pattern().symbolic();
+        let a = faer::sparse::SparseColMatRef::new(pattern.as_ref(), &self.system_values);
+        self.factor
+            .symbolic
+            .factorize_numeric_llt(
+                &mut self.factor.l_values,
+                a,
+                Side::Lower,
+                LltRegularization::default(),
+                self.factor.par,
+                MemStack::new(&mut self.stack),
+                Default::default(),
+            )
+            .map_err(|e| SolveError::NotPositiveDefinite(format!("{e:?}")))?;
+        self.factor.ready = true;
+        Ok(())
+    }
+
+    /// `b` of the factored system.
+    fn right_hand_side(&self, goal: &GoalCondition, goal_nodes: &[u32]) -> Vec<f64> {
+        let n = self.nodes.len();
+        let mut indicator = vec![0.0; n];
+        for &g in goal_nodes {
+            indicator[g as usize] = 1.0;
+        }
+        match goal {
+            GoalCondition::Forcing { .. } => {
+                let mut b = vec![0.0; n];
+                match self.variant {
+                    Variant::Diagonal => {
+                        for (bi, (xi, mi)) in b
+                            .iter_mut()
+                            .zip(indicator.iter().zip(&self.ops.mass0_lumped))
+                        {
+                            *bi = xi * mi;
+                        }
+                    }
+                    Variant::Whitney => {
+                        let m = &self.ops.mass0;
+                        sparse_matvec(m.symbolic(), m.val(), &indicator, &mut b);
+                    }
+                }
+                let total: f64 = b.iter().sum();
+                b.iter_mut().for_each(|v| *v /= total);
+                b
+            }
+            GoalCondition::Dirichlet { .. } => {
+                // b_F = −A_FG 1, b_G = 1.
+                let pattern = self.ops.system_pattern().symbolic();
+                let mut a_g = vec![0.0; n];
+                sparse_matvec(pattern.as_ref(), &self.a_values, &indicator, &mut a_g);
+                (0..n)
+                    .map(|i| if self.eliminated[i] { 1.0 } else { -a_g[i] })
+                    .collect()
+            }
+        }
+    }
+
+    /// Solves the factored system with iterative refinement; returns `ẑ` and the
+    /// componentwise error bound.
+    fn refined_solve(&mut self, b: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let n = b.len();
+        let mut z = b.to_vec();
+        self.factor
+            .solve_in_place(&mut z, MemStack::new(&mut self.stack));
+        let mut correction = vec![0.0; n];
+        for _ in 0..REFINEMENT_STEPS {
+            self.residual(b, &z, &mut correction);
+            self.factor
+                .solve_in_place(&mut correction, MemStack::new(&mut self.stack));
+            z.iter_mut().zip(&correction).for_each(|(zi, di)| *zi += di);
+        }
+        let mut bound = self.rounding_bound(b, &z);
+        self.factor
+            .solve_in_place(&mut bound, MemStack::new(&mut self.stack));
+        for (e, d) in bound.iter_mut().zip(&correction) {
+            *e = e.abs() + if REFINEMENT_STEPS > 0 { d.abs() } else { 0.0 };
+        }
+        (z, bound)
+    }
+
+    /// `r = b − A' z` with the factored matrix `A'`.
+    fn residual(&self, b: &[f64], z: &[f64], r: &mut [f64]) {
+        let pattern = self.ops.system_pattern().symbolic();
+        sparse_matvec(pattern.as_ref(), &self.system_values, z, r);
+        r.iter_mut().zip(b).for_each(|(ri, bi)| *ri = bi - *ri);
+    }
+
+    /// `ρ = |b − A' z| + γ_i (|A'| |z| + |b|)_i`, `γ_i = (nnz_i + 2) u`: the residual of
+    /// `z` plus a bound on the rounding made computing it.
+    fn rounding_bound(&self, b: &[f64], z: &[f64]) -> Vec<f64> {
+        let n = b.len();
+        let pattern = self.ops.system_pattern().symbolic();
+        let (col_ptr, row_idx) = (pattern.col_ptr(), pattern.row_idx());
+        let mut r = vec![0.0; n];
+        self.residual(b, z, &mut r);
+        let mut magnitude: Vec<f64> = b.iter().map(|v| v.abs()).collect();
+        for col in 0..n {
+            for slot in col_ptr[col]..col_ptr[col + 1] {
+                magnitude[row_idx[slot]] += (self.system_values[slot] * z[col]).abs();
+            }
+        }
+        let unit_roundoff = 0.5 * f64::EPSILON;
+        (0..n)
+            .map(|i| {
+                // The pattern is symmetric, so column i's length is row i's.
+                let gamma = (col_ptr[i + 1] - col_ptr[i] + 2) as f64 * unit_roundoff;
+                r[i].abs() + gamma * magnitude[i]
+            })
+            .collect()
+    }
+
+    fn value_and_trust(
+        &self,
+        z: &[f64],
+        error_bound: &[f64],
+        goal_nodes: &[u32],
+    ) -> Result<(Vec<f64>, Vec<bool>), SolveError> {
+        let resolved = |i: usize| error_bound[i] <= TRUST_RELATIVE_ERROR * z[i].abs();
+        if let Some(node) = (0..z.len()).find(|&i| resolved(i) && z[i] <= 0.0) {
+            return Err(SolveError::NonPositive { node, z: z[node] });
+        }
+        let trusted: Vec<bool> = (0..z.len())
+            .map(|i| resolved(i) && z[i] >= MIN_RESOLVED_Z)
+            .collect();
+        let best = goal_nodes
+            .iter()
+            .map(|&g| g as usize)
+            .max_by(|&a, &b| z[a].total_cmp(&z[b]))
+            .ok_or(SolveError::EmptyMesh)?;
+        if !trusted[best] {
+            return Err(SolveError::NonPositive {
+                node: best,
+                z: z[best],
+            });
+        }
+        let z_ref = z[best];
+        let value = (0..z.len())
+            .map(|i| {
+                if trusted[i] {
+                    -(z[i] / z_ref).ln()
+                } else {
+                    f64::INFINITY
+                }
+            })
+            .collect();
+        Ok((value, trusted))
+    }
+
+    /// Solves `A' λ = rhs` with the current factor (`A'` symmetric), for the adjoint of a
+    /// loss `L(z)` with `rhs = ∂L/∂z`. Entries at Dirichlet-eliminated goal nodes are
+    /// ignored (their `λ` is 0, since `z` is fixed there).
+    pub fn adjoint(&self, rhs: &[f64]) -> Result<Vec<f64>, SolveError> {
+        if !self.factor.ready {
+            return Err(SolveError::NotFactored);
+        }
+        if rhs.len() != self.nodes.len() {
+            return Err(FemError::LengthMismatch {
+                what: "rhs",
+                got: rhs.len(),
+                expected: self.nodes.len(),
+            }
+            .into());
+        }
+        let mut lambda: Vec<f64> = rhs
+            .iter()
+            .zip(&self.eliminated)
+            .map(|(&r, &fixed)| if fixed { 0.0 } else { r })
+            .collect();
+        let mut stack = MemBuffer::new(self.factor.scratch());
+        self.factor
+            .solve_in_place(&mut lambda, MemStack::new(&mut stack));
+        Ok(lambda)
+    }
+
+    /// `(∂L/∂k, ∂L/∂c)` (nodal) at the current factor's coefficients, from the solution
+    /// `z` and the adjoint `λ = adjoint(∂L/∂z)`: `∂L/∂θ = −λᵀ (∂A/∂θ) z`. The forcing
+    /// does not depend on (k, c); for a Dirichlet goal `λ = 0` on the goal, which
+    /// accounts for the dependence of the eliminated right-hand side.
+    pub fn coefficient_gradients(
+        &self,
+        z: &[f64],
+        lambda: &[f64],
+    ) -> Result<(Vec<f64>, Vec<f64>), SolveError> {
+        if !self.factor.ready {
+            return Err(SolveError::NotFactored);
+        }
+        let (mut dk, mut dc) =
+            self.ops
+                .bilinear_coefficient_gradients(self.variant, &self.k, &self.c, z, lambda)?;
+        dk.iter_mut().chain(dc.iter_mut()).for_each(|v| *v = -*v);
+        Ok((dk, dc))
+    }
+}
+
+fn check_coefficient(field: &'static str, values: &[f64], n: usize) -> Result<(), SolveError> {
+    if values.len() != n {
+        return Err(FemError::LengthMismatch {
+            what: field,
+            got: values.len(),
+            expected: n,
+        }
+        .into());
+    }
+    match values.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
+        Some(node) => Err(SolveError::InvalidCoefficient {
+            field,
+            node,
+            value: values[node],
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Nodes inside the closed goal disk. When none lies inside (a disk smaller than the
+/// local mesh size), the node(s) nearest the centre stand in: every node within a
+/// relative `1e-9` of the smallest distance, so symmetric ties keep their symmetry.
+pub fn goal_nodes(nodes: &[[f64; 2]], goal: &Goal) -> Result<Vec<u32>, SolveError> {
+    let [gx, gy] = goal.position;
+    if !(gx.is_finite() && gy.is_finite() && goal.radius_m.is_finite() && goal.radius_m >= 0.0) {
+        return Err(SolveError::InvalidGoal {
+            position: goal.position,
+            radius_m: goal.radius_m,
+        });
+    }
+    let dist2: Vec<f64> = nodes
+        .iter()
+        .map(|p| (p[0] - gx).powi(2) + (p[1] - gy).powi(2))
+        .collect();
+    let r2 = goal.radius_m * goal.radius_m;
+    let inside: Vec<u32> = (0..nodes.len() as u32)
+        .filter(|&i| dist2[i as usize] <= r2)
+        .collect();
+    if !inside.is_empty() {
+        return Ok(inside);
+    }
+    let nearest = dist2.iter().copied().fold(f64::INFINITY, f64::min);
+    if !nearest.is_finite() {
+        return Err(SolveError::EmptyMesh);
+    }
+    let tie = nearest * (1.0 + 2e-9);
+    Ok((0..nodes.len() as u32)
+        .filter(|&i| dist2[i as usize] <= tie)
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fem::tests::irregular_mesh;
+
+    fn goal(x: f64, y: f64, r: f64) -> Goal {
+        Goal {
+            position: [x, y],
+            radius_m: r,
+        }
+    }
+
+    #[test]
+    fn rejects_nonpositive_coefficient_naming_the_node() {
+        let mesh = irregular_mesh();
+        let mut solver = Solver::new(&mesh, Variant::Diagonal).expect("solver");
+        let n = mesh.node_count();
+        let mut c = vec![1.0; n];
+        c[7] = 0.0;
+        let err = solver.solve(
+            &vec![1.0; n],
+            &c,
+            &GoalCondition::Forcing {
+                goal: goal(1.5, 1.0, 0.4),
+            },
+        );
+        assert_eq!(
+            err,
+            Err(SolveError::InvalidCoefficient {
+                field: "c",
+                node: 7,
+                value: 0.0
+            })
+        );
+        let mut k = vec![1.0; n];
+        k[3] = f64::NAN;
+        let err = solver.solve(
+            &k,
+            &vec![1.0; n],
+            &GoalCondition::Forcing {
+                goal: goal(1.5, 1.0, 0.4),
+            },
+        );
+        assert!(matches!(
+            err,
+            Err(SolveError::InvalidCoefficient {
+                field: "k",
+                node: 3,
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn tiny_goal_falls_back_to_nearest_node() {
+        let mesh = irregular_mesh();
+        let nodes = goal_nodes(&mesh.nodes, &goal(0.76, 0.02, 0.001)).expect("goal");
+        assert_eq!(nodes, vec![1]);
+    }
+
+    #[test]
+    fn tied_nearest_nodes_are_all_kept() {
+        let mesh = irregular_mesh();
+        let nodes = goal_nodes(&mesh.nodes, &goal(0.375, 0.0, 0.01)).expect("goal");
+        assert_eq!(nodes, vec![0, 1]);
+    }
+
+    #[test]
+    fn dirichlet_goal_pins_z_to_one_and_value_to_zero() {
+        let mesh = irregular_mesh();
+        let n = mesh.node_count();
+        let mut solver = Solver::new(&mesh, Variant::Whitney).expect("solver");
+        let sol = solver
+            .solve(
+                &vec![0.5; n],
+                &vec![2.0; n],
+                &GoalCondition::Dirichlet {
+                    goal: goal(0.0, 0.0, 0.8),
+                },
+            )
+            .expect("solve");
+        assert!(sol.goal_nodes.len() >= 3);
+        for &g in &sol.goal_nodes {
+            assert_eq!(sol.z[g as usize], 1.0);
+            assert_eq!(sol.value[g as usize], 0.0);
+        }
+        assert!(sol.trusted.iter().all(|&t| t));
+    }
+
+    #[test]
+    fn adjoint_before_solve_is_an_error() {
+        let solver = Solver::new(&irregular_mesh(), Variant::Diagonal).expect("solver");
+        assert_eq!(solver.adjoint(&[0.0; 20]), Err(SolveError::NotFactored));
+    }
+}
