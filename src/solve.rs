@@ -427,13 +427,14 @@ impl Solver {
         error_bound: &[f64],
         goal_nodes: &[u32],
     ) -> Result<(Vec<f64>, Vec<bool>), SolveError> {
-        let resolved = |i: usize| error_bound[i] <= TRUST_RELATIVE_ERROR * z[i].abs();
-        if let Some(node) = (0..z.len()).find(|&i| resolved(i) && z[i] <= 0.0) {
+        // Resolved: clear of the range floor and of the error bound.
+        let resolved = |i: usize| {
+            z[i].abs() >= MIN_RESOLVED_Z && error_bound[i] <= TRUST_RELATIVE_ERROR * z[i].abs()
+        };
+        if let Some(node) = (0..z.len()).find(|&i| resolved(i) && z[i] < 0.0) {
             return Err(SolveError::NonPositive { node, z: z[node] });
         }
-        let trusted: Vec<bool> = (0..z.len())
-            .map(|i| resolved(i) && z[i] >= MIN_RESOLVED_Z)
-            .collect();
+        let trusted: Vec<bool> = (0..z.len()).map(|i| resolved(i) && z[i] > 0.0).collect();
         let best = goal_nodes
             .iter()
             .map(|&g| g as usize)

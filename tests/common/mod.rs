@@ -6,12 +6,14 @@
 use groundstation::mesh::Mesh;
 
 /// A grid of `nx × ny` cells of size `cell_m` with its lower-left corner at the origin,
-/// keeping the cells whose centre passes `keep`, each cut into two triangles along
-/// alternating diagonals, then node positions mapped by `warp`.
+/// keeping the cells whose centre passes `keep`, each cut into two triangles (along
+/// alternating diagonals when `alternate`, else all lower-left to upper-right), then
+/// node positions mapped by `warp`.
 pub fn grid_mesh(
     nx: usize,
     ny: usize,
     cell_m: f64,
+    alternate: bool,
     keep: impl Fn([f64; 2]) -> bool,
     warp: impl Fn([f64; 2]) -> [f64; 2],
 ) -> Mesh {
@@ -36,7 +38,7 @@ pub fn grid_mesh(
             let b = node(i + 1, j, &mut nodes);
             let c = node(i + 1, j + 1, &mut nodes);
             let d = node(i, j + 1, &mut nodes);
-            if (i + j) % 2 == 0 {
+            if !alternate || (i + j) % 2 == 0 {
                 triangles.push([a, b, c]);
                 triangles.push([a, c, d]);
             } else {
@@ -56,6 +58,7 @@ pub fn unit_square(n: usize, warp: f64) -> Mesh {
         n,
         n,
         1.0 / n as f64,
+        true,
         |_| true,
         |[x, y]| {
             let s = warp * (PI * x).sin() * (PI * y).sin();
@@ -64,11 +67,14 @@ pub fn unit_square(n: usize, warp: f64) -> Mesh {
     )
 }
 
-/// A straight corridor `[0, length] × [0, width]` of square cells of size `cell_m`.
+/// A straight corridor `[0, length] × [0, width]` of square cells of size `cell_m`, all
+/// diagonals parallel: every node then has the same lumped mass per unit of cotangent
+/// weight, so the `Diagonal` scheme on an x-only solution is exactly the 1-D
+/// three-point scheme.
 pub fn corridor(length_m: f64, width_m: f64, cell_m: f64) -> Mesh {
     let nx = (length_m / cell_m).round() as usize;
     let ny = (width_m / cell_m).round() as usize;
-    grid_mesh(nx, ny, cell_m, |_| true, |p| p)
+    grid_mesh(nx, ny, cell_m, false, |_| true, |p| p)
 }
 
 /// A U-shaped room: the square `[0, 3] × [0, 3]` m without the notch `[1, 2] × [1, 3]`,
@@ -79,6 +85,7 @@ pub fn u_room(cell_m: f64) -> Mesh {
         n,
         n,
         cell_m,
+        true,
         |[x, y]| !(x > 1.0 && x < 2.0 && y > 1.0),
         |p| p,
     )
