@@ -16,7 +16,7 @@
 //! are `M1(k) = K^{1/2} M1 K^{1/2}` with `K = diag(k_e)` and `M0(c) = C^{1/2} M0 C^{1/2}`
 //! with `C = diag(c_i)`.
 
-use faer::sparse::{SparseColMat, SymbolicSparseColMat, SymbolicSparseColMatRef, Triplet};
+use faer::sparse::{SparseColMat, SymbolicSparseColMat, SymbolicSparseColMatRef};
 use thiserror::Error;
 
 use crate::mesh::Mesh;
@@ -83,52 +83,71 @@ pub struct SystemPattern {
     triangle_slots: Vec<[usize; 9]>,
 }
 
-impl SystemPattern {
-    fn build(mesh: &Mesh) -> Self {
-        let n = mesh.node_count();
-        let mut neighbours: Vec<Vec<usize>> = (0..n).map(|i| vec![i]).collect();
-        for &[i, j] in &mesh.edges {
-            neighbours[i as usize].push(j as usize);
-            neighbours[j as usize].push(i as usize);
+/// A compressed-sparse-column pattern coupling every pair of indices that share a
+/// 3-tuple (the nodes, or the edges, of a triangle), plus every diagonal; rows sorted.
+struct TuplePattern {
+    col_ptr: Vec<usize>,
+    row_idx: Vec<usize>,
+}
+
+impl TuplePattern {
+    fn build(n: usize, tuples: &[[u32; 3]]) -> Self {
+        let mut cols: Vec<Vec<usize>> = (0..n).map(|i| vec![i]).collect();
+        for tuple in tuples {
+            for &col in tuple {
+                cols[col as usize].extend(tuple.iter().map(|&r| r as usize));
+            }
         }
         let mut col_ptr = Vec::with_capacity(n + 1);
-        let mut row_idx = Vec::with_capacity(n + 2 * mesh.edges.len());
+        let mut row_idx = Vec::new();
         col_ptr.push(0);
-        for rows in &mut neighbours {
+        for rows in &mut cols {
             rows.sort_unstable();
+            rows.dedup();
             row_idx.extend_from_slice(rows);
             col_ptr.push(row_idx.len());
         }
-        let slot = |row: usize, col: usize| -> usize {
-            let start = col_ptr[col];
-            // Every (row, col) asked for is an edge or a diagonal, so it is present.
-            start
-                + row_idx[start..col_ptr[col + 1]]
-                    .binary_search(&row)
-                    .unwrap_or_else(|_| unreachable!("pattern misses ({row}, {col})"))
-        };
-        let diagonal_slot = (0..n).map(|i| slot(i, i)).collect();
+        Self { col_ptr, row_idx }
+    }
+
+    /// Slot of entry (row, col), which the construction guarantees is present.
+    fn slot(&self, row: usize, col: usize) -> usize {
+        let start = self.col_ptr[col];
+        start
+            + self.row_idx[start..self.col_ptr[col + 1]]
+                .binary_search(&row)
+                .unwrap_or_else(|_| unreachable!("pattern misses ({row}, {col})"))
+    }
+
+    /// Slots of entries (tuple[p], tuple[q]) at index `3 p + q`, per tuple.
+    fn tuple_slots(&self, tuples: &[[u32; 3]]) -> Vec<[usize; 9]> {
+        tuples
+            .iter()
+            .map(|t| std::array::from_fn(|pq| self.slot(t[pq / 3] as usize, t[pq % 3] as usize)))
+            .collect()
+    }
+
+    fn into_symbolic(self) -> SymbolicSparseColMat<usize> {
+        let n = self.col_ptr.len() - 1;
+        SymbolicSparseColMat::new_checked(n, n, self.col_ptr, None, self.row_idx)
+    }
+}
+
+impl SystemPattern {
+    fn build(mesh: &Mesh) -> Self {
+        let pattern = TuplePattern::build(mesh.node_count(), &mesh.triangles);
+        let diagonal_slot = (0..mesh.node_count()).map(|i| pattern.slot(i, i)).collect();
         let edge_slots = mesh
             .edges
             .iter()
-            .map(|&[i, j]| [slot(i as usize, j as usize), slot(j as usize, i as usize)])
-            .collect();
-        let triangle_slots = mesh
-            .triangles
-            .iter()
-            .map(|tri| {
-                let mut s = [0; 9];
-                for p in 0..3 {
-                    for q in 0..3 {
-                        s[3 * p + q] = slot(tri[p] as usize, tri[q] as usize);
-                    }
-                }
-                s
+            .map(|&[i, j]| {
+                let (i, j) = (i as usize, j as usize);
+                [pattern.slot(i, j), pattern.slot(j, i)]
             })
             .collect();
-        let symbolic = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
+        let triangle_slots = pattern.tuple_slots(&mesh.triangles);
         Self {
-            symbolic,
+            symbolic: pattern.into_symbolic(),
             diagonal_slot,
             edge_slots,
             triangle_slots,
@@ -247,14 +266,23 @@ fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), FemE
     }
 }
 
-fn from_triplets(
-    nrows: usize,
-    ncols: usize,
-    triplets: &[Triplet<usize, usize, f64>],
-) -> SparseColMat<usize, f64> {
-    // Indices come from a validated mesh, so they are in range; duplicates are summed.
-    SparseColMat::try_new_from_triplets(nrows, ncols, triplets)
-        .unwrap_or_else(|e| unreachable!("operator triplets out of range: {e:?}"))
+/// The signed incidence `d0` (`N1 × N0`) built column by column.
+fn incidence(n0: usize, edges: &[[u32; 2]]) -> SparseColMat<usize, f64> {
+    let mut cols: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n0];
+    for (e, &[i, j]) in edges.iter().enumerate() {
+        cols[i as usize].push((e, -1.0));
+        cols[j as usize].push((e, 1.0));
+    }
+    let mut col_ptr = vec![0];
+    let (mut row_idx, mut values) = (Vec::new(), Vec::new());
+    for col in &mut cols {
+        col.sort_unstable_by_key(|&(e, _)| e);
+        row_idx.extend(col.iter().map(|&(e, _)| e));
+        values.extend(col.iter().map(|&(_, v)| v));
+        col_ptr.push(row_idx.len());
+    }
+    let symbolic = SymbolicSparseColMat::new_checked(edges.len(), n0, col_ptr, None, row_idx);
+    SparseColMat::new(symbolic, values)
 }
 
 impl Operators {
@@ -265,9 +293,12 @@ impl Operators {
         let mut elements = Vec::with_capacity(mesh.triangles.len());
         let mut star1 = vec![0.0; n1];
         let mut mass0_lumped = vec![0.0; n0];
-        let mut m0 = Vec::with_capacity(9 * mesh.triangles.len());
-        let mut m1 = Vec::with_capacity(9 * mesh.triangles.len());
-        let mut stiff = Vec::with_capacity(9 * mesh.triangles.len());
+        let pattern = SystemPattern::build(mesh);
+        let edge_pattern = TuplePattern::build(n1, &mesh.triangle_edges);
+        let edge_slots = edge_pattern.tuple_slots(&mesh.triangle_edges);
+        let mut m0 = vec![0.0; pattern.nnz()];
+        let mut stiff = vec![0.0; pattern.nnz()];
+        let mut m1 = vec![0.0; edge_pattern.row_idx.len()];
         for (t, tri) in mesh.triangles.iter().enumerate() {
             let (grads, area) = barycentric_gradients(mesh.corners(t));
             let mass1 = whitney_mass1(&grads, area);
@@ -280,45 +311,29 @@ impl Operators {
                 star1[te[a] as usize] += -area * dot;
                 for b in 0..3 {
                     let sign = local_edge_sign(tri, a) * local_edge_sign(tri, b);
-                    m1.push(Triplet::new(
-                        te[a] as usize,
-                        te[b] as usize,
-                        sign * mass1[a][b],
-                    ));
+                    m1[edge_slots[t][3 * a + b]] += sign * mass1[a][b];
                 }
             }
             for p in 0..3 {
                 mass0_lumped[tri[p] as usize] += area / 3.0;
                 for q in 0..3 {
-                    let (r, c) = (tri[p] as usize, tri[q] as usize);
-                    m0.push(Triplet::new(r, c, p1_mass_entry(area, p, q)));
-                    let g = grads[p][0] * grads[q][0] + grads[p][1] * grads[q][1];
-                    stiff.push(Triplet::new(r, c, area * g));
+                    let slot = pattern.triangle_slots[t][3 * p + q];
+                    m0[slot] += p1_mass_entry(area, p, q);
+                    stiff[slot] += area * (grads[p][0] * grads[q][0] + grads[p][1] * grads[q][1]);
                 }
             }
             // The element keeps M1 in the local orientation (a+1 → a+2) that the refill's
             // local incidence uses; the global matrix above carries the global signs.
             elements.push(Element { mass1, area });
         }
-        let d0_triplets: Vec<_> = mesh
-            .edges
-            .iter()
-            .enumerate()
-            .flat_map(|(e, &[i, j])| {
-                [
-                    Triplet::new(e, i as usize, -1.0),
-                    Triplet::new(e, j as usize, 1.0),
-                ]
-            })
-            .collect();
         Self {
-            d0: from_triplets(n1, n0, &d0_triplets),
-            mass0: from_triplets(n0, n0, &m0),
+            d0: incidence(n0, &mesh.edges),
+            mass0: SparseColMat::new(pattern.symbolic.clone(), m0),
             mass0_lumped,
-            mass1: from_triplets(n1, n1, &m1),
+            mass1: SparseColMat::new(edge_pattern.into_symbolic(), m1),
             star1,
-            stiffness: from_triplets(n0, n0, &stiff),
-            pattern: SystemPattern::build(mesh),
+            stiffness: SparseColMat::new(pattern.symbolic.clone(), stiff),
+            pattern,
             elements,
             triangles: mesh.triangles.clone(),
             triangle_edges: mesh.triangle_edges.clone(),

@@ -12,8 +12,8 @@
 //!
 //! Dynamic range. `z` decays like `exp(−√(c/k)·distance)`, so over a room it can span
 //! hundreds of orders of magnitude, and `V = −log z` is meaningful only where `z` is
-//! resolved. After the solve (improved by [`REFINEMENT_STEPS`] steps of iterative
-//! refinement) the solver bounds the error of each entry a posteriori: with `r = b − A ẑ`
+//! resolved. After the solve (for `Whitney` improved by [`WHITNEY_REFINEMENT_STEPS`]
+//! steps of iterative refinement) the solver bounds the error of each entry a posteriori: with `r = b − A ẑ`
 //! and the rounding of that residual, `ρ = |r| + γ (|A| |ẑ| + |b|)`, the error is
 //! `|z − ẑ| ≤ A⁻¹ ρ` componentwise whenever `A⁻¹ ≥ 0`, which holds for the
 //! [`Variant::Diagonal`] M-matrix (for [`Variant::Whitney`] it is an estimate, to which
@@ -37,10 +37,13 @@ use crate::fem::{sparse_matvec, FemError, Operators, Variant};
 use crate::mesh::Mesh;
 use crate::scene::Goal;
 
-/// Iterative-refinement steps after the first triangular solve (each: one residual and
-/// one solve). Two recover full working accuracy for the Whitney variant, whose factor
-/// error is only normwise small.
-pub const REFINEMENT_STEPS: usize = 2;
+/// Iterative-refinement steps after the first triangular solve for the `Whitney`
+/// variant (each: one residual and one solve), whose factor error is only normwise
+/// small. The `Diagonal` variant needs none: for an M-matrix the Cholesky factor has
+/// `|L||Lᵀ| = |A|`, every substitution adds terms of one sign, and the computed `z` is
+/// accurate componentwise (relative to each entry, not to `max z`), which the corridor
+/// test confirms down to `z ≈ 1e-280`.
+pub const WHITNEY_REFINEMENT_STEPS: usize = 1;
 
 /// A node is trusted when its a-posteriori error bound is at most this fraction of `z`,
 /// so that `V = −log z` there is accurate to about this absolute amount.
@@ -375,7 +378,11 @@ impl Solver {
         self.factor
             .solve_in_place(&mut z, MemStack::new(&mut self.stack));
         let mut correction = vec![0.0; n];
-        for _ in 0..REFINEMENT_STEPS {
+        let steps = match self.variant {
+            Variant::Diagonal => 0,
+            Variant::Whitney => WHITNEY_REFINEMENT_STEPS,
+        };
+        for _ in 0..steps {
             self.residual(b, &z, &mut correction);
             self.factor
                 .solve_in_place(&mut correction, MemStack::new(&mut self.stack));
@@ -385,7 +392,8 @@ impl Solver {
         self.factor
             .solve_in_place(&mut bound, MemStack::new(&mut self.stack));
         for (e, d) in bound.iter_mut().zip(&correction) {
-            *e = e.abs() + if REFINEMENT_STEPS > 0 { d.abs() } else { 0.0 };
+            // `correction` is still zero when no step ran.
+            *e = e.abs() + d.abs();
         }
         (z, bound)
     }
