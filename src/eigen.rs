@@ -9,23 +9,30 @@
 //! Method: shift-invert Lanczos. `L` is singular under Neumann conditions (constants lie
 //! in its kernel), so a small shift `σ > 0` is added: the symmetric operator
 //! `S = D^{1/2} (L + σD)^{-1} D^{1/2}` has eigenvalues `1/(λ + σ)` and eigenvectors
-//! `D^{1/2} φ`, so the lowest `λ` become the largest eigenvalues of `S`, which
-//! faer's restarted Krylov–Schur/Lanczos solver finds quickly. `S` is applied through one
-//! sparse Cholesky factor of `L + σD`, computed once. Meshes too small for a Krylov
-//! subspace fall back to a dense solve of `D^{-1/2} L D^{-1/2} ψ = λ ψ`.
+//! `D^{1/2} φ`, so the lowest `λ` become the largest eigenvalues of `S`. `S` is applied
+//! through one sparse Cholesky factor of `L + σD` (faer), computed once, to a block of
+//! vectors at a time; a block Lanczos recursion with full re-orthogonalization grows a
+//! Krylov basis until the Rayleigh–Ritz pairs of the wanted `count` meet the tolerance
+//! (no restarts: the basis stays near `2·count` because shift-invert separates the low
+//! end of the spectrum well). Meshes too small for a Krylov basis fall back to a dense
+//! solve of `D^{-1/2} L D^{-1/2} ψ = λ ψ`.
 //!
-//! Scales: `σ`, the tolerance and the starting vector are all set relative to the Weyl
-//! estimate `λ_k ≈ 4πk / area`, so the same options serve a 1 m and a 10 m arena.
+//! Why not faer's `matrix_free::eigen::partial_self_adjoint_eigen`: it was the first
+//! choice, but on a 17.9k-node mesh (64 pairs) it spent ≈ 5.5 s of 6.1 s outside the
+//! 216 operator applications, in vector-at-a-time re-orthogonalization, and with a
+//! looser tolerance it did not finish in ten minutes. The block recursion below does
+//! its orthogonalization with matrix–matrix products and solves many right-hand sides
+//! per Cholesky sweep.
+//!
+//! Scales: `σ` and the tolerance are set relative to the Weyl estimate
+//! `λ_k ≈ 4πk / area`, so the same options serve a 1 m and a 10 m arena.
 
-use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::linalg::matmul::matmul;
 use faer::linalg::solvers::Solve;
-use faer::matrix_free::eigen::{
-    partial_self_adjoint_eigen, partial_self_adjoint_eigen_scratch, PartialEigenParams,
-};
-use faer::matrix_free::LinOp;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMat, SparseColMatRef, Triplet};
-use faer::{Mat, MatMut, MatRef, Par, Side};
+use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
+use rand::{Rng, SeedableRng};
 use thiserror::Error;
 
 /// Errors from the eigensolver.
@@ -71,15 +78,16 @@ pub enum EigenError {
     /// The dense fallback failed.
     #[error("dense eigen decomposition failed: {0}")]
     Dense(String),
-    /// Lanczos stopped before all requested pairs met the tolerance.
-    #[error("only {converged} of {requested} eigenpairs converged within {restarts} restarts")]
+    /// The Krylov basis reached its size limit before all requested pairs met the
+    /// tolerance, or the recursion broke down.
+    #[error("only {converged} of {requested} eigenpairs converged in a Krylov basis of {basis}")]
     NotConverged {
-        /// Pairs that met the tolerance.
+        /// Leading pairs that met the tolerance.
         converged: usize,
         /// Pairs asked for.
         requested: usize,
-        /// Restart limit that was hit.
-        restarts: usize,
+        /// Basis size reached.
+        basis: usize,
     },
 }
 
@@ -90,15 +98,17 @@ pub struct EigenOptions {
     /// Shift `σ` as a fraction of the Weyl estimate of the first nonzero eigenvalue,
     /// `4π / area` (default 0.05). Must be positive: `L` alone is singular.
     pub shift_rel: f64,
-    /// Largest Krylov subspace dimension; 0 picks `max(2·count, count + 48)`
-    /// (default 0). Larger means fewer restarts but costlier orthogonalization.
+    /// Largest Krylov basis; 0 picks `max(4·count, count + 128)` (default 0). The solve
+    /// stops as soon as the wanted pairs converge, usually near `2·count`.
     pub krylov_dim: usize,
+    /// Vectors per block of the block Lanczos recursion (default 4): more right-hand
+    /// sides per Cholesky sweep and safer with multiple eigenvalues, but the Krylov
+    /// polynomial degree for a given basis size drops as `basis / block_size`.
+    pub block_size: usize,
     /// Convergence tolerance on the Ritz residual, relative to the estimated magnitude
     /// of the smallest wanted eigenvalue of `S` (default 1e-9). The relative error of
     /// each eigenvalue is at most about this.
     pub tolerance_rel: f64,
-    /// Restart limit of the Krylov–Schur iteration (default 200).
-    pub max_restarts: usize,
     /// Problems with at most this many unknowns are solved densely (default 400).
     pub dense_max_size: usize,
 }
@@ -108,8 +118,8 @@ impl Default for EigenOptions {
         Self {
             shift_rel: 0.05,
             krylov_dim: 0,
+            block_size: 4,
             tolerance_rel: 1e-9,
-            max_restarts: 200,
             dense_max_size: 400,
         }
     }
@@ -130,9 +140,9 @@ impl EigenOptions {
                 reason: format!("{} is not a positive finite number", self.tolerance_rel),
             });
         }
-        if self.max_restarts == 0 {
+        if self.block_size == 0 {
             return Err(EigenError::InvalidOption {
-                key: "max_restarts",
+                key: "block_size",
                 reason: "must be at least 1".into(),
             });
         }
@@ -170,7 +180,7 @@ pub fn lowest_eigenpairs(
         });
     }
     let krylov_dim = krylov_dimension(count, opts);
-    let mut pairs = if n <= opts.dense_max_size || krylov_dim >= n {
+    let mut pairs = if n <= opts.dense_max_size || 2 * krylov_dim >= n {
         dense_pairs(stiffness, mass_lumped, count)?
     } else {
         shift_invert_pairs(stiffness, mass_lumped, count, krylov_dim, opts)?
@@ -211,11 +221,12 @@ fn check_problem(
 
 /// The Krylov dimension the options ask for.
 fn krylov_dimension(count: usize, opts: &EigenOptions) -> usize {
-    if opts.krylov_dim == 0 {
-        (2 * count).max(count + 48)
+    let dim = if opts.krylov_dim == 0 {
+        (4 * count).max(count + 128)
     } else {
-        opts.krylov_dim.max(count + 1)
-    }
+        opts.krylov_dim
+    };
+    dim.max(count + opts.block_size)
 }
 
 /// Weyl's estimate of the `k`-th eigenvalue of a planar domain, `4πk / area`.
@@ -273,44 +284,17 @@ struct ShiftInvert {
     sqrt_mass: Vec<f64>,
 }
 
-impl LinOp<f64> for ShiftInvert {
-    fn apply_scratch(&self, _rhs_ncols: usize, _par: Par) -> StackReq {
-        // The sparse Cholesky solve allocates its own workspace.
-        StackReq::EMPTY
-    }
-
-    fn nrows(&self) -> usize {
-        self.sqrt_mass.len()
-    }
-
-    fn ncols(&self) -> usize {
-        self.sqrt_mass.len()
-    }
-
-    fn apply(&self, out: MatMut<'_, f64>, rhs: MatRef<'_, f64>, _par: Par, _stack: &mut MemStack) {
-        let mut out = out;
-        for j in 0..rhs.ncols() {
-            for i in 0..rhs.nrows() {
-                out[(i, j)] = self.sqrt_mass[i] * rhs[(i, j)];
-            }
-        }
+impl ShiftInvert {
+    /// `out = S x` for a block `x`.
+    fn apply(&self, x: MatRef<'_, f64>) -> Mat<f64> {
+        let mut out = Mat::from_fn(x.nrows(), x.ncols(), |i, j| self.sqrt_mass[i] * x[(i, j)]);
         self.factor.solve_in_place(out.as_mut());
         for j in 0..out.ncols() {
             for i in 0..out.nrows() {
                 out[(i, j)] *= self.sqrt_mass[i];
             }
         }
-    }
-
-    fn conj_apply(
-        &self,
-        out: MatMut<'_, f64>,
-        rhs: MatRef<'_, f64>,
-        par: Par,
-        stack: &mut MemStack,
-    ) {
-        // Real symmetric: the conjugate is the operator itself.
-        self.apply(out, rhs, par, stack);
+        out
     }
 }
 
@@ -340,7 +324,7 @@ pub(crate) fn factor_spd(a: SparseColMatRef<'_, usize, f64>) -> Result<Llt<usize
     Llt::try_new_with_symbolic(symbolic, a, Side::Lower).map_err(|e| format!("{e:?}"))
 }
 
-/// Shift-invert Lanczos through faer's partial self-adjoint eigensolver.
+/// Shift-invert block Lanczos with full re-orthogonalization and Rayleigh–Ritz.
 fn shift_invert_pairs(
     stiffness: SparseColMatRef<'_, usize, f64>,
     mass_lumped: &[f64],
@@ -352,47 +336,18 @@ fn shift_invert_pairs(
     let area_m2: f64 = mass_lumped.iter().sum();
     let sigma = opts.shift_rel * weyl_eigenvalue(1, area_m2);
     let a = add_diagonal(stiffness, sigma, mass_lumped).map_err(EigenError::Factorization)?;
-    let factor = factor_spd(a.as_ref()).map_err(EigenError::Factorization)?;
     let op = ShiftInvert {
-        factor,
+        factor: factor_spd(a.as_ref()).map_err(EigenError::Factorization)?,
         sqrt_mass: mass_lumped.iter().map(|m| m.sqrt()).collect(),
     };
-
     // Smallest wanted eigenvalue of S, estimated from Weyl's law (which overestimates
     // Neumann eigenvalues, so this errs on the strict side).
     let theta_floor = 1.0 / (weyl_eigenvalue(count, area_m2) + sigma);
     let tolerance = opts.tolerance_rel * theta_floor;
-    let params = PartialEigenParams {
-        min_dim: count.max(krylov_dim / 2).min(krylov_dim - 1),
-        max_dim: krylov_dim,
-        max_restarts: opts.max_restarts,
-        ..Default::default()
-    };
-    let par = faer::get_global_parallelism();
-    let v0 = start_vector(mass_lumped);
-    let mut vectors = Mat::<f64>::zeros(n, count);
-    let mut theta = vec![0.0; count];
-    let mut mem = MemBuffer::new(partial_self_adjoint_eigen_scratch(&op, count, par, params));
-    let info = partial_self_adjoint_eigen(
-        vectors.as_mut(),
-        &mut theta,
-        &op,
-        v0.as_ref().col(0),
-        tolerance,
-        par,
-        MemStack::new(&mut mem),
-        params,
-    );
-    if info.n_converged_eigen < count {
-        return Err(EigenError::NotConverged {
-            converged: info.n_converged_eigen,
-            requested: count,
-            restarts: opts.max_restarts,
-        });
-    }
-    // Largest θ first means smallest λ first.
-    let values: Vec<f64> = theta.iter().map(|t| t.recip() - sigma).collect();
-    let mut vectors = vectors;
+    let b = opts.block_size;
+    let ritz = block_lanczos(&op, n, count, b, krylov_dim, tolerance)?;
+    let values: Vec<f64> = ritz.theta.iter().map(|t| t.recip() - sigma).collect();
+    let mut vectors = ritz.vectors;
     for k in 0..count {
         for i in 0..n {
             vectors[(i, k)] /= op.sqrt_mass[i];
@@ -401,16 +356,110 @@ fn shift_invert_pairs(
     Ok(EigenPairs { values, vectors })
 }
 
-/// A fixed, deterministic start vector with components along every eigenvector:
-/// `D^{1/2}` times a low-discrepancy sequence in [-1, 1].
-fn start_vector(mass_lumped: &[f64]) -> Mat<f64> {
-    // Golden-ratio (Weyl) sequence: equidistributed, no eigenvector of a mesh
-    // Laplacian is orthogonal to it in practice, and it is the same on every run.
-    let golden = 0.5 * (5.0_f64.sqrt() - 1.0);
-    Mat::from_fn(mass_lumped.len(), 1, |i, _| {
-        let x = ((i as f64 + 1.0) * golden).fract();
-        (2.0 * x - 1.0) * mass_lumped[i].sqrt()
-    })
+/// Leading Ritz pairs of `S`: values descending, orthonormal vectors as columns.
+struct Ritz {
+    theta: Vec<f64>,
+    vectors: Mat<f64>,
+}
+
+/// Orthogonalizes the block `w` against the first `m` columns of `basis` (two passes of
+/// block Gram–Schmidt) and returns the projection coefficients `basisᵀ w`.
+fn orthogonalize(basis: MatRef<'_, f64>, w: MatMut<'_, f64>, par: Par) -> Mat<f64> {
+    let mut w = w;
+    let mut coeffs = Mat::<f64>::zeros(basis.ncols(), w.ncols());
+    for _ in 0..2 {
+        let h = basis.transpose() * w.as_ref();
+        matmul(w.as_mut(), Accum::Add, basis, h.as_ref(), -1.0, par);
+        coeffs += &h;
+    }
+    coeffs
+}
+
+/// Thin QR of a block whose columns must be independent: `w = q r`.
+fn thin_qr(w: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
+    let qr = w.qr();
+    let r = qr.thin_R().to_owned();
+    let scale = w.norm_l2().max(f64::MIN_POSITIVE);
+    let rank_ok = (0..r.ncols()).all(|k| r[(k, k)].abs() > 1e-12 * scale);
+    rank_ok.then(|| (qr.compute_thin_Q(), r))
+}
+
+/// Block Lanczos on `op` until the `count` largest Ritz pairs have residual `≤ tol`.
+fn block_lanczos(
+    op: &ShiftInvert,
+    n: usize,
+    count: usize,
+    b: usize,
+    max_dim: usize,
+    tol: f64,
+) -> Result<Ritz, EigenError> {
+    let par = faer::get_global_parallelism();
+    let max_dim = max_dim.min(n);
+    let not_converged = |converged: usize, basis: usize| EigenError::NotConverged {
+        converged,
+        requested: count,
+        basis,
+    };
+    let mut basis = Mat::<f64>::zeros(n, max_dim);
+    // Projection T = Vᵀ S V, filled block column by block column.
+    let mut t = Mat::<f64>::zeros(max_dim, max_dim);
+    let (q0, _) = thin_qr(start_block(n, b).as_ref()).ok_or_else(|| not_converged(0, 0))?;
+    basis.as_mut().subcols_mut(0, b).copy_from(&q0);
+    let mut m = b;
+    // Rayleigh–Ritz is checked once the basis can hold the wanted pairs, then each time
+    // it has grown by an eighth, so its dense cost stays a small share.
+    let mut next_check = count + b;
+    loop {
+        let mut w = op.apply(basis.as_ref().subcols(m - b, b));
+        let h = orthogonalize(basis.as_ref().subcols(0, m), w.as_mut(), par);
+        t.as_mut().submatrix_mut(0, m - b, m, b).copy_from(&h);
+        let next = thin_qr(w.as_ref());
+        // Rayleigh–Ritz on the symmetrized projection.
+        if m >= next_check || m + b > max_dim || next.is_none() {
+            next_check = m + (m / 8).max(b);
+            let tm = t.as_ref().submatrix(0, 0, m, m);
+            let sym = Mat::from_fn(m, m, |i, j| 0.5 * (tm[(i, j)] + tm[(j, i)]));
+            let evd = sym
+                .self_adjoint_eigen(Side::Lower)
+                .map_err(|e| EigenError::Dense(format!("{e:?}")))?;
+            // Ascending from faer: the wanted (largest) are the last `count`, reversed.
+            let s = evd.S().column_vector();
+            let u = evd.U();
+            let wanted: Vec<usize> = (0..count.min(m)).map(|k| m - 1 - k).collect();
+            let coupling = next.as_ref().map(|(_, r)| r.clone());
+            let residual = |col: usize| match &coupling {
+                Some(r) => (r * u.subrows(m - b, b).col(col)).norm_l2(),
+                None => 0.0,
+            };
+            let converged = wanted.iter().take_while(|&&c| residual(c) <= tol).count();
+            if converged >= count {
+                let mut y = Mat::<f64>::zeros(m, count);
+                for (k, &c) in wanted.iter().enumerate() {
+                    y.col_mut(k).copy_from(u.col(c));
+                }
+                let vectors = basis.as_ref().subcols(0, m) * &y;
+                return Ok(Ritz {
+                    theta: wanted.iter().map(|&c| s[c]).collect(),
+                    vectors,
+                });
+            }
+            if m + b > max_dim || next.is_none() {
+                return Err(not_converged(converged, m));
+            }
+        }
+        let Some((q, r)) = next else {
+            return Err(not_converged(0, m));
+        };
+        basis.as_mut().subcols_mut(m, b).copy_from(&q);
+        t.as_mut().submatrix_mut(m, m - b, b, b).copy_from(&r);
+        m += b;
+    }
+}
+
+/// A fixed pseudo-random start block (seeded, so every run is the same).
+fn start_block(n: usize, b: usize) -> Mat<f64> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed_4b5);
+    Mat::from_fn(n, b, |_, _| rng.random_range(-1.0..1.0))
 }
 
 /// Flips each column so that its entry of largest magnitude is positive.

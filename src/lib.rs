@@ -6,8 +6,10 @@
 //! outside world. Each stage is a module named after it; see the README for the map.
 
 pub mod eigen;
+pub mod features;
 pub mod fem;
 pub mod field;
 pub mod mesh;
+pub mod model;
 pub mod scene;
 pub mod solve;

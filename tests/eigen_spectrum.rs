@@ -24,6 +24,7 @@ fn rectangle(width: f64, height: f64, nx: usize, ny: usize, jitter: f64) -> Mesh
         nx,
         ny,
         cell,
+        true,
         |_| true,
         |[x, y]| {
             let (i, j) = ((x / cell).round(), (y / cell).round());
@@ -188,8 +189,8 @@ fn reports_how_many_converged() {
     let mesh = rectangle(1.0, 1.0, 24, 24, 0.2);
     let opts = EigenOptions {
         dense_max_size: 0,
-        max_restarts: 1,
-        tolerance_rel: 1e-15,
+        krylov_dim: 64,
+        tolerance_rel: 1e-9,
         ..EigenOptions::default()
     };
     let ops = Operators::assemble(&mesh);
@@ -197,8 +198,11 @@ fn reports_how_many_converged() {
         Err(EigenError::NotConverged {
             converged,
             requested: 40,
-            restarts: 1,
-        }) => assert!(converged < 40),
+            basis,
+        }) => {
+            assert!(converged < 40);
+            assert!(basis <= 64);
+        }
         other => panic!("expected non-convergence, got {other:?}"),
     }
 }

@@ -1,0 +1,636 @@
+//! Features: the intrinsic input channels of the coefficient model (paper §3.4 and
+//! appendix "Intrinsic feature construction"), `Φ = [HKS (T channels), Poisson depth,
+//! goal embedding, alignment] ∈ ℝ^{N×(T+3)}`.
+//!
+//! Takes a [`Mesh`] (and its `fem` [`Operators`]) and a [`Goal`]; hands on [`Features`],
+//! one row per node, to `model`. The goal-independent part (eigenpairs, HKS, depth, the
+//! factor of the goal operator) is [`GeometryFeatures`], computed once per mesh and
+//! reused for every goal by [`GeometryFeatures::with_goal`].
+//!
+//! Every channel is built from the Laplacian and the goal only, so it is invariant under
+//! rigid motions of the scene (the cotangent stiffness and the lumped mass are), and it
+//! is also made invariant under uniform scaling `x ↦ s x`, so that features transfer
+//! across arena sizes. Under that scaling `λ ↦ λ/s²`, `D`-normalized eigenvectors
+//! `φ ↦ φ/s`, nodal masses and the area `A ↦ s² A`, the stiffness is unchanged and P1
+//! gradients scale by `1/s`:
+//!
+//! - **HKS** `h_j(i) = A · Σ_k e^{−λ_k t_j} φ_k(i)² / Σ_k e^{−λ_k t_j}` over the
+//!   non-constant pairs `k = 1…K−1`, at times `t_j = τ_j / λ_1` with `τ_j` log-spaced
+//!   over the fixed dimensionless range `[hks_tau_min, hks_tau_max]`. `λ_k t_j` and
+//!   `A φ_k²` are scale-free, so `h_j` is. Dividing by the (truncated) heat trace
+//!   makes each channel average 1 over the domain (`∫φ_k² = 1`), so channels at
+//!   different times have comparable magnitudes; the constant pair (`A φ_0² ≡ 1`)
+//!   carries no information and is skipped. Eigenvalue clusters are never split by
+//!   the truncation: a trailing cluster that may continue past the last computed pair is
+//!   dropped, so the sum stays independent of the basis chosen inside a degenerate
+//!   eigenspace (which rotations of a symmetric domain can change).
+//! - **Poisson depth** `u / max u` with `−Δu = 1`, `u = 0` on boundary nodes: `u ↦ s² u`,
+//!   the ratio is scale-free and lies in `[0, 1]`.
+//! - **Goal embedding** `u_G / max u_G` with `−Δu_G + c u_G = ρ_G` (Neumann),
+//!   `c = goal_c_min / A` (decay length `√(A / goal_c_min)`) and `ρ_G` the unit-mass
+//!   indicator of the goal disk (nodal masses inside the disk, normalized to sum 1; the
+//!   nearest node when no node is inside). `L + c D` and the load are scale-free, so
+//!   `u_G` is.
+//! - **Alignment** `(∇g·∇d) / (|∇g| |∇d| + ε)` with `g`, `d` the two channels above and
+//!   the gradients (per-triangle P1, area-averaged to nodes) multiplied by `√A`, so `ε`
+//!   is dimensionless.
+
+use faer::linalg::solvers::Solve;
+use faer::sparse::{SparseColMat, Triplet};
+use faer::Mat;
+use thiserror::Error;
+
+use crate::eigen::{add_diagonal, factor_spd, lowest_eigenpairs, EigenError, EigenOptions};
+use crate::fem::Operators;
+use crate::mesh::Mesh;
+use crate::scene::Goal;
+
+/// Errors from building features.
+#[derive(Debug, Error)]
+pub enum FeatureError {
+    /// An option is out of range.
+    #[error("feature option `{key}` is invalid: {reason}")]
+    InvalidOption {
+        /// Name of the option field.
+        key: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// The eigensolve failed.
+    #[error("eigenpairs for the heat kernel signature: {0}")]
+    Eigen(#[from] EigenError),
+    /// The mesh is too small or degenerate for the features.
+    #[error("mesh unsuitable for features: {0}")]
+    Mesh(String),
+    /// A sparse factorization failed.
+    #[error("factorization of the {what} operator failed: {reason}")]
+    Factorization {
+        /// Which operator.
+        what: &'static str,
+        /// faer's message.
+        reason: String,
+    },
+    /// The operators belong to a mesh with another node count.
+    #[error("operators have {operators} nodes but the mesh has {mesh}")]
+    Mismatch {
+        /// Nodes of the operators.
+        operators: usize,
+        /// Nodes of the mesh.
+        mesh: usize,
+    },
+    /// The goal is unusable.
+    #[error("goal is invalid: {0}")]
+    Goal(String),
+}
+
+/// Options of the feature construction.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FeatureOptions {
+    /// Number of HKS channels `T` (default 8, as in the paper).
+    pub hks_times: usize,
+    /// Eigenpairs `K` for the HKS, the constant one included (default 64).
+    pub eigenpairs: usize,
+    /// Smallest dimensionless HKS time `τ = t λ_1` (default 0.25). The heat kernel is
+    /// truncated to `K` pairs, so `e^{−(λ_{K−1} − λ_1) t}` should be small at this
+    /// time; [`GeometryFeatures::hks_truncation_weight`] reports it.
+    pub hks_tau_min: f64,
+    /// Largest dimensionless HKS time (default 16): beyond a few units only the lowest
+    /// modes remain.
+    pub hks_tau_max: f64,
+    /// Relative gap below which consecutive eigenvalues count as one cluster when the
+    /// HKS truncation is placed (default 1e-6).
+    pub cluster_rel: f64,
+    /// Reaction coefficient of the goal embedding in units of `1/area`, dimensionless
+    /// (default 1: decay length `√area`).
+    pub goal_c_min: f64,
+    /// `ε` of the alignment channel, dimensionless (default 1e-3; the scaled gradients
+    /// are O(1)). It damps the channel to 0 where either gradient nearly vanishes
+    /// (maxima of the depth), where the direction is undefined and rounding would
+    /// otherwise decide the sign.
+    pub align_eps: f64,
+    /// Eigensolver tuning.
+    pub eigen: EigenOptions,
+}
+
+impl Default for FeatureOptions {
+    fn default() -> Self {
+        Self {
+            hks_times: 8,
+            eigenpairs: 64,
+            hks_tau_min: 0.25,
+            hks_tau_max: 16.0,
+            cluster_rel: 1e-6,
+            goal_c_min: 1.0,
+            align_eps: 1e-3,
+            eigen: EigenOptions::default(),
+        }
+    }
+}
+
+fn positive(key: &'static str, value: f64) -> Result<(), FeatureError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(FeatureError::InvalidOption {
+            key,
+            reason: format!("{value} is not a positive finite number"),
+        })
+    }
+}
+
+impl FeatureOptions {
+    /// Checks every field, naming the first bad one.
+    pub fn validate(&self) -> Result<(), FeatureError> {
+        if self.hks_times == 0 {
+            return Err(FeatureError::InvalidOption {
+                key: "hks_times",
+                reason: "must be at least 1".into(),
+            });
+        }
+        if self.eigenpairs < 2 {
+            return Err(FeatureError::InvalidOption {
+                key: "eigenpairs",
+                reason: "must be at least 2 (the constant pair is skipped)".into(),
+            });
+        }
+        positive("hks_tau_min", self.hks_tau_min)?;
+        positive("hks_tau_max", self.hks_tau_max)?;
+        if self.hks_tau_max < self.hks_tau_min {
+            return Err(FeatureError::InvalidOption {
+                key: "hks_tau_max",
+                reason: format!(
+                    "{} is below hks_tau_min {}",
+                    self.hks_tau_max, self.hks_tau_min
+                ),
+            });
+        }
+        positive("cluster_rel", self.cluster_rel)?;
+        positive("goal_c_min", self.goal_c_min)?;
+        positive("align_eps", self.align_eps)?;
+        self.eigen.validate()?;
+        Ok(())
+    }
+
+    /// Column names: `hks_0 … hks_{T−1}`, `poisson_depth`, `goal`, `align`.
+    pub fn names(&self) -> Vec<String> {
+        (0..self.hks_times)
+            .map(|j| format!("hks_{j}"))
+            .chain(["poisson_depth", "goal", "align"].map(String::from))
+            .collect()
+    }
+}
+
+/// The feature matrix of one mesh and goal, row-major `N × (T + 3)`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Features {
+    /// Column names.
+    pub names: Vec<String>,
+    /// Rows (mesh nodes).
+    pub rows: usize,
+    /// Row-major values.
+    pub data: Vec<f64>,
+}
+
+impl Features {
+    /// Number of columns.
+    pub fn columns(&self) -> usize {
+        self.names.len()
+    }
+
+    /// The features of node `i`.
+    pub fn row(&self, i: usize) -> &[f64] {
+        let c = self.columns();
+        &self.data[i * c..(i + 1) * c]
+    }
+
+    /// Column `j` as a vector.
+    pub fn column(&self, j: usize) -> Vec<f64> {
+        let c = self.columns();
+        (0..self.rows).map(|i| self.data[i * c + j]).collect()
+    }
+}
+
+/// The goal-independent features of one mesh, and what each goal then needs.
+#[derive(Debug, Clone)]
+pub struct GeometryFeatures {
+    opts: FeatureOptions,
+    /// HKS, row-major `N × T`.
+    hks: Vec<f64>,
+    /// Normalized Poisson depth per node.
+    depth: Vec<f64>,
+    /// `√A ∇depth` per node.
+    depth_gradient: Vec<[f64; 2]>,
+    area_m2: f64,
+    mass_lumped: Vec<f64>,
+    /// Factor of `L + (goal_c_min / A) D`.
+    goal_factor: faer::sparse::linalg::solvers::Llt<usize, f64>,
+    hks_times_s: Vec<f64>,
+    eigenvalues: Vec<f64>,
+    hks_truncation_weight: f64,
+}
+
+impl GeometryFeatures {
+    /// Assembles the operators of `mesh` and computes its goal-independent features.
+    pub fn compute(mesh: &Mesh, opts: &FeatureOptions) -> Result<Self, FeatureError> {
+        Self::from_operators(mesh, &Operators::assemble(mesh), opts)
+    }
+
+    /// As [`GeometryFeatures::compute`], reusing operators already assembled for `mesh`.
+    pub fn from_operators(
+        mesh: &Mesh,
+        ops: &Operators,
+        opts: &FeatureOptions,
+    ) -> Result<Self, FeatureError> {
+        opts.validate()?;
+        let n = mesh.node_count();
+        if ops.node_count() != n {
+            return Err(FeatureError::Mismatch {
+                operators: ops.node_count(),
+                mesh: n,
+            });
+        }
+        if n < 3 {
+            return Err(FeatureError::Mesh(format!("{n} nodes")));
+        }
+        let area_m2: f64 = ops.mass0_lumped.iter().sum();
+        let hks = HeatKernel::compute(ops, opts, area_m2)?;
+        let depth = poisson_depth(mesh, ops)?;
+        let depth_gradient = scaled_gradients(mesh, &depth, area_m2);
+        let reaction = add_diagonal(
+            ops.stiffness.as_ref(),
+            opts.goal_c_min / area_m2,
+            &ops.mass0_lumped,
+        )
+        .map_err(|reason| FeatureError::Factorization {
+            what: "goal",
+            reason,
+        })?;
+        let goal_factor =
+            factor_spd(reaction.as_ref()).map_err(|reason| FeatureError::Factorization {
+                what: "goal",
+                reason,
+            })?;
+        Ok(Self {
+            opts: *opts,
+            hks: hks.values,
+            depth,
+            depth_gradient,
+            area_m2,
+            mass_lumped: ops.mass0_lumped.clone(),
+            goal_factor,
+            hks_times_s: hks.times,
+            eigenvalues: hks.eigenvalues,
+            hks_truncation_weight: hks.truncation_weight,
+        })
+    }
+
+    /// Number of nodes.
+    pub fn rows(&self) -> usize {
+        self.depth.len()
+    }
+
+    /// HKS, row-major `N × T`.
+    pub fn hks(&self) -> &[f64] {
+        &self.hks
+    }
+
+    /// Normalized Poisson depth per node, in `[0, 1]`.
+    pub fn depth(&self) -> &[f64] {
+        &self.depth
+    }
+
+    /// Domain area, m².
+    pub fn area_m2(&self) -> f64 {
+        self.area_m2
+    }
+
+    /// The HKS diffusion times `t_j`, m² (the Laplacian's time unit).
+    pub fn hks_times(&self) -> &[f64] {
+        &self.hks_times_s
+    }
+
+    /// The eigenvalues the HKS uses (constant pair first), 1/m².
+    pub fn eigenvalues(&self) -> &[f64] {
+        &self.eigenvalues
+    }
+
+    /// Relative weight of the last retained pair at the smallest HKS time,
+    /// `e^{−(λ_last − λ_1) t_0}`: small means the truncation is harmless.
+    pub fn hks_truncation_weight(&self) -> f64 {
+        self.hks_truncation_weight
+    }
+
+    /// The full feature matrix for `goal`.
+    pub fn with_goal(&self, mesh: &Mesh, goal: &Goal) -> Result<Features, FeatureError> {
+        let n = self.rows();
+        if mesh.node_count() != n {
+            return Err(FeatureError::Mismatch {
+                operators: n,
+                mesh: mesh.node_count(),
+            });
+        }
+        let mut rhs = Mat::from_fn(n, 1, |_, _| 0.0);
+        for (i, w) in goal_load(mesh, &self.mass_lumped, goal)? {
+            rhs[(i, 0)] = w;
+        }
+        self.goal_factor.solve_in_place(rhs.as_mut());
+        let raw: Vec<f64> = (0..n).map(|i| rhs[(i, 0)]).collect();
+        let goal_field = normalized_by_max(&raw, "goal embedding")?;
+        let goal_gradient = scaled_gradients(mesh, &goal_field, self.area_m2);
+        let t = self.opts.hks_times;
+        let cols = t + 3;
+        let mut data = Vec::with_capacity(n * cols);
+        for i in 0..n {
+            data.extend_from_slice(&self.hks[i * t..(i + 1) * t]);
+            let (g, d) = (goal_gradient[i], self.depth_gradient[i]);
+            let dot = g[0] * d[0] + g[1] * d[1];
+            let norms = g[0].hypot(g[1]) * d[0].hypot(d[1]);
+            data.extend_from_slice(&[
+                self.depth[i],
+                goal_field[i],
+                dot / (norms + self.opts.align_eps),
+            ]);
+        }
+        Ok(Features {
+            names: self.opts.names(),
+            rows: n,
+            data,
+        })
+    }
+}
+
+/// The features of `mesh` for `goal` (assembles operators and solves everything once;
+/// use [`GeometryFeatures`] to reuse the geometry part across goals).
+pub fn compute(mesh: &Mesh, goal: &Goal, opts: &FeatureOptions) -> Result<Features, FeatureError> {
+    GeometryFeatures::compute(mesh, opts)?.with_goal(mesh, goal)
+}
+
+/// The HKS channels and their bookkeeping.
+struct HeatKernel {
+    values: Vec<f64>,
+    times: Vec<f64>,
+    eigenvalues: Vec<f64>,
+    truncation_weight: f64,
+}
+
+impl HeatKernel {
+    fn compute(ops: &Operators, opts: &FeatureOptions, area_m2: f64) -> Result<Self, FeatureError> {
+        let n = ops.node_count();
+        // One pair beyond K shows whether the last cluster continues past the cut.
+        let requested = (opts.eigenpairs + 1).min(n);
+        let pairs = lowest_eigenpairs(
+            ops.stiffness.as_ref(),
+            &ops.mass0_lumped,
+            requested,
+            &opts.eigen,
+        )?;
+        let lambda = &pairs.values;
+        let mut end = opts.eigenpairs.min(requested);
+        if requested > opts.eigenpairs {
+            while end > 2 && lambda[end] - lambda[end - 1] <= opts.cluster_rel * lambda[end] {
+                end -= 1;
+            }
+        }
+        let lambda_1 = lambda[1];
+        if lambda_1.is_nan() || lambda_1 <= opts.cluster_rel * lambda[end - 1] {
+            return Err(FeatureError::Mesh(format!(
+                "λ_1 = {lambda_1:e} is not positive: the mesh is disconnected"
+            )));
+        }
+        let t_count = opts.hks_times;
+        let times: Vec<f64> = (0..t_count)
+            .map(|j| {
+                let f = if t_count == 1 {
+                    0.0
+                } else {
+                    j as f64 / (t_count - 1) as f64
+                };
+                opts.hks_tau_min * (opts.hks_tau_max / opts.hks_tau_min).powf(f) / lambda_1
+            })
+            .collect();
+        // Weights relative to the first non-constant mode avoid underflow at long times.
+        let weights: Vec<Vec<f64>> = times
+            .iter()
+            .map(|&t| {
+                (1..end)
+                    .map(|k| (-(lambda[k] - lambda_1) * t).exp())
+                    .collect()
+            })
+            .collect();
+        let mut values = vec![0.0; n * t_count];
+        for (j, w) in weights.iter().enumerate() {
+            let trace: f64 = w.iter().sum();
+            for (k, &wk) in (1..end).zip(w) {
+                let col = pairs.vectors.col(k);
+                for i in 0..n {
+                    values[i * t_count + j] += wk * col[i] * col[i];
+                }
+            }
+            let scale = area_m2 / trace;
+            for i in 0..n {
+                values[i * t_count + j] *= scale;
+            }
+        }
+        let truncation_weight = (-(lambda[end - 1] - lambda_1) * times[0]).exp();
+        Ok(Self {
+            values,
+            times,
+            eigenvalues: lambda[..end].to_vec(),
+            truncation_weight,
+        })
+    }
+}
+
+/// `−Δu = 1` with `u = 0` on boundary nodes, divided by its maximum.
+fn poisson_depth(mesh: &Mesh, ops: &Operators) -> Result<Vec<f64>, FeatureError> {
+    let n = mesh.node_count();
+    let mut index = vec![usize::MAX; n];
+    let mut interior = Vec::new();
+    for i in 0..n {
+        if !mesh.boundary_node[i] {
+            index[i] = interior.len();
+            interior.push(i);
+        }
+    }
+    if interior.is_empty() {
+        return Err(FeatureError::Mesh(
+            "no interior node for the Poisson depth".into(),
+        ));
+    }
+    let stiffness = ops.stiffness.as_ref();
+    let mut triplets = Vec::new();
+    for (cj, &j) in interior.iter().enumerate() {
+        for (&i, &v) in stiffness
+            .row_idx_of_col_raw(j)
+            .iter()
+            .zip(stiffness.val_of_col(j))
+        {
+            if index[i] != usize::MAX {
+                triplets.push(Triplet::new(index[i], cj, v));
+            }
+        }
+    }
+    let m = interior.len();
+    let reduced = SparseColMat::try_new_from_triplets(m, m, &triplets).map_err(|e| {
+        FeatureError::Factorization {
+            what: "Poisson depth",
+            reason: format!("{e:?}"),
+        }
+    })?;
+    let factor = factor_spd(reduced.as_ref()).map_err(|reason| FeatureError::Factorization {
+        what: "Poisson depth",
+        reason,
+    })?;
+    // Load ∫ 1·φ_i = row sum of the consistent mass = lumped mass.
+    let mut rhs = Mat::from_fn(m, 1, |r, _| ops.mass0_lumped[interior[r]]);
+    factor.solve_in_place(rhs.as_mut());
+    let mut u = vec![0.0; n];
+    for (r, &i) in interior.iter().enumerate() {
+        u[i] = rhs[(r, 0)];
+    }
+    normalized_by_max(&u, "Poisson depth")
+}
+
+/// Goal load: nodal masses of the nodes in the goal disk (the nearest node if none is
+/// inside), normalized to a unit total.
+fn goal_load(mesh: &Mesh, mass: &[f64], goal: &Goal) -> Result<Vec<(usize, f64)>, FeatureError> {
+    if !(goal.radius_m.is_finite() && goal.radius_m >= 0.0)
+        || !goal.position.iter().all(|v| v.is_finite())
+    {
+        return Err(FeatureError::Goal(format!("{goal:?}")));
+    }
+    let dist2 = |p: [f64; 2]| (p[0] - goal.position[0]).powi(2) + (p[1] - goal.position[1]).powi(2);
+    let r2 = goal.radius_m * goal.radius_m;
+    let mut inside: Vec<(usize, f64)> = mesh
+        .nodes
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| dist2(**p) <= r2)
+        .map(|(i, _)| (i, mass[i]))
+        .collect();
+    if inside.is_empty() {
+        let nearest = mesh
+            .nodes
+            .iter()
+            .enumerate()
+            .min_by(|a, b| dist2(*a.1).total_cmp(&dist2(*b.1)))
+            .map(|(i, _)| i)
+            .ok_or_else(|| FeatureError::Mesh("empty mesh".into()))?;
+        inside.push((nearest, 1.0));
+    }
+    let total: f64 = inside.iter().map(|(_, w)| w).sum();
+    Ok(inside.into_iter().map(|(i, w)| (i, w / total)).collect())
+}
+
+/// `values / max(values)`; the maximum must be positive.
+fn normalized_by_max(values: &[f64], what: &str) -> Result<Vec<f64>, FeatureError> {
+    let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !(max.is_finite() && max > 0.0) {
+        return Err(FeatureError::Mesh(format!("{what} has maximum {max}")));
+    }
+    Ok(values.iter().map(|v| v / max).collect())
+}
+
+/// Nodal gradients of the P1 interpolant of `values`, times `√area`: per-triangle
+/// gradients averaged to nodes with triangle-area weights.
+pub(crate) fn scaled_gradients(mesh: &Mesh, values: &[f64], area_m2: f64) -> Vec<[f64; 2]> {
+    let n = mesh.node_count();
+    let mut sum = vec![[0.0; 2]; n];
+    let mut weight = vec![0.0; n];
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let p = mesh.corners(t);
+        let area2 = crate::mesh::signed_area2(p[0], p[1], p[2]);
+        let mut g = [0.0; 2];
+        for k in 0..3 {
+            // ∇λ_k = left normal of the opposite edge / (2|T|) on a counter-clockwise triangle.
+            let (b, c) = (p[(k + 1) % 3], p[(k + 2) % 3]);
+            let v = values[tri[k] as usize];
+            g[0] += v * (b[1] - c[1]) / area2;
+            g[1] += v * (c[0] - b[0]) / area2;
+        }
+        for &v in tri {
+            let v = v as usize;
+            sum[v][0] += 0.5 * area2 * g[0];
+            sum[v][1] += 0.5 * area2 * g[1];
+            weight[v] += 0.5 * area2;
+        }
+    }
+    let s = area_m2.sqrt();
+    sum.iter()
+        .zip(&weight)
+        .map(|(g, &w)| {
+            if w > 0.0 {
+                [s * g[0] / w, s * g[1] / w]
+            } else {
+                [0.0; 2]
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    //! Unit checks of the pieces with closed forms: the P1 gradient of a linear field is
+    //! exact, the goal load has unit mass, and options reject bad keys by name.
+    use super::*;
+
+    fn square() -> Mesh {
+        let nodes = vec![[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [0.4, 0.55]];
+        let tris = vec![[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]];
+        Mesh::from_triangles(nodes, tris).expect("valid")
+    }
+
+    #[test]
+    fn gradient_of_a_linear_field_is_exact_at_every_node() {
+        let mesh = square();
+        let values: Vec<f64> = mesh
+            .nodes
+            .iter()
+            .map(|p| 2.0 * p[0] - 3.0 * p[1] + 1.0)
+            .collect();
+        for g in scaled_gradients(&mesh, &values, 4.0) {
+            assert!(
+                (g[0] - 4.0).abs() < 1e-12 && (g[1] + 6.0).abs() < 1e-12,
+                "{g:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn goal_load_has_unit_mass_and_falls_back_to_the_nearest_node() {
+        let mesh = square();
+        let mass = vec![1.0, 2.0, 3.0, 4.0, 5.0];
+        let wide = Goal {
+            position: [0.5, 0.5],
+            radius_m: 0.8,
+        };
+        let load = goal_load(&mesh, &mass, &wide).expect("valid");
+        assert_eq!(load.len(), 5);
+        assert!((load.iter().map(|(_, w)| w).sum::<f64>() - 1.0).abs() < 1e-15);
+        let tiny = Goal {
+            position: [0.95, 0.9],
+            radius_m: 0.01,
+        };
+        assert_eq!(
+            goal_load(&mesh, &mass, &tiny).expect("valid"),
+            vec![(2, 1.0)]
+        );
+    }
+
+    #[test]
+    fn options_name_the_bad_key() {
+        let opts = FeatureOptions {
+            hks_tau_max: 0.1,
+            ..FeatureOptions::default()
+        };
+        assert!(matches!(
+            opts.validate(),
+            Err(FeatureError::InvalidOption {
+                key: "hks_tau_max",
+                ..
+            })
+        ));
+        assert_eq!(FeatureOptions::default().names().len(), 11);
+    }
+}

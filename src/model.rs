@@ -1,0 +1,189 @@
+//! Model: maps intrinsic features to the nodal coefficient fields of the desirability
+//! PDE, the conductivity `k` and the running cost `c` of the paper's
+//! `−∇·(k∇z) + c z = 0`.
+//!
+//! Takes the [`Features`] of one mesh and goal; hands on [`Coefficients`] (one `k` and
+//! one `c` per node, both positive and finite, as coercivity of the solve requires) to
+//! `solve`. Models act pointwise on feature rows, so they inherit the rigid-motion
+//! invariance of the features. [`UnlearnedPde`] is the paper's "unlearned PDE"
+//! ablation: constant coefficients that ignore the features; the learned network
+//! implements the same [`CoefficientModel`] trait.
+
+use thiserror::Error;
+
+use crate::features::Features;
+
+/// Errors from evaluating a coefficient model.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum ModelError {
+    /// A coefficient came out non-positive or not finite.
+    #[error("coefficient {field} at node {node} is {value}, expected a positive finite value")]
+    NotPositive {
+        /// `"k"` or `"c"`.
+        field: &'static str,
+        /// Node index.
+        node: usize,
+        /// The offending value.
+        value: f64,
+    },
+    /// The coefficient arrays do not have one entry per feature row.
+    #[error("{field} has {got} entries but the features have {rows} rows")]
+    Length {
+        /// `"k"` or `"c"`.
+        field: &'static str,
+        /// Entries produced.
+        got: usize,
+        /// Feature rows (nodes).
+        rows: usize,
+    },
+    /// A model parameter is out of range.
+    #[error("model parameter `{key}` is invalid: {reason}")]
+    InvalidParameter {
+        /// Parameter name.
+        key: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
+}
+
+/// Nodal coefficient fields of the desirability PDE.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Coefficients {
+    /// Conductivity per node (dimensionless), > 0.
+    pub k: Vec<f64>,
+    /// Running cost per node, 1/m², > 0.
+    pub c: Vec<f64>,
+}
+
+impl Coefficients {
+    /// Checks one positive finite `k` and `c` per row of a `rows`-node mesh.
+    pub fn validate(&self, rows: usize) -> Result<(), ModelError> {
+        for (field, values) in [("k", &self.k), ("c", &self.c)] {
+            if values.len() != rows {
+                return Err(ModelError::Length {
+                    field,
+                    got: values.len(),
+                    rows,
+                });
+            }
+            if let Some((node, &value)) = values
+                .iter()
+                .enumerate()
+                .find(|(_, v)| !(v.is_finite() && **v > 0.0))
+            {
+                return Err(ModelError::NotPositive { field, node, value });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A map from intrinsic features to PDE coefficients.
+pub trait CoefficientModel: Send + Sync {
+    /// A stable identifier of the model and its parameters, for logs and result tables.
+    fn id(&self) -> String;
+    /// One positive finite `k` and `c` per feature row.
+    fn coefficients(&self, features: &Features) -> Result<Coefficients, ModelError>;
+}
+
+/// The "unlearned PDE" ablation: the same constant `k` and `c` at every node.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct UnlearnedPde {
+    /// Conductivity, dimensionless (default 1).
+    pub k: f64,
+    /// Running cost, 1/m² (default 4).
+    pub c: f64,
+}
+
+impl Default for UnlearnedPde {
+    fn default() -> Self {
+        Self { k: 1.0, c: 4.0 }
+    }
+}
+
+impl CoefficientModel for UnlearnedPde {
+    fn id(&self) -> String {
+        format!("unlearned-pde(k={},c={})", self.k, self.c)
+    }
+
+    fn coefficients(&self, features: &Features) -> Result<Coefficients, ModelError> {
+        for (key, value) in [("k", self.k), ("c", self.c)] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ModelError::InvalidParameter {
+                    key,
+                    reason: format!("{value} is not a positive finite number"),
+                });
+            }
+        }
+        Ok(Coefficients {
+            k: vec![self.k; features.rows],
+            c: vec![self.c; features.rows],
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn features(rows: usize) -> Features {
+        Features {
+            names: vec!["a".into(), "b".into()],
+            rows,
+            data: (0..2 * rows).map(|i| i as f64).collect(),
+        }
+    }
+
+    #[test]
+    fn unlearned_pde_is_constant_and_named_by_its_parameters() {
+        let model = UnlearnedPde::default();
+        assert_eq!(model.id(), "unlearned-pde(k=1,c=4)");
+        let coeffs = model.coefficients(&features(5)).expect("valid");
+        assert_eq!(coeffs.k, vec![1.0; 5]);
+        assert_eq!(coeffs.c, vec![4.0; 5]);
+        coeffs.validate(5).expect("positive");
+    }
+
+    #[test]
+    fn rejects_non_positive_parameters() {
+        let model = UnlearnedPde { k: 1.0, c: 0.0 };
+        assert!(matches!(
+            model.coefficients(&features(3)),
+            Err(ModelError::InvalidParameter { key: "c", .. })
+        ));
+    }
+
+    #[test]
+    fn validate_names_the_bad_node_and_length() {
+        let coeffs = Coefficients {
+            k: vec![1.0, f64::NAN],
+            c: vec![1.0, 1.0],
+        };
+        assert!(matches!(
+            coeffs.validate(2),
+            Err(ModelError::NotPositive {
+                field: "k",
+                node: 1,
+                ..
+            })
+        ));
+        assert!(matches!(
+            coeffs.validate(3),
+            Err(ModelError::Length {
+                field: "k",
+                got: 2,
+                rows: 3
+            })
+        ));
+    }
+
+    #[test]
+    fn trait_is_object_safe() {
+        let models: Vec<Box<dyn CoefficientModel>> = vec![Box::new(UnlearnedPde::default())];
+        assert_eq!(
+            models[0].coefficients(&features(2)).expect("valid").k.len(),
+            2
+        );
+    }
+}
