@@ -306,13 +306,13 @@ pub(crate) fn add_diagonal(
 ) -> Result<SparseColMat<usize, f64>, String> {
     let n = diagonal.len();
     let mut triplets = Vec::with_capacity(stiffness.compute_nnz() + n);
-    for j in 0..n {
+    for (j, &d) in diagonal.iter().enumerate() {
         let rows = stiffness.row_idx_of_col_raw(j);
         let vals = stiffness.val_of_col(j);
         for (&i, &v) in rows.iter().zip(vals) {
             triplets.push(Triplet::new(i, j, v));
         }
-        triplets.push(Triplet::new(j, j, scale * diagonal[j]));
+        triplets.push(Triplet::new(j, j, scale * d));
     }
     SparseColMat::try_new_from_triplets(n, n, &triplets).map_err(|e| format!("{e:?}"))
 }
@@ -458,7 +458,7 @@ fn block_lanczos(
 
 /// A fixed pseudo-random start block (seeded, so every run is the same).
 fn start_block(n: usize, b: usize) -> Mat<f64> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed_4b5);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x005e_ed4b);
     Mat::from_fn(n, b, |_, _| rng.random_range(-1.0..1.0))
 }
 

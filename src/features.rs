@@ -447,9 +447,9 @@ fn poisson_depth(mesh: &Mesh, ops: &Operators) -> Result<Vec<f64>, FeatureError>
     let n = mesh.node_count();
     let mut index = vec![usize::MAX; n];
     let mut interior = Vec::new();
-    for i in 0..n {
+    for (i, slot) in index.iter_mut().enumerate() {
         if !mesh.boundary_node[i] {
-            index[i] = interior.len();
+            *slot = interior.len();
             interior.push(i);
         }
     }
@@ -495,9 +495,8 @@ fn poisson_depth(mesh: &Mesh, ops: &Operators) -> Result<Vec<f64>, FeatureError>
 /// Goal load: nodal masses of the nodes in the goal disk (the nearest node if none is
 /// inside), normalized to a unit total.
 fn goal_load(mesh: &Mesh, mass: &[f64], goal: &Goal) -> Result<Vec<(usize, f64)>, FeatureError> {
-    if !(goal.radius_m.is_finite() && goal.radius_m >= 0.0)
-        || !goal.position.iter().all(|v| v.is_finite())
-    {
+    let finite = goal.radius_m.is_finite() && goal.position.iter().all(|v| v.is_finite());
+    if !finite || goal.radius_m < 0.0 {
         return Err(FeatureError::Goal(format!("{goal:?}")));
     }
     let dist2 = |p: [f64; 2]| (p[0] - goal.position[0]).powi(2) + (p[1] - goal.position[1]).powi(2);
