@@ -433,22 +433,18 @@ impl Operators {
         let te = self.triangle_edges[t];
         let s: [f64; 3] = std::array::from_fn(|a| edge_mean(k, self.edges[te[a] as usize]).sqrt());
         let r: [f64; 3] = std::array::from_fn(|p| c[tri[p] as usize].sqrt());
-        let mut w = [[0.0; 3]; 3];
-        for a in 0..3 {
-            for b in 0..3 {
-                w[a][b] = s[a] * s[b] * el.mass1[a][b];
-            }
-        }
+        let w: [[f64; 3]; 3] =
+            std::array::from_fn(|a| std::array::from_fn(|b| s[a] * s[b] * el.mass1[a][b]));
         let mut out = [0.0; 9];
         // D[a][a+1] = −1, D[a][a+2] = +1, so (Dᵀ W D)_pq sums ±w over edge pairs.
-        for a in 0..3 {
-            for b in 0..3 {
+        for (a, row) in w.iter().enumerate() {
+            for (b, &wab) in row.iter().enumerate() {
                 let (a1, a2) = ((a + 1) % 3, (a + 2) % 3);
                 let (b1, b2) = ((b + 1) % 3, (b + 2) % 3);
-                out[3 * a1 + b1] += w[a][b];
-                out[3 * a1 + b2] -= w[a][b];
-                out[3 * a2 + b1] -= w[a][b];
-                out[3 * a2 + b2] += w[a][b];
+                out[3 * a1 + b1] += wab;
+                out[3 * a1 + b2] -= wab;
+                out[3 * a2 + b1] -= wab;
+                out[3 * a2 + b2] += wab;
             }
         }
         for p in 0..3 {
@@ -497,8 +493,8 @@ impl Operators {
                     dk[i] += g;
                     dk[j] += g;
                 }
-                for i in 0..n {
-                    dc[i] = self.mass0_lumped[i] * lambda[i] * z[i];
+                for (i, d) in dc.iter_mut().enumerate() {
+                    *d = self.mass0_lumped[i] * lambda[i] * z[i];
                 }
             }
             Variant::Whitney => {
@@ -557,15 +553,25 @@ impl Operators {
 /// `D M D` for diagonal `D = diag(scale)`.
 fn scale_symmetric(m: &SparseColMat<usize, f64>, scale: &[f64]) -> SparseColMat<usize, f64> {
     let mut out = m.clone();
-    let col_ptr = m.symbolic().col_ptr().to_vec();
-    let row_idx = m.symbolic().row_idx().to_vec();
     let vals = out.val_mut();
-    for col in 0..scale.len() {
-        for slot in col_ptr[col]..col_ptr[col + 1] {
-            vals[slot] *= scale[row_idx[slot]] * scale[col];
+    for_each_entry(m.symbolic(), |slot, row, col| {
+        vals[slot] *= scale[row] * scale[col];
+    });
+    out
+}
+
+/// Calls `f(slot, row, col)` for every stored entry of `pattern`, column by column.
+pub fn for_each_entry(
+    pattern: SymbolicSparseColMatRef<'_, usize>,
+    mut f: impl FnMut(usize, usize, usize),
+) {
+    let row_idx = pattern.row_idx();
+    for (col, bounds) in pattern.col_ptr().windows(2).enumerate() {
+        let slots = bounds[0]..bounds[1];
+        for (slot, &row) in slots.clone().zip(&row_idx[slots]) {
+            f(slot, row, col);
         }
     }
-    out
 }
 
 /// `y = A x` for a sparse column matrix given by pattern and values.
@@ -576,13 +582,7 @@ pub fn sparse_matvec(
     y: &mut [f64],
 ) {
     y.fill(0.0);
-    let col_ptr = pattern.col_ptr();
-    let row_idx = pattern.row_idx();
-    for (col, &xc) in x.iter().enumerate() {
-        for slot in col_ptr[col]..col_ptr[col + 1] {
-            y[row_idx[slot]] += values[slot] * xc;
-        }
-    }
+    for_each_entry(pattern, |slot, row, col| y[row] += values[slot] * x[col]);
 }
 
 #[cfg(test)]

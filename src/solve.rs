@@ -33,7 +33,7 @@ use faer::sparse::linalg::cholesky::{
 use faer::{Conj, MatMut, Par, Side};
 use thiserror::Error;
 
-use crate::fem::{sparse_matvec, FemError, Operators, Variant};
+use crate::fem::{for_each_entry, sparse_matvec, FemError, Operators, Variant};
 use crate::mesh::Mesh;
 use crate::scene::Goal;
 
@@ -301,16 +301,15 @@ impl Solver {
             for &g in goal_nodes {
                 self.eliminated[g as usize] = true;
             }
-            let pattern = self.ops.system_pattern().symbolic();
-            let (col_ptr, row_idx) = (pattern.col_ptr(), pattern.row_idx());
-            for col in 0..self.nodes.len() {
-                for slot in col_ptr[col]..col_ptr[col + 1] {
-                    let row = row_idx[slot];
-                    if self.eliminated[row] || self.eliminated[col] {
-                        self.system_values[slot] = if row == col { 1.0 } else { 0.0 };
+            let (eliminated, values) = (&self.eliminated, &mut self.system_values);
+            for_each_entry(
+                self.ops.system_pattern().symbolic().as_ref(),
+                |slot, row, col| {
+                    if eliminated[row] || eliminated[col] {
+                        values[slot] = if row == col { 1.0 } else { 0.0 };
                     }
-                }
-            }
+                },
+            );
         }
         let pattern = self.ops.system_pattern().symbolic();
         let a = faer::sparse::SparseColMatRef::new(pattern.as_ref(), &self.system_values);
@@ -410,15 +409,13 @@ impl Solver {
     fn rounding_bound(&self, b: &[f64], z: &[f64]) -> Vec<f64> {
         let n = b.len();
         let pattern = self.ops.system_pattern().symbolic();
-        let (col_ptr, row_idx) = (pattern.col_ptr(), pattern.row_idx());
+        let col_ptr = pattern.col_ptr();
         let mut r = vec![0.0; n];
         self.residual(b, z, &mut r);
         let mut magnitude: Vec<f64> = b.iter().map(|v| v.abs()).collect();
-        for col in 0..n {
-            for slot in col_ptr[col]..col_ptr[col + 1] {
-                magnitude[row_idx[slot]] += (self.system_values[slot] * z[col]).abs();
-            }
-        }
+        for_each_entry(pattern.as_ref(), |slot, row, col| {
+            magnitude[row] += (self.system_values[slot] * z[col]).abs();
+        });
         let unit_roundoff = 0.5 * f64::EPSILON;
         (0..n)
             .map(|i| {

@@ -177,8 +177,8 @@ fn analytic_1d_value(x: f64, length: f64, mu: f64) -> f64 {
 #[test]
 fn long_corridor_far_end_is_untrusted_and_trusted_value_matches_1d_solution() {
     let (length, width, h) = (80.0, 0.05, 0.025);
-    let (k0, c0) = (0.01, 1.0);
-    let mu = (c0 / k0 as f64).sqrt();
+    let (k0, c0): (f64, f64) = (0.01, 1.0);
+    let mu = (c0 / k0).sqrt();
     let theta = (1.0 + 0.5 * mu * mu * h * h).acosh();
     let cells = length / h;
     let mesh = common::corridor(length, width, h);
