@@ -5,11 +5,14 @@
 //! time, and mocap → control → link at flight time, with `sim` standing in for the
 //! outside world. Each stage is a module named after it; see the README for the map.
 
+pub mod cli;
 pub mod eigen;
 pub mod features;
 pub mod fem;
 pub mod field;
 pub mod mesh;
 pub mod model;
+pub mod plan;
+pub mod plot;
 pub mod scene;
 pub mod solve;

@@ -1,1 +1,5 @@
-fn main() {}
+//! The `groundstation` binary: see `groundstation::cli` for commands and exit codes.
+
+fn main() -> std::process::ExitCode {
+    groundstation::cli::main()
+}

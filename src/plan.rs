@@ -1,0 +1,260 @@
+//! Planning: the whole Neural-NF pipeline for one scene, as one call.
+//!
+//! Takes a validated [`Scene`], a coefficient model and [`PlanOptions`]; runs
+//! scene → mesh → features → model → solve and hands on a [`Field`] (V, ∇V and
+//! the policy on the mesh, with provenance) plus a [`PlanReport`] of what each
+//! stage did and how long it took. Fails, rather than returning noise, when the
+//! solve cannot be trusted somewhere in the room.
+
+use std::time::Instant;
+
+use thiserror::Error;
+
+use crate::features::{FeatureError, FeatureOptions};
+use crate::fem::Variant;
+use crate::field::{Field, FieldError, FieldProvenance};
+use crate::mesh::{MeshError, MeshOptions, MeshQuality};
+use crate::model::{CoefficientModel, ModelError, UnlearnedPde};
+use crate::scene::Scene;
+use crate::solve::{GoalCondition, SolveError, Solver};
+
+/// How the goal enters the elliptic problem.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum GoalMode {
+    /// Goal-forced source b_G over the goal disk (the paper's experiments). Default.
+    #[default]
+    Forcing,
+    /// z = 1 fixed on the goal nodes (the exact optimal-control correspondence).
+    Dirichlet,
+}
+
+impl GoalMode {
+    /// Lower-case name, as on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            GoalMode::Forcing => "forcing",
+            GoalMode::Dirichlet => "dirichlet",
+        }
+    }
+}
+
+/// Options of a plan.
+#[derive(Debug, Clone, Default)]
+pub struct PlanOptions {
+    /// Operator variant; default `diagonal` (keeps the discrete maximum principle).
+    pub variant: Variant,
+    /// Goal condition; default `forcing`.
+    pub goal_mode: GoalMode,
+    /// Target mesh edge length, metres; default: the scene's `mesh.max_edge`, else the
+    /// scene's default.
+    pub max_edge_m: Option<f64>,
+    /// Intrinsic feature options.
+    pub features: FeatureOptions,
+}
+
+/// A stage of the pipeline, reported as it starts (for progress lines).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    /// Meshing the inflated free space.
+    Mesh,
+    /// Computing intrinsic features (eigenpairs, depth, goal embedding).
+    Features,
+    /// Evaluating the coefficient model.
+    Coefficients,
+    /// Assembling, factoring and solving the elliptic problem.
+    Solve,
+    /// Building the field and its query index.
+    Field,
+}
+
+impl Stage {
+    /// Human-readable description of the stage.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Stage::Mesh => "meshing free space",
+            Stage::Features => "computing intrinsic features",
+            Stage::Coefficients => "evaluating coefficient model",
+            Stage::Solve => "solving the elliptic problem",
+            Stage::Field => "building the field",
+        }
+    }
+}
+
+/// What a plan did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PlanReport {
+    /// Mesh size and angle bounds.
+    pub nodes: usize,
+    /// Triangle count.
+    pub triangles: usize,
+    /// Smallest triangle angle, degrees.
+    pub min_angle_deg: f64,
+    /// Largest triangle angle, degrees.
+    pub max_angle_deg: f64,
+    /// Time meshing, ms.
+    pub mesh_ms: f64,
+    /// Time computing features, ms.
+    pub features_ms: f64,
+    /// Time in the coefficient model, ms.
+    pub model_ms: f64,
+    /// Time in numeric factorisation, ms.
+    pub factor_ms: f64,
+    /// Time in the triangular solves, ms.
+    pub solve_ms: f64,
+    /// Wall time of the whole plan, ms.
+    pub total_ms: f64,
+}
+
+/// Errors from planning.
+#[derive(Debug, Error)]
+pub enum PlanError {
+    /// Meshing failed.
+    #[error("meshing: {0}")]
+    Mesh(#[from] MeshError),
+    /// The mesh has negative cotangent weights, so the maximum principle is lost.
+    #[error("the mesh has {0} edges with negative cotangent weight (not Delaunay): refusing to plan on it")]
+    NotDelaunay(usize),
+    /// Feature computation failed.
+    #[error("features: {0}")]
+    Features(#[from] FeatureError),
+    /// The coefficient model failed.
+    #[error("coefficient model: {0}")]
+    Model(#[from] ModelError),
+    /// The solve failed.
+    #[error("solve: {0}")]
+    Solve(#[from] SolveError),
+    /// V is untrustworthy at some nodes (z below the factorisation's error floor).
+    #[error(
+        "V cannot be trusted at {count} of {nodes} nodes (z fell below the solver's error floor \
+         {floor_m:.2} m and more from the goal): lower the running cost c or raise k"
+    )]
+    Untrusted {
+        /// Untrusted node count.
+        count: usize,
+        /// Node count.
+        nodes: usize,
+        /// Smallest Euclidean goal distance of an untrusted node, metres.
+        floor_m: f64,
+    },
+    /// The field could not be built.
+    #[error("field: {0}")]
+    Field(#[from] FieldError),
+}
+
+/// Plans `scene` with the default (unlearned PDE) coefficient model.
+pub fn plan(scene: &Scene, opts: &PlanOptions) -> Result<Field, PlanError> {
+    plan_with(scene, opts, &UnlearnedPde::default(), &mut |_| {}).map(|(f, _)| f)
+}
+
+/// Plans `scene` with `model`, calling `on_stage` as each stage starts.
+pub fn plan_with(
+    scene: &Scene,
+    opts: &PlanOptions,
+    model: &dyn CoefficientModel,
+    on_stage: &mut dyn FnMut(Stage),
+) -> Result<(Field, PlanReport), PlanError> {
+    let t0 = Instant::now();
+    on_stage(Stage::Mesh);
+    let mesh_opts = MeshOptions {
+        max_edge_m: opts.max_edge_m.unwrap_or_else(|| scene.default_max_edge_m()),
+        ..MeshOptions::default()
+    };
+    let mesh = crate::mesh::generate(&scene.config_space(), &mesh_opts)?;
+    let mesh_ms = ms(t0);
+    let (field, report) = plan_on_mesh(scene, mesh, opts, model, on_stage)?;
+    Ok((field, PlanReport { mesh_ms, total_ms: ms(t0), ..report }))
+}
+
+/// Plans `scene` on a given mesh of its free space (for tests that move a mesh
+/// rigidly, and for callers that mesh once and plan many goals).
+pub fn plan_on_mesh(
+    scene: &Scene,
+    mesh: crate::mesh::Mesh,
+    opts: &PlanOptions,
+    model: &dyn CoefficientModel,
+    on_stage: &mut dyn FnMut(Stage),
+) -> Result<(Field, PlanReport), PlanError> {
+    let t0 = Instant::now();
+    let quality: MeshQuality = mesh.quality();
+    if quality.negative_cot_edges > 0 || quality.encroached_boundary_edges > 0 {
+        return Err(PlanError::NotDelaunay(
+            quality.negative_cot_edges + quality.encroached_boundary_edges,
+        ));
+    }
+    on_stage(Stage::Features);
+    let t1 = Instant::now();
+    let features = crate::features::compute(&mesh, &scene.goal, &opts.features)?;
+    let features_ms = ms(t1);
+
+    on_stage(Stage::Coefficients);
+    let t2 = Instant::now();
+    let coeffs = model.coefficients(&features)?;
+    let model_ms = ms(t2);
+
+    on_stage(Stage::Solve);
+    let mut solver = Solver::new(&mesh, opts.variant)?;
+    let goal = match opts.goal_mode {
+        GoalMode::Forcing => GoalCondition::Forcing { goal: scene.goal },
+        GoalMode::Dirichlet => GoalCondition::Dirichlet { goal: scene.goal },
+    };
+    let solution = solver.solve(&coeffs.k, &coeffs.c, &goal)?;
+    let untrusted: Vec<usize> = (0..mesh.nodes.len()).filter(|&i| !solution.trusted[i]).collect();
+    if !untrusted.is_empty() {
+        let g = scene.goal.position;
+        let floor_m = untrusted
+            .iter()
+            .map(|&i| (mesh.nodes[i][0] - g[0]).hypot(mesh.nodes[i][1] - g[1]))
+            .fold(f64::INFINITY, f64::min);
+        return Err(PlanError::Untrusted { count: untrusted.len(), nodes: mesh.nodes.len(), floor_m });
+    }
+
+    on_stage(Stage::Field);
+    let provenance = FieldProvenance {
+        scene_name: scene.name.clone(),
+        scene_sha256: scene.sha256.clone(),
+        model_id: model.id(),
+        variant: variant_name(opts.variant).to_string(),
+        goal_condition: opts.goal_mode.name().to_string(),
+        groundstation_version: env!("CARGO_PKG_VERSION").to_string(),
+    };
+    let report = PlanReport {
+        nodes: quality.nodes,
+        triangles: quality.triangles,
+        min_angle_deg: quality.min_angle_deg,
+        max_angle_deg: quality.max_angle_deg,
+        mesh_ms: 0.0,
+        features_ms,
+        model_ms,
+        factor_ms: solution.factor_ms,
+        solve_ms: solution.solve_ms,
+        total_ms: 0.0,
+    };
+    let field = Field::new(provenance, scene.goal, mesh, solution.value, coeffs.k, coeffs.c)?;
+    Ok((field, PlanReport { total_ms: ms(t0), ..report }))
+}
+
+/// Lower-case name of an operator variant, as on the command line.
+pub fn variant_name(v: Variant) -> &'static str {
+    match v {
+        Variant::Diagonal => "diagonal",
+        Variant::Whitney => "whitney",
+    }
+}
+
+/// True when `field` was planned from exactly this scene file with these options and
+/// model, by this version: otherwise `fly` plans again.
+pub fn is_current(field: &Field, scene: &Scene, opts: &PlanOptions, model: &dyn CoefficientModel) -> bool {
+    let p = field.provenance();
+    p.scene_sha256 == scene.sha256
+        && p.model_id == model.id()
+        && p.variant == variant_name(opts.variant)
+        && p.goal_condition == opts.goal_mode.name()
+        && p.groundstation_version == env!("CARGO_PKG_VERSION")
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
