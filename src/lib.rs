@@ -8,3 +8,4 @@
 pub mod field;
 pub mod mesh;
 pub mod scene;
+pub mod targets;
