@@ -6,6 +6,7 @@
 //! outside world. Each stage is a module named after it; see the README for the map.
 
 pub mod field;
+pub mod grid;
 pub mod mesh;
 pub mod scene;
 pub mod targets;
