@@ -454,6 +454,7 @@ struct SceneFile {
     goal: GoalTable,
     #[serde(skip_serializing_if = "Option::is_none")]
     flight: Option<FlightTable>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
     obstacles: Vec<ObstacleTable>,
 }
 
@@ -607,8 +608,8 @@ fn flood(w: usize, h: usize, free: &[bool], start: usize) -> Vec<bool> {
     out
 }
 
-/// Boundary rings of the free cells along cell edges, lattice coordinates (x = column,
-/// y = rows from the bottom), free space on the left, collinear points dropped.
+/// Boundary rings of the free cells along unit cell edges, lattice coordinates (x = column,
+/// y = rows from the bottom), free space on the left.
 fn trace_rings(w: usize, h: usize, free: &[bool]) -> Vec<Vec<[i64; 2]>> {
     let is_free = |c: i64, r: i64| c >= 0 && r >= 0 && (c as usize) < w && (r as usize) < h && free[r as usize * w + c as usize];
     let mut next: HashMap<[i64; 2], [i64; 2]> = HashMap::new();
@@ -646,7 +647,7 @@ fn trace_rings(w: usize, h: usize, free: &[bool]) -> Vec<Vec<[i64; 2]>> {
             ring.push(at);
             at = to;
         }
-        rings.push(drop_collinear(ring));
+        rings.push(ring);
     }
     rings
 }
@@ -662,15 +663,38 @@ fn drop_collinear(ring: Vec<[i64; 2]>) -> Vec<[i64; 2]> {
         .collect()
 }
 
-/// One polygon from traced rings (the counter-clockwise one outside, the others holes),
-/// each ring simplified by `tolerance` cells where that keeps the ring itself simple.
+/// Distance from a unit staircase corner to the chord through its two edge midpoints,
+/// cells: how far cutting corners moves the boundary.
+const CORNER_CUT_CELLS: f64 = std::f64::consts::SQRT_2 / 4.0;
+
+/// One polygon from traced unit-edge rings (the counter-clockwise one outside, the others
+/// holes), each ring moved by at most `tolerance` cells where that keeps it simple: below
+/// [`CORNER_CUT_CELLS`] by RDP on the exact corners; from there on through the midpoints of
+/// the unit cell edges (which turns a 45° staircase into a straight line), then RDP with
+/// what is left of the tolerance.
 fn assemble(rings: &[Vec<[i64; 2]>], tolerance: f64) -> Polygon<f64> {
     let mut exterior = LineString::new(vec![]);
     let mut holes = Vec::new();
     for ring in rings {
-        let line = LineString::from(ring.iter().map(|p| (p[0] as f64, p[1] as f64)).collect::<Vec<_>>());
-        let exact = Polygon::new(line, vec![]);
-        let simplified = exact.simplify(tolerance);
+        let exact_points: Vec<(f64, f64)> = drop_collinear(ring.clone())
+            .iter()
+            .map(|p| (p[0] as f64, p[1] as f64))
+            .collect();
+        let exact = Polygon::new(LineString::from(exact_points), vec![]);
+        let simplified = if tolerance >= CORNER_CUT_CELLS {
+            // Doubled midpoints are integers, so the collinearity test stays exact.
+            let n = ring.len();
+            let doubled: Vec<[i64; 2]> = (0..n)
+                .map(|i| [ring[i][0] + ring[(i + 1) % n][0], ring[i][1] + ring[(i + 1) % n][1]])
+                .collect();
+            let mid: Vec<(f64, f64)> = drop_collinear(doubled)
+                .iter()
+                .map(|p| (p[0] as f64 / 2.0, p[1] as f64 / 2.0))
+                .collect();
+            Polygon::new(LineString::from(mid), vec![]).simplify(tolerance - CORNER_CUT_CELLS)
+        } else {
+            exact.simplify(tolerance)
+        };
         let chosen = if simplified.is_valid() && simplified.unsigned_area() > 0.0 {
             simplified
         } else {
