@@ -149,11 +149,10 @@ impl OccupancyGrid {
                 (Some("map"), None) => break,
                 (Some("type"), Some(_)) => {}
                 (Some(key @ ("height" | "width")), Some(v)) => {
-                    let value: usize = v
-                        .parse()
-                        .ok()
-                        .filter(|&v| v > 0)
-                        .ok_or_else(|| err(n, format!("{key} `{v}` is not a positive integer")))?;
+                    let value: usize =
+                        v.parse().ok().filter(|&v| v > 0).ok_or_else(|| {
+                            err(n, format!("{key} `{v}` is not a positive integer"))
+                        })?;
                     if key == "height" {
                         height = Some(value);
                     } else {
@@ -164,7 +163,11 @@ impl OccupancyGrid {
                 _ => return Err(err(n, format!("unexpected header line `{line}`"))),
             }
         }
-        let header_end = text.lines().position(|l| l.trim_end() == "map").unwrap_or(0) + 1;
+        let header_end = text
+            .lines()
+            .position(|l| l.trim_end() == "map")
+            .unwrap_or(0)
+            + 1;
         let width = width.ok_or_else(|| err(header_end, "header has no `width`".into()))?;
         let height = height.ok_or_else(|| err(header_end, "header has no `height`".into()))?;
         let mut blocked = Vec::with_capacity(width * height);
@@ -186,7 +189,10 @@ impl OccupancyGrid {
                     '.' | 'G' => false,
                     '@' | 'O' | 'T' | 'S' | 'W' => true,
                     other => {
-                        return Err(err(n, format!("unknown cell `{other}` at column {}", col + 1)))
+                        return Err(err(
+                            n,
+                            format!("unknown cell `{other}` at column {}", col + 1),
+                        ))
                     }
                 });
             }
@@ -249,8 +255,7 @@ impl OccupancyGrid {
 
     /// Whether cell (`column`, `row`) is blocked; cells outside the grid count as blocked.
     pub fn is_blocked(&self, column: i64, row: i64) -> bool {
-        if column < 0 || row < 0 || column as usize >= self.width || row as usize >= self.height
-        {
+        if column < 0 || row < 0 || column as usize >= self.width || row as usize >= self.height {
             return true;
         }
         self.blocked[row as usize * self.width + column as usize]
@@ -327,7 +332,8 @@ pub struct GridPolygons {
 impl GridPolygons {
     /// The free space as one `geo` polygon.
     pub fn to_polygon(&self) -> Polygon<f64> {
-        let ring = |pts: &[Point2]| LineString::from(pts.iter().map(|p| (p[0], p[1])).collect::<Vec<_>>());
+        let ring =
+            |pts: &[Point2]| LineString::from(pts.iter().map(|p| (p[0], p[1])).collect::<Vec<_>>());
         Polygon::new(
             ring(&self.arena),
             self.obstacles.iter().map(|o| ring(o)).collect(),
@@ -353,10 +359,17 @@ pub fn grid_polygons(
         if candidate.is_valid() || tolerance == 0.0 {
             break candidate;
         }
-        tolerance = if tolerance > 0.01 { tolerance / 2.0 } else { 0.0 };
+        tolerance = if tolerance > 0.01 {
+            tolerance / 2.0
+        } else {
+            0.0
+        };
     };
     let to_m = |ring: &LineString<f64>| -> Vec<Point2> {
-        let mut pts: Vec<Point2> = ring.coords().map(|c| [c.x * cell_m, c.y * cell_m]).collect();
+        let mut pts: Vec<Point2> = ring
+            .coords()
+            .map(|c| [c.x * cell_m, c.y * cell_m])
+            .collect();
         pts.pop();
         pts
     };
@@ -385,7 +398,14 @@ pub fn scene_toml_from_grid(
     start: Option<Point2>,
     name: &str,
 ) -> Result<String, GridError> {
-    scene_toml_from_grid_with(grid, cell_m, goal, start, name, &GridSceneOptions::default())
+    scene_toml_from_grid_with(
+        grid,
+        cell_m,
+        goal,
+        start,
+        name,
+        &GridSceneOptions::default(),
+    )
 }
 
 /// [`scene_toml_from_grid`] with explicit options.
@@ -530,12 +550,7 @@ fn goal_component(grid: &OccupancyGrid, start: (usize, usize)) -> Vec<bool> {
         let mut changed = false;
         for r in 1..h {
             for c in 1..w {
-                let (tl, tr, bl, br) = (
-                    (c - 1, r - 1),
-                    (c, r - 1),
-                    (c - 1, r),
-                    (c, r),
-                );
+                let (tl, tr, bl, br) = ((c - 1, r - 1), (c, r - 1), (c - 1, r), (c, r));
                 let pair = if at(&free, tl.0, tl.1)
                     && at(&free, br.0, br.1)
                     && !at(&free, tr.0, tr.1)
@@ -611,7 +626,13 @@ fn flood(w: usize, h: usize, free: &[bool], start: usize) -> Vec<bool> {
 /// Boundary rings of the free cells along unit cell edges, lattice coordinates (x = column,
 /// y = rows from the bottom), free space on the left.
 fn trace_rings(w: usize, h: usize, free: &[bool]) -> Vec<Vec<[i64; 2]>> {
-    let is_free = |c: i64, r: i64| c >= 0 && r >= 0 && (c as usize) < w && (r as usize) < h && free[r as usize * w + c as usize];
+    let is_free = |c: i64, r: i64| {
+        c >= 0
+            && r >= 0
+            && (c as usize) < w
+            && (r as usize) < h
+            && free[r as usize * w + c as usize]
+    };
     let mut next: HashMap<[i64; 2], [i64; 2]> = HashMap::new();
     let hh = h as i64;
     for r in 0..hh {
@@ -685,7 +706,12 @@ fn assemble(rings: &[Vec<[i64; 2]>], tolerance: f64) -> Polygon<f64> {
             // Doubled midpoints are integers, so the collinearity test stays exact.
             let n = ring.len();
             let doubled: Vec<[i64; 2]> = (0..n)
-                .map(|i| [ring[i][0] + ring[(i + 1) % n][0], ring[i][1] + ring[(i + 1) % n][1]])
+                .map(|i| {
+                    [
+                        ring[i][0] + ring[(i + 1) % n][0],
+                        ring[i][1] + ring[(i + 1) % n][1],
+                    ]
+                })
                 .collect();
             let mid: Vec<(f64, f64)> = drop_collinear(doubled)
                 .iter()
@@ -729,7 +755,11 @@ mod tests {
     fn rejects_unknown_cells() {
         let text = "type octile\nheight 1\nwidth 2\nmap\n.x\n";
         let e = OccupancyGrid::from_moving_ai_str(text, "t.map").expect_err("bad cell");
-        assert!(e.to_string().contains("line 5: unknown cell `x` at column 2"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("line 5: unknown cell `x` at column 2"),
+            "{e}"
+        );
     }
 
     #[test]

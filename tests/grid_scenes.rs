@@ -4,15 +4,15 @@
 //! the free cell count times the cell area, and the rings must be the staircase we can
 //! draw by hand; simplification may move the boundary by at most half a cell, which bounds
 //! the area change by half a cell per unit of boundary length. Real street maps must come
-//! out as TOML with the keys of `scene-format.md`.
+//! out as TOML with the keys of `scene-format.md` that the scene loader accepts and meshes.
 
 use std::path::PathBuf;
 
 use geo::{Area, Polygon, Validation};
 use groundstation::grid::{
-    grid_polygons, scene_toml_from_grid, scene_toml_from_grid_with, GridSceneOptions,
-    OccupancyGrid,
+    grid_polygons, scene_toml_from_grid, scene_toml_from_grid_with, GridSceneOptions, OccupancyGrid,
 };
+use groundstation::scene::Scene;
 
 /// 7 × 6 cells: a blocked top-left cell, a 3 × 3 ring of blocked cells around a free pocket
 /// (which must become blocked), and a blocked run at the bottom right.
@@ -31,11 +31,18 @@ fn canonical(ring: &[[f64; 2]]) -> Vec<[f64; 2]> {
     let start = (0..ring.len())
         .min_by(|&a, &b| ring[a].partial_cmp(&ring[b]).expect("finite"))
         .expect("non-empty ring");
-    ring[start..].iter().chain(&ring[..start]).copied().collect()
+    ring[start..]
+        .iter()
+        .chain(&ring[..start])
+        .copied()
+        .collect()
 }
 
 fn scaled(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
-    points.iter().map(|p| [p[0] * CELL_M, p[1] * CELL_M]).collect()
+    points
+        .iter()
+        .map(|p| [p[0] * CELL_M, p[1] * CELL_M])
+        .collect()
 }
 
 #[test]
@@ -59,7 +66,11 @@ fn tiny_map_converts_to_the_hand_drawn_polygons() {
         [0.0, 5.0],
     ]);
     assert_eq!(canonical(&polygons.arena), arena);
-    assert_eq!(polygons.obstacles.len(), 1, "the pocket must merge into the ring");
+    assert_eq!(
+        polygons.obstacles.len(),
+        1,
+        "the pocket must merge into the ring"
+    );
     let hole = scaled(&[[2.0, 2.0], [5.0, 2.0], [5.0, 5.0], [2.0, 5.0]]);
     assert_eq!(canonical(&polygons.obstacles[0]), hole);
     // 42 cells − 1 − 8 (ring) − 1 (pocket) − 3 = 29 free cells.
@@ -72,7 +83,10 @@ fn tiny_map_converts_to_the_hand_drawn_polygons() {
         .to_polygon();
     assert!(simplified.is_valid());
     let change = (simplified.unsigned_area() - area).abs();
-    assert!(change <= 12.0 / 8.0 * CELL_M * CELL_M + 1e-12, "area moved by {change}");
+    assert!(
+        change <= 12.0 / 8.0 * CELL_M * CELL_M + 1e-12,
+        "area moved by {change}"
+    );
 }
 
 /// A diagonal staircase of blocked cells: simplification must cut it, exact tracing not.
@@ -90,14 +104,19 @@ fn exact_tracing_keeps_the_free_area_and_simplification_stays_within_half_a_cell
         simplify_tolerance_cells: 0.0,
         ..GridSceneOptions::default()
     };
-    let polygon = grid_polygons(&grid, CELL_M, goal, &exact).expect("exact").to_polygon();
+    let polygon = grid_polygons(&grid, CELL_M, goal, &exact)
+        .expect("exact")
+        .to_polygon();
     let cell_area = CELL_M * CELL_M;
     assert!((polygon.unsigned_area() - grid.free_cells() as f64 * cell_area).abs() < 1e-12);
     let simplified: Polygon<f64> = grid_polygons(&grid, CELL_M, goal, &GridSceneOptions::default())
         .expect("simplified")
         .to_polygon();
     assert!(simplified.is_valid());
-    assert!(simplified.exterior().0.len() < polygon.exterior().0.len(), "nothing simplified");
+    assert!(
+        simplified.exterior().0.len() < polygon.exterior().0.len(),
+        "nothing simplified"
+    );
     let perimeter_cells = 4.0 * grid.width as f64;
     let bound = 0.5 * perimeter_cells * cell_area;
     let change = (simplified.unsigned_area() - polygon.unsigned_area()).abs();
@@ -108,7 +127,10 @@ fn exact_tracing_keeps_the_free_area_and_simplification_stays_within_half_a_cell
 fn rejects_a_goal_in_a_blocked_cell_and_a_start_cut_off_from_it() {
     let grid = OccupancyGrid::from_moving_ai_str(TINY, "tiny.map").expect("grid");
     let e = scene_toml_from_grid(&grid, CELL_M, [0.25, 2.75], None, "tiny").expect_err("blocked");
-    assert!(e.to_string().contains("goal") && e.to_string().contains("blocked"), "{e}");
+    assert!(
+        e.to_string().contains("goal") && e.to_string().contains("blocked"),
+        "{e}"
+    );
     // The pocket at column 3, row 2 is free but enclosed.
     let e = scene_toml_from_grid(&grid, CELL_M, [0.25, 0.75], Some([1.75, 1.75]), "tiny")
         .expect_err("pocket");
@@ -161,7 +183,9 @@ fn goal_and_start(grid: &OccupancyGrid, cell_m: f64) -> ([f64; 2], [f64; 2]) {
         }
         sizes.push(size);
     }
-    let biggest = (0..sizes.len()).max_by_key(|&i| sizes[i]).expect("a free cell");
+    let biggest = (0..sizes.len())
+        .max_by_key(|&i| sizes[i])
+        .expect("a free cell");
     let point = |i: usize| {
         let (c, r) = (i % w, i / w);
         [(c as f64 + 0.5) * cell_m, ((h - r) as f64 - 0.5) * cell_m]
@@ -194,11 +218,16 @@ fn street_map_crops_convert_to_scene_toml() {
     let Some(maps) = street_maps() else {
         return;
     };
-    assert!(!maps.is_empty(), "the street-map folder holds no .map files");
+    assert!(
+        !maps.is_empty(),
+        "the street-map folder holds no .map files"
+    );
     let cell_m = 0.25;
     for path in maps {
         let grid = OccupancyGrid::load(&path).expect("map");
-        let crop = grid.crop(grid.width / 2 - 32, grid.height / 2 - 32, 64, 64).expect("crop");
+        let crop = grid
+            .crop(grid.width / 2 - 32, grid.height / 2 - 32, 64, 64)
+            .expect("crop");
         let (goal, start) = goal_and_start(&crop, cell_m);
         let options = GridSceneOptions {
             description: Some(format!("64 × 64 crop of {}", path.display())),
@@ -209,7 +238,11 @@ fn street_map_crops_convert_to_scene_toml() {
         let value: toml::Table = text.parse().expect("valid TOML");
         let keys: Vec<&str> = value.keys().map(String::as_str).collect();
         for key in ["name", "arena", "goal", "flight"] {
-            assert!(keys.contains(&key), "{}: missing {key} in {keys:?}", path.display());
+            assert!(
+                keys.contains(&key),
+                "{}: missing {key} in {keys:?}",
+                path.display()
+            );
         }
         let polygon = value["arena"]["polygon"].as_array().expect("arena.polygon");
         assert!(polygon.len() >= 3);
@@ -220,5 +253,16 @@ fn street_map_crops_convert_to_scene_toml() {
         }
         let polygons = grid_polygons(&crop, cell_m, goal, &options).expect("polygons");
         assert!(polygons.to_polygon().is_valid(), "{}", path.display());
+        let scene = Scene::from_toml_str(&text, &path.display().to_string())
+            .unwrap_or_else(|e| panic!("{e}"));
+        let mesh = scene
+            .mesh()
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(
+            mesh.node_count() > 100,
+            "{}: {} nodes",
+            path.display(),
+            mesh.node_count()
+        );
     }
 }

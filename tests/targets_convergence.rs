@@ -49,16 +49,27 @@ fn assert_converges(room: Room, goal: Goal, jitter: f64, reference: impl Fn(&Mes
     for &n in &REFINEMENTS {
         let mesh = room.mesh(n, jitter, 7 + n as u64);
         if jitter > 0.0 {
-            assert!(obtuse_angles(&mesh) > mesh.triangles.len() / 10, "too few obtuse angles");
+            assert!(
+                obtuse_angles(&mesh) > mesh.triangles.len() / 10,
+                "too few obtuse angles"
+            );
         }
         let (max, l2) = fmm_errors(&mesh, &goal, &reference(&mesh));
         max_errors.push(max);
         l2_errors.push(l2);
     }
     let (max_order, l2_order) = (fitted_order(&max_errors), fitted_order(&l2_errors));
-    eprintln!("max errors {max_errors:?} order {max_order:.2}; L2 {l2_errors:?} order {l2_order:.2}");
-    assert!(max_order > 0.5, "max error order {max_order:.2}: {max_errors:?}");
-    assert!(l2_order > 0.5, "L2 error order {l2_order:.2}: {l2_errors:?}");
+    eprintln!(
+        "max errors {max_errors:?} order {max_order:.2}; L2 {l2_errors:?} order {l2_order:.2}"
+    );
+    assert!(
+        max_order > 0.5,
+        "max error order {max_order:.2}: {max_errors:?}"
+    );
+    assert!(
+        l2_order > 0.5,
+        "L2 error order {l2_order:.2}: {l2_errors:?}"
+    );
     assert!(max_errors.windows(2).all(|w| w[1] < w[0]), "{max_errors:?}");
     assert!(l2_errors.windows(2).all(|w| w[1] < w[0]), "{l2_errors:?}");
 }
@@ -160,8 +171,8 @@ fn fmm_has_no_local_minima_and_is_lipschitz_along_edges() {
     for (room, goal) in [(EMPTY, EMPTY_GOAL), (PILLAR, PILLAR_GOAL)] {
         for seed in 0..3 {
             let mesh = room.mesh(20, 0.2, seed);
-            let speed = corridor_speed(&mesh, &room.space(), &CorridorConfig::default())
-                .expect("speed");
+            let speed =
+                corridor_speed(&mesh, &room.space(), &CorridorConfig::default()).expect("speed");
             let t = fast_marching(&mesh, &speed, &goal).expect("fmm");
             let slowest = speed.iter().copied().fold(f64::INFINITY, f64::min);
             let mut has_lower = vec![false; mesh.node_count()];
@@ -174,7 +185,11 @@ fn fmm_has_no_local_minima_and_is_lipschitz_along_edges() {
                 has_lower[b] |= t[a] < t[b];
             }
             for (i, lower) in has_lower.iter().enumerate() {
-                assert!(*lower || t[i] == 0.0, "node {i} is a local minimum at {}", t[i]);
+                assert!(
+                    *lower || t[i] == 0.0,
+                    "node {i} is a local minimum at {}",
+                    t[i]
+                );
             }
         }
     }
@@ -188,9 +203,19 @@ fn corridor_target_arrives_no_earlier_than_eikonal() {
     let corridor = target_value(&mesh, &space, &PILLAR_GOAL, Objective::Corridor).expect("corr");
     let eikonal = target_value(&mesh, &space, &PILLAR_GOAL, Objective::Eikonal).expect("eik");
     for i in 0..mesh.node_count() {
-        assert!(corridor[i] >= unit[i] - 1e-12, "node {i}: {} < {}", corridor[i], unit[i]);
+        assert!(
+            corridor[i] >= unit[i] - 1e-12,
+            "node {i}: {} < {}",
+            corridor[i],
+            unit[i]
+        );
         // FMM overestimates the exact distance by O(h) at most.
-        assert!(corridor[i] >= eikonal[i] - 0.05, "node {i}: {} < {}", corridor[i], eikonal[i]);
+        assert!(
+            corridor[i] >= eikonal[i] - 0.05,
+            "node {i}: {} < {}",
+            corridor[i],
+            eikonal[i]
+        );
     }
     // Walls are at speed 0.2, so a wall node far from the goal takes markedly longer.
     let far_wall = (0..mesh.node_count())
@@ -198,5 +223,85 @@ fn corridor_target_arrives_no_earlier_than_eikonal() {
         .map(|i| corridor[i] / eikonal[i])
         .fold(f64::INFINITY, f64::min);
     eprintln!("far-wall ratio {far_wall}");
-    assert!(far_wall > 1.05, "corridor / eikonal on far walls ≥ {far_wall}");
+    assert!(
+        far_wall > 1.05,
+        "corridor / eikonal on far walls ≥ {far_wall}"
+    );
+}
+
+#[test]
+fn fmm_matches_the_exact_geodesic_in_case1() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml");
+    let scene = groundstation::scene::Scene::load(&path).expect("case1");
+    let space = scene.config_space();
+    let mesh = scene.mesh().expect("mesh");
+    let exact = exact_geodesic(&space, &scene.goal, &mesh.nodes).expect("geodesic");
+    let fmm = fast_marching(&mesh, &vec![1.0; mesh.node_count()], &scene.goal).expect("fmm");
+    let l2 = relative_l2(&mesh, &fmm, &exact, Shift::None).expect("l2");
+    let cos = groundstation::targets::policy_cosine_distance(&mesh, &fmm, &exact).expect("cos");
+    eprintln!(
+        "case1, {} nodes: relative L2 {l2:.4}, policy cosine distance {cos:.4}",
+        mesh.node_count()
+    );
+    assert!(l2 < 0.03, "relative L2 {l2}");
+    assert!(cos < 0.01, "policy cosine distance {cos}");
+}
+
+/// Whether the segment p–q passes through the open square (lo, hi)², by Liang–Barsky
+/// clipping against the square shrunk by a hair (so grazing a face or a corner is not).
+fn crosses_open_square(p: [f64; 2], q: [f64; 2], lo: f64, hi: f64) -> bool {
+    let (lo, hi) = (lo + 1e-9, hi - 1e-9);
+    let (mut t0, mut t1) = (0.0_f64, 1.0_f64);
+    for axis in 0..2 {
+        let d = q[axis] - p[axis];
+        for (num, den) in [(p[axis] - lo, -d), (hi - p[axis], d)] {
+            if den == 0.0 {
+                if num < 0.0 {
+                    return false;
+                }
+            } else {
+                let t = num / den;
+                if den < 0.0 {
+                    t0 = t0.max(t);
+                } else {
+                    t1 = t1.min(t);
+                }
+            }
+        }
+    }
+    t0 < t1
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+    /// The geodesic distance is never below the straight-line distance to the disk, and
+    /// equals it exactly where the straight line to the centre misses the pillar.
+    #[test]
+    fn exact_geodesic_is_euclidean_where_the_centre_is_seen_and_longer_elsewhere(
+        lo in 0.5..1.5_f64,
+        size in 0.2..1.2_f64,
+        goal_x in 0.05..0.45_f64,
+        goal_y in 0.05..2.95_f64,
+        xs in proptest::collection::vec((0.0..3.0_f64, 0.0..3.0_f64), 50),
+    ) {
+        let hi = lo + size;
+        let room = Room { side_m: 3.0, pillar: Some((lo, hi)) };
+        let goal = Goal { position: [goal_x, goal_y], radius_m: 0.05 };
+        let points: Vec<[f64; 2]> = xs
+            .iter()
+            .map(|&(x, y)| [x, y])
+            .filter(|p| !(p[0] > lo && p[0] < hi && p[1] > lo && p[1] < hi))
+            .collect();
+        let d = exact_geodesic(&room.space(), &goal, &points).expect("geodesic");
+        for (p, dp) in points.iter().zip(&d) {
+            let euclid = ((p[0] - goal_x).hypot(p[1] - goal_y) - goal.radius_m).max(0.0);
+            proptest::prop_assert!(*dp >= euclid - 1e-12, "{p:?}: {dp} < {euclid}");
+            if !crosses_open_square(*p, goal.position, lo, hi) {
+                proptest::prop_assert!((dp - euclid).abs() < 1e-9, "{p:?}: {dp} vs {euclid}");
+            } else {
+                proptest::prop_assert!(*dp > euclid, "{p:?}: shadowed but {dp} = {euclid}");
+            }
+        }
+    }
 }

@@ -382,7 +382,12 @@ mod tests {
 
     #[test]
     fn segment_update_falls_back_to_the_known_end() {
-        let got = segment_update([0.0, 1.0], ([0.0, 0.0], 2.0), ([1.0, 0.0], f64::INFINITY), 1.0);
+        let got = segment_update(
+            [0.0, 1.0],
+            ([0.0, 0.0], 2.0),
+            ([1.0, 0.0], f64::INFINITY),
+            1.0,
+        );
         assert!((got - 3.0).abs() < 1e-12);
     }
 

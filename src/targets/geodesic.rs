@@ -19,6 +19,7 @@
 use std::collections::BinaryHeap;
 
 use geo::{Area, MultiPolygon};
+use rayon::prelude::*;
 use rstar::{primitives::GeomWithData, primitives::Line, RTree, AABB};
 
 use super::fmm::dist;
@@ -38,15 +39,15 @@ pub fn exact_geodesic(
 ) -> Result<Vec<f64>, TargetError> {
     super::check_goal(goal)?;
     let map = VisibilityMap::new(space, goal.position)?;
-    let mut out = Vec::with_capacity(points.len());
-    let mut order = Vec::with_capacity(map.graph.len());
-    for (node, &x) in points.iter().enumerate() {
-        let d = map
-            .distance_to_centre(x, &mut order)
-            .ok_or(TargetError::Unreachable { node })?;
-        out.push((d - goal.radius_m).max(0.0));
-    }
-    Ok(out)
+    points
+        .par_iter()
+        .enumerate()
+        .map_init(Vec::new, |order, (node, &x)| {
+            map.distance_to_centre(x, order)
+                .map(|d| (d - goal.radius_m).max(0.0))
+                .ok_or(TargetError::Unreachable { node })
+        })
+        .collect()
 }
 
 /// A boundary vertex with its neighbours along a ring oriented free-side-left.

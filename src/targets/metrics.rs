@@ -164,7 +164,10 @@ mod tests {
             .collect();
         for t in 0..2 {
             let g = p1_gradient(&mesh, t, &f);
-            assert!((g[0] - 3.0).abs() < 1e-12 && (g[1] + 2.0).abs() < 1e-12, "{g:?}");
+            assert!(
+                (g[0] - 3.0).abs() < 1e-12 && (g[1] + 2.0).abs() < 1e-12,
+                "{g:?}"
+            );
         }
     }
 

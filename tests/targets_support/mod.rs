@@ -43,7 +43,12 @@ impl Room {
                 if inside_pillar(cx, cy) {
                     continue;
                 }
-                let (a, b, c, d) = (index(i, j), index(i + 1, j), index(i + 1, j + 1), index(i, j + 1));
+                let (a, b, c, d) = (
+                    index(i, j),
+                    index(i + 1, j),
+                    index(i + 1, j + 1),
+                    index(i, j + 1),
+                );
                 if (i + j) % 2 == 0 {
                     triangles.push([a, b, c]);
                     triangles.push([a, c, d]);
