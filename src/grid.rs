@@ -763,6 +763,26 @@ mod tests {
     }
 
     #[test]
+    fn png_dark_pixels_are_blocked_and_transparent_ones_free() {
+        // 3 × 2 RGBA: black, white, dark grey / transparent black, mid grey, dark red.
+        let pixels: [u8; 24] = [
+            0, 0, 0, 255, 255, 255, 255, 255, 60, 60, 60, 255, //
+            0, 0, 0, 0, 140, 140, 140, 255, 120, 0, 0, 255,
+        ];
+        let mut bytes = Vec::new();
+        {
+            let mut encoder = png::Encoder::new(&mut bytes, 3, 2);
+            encoder.set_color(png::ColorType::Rgba);
+            encoder.set_depth(png::BitDepth::Eight);
+            let mut writer = encoder.write_header().expect("header");
+            writer.write_image_data(&pixels).expect("pixels");
+        }
+        let g = OccupancyGrid::from_png_bytes(&bytes, "t.png").expect("png");
+        assert_eq!((g.width, g.height), (3, 2));
+        assert_eq!(g.blocked, vec![true, false, true, false, false, true]);
+    }
+
+    #[test]
     fn crop_takes_the_window_from_the_top_left() {
         let text = "type octile\nheight 3\nwidth 3\nmap\n.@.\n...\n@..\n";
         let g = OccupancyGrid::from_moving_ai_str(text, "t").expect("grid");

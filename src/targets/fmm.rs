@@ -7,7 +7,13 @@
 //! undercut a value accepted before it), so, as in that paper, the obtuse triangle is split
 //! by a virtual edge to a vertex found by unfolding the neighbouring triangles until one lies
 //! in the section of directions that makes both halves acute; on a planar mesh the unfolding
-//! is a walk along the angle's bisector.
+//! is a walk along the angle's bisector. Every edge that walk crosses spans the whole
+//! section, so the virtual edge to the vertex found stays inside the crossed triangles; a
+//! walk that reaches the boundary first leaves that angle to edge-only updates.
+//!
+//! Speeds enter as slowness averaged between the updated node and the nodes it is updated
+//! from (trapezoidal along the last leg). Values are accepted smallest first from a binary
+//! heap with lazy deletion; each acceptance re-evaluates its neighbours in full.
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
