@@ -35,6 +35,67 @@ enum Command {
     /// Work with a planned field file.
     #[command(subcommand)]
     Field(FieldCommand),
+    /// Work with scene files.
+    #[command(subcommand)]
+    Scene(SceneCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum SceneCommand {
+    /// Check a scene file and print what it holds and how it meshes.
+    Check {
+        /// Scene file or shipped scene name.
+        scene: String,
+    },
+    /// Turn an occupancy grid (Moving AI `.map`, or a PNG where dark is blocked) into a scene file.
+    FromGrid {
+        /// Grid file.
+        grid: PathBuf,
+        /// Crop `x,y,w,h` in cells (row 0 at the top of the map).
+        #[arg(long, value_parser = parse_crop)]
+        crop: Option<[usize; 4]>,
+        /// Edge length of one cell, metres.
+        #[arg(long, default_value_t = 0.25)]
+        cell: f64,
+        /// Goal `x,y` in metres in the scene frame.
+        #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true)]
+        goal: [f64; 2],
+        /// Start `x,y` in metres in the scene frame.
+        #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true)]
+        start: Option<[f64; 2]>,
+        /// Scene name (default: from the grid file name).
+        #[arg(long)]
+        name: Option<String>,
+        /// Output scene file.
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
+    },
+}
+
+fn parse_point_arg(text: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let bad = || format!("expected x,y in metres, got {text:?}");
+    match parts.as_slice() {
+        [x, y] => {
+            let (x, y): (f64, f64) = (x.parse().map_err(|_| bad())?, y.parse().map_err(|_| bad())?);
+            if x.is_finite() && y.is_finite() {
+                Ok([x, y])
+            } else {
+                Err(bad())
+            }
+        }
+        _ => Err(bad()),
+    }
+}
+
+fn parse_crop(text: &str) -> Result<[usize; 4], String> {
+    let v: Result<Vec<usize>, _> = text.split(',').map(|p| p.trim().parse::<usize>()).collect();
+    match v {
+        Ok(v) if v.len() == 4 && v[2] > 0 && v[3] > 0 => Ok([v[0], v[1], v[2], v[3]]),
+        _ => Err(format!(
+            "expected x,y,w,h in cells (w, h > 0), got {text:?}"
+        )),
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -94,11 +155,17 @@ pub struct CliError {
 impl CliError {
     /// Bad input: exit code 2.
     pub fn input(e: impl std::fmt::Display) -> Self {
-        Self { code: EXIT_BAD_INPUT, message: e.to_string() }
+        Self {
+            code: EXIT_BAD_INPUT,
+            message: e.to_string(),
+        }
     }
     /// Runtime failure: exit code 1.
     pub fn failure(e: impl std::fmt::Display) -> Self {
-        Self { code: EXIT_FAILURE, message: e.to_string() }
+        Self {
+            code: EXIT_FAILURE,
+            message: e.to_string(),
+        }
     }
 }
 
@@ -119,6 +186,99 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Plan(args) => plan(args),
         Command::Field(FieldCommand::Export { field, out }) => export(&field, &out),
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
+        Command::Scene(SceneCommand::Check { scene }) => check_scene(&scene),
+        Command::Scene(SceneCommand::FromGrid {
+            grid,
+            crop,
+            cell,
+            goal,
+            start,
+            name,
+            out,
+        }) => from_grid(&grid, crop, cell, goal, start, name, &out),
+    }
+}
+
+fn check_scene(arg: &str) -> Result<(), CliError> {
+    let scene = load_scene(arg)?;
+    let mesh = scene
+        .mesh()
+        .map_err(|e| CliError::failure(format!("{}: meshing: {e}", scene.source)))?;
+    let q = mesh.quality();
+    println!(
+        "{}: {} obstacles, goal ({:.3}, {:.3}) r {:.3} m, start {}, inflation {:.3} m; mesh {} nodes, \
+         {} triangles, angles {:.1}°–{:.1}°, {} negative cotangent weights",
+        scene.name,
+        scene.obstacles.len(),
+        scene.goal.position[0],
+        scene.goal.position[1],
+        scene.goal.radius_m,
+        scene.flight.start.map_or("none".to_string(), |s| format!("({:.3}, {:.3})", s[0], s[1])),
+        scene.inflation_m(),
+        q.nodes,
+        q.triangles,
+        q.min_angle_deg,
+        q.max_angle_deg,
+        q.negative_cot_edges
+    );
+    Ok(())
+}
+
+fn from_grid(
+    path: &Path,
+    crop: Option<[usize; 4]>,
+    cell_m: f64,
+    goal: [f64; 2],
+    start: Option<[f64; 2]>,
+    name: Option<String>,
+    out: &Path,
+) -> Result<(), CliError> {
+    if !(cell_m.is_finite() && cell_m > 0.0) {
+        return Err(CliError::input(format!(
+            "--cell: {cell_m} is not a positive length"
+        )));
+    }
+    let mut grid = crate::grid::OccupancyGrid::load(path).map_err(CliError::input)?;
+    if let Some([x, y, w, h]) = crop {
+        grid = grid.crop(x, y, w, h).map_err(CliError::input)?;
+    }
+    let name = name.unwrap_or_else(|| scene_name_from(path));
+    let text = crate::grid::scene_toml_from_grid(&grid, cell_m, goal, start, &name)
+        .map_err(CliError::input)?;
+    // The written scene must load: check before writing anything.
+    let scene = Scene::from_toml_str(&text, &out.display().to_string()).map_err(CliError::input)?;
+    write_parent(out)?;
+    std::fs::write(out, text).map_err(|e| CliError::failure(format!("{}: {e}", out.display())))?;
+    println!(
+        "wrote {} ({}: {} obstacles, {:.1} m × {:.1} m)",
+        out.display(),
+        scene.name,
+        scene.obstacles.len(),
+        grid.width as f64 * cell_m,
+        grid.height as f64 * cell_m
+    );
+    Ok(())
+}
+
+/// A scene name (`[a-z0-9_-]+`) from a file name.
+fn scene_name_from(path: &Path) -> String {
+    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("grid");
+    let name: String = stem
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else if c == '-' {
+                '-'
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if name.is_empty() {
+        "grid".to_string()
+    } else {
+        name
     }
 }
 
@@ -133,7 +293,9 @@ pub fn resolve_scene_path(arg: &str) -> PathBuf {
     if local.exists() {
         return local;
     }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes").join(format!("{arg}.toml"))
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenes")
+        .join(format!("{arg}.toml"))
 }
 
 /// Loads a scene named on the command line; a failure is bad input.
@@ -150,7 +312,9 @@ fn plan(args: PlanArgs) -> Result<(), CliError> {
     let scene = load_scene(&args.scene)?;
     if let Some(e) = args.max_edge {
         if !(e.is_finite() && e > 0.0) {
-            return Err(CliError::input(format!("--max-edge: {e} is not a positive length")));
+            return Err(CliError::input(format!(
+                "--max-edge: {e} is not a positive length"
+            )));
         }
     }
     let opts = PlanOptions {
@@ -195,11 +359,14 @@ pub fn plan_with_progress(
     let mut step = 0;
     let mut on_stage = |s: Stage| {
         step += 1;
-        eprintln!("[{step}/5 {:>6.2} s] {}", start.elapsed().as_secs_f64(), s.describe());
+        eprintln!(
+            "[{step}/5 {:>6.2} s] {}",
+            start.elapsed().as_secs_f64(),
+            s.describe()
+        );
     };
-    crate::plan::plan_with(scene, opts, &model, &mut on_stage).map_err(|e| {
-        CliError::failure(format!("planning {}: {e}", scene.source))
-    })
+    crate::plan::plan_with(scene, opts, &model, &mut on_stage)
+        .map_err(|e| CliError::failure(format!("planning {}: {e}", scene.source)))
 }
 
 fn write_parent(path: &Path) -> Result<(), CliError> {
@@ -213,10 +380,13 @@ fn write_parent(path: &Path) -> Result<(), CliError> {
 fn export(field_path: &Path, out: &Path) -> Result<(), CliError> {
     use std::io::Write;
     let field = Field::load(field_path).map_err(CliError::input)?;
-    std::fs::create_dir_all(out).map_err(|e| CliError::failure(format!("{}: {e}", out.display())))?;
+    std::fs::create_dir_all(out)
+        .map_err(|e| CliError::failure(format!("{}: {e}", out.display())))?;
     let io = |p: &Path, e: std::io::Error| CliError::failure(format!("{}: {e}", p.display()));
     let nodes_path = out.join("nodes.csv");
-    let mut w = std::io::BufWriter::new(std::fs::File::create(&nodes_path).map_err(|e| io(&nodes_path, e))?);
+    let mut w = std::io::BufWriter::new(
+        std::fs::File::create(&nodes_path).map_err(|e| io(&nodes_path, e))?,
+    );
     let mesh = field.mesh();
     writeln!(w, "x,y,V,u_x,u_y,k,c,boundary,goal").map_err(|e| io(&nodes_path, e))?;
     for i in 0..mesh.node_count() {
@@ -239,7 +409,8 @@ fn export(field_path: &Path, out: &Path) -> Result<(), CliError> {
     }
     w.flush().map_err(|e| io(&nodes_path, e))?;
     let tri_path = out.join("triangles.csv");
-    let mut w = std::io::BufWriter::new(std::fs::File::create(&tri_path).map_err(|e| io(&tri_path, e))?);
+    let mut w =
+        std::io::BufWriter::new(std::fs::File::create(&tri_path).map_err(|e| io(&tri_path, e))?);
     writeln!(w, "a,b,c").map_err(|e| io(&tri_path, e))?;
     for t in &mesh.triangles {
         writeln!(w, "{},{},{}", t[0], t[1], t[2]).map_err(|e| io(&tri_path, e))?;
@@ -258,7 +429,11 @@ fn export(field_path: &Path, out: &Path) -> Result<(), CliError> {
 fn query(field_path: &Path, x: f64, y: f64) -> Result<(), CliError> {
     let field = Field::load(field_path).map_err(CliError::input)?;
     match field.query([x, y]) {
-        FieldQuery::Inside { value, grad_value, policy } => println!(
+        FieldQuery::Inside {
+            value,
+            grad_value,
+            policy,
+        } => println!(
             "V {value:.6} grad_V {:.6} {:.6} u {:.6} {:.6}",
             grad_value[0], grad_value[1], policy[0], policy[1]
         ),

@@ -120,6 +120,10 @@ struct FieldData {
 #[derive(Debug, Clone)]
 pub struct Field {
     data: FieldData,
+    /// Nodal ∇V with, at wall nodes, the component that would make the policy
+    /// point out of free space removed (the discrete Neumann condition): queries
+    /// interpolate this one.
+    grad_wall: Vec<[f64; 2]>,
     triangles: RTree<TriangleEntry>,
     boundary: RTree<Line<[f64; 2]>>,
 }
@@ -170,16 +174,21 @@ impl Field {
             .filter(|(_, &b)| b)
             .map(|(e, _)| Line::new(mesh.nodes[e[0] as usize], mesh.nodes[e[1] as usize]))
             .collect();
+        let grad_wall = wall_projected_gradients(mesh, &data.grad_node);
         Ok(Self {
             triangles: RTree::bulk_load(entries),
             boundary: RTree::bulk_load(lines),
+            grad_wall,
             data,
         })
     }
 
     /// Writes the field to `path` (magic, version, then a postcard payload).
     pub fn save(&self, path: &Path) -> Result<(), FieldError> {
-        let io = |source| FieldError::Io { path: path.display().to_string(), source };
+        let io = |source| FieldError::Io {
+            path: path.display().to_string(),
+            source,
+        };
         let payload = postcard::to_stdvec(&self.data).map_err(|e| FieldError::Format {
             path: path.display().to_string(),
             reason: e.to_string(),
@@ -189,7 +198,8 @@ impl Field {
         {
             let mut f = std::fs::File::create(&tmp).map_err(io)?;
             f.write_all(FIELD_MAGIC).map_err(io)?;
-            f.write_all(&FIELD_FORMAT_VERSION.to_le_bytes()).map_err(io)?;
+            f.write_all(&FIELD_FORMAT_VERSION.to_le_bytes())
+                .map_err(io)?;
             f.write_all(&payload).map_err(io)?;
             f.sync_all().map_err(io)?;
         }
@@ -199,7 +209,10 @@ impl Field {
     /// Reads a field written by [`Field::save`], checking its format and consistency.
     pub fn load(path: &Path) -> Result<Self, FieldError> {
         let label = path.display().to_string();
-        let io = |source| FieldError::Io { path: label.clone(), source };
+        let io = |source| FieldError::Io {
+            path: label.clone(),
+            source,
+        };
         let len = std::fs::metadata(path).map_err(io)?.len();
         if len > MAX_FIELD_FILE_BYTES {
             return Err(FieldError::Format {
@@ -266,15 +279,17 @@ impl Field {
         &self.data.running_cost
     }
 
-    /// Nodal gradient ∇V (area-weighted mean of the adjacent triangles' P1 gradients).
+    /// Nodal gradient ∇V (area-weighted mean of the adjacent triangles' P1
+    /// gradients), before any wall projection: the discretisation's own gradient.
     pub fn grad_node(&self) -> &[[f64; 2]] {
         &self.data.grad_node
     }
 
-    /// Nodal policy u = −k ∇V.
+    /// Nodal policy u = −k ∇V as flown: at wall nodes, any component pointing out
+    /// of free space is removed.
     pub fn policy_node(&self, i: usize) -> [f64; 2] {
         let k = self.data.conductivity[i];
-        let g = self.data.grad_node[i];
+        let g = self.grad_wall[i];
         [-k * g[0], -k * g[1]]
     }
 
@@ -301,10 +316,14 @@ impl Field {
 impl NavigationField for Field {
     fn query(&self, point: [f64; 2]) -> FieldQuery {
         if !(point[0].is_finite() && point[1].is_finite()) {
-            return FieldQuery::Outside { distance_m: f64::INFINITY };
+            return FieldQuery::Outside {
+                distance_m: f64::INFINITY,
+            };
         }
         let Some((t, bary)) = self.locate(point) else {
-            return FieldQuery::Outside { distance_m: self.distance_to_boundary_m(point) };
+            return FieldQuery::Outside {
+                distance_m: self.distance_to_boundary_m(point),
+            };
         };
         let tri = self.data.mesh.triangles[t];
         let mut value = 0.0;
@@ -312,7 +331,7 @@ impl NavigationField for Field {
         let mut policy = [0.0; 2];
         for (w, &v) in bary.iter().zip(&tri) {
             let v = v as usize;
-            let g = self.data.grad_node[v];
+            let g = self.grad_wall[v];
             let k = self.data.conductivity[v];
             value += w * self.data.value[v];
             grad[0] += w * g[0];
@@ -320,7 +339,11 @@ impl NavigationField for Field {
             policy[0] -= w * k * g[0];
             policy[1] -= w * k * g[1];
         }
-        FieldQuery::Inside { value, grad_value: grad, policy }
+        FieldQuery::Inside {
+            value,
+            grad_value: grad,
+            policy,
+        }
     }
 }
 
@@ -352,7 +375,61 @@ pub fn nodal_gradients(mesh: &Mesh, f: &[f64]) -> Vec<[f64; 2]> {
     }
     acc.iter()
         .zip(&weight)
-        .map(|(g, &w)| if w > 0.0 { [g[0] / w, g[1] / w] } else { [0.0, 0.0] })
+        .map(|(g, &w)| {
+            if w > 0.0 {
+                [g[0] / w, g[1] / w]
+            } else {
+                [0.0, 0.0]
+            }
+        })
+        .collect()
+}
+
+/// Removes, at each wall node, the part of ∇V whose policy −∇V would point out of
+/// free space across one of the node's boundary edges.
+///
+/// The continuous field satisfies the Neumann condition K∇z·n = 0, so the policy
+/// is tangent to walls; the P1 gradient averaged to nodes only approximates that
+/// (to O(h), tested in `tests/plan_pipeline.rs` on the unprojected gradient).
+/// Projecting the outward part away makes the interpolant that flight follows
+/// never push into a wall, without touching interior nodes.
+fn wall_projected_gradients(mesh: &Mesh, grad: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    let mut normals: Vec<Vec<[f64; 2]>> = vec![Vec::new(); mesh.nodes.len()];
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        for k in 0..3 {
+            let e = mesh.triangle_edges[t][k] as usize;
+            if !mesh.boundary_edge[e] {
+                continue;
+            }
+            // Triangles are counter-clockwise, so the edge opposite vertex k runs
+            // a → b with the interior on its left: the outward normal is its right.
+            let (a, b) = (
+                mesh.nodes[tri[(k + 1) % 3] as usize],
+                mesh.nodes[tri[(k + 2) % 3] as usize],
+            );
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len = dx.hypot(dy);
+            let n = [dy / len, -dx / len];
+            normals[tri[(k + 1) % 3] as usize].push(n);
+            normals[tri[(k + 2) % 3] as usize].push(n);
+        }
+    }
+    grad.iter()
+        .zip(&normals)
+        .map(|(g, ns)| {
+            let mut g = *g;
+            // Two passes: removing one outward part can expose the other at corners.
+            for _ in 0..2 {
+                for n in ns {
+                    // The policy −g points outward where −g·n > 0.
+                    let out = -(g[0] * n[0] + g[1] * n[1]);
+                    if out > 0.0 {
+                        g = [g[0] + out * n[0], g[1] + out * n[1]];
+                    }
+                }
+            }
+            g
+        })
         .collect()
 }
 
@@ -382,7 +459,11 @@ fn check_consistent(d: &FieldData) -> Result<(), FieldError> {
     }
     if d.mesh.triangles.iter().flatten().any(|&v| v as usize >= n)
         || d.mesh.edges.iter().flatten().any(|&v| v as usize >= n)
-        || d.mesh.triangle_edges.iter().flatten().any(|&e| e as usize >= ne)
+        || d.mesh
+            .triangle_edges
+            .iter()
+            .flatten()
+            .any(|&e| e as usize >= ne)
     {
         return bad("an index points past the end of the mesh");
     }
@@ -393,7 +474,12 @@ fn check_consistent(d: &FieldData) -> Result<(), FieldError> {
     {
         return bad("a node position, value or gradient is not finite");
     }
-    if !d.conductivity.iter().chain(&d.running_cost).all(|&x| x.is_finite() && x > 0.0) {
+    if !d
+        .conductivity
+        .iter()
+        .chain(&d.running_cost)
+        .all(|&x| x.is_finite() && x > 0.0)
+    {
         return bad("a coefficient is not a positive finite number");
     }
     if (0..d.mesh.triangles.len()).any(|t| !(d.mesh.area(t) > 0.0)) {
@@ -421,7 +507,11 @@ const BARY_TOL: f64 = 1e-12;
 impl TriangleEntry {
     fn new(index: u32, corners: [[f64; 2]; 3]) -> Self {
         let envelope = AABB::from_points(corners.iter());
-        Self { index, corners, envelope }
+        Self {
+            index,
+            corners,
+            envelope,
+        }
     }
 
     fn barycentric(&self, p: [f64; 2]) -> [f64; 3] {
@@ -492,7 +582,10 @@ mod tests {
             goal_condition: "forcing".into(),
             groundstation_version: "test".into(),
         };
-        let goal = Goal { position: [0.0, 0.0], radius_m: 0.1 };
+        let goal = Goal {
+            position: [0.0, 0.0],
+            radius_m: 0.1,
+        };
         Field::new(prov, goal, mesh, value, vec![2.0; nn], vec![1.0; nn]).expect("consistent")
     }
 
@@ -501,9 +594,15 @@ mod tests {
         let f = linear_field(8);
         for p in [[0.3, 0.7], [0.0, 0.0], [1.0, 1.0], [0.5, 0.5], [0.125, 0.9]] {
             match f.query(p) {
-                FieldQuery::Inside { value, grad_value, policy } => {
+                FieldQuery::Inside {
+                    value,
+                    grad_value,
+                    policy,
+                } => {
                     assert!((value - (2.0 * p[0] + 3.0 * p[1])).abs() < 1e-12);
-                    assert!((grad_value[0] - 2.0).abs() < 1e-9 && (grad_value[1] - 3.0).abs() < 1e-9);
+                    assert!(
+                        (grad_value[0] - 2.0).abs() < 1e-9 && (grad_value[1] - 3.0).abs() < 1e-9
+                    );
                     assert!((policy[0] + 4.0).abs() < 1e-9 && (policy[1] + 6.0).abs() < 1e-9);
                 }
                 FieldQuery::Outside { .. } => panic!("{p:?} is inside the unit square"),
@@ -518,7 +617,10 @@ mod tests {
             FieldQuery::Outside { distance_m } => assert!((distance_m - 0.5).abs() < 1e-12),
             other => panic!("expected outside, got {other:?}"),
         }
-        assert!(matches!(f.query([f64::NAN, 0.0]), FieldQuery::Outside { .. }));
+        assert!(matches!(
+            f.query([f64::NAN, 0.0]),
+            FieldQuery::Outside { .. }
+        ));
     }
 
     #[test]

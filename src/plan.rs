@@ -20,7 +20,15 @@ use crate::solve::{GoalCondition, SolveError, Solver};
 
 /// How the goal enters the elliptic problem.
 #[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
 )]
 #[serde(rename_all = "lowercase")]
 pub enum GoalMode {
@@ -159,13 +167,22 @@ pub fn plan_with(
     let t0 = Instant::now();
     on_stage(Stage::Mesh);
     let mesh_opts = MeshOptions {
-        max_edge_m: opts.max_edge_m.unwrap_or_else(|| scene.default_max_edge_m()),
+        max_edge_m: opts
+            .max_edge_m
+            .unwrap_or_else(|| scene.default_max_edge_m()),
         ..MeshOptions::default()
     };
     let mesh = crate::mesh::generate(&scene.config_space(), &mesh_opts)?;
     let mesh_ms = ms(t0);
     let (field, report) = plan_on_mesh(scene, mesh, opts, model, on_stage)?;
-    Ok((field, PlanReport { mesh_ms, total_ms: ms(t0), ..report }))
+    Ok((
+        field,
+        PlanReport {
+            mesh_ms,
+            total_ms: ms(t0),
+            ..report
+        },
+    ))
 }
 
 /// Plans `scene` on a given mesh of its free space (for tests that move a mesh
@@ -201,14 +218,20 @@ pub fn plan_on_mesh(
         GoalMode::Dirichlet => GoalCondition::Dirichlet { goal: scene.goal },
     };
     let solution = solver.solve(&coeffs.k, &coeffs.c, &goal)?;
-    let untrusted: Vec<usize> = (0..mesh.nodes.len()).filter(|&i| !solution.trusted[i]).collect();
+    let untrusted: Vec<usize> = (0..mesh.nodes.len())
+        .filter(|&i| !solution.trusted[i])
+        .collect();
     if !untrusted.is_empty() {
         let g = scene.goal.position;
         let floor_m = untrusted
             .iter()
             .map(|&i| (mesh.nodes[i][0] - g[0]).hypot(mesh.nodes[i][1] - g[1]))
             .fold(f64::INFINITY, f64::min);
-        return Err(PlanError::Untrusted { count: untrusted.len(), nodes: mesh.nodes.len(), floor_m });
+        return Err(PlanError::Untrusted {
+            count: untrusted.len(),
+            nodes: mesh.nodes.len(),
+            floor_m,
+        });
     }
 
     on_stage(Stage::Field);
@@ -232,8 +255,21 @@ pub fn plan_on_mesh(
         solve_ms: solution.solve_ms,
         total_ms: 0.0,
     };
-    let field = Field::new(provenance, scene.goal, mesh, solution.value, coeffs.k, coeffs.c)?;
-    Ok((field, PlanReport { total_ms: ms(t0), ..report }))
+    let field = Field::new(
+        provenance,
+        scene.goal,
+        mesh,
+        solution.value,
+        coeffs.k,
+        coeffs.c,
+    )?;
+    Ok((
+        field,
+        PlanReport {
+            total_ms: ms(t0),
+            ..report
+        },
+    ))
 }
 
 /// Lower-case name of an operator variant, as on the command line.
@@ -246,7 +282,12 @@ pub fn variant_name(v: Variant) -> &'static str {
 
 /// True when `field` was planned from exactly this scene file with these options and
 /// model, by this version: otherwise `fly` plans again.
-pub fn is_current(field: &Field, scene: &Scene, opts: &PlanOptions, model: &dyn CoefficientModel) -> bool {
+pub fn is_current(
+    field: &Field,
+    scene: &Scene,
+    opts: &PlanOptions,
+    model: &dyn CoefficientModel,
+) -> bool {
     let p = field.provenance();
     p.scene_sha256 == scene.sha256
         && p.model_id == model.id()

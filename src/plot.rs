@@ -44,7 +44,12 @@ pub struct PlotOptions {
 
 impl Default for PlotOptions {
     fn default() -> Self {
-        Self { width_px: 1000, contour_levels: 24, streamline_seeds: 9, paths: Vec::new() }
+        Self {
+            width_px: 1000,
+            contour_levels: 24,
+            streamline_seeds: 9,
+            paths: Vec::new(),
+        }
     }
 }
 
@@ -90,7 +95,8 @@ impl View {
     fn world(&self, x: u32, y: u32) -> Point2 {
         [
             self.min[0] + (x as f64 + 0.5 - self.margin_px as f64) / self.scale,
-            self.min[1] + (self.top_px as f64 + self.height_px as f64 - y as f64 - 0.5) / self.scale,
+            self.min[1]
+                + (self.top_px as f64 + self.height_px as f64 - y as f64 - 0.5) / self.scale,
         ]
     }
 }
@@ -113,11 +119,22 @@ pub fn render_field_png(
     let scale = plot_w as f64 / (max[0] - min[0]);
     let plot_h = ((max[1] - min[1]) * scale).ceil() as u32;
     let (w, h) = (plot_w + 2 * margin_px, plot_h + top_px + margin_px);
-    let view = View { min, scale, height_px: plot_h, margin_px, top_px };
+    let view = View {
+        min,
+        scale,
+        height_px: plot_h,
+        margin_px,
+        top_px,
+    };
 
     // Raster layer: V colour map, contours, obstacles and margins, per pixel.
     let mut buf = vec![255u8; (w * h * 3) as usize];
-    let vmax = field.value().iter().copied().fold(0.0f64, f64::max).max(1e-12);
+    let vmax = field
+        .value()
+        .iter()
+        .copied()
+        .fold(0.0f64, f64::max)
+        .max(1e-12);
     let levels = opts.contour_levels.max(1) as f64;
     let mut level = vec![i64::MIN; (w * h) as usize];
     for y in top_px..top_px + plot_h {
@@ -163,11 +180,20 @@ pub fn render_field_png(
                 field.mesh().node_count(),
                 vmax
             );
-            root.draw(&Text::new(title, (margin_px as i32, 14), ("sans-serif", 18).into_font()))
-                .map_err(|e| err(&e))?;
-            let legend = "colour: V (low = dark); lines: policy streamlines; green: start; red: goal";
-            root.draw(&Text::new(legend, (margin_px as i32, 34), ("sans-serif", 13).into_font()))
-                .map_err(|e| err(&e))?;
+            root.draw(&Text::new(
+                title,
+                (margin_px as i32, 14),
+                ("sans-serif", 18).into_font(),
+            ))
+            .map_err(|e| err(&e))?;
+            let legend =
+                "colour: V (low = dark); lines: policy streamlines; green: start; red: goal";
+            root.draw(&Text::new(
+                legend,
+                (margin_px as i32, 34),
+                ("sans-serif", 13).into_font(),
+            ))
+            .map_err(|e| err(&e))?;
         }
         root.present().map_err(|e| err(&e))?;
     }
@@ -190,7 +216,10 @@ fn draw_vectors<DB: DrawingBackend>(
     }
     for line in streamlines(field, scene, opts.streamline_seeds) {
         let pts: Vec<(i32, i32)> = line.iter().map(|&p| view.px(p)).collect();
-        root.draw(&PathElement::new(pts, RGBAColor(255, 255, 255, 0.85).stroke_width(1)))?;
+        root.draw(&PathElement::new(
+            pts,
+            RGBAColor(255, 255, 255, 0.85).stroke_width(1),
+        ))?;
     }
     for ring in scene_rings(scene) {
         let pts: Vec<(i32, i32)> = ring.iter().map(|&p| view.px(p)).collect();
@@ -198,11 +227,18 @@ fn draw_vectors<DB: DrawingBackend>(
     }
     for path in &opts.paths {
         let pts: Vec<(i32, i32)> = path.iter().map(|&p| view.px(p)).collect();
-        root.draw(&PathElement::new(pts, RGBColor(255, 140, 0).stroke_width(3)))?;
+        root.draw(&PathElement::new(
+            pts,
+            RGBColor(255, 140, 0).stroke_width(3),
+        ))?;
     }
     let goal = scene.goal;
     let r_px = (goal.radius_m * view.scale).round().max(3.0) as i32;
-    root.draw(&Circle::new(view.px(goal.position), r_px, RED.stroke_width(3)))?;
+    root.draw(&Circle::new(
+        view.px(goal.position),
+        r_px,
+        RED.stroke_width(3),
+    ))?;
     if let Some(start) = scene.flight.start {
         root.draw(&Circle::new(view.px(start), 6, GREEN.filled()))?;
     }
@@ -233,7 +269,14 @@ pub fn streamlines(field: &dyn NavigationField, scene: &Scene, seeds: usize) -> 
                 min[0] + (i as f64 + 0.5) / n as f64 * (max[0] - min[0]),
                 min[1] + (j as f64 + 0.5) / n as f64 * (max[1] - min[1]),
             ];
-            let line = follow_policy(field, seed, step, scene.goal.position, scene.goal.radius_m, 4000);
+            let line = follow_policy(
+                field,
+                seed,
+                step,
+                scene.goal.position,
+                scene.goal.radius_m,
+                4000,
+            );
             if line.len() > 2 {
                 lines.push(line);
             }
@@ -266,10 +309,24 @@ pub fn follow_policy(
         if (p[0] - goal[0]).hypot(p[1] - goal[1]) <= goal_radius_m {
             break;
         }
-        let Some(d0) = dir(p) else { break };
-        let mid = [p[0] + 0.5 * step_m * d0[0], p[1] + 0.5 * step_m * d0[1]];
-        let Some(d1) = dir(mid) else { break };
-        p = [p[0] + step_m * d1[0], p[1] + step_m * d1[1]];
+        // Midpoint steps; near a wall a step can cut a curved boundary, so it is
+        // halved (up to 8 times) until it stays in the field.
+        let mut h = step_m;
+        let next = loop {
+            let stepped = dir(p).and_then(|d0| {
+                let mid = [p[0] + 0.5 * h * d0[0], p[1] + 0.5 * h * d0[1]];
+                let d1 = dir(mid)?;
+                let q = [p[0] + h * d1[0], p[1] + h * d1[1]];
+                matches!(field.query(q), FieldQuery::Inside { .. }).then_some(q)
+            });
+            match stepped {
+                Some(q) => break Some(q),
+                None if h > step_m / 256.0 => h *= 0.5,
+                None => break None,
+            }
+        };
+        let Some(q) = next else { break };
+        p = q;
         out.push(p);
     }
     out

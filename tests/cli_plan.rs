@@ -25,10 +25,20 @@ fn plan_writes_a_field_and_a_picture_that_field_commands_read() {
     let dir = tempfile::tempdir().expect("tempdir");
     let field = dir.path().join("case1.field");
     let out = groundstation(
-        &["plan", "--scene", &scene_path("case1"), "--out", field.to_str().expect("utf-8")],
+        &[
+            "plan",
+            "--scene",
+            &scene_path("case1"),
+            "--out",
+            field.to_str().expect("utf-8"),
+        ],
         dir.path(),
     );
-    assert!(out.status.success(), "plan failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "plan failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("nodes"), "summary line: {stdout}");
     let png = std::fs::read(dir.path().join("case1.png")).expect("picture written");
@@ -36,10 +46,20 @@ fn plan_writes_a_field_and_a_picture_that_field_commands_read() {
 
     let csv = dir.path().join("csv");
     let out = groundstation(
-        &["field", "export", field.to_str().expect("utf-8"), "--out", csv.to_str().expect("utf-8")],
+        &[
+            "field",
+            "export",
+            field.to_str().expect("utf-8"),
+            "--out",
+            csv.to_str().expect("utf-8"),
+        ],
         dir.path(),
     );
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let nodes = std::fs::read_to_string(csv.join("nodes.csv")).expect("nodes.csv");
     assert!(nodes.starts_with("x,y,V,u_x,u_y,k,c,boundary,goal\n"));
     let tris = std::fs::read_to_string(csv.join("triangles.csv")).expect("triangles.csv");
@@ -51,10 +71,28 @@ fn plan_writes_a_field_and_a_picture_that_field_commands_read() {
         .goal
         .position;
     let (gx, gy) = (goal[0].to_string(), goal[1].to_string());
-    let out = groundstation(&["field", "query", field.to_str().expect("utf-8"), &gx, &gy], dir.path());
-    assert!(String::from_utf8_lossy(&out.stdout).starts_with("V "), "{out:?}");
-    let out = groundstation(&["field", "query", field.to_str().expect("utf-8"), "100", "-100"], dir.path());
-    assert!(String::from_utf8_lossy(&out.stdout).starts_with("outside "), "{out:?}");
+    let out = groundstation(
+        &["field", "query", field.to_str().expect("utf-8"), &gx, &gy],
+        dir.path(),
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stdout).starts_with("V "),
+        "{out:?}"
+    );
+    let out = groundstation(
+        &[
+            "field",
+            "query",
+            field.to_str().expect("utf-8"),
+            "100",
+            "-100",
+        ],
+        dir.path(),
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stdout).starts_with("outside "),
+        "{out:?}"
+    );
 }
 
 #[test]
@@ -76,13 +114,26 @@ fn plan_rejects_bad_scenes_with_one_line_and_exit_code_2_writing_nothing() {
         }
         let out_field = dir.path().join(format!("{file}.field"));
         let out = groundstation(
-            &["plan", "--scene", path.to_str().expect("utf-8"), "--out", out_field.to_str().expect("utf-8")],
+            &[
+                "plan",
+                "--scene",
+                path.to_str().expect("utf-8"),
+                "--out",
+                out_field.to_str().expect("utf-8"),
+            ],
             dir.path(),
         );
         assert_eq!(out.status.code(), Some(2), "{file}: {out:?}");
         let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(stderr.trim_end().lines().count(), 1, "{file}: not one line: {stderr}");
-        assert!(stderr.contains(file), "{file}: error does not name the file: {stderr}");
+        assert_eq!(
+            stderr.trim_end().lines().count(),
+            1,
+            "{file}: not one line: {stderr}"
+        );
+        assert!(
+            stderr.contains(file),
+            "{file}: error does not name the file: {stderr}"
+        );
         assert!(!out_field.exists(), "{file}: a field was written");
     }
 }
@@ -95,7 +146,10 @@ fn field_commands_reject_files_that_are_not_fields() {
     let scene = dir.path().join("scene.field");
     std::fs::copy(scene_path("case1"), &scene).expect("copy");
     for path in [&bogus, &scene, &dir.path().join("absent.field")] {
-        let out = groundstation(&["field", "query", path.to_str().expect("utf-8"), "0", "0"], dir.path());
+        let out = groundstation(
+            &["field", "query", path.to_str().expect("utf-8"), "0", "0"],
+            dir.path(),
+        );
         assert_eq!(out.status.code(), Some(2), "{path:?}: {out:?}");
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");

@@ -56,7 +56,10 @@ fn planned_rooms_have_no_spurious_minima() {
                 spurious += 1;
             }
         }
-        assert_eq!(spurious, 0, "{name}: {spurious} non-goal nodes are local minima of V");
+        assert_eq!(
+            spurious, 0,
+            "{name}: {spurious} non-goal nodes are local minima of V"
+        );
     }
 }
 
@@ -70,7 +73,14 @@ fn following_the_policy_from_200_random_starts_reaches_the_goal_inside_free_spac
         let mut worst_clearance = f64::INFINITY;
         let mut longest = 0usize;
         for (k, &start) in starts.iter().enumerate() {
-            let path = follow_policy(&field, start, 0.005, s.goal.position, s.goal.radius_m, 20_000);
+            let path = follow_policy(
+                &field,
+                start,
+                0.005,
+                s.goal.position,
+                s.goal.radius_m,
+                20_000,
+            );
             let end = *path.last().expect("path has its start");
             let d = (end[0] - s.goal.position[0]).hypot(end[1] - s.goal.position[1]);
             assert!(
@@ -89,8 +99,13 @@ fn following_the_policy_from_200_random_starts_reaches_the_goal_inside_free_spac
         // The inflated free space keeps robot radius + margin from every true wall;
         // allow the polygonal approximation of curved obstacles (≤ 1 mm).
         let inflation = s.flight.robot_radius_m + s.flight.margin_m;
-        println!("{name}: min clearance {worst_clearance:.4} m over 200 starts, longest {longest} steps");
-        assert!(worst_clearance >= inflation - 2e-3, "{name}: clearance {worst_clearance}");
+        println!(
+            "{name}: min clearance {worst_clearance:.4} m over 200 starts, longest {longest} steps"
+        );
+        assert!(
+            worst_clearance >= inflation - 2e-3,
+            "{name}: clearance {worst_clearance}"
+        );
     }
 }
 
@@ -109,7 +124,10 @@ fn planning_a_rigidly_moved_room_moves_the_field_with_it() {
     let vmax = a.value().iter().copied().fold(0.0, f64::max);
     for i in 0..a.value().len() {
         let (va, vb) = (a.value()[i], b.value()[i]);
-        assert!((va - vb).abs() <= 1e-9 * vmax.max(1.0), "node {i}: V {va} vs {vb}");
+        assert!(
+            (va - vb).abs() <= 1e-9 * vmax.max(1.0),
+            "node {i}: V {va} vs {vb}"
+        );
         let ua = a.policy_node(i);
         let ub = b.policy_node(i);
         let rotated = [cos * ua[0] - sin * ua[1], sin * ua[0] + cos * ua[1]];
@@ -149,7 +167,9 @@ fn wall_normal_fraction(field: &Field) -> f64 {
         let t = [ta[0] / la + tb[0] / lb, ta[1] / la + tb[1] / lb];
         let tn = t[0].hypot(t[1]);
         let n = [-t[1] / tn, t[0] / tn];
-        let u = field.policy_node(i);
+        // The discretisation's own gradient, before the wall projection flight uses.
+        let g = field.grad_node()[i];
+        let u = [-g[0], -g[1]];
         let un = u[0].hypot(u[1]);
         if un < 1e-12 {
             continue;
@@ -165,11 +185,17 @@ fn policy_is_tangent_to_walls_and_more_so_under_refinement() {
     let s = scene("case1");
     let mut fractions = Vec::new();
     for edge in [0.12, 0.06, 0.03] {
-        let opts = PlanOptions { max_edge_m: Some(edge), ..PlanOptions::default() };
+        let opts = PlanOptions {
+            max_edge_m: Some(edge),
+            ..PlanOptions::default()
+        };
         let field = planned(&s, &opts);
         fractions.push(wall_normal_fraction(&field));
     }
     println!("mean |u·n|/|u| at walls for h = 0.12, 0.06, 0.03 m: {fractions:?}");
     assert!(fractions[2] < 0.15, "policy crosses walls: {fractions:?}");
-    assert!(fractions[2] < fractions[0], "no improvement under refinement: {fractions:?}");
+    assert!(
+        fractions[2] < fractions[0],
+        "no improvement under refinement: {fractions:?}"
+    );
 }
