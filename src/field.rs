@@ -590,24 +590,57 @@ mod tests {
     }
 
     #[test]
-    fn query_reproduces_linear_fields_and_their_policy() {
+    fn query_reproduces_linear_fields_and_their_policy_away_from_walls() {
         let f = linear_field(8);
-        for p in [[0.3, 0.7], [0.0, 0.0], [1.0, 1.0], [0.5, 0.5], [0.125, 0.9]] {
-            match f.query(p) {
-                FieldQuery::Inside {
-                    value,
-                    grad_value,
-                    policy,
-                } => {
-                    assert!((value - (2.0 * p[0] + 3.0 * p[1])).abs() < 1e-12);
-                    assert!(
-                        (grad_value[0] - 2.0).abs() < 1e-9 && (grad_value[1] - 3.0).abs() < 1e-9
-                    );
-                    assert!((policy[0] + 4.0).abs() < 1e-9 && (policy[1] + 6.0).abs() < 1e-9);
-                }
-                FieldQuery::Outside { .. } => panic!("{p:?} is inside the unit square"),
+        for p in [
+            [0.0, 0.0],
+            [1.0, 1.0],
+            [0.125, 0.9],
+            [0.3, 0.7],
+            [0.5, 0.5],
+            [0.8, 0.2],
+        ] {
+            let FieldQuery::Inside { value, .. } = f.query(p) else {
+                panic!("{p:?} is inside the unit square");
+            };
+            assert!((value - (2.0 * p[0] + 3.0 * p[1])).abs() < 1e-12);
+        }
+        // Points whose triangle touches no wall node see the unprojected gradient.
+        for p in [[0.3, 0.7], [0.5, 0.5], [0.8, 0.2]] {
+            let FieldQuery::Inside {
+                grad_value, policy, ..
+            } = f.query(p)
+            else {
+                panic!("{p:?} is inside the unit square");
+            };
+            assert!((grad_value[0] - 2.0).abs() < 1e-9 && (grad_value[1] - 3.0).abs() < 1e-9);
+            assert!((policy[0] + 4.0).abs() < 1e-9 && (policy[1] + 6.0).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn policy_never_points_out_through_a_wall() {
+        // u = −2(2, 3) points out through the walls x = 0 and y = 0.
+        let f = linear_field(8);
+        let mesh = f.mesh();
+        for i in 0..mesh.node_count() {
+            let p = mesh.nodes[i];
+            let u = f.policy_node(i);
+            if p[0] == 0.0 {
+                assert!(u[0] >= -1e-12, "node {i} at {p:?}: u = {u:?}");
+            }
+            if p[1] == 0.0 {
+                assert!(u[1] >= -1e-12, "node {i} at {p:?}: u = {u:?}");
+            }
+            if !mesh.boundary_node[i] {
+                assert!((u[0] + 4.0).abs() < 1e-9 && (u[1] + 6.0).abs() < 1e-9);
             }
         }
+        // Along x = 0 the tangential part survives.
+        let on_wall = (0..mesh.node_count())
+            .find(|&i| mesh.nodes[i] == [0.0, 0.5])
+            .expect("node");
+        assert!((f.policy_node(on_wall)[1] + 6.0).abs() < 1e-9);
     }
 
     #[test]
