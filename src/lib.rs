@@ -8,3 +8,6 @@
 pub mod field;
 pub mod mesh;
 pub mod scene;
+pub mod link;
+pub mod mocap;
+pub mod sim;

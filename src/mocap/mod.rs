@@ -1,0 +1,278 @@
+//! Motion capture: the pose samples that feed the estimator, and the sources that make
+//! them.
+//!
+//! Owns [`MocapPose`] (one rigid-body pose stamped with its time of validity where it is
+//! made), the Vicon object selector [`ViconSource`] (parses datagrams with [`vicon`],
+//! picks the configured object by name, counts malformed or foreign datagrams, never
+//! panics), the UDP receiver [`ViconReceiver`], and the staleness judgement
+//! [`Staleness`]. The Vicon wire format lives in [`vicon`].
+
+pub mod vicon;
+
+use std::net::{IpAddr, SocketAddr, UdpSocket};
+
+use nalgebra::UnitQuaternion;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Largest UDP datagram read (Vicon packs at most a few objects into < 1500 bytes).
+const MAX_DATAGRAM: usize = 2048;
+/// Millimetres per metre.
+const MM_PER_M: f64 = 1000.0;
+
+/// One pose sample of the tracked vehicle.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MocapPose {
+    /// Time of validity (when the pose was true), s on the flight clock.
+    pub t_valid_s: f64,
+    /// Frame counter of the source.
+    pub frame_number: u32,
+    /// Position in the world frame, m.
+    pub position_m: [f64; 3],
+    /// Attitude `world_from_body` as (x, y, z, w).
+    pub quat_xyzw: [f64; 4],
+}
+
+/// Errors of mocap sources.
+#[derive(Debug, Error)]
+pub enum MocapError {
+    /// A `vicon://host:port` address that does not parse.
+    #[error("bad mocap address {0:?}: expected vicon://HOST:PORT")]
+    BadAddress(String),
+    /// The socket could not be opened.
+    #[error("mocap socket {addr}: {source}")]
+    Socket {
+        /// Address bound.
+        addr: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+}
+
+/// Parses `vicon://HOST:PORT` (the scheme is optional) to a socket address.
+pub fn parse_vicon_uri(uri: &str) -> Result<SocketAddr, MocapError> {
+    let rest = uri.strip_prefix("vicon://").unwrap_or(uri);
+    rest.parse().map_err(|_| MocapError::BadAddress(uri.to_string()))
+}
+
+/// Counters of a Vicon source.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct MocapStats {
+    /// Datagrams received.
+    pub datagrams: u64,
+    /// Poses of the selected object handed on.
+    pub poses: u64,
+    /// Datagrams that did not parse.
+    pub malformed: u64,
+    /// Well-formed datagrams without the selected object (occluded or not streamed).
+    pub missing_object: u64,
+    /// Datagrams from a sender other than the configured one.
+    pub foreign_sender: u64,
+    /// Datagrams whose frame number did not advance (duplicates, reordering).
+    pub stale_frames: u64,
+}
+
+/// The right-handed attitude `world_from_body` from Tracker's Euler angles (rx, ry, rz),
+/// applied about the fixed x, then y, then z axes: R = Rz(rz)·Ry(ry)·Rx(rx).
+pub fn quat_from_vicon_euler(rotation_rad: [f64; 3]) -> [f64; 4] {
+    let [rx, ry, rz] = rotation_rad;
+    let q = UnitQuaternion::from_euler_angles(rx, ry, rz);
+    [q.i, q.j, q.k, q.w]
+}
+
+/// Parses Vicon datagrams and selects one object by name.
+#[derive(Debug, Clone)]
+pub struct ViconSource {
+    object_name: String,
+    sender: Option<IpAddr>,
+    last_frame: Option<u32>,
+    stats: MocapStats,
+}
+
+impl ViconSource {
+    /// Selects `object_name`; with `sender`, only datagrams from that address count.
+    pub fn new(object_name: &str, sender: Option<IpAddr>) -> Self {
+        Self {
+            object_name: object_name.to_string(),
+            sender,
+            last_frame: None,
+            stats: MocapStats::default(),
+        }
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> MocapStats {
+        self.stats
+    }
+
+    /// One datagram from `from`, received at `t_rx_s` (its time of validity, less any
+    /// latency the estimator is configured to assume). `None` when it carries no new pose.
+    pub fn accept(&mut self, bytes: &[u8], from: IpAddr, t_rx_s: f64) -> Option<MocapPose> {
+        self.stats.datagrams += 1;
+        if self.sender.is_some_and(|s| s != from) {
+            self.stats.foreign_sender += 1;
+            return None;
+        }
+        let datagram = match vicon::parse_datagram(bytes) {
+            Ok(d) => d,
+            Err(_) => {
+                self.stats.malformed += 1;
+                return None;
+            }
+        };
+        let Some(object) = datagram.object(&self.object_name) else {
+            self.stats.missing_object += 1;
+            return None;
+        };
+        if self.last_frame.is_some_and(|last| datagram.frame_number <= last) {
+            self.stats.stale_frames += 1;
+            return None;
+        }
+        self.last_frame = Some(datagram.frame_number);
+        self.stats.poses += 1;
+        Some(MocapPose {
+            t_valid_s: t_rx_s,
+            frame_number: datagram.frame_number,
+            position_m: object.translation_mm.map(|mm| mm / MM_PER_M),
+            quat_xyzw: quat_from_vicon_euler(object.rotation_rad),
+        })
+    }
+}
+
+/// A non-blocking UDP socket feeding a [`ViconSource`].
+#[derive(Debug)]
+pub struct ViconReceiver {
+    socket: UdpSocket,
+    source: ViconSource,
+    buffer: Vec<u8>,
+}
+
+impl ViconReceiver {
+    /// Binds `bind` (e.g. `0.0.0.0:51001`).
+    pub fn bind(bind: SocketAddr, source: ViconSource) -> Result<Self, MocapError> {
+        let socket_err = |source| MocapError::Socket { addr: bind.to_string(), source };
+        let socket = UdpSocket::bind(bind).map_err(socket_err)?;
+        socket.set_nonblocking(true).map_err(socket_err)?;
+        Ok(Self { socket, source, buffer: vec![0; MAX_DATAGRAM] })
+    }
+
+    /// The bound address.
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        self.socket.local_addr().ok()
+    }
+
+    /// The socket (for async wrappers).
+    pub fn into_parts(self) -> (UdpSocket, ViconSource) {
+        (self.socket, self.source)
+    }
+
+    /// Drains every datagram waiting, stamping each with `t_rx_s`.
+    pub fn poll(&mut self, t_rx_s: f64) -> Vec<MocapPose> {
+        let mut out = Vec::new();
+        while let Ok((n, from)) = self.socket.recv_from(&mut self.buffer) {
+            if let Some(pose) = self.source.accept(&self.buffer[..n], from.ip(), t_rx_s) {
+                out.push(pose);
+            }
+        }
+        out
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> MocapStats {
+        self.source.stats()
+    }
+}
+
+/// How old the newest mocap pose is, judged against the failsafe thresholds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Staleness {
+    /// Fresh enough to fly on.
+    Fresh,
+    /// Older than the hold threshold: hover on the last estimate.
+    Hold,
+    /// Older than the land threshold (or never seen): land in place.
+    Lost,
+}
+
+impl Staleness {
+    /// Judges an age (s; `None` = never received).
+    pub fn of_age(age_s: Option<f64>, hold_after_s: f64, land_after_s: f64) -> Self {
+        match age_s {
+            None => Self::Lost,
+            Some(a) if a > land_after_s => Self::Lost,
+            Some(a) if a > hold_after_s => Self::Hold,
+            Some(_) => Self::Fresh,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::net::Ipv4Addr;
+
+    fn object(name: &str, mm: [f64; 3]) -> vicon::ViconObject {
+        vicon::ViconObject { name: name.into(), translation_mm: mm, rotation_rad: [0.0, 0.0, 0.3] }
+    }
+
+    #[test]
+    fn selects_the_named_object_and_counts_the_rest() {
+        let local = IpAddr::V4(Ipv4Addr::LOCALHOST);
+        let mut src = ViconSource::new("cf1", None);
+        let bytes = vicon::encode_datagram(7, &[object("wand", [1.0; 3]), object("cf1", [100.0, -200.0, 1000.0])]);
+        let pose = src.accept(&bytes, local, 1.5).expect("pose");
+        assert_eq!(pose.position_m, [0.1, -0.2, 1.0]);
+        assert_eq!(pose.frame_number, 7);
+        assert_eq!(pose.t_valid_s, 1.5);
+        let yaw = quat_from_vicon_euler([0.0, 0.0, 0.3]);
+        assert_eq!(pose.quat_xyzw, yaw);
+        // Same frame again: stale. Other object only: missing. Garbage: malformed.
+        assert!(src.accept(&bytes, local, 1.6).is_none());
+        let other = vicon::encode_datagram(8, &[object("wand", [0.0; 3])]);
+        assert!(src.accept(&other, local, 1.7).is_none());
+        assert!(src.accept(&[1, 2, 3], local, 1.8).is_none());
+        assert!(src.accept(&bytes[..bytes.len() - 5], local, 1.9).is_none());
+        let s = src.stats();
+        assert_eq!((s.datagrams, s.poses, s.stale_frames, s.missing_object, s.malformed), (5, 1, 1, 1, 2));
+    }
+
+    #[test]
+    fn filters_by_sender_address() {
+        let mut src = ViconSource::new("cf1", Some(IpAddr::V4(Ipv4Addr::new(10, 0, 0, 2))));
+        let bytes = vicon::encode_datagram(1, &[object("cf1", [0.0; 3])]);
+        assert!(src.accept(&bytes, IpAddr::V4(Ipv4Addr::LOCALHOST), 0.0).is_none());
+        assert!(src.accept(&bytes, IpAddr::V4(Ipv4Addr::new(10, 0, 0, 2)), 0.0).is_some());
+        assert_eq!(src.stats().foreign_sender, 1);
+    }
+
+    #[test]
+    fn receives_over_loopback() {
+        let mut rx = ViconReceiver::bind("127.0.0.1:0".parse().expect("addr"), ViconSource::new("cf1", None))
+            .expect("bind");
+        let addr = rx.local_addr().expect("bound");
+        let tx = UdpSocket::bind("127.0.0.1:0").expect("tx");
+        tx.send_to(&vicon::encode_datagram(1, &[object("cf1", [0.0, 0.0, 500.0])]), addr).expect("send");
+        tx.send_to(b"junk", addr).expect("send");
+        let mut got = Vec::new();
+        for _ in 0..200 {
+            got.extend(rx.poll(0.0));
+            if rx.stats().datagrams >= 2 {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].position_m, [0.0, 0.0, 0.5]);
+        assert_eq!(rx.stats().malformed, 1);
+    }
+
+    #[test]
+    fn staleness_thresholds() {
+        assert_eq!(Staleness::of_age(Some(0.05), 0.1, 0.5), Staleness::Fresh);
+        assert_eq!(Staleness::of_age(Some(0.2), 0.1, 0.5), Staleness::Hold);
+        assert_eq!(Staleness::of_age(Some(0.6), 0.1, 0.5), Staleness::Lost);
+        assert_eq!(Staleness::of_age(None, 0.1, 0.5), Staleness::Lost);
+        assert_eq!(parse_vicon_uri("vicon://0.0.0.0:51001").expect("ok").port(), 51001);
+        assert!(parse_vicon_uri("vicon://nowhere").is_err());
+    }
+}

@@ -1,0 +1,625 @@
+//! Emulation of the Crazyflie firmware between the radio and the motors: it consumes the
+//! exact CRTP bytes (decoded with [`crate::link::crtp`]), keeps the commander setpoint with
+//! the legacy RPYT thrust lock, runs the supervisor's setpoint watchdog, the PID
+//! controller's attitude and body-rate loops at 500 Hz and the legacy power distribution
+//! to four motor commands. It also answers parameter TOC requests and writes for a small
+//! emulated table, and stores external pose packets.
+//!
+//! Behaviour follows bitcraze/crazyflie-firmware (commit 2a18fc2): `crtp_commander.c`,
+//! `crtp_commander_rpyt.c`, `crtp_commander_generic.c`, `supervisor.c`,
+//! `controller_pid.c`, `attitude_pid_controller.c`, `pid.c`,
+//! `power_distribution_quadrotor.c`, `param_logic.c`, `platform_defaults_cf2.h`. The
+//! state estimate is the true state (a perfect estimator).
+
+use crate::link::crtp::{
+    self, Decoded, ExtPose, ExtPosition, Packet, ParamToc, Setpoint, RPYT_MAX_THRUST,
+    RPYT_MIN_THRUST,
+};
+
+use super::quad::BodyState;
+
+/// Rate of the attitude and rate loops, Hz (`controller_pid.c`, `ATTITUDE_RATE` = 500 Hz).
+pub const CONTROL_RATE_HZ: f64 = 500.0;
+/// Setpoint age after which the supervisor levels out, s (`supervisor.c`,
+/// `COMMANDER_WDT_TIMEOUT_STABILIZE`).
+pub const WATCHDOG_LEVEL_OUT_S: f64 = 0.5;
+/// Setpoint age after which the supervisor cuts the motors, s (`supervisor.c`,
+/// `COMMANDER_WDT_TIMEOUT_SHUTDOWN`).
+pub const WATCHDOG_SHUTDOWN_S: f64 = 2.0;
+/// Time without thrust after which the body no longer counts as flying, s
+/// (`supervisor.c`, `IS_FLYING_HYSTERESIS_THRESHOLD`).
+const FLYING_HYSTERESIS_S: f64 = 2.0;
+/// Reply byte for an unknown parameter id (`param.h`, `PARAM_NOT_FOUND`).
+const PARAM_NOT_FOUND: u8 = 2;
+/// Parameter type bytes (`param.h`).
+const PARAM_UINT8: u8 = 0x08;
+const PARAM_FLOAT: u8 = 0x06;
+
+/// Rate PID gains (kp, ki, kd, integration limit) for roll, pitch and yaw rate
+/// (`platform_defaults_cf2.h`, `PID_*_RATE_*`).
+const RATE_GAINS: [[f64; 4]; 3] = [
+    [250.0, 500.0, 2.5, 33.3],
+    [250.0, 500.0, 2.5, 33.3],
+    [120.0, 16.7, 0.0, 166.7],
+];
+/// Attitude PID gains (kp, ki, kd, integration limit) for roll, pitch and yaw
+/// (`platform_defaults_cf2.h`, `PID_ROLL_*`, `PID_PITCH_*`, `PID_YAW_*`).
+const ATTITUDE_GAINS: [[f64; 4]; 3] = [
+    [6.0, 3.0, 0.0, 20.0],
+    [6.0, 3.0, 0.0, 20.0],
+    [6.0, 1.0, 0.35, 360.0],
+];
+
+/// Where the supervisor's setpoint watchdog stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WatchdogLevel {
+    /// Setpoint younger than 500 ms (or none received yet).
+    Fresh,
+    /// Older than 500 ms: roll/pitch levelled, yaw rate 0, thrust kept.
+    LevelOut,
+    /// Older than 2 s: motors cut; if it was flying the supervisor locks.
+    Shutdown,
+}
+
+/// The firmware state tests and tools may inspect.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FirmwareState {
+    /// Supervisor locked: motors stay off until a reboot (a new [`super::Sitl`]).
+    pub locked: bool,
+    /// Legacy RPYT thrust lock: set until one RPYT packet with thrust 0 arrives.
+    pub thrust_locked: bool,
+    /// Watchdog level at the last control step.
+    pub watchdog: WatchdogLevel,
+    /// Age of the newest setpoint at the last control step, s; `None` before the first.
+    pub last_setpoint_age_s: Option<f64>,
+    /// The newest setpoint as decoded.
+    pub last_setpoint: Option<Setpoint>,
+    /// Whether a notifySetpointsStop arrived after the newest setpoint.
+    pub setpoints_stop_notified: bool,
+    /// Motor commands M1..M4 at the last control step (0..=65535).
+    pub motor_pwm: [u16; 4],
+    /// Whether any motor ran within the last 2 s (`supervisor.c`, `isFlyingCheck`).
+    pub flying: bool,
+    /// The newest external pose and its arrival time, s.
+    pub ext_pose: Option<(f64, ExtPose)>,
+    /// The newest external position and its arrival time, s.
+    pub ext_position: Option<(f64, ExtPosition)>,
+    /// Packets decoded and acted on.
+    pub packets_accepted: u64,
+    /// Packets rejected as malformed (the real firmware would assert on some).
+    pub packets_rejected: u64,
+}
+
+/// A parameter of the emulated table.
+#[derive(Debug, Clone, PartialEq)]
+struct Param {
+    group: &'static str,
+    name: &'static str,
+    type_byte: u8,
+    value: Vec<u8>,
+}
+
+/// Index of `flightmode.stabModeRoll` etc. in [`default_params`].
+const P_STAB_ROLL: usize = 0;
+const P_STAB_PITCH: usize = 1;
+const P_STAB_YAW: usize = 2;
+
+/// The emulated parameter TOC. Ids are indices here; a real Crazyflie has other ids, so a
+/// ground station must learn them from the TOC, as it must with hardware.
+fn default_params() -> Vec<Param> {
+    let u8p = |group, name, v: u8| Param {
+        group,
+        name,
+        type_byte: PARAM_UINT8,
+        value: vec![v],
+    };
+    let f32p = |group, name, v: f32| Param {
+        group,
+        name,
+        type_byte: PARAM_FLOAT,
+        value: v.to_le_bytes().to_vec(),
+    };
+    vec![
+        // 1 = ANGLE, 0 = RATE (`crtp_commander_rpyt.c`, `RPYType`; defaults ANGLE, ANGLE, RATE).
+        u8p("flightmode", "stabModeRoll", 1),
+        u8p("flightmode", "stabModePitch", 1),
+        u8p("flightmode", "stabModeYaw", 0),
+        // `crtp_localization_service.c` defaults.
+        f32p("locSrv", "extPosStdDev", 0.01),
+        f32p("locSrv", "extQuatStdDev", 4.5e-3),
+        // `commander.c`: deprecated, accepted and ignored.
+        u8p("commander", "enHighLevel", 0),
+        // `stabilizer.c`: controller selection (0 = auto/PID); only PID is emulated.
+        u8p("stabilizer", "controller", 0),
+    ]
+}
+
+/// The PID of `pid.c`: derivative on the measurement, clamped integral.
+#[derive(Debug, Clone, Copy)]
+struct Pid {
+    kp: f64,
+    ki: f64,
+    kd: f64,
+    i_limit: f64,
+    integ: f64,
+    prev_measured: f64,
+}
+
+impl Pid {
+    fn new(g: [f64; 4]) -> Self {
+        Self {
+            kp: g[0],
+            ki: g[1],
+            kd: g[2],
+            i_limit: g[3],
+            integ: 0.0,
+            prev_measured: 0.0,
+        }
+    }
+
+    fn reset(&mut self, actual: f64) {
+        self.integ = 0.0;
+        self.prev_measured = actual;
+    }
+
+    fn update(&mut self, desired: f64, measured: f64, dt: f64, is_yaw: bool) -> f64 {
+        let wrap = |x: f64| {
+            if !is_yaw {
+                x
+            } else if x > 180.0 {
+                x - 360.0
+            } else if x < -180.0 {
+                x + 360.0
+            } else {
+                x
+            }
+        };
+        let error = wrap(desired - measured);
+        let delta = wrap(-(measured - self.prev_measured));
+        self.prev_measured = measured;
+        self.integ = (self.integ + error * dt).clamp(-self.i_limit, self.i_limit);
+        self.kp * error + self.kd * delta / dt + self.ki * self.integ
+    }
+}
+
+/// How an axis is commanded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum AxisMode {
+    /// Angle, deg.
+    Abs(f64),
+    /// Rate, deg/s.
+    Velocity(f64),
+}
+
+/// The setpoint as the controller sees it (`setpoint_t`, reduced to what we emulate).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Command {
+    roll: AxisMode,
+    pitch: AxisMode,
+    yaw: AxisMode,
+    thrust: f64,
+}
+
+impl Command {
+    /// The all-zero setpoint (`memset` in the decoders, `nullSetpoint` in `supervisor.c`).
+    /// In `setpoint_t` every mode is then `modeDisable`; treating roll/pitch as level
+    /// angles is equivalent for the PID controller with zero thrust.
+    const NULL: Self = Self {
+        roll: AxisMode::Abs(0.0),
+        pitch: AxisMode::Abs(0.0),
+        yaw: AxisMode::Velocity(0.0),
+        thrust: 0.0,
+    };
+
+    fn same_modes(&self, other: &Self) -> bool {
+        let same = |a: AxisMode, b: AxisMode| {
+            matches!(
+                (a, b),
+                (AxisMode::Abs(_), AxisMode::Abs(_)) | (AxisMode::Velocity(_), AxisMode::Velocity(_))
+            )
+        };
+        same(self.roll, other.roll) && same(self.pitch, other.pitch) && same(self.yaw, other.yaw)
+    }
+}
+
+/// The emulated firmware.
+#[derive(Debug, Clone)]
+pub(crate) struct Firmware {
+    state: FirmwareState,
+    params: Vec<Param>,
+    command: Command,
+    command_time_s: Option<f64>,
+    previous_modes: Option<Command>,
+    rate_pid: [Pid; 3],
+    attitude_pid: [Pid; 3],
+    yaw_desired_deg: f64,
+    last_motor_on_s: Option<f64>,
+}
+
+impl Firmware {
+    pub(crate) fn new() -> Self {
+        Self {
+            state: FirmwareState {
+                locked: false,
+                thrust_locked: true,
+                watchdog: WatchdogLevel::Fresh,
+                last_setpoint_age_s: None,
+                last_setpoint: None,
+                setpoints_stop_notified: false,
+                motor_pwm: [0; 4],
+                flying: false,
+                ext_pose: None,
+                ext_position: None,
+                packets_accepted: 0,
+                packets_rejected: 0,
+            },
+            params: default_params(),
+            command: Command::NULL,
+            command_time_s: None,
+            previous_modes: None,
+            rate_pid: RATE_GAINS.map(Pid::new),
+            attitude_pid: ATTITUDE_GAINS.map(Pid::new),
+            yaw_desired_deg: 0.0,
+            last_motor_on_s: None,
+        }
+    }
+
+    pub(crate) fn state(&self) -> &FirmwareState {
+        &self.state
+    }
+
+    /// Handles one packet arriving at `now_s`; returns reply packets (drone → ground).
+    pub(crate) fn receive(&mut self, now_s: f64, bytes: &[u8]) -> Vec<Vec<u8>> {
+        let decoded = match Packet::decode(bytes) {
+            Ok(d) => d,
+            Err(_) => {
+                self.state.packets_rejected += 1;
+                return Vec::new();
+            }
+        };
+        self.state.packets_accepted += 1;
+        match decoded {
+            Decoded::Null | Decoded::Other(_) => Vec::new(),
+            Decoded::Setpoint(sp) => {
+                self.on_setpoint(now_s, sp);
+                Vec::new()
+            }
+            Decoded::ExtPose(p) => {
+                self.state.ext_pose = Some((now_s, p));
+                Vec::new()
+            }
+            Decoded::ExtPosition(p) => {
+                self.state.ext_position = Some((now_s, p));
+                Vec::new()
+            }
+            Decoded::ParamWrite { id, value } => vec![self.on_param_write(id, &value, bytes)],
+            Decoded::ParamToc(req) => self.on_param_toc(&req),
+        }
+    }
+
+    fn param_u8(&self, index: usize) -> u8 {
+        self.params
+            .get(index)
+            .and_then(|p| p.value.first().copied())
+            .unwrap_or(0)
+    }
+
+    fn on_setpoint(&mut self, now_s: f64, sp: Setpoint) {
+        let command = match sp {
+            Setpoint::RateThrust {
+                roll_rate_deg_s,
+                pitch_rate_deg_s,
+                yaw_rate_deg_s,
+                thrust,
+            } => Command {
+                roll: AxisMode::Velocity(f64::from(roll_rate_deg_s)),
+                pitch: AxisMode::Velocity(f64::from(pitch_rate_deg_s)),
+                yaw: AxisMode::Velocity(f64::from(yaw_rate_deg_s)),
+                thrust: f64::from(thrust),
+            },
+            Setpoint::AttitudeThrust {
+                roll_deg,
+                pitch_deg,
+                yaw_rate_deg_s,
+                thrust,
+            } => Command {
+                roll: AxisMode::Abs(f64::from(roll_deg)),
+                pitch: AxisMode::Abs(f64::from(pitch_deg)),
+                yaw: AxisMode::Velocity(f64::from(yaw_rate_deg_s)),
+                thrust: f64::from(thrust),
+            },
+            Setpoint::LegacyRpyt {
+                roll,
+                pitch,
+                yaw,
+                thrust,
+            } => self.legacy_command(roll, pitch, yaw, thrust),
+            Setpoint::Stop => Command::NULL,
+            Setpoint::NotifyStop { .. } => {
+                // `commanderRelaxPriority`: the stored setpoint keeps ageing.
+                self.state.setpoints_stop_notified = true;
+                return;
+            }
+        };
+        self.command = command;
+        self.command_time_s = Some(now_s);
+        self.state.last_setpoint = Some(sp);
+        self.state.setpoints_stop_notified = false;
+    }
+
+    /// `crtpCommanderRpytDecodeSetpoint` without the assist modes (althold, poshold,
+    /// posSet), which we never enable.
+    fn legacy_command(&mut self, roll: f32, pitch: f32, yaw: f32, thrust: u16) -> Command {
+        if thrust == 0 {
+            self.state.thrust_locked = false;
+        }
+        let thrust_out = if self.state.thrust_locked || thrust < RPYT_MIN_THRUST {
+            0.0
+        } else {
+            f64::from(thrust.min(RPYT_MAX_THRUST))
+        };
+        let axis = |rate_mode: bool, v: f32| {
+            if rate_mode {
+                AxisMode::Velocity(f64::from(v))
+            } else {
+                AxisMode::Abs(f64::from(v))
+            }
+        };
+        let yaw_rate_mode = self.param_u8(P_STAB_YAW) == 0;
+        Command {
+            roll: axis(self.param_u8(P_STAB_ROLL) == 0, roll),
+            pitch: axis(self.param_u8(P_STAB_PITCH) == 0, pitch),
+            // "legacy rate input is inverted" (`crtp_commander_rpyt.c`).
+            yaw: axis(yaw_rate_mode, if yaw_rate_mode { -yaw } else { yaw }),
+            thrust: thrust_out,
+        }
+    }
+
+    fn on_param_write(&mut self, id: u16, value: &[u8], request: &[u8]) -> Vec<u8> {
+        match self.params.get_mut(usize::from(id)) {
+            Some(p) if p.value.len() == value.len() => {
+                p.value = value.to_vec();
+                request.to_vec()
+            }
+            _ => {
+                let [lo, hi] = id.to_le_bytes();
+                let header = crtp::Packet::new(crtp::PORT_PARAM, crtp::CHANNEL_PARAM_WRITE, vec![])
+                    .map(|p| p.header())
+                    .unwrap_or(0);
+                vec![header, lo, hi, PARAM_NOT_FOUND]
+            }
+        }
+    }
+
+    fn on_param_toc(&self, req: &ParamToc) -> Vec<Vec<u8>> {
+        let reply = match *req {
+            ParamToc::GetInfo => ParamToc::Info {
+                count: self.params.len() as u16,
+                crc: toc_crc(&self.params),
+            },
+            ParamToc::GetItem { id } => match self.params.get(usize::from(id)) {
+                Some(p) => ParamToc::Item {
+                    id,
+                    type_byte: p.type_byte,
+                    group: p.group.to_owned(),
+                    name: p.name.to_owned(),
+                },
+                None => ParamToc::NoSuchItem,
+            },
+            // Replies travelling the wrong way are ignored.
+            _ => return Vec::new(),
+        };
+        reply.encode().map(|p| vec![p.to_bytes()]).unwrap_or_default()
+    }
+
+    /// One 500 Hz control step at `now_s` with the true `body`; returns motor commands.
+    pub(crate) fn control_step(&mut self, now_s: f64, body: &BodyState) -> [u16; 4] {
+        let dt = 1.0 / CONTROL_RATE_HZ;
+        let age = self.command_time_s.map(|t| now_s - t);
+        self.state.last_setpoint_age_s = age;
+        self.state.flying = self
+            .last_motor_on_s
+            .is_some_and(|t| now_s - t < FLYING_HYSTERESIS_S);
+        self.state.watchdog = match age {
+            Some(a) if a > WATCHDOG_SHUTDOWN_S => WatchdogLevel::Shutdown,
+            Some(a) if a > WATCHDOG_LEVEL_OUT_S => WatchdogLevel::LevelOut,
+            _ => WatchdogLevel::Fresh,
+        };
+        if self.state.watchdog == WatchdogLevel::Shutdown && self.state.flying {
+            // Flying → exception free fall → locked (`supervisor_state_machine.c`).
+            self.state.locked = true;
+        }
+        let mut command = match self.state.watchdog {
+            WatchdogLevel::Fresh => self.command,
+            // `supervisorOverrideSetpoint`, `supervisorStateWarningLevelOut`.
+            WatchdogLevel::LevelOut => Command {
+                roll: AxisMode::Abs(0.0),
+                pitch: AxisMode::Abs(0.0),
+                yaw: AxisMode::Velocity(0.0),
+                thrust: self.command.thrust,
+            },
+            WatchdogLevel::Shutdown => Command::NULL,
+        };
+        if self.state.locked {
+            command = Command::NULL;
+        }
+        let pwm = self.pid_controller(&command, body, dt);
+        if pwm.iter().any(|&m| m > 0) {
+            self.last_motor_on_s = Some(now_s);
+        }
+        self.state.motor_pwm = pwm;
+        pwm
+    }
+
+    /// `controllerPid` (attitude + rate loops) and `powerDistributionLegacy` + cap.
+    fn pid_controller(&mut self, cmd: &Command, body: &BodyState, dt: f64) -> [u16; 4] {
+        let (roll, pitch_rh, yaw) = body.attitude.euler_angles();
+        // Estimator attitude in the firmware's convention: degrees, pitch nose-up positive.
+        let att = [roll.to_degrees(), -pitch_rh.to_degrees(), yaw.to_degrees()];
+        let w = body.body_rates_rad_s;
+        let gyro = [w.x.to_degrees(), -w.y.to_degrees(), w.z.to_degrees()];
+
+        if self.previous_modes.is_none_or(|p| !p.same_modes(cmd)) {
+            self.reinitialize(&att);
+        }
+        self.previous_modes = Some(*cmd);
+
+        match cmd.yaw {
+            AxisMode::Velocity(rate) => {
+                self.yaw_desired_deg = cap_angle(self.yaw_desired_deg + rate * dt);
+            }
+            AxisMode::Abs(angle) => self.yaw_desired_deg = cap_angle(angle),
+        }
+        let abs = |m: AxisMode| match m {
+            AxisMode::Abs(a) => a,
+            AxisMode::Velocity(_) => 0.0,
+        };
+        let desired_att = [abs(cmd.roll), abs(cmd.pitch), self.yaw_desired_deg];
+        let mut rate_desired = [0.0; 3];
+        for axis in 0..3 {
+            rate_desired[axis] =
+                self.attitude_pid[axis].update(desired_att[axis], att[axis], dt, axis == 2);
+        }
+        if let AxisMode::Velocity(r) = cmd.roll {
+            rate_desired[0] = r;
+        }
+        if let AxisMode::Velocity(r) = cmd.pitch {
+            rate_desired[1] = r;
+        }
+        let mut out = [0.0; 3];
+        for axis in 0..3 {
+            out[axis] = saturate_i16(self.rate_pid[axis].update(
+                rate_desired[axis],
+                gyro[axis],
+                dt,
+                false,
+            ));
+        }
+        // `control->yaw = -control->yaw` (`controller_pid.c`).
+        let (c_roll, c_pitch, c_yaw) = (out[0], out[1], -out[2]);
+
+        if cmd.thrust == 0.0 {
+            self.reinitialize(&att);
+            self.yaw_desired_deg = att[2];
+            return [0; 4];
+        }
+        power_distribution(cmd.thrust, c_roll, c_pitch, c_yaw)
+    }
+
+    /// `controllerPidReinitialize`: reset the PIDs to the current attitude.
+    fn reinitialize(&mut self, att: &[f64; 3]) {
+        for axis in 0..3 {
+            self.attitude_pid[axis].reset(att[axis]);
+            self.rate_pid[axis].reset(0.0);
+        }
+    }
+}
+
+/// `powerDistributionLegacy` then `powerDistributionCap` (idle thrust 0 with auto-arming).
+fn power_distribution(thrust: f64, roll: f64, pitch: f64, yaw: f64) -> [u16; 4] {
+    // `int16_t r = control->roll / 2.0f` truncates toward zero.
+    let r = (roll / 2.0).trunc();
+    let p = (pitch / 2.0).trunc();
+    let t = thrust.trunc();
+    let uncapped = [
+        t - r + p + yaw,
+        t - r - p - yaw,
+        t + r - p + yaw,
+        t + r + p - yaw,
+    ];
+    let max_allowed = f64::from(u16::MAX);
+    let highest = uncapped.iter().copied().fold(0.0, f64::max);
+    let reduction = (highest - max_allowed).max(0.0);
+    uncapped.map(|m| (m - reduction).clamp(0.0, max_allowed) as u16)
+}
+
+/// `saturateSignedInt16` of `attitude_pid_controller.c` (truncation toward zero).
+fn saturate_i16(x: f64) -> f64 {
+    let max = f64::from(i16::MAX);
+    if x.is_nan() {
+        0.0
+    } else {
+        x.clamp(-max, max).trunc()
+    }
+}
+
+/// Wraps an angle to (−180, 180] degrees (`controller_pid.c`, `capAngle`).
+fn cap_angle(mut a: f64) -> f64 {
+    while a > 180.0 {
+        a -= 360.0;
+    }
+    while a < -180.0 {
+        a += 360.0;
+    }
+    a
+}
+
+/// A CRC32 over the TOC names (the real firmware hashes its TOC; any stable value serves
+/// the ground station's cache check).
+fn toc_crc(params: &[Param]) -> u32 {
+    let mut crc: u32 = 0xFFFF_FFFF;
+    for b in params
+        .iter()
+        .flat_map(|p| p.group.bytes().chain(p.name.bytes()).chain([p.type_byte]))
+    {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            let mask = (crc & 1).wrapping_neg();
+            crc = (crc >> 1) ^ (0xEDB8_8320 & mask);
+        }
+    }
+    !crc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn power_distribution_maps_roll_pitch_yaw_to_the_x_layout() {
+        let [m1, m2, m3, m4] = power_distribution(30000.0, 2000.0, 0.0, 0.0);
+        // Positive roll output speeds up the left motors M3, M4.
+        assert!(m3 > m1 && m4 > m2 && m1 == m2 && m3 == m4);
+        let [m1, m2, m3, m4] = power_distribution(30000.0, 0.0, 0.0, 500.0);
+        assert!(m1 > m2 && m3 > m4);
+    }
+
+    #[test]
+    fn power_distribution_caps_by_lowering_all_motors() {
+        let m = power_distribution(65000.0, 4000.0, 0.0, 0.0);
+        assert_eq!(m.iter().copied().max(), Some(u16::MAX));
+        assert_eq!(m[2] - m[0], 4000);
+    }
+
+    #[test]
+    fn pid_derivative_acts_on_the_measurement() {
+        let mut pid = Pid::new([1.0, 0.0, 1.0, 0.0]);
+        pid.reset(0.0);
+        // A setpoint jump gives no derivative kick.
+        assert_eq!(pid.update(10.0, 0.0, 0.01, false), 10.0);
+    }
+
+    #[test]
+    fn answers_the_param_toc_and_writes_by_id() {
+        let mut fw = Firmware::new();
+        let info = ParamToc::GetInfo.encode().expect("fits").to_bytes();
+        let reply = fw.receive(0.0, &info);
+        assert!(matches!(
+            Packet::decode(&reply[0]),
+            Ok(Decoded::ParamToc(ParamToc::Info { count: 7, .. }))
+        ));
+        let get = ParamToc::GetItem { id: 1 }.encode().expect("fits").to_bytes();
+        let reply = fw.receive(0.0, &get);
+        match Packet::decode(&reply[0]) {
+            Ok(Decoded::ParamToc(ParamToc::Item { group, name, .. })) => {
+                assert_eq!((group.as_str(), name.as_str()), ("flightmode", "stabModePitch"));
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        let write = crtp::param_write(1, crtp::ParamValue::U8(0)).to_bytes();
+        assert_eq!(fw.receive(0.0, &write), vec![write.clone()]);
+        assert_eq!(fw.param_u8(P_STAB_PITCH), 0);
+        let bad = crtp::param_write(99, crtp::ParamValue::U8(0)).to_bytes();
+        assert_eq!(fw.receive(0.0, &bad)[0][3], PARAM_NOT_FOUND);
+    }
+}

@@ -1,0 +1,300 @@
+//! Software-in-the-loop simulator: stands in for the outside world (the Crazyflie, its
+//! radio and the Vicon system) so that the ground station's own logic runs unchanged.
+//!
+//! It takes in the exact CRTP bytes the ground station sends ([`Sitl::send_crtp`]) and hands
+//! on mocap frames ([`Sitl::poll_mocap`]) and drone → ground packets
+//! ([`Sitl::poll_crtp`]). Inside: a radio emulation ([`RadioFaults`]) in both directions, a
+//! firmware emulation (commander, supervisor watchdog, 500 Hz PID rate loop, power
+//! distribution; [`FirmwareState`]), a 6-DoF rigid body with motor lag integrated by RK4 at
+//! 1 kHz ([`QuadParams`], [`BodyState`]) and a mocap emulation at 120 Hz
+//! ([`MocapFaults`], [`MocapFrame`]). Time is simulated and advanced only by
+//! [`Sitl::advance_to`]; every random draw comes from ChaCha streams of one seed, so a run
+//! is reproducible bit for bit. [`serve`] runs a `Sitl` in paced real time behind UDP.
+
+mod channel;
+mod firmware;
+mod mocap;
+mod quad;
+mod radio;
+pub mod serve;
+
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+pub use channel::TimeWindow;
+pub use firmware::{
+    FirmwareState, WatchdogLevel, CONTROL_RATE_HZ, WATCHDOG_LEVEL_OUT_S, WATCHDOG_SHUTDOWN_S,
+};
+pub use mocap::{frame_attitude, MocapFaults, MocapFrame, WRONG_OBJECT_NAME};
+pub use quad::{BodyState, QuadParams, DEFAULT_MOTOR_TIME_CONSTANT_S, GRAVITY_M_S2};
+pub use radio::RadioFaults;
+pub use serve::{serve, serve_socket};
+
+/// Physics step rate, Hz (fixed step).
+pub const PHYSICS_RATE_HZ: f64 = 1000.0;
+/// Physics steps per firmware control step (1 kHz / 500 Hz).
+const STEPS_PER_CONTROL: u64 = 2;
+
+/// Random stream ids (one per fault source).
+const STREAM_UPLINK: u64 = 1;
+const STREAM_DOWNLINK: u64 = 2;
+const STREAM_MOCAP: u64 = 3;
+
+/// What can go wrong in the simulator.
+#[derive(Debug, Error)]
+pub enum SimError {
+    /// A configuration value out of range; names the key.
+    #[error("invalid simulator config value `{0}`")]
+    Config(String),
+    /// A socket error in the UDP server.
+    #[error("simulator I/O: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// A force step on the body (wind gust) in the world frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gust {
+    /// Start, s of simulated time.
+    pub start_s: f64,
+    /// Duration, s.
+    pub duration_s: f64,
+    /// Force, N, world frame.
+    pub force_n: [f64; 3],
+}
+
+impl Gust {
+    fn force_at(&self, t_s: f64) -> Vector3<f64> {
+        if t_s >= self.start_s && t_s < self.start_s + self.duration_s {
+            Vector3::from(self.force_n)
+        } else {
+            Vector3::zeros()
+        }
+    }
+}
+
+/// Everything a simulation run is made of.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// The quadrotor. Default: [`QuadParams::default`] (Crazyflie 2.x).
+    pub quad: QuadParams,
+    /// Mocap faults. Default: [`MocapFaults::default`] (120 Hz, 0.5 mm noise, 5 ms).
+    pub mocap: MocapFaults,
+    /// Radio faults, both directions. Default: [`RadioFaults::default`] (2 ms, no loss).
+    pub radio: RadioFaults,
+    /// Seed of every random stream. Default 0.
+    pub seed: u64,
+    /// Start position, m (z = 0: on the floor). Default (0, 0, 0).
+    pub initial_position_m: [f64; 3],
+    /// Start heading, rad. Default 0.
+    pub initial_yaw_rad: f64,
+    /// Name of the tracked object. Default "cf1".
+    pub object_name: String,
+    /// Optional wind gust. Default none.
+    pub wind: Option<Gust>,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            quad: QuadParams::default(),
+            mocap: MocapFaults::default(),
+            radio: RadioFaults::default(),
+            seed: 0,
+            initial_position_m: [0.0; 3],
+            initial_yaw_rad: 0.0,
+            object_name: "cf1".to_owned(),
+            wind: None,
+        }
+    }
+}
+
+impl SimConfig {
+    /// No noise, latency or loss anywhere: for tests of logic rather than robustness.
+    pub fn ideal() -> Self {
+        Self {
+            mocap: MocapFaults::ideal(),
+            radio: RadioFaults::ideal(),
+            ..Self::default()
+        }
+    }
+
+    /// Checks every value, naming the first bad key.
+    pub fn validate(&self) -> Result<(), SimError> {
+        self.quad.validate()?;
+        self.mocap.validate()?;
+        self.radio.validate()?;
+        if !self.initial_position_m.iter().all(|v| v.is_finite()) || self.initial_position_m[2] < 0.0
+        {
+            return Err(SimError::Config("initial_position_m".into()));
+        }
+        if !self.initial_yaw_rad.is_finite() {
+            return Err(SimError::Config("initial_yaw_rad".into()));
+        }
+        if self.object_name.is_empty() || self.object_name.len() >= crate::mocap::vicon::NAME_LEN {
+            return Err(SimError::Config("object_name".into()));
+        }
+        if let Some(g) = &self.wind {
+            let ok = g.start_s.is_finite()
+                && g.duration_s.is_finite()
+                && g.duration_s >= 0.0
+                && g.force_n.iter().all(|f| f.is_finite());
+            if !ok {
+                return Err(SimError::Config("wind".into()));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A ChaCha8 stream `stream` of `seed`.
+pub(crate) fn rng_stream(seed: u64, stream: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(stream);
+    rng
+}
+
+/// The simulated world: one Crazyflie, its radio and the mocap.
+#[derive(Debug, Clone)]
+pub struct Sitl {
+    cfg: SimConfig,
+    steps: u64,
+    body: quad::QuadBody,
+    motor_cmd_n: [f64; 4],
+    battery: quad::Battery,
+    firmware: firmware::Firmware,
+    uplink: radio::RadioChannel,
+    downlink: radio::RadioChannel,
+    mocap: mocap::MocapEmulator,
+}
+
+impl Sitl {
+    /// A new world at time 0 with the drone at rest at the configured start. The config
+    /// is expected to be valid ([`SimConfig::validate`]); out-of-range values give
+    /// meaningless but not panicking physics.
+    pub fn new(cfg: SimConfig) -> Self {
+        let state = BodyState::at_rest(Vector3::from(cfg.initial_position_m), cfg.initial_yaw_rad);
+        Self {
+            steps: 0,
+            body: quad::QuadBody::new(cfg.quad.clone(), state),
+            motor_cmd_n: [0.0; 4],
+            battery: quad::Battery::new(&cfg.quad),
+            firmware: firmware::Firmware::new(),
+            uplink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_UPLINK),
+            downlink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_DOWNLINK),
+            mocap: mocap::MocapEmulator::new(
+                cfg.mocap.clone(),
+                cfg.object_name.clone(),
+                cfg.seed,
+                STREAM_MOCAP,
+            ),
+            cfg,
+        }
+    }
+
+    /// The configuration this world was built from.
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+
+    /// Simulated time, s.
+    pub fn time_s(&self) -> f64 {
+        self.steps as f64 / PHYSICS_RATE_HZ
+    }
+
+    /// Sends one CRTP packet (header + payload) from the ground at the current time,
+    /// through the uplink radio emulation.
+    pub fn send_crtp(&mut self, packet: &[u8]) {
+        let now = self.time_s();
+        self.uplink.send(now, packet.to_vec());
+    }
+
+    /// Steps radio, firmware, physics and mocap up to `t_s` (to the last whole physics
+    /// step not after it). Times in the past do nothing.
+    pub fn advance_to(&mut self, t_s: f64) {
+        if !t_s.is_finite() {
+            return;
+        }
+        let target = (t_s * PHYSICS_RATE_HZ + 1e-6).floor().max(0.0) as u64;
+        while self.steps < target {
+            self.step_once();
+        }
+    }
+
+    fn step_once(&mut self) {
+        let t = self.time_s();
+        for packet in self.uplink.receive(t) {
+            for reply in self.firmware.receive(t, &packet) {
+                self.downlink.send(t, reply);
+            }
+        }
+        if self.steps % STEPS_PER_CONTROL == 0 {
+            let pwm = self.firmware.control_step(t, &self.body.state);
+            let per_unit = self.cfg.quad.max_motor_thrust_n / f64::from(u16::MAX);
+            self.motor_cmd_n = pwm.map(|m| f64::from(m) * per_unit);
+        }
+        if self.body.crashed {
+            // A crashed Crazyflie's supervisor detects the tumble and stops the motors.
+            self.motor_cmd_n = [0.0; 4];
+        }
+        let wind = self
+            .cfg
+            .wind
+            .map_or_else(Vector3::zeros, |g| g.force_at(t));
+        let dt = 1.0 / PHYSICS_RATE_HZ;
+        self.body.step(dt, &self.motor_cmd_n, &wind);
+        self.battery
+            .step(&self.cfg.quad, dt, self.body.total_thrust_n());
+        self.steps += 1;
+        let t1 = self.time_s();
+        while self.mocap.next_due_s() <= t1 + 1e-9 {
+            self.mocap.sample(t1, &self.body.state);
+        }
+    }
+
+    /// Mocap frames whose delivery time (validity + latency) has passed, in delivery order.
+    pub fn poll_mocap(&mut self) -> Vec<MocapFrame> {
+        let now = self.time_s();
+        self.mocap.poll(now)
+    }
+
+    /// Drone → ground packets that have arrived (parameter replies).
+    pub fn poll_crtp(&mut self) -> Vec<Vec<u8>> {
+        let now = self.time_s();
+        self.downlink.receive(now)
+    }
+
+    /// The true body state.
+    pub fn truth(&self) -> &BodyState {
+        &self.body.state
+    }
+
+    /// Current thrust of motors M1..M4, N.
+    pub fn motor_thrusts_n(&self) -> [f64; 4] {
+        self.body.motor_n
+    }
+
+    /// The emulated firmware's state.
+    pub fn firmware(&self) -> &FirmwareState {
+        self.firmware.state()
+    }
+
+    /// Whether the body hit the floor too fast or tipped over.
+    pub fn crashed(&self) -> bool {
+        self.body.crashed
+    }
+
+    /// Battery voltage under load, V.
+    pub fn battery_v(&self) -> f64 {
+        self.battery.voltage_v()
+    }
+
+    /// Packets lost so far by the radio emulation (uplink, downlink).
+    pub fn packets_lost(&self) -> (u64, u64) {
+        (self.uplink.lost, self.downlink.lost)
+    }
+}

@@ -1,0 +1,146 @@
+//! The `groundstation sitl` server: a [`Sitl`] paced in (scaled) real time behind UDP.
+//!
+//! It answers CRTP over UDP the way cflib's `udpdriver.py` and CrazySim expect: one CRTP
+//! packet (header + ≤ 30 bytes) per datagram; a null packet (header 0xFF) is answered at
+//! once with 0xFF so a client can probe for the simulated drone. Every other datagram goes
+//! through the radio emulation into the firmware emulation; the drone's replies go back to
+//! the address that sent the latest datagram. The true pose, through the mocap emulation,
+//! is streamed as Vicon Tracker datagrams ([`crate::mocap::vicon`]) to `vicon_target`.
+//! Occluded frames are sent with a zero pose; NaN frames with NaN values.
+//!
+//! The simulator itself stays synchronous; this module is only the task adapter.
+
+use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
+use std::time::Duration;
+
+use tokio::net::UdpSocket;
+use tokio::time::{Instant, MissedTickBehavior};
+
+use super::{MocapFrame, SimConfig, SimError, Sitl};
+use crate::link::crtp::NULL_PACKET_HEADER;
+use crate::mocap::vicon::{encode_datagram, ViconObject};
+
+/// Real-time period at which the server advances the simulation, s.
+const PACE_PERIOD_S: f64 = 0.001;
+/// Largest datagram we read (a CRTP packet is at most 31 bytes; more is malformed).
+const MAX_DATAGRAM: usize = 64;
+
+/// Binds `crtp_addr` and runs [`serve_socket`] on it. Runs until an I/O error.
+pub async fn serve(
+    cfg: SimConfig,
+    crtp_addr: SocketAddr,
+    vicon_target: SocketAddr,
+    speed: f64,
+) -> Result<(), SimError> {
+    let socket = UdpSocket::bind(crtp_addr).await?;
+    serve_socket(cfg, socket, vicon_target, speed).await
+}
+
+/// Runs the simulation at `speed` × real time, answering CRTP on `crtp` and streaming
+/// Vicon datagrams to `vicon_target`. Runs until an I/O error; abort the task to stop it.
+pub async fn serve_socket(
+    cfg: SimConfig,
+    crtp: UdpSocket,
+    vicon_target: SocketAddr,
+    speed: f64,
+) -> Result<(), SimError> {
+    cfg.validate()?;
+    if !(speed.is_finite() && speed > 0.0) {
+        return Err(SimError::Config("speed".into()));
+    }
+    let vicon_bind = match vicon_target.ip() {
+        IpAddr::V4(ip) if ip.is_loopback() => SocketAddr::from((Ipv4Addr::LOCALHOST, 0)),
+        IpAddr::V4(_) => SocketAddr::from((Ipv4Addr::UNSPECIFIED, 0)),
+        IpAddr::V6(ip) if ip.is_loopback() => SocketAddr::from((Ipv6Addr::LOCALHOST, 0)),
+        IpAddr::V6(_) => SocketAddr::from((Ipv6Addr::UNSPECIFIED, 0)),
+    };
+    let vicon = UdpSocket::bind(vicon_bind).await?;
+    let mut sitl = Sitl::new(cfg);
+    let start = Instant::now();
+    let sim_now = |start: Instant| start.elapsed().as_secs_f64() * speed;
+    let mut peer: Option<SocketAddr> = None;
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(PACE_PERIOD_S));
+    tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    let mut buf = [0u8; MAX_DATAGRAM];
+    loop {
+        tokio::select! {
+            received = crtp.recv_from(&mut buf) => {
+                let (n, from) = received?;
+                peer = Some(from);
+                sitl.advance_to(sim_now(start));
+                let bytes = &buf[..n];
+                if bytes.first().is_some_and(|&h| h & 0xF3 == 0xF3) {
+                    crtp.send_to(&[NULL_PACKET_HEADER], from).await?;
+                } else {
+                    sitl.send_crtp(bytes);
+                }
+            }
+            _ = tick.tick() => {
+                sitl.advance_to(sim_now(start));
+                if let Some(to) = peer {
+                    for reply in sitl.poll_crtp() {
+                        crtp.send_to(&reply, to).await?;
+                    }
+                }
+                for frame in sitl.poll_mocap() {
+                    vicon.send_to(&vicon_bytes(&frame), vicon_target).await?;
+                }
+            }
+        }
+    }
+}
+
+/// The Vicon datagram for one frame.
+pub fn vicon_bytes(frame: &MocapFrame) -> Vec<u8> {
+    let object = ViconObject {
+        name: frame.object_name.clone(),
+        translation_mm: frame.position_m.map(|m| m * 1000.0),
+        rotation_rad: frame.rotation_rad,
+    };
+    encode_datagram(frame.frame_number, std::slice::from_ref(&object))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::crtp::{Decoded, Packet, ParamToc};
+    use crate::mocap::vicon::parse_datagram;
+
+    #[tokio::test(flavor = "current_thread")]
+    async fn answers_probes_and_param_requests_and_streams_vicon() {
+        let loopback = SocketAddr::from((Ipv4Addr::LOCALHOST, 0));
+        let crtp = UdpSocket::bind(loopback).await.expect("bind crtp");
+        let crtp_addr = crtp.local_addr().expect("addr");
+        let vicon_rx = UdpSocket::bind(loopback).await.expect("bind vicon");
+        let vicon_addr = vicon_rx.local_addr().expect("addr");
+        let server = tokio::spawn(serve_socket(SimConfig::ideal(), crtp, vicon_addr, 1.0));
+
+        let client = UdpSocket::bind(loopback).await.expect("bind client");
+        let mut buf = [0u8; 128];
+        client.send_to(&[0xFF], crtp_addr).await.expect("send");
+        let (n, _) = tokio::time::timeout(Duration::from_secs(2), client.recv_from(&mut buf))
+            .await
+            .expect("probe answered")
+            .expect("recv");
+        assert_eq!(&buf[..n], &[0xFF]);
+
+        let req = ParamToc::GetInfo.encode().expect("fits").to_bytes();
+        client.send_to(&req, crtp_addr).await.expect("send");
+        let (n, _) = tokio::time::timeout(Duration::from_secs(2), client.recv_from(&mut buf))
+            .await
+            .expect("TOC answered")
+            .expect("recv");
+        assert!(matches!(
+            Packet::decode(&buf[..n]),
+            Ok(Decoded::ParamToc(ParamToc::Info { .. }))
+        ));
+
+        let (n, _) = tokio::time::timeout(Duration::from_secs(2), vicon_rx.recv_from(&mut buf))
+            .await
+            .expect("vicon streamed")
+            .expect("recv");
+        let d = parse_datagram(&buf[..n]).expect("valid datagram");
+        assert_eq!(d.objects[0].name, "cf1");
+        server.abort();
+    }
+}
