@@ -88,7 +88,8 @@ pub struct SimConfig {
     pub radio: RadioFaults,
     /// Seed of every random stream. Default 0.
     pub seed: u64,
-    /// Start position, m (z = 0: on the floor). Default (0, 0, 0).
+    /// Start position, m. z = 0: on the floor, motors off; z > 0: in the air with the
+    /// motors at hover thrust. Default (0, 0, 0).
     pub initial_position_m: [f64; 3],
     /// Start heading, rad. Default 0.
     pub initial_yaw_rad: f64,

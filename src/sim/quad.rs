@@ -234,12 +234,19 @@ pub(crate) struct QuadBody {
 }
 
 impl QuadBody {
+    /// A body in `state`. Started in the air, its motors spin at hover thrust (as if it
+    /// had been hovering), so the first setpoint does not meet a body already falling.
     pub(crate) fn new(params: QuadParams, state: BodyState) -> Self {
         let on_ground = state.position_m.z <= 0.0;
+        let motor = if on_ground {
+            0.0
+        } else {
+            params.mass_kg * GRAVITY_M_S2 / 4.0
+        };
         Self {
             params,
             state,
-            motor_n: [0.0; 4],
+            motor_n: [motor; 4],
             crashed: false,
             on_ground,
         }
@@ -378,5 +385,83 @@ impl Battery {
 
     pub(crate) fn voltage_v(&self) -> f64 {
         self.voltage_v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Torque-free rigid-body motion conserves kinetic energy and the angular momentum in
+    //! the world frame; RK4 must show its fourth-order error decay on that motion.
+    use super::*;
+
+    fn tumbling(dt_s: f64, duration_s: f64) -> QuadBody {
+        let params = QuadParams {
+            drag_n_per_m_s: [0.0; 3],
+            ..QuadParams::default()
+        };
+        let mut state = BodyState::at_rest(Vector3::new(0.0, 0.0, 1000.0), 0.3);
+        state.body_rates_rad_s = Vector3::new(3.0, -20.0, 5.0);
+        state.velocity_m_s = Vector3::new(1.0, 2.0, 3.0);
+        let mut body = QuadBody::new(params, state);
+        body.motor_n = [0.0; 4];
+        let steps = (duration_s / dt_s).round() as usize;
+        for _ in 0..steps {
+            body.step(dt_s, &[0.0; 4], &Vector3::zeros());
+        }
+        body
+    }
+
+    fn world_angular_momentum(b: &QuadBody) -> Vector3<f64> {
+        let i = Vector3::from(b.params.inertia_kg_m2);
+        b.state.attitude * i.component_mul(&b.state.body_rates_rad_s)
+    }
+
+    #[test]
+    fn torque_free_tumble_conserves_energy_and_world_angular_momentum() {
+        let start = tumbling(1e-3, 0.0);
+        let end = tumbling(1e-3, 2.0);
+        let rot = |b: &QuadBody| {
+            let i = Vector3::from(b.params.inertia_kg_m2);
+            0.5 * i.component_mul(&b.state.body_rates_rad_s).dot(&b.state.body_rates_rad_s)
+        };
+        let (e0, e1) = (rot(&start), rot(&end));
+        assert!((e1 - e0).abs() < 1e-6 * e0, "energy {e0} -> {e1}");
+        let (l0, l1) = (world_angular_momentum(&start), world_angular_momentum(&end));
+        assert!((l1 - l0).norm() < 1e-6 * l0.norm(), "momentum {l0} -> {l1}");
+        // Free flight: velocity changes by gravity only.
+        let dv = end.state.velocity_m_s - start.state.velocity_m_s;
+        assert!((dv - Vector3::new(0.0, 0.0, -GRAVITY_M_S2 * 2.0)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn rk4_error_falls_with_the_fourth_power_of_the_step() {
+        let reference = tumbling(1.25e-4, 0.5);
+        let err = |dt: f64| {
+            let b = tumbling(dt, 0.5);
+            b.state.attitude.angle_to(&reference.state.attitude)
+                + (b.state.body_rates_rad_s - reference.state.body_rates_rad_s).norm()
+        };
+        let (e1, e2) = (err(4e-3), err(2e-3));
+        let order = (e1 / e2).log2();
+        assert!((3.5..4.6).contains(&order), "observed order {order} ({e1}, {e2})");
+    }
+
+    #[test]
+    fn resting_on_the_floor_with_motors_off_stays_put_and_uncrashed() {
+        let mut body = QuadBody::new(QuadParams::default(), BodyState::at_rest(Vector3::zeros(), 1.0));
+        for _ in 0..1000 {
+            body.step(1e-3, &[0.0; 4], &Vector3::zeros());
+        }
+        assert_eq!(body.state.position_m, Vector3::zeros());
+        assert!(!body.crashed && body.on_ground);
+    }
+
+    #[test]
+    fn hover_thrust_command_balances_weight() {
+        let p = QuadParams::default();
+        let per_motor = p.hover_thrust_command() / f64::from(u16::MAX) * p.max_motor_thrust_n;
+        assert!((4.0 * per_motor - p.mass_kg * GRAVITY_M_S2).abs() < 1e-12);
+        // facts.md: hover ≈ 38 800 for 29 g.
+        assert!((p.hover_thrust_command() - 38_800.0).abs() < 100.0);
     }
 }
