@@ -11,3 +11,4 @@ pub mod scene;
 pub mod link;
 pub mod mocap;
 pub mod sim;
+pub mod control;

@@ -11,7 +11,6 @@ pub mod vicon;
 
 use std::net::{IpAddr, SocketAddr, UdpSocket};
 
-use nalgebra::UnitQuaternion;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -70,14 +69,20 @@ pub struct MocapStats {
     pub foreign_sender: u64,
     /// Datagrams whose frame number did not advance (duplicates, reordering).
     pub stale_frames: u64,
+    /// Frames of the object with the all-zero pose Tracker sends while it is occluded.
+    pub occluded: u64,
 }
 
-/// The right-handed attitude `world_from_body` from Tracker's Euler angles (rx, ry, rz),
-/// applied about the fixed x, then y, then z axes: R = Rz(rz)·Ry(ry)·Rx(rx).
+/// The attitude `world_from_body` as (x, y, z, w) from Tracker's Euler angles
+/// ([`vicon::rotation_from_vicon_euler`] fixes the convention).
 pub fn quat_from_vicon_euler(rotation_rad: [f64; 3]) -> [f64; 4] {
-    let [rx, ry, rz] = rotation_rad;
-    let q = UnitQuaternion::from_euler_angles(rx, ry, rz);
+    let q = vicon::rotation_from_vicon_euler(rotation_rad);
     [q.i, q.j, q.k, q.w]
+}
+
+/// Tracker streams an occluded object with an all-zero pose: such a frame carries no pose.
+pub fn is_occluded_pose(translation: [f64; 3], rotation_rad: [f64; 3]) -> bool {
+    translation.iter().chain(rotation_rad.iter()).all(|v| *v == 0.0)
 }
 
 /// Parses Vicon datagrams and selects one object by name.
@@ -129,6 +134,10 @@ impl ViconSource {
             return None;
         }
         self.last_frame = Some(datagram.frame_number);
+        if is_occluded_pose(object.translation_mm, object.rotation_rad) {
+            self.stats.occluded += 1;
+            return None;
+        }
         self.stats.poses += 1;
         Some(MocapPose {
             t_valid_s: t_rx_s,

@@ -1,0 +1,375 @@
+//! Typed, documented configuration of the flight stack: controller gains and limits,
+//! reference shaping, estimator noise, failsafe thresholds and flight-phase timing.
+//!
+//! Loaded from a TOML file (`config/control.toml` documents every key); every field has a
+//! default, unknown keys are rejected and [`ControlConfig::validate`] names the bad key.
+
+use serde::{Deserialize, Serialize};
+
+use super::ControlError;
+
+/// Feedback-linearization gains and actuator limits.
+///
+/// Default gains follow the firmware's `controller_brescianini.c` (Brescianini, Hehn,
+/// D'Andrea 2013): position time constant 0.3 s with damping 0.85 gives
+/// kp = (1/0.3)² ≈ 11.1 s⁻², kd = 2·0.85/0.3 ≈ 5.7 s⁻¹; attitude time constant 0.25 s.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// Vehicle mass the controller assumes, kg. Default 0.029 (firmware
+    /// `platform_defaults_cf2.h`, CF 2.x with battery).
+    pub mass_kg: f64,
+    /// Gravity, m/s². Default 9.81.
+    pub gravity_m_s2: f64,
+    /// Horizontal position gain K_p, s⁻². Default 11.1.
+    pub kp_xy_s2: f64,
+    /// Vertical position gain K_p, s⁻². Default 11.1.
+    pub kp_z_s2: f64,
+    /// Horizontal velocity gain K_v, s⁻¹. Default 5.7.
+    pub kv_xy_s: f64,
+    /// Vertical velocity gain K_v, s⁻¹. Default 5.7.
+    pub kv_z_s: f64,
+    /// Vertical integral gain, s⁻³ (absorbs mass and thrust-map error). Default 2.0.
+    pub ki_z_s3: f64,
+    /// Bound on the vertical integral's acceleration contribution, m/s². Default 1.5.
+    pub integral_limit_m_s2: f64,
+    /// Roll/pitch attitude time constant τ: rate = (2/τ)·q_err, s. Default 0.25.
+    pub attitude_tau_s: f64,
+    /// Yaw attitude time constant, s. Default 0.6.
+    pub yaw_tau_s: f64,
+    /// Fixed yaw the vehicle holds, degrees. Default 0.
+    pub yaw_deg: f64,
+    /// Largest tilt of the commanded thrust axis from vertical, degrees. Default 25.
+    pub max_tilt_deg: f64,
+    /// Roll and pitch rate limit, rad/s. Default 8.
+    pub max_rate_roll_pitch_rad_s: f64,
+    /// Yaw rate limit, rad/s. Default 3.
+    pub max_rate_yaw_rad_s: f64,
+    /// Smallest collective thrust commanded in flight, N. Default 0.05.
+    pub min_thrust_n: f64,
+    /// Largest collective thrust commanded, N. Default 0.42 (of 4 × 0.12 N).
+    pub max_thrust_n: f64,
+    /// Thrust of one motor at command 65535 with battery compensation, N. Default 0.12
+    /// (Crazyflie 2.1 with legacy props, firmware `motors.c` thrust compensation).
+    pub motor_max_thrust_n: f64,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            mass_kg: 0.029,
+            gravity_m_s2: 9.81,
+            kp_xy_s2: 11.1,
+            kp_z_s2: 11.1,
+            kv_xy_s: 5.7,
+            kv_z_s: 5.7,
+            ki_z_s3: 2.0,
+            integral_limit_m_s2: 1.5,
+            attitude_tau_s: 0.25,
+            yaw_tau_s: 0.6,
+            yaw_deg: 0.0,
+            max_tilt_deg: 25.0,
+            max_rate_roll_pitch_rad_s: 8.0,
+            max_rate_yaw_rad_s: 3.0,
+            min_thrust_n: 0.05,
+            max_thrust_n: 0.42,
+            motor_max_thrust_n: 0.12,
+        }
+    }
+}
+
+/// How the reference is shaped from the field.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReferenceConfig {
+    /// Tangential acceleration limit of the reference, m/s². Default 0.8.
+    pub max_accel_m_s2: f64,
+    /// Centripetal acceleration limit along the trajectory, m/s². Default 0.8.
+    pub max_lateral_accel_m_s2: f64,
+    /// Arc-length step of the policy integration, m. Default 0.01.
+    pub step_m: f64,
+    /// Longest trajectory integrated before giving up, m. Default 60.
+    pub max_path_length_m: f64,
+    /// Smoothing window of the integrated path (removes element-edge kinks), m. Default 0.05.
+    pub smoothing_window_m: f64,
+    /// Distance to the goal at which the path is closed with a straight segment, m. Default 0.03.
+    pub goal_snap_m: f64,
+    /// Reactive mode: time constant of the final approach, v = d/τ near the goal, s. Default 1.0.
+    pub approach_tau_s: f64,
+    /// Climb and descent speed limit of take-off and landing, m/s. Default 0.4.
+    pub vertical_speed_m_s: f64,
+}
+
+impl Default for ReferenceConfig {
+    fn default() -> Self {
+        Self {
+            max_accel_m_s2: 0.8,
+            max_lateral_accel_m_s2: 0.8,
+            step_m: 0.01,
+            max_path_length_m: 60.0,
+            smoothing_window_m: 0.05,
+            goal_snap_m: 0.03,
+            approach_tau_s: 1.0,
+            vertical_speed_m_s: 0.4,
+        }
+    }
+}
+
+/// Mocap state estimator (constant-velocity Kalman filter with the commanded acceleration
+/// as input).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorConfig {
+    /// Standard deviation of one mocap position sample, m. Default 0.002.
+    pub position_noise_m: f64,
+    /// Spectral density of the unmodelled acceleration, m/s²/√Hz. Default 0.5.
+    pub accel_noise_m_s2: f64,
+    /// Latency assumed for frames whose source does not stamp them, s. Default 0.
+    pub assumed_latency_s: f64,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        Self { position_noise_m: 0.002, accel_noise_m_s2: 0.5, assumed_latency_s: 0.0 }
+    }
+}
+
+/// Failsafe thresholds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FailsafeConfig {
+    /// Mocap older than this: hold (hover on the last estimate), s. Default 0.1.
+    pub mocap_hold_after_s: f64,
+    /// Mocap older than this: land in place, s. Default 0.5.
+    pub mocap_land_after_s: f64,
+    /// Largest physically possible speed; a pose jumping faster is rejected, m/s. Default 4.
+    pub max_physical_speed_m_s: f64,
+    /// Slack added to the jump test (noise, occlusion re-acquisition), m. Default 0.05.
+    pub jump_slack_m: f64,
+    /// How far outside the planned (inflated) free space the vehicle may stray before
+    /// braking, m. Default 0.03 (part of the scene's 0.05 m margin).
+    pub outside_tolerance_m: f64,
+    /// Clearance to the true geometry below which the vehicle brakes, added to the robot
+    /// radius, m. Default 0.01.
+    pub clearance_margin_m: f64,
+    /// Battery voltage below which the vehicle lands, V. Default 3.0.
+    pub low_battery_v: f64,
+    /// How long the voltage must stay low before landing, s. Default 1.0.
+    pub low_battery_for_s: f64,
+    /// No downlink traffic for this long counts as radio loss, s. Default 0.5.
+    pub link_lost_after_s: f64,
+    /// After a brake-and-hover, hover this long before landing, s. Default 3.
+    pub brake_hover_s: f64,
+}
+
+impl Default for FailsafeConfig {
+    fn default() -> Self {
+        Self {
+            mocap_hold_after_s: 0.1,
+            mocap_land_after_s: 0.5,
+            max_physical_speed_m_s: 4.0,
+            jump_slack_m: 0.05,
+            outside_tolerance_m: 0.03,
+            clearance_margin_m: 0.01,
+            low_battery_v: 3.0,
+            low_battery_for_s: 1.0,
+            link_lost_after_s: 0.5,
+            brake_hover_s: 3.0,
+        }
+    }
+}
+
+/// Timing of the flight phases.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PhaseConfig {
+    /// Control rate, Hz. Default 100.
+    pub control_rate_hz: f64,
+    /// Zero-thrust packets sent to unlock the thrust before take-off, s. Default 0.3.
+    pub unlock_s: f64,
+    /// Hover after take-off before following, s. Default 1.0.
+    pub settle_s: f64,
+    /// Hover at the goal before landing, s. Default 1.5.
+    pub hover_at_goal_s: f64,
+    /// Height at which the motors are cut when landing, m. Default 0.03.
+    pub touchdown_height_m: f64,
+    /// Distance to the goal counted as arrived (then hover), m. Default 0.03.
+    pub arrival_m: f64,
+    /// Longest flight before the state machine lands anyway, s. Default 120.
+    pub max_flight_s: f64,
+}
+
+impl Default for PhaseConfig {
+    fn default() -> Self {
+        Self {
+            control_rate_hz: 100.0,
+            unlock_s: 0.3,
+            settle_s: 1.0,
+            hover_at_goal_s: 1.5,
+            touchdown_height_m: 0.03,
+            arrival_m: 0.03,
+            max_flight_s: 120.0,
+        }
+    }
+}
+
+/// The whole flight-stack configuration (`config/control.toml`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Controller gains and limits.
+    pub controller: ControllerConfig,
+    /// Reference shaping.
+    pub reference: ReferenceConfig,
+    /// Estimator noise.
+    pub estimator: EstimatorConfig,
+    /// Failsafe thresholds.
+    pub failsafe: FailsafeConfig,
+    /// Phase timing.
+    pub phases: PhaseConfig,
+}
+
+impl ControlConfig {
+    /// Parses TOML text and validates it.
+    pub fn from_toml_str(text: &str) -> Result<Self, ControlError> {
+        let config: Self =
+            toml::from_str(text).map_err(|e| ControlError::Config(e.message().to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reads and validates a TOML file.
+    pub fn from_file(path: &std::path::Path) -> Result<Self, ControlError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ControlError::Config(format!("{}: {e}", path.display())))?;
+        Self::from_toml_str(&text)
+            .map_err(|e| ControlError::Config(format!("{}: {e}", path.display())))
+    }
+
+    /// Checks every value; the error names the offending key.
+    pub fn validate(&self) -> Result<(), ControlError> {
+        let c = &self.controller;
+        let r = &self.reference;
+        let e = &self.estimator;
+        let f = &self.failsafe;
+        let p = &self.phases;
+        let positive = [
+            ("controller.mass_kg", c.mass_kg),
+            ("controller.gravity_m_s2", c.gravity_m_s2),
+            ("controller.kp_xy_s2", c.kp_xy_s2),
+            ("controller.kp_z_s2", c.kp_z_s2),
+            ("controller.kv_xy_s", c.kv_xy_s),
+            ("controller.kv_z_s", c.kv_z_s),
+            ("controller.attitude_tau_s", c.attitude_tau_s),
+            ("controller.yaw_tau_s", c.yaw_tau_s),
+            ("controller.max_tilt_deg", c.max_tilt_deg),
+            ("controller.max_rate_roll_pitch_rad_s", c.max_rate_roll_pitch_rad_s),
+            ("controller.max_rate_yaw_rad_s", c.max_rate_yaw_rad_s),
+            ("controller.max_thrust_n", c.max_thrust_n),
+            ("controller.motor_max_thrust_n", c.motor_max_thrust_n),
+            ("reference.max_accel_m_s2", r.max_accel_m_s2),
+            ("reference.max_lateral_accel_m_s2", r.max_lateral_accel_m_s2),
+            ("reference.step_m", r.step_m),
+            ("reference.max_path_length_m", r.max_path_length_m),
+            ("reference.goal_snap_m", r.goal_snap_m),
+            ("reference.approach_tau_s", r.approach_tau_s),
+            ("reference.vertical_speed_m_s", r.vertical_speed_m_s),
+            ("estimator.position_noise_m", e.position_noise_m),
+            ("estimator.accel_noise_m_s2", e.accel_noise_m_s2),
+            ("failsafe.mocap_hold_after_s", f.mocap_hold_after_s),
+            ("failsafe.mocap_land_after_s", f.mocap_land_after_s),
+            ("failsafe.max_physical_speed_m_s", f.max_physical_speed_m_s),
+            ("failsafe.low_battery_for_s", f.low_battery_for_s),
+            ("failsafe.link_lost_after_s", f.link_lost_after_s),
+            ("phases.control_rate_hz", p.control_rate_hz),
+            ("phases.arrival_m", p.arrival_m),
+            ("phases.max_flight_s", p.max_flight_s),
+        ];
+        let non_negative = [
+            ("controller.ki_z_s3", c.ki_z_s3),
+            ("controller.integral_limit_m_s2", c.integral_limit_m_s2),
+            ("controller.min_thrust_n", c.min_thrust_n),
+            ("reference.smoothing_window_m", r.smoothing_window_m),
+            ("estimator.assumed_latency_s", e.assumed_latency_s),
+            ("failsafe.jump_slack_m", f.jump_slack_m),
+            ("failsafe.outside_tolerance_m", f.outside_tolerance_m),
+            ("failsafe.clearance_margin_m", f.clearance_margin_m),
+            ("failsafe.low_battery_v", f.low_battery_v),
+            ("failsafe.brake_hover_s", f.brake_hover_s),
+            ("phases.unlock_s", p.unlock_s),
+            ("phases.settle_s", p.settle_s),
+            ("phases.hover_at_goal_s", p.hover_at_goal_s),
+            ("phases.touchdown_height_m", p.touchdown_height_m),
+        ];
+        for (key, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ControlError::Config(format!("{key} = {value}: must be finite and > 0")));
+            }
+        }
+        for (key, value) in non_negative {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(ControlError::Config(format!("{key} = {value}: must be finite and >= 0")));
+            }
+        }
+        if !c.yaw_deg.is_finite() {
+            return Err(ControlError::Config("controller.yaw_deg: must be finite".into()));
+        }
+        if c.max_tilt_deg >= 80.0 {
+            return Err(ControlError::Config(format!(
+                "controller.max_tilt_deg = {}: must be < 80",
+                c.max_tilt_deg
+            )));
+        }
+        if c.min_thrust_n >= c.max_thrust_n {
+            return Err(ControlError::Config(
+                "controller.min_thrust_n: must be below controller.max_thrust_n".into(),
+            ));
+        }
+        if c.max_thrust_n > 4.0 * c.motor_max_thrust_n {
+            return Err(ControlError::Config(format!(
+                "controller.max_thrust_n = {}: exceeds 4 × controller.motor_max_thrust_n",
+                c.max_thrust_n
+            )));
+        }
+        if c.max_thrust_n <= c.mass_kg * c.gravity_m_s2 {
+            return Err(ControlError::Config(
+                "controller.max_thrust_n: cannot lift controller.mass_kg".into(),
+            ));
+        }
+        if f.mocap_land_after_s <= f.mocap_hold_after_s {
+            return Err(ControlError::Config(
+                "failsafe.mocap_land_after_s: must exceed failsafe.mocap_hold_after_s".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_config_file_matches_defaults() {
+        let text = include_str!("../../config/control.toml");
+        let parsed = ControlConfig::from_toml_str(text).expect("shipped config parses");
+        assert_eq!(parsed, ControlConfig::default());
+    }
+
+    #[test]
+    fn rejects_unknown_key() {
+        let err = ControlConfig::from_toml_str("[controller]\nkp_xyz = 3.0\n").unwrap_err();
+        assert!(err.to_string().contains("kp_xyz"), "{err}");
+    }
+
+    #[test]
+    fn validate_names_the_bad_key() {
+        let err = ControlConfig::from_toml_str("[controller]\nkp_xy_s2 = -1.0\n").unwrap_err();
+        assert!(err.to_string().contains("controller.kp_xy_s2"), "{err}");
+        let err = ControlConfig::from_toml_str(
+            "[failsafe]\nmocap_hold_after_s = 0.6\nmocap_land_after_s = 0.5\n",
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("mocap_land_after_s"), "{err}");
+    }
+}

@@ -1,0 +1,786 @@
+//! The flight state machine: connect → unlock → take off → settle → follow → hover at
+//! the goal → land → done, with the failsafes that interrupt it. Every transition is a
+//! [`FlightEvent`] with its cause.
+//!
+//! [`Pilot::tick`] is the whole control step: poses in, one setpoint out. While mocap is
+//! fresh and trusted it commands collective thrust + body rates; while it is stale, lost
+//! or untrusted it flies the dead-reckoned estimate in the firmware's angle mode (the
+//! onboard IMU keeps the vehicle level, which body-rate commands on a stale attitude
+//! could not).
+
+use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
+
+use super::config::ControlConfig;
+use super::controller::{ControlOutput, Controller};
+use super::estimator::{Estimator, PoseRejection, StateEstimate};
+use super::reference::{min_jerk, min_jerk_duration, Reactive, RefPoint, ReferenceMode, Trajectory};
+use super::ControlError;
+use crate::field::{FieldQuery, NavigationField};
+use crate::link::crtp::Setpoint;
+use crate::mocap::{MocapPose, Staleness};
+use crate::scene::{ClearanceMap, Goal, Point2};
+
+/// How long the state machine waits for the firmware watchdog after radio loss before it
+/// declares the flight over (watchdog cuts at 2 s, `supervisor.c`), s.
+const RADIO_LOST_WAIT_S: f64 = 2.5;
+/// Extra time a landing may take beyond its reference before the motors are cut, s.
+const LANDING_GRACE_S: f64 = 2.0;
+/// Shortest take-off or landing move, s.
+const MIN_VERTICAL_MOVE_S: f64 = 1.0;
+
+/// What the vehicle is asked to do.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Mission {
+    /// Goal region.
+    pub goal: Goal,
+    /// Flight height, m.
+    pub height_m: f64,
+    /// Speed limit of the horizontal reference, m/s.
+    pub max_speed_m_s: f64,
+    /// Vehicle radius (rotor tip to centre), m.
+    pub robot_radius_m: f64,
+    /// Reference generation mode.
+    pub mode: ReferenceMode,
+}
+
+/// Phases of a flight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum FlightPhase {
+    /// Connected, waiting for the first fresh mocap pose.
+    WaitingForMocap,
+    /// Sending zero-thrust setpoints (arms / unlocks the commander).
+    Unlocking,
+    /// Climbing to the flight height.
+    TakingOff,
+    /// Hovering at the take-off point before following.
+    Settling,
+    /// Following the field.
+    Following,
+    /// Hovering at the goal.
+    HoveringAtGoal,
+    /// Descending to touch down.
+    Landing,
+    /// Mocap stale: hovering on the last estimate.
+    Holding,
+    /// Left the free space or too close to an obstacle: stopped, hovering.
+    Braking,
+    /// Mocap lost or untrusted: descending on the dead-reckoned estimate.
+    LandingInPlace,
+    /// Radio lost: the firmware's watchdog levels out and cuts the motors.
+    RadioLost,
+    /// Motors stopped; the flight is over.
+    Done,
+}
+
+impl FlightPhase {
+    /// True while the vehicle may be off the ground.
+    pub fn is_airborne(self) -> bool {
+        !matches!(self, Self::WaitingForMocap | Self::Unlocking | Self::Done)
+    }
+}
+
+impl std::fmt::Display for FlightPhase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        std::fmt::Debug::fmt(self, f)
+    }
+}
+
+/// Why a failsafe fired.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum FailsafeReason {
+    /// No mocap for longer than the hold threshold.
+    MocapStale {
+        /// Age of the newest pose, s.
+        age_s: f64,
+    },
+    /// No mocap for longer than the land threshold.
+    MocapLost {
+        /// Age of the newest pose, s (∞ if none ever).
+        age_s: f64,
+    },
+    /// A pose jumped farther than physically possible.
+    PoseJump {
+        /// Distance from the prediction, m.
+        jump_m: f64,
+    },
+    /// A pose with NaN or infinite values.
+    PoseNotFinite,
+    /// No downlink traffic: the radio is lost.
+    RadioLost {
+        /// Silence so far, s.
+        silent_s: f64,
+    },
+    /// The vehicle left the planned free space.
+    LeftFreeSpace {
+        /// Distance outside, m.
+        distance_m: f64,
+    },
+    /// The true clearance fell below the robot radius plus margin.
+    ClearanceLow {
+        /// Clearance, m.
+        clearance_m: f64,
+    },
+    /// The field has no usable policy here (critical point).
+    CriticalPoint,
+    /// The reference could not be generated.
+    ReferenceFailed {
+        /// What went wrong.
+        message: String,
+    },
+    /// The battery voltage stayed low.
+    LowBattery {
+        /// Voltage, V.
+        voltage_v: f64,
+    },
+    /// The flight lasted longer than allowed.
+    FlightTimeout,
+}
+
+impl std::fmt::Display for FailsafeReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::MocapStale { age_s } => write!(f, "mocap stale ({age_s:.3} s): hold"),
+            Self::MocapLost { age_s } => write!(f, "mocap lost ({age_s:.3} s): land in place"),
+            Self::PoseJump { jump_m } => write!(f, "pose jumped {jump_m:.3} m: land in place"),
+            Self::PoseNotFinite => write!(f, "pose not finite: land in place"),
+            Self::RadioLost { silent_s } => {
+                write!(f, "radio silent {silent_s:.3} s: firmware watchdog")
+            }
+            Self::LeftFreeSpace { distance_m } => {
+                write!(f, "left the planned free space by {distance_m:.3} m: brake and hover")
+            }
+            Self::ClearanceLow { clearance_m } => {
+                write!(f, "clearance {clearance_m:.3} m below the margin: brake and hover")
+            }
+            Self::CriticalPoint => write!(f, "policy vanishes (critical point): brake and hover"),
+            Self::ReferenceFailed { message } => write!(f, "reference failed ({message}): land"),
+            Self::LowBattery { voltage_v } => write!(f, "battery low ({voltage_v:.2} V): land"),
+            Self::FlightTimeout => write!(f, "flight timeout: land"),
+        }
+    }
+}
+
+/// Why a phase changed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum EventCause {
+    /// The normal sequence moved on.
+    Sequence,
+    /// A failsafe fired.
+    Failsafe(FailsafeReason),
+    /// The condition behind a hold cleared.
+    Recovered,
+    /// The operator asked to land (Ctrl-C).
+    StopRequested,
+}
+
+/// One phase transition.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlightEvent {
+    /// When, s on the flight clock.
+    pub t_s: f64,
+    /// Phase before.
+    pub from: FlightPhase,
+    /// Phase after.
+    pub to: FlightPhase,
+    /// Why.
+    pub cause: EventCause,
+}
+
+impl std::fmt::Display for FlightEvent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "t={:.2}s {} → {}", self.t_s, self.from, self.to)?;
+        match &self.cause {
+            EventCause::Sequence => Ok(()),
+            EventCause::Failsafe(r) => write!(f, " (failsafe: {r})"),
+            EventCause::Recovered => write!(f, " (recovered)"),
+            EventCause::StopRequested => write!(f, " (stop requested)"),
+        }
+    }
+}
+
+/// What one tick gets from the outside world.
+#[derive(Debug, Clone, Copy)]
+pub struct TickInput<'a> {
+    /// Now, s on the flight clock (the clock the poses are stamped on).
+    pub now_s: f64,
+    /// Poses received since the last tick, oldest first.
+    pub poses: &'a [MocapPose],
+    /// Latest battery voltage, V, if the link reports one.
+    pub battery_v: Option<f64>,
+    /// Seconds since the last downlink packet, if the link can tell.
+    pub link_silent_s: Option<f64>,
+    /// The operator asked to land.
+    pub stop_requested: bool,
+}
+
+/// What one tick hands on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TickOutput {
+    /// The setpoint to send now.
+    pub setpoint: Setpoint,
+    /// Phase after this tick.
+    pub phase: FlightPhase,
+    /// Estimate used, if any.
+    pub estimate: Option<StateEstimate>,
+    /// Reference tracked, if any.
+    pub reference: Option<RefPoint>,
+    /// Controller output, if the controller ran.
+    pub control: Option<ControlOutput>,
+    /// True when the setpoint is in angle mode (flying on dead reckoning).
+    pub dead_reckoning: bool,
+    /// Field at the estimated position, when airborne.
+    pub field: Option<FieldQuery>,
+    /// True clearance at the estimated position, m, when airborne.
+    pub clearance_m: Option<f64>,
+    /// Poses accepted this tick.
+    pub poses_used: Vec<MocapPose>,
+    /// Poses refused this tick, with the reason.
+    pub poses_rejected: Vec<(MocapPose, PoseRejection)>,
+    /// Transitions this tick.
+    pub events: Vec<FlightEvent>,
+}
+
+/// A vertical move (take-off or landing) above a fixed point.
+#[derive(Debug, Clone, Copy)]
+struct VerticalMove {
+    xy: Point2,
+    z0: f64,
+    z1: f64,
+    t0_s: f64,
+    duration_s: f64,
+}
+
+impl VerticalMove {
+    fn new(xy: Point2, z0: f64, z1: f64, t0_s: f64, speed: f64) -> Self {
+        let duration_s = min_jerk_duration(z1 - z0, speed, MIN_VERTICAL_MOVE_S);
+        Self { xy, z0, z1, t0_s, duration_s }
+    }
+
+    fn sample(&self, t_s: f64) -> RefPoint {
+        let [z, vz, az, jz] = min_jerk(self.z0, self.z1, self.duration_s, t_s - self.t0_s);
+        RefPoint {
+            position_m: [self.xy[0], self.xy[1], z],
+            velocity_m_s: [0.0, 0.0, vz],
+            accel_m_s2: [0.0, 0.0, az],
+            jerk_m_s3: [0.0, 0.0, jz],
+        }
+    }
+
+    fn finished(&self, t_s: f64) -> bool {
+        t_s >= self.t0_s + self.duration_s
+    }
+}
+
+/// The flight state machine with its estimator, reference and controller.
+#[derive(Debug, Clone)]
+pub struct Pilot {
+    config: ControlConfig,
+    mission: Mission,
+    estimator: Estimator,
+    controller: Controller,
+    phase: FlightPhase,
+    phase_since_s: f64,
+    last_tick_s: Option<f64>,
+    vertical: Option<VerticalMove>,
+    hold_point: [f64; 3],
+    trajectory: Option<Trajectory>,
+    trajectory_t0_s: f64,
+    reactive: Option<Reactive>,
+    resume: Option<(FlightPhase, f64)>,
+    mocap_trusted: bool,
+    low_battery_since_s: Option<f64>,
+    takeoff_s: Option<f64>,
+}
+
+impl Pilot {
+    /// A pilot for `mission` with a validated `config`.
+    pub fn new(config: ControlConfig, mission: Mission) -> Result<Self, ControlError> {
+        config.validate()?;
+        let finite = [mission.height_m, mission.max_speed_m_s, mission.robot_radius_m]
+            .iter()
+            .chain(mission.goal.position.iter())
+            .all(|v| v.is_finite());
+        if !finite || mission.height_m <= 0.0 || mission.max_speed_m_s <= 0.0 {
+            return Err(ControlError::Config(
+                "mission: height and max speed must be finite and > 0".into(),
+            ));
+        }
+        Ok(Self {
+            estimator: Estimator::new(config.estimator.clone(), &config.failsafe),
+            controller: Controller::new(config.controller.clone()),
+            config,
+            mission,
+            phase: FlightPhase::WaitingForMocap,
+            phase_since_s: 0.0,
+            last_tick_s: None,
+            vertical: None,
+            hold_point: [0.0; 3],
+            trajectory: None,
+            trajectory_t0_s: 0.0,
+            reactive: None,
+            resume: None,
+            mocap_trusted: true,
+            low_battery_since_s: None,
+            takeoff_s: None,
+        })
+    }
+
+    /// Current phase.
+    pub fn phase(&self) -> FlightPhase {
+        self.phase
+    }
+
+    /// The mission.
+    pub fn mission(&self) -> &Mission {
+        &self.mission
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ControlConfig {
+        &self.config
+    }
+
+    /// The trajectory being followed (trajectory mode, once planned).
+    pub fn trajectory(&self) -> Option<&Trajectory> {
+        self.trajectory.as_ref()
+    }
+
+    /// The current estimate at `t_s`.
+    pub fn estimate_at(&self, t_s: f64) -> Option<StateEstimate> {
+        self.estimator.estimate_at(t_s)
+    }
+
+    fn transition(&mut self, now: f64, to: FlightPhase, cause: EventCause, events: &mut Vec<FlightEvent>) {
+        events.push(FlightEvent { t_s: now, from: self.phase, to, cause });
+        self.phase = to;
+        self.phase_since_s = now;
+    }
+
+    /// One control step.
+    pub fn tick(
+        &mut self,
+        input: &TickInput<'_>,
+        field: &dyn NavigationField,
+        room: &dyn ClearanceMap,
+    ) -> TickOutput {
+        let now = input.now_s;
+        let nominal_dt = 1.0 / self.config.phases.control_rate_hz;
+        let dt = self.last_tick_s.map_or(nominal_dt, |t| (now - t).clamp(0.0, 0.1));
+        self.last_tick_s = Some(now);
+        let mut events = Vec::new();
+        let mut poses_used = Vec::new();
+        let mut poses_rejected = Vec::new();
+        for pose in input.poses {
+            if !self.mocap_trusted {
+                break;
+            }
+            match self.estimator.add_frame(pose) {
+                Ok(()) => poses_used.push(*pose),
+                Err(reason) => {
+                    poses_rejected.push((*pose, reason));
+                    let failsafe = match reason {
+                        PoseRejection::NotFinite => Some(FailsafeReason::PoseNotFinite),
+                        PoseRejection::Jump { jump_m, .. } => Some(FailsafeReason::PoseJump { jump_m }),
+                        PoseRejection::OutOfOrder => None,
+                    };
+                    if let (Some(reason), true) = (failsafe, self.phase.is_airborne()) {
+                        self.mocap_trusted = false;
+                        self.start_landing_in_place(now, EventCause::Failsafe(reason), &mut events);
+                    }
+                }
+            }
+        }
+        let age_s = self.estimator.is_initialized().then(|| now - self.estimator.last_frame_s());
+        let staleness = Staleness::of_age(
+            age_s,
+            self.config.failsafe.mocap_hold_after_s,
+            self.config.failsafe.mocap_land_after_s,
+        );
+        let estimate = self.estimator.estimate_at(now);
+        self.supervise(input, staleness, age_s, estimate.as_ref(), &mut events);
+        let (field_q, clearance_m) = match (self.phase.is_airborne(), estimate.as_ref()) {
+            (true, Some(e)) => {
+                let xy = [e.position_m[0], e.position_m[1]];
+                (Some(field.query(xy)), Some(room.clearance_m(xy)))
+            }
+            _ => (None, None),
+        };
+        if let Some(e) = estimate.as_ref() {
+            self.check_space(now, e, field_q, clearance_m, &mut events);
+        }
+        let reference = estimate
+            .as_ref()
+            .and_then(|e| self.reference(now, dt, e, field, room, &mut events));
+        let dead_reckoning = !(self.mocap_trusted && staleness == Staleness::Fresh);
+        let (setpoint, control) = self.command(estimate.as_ref(), reference.as_ref(), dt, dead_reckoning);
+        TickOutput {
+            setpoint,
+            phase: self.phase,
+            estimate,
+            reference,
+            control,
+            dead_reckoning: dead_reckoning && control.is_some(),
+            field: field_q,
+            clearance_m,
+            poses_used,
+            poses_rejected,
+            events,
+        }
+    }
+
+    fn start_landing_in_place(&mut self, now: f64, cause: EventCause, events: &mut Vec<FlightEvent>) {
+        if matches!(self.phase, FlightPhase::LandingInPlace | FlightPhase::Done | FlightPhase::RadioLost) {
+            return;
+        }
+        let e = self.estimator.estimate_at(now);
+        let p = e.map_or([0.0, 0.0, 0.0], |e| e.position_m);
+        self.vertical = Some(VerticalMove::new(
+            [p[0], p[1]],
+            p[2],
+            0.0,
+            now,
+            self.config.reference.vertical_speed_m_s,
+        ));
+        self.transition(now, FlightPhase::LandingInPlace, cause, events);
+    }
+
+    fn start_landing(&mut self, now: f64, cause: EventCause, events: &mut Vec<FlightEvent>) {
+        if matches!(
+            self.phase,
+            FlightPhase::Landing | FlightPhase::LandingInPlace | FlightPhase::Done | FlightPhase::RadioLost
+        ) {
+            return;
+        }
+        if !self.phase.is_airborne() {
+            self.transition(now, FlightPhase::Done, cause, events);
+            return;
+        }
+        let p = self.estimator.estimate_at(now).map_or(self.hold_point, |e| e.position_m);
+        let xy = if matches!(self.phase, FlightPhase::HoveringAtGoal | FlightPhase::Braking) {
+            [self.hold_point[0], self.hold_point[1]]
+        } else {
+            [p[0], p[1]]
+        };
+        self.vertical =
+            Some(VerticalMove::new(xy, p[2], 0.0, now, self.config.reference.vertical_speed_m_s));
+        self.transition(now, FlightPhase::Landing, cause, events);
+    }
+
+    fn start_hover(&mut self, now: f64, to: FlightPhase, cause: EventCause, events: &mut Vec<FlightEvent>) {
+        if let Some(e) = self.estimator.estimate_at(now) {
+            self.hold_point = e.position_m;
+        }
+        self.transition(now, to, cause, events);
+    }
+
+    /// Sequence and failsafes that depend on time, mocap, link and battery.
+    fn supervise(
+        &mut self,
+        input: &TickInput<'_>,
+        staleness: Staleness,
+        age_s: Option<f64>,
+        estimate: Option<&StateEstimate>,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        let now = input.now_s;
+        let f = self.config.failsafe.clone();
+        let airborne = self.phase.is_airborne();
+        if input.stop_requested && self.phase != FlightPhase::Done {
+            self.start_landing(now, EventCause::StopRequested, events);
+        }
+        if airborne && self.phase != FlightPhase::RadioLost {
+            if let Some(silent_s) = input.link_silent_s.filter(|s| *s > f.link_lost_after_s) {
+                self.transition(
+                    now,
+                    FlightPhase::RadioLost,
+                    EventCause::Failsafe(FailsafeReason::RadioLost { silent_s }),
+                    events,
+                );
+            }
+        }
+        if airborne && self.mocap_trusted {
+            match staleness {
+                Staleness::Lost => {
+                    let age_s = age_s.unwrap_or(f64::INFINITY);
+                    self.start_landing_in_place(
+                        now,
+                        EventCause::Failsafe(FailsafeReason::MocapLost { age_s }),
+                        events,
+                    );
+                }
+                Staleness::Hold
+                    if !matches!(
+                        self.phase,
+                        FlightPhase::Holding
+                            | FlightPhase::Landing
+                            | FlightPhase::LandingInPlace
+                            | FlightPhase::RadioLost
+                    ) =>
+                {
+                    self.resume = Some((self.phase, now));
+                    let age_s = age_s.unwrap_or(f64::INFINITY);
+                    self.start_hover(
+                        now,
+                        FlightPhase::Holding,
+                        EventCause::Failsafe(FailsafeReason::MocapStale { age_s }),
+                        events,
+                    );
+                }
+                Staleness::Fresh if self.phase == FlightPhase::Holding => {
+                    if let Some((phase, since)) = self.resume.take() {
+                        // The held time does not count against the trajectory or moves.
+                        let held = now - since;
+                        self.trajectory_t0_s += held;
+                        if let Some(v) = self.vertical.as_mut() {
+                            v.t0_s += held;
+                        }
+                        self.transition(now, phase, EventCause::Recovered, events);
+                    }
+                }
+                _ => {}
+            }
+        }
+        if let Some(v) = input.battery_v.filter(|_| airborne) {
+            if v < f.low_battery_v {
+                let since = *self.low_battery_since_s.get_or_insert(now);
+                if now - since >= f.low_battery_for_s {
+                    self.start_landing(
+                        now,
+                        EventCause::Failsafe(FailsafeReason::LowBattery { voltage_v: v }),
+                        events,
+                    );
+                }
+            } else {
+                self.low_battery_since_s = None;
+            }
+        }
+        if let Some(t0) = self.takeoff_s {
+            if now - t0 > self.config.phases.max_flight_s {
+                self.start_landing(now, EventCause::Failsafe(FailsafeReason::FlightTimeout), events);
+            }
+        }
+        self.sequence(now, staleness, estimate, events);
+    }
+
+    /// The normal sequence of phases.
+    fn sequence(
+        &mut self,
+        now: f64,
+        staleness: Staleness,
+        estimate: Option<&StateEstimate>,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        let in_phase = now - self.phase_since_s;
+        let p = &self.config.phases;
+        match self.phase {
+            FlightPhase::WaitingForMocap => {
+                if let (Staleness::Fresh, Some(_)) = (staleness, estimate) {
+                    self.transition(now, FlightPhase::Unlocking, EventCause::Sequence, events);
+                }
+            }
+            FlightPhase::Unlocking if in_phase >= p.unlock_s => {
+                let Some(e) = estimate else { return };
+                let [x, y, z] = e.position_m;
+                self.controller.reset();
+                self.takeoff_s = Some(now);
+                self.vertical = Some(VerticalMove::new(
+                    [x, y],
+                    z,
+                    self.mission.height_m,
+                    now,
+                    self.config.reference.vertical_speed_m_s,
+                ));
+                self.transition(now, FlightPhase::TakingOff, EventCause::Sequence, events);
+            }
+            FlightPhase::TakingOff if self.vertical.is_some_and(|v| v.finished(now)) => {
+                self.hold_point = self.vertical.map_or(self.hold_point, |v| v.sample(now).position_m);
+                self.transition(now, FlightPhase::Settling, EventCause::Sequence, events);
+            }
+            FlightPhase::Settling if in_phase >= p.settle_s => {
+                self.trajectory_t0_s = now;
+                self.reactive = None;
+                self.trajectory = None;
+                self.transition(now, FlightPhase::Following, EventCause::Sequence, events);
+            }
+            FlightPhase::HoveringAtGoal if in_phase >= p.hover_at_goal_s => {
+                self.start_landing(now, EventCause::Sequence, events);
+            }
+            FlightPhase::Braking if in_phase >= self.config.failsafe.brake_hover_s => {
+                self.start_landing(now, EventCause::Sequence, events);
+            }
+            FlightPhase::Landing | FlightPhase::LandingInPlace => {
+                let Some(v) = self.vertical else { return };
+                let low = estimate.is_some_and(|e| e.position_m[2] <= p.touchdown_height_m);
+                let late = now > v.t0_s + v.duration_s + LANDING_GRACE_S;
+                if (low && now >= v.t0_s + 0.5 * v.duration_s) || late {
+                    self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
+                }
+            }
+            FlightPhase::RadioLost if in_phase >= RADIO_LOST_WAIT_S => {
+                self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
+            }
+            _ => {}
+        }
+    }
+
+    /// Brake when the estimate leaves the planned free space or nears an obstacle.
+    fn check_space(
+        &mut self,
+        now: f64,
+        estimate: &StateEstimate,
+        field_q: Option<FieldQuery>,
+        clearance_m: Option<f64>,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        if !matches!(self.phase, FlightPhase::Following | FlightPhase::HoveringAtGoal) {
+            return;
+        }
+        let _ = estimate;
+        let f = &self.config.failsafe;
+        let floor = self.mission.robot_radius_m + f.clearance_margin_m;
+        let reason = match (field_q, clearance_m) {
+            (Some(FieldQuery::Outside { distance_m }), _) if distance_m > f.outside_tolerance_m => {
+                Some(FailsafeReason::LeftFreeSpace { distance_m })
+            }
+            (_, Some(c)) if c < floor => Some(FailsafeReason::ClearanceLow { clearance_m: c }),
+            _ => None,
+        };
+        if let Some(reason) = reason {
+            self.start_hover(now, FlightPhase::Braking, EventCause::Failsafe(reason), events);
+        }
+    }
+
+    /// The reference for this tick (and the Following → HoveringAtGoal transition).
+    fn reference(
+        &mut self,
+        now: f64,
+        dt: f64,
+        estimate: &StateEstimate,
+        field: &dyn NavigationField,
+        room: &dyn ClearanceMap,
+        events: &mut Vec<FlightEvent>,
+    ) -> Option<RefPoint> {
+        let goal = self.mission.goal.position;
+        match self.phase {
+            FlightPhase::WaitingForMocap | FlightPhase::Unlocking | FlightPhase::Done | FlightPhase::RadioLost => None,
+            FlightPhase::TakingOff | FlightPhase::Landing | FlightPhase::LandingInPlace => {
+                self.vertical.map(|v| v.sample(now))
+            }
+            FlightPhase::Settling | FlightPhase::Holding | FlightPhase::Braking | FlightPhase::HoveringAtGoal => {
+                Some(RefPoint::hover(self.hold_point))
+            }
+            FlightPhase::Following => {
+                let xy = [estimate.position_m[0], estimate.position_m[1]];
+                let result = match self.mission.mode {
+                    ReferenceMode::Trajectory => self.trajectory_reference(now, field, room),
+                    ReferenceMode::Reactive => {
+                        let (h, v) = (self.mission.height_m, self.mission.max_speed_m_s);
+                        let reactive = self.reactive.get_or_insert_with(|| Reactive::new(goal, h, v));
+                        reactive.sample(field, xy, dt, &self.config.reference)
+                    }
+                };
+                match result {
+                    Ok(r) => {
+                        let arrived = match self.mission.mode {
+                            ReferenceMode::Trajectory => self
+                                .trajectory
+                                .as_ref()
+                                .is_some_and(|t| now - self.trajectory_t0_s >= t.duration_s()),
+                            ReferenceMode::Reactive => {
+                                (Vector2::from(xy) - Vector2::from(goal)).norm()
+                                    <= self.config.phases.arrival_m
+                            }
+                        };
+                        if arrived {
+                            self.hold_point = [goal[0], goal[1], self.mission.height_m];
+                            self.transition(now, FlightPhase::HoveringAtGoal, EventCause::Sequence, events);
+                        }
+                        Some(r)
+                    }
+                    Err(err) => {
+                        let reason = match err {
+                            ControlError::LeftField { distance_m, .. } => {
+                                FailsafeReason::LeftFreeSpace { distance_m }
+                            }
+                            ControlError::CriticalPoint { .. } => FailsafeReason::CriticalPoint,
+                            other => FailsafeReason::ReferenceFailed { message: other.to_string() },
+                        };
+                        self.start_hover(now, FlightPhase::Braking, EventCause::Failsafe(reason), events);
+                        Some(RefPoint::hover(self.hold_point))
+                    }
+                }
+            }
+        }
+    }
+
+    fn trajectory_reference(
+        &mut self,
+        now: f64,
+        field: &dyn NavigationField,
+        room: &dyn ClearanceMap,
+    ) -> Result<RefPoint, ControlError> {
+        if self.trajectory.is_none() {
+            let start = [self.hold_point[0], self.hold_point[1]];
+            let trajectory = Trajectory::plan(
+                field,
+                Some(room),
+                start,
+                self.mission.goal.position,
+                self.mission.height_m,
+                self.mission.max_speed_m_s,
+                &self.config.reference,
+            )?;
+            self.trajectory = Some(trajectory);
+            self.trajectory_t0_s = now;
+        }
+        let t0 = self.trajectory_t0_s;
+        Ok(self.trajectory.as_ref().map_or(RefPoint::hover(self.hold_point), |t| t.sample(now - t0)))
+    }
+
+    /// The setpoint for this tick.
+    fn command(
+        &mut self,
+        estimate: Option<&StateEstimate>,
+        reference: Option<&RefPoint>,
+        dt: f64,
+        dead_reckoning: bool,
+    ) -> (Setpoint, Option<ControlOutput>) {
+        let idle = Setpoint::rate_thrust_from_body_rates([0.0; 3], 0);
+        match self.phase {
+            FlightPhase::WaitingForMocap | FlightPhase::Unlocking => return (idle, None),
+            FlightPhase::Done | FlightPhase::RadioLost => return (Setpoint::Stop, None),
+            _ => {}
+        }
+        let (Some(e), Some(r)) = (estimate, reference) else {
+            return (idle, None);
+        };
+        let integrate = !dead_reckoning && self.phase != FlightPhase::TakingOff;
+        let out = self.controller.update(e, r, dt, integrate);
+        let c = self.controller.config();
+        let g = c.gravity_m_s2;
+        if dead_reckoning {
+            // The firmware levels to the commanded angles with its own IMU; the thrust
+            // axis follows a_cmd, so the whole of |a_cmd| is produced.
+            let a = nalgebra::Vector3::from(out.accel_cmd_m_s2);
+            let thrust_n = (c.mass_kg * a.norm()).clamp(c.min_thrust_n, c.max_thrust_n);
+            let accel = a * (thrust_n / (c.mass_kg * a.norm())) - nalgebra::Vector3::new(0.0, 0.0, g);
+            self.estimator.set_input([accel.x, accel.y, accel.z], [0.0; 3]);
+            let [roll, pitch, _] = out.attitude_rpy_rad;
+            let setpoint = Setpoint::AttitudeThrust {
+                roll_deg: roll.to_degrees() as f32,
+                // Firmware pitch is positive nose-up: the negated right-handed pitch.
+                pitch_deg: (-pitch).to_degrees() as f32,
+                yaw_rate_deg_s: 0.0,
+                thrust: self.controller.thrust_command(thrust_n),
+            };
+            (setpoint, Some(ControlOutput { thrust_n, ..out }))
+        } else {
+            let b3 = e.world_from_body() * nalgebra::Vector3::z();
+            let accel = b3 * (out.thrust_n / c.mass_kg) - nalgebra::Vector3::new(0.0, 0.0, g);
+            self.estimator.set_input([accel.x, accel.y, accel.z], out.body_rates_rad_s);
+            let thrust = self.controller.thrust_command(out.thrust_n);
+            (Setpoint::rate_thrust_from_body_rates(out.body_rates_rad_s, thrust), Some(out))
+        }
+    }
+}

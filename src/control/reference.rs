@@ -1,0 +1,529 @@
+//! References from the navigation field, in two modes.
+//!
+//! * `trajectory`: the policy is integrated from the start to the goal at the flight
+//!   height (the paper's collision-free reference trajectory), smoothed, and time-
+//!   parametrised under speed, tangential- and centripetal-acceleration limits.
+//! * `reactive`: the velocity reference is the policy direction at the current position,
+//!   speed-shaped so it slows smoothly into the goal, rate-limited by the acceleration
+//!   limit.
+//!
+//! Both take the field as `&dyn NavigationField` per call and hand on [`RefPoint`]s.
+
+use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
+
+use super::config::ReferenceConfig;
+use super::ControlError;
+use crate::field::{FieldQuery, NavigationField};
+use crate::scene::{ClearanceMap, Point2};
+
+/// Policy magnitudes below this count as a critical point of the field.
+const MIN_POLICY_NORM: f64 = 1e-9;
+/// Half-width of the finite difference that gives the trajectory's jerk, s.
+const JERK_STEP_S: f64 = 0.02;
+
+/// How the reference is generated from the field.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ReferenceMode {
+    /// Integrate the policy into a time-parametrised trajectory before following it.
+    #[default]
+    Trajectory,
+    /// Follow the policy at the current position.
+    Reactive,
+}
+
+impl std::fmt::Display for ReferenceMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Trajectory => "trajectory",
+            Self::Reactive => "reactive",
+        })
+    }
+}
+
+/// One reference sample: flat outputs and derivatives, world frame.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct RefPoint {
+    /// Position, m.
+    pub position_m: [f64; 3],
+    /// Velocity, m/s.
+    pub velocity_m_s: [f64; 3],
+    /// Acceleration, m/s².
+    pub accel_m_s2: [f64; 3],
+    /// Jerk, m/s³.
+    pub jerk_m_s3: [f64; 3],
+}
+
+impl RefPoint {
+    /// Hover at `position_m`.
+    pub fn hover(position_m: [f64; 3]) -> Self {
+        Self { position_m, ..Self::default() }
+    }
+}
+
+/// The unit policy direction at `p`, or why there is none.
+fn policy_direction(field: &dyn NavigationField, p: Point2) -> Result<Vector2<f64>, ControlError> {
+    match field.query(p) {
+        FieldQuery::Inside { policy, .. } => {
+            let u = Vector2::from(policy);
+            let n = u.norm();
+            if n.is_finite() && n > MIN_POLICY_NORM {
+                Ok(u / n)
+            } else {
+                Err(ControlError::CriticalPoint { at: p })
+            }
+        }
+        FieldQuery::Outside { distance_m } => Err(ControlError::LeftField { at: p, distance_m }),
+    }
+}
+
+/// A time-parametrised trajectory from the policy.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Trajectory {
+    height_m: f64,
+    /// Samples along the path, uniform in arc length.
+    points: Vec<[f64; 2]>,
+    /// Arc-length step between samples, m.
+    ds_m: f64,
+    /// Speed at each sample, m/s.
+    speed_m_s: Vec<f64>,
+    /// Time at each sample, s (from the start of the trajectory).
+    time_s: Vec<f64>,
+    /// Smallest true clearance along the path, m (∞ when no map was given).
+    min_clearance_m: f64,
+}
+
+impl Trajectory {
+    /// Integrates the policy from `start` until within `goal_snap_m` of `goal`, closes with
+    /// a straight segment, smooths, and time-parametrises at `max_speed_m_s`.
+    pub fn plan(
+        field: &dyn NavigationField,
+        room: Option<&dyn ClearanceMap>,
+        start: Point2,
+        goal: Point2,
+        height_m: f64,
+        max_speed_m_s: f64,
+        config: &ReferenceConfig,
+    ) -> Result<Self, ControlError> {
+        let raw = integrate_policy(field, start, goal, config)?;
+        let window = (config.smoothing_window_m / config.step_m).round() as usize;
+        let smoothed = smooth(&raw, window / 2);
+        let (points, ds_m) = resample(&smoothed, config.step_m);
+        let min_clearance_m = room.map_or(f64::INFINITY, |room| {
+            points.iter().map(|p| room.clearance_m(*p)).fold(f64::INFINITY, f64::min)
+        });
+        let speed_m_s = speed_profile(&points, ds_m, max_speed_m_s, config);
+        let mut time_s = Vec::with_capacity(points.len());
+        let mut t = 0.0;
+        time_s.push(t);
+        for w in speed_m_s.windows(2) {
+            t += 2.0 * ds_m / (w[0] + w[1]);
+            time_s.push(t);
+        }
+        Ok(Self { height_m, points, ds_m, speed_m_s, time_s, min_clearance_m })
+    }
+
+    /// Duration, s.
+    pub fn duration_s(&self) -> f64 {
+        self.time_s.last().copied().unwrap_or(0.0)
+    }
+
+    /// Path length, m.
+    pub fn length_m(&self) -> f64 {
+        self.ds_m * (self.points.len().saturating_sub(1)) as f64
+    }
+
+    /// Smallest true clearance along the path, m.
+    pub fn min_clearance_m(&self) -> f64 {
+        self.min_clearance_m
+    }
+
+    /// The path samples (xy, m).
+    pub fn points(&self) -> &[[f64; 2]] {
+        &self.points
+    }
+
+    /// First sample (xy).
+    pub fn start(&self) -> Point2 {
+        self.points.first().copied().unwrap_or([0.0, 0.0])
+    }
+
+    /// Last sample (xy): the goal.
+    pub fn end(&self) -> Point2 {
+        self.points.last().copied().unwrap_or([0.0, 0.0])
+    }
+
+    /// Position, velocity and acceleration at `t_s` (clamped to the trajectory).
+    fn kinematics(&self, t_s: f64) -> ([f64; 2], [f64; 2], [f64; 2]) {
+        let n = self.points.len();
+        if n < 2 {
+            return (self.start(), [0.0; 2], [0.0; 2]);
+        }
+        let t = t_s.clamp(0.0, self.duration_s());
+        let i = match self.time_s.binary_search_by(|x| x.total_cmp(&t)) {
+            Ok(i) => i.min(n - 2),
+            Err(i) => i.saturating_sub(1).min(n - 2),
+        };
+        let (v0, v1) = (self.speed_m_s[i], self.speed_m_s[i + 1]);
+        let a_t = (v1 * v1 - v0 * v0) / (2.0 * self.ds_m);
+        let tau = t - self.time_s[i];
+        let s = (v0 * tau + 0.5 * a_t * tau * tau).clamp(0.0, self.ds_m);
+        let v = (v0 + a_t * tau).max(0.0);
+        let p0 = Vector2::from(self.points[i]);
+        let p1 = Vector2::from(self.points[i + 1]);
+        let tangent = (p1 - p0) / self.ds_m;
+        let p = p0 + tangent * s;
+        // Curvature from the neighbouring samples (turning angle per arc length).
+        let j = if s < 0.5 * self.ds_m { i } else { i + 1 };
+        let normal_accel = if j >= 1 && j + 1 < n {
+            let a = Vector2::from(self.points[j]) - Vector2::from(self.points[j - 1]);
+            let b = Vector2::from(self.points[j + 1]) - Vector2::from(self.points[j]);
+            let turn = a.perp(&b).atan2(a.dot(&b));
+            let kappa = turn / self.ds_m;
+            Vector2::new(-tangent.y, tangent.x) * (kappa * v * v)
+        } else {
+            Vector2::zeros()
+        };
+        let accel = tangent * a_t + normal_accel;
+        let vel = tangent * v;
+        ([p.x, p.y], [vel.x, vel.y], [accel.x, accel.y])
+    }
+
+    /// The reference at `t_s` after the start of the trajectory.
+    pub fn sample(&self, t_s: f64) -> RefPoint {
+        let (p, v, a) = self.kinematics(t_s);
+        let (_, _, a_before) = self.kinematics(t_s - JERK_STEP_S);
+        let (_, _, a_after) = self.kinematics(t_s + JERK_STEP_S);
+        let jerk = [
+            (a_after[0] - a_before[0]) / (2.0 * JERK_STEP_S),
+            (a_after[1] - a_before[1]) / (2.0 * JERK_STEP_S),
+            0.0,
+        ];
+        RefPoint {
+            position_m: [p[0], p[1], self.height_m],
+            velocity_m_s: [v[0], v[1], 0.0],
+            accel_m_s2: [a[0], a[1], 0.0],
+            jerk_m_s3: jerk,
+        }
+    }
+}
+
+/// Midpoint (RK2) integration of the unit policy direction with arc-length step
+/// `config.step_m`.
+fn integrate_policy(
+    field: &dyn NavigationField,
+    start: Point2,
+    goal: Point2,
+    config: &ReferenceConfig,
+) -> Result<Vec<Point2>, ControlError> {
+    let g = Vector2::from(goal);
+    let ds = config.step_m;
+    let max_steps = (config.max_path_length_m / ds).ceil() as usize;
+    let mut x = Vector2::from(start);
+    let mut path = vec![start];
+    for _ in 0..max_steps {
+        if (x - g).norm() <= config.goal_snap_m.max(ds) {
+            path.push(goal);
+            return Ok(path);
+        }
+        let d1 = policy_direction(field, [x.x, x.y])?;
+        let mid = x + d1 * (0.5 * ds);
+        let d2 = policy_direction(field, [mid.x, mid.y])?;
+        x += d2 * ds;
+        path.push([x.x, x.y]);
+    }
+    Err(ControlError::NoConvergence { length_m: config.max_path_length_m, at: [x.x, x.y] })
+}
+
+/// Moving average over `half` samples each side, endpoints pinned (the window shrinks
+/// towards the ends so the start and the goal stay put).
+fn smooth(path: &[Point2], half: usize) -> Vec<Point2> {
+    let n = path.len();
+    (0..n)
+        .map(|i| {
+            let h = half.min(i).min(n - 1 - i);
+            let window = &path[i - h..=i + h];
+            let k = window.len() as f64;
+            let sx: f64 = window.iter().map(|p| p[0]).sum();
+            let sy: f64 = window.iter().map(|p| p[1]).sum();
+            [sx / k, sy / k]
+        })
+        .collect()
+}
+
+/// Resamples a polyline to (nearly) uniform arc-length spacing near `step`; returns the
+/// points and the exact spacing.
+fn resample(path: &[Point2], step: f64) -> (Vec<Point2>, f64) {
+    let mut cumulative = vec![0.0];
+    for w in path.windows(2) {
+        let d = (Vector2::from(w[1]) - Vector2::from(w[0])).norm();
+        cumulative.push(cumulative.last().copied().unwrap_or(0.0) + d);
+    }
+    let total = cumulative.last().copied().unwrap_or(0.0);
+    if total <= 0.0 || path.len() < 2 {
+        let p = path.first().copied().unwrap_or([0.0, 0.0]);
+        return (vec![p, p], step);
+    }
+    let segments = (total / step).ceil().max(1.0) as usize;
+    let ds = total / segments as f64;
+    let mut out = Vec::with_capacity(segments + 1);
+    let mut j = 0;
+    for k in 0..=segments {
+        let s = (k as f64 * ds).min(total);
+        while j + 2 < cumulative.len() && cumulative[j + 1] < s {
+            j += 1;
+        }
+        let len = cumulative[j + 1] - cumulative[j];
+        let f = if len > 0.0 { ((s - cumulative[j]) / len).clamp(0.0, 1.0) } else { 0.0 };
+        let (a, b) = (path[j], path[j + 1]);
+        out.push([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])]);
+    }
+    (out, ds)
+}
+
+/// Speed at each sample: ≤ `max_speed`, ≤ √(a_lat/κ) in bends, 0 at both ends, and
+/// reachable under the tangential limit (forward and backward passes).
+fn speed_profile(points: &[Point2], ds: f64, max_speed: f64, config: &ReferenceConfig) -> Vec<f64> {
+    let n = points.len();
+    let curvature: Vec<f64> = (0..n)
+        .map(|i| {
+            if i == 0 || i + 1 == n {
+                return 0.0;
+            }
+            let a = Vector2::from(points[i]) - Vector2::from(points[i - 1]);
+            let b = Vector2::from(points[i + 1]) - Vector2::from(points[i]);
+            (a.perp(&b).atan2(a.dot(&b)) / ds).abs()
+        })
+        .collect();
+    // A sample's speed also bounds the bend at its neighbours: the reference between two
+    // samples uses the nearer sample's curvature with the interpolated speed.
+    let mut v: Vec<f64> = (0..n)
+        .map(|i| {
+            if i == 0 || i + 1 == n {
+                return 0.0;
+            }
+            let kappa = curvature[i - 1].max(curvature[i]).max(curvature[i + 1]);
+            if kappa > 1e-9 {
+                max_speed.min((config.max_lateral_accel_m_s2 / kappa).sqrt())
+            } else {
+                max_speed
+            }
+        })
+        .collect();
+    let a = config.max_accel_m_s2;
+    for i in 1..n {
+        v[i] = v[i].min((v[i - 1] * v[i - 1] + 2.0 * a * ds).sqrt());
+    }
+    for i in (0..n.saturating_sub(1)).rev() {
+        v[i] = v[i].min((v[i + 1] * v[i + 1] + 2.0 * a * ds).sqrt());
+    }
+    // Interior samples must move, or the time parametrisation divides by zero.
+    let floor = (2.0 * a * ds).sqrt() * 0.5;
+    for s in v.iter_mut().take(n.saturating_sub(1)).skip(1) {
+        *s = s.max(floor);
+    }
+    v
+}
+
+/// Reactive velocity reference: the policy direction at the current position.
+#[derive(Debug, Clone)]
+pub struct Reactive {
+    goal: Point2,
+    height_m: f64,
+    max_speed_m_s: f64,
+    last_velocity: Vector2<f64>,
+}
+
+impl Reactive {
+    /// Starts at rest.
+    pub fn new(goal: Point2, height_m: f64, max_speed_m_s: f64) -> Self {
+        Self { goal, height_m, max_speed_m_s, last_velocity: Vector2::zeros() }
+    }
+
+    /// The reference for a vehicle at `position_xy`, `dt_s` after the previous call.
+    /// Errors when the position is outside the field or at a critical point.
+    pub fn sample(
+        &mut self,
+        field: &dyn NavigationField,
+        position_xy: Point2,
+        dt_s: f64,
+        config: &ReferenceConfig,
+    ) -> Result<RefPoint, ControlError> {
+        let p = Vector2::from(position_xy);
+        let to_goal = Vector2::from(self.goal) - p;
+        let d = to_goal.norm();
+        let direction = if d <= config.goal_snap_m {
+            if d > 0.0 { to_goal / d } else { Vector2::zeros() }
+        } else {
+            policy_direction(field, position_xy)?
+        };
+        let speed = self.max_speed_m_s.min(d / config.approach_tau_s);
+        let wanted = direction * speed;
+        let dv = wanted - self.last_velocity;
+        let max_dv = config.max_accel_m_s2 * dt_s.max(0.0);
+        let step = if dv.norm() > max_dv { dv * (max_dv / dv.norm()) } else { dv };
+        let velocity = self.last_velocity + step;
+        let accel = if dt_s > 0.0 { step / dt_s } else { Vector2::zeros() };
+        self.last_velocity = velocity;
+        Ok(RefPoint {
+            position_m: [p.x, p.y, self.height_m],
+            velocity_m_s: [velocity.x, velocity.y, 0.0],
+            accel_m_s2: [accel.x, accel.y, 0.0],
+            jerk_m_s3: [0.0; 3],
+        })
+    }
+}
+
+/// A minimum-jerk vertical move between two heights over `duration_s`: position,
+/// velocity, acceleration and jerk along z at `t_s`.
+pub(crate) fn min_jerk(z0: f64, z1: f64, duration_s: f64, t_s: f64) -> [f64; 4] {
+    let tau = (t_s / duration_s).clamp(0.0, 1.0);
+    let dz = z1 - z0;
+    let (t2, t3) = (tau * tau, tau * tau * tau);
+    let pos = z0 + dz * (10.0 * t3 - 15.0 * t3 * tau + 6.0 * t3 * t2);
+    let vel = dz / duration_s * (30.0 * t2 - 60.0 * t3 + 30.0 * t2 * t2);
+    let acc = dz / duration_s.powi(2) * (60.0 * tau - 180.0 * t2 + 120.0 * t3);
+    let jerk = dz / duration_s.powi(3) * (60.0 - 360.0 * tau + 360.0 * t2);
+    if t_s >= duration_s {
+        [z1, 0.0, 0.0, 0.0]
+    } else {
+        [pos, vel, acc, jerk]
+    }
+}
+
+/// Duration of a minimum-jerk move of `distance_m` whose peak speed (1.875 d/T) stays at
+/// `max_speed_m_s`, and at least `min_s`.
+pub(crate) fn min_jerk_duration(distance_m: f64, max_speed_m_s: f64, min_s: f64) -> f64 {
+    (1.875 * distance_m.abs() / max_speed_m_s).max(min_s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// V = |p − g|: the policy points straight at the goal.
+    struct Cone {
+        goal: Point2,
+    }
+
+    impl NavigationField for Cone {
+        fn query(&self, p: Point2) -> FieldQuery {
+            let d = Vector2::from(self.goal) - Vector2::from(p);
+            let n = d.norm().max(1e-12);
+            FieldQuery::Inside {
+                value: n,
+                grad_value: [-d.x / n, -d.y / n],
+                policy: [d.x / n, d.y / n],
+            }
+        }
+    }
+
+    /// Rotational field around the origin with an inward pull: curved paths.
+    struct Spiral;
+
+    impl NavigationField for Spiral {
+        fn query(&self, p: Point2) -> FieldQuery {
+            let r = Vector2::from(p);
+            if r.norm() > 5.0 {
+                return FieldQuery::Outside { distance_m: r.norm() - 5.0 };
+            }
+            let u = Vector2::new(-r.y, r.x) - r * 0.3;
+            FieldQuery::Inside { value: r.norm(), grad_value: [r.x, r.y], policy: [u.x, u.y] }
+        }
+    }
+
+    #[test]
+    fn straight_trajectory_respects_limits_and_ends_at_rest_on_the_goal() {
+        let config = ReferenceConfig::default();
+        let goal = [1.0, 1.0];
+        let traj = Trajectory::plan(&Cone { goal }, None, [-1.0, -0.5], goal, 1.0, 0.5, &config)
+            .expect("plans");
+        let expected_len = (2.0_f64.powi(2) + 1.5_f64.powi(2)).sqrt();
+        assert!((traj.length_m() - expected_len).abs() < 0.01, "{}", traj.length_m());
+        let mut t = 0.0;
+        let mut last_v = 0.0;
+        while t <= traj.duration_s() {
+            let r = traj.sample(t);
+            let v = Vector2::new(r.velocity_m_s[0], r.velocity_m_s[1]).norm();
+            assert!(v <= 0.5 + 1e-9);
+            assert!((v - last_v).abs() <= 0.8 * 0.01 + 1e-3, "accel limit at t={t}");
+            last_v = v;
+            t += 0.01;
+        }
+        let end = traj.sample(traj.duration_s() + 1.0);
+        assert_eq!(end.position_m, [1.0, 1.0, 1.0]);
+        assert!(end.velocity_m_s.iter().all(|v| v.abs() < 1e-9));
+        // Time at cruise + ramps: T ≈ L/v + v/a.
+        let expected_t = expected_len / 0.5 + 0.5 / 0.8;
+        assert!((traj.duration_s() - expected_t).abs() < 0.1, "{}", traj.duration_s());
+    }
+
+    #[test]
+    fn curved_trajectory_respects_the_centripetal_limit() {
+        let config = ReferenceConfig::default();
+        let traj = Trajectory::plan(&Spiral, None, [1.0, 0.0], [0.0, 0.0], 1.0, 0.5, &config)
+            .expect("plans");
+        let mut t = 0.0;
+        while t < traj.duration_s() {
+            let r = traj.sample(t);
+            let a = Vector2::new(r.accel_m_s2[0], r.accel_m_s2[1]).norm();
+            assert!(a <= 0.8 * 2.0_f64.sqrt() + 0.05, "a = {a} at {t}");
+            t += 0.05;
+        }
+    }
+
+    #[test]
+    fn trajectory_leaving_the_field_is_an_error() {
+        struct Away;
+        impl NavigationField for Away {
+            fn query(&self, p: Point2) -> FieldQuery {
+                if p[0] > 0.5 {
+                    FieldQuery::Outside { distance_m: p[0] - 0.5 }
+                } else {
+                    FieldQuery::Inside { value: 0.0, grad_value: [-1.0, 0.0], policy: [1.0, 0.0] }
+                }
+            }
+        }
+        let err = Trajectory::plan(&Away, None, [0.0, 0.0], [0.0, 3.0], 1.0, 0.5, &ReferenceConfig::default())
+            .unwrap_err();
+        assert!(matches!(err, ControlError::LeftField { .. }), "{err}");
+    }
+
+    #[test]
+    fn reactive_reference_slows_into_the_goal_and_is_rate_limited() {
+        let config = ReferenceConfig::default();
+        let goal = [1.0, 0.0];
+        let mut reactive = Reactive::new(goal, 1.0, 0.5);
+        let field = Cone { goal };
+        let first = reactive.sample(&field, [-1.0, 0.0], 0.01, &config).expect("inside");
+        assert!((first.velocity_m_s[0] - 0.008).abs() < 1e-12, "{first:?}");
+        for _ in 0..200 {
+            reactive.sample(&field, [-1.0, 0.0], 0.01, &config).expect("inside");
+        }
+        let cruise = reactive.sample(&field, [-1.0, 0.0], 0.01, &config).expect("inside");
+        assert!((cruise.velocity_m_s[0] - 0.5).abs() < 1e-9);
+        let mut near = Reactive::new(goal, 1.0, 0.5);
+        for _ in 0..300 {
+            near.sample(&field, [0.9, 0.0], 0.01, &config).expect("inside");
+        }
+        let slow = near.sample(&field, [0.9, 0.0], 0.01, &config).expect("inside");
+        assert!((slow.velocity_m_s[0] - 0.1).abs() < 1e-6, "{slow:?}");
+    }
+
+    #[test]
+    fn min_jerk_starts_and_ends_at_rest() {
+        let [p0, v0, a0, _] = min_jerk(0.0, 1.0, 2.0, 0.0);
+        let [p1, v1, a1, _] = min_jerk(0.0, 1.0, 2.0, 2.0);
+        assert_eq!((p0, v0, a0), (0.0, 0.0, 0.0));
+        assert!((p1 - 1.0).abs() < 1e-12 && v1.abs() < 1e-12 && a1.abs() < 1e-12);
+        let [_, vmid, _, _] = min_jerk(0.0, 1.0, 2.0, 1.0);
+        assert!((vmid - 1.875 / 2.0).abs() < 1e-12);
+        // Velocity is the derivative of position.
+        let h = 1e-6;
+        let [pa, ..] = min_jerk(0.0, 1.0, 2.0, 0.7 - h);
+        let [pb, ..] = min_jerk(0.0, 1.0, 2.0, 0.7 + h);
+        let [_, v, ..] = min_jerk(0.0, 1.0, 2.0, 0.7);
+        assert!(((pb - pa) / (2.0 * h) - v).abs() < 1e-6);
+    }
+}

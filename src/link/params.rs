@@ -1,0 +1,360 @@
+//! The parameter set pushed to the Crazyflie on connect (`firmware-config/params.toml`),
+//! checked against a table of known Crazyflie parameters, and the client that pushes it
+//! over any [`Link`]: it downloads the drone's parameter TOC (ids are per firmware build),
+//! then writes each value by id and waits for the firmware's echo, retrying lost packets.
+//! Every byte goes through the shared encoder [`crate::link::crtp`].
+
+use std::collections::BTreeMap;
+
+use super::crtp::{self, Decoded, Packet, ParamToc, ParamValue};
+use super::{Link, LinkError};
+
+/// The parameter file shipped with the program.
+pub const DEFAULT_PARAMS_TOML: &str = include_str!("../../firmware-config/params.toml");
+
+/// Type of a known parameter (`param.h`: `PARAM_UINT8` 0x08, `PARAM_UINT16` 0x09,
+/// `PARAM_UINT32` 0x0A, `PARAM_FLOAT` 0x06; flag bits above the low nibble such as
+/// `PARAM_RONLY` 0x40 and `PARAM_CORE` 0x20 are masked off).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ParamKind {
+    /// `uint8_t`.
+    U8,
+    /// `uint16_t`.
+    U16,
+    /// `uint32_t`.
+    U32,
+    /// `float`.
+    F32,
+}
+
+impl ParamKind {
+    /// The kind a TOC type byte stands for, if it is one we write.
+    pub fn from_type_byte(type_byte: u8) -> Option<Self> {
+        match type_byte & 0x0F {
+            0x08 => Some(Self::U8),
+            0x09 => Some(Self::U16),
+            0x0A => Some(Self::U32),
+            0x06 => Some(Self::F32),
+            _ => None,
+        }
+    }
+}
+
+/// Crazyflie parameters this program knows, by group and name, with their types and the
+/// firmware file that declares them (bitcraze/crazyflie-firmware, `src/modules/src/`
+/// unless noted). A name outside this table is refused before any radio traffic.
+pub const KNOWN_PARAMS: &[(&str, &str, ParamKind)] = &[
+    // crtp_commander_rpyt.c: 0 = rate, 1 = angle.
+    ("flightmode", "stabModeRoll", ParamKind::U8),
+    ("flightmode", "stabModePitch", ParamKind::U8),
+    ("flightmode", "stabModeYaw", ParamKind::U8),
+    // crtp_localization_service.c.
+    ("locSrv", "extPosStdDev", ParamKind::F32),
+    ("locSrv", "extQuatStdDev", ParamKind::F32),
+    // commander.c (deprecated, ignored).
+    ("commander", "enHighLevel", ParamKind::U8),
+    // stabilizer.c.
+    ("stabilizer", "controller", ParamKind::U8),
+    ("stabilizer", "estimator", ParamKind::U8),
+    ("stabilizer", "stop", ParamKind::U8),
+    // estimator_kalman.c.
+    ("kalman", "resetEstimation", ParamKind::U8),
+    // controller/attitude_pid_controller.c.
+    ("pid_rate", "roll_kp", ParamKind::F32),
+    ("pid_rate", "roll_ki", ParamKind::F32),
+    ("pid_rate", "roll_kd", ParamKind::F32),
+    ("pid_rate", "pitch_kp", ParamKind::F32),
+    ("pid_rate", "pitch_ki", ParamKind::F32),
+    ("pid_rate", "pitch_kd", ParamKind::F32),
+    ("pid_rate", "yaw_kp", ParamKind::F32),
+    ("pid_rate", "yaw_ki", ParamKind::F32),
+    ("pid_rate", "yaw_kd", ParamKind::F32),
+    ("pid_attitude", "roll_kp", ParamKind::F32),
+    ("pid_attitude", "pitch_kp", ParamKind::F32),
+    ("pid_attitude", "yaw_kp", ParamKind::F32),
+    // drivers/src/ledring12.c and health.c.
+    ("ring", "effect", ParamKind::U8),
+    ("health", "startPropTest", ParamKind::U8),
+];
+
+/// One parameter to push.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamSetting {
+    /// Group, e.g. `locSrv`.
+    pub group: String,
+    /// Name, e.g. `extPosStdDev`.
+    pub name: String,
+    /// Value, typed per [`KNOWN_PARAMS`].
+    pub value: ParamValue,
+}
+
+impl ParamSetting {
+    /// `group.name`.
+    pub fn full_name(&self) -> String {
+        format!("{}.{}", self.group, self.name)
+    }
+}
+
+fn param_error(name: &str, reason: impl Into<String>) -> LinkError {
+    LinkError::Param { name: name.to_string(), reason: reason.into() }
+}
+
+/// Parses a parameter file: one TOML table per group, one key per parameter. Unknown
+/// groups or names, wrong types and out-of-range values are errors naming the key.
+pub fn parse_params(text: &str) -> Result<Vec<ParamSetting>, LinkError> {
+    let doc: BTreeMap<String, toml::Value> =
+        toml::from_str(text).map_err(|e| param_error("(file)", e.message().to_string()))?;
+    let mut out = Vec::new();
+    for (group, table) in &doc {
+        let toml::Value::Table(table) = table else {
+            return Err(param_error(group, "expected a table [group] of name = value"));
+        };
+        for (name, value) in table {
+            let full = format!("{group}.{name}");
+            let kind = KNOWN_PARAMS
+                .iter()
+                .find(|(g, n, _)| g == group && n == name)
+                .map(|(_, _, k)| *k)
+                .ok_or_else(|| {
+                    let in_group: Vec<&str> =
+                        KNOWN_PARAMS.iter().filter(|(g, ..)| g == group).map(|(_, n, _)| *n).collect();
+                    let hint = if in_group.is_empty() {
+                        format!("no known group `{group}`")
+                    } else {
+                        format!("known in `{group}`: {}", in_group.join(", "))
+                    };
+                    param_error(&full, format!("unknown Crazyflie parameter ({hint})"))
+                })?;
+            out.push(ParamSetting {
+                group: group.clone(),
+                name: name.clone(),
+                value: typed_value(&full, kind, value)?,
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn typed_value(full: &str, kind: ParamKind, value: &toml::Value) -> Result<ParamValue, LinkError> {
+    let int = || {
+        value.as_integer().ok_or_else(|| param_error(full, "expected an integer"))
+    };
+    let out_of_range = |v: i64| param_error(full, format!("{v} out of range for {kind:?}"));
+    Ok(match kind {
+        ParamKind::U8 => {
+            let v = int()?;
+            ParamValue::U8(u8::try_from(v).map_err(|_| out_of_range(v))?)
+        }
+        ParamKind::U16 => {
+            let v = int()?;
+            ParamValue::U16(u16::try_from(v).map_err(|_| out_of_range(v))?)
+        }
+        ParamKind::U32 => {
+            let v = int()?;
+            ParamValue::U32(u32::try_from(v).map_err(|_| out_of_range(v))?)
+        }
+        ParamKind::F32 => {
+            let v = value
+                .as_float()
+                .or_else(|| value.as_integer().map(|i| i as f64))
+                .ok_or_else(|| param_error(full, "expected a number"))?;
+            if !v.is_finite() {
+                return Err(param_error(full, "must be finite"));
+            }
+            ParamValue::F32(v as f32)
+        }
+    })
+}
+
+fn kind_of(value: ParamValue) -> ParamKind {
+    match value {
+        ParamValue::U8(_) => ParamKind::U8,
+        ParamValue::U16(_) => ParamKind::U16,
+        ParamValue::U32(_) => ParamKind::U32,
+        ParamValue::F32(_) => ParamKind::F32,
+    }
+}
+
+/// How a push went.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PushReport {
+    /// Parameters in the drone's TOC.
+    pub toc_size: u16,
+    /// Parameters written and confirmed.
+    pub written: Vec<String>,
+    /// Requests sent again after no reply.
+    pub retries: u32,
+}
+
+/// Timing of the push client.
+#[derive(Debug, Clone, Copy)]
+pub struct PushTiming {
+    /// Wait for a reply before resending, s.
+    pub reply_timeout_s: f64,
+    /// Sends of one request before giving up.
+    pub attempts: u32,
+}
+
+impl Default for PushTiming {
+    fn default() -> Self {
+        Self { reply_timeout_s: 0.05, attempts: 20 }
+    }
+}
+
+/// Sends `request` until `accept` picks a reply out of the incoming packets. `wait`
+/// lets time pass (sleeps, or advances a simulator) and returns the new time.
+fn exchange<T>(
+    link: &mut dyn Link,
+    wait: &mut dyn FnMut() -> f64,
+    request: &Packet,
+    what: &str,
+    timing: PushTiming,
+    retries: &mut u32,
+    accept: &mut dyn FnMut(&Decoded) -> Option<T>,
+) -> Result<T, LinkError> {
+    let bytes = request.to_bytes();
+    let mut now = wait();
+    for attempt in 0..timing.attempts {
+        if attempt > 0 {
+            *retries += 1;
+        }
+        link.send(now, &bytes)?;
+        let deadline = now + timing.reply_timeout_s;
+        while now < deadline {
+            now = wait();
+            for reply in link.receive(now)? {
+                if let Some(v) = Packet::decode(&reply).ok().as_ref().and_then(&mut *accept) {
+                    return Ok(v);
+                }
+            }
+        }
+    }
+    Err(LinkError::Timeout(what.to_string()))
+}
+
+/// Downloads the TOC and writes every setting, confirming each by its echo.
+pub fn push_params(
+    link: &mut dyn Link,
+    settings: &[ParamSetting],
+    wait: &mut dyn FnMut() -> f64,
+    timing: PushTiming,
+) -> Result<PushReport, LinkError> {
+    let mut report = PushReport::default();
+    let info = ParamToc::GetInfo.encode().map_err(|e| LinkError::Io(e.to_string()))?;
+    let count = exchange(link, wait, &info, "param TOC info", timing, &mut report.retries, &mut |d| {
+        match d {
+            Decoded::ParamToc(ParamToc::Info { count, .. }) => Some(*count),
+            _ => None,
+        }
+    })?;
+    report.toc_size = count;
+    let mut toc: BTreeMap<(String, String), (u16, u8)> = BTreeMap::new();
+    for id in 0..count {
+        let request = ParamToc::GetItem { id }.encode().map_err(|e| LinkError::Io(e.to_string()))?;
+        let item = exchange(link, wait, &request, "param TOC item", timing, &mut report.retries, &mut |d| {
+            match d {
+                Decoded::ParamToc(ParamToc::Item { id: got, type_byte, group, name }) if *got == id => {
+                    Some(Some((group.clone(), name.clone(), *type_byte)))
+                }
+                Decoded::ParamToc(ParamToc::NoSuchItem) => Some(None),
+                _ => None,
+            }
+        })?;
+        if let Some((group, name, type_byte)) = item {
+            toc.insert((group, name), (id, type_byte));
+        }
+    }
+    for s in settings {
+        let full = s.full_name();
+        let (id, type_byte) = *toc
+            .get(&(s.group.clone(), s.name.clone()))
+            .ok_or_else(|| param_error(&full, "not in this Crazyflie's parameter TOC"))?;
+        if ParamKind::from_type_byte(type_byte) != Some(kind_of(s.value)) {
+            return Err(param_error(
+                &full,
+                format!("the drone declares type byte {type_byte:#04x}, we send {:?}", kind_of(s.value)),
+            ));
+        }
+        if type_byte & 0x40 != 0 {
+            return Err(param_error(&full, "read-only on this Crazyflie"));
+        }
+        let request = crtp::param_write(id, s.value);
+        let expected = request.payload()[2..].to_vec();
+        exchange(link, wait, &request, &format!("write of {full}"), timing, &mut report.retries, &mut |d| {
+            match d {
+                Decoded::ParamWrite { id: got, value } if *got == id && *value == expected => Some(()),
+                _ => None,
+            }
+        })?;
+        report.written.push(full);
+    }
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::sitl::SitlLink;
+    use crate::sim::{RadioFaults, SimConfig, Sitl};
+    use std::sync::{Arc, Mutex};
+
+    #[test]
+    fn shipped_parameter_file_is_known_and_typed() {
+        let settings = parse_params(DEFAULT_PARAMS_TOML).expect("shipped file parses");
+        assert!(!settings.is_empty());
+        assert!(settings.iter().any(|s| s.full_name() == "locSrv.extPosStdDev"
+            && s.value == ParamValue::F32(0.01)));
+    }
+
+    #[test]
+    fn unknown_names_and_bad_values_are_clear_errors() {
+        let err = parse_params("[locSrv]\nextPosStdDv = 0.01\n").unwrap_err().to_string();
+        assert!(err.contains("locSrv.extPosStdDv") && err.contains("extPosStdDev"), "{err}");
+        let err = parse_params("[nosuch]\nx = 1\n").unwrap_err().to_string();
+        assert!(err.contains("no known group"), "{err}");
+        let err = parse_params("[flightmode]\nstabModeRoll = 300\n").unwrap_err().to_string();
+        assert!(err.contains("out of range"), "{err}");
+        let err = parse_params("[flightmode]\nstabModeRoll = 0.5\n").unwrap_err().to_string();
+        assert!(err.contains("integer"), "{err}");
+    }
+
+    #[test]
+    fn pushes_params_to_the_sitl_through_a_lossy_radio() {
+        let cfg = SimConfig {
+            radio: RadioFaults { loss_probability: 0.2, ..RadioFaults::default() },
+            ..SimConfig::default()
+        };
+        let sitl = Arc::new(Mutex::new(Sitl::new(cfg)));
+        let mut link = SitlLink::new(sitl.clone());
+        let mut t = 0.0;
+        let mut wait = || {
+            t += 0.001;
+            if let Ok(mut s) = sitl.lock() {
+                s.advance_to(t);
+            }
+            t
+        };
+        let settings = parse_params(DEFAULT_PARAMS_TOML).expect("parses");
+        let report = push_params(&mut link, &settings, &mut wait, PushTiming::default()).expect("push");
+        assert_eq!(report.written.len(), settings.len());
+        assert!(report.retries > 0, "a 20 % lossy radio needs retries");
+        assert!(report.toc_size >= 5);
+    }
+
+    #[test]
+    fn refuses_a_parameter_missing_from_the_drone() {
+        let sitl = Arc::new(Mutex::new(Sitl::new(SimConfig::ideal())));
+        let mut link = SitlLink::new(sitl.clone());
+        let mut t = 0.0;
+        let mut wait = || {
+            t += 0.001;
+            if let Ok(mut s) = sitl.lock() {
+                s.advance_to(t);
+            }
+            t
+        };
+        let settings = parse_params("[kalman]\nresetEstimation = 1\n").expect("known name");
+        let err = push_params(&mut link, &settings, &mut wait, PushTiming::default()).unwrap_err();
+        assert!(err.to_string().contains("not in this Crazyflie's parameter TOC"), "{err}");
+    }
+}
