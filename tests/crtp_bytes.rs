@@ -6,8 +6,7 @@
 //! would misread every command: these vectors are the contract.
 
 use groundstation::link::crtp::{
-    param_write, CrtpError, Decoded, ExtPose, ExtPosition, Packet, ParamToc, ParamValue,
-    Setpoint,
+    param_write, CrtpError, Decoded, ExtPose, ExtPosition, Packet, ParamToc, ParamValue, Setpoint,
 };
 use proptest::prelude::*;
 
@@ -145,7 +144,10 @@ fn param_write_and_toc_requests_follow_param_logic() {
     // Port 2 channel 0: CMD_GET_INFO_V2 = 3, CMD_GET_ITEM_V2 = 2 + u16 id.
     let info = ParamToc::GetInfo.encode().expect("fits").to_bytes();
     assert_eq!(info, vec![0x20, 3]);
-    let item = ParamToc::GetItem { id: 0x0201 }.encode().expect("fits").to_bytes();
+    let item = ParamToc::GetItem { id: 0x0201 }
+        .encode()
+        .expect("fits")
+        .to_bytes();
     assert_eq!(item, vec![0x20, 2, 0x01, 0x02]);
     assert_eq!(
         Packet::decode(&item),
@@ -217,10 +219,7 @@ fn malformed_packets_are_errors() {
     .encode()
     .to_bytes();
     nan[2..6].copy_from_slice(&f32::NAN.to_le_bytes());
-    assert!(matches!(
-        Packet::decode(&nan),
-        Err(CrtpError::NonFinite(_))
-    ));
+    assert!(matches!(Packet::decode(&nan), Err(CrtpError::NonFinite(_))));
     assert!(Packet::new(16, 0, vec![]).is_err());
     assert!(Packet::new(0, 4, vec![]).is_err());
     assert!(Packet::new(0, 0, vec![0; 31]).is_err());
@@ -230,7 +229,10 @@ fn malformed_packets_are_errors() {
 fn unknown_ports_pass_through_as_other() {
     match Packet::decode(&[0x51, 1, 2, 3]) {
         Ok(Decoded::Other(p)) => {
-            assert_eq!((p.port(), p.channel(), p.payload()), (5, 1, &[1u8, 2, 3][..]));
+            assert_eq!(
+                (p.port(), p.channel(), p.payload()),
+                (5, 1, &[1u8, 2, 3][..])
+            );
         }
         other => panic!("unexpected {other:?}"),
     }

@@ -8,8 +8,8 @@
 
 use groundstation::link::crtp::Setpoint;
 use groundstation::sim::{
-    MocapFaults, QuadParams, RadioFaults, SimConfig, Sitl, TimeWindow, WatchdogLevel,
-    GRAVITY_M_S2, WRONG_OBJECT_NAME,
+    MocapFaults, QuadParams, RadioFaults, SimConfig, Sitl, TimeWindow, WatchdogLevel, GRAVITY_M_S2,
+    WRONG_OBJECT_NAME,
 };
 
 /// Setpoint period of the paper's ground station (100 Hz).
@@ -48,8 +48,16 @@ fn hover_command_holds_altitude() {
         Setpoint::rate_thrust_from_body_rates([0.0; 3], hover)
     });
     let s = sim.truth();
-    assert!((s.position_m.z - 1.0).abs() < 0.01, "z = {}", s.position_m.z);
-    assert!(s.position_m.xy().norm() < 1e-6, "drifted {:?}", s.position_m);
+    assert!(
+        (s.position_m.z - 1.0).abs() < 0.01,
+        "z = {}",
+        s.position_m.z
+    );
+    assert!(
+        s.position_m.xy().norm() < 1e-6,
+        "drifted {:?}",
+        s.position_m
+    );
     assert!(s.velocity_m_s.norm() < 0.01);
     assert!(!sim.crashed());
     let pwm = sim.firmware().motor_pwm;
@@ -64,7 +72,11 @@ fn more_than_hover_thrust_takes_off_from_the_floor() {
     fly(&mut sim, 1.0, |_| {
         Setpoint::rate_thrust_from_body_rates([0.0; 3], climb)
     });
-    assert!(sim.truth().position_m.z > 0.3, "z = {}", sim.truth().position_m.z);
+    assert!(
+        sim.truth().position_m.z > 0.3,
+        "z = {}",
+        sim.truth().position_m.z
+    );
     assert!(sim.truth().velocity_m_s.z > 0.5);
 }
 
@@ -188,7 +200,10 @@ fn watchdog_levels_out_after_half_a_second_and_cuts_after_two() {
     assert_eq!(sim.firmware().watchdog, WatchdogLevel::LevelOut);
     // The firmware's attitude PI (kp 6, ki 3) levels out with some overshoot.
     let tilt = sim.truth().tilt_rad();
-    assert!(tilt < 0.1 * tilt_at_level_out, "levelled to {tilt} from {tilt_at_level_out}");
+    assert!(
+        tilt < 0.1 * tilt_at_level_out,
+        "levelled to {tilt} from {tilt_at_level_out}"
+    );
     assert!(sim.truth().body_rates_rad_s.norm() < 0.05);
     // Thrust kept: the mean motor command is still the hover command.
     let pwm = sim.firmware().motor_pwm;
@@ -207,7 +222,10 @@ fn watchdog_levels_out_after_half_a_second_and_cuts_after_two() {
     assert_eq!(sim.firmware().motor_pwm, [0; 4]);
     assert!(sim.firmware().locked);
     let z = sim.truth().position_m.z;
-    assert!(z == 0.0 || sim.truth().velocity_m_s.z < -1.0, "falling after the cut");
+    assert!(
+        z == 0.0 || sim.truth().velocity_m_s.z < -1.0,
+        "falling after the cut"
+    );
 }
 
 #[test]
@@ -260,7 +278,10 @@ fn legacy_thrust_stays_locked_until_a_zero_thrust_packet() {
     assert_eq!(sim.firmware().motor_pwm, [0; 4]);
     fly(&mut sim, 0.18, |_| rpyt(65_000));
     let pwm = sim.firmware().motor_pwm;
-    assert!(pwm.iter().all(|&m| m.abs_diff(60_000) < 200), "motors {pwm:?}");
+    assert!(
+        pwm.iter().all(|&m| m.abs_diff(60_000) < 200),
+        "motors {pwm:?}"
+    );
 }
 
 #[test]

@@ -196,13 +196,11 @@ fn parse_object(index: usize, body: &[u8]) -> Result<ViconObject, ViconError> {
 }
 
 fn take<'a>(bytes: &'a [u8], at: &mut usize, n: usize) -> Result<&'a [u8], ViconError> {
-    let out = bytes
-        .get(*at..*at + n)
-        .ok_or(ViconError::Truncated {
-            offset: *at,
-            needed: n,
-            len: bytes.len(),
-        })?;
+    let out = bytes.get(*at..*at + n).ok_or(ViconError::Truncated {
+        offset: *at,
+        needed: n,
+        len: bytes.len(),
+    })?;
     *at += n;
     Ok(out)
 }

@@ -215,7 +215,8 @@ impl Command {
         let same = |a: AxisMode, b: AxisMode| {
             matches!(
                 (a, b),
-                (AxisMode::Abs(_), AxisMode::Abs(_)) | (AxisMode::Velocity(_), AxisMode::Velocity(_))
+                (AxisMode::Abs(_), AxisMode::Abs(_))
+                    | (AxisMode::Velocity(_), AxisMode::Velocity(_))
             )
         };
         same(self.roll, other.roll) && same(self.pitch, other.pitch) && same(self.yaw, other.yaw)
@@ -409,7 +410,10 @@ impl Firmware {
             // Replies travelling the wrong way are ignored.
             _ => return Vec::new(),
         };
-        reply.encode().map(|p| vec![p.to_bytes()]).unwrap_or_default()
+        reply
+            .encode()
+            .map(|p| vec![p.to_bytes()])
+            .unwrap_or_default()
     }
 
     /// One 500 Hz control step at `now_s` with the true `body`; returns motor commands.
@@ -488,12 +492,8 @@ impl Firmware {
         }
         let mut out = [0.0; 3];
         for axis in 0..3 {
-            out[axis] = saturate_i16(self.rate_pid[axis].update(
-                rate_desired[axis],
-                gyro[axis],
-                dt,
-                false,
-            ));
+            out[axis] =
+                saturate_i16(self.rate_pid[axis].update(rate_desired[axis], gyro[axis], dt, false));
         }
         // `control->yaw = -control->yaw` (`controller_pid.c`).
         let (c_roll, c_pitch, c_yaw) = (out[0], out[1], -out[2]);
@@ -508,9 +508,14 @@ impl Firmware {
 
     /// `controllerPidReinitialize`: reset the PIDs to the current attitude.
     fn reinitialize(&mut self, att: &[f64; 3]) {
-        for axis in 0..3 {
-            self.attitude_pid[axis].reset(att[axis]);
-            self.rate_pid[axis].reset(0.0);
+        for ((attitude, rate), actual) in self
+            .attitude_pid
+            .iter_mut()
+            .zip(self.rate_pid.iter_mut())
+            .zip(att)
+        {
+            attitude.reset(*actual);
+            rate.reset(0.0);
         }
     }
 }
@@ -608,11 +613,17 @@ mod tests {
             Packet::decode(&reply[0]),
             Ok(Decoded::ParamToc(ParamToc::Info { count: 7, .. }))
         ));
-        let get = ParamToc::GetItem { id: 1 }.encode().expect("fits").to_bytes();
+        let get = ParamToc::GetItem { id: 1 }
+            .encode()
+            .expect("fits")
+            .to_bytes();
         let reply = fw.receive(0.0, &get);
         match Packet::decode(&reply[0]) {
             Ok(Decoded::ParamToc(ParamToc::Item { group, name, .. })) => {
-                assert_eq!((group.as_str(), name.as_str()), ("flightmode", "stabModePitch"));
+                assert_eq!(
+                    (group.as_str(), name.as_str()),
+                    ("flightmode", "stabModePitch")
+                );
             }
             other => panic!("unexpected {other:?}"),
         }

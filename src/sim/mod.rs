@@ -129,7 +129,8 @@ impl SimConfig {
         self.quad.validate()?;
         self.mocap.validate()?;
         self.radio.validate()?;
-        if !self.initial_position_m.iter().all(|v| v.is_finite()) || self.initial_position_m[2] < 0.0
+        if !self.initial_position_m.iter().all(|v| v.is_finite())
+            || self.initial_position_m[2] < 0.0
         {
             return Err(SimError::Config("initial_position_m".into()));
         }
@@ -233,7 +234,7 @@ impl Sitl {
                 self.downlink.send(t, reply);
             }
         }
-        if self.steps % STEPS_PER_CONTROL == 0 {
+        if self.steps.is_multiple_of(STEPS_PER_CONTROL) {
             let pwm = self.firmware.control_step(t, &self.body.state);
             let per_unit = self.cfg.quad.max_motor_thrust_n / f64::from(u16::MAX);
             self.motor_cmd_n = pwm.map(|m| f64::from(m) * per_unit);
@@ -242,10 +243,7 @@ impl Sitl {
             // A crashed Crazyflie's supervisor detects the tumble and stops the motors.
             self.motor_cmd_n = [0.0; 4];
         }
-        let wind = self
-            .cfg
-            .wind
-            .map_or_else(Vector3::zeros, |g| g.force_at(t));
+        let wind = self.cfg.wind.map_or_else(Vector3::zeros, |g| g.force_at(t));
         let dt = 1.0 / PHYSICS_RATE_HZ;
         self.body.step(dt, &self.motor_cmd_n, &wind);
         self.battery

@@ -164,8 +164,7 @@ impl BodyState {
     pub fn kinetic_energy_j(&self, quad: &QuadParams) -> f64 {
         let i = Vector3::from(quad.inertia_kg_m2);
         let w = self.body_rates_rad_s;
-        0.5 * quad.mass_kg * self.velocity_m_s.norm_squared()
-            + 0.5 * (i.component_mul(&w)).dot(&w)
+        0.5 * quad.mass_kg * self.velocity_m_s.norm_squared() + 0.5 * (i.component_mul(&w)).dot(&w)
     }
 
     /// Writes the state as little-endian f64 bytes (13 values), for bit-exact comparisons.
@@ -422,7 +421,9 @@ mod tests {
         let end = tumbling(1e-3, 2.0);
         let rot = |b: &QuadBody| {
             let i = Vector3::from(b.params.inertia_kg_m2);
-            0.5 * i.component_mul(&b.state.body_rates_rad_s).dot(&b.state.body_rates_rad_s)
+            0.5 * i
+                .component_mul(&b.state.body_rates_rad_s)
+                .dot(&b.state.body_rates_rad_s)
         };
         let (e0, e1) = (rot(&start), rot(&end));
         assert!((e1 - e0).abs() < 1e-6 * e0, "energy {e0} -> {e1}");
@@ -443,12 +444,18 @@ mod tests {
         };
         let (e1, e2) = (err(4e-3), err(2e-3));
         let order = (e1 / e2).log2();
-        assert!((3.5..4.6).contains(&order), "observed order {order} ({e1}, {e2})");
+        assert!(
+            (3.5..4.6).contains(&order),
+            "observed order {order} ({e1}, {e2})"
+        );
     }
 
     #[test]
     fn resting_on_the_floor_with_motors_off_stays_put_and_uncrashed() {
-        let mut body = QuadBody::new(QuadParams::default(), BodyState::at_rest(Vector3::zeros(), 1.0));
+        let mut body = QuadBody::new(
+            QuadParams::default(),
+            BodyState::at_rest(Vector3::zeros(), 1.0),
+        );
         for _ in 0..1000 {
             body.step(1e-3, &[0.0; 4], &Vector3::zeros());
         }
