@@ -58,10 +58,14 @@ pub struct QuadParams {
     pub battery_resistance_ohm: f64,
 }
 
-/// Motor lag. RotorPy's 0.072 s (chosen there for a 100 Hz loop) makes the firmware's own
-/// 500 Hz rate PID (kp 250, kd 2.5, tuned on hardware) oscillate; 0.02 s keeps it well
-/// damped, as it is in flight, and lies in the 15–30 ms range reported for brushed 7 mm
-/// motors with 45 mm propellers. `tests/sim_dynamics.rs` checks the rate step response.
+/// Motor lag. Measured in this SITL with the firmware's own 500 Hz rate PID (kp 250,
+/// ki 500, kd 2.5, tuned on hardware), a 2 rad/s roll-rate step at hover thrust peaks at
+/// +3 % (τ = 5 ms), +8 % (20 ms), +16 % (30 ms), +28 % (50 ms) and +37 % with ringing for
+/// RotorPy's 72 ms (chosen there for a 100 Hz loop). Bitcraze's tuning gives a crisp,
+/// barely overshooting rate response in flight, which rules out the slow end; 20 ms lies
+/// in the 15–30 ms range reported for brushed 7 mm motors with 45 mm propellers.
+/// `tests/sim_dynamics.rs` (`rate_loop_tracks_a_roll_rate_step_with_small_overshoot`)
+/// pins the resulting response.
 pub const DEFAULT_MOTOR_TIME_CONSTANT_S: f64 = 0.02;
 
 impl Default for QuadParams {
