@@ -98,6 +98,9 @@ pub struct ReferenceConfig {
     pub approach_tau_s: f64,
     /// Climb and descent speed limit of take-off and landing, m/s. Default 0.4.
     pub vertical_speed_m_s: f64,
+    /// Reactive mode: how far ahead along the velocity the policy is read, s (about the
+    /// velocity loop's time constant 1/kv). Default 0.2.
+    pub reactive_lookahead_s: f64,
 }
 
 impl Default for ReferenceConfig {
@@ -111,6 +114,7 @@ impl Default for ReferenceConfig {
             goal_snap_m: 0.03,
             approach_tau_s: 1.0,
             vertical_speed_m_s: 0.4,
+            reactive_lookahead_s: 0.2,
         }
     }
 }
@@ -152,7 +156,8 @@ pub struct FailsafeConfig {
     /// Clearance to the true geometry below which the vehicle brakes, added to the robot
     /// radius, m. Default 0.01.
     pub clearance_margin_m: f64,
-    /// Battery voltage below which the vehicle lands, V. Default 3.0.
+    /// Battery voltage under load below which the vehicle lands, V. Default 3.2 (the
+    /// firmware power management's low-battery level).
     pub low_battery_v: f64,
     /// How long the voltage must stay low before landing, s. Default 1.0.
     pub low_battery_for_s: f64,
@@ -171,7 +176,7 @@ impl Default for FailsafeConfig {
             jump_slack_m: 0.05,
             outside_tolerance_m: 0.03,
             clearance_margin_m: 0.01,
-            low_battery_v: 3.0,
+            low_battery_v: 3.2,
             low_battery_for_s: 1.0,
             link_lost_after_s: 0.5,
             brake_hover_s: 3.0,
@@ -291,6 +296,7 @@ impl ControlConfig {
             ("controller.min_thrust_n", c.min_thrust_n),
             ("reference.smoothing_window_m", r.smoothing_window_m),
             ("estimator.assumed_latency_s", e.assumed_latency_s),
+            ("reference.reactive_lookahead_s", r.reactive_lookahead_s),
             ("failsafe.jump_slack_m", f.jump_slack_m),
             ("failsafe.outside_tolerance_m", f.outside_tolerance_m),
             ("failsafe.clearance_margin_m", f.clearance_margin_m),

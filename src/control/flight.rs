@@ -676,8 +676,11 @@ impl Pilot {
                     ReferenceMode::Trajectory => self.trajectory_reference(now, field, room),
                     ReferenceMode::Reactive => {
                         let (h, v) = (self.mission.height_m, self.mission.max_speed_m_s);
-                        let reactive = self.reactive.get_or_insert_with(|| Reactive::new(goal, h, v));
-                        reactive.sample(field, xy, dt, &self.config.reference)
+                        let tol = self.config.failsafe.outside_tolerance_m;
+                        let reactive =
+                            self.reactive.get_or_insert_with(|| Reactive::new(goal, h, v, tol));
+                        let v = [estimate.velocity_m_s[0], estimate.velocity_m_s[1]];
+                        reactive.sample(field, xy, v, dt, &self.config.reference)
                     }
                 };
                 match result {

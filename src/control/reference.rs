@@ -326,45 +326,98 @@ fn speed_profile(points: &[Point2], ds: f64, max_speed: f64, config: &ReferenceC
     v
 }
 
-/// Reactive velocity reference: the policy direction at the current position.
+/// Directions probed around a point just outside the field to find the free space.
+const RING_DIRECTIONS: usize = 16;
+/// How far beyond the reported distance the ring is probed, m.
+const RING_SLACK_M: f64 = 0.005;
+
+/// The nearest probed point of the free space around `p`, which lies `distance_m`
+/// outside it.
+fn nearest_inside(field: &dyn NavigationField, p: Point2, distance_m: f64) -> Option<(Point2, Vector2<f64>)> {
+    let r = distance_m + RING_SLACK_M;
+    (0..RING_DIRECTIONS)
+        .filter_map(|k| {
+            let a = std::f64::consts::TAU * k as f64 / RING_DIRECTIONS as f64;
+            let q = [p[0] + r * a.cos(), p[1] + r * a.sin()];
+            match field.query(q) {
+                FieldQuery::Inside { policy, .. } => {
+                    let u = Vector2::from(policy);
+                    (u.norm() > MIN_POLICY_NORM).then(|| (q, u / u.norm()))
+                }
+                FieldQuery::Outside { .. } => None,
+            }
+        })
+        .next()
+}
+
+/// Reactive velocity reference: the policy direction at the current position, at a
+/// speed shaped by the distance to the goal and rate-limited by the acceleration limit.
+///
+/// A vehicle that strays just outside the planned free space (by at most the failsafe
+/// tolerance, as tracking error along a boundary the policy is tangent to can make it)
+/// follows the policy of the nearest free point, bent halfway back inwards.
 #[derive(Debug, Clone)]
 pub struct Reactive {
     goal: Point2,
     height_m: f64,
     max_speed_m_s: f64,
+    outside_tolerance_m: f64,
     last_velocity: Vector2<f64>,
 }
 
 impl Reactive {
     /// Starts at rest.
-    pub fn new(goal: Point2, height_m: f64, max_speed_m_s: f64) -> Self {
-        Self { goal, height_m, max_speed_m_s, last_velocity: Vector2::zeros() }
+    pub fn new(goal: Point2, height_m: f64, max_speed_m_s: f64, outside_tolerance_m: f64) -> Self {
+        Self { goal, height_m, max_speed_m_s, outside_tolerance_m, last_velocity: Vector2::zeros() }
+    }
+
+    fn direction(&self, field: &dyn NavigationField, p: Point2) -> Result<Vector2<f64>, ControlError> {
+        match field.query(p) {
+            FieldQuery::Outside { distance_m } if distance_m <= self.outside_tolerance_m => {
+                let (q, u) = nearest_inside(field, p, distance_m)
+                    .ok_or(ControlError::LeftField { at: p, distance_m })?;
+                let back = Vector2::from(q) - Vector2::from(p);
+                let v = u + back / back.norm();
+                Ok(if v.norm() > MIN_POLICY_NORM { v / v.norm() } else { back / back.norm() })
+            }
+            _ => policy_direction(field, p),
+        }
     }
 
     /// The reference for a vehicle at `position_xy`, `dt_s` after the previous call.
     /// Errors when the position is outside the field or at a critical point.
+    ///
+    /// The policy is read `config.reactive_lookahead_s` ahead along `velocity_xy`: where
+    /// the velocity loop's lag will have carried the vehicle by the time it responds.
     pub fn sample(
         &mut self,
         field: &dyn NavigationField,
         position_xy: Point2,
+        velocity_xy: [f64; 2],
         dt_s: f64,
         config: &ReferenceConfig,
     ) -> Result<RefPoint, ControlError> {
         let p = Vector2::from(position_xy);
         let to_goal = Vector2::from(self.goal) - p;
         let d = to_goal.norm();
-        let direction = if d <= config.goal_snap_m {
+        let ahead = p + Vector2::from(velocity_xy) * config.reactive_lookahead_s;
+        let direction = if d <= config.goal_snap_m.max((ahead - p).norm()) {
             if d > 0.0 { to_goal / d } else { Vector2::zeros() }
         } else {
-            policy_direction(field, position_xy)?
+            self.direction(field, [ahead.x, ahead.y])?
         };
-        let speed = self.max_speed_m_s.min(d / config.approach_tau_s);
-        let wanted = direction * speed;
-        let dv = wanted - self.last_velocity;
+        // The speed is rate-limited; the direction follows the policy at once (a lagging
+        // direction would carry the vehicle into the obstacles the policy turns it from).
+        let wanted_speed = self.max_speed_m_s.min(d / config.approach_tau_s);
+        let last_speed = self.last_velocity.norm();
         let max_dv = config.max_accel_m_s2 * dt_s.max(0.0);
-        let step = if dv.norm() > max_dv { dv * (max_dv / dv.norm()) } else { dv };
-        let velocity = self.last_velocity + step;
-        let accel = if dt_s > 0.0 { step / dt_s } else { Vector2::zeros() };
+        let speed = wanted_speed.clamp(last_speed - max_dv, last_speed + max_dv).max(0.0);
+        let velocity = direction * speed;
+        let mut accel = if dt_s > 0.0 { (velocity - self.last_velocity) / dt_s } else { Vector2::zeros() };
+        let max_accel = config.max_accel_m_s2 + config.max_lateral_accel_m_s2;
+        if accel.norm() > max_accel {
+            accel *= max_accel / accel.norm();
+        }
         self.last_velocity = velocity;
         Ok(RefPoint {
             position_m: [p.x, p.y, self.height_m],
@@ -494,21 +547,42 @@ mod tests {
     fn reactive_reference_slows_into_the_goal_and_is_rate_limited() {
         let config = ReferenceConfig::default();
         let goal = [1.0, 0.0];
-        let mut reactive = Reactive::new(goal, 1.0, 0.5);
+        let mut reactive = Reactive::new(goal, 1.0, 0.5, 0.03);
         let field = Cone { goal };
-        let first = reactive.sample(&field, [-1.0, 0.0], 0.01, &config).expect("inside");
+        let first = reactive.sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config).expect("inside");
         assert!((first.velocity_m_s[0] - 0.008).abs() < 1e-12, "{first:?}");
         for _ in 0..200 {
-            reactive.sample(&field, [-1.0, 0.0], 0.01, &config).expect("inside");
+            reactive.sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config).expect("inside");
         }
-        let cruise = reactive.sample(&field, [-1.0, 0.0], 0.01, &config).expect("inside");
+        let cruise = reactive.sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config).expect("inside");
         assert!((cruise.velocity_m_s[0] - 0.5).abs() < 1e-9);
-        let mut near = Reactive::new(goal, 1.0, 0.5);
+        let mut near = Reactive::new(goal, 1.0, 0.5, 0.03);
         for _ in 0..300 {
-            near.sample(&field, [0.9, 0.0], 0.01, &config).expect("inside");
+            near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config).expect("inside");
         }
-        let slow = near.sample(&field, [0.9, 0.0], 0.01, &config).expect("inside");
+        let slow = near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config).expect("inside");
         assert!((slow.velocity_m_s[0] - 0.1).abs() < 1e-6, "{slow:?}");
+    }
+
+    #[test]
+    fn reactive_reference_steers_back_from_just_outside() {
+        // Free space: x < 0. The policy runs along the boundary (+y).
+        struct HalfPlane;
+        impl NavigationField for HalfPlane {
+            fn query(&self, p: Point2) -> FieldQuery {
+                if p[0] > 0.0 {
+                    FieldQuery::Outside { distance_m: p[0] }
+                } else {
+                    FieldQuery::Inside { value: 0.0, grad_value: [0.0, -1.0], policy: [0.0, 1.0] }
+                }
+            }
+        }
+        let config = ReferenceConfig::default();
+        let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
+        let r = reactive.sample(&HalfPlane, [0.02, 0.0], [0.0; 2], 0.01, &config).expect("within tolerance");
+        assert!(r.velocity_m_s[0] < 0.0 && r.velocity_m_s[1] > 0.0, "{r:?}");
+        let err = reactive.sample(&HalfPlane, [0.05, 0.0], [0.0; 2], 0.01, &config).unwrap_err();
+        assert!(matches!(err, ControlError::LeftField { .. }));
     }
 
     #[test]

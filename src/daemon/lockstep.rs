@@ -1,0 +1,135 @@
+//! The synchronous lock-step runner: the SITL in process, advanced exactly one control
+//! period per tick, no tokio, no wall clock. The same [`Pilot`] as the paced daemon.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use super::record::{tick_records, Record, TruthSample};
+use super::summary::SummaryBuilder;
+use super::{poses_from_sim, FlightPlan, FlightSummary, FlyError};
+use crate::control::{FlightPhase, Pilot, TickInput, TickOutput};
+use crate::field::NavigationField;
+use crate::link::params::{push_params, PushTiming};
+use crate::link::sitl::SitlLink;
+use crate::link::Link;
+use crate::mocap::MocapPose;
+use crate::scene::ClearanceMap;
+use crate::sim::Sitl;
+
+/// Simulated time stepped while waiting for parameter replies, s.
+const PARAM_WAIT_STEP_S: f64 = 0.001;
+/// Ticks run after the flight is done, so the simulator shows where it ended, s.
+const AFTER_DONE_S: f64 = 0.5;
+
+/// Optional observers and fault injectors of a lock-step run.
+#[derive(Default)]
+pub struct LockstepHooks<'a> {
+    /// Sees every record.
+    pub on_record: Option<&'a mut dyn FnMut(&Record)>,
+    /// May change the poses before the pilot sees them (fault injection in tests).
+    pub tamper_mocap: Option<&'a mut dyn FnMut(f64, &mut Vec<MocapPose>)>,
+    /// Sees the simulator and the tick output after each tick.
+    pub on_tick: Option<&'a mut dyn FnMut(&Sitl, &TickOutput)>,
+    /// Operator asks to land at this time, s.
+    pub stop_at_s: Option<f64>,
+}
+
+fn lock(sitl: &Mutex<Sitl>) -> MutexGuard<'_, Sitl> {
+    sitl.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Flies `plan` in the SITL, lock-step, and summarizes it.
+pub fn fly_sitl_fast(
+    plan: &FlightPlan,
+    field: &dyn NavigationField,
+    room: &dyn ClearanceMap,
+) -> Result<FlightSummary, FlyError> {
+    run_lockstep(plan, field, room, LockstepHooks::default())
+}
+
+/// [`fly_sitl_fast`] with hooks.
+pub fn run_lockstep(
+    plan: &FlightPlan,
+    field: &dyn NavigationField,
+    room: &dyn ClearanceMap,
+    mut hooks: LockstepHooks<'_>,
+) -> Result<FlightSummary, FlyError> {
+    plan.sim.validate()?;
+    let mut pilot = Pilot::new(plan.control.clone(), plan.mission)?;
+    let sitl = Arc::new(Mutex::new(Sitl::new(plan.sim.clone())));
+    let mut link = SitlLink::new(sitl.clone());
+    if !plan.params.is_empty() {
+        let mut wait = || {
+            let mut s = lock(&sitl);
+            let t = s.time_s() + PARAM_WAIT_STEP_S;
+            s.advance_to(t);
+            t
+        };
+        push_params(&mut link, &plan.params, &mut wait, PushTiming::default())?;
+    }
+    let t_start = lock(&sitl).time_s();
+    let dt = 1.0 / plan.control.phases.control_rate_hz;
+    let mut summary = SummaryBuilder::new(plan.mission.goal, plan.mission.mode);
+    let mut on_record = hooks.on_record.take();
+    let recording = on_record.is_some();
+    let mut emit = |r: Record| {
+        if let Some(f) = on_record.as_mut() {
+            f(&r);
+        }
+    };
+    let mut done_at: Option<f64> = None;
+    let mut k: u64 = 0;
+    loop {
+        let now = t_start + k as f64 * dt;
+        k += 1;
+        let (frames, truth, crashed) = {
+            let mut s = lock(&sitl);
+            s.advance_to(now);
+            (s.poll_mocap(), *s.truth(), s.crashed())
+        };
+        let mut poses = poses_from_sim(&frames, &plan.mocap_object);
+        if let Some(tamper) = hooks.tamper_mocap.as_mut() {
+            tamper(now, &mut poses);
+        }
+        summary.poses_received(now, poses.len(), pilot.phase().is_airborne());
+        for pose in &poses {
+            emit(Record::MocapRaw { t_s: now, pose: *pose });
+        }
+        // Drone → ground traffic (parameter echoes) carries nothing for the pilot.
+        link.receive(now)?;
+        let stats = link.stats(now);
+        let input = TickInput {
+            now_s: now,
+            poses: &poses,
+            battery_v: stats.battery_v,
+            link_silent_s: stats.silent_s,
+            stop_requested: hooks.stop_at_s.is_some_and(|t| now >= t),
+        };
+        let out = pilot.tick(&input, field, room);
+        let bytes = out.setpoint.encode().to_bytes();
+        link.send(now, &bytes)?;
+        summary.tick(&out, Some((truth.position_m.into(), crashed)), room);
+        if recording {
+            for r in tick_records(now, &out, &bytes) {
+                emit(r);
+            }
+            emit(Record::Truth { t_s: now, truth: TruthSample::from_body(&truth, crashed) });
+            if let Some(v) = stats.battery_v {
+                emit(Record::Battery { t_s: now, voltage_v: v });
+            }
+            emit(Record::Link { t_s: now, stats });
+        }
+        if let Some(f) = hooks.on_tick.as_mut() {
+            f(&lock(&sitl), &out);
+        }
+        if out.phase == FlightPhase::Done && done_at.is_none() {
+            done_at = Some(now);
+        }
+        let finished = done_at.is_some_and(|d| now - d >= AFTER_DONE_S);
+        if finished || now - t_start > plan.max_duration_s {
+            let end_stats = link.stats(now);
+            let mut result = summary.finish(now, end_stats, None);
+            result.crashed = Some(lock(&sitl).crashed());
+            return Ok(result);
+        }
+    }
+}

@@ -1,0 +1,175 @@
+//! Flight orchestration: wires the simulator or the real world (mocap source, link) to
+//! the synchronous flight stack in [`crate::control`].
+//!
+//! Two runners share the same [`crate::control::Pilot`]:
+//! * [`run_lockstep`] / [`fly_sitl_fast`]: no tokio, the SITL in process, advanced tick
+//!   by tick as fast as the CPU allows (tests, `fly --fast`);
+//! * [`fly`]: the tokio daemon, paced in real time — a mocap task (SITL or Vicon UDP),
+//!   the 100 Hz control loop (interval with a missed-tick policy, jitter measured), a
+//!   link task (SITL, UDP or Crazyradio), Ctrl-C handling, ≈1 Hz status lines on stderr,
+//!   and a [`tokio::sync::broadcast`] stream of [`Record`]s for a recorder.
+//!
+//! Both end with a [`FlightSummary`].
+
+mod lockstep;
+mod paced;
+mod record;
+mod summary;
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+pub use lockstep::{fly_sitl_fast, run_lockstep, LockstepHooks};
+pub use paced::{fly, Endpoints};
+pub use record::{FieldSample, Record, TruthSample};
+pub use summary::{FlightSummary, JitterSummary, MocapSummary};
+
+use crate::control::{ControlConfig, ControlError, Mission, ReferenceMode};
+use crate::link::params::ParamSetting;
+use crate::link::LinkError;
+use crate::mocap::{MocapError, MocapPose};
+use crate::scene::Point2;
+use crate::sim::{MocapFrame, SimConfig, SimError};
+
+/// Default name of the tracked object.
+pub const DEFAULT_MOCAP_OBJECT: &str = "cf1";
+
+/// What can stop a flight from being flown.
+#[derive(Debug, Error)]
+pub enum FlyError {
+    /// Bad control configuration or mission.
+    #[error(transparent)]
+    Control(#[from] ControlError),
+    /// The link failed.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// The mocap source failed.
+    #[error(transparent)]
+    Mocap(#[from] MocapError),
+    /// The simulator refused its configuration.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// Anything else (task failure, summary file).
+    #[error("{0}")]
+    Other(String),
+}
+
+/// Everything a flight needs besides the field and the room.
+#[derive(Debug, Clone)]
+pub struct FlightPlan {
+    /// Goal, height, speed, radius, mode.
+    pub mission: Mission,
+    /// Controller, reference, estimator, failsafe and phase settings.
+    pub control: ControlConfig,
+    /// The simulator (SITL links): start position, faults, seed.
+    pub sim: SimConfig,
+    /// Parameters pushed on connect (`firmware-config/params.toml`).
+    pub params: Vec<ParamSetting>,
+    /// Name of the tracked object in the mocap stream.
+    pub mocap_object: String,
+    /// Give up after this long on the flight clock, s.
+    pub max_duration_s: f64,
+}
+
+impl FlightPlan {
+    /// A plan with default configuration, the simulator's drone on the floor at `start`.
+    pub fn new(mission: Mission, start: Point2) -> Self {
+        Self {
+            mission,
+            control: ControlConfig::default(),
+            sim: SimConfig { initial_position_m: [start[0], start[1], 0.0], ..SimConfig::default() },
+            params: Vec::new(),
+            mocap_object: DEFAULT_MOCAP_OBJECT.to_string(),
+            max_duration_s: 180.0,
+        }
+    }
+}
+
+/// The options of `groundstation fly`, for the CLI to flatten into its own parser.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FlyOptions {
+    /// Scene name (in scenes/) or path to a scene file.
+    #[arg(long)]
+    pub scene: String,
+    /// How the reference is made from the field.
+    #[arg(long, value_enum, default_value_t = ReferenceMode::Trajectory)]
+    pub mode: ReferenceMode,
+    /// Link: `sitl` (default), `udp://HOST:PORT` or `radio://DONGLE/CHANNEL/RATE/ADDRESS`.
+    #[arg(long)]
+    pub uri: Option<String>,
+    /// Mocap: `vicon://BIND:PORT` (default: the SITL's own mocap).
+    #[arg(long)]
+    pub mocap: Option<String>,
+    /// Start position `x,y` (m) of the simulated drone (default: the scene's).
+    #[arg(long, value_parser = parse_point)]
+    pub start: Option<Point2>,
+    /// Run the SITL lock-step, as fast as possible (SITL link only).
+    #[arg(long)]
+    pub fast: bool,
+    /// Seed of the simulator's faults.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also write the summary as JSON here.
+    #[arg(long)]
+    pub summary_json: Option<PathBuf>,
+    /// Controller configuration TOML (default: built-in defaults, see config/control.toml).
+    #[arg(long)]
+    pub control_config: Option<PathBuf>,
+    /// Parameter file pushed on connect (default: the shipped firmware-config/params.toml).
+    #[arg(long)]
+    pub params: Option<PathBuf>,
+    /// Name of the tracked object in the Vicon stream.
+    #[arg(long, default_value = DEFAULT_MOCAP_OBJECT)]
+    pub mocap_object: String,
+}
+
+/// Parses `x,y` in metres.
+pub fn parse_point(text: &str) -> Result<Point2, String> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let bad = || format!("expected x,y in metres, got {text:?}");
+    if parts.len() != 2 {
+        return Err(bad());
+    }
+    let x: f64 = parts[0].parse().map_err(|_| bad())?;
+    let y: f64 = parts[1].parse().map_err(|_| bad())?;
+    if !(x.is_finite() && y.is_finite()) {
+        return Err(bad());
+    }
+    Ok([x, y])
+}
+
+/// The poses of `object` among simulator frames (occluded frames carry none), stamped
+/// with the simulator's time of validity.
+pub fn poses_from_sim(frames: &[MocapFrame], object: &str) -> Vec<MocapPose> {
+    frames
+        .iter()
+        .filter(|f| f.object_name == object && !f.occluded)
+        .map(|f| MocapPose {
+            t_valid_s: f.time_of_validity_s,
+            frame_number: f.frame_number,
+            position_m: f.position_m,
+            quat_xyzw: crate::mocap::quat_from_vicon_euler(f.rotation_rad),
+        })
+        .collect()
+}
+
+/// Writes `summary` as pretty JSON to `path`.
+pub fn write_summary_json(summary: &FlightSummary, path: &std::path::Path) -> Result<(), FlyError> {
+    let text = serde_json::to_string_pretty(summary).map_err(|e| FlyError::Other(e.to_string()))?;
+    std::fs::write(path, text).map_err(|e| FlyError::Other(format!("{}: {e}", path.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_start_points() {
+        assert_eq!(parse_point("1.5,-0.25"), Ok([1.5, -0.25]));
+        assert_eq!(parse_point(" 1 , 2 "), Ok([1.0, 2.0]));
+        assert!(parse_point("1").is_err());
+        assert!(parse_point("a,b").is_err());
+        assert!(parse_point("nan,0").is_err());
+    }
+}

@@ -1,0 +1,300 @@
+//! The end-of-flight summary: what a user or a script needs to judge a flight.
+
+use serde::{Deserialize, Serialize};
+
+use crate::control::{EventCause, FlightEvent, FlightPhase, ReferenceMode, TickOutput};
+use crate::link::LinkStats;
+use crate::mocap::MocapStats;
+use crate::scene::{ClearanceMap, Goal};
+
+/// Heights below which the vehicle counts as on the ground for clearance, m.
+const GROUND_HEIGHT_M: f64 = 0.05;
+
+/// Mocap figures of a flight.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct MocapSummary {
+    /// Poses received from the source.
+    pub poses_received: u64,
+    /// Poses the estimator used.
+    pub poses_used: u64,
+    /// Poses refused (jumps, NaN, out of order).
+    pub poses_rejected: u64,
+    /// Longest gap between received poses while airborne, s.
+    pub max_gap_s: f64,
+    /// Source counters (Vicon UDP), when the source is a socket.
+    pub source: Option<MocapStats>,
+}
+
+/// Control-loop timing of a paced flight.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct JitterSummary {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Median lateness against the schedule, µs.
+    pub p50_us: f64,
+    /// 99th percentile lateness, µs.
+    pub p99_us: f64,
+    /// Largest lateness, µs.
+    pub max_us: f64,
+    /// Median compute time of a tick, µs.
+    pub compute_p50_us: f64,
+    /// 99th percentile compute time of a tick, µs.
+    pub compute_p99_us: f64,
+}
+
+/// How a flight went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlightSummary {
+    /// Reached the goal region, hovered there, landed, with no failsafe and no crash.
+    pub reached_goal: bool,
+    /// Horizontal distance to the goal centre when the hover at the goal ended (or at the
+    /// end of the flight if it never got there), m.
+    pub goal_error_m: f64,
+    /// Smallest clearance of the drone centre to the true walls and obstacles while
+    /// airborne, m (truth in the SITL, the estimate otherwise).
+    pub min_clearance_m: f64,
+    /// From take-off to touch-down, s.
+    pub duration_s: f64,
+    /// RMS distance between reference and position while following, m.
+    pub tracking_rms_m: f64,
+    /// Every failsafe that fired, in order.
+    pub failsafes: Vec<String>,
+    /// Every phase transition.
+    pub events: Vec<FlightEvent>,
+    /// Reference mode flown.
+    pub mode: ReferenceMode,
+    /// Whether the figures come from the simulator's truth.
+    pub from_truth: bool,
+    /// The simulator judged a crash (SITL only).
+    pub crashed: Option<bool>,
+    /// Mocap figures.
+    pub mocap: MocapSummary,
+    /// Link figures at the end.
+    pub link: LinkStats,
+    /// Control-loop timing (paced flights).
+    pub jitter: Option<JitterSummary>,
+}
+
+impl std::fmt::Display for FlightSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let verdict = if self.reached_goal { "reached the goal" } else { "did NOT reach the goal" };
+        writeln!(f, "flight ({} mode): {verdict}", self.mode)?;
+        writeln!(f, "  duration        {:.2} s", self.duration_s)?;
+        writeln!(f, "  goal error      {:.3} m", self.goal_error_m)?;
+        writeln!(f, "  min clearance   {:.3} m{}", self.min_clearance_m, if self.from_truth { " (truth)" } else { " (estimate)" })?;
+        writeln!(f, "  tracking RMS    {:.3} m", self.tracking_rms_m)?;
+        if let Some(c) = self.crashed {
+            writeln!(f, "  crashed         {c}")?;
+        }
+        writeln!(
+            f,
+            "  mocap           {} received, {} used, {} rejected, longest gap {:.3} s",
+            self.mocap.poses_received, self.mocap.poses_used, self.mocap.poses_rejected, self.mocap.max_gap_s
+        )?;
+        if let Some(s) = self.mocap.source {
+            writeln!(
+                f,
+                "  vicon socket    {} datagrams, {} malformed, {} without the object, {} occluded",
+                s.datagrams, s.malformed, s.missing_object, s.occluded
+            )?;
+        }
+        let quality = self.link.link_quality.map_or("n/a".to_string(), |q| format!("{:.1} %", 100.0 * q));
+        writeln!(
+            f,
+            "  link            {} sent, {} lost/failed, {} received, quality {quality}",
+            self.link.sent, self.link.send_failures, self.link.received
+        )?;
+        if let Some(v) = self.link.battery_v {
+            writeln!(f, "  battery         {v:.2} V")?;
+        }
+        if let Some(j) = self.jitter {
+            writeln!(
+                f,
+                "  loop jitter     p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs over {} ticks (compute p99 {:.0} µs)",
+                j.p50_us, j.p99_us, j.max_us, j.ticks, j.compute_p99_us
+            )?;
+        }
+        if self.failsafes.is_empty() {
+            writeln!(f, "  failsafes       none")?;
+        } else {
+            for r in &self.failsafes {
+                writeln!(f, "  failsafe        {r}")?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Accumulates a [`FlightSummary`] tick by tick (shared by the lock-step runner and the
+/// daemon).
+#[derive(Debug, Clone)]
+pub(crate) struct SummaryBuilder {
+    goal: Goal,
+    mode: ReferenceMode,
+    events: Vec<FlightEvent>,
+    takeoff_s: Option<f64>,
+    done_s: Option<f64>,
+    min_clearance_m: f64,
+    tracking_sq: f64,
+    tracking_n: u64,
+    goal_error_m: Option<f64>,
+    last_xy: [f64; 2],
+    mocap: MocapSummary,
+    last_pose_rx_s: Option<f64>,
+    from_truth: bool,
+    crashed: Option<bool>,
+    lateness_s: Vec<f64>,
+    compute_s: Vec<f64>,
+}
+
+impl SummaryBuilder {
+    pub(crate) fn new(goal: Goal, mode: ReferenceMode) -> Self {
+        Self {
+            goal,
+            mode,
+            events: Vec::new(),
+            takeoff_s: None,
+            done_s: None,
+            min_clearance_m: f64::INFINITY,
+            tracking_sq: 0.0,
+            tracking_n: 0,
+            goal_error_m: None,
+            last_xy: [f64::NAN; 2],
+            mocap: MocapSummary::default(),
+            last_pose_rx_s: None,
+            from_truth: false,
+            crashed: None,
+            lateness_s: Vec::new(),
+            compute_s: Vec::new(),
+        }
+    }
+
+    /// Poses arrived at `t_s`.
+    pub(crate) fn poses_received(&mut self, t_s: f64, count: usize, airborne: bool) {
+        if count == 0 {
+            return;
+        }
+        self.mocap.poses_received += count as u64;
+        if let (Some(last), true) = (self.last_pose_rx_s, airborne) {
+            self.mocap.max_gap_s = self.mocap.max_gap_s.max(t_s - last);
+        }
+        self.last_pose_rx_s = Some(t_s);
+    }
+
+    pub(crate) fn timing(&mut self, lateness_s: f64, compute_s: f64) {
+        self.lateness_s.push(lateness_s);
+        self.compute_s.push(compute_s);
+    }
+
+    /// One tick; `truth` is the simulator's position (SITL) and crash flag.
+    pub(crate) fn tick(
+        &mut self,
+        out: &TickOutput,
+        truth: Option<([f64; 3], bool)>,
+        room: &dyn ClearanceMap,
+    ) {
+        self.mocap.poses_used += out.poses_used.len() as u64;
+        self.mocap.poses_rejected += out.poses_rejected.len() as u64;
+        for e in &out.events {
+            if e.to == FlightPhase::TakingOff {
+                self.takeoff_s = Some(e.t_s);
+            }
+            if e.to == FlightPhase::Done {
+                self.done_s = Some(e.t_s);
+            }
+            if e.from == FlightPhase::HoveringAtGoal && self.goal_error_m.is_none() {
+                self.goal_error_m = Some(self.goal_distance(self.last_xy));
+            }
+        }
+        self.events.extend(out.events.iter().cloned());
+        let position = match truth {
+            Some((p, crashed)) => {
+                self.from_truth = true;
+                self.crashed = Some(self.crashed.unwrap_or(false) || crashed);
+                Some(p)
+            }
+            None => out.estimate.map(|e| e.position_m),
+        };
+        let Some(p) = position else { return };
+        self.last_xy = [p[0], p[1]];
+        if self.takeoff_s.is_some() && self.done_s.is_none() && p[2] > GROUND_HEIGHT_M {
+            self.min_clearance_m = self.min_clearance_m.min(room.clearance_m(self.last_xy));
+        }
+        if let (FlightPhase::Following, Some(r)) = (out.phase, out.reference) {
+            let d2: f64 = (0..3).map(|i| (r.position_m[i] - p[i]).powi(2)).sum();
+            self.tracking_sq += d2;
+            self.tracking_n += 1;
+        }
+    }
+
+    fn goal_distance(&self, xy: [f64; 2]) -> f64 {
+        ((xy[0] - self.goal.position[0]).powi(2) + (xy[1] - self.goal.position[1]).powi(2)).sqrt()
+    }
+
+    pub(crate) fn finish(mut self, end_s: f64, link: LinkStats, source: Option<MocapStats>) -> FlightSummary {
+        let failsafes: Vec<String> = self
+            .events
+            .iter()
+            .filter_map(|e| match &e.cause {
+                EventCause::Failsafe(r) => Some(r.to_string()),
+                _ => None,
+            })
+            .collect();
+        let goal_error_m = self.goal_error_m.unwrap_or_else(|| self.goal_distance(self.last_xy));
+        let hovered = self.events.iter().any(|e| e.from == FlightPhase::HoveringAtGoal);
+        let landed = self.done_s.is_some();
+        let crashed = self.crashed.unwrap_or(false);
+        let reached_goal = hovered
+            && landed
+            && failsafes.is_empty()
+            && !crashed
+            && goal_error_m <= self.goal.radius_m;
+        let duration_s = match self.takeoff_s {
+            Some(t0) => self.done_s.unwrap_or(end_s) - t0,
+            None => 0.0,
+        };
+        let tracking_rms_m = if self.tracking_n > 0 {
+            (self.tracking_sq / self.tracking_n as f64).sqrt()
+        } else {
+            0.0
+        };
+        self.mocap.source = source;
+        let jitter = (!self.lateness_s.is_empty()).then(|| {
+            let (p50, p99, max) = percentiles(&mut self.lateness_s);
+            let (c50, c99, _) = percentiles(&mut self.compute_s);
+            JitterSummary {
+                ticks: self.lateness_s.len() as u64,
+                p50_us: p50 * 1e6,
+                p99_us: p99 * 1e6,
+                max_us: max * 1e6,
+                compute_p50_us: c50 * 1e6,
+                compute_p99_us: c99 * 1e6,
+            }
+        });
+        FlightSummary {
+            reached_goal,
+            goal_error_m,
+            min_clearance_m: self.min_clearance_m,
+            duration_s,
+            tracking_rms_m,
+            failsafes,
+            events: self.events,
+            mode: self.mode,
+            from_truth: self.from_truth,
+            crashed: self.crashed,
+            mocap: self.mocap,
+            link,
+            jitter,
+        }
+    }
+}
+
+/// p50, p99 and max of `values` (sorted in place); zeros when empty.
+pub(crate) fn percentiles(values: &mut [f64]) -> (f64, f64, f64) {
+    if values.is_empty() {
+        return (0.0, 0.0, 0.0);
+    }
+    values.sort_by(f64::total_cmp);
+    let at = |q: f64| values[((values.len() - 1) as f64 * q).round() as usize];
+    (at(0.5), at(0.99), values[values.len() - 1])
+}
