@@ -463,3 +463,46 @@ fn battery_sags_under_load_and_discharges() {
     assert!(late < early - 0.04, "{late} vs {early}");
     assert!(late > cfg.quad.battery_empty_v);
 }
+
+#[test]
+fn tipping_over_in_a_crash_trips_the_tumble_lock() {
+    let cfg = airborne(0.5);
+    let weak = (cfg.quad.hover_thrust_command() * 0.3) as u16;
+    let mut sim = Sitl::new(cfg);
+    // Flip at 8 rad/s with too little thrust: it hits the floor upside down.
+    fly(&mut sim, 0.25, |_| {
+        Setpoint::rate_thrust_from_body_rates([8.0, 0.0, 0.0], weak)
+    });
+    sim.advance_to(3.0);
+    assert!(sim.crashed());
+    assert!(sim.truth().tilt_rad() > std::f64::consts::FRAC_PI_2);
+    assert!(sim.firmware().tumbled && sim.firmware().locked);
+    assert_eq!(sim.firmware().motor_pwm, [0; 4]);
+}
+
+#[test]
+fn banking_steeply_in_flight_never_trips_the_tumble_check() {
+    let cfg = airborne(6.0);
+    let hover = hover_command(&cfg.quad);
+    let mut sim = Sitl::new(cfg);
+    // A 1.2 s bank at 66° (a level-mounted accelerometer at rest would read 0.41 g, below
+    // the 0.5 g threshold) at full thrust: in flight the accelerometer's z reads the
+    // thrust, ≈ 1.7 g, so the supervisor must not see a tumble.
+    let full = 65_000;
+    let mut max_tilt: f64 = 0.0;
+    while sim.time_s() < 3.0 {
+        let t = sim.time_s();
+        let sp = match t {
+            t if t < 0.5 => Setpoint::rate_thrust_from_body_rates([2.3, 0.0, 0.0], full),
+            t if t < 1.7 => Setpoint::rate_thrust_from_body_rates([0.0; 3], full),
+            t if t < 2.2 => Setpoint::rate_thrust_from_body_rates([-2.3, 0.0, 0.0], full),
+            _ => Setpoint::rate_thrust_from_body_rates([0.0; 3], hover),
+        };
+        sim.send_crtp(&sp.encode().to_bytes());
+        sim.advance_to(t + SETPOINT_PERIOD_S);
+        max_tilt = max_tilt.max(sim.truth().tilt_rad());
+    }
+    assert!(max_tilt > 1.1, "banked only to {max_tilt}");
+    assert!(!sim.crashed(), "z {}", sim.truth().position_m.z);
+    assert!(!sim.firmware().tumbled && !sim.firmware().locked);
+}

@@ -16,6 +16,8 @@ use crate::link::crtp::{
     RPYT_MIN_THRUST,
 };
 
+use nalgebra::Vector3;
+
 use super::quad::BodyState;
 
 /// Rate of the attitude and rate loops, Hz (`controller_pid.c`, `ATTITUDE_RATE` = 500 Hz).
@@ -29,6 +31,14 @@ pub const WATCHDOG_SHUTDOWN_S: f64 = 2.0;
 /// Time without thrust after which the body no longer counts as flying, s
 /// (`supervisor.c`, `IS_FLYING_HYSTERESIS_THRESHOLD`).
 const FLYING_HYSTERESIS_S: f64 = 2.0;
+/// Tumble check (`supervisor.c`, `isTumbledCheck`; `platform_defaults.h`): tilted when
+/// the accelerometer's z reads below 0.5 g (60° at rest) for more than 1 s, or below
+/// −0.2 g (upside down) for more than 0.1 s; free fall (all axes below 0.1 g) resets it.
+const TUMBLE_TILT_ACC_Z_G: f64 = 0.5;
+const TUMBLE_TILT_TIME_S: f64 = 1.0;
+const TUMBLE_UPSIDE_DOWN_ACC_Z_G: f64 = -0.2;
+const TUMBLE_UPSIDE_DOWN_TIME_S: f64 = 0.1;
+const FREE_FALL_ACC_G: f64 = 0.1;
 /// Reply byte for an unknown parameter id (`param.h`, `PARAM_NOT_FOUND`).
 const PARAM_NOT_FOUND: u8 = 2;
 /// Parameter type bytes (`param.h`).
@@ -66,6 +76,10 @@ pub enum WatchdogLevel {
 pub struct FirmwareState {
     /// Supervisor locked: motors stay off until a reboot (a new [`super::Sitl`]).
     pub locked: bool,
+    /// The supervisor's tumble check fired (tipped over at rest). Here it also sets
+    /// `locked`; the real supervisor enters its Crashed state, which a crash-recovery
+    /// request (not emulated) can leave.
+    pub tumbled: bool,
     /// Legacy RPYT thrust lock: set until one RPYT packet with thrust 0 arrives.
     pub thrust_locked: bool,
     /// Watchdog level at the last control step.
@@ -235,6 +249,7 @@ pub(crate) struct Firmware {
     attitude_pid: [Pid; 3],
     yaw_desired_deg: f64,
     last_motor_on_s: Option<f64>,
+    tumble_start_s: Option<f64>,
 }
 
 impl Firmware {
@@ -242,6 +257,7 @@ impl Firmware {
         Self {
             state: FirmwareState {
                 locked: false,
+                tumbled: false,
                 thrust_locked: true,
                 watchdog: WatchdogLevel::Fresh,
                 last_setpoint_age_s: None,
@@ -262,6 +278,7 @@ impl Firmware {
             attitude_pid: ATTITUDE_GAINS.map(Pid::new),
             yaw_desired_deg: 0.0,
             last_motor_on_s: None,
+            tumble_start_s: None,
         }
     }
 
@@ -416,8 +433,34 @@ impl Firmware {
             .unwrap_or_default()
     }
 
-    /// One 500 Hz control step at `now_s` with the true `body`; returns motor commands.
-    pub(crate) fn control_step(&mut self, now_s: f64, body: &BodyState) -> [u16; 4] {
+    /// `isTumbledCheck` on the accelerometer reading `acc_g` (body frame, g).
+    fn tumble_check(&mut self, now_s: f64, acc_g: &Vector3<f64>) -> bool {
+        if acc_g.iter().all(|a| a.abs() < FREE_FALL_ACC_G) {
+            self.tumble_start_s = None;
+        }
+        if acc_g.z < TUMBLE_TILT_ACC_Z_G {
+            let start = *self.tumble_start_s.get_or_insert(now_s);
+            let tumbling_s = now_s - start;
+            (acc_g.z < TUMBLE_UPSIDE_DOWN_ACC_Z_G && tumbling_s > TUMBLE_UPSIDE_DOWN_TIME_S)
+                || tumbling_s > TUMBLE_TILT_TIME_S
+        } else {
+            self.tumble_start_s = None;
+            false
+        }
+    }
+
+    /// One 500 Hz control step at `now_s` with the true `body` and the accelerometer
+    /// reading `acc_g` (specific force in the body frame, g); returns motor commands.
+    pub(crate) fn control_step(
+        &mut self,
+        now_s: f64,
+        body: &BodyState,
+        acc_g: &Vector3<f64>,
+    ) -> [u16; 4] {
+        if self.tumble_check(now_s, acc_g) {
+            self.state.tumbled = true;
+            self.state.locked = true;
+        }
         let dt = 1.0 / CONTROL_RATE_HZ;
         let age = self.command_time_s.map(|t| now_s - t);
         self.state.last_setpoint_age_s = age;
@@ -602,6 +645,33 @@ mod tests {
         pid.reset(0.0);
         // A setpoint jump gives no derivative kick.
         assert_eq!(pid.update(10.0, 0.0, 0.01, false), 10.0);
+    }
+
+    #[test]
+    fn tumble_check_fires_after_a_second_tilted_or_a_tenth_upside_down() {
+        let tilted = Vector3::new(0.0, 0.9, 0.4);
+        let mut fw = Firmware::new();
+        let dt = 1.0 / CONTROL_RATE_HZ;
+        let steps = |fw: &mut Firmware, acc: &Vector3<f64>, from: f64, to: f64| {
+            let mut t = from;
+            let mut fired = false;
+            while t < to {
+                fired |= fw.tumble_check(t, acc);
+                t += dt;
+            }
+            fired
+        };
+        assert!(!steps(&mut fw, &tilted, 0.0, 0.9));
+        // Back upright resets the clock.
+        assert!(!steps(&mut fw, &Vector3::z(), 0.9, 1.0));
+        assert!(!steps(&mut fw, &tilted, 1.0, 1.9));
+        assert!(steps(&mut fw, &tilted, 1.9, 2.2));
+        let mut fw = Firmware::new();
+        assert!(!steps(&mut fw, &-Vector3::z(), 0.0, 0.09));
+        assert!(steps(&mut fw, &-Vector3::z(), 0.09, 0.2));
+        // Free fall never counts as tumbling.
+        let mut fw = Firmware::new();
+        assert!(!steps(&mut fw, &Vector3::new(0.0, 0.0, 0.05), 0.0, 3.0));
     }
 
     #[test]

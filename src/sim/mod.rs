@@ -167,6 +167,8 @@ pub struct Sitl {
     steps: u64,
     body: quad::QuadBody,
     motor_cmd_n: [f64; 4],
+    /// Accelerometer reading of the last physics step (specific force, body frame), g.
+    accel_g: Vector3<f64>,
     battery: quad::Battery,
     firmware: firmware::Firmware,
     uplink: radio::RadioChannel,
@@ -184,6 +186,7 @@ impl Sitl {
             steps: 0,
             body: quad::QuadBody::new(cfg.quad.clone(), state),
             motor_cmd_n: [0.0; 4],
+            accel_g: Vector3::z(),
             battery: quad::Battery::new(&cfg.quad),
             firmware: firmware::Firmware::new(),
             uplink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_UPLINK),
@@ -235,7 +238,9 @@ impl Sitl {
             }
         }
         if self.steps.is_multiple_of(STEPS_PER_CONTROL) {
-            let pwm = self.firmware.control_step(t, &self.body.state);
+            let pwm = self
+                .firmware
+                .control_step(t, &self.body.state, &self.accel_g);
             let per_unit = self.cfg.quad.max_motor_thrust_n / f64::from(u16::MAX);
             self.motor_cmd_n = pwm.map(|m| f64::from(m) * per_unit);
         }
@@ -245,7 +250,16 @@ impl Sitl {
         }
         let wind = self.cfg.wind.map_or_else(Vector3::zeros, |g| g.force_at(t));
         let dt = 1.0 / PHYSICS_RATE_HZ;
+        let v0 = self.body.state.velocity_m_s;
         self.body.step(dt, &self.motor_cmd_n, &wind);
+        // The accelerometer: specific force in the body frame, in g.
+        let a_world = (self.body.state.velocity_m_s - v0) / dt;
+        self.accel_g = self
+            .body
+            .state
+            .attitude
+            .inverse_transform_vector(&(a_world + Vector3::new(0.0, 0.0, GRAVITY_M_S2)))
+            / GRAVITY_M_S2;
         self.battery
             .step(&self.cfg.quad, dt, self.body.total_thrust_n());
         self.steps += 1;
