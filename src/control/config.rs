@@ -130,11 +130,20 @@ pub struct EstimatorConfig {
     pub accel_noise_m_s2: f64,
     /// Latency assumed for frames whose source does not stamp them, s. Default 0.
     pub assumed_latency_s: f64,
+    /// Linear drag per unit mass used when dead-reckoning, per axis, 1/s. Default
+    /// (0.25, 0.25, 0.19): RotorPy's rotor drag (k_d 1.025e-6, k_z 7.553e-7 N/(m/s)/(rad/s),
+    /// 4 rotors at the 1788 rad/s hover speed) over 0.029 kg.
+    pub drag_per_s: [f64; 3],
 }
 
 impl Default for EstimatorConfig {
     fn default() -> Self {
-        Self { position_noise_m: 0.002, accel_noise_m_s2: 0.5, assumed_latency_s: 0.0 }
+        Self {
+            position_noise_m: 0.002,
+            accel_noise_m_s2: 0.5,
+            assumed_latency_s: 0.0,
+            drag_per_s: [0.25, 0.25, 0.19],
+        }
     }
 }
 
@@ -316,6 +325,9 @@ impl ControlConfig {
             if !(value.is_finite() && value >= 0.0) {
                 return Err(ControlError::Config(format!("{key} = {value}: must be finite and >= 0")));
             }
+        }
+        if !e.drag_per_s.iter().all(|d| d.is_finite() && *d >= 0.0) {
+            return Err(ControlError::Config("estimator.drag_per_s: must be finite and >= 0".into()));
         }
         if !c.yaw_deg.is_finite() {
             return Err(ControlError::Config("controller.yaw_deg: must be finite".into()));

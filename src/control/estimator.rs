@@ -5,6 +5,8 @@
 //!
 //! Also judges each frame: non-finite poses and jumps beyond physical limits are refused.
 
+use std::collections::VecDeque;
+
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -93,9 +95,12 @@ pub struct Estimator {
     axes: Option<[Axis; 3]>,
     t_frame_s: f64,
     attitude: UnitQuaternion<f64>,
-    accel_input_m_s2: Vector3<f64>,
-    body_rates_rad_s: Vector3<f64>,
+    /// Commanded inputs since the last frame: (from time, acceleration, body rates).
+    inputs: VecDeque<(f64, Vector3<f64>, Vector3<f64>)>,
 }
+
+/// Most inputs kept between frames (a minute at 100 Hz; older ones are merged).
+const MAX_INPUTS: usize = 6000;
 
 impl Estimator {
     /// A filter that starts on its first frame.
@@ -107,8 +112,7 @@ impl Estimator {
             axes: None,
             t_frame_s: f64::NEG_INFINITY,
             attitude: UnitQuaternion::identity(),
-            accel_input_m_s2: Vector3::zeros(),
-            body_rates_rad_s: Vector3::zeros(),
+            inputs: VecDeque::new(),
         }
     }
 
@@ -122,11 +126,49 @@ impl Estimator {
         self.axes.is_some()
     }
 
-    /// Sets the acceleration (world, gravity removed) and body rates the vehicle is being
-    /// commanded; the prediction integrates them.
-    pub fn set_input(&mut self, accel_m_s2: [f64; 3], body_rates_rad_s: [f64; 3]) {
-        self.accel_input_m_s2 = Vector3::from(accel_m_s2);
-        self.body_rates_rad_s = Vector3::from(body_rates_rad_s);
+    /// Records the acceleration (world, gravity removed) and body rates commanded from
+    /// `t_s` on; predictions integrate this input history piecewise.
+    pub fn set_input(&mut self, t_s: f64, accel_m_s2: [f64; 3], body_rates_rad_s: [f64; 3]) {
+        if self.inputs.back().is_some_and(|(t, ..)| *t > t_s) {
+            return;
+        }
+        self.inputs.push_back((t_s, Vector3::from(accel_m_s2), Vector3::from(body_rates_rad_s)));
+        if self.inputs.len() > MAX_INPUTS {
+            self.inputs.pop_front();
+        }
+    }
+
+    /// Propagates `axes` and `attitude` from `from_s` to `to_s` through the input history.
+    fn propagate(&self, axes: &mut [Axis; 3], attitude: &mut UnitQuaternion<f64>, from_s: f64, to_s: f64) {
+        let qn = self.config.accel_noise_m_s2.powi(2);
+        let mut t = from_s;
+        let n = self.inputs.len();
+        for k in 0..=n {
+            let (start, accel, rates) = match k {
+                0 => (f64::NEG_INFINITY, Vector3::zeros(), Vector3::zeros()),
+                _ => self.inputs[k - 1],
+            };
+            let end = if k < n { self.inputs[k].0 } else { f64::INFINITY };
+            let (a, b) = (t.max(start), to_s.min(end));
+            if b > a {
+                let dt = b - a;
+                for (i, axis) in axes.iter_mut().enumerate() {
+                    *axis = axis.predicted(dt, accel[i], qn);
+                }
+                *attitude *= UnitQuaternion::from_scaled_axis(rates * dt);
+                t = b;
+            }
+            if t >= to_s {
+                break;
+            }
+        }
+    }
+
+    /// Drops inputs that ended before `t_s`.
+    fn forget_inputs_before(&mut self, t_s: f64) {
+        while self.inputs.len() >= 2 && self.inputs[1].0 <= t_s {
+            self.inputs.pop_front();
+        }
     }
 
     /// Feeds one frame. Refused frames leave the filter untouched.
@@ -144,22 +186,20 @@ impl Estimator {
         }
         let sigma = self.config.position_noise_m;
         let r = sigma * sigma;
-        let qn = self.config.accel_noise_m_s2.powi(2);
         let attitude = UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2]));
-        match self.axes.as_mut() {
+        match self.axes {
             None => {
                 self.axes = Some(pose.position_m.map(|p| Axis::new(p, sigma)));
             }
-            Some(axes) => {
+            Some(mut axes) => {
                 if t <= self.t_frame_s {
                     return Err(PoseRejection::OutOfOrder);
                 }
                 let dt = t - self.t_frame_s;
-                let predicted: Vec<Axis> = (0..3)
-                    .map(|i| axes[i].predicted(dt, self.accel_input_m_s2[i], qn))
-                    .collect();
+                let mut scratch = self.attitude;
+                self.propagate(&mut axes, &mut scratch, self.t_frame_s, t);
                 let jump_m = (0..3)
-                    .map(|i| (pose.position_m[i] - predicted[i].p).powi(2))
+                    .map(|i| (pose.position_m[i] - axes[i].p).powi(2))
                     .sum::<f64>()
                     .sqrt();
                 let allowed_m = self.max_speed_m_s * dt + self.jump_slack_m;
@@ -167,30 +207,24 @@ impl Estimator {
                     return Err(PoseRejection::Jump { jump_m, allowed_m });
                 }
                 for (i, axis) in axes.iter_mut().enumerate() {
-                    *axis = predicted[i];
                     axis.update(pose.position_m[i], r);
                 }
+                self.axes = Some(axes);
             }
         }
         self.t_frame_s = t;
         self.attitude = attitude;
+        self.forget_inputs_before(t);
         Ok(())
     }
 
     /// The estimate predicted to `t_s` with the commanded input; `None` before any frame.
     pub fn estimate_at(&self, t_s: f64) -> Option<StateEstimate> {
-        let axes = self.axes.as_ref()?;
-        let dt = (t_s - self.t_frame_s).max(0.0);
-        let qn = self.config.accel_noise_m_s2.powi(2);
-        let a = axes.map(|_| 0.0);
-        let mut position_m = a;
-        let mut velocity_m_s = a;
-        for i in 0..3 {
-            let p = axes[i].predicted(dt, self.accel_input_m_s2[i], qn);
-            position_m[i] = p.p;
-            velocity_m_s[i] = p.v;
-        }
-        let attitude = self.attitude * UnitQuaternion::from_scaled_axis(self.body_rates_rad_s * dt);
+        let mut axes = self.axes?;
+        let mut attitude = self.attitude;
+        self.propagate(&mut axes, &mut attitude, self.t_frame_s, t_s);
+        let position_m = axes.map(|a| a.p);
+        let velocity_m_s = axes.map(|a| a.v);
         let q = attitude.quaternion();
         Some(StateEstimate { t_s, position_m, velocity_m_s, quat_xyzw: [q.i, q.j, q.k, q.w] })
     }
@@ -248,11 +282,16 @@ mod tests {
     fn dead_reckons_with_the_commanded_acceleration() {
         let mut est = Estimator::new(EstimatorConfig::default(), &FailsafeConfig::default());
         est.add_frame(&pose(0.0, [0.0, 0.0, 1.0])).expect("first");
-        est.set_input([1.0, 0.0, 0.0], [0.0, 0.0, 0.5]);
+        est.set_input(0.0, [1.0, 0.0, 0.0], [0.0, 0.0, 0.5]);
+        est.set_input(0.2, [-5.0, 0.0, 0.0], [0.0, 0.0, 0.0]);
         let e = est.estimate_at(0.2).expect("initialized");
         assert!((e.position_m[0] - 0.02).abs() < 1e-12);
         assert!((e.velocity_m_s[0] - 0.2).abs() < 1e-12);
         let yaw = e.world_from_body().euler_angles().2;
         assert!((yaw - 0.1).abs() < 1e-12);
+        // Piecewise: the later input acts only after it was commanded.
+        let e = est.estimate_at(0.3).expect("initialized");
+        assert!((e.velocity_m_s[0] - (0.2 - 0.5)).abs() < 1e-12);
+        assert!((e.position_m[0] - (0.02 + 0.2 * 0.1 - 0.5 * 5.0 * 0.01)).abs() < 1e-12);
     }
 }

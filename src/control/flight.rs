@@ -26,6 +26,13 @@ use crate::scene::{ClearanceMap, Goal, Point2};
 const RADIO_LOST_WAIT_S: f64 = 2.5;
 /// Extra time a landing may take beyond its reference before the motors are cut, s.
 const LANDING_GRACE_S: f64 = 2.0;
+/// A landing in place on dead reckoning aims this far below the floor, m.
+const BLIND_LANDING_OVERSHOOT_M: f64 = 0.3;
+/// Steady descent speed of a landing in place, m/s (well below the 1 m/s at which
+/// touching the floor damages a Crazyflie).
+const BLIND_DESCENT_M_S: f64 = 0.25;
+/// Time to reach the steady descent speed, s.
+const DESCENT_RAMP_S: f64 = 0.5;
 /// Shortest take-off or landing move, s.
 const MIN_VERTICAL_MOVE_S: f64 = 1.0;
 
@@ -241,7 +248,9 @@ pub struct TickOutput {
     pub events: Vec<FlightEvent>,
 }
 
-/// A vertical move (take-off or landing) above a fixed point.
+/// A vertical move (take-off or landing) above a fixed point: minimum-jerk between two
+/// heights, or (`descent_m_s`) a steady descent that never slows, for landing on a
+/// dead-reckoned estimate that cannot tell where the floor is.
 #[derive(Debug, Clone, Copy)]
 struct VerticalMove {
     xy: Point2,
@@ -249,15 +258,36 @@ struct VerticalMove {
     z1: f64,
     t0_s: f64,
     duration_s: f64,
+    descent_m_s: Option<f64>,
 }
 
 impl VerticalMove {
     fn new(xy: Point2, z0: f64, z1: f64, t0_s: f64, speed: f64) -> Self {
         let duration_s = min_jerk_duration(z1 - z0, speed, MIN_VERTICAL_MOVE_S);
-        Self { xy, z0, z1, t0_s, duration_s }
+        Self { xy, z0, z1, t0_s, duration_s, descent_m_s: None }
+    }
+
+    fn steady_descent(xy: Point2, z0: f64, z1: f64, t0_s: f64, speed: f64) -> Self {
+        let duration_s = 0.5 * DESCENT_RAMP_S + (z0 - z1).max(0.0) / speed;
+        Self { xy, z0, z1, t0_s, duration_s, descent_m_s: Some(speed) }
     }
 
     fn sample(&self, t_s: f64) -> RefPoint {
+        if let Some(speed) = self.descent_m_s {
+            let t = (t_s - self.t0_s).max(0.0);
+            let (z, vz, az) = if t < DESCENT_RAMP_S {
+                let a = speed / DESCENT_RAMP_S;
+                (self.z0 - 0.5 * a * t * t, -a * t, -a)
+            } else {
+                (self.z0 - speed * (t - 0.5 * DESCENT_RAMP_S), -speed, 0.0)
+            };
+            return RefPoint {
+                position_m: [self.xy[0], self.xy[1], z],
+                velocity_m_s: [0.0, 0.0, vz],
+                accel_m_s2: [0.0, 0.0, az],
+                jerk_m_s3: [0.0; 3],
+            };
+        }
         let [z, vz, az, jz] = min_jerk(self.z0, self.z1, self.duration_s, t_s - self.t0_s);
         RefPoint {
             position_m: [self.xy[0], self.xy[1], z],
@@ -435,12 +465,14 @@ impl Pilot {
         }
         let e = self.estimator.estimate_at(now);
         let p = e.map_or([0.0, 0.0, 0.0], |e| e.position_m);
-        self.vertical = Some(VerticalMove::new(
+        // Dead reckoning drifts: aim below the floor so the descent goes on until the
+        // floor stops it, and cut only when even that target is reached or time is up.
+        self.vertical = Some(VerticalMove::steady_descent(
             [p[0], p[1]],
             p[2],
-            0.0,
+            -BLIND_LANDING_OVERSHOOT_M,
             now,
-            self.config.reference.vertical_speed_m_s,
+            BLIND_DESCENT_M_S,
         ));
         self.transition(now, FlightPhase::LandingInPlace, cause, events);
     }
@@ -611,8 +643,14 @@ impl Pilot {
             }
             FlightPhase::Landing | FlightPhase::LandingInPlace => {
                 let Some(v) = self.vertical else { return };
-                let low = estimate.is_some_and(|e| e.position_m[2] <= p.touchdown_height_m);
-                let late = now > v.t0_s + v.duration_s + LANDING_GRACE_S;
+                let touchdown = if self.phase == FlightPhase::LandingInPlace {
+                    p.touchdown_height_m - BLIND_LANDING_OVERSHOOT_M
+                } else {
+                    p.touchdown_height_m
+                };
+                let low = estimate.is_some_and(|e| e.position_m[2] <= touchdown);
+                let late = now > v.t0_s + v.duration_s + LANDING_GRACE_S
+                    || (v.descent_m_s.is_some() && v.finished(now));
                 if (low && now >= v.t0_s + 0.5 * v.duration_s) || late {
                     self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
                 }
@@ -741,6 +779,13 @@ impl Pilot {
         Ok(self.trajectory.as_ref().map_or(RefPoint::hover(self.hold_point), |t| t.sample(now - t0)))
     }
 
+    /// Drag deceleration at the estimated velocity (world frame, m/s²).
+    fn drag(&self, e: &StateEstimate) -> nalgebra::Vector3<f64> {
+        let k = self.config.estimator.drag_per_s;
+        let v = e.velocity_m_s;
+        nalgebra::Vector3::new(k[0] * v[0], k[1] * v[1], k[2] * v[2])
+    }
+
     /// The setpoint for this tick.
     fn command(
         &mut self,
@@ -767,8 +812,11 @@ impl Pilot {
             // axis follows a_cmd, so the whole of |a_cmd| is produced.
             let a = nalgebra::Vector3::from(out.accel_cmd_m_s2);
             let thrust_n = (c.mass_kg * a.norm()).clamp(c.min_thrust_n, c.max_thrust_n);
-            let accel = a * (thrust_n / (c.mass_kg * a.norm())) - nalgebra::Vector3::new(0.0, 0.0, g);
-            self.estimator.set_input([accel.x, accel.y, accel.z], [0.0; 3]);
+            // The integrator makes up for a real deficit (mass, thrust map): it is not
+            // acceleration the vehicle gets.
+            let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
+            let accel = a * (thrust_n / (c.mass_kg * a.norm())) - deficit - self.drag(e);
+            self.estimator.set_input(e.t_s, [accel.x, accel.y, accel.z], [0.0; 3]);
             let [roll, pitch, _] = out.attitude_rpy_rad;
             let setpoint = Setpoint::AttitudeThrust {
                 roll_deg: roll.to_degrees() as f32,
@@ -780,8 +828,9 @@ impl Pilot {
             (setpoint, Some(ControlOutput { thrust_n, ..out }))
         } else {
             let b3 = e.world_from_body() * nalgebra::Vector3::z();
-            let accel = b3 * (out.thrust_n / c.mass_kg) - nalgebra::Vector3::new(0.0, 0.0, g);
-            self.estimator.set_input([accel.x, accel.y, accel.z], out.body_rates_rad_s);
+            let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
+            let accel = b3 * (out.thrust_n / c.mass_kg) - deficit - self.drag(e);
+            self.estimator.set_input(e.t_s, [accel.x, accel.y, accel.z], out.body_rates_rad_s);
             let thrust = self.controller.thrust_command(out.thrust_n);
             (Setpoint::rate_thrust_from_body_rates(out.body_rates_rad_s, thrust), Some(out))
         }

@@ -1,0 +1,228 @@
+//! Every failsafe, triggered in the SITL and observed: the event with its reason, and what
+//! the vehicle then does (hold and resume, land in place, brake and hover, firmware
+//! watchdog). Flights start in the analytic empty room; faults are injected through the
+//! simulator's fault model or by tampering with the poses the pilot receives.
+
+mod flight_support;
+
+use flight_support::{faulty_plan, Room};
+use groundstation::control::{EventCause, FailsafeReason, FlightEvent, FlightPhase, ReferenceMode};
+use groundstation::daemon::{run_lockstep, FlightPlan, FlightSummary, LockstepHooks};
+use groundstation::field::{FieldQuery, NavigationField};
+use groundstation::mocap::MocapPose;
+use groundstation::scene::{ClearanceMap, Point2};
+use groundstation::sim::{TimeWindow, WatchdogLevel};
+
+/// Following starts ≈ 6 s after power-up (unlock + take-off + settle); faults start here.
+const FAULT_AT_S: f64 = 8.0;
+const START: Point2 = [-1.0, -1.0];
+
+fn plan(mode: ReferenceMode) -> FlightPlan {
+    faulty_plan(&Room::empty(), START, mode, 7)
+}
+
+struct Flight {
+    summary: FlightSummary,
+    /// Truth position at each tick.
+    path: Vec<(f64, [f64; 3])>,
+    watchdog: Vec<WatchdogLevel>,
+    locked: bool,
+}
+
+fn fly(
+    plan: &FlightPlan,
+    field: &dyn NavigationField,
+    room: &dyn ClearanceMap,
+    tamper: Option<&mut dyn FnMut(f64, &mut Vec<MocapPose>)>,
+    stop_at_s: Option<f64>,
+) -> Flight {
+    let mut path = Vec::new();
+    let mut watchdog = Vec::new();
+    let mut locked = false;
+    let mut on_tick = |sitl: &groundstation::sim::Sitl, _out: &groundstation::control::TickOutput| {
+        path.push((sitl.time_s(), sitl.truth().position_m.into()));
+        let fw = sitl.firmware();
+        if watchdog.last() != Some(&fw.watchdog) {
+            watchdog.push(fw.watchdog);
+        }
+        locked = fw.locked;
+    };
+    let mut tamper = tamper;
+    let mut tamper_local = |t: f64, poses: &mut Vec<MocapPose>| {
+        if let Some(f) = tamper.as_mut() {
+            f(t, poses);
+        }
+    };
+    let hooks = LockstepHooks {
+        tamper_mocap: Some(&mut tamper_local),
+        on_tick: Some(&mut on_tick),
+        stop_at_s,
+        ..Default::default()
+    };
+    let summary = run_lockstep(plan, field, room, hooks).expect("flight runs");
+    Flight { summary, path, watchdog, locked }
+}
+
+fn failsafe_event<'a>(s: &'a FlightSummary, pred: impl Fn(&FailsafeReason) -> bool) -> &'a FlightEvent {
+    s.events
+        .iter()
+        .find(|e| match &e.cause {
+            EventCause::Failsafe(r) => pred(r),
+            _ => false,
+        })
+        .unwrap_or_else(|| panic!("failsafe not observed; events:\n{s}\n{:#?}", s.events))
+}
+
+fn position_at(f: &Flight, t: f64) -> [f64; 3] {
+    f.path.iter().find(|(ts, _)| *ts >= t).map_or(f.path[f.path.len() - 1].1, |(_, p)| *p)
+}
+
+fn landed_safely(f: &Flight) {
+    let end = f.path[f.path.len() - 1].1;
+    assert!(end[2] < 0.05, "ends on the floor, got z = {}", end[2]);
+    assert_eq!(f.summary.crashed, Some(false), "{}", f.summary);
+    assert!(f.summary.events.last().is_some_and(|e| e.to == FlightPhase::Done));
+}
+
+#[test]
+fn stale_mocap_holds_then_resumes_and_still_reaches_the_goal() {
+    let mut plan = plan(ReferenceMode::Trajectory);
+    plan.sim.mocap.dropout_windows = vec![TimeWindow { start_s: FAULT_AT_S, end_s: FAULT_AT_S + 0.3 }];
+    let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
+    let hold = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::MocapStale { .. }));
+    assert_eq!(hold.to, FlightPhase::Holding);
+    let resumed = f.summary.events.iter().find(|e| e.cause == EventCause::Recovered).expect("recovers");
+    assert_eq!(resumed.to, FlightPhase::Following);
+    assert!(resumed.t_s - hold.t_s < 0.4);
+    // Hovering on the dead-reckoned estimate keeps it within a few cm of where it was.
+    let drift = {
+        let (a, b) = (position_at(&f, hold.t_s), position_at(&f, resumed.t_s));
+        (a[0] - b[0]).hypot(a[1] - b[1])
+    };
+    assert!(drift < 0.1, "drift {drift}");
+    assert!(f.summary.goal_error_m < 0.1, "{}", f.summary);
+    landed_safely(&f);
+}
+
+#[test]
+fn lost_mocap_lands_in_place() {
+    let mut plan = plan(ReferenceMode::Trajectory);
+    plan.sim.mocap.dropout_windows = vec![TimeWindow { start_s: FAULT_AT_S, end_s: 1e6 }];
+    let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
+    failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::MocapStale { .. }));
+    let land = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::MocapLost { age_s } if *age_s > 0.5));
+    assert_eq!(land.to, FlightPhase::LandingInPlace);
+    let (a, b) = (position_at(&f, land.t_s), f.path[f.path.len() - 1].1);
+    assert!((a[0] - b[0]).hypot(a[1] - b[1]) < 0.3, "lands near where mocap was lost: {a:?} → {b:?}");
+    assert!(!f.summary.reached_goal);
+    landed_safely(&f);
+}
+
+fn tampered_flight(corrupt: fn(&mut MocapPose)) -> Flight {
+    let mut done = false;
+    let mut tamper = |t: f64, poses: &mut Vec<MocapPose>| {
+        if t >= FAULT_AT_S && !done {
+            if let Some(p) = poses.first_mut() {
+                corrupt(p);
+                done = true;
+            }
+        }
+    };
+    fly(&plan(ReferenceMode::Trajectory), &Room::empty(), &Room::empty(), Some(&mut tamper), None)
+}
+
+#[test]
+fn a_pose_jump_lands_in_place() {
+    let f = tampered_flight(|p| p.position_m[0] += 0.4);
+    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::PoseJump { jump_m } if *jump_m > 0.3));
+    assert_eq!(e.to, FlightPhase::LandingInPlace);
+    landed_safely(&f);
+}
+
+#[test]
+fn a_nan_pose_lands_in_place() {
+    let f = tampered_flight(|p| p.position_m[1] = f64::NAN);
+    let e = failsafe_event(&f.summary, |r| *r == FailsafeReason::PoseNotFinite);
+    assert_eq!(e.to, FlightPhase::LandingInPlace);
+    landed_safely(&f);
+}
+
+#[test]
+fn radio_loss_hands_over_to_the_firmware_watchdog() {
+    let mut plan = plan(ReferenceMode::Trajectory);
+    plan.sim.radio.burst_losses = vec![TimeWindow { start_s: FAULT_AT_S, end_s: 1e6 }];
+    let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
+    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::RadioLost { .. }));
+    assert_eq!(e.to, FlightPhase::RadioLost);
+    assert!(e.t_s >= FAULT_AT_S + 0.45 && e.t_s < FAULT_AT_S + 0.7, "{e}");
+    // The firmware levels out after 500 ms without setpoints, then cuts and locks at 2 s.
+    assert_eq!(f.watchdog, vec![WatchdogLevel::Fresh, WatchdogLevel::LevelOut, WatchdogLevel::Shutdown]);
+    assert!(f.locked, "the supervisor locks after a cut in flight");
+}
+
+/// The empty room's field, but undefined (outside the planned free space) for x > 0.
+struct Truncated(Room);
+
+impl NavigationField for Truncated {
+    fn query(&self, p: Point2) -> FieldQuery {
+        if p[0] > 0.0 {
+            FieldQuery::Outside { distance_m: p[0] }
+        } else {
+            self.0.query(p)
+        }
+    }
+}
+
+#[test]
+fn leaving_the_planned_free_space_brakes_and_hovers() {
+    let room = Room::empty();
+    let f = fly(&plan(ReferenceMode::Reactive), &Truncated(room), &room, None, None);
+    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::LeftFreeSpace { .. }));
+    assert_eq!(e.to, FlightPhase::Braking);
+    let at = position_at(&f, e.t_s);
+    assert!(at[0] > -0.05 && at[0] < 0.1, "brakes at the edge of the field: {at:?}");
+    // Two seconds later it hovers: nearly still, close to where it braked.
+    let (p1, p2) = (position_at(&f, e.t_s + 2.0), position_at(&f, e.t_s + 2.5));
+    assert!((p1[0] - p2[0]).hypot(p1[1] - p2[1]) < 0.04, "hovering: {p1:?} {p2:?}");
+    assert!((p1[0] - at[0]).hypot(p1[1] - at[1]) < 0.15);
+    landed_safely(&f);
+}
+
+/// The empty room with a true obstacle the field does not know: a wall at y = −0.3.
+struct HiddenWall;
+
+impl ClearanceMap for HiddenWall {
+    fn clearance_m(&self, p: Point2) -> f64 {
+        Room::empty().clearance_m(p).min((p[1] + 0.3).abs())
+    }
+}
+
+#[test]
+fn clearance_below_the_margin_brakes_and_hovers() {
+    let f = fly(&plan(ReferenceMode::Trajectory), &Room::empty(), &HiddenWall, None, None);
+    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::ClearanceLow { clearance_m } if *clearance_m < 0.06));
+    assert_eq!(e.to, FlightPhase::Braking);
+    assert!(f.summary.min_clearance_m > 0.0, "stops before the wall: {}", f.summary);
+    landed_safely(&f);
+}
+
+#[test]
+fn low_battery_lands() {
+    let mut plan = plan(ReferenceMode::Trajectory);
+    // A nearly empty battery: the voltage under load sags below 3.2 V within seconds.
+    plan.sim.quad.battery_capacity_mah = 6.0;
+    let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
+    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::LowBattery { voltage_v } if *voltage_v < 3.2));
+    assert_eq!(e.to, FlightPhase::Landing);
+    landed_safely(&f);
+}
+
+#[test]
+fn an_operator_stop_lands_at_once() {
+    let f = fly(&plan(ReferenceMode::Reactive), &Room::empty(), &Room::empty(), None, Some(FAULT_AT_S));
+    let e = f.summary.events.iter().find(|e| e.cause == EventCause::StopRequested).expect("stop seen");
+    assert_eq!(e.to, FlightPhase::Landing);
+    assert!((e.t_s - FAULT_AT_S).abs() < 0.02);
+    assert!(f.summary.failsafes.is_empty());
+    landed_safely(&f);
+}
