@@ -39,7 +39,8 @@ fn fly(
     let mut path = Vec::new();
     let mut watchdog = Vec::new();
     let mut locked = false;
-    let mut on_tick = |sitl: &groundstation::sim::Sitl, _out: &groundstation::control::TickOutput| {
+    let mut on_tick = |sitl: &groundstation::sim::Sitl,
+                       _out: &groundstation::control::TickOutput| {
         path.push((sitl.time_s(), sitl.truth().position_m.into()));
         let fw = sitl.firmware();
         if watchdog.last() != Some(&fw.watchdog) {
@@ -60,10 +61,18 @@ fn fly(
         ..Default::default()
     };
     let summary = run_lockstep(plan, field, room, hooks).expect("flight runs");
-    Flight { summary, path, watchdog, locked }
+    Flight {
+        summary,
+        path,
+        watchdog,
+        locked,
+    }
 }
 
-fn failsafe_event<'a>(s: &'a FlightSummary, pred: impl Fn(&FailsafeReason) -> bool) -> &'a FlightEvent {
+fn failsafe_event<'a>(
+    s: &'a FlightSummary,
+    pred: impl Fn(&FailsafeReason) -> bool,
+) -> &'a FlightEvent {
     s.events
         .iter()
         .find(|e| match &e.cause {
@@ -74,24 +83,41 @@ fn failsafe_event<'a>(s: &'a FlightSummary, pred: impl Fn(&FailsafeReason) -> bo
 }
 
 fn position_at(f: &Flight, t: f64) -> [f64; 3] {
-    f.path.iter().find(|(ts, _)| *ts >= t).map_or(f.path[f.path.len() - 1].1, |(_, p)| *p)
+    f.path
+        .iter()
+        .find(|(ts, _)| *ts >= t)
+        .map_or(f.path[f.path.len() - 1].1, |(_, p)| *p)
 }
 
 fn landed_safely(f: &Flight) {
     let end = f.path[f.path.len() - 1].1;
     assert!(end[2] < 0.05, "ends on the floor, got z = {}", end[2]);
     assert_eq!(f.summary.crashed, Some(false), "{}", f.summary);
-    assert!(f.summary.events.last().is_some_and(|e| e.to == FlightPhase::Done));
+    assert!(f
+        .summary
+        .events
+        .last()
+        .is_some_and(|e| e.to == FlightPhase::Done));
 }
 
 #[test]
 fn stale_mocap_holds_then_resumes_and_still_reaches_the_goal() {
     let mut plan = plan(ReferenceMode::Trajectory);
-    plan.sim.mocap.dropout_windows = vec![TimeWindow { start_s: FAULT_AT_S, end_s: FAULT_AT_S + 0.3 }];
+    plan.sim.mocap.dropout_windows = vec![TimeWindow {
+        start_s: FAULT_AT_S,
+        end_s: FAULT_AT_S + 0.3,
+    }];
     let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
-    let hold = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::MocapStale { .. }));
+    let hold = failsafe_event(&f.summary, |r| {
+        matches!(r, FailsafeReason::MocapStale { .. })
+    });
     assert_eq!(hold.to, FlightPhase::Holding);
-    let resumed = f.summary.events.iter().find(|e| e.cause == EventCause::Recovered).expect("recovers");
+    let resumed = f
+        .summary
+        .events
+        .iter()
+        .find(|e| e.cause == EventCause::Recovered)
+        .expect("recovers");
     assert_eq!(resumed.to, FlightPhase::Following);
     assert!(resumed.t_s - hold.t_s < 0.4);
     // Hovering on the dead-reckoned estimate keeps it within a few cm of where it was.
@@ -107,13 +133,24 @@ fn stale_mocap_holds_then_resumes_and_still_reaches_the_goal() {
 #[test]
 fn lost_mocap_lands_in_place() {
     let mut plan = plan(ReferenceMode::Trajectory);
-    plan.sim.mocap.dropout_windows = vec![TimeWindow { start_s: FAULT_AT_S, end_s: 1e6 }];
+    plan.sim.mocap.dropout_windows = vec![TimeWindow {
+        start_s: FAULT_AT_S,
+        end_s: 1e6,
+    }];
     let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
-    failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::MocapStale { .. }));
-    let land = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::MocapLost { age_s } if *age_s > 0.5));
+    failsafe_event(&f.summary, |r| {
+        matches!(r, FailsafeReason::MocapStale { .. })
+    });
+    let land = failsafe_event(
+        &f.summary,
+        |r| matches!(r, FailsafeReason::MocapLost { age_s } if *age_s > 0.5),
+    );
     assert_eq!(land.to, FlightPhase::LandingInPlace);
     let (a, b) = (position_at(&f, land.t_s), f.path[f.path.len() - 1].1);
-    assert!((a[0] - b[0]).hypot(a[1] - b[1]) < 0.3, "lands near where mocap was lost: {a:?} → {b:?}");
+    assert!(
+        (a[0] - b[0]).hypot(a[1] - b[1]) < 0.3,
+        "lands near where mocap was lost: {a:?} → {b:?}"
+    );
     assert!(!f.summary.reached_goal);
     landed_safely(&f);
 }
@@ -128,13 +165,22 @@ fn tampered_flight(corrupt: fn(&mut MocapPose)) -> Flight {
             }
         }
     };
-    fly(&plan(ReferenceMode::Trajectory), &Room::empty(), &Room::empty(), Some(&mut tamper), None)
+    fly(
+        &plan(ReferenceMode::Trajectory),
+        &Room::empty(),
+        &Room::empty(),
+        Some(&mut tamper),
+        None,
+    )
 }
 
 #[test]
 fn a_pose_jump_lands_in_place() {
     let f = tampered_flight(|p| p.position_m[0] += 0.4);
-    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::PoseJump { jump_m } if *jump_m > 0.3));
+    let e = failsafe_event(
+        &f.summary,
+        |r| matches!(r, FailsafeReason::PoseJump { jump_m } if *jump_m > 0.3),
+    );
     assert_eq!(e.to, FlightPhase::LandingInPlace);
     landed_safely(&f);
 }
@@ -150,13 +196,28 @@ fn a_nan_pose_lands_in_place() {
 #[test]
 fn radio_loss_hands_over_to_the_firmware_watchdog() {
     let mut plan = plan(ReferenceMode::Trajectory);
-    plan.sim.radio.burst_losses = vec![TimeWindow { start_s: FAULT_AT_S, end_s: 1e6 }];
+    plan.sim.radio.burst_losses = vec![TimeWindow {
+        start_s: FAULT_AT_S,
+        end_s: 1e6,
+    }];
     let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
-    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::RadioLost { .. }));
+    let e = failsafe_event(&f.summary, |r| {
+        matches!(r, FailsafeReason::RadioLost { .. })
+    });
     assert_eq!(e.to, FlightPhase::RadioLost);
-    assert!(e.t_s >= FAULT_AT_S + 0.45 && e.t_s < FAULT_AT_S + 0.7, "{e}");
+    assert!(
+        e.t_s >= FAULT_AT_S + 0.45 && e.t_s < FAULT_AT_S + 0.7,
+        "{e}"
+    );
     // The firmware levels out after 500 ms without setpoints, then cuts and locks at 2 s.
-    assert_eq!(f.watchdog, vec![WatchdogLevel::Fresh, WatchdogLevel::LevelOut, WatchdogLevel::Shutdown]);
+    assert_eq!(
+        f.watchdog,
+        vec![
+            WatchdogLevel::Fresh,
+            WatchdogLevel::LevelOut,
+            WatchdogLevel::Shutdown
+        ]
+    );
     assert!(f.locked, "the supervisor locks after a cut in flight");
 }
 
@@ -176,14 +237,28 @@ impl NavigationField for Truncated {
 #[test]
 fn leaving_the_planned_free_space_brakes_and_hovers() {
     let room = Room::empty();
-    let f = fly(&plan(ReferenceMode::Reactive), &Truncated(room), &room, None, None);
-    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::LeftFreeSpace { .. }));
+    let f = fly(
+        &plan(ReferenceMode::Reactive),
+        &Truncated(room),
+        &room,
+        None,
+        None,
+    );
+    let e = failsafe_event(&f.summary, |r| {
+        matches!(r, FailsafeReason::LeftFreeSpace { .. })
+    });
     assert_eq!(e.to, FlightPhase::Braking);
     let at = position_at(&f, e.t_s);
-    assert!(at[0] > -0.05 && at[0] < 0.1, "brakes at the edge of the field: {at:?}");
+    assert!(
+        at[0] > -0.05 && at[0] < 0.1,
+        "brakes at the edge of the field: {at:?}"
+    );
     // Two seconds later it hovers: nearly still, close to where it braked.
     let (p1, p2) = (position_at(&f, e.t_s + 2.0), position_at(&f, e.t_s + 2.5));
-    assert!((p1[0] - p2[0]).hypot(p1[1] - p2[1]) < 0.04, "hovering: {p1:?} {p2:?}");
+    assert!(
+        (p1[0] - p2[0]).hypot(p1[1] - p2[1]) < 0.04,
+        "hovering: {p1:?} {p2:?}"
+    );
     assert!((p1[0] - at[0]).hypot(p1[1] - at[1]) < 0.15);
     landed_safely(&f);
 }
@@ -199,10 +274,23 @@ impl ClearanceMap for HiddenWall {
 
 #[test]
 fn clearance_below_the_margin_brakes_and_hovers() {
-    let f = fly(&plan(ReferenceMode::Trajectory), &Room::empty(), &HiddenWall, None, None);
-    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::ClearanceLow { clearance_m } if *clearance_m < 0.06));
+    let f = fly(
+        &plan(ReferenceMode::Trajectory),
+        &Room::empty(),
+        &HiddenWall,
+        None,
+        None,
+    );
+    let e = failsafe_event(
+        &f.summary,
+        |r| matches!(r, FailsafeReason::ClearanceLow { clearance_m } if *clearance_m < 0.06),
+    );
     assert_eq!(e.to, FlightPhase::Braking);
-    assert!(f.summary.min_clearance_m > 0.0, "stops before the wall: {}", f.summary);
+    assert!(
+        f.summary.min_clearance_m > 0.0,
+        "stops before the wall: {}",
+        f.summary
+    );
     landed_safely(&f);
 }
 
@@ -212,15 +300,29 @@ fn low_battery_lands() {
     // A nearly empty battery: the voltage under load sags below 3.2 V within seconds.
     plan.sim.quad.battery_capacity_mah = 6.0;
     let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
-    let e = failsafe_event(&f.summary, |r| matches!(r, FailsafeReason::LowBattery { voltage_v } if *voltage_v < 3.2));
+    let e = failsafe_event(
+        &f.summary,
+        |r| matches!(r, FailsafeReason::LowBattery { voltage_v } if *voltage_v < 3.2),
+    );
     assert_eq!(e.to, FlightPhase::Landing);
     landed_safely(&f);
 }
 
 #[test]
 fn an_operator_stop_lands_at_once() {
-    let f = fly(&plan(ReferenceMode::Reactive), &Room::empty(), &Room::empty(), None, Some(FAULT_AT_S));
-    let e = f.summary.events.iter().find(|e| e.cause == EventCause::StopRequested).expect("stop seen");
+    let f = fly(
+        &plan(ReferenceMode::Reactive),
+        &Room::empty(),
+        &Room::empty(),
+        None,
+        Some(FAULT_AT_S),
+    );
+    let e = f
+        .summary
+        .events
+        .iter()
+        .find(|e| e.cause == EventCause::StopRequested)
+        .expect("stop seen");
     assert_eq!(e.to, FlightPhase::Landing);
     assert!((e.t_s - FAULT_AT_S).abs() < 0.02);
     assert!(f.summary.failsafes.is_empty());

@@ -17,7 +17,10 @@ fn fly_many(room: Room, mode: ReferenceMode, seed: u64) -> Vec<FlightSummary> {
     let starts = room.random_starts(STARTS, seed);
     let chunks: Vec<Vec<(usize, [f64; 2])>> = {
         let indexed: Vec<(usize, [f64; 2])> = starts.into_iter().enumerate().collect();
-        indexed.chunks(STARTS.div_ceil(2)).map(<[_]>::to_vec).collect()
+        indexed
+            .chunks(STARTS.div_ceil(2))
+            .map(<[_]>::to_vec)
+            .collect()
     };
     let mut results: Vec<(usize, FlightSummary)> = std::thread::scope(|scope| {
         let handles: Vec<_> = chunks
@@ -35,7 +38,10 @@ fn fly_many(room: Room, mode: ReferenceMode, seed: u64) -> Vec<FlightSummary> {
                 })
             })
             .collect();
-        handles.into_iter().flat_map(|h| h.join().expect("thread")).collect()
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("thread"))
+            .collect()
     });
     results.sort_by_key(|(i, _)| *i);
     results.into_iter().map(|(_, s)| s).collect()
@@ -60,10 +66,25 @@ fn report_and_check(name: &str, flights: &[FlightSummary]) {
     println!("  tracking RMS   min {r0:.4}  median {r50:.4}  max {r100:.4} m");
     println!("  duration       min {d0:.2}  median {d50:.2}  max {d100:.2} s");
     for (i, f) in flights.iter().enumerate() {
-        assert!(f.reached_goal, "{name} flight {i} did not reach the goal:\n{f}");
-        assert!(f.goal_error_m <= 0.1, "{name} flight {i}: goal error {}", f.goal_error_m);
-        assert!(f.min_clearance_m >= ROBOT_RADIUS_M, "{name} flight {i}: clearance {}\n{f}", f.min_clearance_m);
-        assert!(f.failsafes.is_empty(), "{name} flight {i}: failsafes {:?}", f.failsafes);
+        assert!(
+            f.reached_goal,
+            "{name} flight {i} did not reach the goal:\n{f}"
+        );
+        assert!(
+            f.goal_error_m <= 0.1,
+            "{name} flight {i}: goal error {}",
+            f.goal_error_m
+        );
+        assert!(
+            f.min_clearance_m >= ROBOT_RADIUS_M,
+            "{name} flight {i}: clearance {}\n{f}",
+            f.min_clearance_m
+        );
+        assert!(
+            f.failsafes.is_empty(),
+            "{name} flight {i}: failsafes {:?}",
+            f.failsafes
+        );
         assert_eq!(f.crashed, Some(false), "{name} flight {i} crashed");
     }
 }

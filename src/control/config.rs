@@ -261,6 +261,7 @@ impl ControlConfig {
     }
 
     /// Checks every value; the error names the offending key.
+    #[allow(clippy::too_many_lines)] // one flat table of keys reads best
     pub fn validate(&self) -> Result<(), ControlError> {
         let c = &self.controller;
         let r = &self.reference;
@@ -277,7 +278,10 @@ impl ControlConfig {
             ("controller.attitude_tau_s", c.attitude_tau_s),
             ("controller.yaw_tau_s", c.yaw_tau_s),
             ("controller.max_tilt_deg", c.max_tilt_deg),
-            ("controller.max_rate_roll_pitch_rad_s", c.max_rate_roll_pitch_rad_s),
+            (
+                "controller.max_rate_roll_pitch_rad_s",
+                c.max_rate_roll_pitch_rad_s,
+            ),
             ("controller.max_rate_yaw_rad_s", c.max_rate_yaw_rad_s),
             ("controller.max_thrust_n", c.max_thrust_n),
             ("controller.motor_max_thrust_n", c.motor_max_thrust_n),
@@ -318,19 +322,27 @@ impl ControlConfig {
         ];
         for (key, value) in positive {
             if !(value.is_finite() && value > 0.0) {
-                return Err(ControlError::Config(format!("{key} = {value}: must be finite and > 0")));
+                return Err(ControlError::Config(format!(
+                    "{key} = {value}: must be finite and > 0"
+                )));
             }
         }
         for (key, value) in non_negative {
             if !(value.is_finite() && value >= 0.0) {
-                return Err(ControlError::Config(format!("{key} = {value}: must be finite and >= 0")));
+                return Err(ControlError::Config(format!(
+                    "{key} = {value}: must be finite and >= 0"
+                )));
             }
         }
         if !e.drag_per_s.iter().all(|d| d.is_finite() && *d >= 0.0) {
-            return Err(ControlError::Config("estimator.drag_per_s: must be finite and >= 0".into()));
+            return Err(ControlError::Config(
+                "estimator.drag_per_s: must be finite and >= 0".into(),
+            ));
         }
         if !c.yaw_deg.is_finite() {
-            return Err(ControlError::Config("controller.yaw_deg: must be finite".into()));
+            return Err(ControlError::Config(
+                "controller.yaw_deg: must be finite".into(),
+            ));
         }
         if c.max_tilt_deg >= 80.0 {
             return Err(ControlError::Config(format!(
@@ -364,6 +376,7 @@ impl ControlConfig {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)] // tests may unwrap
 mod tests {
     use super::*;
 

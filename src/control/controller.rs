@@ -40,7 +40,10 @@ pub struct Controller {
 impl Controller {
     /// A controller with the given gains and limits.
     pub fn new(config: ControllerConfig) -> Self {
-        Self { config, integral_z_m_s2: 0.0 }
+        Self {
+            config,
+            integral_z_m_s2: 0.0,
+        }
     }
 
     /// The configuration in use.
@@ -85,12 +88,12 @@ impl Controller {
             c.kp_xy_s2 * e_p.y + c.kv_xy_s * e_v.y,
             c.kp_z_s2 * e_p.z + c.kv_z_s * e_v.z + self.integral_z_m_s2,
         );
-        let mut a_cmd = Vector3::from(reference.accel_m_s2)
-            + feedback
-            + Vector3::new(0.0, 0.0, c.gravity_m_s2);
+        let mut a_cmd =
+            Vector3::from(reference.accel_m_s2) + feedback + Vector3::new(0.0, 0.0, c.gravity_m_s2);
         let mut saturated = false;
         // Thrust bounds in acceleration units, then the tilt cone.
-        let a_z_min = (MIN_VERTICAL_ACCEL_FRACTION * c.gravity_m_s2).max(c.min_thrust_n / c.mass_kg);
+        let a_z_min =
+            (MIN_VERTICAL_ACCEL_FRACTION * c.gravity_m_s2).max(c.min_thrust_n / c.mass_kg);
         if a_cmd.z < a_z_min {
             a_cmd.z = a_z_min;
             saturated = true;
@@ -138,7 +141,11 @@ impl Controller {
             k_rp * sign * q.j + ff.y,
             k_yaw * sign * q.k,
         );
-        let limits = [c.max_rate_roll_pitch_rad_s, c.max_rate_roll_pitch_rad_s, c.max_rate_yaw_rad_s];
+        let limits = [
+            c.max_rate_roll_pitch_rad_s,
+            c.max_rate_roll_pitch_rad_s,
+            c.max_rate_yaw_rad_s,
+        ];
         for (rate, limit) in rates.iter_mut().zip(limits) {
             if rate.abs() > limit {
                 *rate = rate.clamp(-limit, limit);
@@ -197,13 +204,21 @@ mod tests {
     }
 
     fn reference_at(p: [f64; 3]) -> RefPoint {
-        RefPoint { position_m: p, ..RefPoint::default() }
+        RefPoint {
+            position_m: p,
+            ..RefPoint::default()
+        }
     }
 
     #[test]
     fn hover_needs_weight_and_no_rates() {
         let mut c = Controller::new(ControllerConfig::default());
-        let out = c.update(&hover_estimate(), &reference_at([0.0, 0.0, 1.0]), 0.01, false);
+        let out = c.update(
+            &hover_estimate(),
+            &reference_at([0.0, 0.0, 1.0]),
+            0.01,
+            false,
+        );
         let weight = 0.029 * 9.81;
         assert!((out.thrust_n - weight).abs() < 1e-12);
         assert!(out.body_rates_rad_s.iter().all(|w| w.abs() < 1e-12));
@@ -225,10 +240,20 @@ mod tests {
     fn target_ahead_in_x_pitches_nose_down() {
         // Right-handed: accelerating towards +x needs a positive rotation about body y.
         let mut c = Controller::new(ControllerConfig::default());
-        let out = c.update(&hover_estimate(), &reference_at([0.1, 0.0, 1.0]), 0.01, false);
+        let out = c.update(
+            &hover_estimate(),
+            &reference_at([0.1, 0.0, 1.0]),
+            0.01,
+            false,
+        );
         assert!(out.body_rates_rad_s[1] > 0.0, "{out:?}");
         assert!(out.body_rates_rad_s[0].abs() < 1e-9);
-        let out = c.update(&hover_estimate(), &reference_at([0.0, 0.1, 1.0]), 0.01, false);
+        let out = c.update(
+            &hover_estimate(),
+            &reference_at([0.0, 0.1, 1.0]),
+            0.01,
+            false,
+        );
         // Towards +y: negative roll (left side down).
         assert!(out.body_rates_rad_s[0] < 0.0, "{out:?}");
     }
@@ -236,7 +261,12 @@ mod tests {
     #[test]
     fn tilt_and_rates_are_saturated() {
         let mut c = Controller::new(ControllerConfig::default());
-        let out = c.update(&hover_estimate(), &reference_at([50.0, 0.0, 1.0]), 0.01, false);
+        let out = c.update(
+            &hover_estimate(),
+            &reference_at([50.0, 0.0, 1.0]),
+            0.01,
+            false,
+        );
         assert!(out.saturated);
         let a = Vector3::from(out.accel_cmd_m_s2);
         let tilt = a.xy().norm().atan2(a.z).to_degrees();
@@ -249,7 +279,12 @@ mod tests {
     fn integrator_winds_towards_a_persistent_height_error() {
         let mut c = Controller::new(ControllerConfig::default());
         for _ in 0..100 {
-            c.update(&hover_estimate(), &reference_at([0.0, 0.0, 1.1]), 0.01, true);
+            c.update(
+                &hover_estimate(),
+                &reference_at([0.0, 0.0, 1.1]),
+                0.01,
+                true,
+            );
         }
         assert!(c.integral_z_m_s2() > 0.15 && c.integral_z_m_s2() < 0.25);
     }

@@ -60,7 +60,11 @@ struct Axis {
 
 impl Axis {
     fn new(p: f64, sigma_p: f64) -> Self {
-        Self { p, v: 0.0, cov: [[sigma_p * sigma_p, 0.0], [0.0, 0.25]] }
+        Self {
+            p,
+            v: 0.0,
+            cov: [[sigma_p * sigma_p, 0.0], [0.0, 0.25]],
+        }
     }
 
     fn predicted(&self, dt: f64, u: f64, q: f64) -> Self {
@@ -71,7 +75,11 @@ impl Axis {
         let p00 = a + 2.0 * dt * b + dt * dt * d + q * dt.powi(3) / 3.0;
         let p01 = b + dt * d + q * dt * dt / 2.0;
         let p11 = d + q * dt;
-        Self { p, v, cov: [[p00, p01], [p01, p11]] }
+        Self {
+            p,
+            v,
+            cov: [[p00, p01], [p01, p11]],
+        }
     }
 
     fn update(&mut self, z: f64, r: f64) {
@@ -81,7 +89,10 @@ impl Axis {
         let innovation = z - self.p;
         self.p += k0 * innovation;
         self.v += k1 * innovation;
-        self.cov = [[(1.0 - k0) * a, (1.0 - k0) * b], [(1.0 - k0) * b, d - k1 * b]];
+        self.cov = [
+            [(1.0 - k0) * a, (1.0 - k0) * b],
+            [(1.0 - k0) * b, d - k1 * b],
+        ];
     }
 }
 
@@ -132,14 +143,24 @@ impl Estimator {
         if self.inputs.back().is_some_and(|(t, ..)| *t > t_s) {
             return;
         }
-        self.inputs.push_back((t_s, Vector3::from(accel_m_s2), Vector3::from(body_rates_rad_s)));
+        self.inputs.push_back((
+            t_s,
+            Vector3::from(accel_m_s2),
+            Vector3::from(body_rates_rad_s),
+        ));
         if self.inputs.len() > MAX_INPUTS {
             self.inputs.pop_front();
         }
     }
 
     /// Propagates `axes` and `attitude` from `from_s` to `to_s` through the input history.
-    fn propagate(&self, axes: &mut [Axis; 3], attitude: &mut UnitQuaternion<f64>, from_s: f64, to_s: f64) {
+    fn propagate(
+        &self,
+        axes: &mut [Axis; 3],
+        attitude: &mut UnitQuaternion<f64>,
+        from_s: f64,
+        to_s: f64,
+    ) {
         let qn = self.config.accel_noise_m_s2.powi(2);
         let mut t = from_s;
         let n = self.inputs.len();
@@ -148,7 +169,11 @@ impl Estimator {
                 0 => (f64::NEG_INFINITY, Vector3::zeros(), Vector3::zeros()),
                 _ => self.inputs[k - 1],
             };
-            let end = if k < n { self.inputs[k].0 } else { f64::INFINITY };
+            let end = if k < n {
+                self.inputs[k].0
+            } else {
+                f64::INFINITY
+            };
             let (a, b) = (t.max(start), to_s.min(end));
             if b > a {
                 let dt = b - a;
@@ -174,7 +199,11 @@ impl Estimator {
     /// Feeds one frame. Refused frames leave the filter untouched.
     pub fn add_frame(&mut self, pose: &MocapPose) -> Result<(), PoseRejection> {
         let t = pose.t_valid_s - self.config.assumed_latency_s;
-        let finite = pose.position_m.iter().chain(pose.quat_xyzw.iter()).all(|x| x.is_finite())
+        let finite = pose
+            .position_m
+            .iter()
+            .chain(pose.quat_xyzw.iter())
+            .all(|x| x.is_finite())
             && t.is_finite();
         if !finite {
             return Err(PoseRejection::NotFinite);
@@ -226,7 +255,12 @@ impl Estimator {
         let position_m = axes.map(|a| a.p);
         let velocity_m_s = axes.map(|a| a.v);
         let q = attitude.quaternion();
-        Some(StateEstimate { t_s, position_m, velocity_m_s, quat_xyzw: [q.i, q.j, q.k, q.w] })
+        Some(StateEstimate {
+            t_s,
+            position_m,
+            velocity_m_s,
+            quat_xyzw: [q.i, q.j, q.k, q.w],
+        })
     }
 }
 
@@ -237,7 +271,12 @@ mod tests {
     use rand_distr::{Distribution, Normal};
 
     fn pose(t: f64, p: [f64; 3]) -> MocapPose {
-        MocapPose { t_valid_s: t, frame_number: 0, position_m: p, quat_xyzw: [0.0, 0.0, 0.0, 1.0] }
+        MocapPose {
+            t_valid_s: t,
+            frame_number: 0,
+            position_m: p,
+            quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+        }
     }
 
     #[test]
@@ -250,11 +289,16 @@ mod tests {
         let (mut sum_sq, mut count) = (0.0_f64, 0.0_f64);
         for k in 0..360 {
             let t = k as f64 / 120.0;
-            let p = [v[0] * t + noise.sample(&mut rng), v[1] * t + noise.sample(&mut rng), 1.0];
+            let p = [
+                v[0] * t + noise.sample(&mut rng),
+                v[1] * t + noise.sample(&mut rng),
+                1.0,
+            ];
             est.add_frame(&pose(t, p)).expect("frame accepted");
             if k > 120 {
                 let e = est.estimate_at(t + 0.01).expect("initialized");
-                let dv = ((e.velocity_m_s[0] - v[0]).powi(2) + (e.velocity_m_s[1] - v[1]).powi(2)).sqrt();
+                let dv = ((e.velocity_m_s[0] - v[0]).powi(2) + (e.velocity_m_s[1] - v[1]).powi(2))
+                    .sqrt();
                 sum_sq += dv * dv;
                 count += 1.0;
                 // Latency compensation: position predicted 10 ms ahead.
@@ -269,11 +313,18 @@ mod tests {
     fn refuses_jumps_and_nan() {
         let mut est = Estimator::new(EstimatorConfig::default(), &FailsafeConfig::default());
         est.add_frame(&pose(0.0, [0.0, 0.0, 1.0])).expect("first");
-        est.add_frame(&pose(0.01, [0.001, 0.0, 1.0])).expect("small step");
+        est.add_frame(&pose(0.01, [0.001, 0.0, 1.0]))
+            .expect("small step");
         let jump = est.add_frame(&pose(0.02, [0.5, 0.0, 1.0]));
         assert!(matches!(jump, Err(PoseRejection::Jump { .. })), "{jump:?}");
-        assert_eq!(est.add_frame(&pose(0.03, [f64::NAN, 0.0, 1.0])), Err(PoseRejection::NotFinite));
-        assert_eq!(est.add_frame(&pose(0.005, [0.0, 0.0, 1.0])), Err(PoseRejection::OutOfOrder));
+        assert_eq!(
+            est.add_frame(&pose(0.03, [f64::NAN, 0.0, 1.0])),
+            Err(PoseRejection::NotFinite)
+        );
+        assert_eq!(
+            est.add_frame(&pose(0.005, [0.0, 0.0, 1.0])),
+            Err(PoseRejection::OutOfOrder)
+        );
         // A long gap allows a proportionally longer move.
         assert!(est.add_frame(&pose(1.0, [1.0, 0.0, 1.0])).is_ok());
     }

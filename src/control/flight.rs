@@ -14,7 +14,9 @@ use serde::{Deserialize, Serialize};
 use super::config::ControlConfig;
 use super::controller::{ControlOutput, Controller};
 use super::estimator::{Estimator, PoseRejection, StateEstimate};
-use super::reference::{min_jerk, min_jerk_duration, Reactive, RefPoint, ReferenceMode, Trajectory};
+use super::reference::{
+    min_jerk, min_jerk_duration, Reactive, RefPoint, ReferenceMode, Trajectory,
+};
 use super::ControlError;
 use crate::field::{FieldQuery, NavigationField};
 use crate::link::crtp::Setpoint;
@@ -155,10 +157,16 @@ impl std::fmt::Display for FailsafeReason {
                 write!(f, "radio silent {silent_s:.3} s: firmware watchdog")
             }
             Self::LeftFreeSpace { distance_m } => {
-                write!(f, "left the planned free space by {distance_m:.3} m: brake and hover")
+                write!(
+                    f,
+                    "left the planned free space by {distance_m:.3} m: brake and hover"
+                )
             }
             Self::ClearanceLow { clearance_m } => {
-                write!(f, "clearance {clearance_m:.3} m below the margin: brake and hover")
+                write!(
+                    f,
+                    "clearance {clearance_m:.3} m below the margin: brake and hover"
+                )
             }
             Self::CriticalPoint => write!(f, "policy vanishes (critical point): brake and hover"),
             Self::ReferenceFailed { message } => write!(f, "reference failed ({message}): land"),
@@ -264,12 +272,26 @@ struct VerticalMove {
 impl VerticalMove {
     fn new(xy: Point2, z0: f64, z1: f64, t0_s: f64, speed: f64) -> Self {
         let duration_s = min_jerk_duration(z1 - z0, speed, MIN_VERTICAL_MOVE_S);
-        Self { xy, z0, z1, t0_s, duration_s, descent_m_s: None }
+        Self {
+            xy,
+            z0,
+            z1,
+            t0_s,
+            duration_s,
+            descent_m_s: None,
+        }
     }
 
     fn steady_descent(xy: Point2, z0: f64, z1: f64, t0_s: f64, speed: f64) -> Self {
         let duration_s = 0.5 * DESCENT_RAMP_S + (z0 - z1).max(0.0) / speed;
-        Self { xy, z0, z1, t0_s, duration_s, descent_m_s: Some(speed) }
+        Self {
+            xy,
+            z0,
+            z1,
+            t0_s,
+            duration_s,
+            descent_m_s: Some(speed),
+        }
     }
 
     fn sample(&self, t_s: f64) -> RefPoint {
@@ -327,10 +349,14 @@ impl Pilot {
     /// A pilot for `mission` with a validated `config`.
     pub fn new(config: ControlConfig, mission: Mission) -> Result<Self, ControlError> {
         config.validate()?;
-        let finite = [mission.height_m, mission.max_speed_m_s, mission.robot_radius_m]
-            .iter()
-            .chain(mission.goal.position.iter())
-            .all(|v| v.is_finite());
+        let finite = [
+            mission.height_m,
+            mission.max_speed_m_s,
+            mission.robot_radius_m,
+        ]
+        .iter()
+        .chain(mission.goal.position.iter())
+        .all(|v| v.is_finite());
         if !finite || mission.height_m <= 0.0 || mission.max_speed_m_s <= 0.0 {
             return Err(ControlError::Config(
                 "mission: height and max speed must be finite and > 0".into(),
@@ -381,8 +407,19 @@ impl Pilot {
         self.estimator.estimate_at(t_s)
     }
 
-    fn transition(&mut self, now: f64, to: FlightPhase, cause: EventCause, events: &mut Vec<FlightEvent>) {
-        events.push(FlightEvent { t_s: now, from: self.phase, to, cause });
+    fn transition(
+        &mut self,
+        now: f64,
+        to: FlightPhase,
+        cause: EventCause,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        events.push(FlightEvent {
+            t_s: now,
+            from: self.phase,
+            to,
+            cause,
+        });
         self.phase = to;
         self.phase_since_s = now;
     }
@@ -396,7 +433,9 @@ impl Pilot {
     ) -> TickOutput {
         let now = input.now_s;
         let nominal_dt = 1.0 / self.config.phases.control_rate_hz;
-        let dt = self.last_tick_s.map_or(nominal_dt, |t| (now - t).clamp(0.0, 0.1));
+        let dt = self
+            .last_tick_s
+            .map_or(nominal_dt, |t| (now - t).clamp(0.0, 0.1));
         self.last_tick_s = Some(now);
         let mut events = Vec::new();
         let mut poses_used = Vec::new();
@@ -411,7 +450,9 @@ impl Pilot {
                     poses_rejected.push((*pose, reason));
                     let failsafe = match reason {
                         PoseRejection::NotFinite => Some(FailsafeReason::PoseNotFinite),
-                        PoseRejection::Jump { jump_m, .. } => Some(FailsafeReason::PoseJump { jump_m }),
+                        PoseRejection::Jump { jump_m, .. } => {
+                            Some(FailsafeReason::PoseJump { jump_m })
+                        }
                         PoseRejection::OutOfOrder => None,
                     };
                     if let (Some(reason), true) = (failsafe, self.phase.is_airborne()) {
@@ -421,7 +462,10 @@ impl Pilot {
                 }
             }
         }
-        let age_s = self.estimator.is_initialized().then(|| now - self.estimator.last_frame_s());
+        let age_s = self
+            .estimator
+            .is_initialized()
+            .then(|| now - self.estimator.last_frame_s());
         let staleness = Staleness::of_age(
             age_s,
             self.config.failsafe.mocap_hold_after_s,
@@ -443,7 +487,8 @@ impl Pilot {
             .as_ref()
             .and_then(|e| self.reference(now, dt, e, field, room, &mut events));
         let dead_reckoning = !(self.mocap_trusted && staleness == Staleness::Fresh);
-        let (setpoint, control) = self.command(estimate.as_ref(), reference.as_ref(), dt, dead_reckoning);
+        let (setpoint, control) =
+            self.command(estimate.as_ref(), reference.as_ref(), dt, dead_reckoning);
         TickOutput {
             setpoint,
             phase: self.phase,
@@ -459,8 +504,16 @@ impl Pilot {
         }
     }
 
-    fn start_landing_in_place(&mut self, now: f64, cause: EventCause, events: &mut Vec<FlightEvent>) {
-        if matches!(self.phase, FlightPhase::LandingInPlace | FlightPhase::Done | FlightPhase::RadioLost) {
+    fn start_landing_in_place(
+        &mut self,
+        now: f64,
+        cause: EventCause,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        if matches!(
+            self.phase,
+            FlightPhase::LandingInPlace | FlightPhase::Done | FlightPhase::RadioLost
+        ) {
             return;
         }
         let e = self.estimator.estimate_at(now);
@@ -480,7 +533,10 @@ impl Pilot {
     fn start_landing(&mut self, now: f64, cause: EventCause, events: &mut Vec<FlightEvent>) {
         if matches!(
             self.phase,
-            FlightPhase::Landing | FlightPhase::LandingInPlace | FlightPhase::Done | FlightPhase::RadioLost
+            FlightPhase::Landing
+                | FlightPhase::LandingInPlace
+                | FlightPhase::Done
+                | FlightPhase::RadioLost
         ) {
             return;
         }
@@ -488,18 +544,35 @@ impl Pilot {
             self.transition(now, FlightPhase::Done, cause, events);
             return;
         }
-        let p = self.estimator.estimate_at(now).map_or(self.hold_point, |e| e.position_m);
-        let xy = if matches!(self.phase, FlightPhase::HoveringAtGoal | FlightPhase::Braking) {
+        let p = self
+            .estimator
+            .estimate_at(now)
+            .map_or(self.hold_point, |e| e.position_m);
+        let xy = if matches!(
+            self.phase,
+            FlightPhase::HoveringAtGoal | FlightPhase::Braking
+        ) {
             [self.hold_point[0], self.hold_point[1]]
         } else {
             [p[0], p[1]]
         };
-        self.vertical =
-            Some(VerticalMove::new(xy, p[2], 0.0, now, self.config.reference.vertical_speed_m_s));
+        self.vertical = Some(VerticalMove::new(
+            xy,
+            p[2],
+            0.0,
+            now,
+            self.config.reference.vertical_speed_m_s,
+        ));
         self.transition(now, FlightPhase::Landing, cause, events);
     }
 
-    fn start_hover(&mut self, now: f64, to: FlightPhase, cause: EventCause, events: &mut Vec<FlightEvent>) {
+    fn start_hover(
+        &mut self,
+        now: f64,
+        to: FlightPhase,
+        cause: EventCause,
+        events: &mut Vec<FlightEvent>,
+    ) {
         if let Some(e) = self.estimator.estimate_at(now) {
             self.hold_point = e.position_m;
         }
@@ -589,7 +662,11 @@ impl Pilot {
         }
         if let Some(t0) = self.takeoff_s {
             if now - t0 > self.config.phases.max_flight_s {
-                self.start_landing(now, EventCause::Failsafe(FailsafeReason::FlightTimeout), events);
+                self.start_landing(
+                    now,
+                    EventCause::Failsafe(FailsafeReason::FlightTimeout),
+                    events,
+                );
             }
         }
         self.sequence(now, staleness, estimate, events);
@@ -626,7 +703,9 @@ impl Pilot {
                 self.transition(now, FlightPhase::TakingOff, EventCause::Sequence, events);
             }
             FlightPhase::TakingOff if self.vertical.is_some_and(|v| v.finished(now)) => {
-                self.hold_point = self.vertical.map_or(self.hold_point, |v| v.sample(now).position_m);
+                self.hold_point = self
+                    .vertical
+                    .map_or(self.hold_point, |v| v.sample(now).position_m);
                 self.transition(now, FlightPhase::Settling, EventCause::Sequence, events);
             }
             FlightPhase::Settling if in_phase >= p.settle_s => {
@@ -671,7 +750,10 @@ impl Pilot {
         clearance_m: Option<f64>,
         events: &mut Vec<FlightEvent>,
     ) {
-        if !matches!(self.phase, FlightPhase::Following | FlightPhase::HoveringAtGoal) {
+        if !matches!(
+            self.phase,
+            FlightPhase::Following | FlightPhase::HoveringAtGoal
+        ) {
             return;
         }
         let _ = estimate;
@@ -685,7 +767,12 @@ impl Pilot {
             _ => None,
         };
         if let Some(reason) = reason {
-            self.start_hover(now, FlightPhase::Braking, EventCause::Failsafe(reason), events);
+            self.start_hover(
+                now,
+                FlightPhase::Braking,
+                EventCause::Failsafe(reason),
+                events,
+            );
         }
     }
 
@@ -701,13 +788,17 @@ impl Pilot {
     ) -> Option<RefPoint> {
         let goal = self.mission.goal.position;
         match self.phase {
-            FlightPhase::WaitingForMocap | FlightPhase::Unlocking | FlightPhase::Done | FlightPhase::RadioLost => None,
+            FlightPhase::WaitingForMocap
+            | FlightPhase::Unlocking
+            | FlightPhase::Done
+            | FlightPhase::RadioLost => None,
             FlightPhase::TakingOff | FlightPhase::Landing | FlightPhase::LandingInPlace => {
                 self.vertical.map(|v| v.sample(now))
             }
-            FlightPhase::Settling | FlightPhase::Holding | FlightPhase::Braking | FlightPhase::HoveringAtGoal => {
-                Some(RefPoint::hover(self.hold_point))
-            }
+            FlightPhase::Settling
+            | FlightPhase::Holding
+            | FlightPhase::Braking
+            | FlightPhase::HoveringAtGoal => Some(RefPoint::hover(self.hold_point)),
             FlightPhase::Following => {
                 let xy = [estimate.position_m[0], estimate.position_m[1]];
                 let result = match self.mission.mode {
@@ -715,8 +806,9 @@ impl Pilot {
                     ReferenceMode::Reactive => {
                         let (h, v) = (self.mission.height_m, self.mission.max_speed_m_s);
                         let tol = self.config.failsafe.outside_tolerance_m;
-                        let reactive =
-                            self.reactive.get_or_insert_with(|| Reactive::new(goal, h, v, tol));
+                        let reactive = self
+                            .reactive
+                            .get_or_insert_with(|| Reactive::new(goal, h, v, tol));
                         let v = [estimate.velocity_m_s[0], estimate.velocity_m_s[1]];
                         reactive.sample(field, xy, v, dt, &self.config.reference)
                     }
@@ -735,7 +827,12 @@ impl Pilot {
                         };
                         if arrived {
                             self.hold_point = [goal[0], goal[1], self.mission.height_m];
-                            self.transition(now, FlightPhase::HoveringAtGoal, EventCause::Sequence, events);
+                            self.transition(
+                                now,
+                                FlightPhase::HoveringAtGoal,
+                                EventCause::Sequence,
+                                events,
+                            );
                         }
                         Some(r)
                     }
@@ -745,9 +842,16 @@ impl Pilot {
                                 FailsafeReason::LeftFreeSpace { distance_m }
                             }
                             ControlError::CriticalPoint { .. } => FailsafeReason::CriticalPoint,
-                            other => FailsafeReason::ReferenceFailed { message: other.to_string() },
+                            other => FailsafeReason::ReferenceFailed {
+                                message: other.to_string(),
+                            },
                         };
-                        self.start_hover(now, FlightPhase::Braking, EventCause::Failsafe(reason), events);
+                        self.start_hover(
+                            now,
+                            FlightPhase::Braking,
+                            EventCause::Failsafe(reason),
+                            events,
+                        );
                         Some(RefPoint::hover(self.hold_point))
                     }
                 }
@@ -776,7 +880,10 @@ impl Pilot {
             self.trajectory_t0_s = now;
         }
         let t0 = self.trajectory_t0_s;
-        Ok(self.trajectory.as_ref().map_or(RefPoint::hover(self.hold_point), |t| t.sample(now - t0)))
+        Ok(self
+            .trajectory
+            .as_ref()
+            .map_or(RefPoint::hover(self.hold_point), |t| t.sample(now - t0)))
     }
 
     /// Drag deceleration at the estimated velocity (world frame, m/s²).
@@ -816,7 +923,8 @@ impl Pilot {
             // acceleration the vehicle gets.
             let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
             let accel = a * (thrust_n / (c.mass_kg * a.norm())) - deficit - self.drag(e);
-            self.estimator.set_input(e.t_s, [accel.x, accel.y, accel.z], [0.0; 3]);
+            self.estimator
+                .set_input(e.t_s, [accel.x, accel.y, accel.z], [0.0; 3]);
             let [roll, pitch, _] = out.attitude_rpy_rad;
             let setpoint = Setpoint::AttitudeThrust {
                 roll_deg: roll.to_degrees() as f32,
@@ -830,9 +938,13 @@ impl Pilot {
             let b3 = e.world_from_body() * nalgebra::Vector3::z();
             let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
             let accel = b3 * (out.thrust_n / c.mass_kg) - deficit - self.drag(e);
-            self.estimator.set_input(e.t_s, [accel.x, accel.y, accel.z], out.body_rates_rad_s);
+            self.estimator
+                .set_input(e.t_s, [accel.x, accel.y, accel.z], out.body_rates_rad_s);
             let thrust = self.controller.thrust_command(out.thrust_n);
-            (Setpoint::rate_thrust_from_body_rates(out.body_rates_rad_s, thrust), Some(out))
+            (
+                Setpoint::rate_thrust_from_body_rates(out.body_rates_rad_s, thrust),
+                Some(out),
+            )
         }
     }
 }

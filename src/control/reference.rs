@@ -58,7 +58,10 @@ pub struct RefPoint {
 impl RefPoint {
     /// Hover at `position_m`.
     pub fn hover(position_m: [f64; 3]) -> Self {
-        Self { position_m, ..Self::default() }
+        Self {
+            position_m,
+            ..Self::default()
+        }
     }
 }
 
@@ -111,7 +114,10 @@ impl Trajectory {
         let smoothed = smooth(&raw, window / 2);
         let (points, ds_m) = resample(&smoothed, config.step_m);
         let min_clearance_m = room.map_or(f64::INFINITY, |room| {
-            points.iter().map(|p| room.clearance_m(*p)).fold(f64::INFINITY, f64::min)
+            points
+                .iter()
+                .map(|p| room.clearance_m(*p))
+                .fold(f64::INFINITY, f64::min)
         });
         let speed_m_s = speed_profile(&points, ds_m, max_speed_m_s, config);
         let mut time_s = Vec::with_capacity(points.len());
@@ -121,7 +127,14 @@ impl Trajectory {
             t += 2.0 * ds_m / (w[0] + w[1]);
             time_s.push(t);
         }
-        Ok(Self { height_m, points, ds_m, speed_m_s, time_s, min_clearance_m })
+        Ok(Self {
+            height_m,
+            points,
+            ds_m,
+            speed_m_s,
+            time_s,
+            min_clearance_m,
+        })
     }
 
     /// Duration, s.
@@ -233,7 +246,10 @@ fn integrate_policy(
         x += d2 * ds;
         path.push([x.x, x.y]);
     }
-    Err(ControlError::NoConvergence { length_m: config.max_path_length_m, at: [x.x, x.y] })
+    Err(ControlError::NoConvergence {
+        length_m: config.max_path_length_m,
+        at: [x.x, x.y],
+    })
 }
 
 /// Moving average over `half` samples each side, endpoints pinned (the window shrinks
@@ -275,7 +291,11 @@ fn resample(path: &[Point2], step: f64) -> (Vec<Point2>, f64) {
             j += 1;
         }
         let len = cumulative[j + 1] - cumulative[j];
-        let f = if len > 0.0 { ((s - cumulative[j]) / len).clamp(0.0, 1.0) } else { 0.0 };
+        let f = if len > 0.0 {
+            ((s - cumulative[j]) / len).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let (a, b) = (path[j], path[j + 1]);
         out.push([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])]);
     }
@@ -333,7 +353,11 @@ const RING_SLACK_M: f64 = 0.005;
 
 /// The nearest probed point of the free space around `p`, which lies `distance_m`
 /// outside it.
-fn nearest_inside(field: &dyn NavigationField, p: Point2, distance_m: f64) -> Option<(Point2, Vector2<f64>)> {
+fn nearest_inside(
+    field: &dyn NavigationField,
+    p: Point2,
+    distance_m: f64,
+) -> Option<(Point2, Vector2<f64>)> {
     let r = distance_m + RING_SLACK_M;
     (0..RING_DIRECTIONS)
         .filter_map(|k| {
@@ -368,17 +392,31 @@ pub struct Reactive {
 impl Reactive {
     /// Starts at rest.
     pub fn new(goal: Point2, height_m: f64, max_speed_m_s: f64, outside_tolerance_m: f64) -> Self {
-        Self { goal, height_m, max_speed_m_s, outside_tolerance_m, last_velocity: Vector2::zeros() }
+        Self {
+            goal,
+            height_m,
+            max_speed_m_s,
+            outside_tolerance_m,
+            last_velocity: Vector2::zeros(),
+        }
     }
 
-    fn direction(&self, field: &dyn NavigationField, p: Point2) -> Result<Vector2<f64>, ControlError> {
+    fn direction(
+        &self,
+        field: &dyn NavigationField,
+        p: Point2,
+    ) -> Result<Vector2<f64>, ControlError> {
         match field.query(p) {
             FieldQuery::Outside { distance_m } if distance_m <= self.outside_tolerance_m => {
                 let (q, u) = nearest_inside(field, p, distance_m)
                     .ok_or(ControlError::LeftField { at: p, distance_m })?;
                 let back = Vector2::from(q) - Vector2::from(p);
                 let v = u + back / back.norm();
-                Ok(if v.norm() > MIN_POLICY_NORM { v / v.norm() } else { back / back.norm() })
+                Ok(if v.norm() > MIN_POLICY_NORM {
+                    v / v.norm()
+                } else {
+                    back / back.norm()
+                })
             }
             _ => policy_direction(field, p),
         }
@@ -402,7 +440,11 @@ impl Reactive {
         let d = to_goal.norm();
         let ahead = p + Vector2::from(velocity_xy) * config.reactive_lookahead_s;
         let direction = if d <= config.goal_snap_m.max((ahead - p).norm()) {
-            if d > 0.0 { to_goal / d } else { Vector2::zeros() }
+            if d > 0.0 {
+                to_goal / d
+            } else {
+                Vector2::zeros()
+            }
         } else {
             self.direction(field, [ahead.x, ahead.y])?
         };
@@ -411,9 +453,15 @@ impl Reactive {
         let wanted_speed = self.max_speed_m_s.min(d / config.approach_tau_s);
         let last_speed = self.last_velocity.norm();
         let max_dv = config.max_accel_m_s2 * dt_s.max(0.0);
-        let speed = wanted_speed.clamp(last_speed - max_dv, last_speed + max_dv).max(0.0);
+        let speed = wanted_speed
+            .clamp(last_speed - max_dv, last_speed + max_dv)
+            .max(0.0);
         let velocity = direction * speed;
-        let mut accel = if dt_s > 0.0 { (velocity - self.last_velocity) / dt_s } else { Vector2::zeros() };
+        let mut accel = if dt_s > 0.0 {
+            (velocity - self.last_velocity) / dt_s
+        } else {
+            Vector2::zeros()
+        };
         let max_accel = config.max_accel_m_s2 + config.max_lateral_accel_m_s2;
         if accel.norm() > max_accel {
             accel *= max_accel / accel.norm();
@@ -452,6 +500,7 @@ pub(crate) fn min_jerk_duration(distance_m: f64, max_speed_m_s: f64, min_s: f64)
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)] // tests may unwrap
 mod tests {
     use super::*;
 
@@ -479,10 +528,16 @@ mod tests {
         fn query(&self, p: Point2) -> FieldQuery {
             let r = Vector2::from(p);
             if r.norm() > 5.0 {
-                return FieldQuery::Outside { distance_m: r.norm() - 5.0 };
+                return FieldQuery::Outside {
+                    distance_m: r.norm() - 5.0,
+                };
             }
             let u = Vector2::new(-r.y, r.x) - r * 0.3;
-            FieldQuery::Inside { value: r.norm(), grad_value: [r.x, r.y], policy: [u.x, u.y] }
+            FieldQuery::Inside {
+                value: r.norm(),
+                grad_value: [r.x, r.y],
+                policy: [u.x, u.y],
+            }
         }
     }
 
@@ -493,14 +548,21 @@ mod tests {
         let traj = Trajectory::plan(&Cone { goal }, None, [-1.0, -0.5], goal, 1.0, 0.5, &config)
             .expect("plans");
         let expected_len = (2.0_f64.powi(2) + 1.5_f64.powi(2)).sqrt();
-        assert!((traj.length_m() - expected_len).abs() < 0.01, "{}", traj.length_m());
+        assert!(
+            (traj.length_m() - expected_len).abs() < 0.01,
+            "{}",
+            traj.length_m()
+        );
         let mut t = 0.0;
         let mut last_v = 0.0;
         while t <= traj.duration_s() {
             let r = traj.sample(t);
             let v = Vector2::new(r.velocity_m_s[0], r.velocity_m_s[1]).norm();
             assert!(v <= 0.5 + 1e-9);
-            assert!((v - last_v).abs() <= 0.8 * 0.01 + 1e-3, "accel limit at t={t}");
+            assert!(
+                (v - last_v).abs() <= 0.8 * 0.01 + 1e-3,
+                "accel limit at t={t}"
+            );
             last_v = v;
             t += 0.01;
         }
@@ -509,7 +571,11 @@ mod tests {
         assert!(end.velocity_m_s.iter().all(|v| v.abs() < 1e-9));
         // Time at cruise + ramps: T ≈ L/v + v/a.
         let expected_t = expected_len / 0.5 + 0.5 / 0.8;
-        assert!((traj.duration_s() - expected_t).abs() < 0.1, "{}", traj.duration_s());
+        assert!(
+            (traj.duration_s() - expected_t).abs() < 0.1,
+            "{}",
+            traj.duration_s()
+        );
     }
 
     #[test]
@@ -532,14 +598,28 @@ mod tests {
         impl NavigationField for Away {
             fn query(&self, p: Point2) -> FieldQuery {
                 if p[0] > 0.5 {
-                    FieldQuery::Outside { distance_m: p[0] - 0.5 }
+                    FieldQuery::Outside {
+                        distance_m: p[0] - 0.5,
+                    }
                 } else {
-                    FieldQuery::Inside { value: 0.0, grad_value: [-1.0, 0.0], policy: [1.0, 0.0] }
+                    FieldQuery::Inside {
+                        value: 0.0,
+                        grad_value: [-1.0, 0.0],
+                        policy: [1.0, 0.0],
+                    }
                 }
             }
         }
-        let err = Trajectory::plan(&Away, None, [0.0, 0.0], [0.0, 3.0], 1.0, 0.5, &ReferenceConfig::default())
-            .unwrap_err();
+        let err = Trajectory::plan(
+            &Away,
+            None,
+            [0.0, 0.0],
+            [0.0, 3.0],
+            1.0,
+            0.5,
+            &ReferenceConfig::default(),
+        )
+        .unwrap_err();
         assert!(matches!(err, ControlError::LeftField { .. }), "{err}");
     }
 
@@ -549,18 +629,27 @@ mod tests {
         let goal = [1.0, 0.0];
         let mut reactive = Reactive::new(goal, 1.0, 0.5, 0.03);
         let field = Cone { goal };
-        let first = reactive.sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config).expect("inside");
+        let first = reactive
+            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+            .expect("inside");
         assert!((first.velocity_m_s[0] - 0.008).abs() < 1e-12, "{first:?}");
         for _ in 0..200 {
-            reactive.sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config).expect("inside");
+            reactive
+                .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+                .expect("inside");
         }
-        let cruise = reactive.sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config).expect("inside");
+        let cruise = reactive
+            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+            .expect("inside");
         assert!((cruise.velocity_m_s[0] - 0.5).abs() < 1e-9);
         let mut near = Reactive::new(goal, 1.0, 0.5, 0.03);
         for _ in 0..300 {
-            near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config).expect("inside");
+            near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config)
+                .expect("inside");
         }
-        let slow = near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config).expect("inside");
+        let slow = near
+            .sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config)
+            .expect("inside");
         assert!((slow.velocity_m_s[0] - 0.1).abs() < 1e-6, "{slow:?}");
     }
 
@@ -573,15 +662,23 @@ mod tests {
                 if p[0] > 0.0 {
                     FieldQuery::Outside { distance_m: p[0] }
                 } else {
-                    FieldQuery::Inside { value: 0.0, grad_value: [0.0, -1.0], policy: [0.0, 1.0] }
+                    FieldQuery::Inside {
+                        value: 0.0,
+                        grad_value: [0.0, -1.0],
+                        policy: [0.0, 1.0],
+                    }
                 }
             }
         }
         let config = ReferenceConfig::default();
         let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
-        let r = reactive.sample(&HalfPlane, [0.02, 0.0], [0.0; 2], 0.01, &config).expect("within tolerance");
+        let r = reactive
+            .sample(&HalfPlane, [0.02, 0.0], [0.0; 2], 0.01, &config)
+            .expect("within tolerance");
         assert!(r.velocity_m_s[0] < 0.0 && r.velocity_m_s[1] > 0.0, "{r:?}");
-        let err = reactive.sample(&HalfPlane, [0.05, 0.0], [0.0; 2], 0.01, &config).unwrap_err();
+        let err = reactive
+            .sample(&HalfPlane, [0.05, 0.0], [0.0; 2], 0.01, &config)
+            .unwrap_err();
         assert!(matches!(err, ControlError::LeftField { .. }));
     }
 

@@ -22,6 +22,7 @@ const AFTER_DONE_S: f64 = 0.5;
 
 /// Optional observers and fault injectors of a lock-step run.
 #[derive(Default)]
+#[allow(clippy::type_complexity)] // plain callback slots
 pub struct LockstepHooks<'a> {
     /// Sees every record.
     pub on_record: Option<&'a mut dyn FnMut(&Record)>,
@@ -34,7 +35,8 @@ pub struct LockstepHooks<'a> {
 }
 
 fn lock(sitl: &Mutex<Sitl>) -> MutexGuard<'_, Sitl> {
-    sitl.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    sitl.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// Flies `plan` in the SITL, lock-step, and summarizes it.
@@ -92,7 +94,10 @@ pub fn run_lockstep(
         }
         summary.poses_received(now, poses.len(), pilot.phase().is_airborne());
         for pose in &poses {
-            emit(Record::MocapRaw { t_s: now, pose: *pose });
+            emit(Record::MocapRaw {
+                t_s: now,
+                pose: *pose,
+            });
         }
         // Drone → ground traffic (parameter echoes) carries nothing for the pilot.
         link.receive(now)?;
@@ -112,9 +117,15 @@ pub fn run_lockstep(
             for r in tick_records(now, &out, &bytes) {
                 emit(r);
             }
-            emit(Record::Truth { t_s: now, truth: TruthSample::from_body(&truth, crashed) });
+            emit(Record::Truth {
+                t_s: now,
+                truth: TruthSample::from_body(&truth, crashed),
+            });
             if let Some(v) = stats.battery_v {
-                emit(Record::Battery { t_s: now, voltage_v: v });
+                emit(Record::Battery {
+                    t_s: now,
+                    voltage_v: v,
+                });
             }
             emit(Record::Link { t_s: now, stats });
         }

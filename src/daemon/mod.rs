@@ -78,7 +78,10 @@ impl FlightPlan {
         Self {
             mission,
             control: ControlConfig::default(),
-            sim: SimConfig { initial_position_m: [start[0], start[1], 0.0], ..SimConfig::default() },
+            sim: SimConfig {
+                initial_position_m: [start[0], start[1], 0.0],
+                ..SimConfig::default()
+            },
             params: Vec::new(),
             mocap_object: DEFAULT_MOCAP_OBJECT.to_string(),
             max_duration_s: 180.0,

@@ -78,7 +78,12 @@ impl Drop for Tasks {
     }
 }
 
-fn spawn_sim(sitl: Arc<Mutex<Sitl>>, clock: Clock, object: String, tx: mpsc::Sender<MocapPose>) -> JoinHandle<()> {
+fn spawn_sim(
+    sitl: Arc<Mutex<Sitl>>,
+    clock: Clock,
+    object: String,
+    tx: mpsc::Sender<MocapPose>,
+) -> JoinHandle<()> {
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_secs_f64(SIM_PERIOD_S));
         tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
@@ -107,7 +112,10 @@ async fn spawn_vicon(
 ) -> Result<JoinHandle<()>, MocapError> {
     let socket = tokio::net::UdpSocket::bind(bind)
         .await
-        .map_err(|source| MocapError::Socket { addr: bind.to_string(), source })?;
+        .map_err(|source| MocapError::Socket {
+            addr: bind.to_string(),
+            source,
+        })?;
     Ok(tokio::spawn(async move {
         let mut source = source;
         let mut buf = vec![0u8; 2048];
@@ -156,7 +164,9 @@ async fn open_link(
 ) -> Result<Box<dyn Link>, FlyError> {
     let mut link: Box<dyn Link> = match (uri, sitl) {
         (LinkUri::Sitl, Some(sitl)) => Box::new(SitlLink::new(sitl.clone())),
-        (LinkUri::Sitl, None) => return Err(FlyError::Other("the SITL link needs the SITL".into())),
+        (LinkUri::Sitl, None) => {
+            return Err(FlyError::Other("the SITL link needs the SITL".into()))
+        }
         (LinkUri::Udp(addr), _) => {
             let addr = *addr;
             let link = tokio::task::spawn_blocking(move || {
@@ -175,7 +185,9 @@ async fn open_link(
         }
         #[cfg(not(feature = "radio"))]
         (LinkUri::Radio(uri), _) => {
-            return Err(FlyError::Other(format!("{uri}: built without the `radio` feature")));
+            return Err(FlyError::Other(format!(
+                "{uri}: built without the `radio` feature"
+            )));
         }
     };
     if !plan.params.is_empty() {
@@ -196,18 +208,25 @@ async fn open_link(
 
 fn status_line(t: f64, out: &TickOutput, mocap_age_s: Option<f64>, link: &LinkStats) -> String {
     let pos = out.estimate.map_or("      —      ".to_string(), |e| {
-        format!("({:+.2}, {:+.2}, {:+.2})", e.position_m[0], e.position_m[1], e.position_m[2])
+        format!(
+            "({:+.2}, {:+.2}, {:+.2})",
+            e.position_m[0], e.position_m[1], e.position_m[2]
+        )
     });
     let err = match (out.estimate, out.reference) {
         (Some(e), Some(r)) => {
-            let d: f64 = (0..3).map(|i| (e.position_m[i] - r.position_m[i]).powi(2)).sum();
+            let d: f64 = (0..3)
+                .map(|i| (e.position_m[i] - r.position_m[i]).powi(2))
+                .sum();
             format!("{:.3} m", d.sqrt())
         }
         _ => "—".into(),
     };
     let clearance = out.clearance_m.map_or("—".into(), |c| format!("{c:.2} m"));
     let age = mocap_age_s.map_or("—".into(), |a| format!("{:.0} ms", a * 1e3));
-    let quality = link.link_quality.map_or("—".into(), |q| format!("{:.0} %", q * 100.0));
+    let quality = link
+        .link_quality
+        .map_or("—".into(), |q| format!("{:.0} %", q * 100.0));
     let battery = link.battery_v.map_or("—".into(), |v| format!("{v:.2} V"));
     format!(
         "[{t:7.2} s] {:<15} pos {pos} err {err} clearance {clearance} mocap age {age} link {quality} battery {battery}",
@@ -217,6 +236,7 @@ fn status_line(t: f64, out: &TickOutput, mocap_age_s: Option<f64>, link: &LinkSt
 
 /// Flies `plan` paced in real time over `endpoints`. Records go to `records` when given.
 /// Ctrl-C lands; a second Ctrl-C stops the motors and returns at once.
+#[allow(clippy::too_many_lines)] // the loop body is the daemon's whole schedule
 pub async fn fly(
     plan: FlightPlan,
     endpoints: Endpoints,
@@ -235,17 +255,30 @@ pub async fn fly(
     match (endpoints.mocap, sitl.as_ref()) {
         (Some(bind), _) => {
             let source = ViconSource::new(&plan.mocap_object, endpoints.mocap_sender);
-            let task = spawn_vicon(bind, source, clock, vicon_stats.clone(), mocap_tx.clone()).await?;
+            let task =
+                spawn_vicon(bind, source, clock, vicon_stats.clone(), mocap_tx.clone()).await?;
             tasks.0.push(task);
             if let Some(sitl) = sitl.as_ref() {
                 // The SITL must still run in time; its own mocap goes nowhere.
                 let (tx, mut rx) = mpsc::channel(MOCAP_CHANNEL);
-                tasks.0.push(spawn_sim(sitl.clone(), clock, plan.mocap_object.clone(), tx));
-                tasks.0.push(tokio::spawn(async move { while rx.recv().await.is_some() {} }));
+                tasks.0.push(spawn_sim(
+                    sitl.clone(),
+                    clock,
+                    plan.mocap_object.clone(),
+                    tx,
+                ));
+                tasks.0.push(tokio::spawn(
+                    async move { while rx.recv().await.is_some() {} },
+                ));
             }
         }
         (None, Some(sitl)) => {
-            tasks.0.push(spawn_sim(sitl.clone(), clock, plan.mocap_object.clone(), mocap_tx.clone()));
+            tasks.0.push(spawn_sim(
+                sitl.clone(),
+                clock,
+                plan.mocap_object.clone(),
+                mocap_tx.clone(),
+            ));
         }
         (None, None) => {
             return Err(FlyError::Other(
@@ -284,7 +317,9 @@ pub async fn fly(
     let mut poses = Vec::new();
     loop {
         let scheduled = interval.tick().await;
-        let lateness_s = Instant::now().saturating_duration_since(scheduled.into_std()).as_secs_f64();
+        let lateness_s = Instant::now()
+            .saturating_duration_since(scheduled.into_std())
+            .as_secs_f64();
         let compute_start = Instant::now();
         let now = clock.now_s();
         poses.clear();
@@ -320,7 +355,11 @@ pub async fn fly(
             let s = lock(s);
             (*s.truth(), s.crashed())
         });
-        summary.tick(&out, truth.map(|(b, c)| (b.position_m.into(), c)), room.as_ref());
+        summary.tick(
+            &out,
+            truth.map(|(b, c)| (b.position_m.into(), c)),
+            room.as_ref(),
+        );
         let compute_s = compute_start.elapsed().as_secs_f64();
         summary.timing(lateness_s, compute_s);
         if records.is_some() {
@@ -331,13 +370,24 @@ pub async fn fly(
                 emit(r);
             }
             if let Some((b, c)) = truth {
-                emit(Record::Truth { t_s: now, truth: TruthSample::from_body(&b, c) });
+                emit(Record::Truth {
+                    t_s: now,
+                    truth: TruthSample::from_body(&b, c),
+                });
             }
             if let Some(v) = stats.battery_v {
-                emit(Record::Battery { t_s: now, voltage_v: v });
+                emit(Record::Battery {
+                    t_s: now,
+                    voltage_v: v,
+                });
             }
             emit(Record::Link { t_s: now, stats });
-            emit(Record::Tick { t_s: now, phase: out.phase, jitter_s: Some(lateness_s), compute_s });
+            emit(Record::Tick {
+                t_s: now,
+                phase: out.phase,
+                jitter_s: Some(lateness_s),
+                compute_s,
+            });
         }
         if endpoints.status_lines {
             for e in &out.events {
@@ -345,7 +395,10 @@ pub async fn fly(
             }
             if now - last_status_s >= STATUS_PERIOD_S {
                 last_status_s = now;
-                eprintln!("{}", status_line(now, &out, last_pose_s.map(|t| now - t), &stats));
+                eprintln!(
+                    "{}",
+                    status_line(now, &out, last_pose_s.map(|t| now - t), &stats)
+                );
             }
         }
         if out.phase == FlightPhase::Done && done_at.is_none() {
@@ -355,7 +408,11 @@ pub async fn fly(
         if aborted && endpoints.status_lines {
             eprintln!("second Ctrl-C: motors stopped");
         }
-        if !sent || aborted || done_at.is_some_and(|d| now - d >= AFTER_DONE_S) || now > plan.max_duration_s {
+        if !sent
+            || aborted
+            || done_at.is_some_and(|d| now - d >= AFTER_DONE_S)
+            || now > plan.max_duration_s
+        {
             break;
         }
     }

@@ -32,7 +32,15 @@ pub enum FieldSample {
 impl From<FieldQuery> for FieldSample {
     fn from(q: FieldQuery) -> Self {
         match q {
-            FieldQuery::Inside { value, grad_value, policy } => Self::Inside { value, grad_value, policy },
+            FieldQuery::Inside {
+                value,
+                grad_value,
+                policy,
+            } => Self::Inside {
+                value,
+                grad_value,
+                policy,
+            },
             FieldQuery::Outside { distance_m } => Self::Outside { distance_m },
         }
     }
@@ -169,11 +177,19 @@ pub enum Record {
 /// which the runner adds from its sources).
 pub(crate) fn tick_records(t_s: f64, out: &TickOutput, setpoint_bytes: &[u8]) -> Vec<Record> {
     let mut records = Vec::new();
-    records.extend(out.poses_used.iter().map(|p| Record::MocapUsed { t_s, pose: *p }));
+    records.extend(
+        out.poses_used
+            .iter()
+            .map(|p| Record::MocapUsed { t_s, pose: *p }),
+    );
     records.extend(
         out.poses_rejected
             .iter()
-            .map(|(p, reason)| Record::MocapRejected { t_s, pose: *p, reason: *reason }),
+            .map(|(p, reason)| Record::MocapRejected {
+                t_s,
+                pose: *p,
+                reason: *reason,
+            }),
     );
     if let Some(estimate) = out.estimate {
         records.push(Record::Estimate { t_s, estimate });
@@ -195,6 +211,10 @@ pub(crate) fn tick_records(t_s: f64, out: &TickOutput, setpoint_bytes: &[u8]) ->
         dead_reckoning: out.dead_reckoning,
         setpoint_bytes: setpoint_bytes.to_vec(),
     });
-    records.extend(out.events.iter().map(|e| Record::Event { event: e.clone() }));
+    records.extend(
+        out.events
+            .iter()
+            .map(|e| Record::Event { event: e.clone() }),
+    );
     records
 }

@@ -77,11 +77,24 @@ pub struct FlightSummary {
 
 impl std::fmt::Display for FlightSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let verdict = if self.reached_goal { "reached the goal" } else { "did NOT reach the goal" };
+        let verdict = if self.reached_goal {
+            "reached the goal"
+        } else {
+            "did NOT reach the goal"
+        };
         writeln!(f, "flight ({} mode): {verdict}", self.mode)?;
         writeln!(f, "  duration        {:.2} s", self.duration_s)?;
         writeln!(f, "  goal error      {:.3} m", self.goal_error_m)?;
-        writeln!(f, "  min clearance   {:.3} m{}", self.min_clearance_m, if self.from_truth { " (truth)" } else { " (estimate)" })?;
+        writeln!(
+            f,
+            "  min clearance   {:.3} m{}",
+            self.min_clearance_m,
+            if self.from_truth {
+                " (truth)"
+            } else {
+                " (estimate)"
+            }
+        )?;
         writeln!(f, "  tracking RMS    {:.3} m", self.tracking_rms_m)?;
         if let Some(c) = self.crashed {
             writeln!(f, "  crashed         {c}")?;
@@ -89,7 +102,10 @@ impl std::fmt::Display for FlightSummary {
         writeln!(
             f,
             "  mocap           {} received, {} used, {} rejected, longest gap {:.3} s",
-            self.mocap.poses_received, self.mocap.poses_used, self.mocap.poses_rejected, self.mocap.max_gap_s
+            self.mocap.poses_received,
+            self.mocap.poses_used,
+            self.mocap.poses_rejected,
+            self.mocap.max_gap_s
         )?;
         if let Some(s) = self.mocap.source {
             writeln!(
@@ -98,7 +114,10 @@ impl std::fmt::Display for FlightSummary {
                 s.datagrams, s.malformed, s.missing_object, s.occluded
             )?;
         }
-        let quality = self.link.link_quality.map_or("n/a".to_string(), |q| format!("{:.1} %", 100.0 * q));
+        let quality = self
+            .link
+            .link_quality
+            .map_or("n/a".to_string(), |q| format!("{:.1} %", 100.0 * q));
         writeln!(
             f,
             "  link            {} sent, {} lost/failed, {} received, quality {quality}",
@@ -231,7 +250,12 @@ impl SummaryBuilder {
         ((xy[0] - self.goal.position[0]).powi(2) + (xy[1] - self.goal.position[1]).powi(2)).sqrt()
     }
 
-    pub(crate) fn finish(mut self, end_s: f64, link: LinkStats, source: Option<MocapStats>) -> FlightSummary {
+    pub(crate) fn finish(
+        mut self,
+        end_s: f64,
+        link: LinkStats,
+        source: Option<MocapStats>,
+    ) -> FlightSummary {
         let failsafes: Vec<String> = self
             .events
             .iter()
@@ -240,8 +264,13 @@ impl SummaryBuilder {
                 _ => None,
             })
             .collect();
-        let goal_error_m = self.goal_error_m.unwrap_or_else(|| self.goal_distance(self.last_xy));
-        let hovered = self.events.iter().any(|e| e.from == FlightPhase::HoveringAtGoal);
+        let goal_error_m = self
+            .goal_error_m
+            .unwrap_or_else(|| self.goal_distance(self.last_xy));
+        let hovered = self
+            .events
+            .iter()
+            .any(|e| e.from == FlightPhase::HoveringAtGoal);
         let landed = self.done_s.is_some();
         let crashed = self.crashed.unwrap_or(false);
         let reached_goal = hovered

@@ -97,12 +97,18 @@ impl std::str::FromStr for LinkUri {
     type Err = LinkError;
 
     fn from_str(uri: &str) -> Result<Self, LinkError> {
-        let bad = |reason: &str| LinkError::BadUri { uri: uri.to_string(), reason: reason.into() };
+        let bad = |reason: &str| LinkError::BadUri {
+            uri: uri.to_string(),
+            reason: reason.into(),
+        };
         if uri == "sitl" || uri == "sitl://" {
             return Ok(Self::Sitl);
         }
         if let Some(rest) = uri.strip_prefix("udp://") {
-            return rest.parse().map(Self::Udp).map_err(|_| bad("expected udp://HOST:PORT"));
+            return rest
+                .parse()
+                .map(Self::Udp)
+                .map_err(|_| bad("expected udp://HOST:PORT"));
         }
         if let Some(rest) = uri.strip_prefix("radio://") {
             let parts: Vec<&str> = rest.split('/').collect();
@@ -115,7 +121,9 @@ impl std::str::FromStr for LinkUri {
             return if ok {
                 Ok(Self::Radio(uri.to_string()))
             } else {
-                Err(bad("expected radio://DONGLE/CHANNEL(0-125)/250K|1M|2M/ADDRESS(10 hex digits)"))
+                Err(bad(
+                    "expected radio://DONGLE/CHANNEL(0-125)/250K|1M|2M/ADDRESS(10 hex digits)",
+                ))
             };
         }
         Err(bad("expected sitl, udp://HOST:PORT or radio://…"))
@@ -123,6 +131,7 @@ impl std::str::FromStr for LinkUri {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)] // tests may unwrap
 mod tests {
     use super::*;
 
@@ -134,10 +143,17 @@ mod tests {
             LinkUri::Udp("127.0.0.1:19850".parse().expect("addr"))
         );
         assert!(matches!(
-            "radio://0/80/2M/E7E7E7E7E7".parse::<LinkUri>().expect("radio"),
+            "radio://0/80/2M/E7E7E7E7E7"
+                .parse::<LinkUri>()
+                .expect("radio"),
             LinkUri::Radio(_)
         ));
-        for bad in ["radio://0/200/2M/E7E7E7E7E7", "radio://0/80/3M/E7E7E7E7E7", "tcp://x", "udp://nope"] {
+        for bad in [
+            "radio://0/200/2M/E7E7E7E7E7",
+            "radio://0/80/3M/E7E7E7E7E7",
+            "tcp://x",
+            "udp://nope",
+        ] {
             let err = bad.parse::<LinkUri>().unwrap_err();
             assert!(err.to_string().contains(bad), "{err}");
         }

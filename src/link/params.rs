@@ -96,7 +96,10 @@ impl ParamSetting {
 }
 
 fn param_error(name: &str, reason: impl Into<String>) -> LinkError {
-    LinkError::Param { name: name.to_string(), reason: reason.into() }
+    LinkError::Param {
+        name: name.to_string(),
+        reason: reason.into(),
+    }
 }
 
 /// Parses a parameter file: one TOML table per group, one key per parameter. Unknown
@@ -107,7 +110,10 @@ pub fn parse_params(text: &str) -> Result<Vec<ParamSetting>, LinkError> {
     let mut out = Vec::new();
     for (group, table) in &doc {
         let toml::Value::Table(table) = table else {
-            return Err(param_error(group, "expected a table [group] of name = value"));
+            return Err(param_error(
+                group,
+                "expected a table [group] of name = value",
+            ));
         };
         for (name, value) in table {
             let full = format!("{group}.{name}");
@@ -116,8 +122,11 @@ pub fn parse_params(text: &str) -> Result<Vec<ParamSetting>, LinkError> {
                 .find(|(g, n, _)| g == group && n == name)
                 .map(|(_, _, k)| *k)
                 .ok_or_else(|| {
-                    let in_group: Vec<&str> =
-                        KNOWN_PARAMS.iter().filter(|(g, ..)| g == group).map(|(_, n, _)| *n).collect();
+                    let in_group: Vec<&str> = KNOWN_PARAMS
+                        .iter()
+                        .filter(|(g, ..)| g == group)
+                        .map(|(_, n, _)| *n)
+                        .collect();
                     let hint = if in_group.is_empty() {
                         format!("no known group `{group}`")
                     } else {
@@ -137,7 +146,9 @@ pub fn parse_params(text: &str) -> Result<Vec<ParamSetting>, LinkError> {
 
 fn typed_value(full: &str, kind: ParamKind, value: &toml::Value) -> Result<ParamValue, LinkError> {
     let int = || {
-        value.as_integer().ok_or_else(|| param_error(full, "expected an integer"))
+        value
+            .as_integer()
+            .ok_or_else(|| param_error(full, "expected an integer"))
     };
     let out_of_range = |v: i64| param_error(full, format!("{v} out of range for {kind:?}"));
     Ok(match kind {
@@ -197,7 +208,10 @@ pub struct PushTiming {
 
 impl Default for PushTiming {
     fn default() -> Self {
-        Self { reply_timeout_s: 0.05, attempts: 20 }
+        Self {
+            reply_timeout_s: 0.05,
+            attempts: 20,
+        }
     }
 }
 
@@ -240,26 +254,45 @@ pub fn push_params(
     timing: PushTiming,
 ) -> Result<PushReport, LinkError> {
     let mut report = PushReport::default();
-    let info = ParamToc::GetInfo.encode().map_err(|e| LinkError::Io(e.to_string()))?;
-    let count = exchange(link, wait, &info, "param TOC info", timing, &mut report.retries, &mut |d| {
-        match d {
+    let info = ParamToc::GetInfo
+        .encode()
+        .map_err(|e| LinkError::Io(e.to_string()))?;
+    let count = exchange(
+        link,
+        wait,
+        &info,
+        "param TOC info",
+        timing,
+        &mut report.retries,
+        &mut |d| match d {
             Decoded::ParamToc(ParamToc::Info { count, .. }) => Some(*count),
             _ => None,
-        }
-    })?;
+        },
+    )?;
     report.toc_size = count;
     let mut toc: BTreeMap<(String, String), (u16, u8)> = BTreeMap::new();
     for id in 0..count {
-        let request = ParamToc::GetItem { id }.encode().map_err(|e| LinkError::Io(e.to_string()))?;
-        let item = exchange(link, wait, &request, "param TOC item", timing, &mut report.retries, &mut |d| {
-            match d {
-                Decoded::ParamToc(ParamToc::Item { id: got, type_byte, group, name }) if *got == id => {
-                    Some(Some((group.clone(), name.clone(), *type_byte)))
-                }
+        let request = ParamToc::GetItem { id }
+            .encode()
+            .map_err(|e| LinkError::Io(e.to_string()))?;
+        let item = exchange(
+            link,
+            wait,
+            &request,
+            "param TOC item",
+            timing,
+            &mut report.retries,
+            &mut |d| match d {
+                Decoded::ParamToc(ParamToc::Item {
+                    id: got,
+                    type_byte,
+                    group,
+                    name,
+                }) if *got == id => Some(Some((group.clone(), name.clone(), *type_byte))),
                 Decoded::ParamToc(ParamToc::NoSuchItem) => Some(None),
                 _ => None,
-            }
-        })?;
+            },
+        )?;
         if let Some((group, name, type_byte)) = item {
             toc.insert((group, name), (id, type_byte));
         }
@@ -272,7 +305,10 @@ pub fn push_params(
         if ParamKind::from_type_byte(type_byte) != Some(kind_of(s.value)) {
             return Err(param_error(
                 &full,
-                format!("the drone declares type byte {type_byte:#04x}, we send {:?}", kind_of(s.value)),
+                format!(
+                    "the drone declares type byte {type_byte:#04x}, we send {:?}",
+                    kind_of(s.value)
+                ),
             ));
         }
         if type_byte & 0x40 != 0 {
@@ -280,18 +316,27 @@ pub fn push_params(
         }
         let request = crtp::param_write(id, s.value);
         let expected = request.payload()[2..].to_vec();
-        exchange(link, wait, &request, &format!("write of {full}"), timing, &mut report.retries, &mut |d| {
-            match d {
-                Decoded::ParamWrite { id: got, value } if *got == id && *value == expected => Some(()),
+        exchange(
+            link,
+            wait,
+            &request,
+            &format!("write of {full}"),
+            timing,
+            &mut report.retries,
+            &mut |d| match d {
+                Decoded::ParamWrite { id: got, value } if *got == id && *value == expected => {
+                    Some(())
+                }
                 _ => None,
-            }
-        })?;
+            },
+        )?;
         report.written.push(full);
     }
     Ok(report)
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)] // tests may unwrap
 mod tests {
     use super::*;
     use crate::link::sitl::SitlLink;
@@ -302,26 +347,39 @@ mod tests {
     fn shipped_parameter_file_is_known_and_typed() {
         let settings = parse_params(DEFAULT_PARAMS_TOML).expect("shipped file parses");
         assert!(!settings.is_empty());
-        assert!(settings.iter().any(|s| s.full_name() == "locSrv.extPosStdDev"
-            && s.value == ParamValue::F32(0.01)));
+        assert!(settings
+            .iter()
+            .any(|s| s.full_name() == "locSrv.extPosStdDev" && s.value == ParamValue::F32(0.01)));
     }
 
     #[test]
     fn unknown_names_and_bad_values_are_clear_errors() {
-        let err = parse_params("[locSrv]\nextPosStdDv = 0.01\n").unwrap_err().to_string();
-        assert!(err.contains("locSrv.extPosStdDv") && err.contains("extPosStdDev"), "{err}");
+        let err = parse_params("[locSrv]\nextPosStdDv = 0.01\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("locSrv.extPosStdDv") && err.contains("extPosStdDev"),
+            "{err}"
+        );
         let err = parse_params("[nosuch]\nx = 1\n").unwrap_err().to_string();
         assert!(err.contains("no known group"), "{err}");
-        let err = parse_params("[flightmode]\nstabModeRoll = 300\n").unwrap_err().to_string();
+        let err = parse_params("[flightmode]\nstabModeRoll = 300\n")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("out of range"), "{err}");
-        let err = parse_params("[flightmode]\nstabModeRoll = 0.5\n").unwrap_err().to_string();
+        let err = parse_params("[flightmode]\nstabModeRoll = 0.5\n")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("integer"), "{err}");
     }
 
     #[test]
     fn pushes_params_to_the_sitl_through_a_lossy_radio() {
         let cfg = SimConfig {
-            radio: RadioFaults { loss_probability: 0.2, ..RadioFaults::default() },
+            radio: RadioFaults {
+                loss_probability: 0.2,
+                ..RadioFaults::default()
+            },
             ..SimConfig::default()
         };
         let sitl = Arc::new(Mutex::new(Sitl::new(cfg)));
@@ -335,7 +393,8 @@ mod tests {
             t
         };
         let settings = parse_params(DEFAULT_PARAMS_TOML).expect("parses");
-        let report = push_params(&mut link, &settings, &mut wait, PushTiming::default()).expect("push");
+        let report =
+            push_params(&mut link, &settings, &mut wait, PushTiming::default()).expect("push");
         assert_eq!(report.written.len(), settings.len());
         assert!(report.retries > 0, "a 20 % lossy radio needs retries");
         assert!(report.toc_size >= 5);
@@ -355,6 +414,10 @@ mod tests {
         };
         let settings = parse_params("[kalman]\nresetEstimation = 1\n").expect("known name");
         let err = push_params(&mut link, &settings, &mut wait, PushTiming::default()).unwrap_err();
-        assert!(err.to_string().contains("not in this Crazyflie's parameter TOC"), "{err}");
+        assert!(
+            err.to_string()
+                .contains("not in this Crazyflie's parameter TOC"),
+            "{err}"
+        );
     }
 }

@@ -39,7 +39,9 @@ struct Shared {
 }
 
 fn lock(shared: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
-    shared.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    shared
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// A connection that forwards to the real one and copies every downlink packet to us.
@@ -91,7 +93,9 @@ pub struct RadioLink {
 
 impl std::fmt::Debug for RadioLink {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RadioLink").field("stats", &self.stats).finish_non_exhaustive()
+        f.debug_struct("RadioLink")
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
     }
 }
 
@@ -169,7 +173,11 @@ impl RadioLink {
         .map_err(io)??;
         raw_reader.abort();
         // Phase 2: crazyflie-lib reads through the tap, for the battery log.
-        let tap = Tap { inner: connection.clone(), tee: down_tx, shared: shared.clone() };
+        let tap = Tap {
+            inner: connection.clone(),
+            tee: down_tx,
+            shared: shared.clone(),
+        };
         let crazyflie = crazyflie_lib::Crazyflie::connect_from_link(
             Connection::new(Box::new(tap)),
             crazyflie_lib::NoTocCache,
@@ -213,7 +221,9 @@ impl RadioLink {
 impl Link for RadioLink {
     fn send(&mut self, _now_s: f64, packet: &[u8]) -> Result<(), LinkError> {
         self.stats.sent += 1;
-        self.uplink.send(packet.to_vec()).map_err(|_| LinkError::Closed)
+        self.uplink
+            .send(packet.to_vec())
+            .map_err(|_| LinkError::Closed)
     }
 
     fn receive(&mut self, _now_s: f64) -> Result<Vec<Vec<u8>>, LinkError> {

@@ -20,7 +20,11 @@ pub struct SitlLink {
 impl SitlLink {
     /// A link to `sitl`.
     pub fn new(sitl: Arc<Mutex<Sitl>>) -> Self {
-        Self { sitl, stats: LinkStats::default(), last_ack_s: None }
+        Self {
+            sitl,
+            stats: LinkStats::default(),
+            last_ack_s: None,
+        }
     }
 
     /// The simulator behind the link.

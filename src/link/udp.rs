@@ -83,7 +83,10 @@ impl UdpLink {
 impl Link for UdpLink {
     fn send(&mut self, now_s: f64, packet: &[u8]) -> Result<(), LinkError> {
         if packet.is_empty() || packet.len() > CRTP_MAX_DATA_SIZE + 1 {
-            return Err(LinkError::Io(format!("CRTP packet of {} bytes", packet.len())));
+            return Err(LinkError::Io(format!(
+                "CRTP packet of {} bytes",
+                packet.len()
+            )));
         }
         self.stats.sent += 1;
         self.send_raw(packet)?;
@@ -115,7 +118,10 @@ impl Link for UdpLink {
     }
 
     fn stats(&self, now_s: f64) -> LinkStats {
-        LinkStats { silent_s: self.last_rx_s.map(|t| (now_s - t).max(0.0)), ..self.stats }
+        LinkStats {
+            silent_s: self.last_rx_s.map(|t| (now_s - t).max(0.0)),
+            ..self.stats
+        }
     }
 }
 

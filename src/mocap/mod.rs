@@ -51,7 +51,8 @@ pub enum MocapError {
 /// Parses `vicon://HOST:PORT` (the scheme is optional) to a socket address.
 pub fn parse_vicon_uri(uri: &str) -> Result<SocketAddr, MocapError> {
     let rest = uri.strip_prefix("vicon://").unwrap_or(uri);
-    rest.parse().map_err(|_| MocapError::BadAddress(uri.to_string()))
+    rest.parse()
+        .map_err(|_| MocapError::BadAddress(uri.to_string()))
 }
 
 /// Counters of a Vicon source.
@@ -82,7 +83,10 @@ pub fn quat_from_vicon_euler(rotation_rad: [f64; 3]) -> [f64; 4] {
 
 /// Tracker streams an occluded object with an all-zero pose: such a frame carries no pose.
 pub fn is_occluded_pose(translation: [f64; 3], rotation_rad: [f64; 3]) -> bool {
-    translation.iter().chain(rotation_rad.iter()).all(|v| *v == 0.0)
+    translation
+        .iter()
+        .chain(rotation_rad.iter())
+        .all(|v| *v == 0.0)
 }
 
 /// Parses Vicon datagrams and selects one object by name.
@@ -129,7 +133,10 @@ impl ViconSource {
             self.stats.missing_object += 1;
             return None;
         };
-        if self.last_frame.is_some_and(|last| datagram.frame_number <= last) {
+        if self
+            .last_frame
+            .is_some_and(|last| datagram.frame_number <= last)
+        {
             self.stats.stale_frames += 1;
             return None;
         }
@@ -159,10 +166,17 @@ pub struct ViconReceiver {
 impl ViconReceiver {
     /// Binds `bind` (e.g. `0.0.0.0:51001`).
     pub fn bind(bind: SocketAddr, source: ViconSource) -> Result<Self, MocapError> {
-        let socket_err = |source| MocapError::Socket { addr: bind.to_string(), source };
+        let socket_err = |source| MocapError::Socket {
+            addr: bind.to_string(),
+            source,
+        };
         let socket = UdpSocket::bind(bind).map_err(socket_err)?;
         socket.set_nonblocking(true).map_err(socket_err)?;
-        Ok(Self { socket, source, buffer: vec![0; MAX_DATAGRAM] })
+        Ok(Self {
+            socket,
+            source,
+            buffer: vec![0; MAX_DATAGRAM],
+        })
     }
 
     /// The bound address.
@@ -221,14 +235,24 @@ mod tests {
     use std::net::Ipv4Addr;
 
     fn object(name: &str, mm: [f64; 3]) -> vicon::ViconObject {
-        vicon::ViconObject { name: name.into(), translation_mm: mm, rotation_rad: [0.0, 0.0, 0.3] }
+        vicon::ViconObject {
+            name: name.into(),
+            translation_mm: mm,
+            rotation_rad: [0.0, 0.0, 0.3],
+        }
     }
 
     #[test]
     fn selects_the_named_object_and_counts_the_rest() {
         let local = IpAddr::V4(Ipv4Addr::LOCALHOST);
         let mut src = ViconSource::new("cf1", None);
-        let bytes = vicon::encode_datagram(7, &[object("wand", [1.0; 3]), object("cf1", [100.0, -200.0, 1000.0])]);
+        let bytes = vicon::encode_datagram(
+            7,
+            &[
+                object("wand", [1.0; 3]),
+                object("cf1", [100.0, -200.0, 1000.0]),
+            ],
+        );
         let pose = src.accept(&bytes, local, 1.5).expect("pose");
         assert_eq!(pose.position_m, [0.1, -0.2, 1.0]);
         assert_eq!(pose.frame_number, 7);
@@ -242,25 +266,45 @@ mod tests {
         assert!(src.accept(&[1, 2, 3], local, 1.8).is_none());
         assert!(src.accept(&bytes[..bytes.len() - 5], local, 1.9).is_none());
         let s = src.stats();
-        assert_eq!((s.datagrams, s.poses, s.stale_frames, s.missing_object, s.malformed), (5, 1, 1, 1, 2));
+        assert_eq!(
+            (
+                s.datagrams,
+                s.poses,
+                s.stale_frames,
+                s.missing_object,
+                s.malformed
+            ),
+            (5, 1, 1, 1, 2)
+        );
     }
 
     #[test]
     fn filters_by_sender_address() {
         let mut src = ViconSource::new("cf1", Some(IpAddr::V4(Ipv4Addr::new(10, 0, 0, 2))));
         let bytes = vicon::encode_datagram(1, &[object("cf1", [0.0; 3])]);
-        assert!(src.accept(&bytes, IpAddr::V4(Ipv4Addr::LOCALHOST), 0.0).is_none());
-        assert!(src.accept(&bytes, IpAddr::V4(Ipv4Addr::new(10, 0, 0, 2)), 0.0).is_some());
+        assert!(src
+            .accept(&bytes, IpAddr::V4(Ipv4Addr::LOCALHOST), 0.0)
+            .is_none());
+        assert!(src
+            .accept(&bytes, IpAddr::V4(Ipv4Addr::new(10, 0, 0, 2)), 0.0)
+            .is_some());
         assert_eq!(src.stats().foreign_sender, 1);
     }
 
     #[test]
     fn receives_over_loopback() {
-        let mut rx = ViconReceiver::bind("127.0.0.1:0".parse().expect("addr"), ViconSource::new("cf1", None))
-            .expect("bind");
+        let mut rx = ViconReceiver::bind(
+            "127.0.0.1:0".parse().expect("addr"),
+            ViconSource::new("cf1", None),
+        )
+        .expect("bind");
         let addr = rx.local_addr().expect("bound");
         let tx = UdpSocket::bind("127.0.0.1:0").expect("tx");
-        tx.send_to(&vicon::encode_datagram(1, &[object("cf1", [0.0, 0.0, 500.0])]), addr).expect("send");
+        tx.send_to(
+            &vicon::encode_datagram(1, &[object("cf1", [0.0, 0.0, 500.0])]),
+            addr,
+        )
+        .expect("send");
         tx.send_to(b"junk", addr).expect("send");
         let mut got = Vec::new();
         for _ in 0..200 {
@@ -281,7 +325,10 @@ mod tests {
         assert_eq!(Staleness::of_age(Some(0.2), 0.1, 0.5), Staleness::Hold);
         assert_eq!(Staleness::of_age(Some(0.6), 0.1, 0.5), Staleness::Lost);
         assert_eq!(Staleness::of_age(None, 0.1, 0.5), Staleness::Lost);
-        assert_eq!(parse_vicon_uri("vicon://0.0.0.0:51001").expect("ok").port(), 51001);
+        assert_eq!(
+            parse_vicon_uri("vicon://0.0.0.0:51001").expect("ok").port(),
+            51001
+        );
         assert!(parse_vicon_uri("vicon://nowhere").is_err());
     }
 }
