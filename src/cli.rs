@@ -38,6 +38,32 @@ enum Command {
     /// Work with scene files.
     #[command(subcommand)]
     Scene(SceneCommand),
+    /// Fly a scene: plans the field if it is missing or stale, then flies it (SITL by default).
+    Fly(crate::daemon::FlyOptions),
+    /// Run the simulated Crazyflie as its own process: CRTP over UDP in, Vicon UDP out.
+    Sitl(SitlArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct SitlArgs {
+    /// Scene name or file: the drone starts at its `flight.start` unless `--start` is given.
+    #[arg(long)]
+    scene: String,
+    /// Start position `x,y`, metres.
+    #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true)]
+    start: Option<[f64; 2]>,
+    /// Address the simulated Crazyflie answers CRTP on (one packet per datagram).
+    #[arg(long, default_value = "127.0.0.1:19850")]
+    crtp: std::net::SocketAddr,
+    /// Where the Vicon-style pose stream is sent.
+    #[arg(long, default_value = "127.0.0.1:51001")]
+    vicon: std::net::SocketAddr,
+    /// Simulation speed relative to real time.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Seed of the simulated faults.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Debug, Subcommand)]
@@ -186,6 +212,8 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Plan(args) => plan(args),
         Command::Field(FieldCommand::Export { field, out }) => export(&field, &out),
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
+        Command::Fly(opts) => fly(opts),
+        Command::Sitl(args) => sitl(args),
         Command::Scene(SceneCommand::Check { scene }) => check_scene(&scene),
         Command::Scene(SceneCommand::FromGrid {
             grid,
@@ -197,6 +225,142 @@ fn run(cli: Cli) -> Result<(), CliError> {
             out,
         }) => from_grid(&grid, crop, cell, goal, start, name, &out),
     }
+}
+
+/// The field `fly` flies: the one at `logs/<scene>.field` when it was planned from
+/// exactly this scene file, model and options; otherwise planned again and saved.
+fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, CliError> {
+    let path = default_field_path(scene);
+    let model = crate::model::UnlearnedPde::default();
+    if let Ok(field) = Field::load(&path) {
+        if crate::plan::is_current(&field, scene, opts, &model) {
+            eprintln!("using the planned field {}", path.display());
+            return Ok(field);
+        }
+        eprintln!("{} is stale (scene, model or version changed): planning again", path.display());
+    }
+    let (field, report) = plan_with_progress(scene, opts)?;
+    write_parent(&path)?;
+    field.save(&path).map_err(CliError::failure)?;
+    let png = path.with_extension("png");
+    crate::plot::render_field_png(&field, scene, &png, &crate::plot::PlotOptions::default())
+        .map_err(CliError::failure)?;
+    eprintln!(
+        "planned {} nodes in {:.0} ms: {} and {}",
+        report.nodes,
+        report.total_ms,
+        path.display(),
+        png.display()
+    );
+    Ok(field)
+}
+
+fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
+    use crate::daemon::{FlightPlan, Endpoints};
+    let scene = load_scene(&opts.scene)?;
+    let control = match &opts.control_config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
+            crate::control::ControlConfig::from_toml_str(&text)
+                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?
+        }
+        None => crate::control::ControlConfig::default(),
+    };
+    let params_path = opts
+        .params
+        .clone()
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware-config/params.toml"));
+    let params_text = std::fs::read_to_string(&params_path)
+        .map_err(|e| CliError::input(format!("{}: {e}", params_path.display())))?;
+    let params = crate::link::params::parse_params(&params_text)
+        .map_err(|e| CliError::input(format!("{}: {e}", params_path.display())))?;
+    let link: crate::link::LinkUri = match &opts.uri {
+        Some(uri) => uri.parse().map_err(CliError::input)?,
+        None => crate::link::LinkUri::Sitl,
+    };
+    let mocap = match &opts.mocap {
+        Some(uri) => Some(crate::mocap::parse_vicon_uri(uri).map_err(CliError::input)?),
+        None => None,
+    };
+    let sitl = link == crate::link::LinkUri::Sitl;
+    let start = match (opts.start, scene.flight.start) {
+        (Some(s), _) | (None, Some(s)) => s,
+        (None, None) if !sitl => [0.0, 0.0], // a real drone starts where the mocap sees it
+        (None, None) => {
+            return Err(CliError::input(format!(
+                "{}: flight.start: the scene has no start: give --start x,y",
+                scene.source
+            )))
+        }
+    };
+    if opts.fast && !sitl {
+        return Err(CliError::input("--fast: only the in-process SITL link can run unpaced"));
+    }
+    let field = current_field(&scene, &PlanOptions::default())?;
+    let mission = crate::control::Mission {
+        goal: scene.goal,
+        height_m: scene.flight.height_m,
+        max_speed_m_s: scene.flight.max_speed_m_s,
+        robot_radius_m: scene.flight.robot_radius_m,
+        mode: opts.mode,
+    };
+    let mut plan = FlightPlan::new(mission, start);
+    plan.control = control;
+    plan.params = params;
+    plan.sim.seed = opts.seed;
+    plan.mocap_object = opts.mocap_object.clone();
+    plan.sim.object_name = opts.mocap_object.clone();
+    let summary = if opts.fast {
+        crate::daemon::fly_sitl_fast(&plan, &field, &scene).map_err(CliError::failure)?
+    } else {
+        let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
+        let endpoints = Endpoints { link, mocap, mocap_sender: None, status_lines: true };
+        let field: std::sync::Arc<dyn NavigationField> = std::sync::Arc::new(field);
+        let room: std::sync::Arc<dyn crate::scene::ClearanceMap> = std::sync::Arc::new(scene.clone());
+        runtime
+            .block_on(crate::daemon::fly(plan, endpoints, field, room, None))
+            .map_err(CliError::failure)?
+    };
+    println!("{summary}");
+    if let Some(path) = &opts.summary_json {
+        write_parent(path)?;
+        crate::daemon::write_summary_json(&summary, path).map_err(CliError::failure)?;
+    }
+    if summary.reached_goal {
+        Ok(())
+    } else {
+        Err(CliError::failure(format!("{}: the flight did not reach the goal", scene.name)))
+    }
+}
+
+fn sitl(args: SitlArgs) -> Result<(), CliError> {
+    let scene = load_scene(&args.scene)?;
+    let Some(start) = args.start.or(scene.flight.start) else {
+        return Err(CliError::input(format!(
+            "{}: flight.start: the scene has no start: give --start x,y",
+            scene.source
+        )));
+    };
+    if !(args.speed.is_finite() && args.speed > 0.0) {
+        return Err(CliError::input(format!("--speed: {} is not a positive factor", args.speed)));
+    }
+    let cfg = crate::sim::SimConfig {
+        seed: args.seed,
+        initial_position_m: [start[0], start[1], 0.0],
+        ..crate::sim::SimConfig::default()
+    };
+    eprintln!(
+        "simulated Crazyflie at ({:.2}, {:.2}): CRTP on udp://{}, Vicon stream to {}",
+        start[0], start[1], args.crtp, args.vicon
+    );
+    let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
+    runtime.block_on(async {
+        tokio::select! {
+            r = crate::sim::serve::serve(cfg, args.crtp, args.vicon, args.speed) => r.map_err(CliError::failure),
+            _ = tokio::signal::ctrl_c() => Ok(()),
+        }
+    })
 }
 
 fn check_scene(arg: &str) -> Result<(), CliError> {

@@ -6,15 +6,20 @@
 //! outside world. Each stage is a module named after it; see the README for the map.
 
 pub mod cli;
+pub mod control;
+pub mod daemon;
 pub mod eigen;
 pub mod features;
 pub mod fem;
 pub mod field;
 pub mod grid;
+pub mod link;
 pub mod mesh;
+pub mod mocap;
 pub mod model;
 pub mod plan;
 pub mod plot;
 pub mod scene;
+pub mod sim;
 pub mod solve;
 pub mod targets;
