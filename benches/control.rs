@@ -63,22 +63,39 @@ fn tick(c: &mut Criterion) {
             pilot.tick(&input, &Cone, &Cone);
             t += 0.01;
         }
+        // Each sample ticks a fresh copy of the pilot 0.5 s into Following.
+        for _ in 0..50 {
+            let p = [pose(t, 1.0)];
+            let input = TickInput {
+                now_s: t,
+                poses: &p,
+                battery_v: None,
+                link_silent_s: None,
+                stop_requested: false,
+            };
+            pilot.tick(&input, &Cone, &Cone);
+            t += 0.01;
+        }
+        let t_follow = t;
         c.bench_function(
             &format!("control tick ({mode}): pose in, setpoint bytes out"),
             |b| {
-                b.iter(|| {
-                    t += 0.01;
-                    let p = [pose(t, 1.0)];
-                    let input = TickInput {
-                        now_s: t,
-                        poses: &p,
-                        battery_v: None,
-                        link_silent_s: None,
-                        stop_requested: false,
-                    };
-                    let out = pilot.tick(&input, &Cone, &Cone);
-                    std::hint::black_box(out.setpoint.encode().to_bytes())
-                });
+                b.iter_batched(
+                    || pilot.clone(),
+                    |mut pilot| {
+                        let p = [pose(t_follow, 1.0)];
+                        let input = TickInput {
+                            now_s: t_follow,
+                            poses: &p,
+                            battery_v: None,
+                            link_silent_s: None,
+                            stop_requested: false,
+                        };
+                        let out = pilot.tick(&input, &Cone, &Cone);
+                        std::hint::black_box(out.setpoint.encode().to_bytes())
+                    },
+                    criterion::BatchSize::SmallInput,
+                );
             },
         );
     }

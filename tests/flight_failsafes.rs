@@ -29,6 +29,7 @@ struct Flight {
     locked: bool,
 }
 
+#[allow(clippy::type_complexity)] // one optional callback
 fn fly(
     plan: &FlightPlan,
     field: &dyn NavigationField,
