@@ -70,10 +70,10 @@ fn fly(
     }
 }
 
-fn failsafe_event<'a>(
-    s: &'a FlightSummary,
+fn failsafe_event(
+    s: &FlightSummary,
     pred: impl Fn(&FailsafeReason) -> bool,
-) -> &'a FlightEvent {
+) -> &FlightEvent {
     s.events
         .iter()
         .find(|e| match &e.cause {
