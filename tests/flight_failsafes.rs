@@ -29,6 +29,7 @@ struct Flight {
     locked: bool,
 }
 
+#[allow(clippy::type_complexity)] // one optional callback
 fn fly(
     plan: &FlightPlan,
     field: &dyn NavigationField,
@@ -69,10 +70,10 @@ fn fly(
     }
 }
 
-fn failsafe_event<'a>(
-    s: &'a FlightSummary,
+fn failsafe_event(
+    s: &FlightSummary,
     pred: impl Fn(&FailsafeReason) -> bool,
-) -> &'a FlightEvent {
+) -> &FlightEvent {
     s.events
         .iter()
         .find(|e| match &e.cause {
