@@ -237,7 +237,10 @@ fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, CliError> {
             eprintln!("using the planned field {}", path.display());
             return Ok(field);
         }
-        eprintln!("{} is stale (scene, model or version changed): planning again", path.display());
+        eprintln!(
+            "{} is stale (scene, model or version changed): planning again",
+            path.display()
+        );
     }
     let (field, report) = plan_with_progress(scene, opts)?;
     write_parent(&path)?;
@@ -256,7 +259,7 @@ fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, CliError> {
 }
 
 fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
-    use crate::daemon::{FlightPlan, Endpoints};
+    use crate::daemon::{Endpoints, FlightPlan};
     let scene = load_scene(&opts.scene)?;
     let control = match &opts.control_config {
         Some(path) => {
@@ -267,10 +270,9 @@ fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
         }
         None => crate::control::ControlConfig::default(),
     };
-    let params_path = opts
-        .params
-        .clone()
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware-config/params.toml"));
+    let params_path = opts.params.clone().unwrap_or_else(|| {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware-config/params.toml")
+    });
     let params_text = std::fs::read_to_string(&params_path)
         .map_err(|e| CliError::input(format!("{}: {e}", params_path.display())))?;
     let params = crate::link::params::parse_params(&params_text)
@@ -295,7 +297,9 @@ fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
         }
     };
     if opts.fast && !sitl {
-        return Err(CliError::input("--fast: only the in-process SITL link can run unpaced"));
+        return Err(CliError::input(
+            "--fast: only the in-process SITL link can run unpaced",
+        ));
     }
     let field = current_field(&scene, &PlanOptions::default())?;
     let mission = crate::control::Mission {
@@ -315,9 +319,15 @@ fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
         crate::daemon::fly_sitl_fast(&plan, &field, &scene).map_err(CliError::failure)?
     } else {
         let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
-        let endpoints = Endpoints { link, mocap, mocap_sender: None, status_lines: true };
+        let endpoints = Endpoints {
+            link,
+            mocap,
+            mocap_sender: None,
+            status_lines: true,
+        };
         let field: std::sync::Arc<dyn NavigationField> = std::sync::Arc::new(field);
-        let room: std::sync::Arc<dyn crate::scene::ClearanceMap> = std::sync::Arc::new(scene.clone());
+        let room: std::sync::Arc<dyn crate::scene::ClearanceMap> =
+            std::sync::Arc::new(scene.clone());
         runtime
             .block_on(crate::daemon::fly(plan, endpoints, field, room, None))
             .map_err(CliError::failure)?
@@ -330,7 +340,10 @@ fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
     if summary.reached_goal {
         Ok(())
     } else {
-        Err(CliError::failure(format!("{}: the flight did not reach the goal", scene.name)))
+        Err(CliError::failure(format!(
+            "{}: the flight did not reach the goal",
+            scene.name
+        )))
     }
 }
 
@@ -343,7 +356,10 @@ fn sitl(args: SitlArgs) -> Result<(), CliError> {
         )));
     };
     if !(args.speed.is_finite() && args.speed > 0.0) {
-        return Err(CliError::input(format!("--speed: {} is not a positive factor", args.speed)));
+        return Err(CliError::input(format!(
+            "--speed: {} is not a positive factor",
+            args.speed
+        )));
     }
     let cfg = crate::sim::SimConfig {
         seed: args.seed,

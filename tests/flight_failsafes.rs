@@ -70,10 +70,7 @@ fn fly(
     }
 }
 
-fn failsafe_event(
-    s: &FlightSummary,
-    pred: impl Fn(&FailsafeReason) -> bool,
-) -> &FlightEvent {
+fn failsafe_event(s: &FlightSummary, pred: impl Fn(&FailsafeReason) -> bool) -> &FlightEvent {
     s.events
         .iter()
         .find(|e| match &e.cause {

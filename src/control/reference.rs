@@ -389,6 +389,20 @@ pub struct Reactive {
     last_velocity: Vector2<f64>,
 }
 
+/// Probe length for the reactive mode's curvature estimate, m.
+const REACTIVE_PROBE_M: f64 = 0.1;
+
+/// Curvature (1/m) of the policy's integral curve through `p`, from the turn of the
+/// policy direction over `probe_m` along it; `None` where the policy is undefined or
+/// straight.
+fn policy_curvature(field: &dyn NavigationField, p: Point2, probe_m: f64) -> Option<f64> {
+    let here = policy_direction(field, p).ok()?;
+    let q = Vector2::from(p) + here * probe_m;
+    let ahead = policy_direction(field, [q.x, q.y]).ok()?;
+    let theta = here.dot(&ahead).clamp(-1.0, 1.0).acos();
+    (theta > 1e-9).then(|| theta / probe_m)
+}
+
 impl Reactive {
     /// Starts at rest.
     pub fn new(goal: Point2, height_m: f64, max_speed_m_s: f64, outside_tolerance_m: f64) -> Self {
@@ -450,7 +464,12 @@ impl Reactive {
         };
         // The speed is rate-limited; the direction follows the policy at once (a lagging
         // direction would carry the vehicle into the obstacles the policy turns it from).
-        let wanted_speed = self.max_speed_m_s.min(d / config.approach_tau_s);
+        // Bends: the policy's turn rate over a short probe bounds the speed by the
+        // lateral acceleration limit, v ≤ √(a_lat / κ), as trajectory mode does.
+        let mut wanted_speed = self.max_speed_m_s.min(d / config.approach_tau_s);
+        if let Some(kappa) = policy_curvature(field, position_xy, REACTIVE_PROBE_M) {
+            wanted_speed = wanted_speed.min((config.max_lateral_accel_m_s2 / kappa).sqrt());
+        }
         let last_speed = self.last_velocity.norm();
         let max_dv = config.max_accel_m_s2 * dt_s.max(0.0);
         let speed = wanted_speed

@@ -5,7 +5,7 @@
 #![allow(dead_code)]
 
 use groundstation::control::{Mission, ReferenceMode};
-use groundstation::daemon::FlightPlan;
+use groundstation::daemon::{fly_sitl_fast, FlightPlan, FlightSummary};
 use groundstation::field::{FieldQuery, NavigationField};
 use groundstation::scene::{ClearanceMap, Goal, Point2};
 use groundstation::sim::{MocapFaults, RadioFaults, SimConfig};
@@ -146,4 +146,79 @@ pub fn faulty_plan(room: &Room, start: Point2, mode: ReferenceMode, seed: u64) -
     plan.sim = faulty_sim(start, seed);
     plan.max_duration_s = 60.0;
     plan
+}
+
+/// Flies `plan_for(start, index)` from every start, lock-step, on two threads.
+pub fn fly_starts(
+    field: &(dyn NavigationField + Sync),
+    room: &(dyn ClearanceMap + Sync),
+    starts: &[Point2],
+    plan_for: impl Fn(Point2, usize) -> FlightPlan + Sync,
+) -> Vec<FlightSummary> {
+    let indexed: Vec<(usize, Point2)> = starts.iter().copied().enumerate().collect();
+    let plan_for = &plan_for;
+    let mut results: Vec<(usize, FlightSummary)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = indexed
+            .chunks(starts.len().div_ceil(2).max(1))
+            .map(|chunk| {
+                scope.spawn(move || {
+                    chunk
+                        .iter()
+                        .map(|&(i, start)| {
+                            let summary = fly_sitl_fast(&plan_for(start, i), field, room)
+                                .expect("flight runs");
+                            (i, summary)
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("thread"))
+            .collect()
+    });
+    results.sort_by_key(|(i, _)| *i);
+    results.into_iter().map(|(_, s)| s).collect()
+}
+
+/// Prints the distribution of a batch of flights and asserts the bounds: goal
+/// within 0.1 m, drone centre ≥ one robot radius from every true wall, no failsafe,
+/// no crash.
+pub fn report_and_check(name: &str, flights: &[FlightSummary]) {
+    let stats = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        (v[0], v[v.len() / 2], v[v.len() - 1])
+    };
+    let (e0, e50, e100) = stats(flights.iter().map(|f| f.goal_error_m).collect());
+    let (c0, c50, c100) = stats(flights.iter().map(|f| f.min_clearance_m).collect());
+    let (r0, r50, r100) = stats(flights.iter().map(|f| f.tracking_rms_m).collect());
+    let (d0, d50, d100) = stats(flights.iter().map(|f| f.duration_s).collect());
+    println!("{name}: {} flights", flights.len());
+    println!("  goal error     min {e0:.4}  median {e50:.4}  max {e100:.4} m");
+    println!("  min clearance  min {c0:.4}  median {c50:.4}  max {c100:.4} m");
+    println!("  tracking RMS   min {r0:.4}  median {r50:.4}  max {r100:.4} m");
+    println!("  duration       min {d0:.2}  median {d50:.2}  max {d100:.2} s");
+    for (i, f) in flights.iter().enumerate() {
+        assert!(
+            f.reached_goal,
+            "{name} flight {i} did not reach the goal:\n{f}"
+        );
+        assert!(
+            f.goal_error_m <= 0.1,
+            "{name} flight {i}: goal error {}",
+            f.goal_error_m
+        );
+        assert!(
+            f.min_clearance_m >= ROBOT_RADIUS_M,
+            "{name} flight {i}: clearance {}\n{f}",
+            f.min_clearance_m
+        );
+        assert!(
+            f.failsafes.is_empty(),
+            "{name} flight {i}: failsafes {:?}",
+            f.failsafes
+        );
+        assert_eq!(f.crashed, Some(false), "{name} flight {i} crashed");
+    }
 }
