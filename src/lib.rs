@@ -12,3 +12,4 @@ pub mod link;
 pub mod mocap;
 pub mod sim;
 pub mod control;
+pub mod record;

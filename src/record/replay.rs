@@ -1,0 +1,392 @@
+//! Reading flight files back, whole or cut short.
+//!
+//! Takes an MCAP path; hands on the decoded [`FlightLog`] (run metadata, every record in
+//! the order it was written, per-channel log times) and a [`ReplaySummary`] of what the
+//! file held and what was lost. The file is walked record by record from its start
+//! (no summary section needed): a file that ends mid-record, as one does after SIGKILL,
+//! yields every complete chunk before the cut, and the summary says how many bytes
+//! after it were unreadable. Damage inside the file (a chunk whose CRC, compression or
+//! JSON fails) is an error naming the offset, not a silent partial read.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use ::mcap::records::{op, Record as McapRecord};
+
+use super::mcap::{record_time_s, Topic};
+use super::{RecordError, RecordStats, RunMetadata, RECORDER_METADATA_NAME, RUN_METADATA_NAME};
+use crate::control::{ControlOutput, FlightPhase, RefPoint, StateEstimate};
+use crate::daemon::{FieldSample, Record, TruthSample};
+use crate::link::LinkStats;
+
+/// Bytes of a record's opcode and length prefix.
+const RECORD_PREFIX_BYTES: usize = 9;
+/// Largest uncompressed chunk replay accepts, bytes (the recorder closes chunks at
+/// 1 MiB by default).
+const MAX_CHUNK_BYTES: usize = 1 << 30;
+
+/// What a flight file holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplaySummary {
+    /// The file.
+    pub path: PathBuf,
+    /// Its size, bytes.
+    pub file_bytes: u64,
+    /// The file ends with its footer and magic (the recorder finished it).
+    pub complete: bool,
+    /// Bytes after the last complete record (a cut-off chunk or summary), lost.
+    pub bytes_lost: u64,
+    /// Complete chunks read.
+    pub chunks: u64,
+    /// Messages read, per topic (including the recorder's own channels).
+    pub messages_per_topic: BTreeMap<String, u64>,
+    /// Daemon records decoded.
+    pub records: u64,
+    /// Flight-clock time of the first and last record, s.
+    pub span_s: Option<(f64, f64)>,
+    /// The run's metadata.
+    pub metadata: Option<RunMetadata>,
+    /// What the recorder said it wrote (complete files only).
+    pub recorder: Option<RecordStats>,
+}
+
+impl ReplaySummary {
+    /// Records the recorder wrote that this read did not find (complete files: should
+    /// be 0), or `None` where the recorder's count is missing (cut-off files).
+    pub fn records_missing(&self) -> Option<u64> {
+        self.recorder.as_ref().map(|r| r.records_written.saturating_sub(self.records))
+    }
+}
+
+impl std::fmt::Display for ReplaySummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let scene = self.metadata.as_ref().map_or("?", |m| m.scene_name.as_str());
+        let state = if self.complete { "complete" } else { "TRUNCATED (not finalized)" };
+        writeln!(f, "{}: {state}, scene {scene}, {} bytes", self.path.display(), self.file_bytes)?;
+        let span = self.span_s.map_or("no records".to_string(), |(a, b)| format!("t = {a:.3} … {b:.3} s"));
+        writeln!(f, "  {} records in {} chunks, {span}", self.records, self.chunks)?;
+        for (topic, n) in &self.messages_per_topic {
+            writeln!(f, "  {topic:<18} {n}")?;
+        }
+        if let Some(r) = &self.recorder {
+            writeln!(f, "  recorder wrote {} records, dropped {}", r.records_written, r.drops)?;
+        }
+        if !self.complete {
+            writeln!(
+                f,
+                "  lost: {} bytes after the last complete record (the unflushed tail: at most one \
+                 flush period of flight after t = {:.3} s, and the summary)",
+                self.bytes_lost,
+                self.span_s.map_or(0.0, |s| s.1)
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// A decoded flight file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlightLog {
+    /// What the file held.
+    pub summary: ReplaySummary,
+    /// Every daemon record, in the order written.
+    pub records: Vec<Record>,
+    /// MCAP log times per topic, ns, in file order.
+    pub log_times_ns: BTreeMap<String, Vec<u64>>,
+    /// JSON Schemas per topic, as stored.
+    pub schemas: BTreeMap<String, (String, Vec<u8>)>,
+}
+
+/// One control tick of a flight, gathered from its records.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TickRow {
+    /// Tick time, s.
+    pub t_s: f64,
+    /// Flight phase after the tick (from the phase events), if known.
+    pub phase: Option<FlightPhase>,
+    /// The estimate.
+    pub estimate: Option<StateEstimate>,
+    /// The reference.
+    pub reference: Option<RefPoint>,
+    /// The controller output.
+    pub control: Option<ControlOutput>,
+    /// SITL truth.
+    pub truth: Option<TruthSample>,
+    /// Field answer and true clearance at the estimate.
+    pub field: Option<(FieldSample, Option<f64>)>,
+    /// Link statistics.
+    pub link: Option<LinkStats>,
+    /// Battery voltage, V.
+    pub battery_v: Option<f64>,
+    /// Lateness of the tick, s (paced runs).
+    pub jitter_s: Option<f64>,
+}
+
+impl TickRow {
+    /// The best position known: the truth in the SITL, else the estimate.
+    pub fn position_m(&self) -> Option<[f64; 3]> {
+        self.truth.map(|t| t.position_m).or(self.estimate.map(|e| e.position_m))
+    }
+}
+
+impl FlightLog {
+    /// The records grouped by tick (a new row whenever the stamp changes), with the
+    /// phase carried from event to event.
+    pub fn ticks(&self) -> Vec<TickRow> {
+        let mut rows: Vec<TickRow> = Vec::new();
+        let mut phase = None;
+        for r in &self.records {
+            let t = record_time_s(r);
+            if rows.last().is_none_or(|row| row.t_s != t) {
+                rows.push(TickRow { t_s: t, phase, ..TickRow::default() });
+            }
+            let Some(row) = rows.last_mut() else { continue };
+            match r {
+                Record::Estimate { estimate, .. } => row.estimate = Some(*estimate),
+                Record::Reference { reference, .. } => row.reference = Some(*reference),
+                Record::Control { output, .. } => row.control = *output,
+                Record::Truth { truth, .. } => row.truth = Some(*truth),
+                Record::Field { sample, clearance_m, .. } => row.field = Some((*sample, *clearance_m)),
+                Record::Link { stats, .. } => row.link = Some(*stats),
+                Record::Battery { voltage_v, .. } => row.battery_v = Some(*voltage_v),
+                Record::Tick { phase: p, jitter_s, .. } => {
+                    row.phase = Some(*p);
+                    row.jitter_s = *jitter_s;
+                    phase = Some(*p);
+                }
+                Record::Event { event } => {
+                    row.phase = Some(event.to);
+                    phase = Some(event.to);
+                }
+                Record::MocapRaw { .. } | Record::MocapUsed { .. } | Record::MocapRejected { .. } => {}
+            }
+        }
+        rows
+    }
+}
+
+/// Reads `path` and summarizes it (the `groundstation replay` command).
+pub fn replay(path: &Path) -> Result<ReplaySummary, RecordError> {
+    read_flight(path).map(|log| log.summary)
+}
+
+/// Top-level records of `buf` (past the magic) as (offset, opcode, body), up to the
+/// first one that does not fit, and the offset where that is.
+fn frame(buf: &[u8]) -> (Vec<(usize, u8, &[u8])>, usize) {
+    let mut out = Vec::new();
+    let mut at = ::mcap::MAGIC.len();
+    while at + RECORD_PREFIX_BYTES <= buf.len() {
+        let opcode = buf[at];
+        let mut len_bytes = [0u8; 8];
+        len_bytes.copy_from_slice(&buf[at + 1..at + RECORD_PREFIX_BYTES]);
+        let Ok(len) = usize::try_from(u64::from_le_bytes(len_bytes)) else { break };
+        let body_start = at + RECORD_PREFIX_BYTES;
+        let Some(end) = body_start.checked_add(len).filter(|e| *e <= buf.len()) else { break };
+        out.push((at, opcode, &buf[body_start..end]));
+        at = end;
+        if opcode == op::FOOTER {
+            break;
+        }
+    }
+    (out, at)
+}
+
+/// The state of one walk through a file.
+struct Walk<'a> {
+    path: &'a Path,
+    schemas: BTreeMap<u16, (String, Vec<u8>)>,
+    channels: BTreeMap<u16, String>,
+    log: FlightLog,
+}
+
+impl Walk<'_> {
+    fn corrupt(&self, offset: usize, reason: impl std::fmt::Display) -> RecordError {
+        RecordError::Corrupt { path: self.path.to_path_buf(), offset: offset as u64, reason: reason.to_string() }
+    }
+
+    fn take(&mut self, offset: usize, record: McapRecord<'_>) -> Result<(), RecordError> {
+        match record {
+            McapRecord::Schema { header, data } => {
+                self.schemas.insert(header.id, (header.name, data.into_owned()));
+            }
+            McapRecord::Channel(c) => {
+                if let Some(schema) = self.schemas.get(&c.schema_id) {
+                    self.log.schemas.insert(c.topic.clone(), schema.clone());
+                }
+                self.channels.insert(c.id, c.topic);
+            }
+            McapRecord::Message { header, data } => {
+                let Some(topic) = self.channels.get(&header.channel_id).cloned() else {
+                    return Err(self.corrupt(offset, format!("message on unknown channel {}", header.channel_id)));
+                };
+                if Topic::from_name(&topic).is_some_and(Topic::carries_records) {
+                    let record = decode_message(&data)
+                        .map_err(|e| self.corrupt(offset, format!("message on {topic}: {e}")))?;
+                    self.log.records.push(record);
+                }
+                *self.log.summary.messages_per_topic.entry(topic.clone()).or_insert(0) += 1;
+                self.log.log_times_ns.entry(topic).or_default().push(header.log_time);
+            }
+            McapRecord::Chunk { header, data } => {
+                let plain = decompress_chunk(&header, &data).map_err(|e| self.corrupt(offset, e))?;
+                for r in ::mcap::read::LinearReader::sans_magic(&plain) {
+                    let r = r.map_err(|e| self.corrupt(offset, format!("chunk: {e}")))?;
+                    self.take(offset, r)?;
+                }
+                self.log.summary.chunks += 1;
+            }
+            McapRecord::Metadata(m) => {
+                let json = m.metadata.get("json").map(String::as_str).unwrap_or("");
+                if m.name == RUN_METADATA_NAME {
+                    let meta = serde_json::from_str(json).map_err(|e| self.corrupt(offset, format!("run metadata: {e}")))?;
+                    self.log.summary.metadata = Some(meta);
+                } else if m.name == RECORDER_METADATA_NAME {
+                    let stats =
+                        serde_json::from_str(json).map_err(|e| self.corrupt(offset, format!("recorder metadata: {e}")))?;
+                    self.log.summary.recorder = Some(stats);
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// The records of a chunk, decompressed and checked against the chunk's CRC before any
+/// of them is parsed.
+fn decompress_chunk(header: &::mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<u8>, String> {
+    use std::io::Read;
+    let size = usize::try_from(header.uncompressed_size).map_err(|_| "chunk too large".to_string())?;
+    if size > MAX_CHUNK_BYTES {
+        return Err(format!("chunk claims {size} bytes uncompressed, more than {MAX_CHUNK_BYTES}"));
+    }
+    let plain = match header.compression.as_str() {
+        "" => data.to_vec(),
+        "lz4" => {
+            let mut out = Vec::with_capacity(size);
+            let decoder = lz4::Decoder::new(data).map_err(|e| format!("lz4: {e}"))?;
+            decoder.take(header.uncompressed_size).read_to_end(&mut out).map_err(|e| format!("lz4: {e}"))?;
+            out
+        }
+        other => return Err(format!("chunk compression {other:?} is not supported")),
+    };
+    if plain.len() != size {
+        return Err(format!("chunk holds {} bytes, its header says {size}", plain.len()));
+    }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&plain) != header.uncompressed_crc {
+        return Err("chunk CRC mismatch".into());
+    }
+    Ok(plain)
+}
+
+/// The record carried under a message's `record` key.
+fn decode_message(data: &[u8]) -> Result<Record, serde_json::Error> {
+    #[derive(serde::Deserialize)]
+    struct Carrier {
+        record: Record,
+    }
+    serde_json::from_slice::<Carrier>(data).map(|c| c.record)
+}
+
+/// Reads and decodes `path`, recovering what a cut-off file holds.
+pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
+    let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
+    if buf.is_empty() {
+        return Err(RecordError::Empty { path: path.to_path_buf() });
+    }
+    if !buf.starts_with(::mcap::MAGIC) {
+        return Err(RecordError::NotMcap { path: path.to_path_buf() });
+    }
+    let (framed, end) = frame(&buf);
+    let complete = framed.last().is_some_and(|(_, o, _)| *o == op::FOOTER)
+        && buf.len() == end + ::mcap::MAGIC.len()
+        && buf[end..].starts_with(::mcap::MAGIC);
+    let summary = ReplaySummary {
+        path: path.to_path_buf(),
+        file_bytes: buf.len() as u64,
+        complete,
+        bytes_lost: if complete { 0 } else { (buf.len() - end) as u64 },
+        chunks: 0,
+        messages_per_topic: BTreeMap::new(),
+        records: 0,
+        span_s: None,
+        metadata: None,
+        recorder: None,
+    };
+    let log = FlightLog { summary, records: Vec::new(), log_times_ns: BTreeMap::new(), schemas: BTreeMap::new() };
+    let mut walk = Walk { path, schemas: BTreeMap::new(), channels: BTreeMap::new(), log };
+    for (offset, opcode, body) in framed {
+        let record = ::mcap::parse_record(opcode, body).map_err(|e| walk.corrupt(offset, e))?;
+        walk.take(offset, record)?;
+    }
+    let mut log = walk.log;
+    if log.summary.metadata.is_none() {
+        let reason = if log.summary.messages_per_topic.is_empty() && !complete {
+            "no run metadata: cut off before its first flush, or not written by groundstation"
+        } else {
+            "no groundstation.run metadata record"
+        };
+        return Err(RecordError::Foreign { path: path.to_path_buf(), reason: reason.into() });
+    }
+    log.summary.records = log.records.len() as u64;
+    let times = log.records.iter().map(record_time_s);
+    log.summary.span_s = times.fold(None, |acc: Option<(f64, f64)>, t| {
+        Some(acc.map_or((t, t), |(a, b)| (a.min(t), b.max(t))))
+    });
+    if complete {
+        check_summary_counts(path, &buf, &log)?;
+    }
+    Ok(log)
+}
+
+/// In a finished file, the summary's per-channel counts must match what was read.
+fn check_summary_counts(path: &Path, buf: &[u8], log: &FlightLog) -> Result<(), RecordError> {
+    let corrupt = |reason: String| RecordError::Corrupt { path: path.to_path_buf(), offset: 0, reason };
+    let summary = ::mcap::Summary::read(buf).map_err(|e| corrupt(format!("summary: {e}")))?;
+    let Some(stats) = summary.and_then(|s| {
+        let topics: BTreeMap<u16, String> = s.channels.iter().map(|(id, c)| (*id, c.topic.clone())).collect();
+        s.stats.map(|st| (st, topics))
+    }) else {
+        return Ok(());
+    };
+    let (stats, topics) = stats;
+    for (id, n) in &stats.channel_message_counts {
+        let topic = topics.get(id).cloned().unwrap_or_default();
+        let read = log.summary.messages_per_topic.get(&topic).copied().unwrap_or(0);
+        if read != *n {
+            return Err(corrupt(format!("summary counts {n} messages on {topic}, the data holds {read}")));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn framing_stops_at_a_record_that_runs_past_the_end() {
+        let mut buf = ::mcap::MAGIC.to_vec();
+        buf.push(op::HEADER);
+        buf.extend_from_slice(&3u64.to_le_bytes());
+        buf.extend_from_slice(b"abc");
+        let whole = buf.len();
+        buf.push(op::CHUNK);
+        buf.extend_from_slice(&100u64.to_le_bytes());
+        buf.extend_from_slice(&[0; 10]);
+        let (records, end) = frame(&buf);
+        assert_eq!(records.len(), 1);
+        assert_eq!(records[0].2, b"abc");
+        assert_eq!(end, whole);
+    }
+
+    #[test]
+    fn framing_survives_absurd_lengths() {
+        let mut buf = ::mcap::MAGIC.to_vec();
+        buf.push(op::CHUNK);
+        buf.extend_from_slice(&u64::MAX.to_le_bytes());
+        let (records, end) = frame(&buf);
+        assert!(records.is_empty());
+        assert_eq!(end, ::mcap::MAGIC.len());
+    }
+}

@@ -1,0 +1,323 @@
+//! rerun recordings of flights (the `rerun` feature).
+//!
+//! Takes a decoded [`FlightLog`] (and, when the run's scene and field files are still
+//! there, the field itself); hands on an `.rrd` file holding, on a `flight_time`
+//! timeline: the arena walls and obstacles (true and inflated), the mesh coloured by V
+//! and policy streamlines, the planned and reference paths, the drone's pose (a
+//! body-frame transform carrying a small quadrotor shape), the flown trail, and time
+//! series of thrust, body rates, tracking error, clearance, battery and link quality,
+//! with the flight events as a text log and a blueprint laying the views out.
+//! [`verify_rrd`] reads a recording back with rerun's own decoder.
+
+use std::path::{Path, PathBuf};
+
+use plotters::style::colors::colormaps::ViridisRGB;
+use plotters::style::colors::colormaps::ColorMap;
+use rerun::blueprint::{Blueprint, Horizontal, Spatial3DView, TextLogView, TimeSeriesView, Vertical};
+use rerun::{Color, LineStrips3D, Mesh3D, RecordingStream, Scalars, TextLog, Transform3D};
+
+use super::replay::{FlightLog, TickRow};
+use super::report::load_scene;
+use super::{RecordError, SceneOutline};
+use crate::control::EventCause;
+use crate::daemon::{FieldSample, Record};
+use crate::field::Field;
+
+/// rerun application id of our recordings.
+pub const APPLICATION_ID: &str = "groundstation";
+/// The flight-clock timeline.
+pub const TIMELINE: &str = "flight_time";
+/// Arm length of a Crazyflie 2.x, centre to motor, m (firmware `platform_defaults_cf2.h`,
+/// via facts.md).
+const ARM_M: f64 = 0.046;
+/// The quadrotor shape is drawn this many times its true size, to be seen in a room.
+const SHAPE_SCALE: f64 = 2.0;
+/// Period of the growing-trail updates, s.
+const TRAIL_PERIOD_S: f64 = 0.5;
+/// Every how many ticks a trail point is kept.
+const TRAIL_DECIMATION: usize = 5;
+/// Streamline seeds per arena side.
+const STREAMLINE_SEEDS: usize = 9;
+
+/// What [`write_rrd`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RrdSummary {
+    /// The recording.
+    pub path: PathBuf,
+    /// Ticks logged on the timeline.
+    pub ticks: usize,
+    /// Whether the field (mesh, streamlines) was there to draw.
+    pub with_field: bool,
+}
+
+/// What [`verify_rrd`] read back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RrdCheck {
+    /// Messages decoded.
+    pub messages: usize,
+    /// Data messages (Arrow chunks) among them.
+    pub data_messages: usize,
+    /// Stores announced (the recording and its blueprint).
+    pub stores: usize,
+}
+
+fn rerr(path: &Path) -> impl Fn(&dyn std::fmt::Display) -> RecordError + '_ {
+    move |e| RecordError::Rerun { path: path.to_path_buf(), reason: e.to_string() }
+}
+
+fn f3(p: [f64; 3]) -> [f32; 3] {
+    p.map(|v| v as f32)
+}
+
+fn rings_3d(rings: &[Vec<[f64; 2]>], z_m: f64) -> Vec<Vec<[f32; 3]>> {
+    rings
+        .iter()
+        .map(|r| r.iter().chain(r.first()).map(|p| f3([p[0], p[1], z_m])).collect())
+        .collect()
+}
+
+/// The layout the viewer opens on: the 3D room left, time series and events right.
+fn blueprint() -> Blueprint {
+    Blueprint::new(Horizontal::new([
+        Spatial3DView::new("room").with_origin("/world").into(),
+        Vertical::new([
+            TimeSeriesView::new("thrust").with_origin("/plots/thrust_n").into(),
+            TimeSeriesView::new("body rates").with_origin("/plots/body_rates_rad_s").into(),
+            TimeSeriesView::new("tracking error and clearance").with_origin("/plots/distance_m").into(),
+            TimeSeriesView::new("link and battery").with_origin("/plots/link").into(),
+            TextLogView::new("events").with_origin("/events").into(),
+        ])
+        .into(),
+    ]))
+}
+
+fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Result<(), RecordError> {
+    let err = rerr(path);
+    let h = outline.height_m;
+    let mut walls = rings_3d(&outline.free_boundary_m, 0.0);
+    walls.extend(rings_3d(&outline.free_boundary_m, h));
+    rec.log_static(
+        "world/room/walls",
+        &LineStrips3D::new(walls).with_colors([Color::from_rgb(40, 40, 40)]).with_radii([0.006f32]),
+    )
+    .map_err(|e| err(&e))?;
+    rec.log_static(
+        "world/room/inflated",
+        &LineStrips3D::new(rings_3d(&outline.config_boundary_m, h))
+            .with_colors([Color::from_rgb(230, 150, 60)])
+            .with_radii([0.003f32]),
+    )
+    .map_err(|e| err(&e))?;
+    let g = outline.goal;
+    let circle: Vec<[f32; 3]> = (0..=48)
+        .map(|k| {
+            let a = std::f64::consts::TAU * f64::from(k) / 48.0;
+            f3([g.position[0] + g.radius_m * a.cos(), g.position[1] + g.radius_m * a.sin(), h])
+        })
+        .collect();
+    rec.log_static("world/room/goal", &LineStrips3D::new([circle]).with_colors([Color::from_rgb(30, 170, 60)]))
+        .map_err(|e| err(&e))?;
+    if !outline.planned_path_m.is_empty() {
+        let planned: Vec<[f32; 3]> = outline.planned_path_m.iter().map(|p| f3([p[0], p[1], h])).collect();
+        rec.log_static(
+            "world/paths/planned",
+            &LineStrips3D::new([planned]).with_colors([Color::from_rgb(60, 110, 230)]),
+        )
+        .map_err(|e| err(&e))?;
+    }
+    Ok(())
+}
+
+/// The field's mesh on the floor coloured by V, and its streamlines at flight height.
+fn log_field(
+    rec: &RecordingStream,
+    field: &Field,
+    scene: &crate::scene::Scene,
+    path: &Path,
+) -> Result<(), RecordError> {
+    let err = rerr(path);
+    let mesh = field.mesh();
+    let values = field.value();
+    let vmax = values.iter().copied().fold(0.0f64, f64::max).max(1e-12);
+    let positions: Vec<[f32; 3]> = mesh.nodes.iter().map(|p| f3([p[0], p[1], 0.0])).collect();
+    let colors: Vec<Color> = values
+        .iter()
+        .map(|v| {
+            let c = ViridisRGB.get_color((v / vmax).clamp(0.0, 1.0));
+            Color::from_rgb(c.0, c.1, c.2)
+        })
+        .collect();
+    let triangles: Vec<[u32; 3]> = mesh.triangles.clone();
+    rec.log_static(
+        "world/field/mesh",
+        &Mesh3D::new(positions).with_triangle_indices(triangles).with_vertex_colors(colors),
+    )
+    .map_err(|e| err(&e))?;
+    let h = scene.flight.height_m;
+    let lines: Vec<Vec<[f32; 3]>> = crate::plot::streamlines(field, scene, STREAMLINE_SEEDS)
+        .iter()
+        .map(|l| l.iter().map(|p| f3([p[0], p[1], h])).collect())
+        .collect();
+    rec.log_static(
+        "world/field/streamlines",
+        &LineStrips3D::new(lines).with_colors([Color::from_rgb(250, 250, 250)]).with_radii([0.002f32]),
+    )
+    .map_err(|e| err(&e))
+}
+
+/// A quadrotor in X layout in its body frame: two crossed arms and four rotor discs.
+fn quad_shape() -> LineStrips3D {
+    let arm = ARM_M * SHAPE_SCALE;
+    let d = arm / std::f64::consts::SQRT_2;
+    let tips = [[d, d], [-d, -d], [d, -d], [-d, d]];
+    let mut strips: Vec<Vec<[f32; 3]>> =
+        vec![vec![f3([tips[0][0], tips[0][1], 0.0]), f3([tips[1][0], tips[1][1], 0.0])], vec![
+            f3([tips[2][0], tips[2][1], 0.0]),
+            f3([tips[3][0], tips[3][1], 0.0]),
+        ]];
+    let r = arm / 2.0;
+    for t in tips {
+        strips.push(
+            (0..=16)
+                .map(|k| {
+                    let a = std::f64::consts::TAU * f64::from(k) / 16.0;
+                    f3([t[0] + r * a.cos(), t[1] + r * a.sin(), 0.0])
+                })
+                .collect(),
+        );
+    }
+    // A nose marker along body x.
+    strips.push(vec![f3([0.0, 0.0, 0.0]), f3([arm, 0.0, 0.0])]);
+    LineStrips3D::new(strips).with_colors([Color::from_rgb(200, 30, 30)]).with_radii([0.004f32])
+}
+
+fn log_scalar(rec: &RecordingStream, entity: &str, value: f64, path: &Path) -> Result<(), RecordError> {
+    rec.log(entity, &Scalars::single(value)).map_err(|e| rerr(path)(&e))
+}
+
+fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<(), RecordError> {
+    let err = rerr(path);
+    rec.set_duration_secs(TIMELINE, row.t_s);
+    let pose = row.truth.map(|t| (t.position_m, t.quat_xyzw)).or(row.estimate.map(|e| (e.position_m, e.quat_xyzw)));
+    if let Some((p, q)) = pose {
+        let transform = Transform3D::from_translation_rotation(f3(p), rerun::Quaternion::from_xyzw(q.map(|v| v as f32)));
+        rec.log("world/drone", &transform).map_err(|e| err(&e))?;
+    }
+    if let Some(c) = row.control {
+        log_scalar(rec, "plots/thrust_n", c.thrust_n, path)?;
+        for (axis, v) in ["x", "y", "z"].iter().zip(c.body_rates_rad_s) {
+            log_scalar(rec, &format!("plots/body_rates_rad_s/{axis}"), v, path)?;
+        }
+    }
+    if let (Some(r), Some(p)) = (row.reference, row.position_m()) {
+        let e: f64 = (0..3).map(|i| (r.position_m[i] - p[i]).powi(2)).sum::<f64>().sqrt();
+        log_scalar(rec, "plots/distance_m/tracking_error", e, path)?;
+    }
+    if let Some((sample, clearance)) = row.field {
+        if let Some(c) = clearance {
+            log_scalar(rec, "plots/distance_m/clearance", c, path)?;
+        }
+        if let FieldSample::Inside { value, .. } = sample {
+            log_scalar(rec, "plots/field_value", value, path)?;
+        }
+    }
+    if let Some(q) = row.link.and_then(|l| l.link_quality) {
+        log_scalar(rec, "plots/link/quality", q, path)?;
+    }
+    if let Some(v) = row.battery_v {
+        log_scalar(rec, "plots/link/battery_v", v, path)?;
+    }
+    Ok(())
+}
+
+/// Writes `log` as a rerun recording at `out`.
+pub fn write_rrd(log: &FlightLog, out: &Path) -> Result<RrdSummary, RecordError> {
+    let err = rerr(out);
+    let meta = log.summary.metadata.as_ref();
+    let rec = rerun::RecordingStreamBuilder::new(APPLICATION_ID)
+        .with_blueprint(blueprint())
+        .save(out)
+        .map_err(|e| err(&e))?;
+    rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()).map_err(|e| err(&e))?;
+    rec.log_static("world/drone/shape", &quad_shape()).map_err(|e| err(&e))?;
+    if let Some(outline) = meta.and_then(|m| m.scene.as_ref()) {
+        log_room(&rec, outline, out)?;
+    }
+    let scene = meta.and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
+    let field = meta.and_then(|m| m.field_file.as_deref()).and_then(|f| Field::load(Path::new(f)).ok());
+    let with_field = match (&field, &scene) {
+        (Some(f), Some(s)) => {
+            log_field(&rec, f, s, out)?;
+            true
+        }
+        _ => false,
+    };
+    let rows = log.ticks();
+    let reference: Vec<[f32; 3]> = rows.iter().filter_map(|r| r.reference.map(|p| f3(p.position_m))).collect();
+    if !reference.is_empty() {
+        rec.log_static(
+            "world/paths/reference",
+            &LineStrips3D::new([reference]).with_colors([Color::from_rgb(60, 110, 230)]).with_radii([0.003f32]),
+        )
+        .map_err(|e| err(&e))?;
+    }
+    let mut trail: Vec<[f32; 3]> = Vec::new();
+    let mut next_trail_s = f64::NEG_INFINITY;
+    for (k, row) in rows.iter().enumerate() {
+        log_tick(&rec, row, out)?;
+        if let Some(p) = row.position_m() {
+            if k % TRAIL_DECIMATION == 0 {
+                trail.push(f3(p));
+            }
+            if row.t_s >= next_trail_s {
+                next_trail_s = row.t_s + TRAIL_PERIOD_S;
+                let mut strip = trail.clone();
+                strip.push(f3(p));
+                rec.log(
+                    "world/paths/flown",
+                    &LineStrips3D::new([strip]).with_colors([Color::from_rgb(220, 40, 40)]).with_radii([0.004f32]),
+                )
+                .map_err(|e| err(&e))?;
+            }
+        }
+    }
+    for r in &log.records {
+        if let Record::Event { event } = r {
+            rec.set_duration_secs(TIMELINE, event.t_s);
+            let level = if matches!(event.cause, EventCause::Failsafe(_)) { "WARN" } else { "INFO" };
+            rec.log("events", &TextLog::new(event.to_string()).with_level(level)).map_err(|e| err(&e))?;
+        }
+    }
+    rec.flush_blocking().map_err(|e| err(&e))?;
+    drop(rec);
+    Ok(RrdSummary { path: out.to_path_buf(), ticks: rows.len(), with_field })
+}
+
+/// Reads `path` with rerun's own `.rrd` decoder and counts what it holds.
+pub fn verify_rrd(path: &Path) -> Result<RrdCheck, RecordError> {
+    let err = rerr(path);
+    let file = std::fs::File::open(path).map_err(|e| RecordError::io(path, e))?;
+    let decoder =
+        re_log_encoding::DecoderApp::decode_eager(std::io::BufReader::new(file)).map_err(|e| err(&e))?;
+    let mut check = RrdCheck { messages: 0, data_messages: 0, stores: 0 };
+    for msg in decoder {
+        let msg = msg.map_err(|e| err(&e))?;
+        check.messages += 1;
+        match msg {
+            rerun::log::LogMsg::ArrowMsg(..) => check.data_messages += 1,
+            rerun::log::LogMsg::SetStoreInfo(..) => check.stores += 1,
+            _ => {}
+        }
+    }
+    Ok(check)
+}
+
+/// Opens `path` in a rerun viewer (the `rerun` executable of the `rerun-sdk` Python
+/// package, same version as this SDK) without waiting for it.
+pub fn spawn_viewer(path: &Path) -> Result<(), RecordError> {
+    std::process::Command::new("rerun")
+        .arg(path)
+        .spawn()
+        .map(|_| ())
+        .map_err(|e| RecordError::Rerun { path: path.to_path_buf(), reason: format!("starting the viewer `rerun`: {e}") })
+}
