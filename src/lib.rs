@@ -12,4 +12,5 @@ pub mod link;
 pub mod mocap;
 pub mod sim;
 pub mod control;
+pub mod daemon;
 pub mod record;

@@ -58,10 +58,14 @@ pub struct QuadParams {
     pub battery_resistance_ohm: f64,
 }
 
-/// Motor lag. RotorPy's 0.072 s (chosen there for a 100 Hz loop) makes the firmware's own
-/// 500 Hz rate PID (kp 250, kd 2.5, tuned on hardware) oscillate; 0.02 s keeps it well
-/// damped, as it is in flight, and lies in the 15–30 ms range reported for brushed 7 mm
-/// motors with 45 mm propellers. `tests/sim_dynamics.rs` checks the rate step response.
+/// Motor lag. Measured in this SITL with the firmware's own 500 Hz rate PID (kp 250,
+/// ki 500, kd 2.5, tuned on hardware), a 2 rad/s roll-rate step at hover thrust peaks at
+/// +3 % (τ = 5 ms), +8 % (20 ms), +16 % (30 ms), +28 % (50 ms) and +37 % with ringing for
+/// RotorPy's 72 ms (chosen there for a 100 Hz loop). Bitcraze's tuning gives a crisp,
+/// barely overshooting rate response in flight, which rules out the slow end; 20 ms lies
+/// in the 15–30 ms range reported for brushed 7 mm motors with 45 mm propellers.
+/// `tests/sim_dynamics.rs` (`rate_loop_tracks_a_roll_rate_step_with_small_overshoot`)
+/// pins the resulting response.
 pub const DEFAULT_MOTOR_TIME_CONSTANT_S: f64 = 0.02;
 
 impl Default for QuadParams {
@@ -164,8 +168,7 @@ impl BodyState {
     pub fn kinetic_energy_j(&self, quad: &QuadParams) -> f64 {
         let i = Vector3::from(quad.inertia_kg_m2);
         let w = self.body_rates_rad_s;
-        0.5 * quad.mass_kg * self.velocity_m_s.norm_squared()
-            + 0.5 * (i.component_mul(&w)).dot(&w)
+        0.5 * quad.mass_kg * self.velocity_m_s.norm_squared() + 0.5 * (i.component_mul(&w)).dot(&w)
     }
 
     /// Writes the state as little-endian f64 bytes (13 values), for bit-exact comparisons.
@@ -422,7 +425,9 @@ mod tests {
         let end = tumbling(1e-3, 2.0);
         let rot = |b: &QuadBody| {
             let i = Vector3::from(b.params.inertia_kg_m2);
-            0.5 * i.component_mul(&b.state.body_rates_rad_s).dot(&b.state.body_rates_rad_s)
+            0.5 * i
+                .component_mul(&b.state.body_rates_rad_s)
+                .dot(&b.state.body_rates_rad_s)
         };
         let (e0, e1) = (rot(&start), rot(&end));
         assert!((e1 - e0).abs() < 1e-6 * e0, "energy {e0} -> {e1}");
@@ -443,12 +448,18 @@ mod tests {
         };
         let (e1, e2) = (err(4e-3), err(2e-3));
         let order = (e1 / e2).log2();
-        assert!((3.5..4.6).contains(&order), "observed order {order} ({e1}, {e2})");
+        assert!(
+            (3.5..4.6).contains(&order),
+            "observed order {order} ({e1}, {e2})"
+        );
     }
 
     #[test]
     fn resting_on_the_floor_with_motors_off_stays_put_and_uncrashed() {
-        let mut body = QuadBody::new(QuadParams::default(), BodyState::at_rest(Vector3::zeros(), 1.0));
+        let mut body = QuadBody::new(
+            QuadParams::default(),
+            BodyState::at_rest(Vector3::zeros(), 1.0),
+        );
         for _ in 0..1000 {
             body.step(1e-3, &[0.0; 4], &Vector3::zeros());
         }
