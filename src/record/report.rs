@@ -16,6 +16,8 @@ use super::replay::{read_flight, FlightLog, ReplaySummary, TickRow};
 use super::{RecordError, SceneOutline};
 use crate::control::{EventCause, FlightPhase};
 use crate::daemon::{JitterSummary, Record};
+use crate::field::Field;
+use crate::plot::{render_field_png, PlotOptions};
 use crate::scene::{ClearanceMap, Point2, Scene};
 
 /// Heights below which the vehicle counts as on the ground for clearance, m (as the
@@ -321,7 +323,11 @@ fn top_down(
         .iter()
         .filter_map(|r| r.reference.map(|p| [p.position_m[0], p.position_m[1]]))
         .collect();
-    let _ = (scene, field_file); // drawn over the field once src/plot.rs lands
+    if let (Some(scene), Some(field)) = (scene, field_file.and_then(|f| Field::load(Path::new(f)).ok())) {
+        let opts = PlotOptions { paths: vec![reference, flown], ..PlotOptions::default() };
+        return render_field_png(&field, scene, path, &opts)
+            .map_err(|e| RecordError::Plot { path: path.to_path_buf(), reason: e.to_string() });
+    }
     outline_picture(path, &flown, &reference, outline)
 }
 
