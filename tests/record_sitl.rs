@@ -129,3 +129,24 @@ fn mocap_blackout_failsafes_appear_with_reasons() {
     }
     assert!(rep.to_string().contains("failsafe "), "{rep}");
 }
+
+#[cfg(feature = "rerun")]
+#[test]
+fn recording_converts_to_an_rrd_that_rerun_decodes() {
+    use groundstation::record::rrd::{convert, verify_rrd};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scene = square_scene(dir.path());
+    let room = Room::empty();
+    let plan = faulty_plan(&room, [-1.0, 0.5], ReferenceMode::Reactive, 11);
+    let path = dir.path().join("flight.mcap");
+    let flight = record_flight(&plan, &room, &room, metadata(&scene, 11), &path, None);
+    let rrd = dir.path().join("flight.rrd");
+    let written = convert(&path, &rrd).expect("converts");
+    let ticks = flight.produced.iter().filter(|r| matches!(r, Record::Control { .. })).count();
+    assert_eq!(written.ticks, ticks);
+    let check = verify_rrd(&rrd).expect("rerun decodes it");
+    // The recording and its blueprint announce themselves; every tick logs at least a
+    // pose and a thrust sample.
+    assert!(check.stores >= 2, "{check:?}");
+    assert!(check.data_messages >= ticks, "{check:?} for {ticks} ticks");
+}

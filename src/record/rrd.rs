@@ -321,3 +321,10 @@ pub fn spawn_viewer(path: &Path) -> Result<(), RecordError> {
         .map(|_| ())
         .map_err(|e| RecordError::Rerun { path: path.to_path_buf(), reason: format!("starting the viewer `rerun`: {e}") })
 }
+
+/// Reads the flight file `mcap` and writes it as a rerun recording at `rrd` (the
+/// `groundstation replay --rrd` command).
+pub fn convert(mcap: &Path, rrd: &Path) -> Result<RrdSummary, RecordError> {
+    let log = super::read_flight(mcap)?;
+    write_rrd(&log, rrd)
+}
