@@ -17,8 +17,18 @@ fn tick(k: u64) -> Vec<Record> {
     let t_s = k as f64 * 0.01;
     let p = [t_s.sin(), t_s.cos(), 1.0];
     let q = [0.0, 0.0, 0.0, 1.0];
-    let pose = MocapPose { t_valid_s: t_s - 0.005, frame_number: k as u32, position_m: p, quat_xyzw: q };
-    let estimate = StateEstimate { t_s, position_m: p, velocity_m_s: [0.1, 0.2, 0.0], quat_xyzw: q };
+    let pose = MocapPose {
+        t_valid_s: t_s - 0.005,
+        frame_number: k as u32,
+        position_m: p,
+        quat_xyzw: q,
+    };
+    let estimate = StateEstimate {
+        t_s,
+        position_m: p,
+        velocity_m_s: [0.1, 0.2, 0.0],
+        quat_xyzw: q,
+    };
     let output = ControlOutput {
         thrust_n: 0.29,
         body_rates_rad_s: [0.01, -0.02, 0.0],
@@ -33,18 +43,50 @@ fn tick(k: u64) -> Vec<Record> {
         Record::Field {
             t_s,
             position_m: [p[0], p[1]],
-            sample: FieldSample::Inside { value: 1.2, grad_value: [0.3, 0.4], policy: [-0.3, -0.4] },
+            sample: FieldSample::Inside {
+                value: 1.2,
+                grad_value: [0.3, 0.4],
+                policy: [-0.3, -0.4],
+            },
             clearance_m: Some(0.8),
         },
-        Record::Reference { t_s, reference: RefPoint::hover(p) },
-        Record::Control { t_s, output: Some(output), dead_reckoning: false, setpoint_bytes: vec![0x70; 16] },
+        Record::Reference {
+            t_s,
+            reference: RefPoint::hover(p),
+        },
+        Record::Control {
+            t_s,
+            output: Some(output),
+            dead_reckoning: false,
+            setpoint_bytes: vec![0x70; 16],
+        },
         Record::Truth {
             t_s,
-            truth: TruthSample { position_m: p, velocity_m_s: [0.1, 0.2, 0.0], quat_xyzw: q, crashed: false },
+            truth: TruthSample {
+                position_m: p,
+                velocity_m_s: [0.1, 0.2, 0.0],
+                quat_xyzw: q,
+                crashed: false,
+            },
         },
-        Record::Battery { t_s, voltage_v: 3.9 },
-        Record::Link { t_s, stats: LinkStats { sent: k, received: k, ..LinkStats::default() } },
-        Record::Tick { t_s, phase: FlightPhase::Following, jitter_s: Some(2e-5), compute_s: 1e-4 },
+        Record::Battery {
+            t_s,
+            voltage_v: 3.9,
+        },
+        Record::Link {
+            t_s,
+            stats: LinkStats {
+                sent: k,
+                received: k,
+                ..LinkStats::default()
+            },
+        },
+        Record::Tick {
+            t_s,
+            phase: FlightPhase::Following,
+            jitter_s: Some(2e-5),
+            compute_s: 1e-4,
+        },
     ]
 }
 

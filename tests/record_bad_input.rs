@@ -15,7 +15,11 @@ use groundstation::record::{read_flight, replay, report, RecordError, Recorder, 
 fn one_line_naming(err: &RecordError, path: &Path) -> String {
     let text = err.to_string();
     assert!(!text.contains('\n'), "not one line: {text:?}");
-    assert!(text.contains(&path.display().to_string()), "does not name {}: {text}", path.display());
+    assert!(
+        text.contains(&path.display().to_string()),
+        "does not name {}: {text}",
+        path.display()
+    );
     text
 }
 
@@ -48,7 +52,10 @@ fn text_file_is_not_mcap() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("notes.mcap");
     std::fs::write(&path, "name = \"case1\"\n[arena]\n").expect("writes");
-    assert!(matches!(fails_everywhere(&path), RecordError::NotMcap { .. }));
+    assert!(matches!(
+        fails_everywhere(&path),
+        RecordError::NotMcap { .. }
+    ));
 }
 
 #[test]
@@ -58,12 +65,23 @@ fn foreign_mcap_is_refused() {
     {
         let file = std::io::BufWriter::new(std::fs::File::create(&path).expect("creates"));
         let mut w = mcap::Writer::new(file).expect("writer");
-        let channel = w.add_channel(0, "/chatter", "json", &BTreeMap::new()).expect("channel");
-        let header = mcap::records::MessageHeader { channel_id: channel, sequence: 1, log_time: 5, publish_time: 5 };
-        w.write_to_known_channel(&header, br#"{"data":"hello"}"#).expect("message");
+        let channel = w
+            .add_channel(0, "/chatter", "json", &BTreeMap::new())
+            .expect("channel");
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: 1,
+            log_time: 5,
+            publish_time: 5,
+        };
+        w.write_to_known_channel(&header, br#"{"data":"hello"}"#)
+            .expect("message");
         w.finish().expect("finish");
     }
-    assert!(matches!(fails_everywhere(&path), RecordError::Foreign { .. }));
+    assert!(matches!(
+        fails_everywhere(&path),
+        RecordError::Foreign { .. }
+    ));
 }
 
 #[test]
@@ -73,18 +91,32 @@ fn damaged_chunk_is_corruption_not_data() {
     let handle = Recorder::start(&path, RunMetadata::new("damaged")).expect("starts");
     for k in 0..2000 {
         let t_s = f64::from(k) * 0.01;
-        handle.push(Record::Tick { t_s, phase: FlightPhase::Following, jitter_s: None, compute_s: 1e-4 });
+        handle.push(Record::Tick {
+            t_s,
+            phase: FlightPhase::Following,
+            jitter_s: None,
+            compute_s: 1e-4,
+        });
     }
     handle.finish().expect("finishes");
     assert_eq!(read_flight(&path).expect("intact").records.len(), 2000);
     let mut bytes = std::fs::read(&path).expect("reads");
     // Flip bytes in the middle of the largest chunk (the records').
-    let summary = mcap::Summary::read(&bytes).expect("summary").expect("present");
-    let chunk = summary.chunk_indexes.iter().max_by_key(|c| c.chunk_length).expect("a chunk");
+    let summary = mcap::Summary::read(&bytes)
+        .expect("summary")
+        .expect("present");
+    let chunk = summary
+        .chunk_indexes
+        .iter()
+        .max_by_key(|c| c.chunk_length)
+        .expect("a chunk");
     let mid = usize::try_from(chunk.chunk_start_offset + chunk.chunk_length / 2).expect("fits");
     for b in &mut bytes[mid..mid + 16] {
         *b ^= 0x5A;
     }
     std::fs::write(&path, &bytes).expect("writes");
-    assert!(matches!(fails_everywhere(&path), RecordError::Corrupt { .. }));
+    assert!(matches!(
+        fails_everywhere(&path),
+        RecordError::Corrupt { .. }
+    ));
 }

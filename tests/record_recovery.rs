@@ -23,14 +23,26 @@ const FLUSHES_BEFORE_KILL: usize = 4;
 #[ignore = "the child process of recovers_flushed_chunks_after_sigkill"]
 fn child_writes_records_until_killed() {
     let path = std::env::var(CHILD_PATH_ENV).expect("run by the parent test");
-    let options = RecorderOptions { flush_period_s: 0.2, ..RecorderOptions::default() };
-    let handle = Recorder::start_with(path.as_ref(), RunMetadata::new("kill"), &options).expect("starts");
+    let options = RecorderOptions {
+        flush_period_s: 0.2,
+        ..RecorderOptions::default()
+    };
+    let handle =
+        Recorder::start_with(path.as_ref(), RunMetadata::new("kill"), &options).expect("starts");
     let mut reported = 0;
     let started = std::time::Instant::now();
     for k in 0u64.. {
         let t_s = k as f64 * 0.01;
-        handle.push(Record::Tick { t_s, phase: FlightPhase::Following, jitter_s: Some(1e-5), compute_s: 1e-4 });
-        handle.push(Record::Battery { t_s, voltage_v: 4.0 - 1e-5 * k as f64 });
+        handle.push(Record::Tick {
+            t_s,
+            phase: FlightPhase::Following,
+            jitter_s: Some(1e-5),
+            compute_s: 1e-4,
+        });
+        handle.push(Record::Battery {
+            t_s,
+            voltage_v: 4.0 - 1e-5 * k as f64,
+        });
         let flushed = handle.flushed_records();
         if flushed > reported {
             reported = flushed;
@@ -48,7 +60,13 @@ fn recovers_flushed_chunks_after_sigkill() {
     let path = dir.path().join("killed.mcap");
     let exe = std::env::current_exe().expect("test binary");
     let mut child = Command::new(exe)
-        .args(["--ignored", "--exact", "child_writes_records_until_killed", "--nocapture", "--test-threads=1"])
+        .args([
+            "--ignored",
+            "--exact",
+            "child_writes_records_until_killed",
+            "--nocapture",
+            "--test-threads=1",
+        ])
         .env(CHILD_PATH_ENV, &path)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -69,11 +87,18 @@ fn recovers_flushed_chunks_after_sigkill() {
     child.kill().expect("kill");
     let status = child.wait().expect("reaped");
     assert!(!status.success());
-    assert_eq!(flushed.len(), FLUSHES_BEFORE_KILL, "the child stopped early");
+    assert_eq!(
+        flushed.len(),
+        FLUSHES_BEFORE_KILL,
+        "the child stopped early"
+    );
     let flushed_before_kill = *flushed.last().expect("counts");
 
     let log = read_flight(&path).expect("a killed file is recoverable");
-    assert!(!log.summary.complete, "a SIGKILLed recorder cannot have finished its file");
+    assert!(
+        !log.summary.complete,
+        "a SIGKILLed recorder cannot have finished its file"
+    );
     assert!(log.summary.recorder.is_none());
     assert!(
         log.records.len() as u64 >= flushed_before_kill,
@@ -84,12 +109,23 @@ fn recovers_flushed_chunks_after_sigkill() {
     // with consecutive stamps, from the first.
     for (k, pair) in log.records.chunks(2).enumerate() {
         let t = k as f64 * 0.01;
-        assert!(matches!(pair[0], Record::Tick { t_s, .. } if t_s == t), "record {}", 2 * k);
+        assert!(
+            matches!(pair[0], Record::Tick { t_s, .. } if t_s == t),
+            "record {}",
+            2 * k
+        );
         if let Some(b) = pair.get(1) {
-            assert!(matches!(b, Record::Battery { t_s, .. } if *t_s == t), "record {}", 2 * k + 1);
+            assert!(
+                matches!(b, Record::Battery { t_s, .. } if *t_s == t),
+                "record {}",
+                2 * k + 1
+            );
         }
     }
     let summary = replay(&path).expect("replays");
     let text = summary.to_string();
-    assert!(text.contains("TRUNCATED") && text.contains("lost"), "{text}");
+    assert!(
+        text.contains("TRUNCATED") && text.contains("lost"),
+        "{text}"
+    );
 }

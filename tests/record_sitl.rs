@@ -20,7 +20,12 @@ use record_support::{record_flight, square_scene};
 fn metadata(scene: &groundstation::scene::Scene, seed: u64) -> RunMetadata {
     let mut meta = RunMetadata::new("square").with_scene(scene);
     meta.seed = seed;
-    meta.command_line = vec!["groundstation".into(), "fly".into(), "--scene".into(), "square".into()];
+    meta.command_line = vec![
+        "groundstation".into(),
+        "fly".into(),
+        "--scene".into(),
+        "square".into(),
+    ];
     meta.controller_gains = serde_json::json!({ "note": "defaults" });
     meta
 }
@@ -41,7 +46,10 @@ fn sitl_flight_reads_back_exactly_as_flown() {
     assert!(log.summary.complete);
     assert_eq!(log.summary.bytes_lost, 0);
     assert!(log.summary.chunks >= 1);
-    assert_eq!(log.records, flight.produced, "decoded records differ from those flown");
+    assert_eq!(
+        log.records, flight.produced,
+        "decoded records differ from those flown"
+    );
     let read_counts: std::collections::BTreeMap<String, u64> = log
         .summary
         .messages_per_topic
@@ -57,32 +65,58 @@ fn sitl_flight_reads_back_exactly_as_flown() {
     assert_eq!(meta.scene_sha256.as_deref(), Some(scene.sha256.as_str()));
 
     for (topic, (schema_name, data)) in &log.schemas {
-        let schema: serde_json::Value = serde_json::from_slice(data).expect("schema parses as JSON");
+        let schema: serde_json::Value =
+            serde_json::from_slice(data).expect("schema parses as JSON");
         assert_eq!(schema["type"], "object", "{topic}");
         assert_eq!(schema["title"], schema_name.as_str(), "{topic}");
-        let expected = Topic::from_name(topic).expect("a known topic").schema_name();
+        let expected = Topic::from_name(topic)
+            .expect("a known topic")
+            .schema_name();
         assert_eq!(schema_name, expected, "{topic}");
     }
     assert_eq!(log.schemas.len(), Topic::ALL.len());
     for (topic, times) in &log.log_times_ns {
-        assert!(times.windows(2).all(|w| w[0] <= w[1]), "log times run backwards on {topic}");
+        assert!(
+            times.windows(2).all(|w| w[0] <= w[1]),
+            "log times run backwards on {topic}"
+        );
     }
 
     let summary = replay(&path).expect("replays");
     assert_eq!(summary, log.summary);
     let text = summary.to_string();
-    assert!(text.contains("complete") && text.contains("/control"), "{text}");
+    assert!(
+        text.contains("complete") && text.contains("/control"),
+        "{text}"
+    );
 
     let out = dir.path().join("report");
     let rep = report(&path, &out).expect("reports");
     let s = &flight.summary;
-    assert!((rep.duration_s - s.duration_s).abs() < 1e-9, "{} vs {}", rep.duration_s, s.duration_s);
+    assert!(
+        (rep.duration_s - s.duration_s).abs() < 1e-9,
+        "{} vs {}",
+        rep.duration_s,
+        s.duration_s
+    );
     let goal_error = rep.goal_error_m.expect("goal error");
-    assert!((goal_error - s.goal_error_m).abs() < 1e-9, "{goal_error} vs {}", s.goal_error_m);
+    assert!(
+        (goal_error - s.goal_error_m).abs() < 1e-9,
+        "{goal_error} vs {}",
+        s.goal_error_m
+    );
     let rms = rep.tracking_rms_m.expect("tracking RMS");
-    assert!((rms - s.tracking_rms_m).abs() < 1e-9, "{rms} vs {}", s.tracking_rms_m);
+    assert!(
+        (rms - s.tracking_rms_m).abs() < 1e-9,
+        "{rms} vs {}",
+        s.tracking_rms_m
+    );
     let clearance = rep.min_clearance_m.expect("clearance");
-    assert!((clearance - s.min_clearance_m).abs() < 1e-6, "{clearance} vs {}", s.min_clearance_m);
+    assert!(
+        (clearance - s.min_clearance_m).abs() < 1e-6,
+        "{clearance} vs {}",
+        s.min_clearance_m
+    );
     assert_eq!(rep.drops, Some(0));
     assert!(rep.failsafes.is_empty());
     assert_eq!(rep.plots.len(), 3);
@@ -91,8 +125,19 @@ fn sitl_flight_reads_back_exactly_as_flown() {
         assert!(bytes.starts_with(b"\x89PNG"), "{}", plot.display());
     }
     let printed = rep.to_string();
-    for figure in ["duration", "goal error", "min clearance", "tracking RMS", "jitter", "drops", "failsafes"] {
-        assert!(printed.contains(figure), "report lacks {figure}:\n{printed}");
+    for figure in [
+        "duration",
+        "goal error",
+        "min clearance",
+        "tracking RMS",
+        "jitter",
+        "drops",
+        "failsafes",
+    ] {
+        assert!(
+            printed.contains(figure),
+            "report lacks {figure}:\n{printed}"
+        );
     }
 }
 
@@ -105,7 +150,11 @@ fn mocap_blackout_failsafes_appear_with_reasons() {
     let path = dir.path().join("blackout.mcap");
     // Every pose vanishes from 6 s on: the pilot must hold, then land in place.
     let flight = record_flight(&plan, &room, &room, metadata(&scene, 3), &path, Some(6.0));
-    assert!(!flight.summary.failsafes.is_empty(), "the blackout fired no failsafe:\n{}", flight.summary);
+    assert!(
+        !flight.summary.failsafes.is_empty(),
+        "the blackout fired no failsafe:\n{}",
+        flight.summary
+    );
 
     let log = read_flight(&path).expect("reads back");
     let logged: Vec<String> = log
@@ -142,11 +191,16 @@ fn recording_converts_to_an_rrd_that_rerun_decodes() {
     let flight = record_flight(&plan, &room, &room, metadata(&scene, 11), &path, None);
     let rrd = dir.path().join("flight.rrd");
     let written = convert(&path, &rrd).expect("converts");
-    let ticks = flight.produced.iter().filter(|r| matches!(r, Record::Control { .. })).count();
+    let ticks = flight
+        .produced
+        .iter()
+        .filter(|r| matches!(r, Record::Control { .. }))
+        .count();
     assert_eq!(written.ticks, ticks);
     let check = verify_rrd(&rrd).expect("rerun decodes it");
     // The recording and its blueprint announce themselves; every tick logs at least a
-    // pose and a thrust sample.
+    // pose and a thrust sample (rerun batches rows into fewer chunks).
     assert!(check.stores >= 2, "{check:?}");
-    assert!(check.data_messages >= ticks, "{check:?} for {ticks} ticks");
+    assert!(check.data_messages >= 1, "{check:?}");
+    assert!(check.data_rows >= 2 * ticks, "{check:?} for {ticks} ticks");
 }

@@ -22,7 +22,9 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-use super::{RecordError, RunMetadata, SceneOutline, MCAP_PROFILE, RECORDER_METADATA_NAME, RUN_METADATA_NAME};
+use super::{
+    RecordError, RunMetadata, SceneOutline, MCAP_PROFILE, RECORDER_METADATA_NAME, RUN_METADATA_NAME,
+};
 use crate::control::EventCause;
 use crate::daemon::Record;
 
@@ -144,9 +146,11 @@ impl Topic {
     /// The schema name: Foxglove's well-known name where one fits.
     pub fn schema_name(self) -> &'static str {
         match self {
-            Topic::MocapRaw | Topic::MocapUsed | Topic::MocapRejected | Topic::Estimate | Topic::Truth => {
-                "foxglove.PoseInFrame"
-            }
+            Topic::MocapRaw
+            | Topic::MocapUsed
+            | Topic::MocapRejected
+            | Topic::Estimate
+            | Topic::Truth => "foxglove.PoseInFrame",
             Topic::Events | Topic::RecorderLog => "foxglove.Log",
             Topic::Scene => "foxglove.SceneUpdate",
             Topic::Reference => "groundstation.Reference",
@@ -314,7 +318,11 @@ fn scene_update_schema() -> Value {
 
 /// Flight-clock seconds to an MCAP time, ns, against `epoch_ns`.
 pub(crate) fn log_time_ns(epoch_ns: u64, t_s: f64) -> u64 {
-    let offset = if t_s.is_finite() && t_s > 0.0 { (t_s * 1e9).round() as u64 } else { 0 };
+    let offset = if t_s.is_finite() && t_s > 0.0 {
+        (t_s * 1e9).round() as u64
+    } else {
+        0
+    };
     epoch_ns.saturating_add(offset)
 }
 
@@ -350,7 +358,10 @@ pub(crate) fn record_time_s(record: &Record) -> f64 {
 }
 
 /// The JSON message of `record` and its MCAP log time.
-pub(crate) fn encode_record(record: &Record, epoch_ns: u64) -> Result<(u64, Vec<u8>), serde_json::Error> {
+pub(crate) fn encode_record(
+    record: &Record,
+    epoch_ns: u64,
+) -> Result<(u64, Vec<u8>), serde_json::Error> {
     let log_time = log_time_ns(epoch_ns, record_time_s(record));
     let stamp = time_json(log_time);
     let pose = |t_valid_s: f64, position_m, quat_xyzw| {
@@ -361,9 +372,9 @@ pub(crate) fn encode_record(record: &Record, epoch_ns: u64) -> Result<(u64, Vec<
         })
     };
     let mut message = match record {
-        Record::MocapRaw { pose: p, .. } | Record::MocapUsed { pose: p, .. } | Record::MocapRejected { pose: p, .. } => {
-            pose(p.t_valid_s, p.position_m, p.quat_xyzw)
-        }
+        Record::MocapRaw { pose: p, .. }
+        | Record::MocapUsed { pose: p, .. }
+        | Record::MocapRejected { pose: p, .. } => pose(p.t_valid_s, p.position_m, p.quat_xyzw),
         Record::Estimate { estimate: e, .. } => pose(e.t_s, e.position_m, e.quat_xyzw),
         Record::Truth { t_s, truth } => pose(*t_s, truth.position_m, truth.quat_xyzw),
         Record::Event { event } => {
@@ -387,8 +398,15 @@ fn rgba(r: f64, g: f64, b: f64, a: f64) -> Value {
     json!({ "r": r, "g": g, "b": b, "a": a })
 }
 
-fn line_json(kind: u8, points: impl Iterator<Item = [f64; 3]>, thickness_m: f64, color: Value) -> Value {
-    let points: Vec<Value> = points.map(|[x, y, z]| json!({ "x": x, "y": y, "z": z })).collect();
+fn line_json(
+    kind: u8,
+    points: impl Iterator<Item = [f64; 3]>,
+    thickness_m: f64,
+    color: Value,
+) -> Value {
+    let points: Vec<Value> = points
+        .map(|[x, y, z]| json!({ "x": x, "y": y, "z": z }))
+        .collect();
     json!({
         "type": kind,
         "pose": pose_json([0.0; 3], [0.0, 0.0, 0.0, 1.0]),
@@ -418,7 +436,14 @@ fn entity_json(stamp_ns: u64, id: &str, lines: Vec<Value>) -> Value {
 fn rings_at(rings: &[Vec<[f64; 2]>], z_m: f64, color: &Value) -> Vec<Value> {
     rings
         .iter()
-        .map(|r| line_json(LINE_LOOP, r.iter().map(|p| [p[0], p[1], z_m]), 0.01, color.clone()))
+        .map(|r| {
+            line_json(
+                LINE_LOOP,
+                r.iter().map(|p| [p[0], p[1], z_m]),
+                0.01,
+                color.clone(),
+            )
+        })
         .collect()
 }
 
@@ -435,12 +460,20 @@ fn scene_update_json(outline: &SceneOutline, stamp_ns: u64) -> Value {
     let goal = outline.goal;
     let circle = (0..=48).map(|k| {
         let a = std::f64::consts::TAU * f64::from(k) / 48.0;
-        [goal.position[0] + goal.radius_m * a.cos(), goal.position[1] + goal.radius_m * a.sin(), h]
+        [
+            goal.position[0] + goal.radius_m * a.cos(),
+            goal.position[1] + goal.radius_m * a.sin(),
+            h,
+        ]
     });
     let mut entities = vec![
         entity_json(stamp_ns, "walls_and_obstacles", walls),
         entity_json(stamp_ns, "inflated", inflated),
-        entity_json(stamp_ns, "goal", vec![line_json(LINE_LOOP, circle, 0.01, rgba(0.1, 0.7, 0.2, 1.0))]),
+        entity_json(
+            stamp_ns,
+            "goal",
+            vec![line_json(LINE_LOOP, circle, 0.01, rgba(0.1, 0.7, 0.2, 1.0))],
+        ),
     ];
     if !outline.planned_path_m.is_empty() {
         let path = outline.planned_path_m.iter().map(|p| [p[0], p[1], h]);
@@ -454,7 +487,12 @@ fn scene_update_json(outline: &SceneOutline, stamp_ns: u64) -> Value {
 }
 
 fn path_update_json(id: &str, points: &[[f64; 3]], stamp_ns: u64) -> Value {
-    let line = line_json(LINE_STRIP, points.iter().copied(), 0.008, rgba(0.8, 0.1, 0.6, 1.0));
+    let line = line_json(
+        LINE_STRIP,
+        points.iter().copied(),
+        0.008,
+        rgba(0.8, 0.1, 0.6, 1.0),
+    );
     json!({ "deletions": [], "entities": [entity_json(stamp_ns, id, vec![line])] })
 }
 
@@ -473,7 +511,11 @@ pub struct RecorderOptions {
 
 impl Default for RecorderOptions {
     fn default() -> Self {
-        Self { queue_capacity: 65_536, flush_period_s: 0.5, chunk_size_bytes: 1 << 20 }
+        Self {
+            queue_capacity: 65_536,
+            flush_period_s: 0.5,
+            chunk_size_bytes: 1 << 20,
+        }
     }
 }
 
@@ -484,10 +526,16 @@ impl RecorderOptions {
             return Err("queue_capacity must be at least 1".into());
         }
         if !(self.flush_period_s > 0.0 && self.flush_period_s <= 1.0) {
-            return Err(format!("flush_period_s must be in (0, 1] s, got {}", self.flush_period_s));
+            return Err(format!(
+                "flush_period_s must be in (0, 1] s, got {}",
+                self.flush_period_s
+            ));
         }
         if self.chunk_size_bytes < 1024 {
-            return Err(format!("chunk_size_bytes must be at least 1024, got {}", self.chunk_size_bytes));
+            return Err(format!(
+                "chunk_size_bytes must be at least 1024, got {}",
+                self.chunk_size_bytes
+            ));
         }
         Ok(())
     }
@@ -558,7 +606,10 @@ impl RecordSink {
     /// Forwards the paced daemon's broadcast stream into the recorder from a thread of
     /// its own, until every sender is gone. Records the broadcast overwrote before the
     /// thread read them count as drops.
-    pub fn forward_broadcast(&self, mut rx: tokio::sync::broadcast::Receiver<Record>) -> JoinHandle<()> {
+    pub fn forward_broadcast(
+        &self,
+        mut rx: tokio::sync::broadcast::Receiver<Record>,
+    ) -> JoinHandle<()> {
         use tokio::sync::broadcast::error::RecvError;
         let sink = self.clone();
         std::thread::spawn(move || loop {
@@ -595,9 +646,10 @@ impl Recorder {
         metadata: RunMetadata,
         options: &RecorderOptions,
     ) -> Result<RecorderHandle, RecordError> {
-        options
-            .validate()
-            .map_err(|reason| RecordError::Write { path: path.to_path_buf(), reason })?;
+        options.validate().map_err(|reason| RecordError::Write {
+            path: path.to_path_buf(),
+            reason,
+        })?;
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| RecordError::io(dir, e))?;
         }
@@ -656,14 +708,20 @@ impl RecorderHandle {
 
     fn stop(&mut self) -> Result<RecordStats, RecordError> {
         let Some(thread) = self.thread.take() else {
-            return Err(RecordError::Write { path: self.path.clone(), reason: "already finished".into() });
+            return Err(RecordError::Write {
+                path: self.path.clone(),
+                reason: "already finished".into(),
+            });
         };
         // Blocking here is fine: the flight is over. A writer that already failed has
         // hung up, and join returns its error.
         let _ = self.sink.tx.send(Msg::Finish);
         match thread.join() {
             Ok(result) => result,
-            Err(_) => Err(RecordError::Write { path: self.path.clone(), reason: "writer thread panicked".into() }),
+            Err(_) => Err(RecordError::Write {
+                path: self.path.clone(),
+                reason: "writer thread panicked".into(),
+            }),
         }
     }
 }
@@ -691,9 +749,16 @@ struct FileWriter {
 }
 
 impl FileWriter {
-    fn create(path: &Path, metadata: RunMetadata, options: &RecorderOptions) -> Result<Self, RecordError> {
+    fn create(
+        path: &Path,
+        metadata: RunMetadata,
+        options: &RecorderOptions,
+    ) -> Result<Self, RecordError> {
         let file = File::create(path).map_err(|e| RecordError::io(path, e))?;
-        let werr = |e: ::mcap::McapError| RecordError::Write { path: path.to_path_buf(), reason: e.to_string() };
+        let werr = |e: ::mcap::McapError| RecordError::Write {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        };
         let mcap = ::mcap::WriteOptions::new()
             .compression(Some(::mcap::Compression::Lz4))
             .chunk_size(Some(options.chunk_size_bytes))
@@ -715,8 +780,14 @@ impl FileWriter {
         w.write_run_metadata(&metadata)?;
         for topic in Topic::ALL {
             let schema = serde_json::to_vec(&topic.schema()).map_err(|e| w.err(e))?;
-            let schema_id = w.mcap.add_schema(topic.schema_name(), SCHEMA_ENCODING, &schema).map_err(werr)?;
-            let id = w.mcap.add_channel(schema_id, topic.name(), MESSAGE_ENCODING, &BTreeMap::new()).map_err(werr)?;
+            let schema_id = w
+                .mcap
+                .add_schema(topic.schema_name(), SCHEMA_ENCODING, &schema)
+                .map_err(werr)?;
+            let id = w
+                .mcap
+                .add_channel(schema_id, topic.name(), MESSAGE_ENCODING, &BTreeMap::new())
+                .map_err(werr)?;
             w.channel_ids.insert(topic, id);
         }
         if let Some(outline) = &metadata.scene {
@@ -728,12 +799,18 @@ impl FileWriter {
     }
 
     fn err(&self, e: impl std::fmt::Display) -> RecordError {
-        RecordError::Write { path: self.path.clone(), reason: e.to_string() }
+        RecordError::Write {
+            path: self.path.clone(),
+            reason: e.to_string(),
+        }
     }
 
     fn write_run_metadata(&mut self, metadata: &RunMetadata) -> Result<(), RecordError> {
         let mut map = BTreeMap::new();
-        map.insert("json".to_string(), serde_json::to_string(metadata).map_err(|e| self.err(e))?);
+        map.insert(
+            "json".to_string(),
+            serde_json::to_string(metadata).map_err(|e| self.err(e))?,
+        );
         // Flat copies for people browsing the file with generic MCAP tools.
         map.insert("scene_name".into(), metadata.scene_name.clone());
         for (key, value) in [
@@ -749,22 +826,44 @@ impl FileWriter {
         }
         map.insert("command_line".into(), metadata.command_line.join(" "));
         map.insert("seed".into(), metadata.seed.to_string());
-        map.insert("controller_gains".into(), metadata.controller_gains.to_string());
-        let record = ::mcap::records::Metadata { name: RUN_METADATA_NAME.into(), metadata: map };
+        map.insert(
+            "controller_gains".into(),
+            metadata.controller_gains.to_string(),
+        );
+        let record = ::mcap::records::Metadata {
+            name: RUN_METADATA_NAME.into(),
+            metadata: map,
+        };
         self.mcap.write_metadata(&record).map_err(|e| self.err(e))
     }
 
-    fn write_json(&mut self, topic: Topic, log_time: u64, message: &Value) -> Result<(), RecordError> {
+    fn write_json(
+        &mut self,
+        topic: Topic,
+        log_time: u64,
+        message: &Value,
+    ) -> Result<(), RecordError> {
         let data = serde_json::to_vec(message).map_err(|e| self.err(e))?;
         self.write_bytes(topic, log_time, &data)
     }
 
     fn write_bytes(&mut self, topic: Topic, log_time: u64, data: &[u8]) -> Result<(), RecordError> {
-        let channel_id = self.channel_ids.get(&topic).copied().ok_or_else(|| self.err("unknown channel"))?;
+        let channel_id = self
+            .channel_ids
+            .get(&topic)
+            .copied()
+            .ok_or_else(|| self.err("unknown channel"))?;
         let seq = self.sequence.entry(topic).or_insert(0);
         *seq = seq.wrapping_add(1);
-        let header = ::mcap::records::MessageHeader { channel_id, sequence: *seq, log_time, publish_time: log_time };
-        self.mcap.write_to_known_channel(&header, data).map_err(|e| self.err(e))?;
+        let header = ::mcap::records::MessageHeader {
+            channel_id,
+            sequence: *seq,
+            log_time,
+            publish_time: log_time,
+        };
+        self.mcap
+            .write_to_known_channel(&header, data)
+            .map_err(|e| self.err(e))?;
         *self.counts.entry(topic).or_insert(0) += 1;
         Ok(())
     }
@@ -800,7 +899,12 @@ impl FileWriter {
     }
 
     /// The thread body: write, flush on time, finish on request or hang-up.
-    fn run(mut self, rx: &Receiver<Msg>, shared: &Shared, period: Duration) -> Result<RecordStats, RecordError> {
+    fn run(
+        mut self,
+        rx: &Receiver<Msg>,
+        shared: &Shared,
+        period: Duration,
+    ) -> Result<RecordStats, RecordError> {
         let mut next_flush = Instant::now() + period;
         let mut dirty = false;
         let mut logged_drops = 0;
@@ -823,7 +927,9 @@ impl FileWriter {
                 }
                 if dirty {
                     self.flush()?;
-                    shared.flushed_records.store(self.written, Ordering::Release);
+                    shared
+                        .flushed_records
+                        .store(self.written, Ordering::Release);
                     dirty = false;
                 }
                 next_flush = Instant::now() + period;
@@ -839,7 +945,11 @@ impl FileWriter {
         if !self.reference_path.is_empty() {
             let stamp = log_time_ns(self.epoch_ns, self.last_t_s);
             let path = std::mem::take(&mut self.reference_path);
-            self.write_json(Topic::Scene, stamp, &path_update_json("reference_path", &path, stamp))?;
+            self.write_json(
+                Topic::Scene,
+                stamp,
+                &path_update_json("reference_path", &path, stamp),
+            )?;
         }
         let stats = RecordStats {
             path: self.path.clone(),
@@ -854,10 +964,16 @@ impl FileWriter {
             flushes: self.flushes + 1,
         };
         let mut map = BTreeMap::new();
-        map.insert("json".to_string(), serde_json::to_string(&stats).map_err(|e| self.err(e))?);
+        map.insert(
+            "json".to_string(),
+            serde_json::to_string(&stats).map_err(|e| self.err(e))?,
+        );
         map.insert("drops".into(), drops.to_string());
         map.insert("records_written".into(), self.written.to_string());
-        let record = ::mcap::records::Metadata { name: RECORDER_METADATA_NAME.into(), metadata: map };
+        let record = ::mcap::records::Metadata {
+            name: RECORDER_METADATA_NAME.into(),
+            metadata: map,
+        };
         self.mcap.write_metadata(&record).map_err(|e| self.err(e))?;
         self.mcap.finish().map_err(|e| self.err(e))?;
         Ok(stats)
@@ -898,9 +1014,15 @@ mod tests {
 
     #[test]
     fn rejects_bad_options_by_name() {
-        let bad = RecorderOptions { flush_period_s: 2.0, ..RecorderOptions::default() };
+        let bad = RecorderOptions {
+            flush_period_s: 2.0,
+            ..RecorderOptions::default()
+        };
         assert!(bad.validate().unwrap_err().contains("flush_period_s"));
-        let bad = RecorderOptions { queue_capacity: 0, ..RecorderOptions::default() };
+        let bad = RecorderOptions {
+            queue_capacity: 0,
+            ..RecorderOptions::default()
+        };
         assert!(bad.validate().unwrap_err().contains("queue_capacity"));
         assert!(RecorderOptions::default().validate().is_ok());
     }

@@ -111,7 +111,10 @@ pub enum RecordError {
 
 impl RecordError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        Self::Io { path: path.to_path_buf(), source }
+        Self::Io {
+            path: path.to_path_buf(),
+            source,
+        }
     }
 }
 
@@ -220,7 +223,10 @@ impl RunMetadata {
 
     /// The `git rev-parse HEAD` of the working directory, when git is there.
     pub fn detect_git_revision() -> Option<String> {
-        let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
+        let out = std::process::Command::new("git")
+            .args(["rev-parse", "HEAD"])
+            .output()
+            .ok()?;
         let rev = String::from_utf8(out.stdout).ok()?.trim().to_string();
         (out.status.success() && !rev.is_empty()).then_some(rev)
     }
@@ -228,7 +234,8 @@ impl RunMetadata {
 
 /// Nanoseconds since the Unix epoch (0 before it).
 pub(crate) fn unix_ns(t: SystemTime) -> u64 {
-    t.duration_since(UNIX_EPOCH).map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+    t.duration_since(UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
 }
 
 /// `logs_dir/<UTC timestamp>-<scene>.mcap`, the timestamp as `YYYYMMDDTHHMMSSZ`.
@@ -242,7 +249,12 @@ fn utc_stamp(secs: u64) -> String {
     let days = (secs / 86_400) as i64;
     let rem = secs % 86_400;
     let (y, m, d) = civil_from_days(days);
-    format!("{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+    format!(
+        "{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
 }
 
 /// Year, month, day of `days` since 1970-01-01: the era-based conversion (400-year eras

@@ -54,22 +54,46 @@ impl ReplaySummary {
     /// Records the recorder wrote that this read did not find (complete files: should
     /// be 0), or `None` where the recorder's count is missing (cut-off files).
     pub fn records_missing(&self) -> Option<u64> {
-        self.recorder.as_ref().map(|r| r.records_written.saturating_sub(self.records))
+        self.recorder
+            .as_ref()
+            .map(|r| r.records_written.saturating_sub(self.records))
     }
 }
 
 impl std::fmt::Display for ReplaySummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let scene = self.metadata.as_ref().map_or("?", |m| m.scene_name.as_str());
-        let state = if self.complete { "complete" } else { "TRUNCATED (not finalized)" };
-        writeln!(f, "{}: {state}, scene {scene}, {} bytes", self.path.display(), self.file_bytes)?;
-        let span = self.span_s.map_or("no records".to_string(), |(a, b)| format!("t = {a:.3} … {b:.3} s"));
-        writeln!(f, "  {} records in {} chunks, {span}", self.records, self.chunks)?;
+        let scene = self
+            .metadata
+            .as_ref()
+            .map_or("?", |m| m.scene_name.as_str());
+        let state = if self.complete {
+            "complete"
+        } else {
+            "TRUNCATED (not finalized)"
+        };
+        writeln!(
+            f,
+            "{}: {state}, scene {scene}, {} bytes",
+            self.path.display(),
+            self.file_bytes
+        )?;
+        let span = self.span_s.map_or("no records".to_string(), |(a, b)| {
+            format!("t = {a:.3} … {b:.3} s")
+        });
+        writeln!(
+            f,
+            "  {} records in {} chunks, {span}",
+            self.records, self.chunks
+        )?;
         for (topic, n) in &self.messages_per_topic {
             writeln!(f, "  {topic:<18} {n}")?;
         }
         if let Some(r) = &self.recorder {
-            writeln!(f, "  recorder wrote {} records, dropped {}", r.records_written, r.drops)?;
+            writeln!(
+                f,
+                "  recorder wrote {} records, dropped {}",
+                r.records_written, r.drops
+            )?;
         }
         if !self.complete {
             writeln!(
@@ -125,7 +149,9 @@ pub struct TickRow {
 impl TickRow {
     /// The best position known: the truth in the SITL, else the estimate.
     pub fn position_m(&self) -> Option<[f64; 3]> {
-        self.truth.map(|t| t.position_m).or(self.estimate.map(|e| e.position_m))
+        self.truth
+            .map(|t| t.position_m)
+            .or(self.estimate.map(|e| e.position_m))
     }
 }
 
@@ -138,7 +164,11 @@ impl FlightLog {
         for r in &self.records {
             let t = record_time_s(r);
             if rows.last().is_none_or(|row| row.t_s != t) {
-                rows.push(TickRow { t_s: t, phase, ..TickRow::default() });
+                rows.push(TickRow {
+                    t_s: t,
+                    phase,
+                    ..TickRow::default()
+                });
             }
             let Some(row) = rows.last_mut() else { continue };
             match r {
@@ -146,10 +176,16 @@ impl FlightLog {
                 Record::Reference { reference, .. } => row.reference = Some(*reference),
                 Record::Control { output, .. } => row.control = *output,
                 Record::Truth { truth, .. } => row.truth = Some(*truth),
-                Record::Field { sample, clearance_m, .. } => row.field = Some((*sample, *clearance_m)),
+                Record::Field {
+                    sample,
+                    clearance_m,
+                    ..
+                } => row.field = Some((*sample, *clearance_m)),
                 Record::Link { stats, .. } => row.link = Some(*stats),
                 Record::Battery { voltage_v, .. } => row.battery_v = Some(*voltage_v),
-                Record::Tick { phase: p, jitter_s, .. } => {
+                Record::Tick {
+                    phase: p, jitter_s, ..
+                } => {
                     row.phase = Some(*p);
                     row.jitter_s = *jitter_s;
                     phase = Some(*p);
@@ -158,7 +194,9 @@ impl FlightLog {
                     row.phase = Some(event.to);
                     phase = Some(event.to);
                 }
-                Record::MocapRaw { .. } | Record::MocapUsed { .. } | Record::MocapRejected { .. } => {}
+                Record::MocapRaw { .. }
+                | Record::MocapUsed { .. }
+                | Record::MocapRejected { .. } => {}
             }
         }
         rows
@@ -179,9 +217,13 @@ fn frame(buf: &[u8]) -> (Vec<(usize, u8, &[u8])>, usize) {
         let opcode = buf[at];
         let mut len_bytes = [0u8; 8];
         len_bytes.copy_from_slice(&buf[at + 1..at + RECORD_PREFIX_BYTES]);
-        let Ok(len) = usize::try_from(u64::from_le_bytes(len_bytes)) else { break };
+        let Ok(len) = usize::try_from(u64::from_le_bytes(len_bytes)) else {
+            break;
+        };
         let body_start = at + RECORD_PREFIX_BYTES;
-        let Some(end) = body_start.checked_add(len).filter(|e| *e <= buf.len()) else { break };
+        let Some(end) = body_start.checked_add(len).filter(|e| *e <= buf.len()) else {
+            break;
+        };
         out.push((at, opcode, &buf[body_start..end]));
         at = end;
         if opcode == op::FOOTER {
@@ -201,13 +243,18 @@ struct Walk<'a> {
 
 impl Walk<'_> {
     fn corrupt(&self, offset: usize, reason: impl std::fmt::Display) -> RecordError {
-        RecordError::Corrupt { path: self.path.to_path_buf(), offset: offset as u64, reason: reason.to_string() }
+        RecordError::Corrupt {
+            path: self.path.to_path_buf(),
+            offset: offset as u64,
+            reason: reason.to_string(),
+        }
     }
 
     fn take(&mut self, offset: usize, record: McapRecord<'_>) -> Result<(), RecordError> {
         match record {
             McapRecord::Schema { header, data } => {
-                self.schemas.insert(header.id, (header.name, data.into_owned()));
+                self.schemas
+                    .insert(header.id, (header.name, data.into_owned()));
             }
             McapRecord::Channel(c) => {
                 if let Some(schema) = self.schemas.get(&c.schema_id) {
@@ -217,18 +264,31 @@ impl Walk<'_> {
             }
             McapRecord::Message { header, data } => {
                 let Some(topic) = self.channels.get(&header.channel_id).cloned() else {
-                    return Err(self.corrupt(offset, format!("message on unknown channel {}", header.channel_id)));
+                    return Err(self.corrupt(
+                        offset,
+                        format!("message on unknown channel {}", header.channel_id),
+                    ));
                 };
                 if Topic::from_name(&topic).is_some_and(Topic::carries_records) {
                     let record = decode_message(&data)
                         .map_err(|e| self.corrupt(offset, format!("message on {topic}: {e}")))?;
                     self.log.records.push(record);
                 }
-                *self.log.summary.messages_per_topic.entry(topic.clone()).or_insert(0) += 1;
-                self.log.log_times_ns.entry(topic).or_default().push(header.log_time);
+                *self
+                    .log
+                    .summary
+                    .messages_per_topic
+                    .entry(topic.clone())
+                    .or_insert(0) += 1;
+                self.log
+                    .log_times_ns
+                    .entry(topic)
+                    .or_default()
+                    .push(header.log_time);
             }
             McapRecord::Chunk { header, data } => {
-                let plain = decompress_chunk(&header, &data).map_err(|e| self.corrupt(offset, e))?;
+                let plain =
+                    decompress_chunk(&header, &data).map_err(|e| self.corrupt(offset, e))?;
                 for r in ::mcap::read::LinearReader::sans_magic(&plain) {
                     let r = r.map_err(|e| self.corrupt(offset, format!("chunk: {e}")))?;
                     self.take(offset, r)?;
@@ -238,11 +298,12 @@ impl Walk<'_> {
             McapRecord::Metadata(m) => {
                 let json = m.metadata.get("json").map(String::as_str).unwrap_or("");
                 if m.name == RUN_METADATA_NAME {
-                    let meta = serde_json::from_str(json).map_err(|e| self.corrupt(offset, format!("run metadata: {e}")))?;
+                    let meta = serde_json::from_str(json)
+                        .map_err(|e| self.corrupt(offset, format!("run metadata: {e}")))?;
                     self.log.summary.metadata = Some(meta);
                 } else if m.name == RECORDER_METADATA_NAME {
-                    let stats =
-                        serde_json::from_str(json).map_err(|e| self.corrupt(offset, format!("recorder metadata: {e}")))?;
+                    let stats = serde_json::from_str(json)
+                        .map_err(|e| self.corrupt(offset, format!("recorder metadata: {e}")))?;
                     self.log.summary.recorder = Some(stats);
                 }
             }
@@ -256,22 +317,31 @@ impl Walk<'_> {
 /// of them is parsed.
 fn decompress_chunk(header: &::mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<u8>, String> {
     use std::io::Read;
-    let size = usize::try_from(header.uncompressed_size).map_err(|_| "chunk too large".to_string())?;
+    let size =
+        usize::try_from(header.uncompressed_size).map_err(|_| "chunk too large".to_string())?;
     if size > MAX_CHUNK_BYTES {
-        return Err(format!("chunk claims {size} bytes uncompressed, more than {MAX_CHUNK_BYTES}"));
+        return Err(format!(
+            "chunk claims {size} bytes uncompressed, more than {MAX_CHUNK_BYTES}"
+        ));
     }
     let plain = match header.compression.as_str() {
         "" => data.to_vec(),
         "lz4" => {
             let mut out = Vec::with_capacity(size);
             let decoder = lz4::Decoder::new(data).map_err(|e| format!("lz4: {e}"))?;
-            decoder.take(header.uncompressed_size).read_to_end(&mut out).map_err(|e| format!("lz4: {e}"))?;
+            decoder
+                .take(header.uncompressed_size)
+                .read_to_end(&mut out)
+                .map_err(|e| format!("lz4: {e}"))?;
             out
         }
         other => return Err(format!("chunk compression {other:?} is not supported")),
     };
     if plain.len() != size {
-        return Err(format!("chunk holds {} bytes, its header says {size}", plain.len()));
+        return Err(format!(
+            "chunk holds {} bytes, its header says {size}",
+            plain.len()
+        ));
     }
     if header.uncompressed_crc != 0 && crc32fast::hash(&plain) != header.uncompressed_crc {
         return Err("chunk CRC mismatch".into());
@@ -292,10 +362,14 @@ fn decode_message(data: &[u8]) -> Result<Record, serde_json::Error> {
 pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
     let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
     if buf.is_empty() {
-        return Err(RecordError::Empty { path: path.to_path_buf() });
+        return Err(RecordError::Empty {
+            path: path.to_path_buf(),
+        });
     }
     if !buf.starts_with(::mcap::MAGIC) {
-        return Err(RecordError::NotMcap { path: path.to_path_buf() });
+        return Err(RecordError::NotMcap {
+            path: path.to_path_buf(),
+        });
     }
     let (framed, end) = frame(&buf);
     let complete = framed.last().is_some_and(|(_, o, _)| *o == op::FOOTER)
@@ -305,7 +379,11 @@ pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
         path: path.to_path_buf(),
         file_bytes: buf.len() as u64,
         complete,
-        bytes_lost: if complete { 0 } else { (buf.len() - end) as u64 },
+        bytes_lost: if complete {
+            0
+        } else {
+            (buf.len() - end) as u64
+        },
         chunks: 0,
         messages_per_topic: BTreeMap::new(),
         records: 0,
@@ -313,8 +391,18 @@ pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
         metadata: None,
         recorder: None,
     };
-    let log = FlightLog { summary, records: Vec::new(), log_times_ns: BTreeMap::new(), schemas: BTreeMap::new() };
-    let mut walk = Walk { path, schemas: BTreeMap::new(), channels: BTreeMap::new(), log };
+    let log = FlightLog {
+        summary,
+        records: Vec::new(),
+        log_times_ns: BTreeMap::new(),
+        schemas: BTreeMap::new(),
+    };
+    let mut walk = Walk {
+        path,
+        schemas: BTreeMap::new(),
+        channels: BTreeMap::new(),
+        log,
+    };
     for (offset, opcode, body) in framed {
         let record = ::mcap::parse_record(opcode, body).map_err(|e| walk.corrupt(offset, e))?;
         walk.take(offset, record)?;
@@ -326,7 +414,10 @@ pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
         } else {
             "no groundstation.run metadata record"
         };
-        return Err(RecordError::Foreign { path: path.to_path_buf(), reason: reason.into() });
+        return Err(RecordError::Foreign {
+            path: path.to_path_buf(),
+            reason: reason.into(),
+        });
     }
     log.summary.records = log.records.len() as u64;
     let times = log.records.iter().map(record_time_s);
@@ -341,10 +432,18 @@ pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
 
 /// In a finished file, the summary's per-channel counts must match what was read.
 fn check_summary_counts(path: &Path, buf: &[u8], log: &FlightLog) -> Result<(), RecordError> {
-    let corrupt = |reason: String| RecordError::Corrupt { path: path.to_path_buf(), offset: 0, reason };
+    let corrupt = |reason: String| RecordError::Corrupt {
+        path: path.to_path_buf(),
+        offset: 0,
+        reason,
+    };
     let summary = ::mcap::Summary::read(buf).map_err(|e| corrupt(format!("summary: {e}")))?;
     let Some(stats) = summary.and_then(|s| {
-        let topics: BTreeMap<u16, String> = s.channels.iter().map(|(id, c)| (*id, c.topic.clone())).collect();
+        let topics: BTreeMap<u16, String> = s
+            .channels
+            .iter()
+            .map(|(id, c)| (*id, c.topic.clone()))
+            .collect();
         s.stats.map(|st| (st, topics))
     }) else {
         return Ok(());
@@ -352,9 +451,16 @@ fn check_summary_counts(path: &Path, buf: &[u8], log: &FlightLog) -> Result<(), 
     let (stats, topics) = stats;
     for (id, n) in &stats.channel_message_counts {
         let topic = topics.get(id).cloned().unwrap_or_default();
-        let read = log.summary.messages_per_topic.get(&topic).copied().unwrap_or(0);
+        let read = log
+            .summary
+            .messages_per_topic
+            .get(&topic)
+            .copied()
+            .unwrap_or(0);
         if read != *n {
-            return Err(corrupt(format!("summary counts {n} messages on {topic}, the data holds {read}")));
+            return Err(corrupt(format!(
+                "summary counts {n} messages on {topic}, the data holds {read}"
+            )));
         }
     }
     Ok(())

@@ -69,7 +69,12 @@ impl std::fmt::Display for ReportSummary {
         writeln!(f, "flight summary")?;
         writeln!(f, "  duration        {:.2} s", self.duration_s)?;
         writeln!(f, "  goal error      {}", m(self.goal_error_m))?;
-        writeln!(f, "  min clearance   {} ({})", m(self.min_clearance_m), self.clearance_source)?;
+        writeln!(
+            f,
+            "  min clearance   {} ({})",
+            m(self.min_clearance_m),
+            self.clearance_source
+        )?;
         writeln!(f, "  tracking RMS    {}", m(self.tracking_rms_m))?;
         match self.jitter {
             Some(j) => writeln!(
@@ -103,33 +108,55 @@ pub fn report(path: &Path, out_dir: &Path) -> Result<ReportSummary, RecordError>
     let rows = log.ticks();
     let meta = log.summary.metadata.clone();
     let outline = meta.as_ref().and_then(|m| m.scene.clone());
-    let scene = meta.as_ref().and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
+    let scene = meta
+        .as_ref()
+        .and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
     let figures = figures(&log, &rows, outline.as_ref(), scene.as_ref());
     std::fs::create_dir_all(out_dir).map_err(|e| RecordError::io(out_dir, e))?;
-    let stem = path.file_stem().map_or("flight".into(), |s| s.to_string_lossy().into_owned());
+    let stem = path
+        .file_stem()
+        .map_or("flight".into(), |s| s.to_string_lossy().into_owned());
     let mut plots = Vec::new();
     let top = out_dir.join(format!("{stem}-topdown.png"));
     let field_file = meta.as_ref().and_then(|m| m.field_file.clone());
-    top_down(&top, &rows, outline.as_ref(), scene.as_ref(), field_file.as_deref())?;
+    top_down(
+        &top,
+        &rows,
+        outline.as_ref(),
+        scene.as_ref(),
+        field_file.as_deref(),
+    )?;
     plots.push(top);
     let tracking = out_dir.join(format!("{stem}-tracking.png"));
     let err_series: Vec<(f64, f64)> = rows
         .iter()
         .filter_map(|r| Some((r.t_s, distance3(r.reference?.position_m, r.position_m()?))))
         .collect();
-    let clearance_series: Vec<(f64, f64)> =
-        rows.iter().filter_map(|r| Some((r.t_s, r.field?.1?))).collect();
+    let clearance_series: Vec<(f64, f64)> = rows
+        .iter()
+        .filter_map(|r| Some((r.t_s, r.field?.1?)))
+        .collect();
     line_chart(
         &tracking,
         "tracking error and clearance",
         "m",
-        &[("|reference − position|", RED, &err_series), ("clearance (recorded)", BLUE, &clearance_series)],
+        &[
+            ("|reference − position|", RED, &err_series),
+            ("clearance (recorded)", BLUE, &clearance_series),
+        ],
     )?;
     plots.push(tracking);
     let thrust = out_dir.join(format!("{stem}-thrust.png"));
-    let thrust_series: Vec<(f64, f64)> =
-        rows.iter().filter_map(|r| Some((r.t_s, r.control?.thrust_n))).collect();
-    line_chart(&thrust, "collective thrust", "N", &[("thrust", BLACK, &thrust_series)])?;
+    let thrust_series: Vec<(f64, f64)> = rows
+        .iter()
+        .filter_map(|r| Some((r.t_s, r.control?.thrust_n)))
+        .collect();
+    line_chart(
+        &thrust,
+        "collective thrust",
+        "N",
+        &[("thrust", BLACK, &thrust_series)],
+    )?;
     plots.push(thrust);
     Ok(ReportSummary {
         drops: log.summary.recorder.as_ref().map(|r| r.drops),
@@ -150,7 +177,12 @@ fn distance3(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 /// The figures, without the plots and the drop count.
-fn figures(log: &FlightLog, rows: &[TickRow], outline: Option<&SceneOutline>, scene: Option<&Scene>) -> ReportSummary {
+fn figures(
+    log: &FlightLog,
+    rows: &[TickRow],
+    outline: Option<&SceneOutline>,
+    scene: Option<&Scene>,
+) -> ReportSummary {
     let events: Vec<_> = log
         .records
         .iter()
@@ -166,8 +198,16 @@ fn figures(log: &FlightLog, rows: &[TickRow], outline: Option<&SceneOutline>, sc
     let goal = scene.map(|s| s.goal).or(outline.map(|o| o.goal));
     // As the daemon: the position of the tick before the hover at the goal ended, or
     // the last one.
-    let position_before = |t: f64| rows.iter().take_while(|r| r.t_s < t).filter_map(TickRow::position_m).last();
-    let goal_end = events.iter().find(|e| e.from == FlightPhase::HoveringAtGoal).map(|e| e.t_s);
+    let position_before = |t: f64| {
+        rows.iter()
+            .take_while(|r| r.t_s < t)
+            .filter_map(TickRow::position_m)
+            .last()
+    };
+    let goal_end = events
+        .iter()
+        .find(|e| e.from == FlightPhase::HoveringAtGoal)
+        .map(|e| e.t_s);
     let goal_error_m = goal.and_then(|g| {
         let p = position_before(goal_end.unwrap_or(f64::INFINITY))?;
         Some((p[0] - g.position[0]).hypot(p[1] - g.position[1]))
@@ -184,7 +224,11 @@ fn figures(log: &FlightLog, rows: &[TickRow], outline: Option<&SceneOutline>, sc
                 .filter(|p| p[2] > GROUND_HEIGHT_M)
                 .map(|p| s.clearance_m([p[0], p[1]]))
                 .fold(None, |m: Option<f64>, c| Some(m.map_or(c, |m| m.min(c))));
-            let from = if rows.iter().any(|r| r.truth.is_some()) { "truth" } else { "estimate" };
+            let from = if rows.iter().any(|r| r.truth.is_some()) {
+                "truth"
+            } else {
+                "estimate"
+            };
             (c, format!("scene file, {from}"))
         }
         None => {
@@ -200,8 +244,8 @@ fn figures(log: &FlightLog, rows: &[TickRow], outline: Option<&SceneOutline>, sc
         .filter(|r| r.phase == Some(FlightPhase::Following))
         .filter_map(|r| Some(distance3(r.reference?.position_m, r.position_m()?).powi(2)))
         .collect();
-    let tracking_rms_m =
-        (!tracking.is_empty()).then(|| (tracking.iter().sum::<f64>() / tracking.len() as f64).sqrt());
+    let tracking_rms_m = (!tracking.is_empty())
+        .then(|| (tracking.iter().sum::<f64>() / tracking.len() as f64).sqrt());
     let mut lateness: Vec<f64> = rows.iter().filter_map(|r| r.jitter_s).collect();
     let jitter = (!lateness.is_empty()).then(|| {
         lateness.sort_by(f64::total_cmp);
@@ -251,11 +295,16 @@ fn font_available() -> bool {
 }
 
 fn plot_err(path: &Path) -> impl Fn(&dyn std::fmt::Display) -> RecordError + '_ {
-    move |e| RecordError::Plot { path: path.to_path_buf(), reason: e.to_string() }
+    move |e| RecordError::Plot {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
 }
 
 fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
     if !(lo.is_finite() && hi.is_finite()) {
         return (0.0, 1.0);
     }
@@ -279,9 +328,14 @@ fn line_chart(
     let mut builder = ChartBuilder::on(&root);
     builder.margin(15);
     if text {
-        builder.caption(title, ("sans-serif", 24)).x_label_area_size(40).y_label_area_size(60);
+        builder
+            .caption(title, ("sans-serif", 24))
+            .x_label_area_size(40)
+            .y_label_area_size(60);
     }
-    let mut chart = builder.build_cartesian_2d(x0..x1, y0..y1).map_err(|e| err(&e))?;
+    let mut chart = builder
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| err(&e))?;
     if text {
         chart
             .configure_mesh()
@@ -292,11 +346,16 @@ fn line_chart(
     }
     for (name, color, points) in series {
         let drawn = chart
-            .draw_series(LineSeries::new(points.iter().copied(), color.stroke_width(2)))
+            .draw_series(LineSeries::new(
+                points.iter().copied(),
+                color.stroke_width(2),
+            ))
             .map_err(|e| err(&e))?;
         if text {
             let c = *color;
-            drawn.label(*name).legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+            drawn
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
         }
     }
     if text {
@@ -318,15 +377,26 @@ fn top_down(
     scene: Option<&Scene>,
     field_file: Option<&str>,
 ) -> Result<(), RecordError> {
-    let flown: Vec<Point2> = rows.iter().filter_map(|r| r.position_m().map(|p| [p[0], p[1]])).collect();
+    let flown: Vec<Point2> = rows
+        .iter()
+        .filter_map(|r| r.position_m().map(|p| [p[0], p[1]]))
+        .collect();
     let reference: Vec<Point2> = rows
         .iter()
         .filter_map(|r| r.reference.map(|p| [p.position_m[0], p.position_m[1]]))
         .collect();
-    if let (Some(scene), Some(field)) = (scene, field_file.and_then(|f| Field::load(Path::new(f)).ok())) {
-        let opts = PlotOptions { paths: vec![reference, flown], ..PlotOptions::default() };
-        return render_field_png(&field, scene, path, &opts)
-            .map_err(|e| RecordError::Plot { path: path.to_path_buf(), reason: e.to_string() });
+    if let (Some(scene), Some(field)) = (
+        scene,
+        field_file.and_then(|f| Field::load(Path::new(f)).ok()),
+    ) {
+        let opts = PlotOptions {
+            paths: vec![reference, flown],
+            ..PlotOptions::default()
+        };
+        return render_field_png(&field, scene, path, &opts).map_err(|e| RecordError::Plot {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        });
     }
     outline_picture(path, &flown, &reference, outline)
 }
@@ -339,37 +409,72 @@ fn outline_picture(
     outline: Option<&SceneOutline>,
 ) -> Result<(), RecordError> {
     let err = plot_err(path);
-    let rings: Vec<&Vec<Point2>> = outline.map(|o| o.free_boundary_m.iter().collect()).unwrap_or_default();
-    let all = || rings.iter().flat_map(|r| r.iter()).chain(flown).chain(reference);
+    let rings: Vec<&Vec<Point2>> = outline
+        .map(|o| o.free_boundary_m.iter().collect())
+        .unwrap_or_default();
+    let all = || {
+        rings
+            .iter()
+            .flat_map(|r| r.iter())
+            .chain(flown)
+            .chain(reference)
+    };
     let (x0, x1) = range(all().map(|p| p[0]));
     let (y0, y1) = range(all().map(|p| p[1]));
-    let height = ((f64::from(TOP_DOWN_PX) * (y1 - y0) / (x1 - x0)).round() as u32).clamp(200, 2 * TOP_DOWN_PX);
+    let height = ((f64::from(TOP_DOWN_PX) * (y1 - y0) / (x1 - x0)).round() as u32)
+        .clamp(200, 2 * TOP_DOWN_PX);
     let root = BitMapBackend::new(path, (TOP_DOWN_PX, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root).margin(10).build_cartesian_2d(x0..x1, y0..y1).map_err(|e| err(&e))?;
-    let closed = |r: &Vec<Point2>| r.iter().chain(r.first()).map(|p| (p[0], p[1])).collect::<Vec<_>>();
+    let mut chart = ChartBuilder::on(&root)
+        .margin(10)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| err(&e))?;
+    let closed = |r: &Vec<Point2>| {
+        r.iter()
+            .chain(r.first())
+            .map(|p| (p[0], p[1]))
+            .collect::<Vec<_>>()
+    };
     if let Some(o) = outline {
         for r in &o.config_boundary_m {
-            chart.draw_series(LineSeries::new(closed(r), RGBColor(230, 150, 60).stroke_width(1))).map_err(|e| err(&e))?;
+            chart
+                .draw_series(LineSeries::new(
+                    closed(r),
+                    RGBColor(230, 150, 60).stroke_width(1),
+                ))
+                .map_err(|e| err(&e))?;
         }
         for r in &o.free_boundary_m {
-            chart.draw_series(LineSeries::new(closed(r), BLACK.stroke_width(3))).map_err(|e| err(&e))?;
+            chart
+                .draw_series(LineSeries::new(closed(r), BLACK.stroke_width(3)))
+                .map_err(|e| err(&e))?;
         }
         let g = o.goal;
         let goal: Vec<Point2> = (0..=48)
             .map(|k| {
                 let a = std::f64::consts::TAU * f64::from(k) / 48.0;
-                [g.position[0] + g.radius_m * a.cos(), g.position[1] + g.radius_m * a.sin()]
+                [
+                    g.position[0] + g.radius_m * a.cos(),
+                    g.position[1] + g.radius_m * a.sin(),
+                ]
             })
             .collect();
-        chart.draw_series(LineSeries::new(closed(&goal), GREEN.stroke_width(2))).map_err(|e| err(&e))?;
+        chart
+            .draw_series(LineSeries::new(closed(&goal), GREEN.stroke_width(2)))
+            .map_err(|e| err(&e))?;
         if !o.planned_path_m.is_empty() {
             let planned: Vec<_> = o.planned_path_m.iter().map(|p| (p[0], p[1])).collect();
-            chart.draw_series(LineSeries::new(planned, CYAN.stroke_width(1))).map_err(|e| err(&e))?;
+            chart
+                .draw_series(LineSeries::new(planned, CYAN.stroke_width(1)))
+                .map_err(|e| err(&e))?;
         }
     }
     let pts = |v: &[Point2]| v.iter().map(|p| (p[0], p[1])).collect::<Vec<_>>();
-    chart.draw_series(LineSeries::new(pts(reference), BLUE.stroke_width(2))).map_err(|e| err(&e))?;
-    chart.draw_series(LineSeries::new(pts(flown), RED.stroke_width(2))).map_err(|e| err(&e))?;
+    chart
+        .draw_series(LineSeries::new(pts(reference), BLUE.stroke_width(2)))
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(LineSeries::new(pts(flown), RED.stroke_width(2)))
+        .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))
 }

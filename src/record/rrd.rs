@@ -11,9 +11,11 @@
 
 use std::path::{Path, PathBuf};
 
-use plotters::style::colors::colormaps::ViridisRGB;
 use plotters::style::colors::colormaps::ColorMap;
-use rerun::blueprint::{Blueprint, Horizontal, Spatial3DView, TextLogView, TimeSeriesView, Vertical};
+use plotters::style::colors::colormaps::ViridisRGB;
+use rerun::blueprint::{
+    Blueprint, Horizontal, Spatial3DView, TextLogView, TimeSeriesView, Vertical,
+};
 use rerun::{Color, LineStrips3D, Mesh3D, RecordingStream, Scalars, TextLog, Transform3D};
 
 use super::replay::{FlightLog, TickRow};
@@ -57,12 +59,17 @@ pub struct RrdCheck {
     pub messages: usize,
     /// Data messages (Arrow chunks) among them.
     pub data_messages: usize,
+    /// Rows in all the data chunks (one per entity and log call, before batching).
+    pub data_rows: usize,
     /// Stores announced (the recording and its blueprint).
     pub stores: usize,
 }
 
 fn rerr(path: &Path) -> impl Fn(&dyn std::fmt::Display) -> RecordError + '_ {
-    move |e| RecordError::Rerun { path: path.to_path_buf(), reason: e.to_string() }
+    move |e| RecordError::Rerun {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
 }
 
 fn f3(p: [f64; 3]) -> [f32; 3] {
@@ -72,7 +79,12 @@ fn f3(p: [f64; 3]) -> [f32; 3] {
 fn rings_3d(rings: &[Vec<[f64; 2]>], z_m: f64) -> Vec<Vec<[f32; 3]>> {
     rings
         .iter()
-        .map(|r| r.iter().chain(r.first()).map(|p| f3([p[0], p[1], z_m])).collect())
+        .map(|r| {
+            r.iter()
+                .chain(r.first())
+                .map(|p| f3([p[0], p[1], z_m]))
+                .collect()
+        })
         .collect()
 }
 
@@ -81,10 +93,18 @@ fn blueprint() -> Blueprint {
     Blueprint::new(Horizontal::new([
         Spatial3DView::new("room").with_origin("/world").into(),
         Vertical::new([
-            TimeSeriesView::new("thrust").with_origin("/plots/thrust_n").into(),
-            TimeSeriesView::new("body rates").with_origin("/plots/body_rates_rad_s").into(),
-            TimeSeriesView::new("tracking error and clearance").with_origin("/plots/distance_m").into(),
-            TimeSeriesView::new("link and battery").with_origin("/plots/link").into(),
+            TimeSeriesView::new("thrust")
+                .with_origin("/plots/thrust_n")
+                .into(),
+            TimeSeriesView::new("body rates")
+                .with_origin("/plots/body_rates_rad_s")
+                .into(),
+            TimeSeriesView::new("tracking error and clearance")
+                .with_origin("/plots/distance_m")
+                .into(),
+            TimeSeriesView::new("link and battery")
+                .with_origin("/plots/link")
+                .into(),
             TextLogView::new("events").with_origin("/events").into(),
         ])
         .into(),
@@ -98,7 +118,9 @@ fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Resul
     walls.extend(rings_3d(&outline.free_boundary_m, h));
     rec.log_static(
         "world/room/walls",
-        &LineStrips3D::new(walls).with_colors([Color::from_rgb(40, 40, 40)]).with_radii([0.006f32]),
+        &LineStrips3D::new(walls)
+            .with_colors([Color::from_rgb(40, 40, 40)])
+            .with_radii([0.006f32]),
     )
     .map_err(|e| err(&e))?;
     rec.log_static(
@@ -112,13 +134,24 @@ fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Resul
     let circle: Vec<[f32; 3]> = (0..=48)
         .map(|k| {
             let a = std::f64::consts::TAU * f64::from(k) / 48.0;
-            f3([g.position[0] + g.radius_m * a.cos(), g.position[1] + g.radius_m * a.sin(), h])
+            f3([
+                g.position[0] + g.radius_m * a.cos(),
+                g.position[1] + g.radius_m * a.sin(),
+                h,
+            ])
         })
         .collect();
-    rec.log_static("world/room/goal", &LineStrips3D::new([circle]).with_colors([Color::from_rgb(30, 170, 60)]))
-        .map_err(|e| err(&e))?;
+    rec.log_static(
+        "world/room/goal",
+        &LineStrips3D::new([circle]).with_colors([Color::from_rgb(30, 170, 60)]),
+    )
+    .map_err(|e| err(&e))?;
     if !outline.planned_path_m.is_empty() {
-        let planned: Vec<[f32; 3]> = outline.planned_path_m.iter().map(|p| f3([p[0], p[1], h])).collect();
+        let planned: Vec<[f32; 3]> = outline
+            .planned_path_m
+            .iter()
+            .map(|p| f3([p[0], p[1], h]))
+            .collect();
         rec.log_static(
             "world/paths/planned",
             &LineStrips3D::new([planned]).with_colors([Color::from_rgb(60, 110, 230)]),
@@ -150,7 +183,9 @@ fn log_field(
     let triangles: Vec<[u32; 3]> = mesh.triangles.clone();
     rec.log_static(
         "world/field/mesh",
-        &Mesh3D::new(positions).with_triangle_indices(triangles).with_vertex_colors(colors),
+        &Mesh3D::new(positions)
+            .with_triangle_indices(triangles)
+            .with_vertex_colors(colors),
     )
     .map_err(|e| err(&e))?;
     let h = scene.flight.height_m;
@@ -160,7 +195,9 @@ fn log_field(
         .collect();
     rec.log_static(
         "world/field/streamlines",
-        &LineStrips3D::new(lines).with_colors([Color::from_rgb(250, 250, 250)]).with_radii([0.002f32]),
+        &LineStrips3D::new(lines)
+            .with_colors([Color::from_rgb(250, 250, 250)])
+            .with_radii([0.002f32]),
     )
     .map_err(|e| err(&e))
 }
@@ -170,11 +207,16 @@ fn quad_shape() -> LineStrips3D {
     let arm = ARM_M * SHAPE_SCALE;
     let d = arm / std::f64::consts::SQRT_2;
     let tips = [[d, d], [-d, -d], [d, -d], [-d, d]];
-    let mut strips: Vec<Vec<[f32; 3]>> =
-        vec![vec![f3([tips[0][0], tips[0][1], 0.0]), f3([tips[1][0], tips[1][1], 0.0])], vec![
+    let mut strips: Vec<Vec<[f32; 3]>> = vec![
+        vec![
+            f3([tips[0][0], tips[0][1], 0.0]),
+            f3([tips[1][0], tips[1][1], 0.0]),
+        ],
+        vec![
             f3([tips[2][0], tips[2][1], 0.0]),
             f3([tips[3][0], tips[3][1], 0.0]),
-        ]];
+        ],
+    ];
     let r = arm / 2.0;
     for t in tips {
         strips.push(
@@ -188,19 +230,33 @@ fn quad_shape() -> LineStrips3D {
     }
     // A nose marker along body x.
     strips.push(vec![f3([0.0, 0.0, 0.0]), f3([arm, 0.0, 0.0])]);
-    LineStrips3D::new(strips).with_colors([Color::from_rgb(200, 30, 30)]).with_radii([0.004f32])
+    LineStrips3D::new(strips)
+        .with_colors([Color::from_rgb(200, 30, 30)])
+        .with_radii([0.004f32])
 }
 
-fn log_scalar(rec: &RecordingStream, entity: &str, value: f64, path: &Path) -> Result<(), RecordError> {
-    rec.log(entity, &Scalars::single(value)).map_err(|e| rerr(path)(&e))
+fn log_scalar(
+    rec: &RecordingStream,
+    entity: &str,
+    value: f64,
+    path: &Path,
+) -> Result<(), RecordError> {
+    rec.log(entity, &Scalars::single(value))
+        .map_err(|e| rerr(path)(&e))
 }
 
 fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<(), RecordError> {
     let err = rerr(path);
     rec.set_duration_secs(TIMELINE, row.t_s);
-    let pose = row.truth.map(|t| (t.position_m, t.quat_xyzw)).or(row.estimate.map(|e| (e.position_m, e.quat_xyzw)));
+    let pose = row
+        .truth
+        .map(|t| (t.position_m, t.quat_xyzw))
+        .or(row.estimate.map(|e| (e.position_m, e.quat_xyzw)));
     if let Some((p, q)) = pose {
-        let transform = Transform3D::from_translation_rotation(f3(p), rerun::Quaternion::from_xyzw(q.map(|v| v as f32)));
+        let transform = Transform3D::from_translation_rotation(
+            f3(p),
+            rerun::Quaternion::from_xyzw(q.map(|v| v as f32)),
+        );
         rec.log("world/drone", &transform).map_err(|e| err(&e))?;
     }
     if let Some(c) = row.control {
@@ -210,7 +266,10 @@ fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<(), Rec
         }
     }
     if let (Some(r), Some(p)) = (row.reference, row.position_m()) {
-        let e: f64 = (0..3).map(|i| (r.position_m[i] - p[i]).powi(2)).sum::<f64>().sqrt();
+        let e: f64 = (0..3)
+            .map(|i| (r.position_m[i] - p[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
         log_scalar(rec, "plots/distance_m/tracking_error", e, path)?;
     }
     if let Some((sample, clearance)) = row.field {
@@ -238,13 +297,17 @@ pub fn write_rrd(log: &FlightLog, out: &Path) -> Result<RrdSummary, RecordError>
         .with_blueprint(blueprint())
         .save(out)
         .map_err(|e| err(&e))?;
-    rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()).map_err(|e| err(&e))?;
-    rec.log_static("world/drone/shape", &quad_shape()).map_err(|e| err(&e))?;
+    rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
+        .map_err(|e| err(&e))?;
+    rec.log_static("world/drone/shape", &quad_shape())
+        .map_err(|e| err(&e))?;
     if let Some(outline) = meta.and_then(|m| m.scene.as_ref()) {
         log_room(&rec, outline, out)?;
     }
     let scene = meta.and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
-    let field = meta.and_then(|m| m.field_file.as_deref()).and_then(|f| Field::load(Path::new(f)).ok());
+    let field = meta
+        .and_then(|m| m.field_file.as_deref())
+        .and_then(|f| Field::load(Path::new(f)).ok());
     let with_field = match (&field, &scene) {
         (Some(f), Some(s)) => {
             log_field(&rec, f, s, out)?;
@@ -253,11 +316,16 @@ pub fn write_rrd(log: &FlightLog, out: &Path) -> Result<RrdSummary, RecordError>
         _ => false,
     };
     let rows = log.ticks();
-    let reference: Vec<[f32; 3]> = rows.iter().filter_map(|r| r.reference.map(|p| f3(p.position_m))).collect();
+    let reference: Vec<[f32; 3]> = rows
+        .iter()
+        .filter_map(|r| r.reference.map(|p| f3(p.position_m)))
+        .collect();
     if !reference.is_empty() {
         rec.log_static(
             "world/paths/reference",
-            &LineStrips3D::new([reference]).with_colors([Color::from_rgb(60, 110, 230)]).with_radii([0.003f32]),
+            &LineStrips3D::new([reference])
+                .with_colors([Color::from_rgb(60, 110, 230)])
+                .with_radii([0.003f32]),
         )
         .map_err(|e| err(&e))?;
     }
@@ -275,7 +343,9 @@ pub fn write_rrd(log: &FlightLog, out: &Path) -> Result<RrdSummary, RecordError>
                 strip.push(f3(p));
                 rec.log(
                     "world/paths/flown",
-                    &LineStrips3D::new([strip]).with_colors([Color::from_rgb(220, 40, 40)]).with_radii([0.004f32]),
+                    &LineStrips3D::new([strip])
+                        .with_colors([Color::from_rgb(220, 40, 40)])
+                        .with_radii([0.004f32]),
                 )
                 .map_err(|e| err(&e))?;
             }
@@ -284,27 +354,44 @@ pub fn write_rrd(log: &FlightLog, out: &Path) -> Result<RrdSummary, RecordError>
     for r in &log.records {
         if let Record::Event { event } = r {
             rec.set_duration_secs(TIMELINE, event.t_s);
-            let level = if matches!(event.cause, EventCause::Failsafe(_)) { "WARN" } else { "INFO" };
-            rec.log("events", &TextLog::new(event.to_string()).with_level(level)).map_err(|e| err(&e))?;
+            let level = if matches!(event.cause, EventCause::Failsafe(_)) {
+                "WARN"
+            } else {
+                "INFO"
+            };
+            rec.log("events", &TextLog::new(event.to_string()).with_level(level))
+                .map_err(|e| err(&e))?;
         }
     }
     rec.flush_blocking().map_err(|e| err(&e))?;
     drop(rec);
-    Ok(RrdSummary { path: out.to_path_buf(), ticks: rows.len(), with_field })
+    Ok(RrdSummary {
+        path: out.to_path_buf(),
+        ticks: rows.len(),
+        with_field,
+    })
 }
 
 /// Reads `path` with rerun's own `.rrd` decoder and counts what it holds.
 pub fn verify_rrd(path: &Path) -> Result<RrdCheck, RecordError> {
     let err = rerr(path);
     let file = std::fs::File::open(path).map_err(|e| RecordError::io(path, e))?;
-    let decoder =
-        re_log_encoding::DecoderApp::decode_eager(std::io::BufReader::new(file)).map_err(|e| err(&e))?;
-    let mut check = RrdCheck { messages: 0, data_messages: 0, stores: 0 };
+    let decoder = re_log_encoding::DecoderApp::decode_eager(std::io::BufReader::new(file))
+        .map_err(|e| err(&e))?;
+    let mut check = RrdCheck {
+        messages: 0,
+        data_messages: 0,
+        data_rows: 0,
+        stores: 0,
+    };
     for msg in decoder {
         let msg = msg.map_err(|e| err(&e))?;
         check.messages += 1;
         match msg {
-            rerun::log::LogMsg::ArrowMsg(..) => check.data_messages += 1,
+            rerun::log::LogMsg::ArrowMsg(_, arrow) => {
+                check.data_messages += 1;
+                check.data_rows += arrow.batch.num_rows();
+            }
             rerun::log::LogMsg::SetStoreInfo(..) => check.stores += 1,
             _ => {}
         }
@@ -319,7 +406,10 @@ pub fn spawn_viewer(path: &Path) -> Result<(), RecordError> {
         .arg(path)
         .spawn()
         .map(|_| ())
-        .map_err(|e| RecordError::Rerun { path: path.to_path_buf(), reason: format!("starting the viewer `rerun`: {e}") })
+        .map_err(|e| RecordError::Rerun {
+            path: path.to_path_buf(),
+            reason: format!("starting the viewer `rerun`: {e}"),
+        })
 }
 
 /// Reads the flight file `mcap` and writes it as a rerun recording at `rrd` (the

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use groundstation::daemon::{run_lockstep, FlightPlan, FlightSummary, LockstepHooks, Record};
 use groundstation::field::NavigationField;
 use groundstation::mocap::MocapPose;
-use groundstation::record::{Recorder, RecordStats, RunMetadata, Topic};
+use groundstation::record::{RecordStats, Recorder, RunMetadata, Topic};
 use groundstation::scene::{ClearanceMap, Scene};
 
 /// The flight tests' `Room::empty()` as a scene file: the ±1.5 m square, goal (1, 1),
@@ -87,5 +87,10 @@ pub fn record_flight(
     };
     let summary = run_lockstep(plan, field, room, hooks).expect("flight runs");
     let stats = handle.finish().expect("recorder finishes");
-    Recorded { path: path.to_path_buf(), summary, produced, stats }
+    Recorded {
+        path: path.to_path_buf(),
+        summary,
+        produced,
+        stats,
+    }
 }
