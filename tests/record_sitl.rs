@@ -30,6 +30,61 @@ fn metadata(scene: &groundstation::scene::Scene, seed: u64) -> RunMetadata {
     meta
 }
 
+/// The report computed from the file alone must agree with the daemon's summary.
+fn check_report(
+    path: &std::path::Path,
+    out: &std::path::Path,
+    s: &groundstation::daemon::FlightSummary,
+) {
+    let rep = report(path, out).expect("reports");
+    assert!(
+        (rep.duration_s - s.duration_s).abs() < 1e-9,
+        "{} vs {}",
+        rep.duration_s,
+        s.duration_s
+    );
+    let goal_error = rep.goal_error_m.expect("goal error");
+    assert!(
+        (goal_error - s.goal_error_m).abs() < 1e-9,
+        "{goal_error} vs {}",
+        s.goal_error_m
+    );
+    let rms = rep.tracking_rms_m.expect("tracking RMS");
+    assert!(
+        (rms - s.tracking_rms_m).abs() < 1e-9,
+        "{rms} vs {}",
+        s.tracking_rms_m
+    );
+    let clearance = rep.min_clearance_m.expect("clearance");
+    assert!(
+        (clearance - s.min_clearance_m).abs() < 1e-6,
+        "{clearance} vs {}",
+        s.min_clearance_m
+    );
+    assert_eq!(rep.drops, Some(0));
+    assert!(rep.failsafes.is_empty());
+    assert_eq!(rep.plots.len(), 3);
+    for plot in &rep.plots {
+        let bytes = std::fs::read(plot).expect("plot written");
+        assert!(bytes.starts_with(b"\x89PNG"), "{}", plot.display());
+    }
+    let printed = rep.to_string();
+    for figure in [
+        "duration",
+        "goal error",
+        "min clearance",
+        "tracking RMS",
+        "jitter",
+        "drops",
+        "failsafes",
+    ] {
+        assert!(
+            printed.contains(figure),
+            "report lacks {figure}:\n{printed}"
+        );
+    }
+}
+
 #[test]
 fn sitl_flight_reads_back_exactly_as_flown() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -90,55 +145,7 @@ fn sitl_flight_reads_back_exactly_as_flown() {
         "{text}"
     );
 
-    let out = dir.path().join("report");
-    let rep = report(&path, &out).expect("reports");
-    let s = &flight.summary;
-    assert!(
-        (rep.duration_s - s.duration_s).abs() < 1e-9,
-        "{} vs {}",
-        rep.duration_s,
-        s.duration_s
-    );
-    let goal_error = rep.goal_error_m.expect("goal error");
-    assert!(
-        (goal_error - s.goal_error_m).abs() < 1e-9,
-        "{goal_error} vs {}",
-        s.goal_error_m
-    );
-    let rms = rep.tracking_rms_m.expect("tracking RMS");
-    assert!(
-        (rms - s.tracking_rms_m).abs() < 1e-9,
-        "{rms} vs {}",
-        s.tracking_rms_m
-    );
-    let clearance = rep.min_clearance_m.expect("clearance");
-    assert!(
-        (clearance - s.min_clearance_m).abs() < 1e-6,
-        "{clearance} vs {}",
-        s.min_clearance_m
-    );
-    assert_eq!(rep.drops, Some(0));
-    assert!(rep.failsafes.is_empty());
-    assert_eq!(rep.plots.len(), 3);
-    for plot in &rep.plots {
-        let bytes = std::fs::read(plot).expect("plot written");
-        assert!(bytes.starts_with(b"\x89PNG"), "{}", plot.display());
-    }
-    let printed = rep.to_string();
-    for figure in [
-        "duration",
-        "goal error",
-        "min clearance",
-        "tracking RMS",
-        "jitter",
-        "drops",
-        "failsafes",
-    ] {
-        assert!(
-            printed.contains(figure),
-            "report lacks {figure}:\n{printed}"
-        );
-    }
+    check_report(&path, &dir.path().join("report"), &flight.summary);
 }
 
 #[test]

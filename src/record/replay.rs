@@ -208,9 +208,12 @@ pub fn replay(path: &Path) -> Result<ReplaySummary, RecordError> {
     read_flight(path).map(|log| log.summary)
 }
 
+/// One top-level record: its offset, opcode and body.
+type Framed<'a> = (usize, u8, &'a [u8]);
+
 /// Top-level records of `buf` (past the magic) as (offset, opcode, body), up to the
 /// first one that does not fit, and the offset where that is.
-fn frame(buf: &[u8]) -> (Vec<(usize, u8, &[u8])>, usize) {
+fn frame(buf: &[u8]) -> (Vec<Framed<'_>>, usize) {
     let mut out = Vec::new();
     let mut at = ::mcap::MAGIC.len();
     while at + RECORD_PREFIX_BYTES <= buf.len() {

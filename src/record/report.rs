@@ -312,12 +312,15 @@ fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// One named, coloured line of (flight time s, value) points.
+type Series<'a> = (&'a str, RGBColor, &'a Vec<(f64, f64)>);
+
 /// A line chart of `series` against flight time.
 fn line_chart(
     path: &Path,
     title: &str,
     unit: &str,
-    series: &[(&str, RGBColor, &Vec<(f64, f64)>)],
+    series: &[Series<'_>],
 ) -> Result<(), RecordError> {
     let err = plot_err(path);
     let text = font_available();

@@ -30,11 +30,17 @@ pub struct Room {
 
 impl Room {
     pub fn empty() -> Self {
-        Self { goal: [1.0, 1.0], disk: None }
+        Self {
+            goal: [1.0, 1.0],
+            disk: None,
+        }
     }
 
     pub fn with_disk() -> Self {
-        Self { goal: [1.0, 0.9], disk: Some(([0.1, 0.0], 0.25)) }
+        Self {
+            goal: [1.0, 0.9],
+            disk: Some(([0.1, 0.0], 0.25)),
+        }
     }
 
     fn wall_clearance(p: Point2) -> f64 {
@@ -42,12 +48,17 @@ impl Room {
     }
 
     fn disk_clearance(&self, p: Point2) -> f64 {
-        self.disk.map_or(f64::INFINITY, |(c, r)| ((p[0] - c[0]).hypot(p[1] - c[1])) - r)
+        self.disk.map_or(f64::INFINITY, |(c, r)| {
+            ((p[0] - c[0]).hypot(p[1] - c[1])) - r
+        })
     }
 
     pub fn mission(&self, mode: ReferenceMode) -> Mission {
         Mission {
-            goal: Goal { position: self.goal, radius_m: 0.1 },
+            goal: Goal {
+                position: self.goal,
+                radius_m: 0.1,
+            },
             height_m: 1.0,
             max_speed_m_s: 0.5,
             robot_radius_m: ROBOT_RADIUS_M,
@@ -79,9 +90,12 @@ impl ClearanceMap for Room {
 
 impl NavigationField for Room {
     fn query(&self, p: Point2) -> FieldQuery {
-        let outside = (INFLATION_M - Self::wall_clearance(p)).max(INFLATION_M - self.disk_clearance(p));
+        let outside =
+            (INFLATION_M - Self::wall_clearance(p)).max(INFLATION_M - self.disk_clearance(p));
         if outside > 0.0 {
-            return FieldQuery::Outside { distance_m: outside };
+            return FieldQuery::Outside {
+                distance_m: outside,
+            };
         }
         let (dx, dy) = (self.goal[0] - p[0], self.goal[1] - p[1]);
         let dist = dx.hypot(dy).max(1e-12);
@@ -100,15 +114,26 @@ impl NavigationField for Room {
                 u = [u[0] - w * inward * n[0], u[1] - w * inward * n[1]];
             }
         }
-        FieldQuery::Inside { value: dist, grad_value: [-dx / dist, -dy / dist], policy: u }
+        FieldQuery::Inside {
+            value: dist,
+            grad_value: [-dx / dist, -dy / dist],
+            policy: u,
+        }
     }
 }
 
 /// The fault model: mocap noise 1 mm, 10 ms latency, 5 % radio loss.
 pub fn faulty_sim(start: Point2, seed: u64) -> SimConfig {
     SimConfig {
-        mocap: MocapFaults { position_noise_std_m: 0.001, latency_s: 0.010, ..MocapFaults::default() },
-        radio: RadioFaults { loss_probability: 0.05, ..RadioFaults::default() },
+        mocap: MocapFaults {
+            position_noise_std_m: 0.001,
+            latency_s: 0.010,
+            ..MocapFaults::default()
+        },
+        radio: RadioFaults {
+            loss_probability: 0.05,
+            ..RadioFaults::default()
+        },
         seed,
         initial_position_m: [start[0], start[1], 0.0],
         ..SimConfig::default()
