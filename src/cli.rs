@@ -35,6 +35,93 @@ enum Command {
     /// Work with a planned field file.
     #[command(subcommand)]
     Field(FieldCommand),
+    /// Work with scene files.
+    #[command(subcommand)]
+    Scene(SceneCommand),
+    /// Fly a scene: plans the field if it is missing or stale, then flies it (SITL by default).
+    Fly(crate::daemon::FlyOptions),
+    /// Run the simulated Crazyflie as its own process: CRTP over UDP in, Vicon UDP out.
+    Sitl(SitlArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct SitlArgs {
+    /// Scene name or file: the drone starts at its `flight.start` unless `--start` is given.
+    #[arg(long)]
+    scene: String,
+    /// Start position `x,y`, metres.
+    #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true)]
+    start: Option<[f64; 2]>,
+    /// Address the simulated Crazyflie answers CRTP on (one packet per datagram).
+    #[arg(long, default_value = "127.0.0.1:19850")]
+    crtp: std::net::SocketAddr,
+    /// Where the Vicon-style pose stream is sent.
+    #[arg(long, default_value = "127.0.0.1:51001")]
+    vicon: std::net::SocketAddr,
+    /// Simulation speed relative to real time.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Seed of the simulated faults.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Debug, Subcommand)]
+enum SceneCommand {
+    /// Check a scene file and print what it holds and how it meshes.
+    Check {
+        /// Scene file or shipped scene name.
+        scene: String,
+    },
+    /// Turn an occupancy grid (Moving AI `.map`, or a PNG where dark is blocked) into a scene file.
+    FromGrid {
+        /// Grid file.
+        grid: PathBuf,
+        /// Crop `x,y,w,h` in cells (row 0 at the top of the map).
+        #[arg(long, value_parser = parse_crop)]
+        crop: Option<[usize; 4]>,
+        /// Edge length of one cell, metres.
+        #[arg(long, default_value_t = 0.25)]
+        cell: f64,
+        /// Goal `x,y` in metres in the scene frame.
+        #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true)]
+        goal: [f64; 2],
+        /// Start `x,y` in metres in the scene frame.
+        #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true)]
+        start: Option<[f64; 2]>,
+        /// Scene name (default: from the grid file name).
+        #[arg(long)]
+        name: Option<String>,
+        /// Output scene file.
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
+    },
+}
+
+fn parse_point_arg(text: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let bad = || format!("expected x,y in metres, got {text:?}");
+    match parts.as_slice() {
+        [x, y] => {
+            let (x, y): (f64, f64) = (x.parse().map_err(|_| bad())?, y.parse().map_err(|_| bad())?);
+            if x.is_finite() && y.is_finite() {
+                Ok([x, y])
+            } else {
+                Err(bad())
+            }
+        }
+        _ => Err(bad()),
+    }
+}
+
+fn parse_crop(text: &str) -> Result<[usize; 4], String> {
+    let v: Result<Vec<usize>, _> = text.split(',').map(|p| p.trim().parse::<usize>()).collect();
+    match v {
+        Ok(v) if v.len() == 4 && v[2] > 0 && v[3] > 0 => Ok([v[0], v[1], v[2], v[3]]),
+        _ => Err(format!(
+            "expected x,y,w,h in cells (w, h > 0), got {text:?}"
+        )),
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -94,11 +181,17 @@ pub struct CliError {
 impl CliError {
     /// Bad input: exit code 2.
     pub fn input(e: impl std::fmt::Display) -> Self {
-        Self { code: EXIT_BAD_INPUT, message: e.to_string() }
+        Self {
+            code: EXIT_BAD_INPUT,
+            message: e.to_string(),
+        }
     }
     /// Runtime failure: exit code 1.
     pub fn failure(e: impl std::fmt::Display) -> Self {
-        Self { code: EXIT_FAILURE, message: e.to_string() }
+        Self {
+            code: EXIT_FAILURE,
+            message: e.to_string(),
+        }
     }
 }
 
@@ -119,6 +212,237 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Plan(args) => plan(args),
         Command::Field(FieldCommand::Export { field, out }) => export(&field, &out),
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
+        Command::Fly(opts) => fly(opts),
+        Command::Sitl(args) => sitl(args),
+        Command::Scene(SceneCommand::Check { scene }) => check_scene(&scene),
+        Command::Scene(SceneCommand::FromGrid {
+            grid,
+            crop,
+            cell,
+            goal,
+            start,
+            name,
+            out,
+        }) => from_grid(&grid, crop, cell, goal, start, name, &out),
+    }
+}
+
+/// The field `fly` flies: the one at `logs/<scene>.field` when it was planned from
+/// exactly this scene file, model and options; otherwise planned again and saved.
+fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, CliError> {
+    let path = default_field_path(scene);
+    let model = crate::model::UnlearnedPde::default();
+    if let Ok(field) = Field::load(&path) {
+        if crate::plan::is_current(&field, scene, opts, &model) {
+            eprintln!("using the planned field {}", path.display());
+            return Ok(field);
+        }
+        eprintln!("{} is stale (scene, model or version changed): planning again", path.display());
+    }
+    let (field, report) = plan_with_progress(scene, opts)?;
+    write_parent(&path)?;
+    field.save(&path).map_err(CliError::failure)?;
+    let png = path.with_extension("png");
+    crate::plot::render_field_png(&field, scene, &png, &crate::plot::PlotOptions::default())
+        .map_err(CliError::failure)?;
+    eprintln!(
+        "planned {} nodes in {:.0} ms: {} and {}",
+        report.nodes,
+        report.total_ms,
+        path.display(),
+        png.display()
+    );
+    Ok(field)
+}
+
+fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
+    use crate::daemon::{FlightPlan, Endpoints};
+    let scene = load_scene(&opts.scene)?;
+    let control = match &opts.control_config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
+            crate::control::ControlConfig::from_toml_str(&text)
+                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?
+        }
+        None => crate::control::ControlConfig::default(),
+    };
+    let params_path = opts
+        .params
+        .clone()
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware-config/params.toml"));
+    let params_text = std::fs::read_to_string(&params_path)
+        .map_err(|e| CliError::input(format!("{}: {e}", params_path.display())))?;
+    let params = crate::link::params::parse_params(&params_text)
+        .map_err(|e| CliError::input(format!("{}: {e}", params_path.display())))?;
+    let link: crate::link::LinkUri = match &opts.uri {
+        Some(uri) => uri.parse().map_err(CliError::input)?,
+        None => crate::link::LinkUri::Sitl,
+    };
+    let mocap = match &opts.mocap {
+        Some(uri) => Some(crate::mocap::parse_vicon_uri(uri).map_err(CliError::input)?),
+        None => None,
+    };
+    let sitl = link == crate::link::LinkUri::Sitl;
+    let start = match (opts.start, scene.flight.start) {
+        (Some(s), _) | (None, Some(s)) => s,
+        (None, None) if !sitl => [0.0, 0.0], // a real drone starts where the mocap sees it
+        (None, None) => {
+            return Err(CliError::input(format!(
+                "{}: flight.start: the scene has no start: give --start x,y",
+                scene.source
+            )))
+        }
+    };
+    if opts.fast && !sitl {
+        return Err(CliError::input("--fast: only the in-process SITL link can run unpaced"));
+    }
+    let field = current_field(&scene, &PlanOptions::default())?;
+    let mission = crate::control::Mission {
+        goal: scene.goal,
+        height_m: scene.flight.height_m,
+        max_speed_m_s: scene.flight.max_speed_m_s,
+        robot_radius_m: scene.flight.robot_radius_m,
+        mode: opts.mode,
+    };
+    let mut plan = FlightPlan::new(mission, start);
+    plan.control = control;
+    plan.params = params;
+    plan.sim.seed = opts.seed;
+    plan.mocap_object = opts.mocap_object.clone();
+    plan.sim.object_name = opts.mocap_object.clone();
+    let summary = if opts.fast {
+        crate::daemon::fly_sitl_fast(&plan, &field, &scene).map_err(CliError::failure)?
+    } else {
+        let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
+        let endpoints = Endpoints { link, mocap, mocap_sender: None, status_lines: true };
+        let field: std::sync::Arc<dyn NavigationField> = std::sync::Arc::new(field);
+        let room: std::sync::Arc<dyn crate::scene::ClearanceMap> = std::sync::Arc::new(scene.clone());
+        runtime
+            .block_on(crate::daemon::fly(plan, endpoints, field, room, None))
+            .map_err(CliError::failure)?
+    };
+    println!("{summary}");
+    if let Some(path) = &opts.summary_json {
+        write_parent(path)?;
+        crate::daemon::write_summary_json(&summary, path).map_err(CliError::failure)?;
+    }
+    if summary.reached_goal {
+        Ok(())
+    } else {
+        Err(CliError::failure(format!("{}: the flight did not reach the goal", scene.name)))
+    }
+}
+
+fn sitl(args: SitlArgs) -> Result<(), CliError> {
+    let scene = load_scene(&args.scene)?;
+    let Some(start) = args.start.or(scene.flight.start) else {
+        return Err(CliError::input(format!(
+            "{}: flight.start: the scene has no start: give --start x,y",
+            scene.source
+        )));
+    };
+    if !(args.speed.is_finite() && args.speed > 0.0) {
+        return Err(CliError::input(format!("--speed: {} is not a positive factor", args.speed)));
+    }
+    let cfg = crate::sim::SimConfig {
+        seed: args.seed,
+        initial_position_m: [start[0], start[1], 0.0],
+        ..crate::sim::SimConfig::default()
+    };
+    eprintln!(
+        "simulated Crazyflie at ({:.2}, {:.2}): CRTP on udp://{}, Vicon stream to {}",
+        start[0], start[1], args.crtp, args.vicon
+    );
+    let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
+    runtime.block_on(async {
+        tokio::select! {
+            r = crate::sim::serve::serve(cfg, args.crtp, args.vicon, args.speed) => r.map_err(CliError::failure),
+            _ = tokio::signal::ctrl_c() => Ok(()),
+        }
+    })
+}
+
+fn check_scene(arg: &str) -> Result<(), CliError> {
+    let scene = load_scene(arg)?;
+    let mesh = scene
+        .mesh()
+        .map_err(|e| CliError::failure(format!("{}: meshing: {e}", scene.source)))?;
+    let q = mesh.quality();
+    println!(
+        "{}: {} obstacles, goal ({:.3}, {:.3}) r {:.3} m, start {}, inflation {:.3} m; mesh {} nodes, \
+         {} triangles, angles {:.1}°–{:.1}°, {} negative cotangent weights",
+        scene.name,
+        scene.obstacles.len(),
+        scene.goal.position[0],
+        scene.goal.position[1],
+        scene.goal.radius_m,
+        scene.flight.start.map_or("none".to_string(), |s| format!("({:.3}, {:.3})", s[0], s[1])),
+        scene.inflation_m(),
+        q.nodes,
+        q.triangles,
+        q.min_angle_deg,
+        q.max_angle_deg,
+        q.negative_cot_edges
+    );
+    Ok(())
+}
+
+fn from_grid(
+    path: &Path,
+    crop: Option<[usize; 4]>,
+    cell_m: f64,
+    goal: [f64; 2],
+    start: Option<[f64; 2]>,
+    name: Option<String>,
+    out: &Path,
+) -> Result<(), CliError> {
+    if !(cell_m.is_finite() && cell_m > 0.0) {
+        return Err(CliError::input(format!(
+            "--cell: {cell_m} is not a positive length"
+        )));
+    }
+    let mut grid = crate::grid::OccupancyGrid::load(path).map_err(CliError::input)?;
+    if let Some([x, y, w, h]) = crop {
+        grid = grid.crop(x, y, w, h).map_err(CliError::input)?;
+    }
+    let name = name.unwrap_or_else(|| scene_name_from(path));
+    let text = crate::grid::scene_toml_from_grid(&grid, cell_m, goal, start, &name)
+        .map_err(CliError::input)?;
+    // The written scene must load: check before writing anything.
+    let scene = Scene::from_toml_str(&text, &out.display().to_string()).map_err(CliError::input)?;
+    write_parent(out)?;
+    std::fs::write(out, text).map_err(|e| CliError::failure(format!("{}: {e}", out.display())))?;
+    println!(
+        "wrote {} ({}: {} obstacles, {:.1} m × {:.1} m)",
+        out.display(),
+        scene.name,
+        scene.obstacles.len(),
+        grid.width as f64 * cell_m,
+        grid.height as f64 * cell_m
+    );
+    Ok(())
+}
+
+/// A scene name (`[a-z0-9_-]+`) from a file name.
+fn scene_name_from(path: &Path) -> String {
+    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("grid");
+    let name: String = stem
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else if c == '-' {
+                '-'
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if name.is_empty() {
+        "grid".to_string()
+    } else {
+        name
     }
 }
 
@@ -133,7 +457,9 @@ pub fn resolve_scene_path(arg: &str) -> PathBuf {
     if local.exists() {
         return local;
     }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes").join(format!("{arg}.toml"))
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenes")
+        .join(format!("{arg}.toml"))
 }
 
 /// Loads a scene named on the command line; a failure is bad input.
@@ -150,7 +476,9 @@ fn plan(args: PlanArgs) -> Result<(), CliError> {
     let scene = load_scene(&args.scene)?;
     if let Some(e) = args.max_edge {
         if !(e.is_finite() && e > 0.0) {
-            return Err(CliError::input(format!("--max-edge: {e} is not a positive length")));
+            return Err(CliError::input(format!(
+                "--max-edge: {e} is not a positive length"
+            )));
         }
     }
     let opts = PlanOptions {
@@ -195,11 +523,14 @@ pub fn plan_with_progress(
     let mut step = 0;
     let mut on_stage = |s: Stage| {
         step += 1;
-        eprintln!("[{step}/5 {:>6.2} s] {}", start.elapsed().as_secs_f64(), s.describe());
+        eprintln!(
+            "[{step}/5 {:>6.2} s] {}",
+            start.elapsed().as_secs_f64(),
+            s.describe()
+        );
     };
-    crate::plan::plan_with(scene, opts, &model, &mut on_stage).map_err(|e| {
-        CliError::failure(format!("planning {}: {e}", scene.source))
-    })
+    crate::plan::plan_with(scene, opts, &model, &mut on_stage)
+        .map_err(|e| CliError::failure(format!("planning {}: {e}", scene.source)))
 }
 
 fn write_parent(path: &Path) -> Result<(), CliError> {
@@ -213,10 +544,13 @@ fn write_parent(path: &Path) -> Result<(), CliError> {
 fn export(field_path: &Path, out: &Path) -> Result<(), CliError> {
     use std::io::Write;
     let field = Field::load(field_path).map_err(CliError::input)?;
-    std::fs::create_dir_all(out).map_err(|e| CliError::failure(format!("{}: {e}", out.display())))?;
+    std::fs::create_dir_all(out)
+        .map_err(|e| CliError::failure(format!("{}: {e}", out.display())))?;
     let io = |p: &Path, e: std::io::Error| CliError::failure(format!("{}: {e}", p.display()));
     let nodes_path = out.join("nodes.csv");
-    let mut w = std::io::BufWriter::new(std::fs::File::create(&nodes_path).map_err(|e| io(&nodes_path, e))?);
+    let mut w = std::io::BufWriter::new(
+        std::fs::File::create(&nodes_path).map_err(|e| io(&nodes_path, e))?,
+    );
     let mesh = field.mesh();
     writeln!(w, "x,y,V,u_x,u_y,k,c,boundary,goal").map_err(|e| io(&nodes_path, e))?;
     for i in 0..mesh.node_count() {
@@ -239,7 +573,8 @@ fn export(field_path: &Path, out: &Path) -> Result<(), CliError> {
     }
     w.flush().map_err(|e| io(&nodes_path, e))?;
     let tri_path = out.join("triangles.csv");
-    let mut w = std::io::BufWriter::new(std::fs::File::create(&tri_path).map_err(|e| io(&tri_path, e))?);
+    let mut w =
+        std::io::BufWriter::new(std::fs::File::create(&tri_path).map_err(|e| io(&tri_path, e))?);
     writeln!(w, "a,b,c").map_err(|e| io(&tri_path, e))?;
     for t in &mesh.triangles {
         writeln!(w, "{},{},{}", t[0], t[1], t[2]).map_err(|e| io(&tri_path, e))?;
@@ -258,7 +593,11 @@ fn export(field_path: &Path, out: &Path) -> Result<(), CliError> {
 fn query(field_path: &Path, x: f64, y: f64) -> Result<(), CliError> {
     let field = Field::load(field_path).map_err(CliError::input)?;
     match field.query([x, y]) {
-        FieldQuery::Inside { value, grad_value, policy } => println!(
+        FieldQuery::Inside {
+            value,
+            grad_value,
+            policy,
+        } => println!(
             "V {value:.6} grad_V {:.6} {:.6} u {:.6} {:.6}",
             grad_value[0], grad_value[1], policy[0], policy[1]
         ),

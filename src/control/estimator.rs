@@ -5,6 +5,8 @@
 //!
 //! Also judges each frame: non-finite poses and jumps beyond physical limits are refused.
 
+use std::collections::VecDeque;
+
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -58,7 +60,11 @@ struct Axis {
 
 impl Axis {
     fn new(p: f64, sigma_p: f64) -> Self {
-        Self { p, v: 0.0, cov: [[sigma_p * sigma_p, 0.0], [0.0, 0.25]] }
+        Self {
+            p,
+            v: 0.0,
+            cov: [[sigma_p * sigma_p, 0.0], [0.0, 0.25]],
+        }
     }
 
     fn predicted(&self, dt: f64, u: f64, q: f64) -> Self {
@@ -69,7 +75,11 @@ impl Axis {
         let p00 = a + 2.0 * dt * b + dt * dt * d + q * dt.powi(3) / 3.0;
         let p01 = b + dt * d + q * dt * dt / 2.0;
         let p11 = d + q * dt;
-        Self { p, v, cov: [[p00, p01], [p01, p11]] }
+        Self {
+            p,
+            v,
+            cov: [[p00, p01], [p01, p11]],
+        }
     }
 
     fn update(&mut self, z: f64, r: f64) {
@@ -79,7 +89,10 @@ impl Axis {
         let innovation = z - self.p;
         self.p += k0 * innovation;
         self.v += k1 * innovation;
-        self.cov = [[(1.0 - k0) * a, (1.0 - k0) * b], [(1.0 - k0) * b, d - k1 * b]];
+        self.cov = [
+            [(1.0 - k0) * a, (1.0 - k0) * b],
+            [(1.0 - k0) * b, d - k1 * b],
+        ];
     }
 }
 
@@ -93,9 +106,12 @@ pub struct Estimator {
     axes: Option<[Axis; 3]>,
     t_frame_s: f64,
     attitude: UnitQuaternion<f64>,
-    accel_input_m_s2: Vector3<f64>,
-    body_rates_rad_s: Vector3<f64>,
+    /// Commanded inputs since the last frame: (from time, acceleration, body rates).
+    inputs: VecDeque<(f64, Vector3<f64>, Vector3<f64>)>,
 }
+
+/// Most inputs kept between frames (a minute at 100 Hz; older ones are merged).
+const MAX_INPUTS: usize = 6000;
 
 impl Estimator {
     /// A filter that starts on its first frame.
@@ -107,8 +123,7 @@ impl Estimator {
             axes: None,
             t_frame_s: f64::NEG_INFINITY,
             attitude: UnitQuaternion::identity(),
-            accel_input_m_s2: Vector3::zeros(),
-            body_rates_rad_s: Vector3::zeros(),
+            inputs: VecDeque::new(),
         }
     }
 
@@ -122,17 +137,73 @@ impl Estimator {
         self.axes.is_some()
     }
 
-    /// Sets the acceleration (world, gravity removed) and body rates the vehicle is being
-    /// commanded; the prediction integrates them.
-    pub fn set_input(&mut self, accel_m_s2: [f64; 3], body_rates_rad_s: [f64; 3]) {
-        self.accel_input_m_s2 = Vector3::from(accel_m_s2);
-        self.body_rates_rad_s = Vector3::from(body_rates_rad_s);
+    /// Records the acceleration (world, gravity removed) and body rates commanded from
+    /// `t_s` on; predictions integrate this input history piecewise.
+    pub fn set_input(&mut self, t_s: f64, accel_m_s2: [f64; 3], body_rates_rad_s: [f64; 3]) {
+        if self.inputs.back().is_some_and(|(t, ..)| *t > t_s) {
+            return;
+        }
+        self.inputs.push_back((
+            t_s,
+            Vector3::from(accel_m_s2),
+            Vector3::from(body_rates_rad_s),
+        ));
+        if self.inputs.len() > MAX_INPUTS {
+            self.inputs.pop_front();
+        }
+    }
+
+    /// Propagates `axes` and `attitude` from `from_s` to `to_s` through the input history.
+    fn propagate(
+        &self,
+        axes: &mut [Axis; 3],
+        attitude: &mut UnitQuaternion<f64>,
+        from_s: f64,
+        to_s: f64,
+    ) {
+        let qn = self.config.accel_noise_m_s2.powi(2);
+        let mut t = from_s;
+        let n = self.inputs.len();
+        for k in 0..=n {
+            let (start, accel, rates) = match k {
+                0 => (f64::NEG_INFINITY, Vector3::zeros(), Vector3::zeros()),
+                _ => self.inputs[k - 1],
+            };
+            let end = if k < n {
+                self.inputs[k].0
+            } else {
+                f64::INFINITY
+            };
+            let (a, b) = (t.max(start), to_s.min(end));
+            if b > a {
+                let dt = b - a;
+                for (i, axis) in axes.iter_mut().enumerate() {
+                    *axis = axis.predicted(dt, accel[i], qn);
+                }
+                *attitude *= UnitQuaternion::from_scaled_axis(rates * dt);
+                t = b;
+            }
+            if t >= to_s {
+                break;
+            }
+        }
+    }
+
+    /// Drops inputs that ended before `t_s`.
+    fn forget_inputs_before(&mut self, t_s: f64) {
+        while self.inputs.len() >= 2 && self.inputs[1].0 <= t_s {
+            self.inputs.pop_front();
+        }
     }
 
     /// Feeds one frame. Refused frames leave the filter untouched.
     pub fn add_frame(&mut self, pose: &MocapPose) -> Result<(), PoseRejection> {
         let t = pose.t_valid_s - self.config.assumed_latency_s;
-        let finite = pose.position_m.iter().chain(pose.quat_xyzw.iter()).all(|x| x.is_finite())
+        let finite = pose
+            .position_m
+            .iter()
+            .chain(pose.quat_xyzw.iter())
+            .all(|x| x.is_finite())
             && t.is_finite();
         if !finite {
             return Err(PoseRejection::NotFinite);
@@ -144,22 +215,20 @@ impl Estimator {
         }
         let sigma = self.config.position_noise_m;
         let r = sigma * sigma;
-        let qn = self.config.accel_noise_m_s2.powi(2);
         let attitude = UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2]));
-        match self.axes.as_mut() {
+        match self.axes {
             None => {
                 self.axes = Some(pose.position_m.map(|p| Axis::new(p, sigma)));
             }
-            Some(axes) => {
+            Some(mut axes) => {
                 if t <= self.t_frame_s {
                     return Err(PoseRejection::OutOfOrder);
                 }
                 let dt = t - self.t_frame_s;
-                let predicted: Vec<Axis> = (0..3)
-                    .map(|i| axes[i].predicted(dt, self.accel_input_m_s2[i], qn))
-                    .collect();
+                let mut scratch = self.attitude;
+                self.propagate(&mut axes, &mut scratch, self.t_frame_s, t);
                 let jump_m = (0..3)
-                    .map(|i| (pose.position_m[i] - predicted[i].p).powi(2))
+                    .map(|i| (pose.position_m[i] - axes[i].p).powi(2))
                     .sum::<f64>()
                     .sqrt();
                 let allowed_m = self.max_speed_m_s * dt + self.jump_slack_m;
@@ -167,32 +236,31 @@ impl Estimator {
                     return Err(PoseRejection::Jump { jump_m, allowed_m });
                 }
                 for (i, axis) in axes.iter_mut().enumerate() {
-                    *axis = predicted[i];
                     axis.update(pose.position_m[i], r);
                 }
+                self.axes = Some(axes);
             }
         }
         self.t_frame_s = t;
         self.attitude = attitude;
+        self.forget_inputs_before(t);
         Ok(())
     }
 
     /// The estimate predicted to `t_s` with the commanded input; `None` before any frame.
     pub fn estimate_at(&self, t_s: f64) -> Option<StateEstimate> {
-        let axes = self.axes.as_ref()?;
-        let dt = (t_s - self.t_frame_s).max(0.0);
-        let qn = self.config.accel_noise_m_s2.powi(2);
-        let a = axes.map(|_| 0.0);
-        let mut position_m = a;
-        let mut velocity_m_s = a;
-        for i in 0..3 {
-            let p = axes[i].predicted(dt, self.accel_input_m_s2[i], qn);
-            position_m[i] = p.p;
-            velocity_m_s[i] = p.v;
-        }
-        let attitude = self.attitude * UnitQuaternion::from_scaled_axis(self.body_rates_rad_s * dt);
+        let mut axes = self.axes?;
+        let mut attitude = self.attitude;
+        self.propagate(&mut axes, &mut attitude, self.t_frame_s, t_s);
+        let position_m = axes.map(|a| a.p);
+        let velocity_m_s = axes.map(|a| a.v);
         let q = attitude.quaternion();
-        Some(StateEstimate { t_s, position_m, velocity_m_s, quat_xyzw: [q.i, q.j, q.k, q.w] })
+        Some(StateEstimate {
+            t_s,
+            position_m,
+            velocity_m_s,
+            quat_xyzw: [q.i, q.j, q.k, q.w],
+        })
     }
 }
 
@@ -203,7 +271,12 @@ mod tests {
     use rand_distr::{Distribution, Normal};
 
     fn pose(t: f64, p: [f64; 3]) -> MocapPose {
-        MocapPose { t_valid_s: t, frame_number: 0, position_m: p, quat_xyzw: [0.0, 0.0, 0.0, 1.0] }
+        MocapPose {
+            t_valid_s: t,
+            frame_number: 0,
+            position_m: p,
+            quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+        }
     }
 
     #[test]
@@ -216,11 +289,16 @@ mod tests {
         let (mut sum_sq, mut count) = (0.0_f64, 0.0_f64);
         for k in 0..360 {
             let t = k as f64 / 120.0;
-            let p = [v[0] * t + noise.sample(&mut rng), v[1] * t + noise.sample(&mut rng), 1.0];
+            let p = [
+                v[0] * t + noise.sample(&mut rng),
+                v[1] * t + noise.sample(&mut rng),
+                1.0,
+            ];
             est.add_frame(&pose(t, p)).expect("frame accepted");
             if k > 120 {
                 let e = est.estimate_at(t + 0.01).expect("initialized");
-                let dv = ((e.velocity_m_s[0] - v[0]).powi(2) + (e.velocity_m_s[1] - v[1]).powi(2)).sqrt();
+                let dv = ((e.velocity_m_s[0] - v[0]).powi(2) + (e.velocity_m_s[1] - v[1]).powi(2))
+                    .sqrt();
                 sum_sq += dv * dv;
                 count += 1.0;
                 // Latency compensation: position predicted 10 ms ahead.
@@ -235,11 +313,18 @@ mod tests {
     fn refuses_jumps_and_nan() {
         let mut est = Estimator::new(EstimatorConfig::default(), &FailsafeConfig::default());
         est.add_frame(&pose(0.0, [0.0, 0.0, 1.0])).expect("first");
-        est.add_frame(&pose(0.01, [0.001, 0.0, 1.0])).expect("small step");
+        est.add_frame(&pose(0.01, [0.001, 0.0, 1.0]))
+            .expect("small step");
         let jump = est.add_frame(&pose(0.02, [0.5, 0.0, 1.0]));
         assert!(matches!(jump, Err(PoseRejection::Jump { .. })), "{jump:?}");
-        assert_eq!(est.add_frame(&pose(0.03, [f64::NAN, 0.0, 1.0])), Err(PoseRejection::NotFinite));
-        assert_eq!(est.add_frame(&pose(0.005, [0.0, 0.0, 1.0])), Err(PoseRejection::OutOfOrder));
+        assert_eq!(
+            est.add_frame(&pose(0.03, [f64::NAN, 0.0, 1.0])),
+            Err(PoseRejection::NotFinite)
+        );
+        assert_eq!(
+            est.add_frame(&pose(0.005, [0.0, 0.0, 1.0])),
+            Err(PoseRejection::OutOfOrder)
+        );
         // A long gap allows a proportionally longer move.
         assert!(est.add_frame(&pose(1.0, [1.0, 0.0, 1.0])).is_ok());
     }
@@ -248,11 +333,16 @@ mod tests {
     fn dead_reckons_with_the_commanded_acceleration() {
         let mut est = Estimator::new(EstimatorConfig::default(), &FailsafeConfig::default());
         est.add_frame(&pose(0.0, [0.0, 0.0, 1.0])).expect("first");
-        est.set_input([1.0, 0.0, 0.0], [0.0, 0.0, 0.5]);
+        est.set_input(0.0, [1.0, 0.0, 0.0], [0.0, 0.0, 0.5]);
+        est.set_input(0.2, [-5.0, 0.0, 0.0], [0.0, 0.0, 0.0]);
         let e = est.estimate_at(0.2).expect("initialized");
         assert!((e.position_m[0] - 0.02).abs() < 1e-12);
         assert!((e.velocity_m_s[0] - 0.2).abs() < 1e-12);
         let yaw = e.world_from_body().euler_angles().2;
         assert!((yaw - 0.1).abs() < 1e-12);
+        // Piecewise: the later input acts only after it was commanded.
+        let e = est.estimate_at(0.3).expect("initialized");
+        assert!((e.velocity_m_s[0] - (0.2 - 0.5)).abs() < 1e-12);
+        assert!((e.position_m[0] - (0.02 + 0.2 * 0.1 - 0.5 * 5.0 * 0.01)).abs() < 1e-12);
     }
 }

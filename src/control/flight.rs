@@ -14,7 +14,9 @@ use serde::{Deserialize, Serialize};
 use super::config::ControlConfig;
 use super::controller::{ControlOutput, Controller};
 use super::estimator::{Estimator, PoseRejection, StateEstimate};
-use super::reference::{min_jerk, min_jerk_duration, Reactive, RefPoint, ReferenceMode, Trajectory};
+use super::reference::{
+    min_jerk, min_jerk_duration, Reactive, RefPoint, ReferenceMode, Trajectory,
+};
 use super::ControlError;
 use crate::field::{FieldQuery, NavigationField};
 use crate::link::crtp::Setpoint;
@@ -26,6 +28,13 @@ use crate::scene::{ClearanceMap, Goal, Point2};
 const RADIO_LOST_WAIT_S: f64 = 2.5;
 /// Extra time a landing may take beyond its reference before the motors are cut, s.
 const LANDING_GRACE_S: f64 = 2.0;
+/// A landing in place on dead reckoning aims this far below the floor, m.
+const BLIND_LANDING_OVERSHOOT_M: f64 = 0.3;
+/// Steady descent speed of a landing in place, m/s (well below the 1 m/s at which
+/// touching the floor damages a Crazyflie).
+const BLIND_DESCENT_M_S: f64 = 0.25;
+/// Time to reach the steady descent speed, s.
+const DESCENT_RAMP_S: f64 = 0.5;
 /// Shortest take-off or landing move, s.
 const MIN_VERTICAL_MOVE_S: f64 = 1.0;
 
@@ -148,10 +157,16 @@ impl std::fmt::Display for FailsafeReason {
                 write!(f, "radio silent {silent_s:.3} s: firmware watchdog")
             }
             Self::LeftFreeSpace { distance_m } => {
-                write!(f, "left the planned free space by {distance_m:.3} m: brake and hover")
+                write!(
+                    f,
+                    "left the planned free space by {distance_m:.3} m: brake and hover"
+                )
             }
             Self::ClearanceLow { clearance_m } => {
-                write!(f, "clearance {clearance_m:.3} m below the margin: brake and hover")
+                write!(
+                    f,
+                    "clearance {clearance_m:.3} m below the margin: brake and hover"
+                )
             }
             Self::CriticalPoint => write!(f, "policy vanishes (critical point): brake and hover"),
             Self::ReferenceFailed { message } => write!(f, "reference failed ({message}): land"),
@@ -241,7 +256,9 @@ pub struct TickOutput {
     pub events: Vec<FlightEvent>,
 }
 
-/// A vertical move (take-off or landing) above a fixed point.
+/// A vertical move (take-off or landing) above a fixed point: minimum-jerk between two
+/// heights, or (`descent_m_s`) a steady descent that never slows, for landing on a
+/// dead-reckoned estimate that cannot tell where the floor is.
 #[derive(Debug, Clone, Copy)]
 struct VerticalMove {
     xy: Point2,
@@ -249,15 +266,50 @@ struct VerticalMove {
     z1: f64,
     t0_s: f64,
     duration_s: f64,
+    descent_m_s: Option<f64>,
 }
 
 impl VerticalMove {
     fn new(xy: Point2, z0: f64, z1: f64, t0_s: f64, speed: f64) -> Self {
         let duration_s = min_jerk_duration(z1 - z0, speed, MIN_VERTICAL_MOVE_S);
-        Self { xy, z0, z1, t0_s, duration_s }
+        Self {
+            xy,
+            z0,
+            z1,
+            t0_s,
+            duration_s,
+            descent_m_s: None,
+        }
+    }
+
+    fn steady_descent(xy: Point2, z0: f64, z1: f64, t0_s: f64, speed: f64) -> Self {
+        let duration_s = 0.5 * DESCENT_RAMP_S + (z0 - z1).max(0.0) / speed;
+        Self {
+            xy,
+            z0,
+            z1,
+            t0_s,
+            duration_s,
+            descent_m_s: Some(speed),
+        }
     }
 
     fn sample(&self, t_s: f64) -> RefPoint {
+        if let Some(speed) = self.descent_m_s {
+            let t = (t_s - self.t0_s).max(0.0);
+            let (z, vz, az) = if t < DESCENT_RAMP_S {
+                let a = speed / DESCENT_RAMP_S;
+                (self.z0 - 0.5 * a * t * t, -a * t, -a)
+            } else {
+                (self.z0 - speed * (t - 0.5 * DESCENT_RAMP_S), -speed, 0.0)
+            };
+            return RefPoint {
+                position_m: [self.xy[0], self.xy[1], z],
+                velocity_m_s: [0.0, 0.0, vz],
+                accel_m_s2: [0.0, 0.0, az],
+                jerk_m_s3: [0.0; 3],
+            };
+        }
         let [z, vz, az, jz] = min_jerk(self.z0, self.z1, self.duration_s, t_s - self.t0_s);
         RefPoint {
             position_m: [self.xy[0], self.xy[1], z],
@@ -297,10 +349,14 @@ impl Pilot {
     /// A pilot for `mission` with a validated `config`.
     pub fn new(config: ControlConfig, mission: Mission) -> Result<Self, ControlError> {
         config.validate()?;
-        let finite = [mission.height_m, mission.max_speed_m_s, mission.robot_radius_m]
-            .iter()
-            .chain(mission.goal.position.iter())
-            .all(|v| v.is_finite());
+        let finite = [
+            mission.height_m,
+            mission.max_speed_m_s,
+            mission.robot_radius_m,
+        ]
+        .iter()
+        .chain(mission.goal.position.iter())
+        .all(|v| v.is_finite());
         if !finite || mission.height_m <= 0.0 || mission.max_speed_m_s <= 0.0 {
             return Err(ControlError::Config(
                 "mission: height and max speed must be finite and > 0".into(),
@@ -351,8 +407,19 @@ impl Pilot {
         self.estimator.estimate_at(t_s)
     }
 
-    fn transition(&mut self, now: f64, to: FlightPhase, cause: EventCause, events: &mut Vec<FlightEvent>) {
-        events.push(FlightEvent { t_s: now, from: self.phase, to, cause });
+    fn transition(
+        &mut self,
+        now: f64,
+        to: FlightPhase,
+        cause: EventCause,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        events.push(FlightEvent {
+            t_s: now,
+            from: self.phase,
+            to,
+            cause,
+        });
         self.phase = to;
         self.phase_since_s = now;
     }
@@ -366,7 +433,9 @@ impl Pilot {
     ) -> TickOutput {
         let now = input.now_s;
         let nominal_dt = 1.0 / self.config.phases.control_rate_hz;
-        let dt = self.last_tick_s.map_or(nominal_dt, |t| (now - t).clamp(0.0, 0.1));
+        let dt = self
+            .last_tick_s
+            .map_or(nominal_dt, |t| (now - t).clamp(0.0, 0.1));
         self.last_tick_s = Some(now);
         let mut events = Vec::new();
         let mut poses_used = Vec::new();
@@ -381,7 +450,9 @@ impl Pilot {
                     poses_rejected.push((*pose, reason));
                     let failsafe = match reason {
                         PoseRejection::NotFinite => Some(FailsafeReason::PoseNotFinite),
-                        PoseRejection::Jump { jump_m, .. } => Some(FailsafeReason::PoseJump { jump_m }),
+                        PoseRejection::Jump { jump_m, .. } => {
+                            Some(FailsafeReason::PoseJump { jump_m })
+                        }
                         PoseRejection::OutOfOrder => None,
                     };
                     if let (Some(reason), true) = (failsafe, self.phase.is_airborne()) {
@@ -391,7 +462,10 @@ impl Pilot {
                 }
             }
         }
-        let age_s = self.estimator.is_initialized().then(|| now - self.estimator.last_frame_s());
+        let age_s = self
+            .estimator
+            .is_initialized()
+            .then(|| now - self.estimator.last_frame_s());
         let staleness = Staleness::of_age(
             age_s,
             self.config.failsafe.mocap_hold_after_s,
@@ -413,7 +487,8 @@ impl Pilot {
             .as_ref()
             .and_then(|e| self.reference(now, dt, e, field, room, &mut events));
         let dead_reckoning = !(self.mocap_trusted && staleness == Staleness::Fresh);
-        let (setpoint, control) = self.command(estimate.as_ref(), reference.as_ref(), dt, dead_reckoning);
+        let (setpoint, control) =
+            self.command(estimate.as_ref(), reference.as_ref(), dt, dead_reckoning);
         TickOutput {
             setpoint,
             phase: self.phase,
@@ -429,18 +504,28 @@ impl Pilot {
         }
     }
 
-    fn start_landing_in_place(&mut self, now: f64, cause: EventCause, events: &mut Vec<FlightEvent>) {
-        if matches!(self.phase, FlightPhase::LandingInPlace | FlightPhase::Done | FlightPhase::RadioLost) {
+    fn start_landing_in_place(
+        &mut self,
+        now: f64,
+        cause: EventCause,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        if matches!(
+            self.phase,
+            FlightPhase::LandingInPlace | FlightPhase::Done | FlightPhase::RadioLost
+        ) {
             return;
         }
         let e = self.estimator.estimate_at(now);
         let p = e.map_or([0.0, 0.0, 0.0], |e| e.position_m);
-        self.vertical = Some(VerticalMove::new(
+        // Dead reckoning drifts: aim below the floor so the descent goes on until the
+        // floor stops it, and cut only when even that target is reached or time is up.
+        self.vertical = Some(VerticalMove::steady_descent(
             [p[0], p[1]],
             p[2],
-            0.0,
+            -BLIND_LANDING_OVERSHOOT_M,
             now,
-            self.config.reference.vertical_speed_m_s,
+            BLIND_DESCENT_M_S,
         ));
         self.transition(now, FlightPhase::LandingInPlace, cause, events);
     }
@@ -448,7 +533,10 @@ impl Pilot {
     fn start_landing(&mut self, now: f64, cause: EventCause, events: &mut Vec<FlightEvent>) {
         if matches!(
             self.phase,
-            FlightPhase::Landing | FlightPhase::LandingInPlace | FlightPhase::Done | FlightPhase::RadioLost
+            FlightPhase::Landing
+                | FlightPhase::LandingInPlace
+                | FlightPhase::Done
+                | FlightPhase::RadioLost
         ) {
             return;
         }
@@ -456,18 +544,35 @@ impl Pilot {
             self.transition(now, FlightPhase::Done, cause, events);
             return;
         }
-        let p = self.estimator.estimate_at(now).map_or(self.hold_point, |e| e.position_m);
-        let xy = if matches!(self.phase, FlightPhase::HoveringAtGoal | FlightPhase::Braking) {
+        let p = self
+            .estimator
+            .estimate_at(now)
+            .map_or(self.hold_point, |e| e.position_m);
+        let xy = if matches!(
+            self.phase,
+            FlightPhase::HoveringAtGoal | FlightPhase::Braking
+        ) {
             [self.hold_point[0], self.hold_point[1]]
         } else {
             [p[0], p[1]]
         };
-        self.vertical =
-            Some(VerticalMove::new(xy, p[2], 0.0, now, self.config.reference.vertical_speed_m_s));
+        self.vertical = Some(VerticalMove::new(
+            xy,
+            p[2],
+            0.0,
+            now,
+            self.config.reference.vertical_speed_m_s,
+        ));
         self.transition(now, FlightPhase::Landing, cause, events);
     }
 
-    fn start_hover(&mut self, now: f64, to: FlightPhase, cause: EventCause, events: &mut Vec<FlightEvent>) {
+    fn start_hover(
+        &mut self,
+        now: f64,
+        to: FlightPhase,
+        cause: EventCause,
+        events: &mut Vec<FlightEvent>,
+    ) {
         if let Some(e) = self.estimator.estimate_at(now) {
             self.hold_point = e.position_m;
         }
@@ -557,7 +662,11 @@ impl Pilot {
         }
         if let Some(t0) = self.takeoff_s {
             if now - t0 > self.config.phases.max_flight_s {
-                self.start_landing(now, EventCause::Failsafe(FailsafeReason::FlightTimeout), events);
+                self.start_landing(
+                    now,
+                    EventCause::Failsafe(FailsafeReason::FlightTimeout),
+                    events,
+                );
             }
         }
         self.sequence(now, staleness, estimate, events);
@@ -594,7 +703,9 @@ impl Pilot {
                 self.transition(now, FlightPhase::TakingOff, EventCause::Sequence, events);
             }
             FlightPhase::TakingOff if self.vertical.is_some_and(|v| v.finished(now)) => {
-                self.hold_point = self.vertical.map_or(self.hold_point, |v| v.sample(now).position_m);
+                self.hold_point = self
+                    .vertical
+                    .map_or(self.hold_point, |v| v.sample(now).position_m);
                 self.transition(now, FlightPhase::Settling, EventCause::Sequence, events);
             }
             FlightPhase::Settling if in_phase >= p.settle_s => {
@@ -611,8 +722,14 @@ impl Pilot {
             }
             FlightPhase::Landing | FlightPhase::LandingInPlace => {
                 let Some(v) = self.vertical else { return };
-                let low = estimate.is_some_and(|e| e.position_m[2] <= p.touchdown_height_m);
-                let late = now > v.t0_s + v.duration_s + LANDING_GRACE_S;
+                let touchdown = if self.phase == FlightPhase::LandingInPlace {
+                    p.touchdown_height_m - BLIND_LANDING_OVERSHOOT_M
+                } else {
+                    p.touchdown_height_m
+                };
+                let low = estimate.is_some_and(|e| e.position_m[2] <= touchdown);
+                let late = now > v.t0_s + v.duration_s + LANDING_GRACE_S
+                    || (v.descent_m_s.is_some() && v.finished(now));
                 if (low && now >= v.t0_s + 0.5 * v.duration_s) || late {
                     self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
                 }
@@ -633,7 +750,10 @@ impl Pilot {
         clearance_m: Option<f64>,
         events: &mut Vec<FlightEvent>,
     ) {
-        if !matches!(self.phase, FlightPhase::Following | FlightPhase::HoveringAtGoal) {
+        if !matches!(
+            self.phase,
+            FlightPhase::Following | FlightPhase::HoveringAtGoal
+        ) {
             return;
         }
         let _ = estimate;
@@ -647,7 +767,12 @@ impl Pilot {
             _ => None,
         };
         if let Some(reason) = reason {
-            self.start_hover(now, FlightPhase::Braking, EventCause::Failsafe(reason), events);
+            self.start_hover(
+                now,
+                FlightPhase::Braking,
+                EventCause::Failsafe(reason),
+                events,
+            );
         }
     }
 
@@ -663,13 +788,17 @@ impl Pilot {
     ) -> Option<RefPoint> {
         let goal = self.mission.goal.position;
         match self.phase {
-            FlightPhase::WaitingForMocap | FlightPhase::Unlocking | FlightPhase::Done | FlightPhase::RadioLost => None,
+            FlightPhase::WaitingForMocap
+            | FlightPhase::Unlocking
+            | FlightPhase::Done
+            | FlightPhase::RadioLost => None,
             FlightPhase::TakingOff | FlightPhase::Landing | FlightPhase::LandingInPlace => {
                 self.vertical.map(|v| v.sample(now))
             }
-            FlightPhase::Settling | FlightPhase::Holding | FlightPhase::Braking | FlightPhase::HoveringAtGoal => {
-                Some(RefPoint::hover(self.hold_point))
-            }
+            FlightPhase::Settling
+            | FlightPhase::Holding
+            | FlightPhase::Braking
+            | FlightPhase::HoveringAtGoal => Some(RefPoint::hover(self.hold_point)),
             FlightPhase::Following => {
                 let xy = [estimate.position_m[0], estimate.position_m[1]];
                 let result = match self.mission.mode {
@@ -677,8 +806,9 @@ impl Pilot {
                     ReferenceMode::Reactive => {
                         let (h, v) = (self.mission.height_m, self.mission.max_speed_m_s);
                         let tol = self.config.failsafe.outside_tolerance_m;
-                        let reactive =
-                            self.reactive.get_or_insert_with(|| Reactive::new(goal, h, v, tol));
+                        let reactive = self
+                            .reactive
+                            .get_or_insert_with(|| Reactive::new(goal, h, v, tol));
                         let v = [estimate.velocity_m_s[0], estimate.velocity_m_s[1]];
                         reactive.sample(field, xy, v, dt, &self.config.reference)
                     }
@@ -697,7 +827,12 @@ impl Pilot {
                         };
                         if arrived {
                             self.hold_point = [goal[0], goal[1], self.mission.height_m];
-                            self.transition(now, FlightPhase::HoveringAtGoal, EventCause::Sequence, events);
+                            self.transition(
+                                now,
+                                FlightPhase::HoveringAtGoal,
+                                EventCause::Sequence,
+                                events,
+                            );
                         }
                         Some(r)
                     }
@@ -707,9 +842,16 @@ impl Pilot {
                                 FailsafeReason::LeftFreeSpace { distance_m }
                             }
                             ControlError::CriticalPoint { .. } => FailsafeReason::CriticalPoint,
-                            other => FailsafeReason::ReferenceFailed { message: other.to_string() },
+                            other => FailsafeReason::ReferenceFailed {
+                                message: other.to_string(),
+                            },
                         };
-                        self.start_hover(now, FlightPhase::Braking, EventCause::Failsafe(reason), events);
+                        self.start_hover(
+                            now,
+                            FlightPhase::Braking,
+                            EventCause::Failsafe(reason),
+                            events,
+                        );
                         Some(RefPoint::hover(self.hold_point))
                     }
                 }
@@ -738,7 +880,17 @@ impl Pilot {
             self.trajectory_t0_s = now;
         }
         let t0 = self.trajectory_t0_s;
-        Ok(self.trajectory.as_ref().map_or(RefPoint::hover(self.hold_point), |t| t.sample(now - t0)))
+        Ok(self
+            .trajectory
+            .as_ref()
+            .map_or(RefPoint::hover(self.hold_point), |t| t.sample(now - t0)))
+    }
+
+    /// Drag deceleration at the estimated velocity (world frame, m/s²).
+    fn drag(&self, e: &StateEstimate) -> nalgebra::Vector3<f64> {
+        let k = self.config.estimator.drag_per_s;
+        let v = e.velocity_m_s;
+        nalgebra::Vector3::new(k[0] * v[0], k[1] * v[1], k[2] * v[2])
     }
 
     /// The setpoint for this tick.
@@ -767,8 +919,12 @@ impl Pilot {
             // axis follows a_cmd, so the whole of |a_cmd| is produced.
             let a = nalgebra::Vector3::from(out.accel_cmd_m_s2);
             let thrust_n = (c.mass_kg * a.norm()).clamp(c.min_thrust_n, c.max_thrust_n);
-            let accel = a * (thrust_n / (c.mass_kg * a.norm())) - nalgebra::Vector3::new(0.0, 0.0, g);
-            self.estimator.set_input([accel.x, accel.y, accel.z], [0.0; 3]);
+            // The integrator makes up for a real deficit (mass, thrust map): it is not
+            // acceleration the vehicle gets.
+            let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
+            let accel = a * (thrust_n / (c.mass_kg * a.norm())) - deficit - self.drag(e);
+            self.estimator
+                .set_input(e.t_s, [accel.x, accel.y, accel.z], [0.0; 3]);
             let [roll, pitch, _] = out.attitude_rpy_rad;
             let setpoint = Setpoint::AttitudeThrust {
                 roll_deg: roll.to_degrees() as f32,
@@ -780,10 +936,15 @@ impl Pilot {
             (setpoint, Some(ControlOutput { thrust_n, ..out }))
         } else {
             let b3 = e.world_from_body() * nalgebra::Vector3::z();
-            let accel = b3 * (out.thrust_n / c.mass_kg) - nalgebra::Vector3::new(0.0, 0.0, g);
-            self.estimator.set_input([accel.x, accel.y, accel.z], out.body_rates_rad_s);
+            let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
+            let accel = b3 * (out.thrust_n / c.mass_kg) - deficit - self.drag(e);
+            self.estimator
+                .set_input(e.t_s, [accel.x, accel.y, accel.z], out.body_rates_rad_s);
             let thrust = self.controller.thrust_command(out.thrust_n);
-            (Setpoint::rate_thrust_from_body_rates(out.body_rates_rad_s, thrust), Some(out))
+            (
+                Setpoint::rate_thrust_from_body_rates(out.body_rates_rad_s, thrust),
+                Some(out),
+            )
         }
     }
 }
