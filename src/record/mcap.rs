@@ -1018,12 +1018,18 @@ mod tests {
             flush_period_s: 2.0,
             ..RecorderOptions::default()
         };
-        assert!(bad.validate().expect_err("refused").contains("flush_period_s"));
+        assert!(bad
+            .validate()
+            .expect_err("refused")
+            .contains("flush_period_s"));
         let bad = RecorderOptions {
             queue_capacity: 0,
             ..RecorderOptions::default()
         };
-        assert!(bad.validate().expect_err("refused").contains("queue_capacity"));
+        assert!(bad
+            .validate()
+            .expect_err("refused")
+            .contains("queue_capacity"));
         assert!(RecorderOptions::default().validate().is_ok());
     }
 }
