@@ -19,6 +19,7 @@ pub mod mocap;
 pub mod model;
 pub mod plan;
 pub mod plot;
+pub mod record;
 pub mod scene;
 pub mod sim;
 pub mod solve;
