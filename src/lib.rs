@@ -8,6 +8,8 @@
 pub mod eigen;
 pub mod fem;
 pub mod field;
+pub mod grid;
 pub mod mesh;
 pub mod scene;
 pub mod solve;
+pub mod targets;
