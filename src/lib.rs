@@ -9,6 +9,7 @@ pub mod eigen;
 pub mod fem;
 pub mod field;
 pub mod grid;
+pub mod learn;
 pub mod mesh;
 pub mod scene;
 pub mod solve;

@@ -1,0 +1,242 @@
+//! Datasets on disk: the [`Manifest`] and the [`Sample`] files, and reading them back.
+//!
+//! Takes a dataset directory; hands on a [`Dataset`] (manifest + samples) to training and
+//! evaluation. A directory holds `manifest.json` ([`Manifest`]) and one file per sample,
+//! `sample-NNNNN.postcard` (a postcard-encoded [`Sample`]: mesh, goal, feature names and
+//! row-major features, target V*). `generate` builds them.
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use super::LearnError;
+use crate::mesh::Mesh;
+use crate::scene::Goal;
+use crate::targets::Objective;
+
+/// The value of [`Manifest::format`] this build reads and writes.
+pub const DATASET_FORMAT: &str = "groundstation-dataset/1";
+
+/// A geometry family.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Family {
+    /// One circle and one rectangle in a 3 m flight arena (the physical experiment's).
+    Flight,
+    /// Square obstacles.
+    Square,
+    /// Disk obstacles.
+    Disk,
+    /// Grid mazes.
+    Maze,
+}
+
+impl std::fmt::Display for Family {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Flight => "flight",
+            Self::Square => "square",
+            Self::Disk => "disk",
+            Self::Maze => "maze",
+        })
+    }
+}
+
+/// Which part of a family.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    /// In-distribution training geometries.
+    Train,
+    /// In-distribution held-out geometries (another seed).
+    Test,
+    /// Out-of-distribution held-out geometries.
+    Ood,
+}
+
+impl Split {
+    /// The default seed of the split, so that train and test never share geometries.
+    pub fn default_seed(self) -> u64 {
+        match self {
+            Self::Train => 1,
+            Self::Test => 2,
+            Self::Ood => 3,
+        }
+    }
+}
+
+impl std::fmt::Display for Split {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Train => "train",
+            Self::Test => "test",
+            Self::Ood => "ood",
+        })
+    }
+}
+
+/// `manifest.json` of a dataset directory.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// Always [`DATASET_FORMAT`].
+    pub format: String,
+    /// `<family>-<split>-<first 12 hex digits of the SHA-256 of the build options>`.
+    pub id: String,
+    /// Family.
+    pub family: Family,
+    /// Split.
+    pub split: Split,
+    /// Seed used.
+    pub seed: u64,
+    /// Geometries.
+    pub geometries: usize,
+    /// Goals per geometry.
+    pub goals_per_geometry: usize,
+    /// Samples (files).
+    pub samples: usize,
+    /// Target mesh edge, metres.
+    pub max_edge_m: f64,
+    /// Objective of the targets.
+    pub objective: Objective,
+    /// Feature options used (`features::FeatureOptions` as JSON).
+    pub features: serde_json::Value,
+    /// Feature column names.
+    pub feature_names: Vec<String>,
+    /// The sample files, in order.
+    pub files: Vec<String>,
+    /// Smallest, mean and largest node count.
+    pub nodes_min: usize,
+    /// Mean node count.
+    pub nodes_mean: f64,
+    /// Largest node count.
+    pub nodes_max: usize,
+    /// Seconds the build took.
+    pub build_seconds: f64,
+}
+
+/// One training or evaluation sample.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Sample {
+    /// Index of its geometry in the dataset (samples of one geometry share a mesh).
+    pub geometry: usize,
+    /// A label: `<family>-<split>-g<geometry>-goal<j>` or the scene name.
+    pub label: String,
+    /// The mesh of the configuration space.
+    pub mesh: Mesh,
+    /// The goal disk.
+    pub goal: Goal,
+    /// Feature column names.
+    pub feature_names: Vec<String>,
+    /// Features, row-major, one row per node.
+    pub features: Vec<f64>,
+    /// Target V* at each node.
+    pub target: Vec<f64>,
+}
+
+impl Sample {
+    /// Rows of the feature matrix (nodes).
+    pub fn rows(&self) -> usize {
+        self.mesh.node_count()
+    }
+}
+
+/// What [`build_dataset`] made (or found).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DatasetSummary {
+    /// The directory.
+    pub dir: PathBuf,
+    /// The manifest written (or found).
+    pub manifest: Manifest,
+    /// True when a matching dataset was already on disk and nothing was built.
+    pub cached: bool,
+}
+
+/// A dataset read from disk.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    /// Its directory.
+    pub dir: PathBuf,
+    /// Its manifest.
+    pub manifest: Manifest,
+    /// Its samples, in manifest order.
+    pub samples: Vec<Sample>,
+}
+
+impl Dataset {
+    /// Reads `dir/manifest.json` and every sample file it lists, checking each against it.
+    pub fn load(dir: &Path) -> Result<Self, LearnError> {
+        let manifest = read_manifest(dir)?;
+        let samples = manifest
+            .files
+            .par_iter()
+            .map(|f| read_sample(&dir.join(f), &manifest))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            manifest,
+            samples,
+        })
+    }
+
+    /// The feature column names every sample has.
+    pub fn feature_names(&self) -> &[String] {
+        &self.manifest.feature_names
+    }
+}
+
+pub(crate) fn read_manifest(dir: &Path) -> Result<Manifest, LearnError> {
+    let path = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&path).map_err(|source| LearnError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let bad = |reason: String| LearnError::BadDataset {
+        path: path.display().to_string(),
+        reason,
+    };
+    let manifest: Manifest = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    if manifest.format != DATASET_FORMAT {
+        return Err(bad(format!(
+            "format {:?}, this build reads {DATASET_FORMAT:?}",
+            manifest.format
+        )));
+    }
+    if manifest.files.len() != manifest.samples {
+        return Err(bad(format!(
+            "lists {} files for {} samples",
+            manifest.files.len(),
+            manifest.samples
+        )));
+    }
+    Ok(manifest)
+}
+
+pub(crate) fn read_sample(path: &Path, manifest: &Manifest) -> Result<Sample, LearnError> {
+    let bytes = std::fs::read(path).map_err(|source| LearnError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let bad = |reason: String| LearnError::BadDataset {
+        path: path.display().to_string(),
+        reason,
+    };
+    let sample: Sample = postcard::from_bytes(&bytes).map_err(|e| bad(e.to_string()))?;
+    let n = sample.rows();
+    if sample.feature_names != manifest.feature_names {
+        return Err(bad("feature names differ from the manifest's".into()));
+    }
+    if sample.features.len() != n * sample.feature_names.len() || sample.target.len() != n {
+        return Err(bad(format!(
+            "{} feature values and {} targets for {n} nodes",
+            sample.features.len(),
+            sample.target.len()
+        )));
+    }
+    Ok(sample)
+}
+

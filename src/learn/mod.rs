@@ -1,0 +1,149 @@
+//! Learning the coefficient model: datasets, the network Q_θ, training through the
+//! elliptic solve, and evaluation against targets.
+//!
+//! Takes scenes (generated families or scene files), the `features` of their meshes and
+//! the `targets` V*; hands on trained [`NeuralModel`] files (safetensors + JSON metadata)
+//! that implement `model::CoefficientModel`, and [`EvalReport`]s. The pipeline of one
+//! training sample is the planner's own: features → Q_θ → `(k, c)` → [`crate::solve`] →
+//! `V = −ln z`; its gradient comes back by one adjoint solve ([`gradient`]) and the
+//! network's autograd ([`network`]). Datasets live on disk as a directory with a
+//! `manifest.json` and one postcard file per sample ([`dataset`]).
+
+mod dataset;
+mod eval;
+// mod generate; // needs crate::features (branch fem)
+mod gradient;
+mod network;
+mod plot;
+mod train;
+
+pub use dataset::{Dataset, DatasetSummary, Family, Manifest, Sample, Split, DATASET_FORMAT};
+pub use eval::{evaluate_with, score_coefficients, EvalReport, SampleScore, Summary};
+pub use gradient::{sample_gradient, value_loss, SampleGradient};
+pub use network::{
+    CoefficientNet, ModelMetadata, NeuralModel, Normalisation, COEFFICIENT_FLOOR, HIDDEN_LAYERS,
+    HIDDEN_WIDTH, METADATA_KEY, MODEL_FORMAT,
+};
+pub use train::{
+    batch_loss_and_gradients, train, TrainOptions, TrainReport, DEFAULT_BATCH_SIZE,
+    DEFAULT_LEARNING_RATE, DEFAULT_STEPS,
+};
+
+use std::path::Path;
+
+use thiserror::Error;
+
+/// Errors from building datasets, training, loading models and evaluating. Each displays
+/// as one line.
+#[derive(Debug, Error)]
+pub enum LearnError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path.
+        path: String,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// A model file is damaged: bad safetensors header, missing or misshapen tensors,
+    /// unreadable metadata.
+    #[error("{path}: corrupted model file: {reason}")]
+    CorruptModel {
+        /// The path.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A readable safetensors file that is not a groundstation Neural-NF model.
+    #[error("{path}: not a groundstation Neural-NF model: {reason}")]
+    ForeignModel {
+        /// The path.
+        path: String,
+        /// Why not.
+        reason: String,
+    },
+    /// A dataset directory is missing pieces or does not match its manifest.
+    #[error("{path}: bad dataset: {reason}")]
+    BadDataset {
+        /// The directory or file.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A tensor operation failed (candle's message, on one line).
+    #[error("tensor operation failed: {0}")]
+    Tensor(String),
+    /// The feature matrix does not have the model's shape.
+    #[error("feature matrix of {len} values is not {rows} rows of {expected_cols} columns")]
+    FeatureShape {
+        /// Columns the model reads.
+        expected_cols: usize,
+        /// Rows given.
+        rows: usize,
+        /// Values given.
+        len: usize,
+    },
+    /// Features named differently from the model's inputs.
+    #[error("the model reads features [{model}] but was given [{given}]")]
+    FeatureNames {
+        /// The model's feature names.
+        model: String,
+        /// The names given.
+        given: String,
+    },
+    /// An array does not have one entry per node.
+    #[error("{what} has {got} entries, expected {expected}")]
+    Length {
+        /// Which array.
+        what: &'static str,
+        /// Its length.
+        got: usize,
+        /// The expected length.
+        expected: usize,
+    },
+    /// A sample with no usable loss (nothing trusted, or a zero target).
+    #[error("degenerate sample: {0}")]
+    DegenerateSample(String),
+    /// An option is out of range.
+    #[error("{key}: {reason}")]
+    Config {
+        /// The option.
+        key: &'static str,
+        /// Why it is rejected.
+        reason: String,
+    },
+    /// The elliptic solve failed.
+    #[error(transparent)]
+    Solve(#[from] crate::solve::SolveError),
+    /// A target could not be computed.
+    #[error(transparent)]
+    Target(#[from] crate::targets::TargetError),
+    /// Meshing failed.
+    #[error(transparent)]
+    Mesh(#[from] crate::mesh::MeshError),
+    /// A scene could not be loaded.
+    #[error(transparent)]
+    Scene(#[from] crate::scene::SceneError),
+    /// Features could not be computed.
+    #[error("features: {0}")]
+    Features(String),
+    /// A coefficient model failed.
+    #[error("model: {0}")]
+    Model(String),
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename, creating parent
+/// directories, so a reader never sees half a file.
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), LearnError> {
+    let io = |source| LearnError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io)?;
+    }
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    std::fs::write(&tmp, bytes).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
