@@ -55,7 +55,10 @@ fn saved_model_loads_back_with_the_same_coefficients_and_id() {
     assert_eq!(k0, k1);
     assert_eq!(c0, c1);
     let size = std::fs::metadata(&path).expect("stat").len();
-    assert!(size < 300_000, "a 4 x 128 MLP should be ~200 KB, file is {size} B");
+    assert!(
+        size < 300_000,
+        "a 4 x 128 MLP should be ~200 KB, file is {size} B"
+    );
 }
 
 fn load_error(path: &Path) -> String {

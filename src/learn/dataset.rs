@@ -239,4 +239,3 @@ pub(crate) fn read_sample(path: &Path, manifest: &Manifest) -> Result<Sample, Le
     }
     Ok(sample)
 }
-

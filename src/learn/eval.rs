@@ -9,10 +9,14 @@
 
 use rayon::prelude::*;
 
-use super::dataset::Sample;
+use super::dataset::{Dataset, Sample};
 use super::LearnError;
+use crate::features::{FeatureOptions, Features};
 use crate::fem::Variant;
+use crate::model::CoefficientModel;
+use crate::scene::Scene;
 use crate::solve::{GoalCondition, Solver};
+use crate::targets::Objective;
 use crate::targets::{policy_cosine_distance, relative_l2, Shift};
 
 /// Scores of one sample.
@@ -144,4 +148,53 @@ where
         samples: scores,
         failed,
     }
+}
+
+/// The coefficients `model` gives `sample`'s features.
+fn model_coefficients(
+    model: &dyn CoefficientModel,
+    sample: &Sample,
+) -> Result<(Vec<f64>, Vec<f64>), LearnError> {
+    let features = Features {
+        names: sample.feature_names.clone(),
+        rows: sample.rows(),
+        data: sample.features.clone(),
+    };
+    let c = model
+        .coefficients(&features)
+        .map_err(|e| LearnError::Model(e.to_string()))?;
+    Ok((c.k, c.c))
+}
+
+/// Scores `model` on every sample of `dataset`, solved with `variant`.
+pub fn evaluate(model: &dyn CoefficientModel, dataset: &Dataset, variant: Variant) -> EvalReport {
+    evaluate_with(
+        &model.id(),
+        &dataset.manifest.id,
+        &dataset.samples,
+        variant,
+        |s| model_coefficients(model, s),
+    )
+}
+
+/// Scores `model` zero-shot on scene files against their eikonal target (the exact
+/// geodesic to the goal disk), each meshed at `max_edge_m` (or the scene's default).
+pub fn evaluate_scenes(
+    model: &dyn CoefficientModel,
+    scenes: &[Scene],
+    max_edge_m: Option<f64>,
+    variant: Variant,
+    features: &FeatureOptions,
+) -> Result<EvalReport, LearnError> {
+    let samples = scenes
+        .par_iter()
+        .map(|s| Sample::from_scene(s, max_edge_m, Objective::Eikonal, features))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(evaluate_with(
+        &model.id(),
+        "scenes",
+        &samples,
+        variant,
+        |s| model_coefficients(model, s),
+    ))
 }

@@ -50,7 +50,11 @@ pub fn value_loss(
     target: &[f64],
 ) -> Result<(f64, Vec<f64>), LearnError> {
     let n = mass.len();
-    for (what, len) in [("z", z.len()), ("trusted", trusted.len()), ("target", target.len())] {
+    for (what, len) in [
+        ("z", z.len()),
+        ("trusted", trusted.len()),
+        ("target", target.len()),
+    ] {
         if len != n {
             return Err(LearnError::Length {
                 what,
@@ -60,7 +64,13 @@ pub fn value_loss(
         }
     }
     let weight: Vec<f64> = (0..n)
-        .map(|i| if trusted[i] && z[i] > 0.0 { mass[i] } else { 0.0 })
+        .map(|i| {
+            if trusted[i] && z[i] > 0.0 {
+                mass[i]
+            } else {
+                0.0
+            }
+        })
         .collect();
     let residual: Vec<f64> = (0..n)
         .map(|i| {
@@ -78,7 +88,12 @@ pub fn value_loss(
             "no trusted node with a nonzero target".into(),
         ));
     }
-    let mean = weight.iter().zip(&residual).map(|(w, r)| w * r).sum::<f64>() / total;
+    let mean = weight
+        .iter()
+        .zip(&residual)
+        .map(|(w, r)| w * r)
+        .sum::<f64>()
+        / total;
     let loss = weight
         .iter()
         .zip(&residual)
@@ -149,7 +164,11 @@ mod tests {
             let fd = (value_loss(&mass, &p, &trusted, &target).expect("l").0
                 - value_loss(&mass, &m, &trusted, &target).expect("l").0)
                 / (2.0 * h);
-            assert!((fd - dz[i]).abs() < 1e-6 * (1.0 + fd.abs()), "{i}: {fd} vs {}", dz[i]);
+            assert!(
+                (fd - dz[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "{i}: {fd} vs {}",
+                dz[i]
+            );
         }
         assert_eq!(dz[2], 0.0);
     }

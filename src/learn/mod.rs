@@ -11,14 +11,17 @@
 
 mod dataset;
 mod eval;
-// mod generate; // needs crate::features (branch fem)
+mod generate;
 mod gradient;
 mod network;
 mod plot;
 mod train;
 
 pub use dataset::{Dataset, DatasetSummary, Family, Manifest, Sample, Split, DATASET_FORMAT};
-pub use eval::{evaluate_with, score_coefficients, EvalReport, SampleScore, Summary};
+pub use eval::{
+    evaluate, evaluate_scenes, evaluate_with, score_coefficients, EvalReport, SampleScore, Summary,
+};
+pub use generate::{build_dataset, DatasetOptions};
 pub use gradient::{sample_gradient, value_loss, SampleGradient};
 pub use network::{
     CoefficientNet, ModelMetadata, NeuralModel, Normalisation, COEFFICIENT_FLOOR, HIDDEN_LAYERS,

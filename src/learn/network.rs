@@ -23,7 +23,9 @@ use rand::{Rng, SeedableRng};
 use sha2::{Digest, Sha256};
 
 use super::LearnError;
+use crate::features::Features;
 use crate::fem::Variant;
+use crate::model::{CoefficientModel, Coefficients, ModelError};
 use crate::targets::Objective;
 
 /// Hidden layer width (paper, appendix E).
@@ -309,8 +311,6 @@ pub(crate) fn split_columns(out: &Tensor) -> Result<(Vec<f64>, Vec<f64>), LearnE
     Ok((k, c))
 }
 
-
-
 /// A trained coefficient network with its metadata: the `neural-nf` model of `plan`.
 #[derive(Debug, Clone)]
 pub struct NeuralModel {
@@ -401,8 +401,8 @@ impl NeuralModel {
         };
         let tensors =
             safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupted(e.to_string()))?;
-        let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
-            .map_err(|e| corrupted(e.to_string()))?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| corrupted(e.to_string()))?;
         let foreign = |reason: String| LearnError::ForeignModel {
             path: file.clone(),
             reason,
@@ -462,7 +462,9 @@ impl NeuralModel {
                     .map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
                     .collect();
                 if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
-                    return Err(corrupted(format!("tensor {name} entry {bad} is not finite")));
+                    return Err(corrupted(format!(
+                        "tensor {name} entry {bad} is not finite"
+                    )));
                 }
                 Ok(values)
             };
@@ -498,6 +500,24 @@ pub(crate) fn safetensors_bytes(
         .map_err(|e| LearnError::Tensor(e.to_string()))?;
     let info = HashMap::from([(key.to_string(), json)]);
     safetensors::serialize(views, Some(info)).map_err(|e| LearnError::Tensor(e.to_string()))
+}
+
+impl CoefficientModel for NeuralModel {
+    fn id(&self) -> String {
+        self.model_id()
+    }
+
+    fn coefficients(&self, features: &Features) -> Result<Coefficients, ModelError> {
+        let (k, c) = self
+            .coefficients_for(&features.names, &features.data, features.rows)
+            .map_err(|e| ModelError::InvalidParameter {
+                key: "features",
+                reason: e.to_string(),
+            })?;
+        let out = Coefficients { k, c };
+        out.validate(features.rows)?;
+        Ok(out)
+    }
 }
 
 fn hash_weights(weights: &[(String, Vec<usize>, Vec<f32>)]) -> String {

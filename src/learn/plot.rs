@@ -54,12 +54,15 @@ pub(crate) fn loss_curve(path: &Path, losses: &[f64]) -> Result<(), LearnError> 
         .map(|i| {
             let lo = i.saturating_sub(RUNNING_MEAN_STEPS - 1);
             let w = &positive[lo..=i];
-            (positive[i].0, w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64)
+            (
+                positive[i].0,
+                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
+            )
         })
         .collect();
-    let (lo, hi) = positive
-        .iter()
-        .fold((f64::INFINITY, 0.0f64), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let (lo, hi) = positive.iter().fold((f64::INFINITY, 0.0f64), |(a, b), p| {
+        (a.min(p.1), b.max(p.1))
+    });
     let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
     let labels = font_ready();

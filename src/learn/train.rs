@@ -103,7 +103,10 @@ impl TrainOptions {
             return bad("batch_size", "must be at least 1".into());
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return bad("learning_rate", format!("{} is not > 0", self.learning_rate));
+            return bad(
+                "learning_rate",
+                format!("{} is not > 0", self.learning_rate),
+            );
         }
         Ok(())
     }
@@ -309,7 +312,8 @@ impl Adam {
             path: path.display().to_string(),
             reason,
         };
-        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
+        let st =
+            safetensors::SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
         for (which, list) in [("m", &mut self.m), ("v", &mut self.v)] {
             for (i, t) in list.iter_mut().enumerate() {
                 let name = format!("{which}.{i}");
@@ -317,7 +321,9 @@ impl Adam {
                     .tensor(&name)
                     .map_err(|_| corrupt(format!("tensor {name} is missing")))?;
                 if view.shape() != t.dims() || view.dtype() != safetensors::Dtype::F32 {
-                    return Err(corrupt(format!("tensor {name} has the wrong shape or type")));
+                    return Err(corrupt(format!(
+                        "tensor {name} has the wrong shape or type"
+                    )));
                 }
                 let values: Vec<f32> = view
                     .data()
@@ -463,7 +469,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
     model.save(&opts.out)?;
     let loss_csv = opts.out.with_extension("loss.csv");
     let csv: String = std::iter::once("step,loss\n".to_string())
-        .chain(losses.iter().enumerate().map(|(i, l)| format!("{},{l}\n", i + 1)))
+        .chain(
+            losses
+                .iter()
+                .enumerate()
+                .map(|(i, l)| format!("{},{l}\n", i + 1)),
+        )
         .collect();
     write_file(&loss_csv, csv.as_bytes())?;
     let png = opts.out.with_extension("loss.png");

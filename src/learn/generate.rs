@@ -1,0 +1,618 @@
+//! Dataset generation: seeded families of rooms, meshed, with features and targets,
+//! cached on disk.
+//!
+//! Takes [`DatasetOptions`] (family, split, counts, seed, mesh edge, objective, feature
+//! options); hands on a directory holding `manifest.json` ([`Manifest`]) and one file
+//! per sample, `sample-NNNNN.postcard` (a postcard-encoded [`Sample`]: mesh, goal,
+//! feature names and row-major features, target V*), which [`Dataset::load`] reads back.
+//! Building is deterministic: geometry `g` of a dataset is drawn from
+//! `ChaCha8(seed, g)`, its goals from the same stream, so the same options give the same
+//! bytes, and a directory whose manifest matches the options is reused as it is.
+//!
+//! Families (lengths in metres; the ID splits `train` and `test` share a distribution
+//! and differ only in seed; `ood` changes obstacle size, number or maze resolution):
+//!
+//! | family   | arena     | `train` / `test`                                    | `ood`                                      |
+//! |----------|-----------|-----------------------------------------------------|--------------------------------------------|
+//! | `flight` | 3 × 3     | 1 circle r ∈ [0.15, 0.35] + 1 rectangle, sides ∈ [0.2, 0.8] × [0.15, 0.4], any angle (the paper's physical-experiment training rooms, like `scenes/train-circle-rect-*.toml`) | 2–3 circles + 2–3 rectangles of the same sizes |
+//! | `square` | 2 × 2     | 1–3 axis-aligned squares, side ∈ [0.3, 0.6]          | 4–6 squares, side ∈ [0.15, 0.35]            |
+//! | `disk`   | 2 × 2     | 1–3 disks, r ∈ [0.15, 0.3]                           | 4–6 disks, r ∈ [0.08, 0.18]                 |
+//! | `maze`   | 2 × 2     | perfect maze (random depth-first) on a 3 × 3 cell grid, walls 0.06 thick | the same on a 4 × 4 grid |
+//!
+//! Obstacle centres are uniform over the arena shrunk by 0.5 (flight) or 0.3 (others);
+//! `flight` rejects draws whose shapes come within 0.3 of each other (so the room keeps
+//! its two obstacles apart, as in the training scenes). The robot inflation is the scene
+//! default (0.1) for `flight` and 0.05 for the synthetic families. Goals (default 4 per
+//! geometry, radius 0.1) are uniform over the largest part of the configuration space
+//! at least the goal radius inside it; only that part is meshed. Targets: `eikonal` by
+//! the exact geodesic, `corridor` by fast marching with the default
+//! [`crate::targets::CorridorConfig`] speed law.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use geo::{Area, Contains};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use sha2::{Digest, Sha256};
+
+use super::dataset::{
+    read_manifest, DatasetSummary, Family, Manifest, Sample, Split, DATASET_FORMAT,
+};
+use super::{write_file, LearnError};
+use crate::features::{FeatureOptions, GeometryFeatures};
+use crate::mesh::{Mesh, MeshOptions};
+use crate::scene::{ClearanceMap, FlightParams, Goal, MeshParams, Obstacle, Scene};
+use crate::targets::{target_value, Objective};
+
+/// Goal disk radius of generated samples, metres (the scene default).
+const GOAL_RADIUS_M: f64 = crate::scene::DEFAULT_GOAL_RADIUS_M;
+/// Draws per geometry or goal before a generator gives up.
+const MAX_DRAWS: usize = 10_000;
+
+/// How to build a dataset (`groundstation dataset build`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DatasetOptions {
+    /// Geometry family; default flight.
+    pub family: Family,
+    /// Split; default train.
+    pub split: Split,
+    /// Output directory; default `datasets/<family>-<split>`.
+    pub out: Option<PathBuf>,
+    /// Number of geometries; default 32.
+    pub geometries: usize,
+    /// Goals per geometry (one sample each); default 4.
+    pub goals_per_geometry: usize,
+    /// Seed; default the split's ([`Split::default_seed`]: 1, 2, 3).
+    pub seed: Option<u64>,
+    /// Target mesh edge, metres; default 0.07 (about 2–3k nodes in the 3 m arena).
+    pub max_edge_m: f64,
+    /// Objective of the targets; default eikonal.
+    pub objective: Objective,
+    /// Feature options; default the `features` defaults.
+    pub features: FeatureOptions,
+    /// Rebuild even when a matching dataset is on disk; default false.
+    pub force: bool,
+}
+
+impl Default for DatasetOptions {
+    fn default() -> Self {
+        Self {
+            family: Family::Flight,
+            split: Split::Train,
+            out: None,
+            geometries: 32,
+            goals_per_geometry: 4,
+            seed: None,
+            max_edge_m: 0.07,
+            objective: Objective::Eikonal,
+            features: FeatureOptions::default(),
+            force: false,
+        }
+    }
+}
+
+impl DatasetOptions {
+    /// Checks every field's range, naming the bad key.
+    pub fn validate(&self) -> Result<(), LearnError> {
+        let bad = |key: &'static str, reason: &str| {
+            Err(LearnError::Config {
+                key,
+                reason: reason.into(),
+            })
+        };
+        if self.geometries == 0 {
+            return bad("geometries", "must be at least 1");
+        }
+        if self.goals_per_geometry == 0 {
+            return bad("goals_per_geometry", "must be at least 1");
+        }
+        if !(self.max_edge_m.is_finite() && self.max_edge_m >= 0.01) {
+            return bad("max_edge_m", "must be at least 0.01 m");
+        }
+        Ok(())
+    }
+
+    /// The seed actually used.
+    pub fn effective_seed(&self) -> u64 {
+        self.seed.unwrap_or_else(|| self.split.default_seed())
+    }
+
+    /// The output directory actually used.
+    pub fn effective_out(&self) -> PathBuf {
+        self.out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("datasets/{}-{}", self.family, self.split)))
+    }
+}
+
+impl Sample {
+    /// Meshes `space` (one connected part holding `goal`), computes its features and its
+    /// target for `objective`.
+    pub fn from_space(
+        label: String,
+        geometry: usize,
+        space: &geo::MultiPolygon<f64>,
+        goal: Goal,
+        max_edge_m: f64,
+        objective: Objective,
+        feature_opts: &FeatureOptions,
+    ) -> Result<Self, LearnError> {
+        let mesh = crate::mesh::generate(
+            space,
+            &MeshOptions {
+                max_edge_m,
+                ..MeshOptions::default()
+            },
+        )?;
+        let features = GeometryFeatures::compute(&mesh, feature_opts)
+            .map_err(|e| LearnError::Features(e.to_string()))?;
+        Self::from_mesh(label, geometry, mesh, &features, space, goal, objective)
+    }
+
+    /// Features and target of `goal` on an existing mesh of `space`, whose
+    /// goal-independent features are `geometry`.
+    pub fn from_mesh(
+        label: String,
+        geometry_index: usize,
+        mesh: Mesh,
+        geometry: &GeometryFeatures,
+        space: &geo::MultiPolygon<f64>,
+        goal: Goal,
+        objective: Objective,
+    ) -> Result<Self, LearnError> {
+        let target = target_value(&mesh, space, &goal, objective)?;
+        let feats = geometry
+            .with_goal(&mesh, &goal)
+            .map_err(|e| LearnError::Features(e.to_string()))?;
+        Ok(Self {
+            geometry: geometry_index,
+            label,
+            feature_names: feats.names,
+            features: feats.data,
+            target,
+            mesh,
+            goal,
+        })
+    }
+
+    /// A scene's configuration space (the part holding its goal) as a sample, meshed at
+    /// `max_edge_m` (or the scene's default edge when `None`).
+    pub fn from_scene(
+        scene: &Scene,
+        max_edge_m: Option<f64>,
+        objective: Objective,
+        feature_opts: &FeatureOptions,
+    ) -> Result<Self, LearnError> {
+        let space = scene.config_space();
+        let goal_point = geo::Point::new(scene.goal.position[0], scene.goal.position[1]);
+        let part = space
+            .0
+            .iter()
+            .find(|p| p.contains(&goal_point))
+            .cloned()
+            .ok_or_else(|| LearnError::BadDataset {
+                path: scene.source.clone(),
+                reason: "the goal is outside the configuration space".into(),
+            })?;
+        let part = geo::MultiPolygon(vec![part]);
+        let edge = max_edge_m.unwrap_or_else(|| scene.default_max_edge_m());
+        Self::from_space(
+            scene.name.clone(),
+            0,
+            &part,
+            scene.goal,
+            edge,
+            objective,
+            feature_opts,
+        )
+    }
+}
+
+/// Builds (or finds, when a matching manifest is on disk) the dataset `opts` describes.
+pub fn build_dataset(opts: &DatasetOptions) -> Result<DatasetSummary, LearnError> {
+    opts.validate()?;
+    let dir = opts.effective_out();
+    let id = dataset_id(opts);
+    if !opts.force {
+        if let Ok(manifest) = read_manifest(&dir) {
+            if manifest.id == id {
+                return Ok(DatasetSummary {
+                    dir,
+                    manifest,
+                    cached: true,
+                });
+            }
+        }
+    }
+    let started = Instant::now();
+    let seed = opts.effective_seed();
+    let per_geometry: Vec<Vec<Sample>> = (0..opts.geometries)
+        .into_par_iter()
+        .map(|g| geometry_samples(opts, seed, g))
+        .collect::<Result<_, _>>()?;
+    let samples: Vec<Sample> = per_geometry.into_iter().flatten().collect();
+    let feature_names = samples
+        .first()
+        .map(|s| s.feature_names.clone())
+        .unwrap_or_default();
+    std::fs::create_dir_all(&dir).map_err(|source| LearnError::Io {
+        path: dir.display().to_string(),
+        source,
+    })?;
+    let mut files = Vec::with_capacity(samples.len());
+    for (i, s) in samples.iter().enumerate() {
+        let name = format!("sample-{i:05}.postcard");
+        let bytes = postcard::to_stdvec(s).map_err(|e| LearnError::BadDataset {
+            path: dir.join(&name).display().to_string(),
+            reason: e.to_string(),
+        })?;
+        write_file(&dir.join(&name), &bytes)?;
+        files.push(name);
+    }
+    let nodes: Vec<usize> = samples.iter().map(Sample::rows).collect();
+    let manifest = Manifest {
+        format: DATASET_FORMAT.into(),
+        id,
+        family: opts.family,
+        split: opts.split,
+        seed,
+        geometries: opts.geometries,
+        goals_per_geometry: opts.goals_per_geometry,
+        samples: samples.len(),
+        max_edge_m: opts.max_edge_m,
+        objective: opts.objective,
+        features: serde_json::to_value(&opts.features)
+            .map_err(|e| LearnError::Features(e.to_string()))?,
+        feature_names,
+        files,
+        nodes_min: nodes.iter().copied().min().unwrap_or(0),
+        nodes_mean: nodes.iter().sum::<usize>() as f64 / nodes.len().max(1) as f64,
+        nodes_max: nodes.iter().copied().max().unwrap_or(0),
+        build_seconds: started.elapsed().as_secs_f64(),
+    };
+    let json = serde_json::to_string_pretty(&manifest).map_err(|e| LearnError::BadDataset {
+        path: dir.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    write_file(&dir.join("manifest.json"), json.as_bytes())?;
+    Ok(DatasetSummary {
+        dir,
+        manifest,
+        cached: false,
+    })
+}
+
+/// `<family>-<split>-<hash of the options that decide the content>`.
+fn dataset_id(opts: &DatasetOptions) -> String {
+    let content = serde_json::json!({
+        "format": DATASET_FORMAT,
+        "family": opts.family,
+        "split": opts.split,
+        "seed": opts.effective_seed(),
+        "geometries": opts.geometries,
+        "goals": opts.goals_per_geometry,
+        "edge": opts.max_edge_m,
+        "objective": opts.objective,
+        "features": opts.features,
+    });
+    let digest = Sha256::digest(content.to_string().as_bytes());
+    let hex: String = digest.iter().take(6).map(|b| format!("{b:02x}")).collect();
+    format!("{}-{}-{hex}", opts.family, opts.split)
+}
+
+/// The samples of geometry `g`: one mesh, several goals.
+fn geometry_samples(opts: &DatasetOptions, seed: u64, g: usize) -> Result<Vec<Sample>, LearnError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(g as u64);
+    let scene = draw_scene(opts.family, opts.split, &mut rng, g)?;
+    let space = scene.config_space();
+    let part = space
+        .0
+        .iter()
+        .max_by(|a, b| a.unsigned_area().total_cmp(&b.unsigned_area()))
+        .cloned()
+        .ok_or_else(|| LearnError::Config {
+            key: "family",
+            reason: format!("geometry {g} has an empty configuration space"),
+        })?;
+    let part = geo::MultiPolygon(vec![part]);
+    let mesh = crate::mesh::generate(
+        &part,
+        &MeshOptions {
+            max_edge_m: opts.max_edge_m,
+            ..MeshOptions::default()
+        },
+    )?;
+    let features = GeometryFeatures::compute(&mesh, &opts.features)
+        .map_err(|e| LearnError::Features(e.to_string()))?;
+    let goals = draw_goals(&scene, &part, opts.goals_per_geometry, &mut rng);
+    goals
+        .into_iter()
+        .enumerate()
+        .map(|(j, goal)| {
+            Sample::from_mesh(
+                format!("{}-{}-g{g}-goal{j}", opts.family, opts.split),
+                g,
+                mesh.clone(),
+                &features,
+                &part,
+                goal,
+                opts.objective,
+            )
+        })
+        .collect()
+}
+
+/// `count` goal disks uniform over `part`, each inside it with its whole radius.
+fn draw_goals(
+    scene: &Scene,
+    part: &geo::MultiPolygon<f64>,
+    count: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Goal> {
+    let (lo, hi) = bounds(&scene.arena);
+    let need = scene.inflation_m() + GOAL_RADIUS_M;
+    let mut goals = Vec::with_capacity(count);
+    for _ in 0..MAX_DRAWS {
+        if goals.len() == count {
+            break;
+        }
+        let p = [
+            rng.random_range(lo[0]..hi[0]),
+            rng.random_range(lo[1]..hi[1]),
+        ];
+        if part.contains(&geo::Point::new(p[0], p[1])) && scene.clearance_m(p) >= need {
+            goals.push(Goal {
+                position: p,
+                radius_m: GOAL_RADIUS_M,
+            });
+        }
+    }
+    goals
+}
+
+fn bounds(points: &[[f64; 2]]) -> ([f64; 2], [f64; 2]) {
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    for p in points {
+        for d in 0..2 {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    (lo, hi)
+}
+
+fn square_arena(half: f64) -> Vec<[f64; 2]> {
+    vec![[-half, -half], [half, -half], [half, half], [-half, half]]
+}
+
+/// One random room of `family`/`split` (module docs for the distributions).
+fn draw_scene(
+    family: Family,
+    split: Split,
+    rng: &mut ChaCha8Rng,
+    g: usize,
+) -> Result<Scene, LearnError> {
+    let ood = split == Split::Ood;
+    let (half, inflation_margin_m, obstacles) = match family {
+        Family::Flight => (
+            1.5,
+            crate::scene::DEFAULT_MARGIN_M,
+            flight_obstacles(rng, ood, g)?,
+        ),
+        Family::Square => {
+            let (count, lo, hi) = if ood {
+                (4..=6, 0.15, 0.35)
+            } else {
+                (1..=3, 0.3, 0.6)
+            };
+            let n = rng.random_range(count);
+            let obstacles = (0..n)
+                .map(|_| {
+                    let side = rng.random_range(lo..hi);
+                    Obstacle::Rectangle {
+                        center: [rng.random_range(-0.7..0.7), rng.random_range(-0.7..0.7)],
+                        size_m: [side, side],
+                        angle_deg: 0.0,
+                    }
+                })
+                .collect();
+            (1.0, 0.0, obstacles)
+        }
+        Family::Disk => {
+            let (count, lo, hi) = if ood {
+                (4..=6, 0.08, 0.18)
+            } else {
+                (1..=3, 0.15, 0.3)
+            };
+            let n = rng.random_range(count);
+            let obstacles = (0..n)
+                .map(|_| Obstacle::Circle {
+                    center: [rng.random_range(-0.7..0.7), rng.random_range(-0.7..0.7)],
+                    radius_m: rng.random_range(lo..hi),
+                })
+                .collect();
+            (1.0, 0.0, obstacles)
+        }
+        Family::Maze => (1.0, 0.0, maze_walls(rng, if ood { 4 } else { 3 }, 1.0)),
+    };
+    Ok(Scene {
+        name: format!("{family}-{split}-{g}"),
+        description: None,
+        arena: square_arena(half),
+        obstacles,
+        goal: Goal {
+            position: [0.0, 0.0],
+            radius_m: GOAL_RADIUS_M,
+        },
+        flight: FlightParams {
+            margin_m: inflation_margin_m,
+            ..FlightParams::default()
+        },
+        mesh: MeshParams::default(),
+        source: format!("generated:{family}/{split}/{g}"),
+        sha256: String::new(),
+    })
+}
+
+/// Flight rooms: circles and rectangles kept at least 0.3 m apart (bounding circles).
+fn flight_obstacles(
+    rng: &mut ChaCha8Rng,
+    ood: bool,
+    g: usize,
+) -> Result<Vec<Obstacle>, LearnError> {
+    let (circles, rects) = if ood {
+        (rng.random_range(2..=3), rng.random_range(2..=3))
+    } else {
+        (1, 1)
+    };
+    for _ in 0..MAX_DRAWS {
+        let mut shapes: Vec<(Obstacle, [f64; 2], f64)> = Vec::new();
+        for _ in 0..circles {
+            let r = rng.random_range(0.15..0.35);
+            let c = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+            shapes.push((
+                Obstacle::Circle {
+                    center: c,
+                    radius_m: r,
+                },
+                c,
+                r,
+            ));
+        }
+        for _ in 0..rects {
+            let size: [f64; 2] = [rng.random_range(0.2..0.8), rng.random_range(0.15..0.4)];
+            let c = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+            let angle = rng.random_range(0.0..180.0);
+            let reach = 0.5 * size[0].hypot(size[1]);
+            shapes.push((
+                Obstacle::Rectangle {
+                    center: c,
+                    size_m: size,
+                    angle_deg: angle,
+                },
+                c,
+                reach,
+            ));
+        }
+        let apart = shapes.iter().enumerate().all(|(i, a)| {
+            shapes[i + 1..]
+                .iter()
+                .all(|b| (a.1[0] - b.1[0]).hypot(a.1[1] - b.1[1]) >= a.2 + b.2 + 0.3)
+        });
+        if apart {
+            return Ok(shapes.into_iter().map(|s| s.0).collect());
+        }
+    }
+    Err(LearnError::Config {
+        key: "family",
+        reason: format!("could not place the flight obstacles of geometry {g}"),
+    })
+}
+
+/// A perfect maze on an `n × n` cell grid over `[-half, half]²` by randomised
+/// depth-first search: the walls left standing as thin rectangles (the outer wall is
+/// the arena).
+fn maze_walls(rng: &mut ChaCha8Rng, n: usize, half: f64) -> Vec<Obstacle> {
+    const WALL_M: f64 = 0.06;
+    let cell = 2.0 * half / n as f64;
+    // open_east[i][j]: wall between (i, j) and (i+1, j) removed; open_north likewise.
+    let mut open_east = vec![vec![false; n]; n];
+    let mut open_north = vec![vec![false; n]; n];
+    let mut seen = vec![vec![false; n]; n];
+    let mut stack = vec![(0usize, 0usize)];
+    seen[0][0] = true;
+    while let Some(&(i, j)) = stack.last() {
+        let mut next = Vec::new();
+        if i + 1 < n && !seen[i + 1][j] {
+            next.push((i + 1, j));
+        }
+        if i > 0 && !seen[i - 1][j] {
+            next.push((i - 1, j));
+        }
+        if j + 1 < n && !seen[i][j + 1] {
+            next.push((i, j + 1));
+        }
+        if j > 0 && !seen[i][j - 1] {
+            next.push((i, j - 1));
+        }
+        if next.is_empty() {
+            stack.pop();
+            continue;
+        }
+        let (a, b) = next[rng.random_range(0..next.len())];
+        if a != i {
+            open_east[i.min(a)][j] = true;
+        } else {
+            open_north[i][j.min(b)] = true;
+        }
+        seen[a][b] = true;
+        stack.push((a, b));
+    }
+    let x = |i: usize| -half + cell * i as f64;
+    let mut walls = Vec::new();
+    for i in 0..n {
+        for j in 0..n {
+            if i + 1 < n && !open_east[i][j] {
+                walls.push(Obstacle::Rectangle {
+                    center: [x(i + 1), x(j) + 0.5 * cell],
+                    size_m: [WALL_M, cell + WALL_M],
+                    angle_deg: 0.0,
+                });
+            }
+            if j + 1 < n && !open_north[i][j] {
+                walls.push(Obstacle::Rectangle {
+                    center: [x(i) + 0.5 * cell, x(j + 1)],
+                    size_m: [cell + WALL_M, WALL_M],
+                    angle_deg: 0.0,
+                });
+            }
+        }
+    }
+    walls
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn maze_is_a_spanning_tree_of_its_cells() {
+        // A perfect maze on n × n cells removes exactly n² − 1 of the 2 n (n − 1)
+        // interior walls, so n² − 2n + 1 walls stand.
+        for n in [3usize, 4, 5] {
+            let mut rng = ChaCha8Rng::seed_from_u64(n as u64);
+            let walls = maze_walls(&mut rng, n, 1.0);
+            assert_eq!(walls.len(), 2 * n * (n - 1) - (n * n - 1), "n = {n}");
+        }
+    }
+
+    #[test]
+    fn flight_obstacles_keep_their_distance() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for g in 0..20 {
+            let obstacles = flight_obstacles(&mut rng, g % 2 == 0, g).expect("placed");
+            assert!(obstacles.len() >= 2);
+        }
+    }
+
+    #[test]
+    fn dataset_id_changes_with_the_content_options() {
+        let a = DatasetOptions::default();
+        let b = DatasetOptions {
+            geometries: 33,
+            ..a.clone()
+        };
+        let c = DatasetOptions {
+            out: Some("elsewhere".into()),
+            ..a.clone()
+        };
+        assert_ne!(dataset_id(&a), dataset_id(&b));
+        assert_eq!(dataset_id(&a), dataset_id(&c));
+        assert!(dataset_id(&a).starts_with("flight-train-"));
+    }
+}

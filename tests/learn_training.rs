@@ -1,0 +1,104 @@
+//! A short training run on a tiny generated dataset must lower the loss (the gradient
+//! through the solve points downhill and Adam follows it), must write a model that
+//! loads back and scores the data better than the untrained start, and a run resumed
+//! from its checkpoint must take the same steps as the uninterrupted one.
+
+use groundstation::fem::Variant;
+use groundstation::learn::{
+    build_dataset, evaluate, train, Dataset, DatasetOptions, Family, NeuralModel, Split,
+    TrainOptions,
+};
+use groundstation::targets::Objective;
+
+fn tiny_dataset(dir: &std::path::Path) -> std::path::PathBuf {
+    let out = dir.join("disk-train");
+    let summary = build_dataset(&DatasetOptions {
+        family: Family::Disk,
+        split: Split::Train,
+        out: Some(out.clone()),
+        geometries: 2,
+        goals_per_geometry: 2,
+        max_edge_m: 0.16,
+        ..DatasetOptions::default()
+    })
+    .expect("dataset");
+    assert_eq!(summary.manifest.samples, 4);
+    assert!(!summary.cached);
+    // Building again with the same options finds it on disk.
+    let again = build_dataset(&DatasetOptions {
+        family: Family::Disk,
+        split: Split::Train,
+        out: Some(out.clone()),
+        geometries: 2,
+        goals_per_geometry: 2,
+        max_edge_m: 0.16,
+        ..DatasetOptions::default()
+    })
+    .expect("dataset");
+    assert!(again.cached);
+    out
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+#[test]
+fn short_training_lowers_the_loss_and_resumes_exactly() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = tiny_dataset(dir.path());
+    let opts = TrainOptions {
+        dataset: data.clone(),
+        objective: Objective::Eikonal,
+        variant: Variant::Diagonal,
+        steps: 100,
+        batch_size: 4,
+        learning_rate: 2e-3,
+        seed: 3,
+        checkpoint_every: 20,
+        out: dir.path().join("full.safetensors"),
+        progress: false,
+        ..TrainOptions::default()
+    };
+    let report = train(&opts).expect("train");
+    assert_eq!(report.losses.len(), 100);
+    let (first, last) = (mean(&report.losses[..10]), mean(&report.losses[90..]));
+    assert!(last < 0.5 * first, "loss went from {first} to {last}");
+
+    // The model file scores the dataset better than an untrained net would.
+    let dataset = Dataset::load(&data).expect("load");
+    let model = NeuralModel::load(&opts.out).expect("model");
+    assert_eq!(model.metadata().steps, 100);
+    let trained = evaluate(&model, &dataset, Variant::Diagonal);
+    assert!(trained.failed.is_empty(), "{:?}", trained.failed);
+    let untrained = evaluate(
+        &groundstation::model::UnlearnedPde { k: 1.0, c: 1.0 },
+        &dataset,
+        Variant::Diagonal,
+    );
+    assert!(
+        trained.relative_l2_pct.mean < untrained.relative_l2_pct.mean,
+        "trained {} vs untrained {}",
+        trained.relative_l2_pct,
+        untrained.relative_l2_pct
+    );
+
+    // Stop at 40, resume to 60: the same losses step for step as the full run.
+    let half = TrainOptions {
+        steps: 40,
+        out: dir.path().join("half.safetensors"),
+        ..opts.clone()
+    };
+    train(&half).expect("first half");
+    let resumed = train(&TrainOptions {
+        steps: 60,
+        resume: true,
+        ..half
+    })
+    .expect("second half");
+    assert_eq!(resumed.steps_this_run, 20);
+    assert_eq!(resumed.losses.len(), 60);
+    for (a, b) in resumed.losses.iter().zip(&report.losses) {
+        assert!((a - b).abs() <= 1e-4 * b.abs(), "resumed {a} vs {b}");
+    }
+}
