@@ -264,7 +264,7 @@ pub fn build_dataset(opts: &DatasetOptions) -> Result<DatasetSummary, LearnError
         samples: samples.len(),
         max_edge_m: opts.max_edge_m,
         objective: opts.objective,
-        features: serde_json::to_value(&opts.features)
+        features: serde_json::to_value(opts.features)
             .map_err(|e| LearnError::Features(e.to_string()))?,
         feature_names,
         files,

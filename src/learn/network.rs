@@ -38,6 +38,9 @@ pub const COEFFICIENT_FLOOR: f64 = 1e-3;
 pub const METADATA_KEY: &str = "groundstation";
 /// The value of [`ModelMetadata::format`] this build reads and writes.
 pub const MODEL_FORMAT: &str = "groundstation-neural-nf/1";
+/// A named F32 tensor as stored in a file: `(name, shape, values)`.
+pub(crate) type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
 /// Smallest standard deviation used to standardise a feature (a constant feature is
 /// centred, not blown up).
 const MIN_FEATURE_STD: f64 = 1e-8;
@@ -276,7 +279,7 @@ impl CoefficientNet {
     }
 
     /// Weight tensors as `(name, shape, f32 values)`, in file order.
-    fn named_weights(&self) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>, LearnError> {
+    fn named_weights(&self) -> Result<Vec<NamedTensor>, LearnError> {
         let mut out = Vec::new();
         for (l, (w, b)) in self.layers.iter().enumerate() {
             for (kind, v) in [("weight", w), ("bias", b)] {
@@ -479,7 +482,7 @@ impl NeuralModel {
 
 /// A safetensors file of F32 tensors `(name, shape, values)` with one metadata entry.
 pub(crate) fn safetensors_bytes(
-    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    tensors: &[NamedTensor],
     key: &str,
     json: String,
 ) -> Result<Vec<u8>, LearnError> {
@@ -520,7 +523,7 @@ impl CoefficientModel for NeuralModel {
     }
 }
 
-fn hash_weights(weights: &[(String, Vec<usize>, Vec<f32>)]) -> String {
+fn hash_weights(weights: &[NamedTensor]) -> String {
     let mut hasher = Sha256::new();
     for (name, shape, values) in weights {
         hasher.update(name.as_bytes());

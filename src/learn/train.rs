@@ -21,7 +21,9 @@ use rayon::prelude::*;
 
 use super::dataset::{Dataset, Sample};
 use super::gradient::sample_gradient;
-use super::network::{tensor_error, CoefficientNet, ModelMetadata, NeuralModel, Normalisation};
+use super::network::{
+    tensor_error, CoefficientNet, ModelMetadata, NamedTensor, NeuralModel, Normalisation,
+};
 use super::{write_file, LearnError};
 use crate::fem::Variant;
 use crate::solve::{GoalCondition, Solver};
@@ -269,17 +271,22 @@ impl Adam {
         let correction1 = 1.0 - ADAM_BETA1.powi(t);
         let correction2 = 1.0 - ADAM_BETA2.powi(t);
         for ((var, m), v) in self.vars.iter().zip(&mut self.m).zip(&mut self.v) {
-            let Some(g) = grads.get(var.as_tensor()) else {
+            // Detached: a gradient (and so a moment built from it) would otherwise keep
+            // the whole step's autograd graph, activations included, alive.
+            let Some(g) = grads.get(var.as_tensor()).map(Tensor::detach) else {
                 continue;
             };
             let update = (|| -> candle_core::Result<Tensor> {
-                *m = ((m.affine(ADAM_BETA1, 0.0))? + g.affine(1.0 - ADAM_BETA1, 0.0)?)?;
-                *v = ((v.affine(ADAM_BETA2, 0.0))? + g.sqr()?.affine(1.0 - ADAM_BETA2, 0.0)?)?;
+                *m = ((m.affine(ADAM_BETA1, 0.0))? + g.affine(1.0 - ADAM_BETA1, 0.0)?)?.detach();
+                *v = ((v.affine(ADAM_BETA2, 0.0))? + g.sqr()?.affine(1.0 - ADAM_BETA2, 0.0)?)?
+                    .detach();
                 let m_hat = m.affine(1.0 / correction1, 0.0)?;
                 let v_hat = v.affine(1.0 / correction2, 0.0)?;
                 let denom = v_hat.sqrt()?.affine(1.0, ADAM_EPSILON)?;
-                var.as_tensor()
-                    .sub(&(m_hat.div(&denom)?.affine(self.learning_rate, 0.0))?)
+                Ok(var
+                    .as_tensor()
+                    .sub(&(m_hat.div(&denom)?.affine(self.learning_rate, 0.0))?)?
+                    .detach())
             })()
             .map_err(tensor_error)?;
             var.set(&update).map_err(tensor_error)?;
@@ -288,7 +295,7 @@ impl Adam {
     }
 
     /// Moments as named F32 tensors, for the checkpoint.
-    fn moments(&self) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>, LearnError> {
+    fn moments(&self) -> Result<Vec<NamedTensor>, LearnError> {
         let mut out = Vec::new();
         for (which, list) in [("m", &self.m), ("v", &self.v)] {
             for (i, t) in list.iter().enumerate() {
@@ -406,24 +413,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
     let normalisation =
         Normalisation::measure(cols, dataset.samples.iter().map(|s| s.features.as_slice()));
     let mut net = CoefficientNet::new(normalisation, opts.seed, DType::F32)?;
-    let metadata = ModelMetadata {
-        format: String::new(),
-        name: opts
-            .name
-            .clone()
-            .unwrap_or_else(|| dataset.manifest.family.to_string()),
-        features: dataset.feature_names().to_vec(),
-        variant: opts.variant,
-        objective: opts.objective,
-        training_data: dataset.manifest.id.clone(),
-        steps: 0,
-        git_revision: git_revision(),
-        normalisation: Normalisation::identity(cols),
-        hidden_width: 0,
-        hidden_layers: 0,
-        coefficient_floor: 0.0,
-        command: opts.command.clone(),
-    };
+    let metadata = initial_metadata(opts, &dataset);
     let mut adam = Adam::new(net.vars(), opts.learning_rate)?;
     let mut losses: Vec<f64> = Vec::new();
     let checkpoint = opts.checkpoint_dir();
@@ -447,7 +437,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
         let recent = mean_of(&losses[losses.len().saturating_sub(50)..]);
         progress.tick(step + 1, recent);
         let done = step + 1;
-        if opts.checkpoint_every > 0 && done % opts.checkpoint_every == 0 && done < opts.steps {
+        if opts.checkpoint_every > 0
+            && done.is_multiple_of(opts.checkpoint_every)
+            && done < opts.steps
+        {
             save_checkpoint(&checkpoint, &net, &metadata, &adam, &losses, opts, &dataset)?;
         }
     }
@@ -467,18 +460,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
         },
     )?;
     model.save(&opts.out)?;
-    let loss_csv = opts.out.with_extension("loss.csv");
-    let csv: String = std::iter::once("step,loss\n".to_string())
-        .chain(
-            losses
-                .iter()
-                .enumerate()
-                .map(|(i, l)| format!("{},{l}\n", i + 1)),
-        )
-        .collect();
-    write_file(&loss_csv, csv.as_bytes())?;
-    let png = opts.out.with_extension("loss.png");
-    let loss_png = super::plot::loss_curve(&png, &losses).ok().map(|_| png);
+    let (loss_csv, loss_png) = write_loss_history(&opts.out, &losses)?;
     Ok(TrainReport {
         model: opts.out.clone(),
         model_id: model.model_id(),
@@ -492,6 +474,49 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
         loss_csv,
         loss_png,
     })
+}
+
+/// The metadata of a model trained by `opts` on `dataset`, before any step.
+fn initial_metadata(opts: &TrainOptions, dataset: &Dataset) -> ModelMetadata {
+    let cols = dataset.feature_names().len();
+    ModelMetadata {
+        format: String::new(),
+        name: opts
+            .name
+            .clone()
+            .unwrap_or_else(|| dataset.manifest.family.to_string()),
+        features: dataset.feature_names().to_vec(),
+        variant: opts.variant,
+        objective: opts.objective,
+        training_data: dataset.manifest.id.clone(),
+        steps: 0,
+        git_revision: git_revision(),
+        normalisation: Normalisation::identity(cols),
+        hidden_width: 0,
+        hidden_layers: 0,
+        coefficient_floor: 0.0,
+        command: opts.command.clone(),
+    }
+}
+
+/// `<out>.loss.csv` (always) and `<out>.loss.png` (when it can be drawn).
+fn write_loss_history(
+    out: &Path,
+    losses: &[f64],
+) -> Result<(PathBuf, Option<PathBuf>), LearnError> {
+    let loss_csv = out.with_extension("loss.csv");
+    let csv: String = std::iter::once("step,loss\n".to_string())
+        .chain(
+            losses
+                .iter()
+                .enumerate()
+                .map(|(i, l)| format!("{},{l}\n", i + 1)),
+        )
+        .collect();
+    write_file(&loss_csv, csv.as_bytes())?;
+    let png = out.with_extension("loss.png");
+    let loss_png = super::plot::loss_curve(&png, losses).ok().map(|_| png);
+    Ok((loss_csv, loss_png))
 }
 
 fn save_checkpoint(
@@ -597,7 +622,7 @@ impl Progress {
         if let Some(bar) = &self.bar {
             bar.set_position(done as u64);
             bar.set_message(format!("{loss:.5}"));
-        } else if self.log && (done % 10 == 0 || done == self.total) {
+        } else if self.log && (done.is_multiple_of(10) || done == self.total) {
             let elapsed = self.started.elapsed().as_secs_f64();
             let rate = elapsed / (done - self.first).max(1) as f64;
             let eta = rate * (self.total - done) as f64;
