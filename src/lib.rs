@@ -6,11 +6,13 @@
 //! outside world. Each stage is a module named after it; see the README for the map.
 
 pub mod eigen;
+pub mod features;
 pub mod fem;
 pub mod field;
 pub mod grid;
 pub mod learn;
 pub mod mesh;
+pub mod model;
 pub mod scene;
 pub mod solve;
 pub mod targets;
