@@ -42,6 +42,26 @@ enum Command {
     Fly(crate::daemon::FlyOptions),
     /// Run the simulated Crazyflie as its own process: CRTP over UDP in, Vicon UDP out.
     Sitl(SitlArgs),
+    /// Read a flight record (also a truncated one) and say what it holds and what was lost;
+    /// optionally convert it to a rerun recording.
+    Replay {
+        /// Flight record (`logs/<run>.mcap`).
+        record: PathBuf,
+        /// Also write a rerun recording here.
+        #[arg(long)]
+        rrd: Option<PathBuf>,
+        /// Open the rerun viewer on the recording (needs `rerun` on PATH).
+        #[arg(long, requires = "rrd")]
+        spawn: bool,
+    },
+    /// Print a flight's summary and write plots (top-down path, tracking error, thrust).
+    Report {
+        /// Flight record (`logs/<run>.mcap`).
+        record: PathBuf,
+        /// Directory for the plots (default: beside the record).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -214,6 +234,14 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
         Command::Fly(opts) => fly(opts),
         Command::Sitl(args) => sitl(args),
+        Command::Replay { record, rrd, spawn } => replay(&record, rrd.as_deref(), spawn),
+        Command::Report { record, out } => {
+            let out =
+                out.unwrap_or_else(|| record.parent().map_or_else(PathBuf::new, Path::to_path_buf));
+            let summary = crate::record::report(&record, &out).map_err(CliError::input)?;
+            println!("{summary}");
+            Ok(())
+        }
         Command::Scene(SceneCommand::Check { scene }) => check_scene(&scene),
         Command::Scene(SceneCommand::FromGrid {
             grid,
@@ -315,8 +343,35 @@ fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
     plan.sim.seed = opts.seed;
     plan.mocap_object = opts.mocap_object.clone();
     plan.sim.object_name = opts.mocap_object.clone();
+    // Every flight writes a complete record to logs/ (finalized on exit and on Ctrl-C).
+    let log_path = crate::record::default_log_path(
+        Path::new("logs"),
+        &scene.name,
+        std::time::SystemTime::now(),
+    );
+    write_parent(&log_path)?;
+    let mut meta = crate::record::RunMetadata::new(&scene.name).with_scene(&scene);
+    meta.field_file = Some(default_field_path(&scene).display().to_string());
+    meta.model_id = Some(field.provenance().model_id.clone());
+    meta.field_id = Some(format!(
+        "{}:{}",
+        field.provenance().model_id,
+        field.provenance().variant
+    ));
+    meta.controller_gains = serde_json::to_value(&plan.control).unwrap_or_default();
+    meta.git_revision = crate::record::RunMetadata::detect_git_revision();
+    meta.command_line = std::env::args().collect();
+    meta.seed = opts.seed;
+    meta.simulated = sitl;
+    let recorder = crate::record::Recorder::start(&log_path, meta).map_err(CliError::failure)?;
     let summary = if opts.fast {
-        crate::daemon::fly_sitl_fast(&plan, &field, &scene).map_err(CliError::failure)?
+        let sink = recorder.sink();
+        let mut on_record = sink.as_callback();
+        let hooks = crate::daemon::LockstepHooks {
+            on_record: Some(&mut on_record),
+            ..Default::default()
+        };
+        crate::daemon::run_lockstep(&plan, &field, &scene, hooks).map_err(CliError::failure)?
     } else {
         let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
         let endpoints = Endpoints {
@@ -328,10 +383,14 @@ fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
         let field: std::sync::Arc<dyn NavigationField> = std::sync::Arc::new(field);
         let room: std::sync::Arc<dyn crate::scene::ClearanceMap> =
             std::sync::Arc::new(scene.clone());
-        runtime
-            .block_on(crate::daemon::fly(plan, endpoints, field, room, None))
-            .map_err(CliError::failure)?
+        let (tx, rx) = tokio::sync::broadcast::channel(4096);
+        let forward = recorder.sink().forward_broadcast(rx);
+        let result = runtime.block_on(crate::daemon::fly(plan, endpoints, field, room, Some(tx)));
+        let _ = forward.join();
+        result.map_err(CliError::failure)?
     };
+    let stats = recorder.finish().map_err(CliError::failure)?;
+    eprintln!("record {}: {stats}", log_path.display());
     println!("{summary}");
     if let Some(path) = &opts.summary_json {
         write_parent(path)?;
@@ -345,6 +404,33 @@ fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
             scene.name
         )))
     }
+}
+
+fn replay(record: &Path, rrd: Option<&Path>, spawn: bool) -> Result<(), CliError> {
+    let summary = crate::record::replay(record).map_err(CliError::input)?;
+    print!("{summary}");
+    if let Some(rrd) = rrd {
+        rrd_convert(record, rrd, spawn)?;
+    }
+    Ok(())
+}
+
+#[cfg(feature = "rerun")]
+fn rrd_convert(record: &Path, rrd: &Path, spawn: bool) -> Result<(), CliError> {
+    write_parent(rrd)?;
+    let summary = crate::record::rrd::convert(record, rrd).map_err(CliError::failure)?;
+    println!("wrote {}: {summary:?}", rrd.display());
+    if spawn {
+        crate::record::rrd::spawn_viewer(rrd).map_err(CliError::failure)?;
+    }
+    Ok(())
+}
+
+#[cfg(not(feature = "rerun"))]
+fn rrd_convert(_record: &Path, _rrd: &Path, _spawn: bool) -> Result<(), CliError> {
+    Err(CliError::input(
+        "--rrd: this build has no rerun support (build with --features rerun)",
+    ))
 }
 
 fn sitl(args: SitlArgs) -> Result<(), CliError> {
