@@ -390,7 +390,7 @@ fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
         result.map_err(CliError::failure)?
     };
     let stats = recorder.finish().map_err(CliError::failure)?;
-    eprintln!("record {}: {stats}", log_path.display());
+    eprintln!("{stats}");
     println!("{summary}");
     if let Some(path) = &opts.summary_json {
         write_parent(path)?;
