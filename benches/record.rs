@@ -4,7 +4,8 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 
 use groundstation::control::{ControlOutput, FlightPhase, RefPoint, StateEstimate};
-use groundstation::daemon::{FieldSample, Record, TruthSample};
+use groundstation::daemon::{Record, TruthSample};
+use groundstation::field::FieldQuery;
 use groundstation::link::LinkStats;
 use groundstation::mocap::MocapPose;
 use groundstation::record::{read_flight, Recorder, RunMetadata};
@@ -43,7 +44,7 @@ fn tick(k: u64) -> Vec<Record> {
         Record::Field {
             t_s,
             position_m: [p[0], p[1]],
-            sample: FieldSample::Inside {
+            sample: FieldQuery::Inside {
                 value: 1.2,
                 grad_value: [0.3, 0.4],
                 policy: [-0.3, -0.4],

@@ -19,8 +19,9 @@ use thiserror::Error;
 use crate::mesh::Mesh;
 use crate::scene::Goal;
 
-/// The answer to a field query at a point of the plane.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The answer to a field query at a point of the plane (serializable: flight records
+/// carry it as queried).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum FieldQuery {
     /// The point lies in the meshed free space.
     Inside {

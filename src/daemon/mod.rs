@@ -22,7 +22,7 @@ use thiserror::Error;
 
 pub use lockstep::{fly_sitl_fast, run_lockstep, LockstepHooks};
 pub use paced::{fly, Endpoints};
-pub use record::{FieldSample, Record, TruthSample};
+pub use record::{Record, TruthSample};
 pub use summary::{FlightSummary, JitterSummary, MocapSummary};
 
 use crate::control::{ControlConfig, ControlError, Mission, ReferenceMode};

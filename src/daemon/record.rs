@@ -10,42 +10,6 @@ use crate::field::FieldQuery;
 use crate::link::LinkStats;
 use crate::mocap::MocapPose;
 
-/// A serializable copy of a [`FieldQuery`].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub enum FieldSample {
-    /// Inside the planned free space.
-    Inside {
-        /// V.
-        value: f64,
-        /// ∇V, 1/m.
-        grad_value: [f64; 2],
-        /// Policy u.
-        policy: [f64; 2],
-    },
-    /// Outside, by this distance, m.
-    Outside {
-        /// Distance, m.
-        distance_m: f64,
-    },
-}
-
-impl From<FieldQuery> for FieldSample {
-    fn from(q: FieldQuery) -> Self {
-        match q {
-            FieldQuery::Inside {
-                value,
-                grad_value,
-                policy,
-            } => Self::Inside {
-                value,
-                grad_value,
-                policy,
-            },
-            FieldQuery::Outside { distance_m } => Self::Outside { distance_m },
-        }
-    }
-}
-
 /// The simulator's true state (SITL flights only).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TruthSample {
@@ -130,7 +94,7 @@ pub enum Record {
         /// Where it was queried (xy), m.
         position_m: [f64; 2],
         /// The answer.
-        sample: FieldSample,
+        sample: FieldQuery,
         /// True clearance, m.
         clearance_m: Option<f64>,
     },
@@ -197,7 +161,7 @@ pub(crate) fn tick_records(t_s: f64, out: &TickOutput, setpoint_bytes: &[u8]) ->
             records.push(Record::Field {
                 t_s,
                 position_m: [estimate.position_m[0], estimate.position_m[1]],
-                sample: q.into(),
+                sample: q,
                 clearance_m: out.clearance_m,
             });
         }

@@ -16,7 +16,8 @@ use ::mcap::records::{op, Record as McapRecord};
 use super::mcap::{record_time_s, Topic};
 use super::{RecordError, RecordStats, RunMetadata, RECORDER_METADATA_NAME, RUN_METADATA_NAME};
 use crate::control::{ControlOutput, FlightPhase, RefPoint, StateEstimate};
-use crate::daemon::{FieldSample, Record, TruthSample};
+use crate::daemon::{Record, TruthSample};
+use crate::field::FieldQuery;
 use crate::link::LinkStats;
 
 /// Bytes of a record's opcode and length prefix.
@@ -137,7 +138,7 @@ pub struct TickRow {
     /// SITL truth.
     pub truth: Option<TruthSample>,
     /// Field answer and true clearance at the estimate.
-    pub field: Option<(FieldSample, Option<f64>)>,
+    pub field: Option<(FieldQuery, Option<f64>)>,
     /// Link statistics.
     pub link: Option<LinkStats>,
     /// Battery voltage, V.

@@ -22,8 +22,9 @@ use super::replay::{FlightLog, TickRow};
 use super::report::load_scene;
 use super::{RecordError, SceneOutline};
 use crate::control::EventCause;
-use crate::daemon::{FieldSample, Record};
+use crate::daemon::Record;
 use crate::field::Field;
+use crate::field::FieldQuery;
 
 /// rerun application id of our recordings.
 pub const APPLICATION_ID: &str = "groundstation";
@@ -276,7 +277,7 @@ fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<(), Rec
         if let Some(c) = clearance {
             log_scalar(rec, "plots/distance_m/clearance", c, path)?;
         }
-        if let FieldSample::Inside { value, .. } = sample {
+        if let FieldQuery::Inside { value, .. } = sample {
             log_scalar(rec, "plots/field_value", value, path)?;
         }
     }
