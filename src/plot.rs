@@ -59,8 +59,8 @@ const FONT_CANDIDATES: &[&str] = &[
     "/usr/share/fonts/dejavu/DejaVuSans.ttf",
 ];
 
-/// Registers a system TrueType font once; false when none is found.
-fn font_available() -> bool {
+/// Registers a system TrueType font once (as `sans-serif`); false when none is found.
+pub(crate) fn font_available() -> bool {
     static FONT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *FONT.get_or_init(|| {
         for path in FONT_CANDIDATES {

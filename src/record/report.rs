@@ -27,12 +27,6 @@ const GROUND_HEIGHT_M: f64 = 0.05;
 const CHART_PX: (u32, u32) = (1000, 500);
 /// Pixel width of the top-down picture.
 const TOP_DOWN_PX: u32 = 900;
-/// TrueType fonts tried for chart text, in order.
-const FONT_CANDIDATES: &[&str] = &[
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-];
 
 /// The figures of a recorded flight.
 #[derive(Debug, Clone, PartialEq)]
@@ -281,19 +275,6 @@ fn figures(
     }
 }
 
-/// Registers a system TrueType font once; false when none is found.
-fn font_available() -> bool {
-    static FONT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *FONT.get_or_init(|| {
-        FONT_CANDIDATES.iter().any(|path| {
-            std::fs::read(path).is_ok_and(|bytes| {
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
-            })
-        })
-    })
-}
-
 fn plot_err(path: &Path) -> impl Fn(&dyn std::fmt::Display) -> RecordError + '_ {
     move |e| RecordError::Plot {
         path: path.to_path_buf(),
@@ -323,7 +304,7 @@ fn line_chart(
     series: &[Series<'_>],
 ) -> Result<(), RecordError> {
     let err = plot_err(path);
-    let text = font_available();
+    let text = crate::plot::font_available();
     let root = BitMapBackend::new(path, CHART_PX).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let (x0, x1) = range(series.iter().flat_map(|s| s.2.iter().map(|p| p.0)));
