@@ -1,16 +1,10 @@
 //! What a user sees from `groundstation plan` and `groundstation field`: files
 //! written on success, one line and exit code 2 on bad input, with nothing written.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod cli_support;
 
-fn groundstation(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_groundstation"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("binary runs")
-}
+use cli_support::{assert_bad_input, groundstation};
+use std::path::Path;
 
 fn scene_path(name: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -123,13 +117,7 @@ fn plan_rejects_bad_scenes_with_one_line_and_exit_code_2_writing_nothing() {
             ],
             dir.path(),
         );
-        assert_eq!(out.status.code(), Some(2), "{file}: {out:?}");
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(
-            stderr.trim_end().lines().count(),
-            1,
-            "{file}: not one line: {stderr}"
-        );
+        let stderr = assert_bad_input(&out, file);
         assert!(
             stderr.contains(file),
             "{file}: error does not name the file: {stderr}"
@@ -150,8 +138,6 @@ fn field_commands_reject_files_that_are_not_fields() {
             &["field", "query", path.to_str().expect("utf-8"), "0", "0"],
             dir.path(),
         );
-        assert_eq!(out.status.code(), Some(2), "{path:?}: {out:?}");
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
+        assert_bad_input(&out, &path.display().to_string());
     }
 }

@@ -1,16 +1,9 @@
 //! What a user sees from `groundstation scene`: an occupancy grid becomes a scene file
 //! that loads, meshes and plans; bad grids and bad goals are one-line errors, exit 2.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod cli_support;
 
-fn groundstation(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_groundstation"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("binary runs")
-}
+use cli_support::{assert_bad_input, groundstation};
 
 /// A 16 × 12 Moving AI map: a room with a wall that has a door in it.
 const ROOM_MAP: &str = "type octile\r\nheight 12\r\nwidth 16\r\nmap\r\n\
@@ -140,9 +133,7 @@ fn from_grid_rejects_bad_grids_and_goals_in_one_line_writing_nothing() {
     for args in cases {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let out = groundstation(&args, dir.path());
-        assert_eq!(out.status.code(), Some(2), "{args:?}: {out:?}");
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(stderr.trim_end().lines().count(), 1, "{args:?}: {stderr}");
+        assert_bad_input(&out, &format!("{args:?}"));
         assert!(!scene.exists(), "{args:?}: a scene was written");
     }
 }

@@ -1,0 +1,26 @@
+//! Running the `groundstation` binary in tests, and the one shape every bad-input
+//! answer must have: exit code 2 and a single line on stderr.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+/// Runs the binary with `args` in `cwd`.
+pub fn groundstation(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_groundstation"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("binary runs")
+}
+
+/// Asserts `out` is a bad-input answer (exit 2, one line on stderr) and returns that line.
+pub fn assert_bad_input(out: &Output, context: &str) -> String {
+    assert_eq!(out.status.code(), Some(2), "{context}: {out:?}");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(
+        stderr.trim_end().lines().count(),
+        1,
+        "{context}: not one line: {stderr}"
+    );
+    stderr
+}
