@@ -483,7 +483,7 @@ fn check_consistent(d: &FieldData) -> Result<(), FieldError> {
     {
         return bad("a coefficient is not a positive finite number");
     }
-    if (0..d.mesh.triangles.len()).any(|t| !(d.mesh.area(t) > 0.0)) {
+    if (0..d.mesh.triangles.len()).any(|t| d.mesh.area(t).is_nan() || d.mesh.area(t) <= 0.0) {
         return bad("a triangle is degenerate or clockwise");
     }
     Ok(())

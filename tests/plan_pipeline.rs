@@ -151,12 +151,12 @@ fn wall_normal_fraction(field: &Field) -> f64 {
         }
     }
     let (mut sum, mut count) = (0.0, 0usize);
-    for i in 0..mesh.node_count() {
-        if !mesh.boundary_node[i] || bnb[i].len() != 2 || field.goal_node()[i] {
+    for (i, ring) in bnb.iter().enumerate() {
+        if !mesh.boundary_node[i] || ring.len() != 2 || field.goal_node()[i] {
             continue;
         }
         let p = mesh.nodes[i];
-        let (a, b) = (mesh.nodes[bnb[i][0]], mesh.nodes[bnb[i][1]]);
+        let (a, b) = (mesh.nodes[ring[0]], mesh.nodes[ring[1]]);
         let ta = [p[0] - a[0], p[1] - a[1]];
         let tb = [b[0] - p[0], b[1] - p[1]];
         let (la, lb) = (ta[0].hypot(ta[1]), tb[0].hypot(tb[1]));

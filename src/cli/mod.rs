@@ -10,6 +10,8 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod fly;
+
 use crate::fem::Variant;
 use crate::field::{Field, FieldQuery, NavigationField};
 use crate::plan::{GoalMode, PlanOptions, Stage};
@@ -232,7 +234,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Plan(args) => plan(args),
         Command::Field(FieldCommand::Export { field, out }) => export(&field, &out),
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
-        Command::Fly(opts) => fly(opts),
+        Command::Fly(opts) => fly::fly(opts),
         Command::Sitl(args) => sitl(args),
         Command::Replay { record, rrd, spawn } => replay(&record, rrd.as_deref(), spawn),
         Command::Report { record, out } => {
@@ -257,7 +259,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
 
 /// The field `fly` flies: the one at `logs/<scene>.field` when it was planned from
 /// exactly this scene file, model and options; otherwise planned again and saved.
-fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, CliError> {
+pub(crate) fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, CliError> {
     let path = default_field_path(scene);
     let model = crate::model::UnlearnedPde::default();
     if let Ok(field) = Field::load(&path) {
@@ -284,126 +286,6 @@ fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, CliError> {
         png.display()
     );
     Ok(field)
-}
-
-fn fly(opts: crate::daemon::FlyOptions) -> Result<(), CliError> {
-    use crate::daemon::{Endpoints, FlightPlan};
-    let scene = load_scene(&opts.scene)?;
-    let control = match &opts.control_config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
-            crate::control::ControlConfig::from_toml_str(&text)
-                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?
-        }
-        None => crate::control::ControlConfig::default(),
-    };
-    let params_path = opts.params.clone().unwrap_or_else(|| {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware-config/params.toml")
-    });
-    let params_text = std::fs::read_to_string(&params_path)
-        .map_err(|e| CliError::input(format!("{}: {e}", params_path.display())))?;
-    let params = crate::link::params::parse_params(&params_text)
-        .map_err(|e| CliError::input(format!("{}: {e}", params_path.display())))?;
-    let link: crate::link::LinkUri = match &opts.uri {
-        Some(uri) => uri.parse().map_err(CliError::input)?,
-        None => crate::link::LinkUri::Sitl,
-    };
-    let mocap = match &opts.mocap {
-        Some(uri) => Some(crate::mocap::parse_vicon_uri(uri).map_err(CliError::input)?),
-        None => None,
-    };
-    let sitl = link == crate::link::LinkUri::Sitl;
-    let start = match (opts.start, scene.flight.start) {
-        (Some(s), _) | (None, Some(s)) => s,
-        (None, None) if !sitl => [0.0, 0.0], // a real drone starts where the mocap sees it
-        (None, None) => {
-            return Err(CliError::input(format!(
-                "{}: flight.start: the scene has no start: give --start x,y",
-                scene.source
-            )))
-        }
-    };
-    if opts.fast && !sitl {
-        return Err(CliError::input(
-            "--fast: only the in-process SITL link can run unpaced",
-        ));
-    }
-    let field = current_field(&scene, &PlanOptions::default())?;
-    let mission = crate::control::Mission {
-        goal: scene.goal,
-        height_m: scene.flight.height_m,
-        max_speed_m_s: scene.flight.max_speed_m_s,
-        robot_radius_m: scene.flight.robot_radius_m,
-        mode: opts.mode,
-    };
-    let mut plan = FlightPlan::new(mission, start);
-    plan.control = control;
-    plan.params = params;
-    plan.sim.seed = opts.seed;
-    plan.mocap_object = opts.mocap_object.clone();
-    plan.sim.object_name = opts.mocap_object.clone();
-    // Every flight writes a complete record to logs/ (finalized on exit and on Ctrl-C).
-    let log_path = crate::record::default_log_path(
-        Path::new("logs"),
-        &scene.name,
-        std::time::SystemTime::now(),
-    );
-    write_parent(&log_path)?;
-    let mut meta = crate::record::RunMetadata::new(&scene.name).with_scene(&scene);
-    meta.field_file = Some(default_field_path(&scene).display().to_string());
-    meta.model_id = Some(field.provenance().model_id.clone());
-    meta.field_id = Some(format!(
-        "{}:{}",
-        field.provenance().model_id,
-        field.provenance().variant
-    ));
-    meta.controller_gains = serde_json::to_value(&plan.control).unwrap_or_default();
-    meta.git_revision = crate::record::RunMetadata::detect_git_revision();
-    meta.command_line = std::env::args().collect();
-    meta.seed = opts.seed;
-    meta.simulated = sitl;
-    let recorder = crate::record::Recorder::start(&log_path, meta).map_err(CliError::failure)?;
-    let summary = if opts.fast {
-        let sink = recorder.sink();
-        let mut on_record = sink.as_callback();
-        let hooks = crate::daemon::LockstepHooks {
-            on_record: Some(&mut on_record),
-            ..Default::default()
-        };
-        crate::daemon::run_lockstep(&plan, &field, &scene, hooks).map_err(CliError::failure)?
-    } else {
-        let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
-        let endpoints = Endpoints {
-            link,
-            mocap,
-            mocap_sender: None,
-            status_lines: true,
-        };
-        let field: std::sync::Arc<dyn NavigationField> = std::sync::Arc::new(field);
-        let room: std::sync::Arc<dyn crate::scene::ClearanceMap> =
-            std::sync::Arc::new(scene.clone());
-        let (tx, rx) = tokio::sync::broadcast::channel(4096);
-        let forward = recorder.sink().forward_broadcast(rx);
-        let result = runtime.block_on(crate::daemon::fly(plan, endpoints, field, room, Some(tx)));
-        let _ = forward.join();
-        result.map_err(CliError::failure)?
-    };
-    let stats = recorder.finish().map_err(CliError::failure)?;
-    eprintln!("{stats}");
-    println!("{summary}");
-    if let Some(path) = &opts.summary_json {
-        write_parent(path)?;
-        crate::daemon::write_summary_json(&summary, path).map_err(CliError::failure)?;
-    }
-    if summary.reached_goal {
-        Ok(())
-    } else {
-        Err(CliError::failure(format!(
-            "{}: the flight did not reach the goal",
-            scene.name
-        )))
-    }
 }
 
 fn replay(record: &Path, rrd: Option<&Path>, spawn: bool) -> Result<(), CliError> {
@@ -635,7 +517,7 @@ pub fn plan_with_progress(
         .map_err(|e| CliError::failure(format!("planning {}: {e}", scene.source)))
 }
 
-fn write_parent(path: &Path) -> Result<(), CliError> {
+pub(crate) fn write_parent(path: &Path) -> Result<(), CliError> {
     match path.parent() {
         Some(dir) if !dir.as_os_str().is_empty() => std::fs::create_dir_all(dir)
             .map_err(|e| CliError::failure(format!("{}: {e}", dir.display()))),
