@@ -215,35 +215,54 @@ impl Default for PushTiming {
     }
 }
 
-/// Sends `request` until `accept` picks a reply out of the incoming packets. `wait`
-/// lets time pass (sleeps, or advances a simulator) and returns the new time.
-fn exchange<T>(
-    link: &mut dyn Link,
-    wait: &mut dyn FnMut() -> f64,
-    request: &Packet,
-    what: &str,
+/// The request/reply client of one push: the link, the clock, the timing and the
+/// count of resends so far.
+struct Exchanger<'a> {
+    link: &'a mut dyn Link,
+    wait: &'a mut dyn FnMut() -> f64,
     timing: PushTiming,
-    retries: &mut u32,
-    accept: &mut dyn FnMut(&Decoded) -> Option<T>,
-) -> Result<T, LinkError> {
-    let bytes = request.to_bytes();
-    let mut now = wait();
-    for attempt in 0..timing.attempts {
-        if attempt > 0 {
-            *retries += 1;
-        }
-        link.send(now, &bytes)?;
-        let deadline = now + timing.reply_timeout_s;
-        while now < deadline {
-            now = wait();
-            for reply in link.receive(now)? {
-                if let Some(v) = Packet::decode(&reply).ok().as_ref().and_then(&mut *accept) {
-                    return Ok(v);
+    retries: u32,
+}
+
+impl Exchanger<'_> {
+    /// Sends `request` until `accept` picks a reply out of the incoming packets. `wait`
+    /// lets time pass (sleeps, or advances a simulator) and returns the new time.
+    fn exchange<T>(
+        &mut self,
+        request: &Packet,
+        what: &str,
+        accept: &mut dyn FnMut(&Decoded) -> Option<T>,
+    ) -> Result<T, LinkError> {
+        let bytes = request.to_bytes();
+        let mut now = (self.wait)();
+        for attempt in 0..self.timing.attempts {
+            if attempt > 0 {
+                self.retries += 1;
+            }
+            self.link.send(now, &bytes)?;
+            let deadline = now + self.timing.reply_timeout_s;
+            while now < deadline {
+                now = (self.wait)();
+                for reply in self.link.receive(now)? {
+                    if let Some(v) = Packet::decode(&reply).ok().as_ref().and_then(&mut *accept) {
+                        return Ok(v);
+                    }
                 }
             }
         }
+        Err(LinkError::Timeout(what.to_string()))
     }
-    Err(LinkError::Timeout(what.to_string()))
+
+    /// Encodes a TOC request and exchanges it.
+    fn toc<T>(
+        &mut self,
+        request: ParamToc,
+        what: &str,
+        accept: &mut dyn FnMut(&Decoded) -> Option<T>,
+    ) -> Result<T, LinkError> {
+        let packet = request.encode().map_err(|e| LinkError::Io(e.to_string()))?;
+        self.exchange(&packet, what, accept)
+    }
 }
 
 /// Downloads the TOC and writes every setting, confirming each by its echo.
@@ -253,35 +272,21 @@ pub fn push_params(
     wait: &mut dyn FnMut() -> f64,
     timing: PushTiming,
 ) -> Result<PushReport, LinkError> {
-    let mut report = PushReport::default();
-    let info = ParamToc::GetInfo
-        .encode()
-        .map_err(|e| LinkError::Io(e.to_string()))?;
-    let count = exchange(
+    let mut ex = Exchanger {
         link,
         wait,
-        &info,
-        "param TOC info",
         timing,
-        &mut report.retries,
-        &mut |d| match d {
-            Decoded::ParamToc(ParamToc::Info { count, .. }) => Some(*count),
-            _ => None,
-        },
-    )?;
-    report.toc_size = count;
+        retries: 0,
+    };
+    let count = ex.toc(ParamToc::GetInfo, "param TOC info", &mut |d| match d {
+        Decoded::ParamToc(ParamToc::Info { count, .. }) => Some(*count),
+        _ => None,
+    })?;
     let mut toc: BTreeMap<(String, String), (u16, u8)> = BTreeMap::new();
     for id in 0..count {
-        let request = ParamToc::GetItem { id }
-            .encode()
-            .map_err(|e| LinkError::Io(e.to_string()))?;
-        let item = exchange(
-            link,
-            wait,
-            &request,
+        let item = ex.toc(
+            ParamToc::GetItem { id },
             "param TOC item",
-            timing,
-            &mut report.retries,
             &mut |d| match d {
                 Decoded::ParamToc(ParamToc::Item {
                     id: got,
@@ -297,6 +302,7 @@ pub fn push_params(
             toc.insert((group, name), (id, type_byte));
         }
     }
+    let mut written = Vec::with_capacity(settings.len());
     for s in settings {
         let full = s.full_name();
         let (id, type_byte) = *toc
@@ -316,23 +322,17 @@ pub fn push_params(
         }
         let request = crtp::param_write(id, s.value);
         let expected = request.payload()[2..].to_vec();
-        exchange(
-            link,
-            wait,
-            &request,
-            &format!("write of {full}"),
-            timing,
-            &mut report.retries,
-            &mut |d| match d {
-                Decoded::ParamWrite { id: got, value } if *got == id && *value == expected => {
-                    Some(())
-                }
-                _ => None,
-            },
-        )?;
-        report.written.push(full);
+        ex.exchange(&request, &format!("write of {full}"), &mut |d| match d {
+            Decoded::ParamWrite { id: got, value } if *got == id && *value == expected => Some(()),
+            _ => None,
+        })?;
+        written.push(full);
     }
-    Ok(report)
+    Ok(PushReport {
+        toc_size: count,
+        written,
+        retries: ex.retries,
+    })
 }
 
 #[cfg(test)]

@@ -18,6 +18,7 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
+use super::vec2::{add, cross, dist, dot, norm, scale, sub};
 use super::TargetError;
 use crate::mesh::Mesh;
 use crate::scene::Goal;
@@ -345,28 +346,6 @@ fn unfold(mesh: &Mesh, edge_tris: &[[u32; 2]], t: usize, k: usize) -> Option<u32
         from = next;
     }
     None
-}
-
-fn sub(a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
-    [a[0] - b[0], a[1] - b[1]]
-}
-fn add(a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
-    [a[0] + b[0], a[1] + b[1]]
-}
-fn scale(a: [f64; 2], s: f64) -> [f64; 2] {
-    [a[0] * s, a[1] * s]
-}
-fn dot(a: [f64; 2], b: [f64; 2]) -> f64 {
-    a[0] * b[0] + a[1] * b[1]
-}
-fn cross(a: [f64; 2], b: [f64; 2]) -> f64 {
-    a[0] * b[1] - a[1] * b[0]
-}
-fn norm(a: [f64; 2]) -> f64 {
-    a[0].hypot(a[1])
-}
-pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
-    norm(sub(a, b))
 }
 
 #[cfg(test)]

@@ -22,7 +22,7 @@ use geo::{Area, MultiPolygon};
 use rayon::prelude::*;
 use rstar::{primitives::GeomWithData, primitives::Line, RTree, AABB};
 
-use super::fmm::dist;
+use super::vec2::{cross, dist, dot, norm, sub};
 use super::TargetError;
 use crate::scene::Goal;
 
@@ -323,19 +323,6 @@ fn point_segment_distance(x: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
         0.0
     };
     dist(x, [a[0] + s * ab[0], a[1] + s * ab[1]])
-}
-
-fn sub(a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
-    [a[0] - b[0], a[1] - b[1]]
-}
-fn dot(a: [f64; 2], b: [f64; 2]) -> f64 {
-    a[0] * b[0] + a[1] * b[1]
-}
-fn cross(a: [f64; 2], b: [f64; 2]) -> f64 {
-    a[0] * b[1] - a[1] * b[0]
-}
-fn norm(a: [f64; 2]) -> f64 {
-    a[0].hypot(a[1])
 }
 
 #[cfg(test)]

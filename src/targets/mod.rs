@@ -12,6 +12,7 @@
 mod fmm;
 mod geodesic;
 mod metrics;
+mod vec2;
 
 pub use fmm::fast_marching;
 pub use geodesic::exact_geodesic;
@@ -179,7 +180,7 @@ pub fn wall_distance(
         .map(|p| {
             tree.nearest_neighbor(p).map_or(f64::INFINITY, |l| {
                 let q = l.nearest_point(p);
-                fmm::dist(*p, q)
+                vec2::dist(*p, q)
             })
         })
         .collect())
