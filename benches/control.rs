@@ -50,9 +50,8 @@ fn tick(c: &mut Criterion) {
         };
         // Bring the pilot to Following (take-off references a perfect hover).
         let mut t = 0.0;
-        while pilot.phase() != groundstation::control::FlightPhase::Following && t < 20.0 {
-            let z = pilot.estimate_at(t).map_or(0.0, |e| e.position_m[2]);
-            let p = [pose(t, z.max(0.0))];
+        let tick_at = |pilot: &mut Pilot, t: f64, z: f64| {
+            let p = [pose(t, z)];
             let input = TickInput {
                 now_s: t,
                 poses: &p,
@@ -61,19 +60,15 @@ fn tick(c: &mut Criterion) {
                 stop_requested: false,
             };
             pilot.tick(&input, &Cone, &Cone);
+        };
+        while pilot.phase() != groundstation::control::FlightPhase::Following && t < 20.0 {
+            let z = pilot.estimate_at(t).map_or(0.0, |e| e.position_m[2]);
+            tick_at(&mut pilot, t, z.max(0.0));
             t += 0.01;
         }
         // Each sample ticks a fresh copy of the pilot 0.5 s into Following.
         for _ in 0..50 {
-            let p = [pose(t, 1.0)];
-            let input = TickInput {
-                now_s: t,
-                poses: &p,
-                battery_v: None,
-                link_silent_s: None,
-                stop_requested: false,
-            };
-            pilot.tick(&input, &Cone, &Cone);
+            tick_at(&mut pilot, t, 1.0);
             t += 0.01;
         }
         let t_follow = t;

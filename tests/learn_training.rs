@@ -12,7 +12,7 @@ use groundstation::targets::Objective;
 
 fn tiny_dataset(dir: &std::path::Path) -> std::path::PathBuf {
     let out = dir.join("disk-train");
-    let summary = build_dataset(&DatasetOptions {
+    let options = DatasetOptions {
         family: Family::Disk,
         split: Split::Train,
         out: Some(out.clone()),
@@ -20,21 +20,12 @@ fn tiny_dataset(dir: &std::path::Path) -> std::path::PathBuf {
         goals_per_geometry: 2,
         max_edge_m: 0.16,
         ..DatasetOptions::default()
-    })
-    .expect("dataset");
+    };
+    let summary = build_dataset(&options).expect("dataset");
     assert_eq!(summary.manifest.samples, 4);
     assert!(!summary.cached);
     // Building again with the same options finds it on disk.
-    let again = build_dataset(&DatasetOptions {
-        family: Family::Disk,
-        split: Split::Train,
-        out: Some(out.clone()),
-        geometries: 2,
-        goals_per_geometry: 2,
-        max_edge_m: 0.16,
-        ..DatasetOptions::default()
-    })
-    .expect("dataset");
+    let again = build_dataset(&options).expect("dataset");
     assert!(again.cached);
     out
 }
