@@ -265,6 +265,31 @@ impl OccupancyGrid {
     pub fn free_cells(&self) -> usize {
         self.blocked.iter().filter(|b| !**b).count()
     }
+
+    /// The largest 4-connected component of free cells: one of its cells as
+    /// `(column, row)` and its size in cells; `None` when every cell is blocked.
+    pub fn largest_free_component(&self) -> Option<((usize, usize), usize)> {
+        let free: Vec<bool> = self.blocked.iter().map(|b| !b).collect();
+        let mut seen = vec![false; free.len()];
+        let mut best: Option<((usize, usize), usize)> = None;
+        for start in 0..free.len() {
+            if !free[start] || seen[start] {
+                continue;
+            }
+            let component = flood(self.width, self.height, &free, start);
+            let mut size = 0;
+            for (s, &inside) in seen.iter_mut().zip(&component) {
+                if inside {
+                    *s = true;
+                    size += 1;
+                }
+            }
+            if best.is_none_or(|(_, b)| size > b) {
+                best = Some(((start % self.width, start / self.width), size));
+            }
+        }
+        best
+    }
 }
 
 fn luminance(r: u8, g: u8, b: u8) -> f64 {
@@ -743,6 +768,18 @@ fn assemble(rings: &[Vec<[i64; 2]>], tolerance: f64) -> Polygon<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn largest_free_component_finds_the_biggest_pocket() {
+        // Two pockets split by a wall column: 2 cells on the left, 6 on the right.
+        let text = "type octile\nheight 2\nwidth 5\nmap\n.@...\n.@...\n";
+        let grid = OccupancyGrid::from_moving_ai_str(text, "t.map").expect("grid");
+        let (cell, size) = grid.largest_free_component().expect("free cells");
+        assert_eq!(size, 6);
+        assert!(cell.0 >= 2, "{cell:?}");
+        let blocked = OccupancyGrid::new(2, 1, vec![true, true]).expect("grid");
+        assert_eq!(blocked.largest_free_component(), None);
+    }
 
     #[test]
     fn rejects_a_row_of_the_wrong_length_naming_the_line() {

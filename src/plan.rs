@@ -150,6 +150,68 @@ pub enum PlanError {
     /// The field could not be built.
     #[error("field: {0}")]
     Field(#[from] FieldError),
+    /// A coefficient model file could not be loaded (missing, corrupted or foreign).
+    #[error("coefficient model: {0}")]
+    LoadModel(#[from] crate::learn::LearnError),
+}
+
+/// The shipped default coefficient model of `plan` and `fly`, relative to the package
+/// directory: the Neural-NF network trained on the `flight` family (`models/README.md`).
+pub const DEFAULT_MODEL_FILE: &str = "models/flight.safetensors";
+
+/// The default model file as an absolute path: [`DEFAULT_MODEL_FILE`] under the package
+/// directory (`CARGO_MANIFEST_DIR`), so that `plan` and `fly` find it from any directory.
+pub fn default_model_path() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(DEFAULT_MODEL_FILE)
+}
+
+/// Which coefficient model plans a field (`--model unlearned|PATH`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ModelChoice {
+    /// The unlearned PDE with its default constants (k = 1, c = 4).
+    Unlearned,
+    /// A trained Neural-NF model file (`.safetensors`).
+    File(std::path::PathBuf),
+}
+
+impl Default for ModelChoice {
+    /// The shipped flight model ([`default_model_path`]).
+    fn default() -> Self {
+        Self::File(default_model_path())
+    }
+}
+
+impl std::str::FromStr for ModelChoice {
+    type Err = std::convert::Infallible;
+
+    /// `unlearned` (any case) is the unlearned PDE; anything else is a model file path.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(if s.eq_ignore_ascii_case("unlearned") {
+            Self::Unlearned
+        } else {
+            Self::File(std::path::PathBuf::from(s))
+        })
+    }
+}
+
+impl std::fmt::Display for ModelChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Unlearned => f.write_str("unlearned"),
+            Self::File(path) => write!(f, "{}", path.display()),
+        }
+    }
+}
+
+impl ModelChoice {
+    /// Loads the model: the unlearned PDE, or the network file (one-line errors naming
+    /// the file when it is missing, corrupted or not a groundstation model).
+    pub fn load(&self) -> Result<Box<dyn CoefficientModel>, PlanError> {
+        Ok(match self {
+            Self::Unlearned => Box::new(UnlearnedPde::default()),
+            Self::File(path) => Box::new(crate::learn::NeuralModel::load(path)?),
+        })
+    }
 }
 
 /// Plans `scene` with the default (unlearned PDE) coefficient model.
@@ -298,4 +360,58 @@ pub fn is_current(
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const ROOM: &str = r#"
+name = "tiny"
+[arena]
+polygon = [[0.0, 0.0], [1.2, 0.0], [1.2, 1.2], [0.0, 1.2]]
+[goal]
+position = [0.9, 0.9]
+[[obstacles]]
+kind = "circle"
+center = [0.5, 0.5]
+radius = 0.15
+"#;
+
+    #[test]
+    fn model_choice_reads_unlearned_and_paths() {
+        assert_eq!("unlearned".parse(), Ok(ModelChoice::Unlearned));
+        assert_eq!("UNLEARNED".parse(), Ok(ModelChoice::Unlearned));
+        assert_eq!(
+            "m/x.safetensors".parse(),
+            Ok(ModelChoice::File("m/x.safetensors".into()))
+        );
+        assert_eq!(ModelChoice::default(), ModelChoice::File(default_model_path()));
+    }
+
+    #[test]
+    fn a_missing_model_file_is_one_line_naming_it() {
+        let err = ModelChoice::File("no/such/model.safetensors".into())
+            .load()
+            .err()
+            .expect("missing file");
+        let text = err.to_string();
+        assert!(text.contains("no/such/model.safetensors"), "{text}");
+        assert_eq!(text.lines().count(), 1);
+    }
+
+    #[test]
+    fn a_field_is_stale_once_the_model_changes() {
+        let scene = Scene::from_toml_str(ROOM, "tiny.toml").expect("scene");
+        let opts = PlanOptions {
+            max_edge_m: Some(0.1),
+            ..PlanOptions::default()
+        };
+        let unlearned = ModelChoice::Unlearned.load().expect("unlearned");
+        let neural = ModelChoice::default().load().expect("shipped model");
+        let (field, _) = plan_with(&scene, &opts, neural.as_ref(), &mut |_| {}).expect("plan");
+        assert!(is_current(&field, &scene, &opts, neural.as_ref()));
+        assert!(!is_current(&field, &scene, &opts, unlearned.as_ref()));
+        assert!(field.provenance().model_id.starts_with("neural-nf:flight:"));
+    }
 }

@@ -7,13 +7,13 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use super::{current_field, load_scene, write_parent, CliError};
+use super::{current_field, load_model, load_scene, write_parent, CliError};
 use crate::control::ControlConfig;
 use crate::daemon::{Endpoints, FlightPlan, FlightSummary, FlyOptions};
 use crate::field::{Field, NavigationField};
 use crate::link::params::ParamSetting;
 use crate::link::LinkUri;
-use crate::plan::PlanOptions;
+use crate::plan::{ModelChoice, PlanOptions};
 use crate::record::{Recorder, RecorderHandle, RunMetadata};
 use crate::scene::Scene;
 
@@ -80,8 +80,9 @@ fn run_metadata(
 }
 
 /// Runs `fly`: exit 0 when the goal was reached, 1 when the flight did not reach it.
-pub(super) fn fly(opts: FlyOptions) -> Result<(), CliError> {
+pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), CliError> {
     let scene = load_scene(&opts.scene)?;
+    let model = load_model(model)?;
     let (control, params) = flight_config(&opts)?;
     let link: LinkUri = match &opts.uri {
         Some(uri) => uri.parse().map_err(CliError::input)?,
@@ -98,7 +99,7 @@ pub(super) fn fly(opts: FlyOptions) -> Result<(), CliError> {
             "--fast: only the in-process SITL link can run unpaced",
         ));
     }
-    let field = current_field(&scene, &PlanOptions::default())?;
+    let field = current_field(&scene, &PlanOptions::default(), model.as_ref())?;
     let mission = crate::control::Mission {
         goal: scene.goal,
         height_m: scene.flight.height_m,

@@ -11,10 +11,12 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod fly;
+mod learn;
 
 use crate::fem::Variant;
 use crate::field::{Field, FieldQuery, NavigationField};
-use crate::plan::{GoalMode, PlanOptions, Stage};
+use crate::model::CoefficientModel;
+use crate::plan::{GoalMode, ModelChoice, PlanOptions, Stage};
 use crate::scene::Scene;
 
 /// Exit code for a command that ran but failed.
@@ -41,7 +43,14 @@ enum Command {
     #[command(subcommand)]
     Scene(SceneCommand),
     /// Fly a scene: plans the field if it is missing or stale, then flies it (SITL by default).
-    Fly(crate::daemon::FlyOptions),
+    Fly(FlyArgs),
+    /// Build learning datasets (meshes, features, targets).
+    #[command(subcommand)]
+    Dataset(learn::DatasetCommand),
+    /// Train the coefficient network on a dataset through the solve.
+    Train(learn::TrainArgs),
+    /// Score models (relative L2 %, policy cosine distance) on a dataset or on scene files.
+    Eval(learn::EvalArgs),
     /// Run the simulated Crazyflie as its own process: CRTP over UDP in, Vicon UDP out.
     Sitl(SitlArgs),
     /// Read a flight record (also a truncated one) and say what it holds and what was lost;
@@ -146,6 +155,17 @@ fn parse_crop(text: &str) -> Result<[usize; 4], String> {
     }
 }
 
+/// `fly`: the flight options and the coefficient model that plans a stale field.
+#[derive(Debug, clap::Args)]
+struct FlyArgs {
+    #[command(flatten)]
+    opts: crate::daemon::FlyOptions,
+    /// Coefficient model when the field must be planned: `unlearned` or a .safetensors
+    /// file (default: the shipped models/flight.safetensors).
+    #[arg(long)]
+    model: Option<ModelChoice>,
+}
+
 #[derive(Debug, clap::Args)]
 struct PlanArgs {
     /// Scene file, or the name of a shipped scene (e.g. `case1` for scenes/case1.toml).
@@ -166,6 +186,10 @@ struct PlanArgs {
     /// Target mesh edge length in metres (default: the scene's, else chosen from its size).
     #[arg(long)]
     max_edge: Option<f64>,
+    /// Coefficient model: `unlearned` (k = 1, c = 4) or a .safetensors file (default: the
+    /// shipped models/flight.safetensors).
+    #[arg(long)]
+    model: Option<ModelChoice>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -219,7 +243,10 @@ impl CliError {
 
 /// Parses the process arguments and runs the command.
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => return usage_error(&e),
+    };
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -229,12 +256,53 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// Help and version go out as clap writes them; a usage error is one line on stderr
+/// (clap's message and its list of possible values) and exit 2.
+fn usage_error(e: &clap::Error) -> ExitCode {
+    use clap::error::ErrorKind;
+    if matches!(
+        e.kind(),
+        ErrorKind::DisplayHelp
+            | ErrorKind::DisplayVersion
+            | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+    ) {
+        let _ = e.print();
+        return if e.use_stderr() {
+            ExitCode::from(EXIT_BAD_INPUT)
+        } else {
+            ExitCode::SUCCESS
+        };
+    }
+    let rendered = e.render().to_string();
+    let line = rendered
+        .lines()
+        .map(str::trim)
+        .take_while(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ");
+    eprintln!("{line}");
+    ExitCode::from(EXIT_BAD_INPUT)
+}
+
+/// Loads the `--model` of `plan` or `fly` (default the shipped flight model); a file
+/// that is missing or does not load is bad input.
+fn load_model(choice: Option<&ModelChoice>) -> Result<Box<dyn CoefficientModel>, CliError> {
+    let choice = choice.cloned().unwrap_or_default();
+    choice.load().map_err(|e| match choice {
+        ModelChoice::File(_) => CliError::input(format!("--model: {e}")),
+        ModelChoice::Unlearned => CliError::failure(e),
+    })
+}
+
 fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         Command::Plan(args) => plan(args),
+        Command::Dataset(learn::DatasetCommand::Build(args)) => learn::dataset_build(args),
+        Command::Train(args) => learn::train(args),
+        Command::Eval(args) => learn::eval(args),
         Command::Field(FieldCommand::Export { field, out }) => export(&field, &out),
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
-        Command::Fly(opts) => fly::fly(opts),
+        Command::Fly(args) => fly::fly(args.opts, args.model.as_ref()),
         Command::Sitl(args) => sitl(args),
         Command::Replay { record, rrd, spawn } => replay(&record, rrd.as_deref(), spawn),
         Command::Report { record, out } => {
@@ -259,11 +327,14 @@ fn run(cli: Cli) -> Result<(), CliError> {
 
 /// The field `fly` flies: the one at `logs/<scene>.field` when it was planned from
 /// exactly this scene file, model and options; otherwise planned again and saved.
-pub(crate) fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, CliError> {
+pub(crate) fn current_field(
+    scene: &Scene,
+    opts: &PlanOptions,
+    model: &dyn CoefficientModel,
+) -> Result<Field, CliError> {
     let path = default_field_path(scene);
-    let model = crate::model::UnlearnedPde::default();
     if let Ok(field) = Field::load(&path) {
-        if crate::plan::is_current(&field, scene, opts, &model) {
+        if crate::plan::is_current(&field, scene, opts, model) {
             eprintln!("using the planned field {}", path.display());
             return Ok(field);
         }
@@ -272,7 +343,7 @@ pub(crate) fn current_field(scene: &Scene, opts: &PlanOptions) -> Result<Field, 
             path.display()
         );
     }
-    let (field, report) = plan_with_progress(scene, opts)?;
+    let (field, report) = plan_with_progress(scene, opts, model)?;
     write_parent(&path)?;
     field.save(&path).map_err(CliError::failure)?;
     let png = path.with_extension("png");
@@ -471,23 +542,26 @@ fn plan(args: PlanArgs) -> Result<(), CliError> {
         max_edge_m: args.max_edge,
         ..PlanOptions::default()
     };
+    let model = load_model(args.model.as_ref())?;
     let out = args.out.unwrap_or_else(|| default_field_path(&scene));
     let png = args.png.unwrap_or_else(|| out.with_extension("png"));
-    let (field, report) = plan_with_progress(&scene, &opts)?;
+    let (field, report) = plan_with_progress(&scene, &opts, model.as_ref())?;
     write_parent(&out)?;
     write_parent(&png)?;
     field.save(&out).map_err(CliError::failure)?;
     crate::plot::render_field_png(&field, &scene, &png, &crate::plot::PlotOptions::default())
         .map_err(CliError::failure)?;
     println!(
-        "planned {}: {} nodes (angles {:.1}°–{:.1}°), mesh {:.0} ms, features {:.0} ms, \
-         factor {:.1} ms, solve {:.1} ms, total {:.0} ms; field {}, picture {}",
+        "planned {} with {}: {} nodes (angles {:.1}°–{:.1}°), mesh {:.0} ms, features {:.0} ms, \
+         model {:.1} ms, factor {:.1} ms, solve {:.1} ms, total {:.0} ms; field {}, picture {}",
         scene.name,
+        field.provenance().model_id,
         report.nodes,
         report.min_angle_deg,
         report.max_angle_deg,
         report.mesh_ms,
         report.features_ms,
+        report.model_ms,
         report.factor_ms,
         report.solve_ms,
         report.total_ms,
@@ -501,8 +575,8 @@ fn plan(args: PlanArgs) -> Result<(), CliError> {
 pub fn plan_with_progress(
     scene: &Scene,
     opts: &PlanOptions,
+    model: &dyn CoefficientModel,
 ) -> Result<(Field, crate::plan::PlanReport), CliError> {
-    let model = crate::model::UnlearnedPde::default();
     let start = std::time::Instant::now();
     let mut step = 0;
     let mut on_stage = |s: Stage| {
@@ -513,7 +587,7 @@ pub fn plan_with_progress(
             s.describe()
         );
     };
-    crate::plan::plan_with(scene, opts, &model, &mut on_stage)
+    crate::plan::plan_with(scene, opts, model, &mut on_stage)
         .map_err(|e| CliError::failure(format!("planning {}: {e}", scene.source)))
 }
 

@@ -31,6 +31,8 @@ pub enum Family {
     Disk,
     /// Grid mazes.
     Maze,
+    /// Crops of the Moving AI city street maps (the paper's City Streets).
+    Streets,
 }
 
 impl std::fmt::Display for Family {
@@ -40,6 +42,7 @@ impl std::fmt::Display for Family {
             Self::Square => "square",
             Self::Disk => "disk",
             Self::Maze => "maze",
+            Self::Streets => "streets",
         })
     }
 }
@@ -117,6 +120,36 @@ pub struct Manifest {
     pub nodes_max: usize,
     /// Seconds the build took.
     pub build_seconds: f64,
+    /// `streets` only: the map window each geometry was cut from (empty otherwise).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub crops: Vec<StreetCrop>,
+}
+
+impl Manifest {
+    /// Reads and checks `dir/manifest.json` alone (no sample files).
+    pub fn read(dir: &Path) -> Result<Self, LearnError> {
+        read_manifest(dir)
+    }
+}
+
+/// Where one `streets` geometry comes from: a window of a street map and its scale.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StreetCrop {
+    /// Geometry index.
+    pub geometry: usize,
+    /// Map file name (e.g. `Berlin_0_512.map`).
+    pub map: String,
+    /// Left column of the window, cells.
+    pub x: usize,
+    /// Top row of the window, cells.
+    pub y: usize,
+    /// Window width, cells.
+    pub width: usize,
+    /// Window height, cells.
+    pub height: usize,
+    /// Side of one cell in the scene, metres.
+    pub cell_m: f64,
 }
 
 /// One training or evaluation sample.

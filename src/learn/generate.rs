@@ -18,6 +18,17 @@
 //! | `square` | 2 × 2     | 1–3 axis-aligned squares, side ∈ [0.3, 0.6]          | 4–6 squares, side ∈ [0.15, 0.35]            |
 //! | `disk`   | 2 × 2     | 1–3 disks, r ∈ [0.15, 0.3]                           | 4–6 disks, r ∈ [0.08, 0.18]                 |
 //! | `maze`   | 2 × 2     | perfect maze (random depth-first) on a 3 × 3 cell grid, walls 0.06 thick | the same on a 4 × 4 grid |
+//! | `streets`| 3 × 3     | square crops of the street maps Berlin, Boston, Denver, Milan (512²), Moscow, NewYork (256²) | crops of the held-out maps London (512²) and Paris (256²) |
+//!
+//! `streets` reads the Moving AI City Streets maps (`.map`, Sturtevant 2012) from
+//! [`DatasetOptions::street_maps`], else `$GROUNDSTATION_STREET_MAPS`, else
+//! `../shared/data/street-maps` beside the package. A geometry draws a map uniformly from
+//! its split's list, then a window of 1/8 of the map's side (64 cells of 512, 32 of 256:
+//! the same piece of city at either resolution) at a uniform position, scaled to 3 m; a
+//! window whose largest 4-connected free component holds less than 40 % of its cells is
+//! drawn again. That component becomes the scene through [`crate::grid::grid_polygons`]
+//! (exact contour along cell edges, Ramer–Douglas–Peucker within half a cell). The
+//! manifest records every window ([`super::StreetCrop`]).
 //!
 //! Obstacle centres are uniform over the arena shrunk by 0.5 (flight) or 0.3 (others);
 //! `flight` rejects draws whose shapes come within 0.3 of each other (so the room keeps
@@ -41,7 +52,9 @@ use super::dataset::{
     read_manifest, DatasetSummary, Family, Manifest, Sample, Split, DATASET_FORMAT,
 };
 use super::{write_file, LearnError};
+use super::dataset::StreetCrop;
 use crate::features::{FeatureOptions, GeometryFeatures};
+use crate::grid::{grid_polygons, GridSceneOptions, OccupancyGrid};
 use crate::mesh::{Mesh, MeshOptions};
 use crate::scene::{ClearanceMap, FlightParams, Goal, MeshParams, Obstacle, Scene};
 use crate::targets::{target_value, Objective};
@@ -50,6 +63,27 @@ use crate::targets::{target_value, Objective};
 const GOAL_RADIUS_M: f64 = crate::scene::DEFAULT_GOAL_RADIUS_M;
 /// Draws per geometry or goal before a generator gives up.
 const MAX_DRAWS: usize = 10_000;
+/// Environment variable naming the street-map directory of the `streets` family.
+pub const STREET_MAPS_ENV: &str = "GROUNDSTATION_STREET_MAPS";
+/// Street maps of the in-distribution splits (`train`, `test`).
+const STREET_MAPS_ID: [&str; 6] = [
+    "Berlin_0_512.map",
+    "Boston_0_512.map",
+    "Denver_0_512.map",
+    "Milan_0_512.map",
+    "Moscow_0_256.map",
+    "NewYork_0_256.map",
+];
+/// Street maps held out for the `ood` split: one of each resolution.
+const STREET_MAPS_OOD: [&str; 2] = ["London_0_512.map", "Paris_0_256.map"];
+/// A street crop's side is the map's side divided by this.
+const STREET_CROP_DIVISOR: usize = 8;
+/// Side of a street crop in the scene, metres.
+const STREET_ARENA_M: f64 = 3.0;
+/// Least share of a crop's cells in its largest free component.
+const STREET_MIN_FREE_SHARE: f64 = 0.4;
+/// Crops drawn per street geometry before giving up.
+const STREET_MAX_DRAWS: usize = 200;
 
 /// How to build a dataset (`groundstation dataset build`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -75,6 +109,9 @@ pub struct DatasetOptions {
     pub features: FeatureOptions,
     /// Rebuild even when a matching dataset is on disk; default false.
     pub force: bool,
+    /// `streets` only: directory of the Moving AI street maps; default
+    /// [`default_street_maps_dir`].
+    pub street_maps: Option<PathBuf>,
 }
 
 impl Default for DatasetOptions {
@@ -90,6 +127,7 @@ impl Default for DatasetOptions {
             objective: Objective::Eikonal,
             features: FeatureOptions::default(),
             force: false,
+            street_maps: None,
         }
     }
 }
@@ -211,8 +249,65 @@ impl Sample {
     }
 }
 
+/// The street maps of `split` (file names in the street-map directory).
+pub fn street_maps(split: Split) -> &'static [&'static str] {
+    match split {
+        Split::Train | Split::Test => &STREET_MAPS_ID,
+        Split::Ood => &STREET_MAPS_OOD,
+    }
+}
+
+/// `$GROUNDSTATION_STREET_MAPS` when set, else `../shared/data/street-maps` beside the
+/// package directory.
+pub fn default_street_maps_dir() -> PathBuf {
+    std::env::var_os(STREET_MAPS_ENV)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/street-maps")
+        })
+}
+
+/// A street map read from disk.
+struct StreetMap {
+    name: String,
+    grid: OccupancyGrid,
+}
+
+/// The maps of `opts.split` when the family is `streets`; none otherwise.
+fn load_street_maps(opts: &DatasetOptions) -> Result<Vec<StreetMap>, LearnError> {
+    if opts.family != Family::Streets {
+        return Ok(Vec::new());
+    }
+    let dir = opts
+        .street_maps
+        .clone()
+        .unwrap_or_else(default_street_maps_dir);
+    street_maps(opts.split)
+        .iter()
+        .map(|name| {
+            let path = dir.join(name);
+            let grid = OccupancyGrid::load(&path).map_err(|e| LearnError::BadDataset {
+                path: path.display().to_string(),
+                reason: format!("street map: {e}"),
+            })?;
+            Ok(StreetMap {
+                name: (*name).to_string(),
+                grid,
+            })
+        })
+        .collect()
+}
+
 /// Builds (or finds, when a matching manifest is on disk) the dataset `opts` describes.
 pub fn build_dataset(opts: &DatasetOptions) -> Result<DatasetSummary, LearnError> {
+    build_dataset_with(opts, &|| {})
+}
+
+/// [`build_dataset`], calling `on_geometry` (from any thread) as each geometry is done.
+pub fn build_dataset_with(
+    opts: &DatasetOptions,
+    on_geometry: &(dyn Fn() + Sync),
+) -> Result<DatasetSummary, LearnError> {
     opts.validate()?;
     let dir = opts.effective_out();
     let id = dataset_id(opts);
@@ -229,11 +324,21 @@ pub fn build_dataset(opts: &DatasetOptions) -> Result<DatasetSummary, LearnError
     }
     let started = Instant::now();
     let seed = opts.effective_seed();
-    let per_geometry: Vec<Vec<Sample>> = (0..opts.geometries)
+    let maps = load_street_maps(opts)?;
+    let per_geometry: Vec<(Vec<Sample>, Option<StreetCrop>)> = (0..opts.geometries)
         .into_par_iter()
-        .map(|g| geometry_samples(opts, seed, g))
+        .map(|g| {
+            let out = geometry_samples(opts, &maps, seed, g);
+            on_geometry();
+            out
+        })
         .collect::<Result<_, _>>()?;
-    let samples: Vec<Sample> = per_geometry.into_iter().flatten().collect();
+    let mut crops = Vec::new();
+    let mut samples: Vec<Sample> = Vec::new();
+    for (s, crop) in per_geometry {
+        samples.extend(s);
+        crops.extend(crop);
+    }
     let feature_names = samples
         .first()
         .map(|s| s.feature_names.clone())
@@ -272,6 +377,7 @@ pub fn build_dataset(opts: &DatasetOptions) -> Result<DatasetSummary, LearnError
         nodes_mean: nodes.iter().sum::<usize>() as f64 / nodes.len().max(1) as f64,
         nodes_max: nodes.iter().copied().max().unwrap_or(0),
         build_seconds: started.elapsed().as_secs_f64(),
+        crops,
     };
     let json = serde_json::to_string_pretty(&manifest).map_err(|e| LearnError::BadDataset {
         path: dir.display().to_string(),
@@ -287,7 +393,16 @@ pub fn build_dataset(opts: &DatasetOptions) -> Result<DatasetSummary, LearnError
 
 /// `<family>-<split>-<hash of the options that decide the content>`.
 fn dataset_id(opts: &DatasetOptions) -> String {
+    let streets = (opts.family == Family::Streets).then(|| {
+        serde_json::json!({
+            "maps": street_maps(opts.split),
+            "divisor": STREET_CROP_DIVISOR,
+            "side_m": STREET_ARENA_M,
+            "min_free": STREET_MIN_FREE_SHARE,
+        })
+    });
     let content = serde_json::json!({
+        "streets": streets,
         "format": DATASET_FORMAT,
         "family": opts.family,
         "split": opts.split,
@@ -303,11 +418,17 @@ fn dataset_id(opts: &DatasetOptions) -> String {
     format!("{}-{}-{hex}", opts.family, opts.split)
 }
 
-/// The samples of geometry `g`: one mesh, several goals.
-fn geometry_samples(opts: &DatasetOptions, seed: u64, g: usize) -> Result<Vec<Sample>, LearnError> {
+/// The samples of geometry `g`: one mesh, several goals (and, for `streets`, the
+/// window it was cut from).
+fn geometry_samples(
+    opts: &DatasetOptions,
+    maps: &[StreetMap],
+    seed: u64,
+    g: usize,
+) -> Result<(Vec<Sample>, Option<StreetCrop>), LearnError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(g as u64);
-    let scene = draw_scene(opts.family, opts.split, &mut rng, g)?;
+    let (scene, crop) = draw_scene(opts.family, opts.split, maps, &mut rng, g)?;
     let space = scene.config_space();
     let part = space
         .0
@@ -329,7 +450,7 @@ fn geometry_samples(opts: &DatasetOptions, seed: u64, g: usize) -> Result<Vec<Sa
     let features = GeometryFeatures::compute(&mesh, &opts.features)
         .map_err(|e| LearnError::Features(e.to_string()))?;
     let goals = draw_goals(&scene, &part, opts.goals_per_geometry, &mut rng);
-    goals
+    let samples = goals
         .into_iter()
         .enumerate()
         .map(|(j, goal)| {
@@ -343,7 +464,8 @@ fn geometry_samples(opts: &DatasetOptions, seed: u64, g: usize) -> Result<Vec<Sa
                 opts.objective,
             )
         })
-        .collect()
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((samples, crop))
 }
 
 /// `count` goal disks uniform over `part`, each inside it with its whole radius.
@@ -390,17 +512,20 @@ fn square_arena(half: f64) -> Vec<[f64; 2]> {
     vec![[-half, -half], [half, -half], [half, half], [-half, half]]
 }
 
-/// One random room of `family`/`split` (module docs for the distributions).
+/// One random room of `family`/`split` (module docs for the distributions), with the
+/// street-map window it was cut from for `streets`.
 fn draw_scene(
     family: Family,
     split: Split,
+    maps: &[StreetMap],
     rng: &mut ChaCha8Rng,
     g: usize,
-) -> Result<Scene, LearnError> {
+) -> Result<(Scene, Option<StreetCrop>), LearnError> {
     let ood = split == Split::Ood;
-    let (half, inflation_margin_m, obstacles) = match family {
+    let mut crop = None;
+    let (arena, inflation_margin_m, obstacles) = match family {
         Family::Flight => (
-            1.5,
+            square_arena(1.5),
             crate::scene::DEFAULT_MARGIN_M,
             flight_obstacles(rng, ood, g)?,
         ),
@@ -421,7 +546,7 @@ fn draw_scene(
                     }
                 })
                 .collect();
-            (1.0, 0.0, obstacles)
+            (square_arena(1.0), 0.0, obstacles)
         }
         Family::Disk => {
             let (count, lo, hi) = if ood {
@@ -436,14 +561,23 @@ fn draw_scene(
                     radius_m: rng.random_range(lo..hi),
                 })
                 .collect();
-            (1.0, 0.0, obstacles)
+            (square_arena(1.0), 0.0, obstacles)
         }
-        Family::Maze => (1.0, 0.0, maze_walls(rng, if ood { 4 } else { 3 }, 1.0)),
+        Family::Maze => (
+            square_arena(1.0),
+            0.0,
+            maze_walls(rng, if ood { 4 } else { 3 }, 1.0),
+        ),
+        Family::Streets => {
+            let (arena, obstacles, window) = street_room(maps, rng, g)?;
+            crop = Some(window);
+            (arena, 0.0, obstacles)
+        }
     };
-    Ok(Scene {
+    let scene = Scene {
         name: format!("{family}-{split}-{g}"),
         description: None,
-        arena: square_arena(half),
+        arena,
         obstacles,
         goal: Goal {
             position: [0.0, 0.0],
@@ -456,7 +590,67 @@ fn draw_scene(
         mesh: MeshParams::default(),
         source: format!("generated:{family}/{split}/{g}"),
         sha256: String::new(),
-    })
+    };
+    Ok((scene, crop))
+}
+
+/// A street room: a window of a random map of the split whose largest free component
+/// is big enough, as an arena ring and polygon obstacles (module docs).
+fn street_room(
+    maps: &[StreetMap],
+    rng: &mut ChaCha8Rng,
+    g: usize,
+) -> Result<(Vec<[f64; 2]>, Vec<Obstacle>, StreetCrop), LearnError> {
+    let no_room = |reason: String| LearnError::Config {
+        key: "family",
+        reason,
+    };
+    if maps.is_empty() {
+        return Err(no_room("streets: no street maps loaded".into()));
+    }
+    for _ in 0..STREET_MAX_DRAWS {
+        let map = &maps[rng.random_range(0..maps.len())];
+        let side = (map.grid.width.min(map.grid.height) / STREET_CROP_DIVISOR).max(4);
+        let x = rng.random_range(0..=map.grid.width - side);
+        let y = rng.random_range(0..=map.grid.height - side);
+        let Ok(window) = map.grid.crop(x, y, side, side) else {
+            continue;
+        };
+        let Some(((col, row), size)) = window.largest_free_component() else {
+            continue;
+        };
+        if (size as f64) < STREET_MIN_FREE_SHARE * (side * side) as f64 {
+            continue;
+        }
+        let cell_m = STREET_ARENA_M / side as f64;
+        let anchor = [
+            (col as f64 + 0.5) * cell_m,
+            ((side - row) as f64 - 0.5) * cell_m,
+        ];
+        let Ok(rings) = grid_polygons(&window, cell_m, anchor, &GridSceneOptions::default())
+        else {
+            continue;
+        };
+        let obstacles = rings
+            .obstacles
+            .into_iter()
+            .map(|points| Obstacle::Polygon { points })
+            .collect();
+        let crop = StreetCrop {
+            geometry: g,
+            map: map.name.clone(),
+            x,
+            y,
+            width: side,
+            height: side,
+            cell_m,
+        };
+        return Ok((rings.arena, obstacles, crop));
+    }
+    Err(no_room(format!(
+        "streets: no window of geometry {g} has a free component of {:.0} % of its cells",
+        100.0 * STREET_MIN_FREE_SHARE
+    )))
 }
 
 /// Flight rooms: circles and rectangles kept at least 0.3 m apart (bounding circles).

@@ -17,11 +17,16 @@ mod network;
 mod plot;
 mod train;
 
-pub use dataset::{Dataset, DatasetSummary, Family, Manifest, Sample, Split, DATASET_FORMAT};
+pub use dataset::{
+    Dataset, DatasetSummary, Family, Manifest, Sample, Split, StreetCrop, DATASET_FORMAT,
+};
 pub use eval::{
     evaluate, evaluate_scenes, evaluate_with, score_coefficients, EvalReport, SampleScore, Summary,
 };
-pub use generate::{build_dataset, DatasetOptions};
+pub use generate::{
+    build_dataset, build_dataset_with, default_street_maps_dir, street_maps, DatasetOptions,
+    STREET_MAPS_ENV,
+};
 pub use gradient::{sample_gradient, value_loss, SampleGradient};
 pub use network::{
     CoefficientNet, ModelMetadata, NeuralModel, Normalisation, COEFFICIENT_FLOOR, HIDDEN_LAYERS,

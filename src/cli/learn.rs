@@ -1,0 +1,430 @@
+//! The learning commands: `dataset build`, `train` and `eval`.
+//!
+//! Each maps its flags onto the `learn` library's options ([`DatasetOptions`],
+//! [`TrainOptions`]) or calls its evaluation ([`crate::learn::evaluate`],
+//! [`crate::learn::evaluate_scenes`]), shows progress on stderr where the work is long,
+//! and prints a summary on stdout (or JSON with `--json`). Bad input — an option out of
+//! range, a missing or damaged dataset directory, a model file that does not load — is
+//! one line on stderr and exit 2 before anything is written; a failure while the work
+//! runs is exit 1.
+
+use std::path::{Path, PathBuf};
+
+use crate::fem::Variant;
+use crate::learn::{
+    DatasetOptions, EvalReport, Family, LearnError, Manifest, NeuralModel, Split, TrainOptions,
+};
+use crate::model::{CoefficientModel, UnlearnedPde};
+use crate::plan::ModelChoice;
+use crate::targets::Objective;
+
+use super::{load_scene, write_parent, CliError};
+
+/// `groundstation dataset …`.
+#[derive(Debug, clap::Subcommand)]
+pub(super) enum DatasetCommand {
+    /// Generate a dataset (meshes, features, targets) into a directory, or find it cached.
+    Build(DatasetBuildArgs),
+}
+
+/// `groundstation dataset build`.
+#[derive(Debug, clap::Args)]
+pub(super) struct DatasetBuildArgs {
+    /// Geometry family.
+    #[arg(long, value_enum)]
+    family: Family,
+    /// Split: `train` and `test` share a distribution (different seeds), `ood` differs.
+    #[arg(long, value_enum, default_value_t = Split::Train)]
+    split: Split,
+    /// Number of geometries.
+    #[arg(long, default_value_t = 32)]
+    geometries: usize,
+    /// Goals (samples) per geometry.
+    #[arg(long, default_value_t = 4)]
+    goals: usize,
+    /// Seed (default: 1 for train, 2 for test, 3 for ood).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Target mesh edge, metres.
+    #[arg(long, default_value_t = 0.07)]
+    max_edge: f64,
+    /// Objective of the targets.
+    #[arg(long, value_enum, default_value_t = Objective::Eikonal)]
+    objective: Objective,
+    /// Output directory (default: datasets/<family>-<split>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// `streets` only: directory of the Moving AI street maps
+    /// (default: $GROUNDSTATION_STREET_MAPS, else ../shared/data/street-maps).
+    #[arg(long)]
+    maps: Option<PathBuf>,
+    /// Rebuild even when a matching dataset is on disk.
+    #[arg(long)]
+    force: bool,
+}
+
+/// `groundstation train`.
+#[derive(Debug, clap::Args)]
+pub(super) struct TrainArgs {
+    /// Dataset directory (holding manifest.json), from `dataset build`.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Objective to train for (default: the dataset's; must match it).
+    #[arg(long, value_enum)]
+    objective: Option<Objective>,
+    /// Optimiser steps in total (a resumed run continues to this count).
+    #[arg(long, default_value_t = crate::learn::DEFAULT_STEPS)]
+    steps: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = crate::learn::DEFAULT_LEARNING_RATE)]
+    lr: f64,
+    /// Samples per step.
+    #[arg(long, default_value_t = crate::learn::DEFAULT_BATCH_SIZE)]
+    batch: usize,
+    /// Seed of the initial weights and of the batch draws.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Operator variant of the solve.
+    #[arg(long, value_enum, default_value_t = Variant::Diagonal)]
+    variant: Variant,
+    /// Write a checkpoint every this many steps (0: only at the end).
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: usize,
+    /// Model file to write (default: models/<family>-<objective>.safetensors).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue from the checkpoint beside --out when there is one.
+    #[arg(long)]
+    resume: bool,
+}
+
+/// `groundstation eval`.
+#[derive(Debug, clap::Args)]
+pub(super) struct EvalArgs {
+    /// Dataset directory to score every model on.
+    #[arg(long, conflicts_with = "scene", required_unless_present = "scene")]
+    dataset: Option<PathBuf>,
+    /// Scene files (or shipped scene names) to score zero-shot against their exact geodesic.
+    #[arg(long, num_args = 1..)]
+    scene: Vec<String>,
+    /// Model: `unlearned` or a .safetensors file; repeatable (default:
+    /// models/flight.safetensors). The unlearned PDE is always scored beside it.
+    #[arg(long)]
+    model: Vec<String>,
+    /// `--scene` only: mesh edge, metres (default: each scene's own).
+    #[arg(long, requires = "scene")]
+    max_edge: Option<f64>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// A model to evaluate, with the operator variant it is solved with.
+struct LoadedModel {
+    model: Box<dyn CoefficientModel>,
+    variant: Variant,
+}
+
+impl LoadedModel {
+    /// The unlearned PDE (k = 1, c = 4), solved with the diagonal variant.
+    fn unlearned() -> Self {
+        Self {
+            model: Box::new(UnlearnedPde::default()),
+            variant: Variant::Diagonal,
+        }
+    }
+
+    /// Loads `choice`; a network is solved with the variant it was trained with.
+    fn load(choice: &ModelChoice) -> Result<Self, CliError> {
+        match choice {
+            ModelChoice::Unlearned => Ok(Self::unlearned()),
+            ModelChoice::File(path) => {
+                let net = NeuralModel::load(path).map_err(CliError::input)?;
+                let variant = net.metadata().variant;
+                Ok(Self {
+                    model: Box::new(net),
+                    variant,
+                })
+            }
+        }
+    }
+}
+
+/// Bad input for errors about what the user gave (options, datasets, model files),
+/// a failure otherwise.
+fn learn_error(e: LearnError) -> CliError {
+    match e {
+        LearnError::Config { .. }
+        | LearnError::BadDataset { .. }
+        | LearnError::CorruptModel { .. }
+        | LearnError::ForeignModel { .. } => CliError::input(e),
+        other => CliError::failure(other),
+    }
+}
+
+/// A bar over `len` items on a terminal (hidden otherwise).
+fn progress_bar(len: usize, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len as u64);
+    let style = indicatif::ProgressStyle::with_template(&format!(
+        "{{elapsed_precise}} [{{bar:40}}] {{pos}}/{{len}} {what} ETA {{eta}}"
+    ))
+    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    bar.set_style(style);
+    bar
+}
+
+/// A spinner with a message on a terminal (hidden otherwise).
+fn spinner(message: String) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_message(message);
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    bar
+}
+
+/// Runs `dataset build`.
+pub(super) fn dataset_build(args: DatasetBuildArgs) -> Result<(), CliError> {
+    let opts = DatasetOptions {
+        family: args.family,
+        split: args.split,
+        out: args.out,
+        geometries: args.geometries,
+        goals_per_geometry: args.goals,
+        seed: args.seed,
+        max_edge_m: args.max_edge,
+        objective: args.objective,
+        force: args.force,
+        street_maps: args.maps,
+        ..DatasetOptions::default()
+    };
+    opts.validate().map_err(CliError::input)?;
+    let bar = progress_bar(opts.geometries, "geometries");
+    let summary = crate::learn::build_dataset_with(&opts, &|| bar.inc(1)).map_err(learn_error)?;
+    bar.finish_and_clear();
+    let m = &summary.manifest;
+    println!(
+        "{} {}: {} samples ({} geometries × {} goals, seed {}, {:?} targets), nodes {}–{} \
+         (mean {:.0}), mesh edge {} m; {} in {}",
+        if summary.cached { "found" } else { "built" },
+        m.id,
+        m.samples,
+        m.geometries,
+        m.goals_per_geometry,
+        m.seed,
+        m.objective,
+        m.nodes_min,
+        m.nodes_max,
+        m.nodes_mean,
+        m.max_edge_m,
+        if summary.cached {
+            "cached".to_string()
+        } else {
+            format!("built in {:.1} s", m.build_seconds)
+        },
+        summary.dir.display()
+    );
+    Ok(())
+}
+
+/// The training report written beside the model: `<out>.train.json`.
+fn train_report_path(out: &Path) -> PathBuf {
+    out.with_extension("train.json")
+}
+
+/// Runs `train`.
+pub(super) fn train(args: TrainArgs) -> Result<(), CliError> {
+    let manifest = Manifest::read(&args.dataset).map_err(CliError::input)?;
+    let objective = args.objective.unwrap_or(manifest.objective);
+    if objective != manifest.objective {
+        return Err(CliError::input(format!(
+            "--objective: the dataset {} holds {:?} targets, not {objective:?}",
+            args.dataset.display(),
+            manifest.objective
+        )));
+    }
+    let out = args.out.unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "models/{}-{}.safetensors",
+            manifest.family,
+            format!("{objective:?}").to_lowercase()
+        ))
+    });
+    let opts = TrainOptions {
+        dataset: args.dataset,
+        objective,
+        variant: args.variant,
+        steps: args.steps,
+        batch_size: args.batch,
+        learning_rate: args.lr,
+        seed: args.seed,
+        checkpoint_every: args.checkpoint_every,
+        resume: args.resume,
+        out,
+        name: None,
+        progress: true,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    opts.validate().map_err(CliError::input)?;
+    let report = crate::learn::train(&opts).map_err(learn_error)?;
+    let mut json = serde_json::to_value(&report).map_err(CliError::failure)?;
+    if let Some(map) = json.as_object_mut() {
+        map.remove("losses");
+    }
+    let report_path = train_report_path(&opts.out);
+    write_parent(&report_path)?;
+    let text = serde_json::to_string_pretty(&json).map_err(CliError::failure)?;
+    std::fs::write(&report_path, text)
+        .map_err(|e| CliError::failure(format!("{}: {e}", report_path.display())))?;
+    println!(
+        "trained {}: {} steps ({} this run, {:.0} ms/step, {} failed solves), loss {:.5} → {:.5} \
+         (mean of the first / last 50 steps); model {}, loss {} and {}, report {}",
+        report.model_id,
+        report.steps,
+        report.steps_this_run,
+        report.step_ms,
+        report.failed_solves,
+        report.initial_loss,
+        report.final_loss,
+        report.model.display(),
+        report.loss_csv.display(),
+        report
+            .loss_png
+            .as_ref()
+            .map_or("no picture".to_string(), |p| p.display().to_string()),
+        report_path.display()
+    );
+    Ok(())
+}
+
+/// The models `eval` scores: the `--model`s given (default the shipped flight model),
+/// then the unlearned PDE unless it was among them.
+fn eval_models(args: &[String]) -> Result<Vec<LoadedModel>, CliError> {
+    let mut choices: Vec<ModelChoice> = if args.is_empty() {
+        vec![ModelChoice::default()]
+    } else {
+        args.iter()
+            .map(|a| {
+                let Ok(choice) = a.parse::<ModelChoice>();
+                choice
+            })
+            .collect()
+    };
+    if !choices.contains(&ModelChoice::Unlearned) {
+        choices.push(ModelChoice::Unlearned);
+    }
+    choices.iter().map(LoadedModel::load).collect()
+}
+
+/// Runs `eval`.
+pub(super) fn eval(args: EvalArgs) -> Result<(), CliError> {
+    if let Some(e) = args.max_edge {
+        if !(e.is_finite() && e > 0.0) {
+            return Err(CliError::input(format!(
+                "--max-edge: {e} is not a positive length"
+            )));
+        }
+    }
+    let models = eval_models(&args.model)?;
+    let (data, reports) = match &args.dataset {
+        Some(dir) => eval_dataset(dir, &models)?,
+        None => eval_scenes(&args.scene, args.max_edge, &models)?,
+    };
+    if args.json {
+        let json = serde_json::json!({ "data": data, "models": reports });
+        let text = serde_json::to_string_pretty(&json).map_err(CliError::failure)?;
+        println!("{text}");
+    } else {
+        print_reports(&data, &reports, args.dataset.is_none());
+    }
+    Ok(())
+}
+
+fn eval_dataset(
+    dir: &Path,
+    models: &[LoadedModel],
+) -> Result<(String, Vec<EvalReport>), CliError> {
+    Manifest::read(dir).map_err(CliError::input)?;
+    let dataset = crate::learn::Dataset::load(dir).map_err(learn_error)?;
+    let bar = progress_bar(models.len(), "models");
+    let reports = models
+        .iter()
+        .map(|m| {
+            bar.set_message(m.model.id());
+            let r = crate::learn::evaluate(m.model.as_ref(), &dataset, m.variant);
+            bar.inc(1);
+            r
+        })
+        .collect();
+    bar.finish_and_clear();
+    Ok((dataset.manifest.id, reports))
+}
+
+fn eval_scenes(
+    names: &[String],
+    max_edge_m: Option<f64>,
+    models: &[LoadedModel],
+) -> Result<(String, Vec<EvalReport>), CliError> {
+    let scenes = names
+        .iter()
+        .map(|n| load_scene(n))
+        .collect::<Result<Vec<_>, _>>()?;
+    let features = crate::features::FeatureOptions::default();
+    let mut reports = Vec::with_capacity(models.len());
+    for m in models {
+        let bar = spinner(format!(
+            "{}: meshing, targets and solves of {} scenes",
+            m.model.id(),
+            scenes.len()
+        ));
+        let r = crate::learn::evaluate_scenes(
+            m.model.as_ref(),
+            &scenes,
+            max_edge_m,
+            m.variant,
+            &features,
+        )
+        .map_err(learn_error)?;
+        bar.finish_and_clear();
+        reports.push(r);
+    }
+    let data = scenes
+        .iter()
+        .map(|s| s.name.as_str())
+        .collect::<Vec<_>>()
+        .join(",");
+    Ok((data, reports))
+}
+
+/// The human-readable table: one line per model (mean ± std), and for scenes one
+/// line per scene and model.
+fn print_reports(data: &str, reports: &[EvalReport], per_sample: bool) {
+    println!("data {data}");
+    println!(
+        "{:<34} {:>8} {:>20} {:>20} {:>7}",
+        "model", "samples", "relative L2 %", "policy cosine", "failed"
+    );
+    for r in reports {
+        println!(
+            "{:<34} {:>8} {:>20} {:>20} {:>7}",
+            r.model,
+            r.samples.len(),
+            r.relative_l2_pct.to_string(),
+            r.policy_cosine.to_string(),
+            r.failed.len()
+        );
+    }
+    if per_sample {
+        for r in reports {
+            for s in &r.samples {
+                println!(
+                    "  {:<32} {:<24} {:>6} nodes  L2 {:>7.2} %  cosine {:.4}",
+                    r.model, s.label, s.nodes, s.relative_l2_pct, s.policy_cosine
+                );
+            }
+        }
+    }
+    for r in reports {
+        for (label, error) in &r.failed {
+            println!("  {} failed on {label}: {error}", r.model);
+        }
+    }
+}
