@@ -202,15 +202,15 @@ pub(super) fn dataset_build(args: DatasetBuildArgs) -> Result<(), CliError> {
     bar.finish_and_clear();
     let m = &summary.manifest;
     println!(
-        "{} {}: {} samples ({} geometries × {} goals, seed {}, {:?} targets), nodes {}–{} \
-         (mean {:.0}), mesh edge {} m; {} in {}",
+        "{} {}: {} samples ({} geometries × {} goals, seed {}, {} targets), nodes {}–{} \
+         (mean {:.0}), mesh edge {} m; {}: {}",
         if summary.cached { "found" } else { "built" },
         m.id,
         m.samples,
         m.geometries,
         m.goals_per_geometry,
         m.seed,
-        m.objective,
+        format!("{:?}", m.objective).to_lowercase(),
         m.nodes_min,
         m.nodes_max,
         m.nodes_mean,
@@ -218,7 +218,7 @@ pub(super) fn dataset_build(args: DatasetBuildArgs) -> Result<(), CliError> {
         if summary.cached {
             "cached".to_string()
         } else {
-            format!("built in {:.1} s", m.build_seconds)
+            format!("{:.1} s", m.build_seconds)
         },
         summary.dir.display()
     );

@@ -18,13 +18,14 @@
 //! | `square` | 2 × 2     | 1–3 axis-aligned squares, side ∈ [0.3, 0.6]          | 4–6 squares, side ∈ [0.15, 0.35]            |
 //! | `disk`   | 2 × 2     | 1–3 disks, r ∈ [0.15, 0.3]                           | 4–6 disks, r ∈ [0.08, 0.18]                 |
 //! | `maze`   | 2 × 2     | perfect maze (random depth-first) on a 3 × 3 cell grid, walls 0.06 thick | the same on a 4 × 4 grid |
-//! | `streets`| 3 × 3     | square crops of the street maps Berlin, Boston, Denver, Milan (512²), Moscow, NewYork (256²) | crops of the held-out maps London (512²) and Paris (256²) |
+//! | `streets`| 2.7 × 2.7 | square crops of the street maps Berlin, Boston, Denver, Milan (512²), Moscow, NewYork (256²) | crops of the held-out maps London (512²) and Paris (256²) |
 //!
 //! `streets` reads the Moving AI City Streets maps (`.map`, Sturtevant 2012) from
 //! [`DatasetOptions::street_maps`], else `$GROUNDSTATION_STREET_MAPS`, else
 //! `../shared/data/street-maps` beside the package. A geometry draws a map uniformly from
 //! its split's list, then a window of 1/8 of the map's side (64 cells of 512, 32 of 256:
-//! the same piece of city at either resolution) at a uniform position, scaled to 3 m; a
+//! the same piece of city at either resolution) at a uniform position, scaled to 2.7 m
+//! (meshes of about 2.5–4k nodes at the default 0.07 m edge); a
 //! window whose largest 4-connected free component holds less than 40 % of its cells is
 //! drawn again. That component becomes the scene through [`crate::grid::grid_polygons`]
 //! (exact contour along cell edges, Ramer–Douglas–Peucker within half a cell). The
@@ -79,7 +80,7 @@ const STREET_MAPS_OOD: [&str; 2] = ["London_0_512.map", "Paris_0_256.map"];
 /// A street crop's side is the map's side divided by this.
 const STREET_CROP_DIVISOR: usize = 8;
 /// Side of a street crop in the scene, metres.
-const STREET_ARENA_M: f64 = 3.0;
+const STREET_ARENA_M: f64 = 2.7;
 /// Least share of a crop's cells in its largest free component.
 const STREET_MIN_FREE_SHARE: f64 = 0.4;
 /// Crops drawn per street geometry before giving up.
