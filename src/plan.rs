@@ -386,7 +386,10 @@ radius = 0.15
             "m/x.safetensors".parse(),
             Ok(ModelChoice::File("m/x.safetensors".into()))
         );
-        assert_eq!(ModelChoice::default(), ModelChoice::File(default_model_path()));
+        assert_eq!(
+            ModelChoice::default(),
+            ModelChoice::File(default_model_path())
+        );
     }
 
     #[test]

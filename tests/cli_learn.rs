@@ -151,17 +151,25 @@ fn eval_scene_scores_the_flight_model_and_the_unlearned_pde_per_scene() {
     assert!(flight.starts_with("neural-nf:flight:"), "{flight}");
     assert!(unlearned.starts_with("unlearned-pde"), "{unlearned}");
     assert_eq!(models[0]["samples"][0]["label"], "case1");
-    assert!(models[0]["samples"][0]["nodes"].as_u64().is_some_and(|n| n > 1000));
+    assert!(models[0]["samples"][0]["nodes"]
+        .as_u64()
+        .is_some_and(|n| n > 1000));
     assert!(flight_l2[0].is_finite() && flight_cos[0].is_finite());
     // The trained model is the better one on the room it never saw.
-    assert!(flight_l2[0] < unlearned_l2[0], "{flight_l2:?} vs {unlearned_l2:?}");
+    assert!(
+        flight_l2[0] < unlearned_l2[0],
+        "{flight_l2:?} vs {unlearned_l2:?}"
+    );
 }
 
 #[test]
 fn plan_defaults_to_the_flight_model_and_takes_unlearned() {
     let dir = tempfile::tempdir().expect("tmp");
     let scene = repo_file("scenes/train-circle-rect-1.toml");
-    for (model, expected) in [(None, "neural-nf:flight:"), (Some("unlearned"), "unlearned-pde")] {
+    for (model, expected) in [
+        (None, "neural-nf:flight:"),
+        (Some("unlearned"), "unlearned-pde"),
+    ] {
         let mut args = vec!["plan", "--scene", &scene, "--out", "f.field"];
         if let Some(m) = model {
             args.extend(["--model", m]);
@@ -187,12 +195,16 @@ fn learning_commands_reject_bad_input_with_one_line_and_exit_code_2() {
     let corrupt = corrupt.to_str().expect("utf-8").to_string();
     let case1 = repo_file("scenes/case1.toml");
     let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["dataset", "build", "--family", "forest"], "forest"),
         (
-            vec!["dataset", "build", "--family", "forest"],
-            "forest",
-        ),
-        (
-            vec!["dataset", "build", "--family", "flight", "--geometries", "0"],
+            vec![
+                "dataset",
+                "build",
+                "--family",
+                "flight",
+                "--geometries",
+                "0",
+            ],
             "geometries",
         ),
         (vec!["train", "--dataset", "no-such-dir"], "no-such-dir"),
@@ -202,7 +214,9 @@ fn learning_commands_reject_bad_input_with_one_line_and_exit_code_2() {
             "corrupt",
         ),
         (
-            vec!["plan", "--scene", &case1, "--model", &corrupt, "--out", "x.field"],
+            vec![
+                "plan", "--scene", &case1, "--model", &corrupt, "--out", "x.field",
+            ],
             "corrupt",
         ),
         (
@@ -215,6 +229,12 @@ fn learning_commands_reject_bad_input_with_one_line_and_exit_code_2() {
         let line = assert_bad_input(&out, &args.join(" "));
         assert!(line.contains(needle), "{args:?}: {line}");
     }
-    assert!(!cwd.join("x.field").exists(), "nothing written on bad input");
-    assert!(!cwd.join("datasets").exists(), "nothing written on bad input");
+    assert!(
+        !cwd.join("x.field").exists(),
+        "nothing written on bad input"
+    );
+    assert!(
+        !cwd.join("datasets").exists(),
+        "nothing written on bad input"
+    );
 }

@@ -338,10 +338,7 @@ pub(super) fn eval(args: EvalArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-fn eval_dataset(
-    dir: &Path,
-    models: &[LoadedModel],
-) -> Result<(String, Vec<EvalReport>), CliError> {
+fn eval_dataset(dir: &Path, models: &[LoadedModel]) -> Result<(String, Vec<EvalReport>), CliError> {
     Manifest::read(dir).map_err(CliError::input)?;
     let dataset = crate::learn::Dataset::load(dir).map_err(learn_error)?;
     let bar = progress_bar(models.len(), "models");

@@ -49,11 +49,11 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
+use super::dataset::StreetCrop;
 use super::dataset::{
     read_manifest, DatasetSummary, Family, Manifest, Sample, Split, DATASET_FORMAT,
 };
 use super::{write_file, LearnError};
-use super::dataset::StreetCrop;
 use crate::features::{FeatureOptions, GeometryFeatures};
 use crate::grid::{grid_polygons, GridSceneOptions, OccupancyGrid};
 use crate::mesh::{Mesh, MeshOptions};
@@ -570,9 +570,9 @@ fn draw_scene(
             maze_walls(rng, if ood { 4 } else { 3 }, 1.0),
         ),
         Family::Streets => {
-            let (arena, obstacles, window) = street_room(maps, rng, g)?;
-            crop = Some(window);
-            (arena, 0.0, obstacles)
+            let room = street_room(maps, rng, g)?;
+            crop = Some(room.crop);
+            (room.arena, 0.0, room.obstacles)
         }
     };
     let scene = Scene {
@@ -595,13 +595,23 @@ fn draw_scene(
     Ok((scene, crop))
 }
 
+/// A room cut from a street map.
+struct StreetRoom {
+    /// Outer ring of the free component, metres.
+    arena: Vec<[f64; 2]>,
+    /// Blocked islands inside it.
+    obstacles: Vec<Obstacle>,
+    /// Where it was cut from.
+    crop: StreetCrop,
+}
+
 /// A street room: a window of a random map of the split whose largest free component
 /// is big enough, as an arena ring and polygon obstacles (module docs).
 fn street_room(
     maps: &[StreetMap],
     rng: &mut ChaCha8Rng,
     g: usize,
-) -> Result<(Vec<[f64; 2]>, Vec<Obstacle>, StreetCrop), LearnError> {
+) -> Result<StreetRoom, LearnError> {
     let no_room = |reason: String| LearnError::Config {
         key: "family",
         reason,
@@ -628,8 +638,7 @@ fn street_room(
             (col as f64 + 0.5) * cell_m,
             ((side - row) as f64 - 0.5) * cell_m,
         ];
-        let Ok(rings) = grid_polygons(&window, cell_m, anchor, &GridSceneOptions::default())
-        else {
+        let Ok(rings) = grid_polygons(&window, cell_m, anchor, &GridSceneOptions::default()) else {
             continue;
         };
         let obstacles = rings
@@ -646,7 +655,11 @@ fn street_room(
             height: side,
             cell_m,
         };
-        return Ok((rings.arena, obstacles, crop));
+        return Ok(StreetRoom {
+            arena: rings.arena,
+            obstacles,
+            crop,
+        });
     }
     Err(no_room(format!(
         "streets: no window of geometry {g} has a free component of {:.0} % of its cells",
