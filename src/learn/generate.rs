@@ -392,18 +392,10 @@ pub fn build_dataset_with(
     })
 }
 
-/// `<family>-<split>-<hash of the options that decide the content>`.
+/// `<family>-<split>-<hash of the options that decide the content>` (for `streets`
+/// also the maps and the crop rule; the other families' ids are unchanged by it).
 fn dataset_id(opts: &DatasetOptions) -> String {
-    let streets = (opts.family == Family::Streets).then(|| {
-        serde_json::json!({
-            "maps": street_maps(opts.split),
-            "divisor": STREET_CROP_DIVISOR,
-            "side_m": STREET_ARENA_M,
-            "min_free": STREET_MIN_FREE_SHARE,
-        })
-    });
-    let content = serde_json::json!({
-        "streets": streets,
+    let mut content = serde_json::json!({
         "format": DATASET_FORMAT,
         "family": opts.family,
         "split": opts.split,
@@ -414,6 +406,14 @@ fn dataset_id(opts: &DatasetOptions) -> String {
         "objective": opts.objective,
         "features": opts.features,
     });
+    if opts.family == Family::Streets {
+        content["streets"] = serde_json::json!({
+            "maps": street_maps(opts.split),
+            "divisor": STREET_CROP_DIVISOR,
+            "side_m": STREET_ARENA_M,
+            "min_free": STREET_MIN_FREE_SHARE,
+        });
+    }
     let digest = Sha256::digest(content.to_string().as_bytes());
     let hex: String = digest.iter().take(6).map(|b| format!("{b:02x}")).collect();
     format!("{}-{}-{hex}", opts.family, opts.split)
@@ -806,6 +806,31 @@ mod tests {
             let obstacles = flight_obstacles(&mut rng, g % 2 == 0, g).expect("placed");
             assert!(obstacles.len() >= 2);
         }
+    }
+
+    #[test]
+    fn the_default_flight_dataset_is_the_shipped_models_training_set() {
+        // models/flight.safetensors records `training_data: flight-train-3a771dd554e2`:
+        // `dataset build --family flight` (32 geometries × 4 goals) must rebuild exactly it.
+        assert_eq!(
+            dataset_id(&DatasetOptions::default()),
+            "flight-train-3a771dd554e2"
+        );
+    }
+
+    #[test]
+    fn street_ids_name_the_maps_of_their_split() {
+        let train = DatasetOptions {
+            family: Family::Streets,
+            ..DatasetOptions::default()
+        };
+        let ood = DatasetOptions {
+            split: Split::Ood,
+            seed: Some(1),
+            ..train.clone()
+        };
+        assert!(dataset_id(&train).starts_with("streets-train-"));
+        assert_ne!(dataset_id(&train)[14..], dataset_id(&ood)[12..]);
     }
 
     #[test]
