@@ -25,7 +25,7 @@
 //! `../shared/data/street-maps` beside the package. A geometry draws a map uniformly from
 //! its split's list, then a window of 1/8 of the map's side (64 cells of 512, 32 of 256:
 //! the same piece of city at either resolution) at a uniform position, scaled to 2.7 m
-//! (meshes of about 2.5–4k nodes at the default 0.07 m edge); a
+//! (meshes of 2.1–4.5k nodes, mean 3.1k, at the default 0.07 m edge: 12 train crops); a
 //! window whose largest 4-connected free component holds less than 40 % of its cells is
 //! drawn again. That component becomes the scene through [`crate::grid::grid_polygons`]
 //! (exact contour along cell edges, Ramer–Douglas–Peucker within half a cell). The
