@@ -3,6 +3,10 @@
 //!
 //! Every input file is read and checked before anything is started, so a bad control
 //! configuration or parameter file answers with one line and exit 2 and leaves no record.
+//!
+//! With `--rerun [TARGET]` the record stream also goes, through its own bounded queue
+//! and thread, to a rerun viewer or an `.rrd` file as the flight goes
+//! ([`crate::record::LiveRerun`]); the MCAP record is written either way.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -14,7 +18,7 @@ use crate::field::{Field, NavigationField};
 use crate::link::params::ParamSetting;
 use crate::link::LinkUri;
 use crate::plan::PlanOptions;
-use crate::record::{Recorder, RecorderHandle, RunMetadata};
+use crate::record::{LiveRerun, Record, Recorder, RecorderHandle, RerunTarget, RunMetadata};
 use crate::scene::Scene;
 
 /// Reads `path` and parses it with `parse`; any failure is bad input naming the file.
@@ -54,8 +58,13 @@ fn start_point(opts: &FlyOptions, scene: &Scene, sitl: bool) -> Result<[f64; 2],
     }
 }
 
+/// Policy steps of the planned path drawn in the record, at most.
+const PLANNED_PATH_MAX_STEPS: usize = 4000;
+/// Step of the planned path, as a fraction of the arena's larger side.
+const PLANNED_PATH_STEP_FRACTION: f64 = 0.004;
+
 /// The record's metadata: scene and its hash, field and model ids, gains, revision,
-/// command line, seed.
+/// command line, seed, and the planned path (the policy followed from the start).
 fn run_metadata(
     scene: &Scene,
     field: &Field,
@@ -76,12 +85,29 @@ fn run_metadata(
     meta.command_line = std::env::args().collect();
     meta.seed = opts.seed;
     meta.simulated = sitl;
+    if let Some(outline) = meta.scene.as_mut() {
+        let (min, max) = crate::plot::bounds(&scene.arena);
+        let step_m = PLANNED_PATH_STEP_FRACTION * (max[0] - min[0]).max(max[1] - min[1]);
+        let start = plan.sim.initial_position_m;
+        outline.planned_path_m = crate::plot::follow_policy(
+            field,
+            [start[0], start[1]],
+            step_m,
+            scene.goal.position,
+            scene.goal.radius_m,
+            PLANNED_PATH_MAX_STEPS,
+        );
+    }
     meta
 }
 
 /// Runs `fly`: exit 0 when the goal was reached, 1 when the flight did not reach it.
 pub(super) fn fly(opts: FlyOptions) -> Result<(), CliError> {
     let scene = load_scene(&opts.scene)?;
+    let rerun_target = match &opts.rerun {
+        Some(text) => Some(RerunTarget::parse(text).map_err(CliError::input)?),
+        None => None,
+    };
     let (control, params) = flight_config(&opts)?;
     let link: LinkUri = match &opts.uri {
         Some(uri) => uri.parse().map_err(CliError::input)?,
@@ -120,9 +146,13 @@ pub(super) fn fly(opts: FlyOptions) -> Result<(), CliError> {
     );
     write_parent(&log_path)?;
     let meta = run_metadata(&scene, &field, &plan, &opts, sitl);
+    let live = match &rerun_target {
+        Some(target) => LiveRerun::start(target, &meta, &field, &scene).map_err(CliError::input)?,
+        None => None,
+    };
     let recorder = Recorder::start(&log_path, meta).map_err(CliError::failure)?;
     let summary = if opts.fast {
-        fly_lockstep(&plan, &field, &scene, &recorder)?
+        fly_lockstep(&plan, &field, &scene, &recorder, live.as_ref())?
     } else {
         let endpoints = Endpoints {
             link,
@@ -130,10 +160,17 @@ pub(super) fn fly(opts: FlyOptions) -> Result<(), CliError> {
             mocap_sender: None,
             status_lines: true,
         };
-        fly_paced(plan, endpoints, field, &scene, &recorder)?
+        fly_paced(plan, endpoints, field, &scene, &recorder, live.as_ref())?
     };
     let stats = recorder.finish().map_err(CliError::failure)?;
     eprintln!("{stats}");
+    // The flight's outcome is the MCAP's and the summary's; a live view that failed
+    // on the way is reported, not made the flight's failure.
+    match live.map(LiveRerun::finish) {
+        Some(Ok(live_stats)) => eprintln!("{live_stats}"),
+        Some(Err(e)) => eprintln!("warning: {e}"),
+        None => {}
+    }
     println!("{summary}");
     if let Some(path) = &opts.summary_json {
         write_parent(path)?;
@@ -155,9 +192,15 @@ fn fly_lockstep(
     field: &Field,
     scene: &Scene,
     recorder: &RecorderHandle,
+    live: Option<&LiveRerun>,
 ) -> Result<FlightSummary, CliError> {
     let sink = recorder.sink();
-    let mut on_record = sink.as_callback();
+    let mut on_record = |r: &Record| {
+        if let Some(live) = live {
+            live.push(r.clone());
+        }
+        sink.push(r.clone());
+    };
     let hooks = crate::daemon::LockstepHooks {
         on_record: Some(&mut on_record),
         ..Default::default()
@@ -165,20 +208,26 @@ fn fly_lockstep(
     crate::daemon::run_lockstep(plan, field, scene, hooks).map_err(CliError::failure)
 }
 
-/// The tokio daemon in real time, its record stream forwarded to the recorder.
+/// The tokio daemon in real time, its record stream forwarded to the recorder (and to
+/// the live view).
 fn fly_paced(
     plan: FlightPlan,
     endpoints: Endpoints,
     field: Field,
     scene: &Scene,
     recorder: &RecorderHandle,
+    live: Option<&LiveRerun>,
 ) -> Result<FlightSummary, CliError> {
     let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
     let field: Arc<dyn NavigationField> = Arc::new(field);
     let room: Arc<dyn crate::scene::ClearanceMap> = Arc::new(scene.clone());
     let (tx, rx) = tokio::sync::broadcast::channel(4096);
+    let live_forward = live.map(|l| l.forward_broadcast(tx.subscribe()));
     let forward = recorder.sink().forward_broadcast(rx);
     let result = runtime.block_on(crate::daemon::fly(plan, endpoints, field, room, Some(tx)));
     let _ = forward.join();
+    if let Some(f) = live_forward {
+        let _ = f.join();
+    }
     result.map_err(CliError::failure)
 }

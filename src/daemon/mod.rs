@@ -125,6 +125,11 @@ pub struct FlyOptions {
     /// Name of the tracked object in the Vicon stream.
     #[arg(long, default_value = DEFAULT_MOCAP_OBJECT)]
     pub mocap_object: String,
+    /// Also send the flight to rerun as it flies: a viewer's gRPC URL (default, without
+    /// a value: rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd.
+    #[arg(long, value_name = "TARGET", num_args = 0..=1,
+          default_missing_value = crate::record::DEFAULT_VIEWER_URL)]
+    pub rerun: Option<String>,
 }
 
 /// Parses `x,y` in metres.

@@ -608,19 +608,14 @@ impl RecordSink {
     /// thread read them count as drops.
     pub fn forward_broadcast(
         &self,
-        mut rx: tokio::sync::broadcast::Receiver<Record>,
+        rx: tokio::sync::broadcast::Receiver<Record>,
     ) -> JoinHandle<()> {
-        use tokio::sync::broadcast::error::RecvError;
         let sink = self.clone();
-        std::thread::spawn(move || loop {
-            match rx.blocking_recv() {
-                Ok(r) => sink.push(r),
-                Err(RecvError::Lagged(n)) => {
-                    sink.shared.drops.fetch_add(n, Ordering::Relaxed);
-                }
-                Err(RecvError::Closed) => return,
-            }
-        })
+        let shared = self.shared.clone();
+        let lost = move |n| {
+            shared.drops.fetch_add(n, Ordering::Relaxed);
+        };
+        super::drain_broadcast(rx, move |r| sink.push(r), lost)
     }
 
     /// Records dropped so far.

@@ -7,7 +7,8 @@
 //! from any such file, complete or cut short by a crash: a [`ReplaySummary`] of what it
 //! holds and what was lost ([`replay`]), the decoded [`FlightLog`] ([`read_flight`]), a
 //! printed flight report with PNG plots ([`report`]) and, with the `rerun` feature, a
-//! rerun recording (`rrd::write_rrd`).
+//! rerun recording (`rrd::write_rrd`). [`LiveRerun`] streams a flight into a rerun viewer
+//! or an `.rrd` file as it flies, through the same logger the conversion uses.
 //!
 //! File layout (see `mcap.rs`): one JSON-encoded channel per record kind, Foxglove's
 //! well-known schemas where one fits (`foxglove.PoseInFrame` for mocap poses, the
@@ -17,6 +18,7 @@
 //! a `groundstation.run` metadata record (scene, field, gains, revision, command line,
 //! seed) first and a `groundstation.recorder` record (counts, drops) at the end.
 
+mod live;
 mod mcap;
 mod replay;
 mod report;
@@ -29,8 +31,9 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+pub use self::live::{LiveRerun, LiveStats, LoggedCounts, RerunTarget, DEFAULT_VIEWER_URL};
 pub use self::mcap::{RecordSink, RecordStats, Recorder, RecorderHandle, RecorderOptions, Topic};
-pub use self::replay::{read_flight, replay, FlightLog, ReplaySummary, TickRow};
+pub use self::replay::{read_flight, replay, FlightLog, ReplaySummary, TickAssembler, TickRow};
 pub use self::report::{report, ReportSummary};
 pub use crate::daemon::Record;
 use crate::scene::{Goal, Point2, Scene};
@@ -116,6 +119,25 @@ impl RecordError {
             source,
         }
     }
+}
+
+/// Reads the paced daemon's broadcast stream on a thread of its own, handing
+/// every record to `push` and the count of records the broadcast overwrote before the
+/// thread read them to `lost`, until every sender is gone. Shared by the consumers of
+/// the stream (the MCAP recorder, the live rerun view).
+pub(crate) fn drain_broadcast(
+    mut rx: tokio::sync::broadcast::Receiver<Record>,
+    mut push: impl FnMut(Record) + Send + 'static,
+    mut lost: impl FnMut(u64) + Send + 'static,
+) -> std::thread::JoinHandle<()> {
+    use tokio::sync::broadcast::error::RecvError;
+    std::thread::spawn(move || loop {
+        match rx.blocking_recv() {
+            Ok(r) => push(r),
+            Err(RecvError::Lagged(n)) => lost(n),
+            Err(RecvError::Closed) => return,
+        }
+    })
 }
 
 /// The walls and obstacles of a flight's room, as rings in the plane (what the MCAP's

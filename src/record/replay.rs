@@ -160,47 +160,66 @@ impl FlightLog {
     /// The records grouped by tick (a new row whenever the stamp changes), with the
     /// phase carried from event to event.
     pub fn ticks(&self) -> Vec<TickRow> {
-        let mut rows: Vec<TickRow> = Vec::new();
-        let mut phase = None;
-        for r in &self.records {
-            let t = record_time_s(r);
-            if rows.last().is_none_or(|row| row.t_s != t) {
-                rows.push(TickRow {
-                    t_s: t,
-                    phase,
-                    ..TickRow::default()
-                });
-            }
-            let Some(row) = rows.last_mut() else { continue };
-            match r {
-                Record::Estimate { estimate, .. } => row.estimate = Some(*estimate),
-                Record::Reference { reference, .. } => row.reference = Some(*reference),
-                Record::Control { output, .. } => row.control = *output,
-                Record::Truth { truth, .. } => row.truth = Some(*truth),
-                Record::Field {
-                    sample,
-                    clearance_m,
-                    ..
-                } => row.field = Some((*sample, *clearance_m)),
-                Record::Link { stats, .. } => row.link = Some(*stats),
-                Record::Battery { voltage_v, .. } => row.battery_v = Some(*voltage_v),
-                Record::Tick {
-                    phase: p, jitter_s, ..
-                } => {
-                    row.phase = Some(*p);
-                    row.jitter_s = *jitter_s;
-                    phase = Some(*p);
-                }
-                Record::Event { event } => {
-                    row.phase = Some(event.to);
-                    phase = Some(event.to);
-                }
-                Record::MocapRaw { .. }
-                | Record::MocapUsed { .. }
-                | Record::MocapRejected { .. } => {}
-            }
-        }
+        let mut ticks = TickAssembler::default();
+        let mut rows: Vec<TickRow> = self.records.iter().filter_map(|r| ticks.push(r)).collect();
+        rows.extend(ticks.finish());
         rows
+    }
+}
+
+/// Groups a record stream into [`TickRow`]s as it arrives (a new row whenever the
+/// stamp changes, the phase carried from event to event): what [`FlightLog::ticks`]
+/// does to a whole file, and what a live consumer does record by record.
+#[derive(Debug, Clone, Default)]
+pub struct TickAssembler {
+    row: Option<TickRow>,
+    phase: Option<FlightPhase>,
+}
+
+impl TickAssembler {
+    /// Takes in `record`; hands back the previous row when `record` starts a new one.
+    pub fn push(&mut self, record: &Record) -> Option<TickRow> {
+        let t = record_time_s(record);
+        let done = match &self.row {
+            Some(row) if row.t_s == t => None,
+            _ => self.row.replace(TickRow {
+                t_s: t,
+                phase: self.phase,
+                ..TickRow::default()
+            }),
+        };
+        let row = self.row.get_or_insert_with(TickRow::default);
+        match record {
+            Record::Estimate { estimate, .. } => row.estimate = Some(*estimate),
+            Record::Reference { reference, .. } => row.reference = Some(*reference),
+            Record::Control { output, .. } => row.control = *output,
+            Record::Truth { truth, .. } => row.truth = Some(*truth),
+            Record::Field {
+                sample,
+                clearance_m,
+                ..
+            } => row.field = Some((*sample, *clearance_m)),
+            Record::Link { stats, .. } => row.link = Some(*stats),
+            Record::Battery { voltage_v, .. } => row.battery_v = Some(*voltage_v),
+            Record::Tick {
+                phase: p, jitter_s, ..
+            } => {
+                row.phase = Some(*p);
+                row.jitter_s = *jitter_s;
+                self.phase = Some(*p);
+            }
+            Record::Event { event } => {
+                row.phase = Some(event.to);
+                self.phase = Some(event.to);
+            }
+            Record::MocapRaw { .. } | Record::MocapUsed { .. } | Record::MocapRejected { .. } => {}
+        }
+        done
+    }
+
+    /// The row still being gathered, once the stream has ended.
+    pub fn finish(self) -> Option<TickRow> {
+        self.row
     }
 }
 

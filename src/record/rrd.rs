@@ -7,24 +7,37 @@
 //! body-frame transform carrying a small quadrotor shape), the flown trail, and time
 //! series of thrust, body rates, tracking error, clearance, battery and link quality,
 //! with the flight events as a text log and a blueprint laying the views out.
-//! [`verify_rrd`] reads a recording back with rerun's own decoder.
+//! [`verify_rrd`] reads a recording back with rerun's own decoder and lists what each
+//! entity holds.
+//!
+//! One logger, [`RrdLogger`], does the work for both ways a recording is made: it logs
+//! the static scene once when created and then takes the flight's [`Record`]s one at a
+//! time, so `replay --rrd` (records read from an MCAP file) and `fly --rerun` (records as
+//! they are flown, see [`super::LiveRerun`]) write the same entities on the same timeline.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use plotters::style::colors::colormaps::ColorMap;
 use plotters::style::colors::colormaps::ViridisRGB;
 use rerun::blueprint::{
     Blueprint, Horizontal, Spatial3DView, TextLogView, TimeSeriesView, Vertical,
 };
-use rerun::{Color, LineStrips3D, Mesh3D, RecordingStream, Scalars, TextLog, Transform3D};
+use rerun::{
+    Color, LineStrips3D, Mesh3D, RecordingStream, RecordingStreamBuilder, Scalars, TextLog,
+    Transform3D,
+};
 
-use super::replay::{FlightLog, TickRow};
+use super::live::LoggedCounts;
+use super::replay::{FlightLog, TickAssembler, TickRow};
 use super::report::load_scene;
 use super::{RecordError, SceneOutline};
 use crate::control::EventCause;
 use crate::daemon::Record;
 use crate::field::Field;
 use crate::field::FieldQuery;
+use crate::scene::Scene;
 
 /// rerun application id of our recordings.
 pub const APPLICATION_ID: &str = "groundstation";
@@ -49,12 +62,14 @@ pub struct RrdSummary {
     pub path: PathBuf,
     /// Ticks logged on the timeline.
     pub ticks: usize,
+    /// Drone poses (body transforms) logged.
+    pub poses: usize,
     /// Whether the field (mesh, streamlines) was there to draw.
     pub with_field: bool,
 }
 
 /// What [`verify_rrd`] read back.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RrdCheck {
     /// Messages decoded.
     pub messages: usize,
@@ -64,6 +79,35 @@ pub struct RrdCheck {
     pub data_rows: usize,
     /// Stores announced (the recording and its blueprint).
     pub stores: usize,
+    /// What the recording (not its blueprint) holds, per entity path (`/world/drone`).
+    pub entities: BTreeMap<String, RrdEntity>,
+}
+
+/// What one entity of a recording holds.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RrdEntity {
+    /// Archetypes logged (`rerun.archetypes.Transform3D`).
+    pub archetypes: BTreeSet<String>,
+    /// Components logged (`Mesh3D:vertex_colors`).
+    pub components: BTreeSet<String>,
+    /// Component types logged (`rerun.components.Translation3D`).
+    pub component_types: BTreeSet<String>,
+    /// Timelines its temporal rows are on.
+    pub timelines: BTreeSet<String>,
+    /// Static rows.
+    pub static_rows: usize,
+    /// Rows on a timeline.
+    pub temporal_rows: usize,
+}
+
+/// What a recording draws before the first record: the room (from the run's metadata)
+/// and, when it is at hand, the field with its scene.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StaticScene<'a> {
+    /// Walls, obstacles (true and inflated), goal, planned path.
+    pub outline: Option<&'a SceneOutline>,
+    /// The field flown and its scene (mesh coloured by V, streamlines).
+    pub field: Option<(&'a Field, &'a Scene)>,
 }
 
 fn rerr(path: &Path) -> impl Fn(&dyn std::fmt::Display) -> RecordError + '_ {
@@ -246,13 +290,18 @@ fn log_scalar(
         .map_err(|e| rerr(path)(&e))
 }
 
-fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<(), RecordError> {
+/// The drone's pose in a tick: the SITL truth where there is one, else the estimate.
+fn pose_of(row: &TickRow) -> Option<([f64; 3], [f64; 4])> {
+    row.truth
+        .map(|t| (t.position_m, t.quat_xyzw))
+        .or(row.estimate.map(|e| (e.position_m, e.quat_xyzw)))
+}
+
+/// Logs one tick's pose and time series at its time; says whether a pose was logged.
+fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<bool, RecordError> {
     let err = rerr(path);
     rec.set_duration_secs(TIMELINE, row.t_s);
-    let pose = row
-        .truth
-        .map(|t| (t.position_m, t.quat_xyzw))
-        .or(row.estimate.map(|e| (e.position_m, e.quat_xyzw)));
+    let pose = pose_of(row);
     if let Some((p, q)) = pose {
         let transform = Transform3D::from_translation_rotation(
             f3(p),
@@ -287,93 +336,215 @@ fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<(), Rec
     if let Some(v) = row.battery_v {
         log_scalar(rec, "plots/link/battery_v", v, path)?;
     }
-    Ok(())
+    Ok(pose.is_some())
 }
 
-/// Writes `log` as a rerun recording at `out`.
-pub fn write_rrd(log: &FlightLog, out: &Path) -> Result<RrdSummary, RecordError> {
-    let err = rerr(out);
-    let meta = log.summary.metadata.as_ref();
-    let rec = rerun::RecordingStreamBuilder::new(APPLICATION_ID)
-        .with_blueprint(blueprint())
-        .save(out)
-        .map_err(|e| err(&e))?;
-    rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
-        .map_err(|e| err(&e))?;
-    rec.log_static("world/drone/shape", &quad_shape())
-        .map_err(|e| err(&e))?;
-    if let Some(outline) = meta.and_then(|m| m.scene.as_ref()) {
-        log_room(&rec, outline, out)?;
-    }
-    let scene = meta.and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
-    let field = meta
-        .and_then(|m| m.field_file.as_deref())
-        .and_then(|f| Field::load(Path::new(f)).ok());
-    let with_field = match (&field, &scene) {
-        (Some(f), Some(s)) => {
-            log_field(&rec, f, s, out)?;
-            true
+/// A growing path: every [`TRAIL_DECIMATION`]-th point kept, the whole strip (with the
+/// newest point) logged every [`TRAIL_PERIOD_S`] and once more at the end.
+#[derive(Debug)]
+struct GrowingPath {
+    entity: &'static str,
+    color: Color,
+    radius_m: f32,
+    kept: Vec<[f32; 3]>,
+    seen: usize,
+    last: Option<[f32; 3]>,
+    next_log_s: f64,
+}
+
+impl GrowingPath {
+    fn new(entity: &'static str, color: Color, radius_m: f32) -> Self {
+        Self {
+            entity,
+            color,
+            radius_m,
+            kept: Vec::new(),
+            seen: 0,
+            last: None,
+            next_log_s: f64::NEG_INFINITY,
         }
-        _ => false,
-    };
-    let rows = log.ticks();
-    let reference: Vec<[f32; 3]> = rows
-        .iter()
-        .filter_map(|r| r.reference.map(|p| f3(p.position_m)))
-        .collect();
-    if !reference.is_empty() {
-        rec.log_static(
-            "world/paths/reference",
-            &LineStrips3D::new([reference])
-                .with_colors([Color::from_rgb(60, 110, 230)])
-                .with_radii([0.003f32]),
-        )
-        .map_err(|e| err(&e))?;
     }
-    let mut trail: Vec<[f32; 3]> = Vec::new();
-    let mut next_trail_s = f64::NEG_INFINITY;
-    for (k, row) in rows.iter().enumerate() {
-        log_tick(&rec, row, out)?;
-        if let Some(p) = row.position_m() {
-            if k % TRAIL_DECIMATION == 0 {
-                trail.push(f3(p));
-            }
-            if row.t_s >= next_trail_s {
-                next_trail_s = row.t_s + TRAIL_PERIOD_S;
-                let mut strip = trail.clone();
-                strip.push(f3(p));
-                rec.log(
-                    "world/paths/flown",
-                    &LineStrips3D::new([strip])
-                        .with_colors([Color::from_rgb(220, 40, 40)])
-                        .with_radii([0.004f32]),
-                )
+
+    fn strip(&self) -> LineStrips3D {
+        let mut strip = self.kept.clone();
+        strip.extend(self.last.filter(|p| self.kept.last() != Some(p)));
+        LineStrips3D::new([strip])
+            .with_colors([self.color])
+            .with_radii([self.radius_m])
+    }
+
+    /// Adds `p` seen at `t_s` (the stream's time is already set there).
+    fn push(
+        &mut self,
+        rec: &RecordingStream,
+        t_s: f64,
+        p: [f64; 3],
+        path: &Path,
+    ) -> Result<(), RecordError> {
+        let p = f3(p);
+        if self.seen % TRAIL_DECIMATION == 0 {
+            self.kept.push(p);
+        }
+        self.seen += 1;
+        self.last = Some(p);
+        if t_s >= self.next_log_s {
+            self.next_log_s = t_s + TRAIL_PERIOD_S;
+            rec.log(self.entity, &self.strip())
+                .map_err(|e| rerr(path)(&e))?;
+        }
+        Ok(())
+    }
+
+    /// Logs the whole path (at the stream's current time).
+    fn finish(&self, rec: &RecordingStream, path: &Path) -> Result<(), RecordError> {
+        if self.last.is_none() {
+            return Ok(());
+        }
+        rec.log(self.entity, &self.strip())
+            .map_err(|e| rerr(path)(&e))
+    }
+}
+
+/// Logs a flight into a rerun recording stream, record by record (see the module
+/// documentation): the shared core of `replay --rrd` and `fly --rerun`.
+pub struct RrdLogger {
+    rec: RecordingStream,
+    label: PathBuf,
+    ticks: TickAssembler,
+    trail: GrowingPath,
+    reference: GrowingPath,
+    last_t_s: f64,
+    counts: LoggedCounts,
+}
+
+impl RrdLogger {
+    /// A recording stream builder with our application id and blueprint; the caller
+    /// picks the sink (`save`, `connect_grpc_opts`).
+    pub fn builder() -> RecordingStreamBuilder {
+        RecordingStreamBuilder::new(APPLICATION_ID).with_blueprint(blueprint())
+    }
+
+    /// Takes `rec` (its sink named by `label` in errors) and logs the static scene.
+    pub fn new(
+        rec: RecordingStream,
+        label: impl Into<PathBuf>,
+        scene: StaticScene<'_>,
+    ) -> Result<Self, RecordError> {
+        let label = label.into();
+        {
+            let err = rerr(&label);
+            rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
                 .map_err(|e| err(&e))?;
-            }
+            rec.log_static("world/drone/shape", &quad_shape())
+                .map_err(|e| err(&e))?;
         }
+        if let Some(outline) = scene.outline {
+            log_room(&rec, outline, &label)?;
+        }
+        if let Some((field, field_scene)) = scene.field {
+            log_field(&rec, field, field_scene, &label)?;
+        }
+        Ok(Self {
+            rec,
+            label,
+            ticks: TickAssembler::default(),
+            trail: GrowingPath::new("world/paths/flown", Color::from_rgb(220, 40, 40), 0.004),
+            reference: GrowingPath::new(
+                "world/paths/reference",
+                Color::from_rgb(60, 110, 230),
+                0.003,
+            ),
+            last_t_s: 0.0,
+            counts: LoggedCounts::default(),
+        })
     }
-    for r in &log.records {
-        if let Record::Event { event } = r {
-            rec.set_duration_secs(TIMELINE, event.t_s);
+
+    fn log_row(&mut self, row: &TickRow) -> Result<(), RecordError> {
+        let path = &self.label;
+        if log_tick(&self.rec, row, path)? {
+            self.counts.poses += 1;
+        }
+        self.counts.ticks += 1;
+        self.last_t_s = row.t_s;
+        if let Some(p) = row.position_m() {
+            self.trail.push(&self.rec, row.t_s, p, path)?;
+        }
+        if let Some(r) = row.reference {
+            self.reference
+                .push(&self.rec, row.t_s, r.position_m, path)?;
+        }
+        Ok(())
+    }
+
+    /// Takes in one record of the flight. A tick is logged once its last record is in
+    /// (when the next stamp starts, or at [`RrdLogger::finish`]); events at once.
+    pub fn log(&mut self, record: &Record) -> Result<(), RecordError> {
+        self.counts.records += 1;
+        if let Some(row) = self.ticks.push(record) {
+            self.log_row(&row)?;
+        }
+        if let Record::Event { event } = record {
+            self.rec.set_duration_secs(TIMELINE, event.t_s);
             let level = if matches!(event.cause, EventCause::Failsafe(_)) {
                 "WARN"
             } else {
                 "INFO"
             };
-            rec.log("events", &TextLog::new(event.to_string()).with_level(level))
-                .map_err(|e| err(&e))?;
+            self.rec
+                .log("events", &TextLog::new(event.to_string()).with_level(level))
+                .map_err(|e| rerr(&self.label)(&e))?;
         }
+        Ok(())
     }
-    rec.flush_blocking().map_err(|e| err(&e))?;
-    drop(rec);
+
+    /// Logs the last tick and the whole paths, and flushes the sink (waiting at most
+    /// `flush_timeout`, or until done when `None`).
+    pub fn finish(mut self, flush_timeout: Option<Duration>) -> Result<LoggedCounts, RecordError> {
+        if let Some(row) = std::mem::take(&mut self.ticks).finish() {
+            self.log_row(&row)?;
+        }
+        self.rec.set_duration_secs(TIMELINE, self.last_t_s);
+        self.trail.finish(&self.rec, &self.label)?;
+        self.reference.finish(&self.rec, &self.label)?;
+        let err = rerr(&self.label);
+        match flush_timeout {
+            Some(t) => self.rec.flush_with_timeout(t).map_err(|e| err(&e))?,
+            None => self.rec.flush_blocking().map_err(|e| err(&e))?,
+        }
+        Ok(self.counts)
+    }
+}
+
+/// Writes `log` as a rerun recording at `out`.
+pub fn write_rrd(log: &FlightLog, out: &Path) -> Result<RrdSummary, RecordError> {
+    let meta = log.summary.metadata.as_ref();
+    let rec = RrdLogger::builder().save(out).map_err(|e| rerr(out)(&e))?;
+    let scene = meta.and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
+    let field = meta
+        .and_then(|m| m.field_file.as_deref())
+        .and_then(|f| Field::load(Path::new(f)).ok());
+    let field_scene = field.as_ref().zip(scene.as_ref());
+    let mut logger = RrdLogger::new(
+        rec,
+        out,
+        StaticScene {
+            outline: meta.and_then(|m| m.scene.as_ref()),
+            field: field_scene,
+        },
+    )?;
+    for r in &log.records {
+        logger.log(r)?;
+    }
+    let counts = logger.finish(None)?;
     Ok(RrdSummary {
         path: out.to_path_buf(),
-        ticks: rows.len(),
-        with_field,
+        ticks: counts.ticks,
+        poses: counts.poses,
+        with_field: field_scene.is_some(),
     })
 }
 
-/// Reads `path` with rerun's own `.rrd` decoder and counts what it holds.
+/// Reads `path` with rerun's own `.rrd` decoder and lists what it holds.
 pub fn verify_rrd(path: &Path) -> Result<RrdCheck, RecordError> {
     let err = rerr(path);
     let file = std::fs::File::open(path).map_err(|e| RecordError::io(path, e))?;
@@ -384,20 +555,46 @@ pub fn verify_rrd(path: &Path) -> Result<RrdCheck, RecordError> {
         data_messages: 0,
         data_rows: 0,
         stores: 0,
+        entities: BTreeMap::new(),
     };
     for msg in decoder {
         let msg = msg.map_err(|e| err(&e))?;
         check.messages += 1;
         match msg {
-            rerun::log::LogMsg::ArrowMsg(_, arrow) => {
+            rerun::log::LogMsg::ArrowMsg(store, arrow) => {
                 check.data_messages += 1;
                 check.data_rows += arrow.batch.num_rows();
+                if store.kind() == rerun::StoreKind::Recording {
+                    let chunk = rerun::log::Chunk::from_arrow_msg(&arrow).map_err(|e| err(&e))?;
+                    take_inventory(&mut check.entities, &chunk);
+                }
             }
             rerun::log::LogMsg::SetStoreInfo(..) => check.stores += 1,
             _ => {}
         }
     }
     Ok(check)
+}
+
+fn take_inventory(entities: &mut BTreeMap<String, RrdEntity>, chunk: &rerun::log::Chunk) {
+    let entity = entities.entry(chunk.entity_path().to_string()).or_default();
+    for d in chunk.component_descriptors() {
+        if let Some(a) = d.archetype {
+            entity.archetypes.insert(a.to_string());
+        }
+        entity.components.insert(d.component.to_string());
+        if let Some(t) = d.component_type {
+            entity.component_types.insert(t.to_string());
+        }
+    }
+    if chunk.is_static() {
+        entity.static_rows += chunk.num_rows();
+    } else {
+        entity.temporal_rows += chunk.num_rows();
+        entity
+            .timelines
+            .extend(chunk.timelines().keys().map(ToString::to_string));
+    }
 }
 
 /// Opens `path` in a rerun viewer (the `rerun` executable of the `rerun-sdk` Python
