@@ -21,8 +21,10 @@ use std::time::Duration;
 
 use plotters::style::colors::colormaps::ColorMap;
 use plotters::style::colors::colormaps::ViridisRGB;
+use rerun::blueprint::components::{PanelState, PlayState};
 use rerun::blueprint::{
-    Blueprint, Horizontal, Spatial3DView, TextLogView, TimeSeriesView, Vertical,
+    Blueprint, BlueprintPanel, Horizontal, SelectionPanel, Spatial3DView, TextLogView, TimePanel,
+    TimeSeriesView, Vertical,
 };
 use rerun::{
     Color, LineStrips3D, Mesh3D, RecordingStream, RecordingStreamBuilder, Scalars, TextLog,
@@ -133,7 +135,9 @@ fn rings_3d(rings: &[Vec<[f64; 2]>], z_m: f64) -> Vec<Vec<[f32; 3]>> {
         .collect()
 }
 
-/// The layout the viewer opens on: the 3D room left, time series and events right.
+/// The layout the viewer opens on: the 3D room left, time series and events right, the
+/// side panels folded away, and the time cursor following the newest data (the live
+/// drone while flying; the end of the flight, whole trail drawn, for a file).
 fn blueprint() -> Blueprint {
     Blueprint::new(Horizontal::new([
         Spatial3DView::new("room").with_origin("/world").into(),
@@ -154,6 +158,14 @@ fn blueprint() -> Blueprint {
         ])
         .into(),
     ]))
+    .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
+    .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
+    .with_time_panel(
+        TimePanel::new()
+            .with_state(PanelState::Collapsed)
+            .with_timeline(TIMELINE)
+            .with_play_state(PlayState::Following),
+    )
 }
 
 fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Result<(), RecordError> {
@@ -199,7 +211,7 @@ fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Resul
             .collect();
         rec.log_static(
             "world/paths/planned",
-            &LineStrips3D::new([planned]).with_colors([Color::from_rgb(60, 110, 230)]),
+            &LineStrips3D::new([planned]).with_colors([Color::from_rgb(120, 200, 240)]),
         )
         .map_err(|e| err(&e))?;
     }
@@ -241,8 +253,8 @@ fn log_field(
     rec.log_static(
         "world/field/streamlines",
         &LineStrips3D::new(lines)
-            .with_colors([Color::from_rgb(250, 250, 250)])
-            .with_radii([0.002f32]),
+            .with_colors([Color::from_unmultiplied_rgba(250, 250, 250, 110)])
+            .with_radii([0.0015f32]),
     )
     .map_err(|e| err(&e))
 }
