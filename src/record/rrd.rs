@@ -394,7 +394,7 @@ impl GrowingPath {
         path: &Path,
     ) -> Result<(), RecordError> {
         let p = f3(p);
-        if self.seen % TRAIL_DECIMATION == 0 {
+        if self.seen.is_multiple_of(TRAIL_DECIMATION) {
             self.kept.push(p);
         }
         self.seen += 1;
