@@ -58,7 +58,7 @@ fn tick(c: &mut Criterion) {
                 poses: &p,
                 battery_v: None,
                 link_silent_s: None,
-                stop_requested: false,
+                operator: groundstation::control::OperatorRequest::Fly,
             };
             pilot.tick(&input, &Cone, &Cone);
             t += 0.01;
@@ -71,7 +71,7 @@ fn tick(c: &mut Criterion) {
                 poses: &p,
                 battery_v: None,
                 link_silent_s: None,
-                stop_requested: false,
+                operator: groundstation::control::OperatorRequest::Fly,
             };
             pilot.tick(&input, &Cone, &Cone);
             t += 0.01;
@@ -89,7 +89,7 @@ fn tick(c: &mut Criterion) {
                             poses: &p,
                             battery_v: None,
                             link_silent_s: None,
-                            stop_requested: false,
+                            operator: groundstation::control::OperatorRequest::Fly,
                         };
                         let out = pilot.tick(&input, &Cone, &Cone);
                         std::hint::black_box(out.setpoint.encode().to_bytes())

@@ -127,8 +127,9 @@ pub(super) fn fly(opts: FlyOptions) -> Result<(), CliError> {
         let endpoints = Endpoints {
             link,
             mocap,
-            mocap_sender: None,
+            mocap_sender: opts.mocap_source,
             status_lines: true,
+            hooks: crate::daemon::PacedHooks::default(),
         };
         fly_paced(plan, endpoints, field, &scene, &recorder)?
     };

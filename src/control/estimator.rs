@@ -48,6 +48,10 @@ pub enum PoseRejection {
     },
     /// Older than the last accepted frame.
     OutOfOrder,
+    /// Bit for bit the pose of the frames before it while airborne: a frozen tracker
+    /// (a flying vehicle's measured pose always moves). Judged by the
+    /// [`super::Pilot`], not the estimator.
+    Repeated,
 }
 
 /// Per-axis 2-state filter: position and velocity with covariance.

@@ -37,6 +37,13 @@ const BLIND_DESCENT_M_S: f64 = 0.25;
 const DESCENT_RAMP_S: f64 = 0.5;
 /// Shortest take-off or landing move, s.
 const MIN_VERTICAL_MOVE_S: f64 = 1.0;
+/// After radio loss, downlink traffic back within this long means the firmware is still
+/// flying (its watchdog cuts 2 s after the last setpoint arrived, `supervisor.c`; the loss
+/// is declared 0.5 s into the silence), so the ground lands it under control, s.
+const RADIO_RECOVERY_WINDOW_S: f64 = 1.2;
+/// Identical consecutive poses while airborne after which further repeats are refused
+/// as a frozen tracker.
+const FROZEN_AFTER_REPEATS: u32 = 2;
 
 /// What the vehicle is asked to do.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -76,7 +83,8 @@ pub enum FlightPhase {
     Braking,
     /// Mocap lost or untrusted: descending on the dead-reckoned estimate.
     LandingInPlace,
-    /// Radio lost: the firmware's watchdog levels out and cuts the motors.
+    /// Radio lost: hovering on the estimate while the firmware's watchdog levels out and
+    /// cuts the motors; if the link comes back before the cut, a controlled landing.
     RadioLost,
     /// Motors stopped; the flight is over.
     Done,
@@ -115,6 +123,18 @@ pub enum FailsafeReason {
     },
     /// A pose with NaN or infinite values.
     PoseNotFinite,
+    /// The tracker repeats one pose (frozen) for longer than the hold threshold.
+    MocapFrozen {
+        /// Age of the newest pose that moved, s.
+        age_s: f64,
+    },
+    /// A task of the ground station panicked; the flight lands.
+    TaskPanicked {
+        /// Which task (`mocap`, `control`, `link`, `recorder`).
+        task: String,
+        /// The panic message.
+        message: String,
+    },
     /// No downlink traffic: the radio is lost.
     RadioLost {
         /// Silence so far, s.
@@ -153,6 +173,12 @@ impl std::fmt::Display for FailsafeReason {
             Self::MocapLost { age_s } => write!(f, "mocap lost ({age_s:.3} s): land in place"),
             Self::PoseJump { jump_m } => write!(f, "pose jumped {jump_m:.3} m: land in place"),
             Self::PoseNotFinite => write!(f, "pose not finite: land in place"),
+            Self::MocapFrozen { age_s } => {
+                write!(f, "mocap frozen (same pose for {age_s:.3} s): hold")
+            }
+            Self::TaskPanicked { task, message } => {
+                write!(f, "{task} task panicked ({message}): land")
+            }
             Self::RadioLost { silent_s } => {
                 write!(f, "radio silent {silent_s:.3} s: firmware watchdog")
             }
@@ -187,6 +213,32 @@ pub enum EventCause {
     Recovered,
     /// The operator asked to land (Ctrl-C).
     StopRequested,
+    /// The operator asked to stop the motors at once (a second Ctrl-C).
+    AbortRequested,
+}
+
+/// What the operator asks for; a daemon maps Ctrl-C presses to it
+/// ([`OperatorRequest::from_presses`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum OperatorRequest {
+    /// Fly the mission.
+    #[default]
+    Fly,
+    /// Land where the vehicle is, then stop (first Ctrl-C).
+    Land,
+    /// Stop the motors now, wherever the vehicle is (second Ctrl-C).
+    StopMotors,
+}
+
+impl OperatorRequest {
+    /// The request after `presses` Ctrl-C presses: none flies, one lands, more stop.
+    pub fn from_presses(presses: u32) -> Self {
+        match presses {
+            0 => Self::Fly,
+            1 => Self::Land,
+            _ => Self::StopMotors,
+        }
+    }
 }
 
 /// One phase transition.
@@ -210,6 +262,7 @@ impl std::fmt::Display for FlightEvent {
             EventCause::Failsafe(r) => write!(f, " (failsafe: {r})"),
             EventCause::Recovered => write!(f, " (recovered)"),
             EventCause::StopRequested => write!(f, " (stop requested)"),
+            EventCause::AbortRequested => write!(f, " (motors stopped by the operator)"),
         }
     }
 }
@@ -225,8 +278,8 @@ pub struct TickInput<'a> {
     pub battery_v: Option<f64>,
     /// Seconds since the last downlink packet, if the link can tell.
     pub link_silent_s: Option<f64>,
-    /// The operator asked to land.
-    pub stop_requested: bool,
+    /// What the operator asks for.
+    pub operator: OperatorRequest,
 }
 
 /// What one tick hands on.
@@ -343,6 +396,12 @@ pub struct Pilot {
     mocap_trusted: bool,
     low_battery_since_s: Option<f64>,
     takeoff_s: Option<f64>,
+    /// The last pose received and how many times in a row it came identical.
+    last_pose: Option<MocapPose>,
+    pose_repeats: u32,
+    /// A task failed: the field and the room are no longer queried (the failure may be
+    /// theirs); the vehicle lands on the estimate alone.
+    degraded: bool,
 }
 
 impl Pilot {
@@ -379,6 +438,9 @@ impl Pilot {
             mocap_trusted: true,
             low_battery_since_s: None,
             takeoff_s: None,
+            last_pose: None,
+            pose_repeats: 0,
+            degraded: false,
         })
     }
 
@@ -444,6 +506,10 @@ impl Pilot {
             if !self.mocap_trusted {
                 break;
             }
+            if self.is_frozen_repeat(pose) {
+                poses_rejected.push((*pose, PoseRejection::Repeated));
+                continue;
+            }
             match self.estimator.add_frame(pose) {
                 Ok(()) => poses_used.push(*pose),
                 Err(reason) => {
@@ -453,7 +519,7 @@ impl Pilot {
                         PoseRejection::Jump { jump_m, .. } => {
                             Some(FailsafeReason::PoseJump { jump_m })
                         }
-                        PoseRejection::OutOfOrder => None,
+                        PoseRejection::OutOfOrder | PoseRejection::Repeated => None,
                     };
                     if let (Some(reason), true) = (failsafe, self.phase.is_airborne()) {
                         self.mocap_trusted = false;
@@ -474,13 +540,13 @@ impl Pilot {
         let estimate = self.estimator.estimate_at(now);
         self.supervise(input, staleness, age_s, estimate.as_ref(), &mut events);
         let (field_q, clearance_m) = match (self.phase.is_airborne(), estimate.as_ref()) {
-            (true, Some(e)) => {
+            (true, Some(e)) if !self.degraded => {
                 let xy = [e.position_m[0], e.position_m[1]];
                 (Some(field.query(xy)), Some(room.clearance_m(xy)))
             }
             _ => (None, None),
         };
-        if let Some(e) = estimate.as_ref() {
+        if let (Some(e), false) = (estimate.as_ref(), self.degraded) {
             self.check_space(now, e, field_q, clearance_m, &mut events);
         }
         let reference = estimate
@@ -502,6 +568,54 @@ impl Pilot {
             poses_rejected,
             events,
         }
+    }
+
+    /// Whether `pose` repeats the poses before it often enough, while airborne, to be a
+    /// frozen tracker's.
+    fn is_frozen_repeat(&mut self, pose: &MocapPose) -> bool {
+        let same = self
+            .last_pose
+            .is_some_and(|p| p.position_m == pose.position_m && p.quat_xyzw == pose.quat_xyzw);
+        self.last_pose = Some(*pose);
+        self.pose_repeats = if same { self.pose_repeats + 1 } else { 0 };
+        self.phase.is_airborne() && self.pose_repeats >= FROZEN_AFTER_REPEATS
+    }
+
+    /// A task of the daemon failed (`reason`, typically [`FailsafeReason::TaskPanicked`]):
+    /// from now on the field and the room are not queried, and the vehicle lands — under
+    /// mocap where it still has it (`mocap_alive`), in place on dead reckoning otherwise.
+    /// Returns the transition.
+    pub fn land_after_fault(
+        &mut self,
+        now_s: f64,
+        reason: FailsafeReason,
+        mocap_alive: bool,
+    ) -> Vec<FlightEvent> {
+        let mut events = Vec::new();
+        self.degraded = true;
+        let cause = EventCause::Failsafe(reason);
+        if self.phase == FlightPhase::RadioLost || !self.phase.is_airborne() {
+            // The firmware watchdog has it, or it never left the floor: stop.
+            if self.phase != FlightPhase::Done {
+                self.transition(now_s, FlightPhase::Done, cause, &mut events);
+            }
+        } else if mocap_alive {
+            if self.phase == FlightPhase::Landing {
+                // Already landing: note the failure, keep landing.
+                events.push(FlightEvent {
+                    t_s: now_s,
+                    from: self.phase,
+                    to: self.phase,
+                    cause,
+                });
+            } else {
+                self.start_landing(now_s, cause, &mut events);
+            }
+        } else {
+            self.mocap_trusted = false;
+            self.start_landing_in_place(now_s, cause, &mut events);
+        }
+        events
     }
 
     fn start_landing_in_place(
@@ -544,13 +658,18 @@ impl Pilot {
             self.transition(now, FlightPhase::Done, cause, events);
             return;
         }
+        self.begin_landing(now, cause, events);
+    }
+
+    /// A controlled landing from wherever the vehicle is, whatever the phase.
+    fn begin_landing(&mut self, now: f64, cause: EventCause, events: &mut Vec<FlightEvent>) {
         let p = self
             .estimator
             .estimate_at(now)
             .map_or(self.hold_point, |e| e.position_m);
         let xy = if matches!(
             self.phase,
-            FlightPhase::HoveringAtGoal | FlightPhase::Braking
+            FlightPhase::HoveringAtGoal | FlightPhase::Braking | FlightPhase::RadioLost
         ) {
             [self.hold_point[0], self.hold_point[1]]
         } else {
@@ -591,12 +710,26 @@ impl Pilot {
         let now = input.now_s;
         let f = self.config.failsafe.clone();
         let airborne = self.phase.is_airborne();
-        if input.stop_requested && self.phase != FlightPhase::Done {
-            self.start_landing(now, EventCause::StopRequested, events);
+        match input.operator {
+            _ if self.phase == FlightPhase::Done => {}
+            OperatorRequest::StopMotors => {
+                self.transition(now, FlightPhase::Done, EventCause::AbortRequested, events);
+                return;
+            }
+            OperatorRequest::Land => self.start_landing(now, EventCause::StopRequested, events),
+            OperatorRequest::Fly => {}
         }
-        if airborne && self.phase != FlightPhase::RadioLost {
-            if let Some(silent_s) = input.link_silent_s.filter(|s| *s > f.link_lost_after_s) {
-                self.transition(
+        let link_silent_s = input.link_silent_s;
+        if self.phase == FlightPhase::RadioLost {
+            let back = link_silent_s.is_some_and(|s| s <= f.link_lost_after_s);
+            if back && now - self.phase_since_s < RADIO_RECOVERY_WINDOW_S {
+                self.begin_landing(now, EventCause::Recovered, events);
+            }
+        } else if airborne {
+            if let Some(silent_s) = link_silent_s.filter(|s| *s > f.link_lost_after_s) {
+                // Hover on the estimate meanwhile, so the first setpoints through when the
+                // link comes back are safe ones.
+                self.start_hover(
                     now,
                     FlightPhase::RadioLost,
                     EventCause::Failsafe(FailsafeReason::RadioLost { silent_s }),
@@ -625,10 +758,15 @@ impl Pilot {
                 {
                     self.resume = Some((self.phase, now));
                     let age_s = age_s.unwrap_or(f64::INFINITY);
+                    let reason = if self.pose_repeats >= FROZEN_AFTER_REPEATS {
+                        FailsafeReason::MocapFrozen { age_s }
+                    } else {
+                        FailsafeReason::MocapStale { age_s }
+                    };
                     self.start_hover(
                         now,
                         FlightPhase::Holding,
-                        EventCause::Failsafe(FailsafeReason::MocapStale { age_s }),
+                        EventCause::Failsafe(reason),
                         events,
                     );
                 }
@@ -788,16 +926,14 @@ impl Pilot {
     ) -> Option<RefPoint> {
         let goal = self.mission.goal.position;
         match self.phase {
-            FlightPhase::WaitingForMocap
-            | FlightPhase::Unlocking
-            | FlightPhase::Done
-            | FlightPhase::RadioLost => None,
+            FlightPhase::WaitingForMocap | FlightPhase::Unlocking | FlightPhase::Done => None,
             FlightPhase::TakingOff | FlightPhase::Landing | FlightPhase::LandingInPlace => {
                 self.vertical.map(|v| v.sample(now))
             }
             FlightPhase::Settling
             | FlightPhase::Holding
             | FlightPhase::Braking
+            | FlightPhase::RadioLost
             | FlightPhase::HoveringAtGoal => Some(RefPoint::hover(self.hold_point)),
             FlightPhase::Following => {
                 let xy = [estimate.position_m[0], estimate.position_m[1]];
@@ -904,7 +1040,7 @@ impl Pilot {
         let idle = Setpoint::rate_thrust_from_body_rates([0.0; 3], 0);
         match self.phase {
             FlightPhase::WaitingForMocap | FlightPhase::Unlocking => return (idle, None),
-            FlightPhase::Done | FlightPhase::RadioLost => return (Setpoint::Stop, None),
+            FlightPhase::Done => return (Setpoint::Stop, None),
             _ => {}
         }
         let (Some(e), Some(r)) = (estimate, reference) else {

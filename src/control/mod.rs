@@ -21,7 +21,8 @@ pub use config::{
 pub use controller::{thrust_n_to_command, ControlOutput, Controller};
 pub use estimator::{Estimator, PoseRejection, StateEstimate};
 pub use flight::{
-    EventCause, FailsafeReason, FlightEvent, FlightPhase, Mission, Pilot, TickInput, TickOutput,
+    EventCause, FailsafeReason, FlightEvent, FlightPhase, Mission, OperatorRequest, Pilot,
+    TickInput, TickOutput,
 };
 pub use reference::{Reactive, RefPoint, ReferenceMode, Trajectory};
 

@@ -5,8 +5,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
-use super::{poses_from_sim, FlightPlan, FlightSummary, FlyError};
-use crate::control::{FlightPhase, Pilot, TickInput, TickOutput};
+use super::{poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts};
+use crate::control::{FlightPhase, OperatorRequest, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
 use crate::link::params::{push_params, PushTiming};
 use crate::link::sitl::SitlLink;
@@ -32,11 +32,27 @@ pub struct LockstepHooks<'a> {
     pub on_tick: Option<&'a mut dyn FnMut(&Sitl, &TickOutput)>,
     /// Operator asks to land at this time, s.
     pub stop_at_s: Option<f64>,
+    /// Ctrl-C presses, read every tick as the paced daemon reads them (a test presses
+    /// them from `on_tick`, at the phase or time it chooses).
+    pub interrupts: Option<Interrupts>,
 }
 
 fn lock(sitl: &Mutex<Sitl>) -> MutexGuard<'_, Sitl> {
     sitl.lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// The operator's request at `now_s`: the stronger of the timed stop and the presses.
+fn operator_request(hooks: &LockstepHooks<'_>, now_s: f64) -> OperatorRequest {
+    let pressed = hooks
+        .interrupts
+        .as_ref()
+        .map_or(OperatorRequest::Fly, Interrupts::request);
+    let timed = hooks.stop_at_s.is_some_and(|t| now_s >= t);
+    match (pressed, timed) {
+        (OperatorRequest::Fly, true) => OperatorRequest::Land,
+        (request, _) => request,
+    }
 }
 
 /// Flies `plan` in the SITL, lock-step, and summarizes it.
@@ -107,7 +123,7 @@ pub fn run_lockstep(
             poses: &poses,
             battery_v: stats.battery_v,
             link_silent_s: stats.silent_s,
-            stop_requested: hooks.stop_at_s.is_some_and(|t| now >= t),
+            operator: operator_request(&hooks, now),
         };
         let out = pilot.tick(&input, field, room);
         let bytes = out.setpoint.encode().to_bytes();
@@ -139,7 +155,10 @@ pub fn run_lockstep(
         if finished || now - t_start > plan.max_duration_s {
             let end_stats = link.stats(now);
             let mut result = summary.finish(now, end_stats, None);
-            result.crashed = Some(lock(&sitl).crashed());
+            let s = lock(&sitl);
+            result.crashed = Some(s.crashed());
+            result.final_truth = Some(TruthSample::from_body(s.truth(), s.crashed()));
+            result.final_motor_pwm = Some(s.firmware().motor_pwm);
             return Ok(result);
         }
     }

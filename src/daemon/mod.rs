@@ -17,15 +17,17 @@ mod record;
 mod summary;
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::Arc;
 
 use thiserror::Error;
 
 pub use lockstep::{fly_sitl_fast, run_lockstep, LockstepHooks};
-pub use paced::{fly, Endpoints};
+pub use paced::{fly, Endpoints, PacedHooks, PoseTamper};
 pub use record::{Record, TruthSample};
 pub use summary::{FlightSummary, JitterSummary, MocapSummary};
 
-use crate::control::{ControlConfig, ControlError, Mission, ReferenceMode};
+use crate::control::{ControlConfig, ControlError, Mission, OperatorRequest, ReferenceMode};
 use crate::link::params::ParamSetting;
 use crate::link::LinkError;
 use crate::mocap::{MocapError, MocapPose};
@@ -53,6 +55,37 @@ pub enum FlyError {
     /// Anything else (task failure, summary file).
     #[error("{0}")]
     Other(String),
+}
+
+/// Ctrl-C presses, shared between whoever presses (the daemon's signal handler, a test)
+/// and the runner that turns them into an [`OperatorRequest`]. Cheap to clone.
+#[derive(Debug, Clone, Default)]
+pub struct Interrupts(Arc<AtomicU32>);
+
+impl Interrupts {
+    /// One press.
+    pub fn press(&self) {
+        self.0.fetch_add(1, Ordering::SeqCst);
+    }
+
+    /// Presses so far.
+    pub fn presses(&self) -> u32 {
+        self.0.load(Ordering::SeqCst)
+    }
+
+    /// What the presses so far ask for.
+    pub fn request(&self) -> OperatorRequest {
+        OperatorRequest::from_presses(self.presses())
+    }
+}
+
+/// The message of a caught panic's payload.
+pub(crate) fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "non-text panic payload".to_string())
 }
 
 /// Everything a flight needs besides the field and the room.
@@ -125,6 +158,10 @@ pub struct FlyOptions {
     /// Name of the tracked object in the Vicon stream.
     #[arg(long, default_value = DEFAULT_MOCAP_OBJECT)]
     pub mocap_object: String,
+    /// Accept Vicon datagrams only from this sender, `IP` or `IP:PORT`; others are
+    /// dropped and counted in the summary (default: any sender).
+    #[arg(long, value_parser = crate::mocap::parse_sender)]
+    pub mocap_source: Option<crate::mocap::SenderFilter>,
 }
 
 /// Parses `x,y` in metres.

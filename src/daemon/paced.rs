@@ -1,9 +1,17 @@
 //! The paced tokio daemon: mocap task, 100 Hz control loop, link task, record stream,
 //! Ctrl-C handling and live status lines. Thin task adapters around the synchronous
 //! [`Pilot`], [`Link`] and [`ViconSource`].
+//!
+//! Crash safety: every task is watched. A panic in the mocap or link task reaches the
+//! control loop as a fault, a panic inside the control step is caught there, and a record
+//! stream left without its reader counts as the recorder's failure; each lands the drone
+//! ([`Pilot::land_after_fault`]) and goes into the record as a failsafe event carrying
+//! the panic message. When the link task is gone the control loop drives the link itself
+//! (it lives behind a mutex for this); when the control step panics twice the motors stop.
+//! The in-process SITL is the world, not a ground-station task: it keeps running.
 
-use std::net::{IpAddr, SocketAddr};
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::net::SocketAddr;
+use std::panic::AssertUnwindSafe;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -13,17 +21,17 @@ use tokio::time::MissedTickBehavior;
 
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
-use super::{poses_from_sim, FlightPlan, FlightSummary, FlyError};
-use crate::control::{FlightPhase, Pilot, TickInput, TickOutput};
+use super::{panic_message, poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts};
+use crate::control::{FailsafeReason, FlightEvent, FlightPhase, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
 use crate::link::crtp::{ExtPose, Setpoint};
 use crate::link::params::{push_params, PushTiming};
 use crate::link::sitl::SitlLink;
 use crate::link::udp::UdpLink;
 use crate::link::{Link, LinkError, LinkStats, LinkUri};
-use crate::mocap::{MocapError, MocapPose, MocapStats, ViconSource};
+use crate::mocap::{MocapError, MocapPose, MocapStats, SenderFilter, ViconSource};
 use crate::scene::ClearanceMap;
-use crate::sim::Sitl;
+use crate::sim::{MocapFrame, Sitl};
 
 /// Period at which the paced SITL is advanced, s.
 const SIM_PERIOD_S: f64 = 0.001;
@@ -37,6 +45,8 @@ const AFTER_DONE_S: f64 = 0.3;
 const FINAL_STOP_PACKETS: usize = 5;
 /// Capacity of the channel from the mocap task.
 const MOCAP_CHANNEL: usize = 1024;
+/// How long the SITL runs on after the last packet, before its final state is read, s.
+const SITL_SETTLE_S: f64 = 0.05;
 /// How long to wait for the UDP peer's probe answer, s.
 const UDP_PROBE_TIMEOUT_S: f64 = 5.0;
 
@@ -47,10 +57,57 @@ pub struct Endpoints {
     pub link: LinkUri,
     /// Vicon UDP bind address; `None` = the in-process SITL's mocap (SITL link only).
     pub mocap: Option<SocketAddr>,
-    /// Accept Vicon datagrams only from this address.
-    pub mocap_sender: Option<IpAddr>,
+    /// Accept Vicon datagrams only from this sender.
+    pub mocap_sender: Option<SenderFilter>,
     /// Print ≈1 Hz status lines on stderr.
     pub status_lines: bool,
+    /// Operator input and fault injection.
+    pub hooks: PacedHooks,
+}
+
+/// Changes the poses the mocap task hands on, given the flight clock (fault injection).
+pub type PoseTamper = Arc<dyn Fn(f64, &mut Vec<MocapPose>) + Send + Sync>;
+
+/// Operator input and fault injection of a paced flight.
+#[derive(Clone, Default)]
+pub struct PacedHooks {
+    /// Ctrl-C presses: the daemon's signal handler presses these; so may a test.
+    pub interrupts: Interrupts,
+    /// Runs in the mocap task on every batch of poses (a panic here is a mocap-task
+    /// panic).
+    pub tamper_mocap: Option<PoseTamper>,
+}
+
+impl std::fmt::Debug for PacedHooks {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PacedHooks")
+            .field("interrupts", &self.interrupts)
+            .field("tamper_mocap", &self.tamper_mocap.is_some())
+            .finish()
+    }
+}
+
+/// A task that ended by panicking, as the control loop learns of it.
+#[derive(Debug)]
+struct TaskFault {
+    task: &'static str,
+    message: String,
+}
+
+/// Watches `handle`; a panic becomes a [`TaskFault`] on `faults`.
+fn watch_task(
+    task: &'static str,
+    handle: JoinHandle<()>,
+    faults: mpsc::UnboundedSender<TaskFault>,
+) -> JoinHandle<()> {
+    tokio::spawn(async move {
+        if let Err(e) = handle.await {
+            if e.is_panic() {
+                let message = panic_message(e.into_panic().as_ref());
+                let _ = faults.send(TaskFault { task, message });
+            }
+        }
+    })
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -68,7 +125,13 @@ impl Clock {
 }
 
 /// Aborts the tasks it holds when dropped.
-struct Tasks(Vec<JoinHandle<()>>);
+struct Tasks(Vec<tokio::task::AbortHandle>);
+
+impl Tasks {
+    fn push<T>(&mut self, handle: &JoinHandle<T>) {
+        self.0.push(handle.abort_handle());
+    }
+}
 
 impl Drop for Tasks {
     fn drop(&mut self) {
@@ -78,23 +141,46 @@ impl Drop for Tasks {
     }
 }
 
+/// The simulated world, advanced in real time; its mocap frames go to `frames` (or
+/// nowhere once that is closed).
 fn spawn_sim(
     sitl: Arc<Mutex<Sitl>>,
     clock: Clock,
-    object: String,
-    tx: mpsc::Sender<MocapPose>,
+    frames: mpsc::UnboundedSender<Vec<MocapFrame>>,
 ) -> JoinHandle<()> {
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_secs_f64(SIM_PERIOD_S));
         tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
         loop {
             tick.tick().await;
-            let frames = {
+            let batch = {
                 let mut s = lock(&sitl);
                 s.advance_to(clock.now_s());
                 s.poll_mocap()
             };
-            for pose in poses_from_sim(&frames, &object) {
+            if !batch.is_empty() {
+                // A closed channel: the mocap task is gone, the world goes on.
+                let _ = frames.send(batch);
+            }
+        }
+    })
+}
+
+/// The ground station's mocap task on the SITL's frames.
+fn spawn_sim_mocap(
+    mut frames: mpsc::UnboundedReceiver<Vec<MocapFrame>>,
+    object: String,
+    clock: Clock,
+    tamper: Option<PoseTamper>,
+    tx: mpsc::Sender<MocapPose>,
+) -> JoinHandle<()> {
+    tokio::spawn(async move {
+        while let Some(batch) = frames.recv().await {
+            let mut poses = poses_from_sim(&batch, &object);
+            if let Some(t) = tamper.as_ref() {
+                t(clock.now_s(), &mut poses);
+            }
+            for pose in poses {
                 if tx.send(pose).await.is_err() {
                     return;
                 }
@@ -108,6 +194,7 @@ async fn spawn_vicon(
     source: ViconSource,
     clock: Clock,
     stats: Arc<Mutex<MocapStats>>,
+    tamper: Option<PoseTamper>,
     tx: mpsc::Sender<MocapPose>,
 ) -> Result<JoinHandle<()>, MocapError> {
     let socket = tokio::net::UdpSocket::bind(bind)
@@ -120,9 +207,16 @@ async fn spawn_vicon(
         let mut source = source;
         let mut buf = vec![0u8; 2048];
         while let Ok((n, from)) = socket.recv_from(&mut buf).await {
-            let pose = source.accept(&buf[..n], from.ip(), clock.now_s());
+            let now = clock.now_s();
+            let mut poses: Vec<MocapPose> = source
+                .accept_from(&buf[..n], from, now)
+                .into_iter()
+                .collect();
             *lock(&stats) = source.stats();
-            if let Some(pose) = pose {
+            if let Some(t) = tamper.as_ref() {
+                t(now, &mut poses);
+            }
+            for pose in poses {
                 if tx.send(pose).await.is_err() {
                     return;
                 }
@@ -131,8 +225,11 @@ async fn spawn_vicon(
     }))
 }
 
+/// The link shared by the link task and, once that is gone, the control loop.
+type SharedLink = Arc<Mutex<Box<dyn Link>>>;
+
 fn spawn_link(
-    mut link: Box<dyn Link>,
+    link: SharedLink,
     clock: Clock,
     mut packets: mpsc::UnboundedReceiver<Vec<u8>>,
     stats: watch::Sender<LinkStats>,
@@ -143,17 +240,82 @@ fn spawn_link(
         loop {
             tokio::select! {
                 packet = packets.recv() => match packet {
-                    Some(bytes) => link.send(clock.now_s(), &bytes)?,
+                    Some(bytes) => lock(&link).send(clock.now_s(), &bytes)?,
                     None => return Ok(()),
                 },
                 _ = poll.tick() => {
                     let now = clock.now_s();
+                    let mut link = lock(&link);
                     link.receive(now)?;
                     let _ = stats.send(link.stats(now));
                 }
             }
         }
     })
+}
+
+/// How the control loop reaches the link: through the link task, or itself once the
+/// task has panicked.
+struct LinkPath {
+    link: SharedLink,
+    tx: Option<mpsc::UnboundedSender<Vec<u8>>>,
+    task: JoinHandle<Result<(), LinkError>>,
+    task_alive: bool,
+}
+
+impl LinkPath {
+    /// Sends `bytes`; false when the link is closed for good.
+    fn send(&self, now_s: f64, bytes: Vec<u8>) -> bool {
+        match (&self.tx, self.task_alive) {
+            (Some(tx), true) => tx.send(bytes).is_ok(),
+            _ => lock(&self.link).send(now_s, &bytes).is_ok(),
+        }
+    }
+
+    /// Checks the link task: a panic is returned as a fault (and the loop takes the link
+    /// over), a link error ends the flight.
+    async fn check(&mut self) -> Result<Option<TaskFault>, FlyError> {
+        if !self.task_alive || !self.task.is_finished() {
+            return Ok(None);
+        }
+        self.task_alive = false;
+        match (&mut self.task).await {
+            Ok(Ok(())) => Ok(None),
+            Ok(Err(e)) => Err(e.into()),
+            Err(e) if e.is_panic() => Ok(Some(TaskFault {
+                task: "link",
+                message: panic_message(e.into_panic().as_ref()),
+            })),
+            Err(e) => Err(FlyError::Other(format!("link task: {e}"))),
+        }
+    }
+
+    /// Stats: from the task's watch while it runs, else from the link itself.
+    fn stats(&self, now_s: f64, watched: &watch::Receiver<LinkStats>) -> LinkStats {
+        if self.task_alive {
+            *watched.borrow()
+        } else {
+            let mut link = lock(&self.link);
+            // Downlink traffic still counts towards the link's health.
+            let _ = link.receive(now_s);
+            link.stats(now_s)
+        }
+    }
+
+    /// Sends the final stop packets and closes the link task.
+    async fn close(mut self, now_s: f64) -> Result<(), FlyError> {
+        for _ in 0..FINAL_STOP_PACKETS {
+            self.send(now_s, Setpoint::Stop.encode().to_bytes());
+        }
+        self.tx = None;
+        if !self.task_alive {
+            return Ok(());
+        }
+        match self.task.await {
+            Ok(result) => Ok(result?),
+            Err(e) => Err(FlyError::Other(format!("link task: {e}"))),
+        }
+    }
 }
 
 /// Opens the link `uri` (pushing the plan's parameters where the link supports them).
@@ -234,6 +396,99 @@ fn status_line(t: f64, out: &TickOutput, mocap_age_s: Option<f64>, link: &LinkSt
     )
 }
 
+/// Starts the mocap tasks (and the SITL's world task) for `endpoints`, all watched.
+async fn start_mocap(
+    plan: &FlightPlan,
+    endpoints: &Endpoints,
+    sitl: Option<&Arc<Mutex<Sitl>>>,
+    clock: Clock,
+    vicon_stats: &Arc<Mutex<MocapStats>>,
+    tasks: &mut Tasks,
+    faults: &mpsc::UnboundedSender<TaskFault>,
+) -> Result<mpsc::Receiver<MocapPose>, FlyError> {
+    let (mocap_tx, mocap_rx) = mpsc::channel::<MocapPose>(MOCAP_CHANNEL);
+    let tamper = endpoints.hooks.tamper_mocap.clone();
+    let (frames_tx, frames_rx) = mpsc::unbounded_channel();
+    if let Some(sitl) = sitl {
+        let world = spawn_sim(sitl.clone(), clock, frames_tx);
+        tasks.push(&world);
+    }
+    let mocap = match (endpoints.mocap, sitl) {
+        (Some(bind), _) => {
+            // The SITL still runs in time; its own frames go nowhere.
+            drop(frames_rx);
+            let source =
+                ViconSource::with_sender_filter(&plan.mocap_object, endpoints.mocap_sender);
+            spawn_vicon(bind, source, clock, vicon_stats.clone(), tamper, mocap_tx).await?
+        }
+        (None, Some(_)) => spawn_sim_mocap(
+            frames_rx,
+            plan.mocap_object.clone(),
+            clock,
+            tamper,
+            mocap_tx,
+        ),
+        (None, None) => {
+            return Err(FlyError::Other(
+                "a UDP or radio link needs a mocap source (--mocap vicon://HOST:PORT)".into(),
+            ));
+        }
+    };
+    tasks.push(&mocap);
+    let watcher = watch_task("mocap", mocap, faults.clone());
+    tasks.push(&watcher);
+    Ok(mocap_rx)
+}
+
+/// One control step, caught: a panic lands the drone (a second one stops the motors).
+struct GuardedPilot {
+    pilot: Pilot,
+    control_panics: u32,
+}
+
+impl GuardedPilot {
+    /// The tick's output (with the failsafe event of a panic first), or `None` when the
+    /// pilot cannot be trusted any more (the caller stops the motors).
+    fn tick(
+        &mut self,
+        input: &TickInput<'_>,
+        field: &dyn NavigationField,
+        room: &dyn ClearanceMap,
+        mocap_alive: bool,
+    ) -> Option<TickOutput> {
+        let attempt =
+            std::panic::catch_unwind(AssertUnwindSafe(|| self.pilot.tick(input, field, room)));
+        let payload = match attempt {
+            Ok(out) => return Some(out),
+            Err(payload) => payload,
+        };
+        self.control_panics += 1;
+        if self.control_panics > 1 {
+            return None;
+        }
+        let reason = FailsafeReason::TaskPanicked {
+            task: "control".into(),
+            message: panic_message(payload.as_ref()),
+        };
+        let events = self
+            .pilot
+            .land_after_fault(input.now_s, reason, mocap_alive);
+        // Tick again, degraded: the field is no longer asked.
+        let retry =
+            std::panic::catch_unwind(AssertUnwindSafe(|| self.pilot.tick(input, field, room)));
+        match retry {
+            Ok(mut out) => {
+                out.events.splice(0..0, events);
+                Some(out)
+            }
+            Err(_) => {
+                self.control_panics += 1;
+                None
+            }
+        }
+    }
+}
+
 /// Flies `plan` paced in real time over `endpoints`. Records go to `records` when given.
 /// Ctrl-C lands; a second Ctrl-C stops the motors and returns at once.
 #[allow(clippy::too_many_lines)] // the loop body is the daemon's whole schedule
@@ -245,65 +500,55 @@ pub async fn fly(
     records: Option<broadcast::Sender<Record>>,
 ) -> Result<FlightSummary, FlyError> {
     plan.sim.validate()?;
-    let mut pilot = Pilot::new(plan.control.clone(), plan.mission)?;
+    let mut pilot = GuardedPilot {
+        pilot: Pilot::new(plan.control.clone(), plan.mission)?,
+        control_panics: 0,
+    };
     let clock = Clock(Instant::now());
-    let (mocap_tx, mut mocap_rx) = mpsc::channel::<MocapPose>(MOCAP_CHANNEL);
     let mut tasks = Tasks(Vec::new());
+    let (faults_tx, mut faults_rx) = mpsc::unbounded_channel::<TaskFault>();
     let uses_sitl = endpoints.link == LinkUri::Sitl;
     let sitl = uses_sitl.then(|| Arc::new(Mutex::new(Sitl::new(plan.sim.clone()))));
     let vicon_stats = Arc::new(Mutex::new(MocapStats::default()));
-    match (endpoints.mocap, sitl.as_ref()) {
-        (Some(bind), _) => {
-            let source = ViconSource::new(&plan.mocap_object, endpoints.mocap_sender);
-            let task =
-                spawn_vicon(bind, source, clock, vicon_stats.clone(), mocap_tx.clone()).await?;
-            tasks.0.push(task);
-            if let Some(sitl) = sitl.as_ref() {
-                // The SITL must still run in time; its own mocap goes nowhere.
-                let (tx, mut rx) = mpsc::channel(MOCAP_CHANNEL);
-                tasks.0.push(spawn_sim(
-                    sitl.clone(),
-                    clock,
-                    plan.mocap_object.clone(),
-                    tx,
-                ));
-                tasks.0.push(tokio::spawn(
-                    async move { while rx.recv().await.is_some() {} },
-                ));
-            }
-        }
-        (None, Some(sitl)) => {
-            tasks.0.push(spawn_sim(
-                sitl.clone(),
-                clock,
-                plan.mocap_object.clone(),
-                mocap_tx.clone(),
-            ));
-        }
-        (None, None) => {
-            return Err(FlyError::Other(
-                "a UDP or radio link needs a mocap source (--mocap vicon://HOST:PORT)".into(),
-            ));
-        }
-    }
-    drop(mocap_tx);
-    let link = open_link(&plan, &endpoints.link, sitl.as_ref()).await?;
-    let forwards_ext_pose = link.forwards_ext_pose();
+    let mut mocap_rx = start_mocap(
+        &plan,
+        &endpoints,
+        sitl.as_ref(),
+        clock,
+        &vicon_stats,
+        &mut tasks,
+        &faults_tx,
+    )
+    .await?;
+    let link: SharedLink = Arc::new(Mutex::new(
+        open_link(&plan, &endpoints.link, sitl.as_ref()).await?,
+    ));
+    let forwards_ext_pose = lock(&link).forwards_ext_pose();
     let (link_tx, link_rx) = mpsc::unbounded_channel::<Vec<u8>>();
     let (stats_tx, stats_rx) = watch::channel(LinkStats::default());
-    let link_task = spawn_link(link, clock, link_rx, stats_tx);
-    let interrupts = Arc::new(AtomicU32::new(0));
+    let link_task = spawn_link(link.clone(), clock, link_rx, stats_tx);
+    tasks.push(&link_task);
+    let mut link = LinkPath {
+        link,
+        tx: Some(link_tx),
+        task: link_task,
+        task_alive: true,
+    };
+    let interrupts = endpoints.hooks.interrupts.clone();
     {
         let interrupts = interrupts.clone();
-        tasks.0.push(tokio::spawn(async move {
+        let signals = tokio::spawn(async move {
             while tokio::signal::ctrl_c().await.is_ok() {
-                interrupts.fetch_add(1, Ordering::SeqCst);
+                interrupts.press();
             }
-        }));
+        });
+        tasks.push(&signals);
     }
+    let recording = records.is_some();
+    let mut recorder_alive = recording;
     let emit = |r: Record| {
         if let Some(tx) = records.as_ref() {
-            // No subscriber is not an error.
+            // No subscriber is not an error here; the loop checks for a lost reader.
             let _ = tx.send(r);
         }
     };
@@ -314,6 +559,7 @@ pub async fn fly(
     let mut last_status_s = f64::NEG_INFINITY;
     let mut last_pose_s: Option<f64> = None;
     let mut done_at: Option<f64> = None;
+    let mut mocap_alive = true;
     let mut poses = Vec::new();
     loop {
         let scheduled = interval.tick().await;
@@ -322,33 +568,67 @@ pub async fn fly(
             .as_secs_f64();
         let compute_start = Instant::now();
         let now = clock.now_s();
+        let mut fault_events: Vec<FlightEvent> = Vec::new();
+        let mut task_faults = Vec::new();
+        if let Some(fault) = link.check().await? {
+            task_faults.push(fault);
+        }
+        while let Ok(fault) = faults_rx.try_recv() {
+            task_faults.push(fault);
+        }
+        if recorder_alive && records.as_ref().is_some_and(|tx| tx.receiver_count() == 0) {
+            recorder_alive = false;
+            task_faults.push(TaskFault {
+                task: "recorder",
+                message: "the record stream lost its reader".into(),
+            });
+        }
+        for fault in task_faults {
+            if fault.task == "mocap" {
+                mocap_alive = false;
+            }
+            if endpoints.status_lines {
+                eprintln!("{} task panicked: {}", fault.task, fault.message);
+            }
+            let reason = FailsafeReason::TaskPanicked {
+                task: fault.task.to_string(),
+                message: fault.message,
+            };
+            fault_events.extend(pilot.pilot.land_after_fault(now, reason, mocap_alive));
+        }
         poses.clear();
         while let Ok(p) = mocap_rx.try_recv() {
             poses.push(p);
         }
-        summary.poses_received(now, poses.len(), pilot.phase().is_airborne());
+        summary.poses_received(now, poses.len(), pilot.pilot.phase().is_airborne());
         if let Some(p) = poses.last() {
             last_pose_s = Some(p.t_valid_s);
         }
-        let stats = *stats_rx.borrow();
-        let presses = interrupts.load(Ordering::SeqCst);
+        let stats = link.stats(now, &stats_rx);
+        let presses = interrupts.presses();
         let input = TickInput {
             now_s: now,
             poses: &poses,
             battery_v: stats.battery_v,
             link_silent_s: stats.silent_s,
-            stop_requested: presses >= 1,
+            operator: interrupts.request(),
         };
-        let out = pilot.tick(&input, field.as_ref(), room.as_ref());
+        let Some(mut out) = pilot.tick(&input, field.as_ref(), room.as_ref(), mocap_alive) else {
+            if endpoints.status_lines {
+                eprintln!("control step panicked again: motors stopped");
+            }
+            break;
+        };
+        out.events.splice(0..0, fault_events);
         let bytes = out.setpoint.encode().to_bytes();
-        let sent = link_tx.send(bytes.clone()).is_ok();
+        let sent = link.send(now, bytes.clone());
         if forwards_ext_pose {
             if let Some(p) = poses.last() {
                 let ext = ExtPose {
                     pos_in_world_m: p.position_m.map(|v| v as f32),
                     quat_xyzw: p.quat_xyzw.map(|v| v as f32),
                 };
-                let _ = link_tx.send(ext.encode().to_bytes());
+                let _ = link.send(now, ext.encode().to_bytes());
             }
         }
         let truth = sitl.as_ref().map(|s| {
@@ -362,7 +642,7 @@ pub async fn fly(
         );
         let compute_s = compute_start.elapsed().as_secs_f64();
         summary.timing(lateness_s, compute_s);
-        if records.is_some() {
+        if recording {
             for p in &poses {
                 emit(Record::MocapRaw { t_s: now, pose: *p });
             }
@@ -416,20 +696,20 @@ pub async fn fly(
             break;
         }
     }
-    for _ in 0..FINAL_STOP_PACKETS {
-        let _ = link_tx.send(Setpoint::Stop.encode().to_bytes());
-    }
-    drop(link_tx);
-    match link_task.await {
-        Ok(result) => result?,
-        Err(e) => return Err(FlyError::Other(format!("link task: {e}"))),
+    link.close(clock.now_s()).await?;
+    if sitl.is_some() {
+        // Let the world take in the last stop packets before it is read.
+        tokio::time::sleep(Duration::from_secs_f64(SITL_SETTLE_S)).await;
     }
     let end = clock.now_s();
     let source = endpoints.mocap.map(|_| *lock(&vicon_stats));
     let final_stats = *stats_rx.borrow();
     let mut result = summary.finish(end, final_stats, source);
     if let Some(s) = sitl.as_ref() {
-        result.crashed = Some(lock(s).crashed());
+        let s = lock(s);
+        result.crashed = Some(s.crashed());
+        result.final_truth = Some(TruthSample::from_body(s.truth(), s.crashed()));
+        result.final_motor_pwm = Some(s.firmware().motor_pwm);
     }
     drop(tasks);
     Ok(result)

@@ -73,6 +73,12 @@ pub struct FlightSummary {
     pub link: LinkStats,
     /// Control-loop timing (paced flights).
     pub jitter: Option<JitterSummary>,
+    /// The simulator's true state when the flight ended (SITL only).
+    #[serde(default)]
+    pub final_truth: Option<super::TruthSample>,
+    /// The emulated firmware's motor commands when the flight ended (SITL only).
+    #[serde(default)]
+    pub final_motor_pwm: Option<[u16; 4]>,
 }
 
 impl std::fmt::Display for FlightSummary {
@@ -110,8 +116,8 @@ impl std::fmt::Display for FlightSummary {
         if let Some(s) = self.mocap.source {
             writeln!(
                 f,
-                "  vicon socket    {} datagrams, {} malformed, {} without the object, {} occluded",
-                s.datagrams, s.malformed, s.missing_object, s.occluded
+                "  vicon socket    {} datagrams, {} malformed, {} without the object, {} occluded, {} from other senders (dropped)",
+                s.datagrams, s.malformed, s.missing_object, s.occluded, s.foreign_sender
             )?;
         }
         let quality = self
@@ -314,6 +320,8 @@ impl SummaryBuilder {
             mocap: self.mocap,
             link,
             jitter,
+            final_truth: None,
+            final_motor_pwm: None,
         }
     }
 }

@@ -89,11 +89,50 @@ pub fn is_occluded_pose(translation: [f64; 3], rotation_rad: [f64; 3]) -> bool {
         .all(|v| *v == 0.0)
 }
 
+/// Which sender a Vicon source listens to (`--mocap-source`): an address, and
+/// optionally a port (the Vicon host may send from a fixed port).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SenderFilter {
+    /// The sender's address.
+    pub ip: IpAddr,
+    /// The sender's UDP port; `None` = any port.
+    pub port: Option<u16>,
+}
+
+impl SenderFilter {
+    /// Whether a datagram from `from` passes.
+    pub fn admits(&self, from: SocketAddr) -> bool {
+        from.ip() == self.ip && self.port.is_none_or(|p| p == from.port())
+    }
+}
+
+impl std::fmt::Display for SenderFilter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.port {
+            Some(p) => write!(f, "{}", SocketAddr::new(self.ip, p)),
+            None => write!(f, "{}", self.ip),
+        }
+    }
+}
+
+/// Parses `IP` or `IP:PORT` (`[v6]:PORT` for IPv6) as a sender filter.
+pub fn parse_sender(text: &str) -> Result<SenderFilter, String> {
+    if let Ok(addr) = text.parse::<SocketAddr>() {
+        return Ok(SenderFilter {
+            ip: addr.ip(),
+            port: Some(addr.port()),
+        });
+    }
+    text.parse::<IpAddr>()
+        .map(|ip| SenderFilter { ip, port: None })
+        .map_err(|_| format!("expected IP or IP:PORT, got {text:?}"))
+}
+
 /// Parses Vicon datagrams and selects one object by name.
 #[derive(Debug, Clone)]
 pub struct ViconSource {
     object_name: String,
-    sender: Option<IpAddr>,
+    sender: Option<SenderFilter>,
     last_frame: Option<u32>,
     stats: MocapStats,
 }
@@ -101,6 +140,14 @@ pub struct ViconSource {
 impl ViconSource {
     /// Selects `object_name`; with `sender`, only datagrams from that address count.
     pub fn new(object_name: &str, sender: Option<IpAddr>) -> Self {
+        Self::with_sender_filter(
+            object_name,
+            sender.map(|ip| SenderFilter { ip, port: None }),
+        )
+    }
+
+    /// Selects `object_name`; with `sender`, only datagrams it admits count.
+    pub fn with_sender_filter(object_name: &str, sender: Option<SenderFilter>) -> Self {
         Self {
             object_name: object_name.to_string(),
             sender,
@@ -116,9 +163,21 @@ impl ViconSource {
 
     /// One datagram from `from`, received at `t_rx_s` (its time of validity, less any
     /// latency the estimator is configured to assume). `None` when it carries no new pose.
+    /// Knowing no port, it fails a sender filter that names one
+    /// ([`ViconSource::accept_from`] has the port).
     pub fn accept(&mut self, bytes: &[u8], from: IpAddr, t_rx_s: f64) -> Option<MocapPose> {
+        self.accept_from(bytes, SocketAddr::new(from, 0), t_rx_s)
+    }
+
+    /// [`ViconSource::accept`] with the sender's full address (port filters apply).
+    pub fn accept_from(
+        &mut self,
+        bytes: &[u8],
+        from: SocketAddr,
+        t_rx_s: f64,
+    ) -> Option<MocapPose> {
         self.stats.datagrams += 1;
-        if self.sender.is_some_and(|s| s != from) {
+        if self.sender.is_some_and(|s| !s.admits(from)) {
             self.stats.foreign_sender += 1;
             return None;
         }
@@ -193,7 +252,7 @@ impl ViconReceiver {
     pub fn poll(&mut self, t_rx_s: f64) -> Vec<MocapPose> {
         let mut out = Vec::new();
         while let Ok((n, from)) = self.socket.recv_from(&mut self.buffer) {
-            if let Some(pose) = self.source.accept(&self.buffer[..n], from.ip(), t_rx_s) {
+            if let Some(pose) = self.source.accept_from(&self.buffer[..n], from, t_rx_s) {
                 out.push(pose);
             }
         }

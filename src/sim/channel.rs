@@ -6,7 +6,8 @@
 
 use serde::{Deserialize, Serialize};
 
-/// A closed-open interval of simulated time `[start_s, end_s)`.
+/// A closed-open interval of simulated time `[start_s, end_s)`; `end_s = inf` (TOML
+/// `inf`) makes a fault permanent from `start_s` on.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TimeWindow {
@@ -22,9 +23,26 @@ impl TimeWindow {
         t_s >= self.start_s && t_s < self.end_s
     }
 
-    /// Whether the window is well formed (finite, `start_s <= end_s`).
+    /// From `start_s` on, for ever (a permanent fault).
+    pub fn from_on(start_s: f64) -> Self {
+        Self {
+            start_s,
+            end_s: f64::INFINITY,
+        }
+    }
+
+    /// `duration_s` long from `start_s`.
+    pub fn lasting(start_s: f64, duration_s: f64) -> Self {
+        Self {
+            start_s,
+            end_s: start_s + duration_s,
+        }
+    }
+
+    /// Whether the window is well formed (finite start, `start_s <= end_s`, an end that
+    /// may be `+inf`).
     pub fn is_valid(&self) -> bool {
-        self.start_s.is_finite() && self.end_s.is_finite() && self.start_s <= self.end_s
+        self.start_s.is_finite() && !self.end_s.is_nan() && self.start_s <= self.end_s
     }
 }
 

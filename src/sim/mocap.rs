@@ -1,6 +1,7 @@
 //! Motion-capture emulation: samples the true body at the mocap rate and passes each frame
 //! through seeded faults (Gaussian noise, latency and jitter, random and scheduled
-//! dropouts, occlusions, frozen frames, jumps, NaN injection, a wrong object name). Each
+//! dropouts, occlusions, frozen frames, jumps, NaN injection, a wrong object name), each
+//! either drawn per frame or scheduled in windows of simulated time ([`TimeWindow`]). Each
 //! frame is stamped with its time of validity (the physics time of the sampled state) and
 //! its delivery time.
 
@@ -17,6 +18,17 @@ use crate::mocap::vicon::vicon_euler_from_rotation;
 
 /// Name an object carries when the wrong-name fault fires.
 pub const WRONG_OBJECT_NAME: &str = "intruder";
+
+/// A scheduled displacement of the reported position: the tracker mislabels markers and
+/// reports the object `offset_m` away from where it is while the window lasts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseOffset {
+    /// When the reported pose is displaced.
+    pub window: TimeWindow,
+    /// Displacement added to the position, m, world frame.
+    pub offset_m: [f64; 3],
+}
 
 /// Faults of the mocap emulation. All probabilities are per frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -52,6 +64,12 @@ pub struct MocapFaults {
     /// Probability that a frame carries [`WRONG_OBJECT_NAME`] instead of the object's name.
     /// Default 0.
     pub wrong_name_probability: f64,
+    /// Scheduled jumps: windows in which the position is displaced. Default none.
+    pub offset_windows: Vec<PoseOffset>,
+    /// Windows in which every frame's position and rotation are NaN. Default none.
+    pub nan_windows: Vec<TimeWindow>,
+    /// Windows in which every frame carries [`WRONG_OBJECT_NAME`]. Default none.
+    pub wrong_name_windows: Vec<TimeWindow>,
 }
 
 impl Default for MocapFaults {
@@ -70,6 +88,9 @@ impl Default for MocapFaults {
             jump_magnitude_m: 0.3,
             nan_probability: 0.0,
             wrong_name_probability: 0.0,
+            offset_windows: Vec::new(),
+            nan_windows: Vec::new(),
+            wrong_name_windows: Vec::new(),
         }
     }
 }
@@ -103,10 +124,17 @@ impl MocapFaults {
             ("mocap.dropout_windows", &self.dropout_windows),
             ("mocap.occlusion_windows", &self.occlusion_windows),
             ("mocap.frozen_windows", &self.frozen_windows),
+            ("mocap.nan_windows", &self.nan_windows),
+            ("mocap.wrong_name_windows", &self.wrong_name_windows),
         ] {
             if ws.iter().any(|w| !w.is_valid()) {
                 return Err(SimError::Config(key.into()));
             }
+        }
+        let offset_ok =
+            |o: &PoseOffset| o.window.is_valid() && o.offset_m.iter().all(|v| v.is_finite());
+        if !self.offset_windows.iter().all(offset_ok) {
+            return Err(SimError::Config("mocap.offset_windows".into()));
         }
         Ok(())
     }
@@ -231,15 +259,23 @@ impl MocapEmulator {
                 *p += k * f.jump_magnitude_m;
             }
         }
-        if d.nan < f.nan_probability {
+        if !occluded {
+            for o in f.offset_windows.iter().filter(|o| o.window.contains(t_s)) {
+                for (p, k) in position_m.iter_mut().zip(o.offset_m) {
+                    *p += k;
+                }
+            }
+        }
+        if d.nan < f.nan_probability || in_any(&f.nan_windows, t_s) {
             position_m = [f64::NAN; 3];
             rotation_rad = [f64::NAN; 3];
         }
-        let object_name = if d.wrong_name < f.wrong_name_probability {
-            WRONG_OBJECT_NAME.to_owned()
-        } else {
-            self.object_name.clone()
-        };
+        let object_name =
+            if d.wrong_name < f.wrong_name_probability || in_any(&f.wrong_name_windows, t_s) {
+                WRONG_OBJECT_NAME.to_owned()
+            } else {
+                self.object_name.clone()
+            };
         let delivered_s = t_s + f.latency_s + d.jitter_s;
         self.line.push(
             delivered_s,
@@ -264,4 +300,78 @@ impl MocapEmulator {
 /// The true attitude as a unit quaternion from a frame's Euler rotation (for tests).
 pub fn frame_attitude(frame: &MocapFrame) -> UnitQuaternion<f64> {
     crate::mocap::vicon::rotation_from_vicon_euler(frame.rotation_rad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Frames of a body at rest at (1, 2, 3), sampled at 120 Hz for 3 s under `faults`.
+    fn frames_at_rest(faults: MocapFaults) -> Vec<MocapFrame> {
+        faults.validate().expect("valid faults");
+        let body = BodyState::at_rest(Vector3::new(1.0, 2.0, 3.0), 0.0);
+        let mut emu = MocapEmulator::new(faults, "cf1".into(), 3, 0);
+        while emu.next_due_s() < 3.0 {
+            let t = emu.next_due_s();
+            emu.sample(t, &body);
+        }
+        emu.poll(10.0)
+    }
+
+    #[test]
+    fn scheduled_jumps_nan_and_wrong_names_hit_only_their_windows() {
+        let frames = frames_at_rest(MocapFaults {
+            offset_windows: vec![PoseOffset {
+                window: TimeWindow::lasting(0.5, 0.5),
+                offset_m: [0.5, 0.0, 0.0],
+            }],
+            nan_windows: vec![TimeWindow::lasting(1.5, 0.25)],
+            wrong_name_windows: vec![TimeWindow::from_on(2.5)],
+            ..MocapFaults::ideal()
+        });
+        assert_eq!(frames.len(), 360);
+        for f in &frames {
+            let t = f.time_of_validity_s;
+            let expected_x = if (0.5..1.0).contains(&t) { 1.5 } else { 1.0 };
+            if (1.5..1.75).contains(&t) {
+                assert!(f.position_m.iter().all(|v| v.is_nan()), "NaN at {t}");
+            } else {
+                assert_eq!(f.position_m[0], expected_x, "x at {t}");
+            }
+            let expected_name = if t >= 2.5 { WRONG_OBJECT_NAME } else { "cf1" };
+            assert_eq!(f.object_name, expected_name, "name at {t}");
+        }
+    }
+
+    #[test]
+    fn a_permanent_dropout_delivers_nothing_after_its_start() {
+        let frames = frames_at_rest(MocapFaults {
+            dropout_windows: vec![TimeWindow::from_on(1.0)],
+            ..MocapFaults::ideal()
+        });
+        assert_eq!(frames.len(), 120);
+        assert!(frames.iter().all(|f| f.time_of_validity_s < 1.0));
+    }
+
+    #[test]
+    fn rejects_malformed_schedules_naming_the_key() {
+        let bad_offset = MocapFaults {
+            offset_windows: vec![PoseOffset {
+                window: TimeWindow::lasting(1.0, 1.0),
+                offset_m: [f64::NAN, 0.0, 0.0],
+            }],
+            ..MocapFaults::default()
+        };
+        let err = bad_offset.validate().expect_err("NaN offset");
+        assert!(err.to_string().contains("mocap.offset_windows"), "{err}");
+        let bad_window = MocapFaults {
+            nan_windows: vec![TimeWindow {
+                start_s: 2.0,
+                end_s: 1.0,
+            }],
+            ..MocapFaults::default()
+        };
+        let err = bad_window.validate().expect_err("reversed window");
+        assert!(err.to_string().contains("mocap.nan_windows"), "{err}");
+    }
 }

@@ -28,7 +28,7 @@ pub use channel::TimeWindow;
 pub use firmware::{
     FirmwareState, WatchdogLevel, CONTROL_RATE_HZ, WATCHDOG_LEVEL_OUT_S, WATCHDOG_SHUTDOWN_S,
 };
-pub use mocap::{frame_attitude, MocapFaults, MocapFrame, WRONG_OBJECT_NAME};
+pub use mocap::{frame_attitude, MocapFaults, MocapFrame, PoseOffset, WRONG_OBJECT_NAME};
 pub use quad::{BodyState, QuadParams, DEFAULT_MOTOR_TIME_CONSTANT_S, GRAVITY_M_S2};
 pub use radio::RadioFaults;
 pub use serve::{serve, serve_socket};
