@@ -1,0 +1,205 @@
+//! Crash safety of the paced daemon, proven in the SITL: a panic in the control step (a
+//! field whose query panics) or in the mocap task (a pose filter that panics) must land
+//! the drone — it ends on the floor, motors stopped, not crashed — and leave a finalized
+//! flight record, readable by `groundstation replay`, that carries the panic message as a
+//! failsafe event. The operator path is the daemon's own: the same `Interrupts` its
+//! Ctrl-C handler presses; a first press lands, a second stops the motors at once.
+
+mod flight_support;
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use flight_support::{faulty_plan, Room};
+use groundstation::control::{EventCause, FailsafeReason, FlightPhase, ReferenceMode};
+use groundstation::daemon::{
+    fly, Endpoints, FlightSummary, Interrupts, PacedHooks, PoseTamper, Record,
+};
+use groundstation::field::{FieldQuery, NavigationField};
+use groundstation::link::LinkUri;
+use groundstation::record::{read_flight, Recorder, RunMetadata};
+use groundstation::scene::{ClearanceMap, Point2};
+
+/// Faults strike here, while following (which starts ≈ 6 s after power-up), s.
+const FAULT_AT_S: f64 = 7.0;
+/// Field queries before the panicking field panics: one per tick at 100 Hz from take-off
+/// (≈ 0.3 s), so ≈ 7 s into the flight.
+const QUERIES_BEFORE_PANIC: u64 = 670;
+/// Truth heights below which the vehicle is on the floor, m.
+const FLOOR_M: f64 = 0.05;
+
+/// The empty room's field, panicking on query number `after + 1`.
+struct PanickyField {
+    room: Room,
+    calls: AtomicU64,
+    after: u64,
+}
+
+impl NavigationField for PanickyField {
+    fn query(&self, p: Point2) -> FieldQuery {
+        let n = self.calls.fetch_add(1, Ordering::SeqCst);
+        assert!(n < self.after, "injected field panic after {} queries", self.after);
+        self.room.query(p)
+    }
+}
+
+/// A paced SITL flight of the empty room, recorded; what it left behind.
+struct Flown {
+    summary: FlightSummary,
+    records: Vec<Record>,
+    path: std::path::PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+fn fly_paced(
+    field: Arc<dyn NavigationField>,
+    tamper: Option<PoseTamper>,
+    presses_at_s: &[f64],
+) -> Flown {
+    let room = Room::empty();
+    let mut plan = faulty_plan(&room, [-1.0, -1.0], ReferenceMode::Trajectory, 5);
+    plan.max_duration_s = 40.0;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let path = dir.path().join("crash.mcap");
+    let recorder = Recorder::start(&path, RunMetadata::new("crash")).expect("recorder");
+    let (tx, rx) = tokio::sync::broadcast::channel(1 << 16);
+    let forward = recorder.sink().forward_broadcast(rx);
+    let interrupts = Interrupts::default();
+    let endpoints = Endpoints {
+        link: LinkUri::Sitl,
+        mocap: None,
+        mocap_sender: None,
+        status_lines: false,
+        hooks: PacedHooks {
+            interrupts: interrupts.clone(),
+            tamper_mocap: tamper,
+        },
+    };
+    let presses: Vec<f64> = presses_at_s.to_vec();
+    let presser = std::thread::spawn(move || {
+        let start = std::time::Instant::now();
+        for at in presses {
+            let wait = at - start.elapsed().as_secs_f64();
+            std::thread::sleep(Duration::from_secs_f64(wait.max(0.0)));
+            interrupts.press();
+        }
+    });
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let room_map: Arc<dyn ClearanceMap> = Arc::new(room);
+    let summary = runtime
+        .block_on(fly(plan, endpoints, field, room_map, Some(tx)))
+        .expect("flight runs");
+    presser.join().expect("presser");
+    forward.join().expect("forwarder");
+    let stats = recorder.finish().expect("record finalized");
+    assert_eq!(stats.drops, 0, "records dropped");
+    let log = read_flight(&path).expect("record reads back");
+    assert!(log.summary.complete, "the record is finalized");
+    Flown {
+        summary,
+        records: log.records,
+        path,
+        _dir: dir,
+    }
+}
+
+/// The `groundstation replay` command reads the record (exit 0).
+fn replays(path: &std::path::Path) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_groundstation"))
+        .arg("replay")
+        .arg(path)
+        .output()
+        .expect("runs groundstation");
+    assert!(
+        out.status.success(),
+        "replay failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Lands after a `task` panic whose message contains `needle`, recorded.
+fn landed_after_panic(f: &Flown, task: &str, needle: &str) {
+    let is_panic = |cause: &EventCause| {
+        matches!(cause, EventCause::Failsafe(FailsafeReason::TaskPanicked { task: t, message })
+            if t == task && message.contains(needle))
+    };
+    let event = f
+        .summary
+        .events
+        .iter()
+        .find(|e| is_panic(&e.cause))
+        .unwrap_or_else(|| panic!("no {task} panic event: {:#?}", f.summary.events));
+    assert!(
+        (event.t_s - FAULT_AT_S).abs() < 1.0,
+        "panic handled at {}",
+        event.t_s
+    );
+    assert!(
+        f.records
+            .iter()
+            .any(|r| matches!(r, Record::Event { event } if is_panic(&event.cause))),
+        "the record carries the panic"
+    );
+    let truth = f.summary.final_truth.expect("SITL truth");
+    assert!(truth.position_m[2] < FLOOR_M, "on the floor: {truth:?}");
+    assert!(!truth.crashed, "not crashed");
+    assert_eq!(f.summary.crashed, Some(false));
+    assert_eq!(f.summary.final_motor_pwm, Some([0; 4]), "motors stopped");
+    assert_eq!(
+        f.summary.events.last().map(|e| e.to),
+        Some(FlightPhase::Done)
+    );
+    replays(&f.path);
+}
+
+#[test]
+fn a_panic_in_the_control_step_lands_the_drone_and_is_recorded() {
+    let field = Arc::new(PanickyField {
+        room: Room::empty(),
+        calls: AtomicU64::new(0),
+        after: QUERIES_BEFORE_PANIC,
+    });
+    let f = fly_paced(field, None, &[]);
+    landed_after_panic(&f, "control", "injected field panic");
+}
+
+#[test]
+fn a_panic_in_the_mocap_task_lands_the_drone_and_is_recorded() {
+    let tamper: PoseTamper = Arc::new(|t_s, _poses| {
+        assert!(t_s < FAULT_AT_S, "injected mocap panic");
+    });
+    let f = fly_paced(Arc::new(Room::empty()), Some(tamper), &[]);
+    landed_after_panic(&f, "mocap", "injected mocap panic");
+}
+
+#[test]
+fn a_second_ctrl_c_stops_the_motors_at_once_in_the_paced_daemon() {
+    let f = fly_paced(Arc::new(Room::empty()), None, &[FAULT_AT_S, FAULT_AT_S + 0.5]);
+    let events = &f.summary.events;
+    let land = events
+        .iter()
+        .find(|e| e.cause == EventCause::StopRequested)
+        .expect("first press lands");
+    assert_eq!(land.to, FlightPhase::Landing);
+    let stop = events
+        .iter()
+        .find(|e| e.cause == EventCause::AbortRequested)
+        .expect("second press stops");
+    assert_eq!(stop.to, FlightPhase::Done);
+    assert!(
+        stop.t_s - land.t_s > 0.3 && stop.t_s - land.t_s < 0.7,
+        "{land} / {stop}"
+    );
+    assert_eq!(f.summary.final_motor_pwm, Some([0; 4]), "motors stopped");
+    let truth = f.summary.final_truth.expect("SITL truth");
+    assert!(
+        truth.position_m[2] > 0.3,
+        "stopped at once, in the air, not after a landing: {truth:?}"
+    );
+    replays(&f.path);
+}
