@@ -39,7 +39,11 @@ struct PanickyField {
 impl NavigationField for PanickyField {
     fn query(&self, p: Point2) -> FieldQuery {
         let n = self.calls.fetch_add(1, Ordering::SeqCst);
-        assert!(n < self.after, "injected field panic after {} queries", self.after);
+        assert!(
+            n < self.after,
+            "injected field panic after {} queries",
+            self.after
+        );
         self.room.query(p)
     }
 }
@@ -179,7 +183,11 @@ fn a_panic_in_the_mocap_task_lands_the_drone_and_is_recorded() {
 
 #[test]
 fn a_second_ctrl_c_stops_the_motors_at_once_in_the_paced_daemon() {
-    let f = fly_paced(Arc::new(Room::empty()), None, &[FAULT_AT_S, FAULT_AT_S + 0.5]);
+    let f = fly_paced(
+        Arc::new(Room::empty()),
+        None,
+        &[FAULT_AT_S, FAULT_AT_S + 0.5],
+    );
     let events = &f.summary.events;
     let land = events
         .iter()

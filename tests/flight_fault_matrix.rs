@@ -125,12 +125,12 @@ struct Cell {
 }
 
 /// Dead-reckoned landings from cruise can clip an obstacle the vehicle was skirting.
-const GAP_BLIND_LANDING: Option<&str> = Some(
-    "landing in place on dead reckoning from cruise next to an obstacle can clip it",
-);
+const GAP_BLIND_LANDING: Option<&str> =
+    Some("landing in place on dead reckoning from cruise next to an obstacle can clip it");
 
 fn none(_: &mut FlightPlan) {}
 
+#[allow(clippy::too_many_lines)] // one table of data, a cell per entry
 fn cells() -> Vec<Cell> {
     vec![
         Cell {
@@ -422,10 +422,15 @@ fn judge(cell: &Cell, run: &Run, robot_radius_m: f64, goal_radius_m: f64) -> Opt
     let done = s.events.last().is_some_and(|e| e.to == FlightPhase::Done);
     if cell.outcome == Outcome::StopsMotors {
         let last = run.presses_at_s.last().copied().unwrap_or(f64::NAN);
-        let aborted = s.events.iter().any(|e| e.cause == EventCause::AbortRequested);
+        let aborted = s
+            .events
+            .iter()
+            .any(|e| e.cause == EventCause::AbortRequested);
         return match run.motors_off_at_s {
             Some(t) if aborted && t - last <= STOP_WITHIN_S => None,
-            other => Some(format!("motors not stopped at once: off at {other:?}, pressed {last}")),
+            other => Some(format!(
+                "motors not stopped at once: off at {other:?}, pressed {last}"
+            )),
         };
     }
     if !done || end[2] > FLOOR_M || s.crashed != Some(false) {
@@ -434,7 +439,10 @@ fn judge(cell: &Cell, run: &Run, robot_radius_m: f64, goal_radius_m: f64) -> Opt
     if s.final_motor_pwm != Some([0; 4]) {
         return Some(format!("motors still on: {:?}", s.final_motor_pwm));
     }
-    let hovered = s.events.iter().any(|e| e.from == FlightPhase::HoveringAtGoal);
+    let hovered = s
+        .events
+        .iter()
+        .any(|e| e.from == FlightPhase::HoveringAtGoal);
     match cell.outcome {
         Outcome::ReachesGoal if hovered && s.goal_error_m <= goal_radius_m => None,
         Outcome::ReachesGoal => Some(format!("did not reach the goal\n{s}")),
@@ -446,7 +454,9 @@ fn judge(cell: &Cell, run: &Run, robot_radius_m: f64, goal_radius_m: f64) -> Opt
             let at = position_at(run, struck_s);
             let drift = (at[0] - end[0]).hypot(at[1] - end[1]);
             if hovered || drift > IN_PLACE_M {
-                Some(format!("did not land in place: {drift:.3} m from {at:?}\n{s}"))
+                Some(format!(
+                    "did not land in place: {drift:.3} m from {at:?}\n{s}"
+                ))
             } else {
                 None
             }
@@ -514,12 +524,17 @@ fn fly_matrix(name: &str, room: &Room, seed: u64) -> (Vec<String>, Vec<String>) 
             }
         })
         .collect();
-    println!("\nfault matrix, {name} (robot radius {radius} m, {STARTS} starts per cell; * = known gap)");
+    println!(
+        "\nfault matrix, {name} (robot radius {radius} m, {STARTS} starts per cell; * = known gap)"
+    );
     println!(
         "| {:<27} | {:>4} | {:>7} | {:>15} | {:<40} |",
         "cell", "runs", "success", "min clearance m", "failsafes seen"
     );
-    println!("|{:-<29}|{:->6}|{:->9}|{:->17}|{:-<42}|", "", "", "", "", "");
+    println!(
+        "|{:-<29}|{:->6}|{:->9}|{:->17}|{:-<42}|",
+        "", "", "", "", ""
+    );
     for r in &rows {
         println!(
             "| {:<27} | {:>4} | {:>7} | {:>15.3} | {:<40} |",

@@ -1,9 +1,10 @@
 //! Soak: the paced daemon flies the SITL mission after mission, in real time, under the
 //! issue's 5 % radio-loss profile (mocap noise 1 mm, 10 ms latency), each mission
 //! recorded to its own MCAP file, for `SOAK_S` seconds (default 600). It must not grow
-//! (resident memory after the last mission within `SOAK_RSS_GROWTH_MB`, default 16 MB,
-//! of that after the first), keep its control-loop jitter p99 stable (no mission's p99
-//! beyond twice the first mission's plus 1 ms) and drop no record. Not run in CI:
+//! (resident memory after the last mission within `SOAK_RSS_GROWTH_MB`, default 8 MB, of
+//! that after the second: the first missions fill the allocator's per-thread arenas),
+//! keep its control-loop jitter p99 stable (no mission's p99 beyond twice the first
+//! mission's plus 1 ms) and drop no record. Not run in CI:
 //!
 //! ```text
 //! SOAK_S=600 cargo test --test flight_soak -- --ignored --nocapture
@@ -53,7 +54,7 @@ struct Mission {
 #[ignore = "a 10-minute real-time soak; see the module doc for the command"]
 fn paced_missions_under_5_percent_loss_do_not_grow_drift_or_drop_records() {
     let soak_s = env_f64("SOAK_S", 600.0);
-    let growth_mb = env_f64("SOAK_RSS_GROWTH_MB", 16.0);
+    let growth_mb = env_f64("SOAK_RSS_GROWTH_MB", 8.0);
     let room = Room::empty();
     let field: Arc<dyn NavigationField> = Arc::new(room);
     let map: Arc<dyn ClearanceMap> = Arc::new(room);
@@ -108,14 +109,16 @@ fn paced_missions_under_5_percent_loss_do_not_grow_drift_or_drop_records() {
         );
         missions.push(m);
     }
-    let first = missions.first().expect("at least one mission");
-    let last = missions.last().expect("at least one mission");
-    let growth_kb = last.rss_kb.saturating_sub(first.rss_kb);
+    assert!(missions.len() >= 3, "too short a soak: give SOAK_S ≥ 60");
+    let first = &missions[0];
+    let warm = &missions[1];
+    let last = &missions[missions.len() - 1];
+    let growth_kb = last.rss_kb.saturating_sub(warm.rss_kb);
     println!(
-        "soak: {} missions in {:.0} s, RSS {} → {} kB (+{growth_kb} kB), jitter p99 {:.0} … {:.0} µs, {} records dropped",
+        "soak: {} missions in {:.0} s, RSS {} → {} kB (+{growth_kb} kB after mission 1), jitter p99 {:.0} … {:.0} µs, {} records dropped",
         missions.len(),
         began.elapsed().as_secs_f64(),
-        first.rss_kb,
+        warm.rss_kb,
         last.rss_kb,
         missions.iter().map(|m| m.p99_us).fold(f64::INFINITY, f64::min),
         missions.iter().map(|m| m.p99_us).fold(0.0, f64::max),

@@ -27,14 +27,19 @@ fn datagram(frame: u32, x_mm: f64) -> Vec<u8> {
 /// (x = −1 m) each send [`FRAMES`] datagrams, and returns what came through.
 fn listen(filter: &str, trusted: &UdpSocket, intruder: &UdpSocket) -> (Vec<MocapPose>, u64, u64) {
     let bind: SocketAddr = "127.0.0.1:0".parse().expect("address");
-    let source = ViconSource::with_sender_filter("cf1", Some(parse_sender(filter).expect("filter")));
+    let source =
+        ViconSource::with_sender_filter("cf1", Some(parse_sender(filter).expect("filter")));
     let mut rx = ViconReceiver::bind(bind, source).expect("binds");
     let to = rx.local_addr().expect("bound address");
     assert_eq!(to.ip(), bind.ip(), "binds only the configured address");
     for frame in 1..=FRAMES {
         // The intruder's frame numbers run ahead, as a replayed stream's would.
-        intruder.send_to(&datagram(frame + 1000, -1000.0), to).expect("intruder sends");
-        trusted.send_to(&datagram(frame, 1000.0), to).expect("trusted sends");
+        intruder
+            .send_to(&datagram(frame + 1000, -1000.0), to)
+            .expect("intruder sends");
+        trusted
+            .send_to(&datagram(frame, 1000.0), to)
+            .expect("trusted sends");
     }
     let mut poses = Vec::new();
     let deadline = Instant::now() + Duration::from_secs(5);
@@ -54,8 +59,16 @@ fn drops_datagrams_from_a_second_sender_on_another_port() {
     let filter = trusted.local_addr().expect("address").to_string();
     let (poses, datagrams, dropped) = listen(&filter, &trusted, &intruder);
     assert_eq!(datagrams, u64::from(2 * FRAMES));
-    assert_eq!(dropped, u64::from(FRAMES), "every intruder datagram dropped");
-    assert_eq!(poses.len(), FRAMES as usize, "every trusted frame handed on");
+    assert_eq!(
+        dropped,
+        u64::from(FRAMES),
+        "every intruder datagram dropped"
+    );
+    assert_eq!(
+        poses.len(),
+        FRAMES as usize,
+        "every trusted frame handed on"
+    );
     assert!(poses.iter().all(|p| (p.position_m[0] - 1.0).abs() < 1e-9));
 }
 

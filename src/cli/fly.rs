@@ -180,6 +180,26 @@ fn fly_paced(
     let (tx, rx) = tokio::sync::broadcast::channel(4096);
     let forward = recorder.sink().forward_broadcast(rx);
     let result = runtime.block_on(crate::daemon::fly(plan, endpoints, field, room, Some(tx)));
-    let _ = forward.join();
+    if let Err(payload) = forward.join() {
+        // The daemon landed when the stream lost its reader; the message goes in directly.
+        let t_s = result
+            .as_ref()
+            .ok()
+            .and_then(|s| s.events.last())
+            .map_or(0.0, |e| e.t_s);
+        recorder.push(crate::daemon::Record::Event {
+            event: crate::control::FlightEvent {
+                t_s,
+                from: crate::control::FlightPhase::Done,
+                to: crate::control::FlightPhase::Done,
+                cause: crate::control::EventCause::Failsafe(
+                    crate::control::FailsafeReason::TaskPanicked {
+                        task: "recorder".into(),
+                        message: crate::daemon::panic_message(payload.as_ref()),
+                    },
+                ),
+            },
+        });
+    }
     result.map_err(CliError::failure)
 }
