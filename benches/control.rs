@@ -57,7 +57,7 @@ fn tick(c: &mut Criterion) {
                 poses: &p,
                 battery_v: None,
                 link_silent_s: None,
-                stop_requested: false,
+                operator: groundstation::control::OperatorRequest::Fly,
             };
             pilot.tick(&input, &Cone, &Cone);
         };
@@ -84,7 +84,7 @@ fn tick(c: &mut Criterion) {
                             poses: &p,
                             battery_v: None,
                             link_silent_s: None,
-                            stop_requested: false,
+                            operator: groundstation::control::OperatorRequest::Fly,
                         };
                         let out = pilot.tick(&input, &Cone, &Cone);
                         std::hint::black_box(out.setpoint.encode().to_bytes())

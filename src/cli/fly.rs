@@ -158,8 +158,9 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         let endpoints = Endpoints {
             link,
             mocap,
-            mocap_sender: None,
+            mocap_sender: opts.mocap_source,
             status_lines: true,
+            hooks: crate::daemon::PacedHooks::default(),
         };
         fly_paced(plan, endpoints, field, &scene, &recorder, live.as_ref())?
     };
@@ -226,9 +227,29 @@ fn fly_paced(
     let live_forward = live.map(|l| l.forward_broadcast(tx.subscribe()));
     let forward = recorder.sink().forward_broadcast(rx);
     let result = runtime.block_on(crate::daemon::fly(plan, endpoints, field, room, Some(tx)));
-    let _ = forward.join();
     if let Some(f) = live_forward {
         let _ = f.join();
+    }
+    if let Err(payload) = forward.join() {
+        // The daemon landed when the stream lost its reader; the message goes in directly.
+        let t_s = result
+            .as_ref()
+            .ok()
+            .and_then(|s| s.events.last())
+            .map_or(0.0, |e| e.t_s);
+        recorder.push(crate::daemon::Record::Event {
+            event: crate::control::FlightEvent {
+                t_s,
+                from: crate::control::FlightPhase::Done,
+                to: crate::control::FlightPhase::Done,
+                cause: crate::control::EventCause::Failsafe(
+                    crate::control::FailsafeReason::TaskPanicked {
+                        task: "recorder".into(),
+                        message: crate::daemon::panic_message(payload.as_ref()),
+                    },
+                ),
+            },
+        });
     }
     result.map_err(CliError::failure)
 }
