@@ -9,17 +9,24 @@
 //! network's autograd ([`network`]). Datasets live on disk as a directory with a
 //! `manifest.json` and one postcard file per sample ([`dataset`]).
 
+pub mod baselines;
 mod dataset;
 mod eval;
 mod generate;
 mod gradient;
 mod network;
 mod plot;
+pub mod tables;
 mod train;
 
+pub use baselines::{
+    train_baseline, BaselineConfig, BaselineKind, BaselineMetadata, BaselineModel, BaselineOptions,
+    BaselineTraining, BASELINE_FORMAT,
+};
 pub use dataset::{Dataset, DatasetSummary, Family, Manifest, Sample, Split, DATASET_FORMAT};
 pub use eval::{
-    evaluate, evaluate_scenes, evaluate_with, score_coefficients, EvalReport, SampleScore, Summary,
+    evaluate, evaluate_scenes, evaluate_values, evaluate_with, policy_smoothness,
+    score_coefficients, score_values, EvalReport, SampleScore, SolvedValues, Summary, ValueModel,
 };
 pub use generate::{build_dataset, DatasetOptions};
 pub use gradient::{sample_gradient, value_loss, SampleGradient};
@@ -27,8 +34,9 @@ pub use network::{
     CoefficientNet, ModelMetadata, NeuralModel, Normalisation, COEFFICIENT_FLOOR, HIDDEN_LAYERS,
     HIDDEN_WIDTH, METADATA_KEY, MODEL_FORMAT,
 };
+pub use tables::{run_tables, TableModel, TableRow, Tables, TablesOptions};
 pub use train::{
-    batch_loss_and_gradients, train, TrainOptions, TrainReport, DEFAULT_BATCH_SIZE,
+    batch_loss_and_gradients, train, train_on, TrainOptions, TrainReport, DEFAULT_BATCH_SIZE,
     DEFAULT_LEARNING_RATE, DEFAULT_STEPS,
 };
 

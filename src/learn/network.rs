@@ -523,7 +523,7 @@ impl CoefficientModel for NeuralModel {
     }
 }
 
-fn hash_weights(weights: &[NamedTensor]) -> String {
+pub(crate) fn hash_weights(weights: &[NamedTensor]) -> String {
     let mut hasher = Sha256::new();
     for (name, shape, values) in weights {
         hasher.update(name.as_bytes());

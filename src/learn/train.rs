@@ -369,7 +369,7 @@ pub(crate) fn draw_batch(seed: u64, step: usize, count: usize, batch_size: usize
 }
 
 /// `git describe --always --dirty`, or "unknown".
-fn git_revision() -> String {
+pub(crate) fn git_revision() -> String {
     std::process::Command::new("git")
         .args(["describe", "--always", "--dirty"])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
@@ -381,7 +381,7 @@ fn git_revision() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
-fn mean_of(values: &[f64]) -> f64 {
+pub(crate) fn mean_of(values: &[f64]) -> f64 {
     if values.is_empty() {
         f64::NAN
     } else {
@@ -393,6 +393,13 @@ fn mean_of(values: &[f64]) -> f64 {
 pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
     opts.validate()?;
     let dataset = Dataset::load(&opts.dataset)?;
+    train_on(opts, &dataset)
+}
+
+/// [`train`] on a dataset already in memory (`opts.dataset` only names it in errors),
+/// e.g. one narrowed to a feature subset by [`Dataset::select_features`].
+pub fn train_on(opts: &TrainOptions, dataset: &Dataset) -> Result<TrainReport, LearnError> {
+    opts.validate()?;
     if dataset.manifest.objective != opts.objective {
         return Err(LearnError::Config {
             key: "objective",
@@ -413,7 +420,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
     let normalisation =
         Normalisation::measure(cols, dataset.samples.iter().map(|s| s.features.as_slice()));
     let mut net = CoefficientNet::new(normalisation, opts.seed, DType::F32)?;
-    let metadata = initial_metadata(opts, &dataset);
+    let metadata = initial_metadata(opts, dataset);
     let mut adam = Adam::new(net.vars(), opts.learning_rate)?;
     let mut losses: Vec<f64> = Vec::new();
     let checkpoint = opts.checkpoint_dir();
@@ -441,7 +448,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
             && done.is_multiple_of(opts.checkpoint_every)
             && done < opts.steps
         {
-            save_checkpoint(&checkpoint, &net, &metadata, &adam, &losses, opts, &dataset)?;
+            save_checkpoint(&checkpoint, &net, &metadata, &adam, &losses, opts, dataset)?;
         }
     }
     progress.finish();
@@ -451,7 +458,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, LearnError> {
     } else {
         0.0
     };
-    save_checkpoint(&checkpoint, &net, &metadata, &adam, &losses, opts, &dataset)?;
+    save_checkpoint(&checkpoint, &net, &metadata, &adam, &losses, opts, dataset)?;
     let model = NeuralModel::new(
         net,
         ModelMetadata {
@@ -587,7 +594,7 @@ fn load_checkpoint(
 }
 
 /// A progress bar on a terminal, log lines on stderr otherwise, nothing when disabled.
-struct Progress {
+pub(crate) struct Progress {
     bar: Option<indicatif::ProgressBar>,
     log: bool,
     total: usize,
@@ -596,7 +603,7 @@ struct Progress {
 }
 
 impl Progress {
-    fn new(enabled: bool, total: usize, done: usize) -> Self {
+    pub(crate) fn new(enabled: bool, total: usize, done: usize) -> Self {
         use std::io::IsTerminal;
         let terminal = std::io::stderr().is_terminal();
         let bar = (enabled && terminal).then(|| {
@@ -618,7 +625,7 @@ impl Progress {
         }
     }
 
-    fn tick(&self, done: usize, loss: f64) {
+    pub(crate) fn tick(&self, done: usize, loss: f64) {
         if let Some(bar) = &self.bar {
             bar.set_position(done as u64);
             bar.set_message(format!("{loss:.5}"));
@@ -635,7 +642,7 @@ impl Progress {
         }
     }
 
-    fn finish(&self) {
+    pub(crate) fn finish(&self) {
         if let Some(bar) = &self.bar {
             bar.finish();
         }

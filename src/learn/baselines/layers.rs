@@ -1,0 +1,226 @@
+//! Building blocks of the direct predictors: named parameters and MLPs.
+//!
+//! Takes a parameter source (a seeded initialiser or the tensors read from a model file)
+//! and hands on [`Linear`] layers and [`Mlp`]s whose weights are candle [`Var`]s, each
+//! registered under a stable name in a [`Params`] list, so that the same construction
+//! code both initialises a fresh network and rebuilds a saved one (names and shapes
+//! cannot drift between the two).
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+use rand::{Rng, SeedableRng};
+
+use super::super::network::{tensor_error, NamedTensor};
+use super::super::LearnError;
+
+/// Where the values of new parameters come from.
+pub(crate) enum Source {
+    /// Fresh weights: uniform in ±gain·√(6/fan_in) (He-uniform), zero biases.
+    Init(rand_chacha::ChaCha8Rng),
+    /// Tensors read from a file, by name: `(shape, values)`.
+    Loaded(HashMap<String, (Vec<usize>, Vec<f32>)>),
+}
+
+/// The named trainable variables of one network, in creation (file) order.
+pub(crate) struct Params {
+    source: Source,
+    named: Vec<(String, Var)>,
+}
+
+impl Params {
+    /// A seeded initialiser.
+    pub(crate) fn init(seed: u64) -> Self {
+        Self {
+            source: Source::Init(rand_chacha::ChaCha8Rng::seed_from_u64(seed)),
+            named: Vec::new(),
+        }
+    }
+
+    /// Parameters read back from `tensors`.
+    pub(crate) fn loaded(tensors: HashMap<String, (Vec<usize>, Vec<f32>)>) -> Self {
+        Self {
+            source: Source::Loaded(tensors),
+            named: Vec::new(),
+        }
+    }
+
+    /// A new F32 variable `name` of `shape`; fresh ones are uniform in ±`bound`.
+    fn var(&mut self, name: String, shape: &[usize], bound: f64) -> Result<Var, LearnError> {
+        let count: usize = shape.iter().product();
+        let values: Vec<f32> = match &mut self.source {
+            Source::Init(rng) => (0..count)
+                .map(|_| {
+                    if bound > 0.0 {
+                        rng.random_range(-bound..bound) as f32
+                    } else {
+                        0.0
+                    }
+                })
+                .collect(),
+            Source::Loaded(map) => {
+                let (got, values) = map.remove(&name).ok_or_else(|| {
+                    LearnError::Model(format!("tensor {name} is missing from the model file"))
+                })?;
+                if got != shape {
+                    return Err(LearnError::Model(format!(
+                        "tensor {name} has shape {got:?}, expected {shape:?}"
+                    )));
+                }
+                if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
+                    return Err(LearnError::Model(format!(
+                        "tensor {name} entry {bad} is not finite"
+                    )));
+                }
+                values
+            }
+        };
+        let tensor = Tensor::from_vec(values, shape, &Device::Cpu).map_err(tensor_error)?;
+        let var = Var::from_tensor(&tensor).map_err(tensor_error)?;
+        self.named.push((name, var.clone()));
+        Ok(var)
+    }
+
+    /// A new variable `name` of `shape`, zero when fresh.
+    pub(crate) fn zeros(&mut self, name: &str, shape: &[usize]) -> Result<Var, LearnError> {
+        self.var(name.to_string(), shape, 0.0)
+    }
+
+    /// A dense layer `name` from `fan_in` to `fan_out`; `gain` scales the initial weights.
+    pub(crate) fn linear(
+        &mut self,
+        name: &str,
+        fan_in: usize,
+        fan_out: usize,
+        gain: f64,
+    ) -> Result<Linear, LearnError> {
+        let bound = gain * (6.0 / fan_in.max(1) as f64).sqrt();
+        let weight = self.var(format!("{name}.weight"), &[fan_in, fan_out], bound)?;
+        let bias = self.var(format!("{name}.bias"), &[fan_out], 0.0)?;
+        Ok(Linear { weight, bias })
+    }
+
+    /// An MLP `name` through `widths` (input, hidden…, output), SiLU between layers; the
+    /// last layer starts 10× smaller so an untrained net outputs near-constant values.
+    pub(crate) fn mlp(&mut self, name: &str, widths: &[usize]) -> Result<Mlp, LearnError> {
+        let last = widths.len().saturating_sub(2);
+        let layers = widths
+            .windows(2)
+            .enumerate()
+            .map(|(l, w)| {
+                let gain = if l == last { 0.05 } else { 0.5 };
+                self.linear(&format!("{name}.{l}"), w[0], w[1], gain)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Mlp { layers })
+    }
+
+    /// Fails when a loaded file holds tensors the architecture did not ask for.
+    pub(crate) fn finish(self) -> Result<Vec<(String, Var)>, LearnError> {
+        if let Source::Loaded(left) = &self.source {
+            if let Some(name) = left.keys().min() {
+                return Err(LearnError::Model(format!(
+                    "the model file has an unexpected tensor {name}"
+                )));
+            }
+        }
+        Ok(self.named)
+    }
+}
+
+/// The named variables as `(name, shape, f32 values)`, for the file.
+pub(crate) fn named_tensors(named: &[(String, Var)]) -> Result<Vec<NamedTensor>, LearnError> {
+    named
+        .iter()
+        .map(|(name, var)| {
+            let t = var.as_tensor();
+            let values = t
+                .flatten_all()
+                .and_then(|t| t.to_dtype(DType::F32))
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(tensor_error)?;
+            Ok((name.clone(), t.dims().to_vec(), values))
+        })
+        .collect()
+}
+
+/// `x W + b`.
+#[derive(Debug, Clone)]
+pub(crate) struct Linear {
+    weight: Var,
+    bias: Var,
+}
+
+impl Linear {
+    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        x.matmul(self.weight.as_tensor())?
+            .broadcast_add(self.bias.as_tensor())
+    }
+}
+
+/// Dense layers with SiLU between them (none after the last).
+#[derive(Debug, Clone)]
+pub(crate) struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let last = self.layers.len().saturating_sub(1);
+        let mut h = x.clone();
+        for (l, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if l < last {
+                h = candle_nn::ops::silu(&h)?;
+            }
+        }
+        Ok(h)
+    }
+}
+
+/// `[input, width × layers…, output]`.
+pub(crate) fn widths(input: usize, width: usize, layers: usize, output: usize) -> Vec<usize> {
+    let mut w = vec![input];
+    w.extend(std::iter::repeat_n(width, layers));
+    w.push(output);
+    w
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loaded_parameters_rebuild_the_same_mlp() {
+        let mut fresh = Params::init(4);
+        let mlp = fresh.mlp("m", &[3, 5, 2]).expect("mlp");
+        let named = fresh.finish().expect("named");
+        let map = named_tensors(&named)
+            .expect("tensors")
+            .into_iter()
+            .map(|(n, s, v)| (n, (s, v)))
+            .collect();
+        let mut again = Params::loaded(map);
+        let rebuilt = again.mlp("m", &[3, 5, 2]).expect("mlp");
+        again.finish().expect("nothing left over");
+        let x = Tensor::new(&[[0.3f32, -1.0, 2.0], [1.0, 0.5, -0.2]], &Device::Cpu).expect("x");
+        let a = mlp.forward(&x).and_then(|t| t.to_vec2::<f32>()).expect("a");
+        let b = rebuilt
+            .forward(&x)
+            .and_then(|t| t.to_vec2::<f32>())
+            .expect("b");
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn a_misshapen_tensor_is_rejected_by_name() {
+        let map = HashMap::from([
+            ("m.0.weight".to_string(), (vec![3, 4], vec![0.0; 12])),
+            ("m.0.bias".to_string(), (vec![5], vec![0.0; 5])),
+        ]);
+        let err = Params::loaded(map)
+            .mlp("m", &[3, 5])
+            .expect_err("shape mismatch");
+        assert!(err.to_string().contains("m.0.weight"), "{err}");
+    }
+}

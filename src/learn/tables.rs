@@ -1,0 +1,724 @@
+//! The paper's result tables on our own splits: Table 1 (every model, ID and OOD relative
+//! L2), Table 3 (unlearned PDE / intrinsic / Neural-NF), Table 4 (policy cosine distance
+//! and gradient smoothness) and the feature ablation (Neural-NF on depth; depth + HKS;
+//! all features).
+//!
+//! Takes [`TablesOptions`] (train, ID test and OOD dataset directories, steps, seed, which
+//! models); trains every learned model on the train split with the same steps, batch
+//! size, learning rate and seed (Neural-NF through the solve by [`train_on`], the direct
+//! predictors by [`train_baseline`]; a given Neural-NF file is used as it is instead),
+//! scores each on the ID test and OOD splits through the one [`ValueModel`] path, and
+//! hands on [`Tables`], which render as markdown ([`Tables::to_markdown`]) and write as
+//! CSV + markdown + JSON ([`Tables::write`]). The full-feature row of the ablation is the
+//! Table 1 Neural-NF row itself.
+
+use std::path::{Path, PathBuf};
+
+use super::baselines::{train_baseline, BaselineConfig, BaselineKind, BaselineOptions};
+use super::dataset::{Dataset, Sample};
+use super::eval::{
+    evaluate_values, policy_smoothness, EvalReport, SolvedValues, Summary, ValueModel,
+};
+use super::network::NeuralModel;
+use super::train::{train_on, TrainOptions};
+use super::{write_file, LearnError};
+use crate::fem::Variant;
+use crate::model::UnlearnedPde;
+
+/// The depth channel's feature name.
+const DEPTH_FEATURE: &str = "poisson_depth";
+/// The prefix of the HKS channels' feature names.
+const HKS_PREFIX: &str = "hks_";
+
+/// A row of the tables.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum TableModel {
+    /// Neural-NF: learned coefficients, then the solve.
+    NeuralNf,
+    /// The PDE with constant coefficients ([`TablesOptions::unlearned`]).
+    Unlearned,
+    /// Intrinsic features → V directly.
+    Intrinsic,
+    /// DeepONet on Euclidean inputs.
+    #[value(name = "deeponet")]
+    #[serde(rename = "deeponet")]
+    DeepOnet,
+    /// PointNet on Euclidean inputs.
+    #[value(name = "pointnet")]
+    #[serde(rename = "pointnet")]
+    PointNet,
+    /// Mesh message-passing GNN on Euclidean inputs.
+    Gnn,
+}
+
+impl TableModel {
+    /// Every model, in table order.
+    pub const ALL: [Self; 6] = [
+        Self::NeuralNf,
+        Self::Unlearned,
+        Self::Intrinsic,
+        Self::DeepOnet,
+        Self::PointNet,
+        Self::Gnn,
+    ];
+
+    /// The row label.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::NeuralNf => "Neural-NF",
+            Self::Unlearned => "Unlearned PDE",
+            Self::Intrinsic => "Intrinsic",
+            Self::DeepOnet => "DeepONet",
+            Self::PointNet => "PointNet",
+            Self::Gnn => "GNN",
+        }
+    }
+
+    /// The direct predictor behind the row, if it is one.
+    pub fn baseline(self) -> Option<BaselineKind> {
+        match self {
+            Self::NeuralNf | Self::Unlearned => None,
+            Self::Intrinsic => Some(BaselineKind::Intrinsic),
+            Self::DeepOnet => Some(BaselineKind::DeepOnet),
+            Self::PointNet => Some(BaselineKind::PointNet),
+            Self::Gnn => Some(BaselineKind::Gnn),
+        }
+    }
+}
+
+/// How to build the tables (`groundstation eval --dataset`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TablesOptions {
+    /// Training split directory; default `datasets/maze-train`.
+    pub train: PathBuf,
+    /// In-distribution test split directory; default `datasets/maze-test`.
+    pub test: PathBuf,
+    /// Out-of-distribution split directory; default `datasets/maze-ood`.
+    pub ood: PathBuf,
+    /// Rows to produce, in order; default all of [`TableModel::ALL`].
+    pub models: Vec<TableModel>,
+    /// Optimiser steps of every model trained here; default 2000.
+    pub steps: usize,
+    /// Samples per step; default 8.
+    pub batch_size: usize,
+    /// Adam learning rate of every model trained here; default 1e-3.
+    pub learning_rate: f64,
+    /// Seed of every model trained here; default 0.
+    pub seed: u64,
+    /// A trained Neural-NF file to evaluate instead of training one; default none.
+    pub neural_model: Option<PathBuf>,
+    /// Also train Neural-NF on depth only and on depth + HKS; default true.
+    pub feature_ablation: bool,
+    /// Operator variant of every solve; default diagonal.
+    pub variant: Variant,
+    /// Sizes of the direct predictors; default [`BaselineConfig::default`].
+    pub baseline: BaselineConfig,
+    /// Coefficients of the unlearned PDE row; default k = 1, c = 4.
+    pub unlearned: UnlearnedPde,
+    /// Directory for the tables and the trained models (`models/`); default
+    /// `results/tables`.
+    pub out: PathBuf,
+    /// Show a progress bar (terminal) or log lines (otherwise); default true.
+    pub progress: bool,
+}
+
+impl Default for TablesOptions {
+    fn default() -> Self {
+        Self {
+            train: PathBuf::from("datasets/maze-train"),
+            test: PathBuf::from("datasets/maze-test"),
+            ood: PathBuf::from("datasets/maze-ood"),
+            models: TableModel::ALL.to_vec(),
+            steps: 2000,
+            batch_size: 8,
+            learning_rate: 1e-3,
+            seed: 0,
+            neural_model: None,
+            feature_ablation: true,
+            variant: Variant::Diagonal,
+            baseline: BaselineConfig::default(),
+            unlearned: UnlearnedPde::default(),
+            out: PathBuf::from("results/tables"),
+            progress: true,
+        }
+    }
+}
+
+impl TablesOptions {
+    /// Checks every field's range, naming the bad key.
+    pub fn validate(&self) -> Result<(), LearnError> {
+        let bad = |key: &'static str, reason: &str| {
+            Err(LearnError::Config {
+                key,
+                reason: reason.into(),
+            })
+        };
+        if self.models.is_empty() {
+            return bad("models", "names no model");
+        }
+        if self.steps == 0 {
+            return bad("steps", "must be at least 1");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "must be at least 1");
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return bad("learning_rate", "must be a positive number");
+        }
+        Ok(())
+    }
+
+    fn baseline_options(&self, kind: BaselineKind) -> BaselineOptions {
+        BaselineOptions {
+            kind,
+            config: self.baseline.clone(),
+            steps: self.steps,
+            batch_size: self.batch_size,
+            learning_rate: self.learning_rate,
+            seed: self.seed,
+            name: None,
+            progress: false,
+            command: format!("tables: {}", self.command_line()),
+        }
+    }
+
+    fn train_options(&self, train: &Dataset, out: PathBuf, name: &str) -> TrainOptions {
+        TrainOptions {
+            dataset: self.train.clone(),
+            objective: train.manifest.objective,
+            variant: self.variant,
+            steps: self.steps,
+            batch_size: self.batch_size,
+            learning_rate: self.learning_rate,
+            seed: self.seed,
+            checkpoint_every: 0,
+            resume: false,
+            out,
+            name: Some(name.to_string()),
+            progress: false,
+            command: format!("tables: {}", self.command_line()),
+        }
+    }
+
+    /// The options as one line of JSON, stored in each trained model's `command`.
+    fn command_line(&self) -> String {
+        serde_json::to_string(self).unwrap_or_default()
+    }
+}
+
+/// One model's scores on both held-out splits.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TableRow {
+    /// The row label ([`TableModel::label`], or the feature set in the ablation).
+    pub model: String,
+    /// The model's id.
+    pub model_id: String,
+    /// Scores on the ID test split.
+    pub test: EvalReport,
+    /// Scores on the OOD split.
+    pub ood: EvalReport,
+}
+
+/// Every table of one run.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Tables {
+    /// Training dataset id and sample count.
+    pub train_data: (String, usize),
+    /// ID test dataset id and sample count.
+    pub test_data: (String, usize),
+    /// OOD dataset id and sample count.
+    pub ood_data: (String, usize),
+    /// Optimiser steps of the models trained here.
+    pub steps: usize,
+    /// The Table 1 rows, in [`TablesOptions::models`] order.
+    pub rows: Vec<TableRow>,
+    /// The feature-ablation rows (depth; depth + HKS; full), empty when not run.
+    pub feature_ablation: Vec<TableRow>,
+    /// Smoothness of the target policy itself on the ID test and OOD splits, 1/m.
+    pub target_smoothness_per_m: (Summary, Summary),
+}
+
+impl Sample {
+    /// The sample with only the feature columns `names`, in that order.
+    pub fn select_features(&self, names: &[String]) -> Result<Sample, LearnError> {
+        let cols = self.feature_names.len();
+        let index = names
+            .iter()
+            .map(|n| {
+                self.feature_names
+                    .iter()
+                    .position(|m| m == n)
+                    .ok_or_else(|| LearnError::FeatureNames {
+                        model: names.join(","),
+                        given: self.feature_names.join(","),
+                    })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let features = self
+            .features
+            .chunks_exact(cols.max(1))
+            .flat_map(|row| index.iter().map(move |&j| row[j]))
+            .collect();
+        Ok(Sample {
+            feature_names: names.to_vec(),
+            features,
+            ..self.clone()
+        })
+    }
+}
+
+impl Dataset {
+    /// The dataset with only the feature columns `names`; its manifest id gains
+    /// `+features=<names>` so models trained on it say so.
+    pub fn select_features(&self, names: &[String]) -> Result<Dataset, LearnError> {
+        let samples = self
+            .samples
+            .iter()
+            .map(|s| s.select_features(names))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut manifest = self.manifest.clone();
+        manifest.id = format!("{}+features={}", manifest.id, names.join(","));
+        manifest.feature_names = names.to_vec();
+        Ok(Dataset {
+            dir: self.dir.clone(),
+            manifest,
+            samples,
+        })
+    }
+}
+
+/// The three splits, checked to agree on objective and features.
+struct Splits {
+    train: Dataset,
+    test: Dataset,
+    ood: Dataset,
+}
+
+impl Splits {
+    fn load(opts: &TablesOptions) -> Result<Self, LearnError> {
+        let train = Dataset::load(&opts.train)?;
+        let test = Dataset::load(&opts.test)?;
+        let ood = Dataset::load(&opts.ood)?;
+        for other in [&test, &ood] {
+            let bad = |reason: String| LearnError::BadDataset {
+                path: other.dir.display().to_string(),
+                reason,
+            };
+            if other.manifest.objective != train.manifest.objective {
+                return Err(bad(format!(
+                    "holds {:?} targets, the training split {:?}",
+                    other.manifest.objective, train.manifest.objective
+                )));
+            }
+            if other.feature_names() != train.feature_names() {
+                return Err(bad(
+                    "has other feature columns than the training split".into()
+                ));
+            }
+        }
+        Ok(Self { train, test, ood })
+    }
+
+    /// The three splits narrowed to `names`.
+    fn select(&self, names: &[String]) -> Result<Self, LearnError> {
+        Ok(Self {
+            train: self.train.select_features(names)?,
+            test: self.test.select_features(names)?,
+            ood: self.ood.select_features(names)?,
+        })
+    }
+
+    fn row(&self, label: &str, model: &dyn ValueModel) -> TableRow {
+        TableRow {
+            model: label.to_string(),
+            model_id: model.id(),
+            test: evaluate_values(model, &self.test.manifest.id, &self.test.samples),
+            ood: evaluate_values(model, &self.ood.manifest.id, &self.ood.samples),
+        }
+    }
+}
+
+/// Stage progress: a bar on a terminal, log lines otherwise, nothing when disabled.
+struct Stages {
+    bar: Option<indicatif::ProgressBar>,
+    log: bool,
+}
+
+impl Stages {
+    fn new(enabled: bool, total: usize) -> Self {
+        use std::io::IsTerminal;
+        let terminal = std::io::stderr().is_terminal();
+        let bar = (enabled && terminal).then(|| {
+            let bar = indicatif::ProgressBar::new(total as u64);
+            let style = indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} {msg} ETA {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+            bar.set_style(style);
+            bar
+        });
+        Self {
+            bar,
+            log: enabled && !terminal,
+        }
+    }
+
+    /// Announces the stage about to run.
+    fn start(&self, what: &str) {
+        if let Some(bar) = &self.bar {
+            bar.set_message(what.to_string());
+        } else if self.log {
+            eprintln!("tables: {what}");
+        }
+    }
+
+    fn done(&self) {
+        if let Some(bar) = &self.bar {
+            bar.inc(1);
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
+}
+
+/// The feature sets of the ablation below the full one: depth; depth + HKS.
+fn ablation_sets(names: &[String]) -> Result<Vec<(&'static str, Vec<String>)>, LearnError> {
+    if !names.iter().any(|n| n == DEPTH_FEATURE) {
+        return Err(LearnError::Config {
+            key: "feature_ablation",
+            reason: format!("the datasets have no `{DEPTH_FEATURE}` feature"),
+        });
+    }
+    let mut with_hks: Vec<String> = names
+        .iter()
+        .filter(|n| n.starts_with(HKS_PREFIX))
+        .cloned()
+        .collect();
+    with_hks.push(DEPTH_FEATURE.to_string());
+    Ok(vec![
+        ("depth", vec![DEPTH_FEATURE.to_string()]),
+        ("depth + HKS", with_hks),
+    ])
+}
+
+/// The Neural-NF of the tables: the given file, or one trained on `splits.train`.
+fn neural_model(
+    opts: &TablesOptions,
+    splits: &Splits,
+    file: &str,
+) -> Result<NeuralModel, LearnError> {
+    match &opts.neural_model {
+        Some(path) => NeuralModel::load(path),
+        None => {
+            let out = opts.out.join("models").join(format!("{file}.safetensors"));
+            let name = format!("{}-{file}", splits.train.manifest.family);
+            let report = train_on(
+                &opts.train_options(&splits.train, out, &name),
+                &splits.train,
+            )?;
+            NeuralModel::load(&report.model)
+        }
+    }
+}
+
+/// Trains and scores every model of `opts` (module docs) and writes the tables to
+/// `opts.out`.
+pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
+    opts.validate()?;
+    let splits = Splits::load(opts)?;
+    let ablation = opts.feature_ablation && opts.models.contains(&TableModel::NeuralNf);
+    let stages = Stages::new(
+        opts.progress,
+        opts.models.len() + if ablation { 2 } else { 0 },
+    );
+    let mut rows = Vec::new();
+    for &which in &opts.models {
+        stages.start(which.label());
+        let row = match which.baseline() {
+            Some(kind) => {
+                let trained = train_baseline(&opts.baseline_options(kind), &splits.train)?;
+                let path = opts.out.join("models").join(format!("{kind}.safetensors"));
+                trained.model.save(&path)?;
+                splits.row(which.label(), &trained.model)
+            }
+            None if which == TableModel::Unlearned => splits.row(
+                which.label(),
+                &SolvedValues {
+                    model: &opts.unlearned,
+                    variant: opts.variant,
+                },
+            ),
+            None => {
+                let model = neural_model(opts, &splits, "neural-nf")?;
+                // A given file may read a feature subset: score it on that subset.
+                let own = splits.select(&model.metadata().features)?;
+                own.row(
+                    which.label(),
+                    &SolvedValues {
+                        model: &model,
+                        variant: opts.variant,
+                    },
+                )
+            }
+        };
+        rows.push(row);
+        stages.done();
+    }
+    let mut feature_ablation = Vec::new();
+    if ablation {
+        for (label, names) in ablation_sets(splits.train.feature_names())? {
+            stages.start(&format!("Neural-NF on {label}"));
+            let narrowed = splits.select(&names)?;
+            let file = format!("neural-nf-{}", label.replace(" + ", "-"));
+            let model = neural_model(
+                &TablesOptions {
+                    neural_model: None,
+                    ..opts.clone()
+                },
+                &narrowed,
+                &file,
+            )?;
+            let solved = SolvedValues {
+                model: &model,
+                variant: opts.variant,
+            };
+            feature_ablation.push(narrowed.row(label, &solved));
+            stages.done();
+        }
+        if let Some(full) = rows
+            .iter()
+            .find(|r| r.model == TableModel::NeuralNf.label())
+        {
+            feature_ablation.push(TableRow {
+                model: "full".into(),
+                ..full.clone()
+            });
+        }
+    }
+    stages.finish();
+    let smoothness = |d: &Dataset| {
+        let v: Vec<f64> = d
+            .samples
+            .iter()
+            .filter_map(|s| policy_smoothness(&s.mesh, &s.target).ok())
+            .collect();
+        Summary::of(&v)
+    };
+    let tables = Tables {
+        train_data: (splits.train.manifest.id.clone(), splits.train.samples.len()),
+        test_data: (splits.test.manifest.id.clone(), splits.test.samples.len()),
+        ood_data: (splits.ood.manifest.id.clone(), splits.ood.samples.len()),
+        steps: opts.steps,
+        rows,
+        feature_ablation,
+        target_smoothness_per_m: (smoothness(&splits.test), smoothness(&splits.ood)),
+    };
+    tables.write(&opts.out)?;
+    Ok(tables)
+}
+
+/// One cell: a summary, its markdown decimals, and how many samples failed.
+#[derive(Debug, Clone, Copy)]
+struct Cell {
+    value: Summary,
+    digits: usize,
+    failed: usize,
+}
+
+impl Cell {
+    fn markdown(&self) -> String {
+        let d = self.digits;
+        let text = format!("{:.d$} ± {:.d$}", self.value.mean, self.value.std);
+        if self.failed == 0 {
+            text
+        } else {
+            format!("{text} ({} failed)", self.failed)
+        }
+    }
+}
+
+/// One metric of a report, as `(summary, markdown decimals)`.
+type Metric = fn(&EvalReport) -> (Summary, usize);
+
+fn rel_l2(r: &EvalReport) -> (Summary, usize) {
+    (r.relative_l2_pct, 2)
+}
+fn cosine(r: &EvalReport) -> (Summary, usize) {
+    (r.policy_cosine, 4)
+}
+fn smooth(r: &EvalReport) -> (Summary, usize) {
+    (r.smoothness_per_m, 3)
+}
+
+/// A table: file name, title, header, and rows of (label, cells).
+struct Table {
+    name: &'static str,
+    title: &'static str,
+    header: Vec<&'static str>,
+    rows: Vec<(String, Vec<Cell>)>,
+}
+
+impl Tables {
+    /// The row labelled `model`, if it was run.
+    pub fn row(&self, model: &str) -> Option<&TableRow> {
+        self.rows.iter().find(|r| r.model == model)
+    }
+
+    /// Per row, each metric on ID then OOD.
+    fn metric_rows(rows: &[&TableRow], metrics: &[Metric]) -> Vec<(String, Vec<Cell>)> {
+        rows.iter()
+            .map(|r| {
+                let cells = metrics
+                    .iter()
+                    .flat_map(|m| {
+                        [&r.test, &r.ood].map(|report| {
+                            let (value, digits) = m(report);
+                            Cell {
+                                value,
+                                digits,
+                                failed: report.failed.len(),
+                            }
+                        })
+                    })
+                    .collect();
+                (r.model.clone(), cells)
+            })
+            .collect()
+    }
+
+    fn tables(&self) -> Vec<Table> {
+        let all: Vec<&TableRow> = self.rows.iter().collect();
+        let table3: Vec<&TableRow> = [
+            TableModel::Unlearned,
+            TableModel::Intrinsic,
+            TableModel::NeuralNf,
+        ]
+        .iter()
+        .filter_map(|m| self.row(m.label()))
+        .collect();
+        let mut navigation = Self::metric_rows(&all, &[cosine, smooth]);
+        let exact = |value: Summary, digits: usize| Cell {
+            value,
+            digits,
+            failed: 0,
+        };
+        let zero = Summary {
+            mean: 0.0,
+            std: 0.0,
+        };
+        let (t, o) = self.target_smoothness_per_m;
+        navigation.push((
+            "target V*".into(),
+            vec![exact(zero, 4), exact(zero, 4), exact(t, 3), exact(o, 3)],
+        ));
+        let features: Vec<&TableRow> = self.feature_ablation.iter().collect();
+        vec![
+            Table {
+                name: "table1",
+                title: "Table 1: relative L2 error of V (%), mean ± std",
+                header: vec!["Model", "ID", "OOD"],
+                rows: Self::metric_rows(&all, &[rel_l2]),
+            },
+            Table {
+                name: "table3",
+                title: "Table 3: ablation, relative L2 error of V (%)",
+                header: vec!["Model", "ID", "OOD"],
+                rows: Self::metric_rows(&table3, &[rel_l2]),
+            },
+            Table {
+                name: "table4",
+                title: "Table 4: navigation metrics (policy cosine distance to the target \
+                        policy; gradient smoothness of the policy, 1/m, lower is smoother)",
+                header: vec![
+                    "Model",
+                    "cosine ID",
+                    "cosine OOD",
+                    "smoothness ID",
+                    "smoothness OOD",
+                ],
+                rows: navigation,
+            },
+            Table {
+                name: "feature_ablation",
+                title: "Feature ablation: Neural-NF relative L2 error of V (%)",
+                header: vec!["Features", "ID", "OOD"],
+                rows: Self::metric_rows(&features, &[rel_l2]),
+            },
+        ]
+    }
+
+    /// Every table as markdown, after a line naming the data.
+    pub fn to_markdown(&self) -> String {
+        let mut out = format!(
+            "Train `{}` ({} samples), ID test `{}` ({}), OOD `{}` ({}); \
+             {} steps per model trained here.\n",
+            self.train_data.0,
+            self.train_data.1,
+            self.test_data.0,
+            self.test_data.1,
+            self.ood_data.0,
+            self.ood_data.1,
+            self.steps
+        );
+        for table in self.tables().iter().filter(|t| !t.rows.is_empty()) {
+            out.push_str(&format!("\n## {}\n\n", table.title));
+            out.push_str(&format!("| {} |\n", table.header.join(" | ")));
+            out.push_str(&format!("|{}\n", "---|".repeat(table.header.len())));
+            for (label, cells) in &table.rows {
+                let cells: Vec<String> = cells.iter().map(Cell::markdown).collect();
+                out.push_str(&format!("| {label} | {} |\n", cells.join(" | ")));
+            }
+        }
+        out
+    }
+
+    /// Writes `tables.md`, `tables.json` (every per-sample score) and one CSV per table
+    /// (`table1.csv`, `table3.csv`, `table4.csv`, `feature_ablation.csv`: the label, then
+    /// `<column>_mean,<column>_std,<column>_failed` for each markdown column, full
+    /// precision) into `dir`; returns the paths written.
+    pub fn write(&self, dir: &Path) -> Result<Vec<PathBuf>, LearnError> {
+        let md = dir.join("tables.md");
+        write_file(&md, self.to_markdown().as_bytes())?;
+        let json = serde_json::to_string_pretty(self)
+            .map_err(|e| LearnError::Model(format!("tables as JSON: {e}")))?;
+        let json_path = dir.join("tables.json");
+        write_file(&json_path, json.as_bytes())?;
+        let mut written = vec![md, json_path];
+        for table in self.tables() {
+            let mut csv = String::from("model");
+            for h in table.header.iter().skip(1) {
+                let key = h.replace(' ', "_").to_lowercase();
+                csv.push_str(&format!(",{key}_mean,{key}_std,{key}_failed"));
+            }
+            csv.push('\n');
+            for (label, cells) in &table.rows {
+                csv.push_str(&csv_field(label));
+                for c in cells {
+                    csv.push_str(&format!(",{},{},{}", c.value.mean, c.value.std, c.failed));
+                }
+                csv.push('\n');
+            }
+            let path = dir.join(format!("{}.csv", table.name));
+            write_file(&path, csv.as_bytes())?;
+            written.push(path);
+        }
+        Ok(written)
+    }
+}
+
+/// A CSV field, quoted when it holds a comma or a quote.
+fn csv_field(s: &str) -> String {
+    if s.contains(',') || s.contains('"') {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
