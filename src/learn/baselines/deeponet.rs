@@ -30,13 +30,17 @@ impl DeepOnet {
         branch_inputs: usize,
     ) -> Result<Self, LearnError> {
         let p = config.latent_width;
-        let branch = params.mlp(
+        // Both factors start at full scale: a product of two small outputs would have a
+        // small gradient in each, and the 1/√p keeps the product O(1).
+        let branch = params.mlp_with_gain(
             "branch",
             &widths(branch_inputs, config.hidden_width, config.hidden_layers, p),
+            0.5,
         )?;
-        let trunk = params.mlp(
+        let trunk = params.mlp_with_gain(
             "trunk",
             &widths(TRUNK_INPUTS, config.hidden_width, config.hidden_layers, p),
+            0.5,
         )?;
         let bias = params.zeros("bias", &[1])?;
         Ok(Self {

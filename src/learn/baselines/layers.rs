@@ -103,12 +103,22 @@ impl Params {
     /// An MLP `name` through `widths` (input, hidden…, output), SiLU between layers; the
     /// last layer starts 10× smaller so an untrained net outputs near-constant values.
     pub(crate) fn mlp(&mut self, name: &str, widths: &[usize]) -> Result<Mlp, LearnError> {
+        self.mlp_with_gain(name, widths, 0.05)
+    }
+
+    /// [`Params::mlp`] with the initial gain of the last layer given (hidden layers 0.5).
+    pub(crate) fn mlp_with_gain(
+        &mut self,
+        name: &str,
+        widths: &[usize],
+        last_gain: f64,
+    ) -> Result<Mlp, LearnError> {
         let last = widths.len().saturating_sub(2);
         let layers = widths
             .windows(2)
             .enumerate()
             .map(|(l, w)| {
-                let gain = if l == last { 0.05 } else { 0.5 };
+                let gain = if l == last { last_gain } else { 0.5 };
                 self.linear(&format!("{name}.{l}"), w[0], w[1], gain)
             })
             .collect::<Result<Vec<_>, _>>()?;
