@@ -17,7 +17,7 @@ use super::super::LearnError;
 /// Where the values of new parameters come from.
 pub(crate) enum Source {
     /// Fresh weights: uniform in ±gain·√(6/fan_in) (He-uniform), zero biases.
-    Init(rand_chacha::ChaCha8Rng),
+    Init(Box<rand_chacha::ChaCha8Rng>),
     /// Tensors read from a file, by name: `(shape, values)`.
     Loaded(HashMap<String, (Vec<usize>, Vec<f32>)>),
 }
@@ -32,7 +32,7 @@ impl Params {
     /// A seeded initialiser.
     pub(crate) fn init(seed: u64) -> Self {
         Self {
-            source: Source::Init(rand_chacha::ChaCha8Rng::seed_from_u64(seed)),
+            source: Source::Init(Box::new(rand_chacha::ChaCha8Rng::seed_from_u64(seed))),
             named: Vec::new(),
         }
     }
