@@ -307,3 +307,58 @@ fn tables_run_end_to_end_and_name_every_row() {
         BaselineModel::load(&path).expect("saved baseline");
     }
 }
+
+/// The modest real measurement of the tables: maze, 16 training geometries, 8 ID test
+/// and 8 OOD geometries (4 goals each), mesh edge 0.1 m, 300 steps per trained model,
+/// batch 8, learning rate 1e-3, seed 0, default architectures. Takes minutes, so it is
+/// ignored by default; run it with
+///
+/// ```text
+/// nice -n 10 cargo test --test learn_baselines -- --ignored --nocapture maze_tables
+/// ```
+///
+/// (`MAZE_TABLES_MODELS=neural-nf,unlearned,intrinsic,deeponet,pointnet` leaves out the
+/// GNN, whose 300 steps at width 128 took over 20 minutes on a loaded 2-core machine.)
+///
+/// It prints the markdown and leaves the tables and the trained models in
+/// `$CARGO_TARGET_TMPDIR/maze-tables/out`.
+#[test]
+#[ignore = "a measurement of minutes, run on demand"]
+fn maze_tables_measurement() {
+    let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("maze-tables");
+    let [train, test, ood] =
+        [(Split::Train, 16), (Split::Test, 8), (Split::Ood, 8)].map(|(split, geometries)| {
+            build_dataset(&DatasetOptions {
+                family: Family::Maze,
+                split,
+                out: Some(root.join(format!("maze-{split}"))),
+                geometries,
+                goals_per_geometry: 4,
+                max_edge_m: 0.1,
+                ..DatasetOptions::default()
+            })
+            .expect("dataset")
+            .dir
+        });
+    let started = std::time::Instant::now();
+    // MAZE_TABLES_MODELS narrows the rows (e.g. "neural-nf,unlearned,intrinsic"); models
+    // already trained in `out/models` with these settings are reused.
+    let models = std::env::var("MAZE_TABLES_MODELS").map_or(TableModel::ALL.to_vec(), |v| {
+        v.split(',')
+            .map(|m| clap::ValueEnum::from_str(m, true).expect("model name"))
+            .collect()
+    });
+    let tables = run_tables(&TablesOptions {
+        train,
+        test,
+        ood,
+        models,
+        steps: 300,
+        out: root.join("out"),
+        reuse_models: true,
+        ..TablesOptions::default()
+    })
+    .expect("tables");
+    println!("{}", tables.to_markdown());
+    println!("tables took {:.0} s", started.elapsed().as_secs_f64());
+}

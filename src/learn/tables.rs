@@ -14,7 +14,9 @@
 
 use std::path::{Path, PathBuf};
 
-use super::baselines::{train_baseline, BaselineConfig, BaselineKind, BaselineOptions};
+use super::baselines::{
+    train_baseline, BaselineConfig, BaselineKind, BaselineModel, BaselineOptions,
+};
 use super::dataset::{Dataset, Sample};
 use super::eval::{
     evaluate_values, policy_smoothness, EvalReport, SolvedValues, Summary, ValueModel,
@@ -124,6 +126,10 @@ pub struct TablesOptions {
     pub out: PathBuf,
     /// Show a progress bar (terminal) or log lines (otherwise); default true.
     pub progress: bool,
+    /// Load a model already in `out/models/` instead of training it again, when its
+    /// metadata says it was trained on this training split for `steps` steps (so an
+    /// interrupted run resumes model by model); default false.
+    pub reuse_models: bool,
 }
 
 impl Default for TablesOptions {
@@ -144,6 +150,7 @@ impl Default for TablesOptions {
             unlearned: UnlearnedPde::default(),
             out: PathBuf::from("results/tables"),
             progress: true,
+            reuse_models: false,
         }
     }
 }
@@ -419,6 +426,13 @@ fn neural_model(
         Some(path) => NeuralModel::load(path),
         None => {
             let out = opts.out.join("models").join(format!("{file}.safetensors"));
+            if opts.reuse_models && out.exists() {
+                let model = NeuralModel::load(&out)?;
+                let m = model.metadata();
+                if m.steps == opts.steps && m.training_data == splits.train.manifest.id {
+                    return Ok(model);
+                }
+            }
             let name = format!("{}-{file}", splits.train.manifest.family);
             let report = train_on(
                 &opts.train_options(&splits.train, out, &name),
@@ -427,6 +441,29 @@ fn neural_model(
             NeuralModel::load(&report.model)
         }
     }
+}
+
+/// The direct predictor `kind` of the tables: reused from `out/models/` (see
+/// [`TablesOptions::reuse_models`]) or trained on `splits.train` and saved there.
+fn baseline_model(
+    opts: &TablesOptions,
+    splits: &Splits,
+    kind: BaselineKind,
+) -> Result<BaselineModel, LearnError> {
+    let path = opts.out.join("models").join(format!("{kind}.safetensors"));
+    if opts.reuse_models && path.exists() {
+        let model = BaselineModel::load(&path)?;
+        let m = model.metadata();
+        if m.steps == opts.steps
+            && m.training_data == splits.train.manifest.id
+            && m.config == opts.baseline
+        {
+            return Ok(model);
+        }
+    }
+    let trained = train_baseline(&opts.baseline_options(kind), &splits.train)?;
+    trained.model.save(&path)?;
+    Ok(trained.model)
 }
 
 /// Trains and scores every model of `opts` (module docs) and writes the tables to
@@ -443,12 +480,7 @@ pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
     for &which in &opts.models {
         stages.start(which.label());
         let row = match which.baseline() {
-            Some(kind) => {
-                let trained = train_baseline(&opts.baseline_options(kind), &splits.train)?;
-                let path = opts.out.join("models").join(format!("{kind}.safetensors"));
-                trained.model.save(&path)?;
-                splits.row(which.label(), &trained.model)
-            }
+            Some(kind) => splits.row(which.label(), &baseline_model(opts, &splits, kind)?),
             None if which == TableModel::Unlearned => splits.row(
                 which.label(),
                 &SolvedValues {
