@@ -385,7 +385,7 @@ impl BaselineModel {
                 .map(|s| branch_row(s, &grid))
                 .collect::<Result<Vec<_>, _>>()?;
             let cols = rows.first().map_or(0, Vec::len);
-            let norm = Normalisation::measure(cols, rows.iter().map(Vec::as_slice));
+            let norm = pooled_sdf(Normalisation::measure(cols, rows.iter().map(Vec::as_slice)));
             (Some(grid), Some(norm))
         } else {
             (None, None)
@@ -600,6 +600,32 @@ fn scalar(t: &Tensor) -> Result<f64, LearnError> {
     t.to_dtype(DType::F64)
         .and_then(|t| t.to_scalar::<f64>())
         .map_err(tensor_error)
+}
+
+/// The branch standardisation with one mean and one deviation shared by all SDF columns
+/// (the goal's two columns keep their own). Per grid point, a point that is (nearly)
+/// always at the same wall distance in training would get a deviation near the 1e-8
+/// floor and blow up any test geometry that differs there.
+fn pooled_sdf(mut norm: Normalisation) -> Normalisation {
+    let goal_cols = 2;
+    let sdf = norm.mean.len().saturating_sub(goal_cols);
+    if sdf == 0 {
+        return norm;
+    }
+    let mean = norm.mean[goal_cols..].iter().sum::<f64>() / sdf as f64;
+    // Pooled variance: the mean of the per-column variances plus the spread of the means.
+    let var = norm.mean[goal_cols..]
+        .iter()
+        .zip(&norm.std[goal_cols..])
+        .map(|(m, s)| s * s + (m - mean).powi(2))
+        .sum::<f64>()
+        / sdf as f64;
+    let std = var.sqrt().max(1e-3);
+    for j in goal_cols..norm.mean.len() {
+        norm.mean[j] = mean;
+        norm.std[j] = std;
+    }
+    norm
 }
 
 /// Mean mesh edge length over `samples`, metres (1 when there are no edges).
