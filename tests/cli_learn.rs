@@ -238,3 +238,58 @@ fn learning_commands_reject_bad_input_with_one_line_and_exit_code_2() {
         "nothing written on bad input"
     );
 }
+
+#[test]
+fn eval_of_a_family_name_makes_the_paper_tables_from_its_splits() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cwd = dir.path();
+    // No splits yet: one line naming the command that builds them.
+    let err = assert_bad_input(
+        &groundstation(&["eval", "--dataset", "disk", "--steps", "5"], cwd),
+        "tables without datasets",
+    );
+    assert!(err.contains("dataset build --family disk"), "{err}");
+    for split in ["train", "test", "ood"] {
+        let out = groundstation(
+            &[
+                "dataset",
+                "build",
+                "--family",
+                "disk",
+                "--split",
+                split,
+                "--geometries",
+                "1",
+                "--goals",
+                "2",
+                "--max-edge",
+                "0.2",
+            ],
+            cwd,
+        );
+        stdout_of(&out, &format!("dataset build {split}"));
+    }
+    let out = groundstation(
+        &[
+            "eval",
+            "--dataset",
+            "disk",
+            "--steps",
+            "3",
+            "--rows",
+            "neural-nf,unlearned,intrinsic",
+            "--no-ablation",
+            "--json",
+        ],
+        cwd,
+    );
+    let text = stdout_of(&out, "eval tables");
+    let tables: serde_json::Value = serde_json::from_str(&text).expect("tables JSON");
+    let rendered = tables.to_string();
+    for row in ["Neural-NF", "Unlearned", "Intrinsic"] {
+        assert!(rendered.contains(row), "{row} missing: {rendered}");
+    }
+    for file in ["tables.md", "table1.csv", "table3.csv", "table4.csv"] {
+        assert!(cwd.join("results/disk").join(file).is_file(), "{file}");
+    }
+}

@@ -101,9 +101,29 @@ pub(super) struct TrainArgs {
 /// `groundstation eval`.
 #[derive(Debug, clap::Args)]
 pub(super) struct EvalArgs {
-    /// Dataset directory to score every model on.
+    /// Dataset directory to score every model on, or a family name (`maze`, `square`, …):
+    /// then the paper's tables are made from `datasets/<family>-{train,test,ood}`
+    /// (training every baseline on the train split).
     #[arg(long, conflicts_with = "scene", required_unless_present = "scene")]
     dataset: Option<PathBuf>,
+    /// Tables: rows to produce (default all: neural-nf, unlearned, intrinsic, deeponet,
+    /// pointnet, gnn).
+    #[arg(long = "rows", value_enum, value_delimiter = ',')]
+    rows: Vec<crate::learn::tables::TableModel>,
+    /// Tables: optimiser steps of every model trained (default 2000).
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    /// Tables: directory for the tables and the models trained (default
+    /// `results/<family>`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Tables: skip the feature ablation (two more Neural-NF trainings).
+    #[arg(long)]
+    no_ablation: bool,
+    /// Tables: reuse models already trained into `<out>/models` for these splits and
+    /// steps (an interrupted run resumes model by model).
+    #[arg(long)]
+    reuse: bool,
     /// Scene files (or shipped scene names) to score zero-shot against their exact geodesic.
     #[arg(long, num_args = 1..)]
     scene: Vec<String>,
@@ -323,6 +343,9 @@ pub(super) fn eval(args: EvalArgs) -> Result<(), CliError> {
             )));
         }
     }
+    if let Some(family) = args.dataset.as_deref().and_then(table_family) {
+        return eval_tables(family, &args);
+    }
     let models = eval_models(&args.model)?;
     let (data, reports) = match &args.dataset {
         Some(dir) => eval_dataset(dir, &models)?,
@@ -335,6 +358,73 @@ pub(super) fn eval(args: EvalArgs) -> Result<(), CliError> {
     } else {
         print_reports(&data, &reports, args.dataset.is_none());
     }
+    Ok(())
+}
+
+/// `--dataset NAME` names a family (and not a directory): the tables mode.
+fn table_family(arg: &Path) -> Option<Family> {
+    if arg.is_dir() {
+        return None;
+    }
+    <Family as clap::ValueEnum>::from_str(arg.to_str()?, true).ok()
+}
+
+/// The paper's tables (1, 3, 4 and the feature ablation) on one family's splits.
+fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
+    use crate::learn::tables::{run_tables, TablesOptions};
+    let split_dir = |split: &str| PathBuf::from(format!("datasets/{family}-{split}"));
+    let (train, test, ood) = (split_dir("train"), split_dir("test"), split_dir("ood"));
+    for (dir, split) in [(&train, "train"), (&test, "test"), (&ood, "ood")] {
+        if !dir.is_dir() {
+            return Err(CliError::input(format!(
+                "{}: no such dataset: build it with `groundstation dataset build --family {family} --split {split}`",
+                dir.display()
+            )));
+        }
+    }
+    if args.steps == 0 {
+        return Err(CliError::input("--steps: must be at least 1"));
+    }
+    let neural_model = match args.model.as_slice() {
+        [] => None,
+        [one] => match one.parse::<ModelChoice>() {
+            Ok(ModelChoice::File(path)) => Some(path),
+            _ => {
+                return Err(CliError::input(
+                    "--model: the tables take one Neural-NF model file (the unlearned row is always there)",
+                ))
+            }
+        },
+        _ => return Err(CliError::input("--model: the tables take one Neural-NF model file")),
+    };
+    let defaults = TablesOptions::default();
+    let opts = TablesOptions {
+        train,
+        test,
+        ood,
+        models: if args.rows.is_empty() {
+            defaults.models.clone()
+        } else {
+            args.rows.clone()
+        },
+        steps: args.steps,
+        neural_model,
+        feature_ablation: !args.no_ablation,
+        out: args
+            .out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("results/{family}"))),
+        reuse_models: args.reuse,
+        ..defaults
+    };
+    let tables = run_tables(&opts).map_err(learn_error)?;
+    if args.json {
+        let text = serde_json::to_string_pretty(&tables).map_err(CliError::failure)?;
+        println!("{text}");
+    } else {
+        println!("{}", tables.to_markdown());
+    }
+    eprintln!("tables written to {}", opts.out.display());
     Ok(())
 }
 
