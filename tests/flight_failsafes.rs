@@ -173,22 +173,35 @@ fn tampered_flight(corrupt: fn(&mut MocapPose)) -> Flight {
 }
 
 #[test]
-fn a_pose_jump_lands_in_place() {
+fn a_pose_jump_lands_under_mocap_where_it_struck() {
     let f = tampered_flight(|p| p.position_m[0] += 0.4);
     let e = failsafe_event(
         &f.summary,
         |r| matches!(r, FailsafeReason::PoseJump { jump_m } if *jump_m > 0.3),
     );
-    assert_eq!(e.to, FlightPhase::LandingInPlace);
-    landed_safely(&f);
+    // The bad frame is rejected and the tracker still trusted: a controlled landing
+    // under mocap, not a blind one on dead reckoning.
+    assert_eq!(e.to, FlightPhase::Landing);
+    landed_near_the_fault(&f);
+}
+
+/// Ends on the floor within 0.35 m (a braking distance from cruise) of where it was at
+/// the fault.
+fn landed_near_the_fault(f: &Flight) {
+    let (a, b) = (position_at(f, FAULT_AT_S), f.path[f.path.len() - 1].1);
+    assert!(
+        (a[0] - b[0]).hypot(a[1] - b[1]) < 0.35,
+        "lands near where the fault struck: {a:?} → {b:?}"
+    );
+    landed_safely(f);
 }
 
 #[test]
-fn a_nan_pose_lands_in_place() {
+fn a_nan_pose_lands_under_mocap_where_it_struck() {
     let f = tampered_flight(|p| p.position_m[1] = f64::NAN);
     let e = failsafe_event(&f.summary, |r| *r == FailsafeReason::PoseNotFinite);
-    assert_eq!(e.to, FlightPhase::LandingInPlace);
-    landed_safely(&f);
+    assert_eq!(e.to, FlightPhase::Landing);
+    landed_near_the_fault(&f);
 }
 
 #[test]

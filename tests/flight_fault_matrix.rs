@@ -176,7 +176,7 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::PoseJump],
             outcome: Outcome::LandsInPlace,
-            gap: GAP_BLIND_LANDING,
+            gap: None,
         },
         Cell {
             name: "mocap NaN",
@@ -184,7 +184,7 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::PoseNotFinite],
             outcome: Outcome::LandsInPlace,
-            gap: GAP_BLIND_LANDING,
+            gap: None,
         },
         Cell {
             name: "mocap wrong object name",

@@ -116,12 +116,14 @@ pub enum FailsafeReason {
         /// Age of the newest pose, s (∞ if none ever).
         age_s: f64,
     },
-    /// A pose jumped farther than physically possible.
+    /// A pose jumped farther than physically possible: it is dropped and the vehicle
+    /// lands where it is, under mocap while the frames that follow pass the gate (on
+    /// dead reckoning only if they stop coming).
     PoseJump {
         /// Distance from the prediction, m.
         jump_m: f64,
     },
-    /// A pose with NaN or infinite values.
+    /// A pose with NaN or infinite values: dropped; the vehicle lands as for a jump.
     PoseNotFinite,
     /// The tracker repeats one pose (frozen) for longer than the hold threshold.
     MocapFrozen {
@@ -171,8 +173,8 @@ impl std::fmt::Display for FailsafeReason {
         match self {
             Self::MocapStale { age_s } => write!(f, "mocap stale ({age_s:.3} s): hold"),
             Self::MocapLost { age_s } => write!(f, "mocap lost ({age_s:.3} s): land in place"),
-            Self::PoseJump { jump_m } => write!(f, "pose jumped {jump_m:.3} m: land in place"),
-            Self::PoseNotFinite => write!(f, "pose not finite: land in place"),
+            Self::PoseJump { jump_m } => write!(f, "pose jumped {jump_m:.3} m: land"),
+            Self::PoseNotFinite => write!(f, "pose not finite: land"),
             Self::MocapFrozen { age_s } => {
                 write!(f, "mocap frozen (same pose for {age_s:.3} s): hold")
             }
@@ -522,8 +524,7 @@ impl Pilot {
                         PoseRejection::OutOfOrder | PoseRejection::Repeated => None,
                     };
                     if let (Some(reason), true) = (failsafe, self.phase.is_airborne()) {
-                        self.mocap_trusted = false;
-                        self.start_landing_in_place(now, EventCause::Failsafe(reason), &mut events);
+                        self.start_landing(now, EventCause::Failsafe(reason), &mut events);
                     }
                 }
             }
@@ -769,6 +770,11 @@ impl Pilot {
                         EventCause::Failsafe(reason),
                         events,
                     );
+                }
+                Staleness::Fresh if self.phase == FlightPhase::LandingInPlace => {
+                    // The tracker is back (and its frames passed the estimator's gate):
+                    // land under mocap from where the vehicle is, not on dead reckoning.
+                    self.begin_landing(now, EventCause::Recovered, events);
                 }
                 Staleness::Fresh if self.phase == FlightPhase::Holding => {
                     if let Some((phase, since)) = self.resume.take() {
