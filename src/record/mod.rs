@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use self::mcap::{RecordSink, RecordStats, Recorder, RecorderHandle, RecorderOptions, Topic};
-pub use self::replay::{read_flight, replay, FlightLog, ReplaySummary, TickRow};
+pub use self::replay::{read_flight, read_flight_bytes, replay, FlightLog, ReplaySummary, TickRow};
 pub use self::report::{report, ReportSummary};
 pub use crate::daemon::Record;
 use crate::scene::{Goal, Point2, Scene};

@@ -365,6 +365,12 @@ fn decode_message(data: &[u8]) -> Result<Record, serde_json::Error> {
 /// Reads and decodes `path`, recovering what a cut-off file holds.
 pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
     let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
+    read_flight_bytes(&buf, path)
+}
+
+/// Decodes the bytes of a flight record as [`read_flight`] does; `path` only names the
+/// file in errors and in the summary.
+pub fn read_flight_bytes(buf: &[u8], path: &Path) -> Result<FlightLog, RecordError> {
     if buf.is_empty() {
         return Err(RecordError::Empty {
             path: path.to_path_buf(),
@@ -375,7 +381,7 @@ pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
             path: path.to_path_buf(),
         });
     }
-    let (framed, end) = frame(&buf);
+    let (framed, end) = frame(buf);
     let complete = framed.last().is_some_and(|(_, o, _)| *o == op::FOOTER)
         && buf.len() == end + ::mcap::MAGIC.len()
         && buf[end..].starts_with(::mcap::MAGIC);

@@ -2,7 +2,7 @@
 //! non-finite numbers reported with their key path), then raw serde structs that
 //! mirror the file's keys, then the geometric rules of `scene-format.md`.
 
-use geo::{Contains, Intersects, Validation};
+use geo::{Contains, Intersects};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use toml::Value;
@@ -466,11 +466,62 @@ fn check_ring(report: &Reporter, key: &str, points: &[Point2]) -> Result<(), Sce
             format!("needs at least 3 points, got {}", points.len()),
         ));
     }
-    let shape = geometry::polygon(points);
-    if let Some(problem) = shape.validation_errors().first() {
+    if let Some(problem) = ring_problem(points) {
         return Err(report.invalid(key, format!("is not a simple polygon: {problem}")));
     }
     Ok(())
+}
+
+/// What keeps the closed ring through `points` from being a simple polygon of nonzero
+/// area, if anything: a non-finite point, fewer than 3 distinct points, two edges that
+/// are not neighbours touching, or two neighbours overlapping along a line. Checked
+/// pairwise with geo's robust segment predicates, not with geo's `Validation`, whose
+/// sweep line panics on some near-degenerate rings (found by fuzzing the scene loader;
+/// tests/regressions_fuzz.rs replays the input).
+fn ring_problem(points: &[Point2]) -> Option<String> {
+    use geo::line_intersection::{line_intersection, LineIntersection};
+    if points.iter().flatten().any(|v| !v.is_finite()) {
+        return Some("a point is not finite".into());
+    }
+    let mut ring: Vec<geo::Coord<f64>> = points
+        .iter()
+        .map(|p| geo::Coord { x: p[0], y: p[1] })
+        .collect();
+    ring.dedup();
+    if ring.len() > 1 && ring.first() == ring.last() {
+        ring.pop();
+    }
+    let n = ring.len();
+    if n < 3 {
+        return Some(format!("only {n} distinct points"));
+    }
+    let edge = |i: usize| geo::Line::new(ring[i], ring[(i + 1) % n]);
+    let bounds = |l: &geo::Line<f64>| {
+        (
+            l.start.x.min(l.end.x),
+            l.start.x.max(l.end.x),
+            l.start.y.min(l.end.y),
+            l.start.y.max(l.end.y),
+        )
+    };
+    for i in 0..n {
+        let a = edge(i);
+        let (ax0, ax1, ay0, ay1) = bounds(&a);
+        for j in (i + 1)..n {
+            let b = edge(j);
+            let (bx0, bx1, by0, by1) = bounds(&b);
+            if bx0 > ax1 || bx1 < ax0 || by0 > ay1 || by1 < ay0 {
+                continue;
+            }
+            let neighbours = j == i + 1 || (i == 0 && j == n - 1);
+            match line_intersection(a, b) {
+                None => {}
+                Some(LineIntersection::SinglePoint { .. }) if neighbours => {}
+                Some(_) => return Some(format!("edges {i} and {j} touch")),
+            }
+        }
+    }
+    None
 }
 
 fn check_obstacle(

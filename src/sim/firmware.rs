@@ -591,8 +591,14 @@ fn saturate_i16(x: f64) -> f64 {
     }
 }
 
-/// Wraps an angle to (−180, 180] degrees (`controller_pid.c`, `capAngle`).
+/// Wraps an angle to (−180, 180] degrees (`controller_pid.c`, `capAngle`). Beyond one
+/// turn the exact remainder comes first, so a huge or infinite angle (a hostile yaw rate
+/// integrated) cannot loop forever (found by fuzzing; tests/regressions_fuzz.rs); an
+/// infinite one gives NaN.
 fn cap_angle(mut a: f64) -> f64 {
+    if a.abs() > 540.0 {
+        a %= 360.0;
+    }
     while a > 180.0 {
         a -= 360.0;
     }
