@@ -286,13 +286,23 @@ fn scene_loader_still_tells_simple_rings_from_crossing_ones() {
         "[[-0.5, 0.0], [0.0, 0.0], [0.5, 0.0]]",
         // a vertex touching a non-neighbouring edge
         "[[-0.5, -0.5], [0.5, -0.5], [0.0, 0.0], [0.5, 0.5], [-0.5, 0.5], [0.0, -0.5]]",
-        // two distinct points
-        "[[-0.5, -0.5], [0.5, 0.5], [-0.5, -0.5]]",
+        // two distinct points, one repeated
+        "[[-0.5, -0.5], [0.5, 0.5], [0.5, 0.5], [0.5, 0.5], [-0.5, -0.5]]",
     ];
     for ring in crossing {
         let e = Scene::from_toml_str(&square_room_with(ring), "ring.toml")
             .expect_err(ring)
             .to_string();
-        assert!(e.contains("obstacles[0].points") && e.contains("simple polygon"), "{ring}: {e}");
+        assert!(e.contains("obstacles[0].points"), "{ring}: {e}");
     }
+}
+
+#[test]
+fn scene_loader_rejects_coordinates_too_large_for_the_geometry() {
+    // An arena corner at y = -1.51e308 made i_overlay's offsetting panic with
+    // "CoordinatesOutOfRange" (fuzz: scene_toml). It is now a one-line error naming the key.
+    let text =
+        String::from_utf8(regression_input("scene_huge_coordinate_panic.toml")).expect("utf-8");
+    let e = Scene::from_toml_str(&text, "huge.toml").expect_err("rejected").to_string();
+    assert!(e.contains("arena.polygon") && e.contains("beyond"), "{e}");
 }

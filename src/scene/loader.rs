@@ -444,11 +444,23 @@ fn check_finite(report: &Reporter, scene: &Scene) -> Result<(), SceneError> {
             scene.mesh.max_edge_m.unwrap_or(1.0),
         ),
     ]);
-    match numbers.into_iter().find(|(_, x)| !x.is_finite()) {
+    match numbers
+        .into_iter()
+        .find(|(_, x)| !x.is_finite() || x.abs() > MAX_ABS_NUMBER)
+    {
+        Some((key, x)) if x.is_finite() => Err(report.invalid(
+            key,
+            format!("{x} is beyond ±{MAX_ABS_NUMBER:e}, no room is that large"),
+        )),
         Some((key, x)) => Err(report.invalid(key, format!("must be a finite number, got {x}"))),
         None => Ok(()),
     }
 }
+
+/// Largest magnitude of any number in a scene (metres or degrees). Geometry beyond it
+/// makes the polygon offsetting (i_overlay) panic on out-of-range coordinates (found by
+/// fuzzing the scene loader; tests/regressions_fuzz.rs), and no flight room needs it.
+const MAX_ABS_NUMBER: f64 = 1e6;
 
 fn positive(report: &Reporter, key: &str, x: f64) -> Result<(), SceneError> {
     if x > 0.0 {
