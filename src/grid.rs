@@ -170,7 +170,12 @@ impl OccupancyGrid {
             + 1;
         let width = width.ok_or_else(|| err(header_end, "header has no `width`".into()))?;
         let height = height.ok_or_else(|| err(header_end, "header has no `height`".into()))?;
-        let mut blocked = Vec::with_capacity(width * height);
+        // A header may claim any size; the rows that follow are what counts (a hostile
+        // `width`×`height` overflowed here: tests/cli_bad_input.rs).
+        let cells = width
+            .checked_mul(height)
+            .ok_or_else(|| err(header_end, format!("{width} × {height} cells is too many")))?;
+        let mut blocked = Vec::with_capacity(cells.min(text.len()));
         for row in 0..height {
             let Some((n, line)) = lines.next() else {
                 return Err(err(

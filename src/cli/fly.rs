@@ -24,6 +24,10 @@ fn read_config<T, E: std::fmt::Display>(
 ) -> Result<T, CliError> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
+    // An empty file is a mistake (a failed copy, a wrong path), not "all defaults".
+    if text.trim().is_empty() {
+        return Err(CliError::input(format!("{}: the file is empty", path.display())));
+    }
     parse(&text).map_err(|e| CliError::input(format!("{}: {e}", path.display())))
 }
 
