@@ -282,7 +282,10 @@ fn bad_files(input: Input) -> Vec<BadFile> {
     let mut files: Vec<BadFile> = vec![
         ("missing".into(), None),
         ("empty".into(), Some(Vec::new())),
-        ("binary junk".into(), Some(junk(4096, 0x9E37_79B9_7F4A_7C15))),
+        (
+            "binary junk".into(),
+            Some(junk(4096, 0x9E37_79B9_7F4A_7C15)),
+        ),
         (
             "JSON".into(),
             Some(br#"{"name": "case1", "arena": [1, 2, 3]}"#.to_vec()),
@@ -304,7 +307,10 @@ fn bad_files(input: Input) -> Vec<BadFile> {
             ("huge numbers".into(), Some(huge.into_bytes())),
             ("NaN".into(), Some(nan.into_bytes())),
             ("deep nesting".into(), Some(deep_toml("name"))),
-            ("10k-vertex polygon".into(), Some(scene_with_polygon(10_000))),
+            (
+                "10k-vertex polygon".into(),
+                Some(scene_with_polygon(10_000)),
+            ),
         ]),
         Input::ControlConfig | Input::Params => {
             let rel = if input == Input::ControlConfig {
@@ -400,11 +406,11 @@ fn listing(dir: &Path) -> Vec<PathBuf> {
         let path = entry.expect("entry").path();
         out.push(path.strip_prefix(dir).expect("inside").to_path_buf());
         if path.is_dir() {
-            out.extend(listing(&path).into_iter().map(|p| {
-                path.strip_prefix(dir)
-                    .expect("inside")
-                    .join(p)
-            }));
+            out.extend(
+                listing(&path)
+                    .into_iter()
+                    .map(|p| path.strip_prefix(dir).expect("inside").join(p)),
+            );
         }
     }
     out

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use groundstation::field::Field;
 use groundstation::learn::NeuralModel;
 use groundstation::link::crtp::{
-    param_write, Packet, ParamToc, ParamValue, Setpoint, ExtPose, ExtPosition,
+    param_write, ExtPose, ExtPosition, Packet, ParamToc, ParamValue, Setpoint,
 };
 use groundstation::mocap::vicon::{encode_datagram, parse_datagram, ViconObject};
 use groundstation::record::read_flight_bytes;
@@ -67,8 +67,7 @@ fn every_committed_fuzz_seed_loads_with_its_parser() {
     }
     for (path, bytes) in seeds("scene_toml") {
         let text = String::from_utf8(bytes).expect("utf-8");
-        Scene::from_toml_str(&text, &path.display().to_string())
-            .unwrap_or_else(|e| panic!("{e}"));
+        Scene::from_toml_str(&text, &path.display().to_string()).unwrap_or_else(|e| panic!("{e}"));
     }
     for (path, bytes) in seeds("field_file") {
         Field::from_bytes(&bytes, &path.display().to_string()).unwrap_or_else(|e| panic!("{e}"));
@@ -106,7 +105,11 @@ fn writes_the_fuzz_seed_corpus() {
         std::fs::create_dir_all(corpus(target)).expect("corpus dir");
         std::fs::write(corpus(target).join(name), bytes).expect("writes a seed");
     };
-    write("vicon_datagram", "one-object", &encode_datagram(41, &[cf("cf1", 500.0)]));
+    write(
+        "vicon_datagram",
+        "one-object",
+        &encode_datagram(41, &[cf("cf1", 500.0)]),
+    );
     write(
         "vicon_datagram",
         "two-objects",
@@ -168,7 +171,12 @@ fn writes_the_fuzz_seed_corpus() {
 
     // A flight record of the same room, flown lock-step by the binary.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_groundstation"))
-        .args(["fly", "--scene", scene_path.to_str().expect("utf-8"), "--fast"])
+        .args([
+            "fly",
+            "--scene",
+            scene_path.to_str().expect("utf-8"),
+            "--fast",
+        ])
         .current_dir(dir.path())
         .output()
         .expect("binary runs");
@@ -210,7 +218,10 @@ fn regression_input(name: &str) -> Vec<u8> {
 
 /// Runs `work` on its own thread and fails when it takes longer than `limit_s` (a hang
 /// would otherwise stall the suite instead of failing it).
-fn finishes_within<T: Send + 'static>(limit_s: u64, work: impl FnOnce() -> T + Send + 'static) -> T {
+fn finishes_within<T: Send + 'static>(
+    limit_s: u64,
+    work: impl FnOnce() -> T + Send + 'static,
+) -> T {
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         let _ = tx.send(work());
@@ -303,6 +314,27 @@ fn scene_loader_rejects_coordinates_too_large_for_the_geometry() {
     // "CoordinatesOutOfRange" (fuzz: scene_toml). It is now a one-line error naming the key.
     let text =
         String::from_utf8(regression_input("scene_huge_coordinate_panic.toml")).expect("utf-8");
-    let e = Scene::from_toml_str(&text, "huge.toml").expect_err("rejected").to_string();
+    let e = Scene::from_toml_str(&text, "huge.toml")
+        .expect_err("rejected")
+        .to_string();
     assert!(e.contains("arena.polygon") && e.contains("beyond"), "{e}");
+}
+
+#[test]
+fn replay_answers_a_record_with_a_short_attachment() {
+    // mcap 0.26's parse_record sliced out of bounds on an attachment body shorter than
+    // its header (fuzz: mcap_replay). Replay skips attachments (it writes none).
+    let bytes = regression_input("mcap_short_attachment_panic.mcap");
+    let path = Path::new("attachment.mcap");
+    // A panic fails the test; an error or a partial log is an answer.
+    let _ = read_flight_bytes(&bytes, path);
+}
+
+#[test]
+fn replay_still_reads_the_chunked_seed_record_in_full() {
+    // The chunk walk that replaced mcap's LinearReader keeps every record.
+    let bytes = std::fs::read(corpus("mcap_replay").join("flight.mcap")).expect("seed");
+    let log = read_flight_bytes(&bytes, Path::new("flight.mcap")).expect("reads");
+    assert!(log.summary.chunks > 0, "{}", log.summary);
+    assert_eq!(log.records.len(), SEED_RECORDS);
 }

@@ -26,7 +26,10 @@ fn read_config<T, E: std::fmt::Display>(
         .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
     // An empty file is a mistake (a failed copy, a wrong path), not "all defaults".
     if text.trim().is_empty() {
-        return Err(CliError::input(format!("{}: the file is empty", path.display())));
+        return Err(CliError::input(format!(
+            "{}: the file is empty",
+            path.display()
+        )));
     }
     parse(&text).map_err(|e| CliError::input(format!("{}: {e}", path.display())))
 }

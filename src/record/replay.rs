@@ -215,8 +215,12 @@ type Framed<'a> = (usize, u8, &'a [u8]);
 /// Top-level records of `buf` (past the magic) as (offset, opcode, body), up to the
 /// first one that does not fit, and the offset where that is.
 fn frame(buf: &[u8]) -> (Vec<Framed<'_>>, usize) {
+    frame_from(buf, ::mcap::MAGIC.len())
+}
+
+/// Records of `buf` from offset `at` on, as [`frame`] gives them.
+fn frame_from(buf: &[u8], mut at: usize) -> (Vec<Framed<'_>>, usize) {
     let mut out = Vec::new();
-    let mut at = ::mcap::MAGIC.len();
     while at + RECORD_PREFIX_BYTES <= buf.len() {
         let opcode = buf[at];
         let mut len_bytes = [0u8; 8];
@@ -252,6 +256,22 @@ impl Walk<'_> {
             offset: offset as u64,
             reason: reason.to_string(),
         }
+    }
+
+    /// Parses one framed record and takes it. Attachments are skipped unparsed: this
+    /// recorder writes none, and mcap 0.26's parser slices out of bounds on a short
+    /// attachment body (found by fuzzing replay; tests/regressions_fuzz.rs).
+    fn parse_and_take(
+        &mut self,
+        offset: usize,
+        opcode: u8,
+        body: &[u8],
+    ) -> Result<(), RecordError> {
+        if opcode == op::ATTACHMENT {
+            return Ok(());
+        }
+        let record = ::mcap::parse_record(opcode, body).map_err(|e| self.corrupt(offset, e))?;
+        self.take(offset, record)
     }
 
     fn take(&mut self, offset: usize, record: McapRecord<'_>) -> Result<(), RecordError> {
@@ -293,9 +313,12 @@ impl Walk<'_> {
             McapRecord::Chunk { header, data } => {
                 let plain =
                     decompress_chunk(&header, &data).map_err(|e| self.corrupt(offset, e))?;
-                for r in ::mcap::read::LinearReader::sans_magic(&plain) {
-                    let r = r.map_err(|e| self.corrupt(offset, format!("chunk: {e}")))?;
-                    self.take(offset, r)?;
+                let (records, end) = frame_from(&plain, 0);
+                if end != plain.len() {
+                    return Err(self.corrupt(offset, "chunk: a record runs past its end"));
+                }
+                for (_, opcode, body) in records {
+                    self.parse_and_take(offset, opcode, body)?;
                 }
                 self.log.summary.chunks += 1;
             }
@@ -414,8 +437,7 @@ pub fn read_flight_bytes(buf: &[u8], path: &Path) -> Result<FlightLog, RecordErr
         log,
     };
     for (offset, opcode, body) in framed {
-        let record = ::mcap::parse_record(opcode, body).map_err(|e| walk.corrupt(offset, e))?;
-        walk.take(offset, record)?;
+        walk.parse_and_take(offset, opcode, body)?;
     }
     let mut log = walk.log;
     if log.summary.metadata.is_none() {
