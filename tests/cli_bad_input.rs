@@ -64,6 +64,19 @@ fn repo(rel: &str) -> String {
         .to_string()
 }
 
+fn from_grid_args(grid: &str, out: &str) -> Vec<String> {
+    let scene = format!("{out}/s.toml");
+    strings(&[
+        "scene",
+        "from-grid",
+        grid,
+        "--goal",
+        "0.5,0.5",
+        "--out",
+        &scene,
+    ])
+}
+
 /// Every command that reads a file (learning commands are tested with their module).
 fn commands() -> Vec<CommandCase> {
     vec![
@@ -118,32 +131,12 @@ fn commands() -> Vec<CommandCase> {
         CommandCase {
             name: "scene from-grid (.map)",
             input: Input::MapGrid,
-            args: |f, out| {
-                strings(&[
-                    "scene",
-                    "from-grid",
-                    f,
-                    "--goal",
-                    "0.5,0.5",
-                    "--out",
-                    &format!("{out}/s.toml"),
-                ])
-            },
+            args: from_grid_args,
         },
         CommandCase {
             name: "scene from-grid (.png)",
             input: Input::PngGrid,
-            args: |f, out| {
-                strings(&[
-                    "scene",
-                    "from-grid",
-                    f,
-                    "--goal",
-                    "0.5,0.5",
-                    "--out",
-                    &format!("{out}/s.toml"),
-                ])
-            },
+            args: from_grid_args,
         },
         CommandCase {
             name: "field export",

@@ -457,7 +457,7 @@ pub fn read_flight_bytes(buf: &[u8], path: &Path) -> Result<FlightLog, RecordErr
         Some(acc.map_or((t, t), |(a, b)| (a.min(t), b.max(t))))
     });
     if complete {
-        check_summary_counts(path, &buf, &log)?;
+        check_summary_counts(path, buf, &log)?;
     }
     Ok(log)
 }
