@@ -699,6 +699,67 @@ impl Pilot {
         self.transition(now, to, cause, events);
     }
 
+    /// Holds on stale mocap, resumes when it is fresh again, lands in place when it is
+    /// lost, and hands a blind landing back to mocap when the tracker returns.
+    fn supervise_mocap(
+        &mut self,
+        now: f64,
+        staleness: Staleness,
+        age_s: Option<f64>,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        match staleness {
+            Staleness::Lost => {
+                let age_s = age_s.unwrap_or(f64::INFINITY);
+                self.start_landing_in_place(
+                    now,
+                    EventCause::Failsafe(FailsafeReason::MocapLost { age_s }),
+                    events,
+                );
+            }
+            Staleness::Hold
+                if !matches!(
+                    self.phase,
+                    FlightPhase::Holding
+                        | FlightPhase::Landing
+                        | FlightPhase::LandingInPlace
+                        | FlightPhase::RadioLost
+                ) =>
+            {
+                self.resume = Some((self.phase, now));
+                let age_s = age_s.unwrap_or(f64::INFINITY);
+                let reason = if self.pose_repeats >= FROZEN_AFTER_REPEATS {
+                    FailsafeReason::MocapFrozen { age_s }
+                } else {
+                    FailsafeReason::MocapStale { age_s }
+                };
+                self.start_hover(
+                    now,
+                    FlightPhase::Holding,
+                    EventCause::Failsafe(reason),
+                    events,
+                );
+            }
+            Staleness::Fresh if self.phase == FlightPhase::LandingInPlace => {
+                // The tracker is back (and its frames passed the estimator's gate):
+                // land under mocap from where the vehicle is, not on dead reckoning.
+                self.begin_landing(now, EventCause::Recovered, events);
+            }
+            Staleness::Fresh if self.phase == FlightPhase::Holding => {
+                if let Some((phase, since)) = self.resume.take() {
+                    // The held time does not count against the trajectory or moves.
+                    let held = now - since;
+                    self.trajectory_t0_s += held;
+                    if let Some(v) = self.vertical.as_mut() {
+                        v.t0_s += held;
+                    }
+                    self.transition(now, phase, EventCause::Recovered, events);
+                }
+            }
+            _ => {}
+        }
+    }
+
     /// Sequence and failsafes that depend on time, mocap, link and battery.
     fn supervise(
         &mut self,
@@ -739,56 +800,7 @@ impl Pilot {
             }
         }
         if airborne && self.mocap_trusted {
-            match staleness {
-                Staleness::Lost => {
-                    let age_s = age_s.unwrap_or(f64::INFINITY);
-                    self.start_landing_in_place(
-                        now,
-                        EventCause::Failsafe(FailsafeReason::MocapLost { age_s }),
-                        events,
-                    );
-                }
-                Staleness::Hold
-                    if !matches!(
-                        self.phase,
-                        FlightPhase::Holding
-                            | FlightPhase::Landing
-                            | FlightPhase::LandingInPlace
-                            | FlightPhase::RadioLost
-                    ) =>
-                {
-                    self.resume = Some((self.phase, now));
-                    let age_s = age_s.unwrap_or(f64::INFINITY);
-                    let reason = if self.pose_repeats >= FROZEN_AFTER_REPEATS {
-                        FailsafeReason::MocapFrozen { age_s }
-                    } else {
-                        FailsafeReason::MocapStale { age_s }
-                    };
-                    self.start_hover(
-                        now,
-                        FlightPhase::Holding,
-                        EventCause::Failsafe(reason),
-                        events,
-                    );
-                }
-                Staleness::Fresh if self.phase == FlightPhase::LandingInPlace => {
-                    // The tracker is back (and its frames passed the estimator's gate):
-                    // land under mocap from where the vehicle is, not on dead reckoning.
-                    self.begin_landing(now, EventCause::Recovered, events);
-                }
-                Staleness::Fresh if self.phase == FlightPhase::Holding => {
-                    if let Some((phase, since)) = self.resume.take() {
-                        // The held time does not count against the trajectory or moves.
-                        let held = now - since;
-                        self.trajectory_t0_s += held;
-                        if let Some(v) = self.vertical.as_mut() {
-                            v.t0_s += held;
-                        }
-                        self.transition(now, phase, EventCause::Recovered, events);
-                    }
-                }
-                _ => {}
-            }
+            self.supervise_mocap(now, staleness, age_s, events);
         }
         if let Some(v) = input.battery_v.filter(|_| airborne) {
             if v < f.low_battery_v {

@@ -33,7 +33,9 @@ use thiserror::Error;
 
 pub use self::live::{LiveRerun, LiveStats, LoggedCounts, RerunTarget, DEFAULT_VIEWER_URL};
 pub use self::mcap::{RecordSink, RecordStats, Recorder, RecorderHandle, RecorderOptions, Topic};
-pub use self::replay::{read_flight, replay, FlightLog, ReplaySummary, TickAssembler, TickRow};
+pub use self::replay::{
+    read_flight, read_flight_bytes, replay, FlightLog, ReplaySummary, TickAssembler, TickRow,
+};
 pub use self::report::{report, ReportSummary};
 pub use crate::daemon::Record;
 use crate::scene::{Goal, Point2, Scene};
