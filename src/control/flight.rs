@@ -700,7 +700,7 @@ impl Pilot {
     }
 
     /// Holds on stale mocap, resumes when it is fresh again, lands in place when it is
-    /// lost, and hands a blind landing back to mocap when the tracker returns.
+    /// lost.
     fn supervise_mocap(
         &mut self,
         now: f64,
@@ -739,11 +739,6 @@ impl Pilot {
                     EventCause::Failsafe(reason),
                     events,
                 );
-            }
-            Staleness::Fresh if self.phase == FlightPhase::LandingInPlace => {
-                // The tracker is back (and its frames passed the estimator's gate):
-                // land under mocap from where the vehicle is, not on dead reckoning.
-                self.begin_landing(now, EventCause::Recovered, events);
             }
             Staleness::Fresh if self.phase == FlightPhase::Holding => {
                 if let Some((phase, since)) = self.resume.take() {
