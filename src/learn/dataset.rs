@@ -250,10 +250,7 @@ pub(crate) fn read_manifest(dir: &Path) -> Result<Manifest, LearnError> {
 }
 
 pub(crate) fn read_sample(path: &Path, manifest: &Manifest) -> Result<Sample, LearnError> {
-    let bytes = std::fs::read(path).map_err(|source| LearnError::Io {
-        path: path.display().to_string(),
-        source,
-    })?;
+    let bytes = super::read_file(path)?;
     let bad = |reason: String| LearnError::BadDataset {
         path: path.display().to_string(),
         reason,

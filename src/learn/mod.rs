@@ -148,6 +148,14 @@ pub enum LearnError {
     Model(String),
 }
 
+/// Reads a whole file; a failure names the path.
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, LearnError> {
+    std::fs::read(path).map_err(|source| LearnError::Io {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
 /// Writes `bytes` to `path` through a temporary file and a rename, creating parent
 /// directories, so a reader never sees half a file.
 pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), LearnError> {

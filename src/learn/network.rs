@@ -388,11 +388,7 @@ impl NeuralModel {
     /// not a groundstation Neural-NF model (foreign safetensors or another format
     /// version), or corrupted (bad header, missing or misshapen tensors).
     pub fn load(path: &Path) -> Result<Self, LearnError> {
-        let bytes = std::fs::read(path).map_err(|source| LearnError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_bytes(&bytes, path)
+        Self::from_bytes(&super::read_file(path)?, path)
     }
 
     /// Parses a model file's bytes; `path` only names the file in errors.
@@ -402,32 +398,11 @@ impl NeuralModel {
             path: file.clone(),
             reason: reason.replace('\n', " "),
         };
-        let tensors =
-            safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupted(e.to_string()))?;
-        let (_, header) =
-            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| corrupted(e.to_string()))?;
         let foreign = |reason: String| LearnError::ForeignModel {
             path: file.clone(),
             reason,
         };
-        let json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(METADATA_KEY))
-            .ok_or_else(|| foreign(format!("no `{METADATA_KEY}` metadata in its header")))?;
-        let format: serde_json::Value =
-            serde_json::from_str(json).map_err(|e| corrupted(format!("metadata: {e}")))?;
-        match format.get("format").and_then(|f| f.as_str()) {
-            Some(MODEL_FORMAT) => {}
-            other => {
-                return Err(foreign(format!(
-                    "format {:?}, this build reads {MODEL_FORMAT:?}",
-                    other.unwrap_or("missing")
-                )))
-            }
-        }
-        let metadata: ModelMetadata =
-            serde_json::from_value(format).map_err(|e| corrupted(format!("metadata: {e}")))?;
+        let (tensors, metadata): (_, ModelMetadata) = open_model_file(bytes, path, MODEL_FORMAT)?;
         let inputs = metadata.features.len();
         if metadata.normalisation.mean.len() != inputs || metadata.normalisation.std.len() != inputs
         {
@@ -536,6 +511,49 @@ pub(crate) fn hash_weights(weights: &[NamedTensor]) -> String {
     }
     let digest = hasher.finalize();
     digest.iter().take(6).map(|b| format!("{b:02x}")).collect()
+}
+
+/// Opens a groundstation model file: the safetensors it holds and the JSON metadata under
+/// [`METADATA_KEY`], which must declare `format`. Errors name the file: a damaged header
+/// or metadata is [`LearnError::CorruptModel`], readable safetensors of another kind or
+/// format version [`LearnError::ForeignModel`].
+pub(crate) fn open_model_file<'a, M: serde::de::DeserializeOwned>(
+    bytes: &'a [u8],
+    path: &Path,
+    format: &str,
+) -> Result<(safetensors::SafeTensors<'a>, M), LearnError> {
+    let file = path.display().to_string();
+    let corrupted = |reason: String| LearnError::CorruptModel {
+        path: file.clone(),
+        reason: reason.replace('\n', " "),
+    };
+    let foreign = |reason: String| LearnError::ForeignModel {
+        path: file.clone(),
+        reason,
+    };
+    let tensors =
+        safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupted(e.to_string()))?;
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| corrupted(e.to_string()))?;
+    let json = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(METADATA_KEY))
+        .ok_or_else(|| foreign(format!("no `{METADATA_KEY}` metadata in its header")))?;
+    let value: serde_json::Value =
+        serde_json::from_str(json).map_err(|e| corrupted(format!("metadata: {e}")))?;
+    match value.get("format").and_then(|f| f.as_str()) {
+        Some(f) if f == format => {}
+        other => {
+            return Err(foreign(format!(
+                "format {:?}, this build reads {format:?}",
+                other.unwrap_or("missing")
+            )))
+        }
+    }
+    let metadata =
+        serde_json::from_value(value).map_err(|e| corrupted(format!("metadata: {e}")))?;
+    Ok((tensors, metadata))
 }
 
 #[cfg(test)]

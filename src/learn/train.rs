@@ -311,10 +311,7 @@ impl Adam {
     }
 
     fn restore(&mut self, path: &Path, step: usize) -> Result<(), LearnError> {
-        let bytes = std::fs::read(path).map_err(|source| LearnError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let bytes = super::read_file(path)?;
         let corrupt = |reason: String| LearnError::CorruptModel {
             path: path.display().to_string(),
             reason,

@@ -518,11 +518,7 @@ impl BaselineModel {
 
     /// Reads a model file written by [`BaselineModel::save`].
     pub fn load(path: &Path) -> Result<Self, LearnError> {
-        let bytes = std::fs::read(path).map_err(|source| LearnError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_bytes(&bytes, path)
+        Self::from_bytes(&super::read_file(path)?, path)
     }
 
     /// Parses a model file's bytes; `path` only names the file in errors.
@@ -532,32 +528,8 @@ impl BaselineModel {
             path: file.clone(),
             reason: reason.replace('\n', " "),
         };
-        let tensors =
-            safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupted(e.to_string()))?;
-        let (_, header) =
-            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| corrupted(e.to_string()))?;
-        let json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(METADATA_KEY))
-            .ok_or_else(|| LearnError::ForeignModel {
-                path: file.clone(),
-                reason: format!("no `{METADATA_KEY}` metadata in its header"),
-            })?;
-        let value: serde_json::Value =
-            serde_json::from_str(json).map_err(|e| corrupted(format!("metadata: {e}")))?;
-        let format = value.get("format").and_then(|f| f.as_str());
-        if format != Some(BASELINE_FORMAT) {
-            return Err(LearnError::ForeignModel {
-                path: file.clone(),
-                reason: format!(
-                    "format {:?}, this build reads {BASELINE_FORMAT:?}",
-                    format.unwrap_or("missing")
-                ),
-            });
-        }
-        let metadata: BaselineMetadata =
-            serde_json::from_value(value).map_err(|e| corrupted(format!("metadata: {e}")))?;
+        let (tensors, metadata): (_, BaselineMetadata) =
+            super::network::open_model_file(bytes, path, BASELINE_FORMAT)?;
         let mut map = std::collections::HashMap::new();
         for (name, view) in tensors.tensors() {
             if view.dtype() != safetensors::Dtype::F32 {
