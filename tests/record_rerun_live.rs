@@ -20,6 +20,21 @@ fn scene_path(name: &str) -> String {
         .to_string()
 }
 
+/// `fly --scene case1 --fast --rerun TARGET` in `dir`.
+fn fly_case1_with_rerun(target: &str, dir: &Path) -> std::process::Output {
+    groundstation(
+        &[
+            "fly",
+            "--scene",
+            &scene_path("case1"),
+            "--fast",
+            "--rerun",
+            target,
+        ],
+        dir,
+    )
+}
+
 #[cfg(feature = "rerun")]
 mod with_rerun {
     use super::*;
@@ -111,17 +126,7 @@ mod with_rerun {
     fn a_live_rrd_holds_the_whole_review_and_matches_the_replay_of_its_mcap() {
         let dir = tempfile::tempdir().expect("tempdir");
         let rrd = dir.path().join("live/out.rrd");
-        let out = groundstation(
-            &[
-                "fly",
-                "--scene",
-                &scene_path("case1"),
-                "--fast",
-                "--rerun",
-                rrd.to_str().expect("utf-8"),
-            ],
-            dir.path(),
-        );
+        let out = fly_case1_with_rerun(rrd.to_str().expect("utf-8"), dir.path());
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success(), "fly failed: {stderr}");
         let live_line = stderr
@@ -189,17 +194,7 @@ mod with_rerun {
             .expect("a free port")
             .port();
         let url = format!("rerun+http://127.0.0.1:{port}/proxy");
-        let out = groundstation(
-            &[
-                "fly",
-                "--scene",
-                &scene_path("case1"),
-                "--fast",
-                "--rerun",
-                &url,
-            ],
-            dir.path(),
-        );
+        let out = fly_case1_with_rerun(&url, dir.path());
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success(), "fly failed: {stderr}");
         let warnings: Vec<&str> = stderr
@@ -215,17 +210,7 @@ mod with_rerun {
     #[test]
     fn a_target_that_is_neither_a_url_nor_an_rrd_is_bad_input() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let out = groundstation(
-            &[
-                "fly",
-                "--scene",
-                &scene_path("case1"),
-                "--fast",
-                "--rerun",
-                "flight.mcap",
-            ],
-            dir.path(),
-        );
+        let out = fly_case1_with_rerun("flight.mcap", dir.path());
         let line = assert_bad_input(&out, "--rerun flight.mcap");
         assert!(line.contains(".rrd"), "{line}");
         assert!(!dir.path().join("logs").exists(), "nothing written");
@@ -236,17 +221,7 @@ mod with_rerun {
 #[test]
 fn without_the_rerun_feature_rerun_is_bad_input() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let out = groundstation(
-        &[
-            "fly",
-            "--scene",
-            &scene_path("case1"),
-            "--fast",
-            "--rerun",
-            "out.rrd",
-        ],
-        dir.path(),
-    );
+    let out = fly_case1_with_rerun("out.rrd", dir.path());
     let line = assert_bad_input(&out, "--rerun without the feature");
     assert!(line.contains("rerun"), "{line}");
     assert!(!dir.path().join("logs").exists(), "nothing written");
