@@ -45,7 +45,9 @@ pub struct JitterSummary {
 /// How a flight went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FlightSummary {
-    /// Reached the goal region, hovered there, landed, with no failsafe and no crash.
+    /// Reached the goal region, hovered there, landed, with no crash and no failsafe
+    /// other than holds it rode out (a hold on stale mocap that recovered to the phase it
+    /// interrupted; those are still listed in [`failsafes`](Self::failsafes)).
     pub reached_goal: bool,
     /// Horizontal distance to the goal centre when the hover at the goal ended (or at the
     /// end of the flight if it never got there), m.
@@ -79,6 +81,21 @@ pub struct FlightSummary {
     /// The emulated firmware's motor commands when the flight ended (SITL only).
     #[serde(default)]
     pub final_motor_pwm: Option<[u16; 4]>,
+}
+
+/// Whether every failsafe in `events` was a hold that later recovered: the flight was
+/// interrupted, not aborted.
+fn rode_out_every_failsafe(events: &[FlightEvent]) -> bool {
+    let mut holding = false;
+    for e in events {
+        match e.cause {
+            EventCause::Failsafe(_) if e.to == FlightPhase::Holding => holding = true,
+            EventCause::Failsafe(_) => return false,
+            EventCause::Recovered if e.from == FlightPhase::Holding => holding = false,
+            _ => {}
+        }
+    }
+    !holding
 }
 
 impl std::fmt::Display for FlightSummary {
@@ -281,7 +298,7 @@ impl SummaryBuilder {
         let crashed = self.crashed.unwrap_or(false);
         let reached_goal = hovered
             && landed
-            && failsafes.is_empty()
+            && rode_out_every_failsafe(&self.events)
             && !crashed
             && goal_error_m <= self.goal.radius_m;
         let duration_s = match self.takeoff_s {
@@ -334,4 +351,59 @@ pub(crate) fn percentiles(values: &mut [f64]) -> (f64, f64, f64) {
     values.sort_by(f64::total_cmp);
     let at = |q: f64| values[((values.len() - 1) as f64 * q).round() as usize];
     (at(0.5), at(0.99), values[values.len() - 1])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::FailsafeReason;
+    use FlightPhase::*;
+
+    fn event(from: FlightPhase, to: FlightPhase, cause: EventCause) -> FlightEvent {
+        FlightEvent {
+            t_s: 0.0,
+            from,
+            to,
+            cause,
+        }
+    }
+
+    fn stale() -> EventCause {
+        EventCause::Failsafe(FailsafeReason::MocapStale { age_s: 0.126 })
+    }
+
+    #[test]
+    fn a_hold_that_recovered_does_not_spoil_the_mission() {
+        let events = [
+            event(Following, HoveringAtGoal, EventCause::Sequence),
+            event(HoveringAtGoal, Holding, stale()),
+            event(Holding, HoveringAtGoal, EventCause::Recovered),
+            event(HoveringAtGoal, Landing, EventCause::Sequence),
+        ];
+        assert!(rode_out_every_failsafe(&events));
+    }
+
+    #[test]
+    fn a_hold_still_on_at_the_end_spoils_the_mission() {
+        let events = [
+            event(Following, Holding, stale()),
+            event(Holding, Holding, EventCause::Sequence),
+        ];
+        assert!(!rode_out_every_failsafe(&events));
+    }
+
+    #[test]
+    fn a_failsafe_landing_spoils_the_mission_even_after_a_recovered_hold() {
+        let events = [
+            event(Following, Holding, stale()),
+            event(Holding, Following, EventCause::Recovered),
+            event(
+                Following,
+                LandingInPlace,
+                EventCause::Failsafe(FailsafeReason::PoseNotFinite),
+            ),
+            event(LandingInPlace, Done, EventCause::Sequence),
+        ];
+        assert!(!rode_out_every_failsafe(&events));
+    }
 }
