@@ -124,10 +124,6 @@ struct Cell {
     gap: Option<&'static str>,
 }
 
-/// Dead-reckoned landings from cruise can clip an obstacle the vehicle was skirting.
-const GAP_BLIND_LANDING: Option<&str> =
-    Some("landing in place on dead reckoning from cruise next to an obstacle can clip it");
-
 fn none(_: &mut FlightPlan) {}
 
 #[allow(clippy::too_many_lines)] // one table of data, a cell per entry
@@ -147,7 +143,7 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::MocapStale, Kind::MocapLost],
             outcome: Outcome::LandsInPlace,
-            gap: GAP_BLIND_LANDING,
+            gap: None,
         },
         Cell {
             name: "mocap dropout permanent",
@@ -155,7 +151,7 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::MocapStale, Kind::MocapLost],
             outcome: Outcome::LandsInPlace,
-            gap: GAP_BLIND_LANDING,
+            gap: None,
         },
         Cell {
             name: "mocap frozen 1 s",
@@ -163,7 +159,7 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::MocapFrozen, Kind::MocapLost],
             outcome: Outcome::LandsInPlace,
-            gap: GAP_BLIND_LANDING,
+            gap: None,
         },
         Cell {
             name: "mocap jump 0.5 m",
@@ -192,7 +188,7 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::MocapStale, Kind::MocapLost],
             outcome: Outcome::LandsInPlace,
-            gap: GAP_BLIND_LANDING,
+            gap: None,
         },
         Cell {
             name: "mocap latency 30 ± 10 ms",

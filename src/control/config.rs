@@ -134,6 +134,14 @@ pub struct EstimatorConfig {
     /// (0.25, 0.25, 0.19): RotorPy's rotor drag (k_d 1.025e-6, k_z 7.553e-7 N/(m/s)/(rad/s),
     /// 4 rotors at the 1788 rad/s hover speed) over 0.029 kg.
     pub drag_per_s: [f64; 3],
+    /// Time constant with which the firmware's angle loop brings the thrust axis to a
+    /// commanded roll and pitch, used when dead-reckoning on angle setpoints, s. Default
+    /// 0.08, identified in the SITL (whose angle and rate PIDs carry the firmware's
+    /// gains): it gives the smallest median dead-reckoning error over the permanent
+    /// mocap-dropout flights of the fault matrix, 0.052 m in case1 and 0.042 m in case2
+    /// against 0.080 m and 0.071 m with no lag (`tests/flight_dead_reckoning.rs`). The angle
+    /// PID's gain alone (`PID_ROLL_KP` = 6 /s) would suggest 1/6 s.
+    pub attitude_lag_s: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -143,6 +151,7 @@ impl Default for EstimatorConfig {
             accel_noise_m_s2: 0.5,
             assumed_latency_s: 0.0,
             drag_per_s: [0.25, 0.25, 0.19],
+            attitude_lag_s: 0.08,
         }
     }
 }
@@ -294,6 +303,7 @@ impl ControlConfig {
             ("reference.vertical_speed_m_s", r.vertical_speed_m_s),
             ("estimator.position_noise_m", e.position_noise_m),
             ("estimator.accel_noise_m_s2", e.accel_noise_m_s2),
+            ("estimator.attitude_lag_s", e.attitude_lag_s),
             ("failsafe.mocap_hold_after_s", f.mocap_hold_after_s),
             ("failsafe.mocap_land_after_s", f.mocap_land_after_s),
             ("failsafe.max_physical_speed_m_s", f.max_physical_speed_m_s),

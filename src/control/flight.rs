@@ -404,6 +404,9 @@ pub struct Pilot {
     /// A task failed: the field and the room are no longer queried (the failure may be
     /// theirs); the vehicle lands on the estimate alone.
     degraded: bool,
+    /// While dead-reckoning: the thrust axis the firmware has reached so far, following
+    /// the commanded one with [`EstimatorConfig::attitude_lag_s`](super::EstimatorConfig).
+    dead_reckoned_axis: Option<nalgebra::Vector3<f64>>,
 }
 
 impl Pilot {
@@ -443,6 +446,7 @@ impl Pilot {
             last_pose: None,
             pose_repeats: 0,
             degraded: false,
+            dead_reckoned_axis: None,
         })
     }
 
@@ -1064,14 +1068,22 @@ impl Pilot {
         let c = self.controller.config();
         let g = c.gravity_m_s2;
         if dead_reckoning {
-            // The firmware levels to the commanded angles with its own IMU; the thrust
-            // axis follows a_cmd, so the whole of |a_cmd| is produced.
+            // The firmware turns to the commanded angles with its own IMU: the thrust axis
+            // follows a_cmd's direction through the angle loop's lag, from the attitude the
+            // vehicle had when mocap went silent; the magnitude is produced at once.
             let a = nalgebra::Vector3::from(out.accel_cmd_m_s2);
             let thrust_n = (c.mass_kg * a.norm()).clamp(c.min_thrust_n, c.max_thrust_n);
+            let commanded_axis = a.normalize();
+            let blend = 1.0 - (-dt / self.config.estimator.attitude_lag_s).exp();
+            let axis = self
+                .dead_reckoned_axis
+                .unwrap_or_else(|| e.world_from_body() * nalgebra::Vector3::z());
+            let axis = (axis + (commanded_axis - axis) * blend).normalize();
+            self.dead_reckoned_axis = Some(axis);
             // The integrator makes up for a real deficit (mass, thrust map): it is not
             // acceleration the vehicle gets.
             let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
-            let accel = a * (thrust_n / (c.mass_kg * a.norm())) - deficit - self.drag(e);
+            let accel = axis * (thrust_n / c.mass_kg) - deficit - self.drag(e);
             self.estimator
                 .set_input(e.t_s, [accel.x, accel.y, accel.z], [0.0; 3]);
             let [roll, pitch, _] = out.attitude_rpy_rad;
@@ -1084,6 +1096,7 @@ impl Pilot {
             };
             (setpoint, Some(ControlOutput { thrust_n, ..out }))
         } else {
+            self.dead_reckoned_axis = None;
             let b3 = e.world_from_body() * nalgebra::Vector3::z();
             let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
             let accel = b3 * (out.thrust_n / c.mass_kg) - deficit - self.drag(e);
