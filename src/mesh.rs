@@ -8,7 +8,9 @@
 mod generate;
 mod quality;
 
-pub use generate::{generate, MeshOptions, DEFAULT_MAX_EDGE_M, DEFAULT_MIN_ANGLE_DEG};
+pub use generate::{
+    generate, generate_with_space, MeshOptions, DEFAULT_MAX_EDGE_M, DEFAULT_MIN_ANGLE_DEG,
+};
 pub use quality::{MeshQuality, COT_TOLERANCE};
 
 use thiserror::Error;

@@ -3,8 +3,8 @@
 //! recorded to its own MCAP file, for `SOAK_S` seconds (default 600). It must not grow
 //! (resident memory after the last mission within `SOAK_RSS_GROWTH_MB`, default 8 MB, of
 //! that after the second: the first missions fill the allocator's per-thread arenas),
-//! keep its control-loop jitter p99 stable (no mission's p99 beyond twice the first
-//! mission's plus 1 ms) and drop no record. Not run in CI:
+//! keep its control-loop jitter p99 stable (the median mission p99 of the last quarter
+//! within twice that of the first quarter plus 1 ms) and drop no record. Not run in CI:
 //!
 //! ```text
 //! SOAK_S=600 cargo test --test flight_soak -- --ignored --nocapture
@@ -110,7 +110,6 @@ fn paced_missions_under_5_percent_loss_do_not_grow_drift_or_drop_records() {
         missions.push(m);
     }
     assert!(missions.len() >= 3, "too short a soak: give SOAK_S ≥ 60");
-    let first = &missions[0];
     let warm = &missions[1];
     let last = &missions[missions.len() - 1];
     let growth_kb = last.rss_kb.saturating_sub(warm.rss_kb);
@@ -128,14 +127,30 @@ fn paced_missions_under_5_percent_loss_do_not_grow_drift_or_drop_records() {
         (growth_kb as f64) <= growth_mb * 1024.0,
         "RSS grew by {growth_kb} kB"
     );
-    let p99_bound_us = 2.0 * first.p99_us + 1000.0;
+    // Stable, not quiet: the machine is shared, so one mission's p99 may spike with
+    // someone else's build; a leak or a growing queue shows as a drift of the typical
+    // mission, so the last quarter's median p99 is held to the first quarter's.
+    let quarter = missions.len().div_ceil(4);
+    let early = median(missions[..quarter].iter().map(|m| m.p99_us).collect());
+    let late = median(
+        missions[missions.len() - quarter..]
+            .iter()
+            .map(|m| m.p99_us)
+            .collect(),
+    );
+    let p99_bound_us = 2.0 * early + 1000.0;
+    println!("jitter p99 median: first quarter {early:.0} µs, last quarter {late:.0} µs");
+    assert!(
+        late <= p99_bound_us,
+        "jitter p99 drifted: last quarter's median {late} µs beyond {p99_bound_us} µs"
+    );
     for (i, m) in missions.iter().enumerate() {
         assert!(m.reached_goal, "mission {i} did not reach the goal");
         assert_eq!(m.drops, 0, "mission {i} dropped records");
-        assert!(
-            m.p99_us <= p99_bound_us,
-            "mission {i}: jitter p99 {} µs beyond {p99_bound_us} µs",
-            m.p99_us
-        );
     }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }

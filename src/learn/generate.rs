@@ -441,13 +441,16 @@ fn geometry_samples(
             reason: format!("geometry {g} has an empty configuration space"),
         })?;
     let part = geo::MultiPolygon(vec![part]);
-    let mesh = crate::mesh::generate(
+    // The targets are computed in the space the mesh covers (narrow passages may have
+    // been closed to mesh it).
+    let (mesh, part) = crate::mesh::generate_with_space(
         &part,
         &MeshOptions {
             max_edge_m: opts.max_edge_m,
             ..MeshOptions::default()
         },
     )?;
+    let part = part.into_owned();
     let features = GeometryFeatures::compute(&mesh, &opts.features)
         .map_err(|e| LearnError::Features(e.to_string()))?;
     let goals = draw_goals(&scene, &part, opts.goals_per_geometry, &mut rng);
@@ -847,5 +850,24 @@ mod tests {
         assert_ne!(dataset_id(&a), dataset_id(&b));
         assert_eq!(dataset_id(&a), dataset_id(&c));
         assert!(dataset_id(&a).starts_with("flight-train-"));
+    }
+
+    #[test]
+    fn a_square_whose_inflated_corner_grazes_the_wall_meshes() {
+        // square-test geometry 7 (seed 2): the rounded corner of an inflated square meets
+        // the arena wall in a 0.6 mm stub that refinement could not resolve.
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        rng.set_stream(7);
+        let (scene, _) = draw_scene(Family::Square, Split::Test, &[], &mut rng, 7).expect("draws");
+        let space = scene.config_space();
+        let mesh = crate::mesh::generate(
+            &space,
+            &MeshOptions {
+                max_edge_m: 0.1,
+                ..MeshOptions::default()
+            },
+        )
+        .expect("meshes");
+        assert!(mesh.nodes.len() > 100, "{} nodes", mesh.nodes.len());
     }
 }

@@ -2,9 +2,10 @@
 //! spade (Ruppert/Chew) to an angle bound and an edge length, with every cotangent
 //! weight nonnegative.
 
+use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 
-use geo::{Area, LineString, MultiPolygon};
+use geo::{Area, LineString, MultiPolygon, Polygon};
 use spade::handles::{FixedFaceHandle, InnerTag};
 use spade::{
     AngleLimit, ConstrainedDelaunayTriangulation, Point2, RefinementParameters, Triangulation,
@@ -47,7 +48,21 @@ type Cdt = ConstrainedDelaunayTriangulation<Point2<f64>>;
 /// are about `opts.max_edge_m` long, angles at least about `opts.min_angle_deg`
 /// (except at acute input corners), every interior edge locally Delaunay and every
 /// boundary edge's opposite angle at most 90°: all cotangent weights are >= 0.
+///
+/// When refinement cannot finish on `space` (almost always a passage far narrower than
+/// an edge, where an inflated obstacle grazes a wall), passages narrower than 4 % of the
+/// edge are closed and `space` meshed again: [`generate_with_space`] says which space
+/// the mesh covers.
 pub fn generate(space: &MultiPolygon<f64>, opts: &MeshOptions) -> Result<Mesh, MeshError> {
+    generate_with_space(space, opts).map(|(mesh, _)| mesh)
+}
+
+/// [`generate`], with the space the mesh covers: `space` itself, or `space` with its
+/// narrow passages closed.
+pub fn generate_with_space<'a>(
+    space: &'a MultiPolygon<f64>,
+    opts: &MeshOptions,
+) -> Result<(Mesh, Cow<'a, MultiPolygon<f64>>), MeshError> {
     if !(opts.max_edge_m.is_finite() && opts.max_edge_m > 0.0) {
         return Err(MeshError::Triangulation(format!(
             "max_edge_m must be positive and finite, got {}",
@@ -60,11 +75,71 @@ pub fn generate(space: &MultiPolygon<f64>, opts: &MeshOptions) -> Result<Mesh, M
             opts.min_angle_deg
         )));
     }
+    let min_edge = SHORTEST_EDGE_FRACTION * opts.max_edge_m;
+    let space = without_stubs(space, min_edge);
+    let budget = match refine(&space, opts) {
+        Ok(mesh) => return Ok((mesh, space)),
+        Err(Refinement::Failed(e)) => return Err(e),
+        Err(Refinement::OutOfBudget(budget)) => budget,
+    };
+    let opened = without_narrow_passages(&space, NARROW_FRACTION * opts.max_edge_m);
+    let opened = without_stubs(&opened, min_edge).into_owned();
+    match refine(&opened, opts) {
+        Ok(mesh) => Ok((mesh, Cow::Owned(opened))),
+        Err(Refinement::Failed(e)) => Err(e),
+        Err(Refinement::OutOfBudget(_)) => Err(MeshError::Triangulation(format!(
+            "refinement ran out of its {budget} extra vertices, also with passages narrower \
+             than {:.4} m closed",
+            2.0 * NARROW_FRACTION * opts.max_edge_m
+        ))),
+    }
+}
+
+/// Passages of free space narrower than twice this fraction of the target edge are
+/// closed when refinement cannot finish without: a robot centre with under 2 % of an
+/// edge of clearance on either side could not use them anyway.
+const NARROW_FRACTION: f64 = 0.02;
+
+/// Why one refinement attempt stopped.
+enum Refinement {
+    /// Spade needed more vertices than the budget (this many).
+    OutOfBudget(usize),
+    /// Anything else.
+    Failed(MeshError),
+}
+
+impl From<MeshError> for Refinement {
+    fn from(e: MeshError) -> Self {
+        Self::Failed(e)
+    }
+}
+
+/// `space` opened by `delta` (shrunk, then grown back, with mitred corners): passages
+/// and slivers narrower than `2 delta` vanish, everything else keeps its shape. Of each
+/// polygon only the largest piece is kept: the others hung on it by a closed passage, so
+/// nothing could reach them any more.
+fn without_narrow_passages(space: &MultiPolygon<f64>, delta: f64) -> MultiPolygon<f64> {
+    use geo::algorithm::buffer::{BufferStyle, LineJoin};
+    use geo::Buffer;
+    // Mitre up to the sharpest corner i_overlay allows (1.8°), so corners come back sharp.
+    let style =
+        |d: f64| BufferStyle::new(d).line_join(LineJoin::Miter(0.01 * std::f64::consts::PI));
+    let pieces = space.0.iter().filter_map(|polygon| {
+        polygon
+            .buffer_with_style(style(-delta))
+            .buffer_with_style(style(delta))
+            .0
+            .into_iter()
+            .max_by(|a, b| a.unsigned_area().total_cmp(&b.unsigned_area()))
+    });
+    MultiPolygon::new(pieces.collect())
+}
+
+/// One constrained triangulation and refinement of `space`.
+fn refine(space: &MultiPolygon<f64>, opts: &MeshOptions) -> Result<Mesh, Refinement> {
     let (mut vertices, mut constraints) = boundary_loops(space, opts.max_edge_m);
     if constraints.is_empty() {
-        return Err(MeshError::Triangulation(
-            "the space to mesh is empty".into(),
-        ));
+        return Err(MeshError::Triangulation("the space to mesh is empty".into()).into());
     }
     let max_area = 0.25 * 3f64.sqrt() * opts.max_edge_m * opts.max_edge_m;
     // Room for the interior nodes (about two triangles of max_area per node, and
@@ -80,7 +155,8 @@ pub fn generate(space: &MultiPolygon<f64>, opts: &MeshOptions) -> Result<Mesh, M
             return Err(MeshError::Triangulation(format!(
                 "boundary segments cross near {:?} - {:?}",
                 vertices[a], vertices[b]
-            )));
+            ))
+            .into());
         }
         let result = cdt.refine(
             RefinementParameters::new()
@@ -90,22 +166,20 @@ pub fn generate(space: &MultiPolygon<f64>, opts: &MeshOptions) -> Result<Mesh, M
                 .exclude_outer_faces(true),
         );
         if !result.refinement_complete {
-            return Err(MeshError::Triangulation(format!(
-                "refinement ran out of its {budget} extra vertices"
-            )));
+            return Err(Refinement::OutOfBudget(budget));
         }
         let excluded: HashSet<FixedFaceHandle<InnerTag>> =
             result.excluded_faces.into_iter().collect();
         let encroached = encroached_constraints(&cdt, &excluded);
         if encroached.is_empty() {
             let (nodes, triangles) = inner_triangles(&cdt, &excluded);
-            return Mesh::from_triangles(nodes, triangles);
+            return Ok(Mesh::from_triangles(nodes, triangles)?);
         }
         (vertices, constraints) = split_constraints(&cdt, &encroached);
     }
-    Err(MeshError::Triangulation(format!(
+    Err(Refinement::Failed(MeshError::Triangulation(format!(
         "boundary edges still encroached after {MAX_ENCROACHMENT_ROUNDS} rounds of splitting"
-    )))
+    ))))
 }
 
 /// Every ring of `space`, resampled so no segment exceeds `max_edge`, as deduplicated
@@ -141,6 +215,61 @@ fn boundary_loops(space: &MultiPolygon<f64>, max_edge: f64) -> (Vec<Point2<f64>>
         }
     }
     (vertices, constraints)
+}
+
+/// Edges shorter than this fraction of the target edge are merged away before meshing:
+/// where an inflated obstacle's arc meets a wall or another arc, polygon offsetting leaves
+/// stubs a fraction of a millimetre long, and refining down to them would take more
+/// vertices than the budget (or forever). Moves the boundary by at most 2 mm at 0.1 m.
+const SHORTEST_EDGE_FRACTION: f64 = 0.02;
+
+/// `space` with every ring edge shorter than `min_len` merged into its neighbour
+/// ([`ring_without_stubs`]); borrowed when there was none.
+fn without_stubs(space: &MultiPolygon<f64>, min_len: f64) -> Cow<'_, MultiPolygon<f64>> {
+    let ring = |r: &LineString<f64>| {
+        let mut kept: LineString<f64> = ring_without_stubs(r, min_len)
+            .into_iter()
+            .map(|[x, y]| (x, y))
+            .collect();
+        kept.close();
+        kept
+    };
+    let cleaned = MultiPolygon::new(
+        space
+            .0
+            .iter()
+            .map(|p| Polygon::new(ring(p.exterior()), p.interiors().iter().map(ring).collect()))
+            .collect(),
+    );
+    if cleaned == *space {
+        Cow::Borrowed(space)
+    } else {
+        Cow::Owned(cleaned)
+    }
+}
+
+/// The ring's vertices (open), with every edge shorter than `min_len` merged into its
+/// neighbour; the ring unchanged if that would leave fewer than three.
+fn ring_without_stubs(ring: &LineString<f64>, min_len: f64) -> Vec<[f64; 2]> {
+    let mut points: Vec<[f64; 2]> = ring.0.iter().map(|c| [c.x, c.y]).collect();
+    if points.len() > 1 && points.first() == points.last() {
+        points.pop();
+    }
+    let far = |a: [f64; 2], b: [f64; 2]| (b[0] - a[0]).hypot(b[1] - a[1]) >= min_len;
+    let mut kept: Vec<[f64; 2]> = Vec::with_capacity(points.len());
+    for &p in &points {
+        if kept.last().is_none_or(|&q| far(q, p)) {
+            kept.push(p);
+        }
+    }
+    while kept.len() > 3 && !far(kept[kept.len() - 1], kept[0]) {
+        kept.pop();
+    }
+    if kept.len() < 3 {
+        points
+    } else {
+        kept
+    }
 }
 
 /// The open ring's points with each segment split evenly into pieces <= max_edge.
@@ -235,4 +364,59 @@ fn inner_triangles(
         triangles.push(tri);
     }
     (nodes, triangles)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ring(points: &[[f64; 2]]) -> LineString<f64> {
+        let mut ring: LineString<f64> = points.iter().map(|&[x, y]| (x, y)).collect();
+        ring.close();
+        ring
+    }
+
+    #[test]
+    fn stubs_shorter_than_the_limit_are_merged_and_corners_kept() {
+        let square_with_stub = ring(&[
+            [0.0, 0.0],
+            [1.0, 0.0],
+            [1.0005, 0.0004],
+            [1.0, 1.0],
+            [0.0, 1.0],
+            [0.0, 0.0005],
+        ]);
+        let kept = ring_without_stubs(&square_with_stub, 0.002);
+        assert_eq!(kept, vec![[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]);
+    }
+
+    #[test]
+    fn a_ring_too_small_to_merge_is_left_alone() {
+        let tiny = ring(&[[0.0, 0.0], [0.001, 0.0], [0.0, 0.001]]);
+        assert_eq!(ring_without_stubs(&tiny, 0.01).len(), 3);
+    }
+
+    #[test]
+    fn a_passage_far_narrower_than_an_edge_is_closed_rather_than_refined_forever() {
+        use geo::BooleanOps;
+        // A 1.6 m long block 0.05 mm above the floor of a 2 m × 1 m room, meshed at 0.1 m.
+        let room = Polygon::new(
+            ring(&[[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [0.0, 1.0]]),
+            vec![],
+        );
+        let block = Polygon::new(
+            ring(&[[0.2, 0.00005], [1.8, 0.00005], [1.8, 0.5], [0.2, 0.5]]),
+            vec![],
+        );
+        let space = MultiPolygon::new(vec![room]).difference(&MultiPolygon::new(vec![block]));
+        let opts = MeshOptions {
+            max_edge_m: 0.1,
+            ..MeshOptions::default()
+        };
+        let (mesh, meshed) = generate_with_space(&space, &opts).expect("meshes");
+        assert!(matches!(meshed, Cow::Owned(_)), "the passage was closed");
+        assert!(mesh.nodes.len() < 2000, "{} nodes", mesh.nodes.len());
+        let lost = space.unsigned_area() - meshed.unsigned_area();
+        assert!(lost > 0.0 && lost < 1e-3, "area lost {lost} m²");
+    }
 }
