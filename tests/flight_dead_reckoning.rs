@@ -5,23 +5,23 @@
 //! within a few centimetres of the truth through the whole blind landing. Flown lock-step in
 //! both rooms from the fault matrix's 20 starts each, mocap cut for good at 7 s (cruise).
 
-use groundstation::control::{Mission, ReferenceMode, TickOutput};
+mod shipped_rooms;
+
+use groundstation::control::TickOutput;
 use groundstation::daemon::{run_lockstep, FlightPlan, LockstepHooks};
-use groundstation::field::Field;
-use groundstation::plan::{plan, PlanOptions};
-use groundstation::scene::{ClearanceMap, Point2, Scene};
+use groundstation::scene::ClearanceMap;
 use groundstation::sim::{Sitl, TimeWindow};
 use rayon::prelude::*;
+use shipped_rooms::{shipped_room, trajectory_mission, ShippedRoom};
 
 /// Mocap goes silent here, s: following starts ≈ 6 s after power-up.
 const CUT_AT_S: f64 = 7.0;
 /// Truth heights below which the vehicle is on the floor, m.
 const FLOOR_M: f64 = 0.05;
 
+/// A room with the fault matrix's seed for its flights.
 struct Room {
-    scene: Scene,
-    field: Field,
-    starts: Vec<Point2>,
+    shipped: ShippedRoom,
     seed: u64,
 }
 
@@ -29,24 +29,9 @@ struct Room {
 fn rooms() -> Vec<Room> {
     [("case1", 21, 31), ("case2", 22, 32)]
         .into_iter()
-        .map(|(name, start_seed, seed)| {
-            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-                .join("scenes")
-                .join(format!("{name}.toml"));
-            let scene = Scene::load(&path).expect("shipped scene");
-            let field = plan(&scene, &PlanOptions::default()).expect("plans");
-            let starts = scene
-                .random_starts(200, start_seed, 1.2)
-                .into_iter()
-                .filter(|&p| field.distance_to_boundary_m(p) >= 0.05)
-                .take(20)
-                .collect();
-            Room {
-                scene,
-                field,
-                starts,
-                seed,
-            }
+        .map(|(name, start_seed, seed)| Room {
+            shipped: shipped_room(name, start_seed, 20),
+            seed,
         })
         .collect()
 }
@@ -54,15 +39,8 @@ fn rooms() -> Vec<Room> {
 /// One blind flight: the largest horizontal gap between prediction and truth while
 /// dead-reckoning in the air, and the smallest true clearance, m.
 fn blind_flight(room: &Room, s: usize, attitude_lag_s: f64) -> (f64, f64) {
-    let scene = &room.scene;
-    let mission = Mission {
-        goal: scene.goal,
-        height_m: scene.flight.height_m,
-        max_speed_m_s: scene.flight.max_speed_m_s,
-        robot_radius_m: scene.flight.robot_radius_m,
-        mode: ReferenceMode::Trajectory,
-    };
-    let mut plan = FlightPlan::new(mission, room.starts[s]);
+    let scene = &room.shipped.scene;
+    let mut plan = FlightPlan::new(trajectory_mission(scene), room.shipped.starts[s]);
     plan.sim.seed = room.seed * 10_000 + s as u64;
     plan.max_duration_s = 90.0;
     plan.control.estimator.attitude_lag_s = attitude_lag_s;
@@ -82,14 +60,14 @@ fn blind_flight(room: &Room, s: usize, attitude_lag_s: f64) -> (f64, f64) {
         on_tick: Some(&mut on_tick),
         ..Default::default()
     };
-    run_lockstep(&plan, &room.field, scene, hooks).expect("flight runs");
+    run_lockstep(&plan, &room.shipped.field, scene, hooks).expect("flight runs");
     (error_m, clearance_m)
 }
 
 /// Median of the per-flight largest prediction errors, and the smallest clearance, over
 /// every start of `room`.
 fn sweep(room: &Room, attitude_lag_s: f64) -> (f64, f64) {
-    let flights: Vec<(f64, f64)> = (0..room.starts.len())
+    let flights: Vec<(f64, f64)> = (0..room.shipped.starts.len())
         .into_par_iter()
         .map(|s| blind_flight(room, s, attitude_lag_s))
         .collect();
@@ -108,22 +86,22 @@ fn modelling_the_angle_loop_lag_keeps_blind_landings_on_their_prediction_and_off
         println!(
             "{}: median worst prediction error {lagged:.3} m with the {default_lag} s lag, \
              {instant:.3} m without; min clearance {clearance:.3} m",
-            room.scene.name
+            room.shipped.scene.name
         );
         assert!(
             lagged < 0.07,
             "{}: median prediction error {lagged}",
-            room.scene.name
+            room.shipped.scene.name
         );
         assert!(
             lagged < 0.8 * instant,
             "{}: the lag model does not help: {lagged} vs {instant}",
-            room.scene.name
+            room.shipped.scene.name
         );
         assert!(
-            clearance >= room.scene.flight.robot_radius_m,
+            clearance >= room.shipped.scene.flight.robot_radius_m,
             "{}: a blind landing came within {clearance} m of an obstacle",
-            room.scene.name
+            room.shipped.scene.name
         );
     }
 }

@@ -7,17 +7,16 @@
 //! at once. A fault that leaves the vehicle flying without a failsafe, or a failsafe that
 //! lands it somewhere it should not, fails the cell. `--nocapture` prints the matrix.
 
+mod shipped_rooms;
+
 use std::sync::OnceLock;
 
-use groundstation::control::{
-    EventCause, FailsafeReason, FlightEvent, FlightPhase, Mission, ReferenceMode, TickOutput,
-};
+use groundstation::control::{EventCause, FailsafeReason, FlightEvent, FlightPhase, TickOutput};
 use groundstation::daemon::{run_lockstep, FlightPlan, FlightSummary, Interrupts, LockstepHooks};
-use groundstation::field::Field;
-use groundstation::plan::{plan, PlanOptions};
-use groundstation::scene::{ClearanceMap, Point2, Scene};
+use groundstation::scene::{ClearanceMap, Point2};
 use groundstation::sim::{Gust, PoseOffset, Sitl, TimeWindow};
 use rayon::prelude::*;
+use shipped_rooms::{shipped_room, trajectory_mission, ShippedRoom};
 
 /// Starts per cell.
 const STARTS: usize = 20;
@@ -32,30 +31,10 @@ const IN_PLACE_M: f64 = 0.35;
 const STOP_WITHIN_S: f64 = 0.03;
 
 /// A room planned once and shared by its cells.
-struct Room {
-    scene: Scene,
-    field: Field,
-    starts: Vec<Point2>,
-}
+type Room = ShippedRoom;
 
 fn room(name: &str, seed: u64) -> Room {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("scenes")
-        .join(format!("{name}.toml"));
-    let scene = Scene::load(&path).expect("shipped scene");
-    let field = plan(&scene, &PlanOptions::default()).expect("plans");
-    let starts: Vec<Point2> = scene
-        .random_starts(10 * STARTS, seed, 1.2)
-        .into_iter()
-        .filter(|&p| field.distance_to_boundary_m(p) >= 0.05)
-        .take(STARTS)
-        .collect();
-    assert_eq!(starts.len(), STARTS, "{name}: not enough starts");
-    Room {
-        scene,
-        field,
-        starts,
-    }
+    shipped_room(name, seed, STARTS)
 }
 
 fn case1() -> &'static Room {
@@ -325,14 +304,7 @@ struct Run {
 
 fn fly(room: &Room, cell: &Cell, start: Point2, seed: u64) -> Run {
     let scene = &room.scene;
-    let mission = Mission {
-        goal: scene.goal,
-        height_m: scene.flight.height_m,
-        max_speed_m_s: scene.flight.max_speed_m_s,
-        robot_radius_m: scene.flight.robot_radius_m,
-        mode: ReferenceMode::Trajectory,
-    };
-    let mut plan = FlightPlan::new(mission, start);
+    let mut plan = FlightPlan::new(trajectory_mission(scene), start);
     plan.sim.seed = seed;
     plan.max_duration_s = 90.0;
     (cell.fault)(&mut plan);
