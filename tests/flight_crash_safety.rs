@@ -14,7 +14,7 @@ use std::time::Duration;
 use flight_support::{faulty_plan, Room};
 use groundstation::control::{EventCause, FailsafeReason, FlightPhase, ReferenceMode};
 use groundstation::daemon::{
-    fly, Endpoints, FlightSummary, Interrupts, PacedHooks, PoseTamper, Record,
+    fly, Endpoints, FlightSummary, Interrupts, LinkTamper, PacedHooks, PoseTamper, Record,
 };
 use groundstation::field::{FieldQuery, NavigationField};
 use groundstation::link::LinkUri;
@@ -59,6 +59,7 @@ struct Flown {
 fn fly_paced(
     field: Arc<dyn NavigationField>,
     tamper: Option<PoseTamper>,
+    tamper_link: Option<LinkTamper>,
     presses_at_s: &[f64],
 ) -> Flown {
     let room = Room::empty();
@@ -78,6 +79,7 @@ fn fly_paced(
         hooks: PacedHooks {
             interrupts: interrupts.clone(),
             tamper_mocap: tamper,
+            tamper_link,
         },
     };
     let presses: Vec<f64> = presses_at_s.to_vec();
@@ -168,7 +170,7 @@ fn a_panic_in_the_control_step_lands_the_drone_and_is_recorded() {
         calls: AtomicU64::new(0),
         after: QUERIES_BEFORE_PANIC,
     });
-    let f = fly_paced(field, None, &[]);
+    let f = fly_paced(field, None, None, &[]);
     landed_after_panic(&f, "control", "injected field panic");
 }
 
@@ -177,14 +179,26 @@ fn a_panic_in_the_mocap_task_lands_the_drone_and_is_recorded() {
     let tamper: PoseTamper = Arc::new(|t_s, _poses| {
         assert!(t_s < FAULT_AT_S, "injected mocap panic");
     });
-    let f = fly_paced(Arc::new(Room::empty()), Some(tamper), &[]);
+    let f = fly_paced(Arc::new(Room::empty()), Some(tamper), None, &[]);
     landed_after_panic(&f, "mocap", "injected mocap panic");
+}
+
+#[test]
+fn a_panic_in_the_link_task_lands_the_drone_over_the_same_link_and_is_recorded() {
+    // The panic strikes while the task holds the link: the control loop takes the
+    // (poisoned) link over and sends the landing itself.
+    let tamper: LinkTamper = Arc::new(|t_s| {
+        assert!(t_s < FAULT_AT_S, "injected link panic");
+    });
+    let f = fly_paced(Arc::new(Room::empty()), None, Some(tamper), &[]);
+    landed_after_panic(&f, "link", "injected link panic");
 }
 
 #[test]
 fn a_second_ctrl_c_stops_the_motors_at_once_in_the_paced_daemon() {
     let f = fly_paced(
         Arc::new(Room::empty()),
+        None,
         None,
         &[FAULT_AT_S, FAULT_AT_S + 0.5],
     );

@@ -23,7 +23,7 @@ use std::sync::Arc;
 use thiserror::Error;
 
 pub use lockstep::{fly_sitl_fast, run_lockstep, LockstepHooks};
-pub use paced::{fly, Endpoints, PacedHooks, PoseTamper};
+pub use paced::{fly, Endpoints, LinkTamper, PacedHooks, PoseTamper};
 pub use record::{Record, TruthSample};
 pub use summary::{FlightSummary, JitterSummary, MocapSummary};
 

@@ -68,6 +68,10 @@ pub struct Endpoints {
 /// Changes the poses the mocap task hands on, given the flight clock (fault injection).
 pub type PoseTamper = Arc<dyn Fn(f64, &mut Vec<MocapPose>) + Send + Sync>;
 
+/// Runs in the link task with the flight time before each packet goes out, holding the
+/// link (a test's way to make the link task panic mid-flight).
+pub type LinkTamper = Arc<dyn Fn(f64) + Send + Sync>;
+
 /// Operator input and fault injection of a paced flight.
 #[derive(Clone, Default)]
 pub struct PacedHooks {
@@ -76,6 +80,9 @@ pub struct PacedHooks {
     /// Runs in the mocap task on every batch of poses (a panic here is a mocap-task
     /// panic).
     pub tamper_mocap: Option<PoseTamper>,
+    /// Runs in the link task before each packet is sent (a panic here is a link-task
+    /// panic).
+    pub tamper_link: Option<LinkTamper>,
 }
 
 impl std::fmt::Debug for PacedHooks {
@@ -83,6 +90,7 @@ impl std::fmt::Debug for PacedHooks {
         f.debug_struct("PacedHooks")
             .field("interrupts", &self.interrupts)
             .field("tamper_mocap", &self.tamper_mocap.is_some())
+            .field("tamper_link", &self.tamper_link.is_some())
             .finish()
     }
 }
@@ -233,6 +241,7 @@ fn spawn_link(
     clock: Clock,
     mut packets: mpsc::UnboundedReceiver<Vec<u8>>,
     stats: watch::Sender<LinkStats>,
+    tamper: Option<LinkTamper>,
 ) -> JoinHandle<Result<(), LinkError>> {
     tokio::spawn(async move {
         let mut poll = tokio::time::interval(Duration::from_secs_f64(LINK_POLL_PERIOD_S));
@@ -240,7 +249,14 @@ fn spawn_link(
         loop {
             tokio::select! {
                 packet = packets.recv() => match packet {
-                    Some(bytes) => lock(&link).send(clock.now_s(), &bytes)?,
+                    Some(bytes) => {
+                        let now = clock.now_s();
+                        let mut link = lock(&link);
+                        if let Some(tamper) = &tamper {
+                            tamper(now);
+                        }
+                        link.send(now, &bytes)?;
+                    }
                     None => return Ok(()),
                 },
                 _ = poll.tick() => {
@@ -526,7 +542,13 @@ pub async fn fly(
     let forwards_ext_pose = lock(&link).forwards_ext_pose();
     let (link_tx, link_rx) = mpsc::unbounded_channel::<Vec<u8>>();
     let (stats_tx, stats_rx) = watch::channel(LinkStats::default());
-    let link_task = spawn_link(link.clone(), clock, link_rx, stats_tx);
+    let link_task = spawn_link(
+        link.clone(),
+        clock,
+        link_rx,
+        stats_tx,
+        endpoints.hooks.tamper_link.clone(),
+    );
     tasks.push(&link_task);
     let mut link = LinkPath {
         link,
