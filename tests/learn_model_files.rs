@@ -117,3 +117,20 @@ fn bad_model_files_give_one_line_errors_naming_the_file() {
     let e = load_error(&holed);
     assert!(e.contains("corrupted") && e.contains("layer2.bias"), "{e}");
 }
+
+#[test]
+fn every_shipped_model_loads_and_names_its_family_training_set() {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    for family in ["flight", "square", "disk", "maze", "streets"] {
+        let path = models.join(format!("{family}.safetensors"));
+        let model = NeuralModel::load(&path).unwrap_or_else(|e| panic!("{e}"));
+        let meta = model.metadata();
+        assert!(
+            meta.training_data.starts_with(&format!("{family}-train-")),
+            "{family}: trained on {}",
+            meta.training_data
+        );
+        assert!(meta.steps >= 1500, "{family}: {} steps", meta.steps);
+        assert_eq!(meta.objective, Objective::Eikonal, "{family}");
+    }
+}
