@@ -9,7 +9,7 @@
 use std::path::PathBuf;
 
 use geo::{Area, Euclidean, Length};
-use groundstation::mesh::{generate, Mesh, MeshOptions};
+use groundstation::mesh::{generate, generate_with_space, Mesh, MeshOptions};
 use groundstation::scene::{
     ClearanceMap, FlightParams, Goal, MeshParams, Obstacle, Scene, CHORD_TOLERANCE_M,
 };
@@ -32,6 +32,25 @@ fn shipped_scenes() -> Vec<Scene> {
 
 /// Every invariant a generated mesh of `scene`'s configuration space must satisfy.
 fn check_mesh(scene: &Scene, mesh: &Mesh, max_edge_m: f64, min_angle_bound_deg: f64) {
+    check_mesh_of(
+        scene,
+        &scene.config_space(),
+        mesh,
+        max_edge_m,
+        min_angle_bound_deg,
+    );
+}
+
+/// [`check_mesh`] for a mesh that covers `space`, which the mesher may have cut down from
+/// the configuration space (boundary stubs merged, hair-thin passages closed) by at most
+/// 0.1 % of its area, never beyond it.
+fn check_mesh_of(
+    scene: &Scene,
+    space: &geo::MultiPolygon<f64>,
+    mesh: &Mesh,
+    max_edge_m: f64,
+    min_angle_bound_deg: f64,
+) {
     let label = &scene.source;
     let q = mesh.quality();
     assert_eq!(q.negative_cot_edges, 0, "{label}: {q:?}");
@@ -42,12 +61,16 @@ fn check_mesh(scene: &Scene, mesh: &Mesh, max_edge_m: f64, min_angle_bound_deg: 
         "{label}: {q:?}"
     );
 
-    let space = scene.config_space();
     let area: f64 = (0..mesh.triangles.len()).map(|t| mesh.area(t)).sum();
     let geo_area = space.unsigned_area();
     assert!(
         (area - geo_area).abs() <= 1e-9 * geo_area,
-        "{label}: mesh area {area} vs config space {geo_area}"
+        "{label}: mesh area {area} vs meshed space {geo_area}"
+    );
+    let config_area = scene.config_space().unsigned_area();
+    assert!(
+        geo_area <= config_area * (1.0 + 1e-9) && geo_area >= config_area * (1.0 - 1e-3),
+        "{label}: meshed space {geo_area} vs config space {config_area}"
     );
 
     // Euler characteristic V - E + F = sum over components of (1 - holes).
@@ -208,9 +231,10 @@ proptest! {
         let space = scene.config_space();
         prop_assume!(!space.0.is_empty());
         let max_edge_m = 0.1;
-        let mesh = generate(&space, &MeshOptions { max_edge_m, ..MeshOptions::default() })
+        let opts = MeshOptions { max_edge_m, ..MeshOptions::default() };
+        let (mesh, meshed) = generate_with_space(&space, &opts)
             .unwrap_or_else(|e| panic!("{scene:?}: {e}"));
         // Overlapping obstacles leave acute input corners, so no angle floor here.
-        check_mesh(&scene, &mesh, max_edge_m, 0.0);
+        check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
     }
 }

@@ -223,11 +223,11 @@ fn boundary_loops(space: &MultiPolygon<f64>, max_edge: f64) -> (Vec<Point2<f64>>
 /// vertices than the budget (or forever). Moves the boundary by at most 2 mm at 0.1 m.
 const SHORTEST_EDGE_FRACTION: f64 = 0.02;
 
-/// `space` with every ring edge shorter than `min_len` merged into its neighbour
-/// ([`ring_without_stubs`]); borrowed when there was none.
+/// `space` with its ring edges shorter than `min_len` merged away ([`ring_without_stubs`]);
+/// borrowed when there was none. The result lies inside `space`.
 fn without_stubs(space: &MultiPolygon<f64>, min_len: f64) -> Cow<'_, MultiPolygon<f64>> {
-    let ring = |r: &LineString<f64>| {
-        let mut kept: LineString<f64> = ring_without_stubs(r, min_len)
+    let ring = |r: &LineString<f64>, free_inside: bool| {
+        let mut kept: LineString<f64> = ring_without_stubs(r, min_len, free_inside)
             .into_iter()
             .map(|[x, y]| (x, y))
             .collect();
@@ -238,7 +238,12 @@ fn without_stubs(space: &MultiPolygon<f64>, min_len: f64) -> Cow<'_, MultiPolygo
         space
             .0
             .iter()
-            .map(|p| Polygon::new(ring(p.exterior()), p.interiors().iter().map(ring).collect()))
+            .map(|p| {
+                Polygon::new(
+                    ring(p.exterior(), true),
+                    p.interiors().iter().map(|h| ring(h, false)).collect(),
+                )
+            })
             .collect(),
     );
     if cleaned == *space {
@@ -248,27 +253,56 @@ fn without_stubs(space: &MultiPolygon<f64>, min_len: f64) -> Cow<'_, MultiPolygo
     }
 }
 
-/// The ring's vertices (open), with every edge shorter than `min_len` merged into its
-/// neighbour; the ring unchanged if that would leave fewer than three.
-fn ring_without_stubs(ring: &LineString<f64>, min_len: f64) -> Vec<[f64; 2]> {
+/// The ring's vertices (open) with each edge shorter than `min_len` merged away by
+/// dropping an endpoint at which the free space (inside the ring when `free_inside`) is
+/// convex: the new edge then cuts a sliver off the free space, never adds to it. An edge
+/// between two reflex vertices stays; so does a ring that would fall below three.
+fn ring_without_stubs(ring: &LineString<f64>, min_len: f64, free_inside: bool) -> Vec<[f64; 2]> {
     let mut points: Vec<[f64; 2]> = ring.0.iter().map(|c| [c.x, c.y]).collect();
     if points.len() > 1 && points.first() == points.last() {
         points.pop();
     }
-    let far = |a: [f64; 2], b: [f64; 2]| (b[0] - a[0]).hypot(b[1] - a[1]) >= min_len;
-    let mut kept: Vec<[f64; 2]> = Vec::with_capacity(points.len());
-    for &p in &points {
-        if kept.last().is_none_or(|&q| far(q, p)) {
-            kept.push(p);
+    let n = points.len();
+    let twice_area: f64 = (0..n)
+        .map(|k| {
+            let (a, b) = (points[k], points[(k + 1) % n]);
+            a[0] * b[1] - b[0] * a[1]
+        })
+        .sum();
+    // Free space lies left of the ring's direction when this is positive.
+    let free_left = (twice_area > 0.0) == free_inside;
+    loop {
+        let n = points.len();
+        if n <= 3 {
+            return points;
         }
-    }
-    while kept.len() > 3 && !far(kept[kept.len() - 1], kept[0]) {
-        kept.pop();
-    }
-    if kept.len() < 3 {
-        points
-    } else {
-        kept
+        let at = |k: usize| points[k % n];
+        // Twice the area cut off by dropping vertex k, when that cuts free space away
+        // (a convex or straight vertex), else None.
+        let cut = |k: usize| {
+            let (p, v, q) = (at(k + n - 1), at(k), at(k + 1));
+            let turn = (v[0] - p[0]) * (q[1] - v[1]) - (v[1] - p[1]) * (q[0] - v[0]);
+            let turn = if free_left { turn } else { -turn };
+            (turn >= 0.0).then_some(turn)
+        };
+        let drop = (0..n).find_map(|k| {
+            let (a, b) = (at(k), at(k + 1));
+            if (b[0] - a[0]).hypot(b[1] - a[1]) >= min_len {
+                return None;
+            }
+            match (cut(k), cut(k + 1)) {
+                (Some(x), Some(y)) if y < x => Some((k + 1) % n),
+                (Some(_), _) => Some(k),
+                (None, Some(_)) => Some((k + 1) % n),
+                (None, None) => None,
+            }
+        });
+        match drop {
+            Some(k) => {
+                points.remove(k);
+            }
+            None => return points,
+        }
     }
 }
 
@@ -377,8 +411,9 @@ mod tests {
     }
 
     #[test]
-    fn stubs_shorter_than_the_limit_are_merged_and_corners_kept() {
-        let square_with_stub = ring(&[
+    fn stubs_shorter_than_the_limit_are_merged_and_only_free_space_is_cut() {
+        use geo::Contains;
+        let square_with_stubs = ring(&[
             [0.0, 0.0],
             [1.0, 0.0],
             [1.0005, 0.0004],
@@ -386,14 +421,38 @@ mod tests {
             [0.0, 1.0],
             [0.0, 0.0005],
         ]);
-        let kept = ring_without_stubs(&square_with_stub, 0.002);
-        assert_eq!(kept, vec![[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]);
+        for free_inside in [true, false] {
+            let kept = ring_without_stubs(&square_with_stubs, 0.002, free_inside);
+            let n = kept.len();
+            let shortest = (0..n)
+                .map(|k| {
+                    (kept[(k + 1) % n][0] - kept[k][0]).hypot(kept[(k + 1) % n][1] - kept[k][1])
+                })
+                .fold(f64::INFINITY, f64::min);
+            if free_inside {
+                // Every stub has a convex end seen from inside.
+                assert!(shortest >= 0.002, "{kept:?}");
+            } else {
+                // Seen from outside, the spike's ends are both reflex: it stays.
+                assert_eq!(n, 5, "{kept:?}");
+            }
+            let before = Polygon::new(square_with_stubs.clone(), vec![]);
+            let after = Polygon::new(ring(&kept), vec![]);
+            // Free inside: the merged ring lies inside; free outside (a hole): around.
+            let (outer, inner) = if free_inside {
+                (&before, &after)
+            } else {
+                (&after, &before)
+            };
+            let slack = geo::Scale::scale(outer, 1.0 + 1e-12);
+            assert!(slack.contains(inner), "{free_inside}: {kept:?}");
+        }
     }
 
     #[test]
     fn a_ring_too_small_to_merge_is_left_alone() {
         let tiny = ring(&[[0.0, 0.0], [0.001, 0.0], [0.0, 0.001]]);
-        assert_eq!(ring_without_stubs(&tiny, 0.01).len(), 3);
+        assert_eq!(ring_without_stubs(&tiny, 0.01, true).len(), 3);
     }
 
     #[test]
