@@ -393,15 +393,8 @@ impl NeuralModel {
 
     /// Parses a model file's bytes; `path` only names the file in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, LearnError> {
-        let file = path.display().to_string();
-        let corrupted = |reason: String| LearnError::CorruptModel {
-            path: file.clone(),
-            reason: reason.replace('\n', " "),
-        };
-        let foreign = |reason: String| LearnError::ForeignModel {
-            path: file.clone(),
-            reason,
-        };
+        let corrupted = |reason: String| corrupt_model(path, reason);
+        let foreign = |reason: String| foreign_model(path, reason);
         let (tensors, metadata): (_, ModelMetadata) = open_model_file(bytes, path, MODEL_FORMAT)?;
         let inputs = metadata.features.len();
         if metadata.normalisation.mean.len() != inputs || metadata.normalisation.std.len() != inputs
@@ -513,6 +506,22 @@ pub(crate) fn hash_weights(weights: &[NamedTensor]) -> String {
     digest.iter().take(6).map(|b| format!("{b:02x}")).collect()
 }
 
+/// [`LearnError::CorruptModel`] naming `path`, its reason on one line.
+pub(crate) fn corrupt_model(path: &Path, reason: String) -> LearnError {
+    LearnError::CorruptModel {
+        path: path.display().to_string(),
+        reason: reason.replace('\n', " "),
+    }
+}
+
+/// [`LearnError::ForeignModel`] naming `path`.
+pub(crate) fn foreign_model(path: &Path, reason: String) -> LearnError {
+    LearnError::ForeignModel {
+        path: path.display().to_string(),
+        reason,
+    }
+}
+
 /// Opens a groundstation model file: the safetensors it holds and the JSON metadata under
 /// [`METADATA_KEY`], which must declare `format`. Errors name the file: a damaged header
 /// or metadata is [`LearnError::CorruptModel`], readable safetensors of another kind or
@@ -522,15 +531,8 @@ pub(crate) fn open_model_file<'a, M: serde::de::DeserializeOwned>(
     path: &Path,
     format: &str,
 ) -> Result<(safetensors::SafeTensors<'a>, M), LearnError> {
-    let file = path.display().to_string();
-    let corrupted = |reason: String| LearnError::CorruptModel {
-        path: file.clone(),
-        reason: reason.replace('\n', " "),
-    };
-    let foreign = |reason: String| LearnError::ForeignModel {
-        path: file.clone(),
-        reason,
-    };
+    let corrupted = |reason: String| corrupt_model(path, reason);
+    let foreign = |reason: String| foreign_model(path, reason);
     let tensors =
         safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupted(e.to_string()))?;
     let (_, header) =

@@ -523,11 +523,7 @@ impl BaselineModel {
 
     /// Parses a model file's bytes; `path` only names the file in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, LearnError> {
-        let file = path.display().to_string();
-        let corrupted = |reason: String| LearnError::CorruptModel {
-            path: file.clone(),
-            reason: reason.replace('\n', " "),
-        };
+        let corrupted = |reason: String| super::network::corrupt_model(path, reason);
         let (tensors, metadata): (_, BaselineMetadata) =
             super::network::open_model_file(bytes, path, BASELINE_FORMAT)?;
         let mut map = std::collections::HashMap::new();
