@@ -5,7 +5,7 @@
 
 mod cli_support;
 
-use cli_support::{assert_bad_input, groundstation};
+use cli_support::{assert_bad_input, groundstation, stdout_of};
 use std::path::Path;
 
 fn repo_file(path: &str) -> String {
@@ -13,15 +13,6 @@ fn repo_file(path: &str) -> String {
         .join(path)
         .display()
         .to_string()
-}
-
-fn stdout_of(out: &std::process::Output, context: &str) -> String {
-    assert!(
-        out.status.success(),
-        "{context} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// Scores of one model in `eval --json` output: (model id, per-sample L2 %, cosines).

@@ -3,7 +3,7 @@
 
 mod cli_support;
 
-use cli_support::{assert_bad_input, groundstation};
+use cli_support::{assert_bad_input, groundstation, stdout_of};
 use std::path::Path;
 
 fn scene_path(name: &str) -> String {
@@ -28,12 +28,7 @@ fn plan_writes_a_field_and_a_picture_that_field_commands_read() {
         ],
         dir.path(),
     );
-    assert!(
-        out.status.success(),
-        "plan failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = stdout_of(&out, "plan");
     assert!(stdout.contains("nodes"), "summary line: {stdout}");
     let png = std::fs::read(dir.path().join("case1.png")).expect("picture written");
     assert_eq!(&png[1..4], b"PNG");
@@ -49,11 +44,7 @@ fn plan_writes_a_field_and_a_picture_that_field_commands_read() {
         ],
         dir.path(),
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    stdout_of(&out, "field export");
     let nodes = std::fs::read_to_string(csv.join("nodes.csv")).expect("nodes.csv");
     assert!(nodes.starts_with("x,y,V,u_x,u_y,k,c,boundary,goal\n"));
     let tris = std::fs::read_to_string(csv.join("triangles.csv")).expect("triangles.csv");

@@ -3,7 +3,7 @@
 
 mod cli_support;
 
-use cli_support::{assert_bad_input, groundstation};
+use cli_support::{assert_bad_input, groundstation, stdout_of};
 
 /// A 16 × 12 Moving AI map: a room with a wall that has a door in it.
 const ROOM_MAP: &str = "type octile\r\nheight 12\r\nwidth 16\r\nmap\r\n\
@@ -43,21 +43,12 @@ fn an_occupancy_grid_becomes_a_scene_that_plans() {
         ],
         dir.path(),
     );
-    assert!(
-        out.status.success(),
-        "from-grid: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    stdout_of(&out, "from-grid");
     let out = groundstation(
         &["scene", "check", scene.to_str().expect("utf-8")],
         dir.path(),
     );
-    assert!(
-        out.status.success(),
-        "check: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(String::from_utf8_lossy(&out.stdout).contains("0 negative cotangent weights"));
+    assert!(stdout_of(&out, "check").contains("0 negative cotangent weights"));
     let field = dir.path().join("room.field");
     let out = groundstation(
         &[
@@ -69,11 +60,7 @@ fn an_occupancy_grid_becomes_a_scene_that_plans() {
         ],
         dir.path(),
     );
-    assert!(
-        out.status.success(),
-        "plan: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    stdout_of(&out, "plan");
     assert!(field.exists());
 }
 

@@ -10,7 +10,7 @@ mod cli_support;
 
 use std::path::Path;
 
-use cli_support::{assert_bad_input, groundstation};
+use cli_support::{assert_bad_input, groundstation, stdout_of};
 
 fn scene_path(name: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -162,11 +162,7 @@ mod with_rerun {
             ],
             dir.path(),
         );
-        assert!(
-            out.status.success(),
-            "replay failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        stdout_of(&out, "replay");
         let replay = verify_rrd(&replayed).expect("rerun's decoder reads the replay");
         assert_eq!(
             live.entities.keys().collect::<Vec<_>>(),

@@ -13,6 +13,16 @@ pub fn groundstation(args: &[&str], cwd: &Path) -> Output {
         .expect("binary runs")
 }
 
+/// Asserts `out` succeeded (showing its stderr when not) and returns its stdout.
+pub fn stdout_of(out: &Output, context: &str) -> String {
+    assert!(
+        out.status.success(),
+        "{context} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 /// Asserts `out` is a bad-input answer (exit 2, one line on stderr) and returns that line.
 pub fn assert_bad_input(out: &Output, context: &str) -> String {
     assert_eq!(out.status.code(), Some(2), "{context}: {out:?}");
