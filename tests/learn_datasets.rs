@@ -7,7 +7,13 @@ use groundstation::learn::{build_dataset, Dataset, DatasetOptions, Family, Split
 #[test]
 fn every_family_and_split_generates_finite_samples() {
     let dir = tempfile::tempdir().expect("tmp");
-    for family in [Family::Flight, Family::Square, Family::Disk, Family::Maze] {
+    for family in [
+        Family::Flight,
+        Family::Rooms,
+        Family::Square,
+        Family::Disk,
+        Family::Maze,
+    ] {
         for split in [Split::Train, Split::Ood] {
             let out = dir.path().join(format!("{family}-{split}"));
             let summary = build_dataset(&DatasetOptions {

@@ -91,6 +91,10 @@ fn loads_every_shipped_scene() {
         "train-circle-rect-1",
         "train-circle-rect-2",
         "train-circle-rect-3",
+        "forest",
+        "u-trap",
+        "door",
+        "slalom",
     ] {
         let path = shipped(name);
         let scene = Scene::load(&path).unwrap_or_else(|e| panic!("{e}"));

@@ -104,17 +104,27 @@ pub(super) struct EvalArgs {
     /// Dataset directory to score every model on, or a family name (`maze`, `square`, …):
     /// then the paper's tables are made from `datasets/<family>-{train,test,ood}`
     /// (training every baseline on the train split).
-    #[arg(long, conflicts_with = "scene", required_unless_present = "scene")]
+    #[arg(
+        long,
+        conflicts_with_all = ["scene", "single_shot"],
+        required_unless_present_any = ["scene", "single_shot"]
+    )]
     dataset: Option<PathBuf>,
+    /// The single-shot sweeps: every model (`--rows`; default Neural-NF, unlearned,
+    /// intrinsic, DeepONet, PointNet) trained on one sample of a one-disk room, scored
+    /// as the goal and then the disk move (default `--out results/single-shot`).
+    #[arg(long, conflicts_with_all = ["scene", "model"])]
+    single_shot: bool,
     /// Tables: rows to produce (default all: neural-nf, unlearned, intrinsic, deeponet,
     /// pointnet, gnn).
     #[arg(long = "rows", value_enum, value_delimiter = ',')]
     rows: Vec<crate::learn::tables::TableModel>,
-    /// Tables: optimiser steps of every model trained (default 2000).
-    #[arg(long, default_value_t = 2000)]
-    steps: usize,
-    /// Tables: directory for the tables and the models trained (default
-    /// `results/<family>`).
+    /// Tables and single shot: optimiser steps of every model trained (default 2000 for
+    /// the tables, 1000 single shot).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Tables and single shot: directory for the results and the models trained
+    /// (default `results/<family>`, `results/single-shot`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Tables: skip the feature ablation (two more Neural-NF trainings).
@@ -343,6 +353,12 @@ pub(super) fn eval(args: EvalArgs) -> Result<(), CliError> {
             )));
         }
     }
+    if args.steps == Some(0) {
+        return Err(CliError::input("--steps: must be at least 1"));
+    }
+    if args.single_shot {
+        return eval_single_shot(&args);
+    }
     if let Some(family) = args.dataset.as_deref().and_then(table_family) {
         return eval_tables(family, &args);
     }
@@ -382,9 +398,6 @@ fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
             )));
         }
     }
-    if args.steps == 0 {
-        return Err(CliError::input("--steps: must be at least 1"));
-    }
     let neural_model = match args.model.as_slice() {
         [] => None,
         [one] => match one.parse::<ModelChoice>() {
@@ -407,7 +420,7 @@ fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
         } else {
             args.rows.clone()
         },
-        steps: args.steps,
+        steps: args.steps.unwrap_or(defaults.steps),
         neural_model,
         feature_ablation: !args.no_ablation,
         out: args
@@ -425,6 +438,31 @@ fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
         println!("{}", tables.to_markdown());
     }
     eprintln!("tables written to {}", opts.out.display());
+    Ok(())
+}
+
+/// The single-shot sweeps (`--single-shot`).
+fn eval_single_shot(args: &EvalArgs) -> Result<(), CliError> {
+    use crate::learn::single_shot::{run_single_shot, SingleShotOptions};
+    let defaults = SingleShotOptions::default();
+    let opts = SingleShotOptions {
+        models: if args.rows.is_empty() {
+            defaults.models.clone()
+        } else {
+            args.rows.clone()
+        },
+        steps: args.steps.unwrap_or(defaults.steps),
+        out: args.out.clone().unwrap_or_else(|| defaults.out.clone()),
+        ..defaults
+    };
+    let result = run_single_shot(&opts).map_err(learn_error)?;
+    if args.json {
+        let text = serde_json::to_string_pretty(&result).map_err(CliError::failure)?;
+        println!("{text}");
+    } else {
+        println!("{}", result.to_markdown());
+    }
+    eprintln!("single-shot sweeps written to {}", opts.out.display());
     Ok(())
 }
 

@@ -25,6 +25,10 @@ pub const DATASET_FORMAT: &str = "groundstation-dataset/1";
 pub enum Family {
     /// One circle and one rectangle in a 3 m flight arena (the physical experiment's).
     Flight,
+    /// Flight rooms with interior walls: bars from the arena walls, free L and U pieces,
+    /// a circle and a rectangle, in arenas 3–4.5 m wide (corners, pockets and doors,
+    /// which the `flight` family never makes).
+    Rooms,
     /// Square obstacles.
     Square,
     /// Disk obstacles.
@@ -39,6 +43,7 @@ impl std::fmt::Display for Family {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
             Self::Flight => "flight",
+            Self::Rooms => "rooms",
             Self::Square => "square",
             Self::Disk => "disk",
             Self::Maze => "maze",

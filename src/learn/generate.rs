@@ -15,6 +15,7 @@
 //! | family   | arena     | `train` / `test`                                    | `ood`                                      |
 //! |----------|-----------|-----------------------------------------------------|--------------------------------------------|
 //! | `flight` | 3 × 3     | 1 circle r ∈ [0.15, 0.35] + 1 rectangle, sides ∈ [0.2, 0.8] × [0.15, 0.4], any angle (the paper's physical-experiment training rooms, like `scenes/train-circle-rect-*.toml`) | 2–3 circles + 2–3 rectangles of the same sizes |
+//! | `rooms`  | W × 3, W ∈ [3, 4.5] | 1–2 wall pieces (thickness ∈ [0.1, 0.2]: a bar from a random arena wall reaching 35–75 % across, or a free L or U of sides ∈ [0.5, 1.2], any quarter turn) + the `flight` circle and rectangle | 3–4 wall pieces + 2 circles + 1 rectangle |
 //! | `square` | 2 × 2     | 1–3 axis-aligned squares, side ∈ [0.3, 0.6]          | 4–6 squares, side ∈ [0.15, 0.35]            |
 //! | `disk`   | 2 × 2     | 1–3 disks, r ∈ [0.15, 0.3]                           | 4–6 disks, r ∈ [0.08, 0.18]                 |
 //! | `maze`   | 2 × 2     | perfect maze (random depth-first) on a 3 × 3 cell grid, walls 0.06 thick | the same on a 4 × 4 grid |
@@ -533,6 +534,19 @@ fn draw_scene(
             crate::scene::DEFAULT_MARGIN_M,
             flight_obstacles(rng, ood, g)?,
         ),
+        Family::Rooms => {
+            let half_width = 0.5 * rng.random_range(3.0..4.5);
+            (
+                vec![
+                    [-half_width, -1.5],
+                    [half_width, -1.5],
+                    [half_width, 1.5],
+                    [-half_width, 1.5],
+                ],
+                crate::scene::DEFAULT_MARGIN_M,
+                room_obstacles(rng, ood, [half_width, 1.5]),
+            )
+        }
         Family::Square => {
             let (count, lo, hi) = if ood {
                 (4..=6, 0.15, 0.35)
@@ -578,8 +592,27 @@ fn draw_scene(
             (room.arena, 0.0, room.obstacles)
         }
     };
-    let scene = Scene {
-        name: format!("{family}-{split}-{g}"),
+    let scene = generated_scene(
+        format!("{family}-{split}-{g}"),
+        arena,
+        obstacles,
+        inflation_margin_m,
+        &format!("generated:{family}/{split}/{g}"),
+    );
+    Ok((scene, crop))
+}
+
+/// A generated room: `arena`, `obstacles`, the flight defaults with `margin_m`, a goal
+/// disk of the default radius at the origin (the caller places it), no file behind it.
+pub(crate) fn generated_scene(
+    name: String,
+    arena: Vec<[f64; 2]>,
+    obstacles: Vec<Obstacle>,
+    margin_m: f64,
+    source: &str,
+) -> Scene {
+    Scene {
+        name,
         description: None,
         arena,
         obstacles,
@@ -588,14 +621,13 @@ fn draw_scene(
             radius_m: GOAL_RADIUS_M,
         },
         flight: FlightParams {
-            margin_m: inflation_margin_m,
+            margin_m,
             ..FlightParams::default()
         },
         mesh: MeshParams::default(),
-        source: format!("generated:{family}/{split}/{g}"),
+        source: source.to_string(),
         sha256: String::new(),
-    };
-    Ok((scene, crop))
+    }
 }
 
 /// A room cut from a street map.
@@ -725,6 +757,103 @@ fn flight_obstacles(
     })
 }
 
+/// Obstacles of a `rooms` geometry in the arena `[-h, h]` (module docs): wall pieces,
+/// then circles and a rectangle drawn as in `flight` over the whole arena (they may
+/// overlap the walls; the configuration space is their union's complement).
+fn room_obstacles(rng: &mut ChaCha8Rng, ood: bool, half: [f64; 2]) -> Vec<Obstacle> {
+    let (walls, circles) = if ood {
+        (rng.random_range(3..=4), 2)
+    } else {
+        (rng.random_range(1..=2), 1)
+    };
+    let mut obstacles: Vec<Obstacle> = (0..walls).map(|_| wall_piece(rng, half)).collect();
+    let inner = [half[0] - 0.4, half[1] - 0.4];
+    let centre = |rng: &mut ChaCha8Rng| {
+        [
+            rng.random_range(-inner[0]..inner[0]),
+            rng.random_range(-inner[1]..inner[1]),
+        ]
+    };
+    for _ in 0..circles {
+        let center = centre(rng);
+        obstacles.push(Obstacle::Circle {
+            center,
+            radius_m: rng.random_range(0.15..0.35),
+        });
+    }
+    let center = centre(rng);
+    obstacles.push(Obstacle::Rectangle {
+        center,
+        size_m: [rng.random_range(0.2..0.8), rng.random_range(0.15..0.4)],
+        angle_deg: rng.random_range(0.0..180.0),
+    });
+    obstacles
+}
+
+/// One interior wall of a room: a bar from a random side of the arena `[-h, h]`
+/// reaching 35–75 % across (its far end free), or a free L or U of sides
+/// 0.5–1.2 m turned by a random quarter turn, centred in the arena shrunk by 0.5 m.
+fn wall_piece(rng: &mut ChaCha8Rng, half: [f64; 2]) -> Obstacle {
+    let t = rng.random_range(0.1..0.2);
+    match rng.random_range(0..3) {
+        0 => {
+            // Bar: `axis` is the direction it runs in, from the wall at `side`.
+            let axis = rng.random_range(0..2);
+            let side = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            let span = 2.0 * half[axis];
+            let reach = rng.random_range(0.35..0.75) * span;
+            let other = 1 - axis;
+            let across = rng.random_range(-(half[other] - 0.3)..(half[other] - 0.3));
+            // From 0.1 m beyond the wall to `reach` inside it.
+            let (from, to) = (side * (half[axis] + 0.1), side * (half[axis] - reach));
+            let mut center = [0.0; 2];
+            let mut size_m = [0.0; 2];
+            center[axis] = 0.5 * (from + to);
+            center[other] = across;
+            size_m[axis] = (from - to).abs();
+            size_m[other] = t;
+            Obstacle::Rectangle {
+                center,
+                size_m,
+                angle_deg: 0.0,
+            }
+        }
+        kind => {
+            let (a, b) = (rng.random_range(0.5..1.2), rng.random_range(0.5..1.2));
+            // Outline in local coordinates, the corner (L) or the base (U) at x = 0.
+            let local: Vec<[f64; 2]> = if kind == 1 {
+                vec![[0.0, 0.0], [a, 0.0], [a, t], [t, t], [t, b], [0.0, b]]
+            } else {
+                vec![
+                    [0.0, 0.0],
+                    [a, 0.0],
+                    [a, t],
+                    [t, t],
+                    [t, b - t],
+                    [a, b - t],
+                    [a, b],
+                    [0.0, b],
+                ]
+            };
+            let turn = rng.random_range(0..4) as f64 * std::f64::consts::FRAC_PI_2;
+            let (s, c) = turn.sin_cos();
+            let centre = [
+                rng.random_range(-(half[0] - 0.5)..(half[0] - 0.5)),
+                rng.random_range(-(half[1] - 0.5)..(half[1] - 0.5)),
+            ];
+            let (mid_x, mid_y) = (0.5 * a, 0.5 * b);
+            let points = local
+                .iter()
+                .map(|p| {
+                    let (x, y) = (p[0] - mid_x, p[1] - mid_y);
+                    [centre[0] + c * x - s * y, centre[1] + s * x + c * y]
+                })
+                .collect();
+            Obstacle::Polygon { points }
+        }
+    }
+}
+
 /// A perfect maze on an `n × n` cell grid over `[-half, half]²` by randomised
 /// depth-first search: the walls left standing as thin rectangles (the outer wall is
 /// the arena).
@@ -809,6 +938,61 @@ mod tests {
             let obstacles = flight_obstacles(&mut rng, g % 2 == 0, g).expect("placed");
             assert!(obstacles.len() >= 2);
         }
+    }
+
+    #[test]
+    fn room_walls_are_bars_from_an_arena_wall_or_free_l_and_u_pieces() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (mut bars, mut pieces) = (0, 0);
+        for g in 0..200 {
+            let ood = g % 2 == 1;
+            let half = [0.5 * rng.random_range(3.0..4.5), 1.5];
+            let obstacles = room_obstacles(&mut rng, ood, half);
+            let walls = obstacles.len() - if ood { 3 } else { 2 };
+            let expected = if ood { 3..=4 } else { 1..=2 };
+            assert!(expected.contains(&walls), "geometry {g}: {walls} walls");
+            for wall in &obstacles[..walls] {
+                match wall {
+                    Obstacle::Rectangle {
+                        center,
+                        size_m,
+                        angle_deg,
+                    } => {
+                        bars += 1;
+                        assert_eq!(*angle_deg, 0.0);
+                        // One end 0.1 m beyond an arena wall, the other inside the arena.
+                        let axis = if size_m[0] > size_m[1] { 0 } else { 1 };
+                        let (lo, hi) = (
+                            center[axis] - 0.5 * size_m[axis],
+                            center[axis] + 0.5 * size_m[axis],
+                        );
+                        let beyond = (hi - (half[axis] + 0.1)).abs() < 1e-9
+                            || (lo + half[axis] + 0.1).abs() < 1e-9;
+                        assert!(beyond, "geometry {g}: bar {lo}..{hi} not from a wall");
+                        let reach = size_m[axis] - 0.1;
+                        let span = 2.0 * half[axis];
+                        assert!(
+                            (0.35 * span - 1e-9..=0.75 * span + 1e-9).contains(&reach),
+                            "geometry {g}: bar reaches {reach} of {span}"
+                        );
+                    }
+                    Obstacle::Polygon { points } => {
+                        pieces += 1;
+                        assert!(points.len() == 6 || points.len() == 8);
+                        // Centred 0.5 m inside the walls, at most 0.6 m from its centre.
+                        for p in points {
+                            let out = [p[0].abs() - half[0], p[1].abs() - half[1]];
+                            assert!(out[0] <= 0.1 + 1e-9 && out[1] <= 0.1 + 1e-9, "{p:?}");
+                        }
+                    }
+                    other => panic!("geometry {g}: wall piece {other:?}"),
+                }
+            }
+        }
+        assert!(
+            bars > 50 && pieces > 100,
+            "{bars} bars, {pieces} L/U pieces"
+        );
     }
 
     #[test]

@@ -16,6 +16,7 @@ mod generate;
 mod gradient;
 mod network;
 mod plot;
+pub mod single_shot;
 pub mod tables;
 mod train;
 

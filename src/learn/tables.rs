@@ -350,13 +350,16 @@ impl Splits {
 }
 
 /// Stage progress: a bar on a terminal, log lines otherwise, nothing when disabled.
-struct Stages {
+pub(crate) struct Stages {
     bar: Option<indicatif::ProgressBar>,
     log: bool,
+    /// Prefix of the log lines (the run's name).
+    run: &'static str,
 }
 
 impl Stages {
-    fn new(enabled: bool, total: usize) -> Self {
+    /// Progress over `total` stages of the run called `run`.
+    pub(crate) fn new(enabled: bool, total: usize, run: &'static str) -> Self {
         use std::io::IsTerminal;
         let terminal = std::io::stderr().is_terminal();
         let bar = (enabled && terminal).then(|| {
@@ -371,25 +374,28 @@ impl Stages {
         Self {
             bar,
             log: enabled && !terminal,
+            run,
         }
     }
 
     /// Announces the stage about to run.
-    fn start(&self, what: &str) {
+    pub(crate) fn start(&self, what: &str) {
         if let Some(bar) = &self.bar {
             bar.set_message(what.to_string());
         } else if self.log {
-            eprintln!("tables: {what}");
+            eprintln!("{}: {what}", self.run);
         }
     }
 
-    fn done(&self) {
+    /// Counts the stage as done.
+    pub(crate) fn done(&self) {
         if let Some(bar) = &self.bar {
             bar.inc(1);
         }
     }
 
-    fn finish(&self) {
+    /// Clears the bar.
+    pub(crate) fn finish(&self) {
         if let Some(bar) = &self.bar {
             bar.finish_and_clear();
         }
@@ -475,6 +481,7 @@ pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
     let stages = Stages::new(
         opts.progress,
         opts.models.len() + if ablation { 2 } else { 0 },
+        "tables",
     );
     let mut rows = Vec::new();
     for &which in &opts.models {

@@ -239,6 +239,10 @@ mod tests {
             "train-circle-rect-1",
             "train-circle-rect-2",
             "train-circle-rect-3",
+            "forest",
+            "u-trap",
+            "door",
+            "slalom",
         ]
         .iter()
         .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("ships"))

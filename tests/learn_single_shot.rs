@@ -1,0 +1,60 @@
+//! The single-shot sweeps (`eval --single-shot`): a short run trains each model on the
+//! one sample, scores both sweeps, and writes its tables and plot; the training sample,
+//! which both sweeps pass through, scores the same in each.
+
+use groundstation::learn::single_shot::{run_single_shot, SingleShotOptions, Sweep};
+use groundstation::learn::TableModel;
+
+#[test]
+fn a_short_single_shot_run_scores_both_sweeps_and_writes_its_results() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let opts = SingleShotOptions {
+        models: vec![
+            TableModel::NeuralNf,
+            TableModel::Unlearned,
+            TableModel::Intrinsic,
+        ],
+        steps: 30,
+        points: 3,
+        max_edge_m: 0.15,
+        out: dir.path().to_path_buf(),
+        progress: false,
+        ..SingleShotOptions::default()
+    };
+    let result = run_single_shot(&opts).expect("runs");
+    assert_eq!(result.points.len(), 2 * 3 * 3);
+    for p in &result.points {
+        assert!(
+            p.relative_l2_pct.is_finite() && p.relative_l2_pct > 0.0,
+            "{p:?}"
+        );
+        assert!((0.0..=2.0).contains(&p.policy_cosine), "{p:?}");
+    }
+    for model in ["Neural-NF", "Unlearned PDE", "Intrinsic"] {
+        let at = |sweep: Sweep, value: f64| {
+            result
+                .points
+                .iter()
+                .find(|p| p.sweep == sweep && p.model == model && p.value.abs() < 1e-12)
+                .map(|p| p.relative_l2_pct)
+                .expect("training sample scored")
+        };
+        let (goal, obstacle) = (at(Sweep::Goal, 0.0), at(Sweep::Obstacle, 0.0));
+        assert!(
+            (goal - obstacle).abs() < 1e-9,
+            "{model}: {goal} vs {obstacle}"
+        );
+    }
+    // Thirty steps on its own sample already take Neural-NF well below the unlearned PDE.
+    let trained = result.worst(Sweep::Goal, "Neural-NF").expect("scored");
+    let unlearned = result.worst(Sweep::Goal, "Unlearned PDE").expect("scored");
+    assert!(trained < 0.5 * unlearned, "{trained} vs {unlearned}");
+    for file in ["sweeps.csv", "sweeps.md", "sweeps.json", "sweeps.png"] {
+        let len = std::fs::metadata(dir.path().join(file)).expect(file).len();
+        assert!(len > 100, "{file}: {len} bytes");
+    }
+    let csv = std::fs::read_to_string(dir.path().join("sweeps.csv")).expect("csv");
+    assert_eq!(csv.lines().count(), 1 + 18);
+    assert!(dir.path().join("models/neural-nf.safetensors").exists());
+    assert!(dir.path().join("models/intrinsic.safetensors").exists());
+}
