@@ -51,6 +51,20 @@ pub const DEFAULT_MAX_SPEED_M_S: f64 = 0.5;
 pub const DEFAULT_ROBOT_RADIUS_M: f64 = 0.05;
 /// Default extra clearance kept from every wall, metres (`flight.margin`).
 pub const DEFAULT_MARGIN_M: f64 = 0.05;
+/// The scenes shipped in `scenes/` (`--scene NAME` finds them by these names): the
+/// paper's two flight rooms, three rooms of its training distribution, and four rooms
+/// for zero-shot evaluation that no shipped model was trained on.
+pub const SHIPPED_SCENES: [&str; 9] = [
+    "case1",
+    "case2",
+    "train-circle-rect-1",
+    "train-circle-rect-2",
+    "train-circle-rect-3",
+    "forest",
+    "u-trap",
+    "door",
+    "slalom",
+];
 
 /// One flight room, validated: every rule of `scene-format.md` holds.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]

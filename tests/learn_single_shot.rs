@@ -31,7 +31,7 @@ fn a_short_single_shot_run_scores_both_sweeps_and_writes_its_results() {
         assert!((0.0..=2.0).contains(&p.policy_cosine), "{p:?}");
     }
     for model in ["Neural-NF", "Unlearned PDE", "Intrinsic"] {
-        let at = |sweep: Sweep, value: f64| {
+        let at = |sweep: Sweep| {
             result
                 .points
                 .iter()
@@ -39,7 +39,7 @@ fn a_short_single_shot_run_scores_both_sweeps_and_writes_its_results() {
                 .map(|p| p.relative_l2_pct)
                 .expect("training sample scored")
         };
-        let (goal, obstacle) = (at(Sweep::Goal, 0.0), at(Sweep::Obstacle, 0.0));
+        let (goal, obstacle) = (at(Sweep::Goal), at(Sweep::Obstacle));
         assert!(
             (goal - obstacle).abs() < 1e-9,
             "{model}: {goal} vs {obstacle}"

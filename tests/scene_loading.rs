@@ -84,18 +84,27 @@ fn shipped(name: &str) -> PathBuf {
 }
 
 #[test]
+fn every_scene_file_in_scenes_is_listed_as_shipped() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
+    let mut files: Vec<String> = std::fs::read_dir(&dir)
+        .expect("scenes/")
+        .filter_map(|e| {
+            let name = e.ok()?.file_name().into_string().ok()?;
+            name.strip_suffix(".toml").map(str::to_string)
+        })
+        .collect();
+    files.sort();
+    let mut listed: Vec<String> = groundstation::scene::SHIPPED_SCENES
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    listed.sort();
+    assert_eq!(files, listed);
+}
+
+#[test]
 fn loads_every_shipped_scene() {
-    for name in [
-        "case1",
-        "case2",
-        "train-circle-rect-1",
-        "train-circle-rect-2",
-        "train-circle-rect-3",
-        "forest",
-        "u-trap",
-        "door",
-        "slalom",
-    ] {
+    for name in groundstation::scene::SHIPPED_SCENES {
         let path = shipped(name);
         let scene = Scene::load(&path).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(scene.name, name);

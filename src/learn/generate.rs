@@ -32,10 +32,13 @@
 //! (exact contour along cell edges, Ramer–Douglas–Peucker within half a cell). The
 //! manifest records every window ([`super::StreetCrop`]).
 //!
-//! Obstacle centres are uniform over the arena shrunk by 0.5 (flight) or 0.3 (others);
+//! Obstacle centres are uniform over the arena shrunk by 0.5 (flight, and the L and U
+//! pieces of rooms), 0.4 (the circles and rectangles of rooms) or 0.3 (others);
 //! `flight` rejects draws whose shapes come within 0.3 of each other (so the room keeps
-//! its two obstacles apart, as in the training scenes). The robot inflation is the scene
-//! default (0.1) for `flight` and 0.05 for the synthetic families. Goals (default 4 per
+//! its two obstacles apart, as in the training scenes), while `rooms` lets its shapes
+//! overlap and touch the walls (that is how it makes corners, pockets and doors). The
+//! robot inflation is the scene default (0.1) for `flight` and `rooms` and 0.05 for the
+//! synthetic families. Goals (default 4 per
 //! geometry, radius 0.1) are uniform over the largest part of the configuration space
 //! at least the goal radius inside it; only that part is meshed. Targets: `eikonal` by
 //! the exact geodesic, `corridor` by fast marching with the default

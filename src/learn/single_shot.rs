@@ -22,7 +22,7 @@ use super::dataset::{Dataset, Family, Manifest, Sample, Split, DATASET_FORMAT};
 use super::eval::{score_values, SolvedValues, ValueModel};
 use super::generate::generated_scene;
 use super::network::NeuralModel;
-use super::tables::{Stages, TableModel};
+use super::tables::{validate_training, Stages, TableModel};
 use super::train::{train_on, TrainOptions};
 use super::{write_file, LearnError};
 use crate::features::FeatureOptions;
@@ -102,15 +102,7 @@ impl SingleShotOptions {
                 reason: reason.into(),
             })
         };
-        if self.models.is_empty() {
-            return bad("models", "name at least one model");
-        }
-        if self.steps == 0 {
-            return bad("steps", "must be at least 1");
-        }
-        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return bad("learning_rate", "must be a positive number");
-        }
+        validate_training(&self.models, self.steps, 1, self.learning_rate)?;
         if self.points < 3 || self.points % 2 == 0 {
             return bad("points", "must be odd and at least 3");
         }

@@ -158,25 +158,12 @@ impl Default for TablesOptions {
 impl TablesOptions {
     /// Checks every field's range, naming the bad key.
     pub fn validate(&self) -> Result<(), LearnError> {
-        let bad = |key: &'static str, reason: &str| {
-            Err(LearnError::Config {
-                key,
-                reason: reason.into(),
-            })
-        };
-        if self.models.is_empty() {
-            return bad("models", "names no model");
-        }
-        if self.steps == 0 {
-            return bad("steps", "must be at least 1");
-        }
-        if self.batch_size == 0 {
-            return bad("batch_size", "must be at least 1");
-        }
-        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return bad("learning_rate", "must be a positive number");
-        }
-        Ok(())
+        validate_training(
+            &self.models,
+            self.steps,
+            self.batch_size,
+            self.learning_rate,
+        )
     }
 
     fn baseline_options(&self, kind: BaselineKind) -> BaselineOptions {
@@ -215,6 +202,34 @@ impl TablesOptions {
     fn command_line(&self) -> String {
         serde_json::to_string(self).unwrap_or_default()
     }
+}
+
+/// Checks the options every run that trains table models shares, naming the bad key.
+pub(crate) fn validate_training(
+    models: &[TableModel],
+    steps: usize,
+    batch_size: usize,
+    learning_rate: f64,
+) -> Result<(), LearnError> {
+    let bad = |key: &'static str, reason: &str| {
+        Err(LearnError::Config {
+            key,
+            reason: reason.into(),
+        })
+    };
+    if models.is_empty() {
+        return bad("models", "names no model");
+    }
+    if steps == 0 {
+        return bad("steps", "must be at least 1");
+    }
+    if batch_size == 0 {
+        return bad("batch_size", "must be at least 1");
+    }
+    if !(learning_rate.is_finite() && learning_rate > 0.0) {
+        return bad("learning_rate", "must be a positive number");
+    }
+    Ok(())
 }
 
 /// One model's scores on both held-out splits.

@@ -233,20 +233,10 @@ mod tests {
 
     fn shipped() -> Vec<Scene> {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
-        [
-            "case1",
-            "case2",
-            "train-circle-rect-1",
-            "train-circle-rect-2",
-            "train-circle-rect-3",
-            "forest",
-            "u-trap",
-            "door",
-            "slalom",
-        ]
-        .iter()
-        .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("ships"))
-        .collect()
+        crate::scene::SHIPPED_SCENES
+            .iter()
+            .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("ships"))
+            .collect()
     }
 
     /// Points every `step` metres along every ring of `space`.
