@@ -156,8 +156,10 @@ pub enum PlanError {
 }
 
 /// The shipped default coefficient model of `plan` and `fly`, relative to the package
-/// directory: the Neural-NF network trained on the `flight` family (`models/README.md`).
-pub const DEFAULT_MODEL_FILE: &str = "models/flight.safetensors";
+/// directory: the Neural-NF network trained on the `rooms` family, which meets the
+/// zero-shot target on every shipped unseen room where the `flight` family's model misses
+/// it on the rooms with interior corners (`models/README.md`).
+pub const DEFAULT_MODEL_FILE: &str = "models/rooms.safetensors";
 
 /// The default model file as an absolute path: [`DEFAULT_MODEL_FILE`] under the package
 /// directory (`CARGO_MANIFEST_DIR`), so that `plan` and `fly` find it from any directory.
@@ -175,7 +177,7 @@ pub enum ModelChoice {
 }
 
 impl Default for ModelChoice {
-    /// The shipped flight model ([`default_model_path`]).
+    /// The shipped default model ([`default_model_path`]).
     fn default() -> Self {
         Self::File(default_model_path())
     }
@@ -415,6 +417,6 @@ radius = 0.15
         let (field, _) = plan_with(&scene, &opts, neural.as_ref(), &mut |_| {}).expect("plan");
         assert!(is_current(&field, &scene, &opts, neural.as_ref()));
         assert!(!is_current(&field, &scene, &opts, unlearned.as_ref()));
-        assert!(field.provenance().model_id.starts_with("neural-nf:flight:"));
+        assert!(field.provenance().model_id.starts_with("neural-nf:rooms:"));
     }
 }

@@ -1,7 +1,7 @@
 //! What a user sees from the learning commands: `dataset build` writes a dataset that
 //! `train` learns from (its loss falls) and `eval` scores; `eval --scene` scores scene
 //! files against their exact geodesic; `plan --model` picks the coefficient model, the
-//! shipped flight network by default; and bad input is one line and exit code 2.
+//! shipped rooms network by default; and bad input is one line and exit code 2.
 
 mod cli_support;
 
@@ -127,7 +127,7 @@ fn a_tiny_dataset_trains_to_a_lower_loss_and_evaluates() {
 }
 
 #[test]
-fn eval_scene_scores_the_flight_model_and_the_unlearned_pde_per_scene() {
+fn eval_scene_scores_the_default_model_and_the_unlearned_pde_per_scene() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = groundstation(
         &["eval", "--scene", &repo_file("scenes/case1.toml"), "--json"],
@@ -137,28 +137,28 @@ fn eval_scene_scores_the_flight_model_and_the_unlearned_pde_per_scene() {
         serde_json::from_str(&stdout_of(&out, "eval --scene")).expect("eval JSON");
     let models = json["models"].as_array().expect("models");
     assert_eq!(models.len(), 2);
-    let (flight, flight_l2, flight_cos) = model_scores(&models[0]);
+    let (default, default_l2, default_cos) = model_scores(&models[0]);
     let (unlearned, unlearned_l2, _) = model_scores(&models[1]);
-    assert!(flight.starts_with("neural-nf:flight:"), "{flight}");
+    assert!(default.starts_with("neural-nf:rooms:"), "{default}");
     assert!(unlearned.starts_with("unlearned-pde"), "{unlearned}");
     assert_eq!(models[0]["samples"][0]["label"], "case1");
     assert!(models[0]["samples"][0]["nodes"]
         .as_u64()
         .is_some_and(|n| n > 1000));
-    assert!(flight_l2[0].is_finite() && flight_cos[0].is_finite());
+    assert!(default_l2[0].is_finite() && default_cos[0].is_finite());
     // The trained model is the better one on the room it never saw.
     assert!(
-        flight_l2[0] < unlearned_l2[0],
-        "{flight_l2:?} vs {unlearned_l2:?}"
+        default_l2[0] < unlearned_l2[0],
+        "{default_l2:?} vs {unlearned_l2:?}"
     );
 }
 
 #[test]
-fn plan_defaults_to_the_flight_model_and_takes_unlearned() {
+fn plan_defaults_to_the_rooms_model_and_takes_unlearned() {
     let dir = tempfile::tempdir().expect("tmp");
     let scene = repo_file("scenes/train-circle-rect-1.toml");
     for (model, expected) in [
-        (None, "neural-nf:flight:"),
+        (None, "neural-nf:rooms:"),
         (Some("unlearned"), "unlearned-pde"),
     ] {
         let mut args = vec!["plan", "--scene", &scene, "--out", "f.field"];

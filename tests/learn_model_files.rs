@@ -121,7 +121,7 @@ fn bad_model_files_give_one_line_errors_naming_the_file() {
 #[test]
 fn every_shipped_model_loads_and_names_its_family_training_set() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
-    for family in ["flight", "square", "disk", "maze", "streets"] {
+    for family in ["flight", "rooms", "square", "disk", "maze", "streets"] {
         let path = models.join(format!("{family}.safetensors"));
         let model = NeuralModel::load(&path).unwrap_or_else(|e| panic!("{e}"));
         let meta = model.metadata();

@@ -138,7 +138,7 @@ pub(super) struct EvalArgs {
     #[arg(long, num_args = 1..)]
     scene: Vec<String>,
     /// Model: `unlearned` or a .safetensors file; repeatable (default:
-    /// models/flight.safetensors). The unlearned PDE is always scored beside it.
+    /// models/rooms.safetensors). The unlearned PDE is always scored beside it.
     #[arg(long)]
     model: Vec<String>,
     /// `--scene` only: mesh edge, metres (default: each scene's own).
@@ -325,7 +325,7 @@ pub(super) fn train(args: TrainArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// The models `eval` scores: the `--model`s given (default the shipped flight model),
+/// The models `eval` scores: the `--model`s given (default the shipped rooms model),
 /// then the unlearned PDE unless it was among them.
 fn eval_models(args: &[String]) -> Result<Vec<LoadedModel>, CliError> {
     let mut choices: Vec<ModelChoice> = if args.is_empty() {

@@ -161,7 +161,7 @@ struct FlyArgs {
     #[command(flatten)]
     opts: crate::daemon::FlyOptions,
     /// Coefficient model when the field must be planned: `unlearned` or a .safetensors
-    /// file (default: the shipped models/flight.safetensors).
+    /// file (default: the shipped models/rooms.safetensors).
     #[arg(long)]
     model: Option<ModelChoice>,
 }
@@ -187,7 +187,7 @@ struct PlanArgs {
     #[arg(long)]
     max_edge: Option<f64>,
     /// Coefficient model: `unlearned` (k = 1, c = 4) or a .safetensors file (default: the
-    /// shipped models/flight.safetensors).
+    /// shipped models/rooms.safetensors).
     #[arg(long)]
     model: Option<ModelChoice>,
 }
@@ -284,7 +284,7 @@ fn usage_error(e: &clap::Error) -> ExitCode {
     ExitCode::from(EXIT_BAD_INPUT)
 }
 
-/// Loads the `--model` of `plan` or `fly` (default the shipped flight model); a file
+/// Loads the `--model` of `plan` or `fly` (default the shipped rooms model); a file
 /// that is missing or does not load is bad input.
 fn load_model(choice: Option<&ModelChoice>) -> Result<Box<dyn CoefficientModel>, CliError> {
     let choice = choice.cloned().unwrap_or_default();

@@ -999,13 +999,21 @@ mod tests {
     }
 
     #[test]
-    fn the_default_flight_dataset_is_the_shipped_models_training_set() {
+    fn the_documented_flight_and_rooms_datasets_are_the_shipped_models_training_sets() {
         // models/flight.safetensors records `training_data: flight-train-3a771dd554e2`:
         // `dataset build --family flight` (32 geometries × 4 goals) must rebuild exactly it.
         assert_eq!(
             dataset_id(&DatasetOptions::default()),
             "flight-train-3a771dd554e2"
         );
+        // models/rooms.safetensors (the default of `plan` and `fly`) records
+        // `rooms-train-0087b6af978b`: `dataset build --family rooms --geometries 64`.
+        let rooms = DatasetOptions {
+            family: Family::Rooms,
+            geometries: 64,
+            ..DatasetOptions::default()
+        };
+        assert_eq!(dataset_id(&rooms), "rooms-train-0087b6af978b");
     }
 
     #[test]

@@ -1,0 +1,63 @@
+//! The shipped default model zero-shot on the rooms no model was trained on: the paper's
+//! case1 and case2 and the four evaluation rooms (forest, u-trap, door, slalom), each
+//! meshed at its own default edge and scored against its exact geodesic. This guards the
+//! whole learned pipeline (mesher, features, network, solve) of the model `plan` and
+//! `fly` use: each room must stay within the relative-L2 target of 8 %, and well
+//! below the unlearned PDE.
+
+use groundstation::features::FeatureOptions;
+use groundstation::fem::Variant;
+use groundstation::learn::{evaluate_scenes, NeuralModel};
+use groundstation::model::UnlearnedPde;
+use groundstation::plan::default_model_path;
+use groundstation::scene::Scene;
+
+const ROOMS: [&str; 6] = ["case1", "case2", "forest", "u-trap", "door", "slalom"];
+
+#[test]
+fn the_default_model_stays_within_eight_percent_on_every_unseen_room() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
+    let scenes: Vec<Scene> = ROOMS
+        .iter()
+        .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("shipped scene"))
+        .collect();
+    let model = NeuralModel::load(&default_model_path()).expect("shipped model");
+    let features = FeatureOptions::default();
+    let variant = model.metadata().variant;
+    let learned = evaluate_scenes(&model, &scenes, None, variant, &features).expect("scores");
+    let unlearned = evaluate_scenes(
+        &UnlearnedPde::default(),
+        &scenes,
+        None,
+        Variant::Diagonal,
+        &features,
+    )
+    .expect("scores");
+    assert!(learned.failed.is_empty(), "{:?}", learned.failed);
+    for (l, u) in learned.samples.iter().zip(&unlearned.samples) {
+        println!(
+            "{:8} L2 {:5.2} % (unlearned {:5.2} %)  cosine {:.4} (unlearned {:.4})",
+            l.label, l.relative_l2_pct, u.relative_l2_pct, l.policy_cosine, u.policy_cosine
+        );
+        assert!(
+            l.relative_l2_pct <= 8.0,
+            "{}: {:.2} %",
+            l.label,
+            l.relative_l2_pct
+        );
+        assert!(
+            l.relative_l2_pct * 6.0 < u.relative_l2_pct,
+            "{}: {:.2} % is not 6x below the unlearned {:.2} %",
+            l.label,
+            l.relative_l2_pct,
+            u.relative_l2_pct
+        );
+        assert!(
+            l.policy_cosine < u.policy_cosine,
+            "{}: cosine {:.4} not below the unlearned {:.4}",
+            l.label,
+            l.policy_cosine,
+            u.policy_cosine
+        );
+    }
+}
