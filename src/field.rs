@@ -44,6 +44,12 @@ pub enum FieldQuery {
 pub trait NavigationField: Send + Sync {
     /// Evaluates the field at `point` (metres, world frame).
     fn query(&self, point: [f64; 2]) -> FieldQuery;
+
+    /// The nearest point of the boundary of the free space (the inflated walls) to
+    /// `point`, where the field knows it; `None` by default (analytic test fields).
+    fn nearest_boundary(&self, _point: [f64; 2]) -> Option<[f64; 2]> {
+        None
+    }
 }
 
 /// File magic of a field artifact: 8 bytes, then a little-endian u32 format version.
@@ -315,6 +321,15 @@ impl Field {
 }
 
 impl NavigationField for Field {
+    fn nearest_boundary(&self, point: [f64; 2]) -> Option<[f64; 2]> {
+        if !(point[0].is_finite() && point[1].is_finite()) {
+            return None;
+        }
+        self.boundary
+            .nearest_neighbor(&point)
+            .map(|l| l.nearest_point(&point))
+    }
+
     fn query(&self, point: [f64; 2]) -> FieldQuery {
         if !(point[0].is_finite() && point[1].is_finite()) {
             return FieldQuery::Outside {

@@ -1,15 +1,16 @@
-//! The product's main job: flying the paper's two rooms on their planned Neural-NF
-//! fields, from 50 random collision-free starts each, in both reference modes, under
-//! the fault model (mocap noise 1 mm, 10 ms latency, 5 % radio loss). Every
-//! flight must reach the goal within 0.1 m, keep the drone centre at least one robot
-//! radius from every true wall and obstacle, and fire no failsafe.
+//! The product's main job: flying the paper's two rooms and the four zero-shot rooms on
+//! the fields `fly` plans for them (the shipped default model, `plan::default_model_path`),
+//! from 50 random collision-free starts each, in both reference modes, under the issue's
+//! fault model (mocap noise 1 mm, 10 ms latency, 5 % radio loss). Every flight must reach
+//! the goal within 0.1 m, keep the drone centre at least one robot radius from every true
+//! wall and obstacle, and fire no failsafe.
 
 mod flight_support;
 
 use flight_support::{faulty_sim, fly_starts, report_and_check};
 use groundstation::control::{Mission, ReferenceMode};
 use groundstation::daemon::FlightPlan;
-use groundstation::plan::{plan, PlanOptions};
+use groundstation::plan::{plan_with, ModelChoice, PlanOptions};
 use groundstation::scene::Scene;
 
 const STARTS: usize = 50;
@@ -19,7 +20,10 @@ fn fly_room(name: &str, seed: u64) {
         .join("scenes")
         .join(format!("{name}.toml"));
     let scene = Scene::load(&path).expect("shipped scene");
-    let field = plan(&scene, &PlanOptions::default()).expect("plans");
+    let model = ModelChoice::default().load().expect("the shipped model");
+    let (field, _) =
+        plan_with(&scene, &PlanOptions::default(), model.as_ref(), &mut |_| {}).expect("plans");
+    assert!(field.provenance().model_id.starts_with("neural-nf:"));
     // Starts at least 0.05 m clear of the inflated obstacles, 0.4 m from the goal.
     let starts: Vec<[f64; 2]> = scene
         .random_starts(4 * STARTS, seed, 0.4)
@@ -54,4 +58,24 @@ fn flies_case1_from_50_random_starts_in_both_modes() {
 #[test]
 fn flies_case2_from_50_random_starts_in_both_modes() {
     fly_room("case2", 12);
+}
+
+#[test]
+fn flies_the_forest_from_50_random_starts_in_both_modes() {
+    fly_room("forest", 13);
+}
+
+#[test]
+fn flies_the_u_trap_from_50_random_starts_in_both_modes() {
+    fly_room("u-trap", 14);
+}
+
+#[test]
+fn flies_through_the_door_from_50_random_starts_in_both_modes() {
+    fly_room("door", 15);
+}
+
+#[test]
+fn flies_the_slalom_from_50_random_starts_in_both_modes() {
+    fly_room("slalom", 16);
 }

@@ -101,6 +101,10 @@ pub struct ReferenceConfig {
     /// Reactive mode: how far ahead along the velocity the policy is read, s (about the
     /// velocity loop's time constant 1/kv). Default 0.2.
     pub reactive_lookahead_s: f64,
+    /// Reactive mode: width of the band along the walls of the free space in which the
+    /// direction's component towards the nearest wall is removed, fully at the wall and
+    /// not at all at this distance, m (0 turns the guard off). Default 0.1.
+    pub reactive_wall_guard_m: f64,
 }
 
 impl Default for ReferenceConfig {
@@ -115,6 +119,7 @@ impl Default for ReferenceConfig {
             approach_tau_s: 1.0,
             vertical_speed_m_s: 0.4,
             reactive_lookahead_s: 0.2,
+            reactive_wall_guard_m: 0.1,
         }
     }
 }
@@ -320,6 +325,7 @@ impl ControlConfig {
             ("reference.smoothing_window_m", r.smoothing_window_m),
             ("estimator.assumed_latency_s", e.assumed_latency_s),
             ("reference.reactive_lookahead_s", r.reactive_lookahead_s),
+            ("reference.reactive_wall_guard_m", r.reactive_wall_guard_m),
             ("failsafe.jump_slack_m", f.jump_slack_m),
             ("failsafe.outside_tolerance_m", f.outside_tolerance_m),
             ("failsafe.clearance_margin_m", f.clearance_margin_m),

@@ -403,6 +403,37 @@ fn policy_curvature(field: &dyn NavigationField, p: Point2, probe_m: f64) -> Opt
     (theta > 1e-9).then(|| theta / probe_m)
 }
 
+/// The unit `direction` at `p` with its component towards the nearest wall point `wall`
+/// removed in proportion to how deep `p` is in the guard band of width `guard_m`: fully
+/// at the wall, not at all `guard_m` from it. The policy read ahead along the velocity
+/// cuts the inside of tight bends (around a wall's end it already points back); near a
+/// wall that would carry the vehicle out of the free space, so the guard keeps it
+/// sliding along the wall instead. Directions along or away from the wall pass as they
+/// are, and so does one that would be left without a tangential part.
+fn wall_guard(
+    direction: Vector2<f64>,
+    p: Vector2<f64>,
+    wall: Point2,
+    guard_m: f64,
+) -> Vector2<f64> {
+    let to_wall = Vector2::from(wall) - p;
+    let d = to_wall.norm();
+    if !(guard_m > 0.0 && d < guard_m && d > 0.0) {
+        return direction;
+    }
+    let n = to_wall / d;
+    let towards = direction.dot(&n);
+    if towards <= 0.0 {
+        return direction;
+    }
+    let guarded = direction - n * (towards * (1.0 - d / guard_m));
+    if guarded.norm() > MIN_POLICY_NORM {
+        guarded / guarded.norm()
+    } else {
+        direction
+    }
+}
+
 impl Reactive {
     /// Starts at rest.
     pub fn new(goal: Point2, height_m: f64, max_speed_m_s: f64, outside_tolerance_m: f64) -> Self {
@@ -460,7 +491,17 @@ impl Reactive {
                 Vector2::zeros()
             }
         } else {
-            self.direction(field, [ahead.x, ahead.y])?
+            // A look-ahead point beyond the walls says nothing about the vehicle, which
+            // may still be well inside (heading for a wall it is about to turn along):
+            // read the policy where the vehicle is then.
+            let read = match self.direction(field, [ahead.x, ahead.y]) {
+                Err(ControlError::LeftField { .. }) => self.direction(field, position_xy)?,
+                other => other?,
+            };
+            match field.nearest_boundary(position_xy) {
+                Some(wall) => wall_guard(read, p, wall, config.reactive_wall_guard_m),
+                None => read,
+            }
         };
         // The speed is rate-limited; the direction follows the policy at once (a lagging
         // direction would carry the vehicle into the obstacles the policy turns it from).
@@ -699,6 +740,69 @@ mod tests {
             .sample(&HalfPlane, [0.05, 0.0], [0.0; 2], 0.01, &config)
             .unwrap_err();
         assert!(matches!(err, ControlError::LeftField { .. }));
+    }
+
+    /// Free space x < 0 with its wall at x = 0; the policy heads into the wall at 45°.
+    struct Slanted;
+
+    impl NavigationField for Slanted {
+        fn query(&self, p: Point2) -> FieldQuery {
+            if p[0] > 0.0 {
+                FieldQuery::Outside { distance_m: p[0] }
+            } else {
+                let s = std::f64::consts::FRAC_1_SQRT_2;
+                FieldQuery::Inside {
+                    value: 0.0,
+                    grad_value: [-s, -s],
+                    policy: [s, s],
+                }
+            }
+        }
+
+        fn nearest_boundary(&self, p: Point2) -> Option<Point2> {
+            Some([0.0, p[1]])
+        }
+    }
+
+    #[test]
+    fn the_wall_guard_bends_the_direction_along_the_wall_only_inside_its_band() {
+        let s = std::f64::consts::FRAC_1_SQRT_2;
+        let into = Vector2::new(s, s);
+        let wall = [0.0, 0.0];
+        // At the wall: tangent. Half-way through the band: half the normal part gone.
+        let at = wall_guard(into, Vector2::new(-1e-9, 0.0), wall, 0.1);
+        assert!(at.x.abs() < 1e-6 && (at.y - 1.0).abs() < 1e-6, "{at:?}");
+        let half = wall_guard(into, Vector2::new(-0.05, 0.0), wall, 0.1);
+        let expected = Vector2::new(0.5 * s, s).normalize();
+        assert!((half - expected).norm() < 1e-12, "{half:?}");
+        // Outside the band, heading away, or with the guard off: untouched.
+        for (p, d, guard) in [
+            (-0.1, into, 0.1),
+            (-0.02, Vector2::new(-s, s), 0.1),
+            (-0.02, into, 0.0),
+        ] {
+            assert_eq!(wall_guard(d, Vector2::new(p, 0.0), wall, guard), d);
+        }
+        // Straight into the wall leaves no tangent: the direction is kept, not zeroed.
+        let head_on = Vector2::new(1.0, 0.0);
+        assert_eq!(
+            wall_guard(head_on, Vector2::new(-1e-9, 0.0), wall, 0.1),
+            head_on
+        );
+    }
+
+    #[test]
+    fn reactive_reads_the_policy_at_the_vehicle_when_the_look_ahead_is_past_the_wall() {
+        // 0.04 m from the wall at 0.5 m/s: the look-ahead point (0.1 m on) lies 0.06 m
+        // beyond it, past the 0.03 m tolerance; the vehicle itself is inside.
+        let config = ReferenceConfig::default();
+        let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
+        let r = reactive
+            .sample(&Slanted, [-0.04, 0.0], [0.5, 0.0], 0.01, &config)
+            .expect("the vehicle is inside");
+        // Guarded at 0.04 m into a 0.1 m band: the x part shrinks to 40 % of the y part.
+        let (vx, vy) = (r.velocity_m_s[0], r.velocity_m_s[1]);
+        assert!(vy > 0.0 && (vx / vy - 0.4).abs() < 1e-9, "{r:?}");
     }
 
     #[test]
