@@ -103,7 +103,7 @@ impl SingleShotOptions {
             })
         };
         validate_training(&self.models, self.steps, 1, self.learning_rate)?;
-        if self.points < 3 || self.points % 2 == 0 {
+        if self.points < 3 || self.points.is_multiple_of(2) {
             return bad("points", "must be odd and at least 3");
         }
         if !(self.max_edge_m.is_finite() && self.max_edge_m >= 0.02) {
