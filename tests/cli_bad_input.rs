@@ -8,7 +8,6 @@
 //! `report` recover such a file by design (tests/record_recovery.rs); the truncated
 //! record here is cut inside its header, before anything can be recovered.
 
-#[allow(dead_code)] // this table needs a runner with a timeout, not `groundstation`
 mod cli_support;
 
 use std::path::{Path, PathBuf};

@@ -10,7 +10,9 @@ mod cli_support;
 
 use std::path::Path;
 
-use cli_support::{assert_bad_input, groundstation, stdout_of};
+#[cfg(feature = "rerun")]
+use cli_support::stdout_of;
+use cli_support::{assert_bad_input, groundstation};
 
 fn scene_path(name: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))

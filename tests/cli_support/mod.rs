@@ -1,5 +1,6 @@
 //! Running the `groundstation` binary in tests, and the one shape every bad-input
 //! answer must have: exit code 2 and a single line on stderr.
+#![allow(dead_code)] // each test binary uses its own part
 
 use std::path::Path;
 use std::process::{Command, Output};
