@@ -58,3 +58,34 @@ fn a_short_single_shot_run_scores_both_sweeps_and_writes_its_results() {
     assert!(dir.path().join("models/neural-nf.safetensors").exists());
     assert!(dir.path().join("models/intrinsic.safetensors").exists());
 }
+
+#[test]
+fn a_single_shot_run_can_train_on_a_feature_subset() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let features = vec!["goal".to_string(), "align".to_string()];
+    let opts = SingleShotOptions {
+        models: vec![TableModel::NeuralNf],
+        steps: 5,
+        points: 3,
+        max_edge_m: 0.2,
+        features: features.clone(),
+        out: dir.path().to_path_buf(),
+        progress: false,
+        ..SingleShotOptions::default()
+    };
+    let result = run_single_shot(&opts).expect("runs");
+    assert_eq!(result.points.len(), 2 * 3);
+    let model =
+        groundstation::learn::NeuralModel::load(&dir.path().join("models/neural-nf.safetensors"))
+            .expect("model");
+    assert_eq!(model.metadata().features, features);
+    assert!(model
+        .metadata()
+        .training_data
+        .ends_with("+features=goal,align"));
+    let unknown = SingleShotOptions {
+        features: vec!["no-such-feature".into()],
+        ..opts
+    };
+    assert!(run_single_shot(&unknown).is_err());
+}

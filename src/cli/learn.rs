@@ -115,6 +115,10 @@ pub(super) struct EvalArgs {
     /// as the goal and then the disk move (default `--out results/single-shot`).
     #[arg(long, conflicts_with_all = ["scene", "model"])]
     single_shot: bool,
+    /// `--single-shot` only: the feature columns the models read, comma-separated
+    /// (`hks_0`…`hks_7`, `poisson_depth`, `goal`, `align`; default all).
+    #[arg(long, value_delimiter = ',', requires = "single_shot")]
+    features: Vec<String>,
     /// Tables: rows to produce (default all: neural-nf, unlearned, intrinsic, deeponet,
     /// pointnet, gnn).
     #[arg(long = "rows", value_enum, value_delimiter = ',')]
@@ -185,6 +189,7 @@ impl LoadedModel {
 fn learn_error(e: LearnError) -> CliError {
     match e {
         LearnError::Config { .. }
+        | LearnError::FeatureNames { .. }
         | LearnError::BadDataset { .. }
         | LearnError::CorruptModel { .. }
         | LearnError::ForeignModel { .. } => CliError::input(e),
@@ -453,6 +458,7 @@ fn eval_single_shot(args: &EvalArgs) -> Result<(), CliError> {
         },
         steps: args.steps.unwrap_or(defaults.steps),
         out: args.out.clone().unwrap_or_else(|| defaults.out.clone()),
+        features: args.features.clone(),
         ..defaults
     };
     let result = run_single_shot(&opts).map_err(learn_error)?;

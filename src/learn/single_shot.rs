@@ -57,6 +57,9 @@ pub struct SingleShotOptions {
     pub points: usize,
     /// Mesh edge, metres; default 0.07 (the `flight` family's).
     pub max_edge_m: f64,
+    /// Feature columns the models read (names as in a dataset: `hks_0`…`hks_7`,
+    /// `poisson_depth`, `goal`, `align`); default empty: all of them.
+    pub features: Vec<String>,
     /// Operator variant of every solve; default diagonal.
     pub variant: Variant,
     /// Sizes of the direct predictors; default [`BaselineConfig::default`].
@@ -84,6 +87,7 @@ impl Default for SingleShotOptions {
             seed: 0,
             points: 9,
             max_edge_m: 0.07,
+            features: Vec::new(),
             variant: Variant::Diagonal,
             baseline: BaselineConfig::default(),
             unlearned: UnlearnedPde::default(),
@@ -332,24 +336,37 @@ impl SingleShot {
     }
 }
 
-/// The sample of `sweep` at `value`, meshed at `max_edge_m`.
-fn sweep_sample(sweep: Sweep, value: f64, max_edge_m: f64) -> Result<Sample, LearnError> {
-    Sample::from_scene(
+/// The sample of `sweep` at `value`, meshed at `opts.max_edge_m`, with `opts.features`.
+fn sweep_sample(sweep: Sweep, value: f64, opts: &SingleShotOptions) -> Result<Sample, LearnError> {
+    let sample = Sample::from_scene(
         &sweep.scene(value),
-        Some(max_edge_m),
+        Some(opts.max_edge_m),
         Objective::Eikonal,
         &FeatureOptions::default(),
-    )
+    )?;
+    if opts.features.is_empty() {
+        Ok(sample)
+    } else {
+        sample.select_features(&opts.features)
+    }
 }
 
 /// The one-sample training set.
 fn training_set(opts: &SingleShotOptions) -> Result<Dataset, LearnError> {
-    let sample = sweep_sample(Sweep::Goal, 0.0, opts.max_edge_m)?;
+    let sample = sweep_sample(Sweep::Goal, 0.0, opts)?;
     let nodes = sample.rows();
     let features = serde_json::to_value(FeatureOptions::default()).unwrap_or_default();
     let manifest = Manifest {
         format: DATASET_FORMAT.to_string(),
-        id: format!("single-shot-disk-edge{}", opts.max_edge_m),
+        id: if opts.features.is_empty() {
+            format!("single-shot-disk-edge{}", opts.max_edge_m)
+        } else {
+            format!(
+                "single-shot-disk-edge{}+features={}",
+                opts.max_edge_m,
+                opts.features.join(",")
+            )
+        },
         family: Family::Flight,
         split: Split::Train,
         seed: 0,
@@ -478,7 +495,7 @@ pub fn run_single_shot(opts: &SingleShotOptions) -> Result<SingleShot, LearnErro
         })
         .collect::<Vec<_>>()
         .into_par_iter()
-        .map(|(sweep, v)| sweep_sample(sweep, v, opts.max_edge_m).map(|s| (sweep, v, s)))
+        .map(|(sweep, v)| sweep_sample(sweep, v, opts).map(|s| (sweep, v, s)))
         .collect::<Result<_, _>>()?;
     stages.done();
     let mut points = Vec::new();
