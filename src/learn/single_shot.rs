@@ -391,12 +391,20 @@ fn training_set(opts: &SingleShotOptions) -> Result<Dataset, LearnError> {
     })
 }
 
-/// Trains `which` on `train` (a one-sample set) and hands it back as a value model.
+/// A model trained for the sweeps: coefficients to solve with, or a direct predictor.
+enum Trained {
+    /// Neural-NF or the unlearned PDE: scored through [`SolvedValues`].
+    Coefficients(Box<dyn crate::model::CoefficientModel>),
+    /// A direct predictor of V.
+    Direct(Box<super::baselines::BaselineModel>),
+}
+
+/// Trains `which` on `train` (a one-sample set), saving it under `out/models/`.
 fn trained_model(
     opts: &SingleShotOptions,
     train: &Dataset,
     which: TableModel,
-) -> Result<Box<dyn ValueModel>, LearnError> {
+) -> Result<Trained, LearnError> {
     let command = format!(
         "single-shot: {}",
         serde_json::to_string(opts).unwrap_or_default()
@@ -421,12 +429,11 @@ fn trained_model(
             trained
                 .model
                 .save(&models.join(format!("{kind}.safetensors")))?;
-            Ok(Box::new(trained.model))
+            Ok(Trained::Direct(Box::new(trained.model)))
         }
-        None if which == TableModel::Unlearned => Ok(Box::new(OwnedSolved {
-            model: Box::new(opts.unlearned),
-            variant: opts.variant,
-        })),
+        None if which == TableModel::Unlearned => {
+            Ok(Trained::Coefficients(Box::new(opts.unlearned)))
+        }
         None => {
             let report = train_on(
                 &TrainOptions {
@@ -446,35 +453,10 @@ fn trained_model(
                 },
                 train,
             )?;
-            Ok(Box::new(OwnedSolved {
-                model: Box::new(NeuralModel::load(&report.model)?),
-                variant: opts.variant,
-            }))
+            Ok(Trained::Coefficients(Box::new(NeuralModel::load(
+                &report.model,
+            )?)))
         }
-    }
-}
-
-/// [`SolvedValues`] owning its coefficient model.
-struct OwnedSolved {
-    model: Box<dyn crate::model::CoefficientModel>,
-    variant: Variant,
-}
-
-impl ValueModel for OwnedSolved {
-    fn id(&self) -> String {
-        self.model.id()
-    }
-
-    fn values_and_trust(&self, sample: &Sample) -> Result<(Vec<f64>, f64), LearnError> {
-        SolvedValues {
-            model: self.model.as_ref(),
-            variant: self.variant,
-        }
-        .values_and_trust(sample)
-    }
-
-    fn values(&self, sample: &Sample) -> Result<Vec<f64>, LearnError> {
-        self.values_and_trust(sample).map(|(v, _)| v)
     }
 }
 
@@ -501,7 +483,18 @@ pub fn run_single_shot(opts: &SingleShotOptions) -> Result<SingleShot, LearnErro
     let mut points = Vec::new();
     for &which in &opts.models {
         stages.start(which.label());
-        let model = trained_model(opts, &train, which)?;
+        let trained = trained_model(opts, &train, which)?;
+        let solved;
+        let model: &dyn ValueModel = match &trained {
+            Trained::Coefficients(m) => {
+                solved = SolvedValues {
+                    model: m.as_ref(),
+                    variant: opts.variant,
+                };
+                &solved
+            }
+            Trained::Direct(m) => m.as_ref(),
+        };
         let scored: Vec<SweepPoint> = sweeps
             .par_iter()
             .map(|(sweep, value, sample)| {
