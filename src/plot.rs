@@ -53,10 +53,14 @@ impl Default for PlotOptions {
     }
 }
 
+/// Where a sans-serif TrueType font is looked for (Debian/Ubuntu, Arch, other Linux,
+/// Fedora, macOS): plotters' `ab_glyph` backend does not look fonts up itself.
 const FONT_CANDIDATES: &[&str] = &[
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
     "/usr/share/fonts/TTF/DejaVuSans.ttf",
     "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu-sans-fonts/DejaVuSans.ttf",
+    "/System/Library/Fonts/Supplemental/Arial.ttf",
 ];
 
 /// Registers a system TrueType font once (as `sans-serif`); false when none is found.

@@ -1,39 +1,17 @@
-//! The training loss curve as a PNG (plotters, bitmap backend).
+//! Learning plots as PNGs (plotters, bitmap backend): the training loss curve and error panels.
 //!
 //! Takes the per-step batch losses; hands on a log-scale plot of them and of their
-//! 50-step running mean. Text needs a TrueType font, which plotters' `ab_glyph` backend
-//! does not look up itself: the first of [`FONT_PATHS`] that exists is registered; with
-//! none, the curve is drawn without labels.
+//! 50-step running mean, and panels of error curves. Text needs a TrueType font
+//! ([`crate::plot::font_available`]); with none, the plots are drawn without labels.
 
 use std::path::Path;
-use std::sync::OnceLock;
 
 use plotters::prelude::*;
 
 use super::LearnError;
 
-/// Where a sans-serif TrueType font is looked for (Debian/Ubuntu, Fedora, macOS).
-const FONT_PATHS: &[&str] = &[
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu-sans-fonts/DejaVuSans.ttf",
-    "/System/Library/Fonts/Supplemental/Arial.ttf",
-];
-
 /// Window of the running mean, steps.
 const RUNNING_MEAN_STEPS: usize = 50;
-
-/// Registers a font once; true when one is available.
-fn font_ready() -> bool {
-    static READY: OnceLock<bool> = OnceLock::new();
-    *READY.get_or_init(|| {
-        FONT_PATHS.iter().any(|p| {
-            std::fs::read(p).ok().is_some_and(|bytes| {
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
-            })
-        })
-    })
-}
 
 /// Draws `losses` (one per step) to `path`.
 pub(crate) fn loss_curve(path: &Path, losses: &[f64]) -> Result<(), LearnError> {
@@ -65,7 +43,7 @@ pub(crate) fn loss_curve(path: &Path, losses: &[f64]) -> Result<(), LearnError> 
     });
     let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
-    let labels = font_ready();
+    let labels = crate::plot::font_available();
     let mut builder = ChartBuilder::on(&root);
     builder.margin(15);
     if labels {
@@ -139,7 +117,7 @@ pub(crate) fn error_panels(path: &Path, y_label: &str, panels: &[Panel]) -> Resu
     let root =
         BitMapBackend::new(path, (560 * panels.len().max(1) as u32, 440)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
-    let labels = font_ready();
+    let labels = crate::plot::font_available();
     for (area, panel) in root
         .split_evenly((1, panels.len().max(1)))
         .iter()
