@@ -516,8 +516,15 @@ fn bounds(points: &[[f64; 2]]) -> ([f64; 2], [f64; 2]) {
     (lo, hi)
 }
 
-fn square_arena(half: f64) -> Vec<[f64; 2]> {
-    vec![[-half, -half], [half, -half], [half, half], [-half, half]]
+/// The arena `[-half, half]²`, counter-clockwise.
+pub(crate) fn square_arena(half: f64) -> Vec<[f64; 2]> {
+    box_arena([half, half])
+}
+
+/// The arena `[-h₀, h₀] × [-h₁, h₁]`, counter-clockwise.
+fn box_arena(half: [f64; 2]) -> Vec<[f64; 2]> {
+    let [x, y] = half;
+    vec![[-x, -y], [x, -y], [x, y], [-x, y]]
 }
 
 /// One random room of `family`/`split` (module docs for the distributions), with the
@@ -538,16 +545,11 @@ fn draw_scene(
             flight_obstacles(rng, ood, g)?,
         ),
         Family::Rooms => {
-            let half_width = 0.5 * rng.random_range(3.0..4.5);
+            let half = [0.5 * rng.random_range(3.0..4.5), 1.5];
             (
-                vec![
-                    [-half_width, -1.5],
-                    [half_width, -1.5],
-                    [half_width, 1.5],
-                    [-half_width, 1.5],
-                ],
+                box_arena(half),
                 crate::scene::DEFAULT_MARGIN_M,
-                room_obstacles(rng, ood, [half_width, 1.5]),
+                room_obstacles(rng, ood, half),
             )
         }
         Family::Square => {

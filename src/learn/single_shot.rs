@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use super::baselines::{train_baseline, BaselineConfig, BaselineOptions};
 use super::dataset::{Dataset, Family, Manifest, Sample, Split, DATASET_FORMAT};
 use super::eval::{score_values, SolvedValues, ValueModel};
-use super::generate::generated_scene;
+use super::generate::{generated_scene, square_arena};
 use super::network::NeuralModel;
 use super::tables::{validate_training, Stages, TableModel};
 use super::train::{train_on, TrainOptions};
@@ -163,12 +163,6 @@ impl Sweep {
             }
             Self::Obstacle => (value, TRAINING_GOAL),
         };
-        let arena = vec![
-            [-ARENA_HALF_M, -ARENA_HALF_M],
-            [ARENA_HALF_M, -ARENA_HALF_M],
-            [ARENA_HALF_M, ARENA_HALF_M],
-            [-ARENA_HALF_M, ARENA_HALF_M],
-        ];
         let disk = Obstacle::Circle {
             center: [0.0, disk_y],
             radius_m: DISK_RADIUS_M,
@@ -176,7 +170,7 @@ impl Sweep {
         let name = format!("single-shot-{}-{value:.3}", self.name());
         let mut scene = generated_scene(
             name.clone(),
-            arena,
+            square_arena(ARENA_HALF_M),
             vec![disk],
             crate::scene::DEFAULT_MARGIN_M,
             &format!("generated:{name}"),
