@@ -498,9 +498,12 @@ impl Reactive {
                 Err(ControlError::LeftField { .. }) => self.direction(field, position_xy)?,
                 other => other?,
             };
+            // The guard is for a vehicle inside: from outside, the nearest wall point
+            // lies back inwards, the way the steer-back should go.
+            let inside = matches!(field.query(position_xy), FieldQuery::Inside { .. });
             match field.nearest_boundary(position_xy) {
-                Some(wall) => wall_guard(read, p, wall, config.reactive_wall_guard_m),
-                None => read,
+                Some(wall) if inside => wall_guard(read, p, wall, config.reactive_wall_guard_m),
+                _ => read,
             }
         };
         // The speed is rate-limited; the direction follows the policy at once (a lagging
@@ -713,48 +716,30 @@ mod tests {
         assert!((slow.velocity_m_s[0] - 0.1).abs() < 1e-6, "{slow:?}");
     }
 
-    #[test]
-    fn reactive_reference_steers_back_from_just_outside() {
-        // Free space: x < 0. The policy runs along the boundary (+y).
-        struct HalfPlane;
-        impl NavigationField for HalfPlane {
-            fn query(&self, p: Point2) -> FieldQuery {
-                if p[0] > 0.0 {
-                    FieldQuery::Outside { distance_m: p[0] }
-                } else {
-                    FieldQuery::Inside {
-                        value: 0.0,
-                        grad_value: [0.0, -1.0],
-                        policy: [0.0, 1.0],
-                    }
-                }
-            }
-        }
-        let config = ReferenceConfig::default();
-        let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
-        let r = reactive
-            .sample(&HalfPlane, [0.02, 0.0], [0.0; 2], 0.01, &config)
-            .expect("within tolerance");
-        assert!(r.velocity_m_s[0] < 0.0 && r.velocity_m_s[1] > 0.0, "{r:?}");
-        let err = reactive
-            .sample(&HalfPlane, [0.05, 0.0], [0.0; 2], 0.01, &config)
-            .unwrap_err();
-        assert!(matches!(err, ControlError::LeftField { .. }));
+    /// Free space x < 0 with its wall at x = 0 and a uniform `policy`.
+    struct HalfPlane {
+        policy: [f64; 2],
     }
 
-    /// Free space x < 0 with its wall at x = 0; the policy heads into the wall at 45°.
-    struct Slanted;
+    /// Along the wall (+y).
+    const ALONG: HalfPlane = HalfPlane { policy: [0.0, 1.0] };
+    /// Into the wall at 45°.
+    const SLANTED: HalfPlane = HalfPlane {
+        policy: [
+            std::f64::consts::FRAC_1_SQRT_2,
+            std::f64::consts::FRAC_1_SQRT_2,
+        ],
+    };
 
-    impl NavigationField for Slanted {
+    impl NavigationField for HalfPlane {
         fn query(&self, p: Point2) -> FieldQuery {
             if p[0] > 0.0 {
                 FieldQuery::Outside { distance_m: p[0] }
             } else {
-                let s = std::f64::consts::FRAC_1_SQRT_2;
                 FieldQuery::Inside {
                     value: 0.0,
-                    grad_value: [-s, -s],
-                    policy: [s, s],
+                    grad_value: [-self.policy[0], -self.policy[1]],
+                    policy: self.policy,
                 }
             }
         }
@@ -762,6 +747,35 @@ mod tests {
         fn nearest_boundary(&self, p: Point2) -> Option<Point2> {
             Some([0.0, p[1]])
         }
+    }
+
+    /// A field that hides its walls (so no wall guard applies).
+    struct Unwalled<'a>(&'a dyn NavigationField);
+
+    impl NavigationField for Unwalled<'_> {
+        fn query(&self, p: Point2) -> FieldQuery {
+            self.0.query(p)
+        }
+    }
+
+    #[test]
+    fn reactive_reference_steers_back_from_just_outside() {
+        let config = ReferenceConfig::default();
+        let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
+        let r = reactive
+            .sample(&ALONG, [0.02, 0.0], [0.0; 2], 0.01, &config)
+            .expect("within tolerance");
+        assert!(r.velocity_m_s[0] < 0.0 && r.velocity_m_s[1] > 0.0, "{r:?}");
+        // From out here the nearest wall point lies inwards: the wall guard must not take
+        // the steer-back's inward part away, so the walls change nothing.
+        let unguarded = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03)
+            .sample(&Unwalled(&ALONG), [0.02, 0.0], [0.0; 2], 0.01, &config)
+            .expect("within tolerance");
+        assert_eq!(r.velocity_m_s, unguarded.velocity_m_s);
+        let err = reactive
+            .sample(&ALONG, [0.05, 0.0], [0.0; 2], 0.01, &config)
+            .unwrap_err();
+        assert!(matches!(err, ControlError::LeftField { .. }));
     }
 
     #[test]
@@ -798,7 +812,7 @@ mod tests {
         let config = ReferenceConfig::default();
         let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
         let r = reactive
-            .sample(&Slanted, [-0.04, 0.0], [0.5, 0.0], 0.01, &config)
+            .sample(&SLANTED, [-0.04, 0.0], [0.5, 0.0], 0.01, &config)
             .expect("the vehicle is inside");
         // Guarded at 0.04 m into a 0.1 m band: the x part shrinks to 40 % of the y part.
         let (vx, vy) = (r.velocity_m_s[0], r.velocity_m_s[1]);
