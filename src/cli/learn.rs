@@ -153,6 +153,35 @@ pub(super) struct EvalArgs {
     json: bool,
 }
 
+impl EvalArgs {
+    /// `--rows` as given, or `default` when none were.
+    fn rows_or(
+        &self,
+        default: &[crate::learn::tables::TableModel],
+    ) -> Vec<crate::learn::tables::TableModel> {
+        if self.rows.is_empty() {
+            default.to_vec()
+        } else {
+            self.rows.clone()
+        }
+    }
+}
+
+/// Prints `value` as pretty JSON when `json`, else as its markdown.
+fn print_json_or<T: serde::Serialize>(
+    json: bool,
+    value: &T,
+    markdown: impl FnOnce(&T) -> String,
+) -> Result<(), CliError> {
+    if json {
+        let text = serde_json::to_string_pretty(value).map_err(CliError::failure)?;
+        println!("{text}");
+    } else {
+        println!("{}", markdown(value));
+    }
+    Ok(())
+}
+
 /// A model to evaluate, with the operator variant it is solved with.
 struct LoadedModel {
     model: Box<dyn CoefficientModel>,
@@ -392,7 +421,7 @@ fn table_family(arg: &Path) -> Option<Family> {
 
 /// The paper's tables (1, 3, 4 and the feature ablation) on one family's splits.
 fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
-    use crate::learn::tables::{run_tables, TablesOptions};
+    use crate::learn::tables::{run_tables, Tables, TablesOptions};
     let split_dir = |split: &str| PathBuf::from(format!("datasets/{family}-{split}"));
     let (train, test, ood) = (split_dir("train"), split_dir("test"), split_dir("ood"));
     for (dir, split) in [(&train, "train"), (&test, "test"), (&ood, "ood")] {
@@ -420,11 +449,7 @@ fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
         train,
         test,
         ood,
-        models: if args.rows.is_empty() {
-            defaults.models.clone()
-        } else {
-            args.rows.clone()
-        },
+        models: args.rows_or(&defaults.models),
         steps: args.steps.unwrap_or(defaults.steps),
         neural_model,
         feature_ablation: !args.no_ablation,
@@ -436,38 +461,24 @@ fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
         ..defaults
     };
     let tables = run_tables(&opts).map_err(learn_error)?;
-    if args.json {
-        let text = serde_json::to_string_pretty(&tables).map_err(CliError::failure)?;
-        println!("{text}");
-    } else {
-        println!("{}", tables.to_markdown());
-    }
+    print_json_or(args.json, &tables, Tables::to_markdown)?;
     eprintln!("tables written to {}", opts.out.display());
     Ok(())
 }
 
 /// The single-shot sweeps (`--single-shot`).
 fn eval_single_shot(args: &EvalArgs) -> Result<(), CliError> {
-    use crate::learn::single_shot::{run_single_shot, SingleShotOptions};
+    use crate::learn::single_shot::{run_single_shot, SingleShot, SingleShotOptions};
     let defaults = SingleShotOptions::default();
     let opts = SingleShotOptions {
-        models: if args.rows.is_empty() {
-            defaults.models.clone()
-        } else {
-            args.rows.clone()
-        },
+        models: args.rows_or(&defaults.models),
         steps: args.steps.unwrap_or(defaults.steps),
         out: args.out.clone().unwrap_or_else(|| defaults.out.clone()),
         features: args.features.clone(),
         ..defaults
     };
     let result = run_single_shot(&opts).map_err(learn_error)?;
-    if args.json {
-        let text = serde_json::to_string_pretty(&result).map_err(CliError::failure)?;
-        println!("{text}");
-    } else {
-        println!("{}", result.to_markdown());
-    }
+    print_json_or(args.json, &result, SingleShot::to_markdown)?;
     eprintln!("single-shot sweeps written to {}", opts.out.display());
     Ok(())
 }
