@@ -13,6 +13,7 @@ pub mod features;
 pub mod fem;
 pub mod field;
 pub mod grid;
+#[cfg(feature = "learn")]
 pub mod learn;
 pub mod link;
 pub mod mesh;

@@ -7,11 +7,21 @@
 //! `solve`. Models act pointwise on feature rows, so they inherit the rigid-motion
 //! invariance of the features. [`UnlearnedPde`] is the paper's "unlearned PDE"
 //! ablation: constant coefficients that ignore the features; the learned network
-//! implements the same [`CoefficientModel`] trait.
+//! ([`NeuralModel`], read from its file in [`neural`]) implements the same
+//! [`CoefficientModel`] trait. [`ModelChoice`] is what `--model` names.
+
+pub mod neural;
+
+use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
 use crate::features::Features;
+
+pub use neural::{
+    ModelMetadata, NamedTensor, NeuralModel, Normalisation, COEFFICIENT_FLOOR, HIDDEN_LAYERS,
+    HIDDEN_WIDTH, METADATA_KEY, MODEL_FORMAT,
+};
 
 /// Errors from evaluating a coefficient model.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -44,6 +54,71 @@ pub enum ModelError {
         /// What is wrong with it.
         reason: String,
     },
+    /// A model file could not be read or written.
+    #[error("{path}: {reason}")]
+    Io {
+        /// The path.
+        path: String,
+        /// What the OS said.
+        reason: String,
+    },
+    /// A model file is damaged: bad safetensors header, missing or misshapen tensors,
+    /// unreadable metadata.
+    #[error("{path}: corrupted model file: {reason}")]
+    Corrupt {
+        /// The path.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A readable safetensors file that is not a groundstation Neural-NF model.
+    #[error("{path}: not a groundstation Neural-NF model: {reason}")]
+    Foreign {
+        /// The path.
+        path: String,
+        /// Why not.
+        reason: String,
+    },
+    /// The feature matrix does not have the model's shape.
+    #[error("feature matrix of {len} values is not {rows} rows of {expected_cols} columns")]
+    FeatureShape {
+        /// Columns the model reads.
+        expected_cols: usize,
+        /// Rows given.
+        rows: usize,
+        /// Values given.
+        len: usize,
+    },
+    /// Features named differently from the model's inputs.
+    #[error("the model reads features [{model}] but was given [{given}]")]
+    FeatureNames {
+        /// The model's feature names.
+        model: String,
+        /// The names given.
+        given: String,
+    },
+    /// A model could not be encoded as a file.
+    #[error("encoding the model file: {reason}")]
+    Encode {
+        /// Why.
+        reason: String,
+    },
+}
+
+impl ModelError {
+    /// Whether the error is about the input (a model file that is missing, unreadable,
+    /// damaged or of another kind, or features that do not fit it) rather than a
+    /// failure of a valid model.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(
+            self,
+            Self::Io { .. }
+                | Self::Corrupt { .. }
+                | Self::Foreign { .. }
+                | Self::FeatureShape { .. }
+                | Self::FeatureNames { .. }
+        )
+    }
 }
 
 /// Nodal coefficient fields of the desirability PDE.
@@ -119,6 +194,67 @@ impl CoefficientModel for UnlearnedPde {
         Ok(Coefficients {
             k: vec![self.k; features.rows],
             c: vec![self.c; features.rows],
+        })
+    }
+}
+
+/// The shipped default coefficient model of `plan` and `fly`, relative to the package
+/// directory: the Neural-NF network trained on the `rooms` family, which meets the
+/// zero-shot target on every shipped unseen room where the `flight` family's model misses
+/// it on the rooms with interior corners (`models/README.md`).
+pub const DEFAULT_MODEL_FILE: &str = "models/rooms.safetensors";
+
+/// The default model file as an absolute path: [`DEFAULT_MODEL_FILE`] under the package
+/// directory (`CARGO_MANIFEST_DIR`), so that `plan` and `fly` find it from any directory.
+pub fn default_model_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(DEFAULT_MODEL_FILE)
+}
+
+/// Which coefficient model plans a field (`--model unlearned|PATH`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ModelChoice {
+    /// The unlearned PDE with its default constants (k = 1, c = 4).
+    Unlearned,
+    /// A trained Neural-NF model file (`.safetensors`).
+    File(PathBuf),
+}
+
+impl Default for ModelChoice {
+    /// The shipped default model ([`default_model_path`]).
+    fn default() -> Self {
+        Self::File(default_model_path())
+    }
+}
+
+impl std::str::FromStr for ModelChoice {
+    type Err = std::convert::Infallible;
+
+    /// `unlearned` (any case) is the unlearned PDE; anything else is a model file path.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(if s.eq_ignore_ascii_case("unlearned") {
+            Self::Unlearned
+        } else {
+            Self::File(PathBuf::from(s))
+        })
+    }
+}
+
+impl std::fmt::Display for ModelChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Unlearned => f.write_str("unlearned"),
+            Self::File(path) => write!(f, "{}", path.display()),
+        }
+    }
+}
+
+impl ModelChoice {
+    /// Loads the model: the unlearned PDE, or the network file (one-line errors naming
+    /// the file when it is missing, corrupted or not a groundstation model).
+    pub fn load(&self) -> Result<Box<dyn CoefficientModel>, ModelError> {
+        Ok(match self {
+            Self::Unlearned => Box::new(UnlearnedPde::default()),
+            Self::File(path) => Box::new(NeuralModel::load(path)?),
         })
     }
 }

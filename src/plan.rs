@@ -14,6 +14,7 @@ use crate::features::{FeatureError, FeatureOptions};
 use crate::fem::Variant;
 use crate::field::{Field, FieldError, FieldProvenance};
 use crate::mesh::{MeshError, MeshOptions, MeshQuality};
+pub use crate::model::{default_model_path, ModelChoice, DEFAULT_MODEL_FILE};
 use crate::model::{CoefficientModel, ModelError, UnlearnedPde};
 use crate::scene::Scene;
 use crate::solve::{GoalCondition, SolveError, Solver};
@@ -150,70 +151,6 @@ pub enum PlanError {
     /// The field could not be built.
     #[error("field: {0}")]
     Field(#[from] FieldError),
-    /// A coefficient model file could not be loaded (missing, corrupted or foreign).
-    #[error("coefficient model: {0}")]
-    LoadModel(#[from] crate::learn::LearnError),
-}
-
-/// The shipped default coefficient model of `plan` and `fly`, relative to the package
-/// directory: the Neural-NF network trained on the `rooms` family, which meets the
-/// zero-shot target on every shipped unseen room where the `flight` family's model misses
-/// it on the rooms with interior corners (`models/README.md`).
-pub const DEFAULT_MODEL_FILE: &str = "models/rooms.safetensors";
-
-/// The default model file as an absolute path: [`DEFAULT_MODEL_FILE`] under the package
-/// directory (`CARGO_MANIFEST_DIR`), so that `plan` and `fly` find it from any directory.
-pub fn default_model_path() -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(DEFAULT_MODEL_FILE)
-}
-
-/// Which coefficient model plans a field (`--model unlearned|PATH`).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum ModelChoice {
-    /// The unlearned PDE with its default constants (k = 1, c = 4).
-    Unlearned,
-    /// A trained Neural-NF model file (`.safetensors`).
-    File(std::path::PathBuf),
-}
-
-impl Default for ModelChoice {
-    /// The shipped default model ([`default_model_path`]).
-    fn default() -> Self {
-        Self::File(default_model_path())
-    }
-}
-
-impl std::str::FromStr for ModelChoice {
-    type Err = std::convert::Infallible;
-
-    /// `unlearned` (any case) is the unlearned PDE; anything else is a model file path.
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Ok(if s.eq_ignore_ascii_case("unlearned") {
-            Self::Unlearned
-        } else {
-            Self::File(std::path::PathBuf::from(s))
-        })
-    }
-}
-
-impl std::fmt::Display for ModelChoice {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Unlearned => f.write_str("unlearned"),
-            Self::File(path) => write!(f, "{}", path.display()),
-        }
-    }
-}
-
-impl ModelChoice {
-    /// Loads the model: the unlearned PDE, or the network file (one-line errors naming
-    /// the file when it is missing, corrupted or not a groundstation model).
-    pub fn load(&self) -> Result<Box<dyn CoefficientModel>, PlanError> {
-        Ok(match self {
-            Self::Unlearned => Box::new(UnlearnedPde::default()),
-            Self::File(path) => Box::new(crate::learn::NeuralModel::load(path)?),
-        })
-    }
 }
 
 /// Plans `scene` with the default (unlearned PDE) coefficient model.

@@ -8,7 +8,7 @@
 //! `report` recover such a file by design (tests/record_recovery.rs); the truncated
 //! record here is cut inside its header, before anything can be recovered.
 
-mod cli_support;
+use crate::cli_support;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};

@@ -3,7 +3,7 @@
 //! files against their exact geodesic; `plan --model` picks the coefficient model, the
 //! shipped rooms network by default; and bad input is one line and exit code 2.
 
-mod cli_support;
+use crate::cli_support;
 
 use cli_support::{assert_bad_input, groundstation, stdout_of};
 use std::path::Path;

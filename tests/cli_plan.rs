@@ -1,7 +1,7 @@
 //! What a user sees from `groundstation plan` and `groundstation field`: files
 //! written on success, one line and exit code 2 on bad input, with nothing written.
 
-mod cli_support;
+use crate::cli_support;
 
 use cli_support::{assert_bad_input, groundstation, stdout_of};
 use std::path::Path;

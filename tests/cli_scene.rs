@@ -1,7 +1,7 @@
 //! What a user sees from `groundstation scene`: an occupancy grid becomes a scene file
 //! that loads, meshes and plans; bad grids and bad goals are one-line errors, exit 2.
 
-mod cli_support;
+use crate::cli_support;
 
 use cli_support::{assert_bad_input, groundstation, stdout_of};
 

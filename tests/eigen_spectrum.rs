@@ -6,7 +6,7 @@
 //! mass-orthonormal, and the first pair of a connected domain is `λ = 0` with a constant
 //! vector (`∫φ² = 1` gives `φ = 1/√area`).
 
-mod common;
+use crate::common;
 
 use groundstation::eigen::{
     lowest_eigenpairs, lowest_eigenpairs_dense, EigenError, EigenOptions, EigenPairs,

@@ -7,7 +7,7 @@
 //! features. On a disk the continuum HKS depends on the radius only; on a polar mesh
 //! the spread within a ring is a discretization error that must shrink under refinement.
 
-mod common;
+use crate::common;
 
 use groundstation::features::{self, FeatureOptions, Features, GeometryFeatures};
 use groundstation::mesh::Mesh;

@@ -7,7 +7,7 @@
 //! L2 under uniform refinement of a (smoothly warped, hence irregular) mesh, for both
 //! Hodge variants; a wrong sign, a wrong edge average or a wrong mass breaks the rate.
 
-mod common;
+use crate::common;
 
 use std::f64::consts::PI;
 

@@ -5,7 +5,7 @@
 //! failsafe event. The operator path is the daemon's own: the same `Interrupts` its
 //! Ctrl-C handler presses; a first press lands, a second stops the motors at once.
 
-mod flight_support;
+use crate::flight_support;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -72,7 +72,7 @@ fn fly_paced(
     let forward = recorder.sink().forward_broadcast(rx);
     let interrupts = Interrupts::default();
     let endpoints = Endpoints {
-        link: LinkUri::Sitl,
+        link: LinkUri::sitl(),
         mocap: None,
         mocap_sender: None,
         status_lines: false,

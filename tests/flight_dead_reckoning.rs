@@ -5,7 +5,7 @@
 //! within a few centimetres of the truth through the whole blind landing. Flown lock-step in
 //! both rooms from the fault matrix's 20 starts each, mocap cut for good at 7 s (cruise).
 
-mod shipped_rooms;
+use crate::shipped_rooms;
 
 use groundstation::control::TickOutput;
 use groundstation::daemon::{run_lockstep, FlightPlan, LockstepHooks};

@@ -3,7 +3,7 @@
 //! watchdog). Flights start in the analytic empty room; faults are injected through the
 //! simulator's fault model or by tampering with the poses the pilot receives.
 
-mod flight_support;
+use crate::flight_support;
 
 use flight_support::{faulty_plan, Room};
 use groundstation::control::{EventCause, FailsafeReason, FlightEvent, FlightPhase, ReferenceMode};

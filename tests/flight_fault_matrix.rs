@@ -7,14 +7,14 @@
 //! at once. A fault that leaves the vehicle flying without a failsafe, or a failsafe that
 //! lands it somewhere it should not, fails the cell. `--nocapture` prints the matrix.
 
-mod shipped_rooms;
+use crate::shipped_rooms;
 
 use std::sync::OnceLock;
 
 use groundstation::control::{EventCause, FailsafeReason, FlightEvent, FlightPhase, TickOutput};
 use groundstation::daemon::{run_lockstep, FlightPlan, FlightSummary, Interrupts, LockstepHooks};
 use groundstation::scene::{ClearanceMap, Point2};
-use groundstation::sim::{Gust, PoseOffset, Sitl, TimeWindow};
+use groundstation::sim::{Gust, PoseOffset, RadioModel, Sitl, TimeWindow};
 use rayon::prelude::*;
 use shipped_rooms::{shipped_room, trajectory_mission, ShippedRoom};
 
@@ -207,8 +207,52 @@ fn cells() -> Vec<Cell> {
             ),
         },
         Cell {
-            name: "radio latency 50 ms",
-            fault: |p| p.sim.radio.latency_s = 0.050,
+            name: "radio blackout 3 s",
+            fault: |p| p.sim.radio.burst_losses = vec![TimeWindow::lasting(FAULT_AT_S, 3.0)],
+            presses: &[],
+            failsafes: &[Kind::RadioLost],
+            outcome: Outcome::LandsInPlace,
+            gap: Some(
+                "the firmware cuts the motors 2 s after the last setpoint (no landing on board)",
+            ),
+        },
+        Cell {
+            name: "radio blackout for good",
+            fault: |p| p.sim.radio.burst_losses = vec![TimeWindow::from_on(FAULT_AT_S)],
+            presses: &[],
+            failsafes: &[Kind::RadioLost],
+            outcome: Outcome::LandsInPlace,
+            gap: Some(
+                "the firmware cuts the motors 2 s after the last setpoint (no landing on board)",
+            ),
+        },
+        Cell {
+            name: "radio latency spike 200 ms",
+            fault: |p| p.sim.radio.burst_losses = vec![TimeWindow::lasting(FAULT_AT_S, 0.2)],
+            presses: &[],
+            failsafes: &[],
+            outcome: Outcome::ReachesGoal,
+            gap: Some(
+                "the firmware holds the last body-rate setpoint while none arrives: 0.2 s of a turn's rates tilts the drone off its path",
+            ),
+        },
+        Cell {
+            name: "independent drop 30 % (no acks)",
+            fault: |p| {
+                p.sim.radio.model = RadioModel::IndependentDrop;
+                p.sim.radio.loss_probability = 0.30;
+            },
+            presses: &[],
+            failsafes: &[],
+            outcome: Outcome::ReachesGoal,
+            gap: None,
+        },
+        Cell {
+            name: "radio latency 50 ms (no acks)",
+            fault: |p| {
+                p.sim.radio.model = RadioModel::IndependentDrop;
+                p.sim.radio.latency_s = 0.050;
+            },
             presses: &[],
             failsafes: &[],
             outcome: Outcome::ReachesGoal,

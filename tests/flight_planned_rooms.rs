@@ -5,7 +5,7 @@
 //! the goal within 0.1 m, keep the drone centre at least one robot radius from every true
 //! wall and obstacle, and fire no failsafe.
 
-mod flight_support;
+use crate::flight_support;
 
 use flight_support::{faulty_sim, fly_starts, report_and_check};
 use groundstation::control::{Mission, ReferenceMode};

@@ -5,7 +5,7 @@
 //! reach the goal from everywhere and are tangent to the inflated obstacles, so any
 //! failure is the flight stack's.
 
-mod flight_support;
+use crate::flight_support;
 
 use flight_support::{faulty_plan, fly_starts, report_and_check, Room};
 use groundstation::control::ReferenceMode;

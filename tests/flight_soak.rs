@@ -7,10 +7,10 @@
 //! within twice that of the first quarter plus 1 ms) and drop no record. Not run in CI:
 //!
 //! ```text
-//! SOAK_S=600 cargo test --test flight_soak -- --ignored --nocapture
+//! SOAK_S=600 cargo test --test main flight_soak:: -- --ignored --nocapture
 //! ```
 
-mod flight_support;
+use crate::flight_support;
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -76,7 +76,7 @@ fn paced_missions_under_5_percent_loss_do_not_grow_drift_or_drop_records() {
         let (tx, rx) = tokio::sync::broadcast::channel(4096);
         let forward = recorder.sink().forward_broadcast(rx);
         let endpoints = Endpoints {
-            link: LinkUri::Sitl,
+            link: LinkUri::sitl(),
             mocap: None,
             mocap_sender: None,
             status_lines: false,

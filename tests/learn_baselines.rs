@@ -161,8 +161,9 @@ fn a_neural_nf_file_is_not_taken_for_a_baseline() {
         command: String::new(),
     };
     let path = dir.path().join("nnf.safetensors");
-    NeuralModel::new(net, metadata)
-        .and_then(|m| m.save(&path))
+    net.to_model(metadata)
+        .expect("model")
+        .save(&path)
         .expect("save");
     let err = BaselineModel::load(&path).expect_err("foreign");
     assert!(
@@ -314,7 +315,7 @@ fn tables_run_end_to_end_and_name_every_row() {
 /// ignored by default; run it with
 ///
 /// ```text
-/// nice -n 10 cargo test --test learn_baselines -- --ignored --nocapture maze_tables
+/// nice -n 10 cargo test --test main learn_baselines::maze_tables -- --ignored --nocapture
 /// ```
 ///
 /// (`MAZE_TABLES_MODELS=neural-nf,unlearned,intrinsic,deeponet,pointnet` leaves out the

@@ -33,7 +33,7 @@ fn model() -> NeuralModel {
         coefficient_floor: 0.0,
         command: String::new(),
     };
-    NeuralModel::new(net, meta).expect("model")
+    net.to_model(meta).expect("model")
 }
 
 fn inputs() -> Vec<f64> {
@@ -50,8 +50,8 @@ fn saved_model_loads_back_with_the_same_coefficients_and_id() {
     assert_eq!(back.model_id(), m.model_id());
     assert!(m.model_id().starts_with("neural-nf:unit:"));
     assert_eq!(back.metadata(), m.metadata());
-    let (k0, c0) = m.net().coefficients(&inputs(), 10).expect("fwd");
-    let (k1, c1) = back.net().coefficients(&inputs(), 10).expect("fwd");
+    let (k0, c0) = m.forward(&inputs(), 10).expect("fwd");
+    let (k1, c1) = back.forward(&inputs(), 10).expect("fwd");
     assert_eq!(k0, k1);
     assert_eq!(c0, c1);
     let size = std::fs::metadata(&path).expect("stat").len();

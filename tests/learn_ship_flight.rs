@@ -5,7 +5,7 @@
 //! the unlearned PDE (k = 1, c = 4), and writes `models/flight.report.json`.
 //!
 //! ```text
-//! LEARN_STEPS=2000 cargo test --test learn_ship_flight -- --ignored --nocapture
+//! LEARN_STEPS=2000 cargo test --test main learn_ship_flight:: -- --ignored --nocapture
 //! ```
 //!
 //! Environment: `LEARN_STEPS` (default 10000), `LEARN_GEOMETRIES` (default 32),
@@ -76,7 +76,7 @@ fn reproduces_the_shipped_flight_model() {
             out: out.clone(),
             name: Some("flight".into()),
             command: format!(
-                "LEARN_STEPS={steps} LEARN_GEOMETRIES={geometries} LEARN_LR={learning_rate} cargo test --test learn_ship_flight -- --ignored --nocapture"
+                "LEARN_STEPS={steps} LEARN_GEOMETRIES={geometries} LEARN_LR={learning_rate} cargo test --test main learn_ship_flight:: -- --ignored --nocapture"
             ),
             ..TrainOptions::default()
         })

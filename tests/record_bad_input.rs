@@ -3,8 +3,6 @@
 //! did not write, and a flight file damaged inside (a chunk whose bytes were changed
 //! must fail its CRC, not decode into wrong records).
 
-mod record_support;
-
 use std::collections::BTreeMap;
 use std::path::Path;
 

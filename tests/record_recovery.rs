@@ -54,6 +54,13 @@ fn child_writes_records_until_killed() {
     }
 }
 
+/// The child test's full name in this binary (`record_recovery::child_…`): the module
+/// path without the crate's own name.
+fn child_test_name() -> String {
+    let module = module_path!().split_once("::").map_or("", |(_, m)| m);
+    format!("{module}::child_writes_records_until_killed")
+}
+
 #[test]
 fn recovers_flushed_chunks_after_sigkill() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -63,7 +70,7 @@ fn recovers_flushed_chunks_after_sigkill() {
         .args([
             "--ignored",
             "--exact",
-            "child_writes_records_until_killed",
+            &child_test_name(),
             "--nocapture",
             "--test-threads=1",
         ])

@@ -6,7 +6,7 @@
 //! same entities as `replay --rrd` makes of that flight's MCAP. A viewer that is not
 //! listening costs a warning, not the flight; a bad target is a one-line error.
 
-mod cli_support;
+use crate::cli_support;
 
 use std::path::Path;
 

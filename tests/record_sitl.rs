@@ -6,8 +6,8 @@
 //! summary. A flight with a mocap blackout shows its failsafes, with their reasons, in
 //! the log and in the report.
 
-mod flight_support;
-mod record_support;
+use crate::flight_support;
+use crate::record_support;
 
 use std::time::SystemTime;
 

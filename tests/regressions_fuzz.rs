@@ -5,17 +5,17 @@
 //! unbounded allocation a fuzz run finds gets a test here that replays its input.
 //!
 //! The seeds are written by the ignored test `writes_the_fuzz_seed_corpus`:
-//! `cargo test --test regressions_fuzz -- --ignored` (it needs a built binary for the
+//! `cargo test --test main regressions_fuzz:: -- --ignored` (it needs a built binary for the
 //! flight record, which `cargo test` provides).
 
 use std::path::{Path, PathBuf};
 
 use groundstation::field::Field;
-use groundstation::learn::NeuralModel;
 use groundstation::link::crtp::{
     param_write, ExtPose, ExtPosition, Packet, ParamToc, ParamValue, Setpoint,
 };
 use groundstation::mocap::vicon::{encode_datagram, parse_datagram, ViconObject};
+use groundstation::model::NeuralModel;
 use groundstation::record::read_flight_bytes;
 use groundstation::scene::Scene;
 

@@ -12,7 +12,7 @@
 //! The dynamic-range test checks the other half of the contract: where the solver
 //! trusts `z`, `V` must be right, and where `z` is beyond resolution it must say so.
 
-mod common;
+use crate::common;
 
 use groundstation::fem::{Operators, Variant};
 use groundstation::mesh::Mesh;

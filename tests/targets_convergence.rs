@@ -8,7 +8,7 @@
 //! the properties any travel time has: no local minima off the goal, Lipschitz along edges
 //! with constant 1 / min speed, and slower speed meaning later arrival.
 
-mod targets_support;
+use crate::targets_support;
 
 use groundstation::mesh::Mesh;
 use groundstation::scene::Goal;

@@ -2,7 +2,7 @@
 //! arbitrary bytes: a model, or one error; never a panic or an unbounded allocation.
 #![no_main]
 
-use groundstation::learn::NeuralModel;
+use groundstation::model::NeuralModel;
 use libfuzzer_sys::fuzz_target;
 use std::path::Path;
 

@@ -119,13 +119,13 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
     let (control, params) = flight_config(&opts)?;
     let link: LinkUri = match &opts.uri {
         Some(uri) => uri.parse().map_err(CliError::input)?,
-        None => LinkUri::Sitl,
+        None => LinkUri::sitl(),
     };
     let mocap = match &opts.mocap {
         Some(uri) => Some(crate::mocap::parse_vicon_uri(uri).map_err(CliError::input)?),
         None => None,
     };
-    let sitl = link == LinkUri::Sitl;
+    let sitl = link.is_sitl();
     let start = start_point(&opts, &scene, sitl)?;
     if opts.fast && !sitl {
         return Err(CliError::input(

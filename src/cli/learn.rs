@@ -14,8 +14,8 @@ use crate::fem::Variant;
 use crate::learn::{
     DatasetOptions, EvalReport, Family, LearnError, Manifest, NeuralModel, Split, TrainOptions,
 };
+use crate::model::ModelChoice;
 use crate::model::{CoefficientModel, UnlearnedPde};
-use crate::plan::ModelChoice;
 use crate::targets::Objective;
 
 use super::{load_scene, write_parent, CliError};
@@ -217,11 +217,8 @@ impl LoadedModel {
 /// a failure otherwise.
 fn learn_error(e: LearnError) -> CliError {
     match e {
-        LearnError::Config { .. }
-        | LearnError::FeatureNames { .. }
-        | LearnError::BadDataset { .. }
-        | LearnError::CorruptModel { .. }
-        | LearnError::ForeignModel { .. } => CliError::input(e),
+        LearnError::Config { .. } | LearnError::BadDataset { .. } => CliError::input(e),
+        LearnError::ModelFile(ref m) if m.is_bad_input() => CliError::input(e),
         other => CliError::failure(other),
     }
 }

@@ -11,6 +11,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod fly;
+#[cfg(feature = "learn")]
 mod learn;
 
 use crate::fem::Variant;
@@ -45,11 +46,14 @@ enum Command {
     /// Fly a scene: plans the field if it is missing or stale, then flies it (SITL by default).
     Fly(FlyArgs),
     /// Build learning datasets (meshes, features, targets).
+    #[cfg(feature = "learn")]
     #[command(subcommand)]
     Dataset(learn::DatasetCommand),
     /// Train the coefficient network on a dataset through the solve.
+    #[cfg(feature = "learn")]
     Train(learn::TrainArgs),
     /// Score models (relative L2 %, policy cosine distance) on a dataset or on scene files.
+    #[cfg(feature = "learn")]
     Eval(learn::EvalArgs),
     /// Run the simulated Crazyflie as its own process: CRTP over UDP in, Vicon UDP out.
     Sitl(SitlArgs),
@@ -297,8 +301,11 @@ fn load_model(choice: Option<&ModelChoice>) -> Result<Box<dyn CoefficientModel>,
 fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         Command::Plan(args) => plan(args),
+        #[cfg(feature = "learn")]
         Command::Dataset(learn::DatasetCommand::Build(args)) => learn::dataset_build(args),
+        #[cfg(feature = "learn")]
         Command::Train(args) => learn::train(args),
+        #[cfg(feature = "learn")]
         Command::Eval(args) => learn::eval(args),
         Command::Field(FieldCommand::Export { field, out }) => export(&field, &out),
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),

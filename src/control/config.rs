@@ -241,6 +241,16 @@ impl Default for PhaseConfig {
     }
 }
 
+/// How the mocap stream is read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MocapConfig {
+    /// Euler convention of the Vicon stream's rotation. Default `intrinsic-xyz`
+    /// (`R = Rx Ry Rz`, as Vicon's DataStream SDK composes it); `extrinsic-xyz` is
+    /// `R = Rz Ry Rx`. See [`crate::mocap::vicon::EulerConvention`].
+    pub euler: crate::mocap::vicon::EulerConvention,
+}
+
 /// The whole flight-stack configuration (`config/control.toml`).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -255,6 +265,8 @@ pub struct ControlConfig {
     pub failsafe: FailsafeConfig,
     /// Phase timing.
     pub phases: PhaseConfig,
+    /// How the mocap stream is read.
+    pub mocap: MocapConfig,
 }
 
 impl ControlConfig {

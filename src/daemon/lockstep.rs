@@ -9,11 +9,11 @@ use super::{poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts};
 use crate::control::{FlightPhase, OperatorRequest, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
 use crate::link::params::{push_params, PushTiming};
-use crate::link::sitl::SitlLink;
 use crate::link::Link;
 use crate::mocap::MocapPose;
 use crate::scene::ClearanceMap;
 use crate::sim::Sitl;
+use crate::sim::SitlLink;
 
 /// Simulated time stepped while waiting for parameter replies, s.
 const PARAM_WAIT_STEP_S: f64 = 0.001;
@@ -118,6 +118,7 @@ pub fn run_lockstep(
         // Drone → ground traffic (parameter echoes) carries nothing for the pilot.
         link.receive(now)?;
         let stats = link.stats(now);
+        summary.link_sample(&stats, pilot.phase().is_airborne());
         let input = TickInput {
             now_s: now,
             poses: &poses,

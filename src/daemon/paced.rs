@@ -26,11 +26,12 @@ use crate::control::{FailsafeReason, FlightEvent, FlightPhase, Pilot, TickInput,
 use crate::field::NavigationField;
 use crate::link::crtp::{ExtPose, Setpoint};
 use crate::link::params::{push_params, PushTiming};
-use crate::link::sitl::SitlLink;
 use crate::link::udp::UdpLink;
+use crate::link::uplink::Uplink;
 use crate::link::{Link, LinkError, LinkStats, LinkUri};
 use crate::mocap::{MocapError, MocapPose, MocapStats, SenderFilter, ViconSource};
 use crate::scene::ClearanceMap;
+use crate::sim::SitlLink;
 use crate::sim::{MocapFrame, Sitl};
 
 /// Period at which the paced SITL is advanced, s.
@@ -239,7 +240,7 @@ type SharedLink = Arc<Mutex<Box<dyn Link>>>;
 fn spawn_link(
     link: SharedLink,
     clock: Clock,
-    mut packets: mpsc::UnboundedReceiver<Vec<u8>>,
+    uplink: Arc<Uplink>,
     stats: watch::Sender<LinkStats>,
     tamper: Option<LinkTamper>,
 ) -> JoinHandle<Result<(), LinkError>> {
@@ -248,14 +249,16 @@ fn spawn_link(
         poll.set_missed_tick_behavior(MissedTickBehavior::Skip);
         loop {
             tokio::select! {
-                packet = packets.recv() => match packet {
-                    Some(bytes) => {
+                packets = uplink.next() => match packets {
+                    Some(packets) => {
                         let now = clock.now_s();
                         let mut link = lock(&link);
                         if let Some(tamper) = &tamper {
                             tamper(now);
                         }
-                        link.send(now, &bytes)?;
+                        for bytes in packets {
+                            link.send(now, &bytes)?;
+                        }
                     }
                     None => return Ok(()),
                 },
@@ -274,7 +277,8 @@ fn spawn_link(
 /// task has panicked.
 struct LinkPath {
     link: SharedLink,
-    tx: Option<mpsc::UnboundedSender<Vec<u8>>>,
+    /// Latest-only slots to the link task.
+    uplink: Arc<Uplink>,
     task: JoinHandle<Result<(), LinkError>>,
     task_alive: bool,
 }
@@ -282,9 +286,10 @@ struct LinkPath {
 impl LinkPath {
     /// Sends `bytes`; false when the link is closed for good.
     fn send(&self, now_s: f64, bytes: Vec<u8>) -> bool {
-        match (&self.tx, self.task_alive) {
-            (Some(tx), true) => tx.send(bytes).is_ok(),
-            _ => lock(&self.link).send(now_s, &bytes).is_ok(),
+        if self.task_alive {
+            self.uplink.put(bytes)
+        } else {
+            lock(&self.link).send(now_s, &bytes).is_ok()
         }
     }
 
@@ -318,19 +323,24 @@ impl LinkPath {
         }
     }
 
-    /// Sends the final stop packets and closes the link task.
-    async fn close(mut self, now_s: f64) -> Result<(), FlyError> {
+    /// Closes the link task (it sends what is waiting), then sends the final stop
+    /// packets on the link itself: several, for transports without acks, which the
+    /// uplink's single setpoint slot would fold into one.
+    async fn close(self, now_s: f64) -> Result<(), FlyError> {
+        self.uplink.close();
+        let result = if self.task_alive {
+            match self.task.await {
+                Ok(result) => result.map_err(FlyError::from),
+                Err(e) => Err(FlyError::Other(format!("link task: {e}"))),
+            }
+        } else {
+            Ok(())
+        };
+        let mut link = lock(&self.link);
         for _ in 0..FINAL_STOP_PACKETS {
-            self.send(now_s, Setpoint::Stop.encode().to_bytes());
+            let _ = link.send(now_s, &Setpoint::Stop.encode().to_bytes());
         }
-        self.tx = None;
-        if !self.task_alive {
-            return Ok(());
-        }
-        match self.task.await {
-            Ok(result) => Ok(result?),
-            Err(e) => Err(FlyError::Other(format!("link task: {e}"))),
-        }
+        result
     }
 }
 
@@ -341,8 +351,11 @@ async fn open_link(
     sitl: Option<&Arc<Mutex<Sitl>>>,
 ) -> Result<Box<dyn Link>, FlyError> {
     let mut link: Box<dyn Link> = match (uri, sitl) {
-        (LinkUri::Sitl, Some(sitl)) => Box::new(SitlLink::new(sitl.clone())),
-        (LinkUri::Sitl, None) => {
+        (LinkUri::Sitl { timeout_ms }, Some(sitl)) => Box::new(SitlLink::with_timeout(
+            sitl.clone(),
+            *timeout_ms as f64 / 1000.0,
+        )),
+        (LinkUri::Sitl { .. }, None) => {
             return Err(FlyError::Other("the SITL link needs the SITL".into()))
         }
         (LinkUri::Udp(addr), _) => {
@@ -434,7 +447,8 @@ async fn start_mocap(
             // The SITL still runs in time; its own frames go nowhere.
             drop(frames_rx);
             let source =
-                ViconSource::with_sender_filter(&plan.mocap_object, endpoints.mocap_sender);
+                ViconSource::with_sender_filter(&plan.mocap_object, endpoints.mocap_sender)
+                    .with_euler(plan.control.mocap.euler);
             spawn_vicon(bind, source, clock, vicon_stats.clone(), tamper, mocap_tx).await?
         }
         (None, Some(_)) => spawn_sim_mocap(
@@ -523,7 +537,7 @@ pub async fn fly(
     let clock = Clock(Instant::now());
     let mut tasks = Tasks(Vec::new());
     let (faults_tx, mut faults_rx) = mpsc::unbounded_channel::<TaskFault>();
-    let uses_sitl = endpoints.link == LinkUri::Sitl;
+    let uses_sitl = endpoints.link.is_sitl();
     let sitl = uses_sitl.then(|| Arc::new(Mutex::new(Sitl::new(plan.sim.clone()))));
     let vicon_stats = Arc::new(Mutex::new(MocapStats::default()));
     let mut mocap_rx = start_mocap(
@@ -540,19 +554,19 @@ pub async fn fly(
         open_link(&plan, &endpoints.link, sitl.as_ref()).await?,
     ));
     let forwards_ext_pose = lock(&link).forwards_ext_pose();
-    let (link_tx, link_rx) = mpsc::unbounded_channel::<Vec<u8>>();
+    let uplink = Arc::new(Uplink::new());
     let (stats_tx, stats_rx) = watch::channel(LinkStats::default());
     let link_task = spawn_link(
         link.clone(),
         clock,
-        link_rx,
+        uplink.clone(),
         stats_tx,
         endpoints.hooks.tamper_link.clone(),
     );
     tasks.push(&link_task);
     let mut link = LinkPath {
         link,
-        tx: Some(link_tx),
+        uplink,
         task: link_task,
         task_alive: true,
     };
@@ -627,6 +641,7 @@ pub async fn fly(
             last_pose_s = Some(p.t_valid_s);
         }
         let stats = link.stats(now, &stats_rx);
+        summary.link_sample(&stats, pilot.pilot.phase().is_airborne());
         let presses = interrupts.presses();
         let input = TickInput {
             now_s: now,

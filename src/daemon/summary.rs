@@ -81,6 +81,14 @@ pub struct FlightSummary {
     /// The emulated firmware's motor commands when the flight ended (SITL only).
     #[serde(default)]
     pub final_motor_pwm: Option<[u16; 4]>,
+    /// Lowest battery voltage the link reported while airborne, V: what judges the pack
+    /// (the voltage at the end, [`LinkStats::battery_v`], recovers once the motors stop).
+    #[serde(default)]
+    pub battery_min_v: Option<f64>,
+    /// Largest time from hand-over to ack of a setpoint during the flight, s (links that
+    /// see acks).
+    #[serde(default)]
+    pub max_setpoint_latency_s: Option<f64>,
 }
 
 /// Whether every failsafe in `events` was a hold that later recovered: the flight was
@@ -146,8 +154,29 @@ impl std::fmt::Display for FlightSummary {
             "  link            {} sent, {} lost/failed, {} received, quality {quality}",
             self.link.sent, self.link.send_failures, self.link.received
         )?;
-        if let Some(v) = self.link.battery_v {
-            writeln!(f, "  battery         {v:.2} V")?;
+        if self.link.link_deaths > 0 {
+            writeln!(
+                f,
+                "  link deaths     {} (no ack for the link timeout; reconnected)",
+                self.link.link_deaths
+            )?;
+        }
+        if let Some(l) = self.max_setpoint_latency_s {
+            writeln!(
+                f,
+                "  setpoint delay  max {:.1} ms (hand-over to ack)",
+                l * 1e3
+            )?;
+        }
+        match (self.battery_min_v, self.link.battery_v) {
+            (Some(min), Some(end)) => {
+                writeln!(
+                    f,
+                    "  battery         {min:.2} V lowest in flight, {end:.2} V at the end"
+                )?;
+            }
+            (None, Some(end)) => writeln!(f, "  battery         {end:.2} V at the end")?,
+            _ => {}
         }
         if let Some(j) = self.jitter {
             writeln!(
@@ -187,6 +216,8 @@ pub(crate) struct SummaryBuilder {
     crashed: Option<bool>,
     lateness_s: Vec<f64>,
     compute_s: Vec<f64>,
+    battery_min_v: Option<f64>,
+    max_setpoint_latency_s: Option<f64>,
 }
 
 impl SummaryBuilder {
@@ -208,6 +239,21 @@ impl SummaryBuilder {
             crashed: None,
             lateness_s: Vec::new(),
             compute_s: Vec::new(),
+            battery_min_v: None,
+            max_setpoint_latency_s: None,
+        }
+    }
+
+    /// The link's health at a tick: the battery counts towards the in-flight minimum
+    /// while `airborne`, the setpoint latency always.
+    pub(crate) fn link_sample(&mut self, stats: &LinkStats, airborne: bool) {
+        let lower = |a: Option<f64>, b: f64| Some(a.map_or(b, |a| a.min(b)));
+        let higher = |a: Option<f64>, b: f64| Some(a.map_or(b, |a| a.max(b)));
+        if let (Some(v), true) = (stats.battery_v, airborne) {
+            self.battery_min_v = lower(self.battery_min_v, v);
+        }
+        if let Some(l) = stats.setpoint_latency_s {
+            self.max_setpoint_latency_s = higher(self.max_setpoint_latency_s, l);
         }
     }
 
@@ -339,6 +385,8 @@ impl SummaryBuilder {
             jitter,
             final_truth: None,
             final_motor_pwm: None,
+            battery_min_v: self.battery_min_v,
+            max_setpoint_latency_s: self.max_setpoint_latency_s,
         }
     }
 }

@@ -20,6 +20,10 @@ pub mod single_shot;
 pub mod tables;
 mod train;
 
+pub use crate::model::{
+    ModelMetadata, NeuralModel, Normalisation, COEFFICIENT_FLOOR, HIDDEN_LAYERS, HIDDEN_WIDTH,
+    METADATA_KEY, MODEL_FORMAT,
+};
 pub use baselines::{
     train_baseline, BaselineConfig, BaselineKind, BaselineMetadata, BaselineModel, BaselineOptions,
     BaselineTraining, BASELINE_FORMAT,
@@ -36,10 +40,7 @@ pub use generate::{
     STREET_MAPS_ENV,
 };
 pub use gradient::{sample_gradient, value_loss, SampleGradient};
-pub use network::{
-    CoefficientNet, ModelMetadata, NeuralModel, Normalisation, COEFFICIENT_FLOOR, HIDDEN_LAYERS,
-    HIDDEN_WIDTH, METADATA_KEY, MODEL_FORMAT,
-};
+pub use network::CoefficientNet;
 pub use tables::{run_tables, TableModel, TableRow, Tables, TablesOptions};
 pub use train::{
     batch_loss_and_gradients, train, train_on, TrainOptions, TrainReport, DEFAULT_BATCH_SIZE,
@@ -62,23 +63,10 @@ pub enum LearnError {
         /// What the OS said.
         source: std::io::Error,
     },
-    /// A model file is damaged: bad safetensors header, missing or misshapen tensors,
-    /// unreadable metadata.
-    #[error("{path}: corrupted model file: {reason}")]
-    CorruptModel {
-        /// The path.
-        path: String,
-        /// What is wrong.
-        reason: String,
-    },
-    /// A readable safetensors file that is not a groundstation Neural-NF model.
-    #[error("{path}: not a groundstation Neural-NF model: {reason}")]
-    ForeignModel {
-        /// The path.
-        path: String,
-        /// Why not.
-        reason: String,
-    },
+    /// A model or checkpoint file could not be read, written or used: missing,
+    /// damaged, of another kind, or fed features that do not fit it.
+    #[error(transparent)]
+    ModelFile(#[from] crate::model::ModelError),
     /// A dataset directory is missing pieces or does not match its manifest.
     #[error("{path}: bad dataset: {reason}")]
     BadDataset {
@@ -90,24 +78,6 @@ pub enum LearnError {
     /// A tensor operation failed (candle's message, on one line).
     #[error("tensor operation failed: {0}")]
     Tensor(String),
-    /// The feature matrix does not have the model's shape.
-    #[error("feature matrix of {len} values is not {rows} rows of {expected_cols} columns")]
-    FeatureShape {
-        /// Columns the model reads.
-        expected_cols: usize,
-        /// Rows given.
-        rows: usize,
-        /// Values given.
-        len: usize,
-    },
-    /// Features named differently from the model's inputs.
-    #[error("the model reads features [{model}] but was given [{given}]")]
-    FeatureNames {
-        /// The model's feature names.
-        model: String,
-        /// The names given.
-        given: String,
-    },
     /// An array does not have one entry per node.
     #[error("{what} has {got} entries, expected {expected}")]
     Length {

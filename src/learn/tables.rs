@@ -21,11 +21,11 @@ use super::dataset::{Dataset, Sample};
 use super::eval::{
     evaluate_values, policy_smoothness, EvalReport, SolvedValues, Summary, ValueModel,
 };
-use super::network::NeuralModel;
 use super::train::{train_on, TrainOptions};
 use super::{write_file, LearnError};
 use crate::fem::Variant;
 use crate::model::UnlearnedPde;
+use crate::model::{ModelError, NeuralModel};
 
 /// The depth channel's feature name.
 const DEPTH_FEATURE: &str = "poisson_depth";
@@ -274,9 +274,11 @@ impl Sample {
                 self.feature_names
                     .iter()
                     .position(|m| m == n)
-                    .ok_or_else(|| LearnError::FeatureNames {
-                        model: names.join(","),
-                        given: self.feature_names.join(","),
+                    .ok_or_else(|| {
+                        LearnError::from(ModelError::FeatureNames {
+                            model: names.join(","),
+                            given: self.feature_names.join(","),
+                        })
                     })
             })
             .collect::<Result<Vec<_>, _>>()?;
@@ -444,7 +446,7 @@ fn neural_model(
     file: &str,
 ) -> Result<NeuralModel, LearnError> {
     match &opts.neural_model {
-        Some(path) => NeuralModel::load(path),
+        Some(path) => Ok(NeuralModel::load(path)?),
         None => {
             let out = opts.out.join("models").join(format!("{file}.safetensors"));
             if opts.reuse_models && out.exists() {
@@ -459,7 +461,7 @@ fn neural_model(
                 &opts.train_options(&splits.train, out, &name),
                 &splits.train,
             )?;
-            NeuralModel::load(&report.model)
+            Ok(NeuralModel::load(&report.model)?)
         }
     }
 }

@@ -21,11 +21,11 @@ use rayon::prelude::*;
 
 use super::dataset::{Dataset, Sample};
 use super::gradient::sample_gradient;
-use super::network::{
-    tensor_error, CoefficientNet, ModelMetadata, NamedTensor, NeuralModel, Normalisation,
-};
+use super::network::{tensor_error, CoefficientNet};
 use super::{write_file, LearnError};
 use crate::fem::Variant;
+use crate::model::neural::{corrupt_model, safetensors_bytes};
+use crate::model::{ModelMetadata, NamedTensor, NeuralModel, Normalisation};
 use crate::solve::{GoalCondition, Solver};
 use crate::targets::Objective;
 
@@ -312,10 +312,7 @@ impl Adam {
 
     fn restore(&mut self, path: &Path, step: usize) -> Result<(), LearnError> {
         let bytes = super::read_file(path)?;
-        let corrupt = |reason: String| LearnError::CorruptModel {
-            path: path.display().to_string(),
-            reason,
-        };
+        let corrupt = |reason: String| LearnError::from(corrupt_model(path, reason));
         let st =
             safetensors::SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
         for (which, list) in [("m", &mut self.m), ("v", &mut self.v)] {
@@ -456,13 +453,10 @@ pub fn train_on(opts: &TrainOptions, dataset: &Dataset) -> Result<TrainReport, L
         0.0
     };
     save_checkpoint(&checkpoint, &net, &metadata, &adam, &losses, opts, dataset)?;
-    let model = NeuralModel::new(
-        net,
-        ModelMetadata {
-            steps: losses.len(),
-            ..metadata
-        },
-    )?;
+    let model = net.to_model(ModelMetadata {
+        steps: losses.len(),
+        ..metadata
+    })?;
     model.save(&opts.out)?;
     let (loss_csv, loss_png) = write_loss_history(&opts.out, &losses)?;
     Ok(TrainReport {
@@ -532,13 +526,10 @@ fn save_checkpoint(
     opts: &TrainOptions,
     dataset: &Dataset,
 ) -> Result<(), LearnError> {
-    let model = NeuralModel::new(
-        net.clone(),
-        ModelMetadata {
-            steps: losses.len(),
-            ..metadata.clone()
-        },
-    )?;
+    let model = net.to_model(ModelMetadata {
+        steps: losses.len(),
+        ..metadata.clone()
+    })?;
     model.save(&dir.join("model.safetensors"))?;
     let state = CheckpointState {
         step: losses.len(),
@@ -550,7 +541,7 @@ fn save_checkpoint(
     };
     let json = serde_json::to_string(&state)
         .map_err(|e| LearnError::Tensor(format!("checkpoint state: {e}")))?;
-    let bytes = super::network::safetensors_bytes(&adam.moments()?, "checkpoint", json)?;
+    let bytes = safetensors_bytes(&adam.moments()?, "checkpoint", json)?;
     write_file(&dir.join("optimizer.safetensors"), &bytes)
 }
 
@@ -564,10 +555,7 @@ fn load_checkpoint(
         path: path.display().to_string(),
         source,
     })?;
-    let corrupt = |reason: String| LearnError::CorruptModel {
-        path: path.display().to_string(),
-        reason,
-    };
+    let corrupt = |reason: String| LearnError::from(corrupt_model(&path, reason));
     let (_, header) =
         safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
     let json = header
@@ -587,7 +575,7 @@ fn load_checkpoint(
             ),
         });
     }
-    Ok((model.net().clone(), state))
+    Ok((CoefficientNet::from_model(&model, DType::F32)?, state))
 }
 
 /// A progress bar on a terminal, log lines on stderr otherwise, nothing when disabled.

@@ -2,17 +2,20 @@
 //!
 //! [`Link`] is the one seam between the flight stack and a Crazyflie: send CRTP packets
 //! (bytes made by [`crtp`], the shared encoder), receive the drone's packets, report
-//! statistics. Three transports implement it: [`sitl::SitlLink`] (the simulator in
-//! process), [`udp::UdpLink`] (one CRTP packet per datagram, as cflib's UDP driver and
-//! CrazySim) and, with the `radio` feature, `radio::RadioLink` (a Crazyradio through
-//! crazyflie-lib). [`params`] pushes the `firmware-config/` parameter set over any link.
+//! statistics. Transports implement it: [`udp::UdpLink`] (one CRTP packet per datagram,
+//! as cflib's UDP driver and CrazySim), with the `radio` feature `radio::RadioLink` (a
+//! Crazyradio through crazyflie-lib), and the simulator's own `sim::SitlLink`.
+//! [`session`] is a Crazyradio connection run packet by packet, with a latest-only
+//! uplink, and [`uplink`] the latest-only slots between the control loop and the link
+//! task. [`params`] pushes the `firmware-config/` parameter set over any link.
 
 pub mod crtp;
 pub mod params;
 #[cfg(feature = "radio")]
 pub mod radio;
-pub mod sitl;
+pub mod session;
 pub mod udp;
+pub mod uplink;
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -49,6 +52,7 @@ pub enum LinkError {
 
 /// Link counters and health.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)] // records written before a field existed read it as its default
 pub struct LinkStats {
     /// Packets handed to the transport.
     pub sent: u64,
@@ -64,6 +68,11 @@ pub struct LinkStats {
     pub rssi_dbm: Option<f64>,
     /// Battery voltage the link last reported, V, if any.
     pub battery_v: Option<f64>,
+    /// Connections that died (no ack for the link timeout) and were opened again.
+    pub link_deaths: u64,
+    /// Time from hand-over to acknowledgement of the newest delivered setpoint, s, where
+    /// the transport sees acks.
+    pub setpoint_latency_s: Option<f64>,
 }
 
 /// A bidirectional CRTP link. Synchronous and non-blocking, so the same object serves the
@@ -85,12 +94,65 @@ pub trait Link: Send {
 /// Which transport a `--uri` names.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum LinkUri {
-    /// The in-process simulator (`sitl` or no URI).
-    Sitl,
+    /// The in-process simulator (`sitl` or no URI; `sitl?timeout=MS` sets the link
+    /// timeout of its Crazyradio emulation, default 1000 ms as crazyflie-link's).
+    Sitl {
+        /// Link timeout, ms.
+        timeout_ms: u64,
+    },
     /// CRTP over UDP to `host:port` (`udp://127.0.0.1:19850`).
     Udp(std::net::SocketAddr),
-    /// A Crazyradio URI as crazyflie-lib takes it (`radio://0/80/2M/E7E7E7E7E7`).
+    /// A Crazyradio URI as crazyflie-lib takes it (`radio://0/80/2M/E7E7E7E7E7`), with
+    /// crazyflie-link's options `?timeout=MS`, `safelink=0|1`, `ackfilter=0|1`.
     Radio(String),
+}
+
+impl LinkUri {
+    /// The in-process simulator with the default link timeout.
+    pub fn sitl() -> Self {
+        Self::Sitl {
+            timeout_ms: DEFAULT_TIMEOUT_MS,
+        }
+    }
+
+    /// Whether this is the in-process simulator.
+    pub fn is_sitl(&self) -> bool {
+        matches!(self, Self::Sitl { .. })
+    }
+}
+
+/// crazyflie-link's link timeout when the URI sets none, ms (`parse_uri`).
+const DEFAULT_TIMEOUT_MS: u64 = 1000;
+
+/// Checks a URI's `?key=value&…` options against what crazyflie-link 0.5.1 reads
+/// (`parse_uri`: `timeout` in ms as a u64, `safelink` and `ackfilter` flags; it ignores
+/// other keys, which here are refused so a typo does not pass silently). Returns the
+/// timeout, ms.
+fn parse_link_options(query: Option<&str>, allowed: &[&str]) -> Result<u64, String> {
+    let mut timeout_ms = DEFAULT_TIMEOUT_MS;
+    for pair in query.into_iter().flat_map(|q| q.split('&')) {
+        let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
+        if !allowed.contains(&key) {
+            return Err(format!(
+                "unknown option {key:?} (known: {})",
+                allowed.join(", ")
+            ));
+        }
+        match key {
+            "timeout" => {
+                timeout_ms = value
+                    .parse::<u64>()
+                    .ok()
+                    .filter(|&ms| ms > 0)
+                    .ok_or_else(|| format!("timeout={value}: expected milliseconds > 0"))?;
+            }
+            _ if !matches!(value, "0" | "1") => {
+                return Err(format!("{key}={value}: expected 0 or 1"));
+            }
+            _ => {}
+        }
+    }
+    Ok(timeout_ms)
 }
 
 impl std::str::FromStr for LinkUri {
@@ -101,8 +163,13 @@ impl std::str::FromStr for LinkUri {
             uri: uri.to_string(),
             reason: reason.into(),
         };
-        if uri == "sitl" || uri == "sitl://" {
-            return Ok(Self::Sitl);
+        let (base, query) = match uri.split_once('?') {
+            Some((b, q)) => (b, Some(q)),
+            None => (uri, None),
+        };
+        if base == "sitl" || base == "sitl://" {
+            let timeout_ms = parse_link_options(query, &["timeout"]).map_err(|r| bad(&r))?;
+            return Ok(Self::Sitl { timeout_ms });
         }
         if let Some(rest) = uri.strip_prefix("udp://") {
             return rest
@@ -110,7 +177,9 @@ impl std::str::FromStr for LinkUri {
                 .map(Self::Udp)
                 .map_err(|_| bad("expected udp://HOST:PORT"));
         }
-        if let Some(rest) = uri.strip_prefix("radio://") {
+        if let Some(rest) = base.strip_prefix("radio://") {
+            parse_link_options(query, &["timeout", "safelink", "ackfilter"])
+                .map_err(|r| bad(&r))?;
             let parts: Vec<&str> = rest.split('/').collect();
             let ok = parts.len() == 4
                 && parts[0].parse::<u32>().is_ok()
@@ -137,7 +206,17 @@ mod tests {
 
     #[test]
     fn parses_the_three_uri_kinds() {
-        assert_eq!("sitl".parse::<LinkUri>().expect("sitl"), LinkUri::Sitl);
+        assert_eq!("sitl".parse::<LinkUri>().expect("sitl"), LinkUri::sitl());
+        assert_eq!(
+            "sitl?timeout=250".parse::<LinkUri>().expect("sitl"),
+            LinkUri::Sitl { timeout_ms: 250 }
+        );
+        assert!(matches!(
+            "radio://0/80/2M/E7E7E7E7E7?timeout=300&safelink=0"
+                .parse::<LinkUri>()
+                .expect("options"),
+            LinkUri::Radio(_)
+        ));
         assert_eq!(
             "udp://127.0.0.1:19850".parse::<LinkUri>().expect("udp"),
             LinkUri::Udp("127.0.0.1:19850".parse().expect("addr"))
@@ -153,6 +232,11 @@ mod tests {
             "radio://0/80/3M/E7E7E7E7E7",
             "tcp://x",
             "udp://nope",
+            "radio://0/80/2M/E7E7E7E7E7?timeout=abc",
+            "radio://0/80/2M/E7E7E7E7E7?timeout=0",
+            "radio://0/80/2M/E7E7E7E7E7?timout=300",
+            "radio://0/80/2M/E7E7E7E7E7?safelink=2",
+            "sitl?safelink=0",
         ] {
             let err = bad.parse::<LinkUri>().unwrap_err();
             assert!(err.to_string().contains(bad), "{err}");

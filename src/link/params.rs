@@ -339,7 +339,7 @@ pub fn push_params(
 #[allow(clippy::unwrap_used)] // tests may unwrap
 mod tests {
     use super::*;
-    use crate::link::sitl::SitlLink;
+    use crate::sim::SitlLink;
     use crate::sim::{RadioFaults, SimConfig, Sitl};
     use std::sync::{Arc, Mutex};
 

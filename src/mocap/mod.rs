@@ -18,6 +18,11 @@ use thiserror::Error;
 const MAX_DATAGRAM: usize = 2048;
 /// Millimetres per metre.
 const MM_PER_M: f64 = 1000.0;
+/// Frames a datagram may lag the newest one and still count as reordered (stale). A
+/// frame number further behind is the counter starting again (Tracker restarted, or the
+/// u32 wrapped): UDP on a lab network reorders by a few frames, never by a second of
+/// them (120 frames at Tracker's 120 Hz).
+pub const FRAME_RESET_GAP: u32 = 120;
 
 /// One pose sample of the tracked vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -57,6 +62,7 @@ pub fn parse_vicon_uri(uri: &str) -> Result<SocketAddr, MocapError> {
 
 /// Counters of a Vicon source.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)] // records written before a counter existed read it as 0
 pub struct MocapStats {
     /// Datagrams received.
     pub datagrams: u64,
@@ -70,14 +76,23 @@ pub struct MocapStats {
     pub foreign_sender: u64,
     /// Datagrams whose frame number did not advance (duplicates, reordering).
     pub stale_frames: u64,
+    /// Times the frame counter started again ([`FRAME_RESET_GAP`]).
+    pub frame_resets: u64,
+    /// Datagrams with bytes after their last item (padding, tolerated).
+    pub padded: u64,
     /// Frames of the object with the all-zero pose Tracker sends while it is occluded.
     pub occluded: u64,
 }
 
-/// The attitude `world_from_body` as (x, y, z, w) from Tracker's Euler angles
-/// ([`vicon::rotation_from_vicon_euler`] fixes the convention).
+/// The attitude `world_from_body` as (x, y, z, w) from Tracker's Euler angles in the
+/// default convention ([`vicon::EulerConvention`]).
 pub fn quat_from_vicon_euler(rotation_rad: [f64; 3]) -> [f64; 4] {
-    let q = vicon::rotation_from_vicon_euler(rotation_rad);
+    quat_from_euler(vicon::EulerConvention::default(), rotation_rad)
+}
+
+/// The attitude `world_from_body` as (x, y, z, w) from Euler angles in `convention`.
+pub fn quat_from_euler(convention: vicon::EulerConvention, rotation_rad: [f64; 3]) -> [f64; 4] {
+    let q = convention.rotation(rotation_rad);
     [q.i, q.j, q.k, q.w]
 }
 
@@ -133,6 +148,7 @@ pub fn parse_sender(text: &str) -> Result<SenderFilter, String> {
 pub struct ViconSource {
     object_name: String,
     sender: Option<SenderFilter>,
+    euler: vicon::EulerConvention,
     last_frame: Option<u32>,
     stats: MocapStats,
 }
@@ -151,9 +167,16 @@ impl ViconSource {
         Self {
             object_name: object_name.to_string(),
             sender,
+            euler: vicon::EulerConvention::default(),
             last_frame: None,
             stats: MocapStats::default(),
         }
+    }
+
+    /// Reads the stream's Euler angles in `euler` (default: Vicon's, intrinsic x-y-z).
+    pub fn with_euler(mut self, euler: vicon::EulerConvention) -> Self {
+        self.euler = euler;
+        self
     }
 
     /// Counters so far.
@@ -192,12 +215,17 @@ impl ViconSource {
             self.stats.missing_object += 1;
             return None;
         };
-        if self
-            .last_frame
-            .is_some_and(|last| datagram.frame_number <= last)
-        {
-            self.stats.stale_frames += 1;
-            return None;
+        if datagram.trailing_bytes > 0 {
+            self.stats.padded += 1;
+        }
+        if let Some(last) = self.last_frame {
+            if datagram.frame_number <= last {
+                if last - datagram.frame_number <= FRAME_RESET_GAP {
+                    self.stats.stale_frames += 1;
+                    return None;
+                }
+                self.stats.frame_resets += 1;
+            }
         }
         self.last_frame = Some(datagram.frame_number);
         if is_occluded_pose(object.translation_mm, object.rotation_rad) {
@@ -209,7 +237,7 @@ impl ViconSource {
             t_valid_s: t_rx_s,
             frame_number: datagram.frame_number,
             position_m: object.translation_mm.map(|mm| mm / MM_PER_M),
-            quat_xyzw: quat_from_vicon_euler(object.rotation_rad),
+            quat_xyzw: quat_from_euler(self.euler, object.rotation_rad),
         })
     }
 }
@@ -335,6 +363,25 @@ mod tests {
             ),
             (5, 1, 1, 1, 2)
         );
+    }
+
+    #[test]
+    fn a_restarted_frame_counter_is_followed_and_a_reordered_frame_is_not() {
+        let local = IpAddr::V4(Ipv4Addr::LOCALHOST);
+        let mut src = ViconSource::new("cf1", None);
+        let at = |frame| vicon::encode_datagram(frame, &[object("cf1", [1.0, 2.0, 3.0])]);
+        assert!(src.accept(&at(50_000), local, 0.0).is_some());
+        // Reordered by a few frames: stale.
+        assert!(src.accept(&at(49_998), local, 0.01).is_none());
+        assert!(src
+            .accept(&at(50_000 - FRAME_RESET_GAP), local, 0.02)
+            .is_none());
+        // Tracker restarted: the counter begins again low, and every frame after it counts.
+        let first = src.accept(&at(3), local, 0.03).expect("restart followed");
+        assert_eq!(first.frame_number, 3);
+        assert!(src.accept(&at(4), local, 0.04).is_some());
+        let s = src.stats();
+        assert_eq!((s.poses, s.stale_frames, s.frame_resets), (3, 2, 1));
     }
 
     #[test]

@@ -8,8 +8,12 @@
 //! char name[24] NUL-padded, f64 tx, ty, tz (mm), f64 rx, ry, rz (rad)`. Parsing never
 //! panics: truncated data, a wrong object size, a name that is not UTF-8 and non-finite
 //! numbers are [`ViconError`]s; items with an unknown id are skipped by their size field.
+//! Bytes after the announced items are tolerated and counted
+//! ([`ViconDatagram::trailing_bytes`]): a sender that pads its datagrams to a fixed size
+//! must not make every frame unreadable.
 
-use nalgebra::UnitQuaternion;
+use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 /// Tracker's default UDP object-stream port.
@@ -58,9 +62,6 @@ pub enum ViconError {
         /// Object name.
         name: String,
     },
-    /// Bytes left over after the announced items.
-    #[error("{0} trailing bytes after the last item")]
-    Trailing(usize),
     /// A name too long for the 24-byte field when encoding (23 bytes + NUL at most).
     #[error("object name {0:?} longer than 23 bytes")]
     NameTooLong(String),
@@ -84,6 +85,8 @@ pub struct ViconDatagram {
     pub frame_number: u32,
     /// The object items, in order.
     pub objects: Vec<ViconObject>,
+    /// Bytes after the last announced item (padding), ignored.
+    pub trailing_bytes: usize,
 }
 
 impl ViconDatagram {
@@ -93,20 +96,70 @@ impl ViconDatagram {
     }
 }
 
-/// The rotation `world_from_body` that a streamed Euler triple (rx, ry, rz) stands for.
+/// How a streamed Euler triple `(rx, ry, rz)` composes to the rotation `world_from_body`
+/// (`[mocap] euler` in `config/control.toml`).
 ///
-/// Convention assumed here (and used by the SITL when it streams): fixed-axis x-y-z, i.e.
-/// `R = Rz(rz) · Ry(ry) · Rx(rx)` (nalgebra's `from_euler_angles(roll, pitch, yaw)`).
-/// Tracker documents its stream only as "Euler angles"; check against the real system
-/// (rotate the object 90° about each axis) before the first flight.
-pub fn rotation_from_vicon_euler(rotation_rad: [f64; 3]) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_euler_angles(rotation_rad[0], rotation_rad[1], rotation_rad[2])
+/// Tracker's UDP object stream says only "Euler angles". Vicon's DataStream SDK, which
+/// reads the same subject poses, composes its `GetSegmentGlobalRotationEulerXYZ` as
+/// `R = Rx(rx) · Ry(ry) · Rz(rz)` (rotate about x, then the new y, then the new z; the
+/// SDK's source, v1.8.0), so that is the default. Third-party stream receivers differ, so
+/// check it on the real system before the first flight (rotate the object 90° about each
+/// axis and compare the logged attitude): the README's first-flight checklist says how.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EulerConvention {
+    /// Intrinsic x-y-z: `R = Rx(rx) · Ry(ry) · Rz(rz)` (Vicon's DataStream SDK).
+    #[default]
+    IntrinsicXyz,
+    /// Extrinsic (fixed-axis) x-y-z: `R = Rz(rz) · Ry(ry) · Rx(rx)`, roll-pitch-yaw.
+    ExtrinsicXyz,
 }
 
-/// The Euler triple of [`rotation_from_vicon_euler`]'s convention for a rotation.
+impl EulerConvention {
+    /// The rotation `world_from_body` that `(rx, ry, rz)` stands for.
+    pub fn rotation(self, rotation_rad: [f64; 3]) -> UnitQuaternion<f64> {
+        let [rx, ry, rz] = rotation_rad;
+        match self {
+            Self::IntrinsicXyz => {
+                UnitQuaternion::from_axis_angle(&Vector3::x_axis(), rx)
+                    * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), ry)
+                    * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), rz)
+            }
+            Self::ExtrinsicXyz => UnitQuaternion::from_euler_angles(rx, ry, rz),
+        }
+    }
+
+    /// The Euler triple of this convention for a rotation (`ry` in ±π/2).
+    pub fn euler(self, world_from_body: &UnitQuaternion<f64>) -> [f64; 3] {
+        match self {
+            Self::IntrinsicXyz => {
+                // R = Rx Ry Rz has R02 = sin ry, R12 = −sin rx cos ry, R22 = cos rx cos ry,
+                // R01 = −cos ry sin rz, R00 = cos ry cos rz.
+                let r: Rotation3<f64> = world_from_body.to_rotation_matrix();
+                let m = r.matrix();
+                let ry = m[(0, 2)].clamp(-1.0, 1.0).asin();
+                let rx = (-m[(1, 2)]).atan2(m[(2, 2)]);
+                let rz = (-m[(0, 1)]).atan2(m[(0, 0)]);
+                [rx, ry, rz]
+            }
+            Self::ExtrinsicXyz => {
+                let (rx, ry, rz) = world_from_body.euler_angles();
+                [rx, ry, rz]
+            }
+        }
+    }
+}
+
+/// The rotation `world_from_body` of a streamed Euler triple in the default (Vicon
+/// DataStream SDK) convention, [`EulerConvention::IntrinsicXyz`].
+pub fn rotation_from_vicon_euler(rotation_rad: [f64; 3]) -> UnitQuaternion<f64> {
+    EulerConvention::default().rotation(rotation_rad)
+}
+
+/// The Euler triple of the default convention for a rotation: what the SITL streams,
+/// standing in for Tracker.
 pub fn vicon_euler_from_rotation(world_from_body: &UnitQuaternion<f64>) -> [f64; 3] {
-    let (rx, ry, rz) = world_from_body.euler_angles();
-    [rx, ry, rz]
+    EulerConvention::default().euler(world_from_body)
 }
 
 /// Encodes one datagram. Names longer than 23 bytes are truncated at a character
@@ -161,12 +214,10 @@ pub fn parse_datagram(bytes: &[u8]) -> Result<ViconDatagram, ViconError> {
         }
         objects.push(parse_object(index, body)?);
     }
-    if at != bytes.len() {
-        return Err(ViconError::Trailing(bytes.len() - at));
-    }
     Ok(ViconDatagram {
         frame_number,
         objects,
+        trailing_bytes: bytes.len() - at,
     })
 }
 
@@ -274,9 +325,17 @@ mod tests {
             parse_datagram(&encode_datagram(1, &[nan])),
             Err(ViconError::NonFinite { .. })
         ));
-        let mut trailing = good;
-        trailing.push(0);
-        assert_eq!(parse_datagram(&trailing), Err(ViconError::Trailing(1)));
+    }
+
+    #[test]
+    fn tolerates_and_counts_padding_after_the_items() {
+        let good = encode_datagram(9, &[object("cf")]);
+        let mut padded = good.clone();
+        padded.resize(1024, 0);
+        let d = parse_datagram(&padded).expect("padding is tolerated");
+        assert_eq!(d.objects, parse_datagram(&good).expect("parses").objects);
+        assert_eq!(d.trailing_bytes, 1024 - good.len());
+        assert_eq!(parse_datagram(&good).expect("parses").trailing_bytes, 0);
     }
 
     #[test]
@@ -288,10 +347,64 @@ mod tests {
     }
 
     #[test]
-    fn euler_helpers_invert_each_other() {
+    fn euler_helpers_invert_each_other_in_both_conventions() {
         let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 2.5);
+        for conv in [EulerConvention::IntrinsicXyz, EulerConvention::ExtrinsicXyz] {
+            let back = conv.rotation(conv.euler(&q));
+            assert!(q.angle_to(&back) < 1e-12, "{conv:?}");
+        }
         let back = rotation_from_vicon_euler(vicon_euler_from_rotation(&q));
         assert!(q.angle_to(&back) < 1e-12);
+    }
+
+    /// Body x axis in the world for a triple, to read each convention geometrically.
+    fn body_x(conv: EulerConvention, e: [f64; 3]) -> Vector3<f64> {
+        conv.rotation(e) * Vector3::x()
+    }
+
+    #[test]
+    fn intrinsic_xyz_turns_about_the_moved_axes() {
+        use std::f64::consts::FRAC_PI_2;
+        let conv = EulerConvention::IntrinsicXyz;
+        // rx = 90° first tips the body's y axis up to world z; the following rz = 90°
+        // then turns about that tipped z axis (now world −y), carrying body x to world z.
+        let x = body_x(conv, [FRAC_PI_2, 0.0, FRAC_PI_2]);
+        assert!((x - Vector3::new(0.0, 0.0, 1.0)).norm() < 1e-12, "{x}");
+        // R = Rx Ry Rz is the product of the three elementary rotations in that order.
+        let e = [0.4, -0.3, 1.1];
+        let expected = Rotation3::from_axis_angle(&Vector3::x_axis(), e[0])
+            * Rotation3::from_axis_angle(&Vector3::y_axis(), e[1])
+            * Rotation3::from_axis_angle(&Vector3::z_axis(), e[2]);
+        let got = conv.rotation(e).to_rotation_matrix();
+        assert!((got.matrix() - expected.matrix()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn extrinsic_xyz_turns_about_the_fixed_axes() {
+        use std::f64::consts::FRAC_PI_2;
+        let conv = EulerConvention::ExtrinsicXyz;
+        // rx = 90° about world x leaves body x alone; rz = 90° about world z then turns
+        // it to world y.
+        let x = body_x(conv, [FRAC_PI_2, 0.0, FRAC_PI_2]);
+        assert!((x - Vector3::new(0.0, 1.0, 0.0)).norm() < 1e-12, "{x}");
+        let e = [0.4, -0.3, 1.1];
+        let expected = Rotation3::from_axis_angle(&Vector3::z_axis(), e[2])
+            * Rotation3::from_axis_angle(&Vector3::y_axis(), e[1])
+            * Rotation3::from_axis_angle(&Vector3::x_axis(), e[0]);
+        let got = conv.rotation(e).to_rotation_matrix();
+        assert!((got.matrix() - expected.matrix()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn the_two_conventions_agree_on_a_pure_yaw_and_differ_otherwise() {
+        let yaw = [0.0, 0.0, 0.7];
+        let a = EulerConvention::IntrinsicXyz.rotation(yaw);
+        let b = EulerConvention::ExtrinsicXyz.rotation(yaw);
+        assert!(a.angle_to(&b) < 1e-12);
+        let tilted = [0.3, 0.2, 0.7];
+        let a = EulerConvention::IntrinsicXyz.rotation(tilted);
+        let b = EulerConvention::ExtrinsicXyz.rotation(tilted);
+        assert!(a.angle_to(&b) > 0.05);
     }
 
     proptest! {

@@ -145,6 +145,9 @@ fn default_params() -> Vec<Param> {
         u8p("commander", "enHighLevel", 0),
         // `stabilizer.c`: controller selection (0 = auto/PID); only PID is emulated.
         u8p("stabilizer", "controller", 0),
+        // `estimator.c`: estimator selection (0 = auto, 1 complementary, 2 Kalman);
+        // stored, not emulated (the emulation flies on the true state).
+        u8p("stabilizer", "estimator", 0),
     ]
 }
 
@@ -685,9 +688,10 @@ mod tests {
         let mut fw = Firmware::new();
         let info = ParamToc::GetInfo.encode().expect("fits").to_bytes();
         let reply = fw.receive(0.0, &info);
+        let table = default_params().len();
         assert!(matches!(
             Packet::decode(&reply[0]),
-            Ok(Decoded::ParamToc(ParamToc::Info { count: 7, .. }))
+            Ok(Decoded::ParamToc(ParamToc::Info { count, .. })) if usize::from(count) == table
         ));
         let get = ParamToc::GetItem { id: 1 }
             .encode()

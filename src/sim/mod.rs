@@ -13,6 +13,7 @@
 
 mod channel;
 mod firmware;
+pub mod link;
 mod mocap;
 mod quad;
 mod radio;
@@ -28,9 +29,12 @@ pub use channel::TimeWindow;
 pub use firmware::{
     FirmwareState, WatchdogLevel, CONTROL_RATE_HZ, WATCHDOG_LEVEL_OUT_S, WATCHDOG_SHUTDOWN_S,
 };
+pub use link::SitlLink;
 pub use mocap::{frame_attitude, MocapFaults, MocapFrame, PoseOffset, WRONG_OBJECT_NAME};
 pub use quad::{BodyState, QuadParams, DEFAULT_MOTOR_TIME_CONSTANT_S, GRAVITY_M_S2};
-pub use radio::RadioFaults;
+pub use radio::{RadioFaults, RadioModel, HARDWARE_RETRIES};
+
+use crate::link::session::{Lane, RadioSession, SessionError, NULL_PACKET};
 pub use serve::{serve, serve_socket};
 
 /// Physics step rate, Hz (fixed step).
@@ -42,6 +46,26 @@ const STEPS_PER_CONTROL: u64 = 2;
 const STREAM_UPLINK: u64 = 1;
 const STREAM_DOWNLINK: u64 = 2;
 const STREAM_MOCAP: u64 = 3;
+const STREAM_AIR: u64 = 4;
+
+/// A setpoint older than this when the drone acts on it counts as stale, s: two
+/// control periods at 100 Hz.
+pub const STALE_SETPOINT_S: f64 = 0.02;
+
+/// What the Crazyradio link delivered to the drone, as the drone saw it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct RadioReport {
+    /// Setpoints the drone acted on.
+    pub setpoints: u64,
+    /// Of those, how many were older than [`STALE_SETPOINT_S`] when it did.
+    pub stale_setpoints: u64,
+    /// The oldest setpoint it acted on: age at arrival, s.
+    pub max_setpoint_age_s: f64,
+    /// Packets dropped as safelink duplicates.
+    pub duplicates_dropped: u64,
+    /// Connections opened (the first and every reconnect).
+    pub connections: u64,
+}
 
 /// What can go wrong in the simulator.
 #[derive(Debug, Error)]
@@ -173,6 +197,13 @@ pub struct Sitl {
     firmware: firmware::Firmware,
     uplink: radio::RadioChannel,
     downlink: radio::RadioChannel,
+    air: radio::CrazyradioAir,
+    session: Option<RadioSession>,
+    /// Drone packets that came back in acks, not yet polled.
+    radio_rx: Vec<Vec<u8>>,
+    radio_report: RadioReport,
+    /// The last ack of any Crazyradio connection, s.
+    radio_last_ack_s: Option<f64>,
     mocap: mocap::MocapEmulator,
 }
 
@@ -191,6 +222,11 @@ impl Sitl {
             firmware: firmware::Firmware::new(),
             uplink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_UPLINK),
             downlink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_DOWNLINK),
+            air: radio::CrazyradioAir::new(cfg.radio.clone(), cfg.seed, STREAM_AIR),
+            session: None,
+            radio_rx: Vec::new(),
+            radio_report: RadioReport::default(),
+            radio_last_ack_s: None,
             mocap: mocap::MocapEmulator::new(
                 cfg.mocap.clone(),
                 cfg.object_name.clone(),
@@ -211,11 +247,92 @@ impl Sitl {
         self.steps as f64 / PHYSICS_RATE_HZ
     }
 
-    /// Sends one CRTP packet (header + payload) from the ground at the current time,
-    /// through the uplink radio emulation.
+    /// Sends one CRTP packet (header + payload) from the ground at the current time as a
+    /// datagram transport would (the UDP server, the independent-drop fault): through the
+    /// uplink's independent loss and delay, no ack, no retry.
     pub fn send_crtp(&mut self, packet: &[u8]) {
         let now = self.time_s();
         self.uplink.send(now, packet.to_vec());
+    }
+
+    /// Opens a Crazyradio connection now, dropping any earlier one: from here on the
+    /// simulator runs one radio transaction a physics step ([`RadioSession`]).
+    pub fn connect_radio(&mut self, timeout_s: f64) {
+        self.session = Some(RadioSession::open(self.time_s(), timeout_s));
+        self.radio_report.connections += 1;
+    }
+
+    /// Hands a packet to the Crazyradio connection (latest-only per lane). Errors when
+    /// the connection is dead, or none was opened.
+    pub fn radio_queue(&mut self, packet: &[u8]) -> Result<(), SessionError> {
+        let now = self.time_s();
+        match self.session.as_mut() {
+            Some(session) => session.queue(now, packet.to_vec()),
+            None => Err(SessionError::Dead { timeout_ms: 0 }),
+        }
+    }
+
+    /// Drone packets that came back in the Crazyradio connection's acks.
+    pub fn poll_radio(&mut self) -> Vec<Vec<u8>> {
+        std::mem::take(&mut self.radio_rx)
+    }
+
+    /// The Crazyradio connection, if one was opened.
+    pub fn radio_session(&self) -> Option<&RadioSession> {
+        self.session.as_ref()
+    }
+
+    /// Whether the Crazyradio connection is alive now (`false` when none was opened).
+    pub fn radio_alive(&mut self) -> bool {
+        let now = self.time_s();
+        self.session.as_mut().is_some_and(|s| s.alive(now))
+    }
+
+    /// The last ack any Crazyradio connection got, s.
+    pub fn radio_last_ack_s(&self) -> Option<f64> {
+        self.radio_last_ack_s
+    }
+
+    /// What the Crazyradio link delivered, as the drone saw it.
+    pub fn radio_report(&self) -> RadioReport {
+        self.radio_report
+    }
+
+    /// One Crazyradio transaction at `t` (see [`radio::CrazyradioAir`]).
+    fn radio_transaction(&mut self, t: f64) {
+        let Some(session) = self.session.as_mut() else {
+            return;
+        };
+        let Some(bytes) = session.transmission(t) else {
+            return;
+        };
+        let queued_s = session.in_flight_queued_s();
+        let outcome = self.air.transact(t);
+        // The ack's payload was loaded before this packet arrived.
+        let payload = outcome.acked.then(|| self.air.ack_payload());
+        if outcome.acked {
+            self.radio_last_ack_s = Some(t);
+        }
+        let duplicate = outcome.delivered && !self.air.accepts(outcome);
+        if duplicate {
+            self.radio_report.duplicates_dropped += 1;
+        } else if outcome.delivered && bytes[..] != NULL_PACKET {
+            if let (Lane::Setpoint, Some(q)) = (Lane::of(&bytes), queued_s) {
+                let age = t - q;
+                let r = &mut self.radio_report;
+                r.setpoints += 1;
+                if age > STALE_SETPOINT_S {
+                    r.stale_setpoints += 1;
+                }
+                r.max_setpoint_age_s = r.max_setpoint_age_s.max(age);
+            }
+            for reply in self.firmware.receive(t, &bytes) {
+                self.air.to_ground.push_back(reply);
+            }
+        }
+        if let Some(packet) = session.complete(t, payload) {
+            self.radio_rx.push(packet);
+        }
     }
 
     /// Steps radio, firmware, physics and mocap up to `t_s` (to the last whole physics
@@ -232,6 +349,7 @@ impl Sitl {
 
     fn step_once(&mut self) {
         let t = self.time_s();
+        self.radio_transaction(t);
         for packet in self.uplink.receive(t) {
             for reply in self.firmware.receive(t, &packet) {
                 self.downlink.send(t, reply);

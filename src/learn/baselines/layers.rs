@@ -11,8 +11,9 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 
-use super::super::network::{tensor_error, NamedTensor};
+use super::super::network::tensor_error;
 use super::super::LearnError;
+use crate::model::NamedTensor;
 
 /// Where the values of new parameters come from.
 pub(crate) enum Source {

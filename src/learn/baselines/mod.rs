@@ -32,10 +32,12 @@ use rayon::prelude::*;
 
 use super::dataset::{Dataset, Sample};
 use super::eval::ValueModel;
-use super::network::{hash_weights, safetensors_bytes, tensor_error, Normalisation, METADATA_KEY};
+use super::network::tensor_error;
 use super::train::{draw_batch, git_revision, mean_of, Adam, Progress};
 use super::LearnError;
 use crate::mesh::Mesh;
+use crate::model::neural::{corrupt_model, hash_weights, open_model_file, safetensors_bytes};
+use crate::model::{ModelError, Normalisation, METADATA_KEY};
 use crate::targets::lumped_mass;
 use inputs::{branch_row, euclidean_rows, SdfGrid, EUCLIDEAN_INPUTS};
 use layers::{named_tensors, Params};
@@ -288,11 +290,12 @@ fn relative_loss(value: &Tensor, p: &Prepared) -> candle_core::Result<Tensor> {
 fn standardise(data: &[f64], rows: usize, norm: &Normalisation) -> Result<Tensor, LearnError> {
     let cols = norm.mean.len();
     if data.len() != rows * cols {
-        return Err(LearnError::FeatureShape {
+        return Err(ModelError::FeatureShape {
             expected_cols: cols,
             rows,
             len: data.len(),
-        });
+        }
+        .into());
     }
     let values: Vec<f32> = data
         .iter()
@@ -439,10 +442,11 @@ impl BaselineModel {
         let rows = sample.rows();
         let raw = if meta.kind == BaselineKind::Intrinsic {
             if sample.feature_names != meta.inputs {
-                return Err(LearnError::FeatureNames {
+                return Err(ModelError::FeatureNames {
                     model: meta.inputs.join(","),
                     given: sample.feature_names.join(","),
-                });
+                }
+                .into());
             }
             sample.features.clone()
         } else {
@@ -508,7 +512,11 @@ impl BaselineModel {
     pub fn to_bytes(&self) -> Result<Vec<u8>, LearnError> {
         let json = serde_json::to_string(&self.metadata)
             .map_err(|e| LearnError::Tensor(format!("metadata: {e}")))?;
-        safetensors_bytes(&named_tensors(&self.vars)?, METADATA_KEY, json)
+        Ok(safetensors_bytes(
+            &named_tensors(&self.vars)?,
+            METADATA_KEY,
+            json,
+        )?)
     }
 
     /// Writes the model file (creating parent directories).
@@ -523,9 +531,9 @@ impl BaselineModel {
 
     /// Parses a model file's bytes; `path` only names the file in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, LearnError> {
-        let corrupted = |reason: String| super::network::corrupt_model(path, reason);
+        let corrupted = |reason: String| LearnError::from(corrupt_model(path, reason));
         let (tensors, metadata): (_, BaselineMetadata) =
-            super::network::open_model_file(bytes, path, BASELINE_FORMAT)?;
+            open_model_file(bytes, path, BASELINE_FORMAT)?;
         let mut map = std::collections::HashMap::new();
         for (name, view) in tensors.tensors() {
             if view.dtype() != safetensors::Dtype::F32 {

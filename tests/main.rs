@@ -1,0 +1,62 @@
+//! The integration tests, one binary: each topic is a module named after the behaviour
+//! it checks (`flight_fault_matrix`, `solve_guarantees`, …), and the `*_support`
+//! modules hold what several topics share. One binary links the crate and its
+//! dependencies once instead of once per topic (`cargo test --test main NAME` runs
+//! the tests whose path contains NAME, e.g. `cargo test --test main flight_soak`).
+
+mod cli_support;
+mod common;
+mod flight_support;
+mod record_support;
+mod shipped_rooms;
+mod targets_support;
+
+mod cli_bad_input;
+#[cfg(feature = "learn")]
+mod cli_learn;
+mod cli_plan;
+mod cli_scene;
+mod crtp_bytes;
+mod eigen_spectrum;
+mod features_invariance;
+mod fem_convergence;
+mod flight_crash_safety;
+mod flight_dead_reckoning;
+mod flight_failsafes;
+mod flight_fault_matrix;
+mod flight_loopback;
+mod flight_planned_rooms;
+mod flight_radio_link;
+mod flight_random_starts;
+mod flight_soak;
+mod grid_scenes;
+#[cfg(feature = "learn")]
+mod learn_baselines;
+#[cfg(feature = "learn")]
+mod learn_datasets;
+#[cfg(feature = "learn")]
+mod learn_gradients;
+#[cfg(feature = "learn")]
+mod learn_model_files;
+#[cfg(feature = "learn")]
+mod learn_ship_flight;
+#[cfg(feature = "learn")]
+mod learn_single_shot;
+#[cfg(feature = "learn")]
+mod learn_streets;
+#[cfg(feature = "learn")]
+mod learn_training;
+#[cfg(feature = "learn")]
+mod learn_zero_shot_rooms;
+mod mesh_quality;
+mod mocap_source_filter;
+mod plan_pipeline;
+mod record_bad_input;
+mod record_recovery;
+mod record_rerun_live;
+mod record_sitl;
+mod regressions_fuzz;
+mod scene_loading;
+mod sim_dynamics;
+mod solve_guarantees;
+mod targets_convergence;
