@@ -130,15 +130,8 @@ pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, LearnError> {
 /// Writes `bytes` to `path` through a temporary file and a rename, creating parent
 /// directories, so a reader never sees half a file.
 pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), LearnError> {
-    let io = |source| LearnError::Io {
+    crate::model::neural::write_atomically(path, bytes).map_err(|source| LearnError::Io {
         path: path.display().to_string(),
         source,
-    };
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(io)?;
-    }
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    })
 }

@@ -154,7 +154,7 @@ impl CoefficientNet {
                 .and_then(|t| t.broadcast_add(b.as_tensor()))
                 .map_err(tensor_error)?;
             if l < last {
-                h = candle_nn::ops::silu(&h).map_err(tensor_error)?;
+                h = h.silu().map_err(tensor_error)?;
             }
         }
         softplus(&h)

@@ -292,6 +292,43 @@ impl Packet {
     }
 }
 
+/// Platform port channel of the version requests (`platformservice.c`,
+/// `versionCommandProcess`; crazyflie-lib 0.8.2 `subsystems/platform.rs`).
+pub const CHANNEL_PLATFORM_VERSION: u8 = 1;
+/// Version request: the CRTP protocol version; the reply is `[0, version as i32 LE]`.
+pub const VERSION_GET_PROTOCOL: u8 = 0;
+
+/// The request for the drone's CRTP protocol version (port 13, channel 1, `[0]`): the
+/// first thing crazyflie-lib asks a connecting drone.
+pub fn protocol_version_request() -> Packet {
+    Packet::known(
+        PORT_PLATFORM,
+        CHANNEL_PLATFORM_VERSION,
+        vec![VERSION_GET_PROTOCOL],
+    )
+}
+
+/// The firmware's reply to [`protocol_version_request`].
+pub fn protocol_version_reply(version: i32) -> Packet {
+    let mut payload = vec![VERSION_GET_PROTOCOL];
+    payload.extend_from_slice(&version.to_le_bytes());
+    Packet::known(PORT_PLATFORM, CHANNEL_PLATFORM_VERSION, payload)
+}
+
+/// The protocol version a platform reply carries, if `packet` is one: the i32 the
+/// firmware writes, or its first byte alone (all crazyflie-lib reads) from a shorter
+/// reply.
+pub fn parse_protocol_version(packet: &Packet) -> Option<i32> {
+    if packet.port() != PORT_PLATFORM || packet.channel() != CHANNEL_PLATFORM_VERSION {
+        return None;
+    }
+    match packet.payload() {
+        [VERSION_GET_PROTOCOL, a, b, c, d, ..] => Some(i32::from_le_bytes([*a, *b, *c, *d])),
+        [VERSION_GET_PROTOCOL, v] => Some(i32::from(*v)),
+        _ => None,
+    }
+}
+
 /// A decoded CRTP message.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Decoded {

@@ -48,6 +48,19 @@ pub enum LinkError {
     /// The link is closed.
     #[error("link closed")]
     Closed,
+    /// The drone speaks a CRTP protocol version this ground station does not.
+    #[error(
+        "the Crazyflie speaks CRTP protocol {found}; this ground station (crazyflie-lib 0.8.2) \
+         speaks {min}-{max}: update its firmware (release 2026.04 or later); nothing was written to it"
+    )]
+    ProtocolVersion {
+        /// What the drone reported.
+        found: i32,
+        /// Oldest version spoken.
+        min: i32,
+        /// Newest version spoken.
+        max: i32,
+    },
 }
 
 /// Link counters and health.

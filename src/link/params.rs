@@ -186,9 +186,16 @@ fn kind_of(value: ParamValue) -> ParamKind {
     }
 }
 
+/// CRTP protocol versions crazyflie-lib 0.8.2 accepts (`MIN_SUPPORTED_PROTOCOL_VERSION`,
+/// `MAX_SUPPORTED_PROTOCOL_VERSION`; it refuses others at connect, after our push would
+/// already have written parameters, so the push checks first).
+pub const SUPPORTED_PROTOCOL_VERSIONS: std::ops::RangeInclusive<i32> = 12..=13;
+
 /// How a push went.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct PushReport {
+    /// The CRTP protocol version the drone reported before anything was written.
+    pub protocol_version: i32,
     /// Parameters in the drone's TOC.
     pub toc_size: u16,
     /// Parameters written and confirmed.
@@ -278,6 +285,21 @@ pub fn push_params(
         timing,
         retries: 0,
     };
+    let protocol_version = ex.exchange(
+        &crtp::protocol_version_request(),
+        "CRTP protocol version",
+        &mut |d| match d {
+            Decoded::Other(p) => crtp::parse_protocol_version(p),
+            _ => None,
+        },
+    )?;
+    if !SUPPORTED_PROTOCOL_VERSIONS.contains(&protocol_version) {
+        return Err(LinkError::ProtocolVersion {
+            found: protocol_version,
+            min: *SUPPORTED_PROTOCOL_VERSIONS.start(),
+            max: *SUPPORTED_PROTOCOL_VERSIONS.end(),
+        });
+    }
     let count = ex.toc(ParamToc::GetInfo, "param TOC info", &mut |d| match d {
         Decoded::ParamToc(ParamToc::Info { count, .. }) => Some(*count),
         _ => None,
@@ -329,6 +351,7 @@ pub fn push_params(
         written.push(full);
     }
     Ok(PushReport {
+        protocol_version,
         toc_size: count,
         written,
         retries: ex.retries,
@@ -373,13 +396,11 @@ mod tests {
         assert!(err.contains("integer"), "{err}");
     }
 
-    #[test]
-    fn pushes_params_to_the_sitl_through_a_lossy_radio() {
+    /// Pushes the shipped parameters to a SITL with `radio` faults.
+    fn push_through(radio: RadioFaults, protocol_version: i32) -> Result<PushReport, LinkError> {
         let cfg = SimConfig {
-            radio: RadioFaults {
-                loss_probability: 0.2,
-                ..RadioFaults::default()
-            },
+            radio,
+            protocol_version,
             ..SimConfig::default()
         };
         let sitl = Arc::new(Mutex::new(Sitl::new(cfg)));
@@ -393,11 +414,52 @@ mod tests {
             t
         };
         let settings = parse_params(DEFAULT_PARAMS_TOML).expect("parses");
-        let report =
-            push_params(&mut link, &settings, &mut wait, PushTiming::default()).expect("push");
+        let report = push_params(&mut link, &settings, &mut wait, PushTiming::default())?;
         assert_eq!(report.written.len(), settings.len());
-        assert!(report.retries > 0, "a 20 % lossy radio needs retries");
         assert!(report.toc_size >= 5);
+        Ok(report)
+    }
+
+    #[test]
+    fn pushes_params_through_a_lossy_air_without_acks_by_resending_requests() {
+        let radio = RadioFaults {
+            model: crate::sim::RadioModel::IndependentDrop,
+            loss_probability: 0.2,
+            ..RadioFaults::default()
+        };
+        let report = push_through(radio, crate::sim::CRTP_PROTOCOL_VERSION).expect("push");
+        assert!(
+            report.retries > 0,
+            "a 20 % lossy radio without acks needs retries"
+        );
+    }
+
+    #[test]
+    fn a_crazyradio_turns_the_same_loss_into_delay_and_needs_no_request_again() {
+        let radio = RadioFaults {
+            loss_probability: 0.2,
+            ..RadioFaults::default()
+        };
+        let report = push_through(radio, crate::sim::CRTP_PROTOCOL_VERSION).expect("push");
+        assert_eq!(report.retries, 0, "{report:?}");
+        assert_eq!(report.protocol_version, 12);
+    }
+
+    #[test]
+    fn refuses_a_firmware_of_another_protocol_before_writing_anything() {
+        let err = push_through(RadioFaults::default(), 10).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                LinkError::ProtocolVersion {
+                    found: 10,
+                    min: 12,
+                    max: 13
+                }
+            ),
+            "{err}"
+        );
+        assert!(err.to_string().contains("nothing was written"), "{err}");
     }
 
     #[test]

@@ -134,6 +134,10 @@ pub struct RadioSession {
     ext_pose: Option<Queued>,
     control: VecDeque<Queued>,
     in_flight: Option<Queued>,
+    /// A null poll is on the air and not acked: like any packet it is resent until acked
+    /// (crazyflie-link resends whatever it sent), so the drone, which may have taken it,
+    /// drops the resend as a duplicate instead of a packet that carries something.
+    null_in_flight: bool,
     /// Lane of the last streamed packet sent, so setpoints and poses take turns.
     last_streamed: Lane,
     last_ack_s: Option<f64>,
@@ -153,6 +157,7 @@ impl RadioSession {
             ext_pose: None,
             control: VecDeque::new(),
             in_flight: None,
+            null_in_flight: false,
             last_streamed: Lane::ExtPose,
             last_ack_s: None,
             dead: false,
@@ -233,8 +238,11 @@ impl RadioSession {
             } else {
                 self.stats.resends += 1;
             }
+        } else if self.null_in_flight {
+            self.stats.resends += 1;
         } else {
             self.in_flight = self.next_waiting();
+            self.null_in_flight = self.in_flight.is_none();
         }
         self.stats.transactions += 1;
         Some(
@@ -283,6 +291,7 @@ impl RadioSession {
         let payload = ack?;
         self.stats.acked += 1;
         self.last_ack_s = Some(now_s);
+        self.null_in_flight = false;
         if let Some(done) = self.in_flight.take() {
             self.stats.delivered += 1;
             if done.lane == Lane::Setpoint {
@@ -331,20 +340,26 @@ impl RadioSession {
     }
 }
 
+/// A level rate setpoint with `thrust`, as bytes: the tests' setpoint lane packet.
+#[cfg(test)]
+pub(crate) fn test_setpoint(thrust: u16) -> Vec<u8> {
+    super::crtp::Setpoint::RateThrust {
+        roll_rate_deg_s: 0.0,
+        pitch_rate_deg_s: 0.0,
+        yaw_rate_deg_s: 0.0,
+        thrust,
+    }
+    .encode()
+    .to_bytes()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::link::crtp::{ExtPose, Setpoint};
 
     fn setpoint(thrust: u16) -> Vec<u8> {
-        Setpoint::RateThrust {
-            roll_rate_deg_s: 0.0,
-            pitch_rate_deg_s: 0.0,
-            yaw_rate_deg_s: 0.0,
-            thrust,
-        }
-        .encode()
-        .to_bytes()
+        test_setpoint(thrust)
     }
 
     fn pose() -> Vec<u8> {
@@ -388,6 +403,19 @@ mod tests {
         assert!((st.last_setpoint_latency_s.expect("delivered") - 0.005).abs() < 1e-12);
         // Nothing left: a null poll.
         assert_eq!(s.transmission(0.006), Some(NULL_PACKET.to_vec()));
+    }
+
+    #[test]
+    fn an_unacked_null_poll_is_resent_before_anything_new_goes_out() {
+        let mut s = RadioSession::open(0.0, DEFAULT_LINK_TIMEOUT_S);
+        assert_eq!(s.transmission(0.0), Some(NULL_PACKET.to_vec()));
+        s.complete(0.0, None);
+        s.queue(0.0005, vec![0x20, 1]).expect("alive");
+        // The drone may have taken the null: its resend (a duplicate it drops) comes
+        // first, then the request under the next sequence bit.
+        assert_eq!(s.transmission(0.001), Some(NULL_PACKET.to_vec()));
+        s.complete(0.001, Some(vec![]));
+        assert_eq!(s.transmission(0.002), Some(vec![0x20, 1]));
     }
 
     #[test]

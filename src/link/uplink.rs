@@ -130,18 +130,8 @@ impl Uplink {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::link::crtp::{ExtPose, Setpoint};
-
-    fn setpoint(thrust: u16) -> Vec<u8> {
-        Setpoint::RateThrust {
-            roll_rate_deg_s: 0.0,
-            pitch_rate_deg_s: 0.0,
-            yaw_rate_deg_s: 0.0,
-            thrust,
-        }
-        .encode()
-        .to_bytes()
-    }
+    use crate::link::crtp::ExtPose;
+    use crate::link::session::test_setpoint as setpoint;
 
     #[test]
     fn a_stalled_reader_gets_the_newest_setpoint_not_a_backlog() {

@@ -357,42 +357,37 @@ mod tests {
         assert!(q.angle_to(&back) < 1e-12);
     }
 
-    /// Body x axis in the world for a triple, to read each convention geometrically.
-    fn body_x(conv: EulerConvention, e: [f64; 3]) -> Vector3<f64> {
-        conv.rotation(e) * Vector3::x()
-    }
-
     #[test]
-    fn intrinsic_xyz_turns_about_the_moved_axes() {
+    fn each_convention_composes_its_elementary_rotations_in_its_order() {
         use std::f64::consts::FRAC_PI_2;
-        let conv = EulerConvention::IntrinsicXyz;
-        // rx = 90° first tips the body's y axis up to world z; the following rz = 90°
-        // then turns about that tipped z axis (now world −y), carrying body x to world z.
-        let x = body_x(conv, [FRAC_PI_2, 0.0, FRAC_PI_2]);
-        assert!((x - Vector3::new(0.0, 0.0, 1.0)).norm() < 1e-12, "{x}");
-        // R = Rx Ry Rz is the product of the three elementary rotations in that order.
+        let about = |axis, angle| Rotation3::from_axis_angle(&axis, angle);
+        let (x, y, z) = (Vector3::x_axis(), Vector3::y_axis(), Vector3::z_axis());
         let e = [0.4, -0.3, 1.1];
-        let expected = Rotation3::from_axis_angle(&Vector3::x_axis(), e[0])
-            * Rotation3::from_axis_angle(&Vector3::y_axis(), e[1])
-            * Rotation3::from_axis_angle(&Vector3::z_axis(), e[2]);
-        let got = conv.rotation(e).to_rotation_matrix();
-        assert!((got.matrix() - expected.matrix()).norm() < 1e-12);
-    }
-
-    #[test]
-    fn extrinsic_xyz_turns_about_the_fixed_axes() {
-        use std::f64::consts::FRAC_PI_2;
-        let conv = EulerConvention::ExtrinsicXyz;
-        // rx = 90° about world x leaves body x alone; rz = 90° about world z then turns
-        // it to world y.
-        let x = body_x(conv, [FRAC_PI_2, 0.0, FRAC_PI_2]);
-        assert!((x - Vector3::new(0.0, 1.0, 0.0)).norm() < 1e-12, "{x}");
-        let e = [0.4, -0.3, 1.1];
-        let expected = Rotation3::from_axis_angle(&Vector3::z_axis(), e[2])
-            * Rotation3::from_axis_angle(&Vector3::y_axis(), e[1])
-            * Rotation3::from_axis_angle(&Vector3::x_axis(), e[0]);
-        let got = conv.rotation(e).to_rotation_matrix();
-        assert!((got.matrix() - expected.matrix()).norm() < 1e-12);
+        // (convention, R for `e`, where rx = rz = 90° carries the body's x axis):
+        // intrinsic: rx tips the body's y up to world z, then rz turns about that tipped
+        // z axis, carrying body x to world z; extrinsic: rx about world x leaves body x
+        // alone, then rz about world z turns it to world y.
+        let cases = [
+            (
+                EulerConvention::IntrinsicXyz,
+                about(x, e[0]) * about(y, e[1]) * about(z, e[2]),
+                Vector3::new(0.0, 0.0, 1.0),
+            ),
+            (
+                EulerConvention::ExtrinsicXyz,
+                about(z, e[2]) * about(y, e[1]) * about(x, e[0]),
+                Vector3::new(0.0, 1.0, 0.0),
+            ),
+        ];
+        for (conv, expected, body_x) in cases {
+            let got = conv.rotation(e).to_rotation_matrix();
+            assert!(
+                (got.matrix() - expected.matrix()).norm() < 1e-12,
+                "{conv:?}"
+            );
+            let turned = conv.rotation([FRAC_PI_2, 0.0, FRAC_PI_2]) * Vector3::x();
+            assert!((turned - body_x).norm() < 1e-12, "{conv:?}: {turned}");
+        }
     }
 
     #[test]

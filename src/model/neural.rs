@@ -325,7 +325,10 @@ impl NeuralModel {
     /// a rename, so a reader never sees half a file.
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let bytes = self.to_bytes()?;
-        write_atomically(path, &bytes)
+        write_atomically(path, &bytes).map_err(|e| ModelError::Io {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })
     }
 
     /// Reads a model file. Errors are one line naming the file: missing or unreadable,
@@ -473,19 +476,16 @@ pub fn foreign_model(path: &Path, reason: String) -> ModelError {
 }
 
 /// Writes `bytes` to `path` through `path.tmp` and a rename, creating parent
-/// directories.
-fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
-    let io = |e: std::io::Error| ModelError::Io {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    };
+/// directories, so a reader never sees half a file (model files here, datasets and
+/// training outputs in `learn`).
+pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(io)?;
+        std::fs::create_dir_all(parent)?;
     }
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)
 }
 
 /// Opens a groundstation model file: the safetensors it holds and the JSON metadata under

@@ -12,13 +12,18 @@
 //! state estimate is the true state (a perfect estimator).
 
 use crate::link::crtp::{
-    self, Decoded, ExtPose, ExtPosition, Packet, ParamToc, Setpoint, RPYT_MAX_THRUST,
-    RPYT_MIN_THRUST,
+    self, protocol_version_reply, Decoded, ExtPose, ExtPosition, Packet, ParamToc, Setpoint,
+    CHANNEL_PLATFORM_VERSION, PORT_PLATFORM, RPYT_MAX_THRUST, RPYT_MIN_THRUST,
+    VERSION_GET_PROTOCOL,
 };
 
 use nalgebra::Vector3;
 
 use super::quad::BodyState;
+
+/// The CRTP protocol version the emulated firmware reports (`crtp.h`,
+/// `CRTP_PROTOCOL_VERSION` = 12 at the firmware commit cited above, release 2026.08).
+pub const CRTP_PROTOCOL_VERSION: i32 = 12;
 
 /// Rate of the attitude and rate loops, Hz (`controller_pid.c`, `ATTITUDE_RATE` = 500 Hz).
 pub const CONTROL_RATE_HZ: f64 = 500.0;
@@ -253,11 +258,20 @@ pub(crate) struct Firmware {
     yaw_desired_deg: f64,
     last_motor_on_s: Option<f64>,
     tumble_start_s: Option<f64>,
+    protocol_version: i32,
 }
 
 impl Firmware {
+    /// Firmware of the release the emulation follows (tests).
+    #[cfg(test)]
     pub(crate) fn new() -> Self {
+        Self::with_protocol_version(CRTP_PROTOCOL_VERSION)
+    }
+
+    /// Firmware that reports `protocol_version` (an older or newer release).
+    pub(crate) fn with_protocol_version(protocol_version: i32) -> Self {
         Self {
+            protocol_version,
             state: FirmwareState {
                 locked: false,
                 tumbled: false,
@@ -300,6 +314,13 @@ impl Firmware {
         };
         self.state.packets_accepted += 1;
         match decoded {
+            Decoded::Other(p)
+                if p.port() == PORT_PLATFORM
+                    && p.channel() == CHANNEL_PLATFORM_VERSION
+                    && p.payload().first() == Some(&VERSION_GET_PROTOCOL) =>
+            {
+                vec![protocol_version_reply(self.protocol_version).to_bytes()]
+            }
             Decoded::Null | Decoded::Other(_) => Vec::new(),
             Decoded::Setpoint(sp) => {
                 self.on_setpoint(now_s, sp);

@@ -27,7 +27,8 @@ use thiserror::Error;
 
 pub use channel::TimeWindow;
 pub use firmware::{
-    FirmwareState, WatchdogLevel, CONTROL_RATE_HZ, WATCHDOG_LEVEL_OUT_S, WATCHDOG_SHUTDOWN_S,
+    FirmwareState, WatchdogLevel, CONTROL_RATE_HZ, CRTP_PROTOCOL_VERSION, WATCHDOG_LEVEL_OUT_S,
+    WATCHDOG_SHUTDOWN_S,
 };
 pub use link::SitlLink;
 pub use mocap::{frame_attitude, MocapFaults, MocapFrame, PoseOffset, WRONG_OBJECT_NAME};
@@ -121,6 +122,10 @@ pub struct SimConfig {
     pub object_name: String,
     /// Optional wind gust. Default none.
     pub wind: Option<Gust>,
+    /// CRTP protocol version the firmware reports. Default
+    /// [`firmware::CRTP_PROTOCOL_VERSION`] (12, release 2026.08); 10 stands for a
+    /// 2025.12 firmware.
+    pub protocol_version: i32,
 }
 
 impl Default for SimConfig {
@@ -134,6 +139,7 @@ impl Default for SimConfig {
             initial_yaw_rad: 0.0,
             object_name: "cf1".to_owned(),
             wind: None,
+            protocol_version: firmware::CRTP_PROTOCOL_VERSION,
         }
     }
 }
@@ -219,7 +225,7 @@ impl Sitl {
             motor_cmd_n: [0.0; 4],
             accel_g: Vector3::z(),
             battery: quad::Battery::new(&cfg.quad),
-            firmware: firmware::Firmware::new(),
+            firmware: firmware::Firmware::with_protocol_version(cfg.protocol_version),
             uplink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_UPLINK),
             downlink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_DOWNLINK),
             air: radio::CrazyradioAir::new(cfg.radio.clone(), cfg.seed, STREAM_AIR),

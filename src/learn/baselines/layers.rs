@@ -182,7 +182,7 @@ impl Mlp {
         for (l, layer) in self.layers.iter().enumerate() {
             h = layer.forward(&h)?;
             if l < last {
-                h = candle_nn::ops::silu(&h)?;
+                h = h.silu()?;
             }
         }
         Ok(h)

@@ -32,7 +32,7 @@ impl PointNet {
     }
 
     pub(crate) fn forward(&self, input: &Prepared) -> candle_core::Result<Tensor> {
-        let h = candle_nn::ops::silu(&self.point.forward(&input.nodes)?)?; // N × H
+        let h = self.point.forward(&input.nodes)?.silu()?; // N × H
         let global = h.max_keepdim(0)?.broadcast_as(h.shape())?; // N × H
         self.head.forward(&Tensor::cat(&[&h, &global], 1)?)
     }
