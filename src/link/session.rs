@@ -117,12 +117,6 @@ pub struct SessionStats {
     pub downlink: u64,
     /// Time from hand-over to ack of the newest delivered setpoint, s.
     pub last_setpoint_latency_s: Option<f64>,
-    /// Largest such latency, s.
-    pub max_setpoint_latency_s: Option<f64>,
-    /// Sum and count of those latencies, for the mean.
-    pub setpoint_latency_sum_s: f64,
-    /// Setpoints delivered.
-    pub setpoints_delivered: u64,
 }
 
 /// One connection of a Crazyradio to one Crazyflie (see the module docs).
@@ -295,15 +289,7 @@ impl RadioSession {
         if let Some(done) = self.in_flight.take() {
             self.stats.delivered += 1;
             if done.lane == Lane::Setpoint {
-                let latency = now_s - done.queued_s;
-                self.stats.last_setpoint_latency_s = Some(latency);
-                self.stats.max_setpoint_latency_s = Some(
-                    self.stats
-                        .max_setpoint_latency_s
-                        .map_or(latency, |m| m.max(latency)),
-                );
-                self.stats.setpoint_latency_sum_s += latency;
-                self.stats.setpoints_delivered += 1;
+                self.stats.last_setpoint_latency_s = Some(now_s - done.queued_s);
             }
         }
         let is_null = payload.is_empty() || payload[0] & 0xF3 == 0xF3;

@@ -288,12 +288,6 @@ impl Sitl {
         self.session.as_ref()
     }
 
-    /// Whether the Crazyradio connection is alive now (`false` when none was opened).
-    pub fn radio_alive(&mut self) -> bool {
-        let now = self.time_s();
-        self.session.as_mut().is_some_and(|s| s.alive(now))
-    }
-
     /// The last ack any Crazyradio connection got, s.
     pub fn radio_last_ack_s(&self) -> Option<f64> {
         self.radio_last_ack_s
