@@ -87,7 +87,7 @@ fn tick(c: &mut Criterion) {
                             operator: groundstation::control::OperatorRequest::Fly,
                         };
                         let out = pilot.tick(&input, &Cone, &Cone);
-                        std::hint::black_box(out.setpoint.encode().to_bytes())
+                        std::hint::black_box(out.setpoint.map(|s| s.encode().to_bytes()))
                     },
                     criterion::BatchSize::SmallInput,
                 );

@@ -11,6 +11,7 @@ use groundstation::daemon::{run_lockstep, FlightPlan, FlightSummary, LockstepHoo
 use groundstation::field::{FieldQuery, NavigationField};
 use groundstation::mocap::MocapPose;
 use groundstation::scene::{ClearanceMap, Point2};
+use groundstation::sim::app::AppConfig;
 use groundstation::sim::{TimeWindow, WatchdogLevel};
 
 /// Following starts ≈ 6 s after power-up (unlock + take-off + settle); faults start here.
@@ -205,22 +206,18 @@ fn a_nan_pose_lands_under_mocap_where_it_struck() {
 }
 
 #[test]
-fn radio_loss_hands_over_to_the_firmware_watchdog() {
+fn on_stock_firmware_radio_loss_ends_in_the_watchdog_cut() {
     let mut plan = plan(ReferenceMode::Trajectory);
-    plan.sim.radio.burst_losses = vec![TimeWindow {
-        start_s: FAULT_AT_S,
-        end_s: 1e6,
-    }];
+    plan.sim.onboard_app = false;
+    plan.sim.radio.burst_losses = vec![TimeWindow::from_on(FAULT_AT_S)];
     let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
     let e = failsafe_event(&f.summary, |r| {
         matches!(r, FailsafeReason::RadioLost { .. })
     });
     assert_eq!(e.to, FlightPhase::RadioLost);
-    assert!(
-        e.t_s >= FAULT_AT_S + 0.45 && e.t_s < FAULT_AT_S + 0.7,
-        "{e}"
-    );
-    // The firmware levels out after 500 ms without setpoints, then cuts and locks at 2 s.
+    assert!(e.t_s >= FAULT_AT_S + 0.1 && e.t_s < FAULT_AT_S + 0.2, "{e}");
+    // Without the app the firmware levels out after 500 ms without setpoints, then cuts
+    // and locks at 2 s: the vehicle falls.
     assert_eq!(
         f.watchdog,
         vec![
@@ -230,6 +227,36 @@ fn radio_loss_hands_over_to_the_firmware_watchdog() {
         ]
     );
     assert!(f.locked, "the supervisor locks after a cut in flight");
+}
+
+#[test]
+fn with_the_failsafe_app_radio_loss_for_good_stops_and_lands_on_board() {
+    let mut plan = plan(ReferenceMode::Trajectory);
+    plan.sim.radio.burst_losses = vec![TimeWindow::from_on(FAULT_AT_S)];
+    let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
+    let e = failsafe_event(&f.summary, |r| {
+        matches!(r, FailsafeReason::RadioLost { .. })
+    });
+    assert_eq!(e.to, FlightPhase::RadioLost);
+    // The high-level commander's setpoints keep the watchdog fresh: no level-out, no cut,
+    // no lock; the app's landing ends with the motors off.
+    assert_eq!(f.watchdog, vec![WatchdogLevel::Fresh], "{}", f.summary);
+    assert!(!f.locked);
+    assert_eq!(f.summary.final_motor_pwm, Some([0; 4]));
+    landed_safely(&f);
+    // It landed within a brake distance of where the link went: the app's handover
+    // silence at cruise speed, then its stop (v·T/2), plus 0.1 m of drift while it
+    // landed without poses.
+    let app = AppConfig::default();
+    let v = plan.mission.max_speed_m_s;
+    let brake_m = v * f64::from(app.handover_ms) / 1000.0 + 0.5 * v * app.stop_duration_s(v);
+    let at = position_at(&f, FAULT_AT_S);
+    let end = f.path[f.path.len() - 1].1;
+    let moved = (end[0] - at[0]).hypot(end[1] - at[1]);
+    assert!(
+        moved < brake_m + 0.1,
+        "landed {moved:.3} m from {at:?} (brake distance {brake_m:.3} m)"
+    );
 }
 
 /// The empty room's field, but undefined (outside the planned free space) for x > 0.

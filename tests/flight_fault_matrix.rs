@@ -202,9 +202,7 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::RadioLost],
             outcome: Outcome::LandsInPlace,
-            gap: Some(
-                "the firmware coasts at cruise speed while its watchdog levels out (no position hold on board)",
-            ),
+            gap: None,
         },
         Cell {
             name: "radio blackout 3 s",
@@ -212,9 +210,7 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::RadioLost],
             outcome: Outcome::LandsInPlace,
-            gap: Some(
-                "the firmware cuts the motors 2 s after the last setpoint (no landing on board)",
-            ),
+            gap: None,
         },
         Cell {
             name: "radio blackout for good",
@@ -222,19 +218,17 @@ fn cells() -> Vec<Cell> {
             presses: &[],
             failsafes: &[Kind::RadioLost],
             outcome: Outcome::LandsInPlace,
-            gap: Some(
-                "the firmware cuts the motors 2 s after the last setpoint (no landing on board)",
-            ),
+            gap: None,
         },
         Cell {
             name: "radio latency spike 200 ms",
             fault: |p| p.sim.radio.burst_losses = vec![TimeWindow::lasting(FAULT_AT_S, 0.2)],
             presses: &[],
-            failsafes: &[],
+            // The ground stops its stream after 0.12 s, the app brakes at 0.15 s, the
+            // link is back at 0.2 s: the ground takes over where it stopped and goes on.
+            failsafes: &[Kind::RadioLost],
             outcome: Outcome::ReachesGoal,
-            gap: Some(
-                "the firmware holds the last body-rate setpoint while none arrives: 0.2 s of a turn's rates tilts the drone off its path",
-            ),
+            gap: None,
         },
         Cell {
             name: "independent drop 30 % (no acks)",
@@ -594,11 +588,13 @@ fn case2_survives_every_fault_of_the_matrix() {
     assert_none("case2", &failures);
 }
 
-/// The cells marked as known gaps, asserted: fails until the gaps are closed.
+/// No cell is excused: a cell marked as a known gap is flown and printed, but left out
+/// of the two room tests' assertions, so marking one fails here.
 #[test]
-#[ignore = "known gaps of the flight stack; run with --ignored to see them fail"]
 fn known_gaps_are_closed() {
-    let (_, gaps1) = fly_matrix("case1", case1(), 31);
-    let (_, gaps2) = fly_matrix("case2", case2(), 32);
-    assert_none("known gaps", &[gaps1, gaps2].concat());
+    let excused: Vec<_> = cells()
+        .iter()
+        .filter_map(|c| c.gap.map(|why| format!("{}: {why}", c.name)))
+        .collect();
+    assert_none("known gaps", &excused);
 }

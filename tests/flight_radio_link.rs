@@ -6,7 +6,7 @@
 
 use crate::shipped_rooms;
 
-use groundstation::control::TickOutput;
+use groundstation::control::{EventCause, FlightPhase, TickOutput};
 use groundstation::daemon::{run_lockstep, FlightPlan, FlightSummary, LockstepHooks};
 use groundstation::sim::{RadioReport, Sitl, TimeWindow, STALE_SETPOINT_S};
 use shipped_rooms::{shipped_room, trajectory_mission, ShippedRoom};
@@ -71,11 +71,26 @@ fn a_blackout_past_the_timeout_kills_the_connection_and_the_link_reconnects() {
             p.sim.radio.burst_losses = vec![TimeWindow::lasting(FAULT_AT_S, 1.5)];
         });
         // No ack for 1 s: the connection died; the link opened new ones until the air
-        // came back, and the rest of the flight went through the last of them.
+        // came back, and the ground's landing went through the last of them (the link
+        // came back after `radio_resume_within_s`, so it lands rather than resumes).
         assert!(report.connections >= 2, "start {s}: {report:?}");
         assert!(summary.link.link_deaths >= 1, "start {s}: {summary}");
         assert_eq!(report.stale_setpoints, 0, "start {s}: {report:?}");
-        assert!(report.setpoints > 1000, "start {s}: {report:?}, {summary}");
+        let back = summary
+            .events
+            .iter()
+            .find(|e| e.cause == EventCause::Recovered && e.from == FlightPhase::RadioLost)
+            .unwrap_or_else(|| panic!("start {s}: never taken back\n{summary}"));
+        assert!(back.t_s >= FAULT_AT_S + 1.5, "start {s}: {back}");
+        assert_eq!(back.to, FlightPhase::Landing, "start {s}: {back}");
+        assert!(
+            summary
+                .events
+                .last()
+                .is_some_and(|e| e.to == FlightPhase::Done),
+            "start {s}: {summary}"
+        );
+        assert_eq!(summary.crashed, Some(false), "start {s}: {summary}");
     }
 }
 

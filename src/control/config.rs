@@ -184,8 +184,14 @@ pub struct FailsafeConfig {
     pub low_battery_v: f64,
     /// How long the voltage must stay low before landing, s. Default 1.0.
     pub low_battery_for_s: f64,
-    /// No downlink traffic for this long counts as radio loss, s. Default 0.5.
+    /// No ack (Crazyradio) or downlink traffic for this long counts as radio loss: the
+    /// ground stops its setpoint stream, and the on-board failsafe app takes over once
+    /// the drone has heard nothing for `gsfs.handoverMs` (150 ms, which this must stay
+    /// below), s. Default 0.12.
     pub link_lost_after_s: f64,
+    /// A link back within this long of its loss resumes the mission from where the drone
+    /// stopped; later, the ground lands it where it is, s. Default 0.5.
+    pub radio_resume_within_s: f64,
     /// After a brake-and-hover, hover this long before landing, s. Default 3.
     pub brake_hover_s: f64,
 }
@@ -201,7 +207,8 @@ impl Default for FailsafeConfig {
             clearance_margin_m: 0.01,
             low_battery_v: 3.2,
             low_battery_for_s: 1.0,
-            link_lost_after_s: 0.5,
+            link_lost_after_s: 0.12,
+            radio_resume_within_s: 0.5,
             brake_hover_s: 3.0,
         }
     }
@@ -326,6 +333,7 @@ impl ControlConfig {
             ("failsafe.max_physical_speed_m_s", f.max_physical_speed_m_s),
             ("failsafe.low_battery_for_s", f.low_battery_for_s),
             ("failsafe.link_lost_after_s", f.link_lost_after_s),
+            ("failsafe.radio_resume_within_s", f.radio_resume_within_s),
             ("phases.control_rate_hz", p.control_rate_hz),
             ("phases.arrival_m", p.arrival_m),
             ("phases.max_flight_s", p.max_flight_s),

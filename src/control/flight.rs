@@ -23,9 +23,17 @@ use crate::link::crtp::Setpoint;
 use crate::mocap::{MocapPose, Staleness};
 use crate::scene::{ClearanceMap, Goal, Point2};
 
-/// How long the state machine waits for the firmware watchdog after radio loss before it
-/// declares the flight over (watchdog cuts at 2 s, `supervisor.c`), s.
-const RADIO_LOST_WAIT_S: f64 = 2.5;
+/// After radio loss, the longest the state machine waits for the vehicle to come down
+/// before it declares the flight over, s: the on-board failsafe app stops (≤ 1 s at
+/// cruise speed), hovers 0.5 s and lands at 0.3 m/s from flight height
+/// (`firmware-config/app_failsafe`); without the app the watchdog cuts at 2 s.
+const RADIO_LOST_WAIT_S: f64 = 15.0;
+/// After radio loss, mocap showing the vehicle on the floor this long ends the flight, s
+/// (the app's landing is over; the supervisor counts a vehicle as landed after 2 s).
+const RADIO_LOST_LANDED_S: f64 = 1.0;
+/// Mocap height above the touchdown height below which the vehicle counts as on the
+/// floor after radio loss, m.
+const RADIO_LOST_FLOOR_MARGIN_M: f64 = 0.03;
 /// Extra time a landing may take beyond its reference before the motors are cut, s.
 const LANDING_GRACE_S: f64 = 2.0;
 /// A landing in place on dead reckoning aims this far below the floor, m.
@@ -37,10 +45,6 @@ const BLIND_DESCENT_M_S: f64 = 0.25;
 const DESCENT_RAMP_S: f64 = 0.5;
 /// Shortest take-off or landing move, s.
 const MIN_VERTICAL_MOVE_S: f64 = 1.0;
-/// After radio loss, downlink traffic back within this long means the firmware is still
-/// flying (its watchdog cuts 2 s after the last setpoint arrived, `supervisor.c`; the loss
-/// is declared 0.5 s into the silence), so the ground lands it under control, s.
-const RADIO_RECOVERY_WINDOW_S: f64 = 1.2;
 /// Identical consecutive poses while airborne after which further repeats are refused
 /// as a frozen tracker.
 const FROZEN_AFTER_REPEATS: u32 = 2;
@@ -182,7 +186,10 @@ impl std::fmt::Display for FailsafeReason {
                 write!(f, "{task} task panicked ({message}): land")
             }
             Self::RadioLost { silent_s } => {
-                write!(f, "radio silent {silent_s:.3} s: firmware watchdog")
+                write!(
+                    f,
+                    "radio silent {silent_s:.3} s: stream stopped, on-board failsafe"
+                )
             }
             Self::LeftFreeSpace { distance_m } => {
                 write!(
@@ -287,8 +294,10 @@ pub struct TickInput<'a> {
 /// What one tick hands on.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TickOutput {
-    /// The setpoint to send now.
-    pub setpoint: Setpoint,
+    /// The setpoint to send now; `None` while the radio is lost: the low-level stream
+    /// stops, so that no stale setpoint can reach the drone and take the commander back
+    /// from the on-board failsafe app once the link returns.
+    pub setpoint: Option<Setpoint>,
     /// Phase after this tick.
     pub phase: FlightPhase,
     /// Estimate used, if any.
@@ -407,6 +416,10 @@ pub struct Pilot {
     /// While dead-reckoning: the thrust axis the firmware has reached so far, following
     /// the commanded one with [`EstimatorConfig::attitude_lag_s`](super::EstimatorConfig).
     dead_reckoned_axis: Option<nalgebra::Vector3<f64>>,
+    /// The phase the radio loss interrupted.
+    radio_lost_from: Option<FlightPhase>,
+    /// After radio loss: since when mocap shows the vehicle on the floor.
+    landed_since_s: Option<f64>,
 }
 
 impl Pilot {
@@ -447,6 +460,8 @@ impl Pilot {
             pose_repeats: 0,
             degraded: false,
             dead_reckoned_axis: None,
+            radio_lost_from: None,
+            landed_since_s: None,
         })
     }
 
@@ -558,8 +573,17 @@ impl Pilot {
             .as_ref()
             .and_then(|e| self.reference(now, dt, e, field, room, &mut events));
         let dead_reckoning = !(self.mocap_trusted && staleness == Staleness::Fresh);
-        let (setpoint, control) =
-            self.command(estimate.as_ref(), reference.as_ref(), dt, dead_reckoning);
+        let (setpoint, control) = if self.phase == FlightPhase::RadioLost {
+            // The drone flies itself; between poses predict it as unforced (it brakes
+            // to a hover on board).
+            if let Some(e) = estimate.as_ref() {
+                self.estimator.set_input(e.t_s, [0.0; 3], [0.0; 3]);
+            }
+            (None, None)
+        } else {
+            let (s, c) = self.command(estimate.as_ref(), reference.as_ref(), dt, dead_reckoning);
+            (Some(s), c)
+        };
         TickOutput {
             setpoint,
             phase: self.phase,
@@ -672,9 +696,10 @@ impl Pilot {
             .estimator
             .estimate_at(now)
             .map_or(self.hold_point, |e| e.position_m);
+        // After radio loss the drone stopped on board, wherever that was: from there.
         let xy = if matches!(
             self.phase,
-            FlightPhase::HoveringAtGoal | FlightPhase::Braking | FlightPhase::RadioLost
+            FlightPhase::HoveringAtGoal | FlightPhase::Braking
         ) {
             [self.hold_point[0], self.hold_point[1]]
         } else {
@@ -759,6 +784,50 @@ impl Pilot {
         }
     }
 
+    /// While the radio is lost the drone flies itself (the on-board app stops it and lands
+    /// it). When the link comes back within `radio_resume_within_s` with the drone in the
+    /// air, the ground takes it back where it stopped and goes on (a new trajectory from
+    /// there); later, it lands it under mocap from where it is. Mocap showing it on the
+    /// floor, or no link for [`RADIO_LOST_WAIT_S`], ends the flight.
+    fn supervise_radio_lost(
+        &mut self,
+        now: f64,
+        link_silent_s: Option<f64>,
+        estimate: Option<&StateEstimate>,
+        events: &mut Vec<FlightEvent>,
+    ) {
+        let f = &self.config.failsafe;
+        let in_phase = now - self.phase_since_s;
+        let back = link_silent_s.is_some_and(|s| s <= f.link_lost_after_s);
+        let resume_within_s = f.radio_resume_within_s;
+        let floor = self.config.phases.touchdown_height_m + RADIO_LOST_FLOOR_MARGIN_M;
+        let on_floor = self.mocap_trusted && estimate.is_some_and(|e| e.position_m[2] <= floor);
+        if on_floor {
+            let since = *self.landed_since_s.get_or_insert(now);
+            if now - since >= RADIO_LOST_LANDED_S || back {
+                self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
+                return;
+            }
+        } else {
+            self.landed_since_s = None;
+        }
+        if back && self.mocap_trusted && estimate.is_some() {
+            let was = self.radio_lost_from.take();
+            let resumable = matches!(
+                was,
+                Some(FlightPhase::Following | FlightPhase::Settling | FlightPhase::TakingOff)
+            );
+            if resumable && in_phase <= resume_within_s {
+                self.controller.reset();
+                self.start_hover(now, FlightPhase::Settling, EventCause::Recovered, events);
+            } else {
+                self.begin_landing(now, EventCause::Recovered, events);
+            }
+        } else if in_phase >= RADIO_LOST_WAIT_S {
+            self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
+        }
+    }
+
     /// Sequence and failsafes that depend on time, mocap, link and battery.
     fn supervise(
         &mut self,
@@ -782,15 +851,14 @@ impl Pilot {
         }
         let link_silent_s = input.link_silent_s;
         if self.phase == FlightPhase::RadioLost {
-            let back = link_silent_s.is_some_and(|s| s <= f.link_lost_after_s);
-            if back && now - self.phase_since_s < RADIO_RECOVERY_WINDOW_S {
-                self.begin_landing(now, EventCause::Recovered, events);
-            }
+            self.supervise_radio_lost(now, link_silent_s, estimate, events);
         } else if airborne {
             if let Some(silent_s) = link_silent_s.filter(|s| *s > f.link_lost_after_s) {
-                // Hover on the estimate meanwhile, so the first setpoints through when the
-                // link comes back are safe ones.
-                self.start_hover(
+                // Stop the stream: the on-board app hands over to the high-level
+                // commander once the drone has heard nothing for its handover time.
+                self.radio_lost_from = Some(self.phase);
+                self.landed_since_s = None;
+                self.transition(
                     now,
                     FlightPhase::RadioLost,
                     EventCause::Failsafe(FailsafeReason::RadioLost { silent_s }),
@@ -888,9 +956,6 @@ impl Pilot {
                 if (low && now >= v.t0_s + 0.5 * v.duration_s) || late {
                     self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
                 }
-            }
-            FlightPhase::RadioLost if in_phase >= RADIO_LOST_WAIT_S => {
-                self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
             }
             _ => {}
         }

@@ -5,7 +5,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
-use super::{poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts};
+use super::{ext_pose_packet, poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts};
 use crate::control::{FlightPhase, OperatorRequest, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
 use crate::link::params::{push_params, PushTiming};
@@ -84,6 +84,7 @@ pub fn run_lockstep(
         };
         push_params(&mut link, &plan.params, &mut wait, PushTiming::default())?;
     }
+    let forwards_ext_pose = link.forwards_ext_pose();
     let t_start = lock(&sitl).time_s();
     let dt = 1.0 / plan.control.phases.control_rate_hz;
     let mut summary = SummaryBuilder::new(plan.mission.goal, plan.mission.mode);
@@ -127,8 +128,15 @@ pub fn run_lockstep(
             operator: operator_request(&hooks, now),
         };
         let out = pilot.tick(&input, field, room);
-        let bytes = out.setpoint.encode().to_bytes();
-        link.send(now, &bytes)?;
+        let bytes = out
+            .setpoint
+            .map_or_else(Vec::new, |s| s.encode().to_bytes());
+        if !bytes.is_empty() {
+            link.send(now, &bytes)?;
+        }
+        if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(&poses)).flatten() {
+            link.send(now, &ext)?;
+        }
         summary.tick(&out, Some((truth.position_m.into(), crashed)), room);
         if recording {
             for r in tick_records(now, &out, &bytes) {

@@ -186,6 +186,18 @@ pub fn parse_point(text: &str) -> Result<Point2, String> {
 
 /// The poses of `object` among simulator frames (occluded frames carry none), stamped
 /// with the simulator's time of validity.
+/// The external-pose packet that forwards the newest of `poses` to the drone's estimator
+/// (`locSrv` generic type 8), if any pose came.
+#[allow(clippy::cast_possible_truncation)] // the packet carries f32
+pub(crate) fn ext_pose_packet(poses: &[MocapPose]) -> Option<Vec<u8>> {
+    let p = poses.last()?;
+    let ext = crate::link::crtp::ExtPose {
+        pos_in_world_m: p.position_m.map(|v| v as f32),
+        quat_xyzw: p.quat_xyzw.map(|v| v as f32),
+    };
+    Some(ext.encode().to_bytes())
+}
+
 pub fn poses_from_sim(frames: &[MocapFrame], object: &str) -> Vec<MocapPose> {
     frames
         .iter()

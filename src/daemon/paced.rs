@@ -21,10 +21,12 @@ use tokio::time::MissedTickBehavior;
 
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
-use super::{panic_message, poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts};
+use super::{
+    ext_pose_packet, panic_message, poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts,
+};
 use crate::control::{FailsafeReason, FlightEvent, FlightPhase, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
-use crate::link::crtp::{ExtPose, Setpoint};
+use crate::link::crtp::Setpoint;
 use crate::link::params::{push_params, PushTiming};
 use crate::link::udp::UdpLink;
 use crate::link::uplink::Uplink;
@@ -657,16 +659,12 @@ pub async fn fly(
             break;
         };
         out.events.splice(0..0, fault_events);
-        let bytes = out.setpoint.encode().to_bytes();
-        let sent = link.send(now, bytes.clone());
-        if forwards_ext_pose {
-            if let Some(p) = poses.last() {
-                let ext = ExtPose {
-                    pos_in_world_m: p.position_m.map(|v| v as f32),
-                    quat_xyzw: p.quat_xyzw.map(|v| v as f32),
-                };
-                let _ = link.send(now, ext.encode().to_bytes());
-            }
+        let bytes = out
+            .setpoint
+            .map_or_else(Vec::new, |s| s.encode().to_bytes());
+        let sent = bytes.is_empty() || link.send(now, bytes.clone());
+        if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(&poses)).flatten() {
+            let _ = link.send(now, ext);
         }
         let truth = sitl.as_ref().map(|s| {
             let s = lock(s);

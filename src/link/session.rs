@@ -40,6 +40,13 @@ pub const CONTROL_QUEUE_LEN: usize = 64;
 /// Window over which link quality is the fraction of acked transactions, s (as
 /// crazyflie-link's statistics snapshot, `maybe_update_snapshot`: 1 s).
 pub const QUALITY_WINDOW_S: f64 = 1.0;
+/// A setpoint or pose not on the air within this long of its hand-over is dropped, and one
+/// still unacked after it is abandoned, s. The ground streams both every 10 ms, so a
+/// fresher one normally replaces it well before; after a blackout this is what keeps a
+/// stale setpoint from reaching the drone (and taking the commander back from the
+/// on-board failsafe app) when the link returns. crazyflie-link has no such rule: its
+/// queue replays everything in order.
+pub const STREAM_EXPIRY_S: f64 = 0.02;
 
 /// The null packet a Crazyradio sends to poll the drone when it has nothing to say.
 pub const NULL_PACKET: [u8; 1] = [NULL_PACKET_HEADER];
@@ -115,6 +122,8 @@ pub struct SessionStats {
     pub superseded: u64,
     /// Packets of the drone that rode back in acks.
     pub downlink: u64,
+    /// Setpoints and poses dropped or abandoned after [`STREAM_EXPIRY_S`].
+    pub expired: u64,
     /// Time from hand-over to ack of the newest delivered setpoint, s.
     pub last_setpoint_latency_s: Option<f64>,
 }
@@ -220,6 +229,7 @@ impl RadioSession {
         if !self.alive(now_s) {
             return None;
         }
+        self.drop_expired(now_s);
         if let Some(current) = &self.in_flight {
             let newer = match current.lane {
                 Lane::Setpoint => self.setpoint.take(),
@@ -244,6 +254,25 @@ impl RadioSession {
                 .as_ref()
                 .map_or_else(|| NULL_PACKET.to_vec(), |p| p.bytes.clone()),
         )
+    }
+
+    /// Drops waiting streamed packets, and abandons an unacked one, older than
+    /// [`STREAM_EXPIRY_S`].
+    fn drop_expired(&mut self, now_s: f64) {
+        let expired = |p: &Queued| p.lane != Lane::Control && now_s - p.queued_s > STREAM_EXPIRY_S;
+        for slot in [&mut self.setpoint, &mut self.ext_pose] {
+            if slot.as_ref().is_some_and(expired) {
+                *slot = None;
+                self.stats.expired += 1;
+            }
+        }
+        if self.in_flight.as_ref().is_some_and(expired) {
+            // The drone may have taken it (only the ack was lost): a null poll takes its
+            // sequence slot, so nothing that matters is dropped as a duplicate.
+            self.in_flight = None;
+            self.null_in_flight = true;
+            self.stats.expired += 1;
+        }
     }
 
     /// The next packet to send: one-off packets first, then setpoints and poses in
@@ -402,6 +431,27 @@ mod tests {
         assert_eq!(s.transmission(0.001), Some(NULL_PACKET.to_vec()));
         s.complete(0.001, Some(vec![]));
         assert_eq!(s.transmission(0.002), Some(vec![0x20, 1]));
+    }
+
+    #[test]
+    fn a_setpoint_past_its_expiry_is_never_sent_or_resent() {
+        let mut s = RadioSession::open(0.0, DEFAULT_LINK_TIMEOUT_S);
+        s.queue(0.0, setpoint(2000)).expect("alive");
+        for k in 0..20 {
+            let t = 0.001 * f64::from(k);
+            assert_eq!(s.transmission(t), Some(setpoint(2000)), "at {t}");
+            s.complete(t, None);
+        }
+        let t = STREAM_EXPIRY_S + 0.001;
+        // Abandoned: a null poll (resent until acked) takes its sequence slot.
+        assert_eq!(s.transmission(t), Some(NULL_PACKET.to_vec()));
+        s.complete(t, Some(vec![]));
+        // A setpoint that waited too long behind a blackout is dropped unsent.
+        s.queue(t, setpoint(3000)).expect("alive");
+        let later = t + STREAM_EXPIRY_S + 0.001;
+        assert_eq!(s.transmission(later), Some(NULL_PACKET.to_vec()));
+        assert_eq!(s.stats().expired, 2);
+        assert_eq!(s.stats().delivered, 0);
     }
 
     #[test]

@@ -9,7 +9,7 @@ use super::crtp::{CRTP_MAX_DATA_SIZE, NULL_PACKET_HEADER};
 use super::{Link, LinkError, LinkStats};
 
 /// Period of the null-packet probe, s.
-pub const PROBE_PERIOD_S: f64 = 0.1;
+pub const PROBE_PERIOD_S: f64 = 0.01;
 /// Largest datagram read.
 const MAX_DATAGRAM: usize = 64;
 
@@ -115,6 +115,11 @@ impl Link for UdpLink {
             }
         }
         Ok(out)
+    }
+
+    fn forwards_ext_pose(&self) -> bool {
+        // A SITL (or any Crazyflie behind a UDP bridge) runs its estimator on them.
+        true
     }
 
     fn stats(&self, now_s: f64) -> LinkStats {

@@ -3,13 +3,20 @@
 //! the legacy RPYT thrust lock, runs the supervisor's setpoint watchdog, the PID
 //! controller's attitude and body-rate loops at 500 Hz and the legacy power distribution
 //! to four motor commands. It also answers parameter TOC requests and writes for a small
-//! emulated table, and stores external pose packets.
+//! emulated table. Beyond the low-level commander it runs what flies the vehicle when
+//! the ground falls silent: the commander's priorities (a low-level setpoint takes the
+//! commander and stops the high-level planner; `notifySetpointsStop` relaxes it), the
+//! high-level commander's planner ([`super::hlc`]) feeding the PID controller's position
+//! and velocity loops ([`super::position`]) on the on-board estimate
+//! ([`super::estimator`], fed by the external poses the ground forwards), and the
+//! link-loss failsafe app ([`super::app`]) at 100 Hz.
 //!
 //! Behaviour follows bitcraze/crazyflie-firmware (commit 2a18fc2): `crtp_commander.c`,
 //! `crtp_commander_rpyt.c`, `crtp_commander_generic.c`, `supervisor.c`,
 //! `controller_pid.c`, `attitude_pid_controller.c`, `pid.c`,
-//! `power_distribution_quadrotor.c`, `param_logic.c`, `platform_defaults_cf2.h`. The
-//! state estimate is the true state (a perfect estimator).
+//! `power_distribution_quadrotor.c`, `param_logic.c`, `platform_defaults_cf2.h`,
+//! `commander.c`, `stabilizer.c`. The attitude and rate loops run on the true attitude
+//! and rates (a mocap-fed attitude estimate); the position loops on the estimate.
 
 use crate::link::crtp::{
     self, protocol_version_reply, Decoded, ExtPose, ExtPosition, Packet, ParamToc, Setpoint,
@@ -19,6 +26,11 @@ use crate::link::crtp::{
 
 use nalgebra::Vector3;
 
+use super::app::{AppAction, AppConfig, AppInput, AppPhase, FailsafeApp};
+use super::estimator::OnboardEstimator;
+use super::hlc::{FullState, Planner, PlannerState, StartState};
+use super::pid::Pid;
+use super::position::{PositionController, POSITION_RATE_HZ};
 use super::quad::BodyState;
 
 /// The CRTP protocol version the emulated firmware reports (`crtp.h`,
@@ -44,11 +56,21 @@ const TUMBLE_TILT_TIME_S: f64 = 1.0;
 const TUMBLE_UPSIDE_DOWN_ACC_Z_G: f64 = -0.2;
 const TUMBLE_UPSIDE_DOWN_TIME_S: f64 = 0.1;
 const FREE_FALL_ACC_G: f64 = 0.1;
+/// Commander priorities (`commander.h`): none yet, the high-level commander, a
+/// low-level CRTP stream.
+pub const PRIORITY_DISABLE: u8 = 0;
+/// `COMMANDER_PRIORITY_HIGHLEVEL` (= `COMMANDER_PRIORITY_LOWEST`).
+pub const PRIORITY_HIGH_LEVEL: u8 = 1;
+/// `COMMANDER_PRIORITY_CRTP`.
+pub const PRIORITY_CRTP: u8 = 2;
+/// Control steps per 100 Hz tick (high-level commander, position loop, the app).
+const STEPS_PER_100_HZ: u64 = (CONTROL_RATE_HZ / POSITION_RATE_HZ) as u64;
 /// Reply byte for an unknown parameter id (`param.h`, `PARAM_NOT_FOUND`).
 const PARAM_NOT_FOUND: u8 = 2;
 /// Parameter type bytes (`param.h`).
 const PARAM_UINT8: u8 = 0x08;
 const PARAM_FLOAT: u8 = 0x06;
+const PARAM_UINT16: u8 = 0x09;
 
 /// Rate PID gains (kp, ki, kd, integration limit) for roll, pitch and yaw rate
 /// (`platform_defaults_cf2.h`, `PID_*_RATE_*`).
@@ -107,6 +129,17 @@ pub struct FirmwareState {
     pub packets_accepted: u64,
     /// Packets rejected as malformed (the real firmware would assert on some).
     pub packets_rejected: u64,
+    /// Who holds the commander ([`PRIORITY_DISABLE`], [`PRIORITY_HIGH_LEVEL`],
+    /// [`PRIORITY_CRTP`]).
+    pub commander_priority: u8,
+    /// The high-level planner's state.
+    pub planner: PlannerState,
+    /// The failsafe app's phase (`Watching` when the firmware has no app).
+    pub app_phase: AppPhase,
+    /// Times the app took the vehicle over.
+    pub app_handovers: u32,
+    /// The on-board position estimate, m.
+    pub estimate_position_m: [f64; 3],
 }
 
 /// A parameter of the emulated table.
@@ -125,7 +158,14 @@ const P_STAB_YAW: usize = 2;
 
 /// The emulated parameter TOC. Ids are indices here; a real Crazyflie has other ids, so a
 /// ground station must learn them from the TOC, as it must with hardware.
-fn default_params() -> Vec<Param> {
+fn default_params(with_app: bool) -> Vec<Param> {
+    let app = AppConfig::default();
+    let u16p = |group, name, v: u32| Param {
+        group,
+        name,
+        type_byte: PARAM_UINT16,
+        value: u16::try_from(v).unwrap_or(u16::MAX).to_le_bytes().to_vec(),
+    };
     let u8p = |group, name, v: u8| Param {
         group,
         name,
@@ -138,7 +178,7 @@ fn default_params() -> Vec<Param> {
         type_byte: PARAM_FLOAT,
         value: v.to_le_bytes().to_vec(),
     };
-    vec![
+    let mut params = vec![
         // 1 = ANGLE, 0 = RATE (`crtp_commander_rpyt.c`, `RPYType`; defaults ANGLE, ANGLE, RATE).
         u8p("flightmode", "stabModeRoll", 1),
         u8p("flightmode", "stabModePitch", 1),
@@ -151,57 +191,22 @@ fn default_params() -> Vec<Param> {
         // `stabilizer.c`: controller selection (0 = auto/PID); only PID is emulated.
         u8p("stabilizer", "controller", 0),
         // `estimator.c`: estimator selection (0 = auto, 1 complementary, 2 Kalman);
-        // stored, not emulated (the emulation flies on the true state).
+        // stored; the emulation always runs its Kalman stand-in.
         u8p("stabilizer", "estimator", 0),
-    ]
-}
-
-/// The PID of `pid.c`: derivative on the measurement, clamped integral.
-#[derive(Debug, Clone, Copy)]
-struct Pid {
-    kp: f64,
-    ki: f64,
-    kd: f64,
-    i_limit: f64,
-    integ: f64,
-    prev_measured: f64,
-}
-
-impl Pid {
-    fn new(g: [f64; 4]) -> Self {
-        Self {
-            kp: g[0],
-            ki: g[1],
-            kd: g[2],
-            i_limit: g[3],
-            integ: 0.0,
-            prev_measured: 0.0,
-        }
+    ];
+    if with_app {
+        // The failsafe app's group (`firmware-config/app_failsafe/src/app_failsafe.c`).
+        params.extend([
+            u8p("gsfs", "enable", 1),
+            u16p("gsfs", "handoverMs", app.handover_ms),
+            u16p("gsfs", "hoverMs", app.hover_ms),
+            f32p("gsfs", "brakeAcc", app.brake_accel_m_s2),
+            f32p("gsfs", "minStop", app.min_stop_s),
+            f32p("gsfs", "landVel", app.land_speed_m_s),
+            f32p("gsfs", "minHeight", app.min_height_m),
+        ]);
     }
-
-    fn reset(&mut self, actual: f64) {
-        self.integ = 0.0;
-        self.prev_measured = actual;
-    }
-
-    fn update(&mut self, desired: f64, measured: f64, dt: f64, is_yaw: bool) -> f64 {
-        let wrap = |x: f64| {
-            if !is_yaw {
-                x
-            } else if x > 180.0 {
-                x - 360.0
-            } else if x < -180.0 {
-                x + 360.0
-            } else {
-                x
-            }
-        };
-        let error = wrap(desired - measured);
-        let delta = wrap(-(measured - self.prev_measured));
-        self.prev_measured = measured;
-        self.integ = (self.integ + error * dt).clamp(-self.i_limit, self.i_limit);
-        self.kp * error + self.kd * delta / dt + self.ki * self.integ
-    }
+    params
 }
 
 /// How an axis is commanded.
@@ -259,17 +264,31 @@ pub(crate) struct Firmware {
     last_motor_on_s: Option<f64>,
     tumble_start_s: Option<f64>,
     protocol_version: i32,
+    /// Control steps run.
+    steps: u64,
+    /// The planner's newest setpoint while the high-level commander holds the commander
+    /// (`None`: the low-level command, or the idle planner's null setpoint, is in force).
+    high_level: Option<FullState>,
+    /// Whether the last control step ran the position loops (mode changes reset them).
+    position_mode: bool,
+    planner: Planner,
+    position: PositionController,
+    estimator: OnboardEstimator,
+    app: Option<FailsafeApp>,
+    /// Yaw at the last control step, rad (the estimate's yaw).
+    yaw_rad: f64,
 }
 
 impl Firmware {
-    /// Firmware of the release the emulation follows (tests).
+    /// Firmware of the release the emulation follows, with the failsafe app (tests).
     #[cfg(test)]
     pub(crate) fn new() -> Self {
-        Self::with_protocol_version(CRTP_PROTOCOL_VERSION)
+        Self::with_options(CRTP_PROTOCOL_VERSION, true)
     }
 
-    /// Firmware that reports `protocol_version` (an older or newer release).
-    pub(crate) fn with_protocol_version(protocol_version: i32) -> Self {
+    /// Firmware that reports `protocol_version` (an older or newer release), with or
+    /// without the failsafe app.
+    pub(crate) fn with_options(protocol_version: i32, with_app: bool) -> Self {
         Self {
             protocol_version,
             state: FirmwareState {
@@ -286,8 +305,13 @@ impl Firmware {
                 ext_position: None,
                 packets_accepted: 0,
                 packets_rejected: 0,
+                commander_priority: PRIORITY_DISABLE,
+                planner: PlannerState::Idle,
+                app_phase: AppPhase::Watching,
+                app_handovers: 0,
+                estimate_position_m: [0.0; 3],
             },
-            params: default_params(),
+            params: default_params(with_app),
             command: Command::NULL,
             command_time_s: None,
             previous_modes: None,
@@ -296,6 +320,15 @@ impl Firmware {
             yaw_desired_deg: 0.0,
             last_motor_on_s: None,
             tumble_start_s: None,
+            steps: 0,
+            high_level: None,
+            position_mode: false,
+            planner: Planner::default(),
+            position: PositionController::default(),
+            // `kalman.initialX/Y/Z` = 0: the first external pose moves it.
+            estimator: OnboardEstimator::new(Vector3::zeros()),
+            app: with_app.then(|| FailsafeApp::new(AppConfig::default())),
+            yaw_rad: 0.0,
         }
     }
 
@@ -327,15 +360,46 @@ impl Firmware {
                 Vec::new()
             }
             Decoded::ExtPose(p) => {
+                self.fuse_external(now_s, p.pos_in_world_m);
                 self.state.ext_pose = Some((now_s, p));
                 Vec::new()
             }
             Decoded::ExtPosition(p) => {
+                self.fuse_external(now_s, p.pos_in_world_m);
                 self.state.ext_position = Some((now_s, p));
                 Vec::new()
             }
             Decoded::ParamWrite { id, value } => vec![self.on_param_write(id, &value, bytes)],
             Decoded::ParamToc(req) => self.on_param_toc(&req),
+        }
+    }
+
+    /// An external position into the estimator, trusted as `locSrv.extPosStdDev` says.
+    fn fuse_external(&mut self, now_s: f64, position_m: [f32; 3]) {
+        let std_m = self.param_f32("locSrv", "extPosStdDev").unwrap_or(0.01);
+        self.estimator
+            .fuse_position(now_s, &Vector3::from(position_m.map(f64::from)), std_m);
+        self.state.estimate_position_m = self.estimator.position_m().into();
+    }
+
+    fn param(&self, group: &str, name: &str) -> Option<&Param> {
+        self.params
+            .iter()
+            .find(|p| p.group == group && p.name == name)
+    }
+
+    fn param_f32(&self, group: &str, name: &str) -> Option<f64> {
+        let p = self.param(group, name)?;
+        let bytes: [u8; 4] = p.value.as_slice().try_into().ok()?;
+        Some(f64::from(f32::from_le_bytes(bytes)))
+    }
+
+    fn param_uint(&self, group: &str, name: &str) -> Option<u32> {
+        let p = self.param(group, name)?;
+        match p.value.as_slice() {
+            [b] => Some(u32::from(*b)),
+            [lo, hi] => Some(u32::from(u16::from_le_bytes([*lo, *hi]))),
+            _ => None,
         }
     }
 
@@ -378,15 +442,36 @@ impl Firmware {
             } => self.legacy_command(roll, pitch, yaw, thrust),
             Setpoint::Stop => Command::NULL,
             Setpoint::NotifyStop { .. } => {
-                // `commanderRelaxPriority`: the stored setpoint keeps ageing.
                 self.state.setpoints_stop_notified = true;
+                self.relax_priority();
                 return;
             }
         };
+        // `commanderSetSetpoint` at `COMMANDER_PRIORITY_CRTP`: it takes the commander and
+        // stops the high-level planner.
+        self.state.commander_priority = PRIORITY_CRTP;
+        self.planner.stop();
+        self.high_level = None;
         self.command = command;
         self.command_time_s = Some(now_s);
         self.state.last_setpoint = Some(sp);
         self.state.setpoints_stop_notified = false;
+    }
+
+    /// `commanderRelaxPriority`: the planner learns the current state, the commander's
+    /// priority drops to the lowest; the stored setpoint keeps ageing until the planner's
+    /// next one replaces it.
+    fn relax_priority(&mut self) {
+        self.planner.tell_state(self.start_state());
+        self.state.commander_priority = self.state.commander_priority.min(PRIORITY_HIGH_LEVEL);
+    }
+
+    fn start_state(&self) -> StartState {
+        StartState {
+            position_m: self.estimator.position_m(),
+            velocity_m_s: self.estimator.velocity_m_s(),
+            yaw_rad: self.yaw_rad,
+        }
     }
 
     /// `crtpCommanderRpytDecodeSetpoint` without the assist modes (althold, poshold,
@@ -421,6 +506,7 @@ impl Firmware {
         match self.params.get_mut(usize::from(id)) {
             Some(p) if p.value.len() == value.len() => {
                 p.value = value.to_vec();
+                self.apply_app_params();
                 request.to_vec()
             }
             _ => {
@@ -431,6 +517,30 @@ impl Firmware {
                 vec![header, lo, hi, PARAM_NOT_FOUND]
             }
         }
+    }
+
+    /// The app copies its `gsfs` parameters into its config every cycle; here once per
+    /// write.
+    fn apply_app_params(&mut self) {
+        let uint = |n| self.param_uint("gsfs", n);
+        let float = |n| self.param_f32("gsfs", n);
+        let (handover, hover) = (uint("handoverMs"), uint("hoverMs"));
+        let (brake, min_stop, land, min_height) = (
+            float("brakeAcc"),
+            float("minStop"),
+            float("landVel"),
+            float("minHeight"),
+        );
+        let Some(app) = self.app.as_mut() else { return };
+        let c = app.config_mut();
+        #[allow(clippy::cast_possible_truncation)] // the parameters are f32 on board
+        let f = |v: Option<f64>, old: f32| v.map_or(old, |v| v as f32);
+        c.handover_ms = handover.unwrap_or(c.handover_ms);
+        c.hover_ms = hover.unwrap_or(c.hover_ms);
+        c.brake_accel_m_s2 = f(brake, c.brake_accel_m_s2);
+        c.min_stop_s = f(min_stop, c.min_stop_s);
+        c.land_speed_m_s = f(land, c.land_speed_m_s);
+        c.min_height_m = f(min_height, c.min_height_m);
     }
 
     fn on_param_toc(&self, req: &ParamToc) -> Vec<Vec<u8>> {
@@ -486,11 +596,21 @@ impl Firmware {
             self.state.locked = true;
         }
         let dt = 1.0 / CONTROL_RATE_HZ;
-        let age = self.command_time_s.map(|t| now_s - t);
-        self.state.last_setpoint_age_s = age;
         self.state.flying = self
             .last_motor_on_s
             .is_some_and(|t| now_s - t < FLYING_HYSTERESIS_S);
+        self.estimator
+            .predict(dt, &body.attitude, acc_g, self.state.flying);
+        self.state.estimate_position_m = self.estimator.position_m().into();
+        self.yaw_rad = body.attitude.euler_angles().2;
+        let tick_100_hz = self.steps.is_multiple_of(STEPS_PER_100_HZ);
+        self.steps += 1;
+        if tick_100_hz {
+            self.run_app(now_s, body);
+            self.run_high_level(now_s);
+        }
+        let age = self.command_time_s.map(|t| now_s - t);
+        self.state.last_setpoint_age_s = age;
         self.state.watchdog = match age {
             Some(a) if a > WATCHDOG_SHUTDOWN_S => WatchdogLevel::Shutdown,
             Some(a) if a > WATCHDOG_LEVEL_OUT_S => WatchdogLevel::LevelOut,
@@ -511,6 +631,33 @@ impl Firmware {
             },
             WatchdogLevel::Shutdown => Command::NULL,
         };
+        match (self.high_level, self.state.watchdog) {
+            (Some(sp), WatchdogLevel::Fresh) if !self.state.locked => {
+                if !self.position_mode {
+                    // `controllerPidReinitialize` on the change of setpoint modes.
+                    self.position
+                        .reset(&self.estimator.position_m(), &self.estimator.velocity_m_s());
+                    self.position_mode = true;
+                }
+                if tick_100_hz {
+                    let (_, _, yaw) = body.attitude.euler_angles();
+                    let out = self.position.step(
+                        &sp,
+                        &self.estimator.position_m(),
+                        &self.estimator.velocity_m_s(),
+                        yaw,
+                    );
+                    self.command = Command {
+                        roll: AxisMode::Abs(out.roll_deg),
+                        pitch: AxisMode::Abs(out.pitch_deg),
+                        yaw: AxisMode::Abs(out.yaw_deg),
+                        thrust: out.thrust,
+                    };
+                }
+                command = self.command;
+            }
+            _ => self.position_mode = false,
+        }
         if self.state.locked {
             command = Command::NULL;
         }
@@ -520,6 +667,71 @@ impl Firmware {
         }
         self.state.motor_pwm = pwm;
         pwm
+    }
+
+    /// One 100 Hz cycle of the failsafe app (`appMain`'s loop), and what it asks for.
+    fn run_app(&mut self, now_s: f64, body: &BodyState) {
+        if self.param_uint("gsfs", "enable") == Some(0) {
+            return;
+        }
+        let inactivity_s = self.command_time_s.map_or(0.0, |t| (now_s - t).max(0.0));
+        let (_, _, yaw) = body.attitude.euler_angles();
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // ms ticks
+        let input = AppInput {
+            now_ms: (now_s * 1000.0).round() as u32,
+            inactivity_ms: (inactivity_s * 1000.0).round() as u32,
+            ground_in_control: self.state.commander_priority == PRIORITY_CRTP,
+            flying: self.state.flying && !self.state.locked,
+            position_m: self.estimator.position_m(),
+            velocity_m_s: self.estimator.velocity_m_s(),
+            yaw_rad: yaw,
+            trajectory_finished: self.planner.is_finished(now_s),
+        };
+        let Some(app) = self.app.as_mut() else { return };
+        let action = app.step(&input);
+        self.state.app_phase = app.phase();
+        self.state.app_handovers = app.handovers();
+        match action {
+            Some(AppAction::StopAt {
+                target_m,
+                yaw_rad,
+                duration_s,
+            }) => {
+                self.relax_priority();
+                self.planner.go_to(now_s, target_m, yaw_rad, duration_s);
+            }
+            Some(AppAction::Land {
+                height_m,
+                speed_m_s,
+            }) => {
+                self.planner.land_with_velocity(now_s, height_m, speed_m_s);
+            }
+            None => {}
+        }
+    }
+
+    /// One 100 Hz tick of the high-level commander (`crtpCommanderHighLevelGetSetpoint`
+    /// then `commanderSetSetpoint` at its priority, as `stabilizerTask` runs them).
+    fn run_high_level(&mut self, now_s: f64) {
+        if self.state.locked {
+            // `crtpCommanderBlock(!supervisorCanFly())` stops a flying planner.
+            self.planner.stop();
+            return;
+        }
+        if self.planner.state() == PlannerState::Idle {
+            self.planner.tell_state(self.start_state());
+        }
+        let setpoint = self.planner.setpoint(now_s);
+        self.state.planner = self.planner.state();
+        if self.state.commander_priority <= PRIORITY_HIGH_LEVEL {
+            self.state.commander_priority = PRIORITY_HIGH_LEVEL;
+            self.high_level = setpoint;
+            if setpoint.is_none() {
+                // The idle planner's null setpoint: motors off.
+                self.command = Command::NULL;
+            }
+            self.command_time_s = Some(now_s);
+        }
     }
 
     /// `controllerPid` (attitude + rate loops) and `powerDistributionLegacy` + cap.
@@ -709,7 +921,7 @@ mod tests {
         let mut fw = Firmware::new();
         let info = ParamToc::GetInfo.encode().expect("fits").to_bytes();
         let reply = fw.receive(0.0, &info);
-        let table = default_params().len();
+        let table = default_params(true).len();
         assert!(matches!(
             Packet::decode(&reply[0]),
             Ok(Decoded::ParamToc(ParamToc::Info { count, .. })) if usize::from(count) == table

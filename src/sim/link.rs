@@ -88,6 +88,12 @@ impl Link for SitlLink {
 
     fn receive(&mut self, _now_s: f64) -> Result<Vec<Vec<u8>>, LinkError> {
         let mut sitl = self.sitl.lock().map_err(|_| LinkError::Closed)?;
+        if sitl.radio_connection_dead() {
+            // Reconnect even while nothing is sent (the stream stops when the radio is
+            // lost), so the ground hears the drone again as soon as it is in reach.
+            self.stats.link_deaths += 1;
+            sitl.connect_radio(self.timeout_s);
+        }
         let packets = if sitl.config().radio.model == RadioModel::IndependentDrop {
             sitl.poll_crtp()
         } else {
@@ -95,6 +101,11 @@ impl Link for SitlLink {
         };
         self.stats.received += packets.len() as u64;
         Ok(packets)
+    }
+
+    fn forwards_ext_pose(&self) -> bool {
+        // The emulated firmware's estimator flies the on-board failsafe on them.
+        true
     }
 
     fn stats(&self, now_s: f64) -> LinkStats {

@@ -11,10 +11,15 @@
 //! [`Sitl::advance_to`]; every random draw comes from ChaCha streams of one seed, so a run
 //! is reproducible bit for bit. [`serve`] runs a `Sitl` in paced real time behind UDP.
 
+pub mod app;
 mod channel;
+mod estimator;
 mod firmware;
+pub mod hlc;
 pub mod link;
 mod mocap;
+mod pid;
+mod position;
 mod quad;
 mod radio;
 pub mod serve;
@@ -126,6 +131,11 @@ pub struct SimConfig {
     /// [`firmware::CRTP_PROTOCOL_VERSION`] (12, release 2026.08); 10 stands for a
     /// 2025.12 firmware.
     pub protocol_version: i32,
+    /// Whether the firmware carries the link-loss failsafe app of
+    /// `firmware-config/app_failsafe` ([`app`]). Default true (the firmware this project
+    /// ships); false stands for a stock firmware, whose only answer to a silent ground
+    /// station is the supervisor's watchdog.
+    pub onboard_app: bool,
 }
 
 impl Default for SimConfig {
@@ -140,6 +150,7 @@ impl Default for SimConfig {
             object_name: "cf1".to_owned(),
             wind: None,
             protocol_version: firmware::CRTP_PROTOCOL_VERSION,
+            onboard_app: true,
         }
     }
 }
@@ -225,7 +236,7 @@ impl Sitl {
             motor_cmd_n: [0.0; 4],
             accel_g: Vector3::z(),
             battery: quad::Battery::new(&cfg.quad),
-            firmware: firmware::Firmware::with_protocol_version(cfg.protocol_version),
+            firmware: firmware::Firmware::with_options(cfg.protocol_version, cfg.onboard_app),
             uplink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_UPLINK),
             downlink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_DOWNLINK),
             air: radio::CrazyradioAir::new(cfg.radio.clone(), cfg.seed, STREAM_AIR),
@@ -276,6 +287,12 @@ impl Sitl {
             Some(session) => session.queue(now, packet.to_vec()),
             None => Err(SessionError::Dead { timeout_ms: 0 }),
         }
+    }
+
+    /// Whether a Crazyradio connection was opened and has died (no ack for its timeout).
+    pub fn radio_connection_dead(&mut self) -> bool {
+        let now = self.time_s();
+        self.session.as_mut().is_some_and(|s| !s.alive(now))
     }
 
     /// Drone packets that came back in the Crazyradio connection's acks.

@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::channel::{in_any, DelayLine, TimeWindow};
 use super::{rng_stream, SimError};
+use crate::link::session::Lane;
 
 /// Retransmissions the nRF24 hardware makes of a packet whose ack did not come, before
 /// the transaction counts as lost (crazyradio 0.7.0, `Crazyradio::reset`: `set_arc(3)`).
@@ -192,11 +193,17 @@ impl CrazyradioAir {
     }
 }
 
+/// Offset of the external-pose stream from a channel's own stream number.
+const POSE_STREAM_OFFSET: u64 = 1000;
+
 /// One direction of the radio.
 #[derive(Debug, Clone)]
 pub(crate) struct RadioChannel {
     faults: RadioFaults,
     rng: ChaCha8Rng,
+    /// External poses draw from their own stream: whether the ground forwards them does
+    /// not change which setpoints are lost.
+    pose_rng: ChaCha8Rng,
     line: DelayLine<Vec<u8>>,
     /// Packets dropped so far.
     pub(crate) lost: u64,
@@ -207,6 +214,7 @@ impl RadioChannel {
         Self {
             faults,
             rng: rng_stream(seed, stream),
+            pose_rng: rng_stream(seed, stream + POSE_STREAM_OFFSET),
             line: DelayLine::default(),
             lost: 0,
         }
@@ -216,8 +224,13 @@ impl RadioChannel {
     /// for every packet whatever the outcome, so a trajectory does not depend on which
     /// faults are scheduled elsewhere.
     pub(crate) fn send(&mut self, now_s: f64, packet: Vec<u8>) {
-        let lost_iid = self.rng.random::<f64>() < self.faults.loss_probability;
-        let jitter = half_normal(&mut self.rng, self.faults.latency_jitter_s);
+        let rng = if Lane::of(&packet) == Lane::ExtPose {
+            &mut self.pose_rng
+        } else {
+            &mut self.rng
+        };
+        let lost_iid = rng.random::<f64>() < self.faults.loss_probability;
+        let jitter = half_normal(rng, self.faults.latency_jitter_s);
         if lost_iid || in_any(&self.faults.burst_losses, now_s) {
             self.lost += 1;
             return;
