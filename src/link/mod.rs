@@ -10,6 +10,7 @@
 //! task. [`params`] pushes the `firmware-config/` parameter set over any link.
 
 pub mod crtp;
+pub mod driver;
 pub mod params;
 #[cfg(feature = "radio")]
 pub mod radio;

@@ -14,6 +14,7 @@
 use std::sync::{Arc, Mutex};
 
 use super::{RadioModel, Sitl};
+use crate::link::driver::Transceiver;
 use crate::link::session::{SessionError, DEFAULT_LINK_TIMEOUT_S};
 use crate::link::{Link, LinkError, LinkStats};
 
@@ -133,5 +134,19 @@ impl Link for SitlLink {
             setpoint_latency_s: session_stats.last_setpoint_latency_s,
             ..self.stats
         }
+    }
+}
+
+/// The SITL's air as a [`Transceiver`], for the ground-side radio driver
+/// ([`crate::link::driver`]) that the Crazyradio link runs: one transaction now per call
+/// ([`Sitl::air_transact`]); whoever drives it advances the simulator between calls. The
+/// simulator must have no Crazyradio session of its own.
+#[derive(Debug, Clone)]
+pub struct SitlAir(pub Arc<Mutex<Sitl>>);
+
+impl Transceiver for SitlAir {
+    fn transact(&mut self, packet: &[u8]) -> Result<Option<Vec<u8>>, LinkError> {
+        let mut sitl = self.0.lock().map_err(|_| LinkError::Closed)?;
+        Ok(sitl.air_transact(packet))
     }
 }

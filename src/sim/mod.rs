@@ -35,11 +35,12 @@ pub use firmware::{
     FirmwareState, WatchdogLevel, CONTROL_RATE_HZ, CRTP_PROTOCOL_VERSION, WATCHDOG_LEVEL_OUT_S,
     WATCHDOG_SHUTDOWN_S,
 };
-pub use link::SitlLink;
+pub use link::{SitlAir, SitlLink};
 pub use mocap::{frame_attitude, MocapFaults, MocapFrame, PoseOffset, WRONG_OBJECT_NAME};
 pub use quad::{BodyState, QuadParams, DEFAULT_MOTOR_TIME_CONSTANT_S, GRAVITY_M_S2};
 pub use radio::{RadioFaults, RadioModel, HARDWARE_RETRIES};
 
+use crate::link::driver::SAFELINK_ENABLE;
 use crate::link::session::{Lane, RadioSession, SessionError, NULL_PACKET};
 pub use serve::{serve, serve_socket};
 
@@ -221,6 +222,8 @@ pub struct Sitl {
     radio_report: RadioReport,
     /// The last ack of any Crazyradio connection, s.
     radio_last_ack_s: Option<f64>,
+    /// The nRF's safelink down bit for the next new ack payload ([`Sitl::air_transact`]).
+    safelink_down: bool,
     mocap: mocap::MocapEmulator,
 }
 
@@ -244,6 +247,7 @@ impl Sitl {
             radio_rx: Vec::new(),
             radio_report: RadioReport::default(),
             radio_last_ack_s: None,
+            safelink_down: false,
             mocap: mocap::MocapEmulator::new(
                 cfg.mocap.clone(),
                 cfg.object_name.clone(),
@@ -324,6 +328,32 @@ impl Sitl {
             return;
         };
         let queued_s = session.in_flight_queued_s();
+        let payload = self.exchange(t, &bytes, queued_s);
+        if let Some(packet) = self.session.as_mut().and_then(|s| s.complete(t, payload)) {
+            self.radio_rx.push(packet);
+        }
+    }
+
+    /// One Crazyradio transaction of `bytes` now, put on the air by a ground-side driver
+    /// that runs its own session and safelink ([`crate::link::driver`]): the nRF echoes
+    /// the safelink command, and marks each new ack payload with its down bit. Returns
+    /// the ack's payload, `None` when no ack came.
+    pub fn air_transact(&mut self, bytes: &[u8]) -> Option<Vec<u8>> {
+        let t = self.time_s();
+        if bytes == SAFELINK_ENABLE {
+            return self.air.transact(t).acked.then(|| bytes.to_vec());
+        }
+        let mut payload = self.exchange(t, bytes, None)?;
+        if let Some(h) = payload.first_mut() {
+            *h = (*h & 0xF3) | (u8::from(self.safelink_down) << 2);
+            self.safelink_down = !self.safelink_down;
+        }
+        Some(payload)
+    }
+
+    /// The air and the drone for one transaction of `bytes` at `t` (`queued_s`: when the
+    /// ground handed a setpoint over, for the staleness count); the ack's payload.
+    fn exchange(&mut self, t: f64, bytes: &[u8], queued_s: Option<f64>) -> Option<Vec<u8>> {
         let outcome = self.air.transact(t);
         // The ack's payload was loaded before this packet arrived.
         let payload = outcome.acked.then(|| self.air.ack_payload());
@@ -343,13 +373,11 @@ impl Sitl {
                 }
                 r.max_setpoint_age_s = r.max_setpoint_age_s.max(age);
             }
-            for reply in self.firmware.receive(t, &bytes) {
+            for reply in self.firmware.receive(t, bytes) {
                 self.air.to_ground.push_back(reply);
             }
         }
-        if let Some(packet) = session.complete(t, payload) {
-            self.radio_rx.push(packet);
-        }
+        payload
     }
 
     /// Steps radio, firmware, physics and mocap up to `t_s` (to the last whole physics
