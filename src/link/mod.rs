@@ -135,6 +135,78 @@ impl LinkUri {
     }
 }
 
+/// A `radio://` URI taken apart (crazyflie-link 0.5.1's `parse_uri` rules; the rate
+/// segment, which crazyflie-link ignores, is honoured).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RadioTarget {
+    /// Which Crazyradio (0 = the first).
+    pub dongle: usize,
+    /// nRF channel, 0–125.
+    pub channel: u8,
+    /// Air data rate: 0 = 250K, 1 = 1M, 2 = 2M.
+    pub datarate: u8,
+    /// Radio address, 5 bytes (fewer hex digits are left-padded with zeros).
+    pub address: [u8; 5],
+    /// Link timeout, ms.
+    pub timeout_ms: u64,
+    /// Safelink on (default) or off (`safelink=0`).
+    pub safelink: bool,
+}
+
+impl RadioTarget {
+    /// Parses `radio://DONGLE/CHANNEL/RATE/ADDRESS[?options]`.
+    pub fn parse(uri: &str) -> Result<Self, LinkError> {
+        let bad = |reason: &str| LinkError::BadUri {
+            uri: uri.to_string(),
+            reason: reason.into(),
+        };
+        let (base, query) = match uri.split_once('?') {
+            Some((b, q)) => (b, Some(q)),
+            None => (uri, None),
+        };
+        let rest = base
+            .strip_prefix("radio://")
+            .ok_or_else(|| bad("expected radio://"))?;
+        let timeout_ms = parse_link_options(query, &["timeout", "safelink", "ackfilter"])
+            .map_err(|r| bad(&r))?;
+        let safelink = !query
+            .into_iter()
+            .flat_map(|q| q.split('&'))
+            .any(|kv| kv == "safelink=0");
+        let parts: Vec<&str> = rest.split('/').collect();
+        let [dongle, channel, rate, address] = parts.as_slice() else {
+            return Err(bad("expected radio://DONGLE/CHANNEL/RATE/ADDRESS"));
+        };
+        let dongle = dongle
+            .parse()
+            .map_err(|_| bad("dongle: expected a number"))?;
+        let channel = channel
+            .parse::<u8>()
+            .ok()
+            .filter(|c| *c <= 125)
+            .ok_or_else(|| bad("channel: expected 0-125"))?;
+        let datarate = match *rate {
+            "250K" => 0,
+            "1M" => 1,
+            "2M" => 2,
+            _ => return Err(bad("rate: expected 250K, 1M or 2M")),
+        };
+        if address.is_empty() || address.len() > 10 {
+            return Err(bad("address: expected 1-10 hex digits"));
+        }
+        let value = u64::from_str_radix(address, 16).map_err(|_| bad("address: not hex"))?;
+        let b = value.to_be_bytes();
+        Ok(Self {
+            dongle,
+            channel,
+            datarate,
+            address: [b[3], b[4], b[5], b[6], b[7]],
+            timeout_ms,
+            safelink,
+        })
+    }
+}
+
 /// crazyflie-link's link timeout when the URI sets none, ms (`parse_uri`).
 const DEFAULT_TIMEOUT_MS: u64 = 1000;
 
@@ -217,6 +289,35 @@ impl std::str::FromStr for LinkUri {
 #[allow(clippy::unwrap_used)] // tests may unwrap
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_radio_uri_comes_apart_into_dongle_channel_rate_address_and_options() {
+        let t = RadioTarget::parse("radio://1/80/250K/E7E7E7E7E7?timeout=300&safelink=0")
+            .expect("parses");
+        assert_eq!(
+            t,
+            RadioTarget {
+                dongle: 1,
+                channel: 80,
+                datarate: 0,
+                address: [0xE7; 5],
+                timeout_ms: 300,
+                safelink: false,
+            }
+        );
+        let short = RadioTarget::parse("radio://0/2/2M/E7").expect("parses");
+        assert_eq!(short.address, [0, 0, 0, 0, 0xE7]);
+        assert!(short.safelink && short.timeout_ms == DEFAULT_TIMEOUT_MS);
+        for bad in [
+            "radio://0/126/2M/E7",
+            "radio://0/80/3M/E7",
+            "radio://0/80/2M/XYZ",
+            "radio://0/80/2M",
+            "radio://0/80/2M/E7?speed=1",
+        ] {
+            assert!(RadioTarget::parse(bad).is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn parses_the_three_uri_kinds() {

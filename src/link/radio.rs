@@ -1,41 +1,71 @@
-//! The Crazyradio link through crazyflie-lib (cargo feature `radio`).
+//! The Crazyradio link (cargo feature `radio`).
 //!
-//! `radio://DONGLE/CHANNEL/RATE/ADDRESS` opens a crazyflie-link connection. Every packet
-//! this program sends on it (parameter TOC requests and writes, setpoints, external pose)
-//! is made by the shared encoder [`crate::link::crtp`] and written raw, exactly as the
-//! SITL and UDP links carry it. On connect, [`RadioLink::connect`] pushes the
-//! `firmware-config/` parameters ([`super::params`]) over the raw connection, then hands
-//! a tap of the same connection to a `crazyflie_lib::Crazyflie` only to read the battery
-//! (`pm.vbat` log block, whose TOC and block requests crazyflie-lib makes) while the tap
-//! copies every downlink packet to this link's receiver. Link quality and RSSI come from
-//! crazyflie-link's radio statistics. Hardware is needed to run it; it compiles in CI.
+//! `radio://DONGLE/CHANNEL/RATE/ADDRESS` opens the dongle through the crazyradio crate
+//! (re-exported by crazyflie-link; its `reset` sets ARC 3, ARD for 32-byte acks, acks on)
+//! and runs [`super::driver::Driver`] on a thread of its own, one transaction after the
+//! other as crazyflie-link's connection thread does, but with our session in charge:
+//! one slot each for the newest setpoint and pose, nothing older than
+//! [`super::session::STREAM_EXPIRY_S`] put on the air, link health from acks. A dead
+//! connection (no ack for `?timeout=`) is opened again at once, safelink and all, and
+//! counted. Every packet this program sends (parameter TOC requests and writes,
+//! setpoints, external pose) is made by the shared encoder [`crate::link::crtp`], exactly
+//! as the SITL and UDP links carry it. On connect, [`RadioLink::connect`] pushes the
+//! `firmware-config/` parameters ([`super::params`]), then hands crazyflie-lib a
+//! connection over the same driver only to read the battery (`pm.vbat` log block,
+//! whose TOC and block requests crazyflie-lib makes). Hardware is needed to run it; it
+//! compiles in CI, and the driver it runs is flown against the SITL's air in
+//! `tests/link_radio_driver.rs`.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use crazyflie_lib::crazyflie_link::{
-    self, Connection, ConnectionStatus, ConnectionTrait, LinkContext, Packet, RadioLinkStatistics,
-};
+use crazyflie_lib::crazyflie_link::crazyradio::{Channel, Crazyradio, Datarate};
+use crazyflie_lib::crazyflie_link::RadioLinkStatistics;
+use crazyflie_lib::crazyflie_link::{self, Connection, ConnectionStatus, ConnectionTrait, Packet};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 
+use super::driver::{Driver, Transceiver};
 use super::params::{push_params, ParamSetting, PushReport, PushTiming};
-use super::{Link, LinkError, LinkStats};
+use super::session::SessionError;
+use super::{Link, LinkError, LinkStats, RadioTarget};
 
 /// Battery log period, ms (log blocks run at 10–2550 ms).
 const BATTERY_LOG_PERIOD_MS: u64 = 100;
 /// Battery voltage log variable (`pm.c`, `LOG_ADD(LOG_FLOAT, vbat, ...)` in group `pm`).
 const BATTERY_LOG_VARIABLE: &str = "pm.vbat";
-/// Period of the radio statistics poll, s.
-const STATS_PERIOD_S: f64 = 0.5;
+/// Pause before opening a connection again after a USB error, s.
+const USB_ERROR_BACKOFF_S: f64 = 0.05;
 
-/// Health shared between the link's tasks and its synchronous face.
-#[derive(Debug, Default)]
+fn io(e: impl std::fmt::Display) -> LinkError {
+    LinkError::Io(e.to_string())
+}
+
+/// The dongle as a [`Transceiver`].
+struct Dongle(Crazyradio);
+
+impl Transceiver for Dongle {
+    fn transact(&mut self, packet: &[u8]) -> Result<Option<Vec<u8>>, LinkError> {
+        let mut ack = [0u8; 32];
+        let a = self.0.send_packet(packet, &mut ack).map_err(io)?;
+        Ok(a.received.then(|| ack[..a.length.min(ack.len())].to_vec()))
+    }
+}
+
+/// What the driver thread and the link's users share.
+#[derive(Debug)]
 struct Shared {
-    last_rx: Option<Instant>,
-    radio: Option<RadioLinkStatistics>,
+    driver: Driver,
+    /// Connections that died and were opened again.
+    deaths: u64,
+    /// The last ack of the connections before this one, s.
+    earlier_ack_s: Option<f64>,
+    /// The last USB error, if the radio failed.
+    error: Option<String>,
     battery_v: Option<f64>,
-    send_failures: u64,
+    /// crazyflie-lib's copy of the downlink, once it reads.
+    lib_tx: Option<mpsc::UnboundedSender<Vec<u8>>>,
 }
 
 fn lock(shared: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
@@ -44,47 +74,120 @@ fn lock(shared: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-/// A connection that forwards to the real one and copies every downlink packet to us.
-struct Tap {
-    inner: Arc<Connection>,
-    tee: mpsc::UnboundedSender<Vec<u8>>,
+/// The session clock: seconds since the link opened.
+#[derive(Debug, Clone, Copy)]
+struct Clock(Instant);
+
+impl Clock {
+    fn now_s(self) -> f64 {
+        self.0.elapsed().as_secs_f64()
+    }
+}
+
+/// The driver thread: transactions back to back until `stop`.
+fn run_radio(
+    mut dongle: Dongle,
+    target: RadioTarget,
     shared: Arc<Mutex<Shared>>,
+    downlink: mpsc::UnboundedSender<Vec<u8>>,
+    clock: Clock,
+    stop: Arc<AtomicBool>,
+) {
+    let timeout_s = target.timeout_ms as f64 / 1000.0;
+    while !stop.load(Ordering::Relaxed) {
+        let now = clock.now_s();
+        let bytes = lock(&shared).driver.next_transmission(now);
+        let Some(bytes) = bytes else {
+            // Dead: open a new connection (crazyflie-link itself never does).
+            match Driver::connect(now, timeout_s, target.safelink, &mut dongle) {
+                Ok(d) => {
+                    let mut s = lock(&shared);
+                    s.earlier_ack_s = s.driver.session().last_ack_s().or(s.earlier_ack_s);
+                    s.driver = d;
+                    s.deaths += 1;
+                }
+                Err(e) => {
+                    lock(&shared).error = Some(e.to_string());
+                    std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
+                }
+            }
+            continue;
+        };
+        let ack = match dongle.transact(&bytes) {
+            Ok(ack) => ack,
+            Err(e) => {
+                lock(&shared).error = Some(e.to_string());
+                std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
+                None
+            }
+        };
+        let mut s = lock(&shared);
+        if let Some(packet) = s.driver.complete(clock.now_s(), ack) {
+            if let Some(lib) = &s.lib_tx {
+                // Nobody listening any more only means crazyflie-lib is gone.
+                let _ = lib.send(packet.clone());
+            }
+            let _ = downlink.send(packet);
+        }
+    }
+}
+
+/// crazyflie-lib's view of the link: its requests go into the session's one-off queue,
+/// and it reads a copy of the downlink.
+struct DriverConnection {
+    shared: Arc<Mutex<Shared>>,
+    rx: tokio::sync::Mutex<mpsc::UnboundedReceiver<Vec<u8>>>,
+    clock: Clock,
+    stop: Arc<AtomicBool>,
 }
 
 #[async_trait::async_trait]
-impl ConnectionTrait for Tap {
+impl ConnectionTrait for DriverConnection {
     async fn wait_close(&self) -> String {
-        self.inner.wait_close().await
+        self.wait_disconnect().await;
+        "closed".into()
     }
     async fn close(&self) {
-        self.inner.close().await
+        self.stop.store(true, Ordering::Relaxed);
     }
     async fn status(&self) -> ConnectionStatus {
-        self.inner.status().await
+        if self.stop.load(Ordering::Relaxed) {
+            ConnectionStatus::Disconnected("closed".into())
+        } else {
+            ConnectionStatus::Connected
+        }
     }
     async fn wait_disconnect(&self) {
-        self.inner.wait_disconnect().await
+        while !self.stop.load(Ordering::Relaxed) {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     }
     async fn send_packet(&self, packet: Packet) -> crazyflie_link::error::Result<()> {
-        self.inner.send_packet(packet).await
+        let now = self.clock.now_s();
+        lock(&self.shared)
+            .driver
+            .queue(now, Vec::from(packet))
+            .map_err(|_| crazyflie_link::Error::Timeout)
     }
     async fn recv_packet(&self) -> crazyflie_link::error::Result<Packet> {
-        let packet = self.inner.recv_packet().await?;
-        lock(&self.shared).last_rx = Some(Instant::now());
-        // Nobody listening any more only means the link is being dropped.
-        let _ = self.tee.send(Vec::from(packet.clone()));
-        Ok(packet)
+        let mut rx = self.rx.lock().await;
+        rx.recv()
+            .await
+            .map(Packet::from)
+            .ok_or(crazyflie_link::Error::Timeout)
     }
     async fn link_statistics(&self) -> Option<RadioLinkStatistics> {
-        self.inner.link_statistics().await
+        None
     }
 }
 
 /// A Crazyflie over a Crazyradio.
 pub struct RadioLink {
-    uplink: mpsc::UnboundedSender<Vec<u8>>,
-    downlink: mpsc::UnboundedReceiver<Vec<u8>>,
     shared: Arc<Mutex<Shared>>,
+    downlink: mpsc::UnboundedReceiver<Vec<u8>>,
+    clock: Clock,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
     tasks: Vec<JoinHandle<()>>,
     stats: LinkStats,
     /// What the parameter push did.
@@ -101,63 +204,77 @@ impl std::fmt::Debug for RadioLink {
 
 impl Drop for RadioLink {
     fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
         for t in &self.tasks {
             t.abort();
+        }
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
         }
     }
 }
 
-fn io(e: impl std::fmt::Display) -> LinkError {
-    LinkError::Io(e.to_string())
+/// Opens and configures the dongle `target` names.
+fn open_dongle(target: &RadioTarget) -> Result<Dongle, LinkError> {
+    let mut radio = Crazyradio::open_nth(target.dongle).map_err(io)?;
+    radio
+        .set_channel(Channel::from_number(target.channel).map_err(io)?)
+        .map_err(io)?;
+    let rate = match target.datarate {
+        0 => Datarate::Dr250K,
+        1 => Datarate::Dr1M,
+        _ => Datarate::Dr2M,
+    };
+    radio.set_datarate(rate).map_err(io)?;
+    radio.set_address(&target.address).map_err(io)?;
+    Ok(Dongle(radio))
 }
 
 impl RadioLink {
     /// Opens `uri`, pushes `params`, starts the battery log. Needs a tokio runtime with
     /// more than one worker (the push blocks one).
     pub async fn connect(uri: &str, params: &[ParamSetting]) -> Result<Self, LinkError> {
-        let context = LinkContext::new();
-        let connection = Arc::new(context.open_link(uri).await.map_err(io)?);
-        let shared = Arc::new(Mutex::new(Shared::default()));
+        let target = RadioTarget::parse(uri)?;
+        let clock = Clock(Instant::now());
+        let (dongle, driver) = tokio::task::spawn_blocking(move || {
+            let mut dongle = open_dongle(&target)?;
+            let timeout_s = target.timeout_ms as f64 / 1000.0;
+            let driver = Driver::connect(clock.now_s(), timeout_s, target.safelink, &mut dongle)?;
+            Ok::<_, LinkError>((dongle, driver))
+        })
+        .await
+        .map_err(io)??;
+        let shared = Arc::new(Mutex::new(Shared {
+            driver,
+            deaths: 0,
+            earlier_ack_s: None,
+            error: None,
+            battery_v: None,
+            lib_tx: None,
+        }));
+        let stop = Arc::new(AtomicBool::new(false));
         let (down_tx, down_rx) = mpsc::unbounded_channel();
-        let (up_tx, mut up_rx) = mpsc::unbounded_channel::<Vec<u8>>();
-        let writer = {
-            let connection = connection.clone();
-            let shared = shared.clone();
-            tokio::spawn(async move {
-                while let Some(bytes) = up_rx.recv().await {
-                    if bytes.is_empty() {
-                        continue;
-                    }
-                    if connection.send_packet(Packet::from(bytes)).await.is_err() {
-                        lock(&shared).send_failures += 1;
-                    }
-                }
-            })
+        let thread = {
+            let (shared, stop) = (shared.clone(), stop.clone());
+            std::thread::Builder::new()
+                .name("crazyradio".into())
+                .spawn(move || run_radio(dongle, target, shared, down_tx, clock, stop))
+                .map_err(io)?
         };
-        // Phase 1: we alone read the connection while the parameters are pushed.
-        let raw_reader = {
-            let connection = connection.clone();
-            let shared = shared.clone();
-            let tee = down_tx.clone();
-            tokio::spawn(async move {
-                while let Ok(packet) = connection.recv_packet().await {
-                    lock(&shared).last_rx = Some(Instant::now());
-                    if tee.send(Vec::from(packet)).is_err() {
-                        return;
-                    }
-                }
-            })
-        };
-        let mut link = Self {
-            uplink: up_tx,
-            downlink: down_rx,
+        let link = Self {
             shared: shared.clone(),
-            tasks: vec![writer],
+            downlink: down_rx,
+            clock,
+            stop: stop.clone(),
+            thread: Some(thread),
+            tasks: Vec::new(),
             stats: LinkStats::default(),
             push_report: PushReport::default(),
         };
+        // Phase 1: we alone read the downlink while the parameters are pushed.
         let settings = params.to_vec();
         let mut link = tokio::task::spawn_blocking(move || {
+            let mut link = link;
             let start = Instant::now();
             let mut wait = || {
                 std::thread::sleep(Duration::from_millis(1));
@@ -171,15 +288,17 @@ impl RadioLink {
         })
         .await
         .map_err(io)??;
-        raw_reader.abort();
-        // Phase 2: crazyflie-lib reads through the tap, for the battery log.
-        let tap = Tap {
-            inner: connection.clone(),
-            tee: down_tx,
+        // Phase 2: crazyflie-lib reads a copy of the downlink, for the battery log.
+        let (lib_tx, lib_rx) = mpsc::unbounded_channel();
+        lock(&shared).lib_tx = Some(lib_tx);
+        let connection = DriverConnection {
             shared: shared.clone(),
+            rx: tokio::sync::Mutex::new(lib_rx),
+            clock,
+            stop,
         };
         let crazyflie = crazyflie_lib::Crazyflie::connect_from_link(
-            Connection::new(Box::new(tap)),
+            Connection::new(Box::new(connection)),
             crazyflie_lib::NoTocCache,
         )
         .await
@@ -189,31 +308,16 @@ impl RadioLink {
         let period = crazyflie_lib::subsystems::log::LogPeriod::from_millis(BATTERY_LOG_PERIOD_MS)
             .map_err(io)?;
         let stream = block.start(period).await.map_err(io)?;
-        let battery = {
-            let shared = shared.clone();
-            tokio::spawn(async move {
-                // The Crazyflie lives as long as this task.
-                let _crazyflie = crazyflie;
-                while let Ok(sample) = stream.next().await {
-                    if let Some(v) = sample.data.get(BATTERY_LOG_VARIABLE) {
-                        lock(&shared).battery_v = Some(v.to_f64_lossy());
-                    }
+        let battery = tokio::spawn(async move {
+            // The Crazyflie lives as long as this task.
+            let _crazyflie = crazyflie;
+            while let Ok(sample) = stream.next().await {
+                if let Some(v) = sample.data.get(BATTERY_LOG_VARIABLE) {
+                    lock(&shared).battery_v = Some(v.to_f64_lossy());
                 }
-            })
-        };
-        let stats = {
-            let shared = shared.clone();
-            tokio::spawn(async move {
-                let mut tick = tokio::time::interval(Duration::from_secs_f64(STATS_PERIOD_S));
-                loop {
-                    tick.tick().await;
-                    let s = connection.link_statistics().await;
-                    lock(&shared).radio = s;
-                }
-            })
-        };
+            }
+        });
         link.tasks.push(battery);
-        link.tasks.push(stats);
         Ok(link)
     }
 }
@@ -221,9 +325,24 @@ impl RadioLink {
 impl Link for RadioLink {
     fn send(&mut self, _now_s: f64, packet: &[u8]) -> Result<(), LinkError> {
         self.stats.sent += 1;
-        self.uplink
-            .send(packet.to_vec())
-            .map_err(|_| LinkError::Closed)
+        let now = self.clock.now_s();
+        let mut s = lock(&self.shared);
+        if let Some(e) = s.error.take() {
+            self.stats.send_failures += 1;
+            return Err(LinkError::Io(e));
+        }
+        match s.driver.queue(now, packet.to_vec()) {
+            Ok(()) => Ok(()),
+            // The driver thread opens a new connection; this packet is lost with the old.
+            Err(SessionError::Dead { .. }) => {
+                self.stats.send_failures += 1;
+                Ok(())
+            }
+            Err(e) => {
+                self.stats.send_failures += 1;
+                Err(LinkError::Io(e.to_string()))
+            }
+        }
     }
 
     fn receive(&mut self, _now_s: f64) -> Result<Vec<Vec<u8>>, LinkError> {
@@ -236,13 +355,19 @@ impl Link for RadioLink {
     }
 
     fn stats(&self, _now_s: f64) -> LinkStats {
-        let shared = lock(&self.shared);
+        let now = self.clock.now_s();
+        let s = lock(&self.shared);
+        let session = s.driver.session();
         LinkStats {
-            send_failures: shared.send_failures,
-            silent_s: shared.last_rx.map(|t| t.elapsed().as_secs_f64()),
-            link_quality: shared.radio.as_ref().map(|r| f64::from(r.link_quality)),
-            rssi_dbm: shared.radio.as_ref().and_then(|r| r.rssi.map(f64::from)),
-            battery_v: shared.battery_v,
+            // Across reconnects: the last ack of any connection.
+            silent_s: session
+                .last_ack_s()
+                .or(s.earlier_ack_s)
+                .map(|t| (now - t).max(0.0)),
+            link_quality: session.link_quality(),
+            battery_v: s.battery_v,
+            link_deaths: s.deaths,
+            setpoint_latency_s: session.stats().last_setpoint_latency_s,
             ..self.stats
         }
     }

@@ -364,7 +364,7 @@ impl Sitl {
         if duplicate {
             self.radio_report.duplicates_dropped += 1;
         } else if outcome.delivered && bytes[..] != NULL_PACKET {
-            if let (Lane::Setpoint, Some(q)) = (Lane::of(&bytes), queued_s) {
+            if let (Lane::Setpoint, Some(q)) = (Lane::of(bytes), queued_s) {
                 let age = t - q;
                 let r = &mut self.radio_report;
                 r.setpoints += 1;
