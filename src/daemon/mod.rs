@@ -13,6 +13,7 @@
 
 mod lockstep;
 mod paced;
+pub mod pacer;
 mod record;
 mod summary;
 

@@ -19,6 +19,7 @@ use tokio::sync::{broadcast, mpsc, watch};
 use tokio::task::JoinHandle;
 use tokio::time::MissedTickBehavior;
 
+use super::pacer::{ask_realtime, Deadlines, Pacer, Pacing};
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
 use super::{
@@ -428,6 +429,40 @@ fn status_line(t: f64, out: &TickOutput, mocap_age_s: Option<f64>, link: &LinkSt
 }
 
 /// Starts the mocap tasks (and the SITL's world task) for `endpoints`, all watched.
+/// Runs the control loop `control` to its end on a new thread with a runtime of its
+/// own, the caller's worker handed back to its runtime meanwhile; `realtime` says
+/// whether that thread got a real-time priority.
+fn on_deadline_thread<F>(
+    control: F,
+    realtime: &std::sync::atomic::AtomicBool,
+) -> Result<(), FlyError>
+where
+    F: std::future::Future<Output = Result<(), FlyError>> + Send,
+{
+    let other = |e: std::io::Error| FlyError::Other(format!("control thread: {e}"));
+    tokio::task::block_in_place(|| {
+        std::thread::scope(|scope| {
+            let handle = std::thread::Builder::new()
+                .name("control".into())
+                .spawn_scoped(scope, move || {
+                    realtime.store(ask_realtime(), std::sync::atomic::Ordering::Relaxed);
+                    let rt = tokio::runtime::Builder::new_current_thread()
+                        .enable_all()
+                        .build()
+                        .map_err(other)?;
+                    rt.block_on(control)
+                })
+                .map_err(other)?;
+            handle.join().unwrap_or_else(|p| {
+                Err(FlyError::Other(format!(
+                    "control thread panicked: {}",
+                    panic_message(p.as_ref())
+                )))
+            })
+        })
+    })
+}
+
 async fn start_mocap(
     plan: &FlightPlan,
     endpoints: &Endpoints,
@@ -592,144 +627,163 @@ pub async fn fly(
     };
     let mut summary = SummaryBuilder::new(plan.mission.goal, plan.mission.mode);
     let period = Duration::from_secs_f64(1.0 / plan.control.phases.control_rate_hz);
-    let mut interval = tokio::time::interval(period);
-    interval.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    // The loop runs on a thread of its own (at a real-time priority where granted) and
+    // waits for its deadlines there, so the simulator, mocap, link and recorder tasks of
+    // this runtime never delay a tick; on a current-thread runtime a pacing thread wakes
+    // it instead.
+    let own_thread = tokio::runtime::Handle::current().runtime_flavor()
+        == tokio::runtime::RuntimeFlavor::MultiThread;
+    let mut pacer = if own_thread {
+        Pacing::Inline(Deadlines::new(period))
+    } else {
+        Pacing::Thread(Pacer::start(period).map_err(|e| FlyError::Other(e.to_string()))?)
+    };
+    let realtime = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut last_status_s = f64::NEG_INFINITY;
     let mut last_pose_s: Option<f64> = None;
     let mut done_at: Option<f64> = None;
     let mut mocap_alive = true;
     let mut poses = Vec::new();
-    loop {
-        let scheduled = interval.tick().await;
-        let lateness_s = Instant::now()
-            .saturating_duration_since(scheduled.into_std())
-            .as_secs_f64();
-        let compute_start = Instant::now();
-        let now = clock.now_s();
-        let mut fault_events: Vec<FlightEvent> = Vec::new();
-        let mut task_faults = Vec::new();
-        if let Some(fault) = link.check().await? {
-            task_faults.push(fault);
-        }
-        while let Ok(fault) = faults_rx.try_recv() {
-            task_faults.push(fault);
-        }
-        if recorder_alive && records.as_ref().is_some_and(|tx| tx.receiver_count() == 0) {
-            recorder_alive = false;
-            task_faults.push(TaskFault {
-                task: "recorder",
-                message: "the record stream lost its reader".into(),
-            });
-        }
-        for fault in task_faults {
-            if fault.task == "mocap" {
-                mocap_alive = false;
+    let control = async {
+        loop {
+            let scheduled = pacer.tick().await;
+            let lateness_s = Instant::now()
+                .saturating_duration_since(scheduled.due)
+                .as_secs_f64();
+            let compute_start = Instant::now();
+            let now = clock.now_s();
+            let mut fault_events: Vec<FlightEvent> = Vec::new();
+            let mut task_faults = Vec::new();
+            if let Some(fault) = link.check().await? {
+                task_faults.push(fault);
             }
-            if endpoints.status_lines {
-                eprintln!("{} task panicked: {}", fault.task, fault.message);
+            while let Ok(fault) = faults_rx.try_recv() {
+                task_faults.push(fault);
             }
-            let reason = FailsafeReason::TaskPanicked {
-                task: fault.task.to_string(),
-                message: fault.message,
+            if recorder_alive && records.as_ref().is_some_and(|tx| tx.receiver_count() == 0) {
+                recorder_alive = false;
+                task_faults.push(TaskFault {
+                    task: "recorder",
+                    message: "the record stream lost its reader".into(),
+                });
+            }
+            for fault in task_faults {
+                if fault.task == "mocap" {
+                    mocap_alive = false;
+                }
+                if endpoints.status_lines {
+                    eprintln!("{} task panicked: {}", fault.task, fault.message);
+                }
+                let reason = FailsafeReason::TaskPanicked {
+                    task: fault.task.to_string(),
+                    message: fault.message,
+                };
+                fault_events.extend(pilot.pilot.land_after_fault(now, reason, mocap_alive));
+            }
+            poses.clear();
+            while let Ok(p) = mocap_rx.try_recv() {
+                poses.push(p);
+            }
+            summary.poses_received(now, poses.len(), pilot.pilot.phase().is_airborne());
+            if let Some(p) = poses.last() {
+                last_pose_s = Some(p.t_valid_s);
+            }
+            let stats = link.stats(now, &stats_rx);
+            summary.link_sample(&stats, pilot.pilot.phase().is_airborne());
+            let presses = interrupts.presses();
+            let input = TickInput {
+                now_s: now,
+                poses: &poses,
+                battery_v: stats.battery_v,
+                link_silent_s: stats.silent_s,
+                operator: interrupts.request(),
             };
-            fault_events.extend(pilot.pilot.land_after_fault(now, reason, mocap_alive));
-        }
-        poses.clear();
-        while let Ok(p) = mocap_rx.try_recv() {
-            poses.push(p);
-        }
-        summary.poses_received(now, poses.len(), pilot.pilot.phase().is_airborne());
-        if let Some(p) = poses.last() {
-            last_pose_s = Some(p.t_valid_s);
-        }
-        let stats = link.stats(now, &stats_rx);
-        summary.link_sample(&stats, pilot.pilot.phase().is_airborne());
-        let presses = interrupts.presses();
-        let input = TickInput {
-            now_s: now,
-            poses: &poses,
-            battery_v: stats.battery_v,
-            link_silent_s: stats.silent_s,
-            operator: interrupts.request(),
-        };
-        let Some(mut out) = pilot.tick(&input, field.as_ref(), room.as_ref(), mocap_alive) else {
-            if endpoints.status_lines {
-                eprintln!("control step panicked again: motors stopped");
+            let Some(mut out) = pilot.tick(&input, field.as_ref(), room.as_ref(), mocap_alive)
+            else {
+                if endpoints.status_lines {
+                    eprintln!("control step panicked again: motors stopped");
+                }
+                break;
+            };
+            out.events.splice(0..0, fault_events);
+            let bytes = out
+                .setpoint
+                .map_or_else(Vec::new, |s| s.encode().to_bytes());
+            let sent = bytes.is_empty() || link.send(now, bytes.clone());
+            if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(&poses)).flatten() {
+                let _ = link.send(now, ext);
             }
-            break;
-        };
-        out.events.splice(0..0, fault_events);
-        let bytes = out
-            .setpoint
-            .map_or_else(Vec::new, |s| s.encode().to_bytes());
-        let sent = bytes.is_empty() || link.send(now, bytes.clone());
-        if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(&poses)).flatten() {
-            let _ = link.send(now, ext);
-        }
-        let truth = sitl.as_ref().map(|s| {
-            let s = lock(s);
-            (*s.truth(), s.crashed())
-        });
-        summary.tick(
-            &out,
-            truth.map(|(b, c)| (b.position_m.into(), c)),
-            room.as_ref(),
-        );
-        let compute_s = compute_start.elapsed().as_secs_f64();
-        summary.timing(lateness_s, compute_s);
-        if recording {
-            for p in &poses {
-                emit(Record::MocapRaw { t_s: now, pose: *p });
-            }
-            for r in tick_records(now, &out, &bytes) {
-                emit(r);
-            }
-            if let Some((b, c)) = truth {
-                emit(Record::Truth {
-                    t_s: now,
-                    truth: TruthSample::from_body(&b, c),
-                });
-            }
-            if let Some(v) = stats.battery_v {
-                emit(Record::Battery {
-                    t_s: now,
-                    voltage_v: v,
-                });
-            }
-            emit(Record::Link { t_s: now, stats });
-            emit(Record::Tick {
-                t_s: now,
-                phase: out.phase,
-                jitter_s: Some(lateness_s),
-                compute_s,
+            let truth = sitl.as_ref().map(|s| {
+                let s = lock(s);
+                (*s.truth(), s.crashed())
             });
-        }
-        if endpoints.status_lines {
-            for e in &out.events {
-                eprintln!("{e}");
+            summary.tick(
+                &out,
+                truth.map(|(b, c)| (b.position_m.into(), c)),
+                room.as_ref(),
+            );
+            let compute_s = compute_start.elapsed().as_secs_f64();
+            summary.timing(lateness_s, compute_s);
+            if recording {
+                for p in &poses {
+                    emit(Record::MocapRaw { t_s: now, pose: *p });
+                }
+                for r in tick_records(now, &out, &bytes) {
+                    emit(r);
+                }
+                if let Some((b, c)) = truth {
+                    emit(Record::Truth {
+                        t_s: now,
+                        truth: TruthSample::from_body(&b, c),
+                    });
+                }
+                if let Some(v) = stats.battery_v {
+                    emit(Record::Battery {
+                        t_s: now,
+                        voltage_v: v,
+                    });
+                }
+                emit(Record::Link { t_s: now, stats });
+                emit(Record::Tick {
+                    t_s: now,
+                    phase: out.phase,
+                    jitter_s: Some(lateness_s),
+                    compute_s,
+                });
             }
-            if now - last_status_s >= STATUS_PERIOD_S {
-                last_status_s = now;
-                eprintln!(
-                    "{}",
-                    status_line(now, &out, last_pose_s.map(|t| now - t), &stats)
-                );
+            if endpoints.status_lines {
+                for e in &out.events {
+                    eprintln!("{e}");
+                }
+                if now - last_status_s >= STATUS_PERIOD_S {
+                    last_status_s = now;
+                    eprintln!(
+                        "{}",
+                        status_line(now, &out, last_pose_s.map(|t| now - t), &stats)
+                    );
+                }
+            }
+            if out.phase == FlightPhase::Done && done_at.is_none() {
+                done_at = Some(now);
+            }
+            let aborted = presses >= 2;
+            if aborted && endpoints.status_lines {
+                eprintln!("second Ctrl-C: motors stopped");
+            }
+            if !sent
+                || aborted
+                || done_at.is_some_and(|d| now - d >= AFTER_DONE_S)
+                || now > plan.max_duration_s
+            {
+                break;
             }
         }
-        if out.phase == FlightPhase::Done && done_at.is_none() {
-            done_at = Some(now);
-        }
-        let aborted = presses >= 2;
-        if aborted && endpoints.status_lines {
-            eprintln!("second Ctrl-C: motors stopped");
-        }
-        if !sent
-            || aborted
-            || done_at.is_some_and(|d| now - d >= AFTER_DONE_S)
-            || now > plan.max_duration_s
-        {
-            break;
-        }
+        Ok::<(), FlyError>(())
+    };
+    if own_thread {
+        on_deadline_thread(control, &realtime)?;
+    } else {
+        control.await?;
     }
     link.close(clock.now_s()).await?;
     if sitl.is_some() {
@@ -740,6 +794,13 @@ pub async fn fly(
     let source = endpoints.mocap.map(|_| *lock(&vicon_stats));
     let final_stats = *stats_rx.borrow();
     let mut result = summary.finish(end, final_stats, source);
+    if let Some(j) = result.jitter.as_mut() {
+        j.realtime_priority = Some(if own_thread {
+            realtime.load(std::sync::atomic::Ordering::Relaxed)
+        } else {
+            matches!(&pacer, Pacing::Thread(p) if p.realtime())
+        });
+    }
     if let Some(s) = sitl.as_ref() {
         let s = lock(s);
         result.crashed = Some(s.crashed());

@@ -40,6 +40,10 @@ pub struct JitterSummary {
     pub compute_p50_us: f64,
     /// 99th percentile compute time of a tick, µs.
     pub compute_p99_us: f64,
+    /// Whether the pacing thread got a real-time priority (`SCHED_FIFO`); `None` where
+    /// unknown (timings rebuilt from a record).
+    #[serde(default)]
+    pub realtime_priority: Option<bool>,
 }
 
 /// How a flight went.
@@ -181,8 +185,17 @@ impl std::fmt::Display for FlightSummary {
         if let Some(j) = self.jitter {
             writeln!(
                 f,
-                "  loop jitter     p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs over {} ticks (compute p99 {:.0} µs)",
-                j.p50_us, j.p99_us, j.max_us, j.ticks, j.compute_p99_us
+                "  loop jitter     p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs over {} ticks (compute p99 {:.0} µs{})",
+                j.p50_us,
+                j.p99_us,
+                j.max_us,
+                j.ticks,
+                j.compute_p99_us,
+                match j.realtime_priority {
+                    Some(true) => "; deadline thread at SCHED_FIFO",
+                    Some(false) => "; deadline thread, no real-time priority granted",
+                    None => "",
+                }
             )?;
         }
         if self.failsafes.is_empty() {
@@ -367,6 +380,7 @@ impl SummaryBuilder {
                 max_us: max * 1e6,
                 compute_p50_us: c50 * 1e6,
                 compute_p99_us: c99 * 1e6,
+                realtime_priority: None,
             }
         });
         FlightSummary {

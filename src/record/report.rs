@@ -251,6 +251,7 @@ fn figures(
             max_us: q(1.0),
             compute_p50_us: 0.0,
             compute_p99_us: 0.0,
+            realtime_priority: None,
         }
     });
     let failsafes = events
