@@ -6,13 +6,20 @@
 use crate::flight_support;
 
 use flight_support::{faulty_plan, Room};
-use groundstation::control::{EventCause, FailsafeReason, FlightEvent, FlightPhase, ReferenceMode};
-use groundstation::daemon::{run_lockstep, FlightPlan, FlightSummary, LockstepHooks};
+use std::sync::{Arc, Mutex};
+
+use groundstation::control::{
+    EventCause, FailsafeReason, FlightEvent, FlightPhase, ReferenceMode, TickOutput,
+};
+use groundstation::daemon::{run_lockstep, FlightPlan, FlightSummary, Interrupts, LockstepHooks};
 use groundstation::field::{FieldQuery, NavigationField};
+use groundstation::link::crtp::{supervisor_command, SUPERVISOR_EMERGENCY_STOP};
+use groundstation::link::params::{parse_params, push_params, PushTiming, DEFAULT_PARAMS_TOML};
+use groundstation::link::{Link, LinkError};
 use groundstation::mocap::MocapPose;
 use groundstation::scene::{ClearanceMap, Point2};
 use groundstation::sim::app::AppConfig;
-use groundstation::sim::{TimeWindow, WatchdogLevel};
+use groundstation::sim::{SimConfig, Sitl, SitlLink, TimeWindow, WatchdogLevel};
 
 /// Following starts ≈ 6 s after power-up (unlock + take-off + settle); faults start here.
 const FAULT_AT_S: f64 = 8.0;
@@ -365,4 +372,73 @@ fn an_operator_stop_lands_at_once() {
     assert!((e.t_s - FAULT_AT_S).abs() < 0.02);
     assert!(f.summary.failsafes.is_empty());
     landed_safely(&f);
+}
+
+#[test]
+fn a_second_ctrl_c_latches_the_supervisors_emergency_stop() {
+    let plan = plan(ReferenceMode::Trajectory);
+    let interrupts = Interrupts::default();
+    let mut following_since = None;
+    let mut presses = 0;
+    let mut end = None;
+    let mut on_tick = |sitl: &Sitl, out: &TickOutput| {
+        let t = sitl.time_s();
+        if out.phase == FlightPhase::Following && following_since.is_none() {
+            following_since = Some(t);
+        }
+        if following_since.is_some_and(|t0| t >= t0 + 1.0 + 0.3 * f64::from(presses)) && presses < 2
+        {
+            interrupts.press();
+            presses += 1;
+        }
+        let fw = sitl.firmware();
+        end = Some((fw.emergency_stopped, fw.locked, fw.motor_pwm));
+    };
+    let hooks = LockstepHooks {
+        on_tick: Some(&mut on_tick),
+        interrupts: Some(interrupts.clone()),
+        ..Default::default()
+    };
+    let summary = run_lockstep(&plan, &Room::empty(), &Room::empty(), hooks).expect("flies");
+    assert!(summary
+        .events
+        .iter()
+        .any(|e| e.cause == EventCause::AbortRequested));
+    // The stop is the supervisor's: latched, motors off, until a reboot.
+    assert_eq!(end, Some((true, true, [0; 4])), "{summary}");
+}
+
+#[test]
+fn a_locked_drone_is_refused_before_anything_is_written() {
+    let sitl = Arc::new(Mutex::new(Sitl::new(SimConfig::default())));
+    let mut link = SitlLink::new(sitl.clone());
+    let stop = supervisor_command(SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes();
+    link.send(0.0, &stop).expect("sent");
+    sitl.lock().expect("sitl").advance_to(0.01);
+    assert!(sitl.lock().expect("sitl").firmware().locked);
+    let params = parse_params(DEFAULT_PARAMS_TOML).expect("shipped params");
+    let mut wait = || {
+        let mut s = sitl.lock().expect("sitl");
+        let t = s.time_s() + 0.001;
+        s.advance_to(t);
+        t
+    };
+    let err = push_params(&mut link, &params, &mut wait, PushTiming::default())
+        .expect_err("a locked drone cannot fly");
+    assert!(
+        matches!(&err, LinkError::CannotFly { reason } if reason.contains("locked")),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_platform_that_needs_arming_is_armed_on_connect_and_flies() {
+    let mut plan = plan(ReferenceMode::Trajectory);
+    plan.sim.requires_arming = true;
+    // Without the arming request its motors never run.
+    let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
+    assert!(!f.summary.reached_goal);
+    plan.params = parse_params(DEFAULT_PARAMS_TOML).expect("shipped params");
+    let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
+    assert!(f.summary.reached_goal, "{}", f.summary);
 }

@@ -5,7 +5,10 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
-use super::{ext_pose_packet, poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts};
+use super::{
+    emergency_stop_packet, ext_pose_packet, poses_from_sim, FlightPlan, FlightSummary, FlyError,
+    Interrupts,
+};
 use crate::control::{FlightPhase, OperatorRequest, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
 use crate::link::params::{push_params, PushTiming};
@@ -53,6 +56,31 @@ fn operator_request(hooks: &LockstepHooks<'_>, now_s: f64) -> OperatorRequest {
         (OperatorRequest::Fly, true) => OperatorRequest::Land,
         (request, _) => request,
     }
+}
+
+/// Sends what one tick hands on: its setpoint (none while the radio is lost), the
+/// supervisor's emergency stop on an abort, the newest pose as external pose. Returns
+/// the setpoint's bytes (empty when none was sent).
+fn send_tick(
+    link: &mut SitlLink,
+    now: f64,
+    out: &TickOutput,
+    poses: &[MocapPose],
+    forwards_ext_pose: bool,
+) -> Result<Vec<u8>, FlyError> {
+    let bytes = out
+        .setpoint
+        .map_or_else(Vec::new, |s| s.encode().to_bytes());
+    if !bytes.is_empty() {
+        link.send(now, &bytes)?;
+    }
+    if let Some(stop) = emergency_stop_packet(out) {
+        link.send(now, &stop)?;
+    }
+    if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(poses)).flatten() {
+        link.send(now, &ext)?;
+    }
+    Ok(bytes)
 }
 
 /// Flies `plan` in the SITL, lock-step, and summarizes it.
@@ -128,15 +156,7 @@ pub fn run_lockstep(
             operator: operator_request(&hooks, now),
         };
         let out = pilot.tick(&input, field, room);
-        let bytes = out
-            .setpoint
-            .map_or_else(Vec::new, |s| s.encode().to_bytes());
-        if !bytes.is_empty() {
-            link.send(now, &bytes)?;
-        }
-        if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(&poses)).flatten() {
-            link.send(now, &ext)?;
-        }
+        let bytes = send_tick(&mut link, now, &out, &poses, forwards_ext_pose)?;
         summary.tick(&out, Some((truth.position_m.into(), crashed)), room);
         if recording {
             for r in tick_records(now, &out, &bytes) {

@@ -187,6 +187,19 @@ pub fn parse_point(text: &str) -> Result<Point2, String> {
 
 /// The poses of `object` among simulator frames (occluded frames carry none), stamped
 /// with the simulator's time of validity.
+/// The supervisor's emergency stop (port 9, `CMD_EMERGENCY_STOP`), when this tick is the
+/// operator's abort: it latches on board (the supervisor locks until a reboot), so the
+/// motors stay off whatever setpoint arrives after it.
+pub(crate) fn emergency_stop_packet(out: &crate::control::TickOutput) -> Option<Vec<u8>> {
+    out.events
+        .iter()
+        .any(|e| e.cause == crate::control::EventCause::AbortRequested)
+        .then(|| {
+            crate::link::crtp::supervisor_command(crate::link::crtp::SUPERVISOR_EMERGENCY_STOP, &[])
+                .to_bytes()
+        })
+}
+
 /// The external-pose packet that forwards the newest of `poses` to the drone's estimator
 /// (`locSrv` generic type 8), if any pose came.
 #[allow(clippy::cast_possible_truncation)] // the packet carries f32

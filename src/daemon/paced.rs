@@ -23,7 +23,8 @@ use super::pacer::{ask_realtime, Deadlines, Pacer, Pacing};
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
 use super::{
-    ext_pose_packet, panic_message, poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts,
+    emergency_stop_packet, ext_pose_packet, panic_message, poses_from_sim, FlightPlan,
+    FlightSummary, FlyError, Interrupts,
 };
 use crate::control::{FailsafeReason, FlightEvent, FlightPhase, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
@@ -710,6 +711,9 @@ pub async fn fly(
                 .setpoint
                 .map_or_else(Vec::new, |s| s.encode().to_bytes());
             let sent = bytes.is_empty() || link.send(now, bytes.clone());
+            if let Some(stop) = emergency_stop_packet(&out) {
+                let _ = link.send(now, stop);
+            }
             if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(&poses)).flatten() {
                 let _ = link.send(now, ext);
             }

@@ -308,6 +308,80 @@ pub fn protocol_version_request() -> Packet {
     )
 }
 
+/// Supervisor channels and commands (`crtp_supervisor.h`, firmware 2026.04+, port 9).
+pub const CHANNEL_SUPERVISOR_INFO: u8 = 0;
+/// Supervisor command channel.
+pub const CHANNEL_SUPERVISOR_COMMAND: u8 = 1;
+/// `CMD_ARM_SYSTEM`: byte 1 non-zero arms; reply `[0x81, success, is_armed]`.
+pub const SUPERVISOR_ARM: u8 = 0x01;
+/// `CMD_EMERGENCY_STOP`: no reply; latches until reboot (supervisor → Locked).
+pub const SUPERVISOR_EMERGENCY_STOP: u8 = 0x03;
+/// `CMD_GET_STATE_BITFIELD` on the info channel: reply `[0x8C, u16 LE]`, the bits of
+/// `supervisor.info`.
+pub const SUPERVISOR_GET_STATE_BITFIELD: u8 = 0x0C;
+/// Replies carry `0x80 | command`.
+pub const SUPERVISOR_RESPONSE: u8 = 0x80;
+
+/// Bits of the supervisor's state bitfield (`supervisor.c`, `updateLogData`).
+pub mod supervisor_bits {
+    /// Can be armed.
+    pub const CAN_ARM: u16 = 1 << 0;
+    /// Is armed.
+    pub const ARMED: u16 = 1 << 1;
+    /// Arms itself (auto-arm build).
+    pub const AUTO_ARM: u16 = 1 << 2;
+    /// Can fly.
+    pub const CAN_FLY: u16 = 1 << 3;
+    /// Is flying.
+    pub const FLYING: u16 = 1 << 4;
+    /// Tumbled.
+    pub const TUMBLED: u16 = 1 << 5;
+    /// Locked (reboot required).
+    pub const LOCKED: u16 = 1 << 6;
+    /// Crashed.
+    pub const CRASHED: u16 = 1 << 7;
+}
+
+/// A supervisor command (port 9, channel 1).
+pub fn supervisor_command(command: u8, args: &[u8]) -> Packet {
+    let mut payload = vec![command];
+    payload.extend_from_slice(args);
+    Packet::known(PORT_SUPERVISOR, CHANNEL_SUPERVISOR_COMMAND, payload)
+}
+
+/// The request for the supervisor's state bitfield (port 9, channel 0, `[0x0C]`).
+pub fn supervisor_state_request() -> Packet {
+    Packet::known(
+        PORT_SUPERVISOR,
+        CHANNEL_SUPERVISOR_INFO,
+        vec![SUPERVISOR_GET_STATE_BITFIELD],
+    )
+}
+
+/// The state bitfield a supervisor reply carries, if `packet` is one.
+pub fn parse_supervisor_state(packet: &Packet) -> Option<u16> {
+    if packet.port() != PORT_SUPERVISOR || packet.channel() != CHANNEL_SUPERVISOR_INFO {
+        return None;
+    }
+    match packet.payload() {
+        [r, lo, hi, ..] if *r == SUPERVISOR_RESPONSE | SUPERVISOR_GET_STATE_BITFIELD => {
+            Some(u16::from_le_bytes([*lo, *hi]))
+        }
+        _ => None,
+    }
+}
+
+/// Whether the supervisor reply `packet` answers an arming request, and armed.
+pub fn parse_arm_reply(packet: &Packet) -> Option<bool> {
+    if packet.port() != PORT_SUPERVISOR || packet.channel() != CHANNEL_SUPERVISOR_COMMAND {
+        return None;
+    }
+    match packet.payload() {
+        [r, _success, armed, ..] if *r == SUPERVISOR_RESPONSE | SUPERVISOR_ARM => Some(*armed != 0),
+        _ => None,
+    }
+}
+
 /// The firmware's reply to [`protocol_version_request`].
 pub fn protocol_version_reply(version: i32) -> Packet {
     let mut payload = vec![VERSION_GET_PROTOCOL];

@@ -62,6 +62,12 @@ pub enum LinkError {
         /// Newest version spoken.
         max: i32,
     },
+    /// The drone's supervisor says it cannot fly; nothing was written to it.
+    #[error("the Crazyflie cannot fly: {reason}")]
+    CannotFly {
+        /// Why, in the supervisor's terms.
+        reason: String,
+    },
 }
 
 /// Link counters and health.

@@ -272,7 +272,54 @@ impl Exchanger<'_> {
     }
 }
 
-/// Downloads the TOC and writes every setting, confirming each by its echo.
+/// Asks the supervisor whether the drone can fly (`supervisor.info` bits over port 9):
+/// a locked, crashed or tumbled drone is refused with the reason; one that needs an
+/// arming request (CF2.1 Brushless, Bolt) gets it, and is refused if arming fails.
+fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
+    use crtp::supervisor_bits as bit;
+    let state = ex.exchange(
+        &crtp::supervisor_state_request(),
+        "supervisor state",
+        &mut |d| match d {
+            Decoded::Other(p) => crtp::parse_supervisor_state(p),
+            _ => None,
+        },
+    )?;
+    let refuse = |reason: &str| {
+        Err(LinkError::CannotFly {
+            reason: format!(
+                "{reason} (supervisor state bits {state:#06x}); nothing was written to it"
+            ),
+        })
+    };
+    if state & bit::LOCKED != 0 {
+        return refuse("supervisor locked (an emergency stop or a cut in flight): reboot it");
+    }
+    if state & (bit::CRASHED | bit::TUMBLED) != 0 {
+        return refuse("crashed or tumbled: set it upright, then recover or reboot it");
+    }
+    if state & bit::ARMED == 0 {
+        if state & bit::AUTO_ARM != 0 {
+            return refuse("not armed although it arms itself");
+        }
+        let armed = ex.exchange(
+            &crtp::supervisor_command(crtp::SUPERVISOR_ARM, &[1]),
+            "arming request",
+            &mut |d| match d {
+                Decoded::Other(p) => crtp::parse_arm_reply(p),
+                _ => None,
+            },
+        )?;
+        if !armed {
+            return refuse("the arming request was refused");
+        }
+    }
+    Ok(())
+}
+
+/// Checks the drone (its CRTP protocol version, then its supervisor: locked, crashed,
+/// not armed) before anything is written, then downloads the TOC and writes
+/// every setting, confirming each by its echo.
 pub fn push_params(
     link: &mut dyn Link,
     settings: &[ParamSetting],
@@ -300,6 +347,7 @@ pub fn push_params(
             max: *SUPPORTED_PROTOCOL_VERSIONS.end(),
         });
     }
+    check_supervisor(&mut ex)?;
     let count = ex.toc(ParamToc::GetInfo, "param TOC info", &mut |d| match d {
         Decoded::ParamToc(ParamToc::Info { count, .. }) => Some(*count),
         _ => None,

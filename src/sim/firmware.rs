@@ -140,6 +140,10 @@ pub struct FirmwareState {
     pub app_handovers: u32,
     /// The on-board position estimate, m.
     pub estimate_position_m: [f64; 3],
+    /// Armed (auto-armed at boot unless the platform requires an arming request).
+    pub armed: bool,
+    /// An emergency stop came (latched: the supervisor is locked).
+    pub emergency_stopped: bool,
 }
 
 /// A parameter of the emulated table.
@@ -277,18 +281,25 @@ pub(crate) struct Firmware {
     app: Option<FailsafeApp>,
     /// Yaw at the last control step, rad (the estimate's yaw).
     yaw_rad: f64,
+    /// The platform needs an arming request before its motors run (CF2.1 Brushless,
+    /// Bolt: `CONFIG_MOTORS_REQUIRE_ARMING`); a CF2 arms itself.
+    requires_arming: bool,
 }
 
 impl Firmware {
     /// Firmware of the release the emulation follows, with the failsafe app (tests).
     #[cfg(test)]
     pub(crate) fn new() -> Self {
-        Self::with_options(CRTP_PROTOCOL_VERSION, true)
+        Self::with_options(CRTP_PROTOCOL_VERSION, true, false)
     }
 
     /// Firmware that reports `protocol_version` (an older or newer release), with or
     /// without the failsafe app.
-    pub(crate) fn with_options(protocol_version: i32, with_app: bool) -> Self {
+    pub(crate) fn with_options(
+        protocol_version: i32,
+        with_app: bool,
+        requires_arming: bool,
+    ) -> Self {
         Self {
             protocol_version,
             state: FirmwareState {
@@ -310,6 +321,8 @@ impl Firmware {
                 app_phase: AppPhase::Watching,
                 app_handovers: 0,
                 estimate_position_m: [0.0; 3],
+                armed: !requires_arming,
+                emergency_stopped: false,
             },
             params: default_params(with_app),
             command: Command::NULL,
@@ -329,6 +342,7 @@ impl Firmware {
             estimator: OnboardEstimator::new(Vector3::zeros()),
             app: with_app.then(|| FailsafeApp::new(AppConfig::default())),
             yaw_rad: 0.0,
+            requires_arming,
         }
     }
 
@@ -354,6 +368,7 @@ impl Firmware {
             {
                 vec![protocol_version_reply(self.protocol_version).to_bytes()]
             }
+            Decoded::Other(p) if p.port() == crtp::PORT_SUPERVISOR => self.on_supervisor(&p),
             Decoded::Null | Decoded::Other(_) => Vec::new(),
             Decoded::Setpoint(sp) => {
                 self.on_setpoint(now_s, sp);
@@ -371,6 +386,65 @@ impl Firmware {
             }
             Decoded::ParamWrite { id, value } => vec![self.on_param_write(id, &value, bytes)],
             Decoded::ParamToc(req) => self.on_param_toc(&req),
+        }
+    }
+
+    /// The supervisor port (`crtp_supervisor.c`): the state bitfield, arming, the
+    /// latching emergency stop. Returns the replies.
+    fn on_supervisor(&mut self, p: &Packet) -> Vec<Vec<u8>> {
+        use crtp::supervisor_bits as bit;
+        let reply = |channel: u8, payload: Vec<u8>| {
+            Packet::new(crtp::PORT_SUPERVISOR, channel, payload)
+                .map(|p| vec![p.to_bytes()])
+                .unwrap_or_default()
+        };
+        match (p.channel(), p.payload()) {
+            (crtp::CHANNEL_SUPERVISOR_INFO, [crtp::SUPERVISOR_GET_STATE_BITFIELD, ..]) => {
+                let st = &self.state;
+                let mut bits = 0u16;
+                let set = |b: &mut u16, on: bool, mask: u16| {
+                    if on {
+                        *b |= mask;
+                    }
+                };
+                let usable = !st.locked && !st.tumbled;
+                set(&mut bits, usable && !st.armed, bit::CAN_ARM);
+                set(&mut bits, st.armed, bit::ARMED);
+                set(&mut bits, !self.requires_arming, bit::AUTO_ARM);
+                set(&mut bits, usable && st.armed, bit::CAN_FLY);
+                set(&mut bits, st.flying && !st.locked, bit::FLYING);
+                set(&mut bits, st.tumbled, bit::TUMBLED);
+                set(&mut bits, st.locked, bit::LOCKED);
+                set(&mut bits, st.tumbled, bit::CRASHED);
+                let mut payload =
+                    vec![crtp::SUPERVISOR_RESPONSE | crtp::SUPERVISOR_GET_STATE_BITFIELD];
+                payload.extend_from_slice(&bits.to_le_bytes());
+                reply(crtp::CHANNEL_SUPERVISOR_INFO, payload)
+            }
+            (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_ARM, arm, ..]) => {
+                // Arming is granted from "pre-flight checks passed" only; disarming always
+                // (`supervisorRequestArming`).
+                let want = *arm != 0;
+                let ok = !want || (!self.state.locked && !self.state.tumbled);
+                if ok {
+                    self.state.armed = want;
+                }
+                reply(
+                    crtp::CHANNEL_SUPERVISOR_COMMAND,
+                    vec![
+                        crtp::SUPERVISOR_RESPONSE | crtp::SUPERVISOR_ARM,
+                        u8::from(ok),
+                        u8::from(self.state.armed),
+                    ],
+                )
+            }
+            (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_EMERGENCY_STOP, ..]) => {
+                // Emergency stop → exception free fall → locked, until a reboot.
+                self.state.emergency_stopped = true;
+                self.state.locked = true;
+                Vec::new()
+            }
+            _ => Vec::new(),
         }
     }
 
@@ -658,7 +732,8 @@ impl Firmware {
             }
             _ => self.position_mode = false,
         }
-        if self.state.locked {
+        if self.state.locked || !self.state.armed {
+            // `supervisorAreMotorsAllowedToRun`: not while locked or disarmed.
             command = Command::NULL;
         }
         let pwm = self.pid_controller(&command, body, dt);

@@ -137,6 +137,9 @@ pub struct SimConfig {
     /// ships); false stands for a stock firmware, whose only answer to a silent ground
     /// station is the supervisor's watchdog.
     pub onboard_app: bool,
+    /// Whether the platform needs an arming request (supervisor port 9) before its
+    /// motors run, as a CF2.1 Brushless or a Bolt does. Default false (a CF2 arms itself).
+    pub requires_arming: bool,
 }
 
 impl Default for SimConfig {
@@ -152,6 +155,7 @@ impl Default for SimConfig {
             wind: None,
             protocol_version: firmware::CRTP_PROTOCOL_VERSION,
             onboard_app: true,
+            requires_arming: false,
         }
     }
 }
@@ -239,7 +243,11 @@ impl Sitl {
             motor_cmd_n: [0.0; 4],
             accel_g: Vector3::z(),
             battery: quad::Battery::new(&cfg.quad),
-            firmware: firmware::Firmware::with_options(cfg.protocol_version, cfg.onboard_app),
+            firmware: firmware::Firmware::with_options(
+                cfg.protocol_version,
+                cfg.onboard_app,
+                cfg.requires_arming,
+            ),
             uplink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_UPLINK),
             downlink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_DOWNLINK),
             air: radio::CrazyradioAir::new(cfg.radio.clone(), cfg.seed, STREAM_AIR),
