@@ -260,6 +260,20 @@ impl Exchanger<'_> {
         Err(LinkError::Timeout(what.to_string()))
     }
 
+    /// Exchanges `request` for the first reply `parse` reads (a platform or supervisor
+    /// packet).
+    fn ask<T>(
+        &mut self,
+        request: &Packet,
+        what: &str,
+        parse: fn(&Packet) -> Option<T>,
+    ) -> Result<T, LinkError> {
+        self.exchange(request, what, &mut |d| match d {
+            Decoded::Other(p) => parse(p),
+            _ => None,
+        })
+    }
+
     /// Encodes a TOC request and exchanges it.
     fn toc<T>(
         &mut self,
@@ -277,13 +291,10 @@ impl Exchanger<'_> {
 /// arming request (CF2.1 Brushless, Bolt) gets it, and is refused if arming fails.
 fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
     use crtp::supervisor_bits as bit;
-    let state = ex.exchange(
+    let state = ex.ask(
         &crtp::supervisor_state_request(),
         "supervisor state",
-        &mut |d| match d {
-            Decoded::Other(p) => crtp::parse_supervisor_state(p),
-            _ => None,
-        },
+        crtp::parse_supervisor_state,
     )?;
     let refuse = |reason: &str| {
         Err(LinkError::CannotFly {
@@ -302,13 +313,10 @@ fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
         if state & bit::AUTO_ARM != 0 {
             return refuse("not armed although it arms itself");
         }
-        let armed = ex.exchange(
+        let armed = ex.ask(
             &crtp::supervisor_command(crtp::SUPERVISOR_ARM, &[1]),
             "arming request",
-            &mut |d| match d {
-                Decoded::Other(p) => crtp::parse_arm_reply(p),
-                _ => None,
-            },
+            crtp::parse_arm_reply,
         )?;
         if !armed {
             return refuse("the arming request was refused");
@@ -332,13 +340,10 @@ pub fn push_params(
         timing,
         retries: 0,
     };
-    let protocol_version = ex.exchange(
+    let protocol_version = ex.ask(
         &crtp::protocol_version_request(),
         "CRTP protocol version",
-        &mut |d| match d {
-            Decoded::Other(p) => crtp::parse_protocol_version(p),
-            _ => None,
-        },
+        crtp::parse_protocol_version,
     )?;
     if !SUPPORTED_PROTOCOL_VERSIONS.contains(&protocol_version) {
         return Err(LinkError::ProtocolVersion {
