@@ -91,3 +91,59 @@ fn flies_case1_over_udp_crtp_and_vicon_udp_against_the_sitl_process() {
         "the flight did not read the Vicon socket:\n{stdout}"
     );
 }
+
+#[test]
+fn groundstation_stop_latches_the_sitl_processs_emergency_stop() {
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (crtp, vicon) = (free_port(), free_port());
+    let _sitl = Killed(
+        Command::new(bin)
+            .args(["sitl", "--scene", "case1"])
+            .args([
+                "--crtp",
+                &format!("127.0.0.1:{crtp}"),
+                "--vicon",
+                &format!("127.0.0.1:{vicon}"),
+            ])
+            .current_dir(dir.path())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("sitl starts"),
+    );
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let uri = format!("udp://127.0.0.1:{crtp}");
+    let out = Command::new(bin)
+        .args(["stop", "--uri", &uri])
+        .output()
+        .expect("stop runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("supervisor reports locked"),
+        "stop failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Latched: a flight is now refused before anything is written.
+    let out = Command::new(bin)
+        .args(["fly", "--scene", "case1", "--uri", &uri])
+        .args(["--mocap", &format!("vicon://127.0.0.1:{vicon}")])
+        .current_dir(dir.path())
+        .output()
+        .expect("fly runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("cannot fly") && stderr.contains("locked"),
+        "a locked drone was not refused:\n{stderr}"
+    );
+}
+
+#[test]
+fn groundstation_stop_refuses_the_in_process_simulator() {
+    let out = Command::new(env!("CARGO_BIN_EXE_groundstation"))
+        .args(["stop", "--uri", "sitl"])
+        .output()
+        .expect("stop runs");
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("udp://"));
+}

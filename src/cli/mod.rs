@@ -69,6 +69,15 @@ enum Command {
         #[arg(long, requires = "rrd")]
         spawn: bool,
     },
+    /// Latch a Crazyflie's emergency stop (supervisor, port 9): motors off until it is
+    /// rebooted. For a drone left flying by another program, or to lock one before
+    /// handling it.
+    Stop {
+        /// Link to the drone: `udp://HOST:PORT` (e.g. `groundstation sitl`) or
+        /// `radio://DONGLE/CHANNEL/RATE/ADDRESS`.
+        #[arg(long)]
+        uri: String,
+    },
     /// Print a flight's summary and write plots (top-down path, tracking error, thrust).
     Report {
         /// Flight record (`logs/<run>.mcap`).
@@ -131,6 +140,48 @@ enum SceneCommand {
         #[arg(short = 'o', long = "out")]
         out: PathBuf,
     },
+}
+
+/// `groundstation stop --uri URI`.
+fn emergency_stop(uri: &str) -> Result<(), CliError> {
+    use crate::link::params::{emergency_stop, PushTiming};
+    use crate::link::LinkUri;
+    let parsed: LinkUri = uri.parse().map_err(CliError::input)?;
+    let start = std::time::Instant::now();
+    let mut wait = || {
+        std::thread::sleep(std::time::Duration::from_millis(1));
+        start.elapsed().as_secs_f64()
+    };
+    let state = match parsed {
+        LinkUri::Sitl { .. } => {
+            return Err(CliError::input(
+                "the in-process simulator has no drone to stop: give udp://HOST:PORT for `groundstation sitl`",
+            ))
+        }
+        LinkUri::Udp(addr) => {
+            let mut link = crate::link::udp::UdpLink::connect(addr).map_err(CliError::failure)?;
+            emergency_stop(&mut link, &mut wait, PushTiming::default())
+        }
+        #[cfg(feature = "radio")]
+        LinkUri::Radio(uri) => {
+            let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
+            let mut link = runtime
+                .block_on(crate::link::radio::RadioLink::open(&uri))
+                .map_err(CliError::failure)?;
+            emergency_stop(&mut link, &mut wait, PushTiming::default())
+        }
+        #[cfg(not(feature = "radio"))]
+        LinkUri::Radio(uri) => {
+            return Err(CliError::input(format!(
+                "{uri}: built without the `radio` feature"
+            )))
+        }
+    }
+    .map_err(CliError::failure)?;
+    println!(
+        "emergency stop latched: the supervisor reports locked (state bits {state:#06x}); reboot the Crazyflie to fly it again"
+    );
+    Ok(())
 }
 
 fn parse_point_arg(text: &str) -> Result<[f64; 2], String> {
@@ -311,6 +362,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
         Command::Fly(args) => fly::fly(args.opts, args.model.as_ref()),
         Command::Sitl(args) => sitl(args),
+        Command::Stop { uri } => emergency_stop(&uri),
         Command::Replay { record, rrd, spawn } => replay(&record, rrd.as_deref(), spawn),
         Command::Report { record, out } => {
             let out =

@@ -286,6 +286,51 @@ impl Exchanger<'_> {
     }
 }
 
+/// The supervisor's state bitfield (`supervisor.info` bits), asked over `link`.
+pub fn supervisor_state(
+    link: &mut dyn Link,
+    wait: &mut dyn FnMut() -> f64,
+    timing: PushTiming,
+) -> Result<u16, LinkError> {
+    let mut ex = Exchanger {
+        link,
+        wait,
+        timing,
+        retries: 0,
+    };
+    ex.ask(
+        &crtp::supervisor_state_request(),
+        "supervisor state",
+        crtp::parse_supervisor_state,
+    )
+}
+
+/// Latches the drone's emergency stop (`groundstation stop`): sends the supervisor's
+/// `CMD_EMERGENCY_STOP` a few times (it has no reply; the firmware takes the first and
+/// stays locked until a reboot), then asks the state to confirm the lock. Returns the
+/// state bits.
+pub fn emergency_stop(
+    link: &mut dyn Link,
+    wait: &mut dyn FnMut() -> f64,
+    timing: PushTiming,
+) -> Result<u16, LinkError> {
+    let stop = crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes();
+    for _ in 0..EMERGENCY_STOP_SENDS {
+        let now = wait();
+        link.send(now, &stop)?;
+    }
+    let state = supervisor_state(link, wait, timing)?;
+    if state & crtp::supervisor_bits::LOCKED == 0 {
+        return Err(LinkError::Io(format!(
+            "emergency stop sent, but the supervisor does not report locked (state bits {state:#06x})"
+        )));
+    }
+    Ok(state)
+}
+
+/// Sends of the emergency stop, one per `wait`.
+const EMERGENCY_STOP_SENDS: usize = 5;
+
 /// Asks the supervisor whether the drone can fly (`supervisor.info` bits over port 9):
 /// a locked, crashed or tumbled drone is refused with the reason; one that needs an
 /// arming request (CF2.1 Brushless, Bolt) gets it, and is refused if arming fails.

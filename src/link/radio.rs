@@ -231,9 +231,9 @@ fn open_dongle(target: &RadioTarget) -> Result<Dongle, LinkError> {
 }
 
 impl RadioLink {
-    /// Opens `uri`, pushes `params`, starts the battery log. Needs a tokio runtime with
-    /// more than one worker (the push blocks one).
-    pub async fn connect(uri: &str, params: &[ParamSetting]) -> Result<Self, LinkError> {
+    /// Opens `uri` and starts the driver, nothing more: no parameter push, no
+    /// crazyflie-lib (`groundstation stop`).
+    pub async fn open(uri: &str) -> Result<Self, LinkError> {
         let target = RadioTarget::parse(uri)?;
         let clock = Clock(Instant::now());
         let (dongle, driver) = tokio::task::spawn_blocking(move || {
@@ -261,16 +261,23 @@ impl RadioLink {
                 .spawn(move || run_radio(dongle, target, shared, down_tx, clock, stop))
                 .map_err(io)?
         };
-        let link = Self {
-            shared: shared.clone(),
+        Ok(Self {
+            shared,
             downlink: down_rx,
             clock,
-            stop: stop.clone(),
+            stop,
             thread: Some(thread),
             tasks: Vec::new(),
             stats: LinkStats::default(),
             push_report: PushReport::default(),
-        };
+        })
+    }
+
+    /// Opens `uri`, pushes `params`, starts the battery log. Needs a tokio runtime with
+    /// more than one worker (the push blocks one).
+    pub async fn connect(uri: &str, params: &[ParamSetting]) -> Result<Self, LinkError> {
+        let link = Self::open(uri).await?;
+        let (shared, clock, stop) = (link.shared.clone(), link.clock, link.stop.clone());
         // Phase 1: we alone read the downlink while the parameters are pushed.
         let settings = params.to_vec();
         let mut link = tokio::task::spawn_blocking(move || {
