@@ -334,9 +334,11 @@ impl Link for RadioLink {
         self.stats.sent += 1;
         let now = self.clock.now_s();
         let mut s = lock(&self.shared);
-        if let Some(e) = s.error.take() {
+        if s.error.take().is_some() {
+            // A USB error on the driver thread, which keeps trying: counted here, and
+            // if the radio stays down the silence of acks says so (radio lost), so
+            // the flight goes on to its failsafe instead of ending mid-air.
             self.stats.send_failures += 1;
-            return Err(LinkError::Io(e));
         }
         match s.driver.queue(now, packet.to_vec()) {
             Ok(()) => Ok(()),
