@@ -147,3 +147,129 @@ fn groundstation_stop_refuses_the_in_process_simulator() {
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("udp://"));
 }
+
+/// A UDP proxy between `fly` and the SITL process that drops every datagram, both ways,
+/// for `blackout_s`, starting `after_s` after the first setpoint with thrust (cruise).
+fn blackout_proxy(
+    sitl: std::net::SocketAddr,
+    after_s: f64,
+    blackout_s: f64,
+) -> (
+    std::net::SocketAddr,
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+) {
+    use groundstation::link::crtp::{Decoded, Packet, Setpoint};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::{Duration, Instant};
+    let front = std::net::UdpSocket::bind("127.0.0.1:0").expect("proxy front");
+    let back = std::net::UdpSocket::bind("127.0.0.1:0").expect("proxy back");
+    back.connect(sitl).expect("to the sitl");
+    let addr = front.local_addr().expect("addr");
+    for s in [&front, &back] {
+        s.set_nonblocking(true).expect("nonblocking");
+    }
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let done = stop.clone();
+    std::thread::spawn(move || {
+        let mut client = None;
+        let mut flying_since: Option<Instant> = None;
+        let mut buf = [0u8; 64];
+        while !done.load(Ordering::Relaxed) {
+            let dark = flying_since.is_some_and(|t| {
+                let s = t.elapsed().as_secs_f64();
+                s >= after_s && s < after_s + blackout_s
+            });
+            let mut idle = true;
+            while let Ok((n, from)) = front.recv_from(&mut buf) {
+                idle = false;
+                client = Some(from);
+                let thrust = matches!(
+                    Packet::decode(&buf[..n]),
+                    Ok(Decoded::Setpoint(Setpoint::RateThrust { thrust, .. })) if thrust > 0
+                );
+                if thrust && flying_since.is_none() {
+                    flying_since = Some(Instant::now());
+                }
+                if !dark {
+                    let _ = back.send(&buf[..n]);
+                }
+            }
+            while let Ok(n) = back.recv(&mut buf) {
+                idle = false;
+                if let (false, Some(c)) = (dark, client) {
+                    let _ = front.send_to(&buf[..n], c);
+                }
+            }
+            if idle {
+                std::thread::sleep(Duration::from_micros(100));
+            }
+        }
+    });
+    (addr, stop)
+}
+
+#[test]
+fn a_one_second_blackout_through_real_sockets_ends_landed_clear_of_every_wall() {
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (crtp, vicon) = (free_port(), free_port());
+    let _sitl = Killed(
+        Command::new(bin)
+            .args(["sitl", "--scene", "case1"])
+            .args([
+                "--crtp",
+                &format!("127.0.0.1:{crtp}"),
+                "--vicon",
+                &format!("127.0.0.1:{vicon}"),
+            ])
+            .current_dir(dir.path())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("sitl starts"),
+    );
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    // Thrust from the unlock's end: 2 s climb, 1 s settle, then ~4 s of cruise.
+    let crtp_addr = format!("127.0.0.1:{crtp}").parse().expect("addr");
+    let (proxy, stop) = blackout_proxy(crtp_addr, 7.0, 1.0);
+    let summary = dir.path().join("summary.json");
+    let out = Command::new(bin)
+        .args(["fly", "--scene", "case1"])
+        .args(["--uri", &format!("udp://{proxy}")])
+        .args(["--mocap", &format!("vicon://127.0.0.1:{vicon}")])
+        .args(["--summary-json", summary.to_str().expect("utf-8")])
+        .current_dir(dir.path())
+        .output()
+        .expect("fly runs");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap_or_else(|_| {
+            panic!(
+                "no summary:\n{}\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            )
+        }))
+        .expect("json");
+    let failsafes = json["failsafes"].as_array().expect("failsafes listed");
+    assert!(
+        failsafes
+            .iter()
+            .any(|f| f.as_str().is_some_and(|f| f.starts_with("radio silent"))),
+        "{json}"
+    );
+    // The on-board app stopped it, the ground landed it when the link came back; mocap
+    // (not through the proxy) saw it all: clear of every wall, on the floor at the end.
+    assert!(
+        json["min_clearance_m"].as_f64().expect("number") >= 0.05,
+        "{json}"
+    );
+    let events = json["events"].as_array().expect("events");
+    assert!(
+        events
+            .iter()
+            .any(|e| e["cause"] == "Recovered" && e["to"] == "Landing"),
+        "{json}"
+    );
+    assert!(events.last().is_some_and(|e| e["to"] == "Done"), "{json}");
+}
