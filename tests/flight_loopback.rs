@@ -23,12 +23,11 @@ impl Drop for Killed {
     }
 }
 
-#[test]
-fn flies_case1_over_udp_crtp_and_vicon_udp_against_the_sitl_process() {
-    let bin = env!("CARGO_BIN_EXE_groundstation");
-    let dir = tempfile::tempdir().expect("tempdir");
+/// `groundstation sitl --scene case1` on two free loopback ports, given half a second
+/// to bind them; its CRTP and Vicon ports.
+fn sitl_process(bin: &str, dir: &std::path::Path) -> (Killed, u16, u16) {
     let (crtp, vicon) = (free_port(), free_port());
-    let _sitl = Killed(
+    let sitl = Killed(
         Command::new(bin)
             .args(["sitl", "--scene", "case1"])
             .args([
@@ -37,13 +36,21 @@ fn flies_case1_over_udp_crtp_and_vicon_udp_against_the_sitl_process() {
                 "--vicon",
                 &format!("127.0.0.1:{vicon}"),
             ])
-            .current_dir(dir.path())
+            .current_dir(dir)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .expect("sitl starts"),
     );
     std::thread::sleep(std::time::Duration::from_millis(500));
+    (sitl, crtp, vicon)
+}
+
+#[test]
+fn flies_case1_over_udp_crtp_and_vicon_udp_against_the_sitl_process() {
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (_sitl, crtp, vicon) = sitl_process(bin, dir.path());
     let summary = dir.path().join("summary.json");
     let out = Command::new(bin)
         .args(["fly", "--scene", "case1"])
@@ -96,23 +103,7 @@ fn flies_case1_over_udp_crtp_and_vicon_udp_against_the_sitl_process() {
 fn groundstation_stop_latches_the_sitl_processs_emergency_stop() {
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
-    let (crtp, vicon) = (free_port(), free_port());
-    let _sitl = Killed(
-        Command::new(bin)
-            .args(["sitl", "--scene", "case1"])
-            .args([
-                "--crtp",
-                &format!("127.0.0.1:{crtp}"),
-                "--vicon",
-                &format!("127.0.0.1:{vicon}"),
-            ])
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("sitl starts"),
-    );
-    std::thread::sleep(std::time::Duration::from_millis(500));
+    let (_sitl, crtp, vicon) = sitl_process(bin, dir.path());
     let uri = format!("udp://127.0.0.1:{crtp}");
     let out = Command::new(bin)
         .args(["stop", "--uri", &uri])
@@ -212,23 +203,7 @@ fn blackout_proxy(
 fn a_one_second_blackout_through_real_sockets_ends_landed_clear_of_every_wall() {
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
-    let (crtp, vicon) = (free_port(), free_port());
-    let _sitl = Killed(
-        Command::new(bin)
-            .args(["sitl", "--scene", "case1"])
-            .args([
-                "--crtp",
-                &format!("127.0.0.1:{crtp}"),
-                "--vicon",
-                &format!("127.0.0.1:{vicon}"),
-            ])
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("sitl starts"),
-    );
-    std::thread::sleep(std::time::Duration::from_millis(500));
+    let (_sitl, crtp, vicon) = sitl_process(bin, dir.path());
     // Thrust from the unlock's end: 2 s climb, 1 s settle, then ~4 s of cruise.
     let crtp_addr = format!("127.0.0.1:{crtp}").parse().expect("addr");
     let (proxy, stop) = blackout_proxy(crtp_addr, 7.0, 1.0);

@@ -6,8 +6,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
 use super::{
-    emergency_stop_packet, ext_pose_packet, poses_from_sim, FlightPlan, FlightSummary, FlyError,
-    Interrupts,
+    poses_from_sim, tick_packets, FlightPlan, FlightSummary, FlyError, Interrupts, TickPackets,
 };
 use crate::control::{FlightPhase, OperatorRequest, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
@@ -56,31 +55,6 @@ fn operator_request(hooks: &LockstepHooks<'_>, now_s: f64) -> OperatorRequest {
         (OperatorRequest::Fly, true) => OperatorRequest::Land,
         (request, _) => request,
     }
-}
-
-/// Sends what one tick hands on: its setpoint (none while the radio is lost), the
-/// supervisor's emergency stop on an abort, the newest pose as external pose. Returns
-/// the setpoint's bytes (empty when none was sent).
-fn send_tick(
-    link: &mut SitlLink,
-    now: f64,
-    out: &TickOutput,
-    poses: &[MocapPose],
-    forwards_ext_pose: bool,
-) -> Result<Vec<u8>, FlyError> {
-    let bytes = out
-        .setpoint
-        .map_or_else(Vec::new, |s| s.encode().to_bytes());
-    if !bytes.is_empty() {
-        link.send(now, &bytes)?;
-    }
-    if let Some(stop) = emergency_stop_packet(out) {
-        link.send(now, &stop)?;
-    }
-    if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(poses)).flatten() {
-        link.send(now, &ext)?;
-    }
-    Ok(bytes)
 }
 
 /// Flies `plan` in the SITL, lock-step, and summarizes it.
@@ -156,7 +130,16 @@ pub fn run_lockstep(
             operator: operator_request(&hooks, now),
         };
         let out = pilot.tick(&input, field, room);
-        let bytes = send_tick(&mut link, now, &out, &poses, forwards_ext_pose)?;
+        let TickPackets {
+            setpoint: bytes,
+            extra,
+        } = tick_packets(&out, &poses, forwards_ext_pose);
+        for p in std::iter::once(&bytes)
+            .filter(|b| !b.is_empty())
+            .chain(&extra)
+        {
+            link.send(now, p)?;
+        }
         summary.tick(&out, Some((truth.position_m.into(), crashed)), room);
         if recording {
             for r in tick_records(now, &out, &bytes) {

@@ -187,29 +187,44 @@ pub fn parse_point(text: &str) -> Result<Point2, String> {
 
 /// The poses of `object` among simulator frames (occluded frames carry none), stamped
 /// with the simulator's time of validity.
-/// The supervisor's emergency stop (port 9, `CMD_EMERGENCY_STOP`), when this tick is the
-/// operator's abort: it latches on board (the supervisor locks until a reboot), so the
-/// motors stay off whatever setpoint arrives after it.
-pub(crate) fn emergency_stop_packet(out: &crate::control::TickOutput) -> Option<Vec<u8>> {
-    out.events
-        .iter()
-        .any(|e| e.cause == crate::control::EventCause::AbortRequested)
-        .then(|| {
-            crate::link::crtp::supervisor_command(crate::link::crtp::SUPERVISOR_EMERGENCY_STOP, &[])
-                .to_bytes()
-        })
+/// What one tick hands to the link, in the order it is sent (both runners).
+pub(crate) struct TickPackets {
+    /// The setpoint's bytes; empty while the radio is lost (the stream stops).
+    pub(crate) setpoint: Vec<u8>,
+    /// Then: the supervisor's emergency stop (port 9, `CMD_EMERGENCY_STOP`) when this
+    /// tick is the operator's abort (it latches on board: the supervisor locks until a
+    /// reboot, so the motors stay off whatever setpoint arrives after it), and the newest
+    /// pose as external pose (`locSrv` generic type 8) when the link forwards poses.
+    pub(crate) extra: Vec<Vec<u8>>,
 }
 
-/// The external-pose packet that forwards the newest of `poses` to the drone's estimator
-/// (`locSrv` generic type 8), if any pose came.
-#[allow(clippy::cast_possible_truncation)] // the packet carries f32
-pub(crate) fn ext_pose_packet(poses: &[MocapPose]) -> Option<Vec<u8>> {
-    let p = poses.last()?;
-    let ext = crate::link::crtp::ExtPose {
-        pos_in_world_m: p.position_m.map(|v| v as f32),
-        quat_xyzw: p.quat_xyzw.map(|v| v as f32),
-    };
-    Some(ext.encode().to_bytes())
+/// The packets of one tick's output (see [`TickPackets`]).
+#[allow(clippy::cast_possible_truncation)] // the external pose carries f32
+pub(crate) fn tick_packets(
+    out: &crate::control::TickOutput,
+    poses: &[MocapPose],
+    forwards_ext_pose: bool,
+) -> TickPackets {
+    use crate::link::crtp;
+    let setpoint = out
+        .setpoint
+        .map_or_else(Vec::new, |s| s.encode().to_bytes());
+    let mut extra = Vec::new();
+    if out
+        .events
+        .iter()
+        .any(|e| e.cause == crate::control::EventCause::AbortRequested)
+    {
+        extra.push(crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes());
+    }
+    if let Some(p) = poses.last().filter(|_| forwards_ext_pose) {
+        let ext = crtp::ExtPose {
+            pos_in_world_m: p.position_m.map(|v| v as f32),
+            quat_xyzw: p.quat_xyzw.map(|v| v as f32),
+        };
+        extra.push(ext.encode().to_bytes());
+    }
+    TickPackets { setpoint, extra }
 }
 
 pub fn poses_from_sim(frames: &[MocapFrame], object: &str) -> Vec<MocapPose> {

@@ -23,8 +23,8 @@ use super::pacer::{ask_realtime, Deadlines, Pacer, Pacing};
 use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
 use super::{
-    emergency_stop_packet, ext_pose_packet, panic_message, poses_from_sim, FlightPlan,
-    FlightSummary, FlyError, Interrupts,
+    panic_message, poses_from_sim, tick_packets, FlightPlan, FlightSummary, FlyError, Interrupts,
+    TickPackets,
 };
 use crate::control::{FailsafeReason, FlightEvent, FlightPhase, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
@@ -707,15 +707,13 @@ pub async fn fly(
                 break;
             };
             out.events.splice(0..0, fault_events);
-            let bytes = out
-                .setpoint
-                .map_or_else(Vec::new, |s| s.encode().to_bytes());
+            let TickPackets {
+                setpoint: bytes,
+                extra,
+            } = tick_packets(&out, &poses, forwards_ext_pose);
             let sent = bytes.is_empty() || link.send(now, bytes.clone());
-            if let Some(stop) = emergency_stop_packet(&out) {
-                let _ = link.send(now, stop);
-            }
-            if let Some(ext) = forwards_ext_pose.then(|| ext_pose_packet(&poses)).flatten() {
-                let _ = link.send(now, ext);
+            for p in extra {
+                let _ = link.send(now, p);
             }
             let truth = sitl.as_ref().map(|s| {
                 let s = lock(s);

@@ -141,8 +141,10 @@ impl LinkUri {
     }
 }
 
-/// A `radio://` URI taken apart (crazyflie-link 0.5.1's `parse_uri` rules; the rate
-/// segment, which crazyflie-link ignores, is honoured).
+/// A `radio://` URI taken apart: the one parser of Crazyradio URIs, for [`LinkUri`] and
+/// the radio link (crazyflie-link 0.5.1's `parse_uri` rules, except that the address must
+/// have all 10 hex digits, and the rate segment, which crazyflie-link ignores, is
+/// honoured).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RadioTarget {
     /// Which Crazyradio (0 = the first).
@@ -151,7 +153,7 @@ pub struct RadioTarget {
     pub channel: u8,
     /// Air data rate: 0 = 250K, 1 = 1M, 2 = 2M.
     pub datarate: u8,
-    /// Radio address, 5 bytes (fewer hex digits are left-padded with zeros).
+    /// Radio address, 5 bytes (10 hex digits in the URI).
     pub address: [u8; 5],
     /// Link timeout, ms.
     pub timeout_ms: u64,
@@ -197,8 +199,8 @@ impl RadioTarget {
             "2M" => 2,
             _ => return Err(bad("rate: expected 250K, 1M or 2M")),
         };
-        if address.is_empty() || address.len() > 10 {
-            return Err(bad("address: expected 1-10 hex digits"));
+        if address.len() != 10 || !address.chars().all(|c| c.is_ascii_hexdigit()) {
+            return Err(bad("address: expected 10 hex digits"));
         }
         let value = u64::from_str_radix(address, 16).map_err(|_| bad("address: not hex"))?;
         let b = value.to_be_bytes();
@@ -269,23 +271,8 @@ impl std::str::FromStr for LinkUri {
                 .map(Self::Udp)
                 .map_err(|_| bad("expected udp://HOST:PORT"));
         }
-        if let Some(rest) = base.strip_prefix("radio://") {
-            parse_link_options(query, &["timeout", "safelink", "ackfilter"])
-                .map_err(|r| bad(&r))?;
-            let parts: Vec<&str> = rest.split('/').collect();
-            let ok = parts.len() == 4
-                && parts[0].parse::<u32>().is_ok()
-                && parts[1].parse::<u8>().is_ok_and(|c| c <= 125)
-                && matches!(parts[2], "250K" | "1M" | "2M")
-                && parts[3].len() == 10
-                && parts[3].chars().all(|c| c.is_ascii_hexdigit());
-            return if ok {
-                Ok(Self::Radio(uri.to_string()))
-            } else {
-                Err(bad(
-                    "expected radio://DONGLE/CHANNEL(0-125)/250K|1M|2M/ADDRESS(10 hex digits)",
-                ))
-            };
+        if base.starts_with("radio://") {
+            return RadioTarget::parse(uri).map(|_| Self::Radio(uri.to_string()));
         }
         Err(bad("expected sitl, udp://HOST:PORT or radio://…"))
     }
@@ -311,10 +298,11 @@ mod tests {
                 safelink: false,
             }
         );
-        let short = RadioTarget::parse("radio://0/2/2M/E7").expect("parses");
-        assert_eq!(short.address, [0, 0, 0, 0, 0xE7]);
-        assert!(short.safelink && short.timeout_ms == DEFAULT_TIMEOUT_MS);
+        let plain = RadioTarget::parse("radio://0/2/2M/00000000E7").expect("parses");
+        assert_eq!(plain.address, [0, 0, 0, 0, 0xE7]);
+        assert!(plain.safelink && plain.timeout_ms == DEFAULT_TIMEOUT_MS);
         for bad in [
+            "radio://0/2/2M/E7",
             "radio://0/126/2M/E7",
             "radio://0/80/3M/E7",
             "radio://0/80/2M/XYZ",

@@ -231,7 +231,25 @@ struct Exchanger<'a> {
     retries: u32,
 }
 
-impl Exchanger<'_> {
+impl<'a> Exchanger<'a> {
+    fn new(link: &'a mut dyn Link, wait: &'a mut dyn FnMut() -> f64, timing: PushTiming) -> Self {
+        Self {
+            link,
+            wait,
+            timing,
+            retries: 0,
+        }
+    }
+
+    /// The supervisor's state bitfield.
+    fn supervisor_state(&mut self) -> Result<u16, LinkError> {
+        self.ask(
+            &crtp::supervisor_state_request(),
+            "supervisor state",
+            crtp::parse_supervisor_state,
+        )
+    }
+
     /// Sends `request` until `accept` picks a reply out of the incoming packets. `wait`
     /// lets time pass (sleeps, or advances a simulator) and returns the new time.
     fn exchange<T>(
@@ -292,17 +310,7 @@ pub fn supervisor_state(
     wait: &mut dyn FnMut() -> f64,
     timing: PushTiming,
 ) -> Result<u16, LinkError> {
-    let mut ex = Exchanger {
-        link,
-        wait,
-        timing,
-        retries: 0,
-    };
-    ex.ask(
-        &crtp::supervisor_state_request(),
-        "supervisor state",
-        crtp::parse_supervisor_state,
-    )
+    Exchanger::new(link, wait, timing).supervisor_state()
 }
 
 /// Latches the drone's emergency stop (`groundstation stop`): sends the supervisor's
@@ -336,11 +344,7 @@ const EMERGENCY_STOP_SENDS: usize = 5;
 /// arming request (CF2.1 Brushless, Bolt) gets it, and is refused if arming fails.
 fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
     use crtp::supervisor_bits as bit;
-    let state = ex.ask(
-        &crtp::supervisor_state_request(),
-        "supervisor state",
-        crtp::parse_supervisor_state,
-    )?;
+    let state = ex.supervisor_state()?;
     let refuse = |reason: &str| {
         Err(LinkError::CannotFly {
             reason: format!(
@@ -379,12 +383,7 @@ pub fn push_params(
     wait: &mut dyn FnMut() -> f64,
     timing: PushTiming,
 ) -> Result<PushReport, LinkError> {
-    let mut ex = Exchanger {
-        link,
-        wait,
-        timing,
-        retries: 0,
-    };
+    let mut ex = Exchanger::new(link, wait, timing);
     let protocol_version = ex.ask(
         &crtp::protocol_version_request(),
         "CRTP protocol version",

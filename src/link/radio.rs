@@ -61,8 +61,9 @@ struct Shared {
     deaths: u64,
     /// The last ack of the connections before this one, s.
     earlier_ack_s: Option<f64>,
-    /// The last USB error, if the radio failed.
-    error: Option<String>,
+    /// USB errors of the driver thread, which keeps trying (counted as send failures;
+    /// if the radio stays down, the silence of acks says so: radio lost).
+    usb_errors: u64,
     battery_v: Option<f64>,
     /// crazyflie-lib's copy of the downlink, once it reads.
     lib_tx: Option<mpsc::UnboundedSender<Vec<u8>>>,
@@ -106,8 +107,8 @@ fn run_radio(
                     s.driver = d;
                     s.deaths += 1;
                 }
-                Err(e) => {
-                    lock(&shared).error = Some(e.to_string());
+                Err(_) => {
+                    lock(&shared).usb_errors += 1;
                     std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
                 }
             }
@@ -115,8 +116,8 @@ fn run_radio(
         };
         let ack = match dongle.transact(&bytes) {
             Ok(ack) => ack,
-            Err(e) => {
-                lock(&shared).error = Some(e.to_string());
+            Err(_) => {
+                lock(&shared).usb_errors += 1;
                 std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
                 None
             }
@@ -248,7 +249,7 @@ impl RadioLink {
             driver,
             deaths: 0,
             earlier_ack_s: None,
-            error: None,
+            usb_errors: 0,
             battery_v: None,
             lib_tx: None,
         }));
@@ -334,12 +335,6 @@ impl Link for RadioLink {
         self.stats.sent += 1;
         let now = self.clock.now_s();
         let mut s = lock(&self.shared);
-        if s.error.take().is_some() {
-            // A USB error on the driver thread, which keeps trying: counted here, and
-            // if the radio stays down the silence of acks says so (radio lost), so
-            // the flight goes on to its failsafe instead of ending mid-air.
-            self.stats.send_failures += 1;
-        }
         match s.driver.queue(now, packet.to_vec()) {
             Ok(()) => Ok(()),
             // The driver thread opens a new connection; this packet is lost with the old.
@@ -377,6 +372,9 @@ impl Link for RadioLink {
             battery_v: s.battery_v,
             link_deaths: s.deaths,
             setpoint_latency_s: session.stats().last_setpoint_latency_s,
+            // The flight goes on through USB errors (to the radio-lost failsafe if the
+            // radio stays down) rather than ending mid-air; they count as failures.
+            send_failures: self.stats.send_failures + s.usb_errors,
             ..self.stats
         }
     }
