@@ -5,24 +5,19 @@
 //! time, and mocap → control → link at flight time, with `sim` standing in for the
 //! outside world. Each stage is a module named after it; see the README for the map.
 
+// The planning stages live in `groundstation-core` (crates/core, compiled at opt-level 3
+// in every profile); they are re-exported here under their own names.
+pub use groundstation_core::{
+    eigen, factor, features, fem, field, grid, mesh, model, plan, scene, solve, targets, Choice,
+};
+
 pub mod cli;
 pub mod control;
 pub mod daemon;
-pub mod eigen;
-pub mod features;
-pub mod fem;
-pub mod field;
-pub mod grid;
 #[cfg(feature = "learn")]
 pub mod learn;
 pub mod link;
-pub mod mesh;
 pub mod mocap;
-pub mod model;
-pub mod plan;
 pub mod plot;
 pub mod record;
-pub mod scene;
 pub mod sim;
-pub mod solve;
-pub mod targets;

@@ -18,7 +18,7 @@ use crate::model::ModelChoice;
 use crate::model::{CoefficientModel, UnlearnedPde};
 use crate::targets::Objective;
 
-use super::{load_scene, write_parent, CliError};
+use super::{choice, load_scene, write_parent, CliError};
 
 /// `groundstation dataset …`.
 #[derive(Debug, clap::Subcommand)]
@@ -49,7 +49,7 @@ pub(super) struct DatasetBuildArgs {
     #[arg(long, default_value_t = 0.07)]
     max_edge: f64,
     /// Objective of the targets.
-    #[arg(long, value_enum, default_value_t = Objective::Eikonal)]
+    #[arg(long, value_parser = choice::<Objective>(), default_value_t = Objective::Eikonal)]
     objective: Objective,
     /// Output directory (default: datasets/<family>-<split>).
     #[arg(long)]
@@ -70,7 +70,7 @@ pub(super) struct TrainArgs {
     #[arg(long)]
     dataset: PathBuf,
     /// Objective to train for (default: the dataset's; must match it).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice::<Objective>())]
     objective: Option<Objective>,
     /// Optimiser steps in total (a resumed run continues to this count).
     #[arg(long, default_value_t = crate::learn::DEFAULT_STEPS)]
@@ -85,7 +85,7 @@ pub(super) struct TrainArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Operator variant of the solve.
-    #[arg(long, value_enum, default_value_t = Variant::Diagonal)]
+    #[arg(long, value_parser = choice::<Variant>(), default_value_t = Variant::Diagonal)]
     variant: Variant,
     /// Write a checkpoint every this many steps (0: only at the end).
     #[arg(long, default_value_t = 250)]

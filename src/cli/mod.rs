@@ -13,12 +13,14 @@ use clap::{Parser, Subcommand};
 mod fly;
 #[cfg(feature = "learn")]
 mod learn;
+mod timing;
 
 use crate::fem::Variant;
 use crate::field::{Field, FieldQuery, NavigationField};
 use crate::model::CoefficientModel;
 use crate::plan::{GoalMode, ModelChoice, PlanOptions, Stage};
 use crate::scene::Scene;
+use crate::Choice;
 
 /// Exit code for a command that ran but failed.
 pub const EXIT_FAILURE: u8 = 1;
@@ -233,10 +235,10 @@ struct PlanArgs {
     #[arg(long)]
     png: Option<PathBuf>,
     /// Operator variant: `diagonal` keeps the discrete maximum principle for every k, c > 0.
-    #[arg(long, value_enum, default_value_t = Variant::Diagonal)]
+    #[arg(long, value_parser = choice::<Variant>(), default_value_t = Variant::Diagonal)]
     variant: Variant,
     /// How the goal enters the problem.
-    #[arg(long, value_enum, default_value_t = GoalMode::Forcing)]
+    #[arg(long, value_parser = choice::<GoalMode>(), default_value_t = GoalMode::Forcing)]
     goal_mode: GoalMode,
     /// Target mesh edge length in metres (default: the scene's, else chosen from its size).
     #[arg(long)]
@@ -267,6 +269,18 @@ enum FieldCommand {
         /// y, metres.
         #[arg(allow_hyphen_values = true)]
         y: f64,
+    },
+    /// Time the planner core on the field's mesh, stage by stage (medians), for the side
+    /// by side comparison with the paper's Python stack (`benches/peer/compare.py`).
+    Time {
+        /// Field file.
+        field: PathBuf,
+        /// Runs per stage; the median is reported.
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Print one JSON object instead of a line of text.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -360,6 +374,11 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Eval(args) => learn::eval(args),
         Command::Field(FieldCommand::Export { field, out }) => export(&field, &out),
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
+        Command::Field(FieldCommand::Time {
+            field,
+            repeats,
+            json,
+        }) => timing::time_field(&field, repeats, json),
         Command::Fly(args) => fly::fly(args.opts, args.model.as_ref()),
         Command::Sitl(args) => sitl(args),
         Command::Stop { uri } => emergency_stop(&uri),
@@ -721,4 +740,17 @@ fn query(field_path: &Path, x: f64, y: f64) -> Result<(), CliError> {
         FieldQuery::Outside { distance_m } => println!("outside {distance_m:.6}"),
     }
     Ok(())
+}
+
+/// The value parser of a core [`Choice`] option (`--variant`, `--goal-mode`,
+/// `--objective`): its names as the possible values, each with its help line.
+pub(crate) fn choice<T: Choice>() -> impl clap::builder::TypedValueParser<Value = T> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    PossibleValuesParser::new(
+        T::ALL
+            .iter()
+            .map(|c| PossibleValue::new(c.name()).help(c.help())),
+    )
+    // The possible-values check has already refused any other name.
+    .map(|name| T::from_name(&name).unwrap_or(T::ALL[0]))
 }

@@ -366,7 +366,7 @@ mod tests {
     use geo::Area;
 
     fn case1() -> Scene {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml");
+        let path = crate::repository_dir().join("scenes/case1.toml");
         Scene::load(&path).expect("case1 ships")
     }
 
@@ -407,7 +407,7 @@ mod tests {
 
     #[test]
     fn transformed_scene_moves_every_coordinate_rigidly() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
+        let dir = crate::repository_dir().join("scenes");
         for name in ["case2", "train-circle-rect-1"] {
             let scene = Scene::load(&dir.join(format!("{name}.toml"))).expect("ships");
             let (angle, shift) = (0.7, [3.0, -1.5]);

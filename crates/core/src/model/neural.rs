@@ -478,7 +478,7 @@ pub fn foreign_model(path: &Path, reason: String) -> ModelError {
 /// Writes `bytes` to `path` through `path.tmp` and a rename, creating parent
 /// directories, so a reader never sees half a file (model files here, datasets and
 /// training outputs in `learn`).
-pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent)?;
     }

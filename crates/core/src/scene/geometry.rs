@@ -232,7 +232,7 @@ mod tests {
     use crate::scene::ClearanceMap;
 
     fn shipped() -> Vec<Scene> {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
+        let dir = crate::repository_dir().join("scenes");
         crate::scene::SHIPPED_SCENES
             .iter()
             .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("ships"))

@@ -27,6 +27,8 @@
 //! Scales: `σ` and the tolerance are set relative to the Weyl estimate
 //! `λ_k ≈ 4πk / area`, so the same options serve a 1 m and a 10 m arena.
 
+use std::sync::Arc;
+
 use faer::linalg::matmul::matmul;
 use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
@@ -34,6 +36,8 @@ use faer::sparse::{SparseColMat, SparseColMatRef, Triplet};
 use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
 use rand::{Rng, SeedableRng};
 use thiserror::Error;
+
+use crate::factor::{Cholesky, MeshSystem};
 
 /// Errors from the eigensolver.
 #[derive(Debug, Error)]
@@ -170,6 +174,41 @@ pub fn lowest_eigenpairs(
     count: usize,
     opts: &EigenOptions,
 ) -> Result<EigenPairs, EigenError> {
+    lowest_with(stiffness, mass_lumped, count, opts, |sigma| {
+        let a = add_diagonal(stiffness, sigma, mass_lumped).map_err(EigenError::Factorization)?;
+        Ok(Box::new(
+            factor_spd(a.as_ref()).map_err(EigenError::Factorization)?,
+        ))
+    })
+}
+
+/// As [`lowest_eigenpairs`] for the stiffness and lumped mass of `system`, factoring
+/// `L + σD` on the system's shared symbolic analysis (no ordering of its own).
+pub fn lowest_eigenpairs_on(
+    system: &Arc<MeshSystem>,
+    count: usize,
+    opts: &EigenOptions,
+) -> Result<EigenPairs, EigenError> {
+    let ops = system.operators();
+    let mass_lumped = ops.mass0_lumped.as_slice();
+    lowest_with(ops.stiffness.as_ref(), mass_lumped, count, opts, |sigma| {
+        let values = system.shifted_stiffness(sigma, mass_lumped);
+        let factor = system
+            .factor(&values, Par::Seq)
+            .map_err(|e| EigenError::Factorization(e.to_string()))?;
+        Ok(Box::new(factor))
+    })
+}
+
+/// The pairs, densely for small problems, else by shift-invert Lanczos with
+/// `factor(σ)` factoring `L + σD`.
+fn lowest_with(
+    stiffness: SparseColMatRef<'_, usize, f64>,
+    mass_lumped: &[f64],
+    count: usize,
+    opts: &EigenOptions,
+    factor: impl FnOnce(f64) -> Result<Box<dyn BlockSolve>, EigenError>,
+) -> Result<EigenPairs, EigenError> {
     opts.validate()?;
     let n = mass_lumped.len();
     check_problem(stiffness, mass_lumped, count)?;
@@ -183,7 +222,7 @@ pub fn lowest_eigenpairs(
     let mut pairs = if n <= opts.dense_max_size || 2 * krylov_dim >= n {
         dense_pairs(stiffness, mass_lumped, count)?
     } else {
-        shift_invert_pairs(stiffness, mass_lumped, count, krylov_dim, opts)?
+        shift_invert_pairs(mass_lumped, count, krylov_dim, opts, factor)?
     };
     normalize_signs(pairs.vectors.as_mut());
     Ok(pairs)
@@ -277,10 +316,26 @@ fn dense_pairs(
     Ok(EigenPairs { values, vectors })
 }
 
+/// A factor of `L + σD` that solves a block of right-hand sides in place.
+trait BlockSolve {
+    fn solve_block(&self, rhs: MatMut<'_, f64>);
+}
+
+impl BlockSolve for Llt<usize, f64> {
+    fn solve_block(&self, rhs: MatMut<'_, f64>) {
+        self.solve_in_place(rhs);
+    }
+}
+
+impl BlockSolve for Cholesky {
+    fn solve_block(&self, rhs: MatMut<'_, f64>) {
+        self.solve_in_place(rhs);
+    }
+}
+
 /// The shift-invert operator `S = D^{1/2} (L + σD)^{-1} D^{1/2}`.
-#[derive(Debug)]
 struct ShiftInvert {
-    factor: Llt<usize, f64>,
+    factor: Box<dyn BlockSolve>,
     sqrt_mass: Vec<f64>,
 }
 
@@ -288,7 +343,7 @@ impl ShiftInvert {
     /// `out = S x` for a block `x`.
     fn apply(&self, x: MatRef<'_, f64>) -> Mat<f64> {
         let mut out = Mat::from_fn(x.nrows(), x.ncols(), |i, j| self.sqrt_mass[i] * x[(i, j)]);
-        self.factor.solve_in_place(out.as_mut());
+        self.factor.solve_block(out.as_mut());
         for j in 0..out.ncols() {
             for i in 0..out.nrows() {
                 out[(i, j)] *= self.sqrt_mass[i];
@@ -325,19 +380,19 @@ pub(crate) fn factor_spd(a: SparseColMatRef<'_, usize, f64>) -> Result<Llt<usize
 }
 
 /// Shift-invert block Lanczos with full re-orthogonalization and Rayleigh–Ritz.
+/// `factor(σ)` factors `L + σD`.
 fn shift_invert_pairs(
-    stiffness: SparseColMatRef<'_, usize, f64>,
     mass_lumped: &[f64],
     count: usize,
     krylov_dim: usize,
     opts: &EigenOptions,
+    factor: impl FnOnce(f64) -> Result<Box<dyn BlockSolve>, EigenError>,
 ) -> Result<EigenPairs, EigenError> {
     let n = mass_lumped.len();
     let area_m2: f64 = mass_lumped.iter().sum();
     let sigma = opts.shift_rel * weyl_eigenvalue(1, area_m2);
-    let a = add_diagonal(stiffness, sigma, mass_lumped).map_err(EigenError::Factorization)?;
     let op = ShiftInvert {
-        factor: factor_spd(a.as_ref()).map_err(EigenError::Factorization)?,
+        factor: factor(sigma)?,
         sqrt_mass: mass_lumped.iter().map(|m| m.sqrt()).collect(),
     };
     // Smallest wanted eigenvalue of S, estimated from Weyl's law (which overestimates

@@ -5,9 +5,9 @@
 //! on a mesh; hands on a [`Solution`] (nodal `z`, `V`, a per-node trust mask, timings)
 //! to `field`. The system `A(k, c) z = b_G` of paper eq. (discrete_desirability) is
 //! refilled into a fixed sparsity pattern and factored by a sparse Cholesky whose
-//! symbolic analysis (fill-reducing ordering, elimination tree) is done once per mesh
-//! in [`Solver::new`]; each [`Solver::solve`] is a numeric refactor and triangular
-//! solves. [`Solver::adjoint`] and [`Solver::coefficient_gradients`] reuse the factor to
+//! symbolic analysis (fill-reducing ordering, elimination tree) is done once per mesh,
+//! in the [`MeshSystem`] that the features share ([`Solver::on_system`]); each
+//! [`Solver::solve`] is a numeric refactor and triangular solves. [`Solver::adjoint`] and [`Solver::coefficient_gradients`] reuse the factor to
 //! differentiate a loss through the solve.
 //!
 //! Dynamic range. `z` decays like `exp(−√(c/k)·distance)`, so over a room it can span
@@ -22,17 +22,13 @@
 //! residual's own products approach the subnormal range); untrusted nodes get
 //! `V = +∞`, never a logarithm of rounding noise.
 
+use std::sync::Arc;
 use std::time::Instant;
 
-use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
-use faer::linalg::cholesky::llt::factor::LltRegularization;
-use faer::sparse::linalg::cholesky::{
-    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
-    SymmetricOrdering,
-};
-use faer::{Conj, MatMut, Par, Side};
+use faer::Par;
 use thiserror::Error;
 
+use crate::factor::{Cholesky, FactorError, MeshSystem};
 use crate::fem::{for_each_entry, sparse_matvec, FemError, Operators, Variant};
 use crate::mesh::Mesh;
 use crate::scene::Goal;
@@ -81,12 +77,10 @@ pub enum SolveError {
     /// The mesh has no nodes.
     #[error("the mesh has no nodes")]
     EmptyMesh,
-    /// The symbolic analysis of the system pattern failed.
-    #[error("symbolic Cholesky analysis failed: {0}")]
-    Symbolic(String),
-    /// The numeric Cholesky factorization met a non-positive pivot.
-    #[error("the system matrix is not numerically positive definite: {0}")]
-    NotPositiveDefinite(String),
+    /// The symbolic analysis or the numeric factorization failed (a non-positive
+    /// pivot: the system matrix is not numerically positive definite).
+    #[error(transparent)]
+    Factor(#[from] FactorError),
     /// A resolved (trusted-accuracy) entry of `z` is not positive, so `V = −log z` is
     /// undefined there. Cannot happen for [`Variant::Diagonal`].
     #[error("z = {z:e} at node {node} is resolved but not positive")]
@@ -150,42 +144,15 @@ pub struct Solution {
     pub solve_ms: f64,
 }
 
-/// The numeric factor and its symbolic analysis.
-struct Factor {
-    symbolic: SymbolicCholesky<usize>,
-    l_values: Vec<f64>,
-    par: Par,
-    ready: bool,
-}
-
-impl Factor {
-    fn scratch(&self) -> StackReq {
-        let factor = self
-            .symbolic
-            .factorize_numeric_llt_scratch::<f64>(self.par, Default::default());
-        let solve = self.symbolic.solve_in_place_scratch::<f64>(1, self.par);
-        StackReq::or(factor, solve)
-    }
-
-    fn solve_in_place(&self, x: &mut [f64], stack: &mut MemStack) {
-        let n = x.len();
-        LltRef::new(&self.symbolic, &self.l_values).solve_in_place_with_conj(
-            Conj::No,
-            MatMut::from_column_major_slice_mut(x, n, 1),
-            self.par,
-            stack,
-        );
-    }
-}
-
-/// The elliptic-solve pipeline stage for one mesh: operators, the pattern of `A`, the
-/// symbolic Cholesky, and scratch.
+/// The elliptic-solve pipeline stage for one mesh: the shared [`MeshSystem`], the
+/// current factor and the values it was made from.
 pub struct Solver {
-    ops: Operators,
+    system: Arc<MeshSystem>,
     nodes: Vec<[f64; 2]>,
     variant: Variant,
-    factor: Factor,
-    stack: MemBuffer,
+    par: Par,
+    /// The factor of `system_values`; `None` before the first successful refactor.
+    factor: Option<Cholesky>,
     /// `A(k, c)` of the current factor, on the pattern.
     a_values: Vec<f64>,
     /// The factored matrix: `A` with eliminated goal rows and columns.
@@ -200,33 +167,38 @@ pub struct Solver {
 impl Solver {
     /// Assembles the operators of `mesh` and analyses the sparsity of `A` once.
     pub fn new(mesh: &Mesh, variant: Variant) -> Result<Self, SolveError> {
+        if mesh.node_count() == 0 {
+            return Err(SolveError::EmptyMesh);
+        }
+        Self::on_system(mesh, MeshSystem::new(mesh)?, variant)
+    }
+
+    /// A solver on the operators and symbolic analysis of `system`, built for `mesh`
+    /// (shared with the features: no assembly or ordering of its own).
+    pub fn on_system(
+        mesh: &Mesh,
+        system: Arc<MeshSystem>,
+        variant: Variant,
+    ) -> Result<Self, SolveError> {
         let n = mesh.node_count();
         if n == 0 {
             return Err(SolveError::EmptyMesh);
         }
-        let ops = Operators::assemble(mesh);
-        let pattern = ops.system_pattern();
-        let symbolic = factorize_symbolic_cholesky(
-            pattern.symbolic().as_ref(),
-            Side::Lower,
-            SymmetricOrdering::Amd,
-            CholeskySymbolicParams::default(),
-        )
-        .map_err(|e| SolveError::Symbolic(format!("{e:?}")))?;
-        let nnz = pattern.nnz();
-        let factor = Factor {
-            l_values: vec![0.0; symbolic.len_val()],
-            symbolic,
-            par: Par::Seq,
-            ready: false,
-        };
-        let stack = MemBuffer::new(factor.scratch());
+        if system.node_count() != n {
+            return Err(FemError::LengthMismatch {
+                what: "mesh nodes",
+                got: n,
+                expected: system.node_count(),
+            }
+            .into());
+        }
+        let nnz = system.pattern().nnz();
         Ok(Self {
-            ops,
+            system,
             nodes: mesh.nodes.clone(),
             variant,
-            factor,
-            stack,
+            par: Par::Seq,
+            factor: None,
             a_values: vec![0.0; nnz],
             system_values: vec![0.0; nnz],
             k: Vec::new(),
@@ -237,14 +209,19 @@ impl Solver {
 
     /// Uses `par` for factorization and solves (default `Par::Seq`).
     pub fn with_parallelism(mut self, par: Par) -> Self {
-        self.factor.par = par;
-        self.stack = MemBuffer::new(self.factor.scratch());
+        self.par = par;
+        self.factor = None;
         self
     }
 
     /// The geometric operators of the mesh.
     pub fn operators(&self) -> &Operators {
-        &self.ops
+        self.system.operators()
+    }
+
+    /// The shared operators and symbolic analysis.
+    pub fn system(&self) -> &Arc<MeshSystem> {
+        &self.system
     }
 
     /// The discretization variant.
@@ -269,7 +246,8 @@ impl Solver {
 
         let started = Instant::now();
         let b = self.right_hand_side(goal, &goal_nodes);
-        let (z, error_bound) = self.refined_solve(&b);
+        let factor = self.factor.as_ref().ok_or(SolveError::NotFactored)?;
+        let (z, error_bound) = self.refined_solve(factor, &b);
         let (value, trusted) = self.value_and_trust(&z, &error_bound, &goal_nodes)?;
         Ok(Solution {
             z,
@@ -288,9 +266,8 @@ impl Solver {
         goal: &GoalCondition,
         goal_nodes: &[u32],
     ) -> Result<(), SolveError> {
-        self.factor.ready = false;
-        self.ops
-            .fill_system(self.variant, k, c, &mut self.a_values)?;
+        let ops = self.system.operators();
+        ops.fill_system(self.variant, k, c, &mut self.a_values)?;
         self.k.clear();
         self.k.extend_from_slice(k);
         self.c.clear();
@@ -301,32 +278,20 @@ impl Solver {
             for &g in goal_nodes {
                 self.eliminated[g as usize] = true;
             }
-            let (eliminated, values) = (&self.eliminated, &mut self.system_values);
-            for_each_entry(
-                self.ops.system_pattern().symbolic().as_ref(),
-                |slot, row, col| {
-                    if eliminated[row] || eliminated[col] {
-                        values[slot] = if row == col { 1.0 } else { 0.0 };
-                    }
-                },
-            );
+            self.system
+                .pin_nodes(&self.eliminated, &mut self.system_values);
         }
-        let pattern = self.ops.system_pattern().symbolic();
-        let a = faer::sparse::SparseColMatRef::new(pattern.as_ref(), &self.system_values);
-        self.factor
-            .symbolic
-            .factorize_numeric_llt(
-                &mut self.factor.l_values,
-                a,
-                Side::Lower,
-                LltRegularization::default(),
-                self.factor.par,
-                MemStack::new(&mut self.stack),
-                Default::default(),
-            )
-            .map_err(|e| SolveError::NotPositiveDefinite(format!("{e:?}")))?;
-        self.factor.ready = true;
-        Ok(())
+        let refactored = match self.factor.as_mut() {
+            Some(factor) => factor.refactor(&self.system_values),
+            None => self
+                .system
+                .factor(&self.system_values, self.par)
+                .map(|f| self.factor = Some(f)),
+        };
+        if refactored.is_err() {
+            self.factor = None;
+        }
+        Ok(refactored?)
     }
 
     /// `b` of the factored system.
@@ -343,13 +308,13 @@ impl Solver {
                     Variant::Diagonal => {
                         for (bi, (xi, mi)) in b
                             .iter_mut()
-                            .zip(indicator.iter().zip(&self.ops.mass0_lumped))
+                            .zip(indicator.iter().zip(&self.operators().mass0_lumped))
                         {
                             *bi = xi * mi;
                         }
                     }
                     Variant::Whitney => {
-                        let m = &self.ops.mass0;
+                        let m = &self.operators().mass0;
                         sparse_matvec(m.symbolic(), m.val(), &indicator, &mut b);
                     }
                 }
@@ -359,7 +324,7 @@ impl Solver {
             }
             GoalCondition::Dirichlet { .. } => {
                 // b_F = −A_FG 1, b_G = 1.
-                let pattern = self.ops.system_pattern().symbolic();
+                let pattern = self.system.pattern().symbolic();
                 let mut a_g = vec![0.0; n];
                 sparse_matvec(pattern.as_ref(), &self.a_values, &indicator, &mut a_g);
                 (0..n)
@@ -371,11 +336,10 @@ impl Solver {
 
     /// Solves the factored system with iterative refinement; returns `ẑ` and the
     /// componentwise error bound.
-    fn refined_solve(&mut self, b: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    fn refined_solve(&self, factor: &Cholesky, b: &[f64]) -> (Vec<f64>, Vec<f64>) {
         let n = b.len();
         let mut z = b.to_vec();
-        self.factor
-            .solve_in_place(&mut z, MemStack::new(&mut self.stack));
+        factor.solve_vec_in_place(&mut z);
         let mut correction = vec![0.0; n];
         let steps = match self.variant {
             Variant::Diagonal => 0,
@@ -383,13 +347,11 @@ impl Solver {
         };
         for _ in 0..steps {
             self.residual(b, &z, &mut correction);
-            self.factor
-                .solve_in_place(&mut correction, MemStack::new(&mut self.stack));
+            factor.solve_vec_in_place(&mut correction);
             z.iter_mut().zip(&correction).for_each(|(zi, di)| *zi += di);
         }
         let mut bound = self.rounding_bound(b, &z);
-        self.factor
-            .solve_in_place(&mut bound, MemStack::new(&mut self.stack));
+        factor.solve_vec_in_place(&mut bound);
         for (e, d) in bound.iter_mut().zip(&correction) {
             // `correction` is still zero when no step ran.
             *e = e.abs() + d.abs();
@@ -399,7 +361,7 @@ impl Solver {
 
     /// `r = b − A' z` with the factored matrix `A'`.
     fn residual(&self, b: &[f64], z: &[f64], r: &mut [f64]) {
-        let pattern = self.ops.system_pattern().symbolic();
+        let pattern = self.system.pattern().symbolic();
         sparse_matvec(pattern.as_ref(), &self.system_values, z, r);
         r.iter_mut().zip(b).for_each(|(ri, bi)| *ri = bi - *ri);
     }
@@ -408,7 +370,7 @@ impl Solver {
     /// `z` plus a bound on the rounding made computing it.
     fn rounding_bound(&self, b: &[f64], z: &[f64]) -> Vec<f64> {
         let n = b.len();
-        let pattern = self.ops.system_pattern().symbolic();
+        let pattern = self.system.pattern().symbolic();
         let col_ptr = pattern.col_ptr();
         let mut r = vec![0.0; n];
         self.residual(b, z, &mut r);
@@ -468,9 +430,7 @@ impl Solver {
     /// loss `L(z)` with `rhs = ∂L/∂z`. Entries at Dirichlet-eliminated goal nodes are
     /// ignored (their `λ` is 0, since `z` is fixed there).
     pub fn adjoint(&self, rhs: &[f64]) -> Result<Vec<f64>, SolveError> {
-        if !self.factor.ready {
-            return Err(SolveError::NotFactored);
-        }
+        let factor = self.factor.as_ref().ok_or(SolveError::NotFactored)?;
         if rhs.len() != self.nodes.len() {
             return Err(FemError::LengthMismatch {
                 what: "rhs",
@@ -484,9 +444,7 @@ impl Solver {
             .zip(&self.eliminated)
             .map(|(&r, &fixed)| if fixed { 0.0 } else { r })
             .collect();
-        let mut stack = MemBuffer::new(self.factor.scratch());
-        self.factor
-            .solve_in_place(&mut lambda, MemStack::new(&mut stack));
+        factor.solve_vec_in_place(&mut lambda);
         Ok(lambda)
     }
 
@@ -499,12 +457,16 @@ impl Solver {
         z: &[f64],
         lambda: &[f64],
     ) -> Result<(Vec<f64>, Vec<f64>), SolveError> {
-        if !self.factor.ready {
+        if self.factor.is_none() {
             return Err(SolveError::NotFactored);
         }
-        let (mut dk, mut dc) =
-            self.ops
-                .bilinear_coefficient_gradients(self.variant, &self.k, &self.c, z, lambda)?;
+        let (mut dk, mut dc) = self.operators().bilinear_coefficient_gradients(
+            self.variant,
+            &self.k,
+            &self.c,
+            z,
+            lambda,
+        )?;
         dk.iter_mut().chain(dc.iter_mut()).for_each(|v| *v = -*v);
         Ok((dk, dc))
     }

@@ -12,7 +12,7 @@
 
 pub mod neural;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use thiserror::Error;
 
@@ -204,10 +204,11 @@ impl CoefficientModel for UnlearnedPde {
 /// it on the rooms with interior corners (`models/README.md`).
 pub const DEFAULT_MODEL_FILE: &str = "models/rooms.safetensors";
 
-/// The default model file as an absolute path: [`DEFAULT_MODEL_FILE`] under the package
-/// directory (`CARGO_MANIFEST_DIR`), so that `plan` and `fly` find it from any directory.
+/// The default model file as an absolute path: [`DEFAULT_MODEL_FILE`] under the
+/// repository ([`crate::repository_dir`]), so that `plan` and `fly` find it from any
+/// directory.
 pub fn default_model_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(DEFAULT_MODEL_FILE)
+    crate::repository_dir().join(DEFAULT_MODEL_FILE)
 }
 
 /// Which coefficient model plans a field (`--model unlearned|PATH`).

@@ -2,7 +2,7 @@
 //! appendix "Intrinsic feature construction"), `Φ = [HKS (T channels), Poisson depth,
 //! goal embedding, alignment] ∈ ℝ^{N×(T+3)}`.
 //!
-//! Takes a [`Mesh`] (and its `fem` [`Operators`]) and a [`Goal`]; hands on [`Features`],
+//! Takes a [`Mesh`] (and its [`MeshSystem`]: operators and one symbolic analysis) and a [`Goal`]; hands on [`Features`],
 //! one row per node, to `model`. The goal-independent part (eigenpairs, HKS, depth, the
 //! factor of the goal operator) is [`GeometryFeatures`], computed once per mesh and
 //! reused for every goal by [`GeometryFeatures::with_goal`].
@@ -35,13 +35,13 @@
 //!   the gradients (per-triangle P1, area-averaged to nodes) multiplied by `√A`, so `ε`
 //!   is dimensionless.
 
-use faer::linalg::solvers::Solve;
-use faer::sparse::{SparseColMat, Triplet};
-use faer::Mat;
+use std::sync::Arc;
+
+use faer::Par;
 use thiserror::Error;
 
-use crate::eigen::{add_diagonal, factor_spd, lowest_eigenpairs, EigenError, EigenOptions};
-use crate::fem::Operators;
+use crate::eigen::{lowest_eigenpairs_on, EigenError, EigenOptions};
+use crate::factor::{Cholesky, FactorError, MeshSystem};
 use crate::mesh::Mesh;
 use crate::scene::Goal;
 
@@ -63,12 +63,12 @@ pub enum FeatureError {
     #[error("mesh unsuitable for features: {0}")]
     Mesh(String),
     /// A sparse factorization failed.
-    #[error("factorization of the {what} operator failed: {reason}")]
+    #[error("factorization of the {what} operator failed: {source}")]
     Factorization {
         /// Which operator.
         what: &'static str,
-        /// faer's message.
-        reason: String,
+        /// What failed.
+        source: FactorError,
     },
     /// The operators belong to a mesh with another node count.
     #[error("operators have {operators} nodes but the mesh has {mesh}")]
@@ -224,26 +224,33 @@ pub struct GeometryFeatures {
     area_m2: f64,
     mass_lumped: Vec<f64>,
     /// Factor of `L + (goal_c_min / A) D`.
-    goal_factor: faer::sparse::linalg::solvers::Llt<usize, f64>,
+    goal_factor: Cholesky,
     hks_times_s: Vec<f64>,
     eigenvalues: Vec<f64>,
     hks_truncation_weight: f64,
 }
 
 impl GeometryFeatures {
-    /// Assembles the operators of `mesh` and computes its goal-independent features.
+    /// Assembles the operators of `mesh`, analyses their pattern and computes the
+    /// goal-independent features.
     pub fn compute(mesh: &Mesh, opts: &FeatureOptions) -> Result<Self, FeatureError> {
-        Self::from_operators(mesh, &Operators::assemble(mesh), opts)
+        let system = MeshSystem::new(mesh).map_err(|source| FeatureError::Factorization {
+            what: "mesh",
+            source,
+        })?;
+        Self::on_system(mesh, &system, opts)
     }
 
-    /// As [`GeometryFeatures::compute`], reusing operators already assembled for `mesh`.
-    pub fn from_operators(
+    /// As [`GeometryFeatures::compute`], on the operators and symbolic analysis of
+    /// `system` (built for `mesh`): every factorization here is numeric only.
+    pub fn on_system(
         mesh: &Mesh,
-        ops: &Operators,
+        system: &Arc<MeshSystem>,
         opts: &FeatureOptions,
     ) -> Result<Self, FeatureError> {
         opts.validate()?;
         let n = mesh.node_count();
+        let ops = system.operators();
         if ops.node_count() != n {
             return Err(FeatureError::Mismatch {
                 operators: ops.node_count(),
@@ -254,23 +261,17 @@ impl GeometryFeatures {
             return Err(FeatureError::Mesh(format!("{n} nodes")));
         }
         let area_m2: f64 = ops.mass0_lumped.iter().sum();
-        let hks = HeatKernel::compute(ops, opts, area_m2)?;
-        let depth = poisson_depth(mesh, ops)?;
+        let hks = HeatKernel::compute(system, opts, area_m2)?;
+        let depth = poisson_depth(mesh, system)?;
         let depth_gradient = scaled_gradients(mesh, &depth, area_m2);
-        let reaction = add_diagonal(
-            ops.stiffness.as_ref(),
-            opts.goal_c_min / area_m2,
-            &ops.mass0_lumped,
-        )
-        .map_err(|reason| FeatureError::Factorization {
-            what: "goal",
-            reason,
-        })?;
+        let reaction = system.shifted_stiffness(opts.goal_c_min / area_m2, &ops.mass0_lumped);
         let goal_factor =
-            factor_spd(reaction.as_ref()).map_err(|reason| FeatureError::Factorization {
-                what: "goal",
-                reason,
-            })?;
+            system
+                .factor(&reaction, Par::Seq)
+                .map_err(|source| FeatureError::Factorization {
+                    what: "goal",
+                    source,
+                })?;
         Ok(Self {
             opts: *opts,
             hks: hks.values,
@@ -330,12 +331,11 @@ impl GeometryFeatures {
                 mesh: mesh.node_count(),
             });
         }
-        let mut rhs = Mat::from_fn(n, 1, |_, _| 0.0);
+        let mut raw = vec![0.0; n];
         for (i, w) in goal_load(mesh, &self.mass_lumped, goal)? {
-            rhs[(i, 0)] = w;
+            raw[i] = w;
         }
-        self.goal_factor.solve_in_place(rhs.as_mut());
-        let raw: Vec<f64> = (0..n).map(|i| rhs[(i, 0)]).collect();
+        self.goal_factor.solve_vec_in_place(&mut raw);
         let goal_field = normalized_by_max(&raw, "goal embedding")?;
         let goal_gradient = scaled_gradients(mesh, &goal_field, self.area_m2);
         let t = self.opts.hks_times;
@@ -375,16 +375,15 @@ struct HeatKernel {
 }
 
 impl HeatKernel {
-    fn compute(ops: &Operators, opts: &FeatureOptions, area_m2: f64) -> Result<Self, FeatureError> {
-        let n = ops.node_count();
+    fn compute(
+        system: &Arc<MeshSystem>,
+        opts: &FeatureOptions,
+        area_m2: f64,
+    ) -> Result<Self, FeatureError> {
+        let n = system.node_count();
         // One pair beyond K shows whether the last cluster continues past the cut.
         let requested = (opts.eigenpairs + 1).min(n);
-        let pairs = lowest_eigenpairs(
-            ops.stiffness.as_ref(),
-            &ops.mass0_lumped,
-            requested,
-            &opts.eigen,
-        )?;
+        let pairs = lowest_eigenpairs_on(system, requested, &opts.eigen)?;
         let lambda = &pairs.values;
         let mut end = opts.eigenpairs.min(requested);
         if requested > opts.eigenpairs {
@@ -442,53 +441,35 @@ impl HeatKernel {
     }
 }
 
-/// `−Δu = 1` with `u = 0` on boundary nodes, divided by its maximum.
-fn poisson_depth(mesh: &Mesh, ops: &Operators) -> Result<Vec<f64>, FeatureError> {
-    let n = mesh.node_count();
-    let mut index = vec![usize::MAX; n];
-    let mut interior = Vec::new();
-    for (i, slot) in index.iter_mut().enumerate() {
-        if !mesh.boundary_node[i] {
-            *slot = interior.len();
-            interior.push(i);
-        }
-    }
-    if interior.is_empty() {
+/// `−Δu = 1` with `u = 0` on boundary nodes, divided by its maximum: the stiffness with
+/// the boundary nodes pinned, on the shared pattern.
+fn poisson_depth(mesh: &Mesh, system: &Arc<MeshSystem>) -> Result<Vec<f64>, FeatureError> {
+    let ops = system.operators();
+    if mesh.boundary_node.iter().all(|&b| b) {
         return Err(FeatureError::Mesh(
             "no interior node for the Poisson depth".into(),
         ));
     }
-    let stiffness = ops.stiffness.as_ref();
-    let mut triplets = Vec::new();
-    for (cj, &j) in interior.iter().enumerate() {
-        for (&i, &v) in stiffness
-            .row_idx_of_col_raw(j)
-            .iter()
-            .zip(stiffness.val_of_col(j))
-        {
-            if index[i] != usize::MAX {
-                triplets.push(Triplet::new(index[i], cj, v));
+    let mut values = ops.stiffness.val().to_vec();
+    system.pin_nodes(&mesh.boundary_node, &mut values);
+    let factor =
+        system
+            .factor(&values, Par::Seq)
+            .map_err(|source| FeatureError::Factorization {
+                what: "Poisson depth",
+                source,
+            })?;
+    // Load ∫ 1·φ_i = row sum of the consistent mass = lumped mass; 0 on the pins.
+    let mut u: Vec<f64> = (0..mesh.node_count())
+        .map(|i| {
+            if mesh.boundary_node[i] {
+                0.0
+            } else {
+                ops.mass0_lumped[i]
             }
-        }
-    }
-    let m = interior.len();
-    let reduced = SparseColMat::try_new_from_triplets(m, m, &triplets).map_err(|e| {
-        FeatureError::Factorization {
-            what: "Poisson depth",
-            reason: format!("{e:?}"),
-        }
-    })?;
-    let factor = factor_spd(reduced.as_ref()).map_err(|reason| FeatureError::Factorization {
-        what: "Poisson depth",
-        reason,
-    })?;
-    // Load ∫ 1·φ_i = row sum of the consistent mass = lumped mass.
-    let mut rhs = Mat::from_fn(m, 1, |r, _| ops.mass0_lumped[interior[r]]);
-    factor.solve_in_place(rhs.as_mut());
-    let mut u = vec![0.0; n];
-    for (r, &i) in interior.iter().enumerate() {
-        u[i] = rhs[(r, 0)];
-    }
+        })
+        .collect();
+    factor.solve_vec_in_place(&mut u);
     normalized_by_max(&u, "Poisson depth")
 }
 

@@ -59,9 +59,7 @@ pub enum TargetError {
 }
 
 /// The planning objective a target supervises.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
     /// Shortest distance: speed 1, V* = geodesic distance to the goal disk (metres).
@@ -69,6 +67,30 @@ pub enum Objective {
     /// Wall-avoiding: slower near walls ([`CorridorConfig`]), V* = travel time (seconds at
     /// unit free speed).
     Corridor,
+}
+
+impl crate::Choice for Objective {
+    const ALL: &'static [Self] = &[Self::Eikonal, Self::Corridor];
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Eikonal => "eikonal",
+            Self::Corridor => "corridor",
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::Eikonal => "shortest distance to the goal disk",
+            Self::Corridor => "travel time, slower near walls",
+        }
+    }
+}
+
+impl std::fmt::Display for Objective {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(crate::Choice::name(*self))
+    }
 }
 
 /// The corridor objective's speed law:

@@ -5,32 +5,27 @@
 //! the policy on the mesh, with provenance) plus a [`PlanReport`] of what each
 //! stage did and how long it took. Fails, rather than returning noise, when the
 //! solve cannot be trusted somewhere in the room.
+//!
+//! A [`Planner`] keeps what does not depend on the goal (the mesh, its operators and
+//! symbolic factorization, the geometry features), so a re-plan for a new goal is the
+//! goal embedding, the model and one numeric refactor and solve.
 
 use std::time::Instant;
 
 use thiserror::Error;
 
-use crate::features::{FeatureError, FeatureOptions};
+use crate::factor::{FactorError, MeshSystem};
+use crate::features::{FeatureError, FeatureOptions, GeometryFeatures};
 use crate::fem::Variant;
 use crate::field::{Field, FieldError, FieldProvenance};
-use crate::mesh::{MeshError, MeshOptions, MeshQuality};
+use crate::mesh::{Mesh, MeshError, MeshOptions, MeshQuality};
 pub use crate::model::{default_model_path, ModelChoice, DEFAULT_MODEL_FILE};
 use crate::model::{CoefficientModel, ModelError, UnlearnedPde};
-use crate::scene::Scene;
+use crate::scene::{Goal, Scene};
 use crate::solve::{GoalCondition, SolveError, Solver};
 
 /// How the goal enters the elliptic problem.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    Default,
-    serde::Serialize,
-    serde::Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum GoalMode {
     /// Goal-forced source b_G over the goal disk (the paper's experiments). Default.
@@ -38,6 +33,27 @@ pub enum GoalMode {
     Forcing,
     /// z = 1 fixed on the goal nodes (the exact optimal-control correspondence).
     Dirichlet,
+}
+
+impl crate::Choice for GoalMode {
+    const ALL: &'static [Self] = &[Self::Forcing, Self::Dirichlet];
+
+    fn name(self) -> &'static str {
+        GoalMode::name(self)
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::Forcing => "goal-forced source over the goal disk (the paper's experiments)",
+            Self::Dirichlet => "z = 1 fixed on the goal nodes",
+        }
+    }
+}
+
+impl std::fmt::Display for GoalMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 impl GoalMode {
@@ -126,6 +142,9 @@ pub enum PlanError {
     /// The mesh has negative cotangent weights, so the maximum principle is lost.
     #[error("the mesh has {0} edges with negative cotangent weight (not Delaunay): refusing to plan on it")]
     NotDelaunay(usize),
+    /// The symbolic analysis of the mesh's system pattern failed.
+    #[error("factorization: {0}")]
+    Factor(#[from] FactorError),
     /// Feature computation failed.
     #[error("features: {0}")]
     Features(#[from] FeatureError),
@@ -165,120 +184,182 @@ pub fn plan_with(
     model: &dyn CoefficientModel,
     on_stage: &mut dyn FnMut(Stage),
 ) -> Result<(Field, PlanReport), PlanError> {
-    let t0 = Instant::now();
-    on_stage(Stage::Mesh);
-    let mesh_opts = MeshOptions {
-        max_edge_m: opts
-            .max_edge_m
-            .unwrap_or_else(|| scene.default_max_edge_m()),
-        ..MeshOptions::default()
-    };
-    let mesh = crate::mesh::generate(&scene.config_space(), &mesh_opts)?;
-    let mesh_ms = ms(t0);
-    let (field, report) = plan_on_mesh(scene, mesh, opts, model, on_stage)?;
-    Ok((
-        field,
-        PlanReport {
-            mesh_ms,
-            total_ms: ms(t0),
-            ..report
-        },
-    ))
+    Planner::new(scene, opts, on_stage)?.plan(&scene.goal, model, on_stage)
 }
 
 /// Plans `scene` on a given mesh of its free space (for tests that move a mesh
-/// rigidly, and for callers that mesh once and plan many goals).
+/// rigidly, and for callers that mesh once).
 pub fn plan_on_mesh(
     scene: &Scene,
-    mesh: crate::mesh::Mesh,
+    mesh: Mesh,
     opts: &PlanOptions,
     model: &dyn CoefficientModel,
     on_stage: &mut dyn FnMut(Stage),
 ) -> Result<(Field, PlanReport), PlanError> {
-    let t0 = Instant::now();
-    let quality: MeshQuality = mesh.quality();
-    if quality.negative_cot_edges > 0 || quality.encroached_boundary_edges > 0 {
-        return Err(PlanError::NotDelaunay(
-            quality.negative_cot_edges + quality.encroached_boundary_edges,
-        ));
+    Planner::on_mesh(scene, mesh, opts, on_stage)?.plan(&scene.goal, model, on_stage)
+}
+
+/// The goal-independent part of a plan of one room: its mesh, operators, symbolic
+/// factorization and geometry features, and a solver on them.
+pub struct Planner {
+    scene: Scene,
+    opts: PlanOptions,
+    mesh: Mesh,
+    quality: MeshQuality,
+    geometry: GeometryFeatures,
+    solver: Solver,
+    /// Stage times of the goal-independent work, reported by the first plan.
+    setup: Option<(f64, f64)>,
+}
+
+impl Planner {
+    /// Meshes `scene`'s free space and computes everything that does not depend on the
+    /// goal, calling `on_stage` as each stage starts.
+    pub fn new(
+        scene: &Scene,
+        opts: &PlanOptions,
+        on_stage: &mut dyn FnMut(Stage),
+    ) -> Result<Self, PlanError> {
+        let t0 = Instant::now();
+        on_stage(Stage::Mesh);
+        let mesh_opts = MeshOptions {
+            max_edge_m: opts
+                .max_edge_m
+                .unwrap_or_else(|| scene.default_max_edge_m()),
+            ..MeshOptions::default()
+        };
+        let mesh = crate::mesh::generate(&scene.config_space(), &mesh_opts)?;
+        let mesh_ms = ms(t0);
+        let mut planner = Self::on_mesh(scene, mesh, opts, on_stage)?;
+        if let Some((m, _)) = planner.setup.as_mut() {
+            *m = mesh_ms;
+        }
+        Ok(planner)
     }
-    on_stage(Stage::Features);
-    let t1 = Instant::now();
-    let features = crate::features::compute(&mesh, &scene.goal, &opts.features)?;
-    let features_ms = ms(t1);
 
-    on_stage(Stage::Coefficients);
-    let t2 = Instant::now();
-    let coeffs = model.coefficients(&features)?;
-    let model_ms = ms(t2);
-
-    on_stage(Stage::Solve);
-    let mut solver = Solver::new(&mesh, opts.variant)?;
-    let goal = match opts.goal_mode {
-        GoalMode::Forcing => GoalCondition::Forcing { goal: scene.goal },
-        GoalMode::Dirichlet => GoalCondition::Dirichlet { goal: scene.goal },
-    };
-    let solution = solver.solve(&coeffs.k, &coeffs.c, &goal)?;
-    let untrusted: Vec<usize> = (0..mesh.nodes.len())
-        .filter(|&i| !solution.trusted[i])
-        .collect();
-    if !untrusted.is_empty() {
-        let g = scene.goal.position;
-        let floor_m = untrusted
-            .iter()
-            .map(|&i| (mesh.nodes[i][0] - g[0]).hypot(mesh.nodes[i][1] - g[1]))
-            .fold(f64::INFINITY, f64::min);
-        return Err(PlanError::Untrusted {
-            count: untrusted.len(),
-            nodes: mesh.nodes.len(),
-            floor_m,
-        });
+    /// As [`Planner::new`] on a given mesh of the scene's free space.
+    pub fn on_mesh(
+        scene: &Scene,
+        mesh: Mesh,
+        opts: &PlanOptions,
+        on_stage: &mut dyn FnMut(Stage),
+    ) -> Result<Self, PlanError> {
+        let quality: MeshQuality = mesh.quality();
+        if quality.negative_cot_edges > 0 || quality.encroached_boundary_edges > 0 {
+            return Err(PlanError::NotDelaunay(
+                quality.negative_cot_edges + quality.encroached_boundary_edges,
+            ));
+        }
+        on_stage(Stage::Features);
+        let t1 = Instant::now();
+        let system = MeshSystem::new(&mesh)?;
+        let geometry = GeometryFeatures::on_system(&mesh, &system, &opts.features)?;
+        let solver = Solver::on_system(&mesh, system, opts.variant)?;
+        Ok(Self {
+            scene: scene.clone(),
+            opts: opts.clone(),
+            mesh,
+            quality,
+            geometry,
+            solver,
+            setup: Some((0.0, ms(t1))),
+        })
     }
 
-    on_stage(Stage::Field);
-    let provenance = FieldProvenance {
-        scene_name: scene.name.clone(),
-        scene_sha256: scene.sha256.clone(),
-        model_id: model.id(),
-        variant: variant_name(opts.variant).to_string(),
-        goal_condition: opts.goal_mode.name().to_string(),
-        groundstation_version: env!("CARGO_PKG_VERSION").to_string(),
-    };
-    let report = PlanReport {
-        nodes: quality.nodes,
-        triangles: quality.triangles,
-        min_angle_deg: quality.min_angle_deg,
-        max_angle_deg: quality.max_angle_deg,
-        mesh_ms: 0.0,
-        features_ms,
-        model_ms,
-        factor_ms: solution.factor_ms,
-        solve_ms: solution.solve_ms,
-        total_ms: 0.0,
-    };
-    let field = Field::new(
-        provenance,
-        scene.goal,
-        mesh,
-        solution.value,
-        coeffs.k,
-        coeffs.c,
-    )?;
-    Ok((
-        field,
-        PlanReport {
-            total_ms: ms(t0),
-            ..report
-        },
-    ))
+    /// The mesh every plan of this room uses.
+    pub fn mesh(&self) -> &Mesh {
+        &self.mesh
+    }
+
+    /// Plans for `goal` with `model`: the goal embedding, the coefficients and one
+    /// numeric refactor and solve. The first call's report includes the meshing and
+    /// the geometry features; later calls report only their own work.
+    pub fn plan(
+        &mut self,
+        goal: &Goal,
+        model: &dyn CoefficientModel,
+        on_stage: &mut dyn FnMut(Stage),
+    ) -> Result<(Field, PlanReport), PlanError> {
+        let t0 = Instant::now();
+        let setup = self.setup.take();
+        if setup.is_none() {
+            // The first plan's feature stage was announced with the geometry features.
+            on_stage(Stage::Features);
+        }
+        let (mesh_ms, geometry_ms) = setup.unwrap_or((0.0, 0.0));
+        let t1 = Instant::now();
+        let features = self.geometry.with_goal(&self.mesh, goal)?;
+        let features_ms = geometry_ms + ms(t1);
+
+        on_stage(Stage::Coefficients);
+        let t2 = Instant::now();
+        let coeffs = model.coefficients(&features)?;
+        let model_ms = ms(t2);
+
+        on_stage(Stage::Solve);
+        let condition = match self.opts.goal_mode {
+            GoalMode::Forcing => GoalCondition::Forcing { goal: *goal },
+            GoalMode::Dirichlet => GoalCondition::Dirichlet { goal: *goal },
+        };
+        let solution = self.solver.solve(&coeffs.k, &coeffs.c, &condition)?;
+        let nodes = &self.mesh.nodes;
+        let untrusted: Vec<usize> = (0..nodes.len()).filter(|&i| !solution.trusted[i]).collect();
+        if !untrusted.is_empty() {
+            let g = goal.position;
+            let floor_m = untrusted
+                .iter()
+                .map(|&i| (nodes[i][0] - g[0]).hypot(nodes[i][1] - g[1]))
+                .fold(f64::INFINITY, f64::min);
+            return Err(PlanError::Untrusted {
+                count: untrusted.len(),
+                nodes: nodes.len(),
+                floor_m,
+            });
+        }
+
+        on_stage(Stage::Field);
+        let provenance = FieldProvenance {
+            scene_name: self.scene.name.clone(),
+            scene_sha256: self.scene.sha256.clone(),
+            model_id: model.id(),
+            variant: variant_name(self.opts.variant).to_string(),
+            goal_condition: self.opts.goal_mode.name().to_string(),
+            groundstation_version: env!("CARGO_PKG_VERSION").to_string(),
+        };
+        let q = &self.quality;
+        let report = PlanReport {
+            nodes: q.nodes,
+            triangles: q.triangles,
+            min_angle_deg: q.min_angle_deg,
+            max_angle_deg: q.max_angle_deg,
+            mesh_ms,
+            features_ms,
+            model_ms,
+            factor_ms: solution.factor_ms,
+            solve_ms: solution.solve_ms,
+            total_ms: 0.0,
+        };
+        let field = Field::new(
+            provenance,
+            *goal,
+            self.mesh.clone(),
+            solution.value,
+            coeffs.k,
+            coeffs.c,
+        )?;
+        Ok((
+            field,
+            PlanReport {
+                total_ms: mesh_ms + geometry_ms + ms(t0),
+                ..report
+            },
+        ))
+    }
 }
 
 /// Lower-case name of an operator variant, as on the command line.
 pub fn variant_name(v: Variant) -> &'static str {
-    match v {
-        Variant::Diagonal => "diagonal",
-        Variant::Whitney => "whitney",
-    }
+    crate::Choice::name(v)
 }
 
 /// True when `field` was planned from exactly this scene file with these options and

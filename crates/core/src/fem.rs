@@ -48,17 +48,7 @@ pub enum FemError {
 /// the goal. [`Variant::Whitney`] (consistent `M1`, `M0`) is the paper's choice: more
 /// accurate on smooth data but its off-diagonals can be positive, so positivity and the
 /// absence of spurious minima hold only approximately.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    PartialEq,
-    Eq,
-    Default,
-    serde::Serialize,
-    serde::Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Variant {
     /// Circumcentric diagonal `⋆1` and lumped `M0`: an M-matrix, maximum principle for all
@@ -67,6 +57,30 @@ pub enum Variant {
     Diagonal,
     /// Consistent Whitney `M1` and `M0`, as in the paper.
     Whitney,
+}
+
+impl crate::Choice for Variant {
+    const ALL: &'static [Self] = &[Self::Diagonal, Self::Whitney];
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Diagonal => "diagonal",
+            Self::Whitney => "whitney",
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::Diagonal => "circumcentric diagonal ⋆1 and lumped M0 (maximum principle)",
+            Self::Whitney => "consistent Whitney M1 and M0, as in the paper",
+        }
+    }
+}
+
+impl std::fmt::Display for Variant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(crate::Choice::name(*self))
+    }
 }
 
 /// The sparsity pattern of the node-by-node system matrix (the node adjacency graph with

@@ -1,0 +1,140 @@
+//! `groundstation field time`: times the planner core on a planned field's mesh, stage by
+//! stage, the way `benches/peer/compare.py` times the paper's SciPy/CHOLMOD stack on
+//! the same mesh (which `field export` writes), so the two can be set side by side as
+//! ratios from one run.
+//!
+//! What is timed, each as the median of `--repeats` runs in this process:
+//! - `features`: assembly, the one symbolic analysis, 64 eigenpairs, Poisson depth and
+//!   the goal factor (`GeometryFeatures::compute`); the peer: `eigsh` (shift-invert) plus
+//!   a CHOLMOD solve of the Poisson problem;
+//! - `eigen`: the eigenpairs alone (64 + 1, as the features ask);
+//! - `cold_factor_solve`: symbolic analysis, numeric factor and one solve of `A(k, c)`
+//!   from assembled operators (the peer: CHOLMOD `analyze` + `factorize` + solve);
+//! - `refactor_solve`: numeric refactor and one solve with the field's `k` and `c` (the
+//!   peer: `cholesky_inplace` + solve);
+//! - `plan_solve`: what a plan's solve costs, with the iterative refinement and the
+//!   componentwise error bound (`Solver::solve`).
+
+use std::path::Path;
+use std::time::Instant;
+
+use faer::Par;
+
+use crate::eigen::lowest_eigenpairs_on;
+use crate::factor::{FactorKind, MeshSystem};
+use crate::features::{FeatureOptions, GeometryFeatures};
+use crate::fem::{Operators, Variant};
+use crate::field::Field;
+use crate::solve::{GoalCondition, Solver};
+
+use super::CliError;
+
+/// Median wall times of each stage, milliseconds.
+#[derive(Debug, serde::Serialize)]
+struct StageTimes {
+    nodes: usize,
+    repeats: usize,
+    supernodal: bool,
+    features_ms: f64,
+    eigen_ms: f64,
+    cold_factor_solve_ms: f64,
+    refactor_solve_ms: f64,
+    plan_solve_ms: f64,
+}
+
+/// Median of `repeats` timings of `f`, milliseconds.
+fn median_ms(repeats: usize, mut f: impl FnMut() -> Result<(), CliError>) -> Result<f64, CliError> {
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+/// Runs `field time`: prints one line per stage, or one JSON object with `json`.
+pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), CliError> {
+    if repeats == 0 {
+        return Err(CliError::input("--repeats must be at least 1"));
+    }
+    let field = Field::load(path).map_err(CliError::input)?;
+    let mesh = field.mesh();
+    let (k, c) = (field.conductivity(), field.running_cost());
+    let opts = FeatureOptions::default();
+    let features_ms = median_ms(repeats, || {
+        GeometryFeatures::compute(mesh, &opts)
+            .map(drop)
+            .map_err(CliError::failure)
+    })?;
+    let system = MeshSystem::new(mesh).map_err(CliError::failure)?;
+    let eigen_ms = median_ms(repeats, || {
+        lowest_eigenpairs_on(&system, opts.eigenpairs + 1, &opts.eigen)
+            .map(drop)
+            .map_err(CliError::failure)
+    })?;
+    let ops = Operators::assemble(mesh);
+    let mut values = vec![0.0; ops.system_pattern().nnz()];
+    ops.fill_system(Variant::Diagonal, k, c, &mut values)
+        .map_err(CliError::failure)?;
+    let b: Vec<f64> = ops.mass0_lumped.clone();
+    let cold_factor_solve_ms = median_ms(repeats, || {
+        let cold =
+            MeshSystem::from_operators(ops.clone(), FactorKind::Auto).map_err(CliError::failure)?;
+        let factor = cold.factor(&values, Par::Seq).map_err(CliError::failure)?;
+        let mut x = b.clone();
+        factor.solve_vec_in_place(&mut x);
+        Ok(())
+    })?;
+    let mut factor = system
+        .factor(&values, Par::Seq)
+        .map_err(CliError::failure)?;
+    let refactor_solve_ms = median_ms(repeats, || {
+        factor.refactor(&values).map_err(CliError::failure)?;
+        let mut x = b.clone();
+        factor.solve_vec_in_place(&mut x);
+        Ok(())
+    })?;
+    let mut solver =
+        Solver::on_system(mesh, system.clone(), Variant::Diagonal).map_err(CliError::failure)?;
+    let goal = GoalCondition::Forcing { goal: field.goal() };
+    let plan_solve_ms = median_ms(repeats, || {
+        solver
+            .solve(k, c, &goal)
+            .map(drop)
+            .map_err(CliError::failure)
+    })?;
+    let times = StageTimes {
+        nodes: mesh.node_count(),
+        repeats,
+        supernodal: system.is_supernodal(),
+        features_ms,
+        eigen_ms,
+        cold_factor_solve_ms,
+        refactor_solve_ms,
+        plan_solve_ms,
+    };
+    if json {
+        let line = serde_json::to_string(&times).map_err(CliError::failure)?;
+        println!("{line}");
+    } else {
+        println!(
+            "{} nodes ({} factor), median of {}: features {:.1} ms (eigenpairs {:.1} ms), \
+             cold factor+solve {:.2} ms, refactor+solve {:.2} ms, plan solve {:.2} ms",
+            times.nodes,
+            if times.supernodal {
+                "supernodal"
+            } else {
+                "simplicial"
+            },
+            repeats,
+            features_ms,
+            eigen_ms,
+            cold_factor_solve_ms,
+            refactor_solve_ms,
+            plan_solve_ms
+        );
+    }
+    Ok(())
+}
