@@ -111,7 +111,10 @@ pub struct EigenOptions {
     pub block_size: usize,
     /// Convergence tolerance on the Ritz residual, relative to the estimated magnitude
     /// of the smallest wanted eigenvalue of `S` (default 1e-9). The relative error of
-    /// each eigenvalue is at most about this.
+    /// each eigenvalue is at most about this. A looser 1e-6 moved the HKS of case1 at
+    /// 19.6k nodes by 1e-14 and saved under a tenth of the time
+    /// (`crates/core/examples/lanczos_probe.rs`); the default stays, because datasets
+    /// are identified by their feature options and the shipped models name theirs.
     pub tolerance_rel: f64,
     /// Problems with at most this many unknowns are solved densely (default 400).
     pub dense_max_size: usize,
@@ -328,8 +331,17 @@ impl BlockSolve for Llt<usize, f64> {
 }
 
 impl BlockSolve for Cholesky {
+    /// Halves of the block are solved on two threads when rayon has them: the sparse
+    /// triangular sweeps are bound by memory latency, not by arithmetic, so two sweeps
+    /// side by side take little longer than one.
     fn solve_block(&self, rhs: MatMut<'_, f64>) {
-        self.solve_in_place(rhs);
+        let cols = rhs.ncols();
+        if cols < 2 || rayon::current_num_threads() < 2 {
+            self.solve_in_place(rhs);
+            return;
+        }
+        let (left, right) = rhs.split_at_col_mut(cols / 2);
+        rayon::join(|| self.solve_in_place(left), || self.solve_in_place(right));
     }
 }
 
@@ -340,13 +352,22 @@ struct ShiftInvert {
 }
 
 impl ShiftInvert {
-    /// `out = S x` for a block `x`.
-    fn apply(&self, x: MatRef<'_, f64>) -> Mat<f64> {
-        let mut out = Mat::from_fn(x.nrows(), x.ncols(), |i, j| self.sqrt_mass[i] * x[(i, j)]);
+    /// `out = S x` for a block `x` of columns of `basis` starting at `first`.
+    ///
+    /// The scalings work on column slices: faer's element-wise views cost several times
+    /// a plain loop at these sizes, which showed in profiles of the recursion.
+    fn apply(&self, basis: &Mat<f64>, first: usize, b: usize) -> Mat<f64> {
+        let mut out = Mat::<f64>::zeros(basis.nrows(), b);
+        for j in 0..b {
+            let (x, y) = (basis.col_as_slice(first + j), out.col_as_slice_mut(j));
+            for ((yi, xi), si) in y.iter_mut().zip(x).zip(&self.sqrt_mass) {
+                *yi = si * xi;
+            }
+        }
         self.factor.solve_block(out.as_mut());
-        for j in 0..out.ncols() {
-            for i in 0..out.nrows() {
-                out[(i, j)] *= self.sqrt_mass[i];
+        for j in 0..b {
+            for (yi, si) in out.col_as_slice_mut(j).iter_mut().zip(&self.sqrt_mass) {
+                *yi *= si;
             }
         }
         out
@@ -404,8 +425,8 @@ fn shift_invert_pairs(
     let values: Vec<f64> = ritz.theta.iter().map(|t| t.recip() - sigma).collect();
     let mut vectors = ritz.vectors;
     for k in 0..count {
-        for i in 0..n {
-            vectors[(i, k)] /= op.sqrt_mass[i];
+        for (v, s) in vectors.col_as_slice_mut(k).iter_mut().zip(&op.sqrt_mass) {
+            *v /= s;
         }
     }
     Ok(EigenPairs { values, vectors })
@@ -417,26 +438,95 @@ struct Ritz {
     vectors: Mat<f64>,
 }
 
-/// Orthogonalizes the block `w` against the first `m` columns of `basis` (two passes of
-/// block Gram–Schmidt) and returns the projection coefficients `basisᵀ w`.
-fn orthogonalize(basis: MatRef<'_, f64>, w: MatMut<'_, f64>, par: Par) -> Mat<f64> {
+/// Orthogonalizes the block `w` against the columns of `basis`, whose last `b` columns are
+/// the block `w` was made from, and returns the projection coefficients `basisᵀ w`.
+///
+/// First against the last two blocks (the block three-term recurrence, which removes
+/// nearly all of `w`'s projection), then one classical Gram–Schmidt pass against the
+/// whole basis for what rounding has let through; a second whole pass runs only when the
+/// first removed a large part of what was left (the Daniel–Gragg–Kaufman–Stewart test,
+/// norm drop below 1/√2), so the usual cost is one pass instead of two.
+fn orthogonalize(basis: MatRef<'_, f64>, w: MatMut<'_, f64>, b: usize, par: Par) -> Mat<f64> {
     let mut w = w;
-    let mut coeffs = Mat::<f64>::zeros(basis.ncols(), w.ncols());
+    let m = basis.ncols();
+    let mut coeffs = Mat::<f64>::zeros(m, w.ncols());
+    let local_start = m.saturating_sub(2 * b);
+    let mut project = |start: usize, w: MatMut<'_, f64>| {
+        let part = basis.subcols(start, m - start);
+        let h = part.transpose() * w.as_ref();
+        matmul(w, Accum::Add, part, h.as_ref(), -1.0, par);
+        let mut rows = coeffs.as_mut().subrows_mut(start, m - start);
+        rows += &h;
+    };
+    project(local_start, w.as_mut());
     for _ in 0..2 {
-        let h = basis.transpose() * w.as_ref();
-        matmul(w.as_mut(), Accum::Add, basis, h.as_ref(), -1.0, par);
-        coeffs += &h;
+        let before = w.norm_l2();
+        project(0, w.as_mut());
+        if w.norm_l2() >= std::f64::consts::FRAC_1_SQRT_2 * before {
+            break;
+        }
     }
     coeffs
 }
 
-/// Thin QR of a block whose columns must be independent: `w = q r`.
-fn thin_qr(w: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
+/// Thin QR of a block whose columns must be independent: `w = q r`, or `None` when they
+/// are not (to the rank tolerance).
+///
+/// Cholesky QR twice (`r = chol(wᵀw)`, `q = w r⁻¹`, repeated on `q`): two Gram products
+/// and two triangular sweeps over the `n × b` block, a few times cheaper than Householder
+/// for the skinny blocks of the recursion and as orthogonal for condition numbers up to
+/// about 1e7. A block worse conditioned than that falls back to Householder.
+fn thin_qr(w: &Mat<f64>) -> Option<(Mat<f64>, Mat<f64>)> {
+    let scale = w.norm_l2().max(f64::MIN_POSITIVE);
+    let rank_ok = |r: &Mat<f64>| (0..r.ncols()).all(|k| r[(k, k)].abs() > 1e-12 * scale);
+    if let Some((q, r1)) = cholesky_qr_step(w) {
+        if let Some((q, r2)) = cholesky_qr_step(&q) {
+            let r = &r2 * &r1;
+            return rank_ok(&r).then_some((q, r));
+        }
+    }
     let qr = w.qr();
     let r = qr.thin_R().to_owned();
-    let scale = w.norm_l2().max(f64::MIN_POSITIVE);
-    let rank_ok = (0..r.ncols()).all(|k| r[(k, k)].abs() > 1e-12 * scale);
-    rank_ok.then(|| (qr.compute_thin_Q(), r))
+    rank_ok(&r).then(|| (qr.compute_thin_Q(), r))
+}
+
+/// One Cholesky QR step: `r` upper triangular with `rᵀr = wᵀw`, `q = w r⁻¹`; `None` when
+/// the Gram matrix is not numerically positive definite or is badly conditioned (its
+/// Cholesky pivots spread by more than 1e7, where a second step no longer restores
+/// orthogonality). Works on column slices (see [`ShiftInvert::apply`]).
+fn cholesky_qr_step(w: &Mat<f64>) -> Option<(Mat<f64>, Mat<f64>)> {
+    let b = w.ncols();
+    let mut gram = Mat::<f64>::zeros(b, b);
+    for i in 0..b {
+        for j in 0..=i {
+            let d = dot(w.col_as_slice(i), w.col_as_slice(j));
+            gram[(i, j)] = d;
+            gram[(j, i)] = d;
+        }
+    }
+    let lower = gram.llt(Side::Lower).ok()?.L().to_owned();
+    let (lo, hi) = (0..b).fold((f64::INFINITY, 0.0_f64), |(lo, hi), k| {
+        (lo.min(lower[(k, k)]), hi.max(lower[(k, k)]))
+    });
+    if !(lo > 0.0 && hi <= 1e7 * lo) {
+        return None;
+    }
+    // q = w L⁻ᵀ column by column: q_k = (w_k − Σ_{j<k} L_kj q_j) / L_kk.
+    let mut q = Mat::<f64>::zeros(w.nrows(), b);
+    for k in 0..b {
+        let mut col = w.col_as_slice(k).to_vec();
+        for j in 0..k {
+            let l = lower[(k, j)];
+            for (c, qj) in col.iter_mut().zip(q.col_as_slice(j)) {
+                *c -= l * qj;
+            }
+        }
+        let inv = lower[(k, k)].recip();
+        for (dst, c) in q.col_as_slice_mut(k).iter_mut().zip(&col) {
+            *dst = c * inv;
+        }
+    }
+    Some((q, lower.transpose().to_owned()))
 }
 
 /// Block Lanczos on `op` until the `count` largest Ritz pairs have residual `≤ tol`.
@@ -458,17 +548,17 @@ fn block_lanczos(
     let mut basis = Mat::<f64>::zeros(n, max_dim);
     // Projection T = Vᵀ S V, filled block column by block column.
     let mut t = Mat::<f64>::zeros(max_dim, max_dim);
-    let (q0, _) = thin_qr(start_block(n, b).as_ref()).ok_or_else(|| not_converged(0, 0))?;
-    basis.as_mut().subcols_mut(0, b).copy_from(&q0);
+    let (q0, _) = thin_qr(&start_block(n, b)).ok_or_else(|| not_converged(0, 0))?;
+    copy_columns(&mut basis, 0, &q0);
     let mut m = b;
     // Rayleigh–Ritz is checked once the basis can hold the wanted pairs, then each time
     // it has grown by an eighth, so its dense cost stays a small share.
     let mut next_check = count + b;
     loop {
-        let mut w = op.apply(basis.as_ref().subcols(m - b, b));
-        let h = orthogonalize(basis.as_ref().subcols(0, m), w.as_mut(), par);
+        let mut w = op.apply(&basis, m - b, b);
+        let h = orthogonalize(basis.as_ref().subcols(0, m), w.as_mut(), b, par);
         t.as_mut().submatrix_mut(0, m - b, m, b).copy_from(&h);
-        let next = thin_qr(w.as_ref());
+        let next = thin_qr(&w);
         // Rayleigh–Ritz on the symmetrized projection.
         if m >= next_check || m + b > max_dim || next.is_none() {
             next_check = m + (m / 8).max(b);
@@ -505,9 +595,37 @@ fn block_lanczos(
         let Some((q, r)) = next else {
             return Err(not_converged(0, m));
         };
-        basis.as_mut().subcols_mut(m, b).copy_from(&q);
+        copy_columns(&mut basis, m, &q);
         t.as_mut().submatrix_mut(m, m - b, b, b).copy_from(&r);
         m += b;
+    }
+}
+
+/// `xᵀy` with eight independent partial sums, so the compiler vectorizes it (one running
+/// sum is a chain of dependent additions, several times slower at these lengths).
+fn dot(x: &[f64], y: &[f64]) -> f64 {
+    let mut acc = [0.0; 8];
+    let (xc, yc) = (x.chunks_exact(8), y.chunks_exact(8));
+    let tail: f64 = xc
+        .remainder()
+        .iter()
+        .zip(yc.remainder())
+        .map(|(p, q)| p * q)
+        .sum();
+    for (a, b) in xc.zip(yc) {
+        for k in 0..8 {
+            acc[k] += a[k] * b[k];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
+/// Copies the columns of `block` into `basis` from column `first` on.
+fn copy_columns(basis: &mut Mat<f64>, first: usize, block: &Mat<f64>) {
+    for j in 0..block.ncols() {
+        basis
+            .col_as_slice_mut(first + j)
+            .copy_from_slice(block.col_as_slice(j));
     }
 }
 

@@ -261,17 +261,24 @@ impl GeometryFeatures {
             return Err(FeatureError::Mesh(format!("{n} nodes")));
         }
         let area_m2: f64 = ops.mass0_lumped.iter().sum();
-        let hks = HeatKernel::compute(system, opts, area_m2)?;
-        let depth = poisson_depth(mesh, system)?;
-        let depth_gradient = scaled_gradients(mesh, &depth, area_m2);
-        let reaction = system.shifted_stiffness(opts.goal_c_min / area_m2, &ops.mass0_lumped);
-        let goal_factor =
-            system
-                .factor(&reaction, Par::Seq)
-                .map_err(|source| FeatureError::Factorization {
-                    what: "goal",
-                    source,
+        // The eigensolve beside the two factorizations that do not need it.
+        let (hks, others) = rayon::join(
+            || HeatKernel::compute(system, opts, area_m2),
+            || {
+                let depth = poisson_depth(mesh, system)?;
+                let reaction =
+                    system.shifted_stiffness(opts.goal_c_min / area_m2, &ops.mass0_lumped);
+                let goal_factor = system.factor(&reaction, Par::Seq).map_err(|source| {
+                    FeatureError::Factorization {
+                        what: "goal",
+                        source,
+                    }
                 })?;
+                Ok::<_, FeatureError>((depth, goal_factor))
+            },
+        );
+        let (hks, (depth, goal_factor)) = (hks?, others?);
+        let depth_gradient = scaled_gradients(mesh, &depth, area_m2);
         Ok(Self {
             opts: *opts,
             hks: hks.values,
@@ -417,18 +424,23 @@ impl HeatKernel {
                     .collect()
             })
             .collect();
+        // values[i, j] = A / trace_j · Σ_k w_jk φ_k(i)², one pass over each eigenvector.
+        let scales: Vec<f64> = weights
+            .iter()
+            .map(|w| area_m2 / w.iter().sum::<f64>())
+            .collect();
         let mut values = vec![0.0; n * t_count];
-        for (j, w) in weights.iter().enumerate() {
-            let trace: f64 = w.iter().sum();
-            for (k, &wk) in (1..end).zip(w) {
-                let col = pairs.vectors.col(k);
-                for i in 0..n {
-                    values[i * t_count + j] += wk * col[i] * col[i];
-                }
+        let mut wk = vec![0.0; t_count];
+        for k in 1..end {
+            for (j, w) in wk.iter_mut().enumerate() {
+                *w = weights[j][k - 1] * scales[j];
             }
-            let scale = area_m2 / trace;
-            for i in 0..n {
-                values[i * t_count + j] *= scale;
+            let col = pairs.vectors.col_as_slice(k);
+            for (row, &phi) in values.chunks_exact_mut(t_count).zip(col) {
+                let phi2 = phi * phi;
+                for (v, w) in row.iter_mut().zip(&wk) {
+                    *v += w * phi2;
+                }
             }
         }
         let truncation_weight = (-(lambda[end - 1] - lambda_1) * times[0]).exp();

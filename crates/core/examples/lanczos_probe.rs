@@ -1,0 +1,67 @@
+//! Tuning the eigensolver for the heat kernel signature: for a planned field's mesh,
+//! times the 65 lowest eigenpairs for each factorization kind, block size and tolerance,
+//! and reports how far the HKS channels and the eigenvalues move from the defaults.
+//!
+//! Run: `cargo run -p groundstation-core --example lanczos_probe -- logs/case1.field`
+//! (fastest of three runs per setting; the machine is shared, so compare within a run).
+
+use std::time::Instant;
+
+use groundstation_core::eigen::{lowest_eigenpairs_on, EigenOptions};
+use groundstation_core::factor::{FactorKind, MeshSystem};
+use groundstation_core::features::{FeatureOptions, GeometryFeatures};
+use groundstation_core::fem::Operators;
+use groundstation_core::field::Field;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let path = std::env::args()
+        .nth(1)
+        .ok_or("usage: lanczos_probe FIELD")?;
+    let field = Field::load(std::path::Path::new(&path))?;
+    let mesh = field.mesh();
+    let defaults = FeatureOptions::default();
+    let reference = GeometryFeatures::compute(mesh, &defaults)?;
+    println!(
+        "{} nodes; against the defaults {:?}",
+        mesh.node_count(),
+        defaults.eigen
+    );
+    for kind in [FactorKind::Simplicial, FactorKind::Supernodal] {
+        let system = MeshSystem::from_operators(Operators::assemble(mesh), kind)?;
+        for block_size in [4, 8] {
+            for tolerance_rel in [1e-9, 1e-6] {
+                let eigen = EigenOptions {
+                    block_size,
+                    tolerance_rel,
+                    ..defaults.eigen
+                };
+                let mut best_ms = f64::INFINITY;
+                for _ in 0..3 {
+                    let t = Instant::now();
+                    lowest_eigenpairs_on(&system, defaults.eigenpairs + 1, &eigen)?;
+                    best_ms = best_ms.min(t.elapsed().as_secs_f64() * 1e3);
+                }
+                let opts = FeatureOptions { eigen, ..defaults };
+                let g = GeometryFeatures::on_system(mesh, &system, &opts)?;
+                let hks = g
+                    .hks()
+                    .iter()
+                    .zip(reference.hks())
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+                let lambda = g
+                    .eigenvalues()
+                    .iter()
+                    .zip(reference.eigenvalues())
+                    .skip(1)
+                    .map(|(a, b)| ((a - b) / b).abs())
+                    .fold(0.0, f64::max);
+                println!(
+                    "{kind:?} block {block_size} tolerance {tolerance_rel:e}: {best_ms:.1} ms, \
+                     max |ΔHKS| {hks:.1e}, max relative Δλ {lambda:.1e}"
+                );
+            }
+        }
+    }
+    Ok(())
+}
