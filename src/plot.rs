@@ -13,7 +13,7 @@ use plotters::prelude::*;
 use plotters::style::colors::colormaps::ViridisRGB;
 use thiserror::Error;
 
-use crate::field::{Field, FieldQuery, NavigationField};
+use crate::field::{follow_policy, Field, FieldQuery, NavigationField, StreamlineOptions};
 use crate::scene::{ClearanceMap, Point2, Scene};
 
 /// Errors from drawing a picture.
@@ -276,64 +276,19 @@ pub fn streamlines(field: &dyn NavigationField, scene: &Scene, seeds: usize) -> 
             let line = follow_policy(
                 field,
                 seed,
-                step,
-                scene.goal.position,
-                scene.goal.radius_m,
-                4000,
+                &StreamlineOptions {
+                    step_m: step,
+                    goal: scene.goal.position,
+                    goal_radius_m: scene.goal.radius_m,
+                    max_length_m: 4000.0 * step,
+                },
             );
-            if line.len() > 2 {
-                lines.push(line);
+            if line.points.len() > 2 {
+                lines.push(line.points);
             }
         }
     }
     lines
-}
-
-/// Follows the normalised policy from `start` with steps of `step_m` (midpoint rule)
-/// until the goal disk is reached, the policy vanishes, the point leaves the field,
-/// or `max_steps` pass. Returns the visited points, `start` first.
-pub fn follow_policy(
-    field: &dyn NavigationField,
-    start: Point2,
-    step_m: f64,
-    goal: Point2,
-    goal_radius_m: f64,
-    max_steps: usize,
-) -> Vec<Point2> {
-    let dir = |p: Point2| match field.query(p) {
-        FieldQuery::Inside { policy, .. } => {
-            let n = policy[0].hypot(policy[1]);
-            (n > 1e-12).then(|| [policy[0] / n, policy[1] / n])
-        }
-        FieldQuery::Outside { .. } => None,
-    };
-    let mut p = start;
-    let mut out = vec![p];
-    for _ in 0..max_steps {
-        if (p[0] - goal[0]).hypot(p[1] - goal[1]) <= goal_radius_m {
-            break;
-        }
-        // Midpoint steps; near a wall a step can cut a curved boundary, so it is
-        // halved (up to 8 times) until it stays in the field.
-        let mut h = step_m;
-        let next = loop {
-            let stepped = dir(p).and_then(|d0| {
-                let mid = [p[0] + 0.5 * h * d0[0], p[1] + 0.5 * h * d0[1]];
-                let d1 = dir(mid)?;
-                let q = [p[0] + h * d1[0], p[1] + h * d1[1]];
-                matches!(field.query(q), FieldQuery::Inside { .. }).then_some(q)
-            });
-            match stepped {
-                Some(q) => break Some(q),
-                None if h > step_m / 256.0 => h *= 0.5,
-                None => break None,
-            }
-        };
-        let Some(q) = next else { break };
-        p = q;
-        out.push(p);
-    }
-    out
 }
 
 /// Axis-aligned bounds of a point set.

@@ -346,7 +346,7 @@ fn maze_tables_measurement() {
     // already trained in `out/models` with these settings are reused.
     let models = std::env::var("MAZE_TABLES_MODELS").map_or(TableModel::ALL.to_vec(), |v| {
         v.split(',')
-            .map(|m| clap::ValueEnum::from_str(m, true).expect("model name"))
+            .map(|m| groundstation::Choice::from_name(m).expect("model name"))
             .collect()
     });
     let tables = run_tables(&TablesOptions {

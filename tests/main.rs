@@ -48,6 +48,7 @@ mod learn_streets;
 mod learn_training;
 #[cfg(feature = "learn")]
 mod learn_zero_shot_rooms;
+mod link_params_push;
 mod link_radio_driver;
 mod mesh_quality;
 mod mocap_source_filter;

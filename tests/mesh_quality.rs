@@ -238,3 +238,37 @@ proptest! {
         check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
     }
 }
+
+#[test]
+#[ignore = "known gap: a boundary vertex 2e-9 m from another boundary piece (an inflated \
+            rectangle's corner against the inflated wall) keeps its edges encroached; \
+            opening the free space does not remove it"]
+fn a_room_whose_boundary_stays_encroached_meshes_with_its_slivers_closed() {
+    // Found by the property above (2026-12-18): near (0.89975, −0.27228) an inflated
+    // rectangle's corner comes within 2e-9 m of the inflated wall, and the boundary edges
+    // there stay encroached however often they are split.
+    let scene = random_scene(vec![
+        Obstacle::Circle {
+            center: [0.7342567343861928, 0.828617602417662],
+            radius_m: 0.18318240504762234,
+        },
+        Obstacle::Rectangle {
+            center: [0.4561331090050717, -0.20889090623095757],
+            size_m: [0.6754398290963485, 0.5408533112590727],
+            angle_deg: 4.0877064278762285,
+        },
+        Obstacle::Rectangle {
+            center: [0.27625997812473, -0.8000339614503341],
+            size_m: [0.4974179317021381, 0.07549630112297032],
+            angle_deg: -50.773381003175146,
+        },
+    ]);
+    let space = scene.config_space();
+    let max_edge_m = 0.1;
+    let opts = MeshOptions {
+        max_edge_m,
+        ..MeshOptions::default()
+    };
+    let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
+    check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
+}

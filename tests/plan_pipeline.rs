@@ -9,10 +9,10 @@
 //! and the natural Neumann condition makes the policy tangent to walls, more so as
 //! the mesh is refined.
 
+use groundstation::field::{follow_policy, StreamlineOptions};
 use groundstation::field::{Field, FieldQuery, NavigationField};
 use groundstation::model::UnlearnedPde;
 use groundstation::plan::{plan_on_mesh, plan_with, PlanOptions};
-use groundstation::plot::follow_policy;
 use groundstation::scene::{ClearanceMap, Scene};
 
 fn scene(name: &str) -> Scene {
@@ -76,11 +76,14 @@ fn following_the_policy_from_200_random_starts_reaches_the_goal_inside_free_spac
             let path = follow_policy(
                 &field,
                 start,
-                0.005,
-                s.goal.position,
-                s.goal.radius_m,
-                20_000,
-            );
+                &StreamlineOptions {
+                    step_m: 0.005,
+                    goal: s.goal.position,
+                    goal_radius_m: s.goal.radius_m,
+                    max_length_m: 100.0,
+                },
+            )
+            .points;
             let end = *path.last().expect("path has its start");
             let d = (end[0] - s.goal.position[0]).hypot(end[1] - s.goal.position[1]);
             assert!(

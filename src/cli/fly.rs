@@ -8,18 +8,67 @@
 //! and thread, to a rerun viewer or an `.rrd` file as the flight goes
 //! ([`crate::record::LiveRerun`]); the MCAP record is written either way.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use super::{current_field, load_model, load_scene, write_parent, CliError};
-use crate::control::ControlConfig;
-use crate::daemon::{Endpoints, FlightPlan, FlightSummary, FlyOptions};
+use super::{
+    choice, current_field, load_model, load_scene, parse_point_arg, write_parent, CliError,
+};
+use crate::control::{ControlConfig, ReferenceMode};
+use crate::daemon::{Endpoints, FlightPlan, FlightSummary, DEFAULT_MOCAP_OBJECT};
 use crate::field::{Field, NavigationField};
 use crate::link::params::ParamSetting;
 use crate::link::LinkUri;
 use crate::plan::{ModelChoice, PlanOptions};
 use crate::record::{LiveRerun, Record, Recorder, RecorderHandle, RerunTarget, RunMetadata};
-use crate::scene::Scene;
+use crate::scene::{Point2, Scene};
+
+/// The options of `groundstation fly`.
+#[derive(Debug, Clone, clap::Args)]
+pub(super) struct FlyOptions {
+    /// Scene name (in scenes/) or path to a scene file.
+    #[arg(long)]
+    pub(super) scene: String,
+    /// How the reference is made from the field.
+    #[arg(long, value_parser = choice::<ReferenceMode>(), default_value_t = ReferenceMode::Trajectory)]
+    pub(super) mode: ReferenceMode,
+    /// Link: `sitl` (default), `udp://HOST:PORT` or `radio://DONGLE/CHANNEL/RATE/ADDRESS`.
+    #[arg(long)]
+    pub(super) uri: Option<String>,
+    /// Mocap: `vicon://BIND:PORT` (default: the SITL's own mocap).
+    #[arg(long)]
+    pub(super) mocap: Option<String>,
+    /// Start position `x,y` (m) of the simulated drone (default: the scene's).
+    #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true)]
+    pub(super) start: Option<Point2>,
+    /// Run the SITL lock-step, as fast as possible (SITL link only).
+    #[arg(long)]
+    pub(super) fast: bool,
+    /// Seed of the simulator's faults.
+    #[arg(long, default_value_t = 0)]
+    pub(super) seed: u64,
+    /// Also write the summary as JSON here.
+    #[arg(long)]
+    pub(super) summary_json: Option<PathBuf>,
+    /// Controller configuration TOML (default: built-in defaults, see config/control.toml).
+    #[arg(long)]
+    pub(super) control_config: Option<PathBuf>,
+    /// Parameter file pushed on connect (default: the shipped firmware-config/params.toml).
+    #[arg(long)]
+    pub(super) params: Option<PathBuf>,
+    /// Name of the tracked object in the Vicon stream.
+    #[arg(long, default_value = DEFAULT_MOCAP_OBJECT)]
+    pub(super) mocap_object: String,
+    /// Also send the flight to rerun as it flies: a viewer's gRPC URL (default, without
+    /// a value: rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd.
+    #[arg(long, value_name = "TARGET", num_args = 0..=1,
+          default_missing_value = crate::record::DEFAULT_VIEWER_URL)]
+    pub(super) rerun: Option<String>,
+    /// Accept Vicon datagrams only from this sender, `IP` or `IP:PORT`; others are
+    /// dropped and counted in the summary (default: any sender).
+    #[arg(long, value_parser = crate::mocap::parse_sender)]
+    pub(super) mocap_source: Option<crate::mocap::SenderFilter>,
+}
 
 /// Reads `path` and parses it with `parse`; any failure is bad input naming the file.
 fn read_config<T, E: std::fmt::Display>(
@@ -65,11 +114,6 @@ fn start_point(opts: &FlyOptions, scene: &Scene, sitl: bool) -> Result<[f64; 2],
     }
 }
 
-/// Policy steps of the planned path drawn in the record, at most.
-const PLANNED_PATH_MAX_STEPS: usize = 4000;
-/// Step of the planned path, as a fraction of the arena's larger side.
-const PLANNED_PATH_STEP_FRACTION: f64 = 0.004;
-
 /// The record's metadata: scene and its hash, field and model ids, gains, revision,
 /// command line, seed, and the planned path (the policy followed from the start).
 fn run_metadata(
@@ -93,17 +137,21 @@ fn run_metadata(
     meta.seed = opts.seed;
     meta.simulated = sitl;
     if let Some(outline) = meta.scene.as_mut() {
-        let (min, max) = crate::plot::bounds(&scene.arena);
-        let step_m = PLANNED_PATH_STEP_FRACTION * (max[0] - min[0]).max(max[1] - min[1]);
+        // The path the pilot's reference starts from: the same integrator with the same
+        // step, goal snap and length limit (before the reference smooths it).
+        let reference = &plan.control.reference;
         let start = plan.sim.initial_position_m;
-        outline.planned_path_m = crate::plot::follow_policy(
+        outline.planned_path_m = crate::field::follow_policy(
             field,
             [start[0], start[1]],
-            step_m,
-            scene.goal.position,
-            scene.goal.radius_m,
-            PLANNED_PATH_MAX_STEPS,
-        );
+            &crate::field::StreamlineOptions {
+                step_m: reference.step_m,
+                goal: scene.goal.position,
+                goal_radius_m: reference.goal_snap_m.max(reference.step_m),
+                max_length_m: reference.max_path_length_m,
+            },
+        )
+        .points;
     }
     meta
 }

@@ -18,6 +18,8 @@ use crate::model::ModelChoice;
 use crate::model::{CoefficientModel, UnlearnedPde};
 use crate::targets::Objective;
 
+use crate::Choice;
+
 use super::{choice, load_scene, write_parent, CliError};
 
 /// `groundstation dataset …`.
@@ -31,10 +33,10 @@ pub(super) enum DatasetCommand {
 #[derive(Debug, clap::Args)]
 pub(super) struct DatasetBuildArgs {
     /// Geometry family.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = choice::<Family>())]
     family: Family,
     /// Split: `train` and `test` share a distribution (different seeds), `ood` differs.
-    #[arg(long, value_enum, default_value_t = Split::Train)]
+    #[arg(long, value_parser = choice::<Split>(), default_value_t = Split::Train)]
     split: Split,
     /// Number of geometries.
     #[arg(long, default_value_t = 32)]
@@ -121,7 +123,7 @@ pub(super) struct EvalArgs {
     features: Vec<String>,
     /// Tables: rows to produce (default all: neural-nf, unlearned, intrinsic, deeponet,
     /// pointnet, gnn).
-    #[arg(long = "rows", value_enum, value_delimiter = ',')]
+    #[arg(long = "rows", value_parser = choice::<crate::learn::tables::TableModel>(), value_delimiter = ',')]
     rows: Vec<crate::learn::tables::TableModel>,
     /// Tables and single shot: optimiser steps of every model trained (default 2000 for
     /// the tables, 1000 single shot).
@@ -413,7 +415,7 @@ fn table_family(arg: &Path) -> Option<Family> {
     if arg.is_dir() {
         return None;
     }
-    <Family as clap::ValueEnum>::from_str(arg.to_str()?, true).ok()
+    Family::from_name(&arg.to_str()?.to_ascii_lowercase())
 }
 
 /// The paper's tables (1, 3, 4 and the feature ablation) on one family's splits.

@@ -186,7 +186,7 @@ fn emergency_stop(uri: &str) -> Result<(), CliError> {
     Ok(())
 }
 
-fn parse_point_arg(text: &str) -> Result<[f64; 2], String> {
+pub(crate) fn parse_point_arg(text: &str) -> Result<[f64; 2], String> {
     let parts: Vec<&str> = text.split(',').map(str::trim).collect();
     let bad = || format!("expected x,y in metres, got {text:?}");
     match parts.as_slice() {
@@ -216,7 +216,7 @@ fn parse_crop(text: &str) -> Result<[usize; 4], String> {
 #[derive(Debug, clap::Args)]
 struct FlyArgs {
     #[command(flatten)]
-    opts: crate::daemon::FlyOptions,
+    opts: fly::FlyOptions,
     /// Coefficient model when the field must be planned: `unlearned` or a .safetensors
     /// file (default: the shipped models/rooms.safetensors).
     #[arg(long)]
@@ -753,4 +753,18 @@ pub(crate) fn choice<T: Choice>() -> impl clap::builder::TypedValueParser<Value 
     )
     // The possible-values check has already refused any other name.
     .map(|name| T::from_name(&name).unwrap_or(T::ALL[0]))
+}
+
+#[cfg(test)]
+mod point_tests {
+    use super::parse_point_arg;
+
+    #[test]
+    fn parses_start_points_and_refuses_anything_else() {
+        assert_eq!(parse_point_arg("1.5,-0.25"), Ok([1.5, -0.25]));
+        assert_eq!(parse_point_arg(" 1 , 2 "), Ok([1.0, 2.0]));
+        assert!(parse_point_arg("1").is_err());
+        assert!(parse_point_arg("a,b").is_err());
+        assert!(parse_point_arg("nan,0").is_err());
+    }
 }

@@ -14,16 +14,16 @@ use serde::{Deserialize, Serialize};
 
 use super::config::ReferenceConfig;
 use super::ControlError;
-use crate::field::{FieldQuery, NavigationField};
+use crate::field::{
+    follow_policy, FieldQuery, NavigationField, StreamlineEnd, StreamlineOptions, MIN_POLICY_NORM,
+};
 use crate::scene::{ClearanceMap, Point2};
 
-/// Policy magnitudes below this count as a critical point of the field.
-const MIN_POLICY_NORM: f64 = 1e-9;
 /// Half-width of the finite difference that gives the trajectory's jerk, s.
 const JERK_STEP_S: f64 = 0.02;
 
 /// How the reference is generated from the field.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ReferenceMode {
     /// Integrate the policy into a time-parametrised trajectory before following it.
@@ -33,12 +33,27 @@ pub enum ReferenceMode {
     Reactive,
 }
 
-impl std::fmt::Display for ReferenceMode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
+impl crate::Choice for ReferenceMode {
+    const ALL: &'static [Self] = &[Self::Trajectory, Self::Reactive];
+
+    fn name(self) -> &'static str {
+        match self {
             Self::Trajectory => "trajectory",
             Self::Reactive => "reactive",
-        })
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::Trajectory => "integrate the policy into a timed trajectory, then follow it",
+            Self::Reactive => "follow the policy at the current position",
+        }
+    }
+}
+
+impl std::fmt::Display for ReferenceMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(crate::Choice::name(*self))
     }
 }
 
@@ -222,34 +237,39 @@ impl Trajectory {
     }
 }
 
-/// Midpoint (RK2) integration of the unit policy direction with arc-length step
-/// `config.step_m`.
+/// The policy's streamline ([`follow_policy`], the one integrator) with arc-length step
+/// `config.step_m`, closed at the goal.
 fn integrate_policy(
     field: &dyn NavigationField,
     start: Point2,
     goal: Point2,
     config: &ReferenceConfig,
 ) -> Result<Vec<Point2>, ControlError> {
-    let g = Vector2::from(goal);
-    let ds = config.step_m;
-    let max_steps = (config.max_path_length_m / ds).ceil() as usize;
-    let mut x = Vector2::from(start);
-    let mut path = vec![start];
-    for _ in 0..max_steps {
-        if (x - g).norm() <= config.goal_snap_m.max(ds) {
+    let line = follow_policy(
+        field,
+        start,
+        &StreamlineOptions {
+            step_m: config.step_m,
+            goal,
+            goal_radius_m: config.goal_snap_m.max(config.step_m),
+            max_length_m: config.max_path_length_m,
+        },
+    );
+    match line.end {
+        StreamlineEnd::Goal => {
+            let mut path = line.points;
             path.push(goal);
-            return Ok(path);
+            Ok(path)
         }
-        let d1 = policy_direction(field, [x.x, x.y])?;
-        let mid = x + d1 * (0.5 * ds);
-        let d2 = policy_direction(field, [mid.x, mid.y])?;
-        x += d2 * ds;
-        path.push([x.x, x.y]);
+        StreamlineEnd::CriticalPoint { at } => Err(ControlError::CriticalPoint { at }),
+        StreamlineEnd::LeftField { at, distance_m } => {
+            Err(ControlError::LeftField { at, distance_m })
+        }
+        StreamlineEnd::MaxLength => Err(ControlError::NoConvergence {
+            length_m: config.max_path_length_m,
+            at: line.points.last().copied().unwrap_or(start),
+        }),
     }
-    Err(ControlError::NoConvergence {
-        length_m: config.max_path_length_m,
-        at: [x.x, x.y],
-    })
 }
 
 /// Moving average over `half` samples each side, endpoints pinned (the window shrinks

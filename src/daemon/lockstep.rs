@@ -3,7 +3,6 @@
 
 use std::sync::{Arc, Mutex, MutexGuard};
 
-use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
 use super::{
     poses_from_sim, tick_packets, FlightPlan, FlightSummary, FlyError, Interrupts, TickPackets,
@@ -13,6 +12,7 @@ use crate::field::NavigationField;
 use crate::link::params::{push_params, PushTiming};
 use crate::link::Link;
 use crate::mocap::MocapPose;
+use crate::record::{tick_records, Record, TruthSample};
 use crate::scene::ClearanceMap;
 use crate::sim::Sitl;
 use crate::sim::SitlLink;

@@ -14,21 +14,20 @@
 mod lockstep;
 mod paced;
 pub mod pacer;
-mod record;
+
 mod summary;
 
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
 
 use thiserror::Error;
 
+pub use crate::record::{JitterSummary, Record, TruthSample};
 pub use lockstep::{fly_sitl_fast, run_lockstep, LockstepHooks};
 pub use paced::{fly, Endpoints, LinkTamper, PacedHooks, PoseTamper};
-pub use record::{Record, TruthSample};
-pub use summary::{FlightSummary, JitterSummary, MocapSummary};
+pub use summary::{FlightSummary, MocapSummary};
 
-use crate::control::{ControlConfig, ControlError, Mission, OperatorRequest, ReferenceMode};
+use crate::control::{ControlConfig, ControlError, Mission, OperatorRequest};
 use crate::link::params::ParamSetting;
 use crate::link::LinkError;
 use crate::mocap::{MocapError, MocapPose};
@@ -123,70 +122,6 @@ impl FlightPlan {
     }
 }
 
-/// The options of `groundstation fly`, for the CLI to flatten into its own parser.
-#[derive(Debug, Clone, clap::Args)]
-pub struct FlyOptions {
-    /// Scene name (in scenes/) or path to a scene file.
-    #[arg(long)]
-    pub scene: String,
-    /// How the reference is made from the field.
-    #[arg(long, value_enum, default_value_t = ReferenceMode::Trajectory)]
-    pub mode: ReferenceMode,
-    /// Link: `sitl` (default), `udp://HOST:PORT` or `radio://DONGLE/CHANNEL/RATE/ADDRESS`.
-    #[arg(long)]
-    pub uri: Option<String>,
-    /// Mocap: `vicon://BIND:PORT` (default: the SITL's own mocap).
-    #[arg(long)]
-    pub mocap: Option<String>,
-    /// Start position `x,y` (m) of the simulated drone (default: the scene's).
-    #[arg(long, value_parser = parse_point)]
-    pub start: Option<Point2>,
-    /// Run the SITL lock-step, as fast as possible (SITL link only).
-    #[arg(long)]
-    pub fast: bool,
-    /// Seed of the simulator's faults.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Also write the summary as JSON here.
-    #[arg(long)]
-    pub summary_json: Option<PathBuf>,
-    /// Controller configuration TOML (default: built-in defaults, see config/control.toml).
-    #[arg(long)]
-    pub control_config: Option<PathBuf>,
-    /// Parameter file pushed on connect (default: the shipped firmware-config/params.toml).
-    #[arg(long)]
-    pub params: Option<PathBuf>,
-    /// Name of the tracked object in the Vicon stream.
-    #[arg(long, default_value = DEFAULT_MOCAP_OBJECT)]
-    pub mocap_object: String,
-    /// Also send the flight to rerun as it flies: a viewer's gRPC URL (default, without
-    /// a value: rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd.
-    #[arg(long, value_name = "TARGET", num_args = 0..=1,
-          default_missing_value = crate::record::DEFAULT_VIEWER_URL)]
-    pub rerun: Option<String>,
-    /// Accept Vicon datagrams only from this sender, `IP` or `IP:PORT`; others are
-    /// dropped and counted in the summary (default: any sender).
-    #[arg(long, value_parser = crate::mocap::parse_sender)]
-    pub mocap_source: Option<crate::mocap::SenderFilter>,
-}
-
-/// Parses `x,y` in metres.
-pub fn parse_point(text: &str) -> Result<Point2, String> {
-    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
-    let bad = || format!("expected x,y in metres, got {text:?}");
-    if parts.len() != 2 {
-        return Err(bad());
-    }
-    let x: f64 = parts[0].parse().map_err(|_| bad())?;
-    let y: f64 = parts[1].parse().map_err(|_| bad())?;
-    if !(x.is_finite() && y.is_finite()) {
-        return Err(bad());
-    }
-    Ok([x, y])
-}
-
-/// The poses of `object` among simulator frames (occluded frames carry none), stamped
-/// with the simulator's time of validity.
 /// What one tick hands to the link, in the order it is sent (both runners).
 pub(crate) struct TickPackets {
     /// The setpoint's bytes; empty while the radio is lost (the stream stops).
@@ -244,18 +179,4 @@ pub fn poses_from_sim(frames: &[MocapFrame], object: &str) -> Vec<MocapPose> {
 pub fn write_summary_json(summary: &FlightSummary, path: &std::path::Path) -> Result<(), FlyError> {
     let text = serde_json::to_string_pretty(summary).map_err(|e| FlyError::Other(e.to_string()))?;
     std::fs::write(path, text).map_err(|e| FlyError::Other(format!("{}: {e}", path.display())))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn parses_start_points() {
-        assert_eq!(parse_point("1.5,-0.25"), Ok([1.5, -0.25]));
-        assert_eq!(parse_point(" 1 , 2 "), Ok([1.0, 2.0]));
-        assert!(parse_point("1").is_err());
-        assert!(parse_point("a,b").is_err());
-        assert!(parse_point("nan,0").is_err());
-    }
 }

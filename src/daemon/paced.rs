@@ -20,7 +20,6 @@ use tokio::task::JoinHandle;
 use tokio::time::MissedTickBehavior;
 
 use super::pacer::{ask_realtime, Deadlines, Pacer, Pacing};
-use super::record::{tick_records, Record, TruthSample};
 use super::summary::SummaryBuilder;
 use super::{
     panic_message, poses_from_sim, tick_packets, FlightPlan, FlightSummary, FlyError, Interrupts,
@@ -34,6 +33,7 @@ use crate::link::udp::UdpLink;
 use crate::link::uplink::Uplink;
 use crate::link::{Link, LinkError, LinkStats, LinkUri};
 use crate::mocap::{MocapError, MocapPose, MocapStats, SenderFilter, ViconSource};
+use crate::record::{tick_records, Record, TruthSample};
 use crate::scene::ClearanceMap;
 use crate::sim::SitlLink;
 use crate::sim::{MocapFrame, Sitl};

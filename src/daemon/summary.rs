@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 use crate::control::{EventCause, FlightEvent, FlightPhase, ReferenceMode, TickOutput};
 use crate::link::LinkStats;
 use crate::mocap::MocapStats;
+use crate::record::JitterSummary;
 use crate::scene::{ClearanceMap, Goal};
 
 /// Heights below which the vehicle counts as on the ground for clearance, m.
@@ -23,27 +24,6 @@ pub struct MocapSummary {
     pub max_gap_s: f64,
     /// Source counters (Vicon UDP), when the source is a socket.
     pub source: Option<MocapStats>,
-}
-
-/// Control-loop timing of a paced flight.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct JitterSummary {
-    /// Ticks run.
-    pub ticks: u64,
-    /// Median lateness against the schedule, µs.
-    pub p50_us: f64,
-    /// 99th percentile lateness, µs.
-    pub p99_us: f64,
-    /// Largest lateness, µs.
-    pub max_us: f64,
-    /// Median compute time of a tick, µs.
-    pub compute_p50_us: f64,
-    /// 99th percentile compute time of a tick, µs.
-    pub compute_p99_us: f64,
-    /// Whether the pacing thread got a real-time priority (`SCHED_FIFO`); `None` where
-    /// unknown (timings rebuilt from a record).
-    #[serde(default)]
-    pub realtime_priority: Option<bool>,
 }
 
 /// How a flight went.

@@ -18,9 +18,7 @@ use crate::targets::Objective;
 pub const DATASET_FORMAT: &str = "groundstation-dataset/1";
 
 /// A geometry family.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Family {
     /// One circle and one rectangle in a 3 m flight arena (the physical experiment's).
@@ -39,6 +37,39 @@ pub enum Family {
     Streets,
 }
 
+impl crate::Choice for Family {
+    const ALL: &'static [Self] = &[
+        Self::Flight,
+        Self::Rooms,
+        Self::Square,
+        Self::Disk,
+        Self::Maze,
+        Self::Streets,
+    ];
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Flight => "flight",
+            Self::Rooms => "rooms",
+            Self::Square => "square",
+            Self::Disk => "disk",
+            Self::Maze => "maze",
+            Self::Streets => "streets",
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::Flight => "a circle and a rectangle in a 3 m arena",
+            Self::Rooms => "rooms with interior walls, corners and doors",
+            Self::Square => "square obstacles",
+            Self::Disk => "disk obstacles",
+            Self::Maze => "grid mazes",
+            Self::Streets => "crops of the Moving AI city street maps",
+        }
+    }
+}
+
 impl std::fmt::Display for Family {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
@@ -53,9 +84,7 @@ impl std::fmt::Display for Family {
 }
 
 /// Which part of a family.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
     /// In-distribution training geometries.
@@ -64,6 +93,26 @@ pub enum Split {
     Test,
     /// Out-of-distribution held-out geometries.
     Ood,
+}
+
+impl crate::Choice for Split {
+    const ALL: &'static [Self] = &[Self::Train, Self::Test, Self::Ood];
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Train => "train",
+            Self::Test => "test",
+            Self::Ood => "ood",
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::Train => "in-distribution training geometries",
+            Self::Test => "in-distribution held-out geometries",
+            Self::Ood => "out-of-distribution held-out geometries",
+        }
+    }
 }
 
 impl Split {

@@ -33,9 +33,7 @@ const DEPTH_FEATURE: &str = "poisson_depth";
 const HKS_PREFIX: &str = "hks_";
 
 /// A row of the tables.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum TableModel {
     /// Neural-NF: learned coefficients, then the solve.
@@ -45,15 +43,46 @@ pub enum TableModel {
     /// Intrinsic features → V directly.
     Intrinsic,
     /// DeepONet on Euclidean inputs.
-    #[value(name = "deeponet")]
     #[serde(rename = "deeponet")]
     DeepOnet,
     /// PointNet on Euclidean inputs.
-    #[value(name = "pointnet")]
     #[serde(rename = "pointnet")]
     PointNet,
     /// Mesh message-passing GNN on Euclidean inputs.
     Gnn,
+}
+
+impl crate::Choice for TableModel {
+    const ALL: &'static [Self] = &[
+        Self::NeuralNf,
+        Self::Unlearned,
+        Self::Intrinsic,
+        Self::DeepOnet,
+        Self::PointNet,
+        Self::Gnn,
+    ];
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::NeuralNf => "neural-nf",
+            Self::Unlearned => "unlearned",
+            Self::Intrinsic => "intrinsic",
+            Self::DeepOnet => "deeponet",
+            Self::PointNet => "pointnet",
+            Self::Gnn => "gnn",
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::NeuralNf => "learned coefficients, then the solve",
+            Self::Unlearned => "the PDE with constant coefficients",
+            Self::Intrinsic => "intrinsic features to V directly",
+            Self::DeepOnet => "DeepONet on Euclidean inputs",
+            Self::PointNet => "PointNet on Euclidean inputs",
+            Self::Gnn => "mesh message-passing GNN",
+        }
+    }
 }
 
 impl TableModel {

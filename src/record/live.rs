@@ -17,8 +17,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use super::{RecordError, RunMetadata};
-use crate::daemon::Record;
 use crate::field::Field;
+use crate::record::Record;
 use crate::scene::Scene;
 
 /// rerun's default viewer URL (`re_sdk::DEFAULT_CONNECT_URL` of rerun 0.36: the viewer's

@@ -26,7 +26,7 @@ use super::{
     RecordError, RunMetadata, SceneOutline, MCAP_PROFILE, RECORDER_METADATA_NAME, RUN_METADATA_NAME,
 };
 use crate::control::EventCause;
-use crate::daemon::Record;
+use crate::record::Record;
 
 /// Schema encoding of every channel.
 pub(crate) const SCHEMA_ENCODING: &str = "jsonschema";

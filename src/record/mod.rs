@@ -24,6 +24,7 @@ mod replay;
 mod report;
 #[cfg(feature = "rerun")]
 pub mod rrd;
+mod stream;
 
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
@@ -37,7 +38,8 @@ pub use self::replay::{
     read_flight, read_flight_bytes, replay, FlightLog, ReplaySummary, TickAssembler, TickRow,
 };
 pub use self::report::{report, ReportSummary};
-pub use crate::daemon::Record;
+pub(crate) use self::stream::tick_records;
+pub use self::stream::{JitterSummary, Record, TruthSample};
 use crate::scene::{Goal, Point2, Scene};
 
 /// Name of the MCAP metadata record describing the run.

@@ -16,9 +16,9 @@ use ::mcap::records::{op, Record as McapRecord};
 use super::mcap::{record_time_s, Topic};
 use super::{RecordError, RecordStats, RunMetadata, RECORDER_METADATA_NAME, RUN_METADATA_NAME};
 use crate::control::{ControlOutput, FlightPhase, RefPoint, StateEstimate};
-use crate::daemon::{Record, TruthSample};
 use crate::field::FieldQuery;
 use crate::link::LinkStats;
+use crate::record::{Record, TruthSample};
 
 /// Bytes of a record's opcode and length prefix.
 const RECORD_PREFIX_BYTES: usize = 9;

@@ -15,9 +15,9 @@ use plotters::prelude::*;
 use super::replay::{read_flight, FlightLog, ReplaySummary, TickRow};
 use super::{RecordError, SceneOutline};
 use crate::control::{EventCause, FlightPhase};
-use crate::daemon::{JitterSummary, Record};
 use crate::field::Field;
 use crate::plot::{render_field_png, PlotOptions};
+use crate::record::{JitterSummary, Record};
 use crate::scene::{ClearanceMap, Point2, Scene};
 
 /// Heights below which the vehicle counts as on the ground for clearance, m (as the

@@ -36,9 +36,9 @@ use super::replay::{FlightLog, TickAssembler, TickRow};
 use super::report::load_scene;
 use super::{RecordError, SceneOutline};
 use crate::control::EventCause;
-use crate::daemon::Record;
 use crate::field::Field;
 use crate::field::FieldQuery;
+use crate::record::Record;
 use crate::scene::Scene;
 
 /// rerun application id of our recordings.

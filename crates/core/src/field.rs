@@ -52,6 +52,121 @@ pub trait NavigationField: Send + Sync {
     }
 }
 
+/// Policy magnitudes below this count as a critical point of the field (where the
+/// direction of the policy is undefined).
+pub const MIN_POLICY_NORM: f64 = 1e-9;
+
+/// How a [`follow_policy`] streamline ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StreamlineEnd {
+    /// It came within the goal radius.
+    Goal,
+    /// The policy vanishes at `at` (a critical point: never away from the goal for a
+    /// field that keeps the maximum principle).
+    CriticalPoint {
+        /// Where, metres.
+        at: [f64; 2],
+    },
+    /// Even the smallest step from `at` leaves the meshed free space, or `at` is outside
+    /// it, `distance_m` away.
+    LeftField {
+        /// Where, metres.
+        at: [f64; 2],
+        /// Distance to the free space at the failed query, metres (0 when the failed
+        /// point was the step's end, not `at`).
+        distance_m: f64,
+    },
+    /// It reached the length limit first.
+    MaxLength,
+}
+
+/// A path along the policy's direction from a start, and how it ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Streamline {
+    /// The points, start first, one step apart (shorter where a step was halved).
+    pub points: Vec<[f64; 2]>,
+    /// Why it stopped.
+    pub end: StreamlineEnd,
+}
+
+/// Options of [`follow_policy`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StreamlineOptions {
+    /// Arc-length step, metres.
+    pub step_m: f64,
+    /// The goal, metres.
+    pub goal: [f64; 2],
+    /// Distance from the goal at which the streamline stops, metres.
+    pub goal_radius_m: f64,
+    /// Longest path before giving up, metres.
+    pub max_length_m: f64,
+}
+
+/// Follows the unit direction of the policy from `start` with midpoint (second-order)
+/// steps until within the goal radius: the one integrator of the policy, used by the
+/// flight reference and by the planned path drawn in pictures and records. Near a wall a
+/// full step can cut a curved boundary, so a step whose end would leave the field is
+/// halved, up to eight times, before the streamline gives up there.
+pub fn follow_policy(
+    field: &dyn NavigationField,
+    start: [f64; 2],
+    opts: &StreamlineOptions,
+) -> Streamline {
+    let direction = |p: [f64; 2]| match field.query(p) {
+        FieldQuery::Inside { policy, .. } => {
+            let n = policy[0].hypot(policy[1]);
+            if n.is_finite() && n > MIN_POLICY_NORM {
+                Ok([policy[0] / n, policy[1] / n])
+            } else {
+                Err(StreamlineEnd::CriticalPoint { at: p })
+            }
+        }
+        FieldQuery::Outside { distance_m } => Err(StreamlineEnd::LeftField { at: p, distance_m }),
+    };
+    let goal = opts.goal;
+    let max_steps = (opts.max_length_m / opts.step_m).ceil() as usize;
+    let mut p = start;
+    let mut points = vec![p];
+    let end = 'walk: {
+        for _ in 0..max_steps {
+            if (p[0] - goal[0]).hypot(p[1] - goal[1]) <= opts.goal_radius_m {
+                break 'walk StreamlineEnd::Goal;
+            }
+            let d0 = match direction(p) {
+                Ok(d) => d,
+                Err(end) => break 'walk end,
+            };
+            let mut h = opts.step_m;
+            let next = loop {
+                let mid = [p[0] + 0.5 * h * d0[0], p[1] + 0.5 * h * d0[1]];
+                let stepped = direction(mid).map(|d1| [p[0] + h * d1[0], p[1] + h * d1[1]]);
+                let end = match stepped {
+                    Ok(q) if matches!(field.query(q), FieldQuery::Inside { .. }) => break Ok(q),
+                    Ok(_) => StreamlineEnd::LeftField {
+                        at: p,
+                        distance_m: 0.0,
+                    },
+                    Err(end) => end,
+                };
+                if h > opts.step_m / 256.0 {
+                    h *= 0.5;
+                } else {
+                    break Err(end);
+                }
+            };
+            match next {
+                Ok(q) => {
+                    p = q;
+                    points.push(p);
+                }
+                Err(end) => break 'walk end,
+            }
+        }
+        StreamlineEnd::MaxLength
+    };
+    Streamline { points, end }
+}
+
 /// File magic of a field artifact: 8 bytes, then a little-endian u32 format version.
 pub const FIELD_MAGIC: &[u8; 8] = b"GSFIELD\0";
 /// Current field file format version; bumped on any layout change.

@@ -19,6 +19,9 @@
 //! region between it and the free component can enclose the component, and a scene
 //! obstacle is a simple polygon without holes.)
 
+use crate::scene::loader::{
+    ArenaTable, FlightTable, GoalTable, MeshTable, ObstacleTable, SceneFile,
+};
 use std::collections::{HashMap, VecDeque};
 use std::path::Path;
 
@@ -481,8 +484,7 @@ pub fn scene_toml_from_grid_with(
         obstacles: polygons
             .obstacles
             .iter()
-            .map(|o| ObstacleTable {
-                kind: "polygon",
+            .map(|o| ObstacleTable::Polygon {
                 points: o.iter().map(round).collect(),
             })
             .collect(),
@@ -490,45 +492,13 @@ pub fn scene_toml_from_grid_with(
             position: goal,
             radius: options.goal_radius_m,
         },
-        flight: start.map(|s| FlightTable { start: s }),
+        flight: FlightTable {
+            start,
+            ..FlightTable::default()
+        },
+        mesh: MeshTable::default(),
     };
     Ok(toml::to_string(&file)?)
-}
-
-#[derive(serde::Serialize)]
-struct SceneFile {
-    name: String,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    description: Option<String>,
-    arena: ArenaTable,
-    goal: GoalTable,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    flight: Option<FlightTable>,
-    #[serde(skip_serializing_if = "Vec::is_empty")]
-    obstacles: Vec<ObstacleTable>,
-}
-
-#[derive(serde::Serialize)]
-struct ArenaTable {
-    polygon: Vec<Point2>,
-}
-
-#[derive(serde::Serialize)]
-struct ObstacleTable {
-    kind: &'static str,
-    points: Vec<Point2>,
-}
-
-#[derive(serde::Serialize)]
-struct GoalTable {
-    position: Point2,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    radius: Option<f64>,
-}
-
-#[derive(serde::Serialize)]
-struct FlightTable {
-    start: Point2,
 }
 
 fn check_cell(cell_m: f64) -> Result<(), GridError> {

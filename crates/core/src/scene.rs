@@ -11,7 +11,7 @@
 //! configuration space is never larger than the true one.
 
 mod geometry;
-mod loader;
+pub(crate) mod loader;
 
 use std::path::Path;
 

@@ -46,21 +46,34 @@ use layers::{named_tensors, Params};
 pub const BASELINE_FORMAT: &str = "groundstation-baseline/1";
 
 /// Which direct predictor.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BaselineKind {
     /// Intrinsic features → V by a pointwise MLP.
     Intrinsic,
     /// DeepONet on the goal + SDF grid (branch) and `(x, y, sdf)` (trunk).
-    #[value(name = "deeponet")]
     DeepOnet,
     /// PointNet-style: per-point MLP, max-pool, per-point head.
-    #[value(name = "pointnet")]
     PointNet,
     /// Message passing along mesh edges.
     Gnn,
+}
+
+impl crate::Choice for BaselineKind {
+    const ALL: &'static [Self] = &BaselineKind::ALL;
+
+    fn name(self) -> &'static str {
+        BaselineKind::name(self)
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::Intrinsic => "intrinsic features to V by a pointwise MLP",
+            Self::DeepOnet => "DeepONet on the goal and an SDF grid",
+            Self::PointNet => "per-point MLP, max-pool, per-point head",
+            Self::Gnn => "message passing along mesh edges",
+        }
+    }
 }
 
 impl BaselineKind {

@@ -77,20 +77,31 @@ pub fn generate_with_space<'a>(
     }
     let min_edge = SHORTEST_EDGE_FRACTION * opts.max_edge_m;
     let space = without_stubs(space, min_edge);
-    let budget = match refine(&space, opts) {
+    // Out of budget or still encroached: both come from slivers of free space, so the
+    // second attempt closes passages narrower than 2 · NARROW_FRACTION of an edge.
+    let first = match refine(&space, opts) {
         Ok(mesh) => return Ok((mesh, space)),
         Err(Refinement::Failed(e)) => return Err(e),
-        Err(Refinement::OutOfBudget(budget)) => budget,
+        Err(other) => other,
     };
     let opened = without_narrow_passages(&space, NARROW_FRACTION * opts.max_edge_m);
     let opened = without_stubs(&opened, min_edge).into_owned();
+    let narrow = 2.0 * NARROW_FRACTION * opts.max_edge_m;
     match refine(&opened, opts) {
         Ok(mesh) => Ok((mesh, Cow::Owned(opened))),
         Err(Refinement::Failed(e)) => Err(e),
-        Err(Refinement::OutOfBudget(_)) => Err(MeshError::Triangulation(format!(
-            "refinement ran out of its {budget} extra vertices, also with passages narrower \
-             than {:.4} m closed",
-            2.0 * NARROW_FRACTION * opts.max_edge_m
+        Err(Refinement::OutOfBudget(_)) => Err(MeshError::Triangulation(match first {
+            Refinement::OutOfBudget(budget) => format!(
+                "refinement ran out of its {budget} extra vertices, also with passages \
+                 narrower than {narrow:.4} m closed"
+            ),
+            _ => format!(
+                "refinement ran out of vertices with passages narrower than {narrow:.4} m closed"
+            ),
+        })),
+        Err(Refinement::StillEncroached) => Err(MeshError::Triangulation(format!(
+            "boundary edges still encroached after {MAX_ENCROACHMENT_ROUNDS} rounds of \
+             splitting, also with passages narrower than {narrow:.4} m closed"
         ))),
     }
 }
@@ -104,6 +115,9 @@ const NARROW_FRACTION: f64 = 0.02;
 enum Refinement {
     /// Spade needed more vertices than the budget (this many).
     OutOfBudget(usize),
+    /// Boundary edges stayed encroached after [`MAX_ENCROACHMENT_ROUNDS`] rounds of
+    /// splitting (seen where a sliver of free space runs between two boundary pieces).
+    StillEncroached,
     /// Anything else.
     Failed(MeshError),
 }
@@ -177,9 +191,7 @@ fn refine(space: &MultiPolygon<f64>, opts: &MeshOptions) -> Result<Mesh, Refinem
         }
         (vertices, constraints) = split_constraints(&cdt, &encroached);
     }
-    Err(Refinement::Failed(MeshError::Triangulation(format!(
-        "boundary edges still encroached after {MAX_ENCROACHMENT_ROUNDS} rounds of splitting"
-    ))))
+    Err(Refinement::StillEncroached)
 }
 
 /// Every ring of `space`, resampled so no segment exceeds `max_edge`, as deduplicated

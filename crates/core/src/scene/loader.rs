@@ -3,7 +3,7 @@
 //! mirror the file's keys, then the geometric rules of `scene-format.md`.
 
 use geo::{Contains, Intersects};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use toml::Value;
 
@@ -198,31 +198,36 @@ fn join(prefix: &str, key: &str) -> String {
     }
 }
 
-/// The file's keys, exactly.
-#[derive(Deserialize)]
+/// The scene file's schema, exactly: what `Scene::load` reads (every key known) and what
+/// `grid` writes (`scene from-grid`), so the format is spelled once. Field order is the
+/// order written.
+#[derive(Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
-struct RawScene {
-    name: String,
-    description: Option<String>,
-    arena: RawArena,
-    #[serde(default)]
-    obstacles: Vec<RawObstacle>,
-    goal: RawGoal,
-    #[serde(default)]
-    flight: RawFlight,
-    #[serde(default)]
-    mesh: RawMesh,
+pub(crate) struct SceneFile {
+    pub(crate) name: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) description: Option<String>,
+    pub(crate) arena: ArenaTable,
+    pub(crate) goal: GoalTable,
+    #[serde(default, skip_serializing_if = "FlightTable::is_empty")]
+    pub(crate) flight: FlightTable,
+    #[serde(default, skip_serializing_if = "MeshTable::is_empty")]
+    pub(crate) mesh: MeshTable,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub(crate) obstacles: Vec<ObstacleTable>,
 }
 
-#[derive(Deserialize)]
+/// `[arena]`.
+#[derive(Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
-struct RawArena {
-    polygon: Vec<Point2>,
+pub(crate) struct ArenaTable {
+    pub(crate) polygon: Vec<Point2>,
 }
 
-#[derive(Deserialize)]
+/// One `[[obstacles]]` entry.
+#[derive(Deserialize, Serialize)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
-enum RawObstacle {
+pub(crate) enum ObstacleTable {
     Circle {
         center: Point2,
         radius: f64,
@@ -238,30 +243,56 @@ enum RawObstacle {
     },
 }
 
-#[derive(Deserialize)]
+/// `[goal]`.
+#[derive(Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
-struct RawGoal {
-    position: Point2,
-    radius: Option<f64>,
+pub(crate) struct GoalTable {
+    pub(crate) position: Point2,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) radius: Option<f64>,
 }
 
-#[derive(Deserialize, Default)]
+/// `[flight]`.
+#[derive(Deserialize, Serialize, Default)]
 #[serde(deny_unknown_fields)]
-struct RawFlight {
-    start: Option<Point2>,
-    height: Option<f64>,
-    max_speed: Option<f64>,
-    robot_radius: Option<f64>,
-    margin: Option<f64>,
+pub(crate) struct FlightTable {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) start: Option<Point2>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) height: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) max_speed: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) robot_radius: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) margin: Option<f64>,
 }
 
-#[derive(Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-struct RawMesh {
-    max_edge: Option<f64>,
+impl FlightTable {
+    fn is_empty(&self) -> bool {
+        self.start.is_none()
+            && self.height.is_none()
+            && self.max_speed.is_none()
+            && self.robot_radius.is_none()
+            && self.margin.is_none()
+    }
 }
 
-impl RawScene {
+/// `[mesh]`.
+#[derive(Deserialize, Serialize, Default)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct MeshTable {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) max_edge: Option<f64>,
+}
+
+impl MeshTable {
+    fn is_empty(&self) -> bool {
+        self.max_edge.is_none()
+    }
+}
+
+impl SceneFile {
     fn into_scene(self, source: &str, sha256: String) -> Scene {
         let defaults = FlightParams::default();
         Scene {
@@ -272,11 +303,11 @@ impl RawScene {
                 .obstacles
                 .into_iter()
                 .map(|o| match o {
-                    RawObstacle::Circle { center, radius } => Obstacle::Circle {
+                    ObstacleTable::Circle { center, radius } => Obstacle::Circle {
                         center,
                         radius_m: radius,
                     },
-                    RawObstacle::Rectangle {
+                    ObstacleTable::Rectangle {
                         center,
                         size,
                         angle_deg,
@@ -285,7 +316,7 @@ impl RawScene {
                         size_m: size,
                         angle_deg,
                     },
-                    RawObstacle::Polygon { points } => Obstacle::Polygon {
+                    ObstacleTable::Polygon { points } => Obstacle::Polygon {
                         points: open_ring(points),
                     },
                 })
@@ -334,7 +365,7 @@ pub(super) fn parse(text: &str, source: &str) -> Result<Scene, SceneError> {
         }
     })?;
     report.check_table("", &mut table, TOP)?;
-    let raw: RawScene = Value::Table(table)
+    let raw: SceneFile = Value::Table(table)
         .try_into()
         .map_err(|e: toml::de::Error| report.invalid("(scene)", e.message().replace('\n', " ")))?;
     let sha256 = Sha256::digest(text.as_bytes())

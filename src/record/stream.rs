@@ -1,5 +1,7 @@
 //! The typed record stream a recorder (MCAP, rerun) consumes: everything the flight stack
-//! saw and did, each stamped on the flight clock.
+//! saw and did, each stamped on the flight clock. The daemon produces it
+//! ([`tick_records`] turns one control tick into records); `record` writes, replays and
+//! reports it, without knowing the daemon.
 
 use serde::{Deserialize, Serialize};
 
@@ -181,4 +183,25 @@ pub(crate) fn tick_records(t_s: f64, out: &TickOutput, setpoint_bytes: &[u8]) ->
             .map(|e| Record::Event { event: e.clone() }),
     );
     records
+}
+
+/// Control-loop timing of a paced flight.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct JitterSummary {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Median lateness against the schedule, µs.
+    pub p50_us: f64,
+    /// 99th percentile lateness, µs.
+    pub p99_us: f64,
+    /// Largest lateness, µs.
+    pub max_us: f64,
+    /// Median compute time of a tick, µs.
+    pub compute_p50_us: f64,
+    /// 99th percentile compute time of a tick, µs.
+    pub compute_p99_us: f64,
+    /// Whether the pacing thread got a real-time priority (`SCHED_FIFO`); `None` where
+    /// unknown (timings rebuilt from a record).
+    #[serde(default)]
+    pub realtime_priority: Option<bool>,
 }
