@@ -10,13 +10,9 @@ use groundstation::link::params::{
 use groundstation::link::LinkError;
 use groundstation::sim::{RadioFaults, SimConfig, Sitl, SitlLink};
 
-/// Pushes the shipped parameters to a SITL with `radio` faults.
-fn push_through(radio: RadioFaults, protocol_version: i32) -> Result<PushReport, LinkError> {
-    let cfg = SimConfig {
-        radio,
-        protocol_version,
-        ..SimConfig::default()
-    };
+/// Pushes the parameters of `text` to a SITL made from `cfg`, the flight clock advancing
+/// 1 ms per wait.
+fn push_to(cfg: SimConfig, text: &str) -> Result<PushReport, LinkError> {
     let sitl = Arc::new(Mutex::new(Sitl::new(cfg)));
     let mut link = SitlLink::new(sitl.clone());
     let mut t = 0.0;
@@ -27,9 +23,20 @@ fn push_through(radio: RadioFaults, protocol_version: i32) -> Result<PushReport,
         }
         t
     };
-    let settings = parse_params(DEFAULT_PARAMS_TOML).expect("parses");
+    let settings = parse_params(text).expect("known names");
     let report = push_params(&mut link, &settings, &mut wait, PushTiming::default())?;
     assert_eq!(report.written.len(), settings.len());
+    Ok(report)
+}
+
+/// Pushes the shipped parameters to a SITL with `radio` faults.
+fn push_through(radio: RadioFaults, protocol_version: i32) -> Result<PushReport, LinkError> {
+    let cfg = SimConfig {
+        radio,
+        protocol_version,
+        ..SimConfig::default()
+    };
+    let report = push_to(cfg, DEFAULT_PARAMS_TOML)?;
     assert!(report.toc_size >= 5);
     Ok(report)
 }
@@ -78,18 +85,7 @@ fn refuses_a_firmware_of_another_protocol_before_writing_anything() {
 
 #[test]
 fn refuses_a_parameter_missing_from_the_drone() {
-    let sitl = Arc::new(Mutex::new(Sitl::new(SimConfig::ideal())));
-    let mut link = SitlLink::new(sitl.clone());
-    let mut t = 0.0;
-    let mut wait = || {
-        t += 0.001;
-        if let Ok(mut s) = sitl.lock() {
-            s.advance_to(t);
-        }
-        t
-    };
-    let settings = parse_params("[kalman]\nresetEstimation = 1\n").expect("known name");
-    let err = push_params(&mut link, &settings, &mut wait, PushTiming::default())
+    let err = push_to(SimConfig::ideal(), "[kalman]\nresetEstimation = 1\n")
         .expect_err("a missing name is refused");
     assert!(
         err.to_string()

@@ -72,14 +72,7 @@ impl crate::Choice for Family {
 
 impl std::fmt::Display for Family {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Flight => "flight",
-            Self::Rooms => "rooms",
-            Self::Square => "square",
-            Self::Disk => "disk",
-            Self::Maze => "maze",
-            Self::Streets => "streets",
-        })
+        f.write_str(crate::Choice::name(*self))
     }
 }
 
@@ -128,11 +121,7 @@ impl Split {
 
 impl std::fmt::Display for Split {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Train => "train",
-            Self::Test => "test",
-            Self::Ood => "ood",
-        })
+        f.write_str(crate::Choice::name(*self))
     }
 }
 

@@ -53,14 +53,7 @@ pub enum TableModel {
 }
 
 impl crate::Choice for TableModel {
-    const ALL: &'static [Self] = &[
-        Self::NeuralNf,
-        Self::Unlearned,
-        Self::Intrinsic,
-        Self::DeepOnet,
-        Self::PointNet,
-        Self::Gnn,
-    ];
+    const ALL: &'static [Self] = &TableModel::ALL;
 
     fn name(self) -> &'static str {
         match self {
