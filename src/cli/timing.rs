@@ -10,8 +10,9 @@
 //! - `eigen`: the eigenpairs alone (64 + 1, as the features ask);
 //! - `cold_factor_solve`: symbolic analysis, numeric factor and one solve of `A(k, c)`
 //!   from assembled operators (the peer: CHOLMOD `analyze` + `factorize` + solve);
-//! - `refactor_solve`: numeric refactor and one solve with the field's `k` and `c` (the
-//!   peer: `cholesky_inplace` + solve);
+//! - `refactor_solve`: numeric refactor and one solve with the field's `k` and `c`, on
+//!   the supernodal structure the planner's solver refactors (the peer:
+//!   `cholesky_inplace` + solve);
 //! - `plan_solve`: what a plan's solve costs, with the iterative refinement and the
 //!   componentwise error bound (`Solver::solve`).
 
@@ -21,7 +22,7 @@ use std::time::Instant;
 use faer::Par;
 
 use crate::eigen::lowest_eigenpairs_on;
-use crate::factor::{FactorKind, MeshSystem};
+use crate::factor::{FactorKind, FactorUse, MeshSystem};
 use crate::features::{FeatureOptions, GeometryFeatures};
 use crate::fem::{Operators, Variant};
 use crate::field::Field;
@@ -88,7 +89,7 @@ pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), 
         Ok(())
     })?;
     let mut factor = system
-        .factor(&values, Par::Seq)
+        .factor_for(FactorUse::Refactors, &values, Par::Seq)
         .map_err(CliError::failure)?;
     let refactor_solve_ms = median_ms(repeats, || {
         factor.refactor(&values).map_err(CliError::failure)?;

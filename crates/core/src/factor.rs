@@ -64,11 +64,29 @@ pub enum FactorKind {
     Supernodal,
 }
 
+/// What a factor will mostly be used for, which decides its structure (both share the
+/// one fill-reducing ordering of the mesh).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FactorUse {
+    /// Many solves per factorization (the eigensolver's block sweeps, the features):
+    /// the analysis's own choice ([`FactorKind`]), on this project's 2D meshes the
+    /// simplicial factor, whose triangular sweeps are the fastest.
+    Solves,
+    /// A refactor per use with few solves (`A(k, c)` at every plan and training step):
+    /// the supernodal factor, whose numeric factorization runs dense block kernels
+    /// (on case1 at 19.6k nodes 18 ms against 25 ms simplicial, with solves 2.8 ms
+    /// against 1.9 ms; `crates/core/examples/factor_probe.rs`).
+    Refactors,
+}
+
 /// The geometric operators of one mesh and the symbolic Cholesky of their node pattern.
 #[derive(Debug)]
 pub struct MeshSystem {
     ops: Operators,
     symbolic: SymbolicCholesky<usize>,
+    /// The supernodal structure on the same ordering, made at the first
+    /// [`FactorUse::Refactors`] factor.
+    refactor_symbolic: std::sync::OnceLock<Result<SymbolicCholesky<usize>, FactorError>>,
 }
 
 impl MeshSystem {
@@ -95,7 +113,39 @@ impl MeshSystem {
             },
         )
         .map_err(|e| FactorError::Symbolic(format!("{e:?}")))?;
-        Ok(Arc::new(Self { ops, symbolic }))
+        Ok(Arc::new(Self {
+            ops,
+            symbolic,
+            refactor_symbolic: std::sync::OnceLock::new(),
+        }))
+    }
+
+    /// The symbolic structure for `usage`.
+    fn symbolic_for(&self, usage: FactorUse) -> Result<&SymbolicCholesky<usize>, FactorError> {
+        match usage {
+            FactorUse::Solves => Ok(&self.symbolic),
+            FactorUse::Refactors if self.is_supernodal() => Ok(&self.symbolic),
+            FactorUse::Refactors => self
+                .refactor_symbolic
+                .get_or_init(|| {
+                    let ordering = match self.symbolic.perm() {
+                        Some(perm) => SymmetricOrdering::Custom(perm),
+                        None => SymmetricOrdering::Identity,
+                    };
+                    factorize_symbolic_cholesky(
+                        self.pattern().symbolic().as_ref(),
+                        Side::Lower,
+                        ordering,
+                        CholeskySymbolicParams {
+                            supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
+                            ..Default::default()
+                        },
+                    )
+                    .map_err(|e| FactorError::Symbolic(format!("{e:?}")))
+                })
+                .as_ref()
+                .map_err(Clone::clone),
+        }
     }
 
     /// The geometric operators.
@@ -138,11 +188,24 @@ impl MeshSystem {
     }
 
     /// The numeric Cholesky factor of the matrix with `values` on the pattern (lower
-    /// triangle read), factored and solved with `par`.
+    /// triangle read), factored and solved with `par`, for many solves
+    /// ([`FactorUse::Solves`]).
     pub fn factor(self: &Arc<Self>, values: &[f64], par: Par) -> Result<Cholesky, FactorError> {
+        self.factor_for(FactorUse::Solves, values, par)
+    }
+
+    /// As [`MeshSystem::factor`], with the structure suited to `usage`.
+    pub fn factor_for(
+        self: &Arc<Self>,
+        usage: FactorUse,
+        values: &[f64],
+        par: Par,
+    ) -> Result<Cholesky, FactorError> {
+        let len = self.symbolic_for(usage)?.len_val();
         let mut factor = Cholesky {
-            l_values: vec![0.0; self.symbolic.len_val()],
+            l_values: vec![0.0; len],
             system: Arc::clone(self),
+            usage,
             par,
         };
         factor.refactor(values)?;
@@ -155,6 +218,7 @@ impl MeshSystem {
 pub struct Cholesky {
     system: Arc<MeshSystem>,
     l_values: Vec<f64>,
+    usage: FactorUse,
     par: Par,
 }
 
@@ -175,7 +239,7 @@ impl Cholesky {
                 expected,
             });
         }
-        let symbolic = &self.system.symbolic;
+        let symbolic = self.system.symbolic_for(self.usage)?;
         let mut stack = MemBuffer::new(
             symbolic.factorize_numeric_llt_scratch::<f64>(self.par, Default::default()),
         );
@@ -195,7 +259,10 @@ impl Cholesky {
 
     /// Overwrites `rhs` (one right-hand side per column) with the solution.
     pub fn solve_in_place(&self, rhs: MatMut<'_, f64>) {
-        let symbolic = &self.system.symbolic;
+        // The structure was made when this factor was (it is never cleared).
+        let Ok(symbolic) = self.system.symbolic_for(self.usage) else {
+            return;
+        };
         let mut stack =
             MemBuffer::new(symbolic.solve_in_place_scratch::<f64>(rhs.ncols(), self.par));
         LltRef::new(symbolic, &self.l_values).solve_in_place_with_conj(

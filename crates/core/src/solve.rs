@@ -28,7 +28,7 @@ use std::time::Instant;
 use faer::Par;
 use thiserror::Error;
 
-use crate::factor::{Cholesky, FactorError, MeshSystem};
+use crate::factor::{Cholesky, FactorError, FactorUse, MeshSystem};
 use crate::fem::{for_each_entry, sparse_matvec, FemError, Operators, Variant};
 use crate::mesh::Mesh;
 use crate::scene::Goal;
@@ -285,7 +285,7 @@ impl Solver {
             Some(factor) => factor.refactor(&self.system_values),
             None => self
                 .system
-                .factor(&self.system_values, self.par)
+                .factor_for(FactorUse::Refactors, &self.system_values, self.par)
                 .map(|f| self.factor = Some(f)),
         };
         if refactored.is_err() {
