@@ -40,11 +40,11 @@ pub use generate::{
     STREET_MAPS_ENV,
 };
 pub use gradient::{sample_gradient, value_loss, SampleGradient};
-pub use network::CoefficientNet;
+pub use network::{CoefficientNet, TrainingNet};
 pub use tables::{run_tables, TableModel, TableRow, Tables, TablesOptions};
 pub use train::{
-    batch_loss_and_gradients, train, train_on, TrainOptions, TrainReport, DEFAULT_BATCH_SIZE,
-    DEFAULT_LEARNING_RATE, DEFAULT_STEPS,
+    batch_loss_and_gradients, train, train_on, StepLoss, TrainOptions, TrainReport, TrainingSet,
+    DEFAULT_BATCH_SIZE, DEFAULT_LEARNING_RATE, DEFAULT_STEPS,
 };
 
 use std::path::Path;

@@ -5,28 +5,36 @@
 //! loss-curve PNG. One step: draw `batch_size` distinct samples (seeded by the run seed
 //! and the step number, so a resumed run draws what the uninterrupted one would have),
 //! run the network once on their stacked feature rows, solve each sample's PDE in
-//! parallel (rayon; one [`Solver`] per sample, factored symbolically once), take the
-//! adjoint gradients ([`super::gradient`]), pull them back through the network with the
-//! surrogate `Σ k ḡ_k + c ḡ_c`, and take one Adam step on the batch-mean loss.
+//! parallel (rayon; one warm [`Solver`] per sample, built once per run on a
+//! [`MeshSystem`] shared by the samples of one geometry, so assembly and symbolic
+//! analysis happen once per mesh), take the adjoint gradients ([`super::gradient`]),
+//! pull them back through the network with the surrogate `Σ k ḡ_k + c ḡ_c`, and take
+//! one Adam step on the batch-mean loss. The network runs on the fused path
+//! ([`TrainingNet`], f32): forward, hand-derived backward and Adam on plain buffers that
+//! a [`TrainingSet`] keeps from step to step, so a step allocates nothing large.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var};
+use faer::Par;
 use rand::seq::index::sample as sample_indices;
 use rand::SeedableRng;
 use rayon::prelude::*;
 
 use super::dataset::{Dataset, Sample};
-use super::gradient::sample_gradient;
-use super::network::{tensor_error, CoefficientNet};
+use super::gradient::{sample_gradient, SampleGradient};
+use super::network::{tensor_error, CoefficientNet, TrainingNet};
 use super::{write_file, LearnError};
+use crate::factor::MeshSystem;
 use crate::fem::Variant;
+use crate::model::mlp::{Mlp, MlpWorkspace, Real};
 use crate::model::neural::{corrupt_model, safetensors_bytes};
 use crate::model::{ModelMetadata, NamedTensor, NeuralModel, Normalisation};
-use crate::solve::{GoalCondition, Solver};
+use crate::solve::{GoalCondition, SolveError, Solver};
 use crate::targets::Objective;
 
 /// Default optimiser steps (paper, appendix E).
@@ -154,14 +162,7 @@ pub(crate) struct Problem<'a> {
     pub(crate) solver: Mutex<Solver>,
 }
 
-impl<'a> Problem<'a> {
-    pub(crate) fn new(sample: &'a Sample, variant: Variant) -> Result<Self, LearnError> {
-        Ok(Self {
-            sample,
-            solver: Mutex::new(Solver::new(&sample.mesh, variant)?),
-        })
-    }
-
+impl Problem<'_> {
     fn goal(&self) -> GoalCondition {
         GoalCondition::Forcing {
             goal: self.sample.goal,
@@ -169,145 +170,260 @@ impl<'a> Problem<'a> {
     }
 }
 
-/// The batch-mean loss, the parameter gradients of it, and how many solves failed.
-pub(crate) struct BatchGradient {
-    pub(crate) loss: f64,
-    pub(crate) grads: GradStore,
-    pub(crate) failed: usize,
+/// A solver for each of `samples`, built in parallel; samples of one geometry with the
+/// same mesh share one [`MeshSystem`] (operators and symbolic analysis).
+pub(crate) fn problems(
+    samples: &[Sample],
+    variant: Variant,
+) -> Result<Vec<Problem<'_>>, LearnError> {
+    let mut groups: HashMap<usize, Vec<usize>> = HashMap::new();
+    for (i, s) in samples.iter().enumerate() {
+        groups.entry(s.geometry).or_default().push(i);
+    }
+    let groups: Vec<Vec<usize>> = groups.into_values().collect();
+    let built = groups
+        .par_iter()
+        .map(|members| {
+            let mut shared: Vec<(usize, Arc<MeshSystem>)> = Vec::new();
+            let mut solvers = Vec::with_capacity(members.len());
+            for &i in members {
+                let mesh = &samples[i].mesh;
+                let same = |entry: &&(usize, Arc<MeshSystem>)| {
+                    let other = &samples[entry.0].mesh;
+                    other.nodes == mesh.nodes && other.triangles == mesh.triangles
+                };
+                let system = match shared.iter().find(same) {
+                    Some((_, system)) => Arc::clone(system),
+                    None => {
+                        let system = MeshSystem::new(mesh).map_err(SolveError::from)?;
+                        shared.push((i, Arc::clone(&system)));
+                        system
+                    }
+                };
+                solvers.push((i, Solver::on_system(mesh, system, variant)?));
+            }
+            Ok(solvers)
+        })
+        .collect::<Result<Vec<_>, LearnError>>()?;
+    let mut solvers: Vec<(usize, Solver)> = built.into_iter().flatten().collect();
+    solvers.sort_by_key(|(i, _)| *i);
+    Ok(solvers
+        .into_iter()
+        .map(|(i, solver)| Problem {
+            sample: &samples[i],
+            solver: Mutex::new(solver),
+        })
+        .collect())
 }
 
-/// Loss and parameter gradient of the mean loss over `batch` (indices into `problems`).
-pub(crate) fn batch_gradient(
-    net: &CoefficientNet,
-    problems: &[Problem<'_>],
-    batch: &[usize],
-) -> Result<BatchGradient, LearnError> {
-    let cols = net.inputs();
-    let rows: Vec<usize> = batch.iter().map(|&i| problems[i].sample.rows()).collect();
-    let total_rows: usize = rows.iter().sum();
-    let mut stacked = Vec::with_capacity(total_rows * cols);
-    for &i in batch {
-        stacked.extend_from_slice(&problems[i].sample.features);
-    }
-    let out = net.forward(&net.input_tensor(&stacked, total_rows)?)?;
-    let (k_all, c_all) = super::network::split_columns(&out)?;
-    let mut offsets = Vec::with_capacity(batch.len());
-    let mut at = 0;
-    for r in &rows {
-        offsets.push(at);
-        at += r;
-    }
-    let results: Vec<Option<super::gradient::SampleGradient>> = batch
-        .par_iter()
-        .zip(offsets.par_iter().zip(rows.par_iter()))
-        .map(|(&i, (&start, &n))| {
-            let p = &problems[i];
-            let (k, c) = (&k_all[start..start + n], &c_all[start..start + n]);
-            let mut solver = p.solver.lock().ok()?;
-            let solution = solver.solve(k, c, &p.goal()).ok()?;
-            sample_gradient(&solver, &solution, &p.sample.target).ok()
+/// What one training step measured: the batch-mean loss and how many solves failed.
+/// The parameter gradient is in [`TrainingSet::gradient`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepLoss {
+    /// Mean loss over the samples whose solve succeeded.
+    pub loss: f64,
+    /// Solves that failed and were left out of the mean.
+    pub failed: usize,
+}
+
+/// The samples of a training run, each with its warm solver (see [`problems`]), and the
+/// buffers of a step (stacked features, the network's workspace, the upstream and
+/// parameter gradients), reused from step to step.
+pub struct TrainingSet<'a, T> {
+    problems: Vec<Problem<'a>>,
+    stacked: Vec<f64>,
+    workspace: MlpWorkspace<T>,
+    bar_k: Vec<f64>,
+    bar_c: Vec<f64>,
+    gradient: Option<Mlp<T>>,
+}
+
+impl<'a, T: Real> TrainingSet<'a, T> {
+    /// Builds every sample's solver (solved goal-forced with `variant`).
+    pub fn new(samples: &'a [Sample], variant: Variant) -> Result<Self, LearnError> {
+        Ok(Self {
+            problems: problems(samples, variant)?,
+            stacked: Vec::new(),
+            workspace: MlpWorkspace::new(),
+            bar_k: Vec::new(),
+            bar_c: Vec::new(),
+            gradient: None,
         })
-        .collect();
-    let solved = results.iter().filter(|r| r.is_some()).count();
-    if solved == 0 {
-        return Err(LearnError::DegenerateSample(
-            "every solve of the batch failed".into(),
-        ));
     }
-    let scale = 1.0 / solved as f64;
-    let mut bar = vec![0.0; 2 * total_rows];
-    let mut loss = 0.0;
-    for ((result, &start), &n) in results.iter().zip(&offsets).zip(&rows) {
-        if let Some(g) = result {
-            loss += g.loss * scale;
-            for j in 0..n {
-                bar[2 * (start + j)] = g.dk[j] * scale;
-                bar[2 * (start + j) + 1] = g.dc[j] * scale;
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.problems.len()
+    }
+
+    /// True when there are no samples.
+    pub fn is_empty(&self) -> bool {
+        self.problems.is_empty()
+    }
+
+    /// The parameter gradient of the last [`TrainingSet::step`], shaped as the net.
+    pub fn gradient(&self) -> Option<&Mlp<T>> {
+        self.gradient.as_ref()
+    }
+
+    /// Loss of the mean loss over `batch` (indices into the samples) and its parameter
+    /// gradient (into [`TrainingSet::gradient`]): the network once on the stacked rows,
+    /// the solves and adjoints in parallel, the network's backward pass once.
+    pub fn step(&mut self, net: &TrainingNet<T>, batch: &[usize]) -> Result<StepLoss, LearnError> {
+        let cols = net.inputs();
+        if let Some(&bad) = batch.iter().find(|&&i| i >= self.problems.len()) {
+            return Err(LearnError::Length {
+                what: "batch index",
+                got: bad,
+                expected: self.problems.len(),
+            });
+        }
+        let rows: Vec<usize> = batch
+            .iter()
+            .map(|&i| self.problems[i].sample.rows())
+            .collect();
+        let total_rows: usize = rows.iter().sum();
+        self.stacked.clear();
+        self.stacked.reserve(total_rows * cols);
+        for &i in batch {
+            self.stacked
+                .extend_from_slice(&self.problems[i].sample.features);
+        }
+        let par = Par::rayon(0);
+        let mlp = net.mlp();
+        mlp.forward(
+            net.normalisation(),
+            &self.stacked,
+            total_rows,
+            &mut self.workspace,
+            par,
+        )?;
+        let mut offsets = Vec::with_capacity(batch.len());
+        let mut at = 0;
+        for r in &rows {
+            offsets.push(at);
+            at += r;
+        }
+        let (k_all, c_all) = (self.workspace.k(), self.workspace.c());
+        let problems = &self.problems;
+        let results: Vec<Option<SampleGradient>> = batch
+            .par_iter()
+            .zip(offsets.par_iter().zip(rows.par_iter()))
+            .map(|(&i, (&start, &n))| {
+                let p = &problems[i];
+                let (k, c) = (&k_all[start..start + n], &c_all[start..start + n]);
+                let mut solver = p.solver.lock().ok()?;
+                let solution = solver.solve(k, c, &p.goal()).ok()?;
+                sample_gradient(&solver, &solution, &p.sample.target).ok()
+            })
+            .collect();
+        let solved = results.iter().filter(|r| r.is_some()).count();
+        if solved == 0 {
+            return Err(LearnError::DegenerateSample(
+                "every solve of the batch failed".into(),
+            ));
+        }
+        let scale = 1.0 / solved as f64;
+        self.bar_k.clear();
+        self.bar_k.resize(total_rows, 0.0);
+        self.bar_c.clear();
+        self.bar_c.resize(total_rows, 0.0);
+        let mut loss = 0.0;
+        for ((result, &start), &n) in results.iter().zip(&offsets).zip(&rows) {
+            if let Some(g) = result {
+                loss += g.loss * scale;
+                for (bar, d) in [(&mut self.bar_k, &g.dk), (&mut self.bar_c, &g.dc)] {
+                    for (b, v) in bar[start..start + n].iter_mut().zip(d) {
+                        *b = v * scale;
+                    }
+                }
             }
         }
+        let gradient = self.gradient.get_or_insert_with(|| mlp.zeros_like());
+        mlp.backward(&mut self.workspace, &self.bar_k, &self.bar_c, gradient, par)?;
+        Ok(StepLoss {
+            loss,
+            failed: batch.len() - solved,
+        })
     }
-    let bar = Tensor::from_vec(bar, (total_rows, 2), out.device())
-        .and_then(|t| t.to_dtype(out.dtype()))
-        .map_err(tensor_error)?;
-    let grads = out
-        .mul(&bar)
-        .and_then(|t| t.sum_all())
-        .and_then(|s| s.backward())
-        .map_err(tensor_error)?;
-    Ok(BatchGradient {
-        loss,
-        grads,
-        failed: batch.len() - solved,
-    })
 }
 
-/// Adam (Kingma & Ba) over candle variables, with its moments exposed so that a
-/// checkpoint can resume it exactly (candle-nn's `AdamW` keeps them private).
+/// Adam (Kingma & Ba) over plain parameter buffers, moments in f64, exposed so that a
+/// checkpoint can resume it exactly.
 pub(crate) struct Adam {
-    vars: Vec<Var>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    shapes: Vec<Vec<usize>>,
+    m: Vec<Vec<f64>>,
+    v: Vec<Vec<f64>>,
     step: usize,
     learning_rate: f64,
 }
 
 impl Adam {
-    pub(crate) fn new(vars: Vec<Var>, learning_rate: f64) -> Result<Self, LearnError> {
-        let zeros = |v: &Var| v.as_tensor().zeros_like().map_err(tensor_error);
-        let m = vars.iter().map(zeros).collect::<Result<Vec<_>, _>>()?;
-        let v = vars.iter().map(zeros).collect::<Result<Vec<_>, _>>()?;
-        Ok(Self {
-            vars,
-            m,
-            v,
+    /// Zero moments for parameter tensors of `shapes`.
+    pub(crate) fn new(shapes: Vec<Vec<usize>>, learning_rate: f64) -> Self {
+        let zeros = |s: &Vec<usize>| vec![0.0; s.iter().product()];
+        Self {
+            m: shapes.iter().map(zeros).collect(),
+            v: shapes.iter().map(zeros).collect(),
+            shapes,
             step: 0,
             learning_rate,
-        })
+        }
     }
 
-    pub(crate) fn step(&mut self, grads: &GradStore) -> Result<(), LearnError> {
+    /// One step over `(parameters, gradient)` of each tensor in order; a `None` (no
+    /// gradient) leaves that tensor and its moments as they are.
+    pub(crate) fn step<'p, T: Real>(
+        &mut self,
+        tensors: impl IntoIterator<Item = Option<(&'p mut [T], &'p [T])>>,
+    ) -> Result<(), LearnError> {
         self.step += 1;
         let t = self.step as i32;
         let correction1 = 1.0 - ADAM_BETA1.powi(t);
         let correction2 = 1.0 - ADAM_BETA2.powi(t);
-        for ((var, m), v) in self.vars.iter().zip(&mut self.m).zip(&mut self.v) {
-            // Detached: a gradient (and so a moment built from it) would otherwise keep
-            // the whole step's autograd graph, activations included, alive.
-            let Some(g) = grads.get(var.as_tensor()).map(Tensor::detach) else {
+        let mut count = 0;
+        for (i, tensor) in tensors.into_iter().enumerate() {
+            count += 1;
+            let (Some((params, grad)), Some(m), Some(v)) =
+                (tensor, self.m.get_mut(i), self.v.get_mut(i))
+            else {
                 continue;
             };
-            let update = (|| -> candle_core::Result<Tensor> {
-                *m = ((m.affine(ADAM_BETA1, 0.0))? + g.affine(1.0 - ADAM_BETA1, 0.0)?)?.detach();
-                *v = ((v.affine(ADAM_BETA2, 0.0))? + g.sqr()?.affine(1.0 - ADAM_BETA2, 0.0)?)?
-                    .detach();
-                let m_hat = m.affine(1.0 / correction1, 0.0)?;
-                let v_hat = v.affine(1.0 / correction2, 0.0)?;
-                let denom = v_hat.sqrt()?.affine(1.0, ADAM_EPSILON)?;
-                Ok(var
-                    .as_tensor()
-                    .sub(&(m_hat.div(&denom)?.affine(self.learning_rate, 0.0))?)?
-                    .detach())
-            })()
-            .map_err(tensor_error)?;
-            var.set(&update).map_err(tensor_error)?;
+            if params.len() != m.len() || grad.len() != m.len() {
+                return Err(LearnError::Length {
+                    what: "optimiser tensor",
+                    got: params.len().min(grad.len()),
+                    expected: m.len(),
+                });
+            }
+            for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m).zip(v) {
+                let g = g.wide();
+                *m = ADAM_BETA1 * *m + (1.0 - ADAM_BETA1) * g;
+                *v = ADAM_BETA2 * *v + (1.0 - ADAM_BETA2) * g * g;
+                let update = (*m / correction1) / ((*v / correction2).sqrt() + ADAM_EPSILON);
+                *p = T::of(p.wide() - self.learning_rate * update);
+            }
+        }
+        if count != self.m.len() {
+            return Err(LearnError::Length {
+                what: "optimiser tensors",
+                got: count,
+                expected: self.m.len(),
+            });
         }
         Ok(())
     }
 
     /// Moments as named F32 tensors, for the checkpoint.
-    fn moments(&self) -> Result<Vec<NamedTensor>, LearnError> {
+    fn moments(&self) -> Vec<NamedTensor> {
         let mut out = Vec::new();
         for (which, list) in [("m", &self.m), ("v", &self.v)] {
-            for (i, t) in list.iter().enumerate() {
-                let values = t
-                    .flatten_all()
-                    .and_then(|t| t.to_dtype(DType::F32))
-                    .and_then(|t| t.to_vec1::<f32>())
-                    .map_err(tensor_error)?;
-                out.push((format!("{which}.{i}"), t.dims().to_vec(), values));
+            for (i, (t, shape)) in list.iter().zip(&self.shapes).enumerate() {
+                let values = t.iter().map(|&x| x as f32).collect();
+                out.push((format!("{which}.{i}"), shape.clone(), values));
             }
         }
-        Ok(out)
+        out
     }
 
     fn restore(&mut self, path: &Path, step: usize) -> Result<(), LearnError> {
@@ -316,27 +432,71 @@ impl Adam {
         let st =
             safetensors::SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
         for (which, list) in [("m", &mut self.m), ("v", &mut self.v)] {
-            for (i, t) in list.iter_mut().enumerate() {
+            for (i, (t, shape)) in list.iter_mut().zip(&self.shapes).enumerate() {
                 let name = format!("{which}.{i}");
                 let view = st
                     .tensor(&name)
                     .map_err(|_| corrupt(format!("tensor {name} is missing")))?;
-                if view.shape() != t.dims() || view.dtype() != safetensors::Dtype::F32 {
+                if view.shape() != shape.as_slice() || view.dtype() != safetensors::Dtype::F32 {
                     return Err(corrupt(format!(
                         "tensor {name} has the wrong shape or type"
                     )));
                 }
-                let values: Vec<f32> = view
+                *t = view
                     .data()
                     .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .map(|b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
                     .collect();
-                *t = Tensor::from_vec(values, t.dims(), t.device())
-                    .and_then(|x| x.to_dtype(t.dtype()))
-                    .map_err(tensor_error)?;
             }
         }
         self.step = step;
+        Ok(())
+    }
+}
+
+/// [`Adam`] over candle variables (the direct-predictor baselines).
+pub(crate) struct VarAdam {
+    vars: Vec<Var>,
+    adam: Adam,
+}
+
+impl VarAdam {
+    pub(crate) fn new(vars: Vec<Var>, learning_rate: f64) -> Self {
+        let shapes = vars.iter().map(|v| v.as_tensor().dims().to_vec()).collect();
+        Self {
+            vars,
+            adam: Adam::new(shapes, learning_rate),
+        }
+    }
+
+    pub(crate) fn step(&mut self, grads: &GradStore) -> Result<(), LearnError> {
+        let flat = |t: &Tensor| {
+            t.flatten_all()
+                .and_then(|t| t.to_dtype(DType::F64))
+                .and_then(|t| t.to_vec1::<f64>())
+                .map_err(tensor_error)
+        };
+        let mut tensors = Vec::with_capacity(self.vars.len());
+        for var in &self.vars {
+            tensors.push(match grads.get(var.as_tensor()) {
+                Some(g) => Some((flat(var.as_tensor())?, flat(g)?)),
+                None => None,
+            });
+        }
+        self.adam.step(
+            tensors
+                .iter_mut()
+                .map(|t| t.as_mut().map(|(p, g)| (p.as_mut_slice(), g.as_slice()))),
+        )?;
+        for (var, t) in self.vars.iter().zip(tensors) {
+            if let Some((values, _)) = t {
+                let tensor = var.as_tensor();
+                let update = Tensor::from_vec(values, tensor.dims(), tensor.device())
+                    .and_then(|t| t.to_dtype(tensor.dtype()))
+                    .map_err(tensor_error)?;
+                var.set(&update).map_err(tensor_error)?;
+            }
+        }
         Ok(())
     }
 }
@@ -405,23 +565,19 @@ pub fn train_on(opts: &TrainOptions, dataset: &Dataset) -> Result<TrainReport, L
             ),
         });
     }
-    let problems = dataset
-        .samples
-        .par_iter()
-        .map(|s| Problem::new(s, opts.variant))
-        .collect::<Result<Vec<_>, _>>()?;
+    let mut set = TrainingSet::<f32>::new(&dataset.samples, opts.variant)?;
     let cols = dataset.feature_names().len();
     let normalisation =
         Normalisation::measure(cols, dataset.samples.iter().map(|s| s.features.as_slice()));
-    let mut net = CoefficientNet::new(normalisation, opts.seed, DType::F32)?;
+    let mut net = TrainingNet::<f32>::new(normalisation, opts.seed)?;
     let metadata = initial_metadata(opts, dataset);
-    let mut adam = Adam::new(net.vars(), opts.learning_rate)?;
+    let mut adam = Adam::new(net.mlp().parameter_shapes(), opts.learning_rate);
     let mut losses: Vec<f64> = Vec::new();
     let checkpoint = opts.checkpoint_dir();
     if opts.resume && checkpoint.join("model.safetensors").exists() {
         let (restored, state) = load_checkpoint(&checkpoint, &dataset.manifest.id)?;
         net = restored;
-        adam = Adam::new(net.vars(), opts.learning_rate)?;
+        adam = Adam::new(net.mlp().parameter_shapes(), opts.learning_rate);
         adam.restore(&checkpoint.join("optimizer.safetensors"), state.step)?;
         losses = state.losses;
     }
@@ -430,9 +586,17 @@ pub fn train_on(opts: &TrainOptions, dataset: &Dataset) -> Result<TrainReport, L
     let started = Instant::now();
     let mut failed = 0;
     for step in start_step..opts.steps {
-        let batch = draw_batch(opts.seed, step, problems.len(), opts.batch_size);
-        let g = batch_gradient(&net, &problems, &batch)?;
-        adam.step(&g.grads)?;
+        let batch = draw_batch(opts.seed, step, set.len(), opts.batch_size);
+        let g = set.step(&net, &batch)?;
+        let gradient = set.gradient().ok_or_else(|| {
+            LearnError::DegenerateSample("a training step left no gradient".into())
+        })?;
+        adam.step(
+            net.mlp_mut()
+                .parameters_mut()
+                .zip(gradient.parameters())
+                .map(Some),
+        )?;
         failed += g.failed;
         losses.push(g.loss);
         let recent = mean_of(&losses[losses.len().saturating_sub(50)..]);
@@ -519,7 +683,7 @@ fn write_loss_history(
 
 fn save_checkpoint(
     dir: &Path,
-    net: &CoefficientNet,
+    net: &TrainingNet<f32>,
     metadata: &ModelMetadata,
     adam: &Adam,
     losses: &[f64],
@@ -541,14 +705,14 @@ fn save_checkpoint(
     };
     let json = serde_json::to_string(&state)
         .map_err(|e| LearnError::Tensor(format!("checkpoint state: {e}")))?;
-    let bytes = safetensors_bytes(&adam.moments()?, "checkpoint", json)?;
+    let bytes = safetensors_bytes(&adam.moments(), "checkpoint", json)?;
     write_file(&dir.join("optimizer.safetensors"), &bytes)
 }
 
 fn load_checkpoint(
     dir: &Path,
     dataset_id: &str,
-) -> Result<(CoefficientNet, CheckpointState), LearnError> {
+) -> Result<(TrainingNet<f32>, CheckpointState), LearnError> {
     let model = NeuralModel::load(&dir.join("model.safetensors"))?;
     let path = dir.join("optimizer.safetensors");
     let bytes = std::fs::read(&path).map_err(|source| LearnError::Io {
@@ -575,7 +739,7 @@ fn load_checkpoint(
             ),
         });
     }
-    Ok((CoefficientNet::from_model(&model, DType::F32)?, state))
+    Ok((TrainingNet::from_model(&model)?, state))
 }
 
 /// A progress bar on a terminal, log lines on stderr otherwise, nothing when disabled.
@@ -635,19 +799,30 @@ impl Progress {
 }
 
 /// The mean loss over `samples` (solved goal-forced with `variant`) and its gradient
-/// with respect to each of `net.vars()` (flattened, f64), by the same path a training
-/// step takes. For tests and benchmarks.
+/// with respect to each of `net.vars()` (flattened, f64), by the path a training step
+/// takes (the fused network in the net's dtype: f64 for an F64 net, else f32), on
+/// solvers built for this call. For tests and benchmarks; a loop of steps keeps a
+/// [`TrainingSet`] instead.
 pub fn batch_loss_and_gradients(
     net: &CoefficientNet,
     samples: &[Sample],
     variant: Variant,
 ) -> Result<(f64, Vec<Vec<f64>>), LearnError> {
-    let problems = samples
-        .iter()
-        .map(|s| Problem::new(s, variant))
-        .collect::<Result<Vec<_>, _>>()?;
-    let batch: Vec<usize> = (0..problems.len()).collect();
-    let g = batch_gradient(net, &problems, &batch)?;
+    if net.dtype() == DType::F64 {
+        fused_loss_and_gradients(&TrainingNet::<f64>::from_net(net)?, samples, variant)
+    } else {
+        fused_loss_and_gradients(&TrainingNet::<f32>::from_net(net)?, samples, variant)
+    }
+}
+
+fn fused_loss_and_gradients<T: Real>(
+    net: &TrainingNet<T>,
+    samples: &[Sample],
+    variant: Variant,
+) -> Result<(f64, Vec<Vec<f64>>), LearnError> {
+    let mut set = TrainingSet::new(samples, variant)?;
+    let batch: Vec<usize> = (0..set.len()).collect();
+    let g = set.step(net, &batch)?;
     if g.failed > 0 {
         return Err(LearnError::DegenerateSample(format!(
             "{} of {} solves failed",
@@ -655,17 +830,12 @@ pub fn batch_loss_and_gradients(
             batch.len()
         )));
     }
-    let grads = net
-        .vars()
-        .iter()
-        .map(|v| match g.grads.get(v.as_tensor()) {
-            Some(t) => t
-                .flatten_all()
-                .and_then(|t| t.to_dtype(DType::F64))
-                .and_then(|t| t.to_vec1::<f64>())
-                .map_err(tensor_error),
-            None => Ok(vec![0.0; v.elem_count()]),
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    let gradient = set
+        .gradient()
+        .ok_or_else(|| LearnError::DegenerateSample("the step left no gradient".into()))?;
+    let grads = gradient
+        .parameters()
+        .map(|p| p.iter().map(|v| v.wide()).collect())
+        .collect();
     Ok((g.loss, grads))
 }

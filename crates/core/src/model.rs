@@ -10,6 +10,7 @@
 //! ([`NeuralModel`], read from its file in [`neural`]) implements the same
 //! [`CoefficientModel`] trait. [`ModelChoice`] is what `--model` names.
 
+pub mod mlp;
 pub mod neural;
 
 use std::path::PathBuf;

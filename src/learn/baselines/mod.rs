@@ -33,7 +33,7 @@ use rayon::prelude::*;
 use super::dataset::{Dataset, Sample};
 use super::eval::ValueModel;
 use super::network::tensor_error;
-use super::train::{draw_batch, git_revision, mean_of, Adam, Progress};
+use super::train::{draw_batch, git_revision, mean_of, Progress, VarAdam};
 use super::LearnError;
 use crate::mesh::Mesh;
 use crate::model::neural::{corrupt_model, hash_weights, open_model_file, safetensors_bytes};
@@ -670,7 +670,7 @@ fn fit(
     opts: &BaselineOptions,
 ) -> Result<Vec<f64>, LearnError> {
     let vars: Vec<Var> = model.vars.iter().map(|(_, v)| v.clone()).collect();
-    let mut adam = Adam::new(vars, opts.learning_rate)?;
+    let mut adam = VarAdam::new(vars, opts.learning_rate);
     let progress = Progress::new(opts.progress, opts.steps, 0);
     let mut losses = Vec::with_capacity(opts.steps);
     for step in 0..opts.steps {

@@ -17,10 +17,10 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, Par};
+use faer::Par;
 use sha2::{Digest, Sha256};
 
+use super::mlp::{Layer, Mlp, MlpWorkspace};
 use super::{CoefficientModel, Coefficients, ModelError};
 use crate::features::Features;
 use crate::fem::Variant;
@@ -124,26 +124,12 @@ pub struct ModelMetadata {
     pub command: String,
 }
 
-/// One dense layer `h ↦ h W + b`.
-#[derive(Debug, Clone)]
-struct Dense {
-    /// `[in, out]`.
-    weight: Mat<f32>,
-    /// `[out]`.
-    bias: Vec<f32>,
-}
-
 /// The layer widths of the paper's network for `inputs` features.
 pub fn layer_widths(inputs: usize) -> Vec<usize> {
     let mut widths = vec![inputs];
     widths.extend(std::iter::repeat_n(HIDDEN_WIDTH, HIDDEN_LAYERS));
     widths.push(2);
     widths
-}
-
-/// `x σ(x)`, the SiLU activation.
-fn silu(x: f32) -> f32 {
-    x / (1.0 + (-x).exp())
 }
 
 /// `softplus(x) = max(x, 0) + ln(1 + e^{−|x|})`, stable for large |x|.
@@ -154,7 +140,7 @@ pub fn softplus(x: f64) -> f64 {
 /// A trained coefficient network with its metadata: the `neural-nf` model of `plan`.
 #[derive(Debug, Clone)]
 pub struct NeuralModel {
-    layers: Vec<Dense>,
+    mlp: Mlp<f32>,
     metadata: ModelMetadata,
     weights: Vec<NamedTensor>,
     weights_hash: String,
@@ -215,8 +201,10 @@ impl NeuralModel {
             let (w, b) = (&weights[2 * l], &weights[2 * l + 1]);
             expect(w, format!("layer{l}.weight"), &[fan_in, fan_out])?;
             expect(b, format!("layer{l}.bias"), &[fan_out])?;
-            layers.push(Dense {
-                weight: Mat::from_fn(fan_in, fan_out, |i, j| w.2[i * fan_out + j]),
+            layers.push(Layer {
+                fan_in,
+                fan_out,
+                weight: w.2.clone(),
                 bias: b.2.clone(),
             });
         }
@@ -226,7 +214,7 @@ impl NeuralModel {
         metadata.coefficient_floor = COEFFICIENT_FLOOR;
         let weights_hash = hash_weights(&weights);
         Ok(Self {
-            layers,
+            mlp: Mlp::new(layers)?,
             metadata,
             weights,
             weights_hash,
@@ -262,36 +250,13 @@ impl NeuralModel {
         let norm = &self.metadata.normalisation;
         let mut k = Vec::with_capacity(rows);
         let mut c = Vec::with_capacity(rows);
+        let mut ws = MlpWorkspace::new();
         for start in (0..rows).step_by(ROWS_PER_BLOCK) {
             let n = ROWS_PER_BLOCK.min(rows - start);
             let block = &data[start * cols..(start + n) * cols];
-            let mut h = Mat::<f32>::from_fn(n, cols, |i, j| {
-                ((block[i * cols + j] - norm.mean[j]) / norm.std[j]) as f32
-            });
-            let last = self.layers.len() - 1;
-            for (l, layer) in self.layers.iter().enumerate() {
-                let mut next = Mat::<f32>::from_fn(n, layer.bias.len(), |_, j| layer.bias[j]);
-                matmul(
-                    next.as_mut(),
-                    Accum::Add,
-                    h.as_ref(),
-                    layer.weight.as_ref(),
-                    1.0,
-                    Par::rayon(0),
-                );
-                if l < last {
-                    for j in 0..next.ncols() {
-                        for v in next.col_mut(j).iter_mut() {
-                            *v = silu(*v);
-                        }
-                    }
-                }
-                h = next;
-            }
-            for i in 0..n {
-                k.push(softplus(f64::from(h[(i, 0)])) + COEFFICIENT_FLOOR);
-                c.push(softplus(f64::from(h[(i, 1)])) + COEFFICIENT_FLOOR);
-            }
+            self.mlp.forward(norm, block, n, &mut ws, Par::rayon(0))?;
+            k.extend_from_slice(ws.k());
+            c.extend_from_slice(ws.c());
         }
         Ok((k, c))
     }

@@ -1,0 +1,572 @@
+//! The pointwise MLP of the neural model, fused: its forward pass and a hand-derived
+//! backward pass on preallocated buffers, generic over f32 (training, inference) and f64
+//! (gradient checks), with faer's GEMM and no autograd framework.
+//!
+//! Takes the layer weights (`[in, out]` row-major, as model files store them), a
+//! [`Normalisation`] and a raw row-major `N × F` feature matrix; hands on nodal `k, c`
+//! (f64) in an [`MlpWorkspace`] and, given upstream gradients `(ḡ_k, ḡ_c)` of a scalar
+//! loss, the parameter gradient `Jᵀ ḡ` laid out as the weights. Hidden layers are
+//! `h = silu(z)`, `z = a W + b`; the heads are `softplus(o) + COEFFICIENT_FLOOR`. The
+//! workspace keeps, per hidden layer, `h` and `s = σ(z)`, so that the backward pass
+//! needs no transcendental: `silu'(z) = s + h (1 − s)` and `softplus'(o) = σ(o)`.
+//! Activations are column-major `N × width`; buffers grow to the largest batch seen and
+//! are then reused, so repeated steps allocate nothing large.
+
+use std::ops::{Add, Div, Mul, Neg, Sub};
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+use super::neural::{softplus, Normalisation, COEFFICIENT_FLOOR};
+use super::ModelError;
+
+/// Elements per parallel chunk of the element-wise passes.
+const CHUNK: usize = 1 << 14;
+
+/// The scalar types the fused network runs in (f32, f64).
+pub trait Real:
+    faer::traits::ComplexField
+    + Copy
+    + Send
+    + Sync
+    + PartialOrd
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
+    + 'static
+{
+    /// 0.
+    const ZERO: Self;
+    /// 1.
+    const ONE: Self;
+    /// `x` rounded to this type.
+    fn of(x: f64) -> Self;
+    /// As f64.
+    fn wide(self) -> f64;
+    /// `eˣ`.
+    fn exp(self) -> Self;
+}
+
+impl Real for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn of(x: f64) -> Self {
+        x as f32
+    }
+    fn wide(self) -> f64 {
+        f64::from(self)
+    }
+    fn exp(self) -> Self {
+        f32::exp(self)
+    }
+}
+
+impl Real for f64 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn of(x: f64) -> Self {
+        x
+    }
+    fn wide(self) -> f64 {
+        self
+    }
+    fn exp(self) -> Self {
+        f64::exp(self)
+    }
+}
+
+/// One dense layer `a ↦ a W + b`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layer<T> {
+    /// Inputs.
+    pub fan_in: usize,
+    /// Outputs.
+    pub fan_out: usize,
+    /// `W`, `[fan_in, fan_out]` row-major.
+    pub weight: Vec<T>,
+    /// `b`, `[fan_out]`.
+    pub bias: Vec<T>,
+}
+
+impl<T: Real> Layer<T> {
+    fn weight_ref(&self) -> MatRef<'_, T> {
+        MatRef::from_row_major_slice(&self.weight, self.fan_in, self.fan_out)
+    }
+}
+
+/// The MLP: hidden layers with SiLU, then a linear layer to the two heads `(k, c)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mlp<T> {
+    layers: Vec<Layer<T>>,
+}
+
+impl<T: Real> Mlp<T> {
+    /// The network of `layers` (at least one; widths must chain, the last must have two
+    /// outputs, weight and bias lengths must match the widths).
+    pub fn new(layers: Vec<Layer<T>>) -> Result<Self, ModelError> {
+        let bad = |reason: String| ModelError::Encode { reason };
+        let Some(last) = layers.last() else {
+            return Err(bad("a network needs at least one layer".into()));
+        };
+        if last.fan_out != 2 {
+            return Err(bad(format!("{} outputs, expected 2", last.fan_out)));
+        }
+        for (l, layer) in layers.iter().enumerate() {
+            if layer.weight.len() != layer.fan_in * layer.fan_out
+                || layer.bias.len() != layer.fan_out
+            {
+                return Err(bad(format!("layer {l} has misshapen weights")));
+            }
+            if l > 0 && layers[l - 1].fan_out != layer.fan_in {
+                return Err(bad(format!(
+                    "layer {l} does not take layer {}'s outputs",
+                    l - 1
+                )));
+            }
+        }
+        Ok(Self { layers })
+    }
+
+    /// The layers, input first.
+    pub fn layers(&self) -> &[Layer<T>] {
+        &self.layers
+    }
+
+    /// Every parameter tensor, flat (weight then bias of each layer, as files store them).
+    pub fn parameters(&self) -> impl Iterator<Item = &[T]> {
+        self.layers
+            .iter()
+            .flat_map(|l| [l.weight.as_slice(), l.bias.as_slice()])
+    }
+
+    /// Every parameter tensor, flat and mutable, in [`Mlp::parameters`] order.
+    pub fn parameters_mut(&mut self) -> impl Iterator<Item = &mut [T]> {
+        self.layers
+            .iter_mut()
+            .flat_map(|l| [l.weight.as_mut_slice(), l.bias.as_mut_slice()])
+    }
+
+    /// The shape of each of [`Mlp::parameters`]: `[in, out]` and `[out]` per layer.
+    pub fn parameter_shapes(&self) -> Vec<Vec<usize>> {
+        self.layers
+            .iter()
+            .flat_map(|l| [vec![l.fan_in, l.fan_out], vec![l.fan_out]])
+            .collect()
+    }
+
+    /// Number of input features.
+    pub fn inputs(&self) -> usize {
+        self.layers.first().map_or(0, |l| l.fan_in)
+    }
+
+    /// A network of the same shape with every parameter zero (a gradient buffer).
+    pub fn zeros_like(&self) -> Self {
+        Self {
+            layers: self
+                .layers
+                .iter()
+                .map(|l| Layer {
+                    fan_in: l.fan_in,
+                    fan_out: l.fan_out,
+                    weight: vec![T::ZERO; l.weight.len()],
+                    bias: vec![T::ZERO; l.bias.len()],
+                })
+                .collect(),
+        }
+    }
+
+    /// Runs the network on the raw row-major `rows × inputs` matrix `data`,
+    /// standardised by `norm`; `ws.k()` and `ws.c()` then hold the coefficients and `ws`
+    /// what [`Mlp::backward`] needs.
+    pub fn forward(
+        &self,
+        norm: &Normalisation,
+        data: &[f64],
+        rows: usize,
+        ws: &mut MlpWorkspace<T>,
+        par: Par,
+    ) -> Result<(), ModelError> {
+        let cols = self.inputs();
+        if data.len() != rows * cols || norm.mean.len() != cols || norm.std.len() != cols {
+            return Err(ModelError::FeatureShape {
+                expected_cols: cols,
+                rows,
+                len: data.len(),
+            });
+        }
+        ws.reserve(self, rows);
+        let input = &mut ws.input[..rows * cols];
+        for (j, column) in input.chunks_exact_mut(rows).enumerate() {
+            let (mean, std) = (norm.mean[j], norm.std[j]);
+            for (i, v) in column.iter_mut().enumerate() {
+                *v = T::of((data[i * cols + j] - mean) / std);
+            }
+        }
+        let hidden = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (before, rest) = ws.hidden.split_at_mut(l);
+            let a = match before.last() {
+                Some(h) => &h[..rows * layer.fan_in],
+                None => &ws.input[..rows * cols],
+            };
+            let a = MatRef::from_column_major_slice(a, rows, layer.fan_in);
+            let z = if l < hidden {
+                &mut rest[0][..rows * layer.fan_out]
+            } else {
+                &mut ws.out[..rows * 2]
+            };
+            for (column, &b) in z.chunks_exact_mut(rows).zip(&layer.bias) {
+                column.fill(b);
+            }
+            let zm = MatMut::from_column_major_slice_mut(&mut *z, rows, layer.fan_out);
+            matmul(zm, Accum::Add, a, layer.weight_ref(), T::ONE, par);
+            if l < hidden {
+                let gate = &mut ws.gate[l][..rows * layer.fan_out];
+                elementwise(z, gate, par, |h, s| {
+                    let sig = T::ONE / (T::ONE + (-*h).exp());
+                    *s = sig;
+                    *h = *h * sig;
+                });
+            }
+        }
+        for i in 0..rows {
+            ws.k[i] = softplus(ws.out[i].wide()) + COEFFICIENT_FLOOR;
+            ws.c[i] = softplus(ws.out[rows + i].wide()) + COEFFICIENT_FLOOR;
+        }
+        ws.rows = rows;
+        Ok(())
+    }
+
+    /// The gradient `Σ_i ḡ_k,i ∂k_i/∂θ + ḡ_c,i ∂c_i/∂θ` of the last [`Mlp::forward`] in
+    /// `ws`, written into `grads` (a network of this shape, e.g. [`Mlp::zeros_like`]).
+    pub fn backward(
+        &self,
+        ws: &mut MlpWorkspace<T>,
+        bar_k: &[f64],
+        bar_c: &[f64],
+        grads: &mut Mlp<T>,
+        par: Par,
+    ) -> Result<(), ModelError> {
+        let rows = ws.rows;
+        let shapes_match = grads.layers.len() == self.layers.len()
+            && grads
+                .layers
+                .iter()
+                .zip(&self.layers)
+                .all(|(g, l)| g.fan_in == l.fan_in && g.fan_out == l.fan_out);
+        if bar_k.len() != rows || bar_c.len() != rows || !shapes_match {
+            return Err(ModelError::Encode {
+                reason: format!(
+                    "backward of {rows} rows given {} and {} upstream gradients or a \
+                     gradient buffer of another shape",
+                    bar_k.len(),
+                    bar_c.len()
+                ),
+            });
+        }
+        let sigmoid = |o: T| 1.0 / (1.0 + (-o.wide()).exp());
+        // dZ of the output layer: ḡ σ(o), column-major rows × 2.
+        for i in 0..rows {
+            ws.grad[i] = T::of(bar_k[i] * sigmoid(ws.out[i]));
+            ws.grad[rows + i] = T::of(bar_c[i] * sigmoid(ws.out[rows + i]));
+        }
+        for l in (0..self.layers.len()).rev() {
+            let layer = &self.layers[l];
+            let (fan_in, fan_out) = (layer.fan_in, layer.fan_out);
+            let dz = &ws.grad[..rows * fan_out];
+            let a = if l == 0 {
+                &ws.input[..rows * fan_in]
+            } else {
+                &ws.hidden[l - 1][..rows * fan_in]
+            };
+            let g = &mut grads.layers[l];
+            let dzm = MatRef::from_column_major_slice(dz, rows, fan_out);
+            let am = MatRef::from_column_major_slice(a, rows, fan_in);
+            let gw = MatMut::from_row_major_slice_mut(&mut g.weight, fan_in, fan_out);
+            matmul(gw, Accum::Replace, am.transpose(), dzm, T::ONE, par);
+            for (b, column) in g.bias.iter_mut().zip(dz.chunks_exact(rows)) {
+                *b = column.iter().fold(T::ZERO, |s, &x| s + x);
+            }
+            if l == 0 {
+                break;
+            }
+            // dA = dZ Wᵀ, then dZ of the layer below = dA ⊙ silu'(z).
+            let da = &mut ws.grad_next[..rows * fan_in];
+            let dam = MatMut::from_column_major_slice_mut(&mut *da, rows, fan_in);
+            matmul(
+                dam,
+                Accum::Replace,
+                dzm,
+                layer.weight_ref().transpose(),
+                T::ONE,
+                par,
+            );
+            let h = &ws.hidden[l - 1][..rows * fan_in];
+            let s = &ws.gate[l - 1][..rows * fan_in];
+            elementwise_with(da, h, s, par, |d, h, s| *d = *d * (s + h * (T::ONE - s)));
+            std::mem::swap(&mut ws.grad, &mut ws.grad_next);
+        }
+        Ok(())
+    }
+}
+
+/// `f` on each pair of `a` and `b` (equal lengths), in parallel chunks unless `par` is
+/// sequential.
+fn elementwise<T: Real>(a: &mut [T], b: &mut [T], par: Par, f: impl Fn(&mut T, &mut T) + Sync) {
+    let run = |(a, b): (&mut [T], &mut [T])| a.iter_mut().zip(b).for_each(|(x, y)| f(x, y));
+    match par {
+        Par::Seq => run((a, b)),
+        _ => a
+            .par_chunks_mut(CHUNK)
+            .zip(b.par_chunks_mut(CHUNK))
+            .for_each(run),
+    }
+}
+
+/// `f(a_i, b_i, c_i)` updating `a` in place, in parallel chunks unless `par` is sequential.
+fn elementwise_with<T: Real>(
+    a: &mut [T],
+    b: &[T],
+    c: &[T],
+    par: Par,
+    f: impl Fn(&mut T, T, T) + Sync,
+) {
+    let run = |(a, (b, c)): (&mut [T], (&[T], &[T]))| {
+        for ((x, &y), &z) in a.iter_mut().zip(b).zip(c) {
+            f(x, y, z);
+        }
+    };
+    match par {
+        Par::Seq => run((a, (b, c))),
+        _ => a
+            .par_chunks_mut(CHUNK)
+            .zip(b.par_chunks(CHUNK).zip(c.par_chunks(CHUNK)))
+            .for_each(run),
+    }
+}
+
+/// The buffers of one forward and backward pass, grown to the largest row count seen.
+#[derive(Debug, Clone)]
+pub struct MlpWorkspace<T> {
+    rows: usize,
+    /// Standardised input, column-major `rows × inputs`.
+    input: Vec<T>,
+    /// Per hidden layer, `h = silu(z)`.
+    hidden: Vec<Vec<T>>,
+    /// Per hidden layer, `σ(z)`.
+    gate: Vec<Vec<T>>,
+    /// Output pre-activations, column-major `rows × 2`.
+    out: Vec<T>,
+    /// Back-propagated gradients (two, swapped between layers).
+    grad: Vec<T>,
+    grad_next: Vec<T>,
+    k: Vec<f64>,
+    c: Vec<f64>,
+}
+
+impl<T: Real> MlpWorkspace<T> {
+    /// An empty workspace; the first pass sizes it.
+    pub fn new() -> Self {
+        Self {
+            rows: 0,
+            input: Vec::new(),
+            hidden: Vec::new(),
+            gate: Vec::new(),
+            out: Vec::new(),
+            grad: Vec::new(),
+            grad_next: Vec::new(),
+            k: Vec::new(),
+            c: Vec::new(),
+        }
+    }
+
+    /// `k` of the last forward pass.
+    pub fn k(&self) -> &[f64] {
+        &self.k[..self.rows]
+    }
+
+    /// `c` of the last forward pass.
+    pub fn c(&self) -> &[f64] {
+        &self.c[..self.rows]
+    }
+
+    fn reserve(&mut self, mlp: &Mlp<T>, rows: usize) {
+        let grow = |v: &mut Vec<T>, len: usize| {
+            if v.len() < len {
+                v.resize(len, T::ZERO);
+            }
+        };
+        let hidden = &mlp.layers[..mlp.layers.len() - 1];
+        self.hidden.resize_with(hidden.len(), Vec::new);
+        self.gate.resize_with(hidden.len(), Vec::new);
+        for ((h, s), layer) in self.hidden.iter_mut().zip(&mut self.gate).zip(hidden) {
+            grow(h, rows * layer.fan_out);
+            grow(s, rows * layer.fan_out);
+        }
+        let widest = mlp.layers.iter().map(|l| l.fan_out).max().unwrap_or(2);
+        grow(&mut self.input, rows * mlp.inputs());
+        grow(&mut self.out, rows * 2);
+        grow(&mut self.grad, rows * widest);
+        grow(&mut self.grad_next, rows * widest);
+        if self.k.len() < rows {
+            self.k.resize(rows, 0.0);
+            self.c.resize(rows, 0.0);
+        }
+    }
+}
+
+impl<T: Real> Default for MlpWorkspace<T> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn random_mlp(widths: &[usize], seed: u64) -> Mlp<f64> {
+        let mut state = seed;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let layers = widths
+            .windows(2)
+            .map(|w| Layer {
+                fan_in: w[0],
+                fan_out: w[1],
+                weight: (0..w[0] * w[1]).map(|_| next() * 0.9).collect(),
+                bias: (0..w[1]).map(|_| next() * 0.5).collect(),
+            })
+            .collect();
+        Mlp::new(layers).expect("mlp")
+    }
+
+    fn loss(mlp: &Mlp<f64>, norm: &Normalisation, data: &[f64], rows: usize) -> f64 {
+        let mut ws = MlpWorkspace::new();
+        mlp.forward(norm, data, rows, &mut ws, Par::Seq)
+            .expect("forward");
+        // A loss with distinct upstream weights per node and head.
+        (0..rows)
+            .map(|i| (1.0 + 0.1 * i as f64) * ws.k()[i] - (0.5 + 0.03 * i as f64) * ws.c()[i])
+            .sum()
+    }
+
+    #[test]
+    fn hand_backward_matches_finite_differences_on_every_parameter_tensor() {
+        let widths = [3, 6, 5, 2];
+        let mlp = random_mlp(&widths, 3);
+        let norm = Normalisation {
+            mean: vec![0.2, -0.1, 1.0],
+            std: vec![1.5, 0.7, 2.0],
+        };
+        let rows = 7;
+        let data: Vec<f64> = (0..rows * 3)
+            .map(|i| (i as f64 * 0.77).sin() * 2.0)
+            .collect();
+        let bar_k: Vec<f64> = (0..rows).map(|i| 1.0 + 0.1 * i as f64).collect();
+        let bar_c: Vec<f64> = (0..rows).map(|i| -(0.5 + 0.03 * i as f64)).collect();
+        let mut ws = MlpWorkspace::new();
+        mlp.forward(&norm, &data, rows, &mut ws, Par::Seq)
+            .expect("forward");
+        let mut grads = mlp.zeros_like();
+        mlp.backward(&mut ws, &bar_k, &bar_c, &mut grads, Par::Seq)
+            .expect("backward");
+        for l in 0..mlp.layers().len() {
+            for bias in [false, true] {
+                let len = if bias {
+                    mlp.layers()[l].bias.len()
+                } else {
+                    mlp.layers()[l].weight.len()
+                };
+                for i in 0..len {
+                    let shifted = |h: f64| {
+                        let mut m = mlp.clone();
+                        let layer = &mut m.layers[l];
+                        let p = if bias {
+                            &mut layer.bias[i]
+                        } else {
+                            &mut layer.weight[i]
+                        };
+                        *p += h;
+                        loss(&m, &norm, &data, rows)
+                    };
+                    let h = 1e-6;
+                    let fd = (shifted(h) - shifted(-h)) / (2.0 * h);
+                    let g = &grads.layers[l];
+                    let an = if bias { g.bias[i] } else { g.weight[i] };
+                    assert!(
+                        (fd - an).abs() <= 1e-7 * (1.0 + fd.abs()),
+                        "layer {l} {} [{i}]: backward {an} vs finite difference {fd}",
+                        if bias { "bias" } else { "weight" }
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn parallel_and_sequential_passes_agree_and_a_reused_workspace_forgets_larger_batches() {
+        let mlp = random_mlp(&[4, 16, 16, 2], 9);
+        let norm = Normalisation::identity(4);
+        let data: Vec<f64> = (0..4 * 40_000).map(|i| (i as f64 * 0.013).cos()).collect();
+        let mut big = MlpWorkspace::new();
+        mlp.forward(&norm, &data, 40_000, &mut big, Par::rayon(0))
+            .expect("big");
+        let mut small = MlpWorkspace::new();
+        mlp.forward(&norm, &data[..4 * 100], 100, &mut small, Par::Seq)
+            .expect("small");
+        // The big workspace reused for a small batch gives what a fresh one gives.
+        mlp.forward(&norm, &data[..4 * 100], 100, &mut big, Par::rayon(0))
+            .expect("reuse");
+        assert_eq!(big.k(), small.k());
+        assert_eq!(big.c(), small.c());
+        let bar: Vec<f64> = (0..100).map(|i| i as f64 * 0.01).collect();
+        let (mut ga, mut gb) = (mlp.zeros_like(), mlp.zeros_like());
+        mlp.backward(&mut big, &bar, &bar, &mut ga, Par::rayon(0))
+            .expect("a");
+        mlp.backward(&mut small, &bar, &bar, &mut gb, Par::Seq)
+            .expect("b");
+        for (a, b) in ga.layers().iter().zip(gb.layers()) {
+            for (x, y) in a
+                .weight
+                .iter()
+                .chain(&a.bias)
+                .zip(b.weight.iter().chain(&b.bias))
+            {
+                assert!((x - y).abs() <= 1e-12 * (1.0 + y.abs()), "{x} vs {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn misshapen_inputs_and_gradients_are_refused() {
+        let mlp = random_mlp(&[3, 4, 2], 1);
+        let mut ws = MlpWorkspace::new();
+        let norm = Normalisation::identity(3);
+        assert!(mlp.forward(&norm, &[0.0; 5], 2, &mut ws, Par::Seq).is_err());
+        mlp.forward(&norm, &[0.0; 6], 2, &mut ws, Par::Seq)
+            .expect("ok");
+        let mut grads = mlp.zeros_like();
+        assert!(mlp
+            .backward(&mut ws, &[1.0], &[1.0, 2.0], &mut grads, Par::Seq)
+            .is_err());
+        let mut wrong = random_mlp(&[3, 5, 2], 1);
+        assert!(mlp
+            .backward(&mut ws, &[1.0; 2], &[1.0; 2], &mut wrong, Par::Seq)
+            .is_err());
+        assert!(Mlp::new(vec![Layer {
+            fan_in: 2,
+            fan_out: 3,
+            weight: vec![0.0; 6],
+            bias: vec![0.0; 3],
+        }])
+        .is_err());
+    }
+}
