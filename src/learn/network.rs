@@ -457,7 +457,7 @@ mod tests {
         let net = net(inputs, dtype);
         let vars = net.vars();
         let w = &vars[vars.len() - 2];
-        w.set(&w.as_tensor().affine(150.0, 0.0).expect("scale"))
+        w.set(&w.as_tensor().affine(1000.0, 0.0).expect("scale"))
             .expect("set");
         let b = &vars[vars.len() - 1];
         let head = Tensor::new(&[0.7f64, -1.3], &Device::Cpu)
