@@ -12,7 +12,7 @@
 //! Activations are column-major `N × width`; buffers grow to the largest batch seen and
 //! are then reused, so repeated steps allocate nothing large.
 
-use std::ops::{Add, Div, Mul, Neg, Sub};
+use std::ops::{Add, Div, Mul, MulAssign, Neg, Sub};
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -34,6 +34,7 @@ pub trait Real:
     + Add<Output = Self>
     + Sub<Output = Self>
     + Mul<Output = Self>
+    + MulAssign
     + Div<Output = Self>
     + Neg<Output = Self>
     + 'static
@@ -228,7 +229,7 @@ impl<T: Real> Mlp<T> {
                 elementwise(z, gate, par, |h, s| {
                     let sig = T::ONE / (T::ONE + (-*h).exp());
                     *s = sig;
-                    *h = *h * sig;
+                    *h *= sig;
                 });
             }
         }
@@ -306,7 +307,7 @@ impl<T: Real> Mlp<T> {
             );
             let h = &ws.hidden[l - 1][..rows * fan_in];
             let s = &ws.gate[l - 1][..rows * fan_in];
-            elementwise_with(da, h, s, par, |d, h, s| *d = *d * (s + h * (T::ONE - s)));
+            elementwise_with(da, h, s, par, |d, h, s| *d *= s + h * (T::ONE - s));
             std::mem::swap(&mut ws.grad, &mut ws.grad_next);
         }
         Ok(())
