@@ -60,8 +60,25 @@ impl Real for f32 {
     fn wide(self) -> f64 {
         f64::from(self)
     }
+    /// A branch-free `eˣ` that vectorises (the SiLU gates spend most of their time
+    /// here): `x = n ln 2 + r` with `|r| ≤ ½ ln 2` (Cody–Waite split of ln 2), `eʳ` by
+    /// its degree-6 Taylor polynomial (truncation ≤ 1.2e-7, about f32's rounding), and
+    /// `2ⁿ` assembled in the exponent bits. The argument is clamped to [−87, 88], where
+    /// `eˣ` is a normal f32, so the result saturates instead of overflowing.
     fn exp(self) -> Self {
-        f32::exp(self)
+        const ROUNDER: f32 = 12_582_912.0; // 1.5 · 2²³: adding it rounds to an integer.
+        const LN2_HI: f32 = 0.693_359_4;
+        const LN2_LO: f32 = -2.121_944_4e-4;
+        let x = self.clamp(-87.0, 88.0);
+        let t = x * std::f32::consts::LOG2_E + ROUNDER;
+        let n = t - ROUNDER;
+        let r = x - n * LN2_HI - n * LN2_LO;
+        let p = 1.0
+            + r * (1.0
+                + r * (0.5
+                    + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+        let exponent = (t.to_bits() as i32 - ROUNDER.to_bits() as i32 + 127) << 23;
+        p * f32::from_bits(exponent as u32)
     }
 }
 
@@ -544,6 +561,23 @@ mod tests {
                 assert!((x - y).abs() <= 1e-12 * (1.0 + y.abs()), "{x} vs {y}");
             }
         }
+    }
+
+    #[test]
+    fn f32_exp_is_accurate_to_rounding_and_saturates_without_overflow() {
+        let mut worst = 0.0f64;
+        for i in -870_000..=880_000 {
+            let x = i as f32 * 1e-4;
+            let want = f64::from(x).exp();
+            let got = f64::from(Real::exp(x));
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 4e-7, "worst relative error {worst:e}");
+        for x in [-1e30f32, -200.0, -88.0, 89.0, 500.0, f32::MAX] {
+            let v = Real::exp(x);
+            assert!(v.is_finite() && v > 0.0, "exp({x}) = {v}");
+        }
+        assert!(Real::exp(-1000.0f32) < 1e-37 && Real::exp(1000.0f32) > 1e38);
     }
 
     #[test]
