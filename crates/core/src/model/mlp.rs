@@ -54,9 +54,11 @@ pub trait Real:
 impl Real for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
+    #[inline(always)]
     fn of(x: f64) -> Self {
         x as f32
     }
+    #[inline(always)]
     fn wide(self) -> f64 {
         f64::from(self)
     }
@@ -65,6 +67,7 @@ impl Real for f32 {
     /// its degree-6 Taylor polynomial (truncation ≤ 1.2e-7, about f32's rounding), and
     /// `2ⁿ` assembled in the exponent bits. The argument is clamped to [−87, 88], where
     /// `eˣ` is a normal f32, so the result saturates instead of overflowing.
+    #[inline(always)]
     fn exp(self) -> Self {
         const ROUNDER: f32 = 12_582_912.0; // 1.5 · 2²³: adding it rounds to an integer.
         const LN2_HI: f32 = 0.693_359_4;
@@ -85,12 +88,15 @@ impl Real for f32 {
 impl Real for f64 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
+    #[inline(always)]
     fn of(x: f64) -> Self {
         x
     }
+    #[inline(always)]
     fn wide(self) -> f64 {
         self
     }
+    #[inline(always)]
     fn exp(self) -> Self {
         f64::exp(self)
     }
