@@ -12,8 +12,8 @@
 use groundstation::field::{follow_policy, StreamlineOptions};
 use groundstation::field::{Field, FieldQuery, NavigationField};
 use groundstation::model::UnlearnedPde;
-use groundstation::plan::{plan_on_mesh, plan_with, PlanOptions};
-use groundstation::scene::{ClearanceMap, Scene};
+use groundstation::plan::{plan_on_mesh, plan_with, PlanOptions, Planner};
+use groundstation::scene::{ClearanceMap, Goal, Scene};
 
 fn scene(name: &str) -> Scene {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -201,4 +201,39 @@ fn policy_is_tangent_to_walls_and_more_so_under_refinement() {
         fractions[2] < fractions[0],
         "no improvement under refinement: {fractions:?}"
     );
+}
+
+#[test]
+fn a_goal_only_replan_gives_the_field_a_fresh_plan_gives() {
+    // The planner keeps the mesh, its factorization structure and the geometry features;
+    // after plans for other goals, planning the scene's own goal again must give what a
+    // plan from scratch gives, and the re-plan's report covers only its own stages.
+    let s = scene("case1");
+    let opts = PlanOptions::default();
+    let model = UnlearnedPde::default();
+    let fresh = planned(&s, &opts);
+    let mut planner = Planner::new(&s, &opts, &mut |_| {}).expect("planner");
+    let (first, first_report) = planner.plan(&s.goal, &model, &mut |_| {}).expect("plans");
+    for position in s.random_starts(2, 11, 0.3) {
+        let other = Goal {
+            position,
+            radius_m: s.goal.radius_m,
+        };
+        let (field, _) = planner.plan(&other, &model, &mut |_| {}).expect("re-plans");
+        assert_eq!(field.goal().position, position);
+    }
+    let (again, report) = planner
+        .plan(&s.goal, &model, &mut |_| {})
+        .expect("re-plans");
+    assert_eq!(report.mesh_ms, 0.0, "a re-plan does not mesh");
+    assert!(first_report.mesh_ms > 0.0);
+    for (name, f) in [("first plan", &first), ("re-plan", &again)] {
+        assert_eq!(f.mesh().nodes, fresh.mesh().nodes, "{name}: same mesh");
+        for (i, (a, b)) in f.value().iter().zip(fresh.value()).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-12 * b.abs().max(1.0),
+                "{name}: V at node {i} is {a}, a fresh plan gives {b}"
+            );
+        }
+    }
 }
