@@ -1089,7 +1089,7 @@ impl Pilot {
                 field,
                 Some(room),
                 start,
-                self.mission.goal.position,
+                &self.mission.goal,
                 self.mission.height_m,
                 self.mission.max_speed_m_s,
                 &self.config.reference,

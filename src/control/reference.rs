@@ -17,7 +17,7 @@ use super::ControlError;
 use crate::field::{
     follow_policy, FieldQuery, NavigationField, StreamlineEnd, StreamlineOptions, MIN_POLICY_NORM,
 };
-use crate::scene::{ClearanceMap, Point2};
+use crate::scene::{ClearanceMap, Goal, Point2};
 
 /// Half-width of the finite difference that gives the trajectory's jerk, s.
 const JERK_STEP_S: f64 = 0.02;
@@ -113,13 +113,15 @@ pub struct Trajectory {
 }
 
 impl Trajectory {
-    /// Integrates the policy from `start` until within `goal_snap_m` of `goal`, closes with
-    /// a straight segment, smooths, and time-parametrises at `max_speed_m_s`.
+    /// Integrates the policy from `start` until within `goal_snap_m` of the goal point,
+    /// or until it ends inside the goal disk ([`integrate_policy`]), closes with a
+    /// straight segment to the goal point, smooths, and time-parametrises at
+    /// `max_speed_m_s`.
     pub fn plan(
         field: &dyn NavigationField,
         room: Option<&dyn ClearanceMap>,
         start: Point2,
-        goal: Point2,
+        goal: &Goal,
         height_m: f64,
         max_speed_m_s: f64,
         config: &ReferenceConfig,
@@ -238,29 +240,52 @@ impl Trajectory {
 }
 
 /// The policy's streamline ([`follow_policy`], the one integrator) with arc-length step
-/// `config.step_m`, closed at the goal.
+/// `config.step_m`, closed with a straight segment to the goal point.
+///
+/// The goal is the goal region: a streamline that never comes within `goal_snap_m` of the
+/// goal point but ends inside the goal disk (the policy's sink, the maximum of z, can sit
+/// centimetres off the goal point, where the streamline stalls or circles) is cut at its
+/// point nearest the goal point after it entered the disk, and closed from there: the
+/// straight segment stays inside the disk.
 fn integrate_policy(
     field: &dyn NavigationField,
     start: Point2,
-    goal: Point2,
+    goal: &Goal,
     config: &ReferenceConfig,
 ) -> Result<Vec<Point2>, ControlError> {
+    let g = goal.position;
     let line = follow_policy(
         field,
         start,
         &StreamlineOptions {
             step_m: config.step_m,
-            goal,
+            goal: g,
             goal_radius_m: config.goal_snap_m.max(config.step_m),
             max_length_m: config.max_path_length_m,
         },
     );
+    let distance = |p: &Point2| (p[0] - g[0]).hypot(p[1] - g[1]);
+    let close = |mut path: Vec<Point2>| {
+        path.push(g);
+        path
+    };
+    if line.end == StreamlineEnd::Goal {
+        return Ok(close(line.points));
+    }
+    if let Some(entered) = line
+        .points
+        .iter()
+        .position(|p| distance(p) <= goal.radius_m)
+    {
+        let nearest = (entered..line.points.len())
+            .min_by(|&a, &b| distance(&line.points[a]).total_cmp(&distance(&line.points[b])))
+            .unwrap_or(entered);
+        let mut path = line.points;
+        path.truncate(nearest + 1);
+        return Ok(close(path));
+    }
     match line.end {
-        StreamlineEnd::Goal => {
-            let mut path = line.points;
-            path.push(goal);
-            Ok(path)
-        }
+        StreamlineEnd::Goal => Ok(close(line.points)),
         StreamlineEnd::CriticalPoint { at } => Err(ControlError::CriticalPoint { at }),
         StreamlineEnd::LeftField { at, distance_m } => {
             Err(ControlError::LeftField { at, distance_m })
@@ -628,7 +653,11 @@ mod tests {
     fn straight_trajectory_respects_limits_and_ends_at_rest_on_the_goal() {
         let config = ReferenceConfig::default();
         let goal = [1.0, 1.0];
-        let traj = Trajectory::plan(&Cone { goal }, None, [-1.0, -0.5], goal, 1.0, 0.5, &config)
+        let disk = Goal {
+            position: goal,
+            radius_m: 0.1,
+        };
+        let traj = Trajectory::plan(&Cone { goal }, None, [-1.0, -0.5], &disk, 1.0, 0.5, &config)
             .expect("plans");
         let expected_len = (2.0_f64.powi(2) + 1.5_f64.powi(2)).sqrt();
         assert!(
@@ -664,8 +693,12 @@ mod tests {
     #[test]
     fn curved_trajectory_respects_the_centripetal_limit() {
         let config = ReferenceConfig::default();
-        let traj = Trajectory::plan(&Spiral, None, [1.0, 0.0], [0.0, 0.0], 1.0, 0.5, &config)
-            .expect("plans");
+        let origin = Goal {
+            position: [0.0, 0.0],
+            radius_m: 0.1,
+        };
+        let traj =
+            Trajectory::plan(&Spiral, None, [1.0, 0.0], &origin, 1.0, 0.5, &config).expect("plans");
         let mut t = 0.0;
         while t < traj.duration_s() {
             let r = traj.sample(t);
@@ -697,13 +730,64 @@ mod tests {
             &Away,
             None,
             [0.0, 0.0],
-            [0.0, 3.0],
+            &Goal {
+                position: [0.0, 3.0],
+                radius_m: 0.1,
+            },
             1.0,
             0.5,
             &ReferenceConfig::default(),
         )
         .unwrap_err();
         assert!(matches!(err, ControlError::LeftField { .. }), "{err}");
+    }
+
+    #[test]
+    fn a_policy_whose_sink_is_off_the_goal_point_still_ends_in_the_goal_disk() {
+        // The sink sits 3.3 cm from the goal point, inside the 10 cm disk (as on a city
+        // street crop), off to the side of the approach from the start: the streamline
+        // stalls there, never within the 3 cm snap, and the trajectory must still end on
+        // the goal point, through the disk.
+        let sink = [1.0 - 0.6 * 0.033, 1.0 + 0.8 * 0.033];
+        let goal = Goal {
+            position: [1.0, 1.0],
+            radius_m: 0.1,
+        };
+        let config = ReferenceConfig::default();
+        let traj = Trajectory::plan(
+            &Cone { goal: sink },
+            None,
+            [-1.0, -0.5],
+            &goal,
+            1.0,
+            0.5,
+            &config,
+        )
+        .expect("ends in the goal disk");
+        let end = traj.sample(traj.duration_s() + 1.0);
+        assert_eq!(end.position_m, [1.0, 1.0, 1.0]);
+        // The same sink outside a smaller disk is still an error.
+        let tight = Goal {
+            radius_m: 0.02,
+            ..goal
+        };
+        let err = Trajectory::plan(
+            &Cone { goal: sink },
+            None,
+            [-1.0, -0.5],
+            &tight,
+            1.0,
+            0.5,
+            &config,
+        )
+        .expect_err("the sink is outside the disk");
+        assert!(
+            matches!(
+                err,
+                ControlError::NoConvergence { .. } | ControlError::CriticalPoint { .. }
+            ),
+            "{err}"
+        );
     }
 
     #[test]
