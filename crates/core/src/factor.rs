@@ -17,7 +17,7 @@
 
 use std::sync::Arc;
 
-use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt::factor::LltRegularization;
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
@@ -201,9 +201,12 @@ impl MeshSystem {
         values: &[f64],
         par: Par,
     ) -> Result<Cholesky, FactorError> {
-        let len = self.symbolic_for(usage)?.len_val();
+        let symbolic = self.symbolic_for(usage)?;
+        let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
         let mut factor = Cholesky {
-            l_values: vec![0.0; len],
+            l_values: vec![0.0; symbolic.len_val()],
+            factor_scratch: MemBuffer::new(scratch),
+            factor_scratch_req: scratch,
             system: Arc::clone(self),
             usage,
             par,
@@ -214,12 +217,39 @@ impl MeshSystem {
 }
 
 /// A numeric Cholesky factor on a [`MeshSystem`]'s pattern.
-#[derive(Debug, Clone)]
 pub struct Cholesky {
     system: Arc<MeshSystem>,
     l_values: Vec<f64>,
     usage: FactorUse,
     par: Par,
+    /// Scratch of the numeric factorization, made once and reused by every refactor
+    /// (a training step refactors each sample's system), and its size.
+    factor_scratch: MemBuffer,
+    factor_scratch_req: StackReq,
+}
+
+impl std::fmt::Debug for Cholesky {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Cholesky")
+            .field("nodes", &self.system.node_count())
+            .field("factor_entries", &self.l_values.len())
+            .field("usage", &self.usage)
+            .field("par", &self.par)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Clone for Cholesky {
+    fn clone(&self) -> Self {
+        Self {
+            system: Arc::clone(&self.system),
+            l_values: self.l_values.clone(),
+            usage: self.usage,
+            par: self.par,
+            factor_scratch: MemBuffer::new(self.factor_scratch_req),
+            factor_scratch_req: self.factor_scratch_req,
+        }
+    }
 }
 
 impl Cholesky {
@@ -228,8 +258,8 @@ impl Cholesky {
         &self.system
     }
 
-    /// Refactors in place for new `values` on the same pattern (no allocation but the
-    /// scratch). On failure the factor holds garbage until the next successful refactor.
+    /// Refactors in place for new `values` on the same pattern, without allocating. On
+    /// failure the factor holds garbage until the next successful refactor.
     pub fn refactor(&mut self, values: &[f64]) -> Result<(), FactorError> {
         let pattern = self.system.pattern().symbolic();
         let expected = pattern.row_idx().len();
@@ -240,9 +270,6 @@ impl Cholesky {
             });
         }
         let symbolic = self.system.symbolic_for(self.usage)?;
-        let mut stack = MemBuffer::new(
-            symbolic.factorize_numeric_llt_scratch::<f64>(self.par, Default::default()),
-        );
         symbolic
             .factorize_numeric_llt(
                 &mut self.l_values,
@@ -250,7 +277,7 @@ impl Cholesky {
                 Side::Lower,
                 LltRegularization::default(),
                 self.par,
-                MemStack::new(&mut stack),
+                MemStack::new(&mut self.factor_scratch),
                 Default::default(),
             )
             .map_err(|e| FactorError::NotPositiveDefinite(format!("{e:?}")))?;
@@ -313,9 +340,15 @@ mod tests {
                 FactorKind::Supernodal => assert!(system.is_supernodal()),
                 FactorKind::Auto => {}
             }
-            for shift in [1e-3, 1.0, 1e3] {
+            let cases = [1e-3, 1.0, 1e3]
+                .into_iter()
+                .flat_map(|shift| [(shift, FactorUse::Solves), (shift, FactorUse::Refactors)]);
+            for (shift, usage) in cases {
                 let values = system.shifted_stiffness(shift, &system.operators().mass0_lumped);
-                let factor = system.factor(&values, Par::Seq).expect("SPD");
+                let mut factor = system.factor_for(usage, &values, Par::Seq).expect("SPD");
+                // A refactor on reused scratch, and a clone, must factor the same matrix.
+                factor.refactor(&values).expect("SPD again");
+                let factor = factor.clone();
                 let b: Vec<f64> = (0..system.node_count()).map(|i| (i as f64).sin()).collect();
                 let mut x = b.clone();
                 factor.solve_vec_in_place(&mut x);
@@ -323,7 +356,7 @@ mod tests {
                 let r = residual_norm(system.operators(), &values, &x, &b);
                 assert!(
                     r <= 1e-10 * norm_b,
-                    "{kind:?} shift {shift}: residual {r:e}"
+                    "{kind:?} {usage:?} shift {shift}: residual {r:e}"
                 );
             }
         }
