@@ -137,21 +137,16 @@ fn run_metadata(
     meta.seed = opts.seed;
     meta.simulated = sitl;
     if let Some(outline) = meta.scene.as_mut() {
-        // The path the pilot's reference starts from: the same integrator with the same
-        // step, goal snap and length limit (before the reference smooths it).
-        let reference = &plan.control.reference;
+        // The path the pilot's reference starts from (before it is smoothed and timed),
+        // or, where the policy does not reach the goal, as far as it goes.
         let start = plan.sim.initial_position_m;
-        outline.planned_path_m = crate::field::follow_policy(
+        let (path, _) = crate::control::policy_path(
             field,
             [start[0], start[1]],
-            &crate::field::StreamlineOptions {
-                step_m: reference.step_m,
-                goal: scene.goal.position,
-                goal_radius_m: reference.goal_snap_m.max(reference.step_m),
-                max_length_m: reference.max_path_length_m,
-            },
-        )
-        .points;
+            &scene.goal,
+            &plan.control.reference,
+        );
+        outline.planned_path_m = path;
     }
     meta
 }

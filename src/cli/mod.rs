@@ -742,8 +742,8 @@ fn query(field_path: &Path, x: f64, y: f64) -> Result<(), CliError> {
     Ok(())
 }
 
-/// The value parser of a core [`Choice`] option (`--variant`, `--goal-mode`,
-/// `--objective`): its names as the possible values, each with its help line.
+/// The value parser of a [`Choice`] option (`--variant`, `--goal-mode`, `--mode`,
+/// `--family`, …): its names as the possible values, each with its help line.
 pub(crate) fn choice<T: Choice>() -> impl clap::builder::TypedValueParser<Value = T> {
     use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
     PossibleValuesParser::new(

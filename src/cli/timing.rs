@@ -24,7 +24,7 @@ use faer::Par;
 use crate::eigen::lowest_eigenpairs_on;
 use crate::factor::{FactorKind, FactorUse, MeshSystem};
 use crate::features::{FeatureOptions, GeometryFeatures};
-use crate::fem::{Operators, Variant};
+use crate::fem::Variant;
 use crate::field::Field;
 use crate::solve::{GoalCondition, Solver};
 
@@ -75,7 +75,7 @@ pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), 
             .map(drop)
             .map_err(CliError::failure)
     })?;
-    let ops = Operators::assemble(mesh);
+    let ops = system.operators();
     let mut values = vec![0.0; ops.system_pattern().nnz()];
     ops.fill_system(Variant::Diagonal, k, c, &mut values)
         .map_err(CliError::failure)?;

@@ -24,7 +24,7 @@ pub use flight::{
     EventCause, FailsafeReason, FlightEvent, FlightPhase, Mission, OperatorRequest, Pilot,
     TickInput, TickOutput,
 };
-pub use reference::{Reactive, RefPoint, ReferenceMode, Trajectory};
+pub use reference::{policy_path, Reactive, RefPoint, ReferenceMode, Trajectory};
 
 use crate::scene::Point2;
 

@@ -114,7 +114,7 @@ pub struct Trajectory {
 
 impl Trajectory {
     /// Integrates the policy from `start` until within `goal_snap_m` of the goal point,
-    /// or until it ends inside the goal disk ([`integrate_policy`]), closes with a
+    /// or until it ends inside the goal disk ([`policy_path`]), closes with a
     /// straight segment to the goal point, smooths, and time-parametrises at
     /// `max_speed_m_s`.
     pub fn plan(
@@ -126,7 +126,8 @@ impl Trajectory {
         max_speed_m_s: f64,
         config: &ReferenceConfig,
     ) -> Result<Self, ControlError> {
-        let raw = integrate_policy(field, start, goal, config)?;
+        let (raw, reached) = policy_path(field, start, goal, config);
+        reached?;
         let window = (config.smoothing_window_m / config.step_m).round() as usize;
         let smoothed = smooth(&raw, window / 2);
         let (points, ds_m) = resample(&smoothed, config.step_m);
@@ -239,20 +240,22 @@ impl Trajectory {
     }
 }
 
-/// The policy's streamline ([`follow_policy`], the one integrator) with arc-length step
-/// `config.step_m`, closed with a straight segment to the goal point.
+/// The pilot's path: the policy's streamline ([`follow_policy`], the one integrator) with
+/// arc-length step `config.step_m`, closed with a straight segment to the goal point.
+/// [`Trajectory::plan`] smooths and times it; `fly` records it as the planned path.
 ///
 /// The goal is the goal region: a streamline that never comes within `goal_snap_m` of the
 /// goal point but ends inside the goal disk (the policy's sink, the maximum of z, can sit
 /// centimetres off the goal point, where the streamline stalls or circles) is cut at its
 /// point nearest the goal point after it entered the disk, and closed from there: the
-/// straight segment stays inside the disk.
-fn integrate_policy(
+/// straight segment stays inside the disk. Otherwise the error says why the streamline
+/// stopped, beside the points it went through.
+pub fn policy_path(
     field: &dyn NavigationField,
     start: Point2,
     goal: &Goal,
     config: &ReferenceConfig,
-) -> Result<Vec<Point2>, ControlError> {
+) -> (Vec<Point2>, Result<(), ControlError>) {
     let g = goal.position;
     let line = follow_policy(
         field,
@@ -264,37 +267,36 @@ fn integrate_policy(
             max_length_m: config.max_path_length_m,
         },
     );
-    let distance = |p: &Point2| (p[0] - g[0]).hypot(p[1] - g[1]);
-    let close = |mut path: Vec<Point2>| {
-        path.push(g);
-        path
-    };
-    if line.end == StreamlineEnd::Goal {
-        return Ok(close(line.points));
-    }
-    if let Some(entered) = line
-        .points
-        .iter()
-        .position(|p| distance(p) <= goal.radius_m)
-    {
-        let nearest = (entered..line.points.len())
-            .min_by(|&a, &b| distance(&line.points[a]).total_cmp(&distance(&line.points[b])))
-            .unwrap_or(entered);
-        let mut path = line.points;
-        path.truncate(nearest + 1);
-        return Ok(close(path));
-    }
-    match line.end {
-        StreamlineEnd::Goal => Ok(close(line.points)),
-        StreamlineEnd::CriticalPoint { at } => Err(ControlError::CriticalPoint { at }),
+    let mut points = line.points;
+    let stopped = match line.end {
+        StreamlineEnd::Goal => None,
+        StreamlineEnd::CriticalPoint { at } => Some(ControlError::CriticalPoint { at }),
         StreamlineEnd::LeftField { at, distance_m } => {
-            Err(ControlError::LeftField { at, distance_m })
+            Some(ControlError::LeftField { at, distance_m })
         }
-        StreamlineEnd::MaxLength => Err(ControlError::NoConvergence {
+        StreamlineEnd::MaxLength => Some(ControlError::NoConvergence {
             length_m: config.max_path_length_m,
-            at: line.points.last().copied().unwrap_or(start),
+            at: points.last().copied().unwrap_or(start),
         }),
+    };
+    let distance = |p: &Point2| (p[0] - g[0]).hypot(p[1] - g[1]);
+    let outcome = match stopped {
+        None => Ok(()),
+        Some(error) => match points.iter().position(|p| distance(p) <= goal.radius_m) {
+            Some(entered) => {
+                let nearest = (entered..points.len())
+                    .min_by(|&a, &b| distance(&points[a]).total_cmp(&distance(&points[b])))
+                    .unwrap_or(entered);
+                points.truncate(nearest + 1);
+                Ok(())
+            }
+            None => Err(error),
+        },
+    };
+    if outcome.is_ok() {
+        points.push(g);
     }
+    (points, outcome)
 }
 
 /// Moving average over `half` samples each side, endpoints pinned (the window shrinks

@@ -2,8 +2,8 @@
 //! appendix "Intrinsic feature construction"), `Φ = [HKS (T channels), Poisson depth,
 //! goal embedding, alignment] ∈ ℝ^{N×(T+3)}`.
 //!
-//! Takes a [`Mesh`] (and its [`MeshSystem`]: operators and one symbolic analysis) and a [`Goal`]; hands on [`Features`],
-//! one row per node, to `model`. The goal-independent part (eigenpairs, HKS, depth, the
+//! Takes a [`Mesh`] (and its [`MeshSystem`]: operators and one symbolic analysis) and a
+//! [`Goal`]; hands on [`Features`], one row per node, to `model`. The goal-independent part (eigenpairs, HKS, depth, the
 //! factor of the goal operator) is [`GeometryFeatures`], computed once per mesh and
 //! reused for every goal by [`GeometryFeatures::with_goal`].
 //!

@@ -7,8 +7,9 @@
 //! refilled into a fixed sparsity pattern and factored by a sparse Cholesky whose
 //! symbolic analysis (fill-reducing ordering, elimination tree) is done once per mesh,
 //! in the [`MeshSystem`] that the features share ([`Solver::on_system`]); each
-//! [`Solver::solve`] is a numeric refactor and triangular solves. [`Solver::adjoint`] and [`Solver::coefficient_gradients`] reuse the factor to
-//! differentiate a loss through the solve.
+//! [`Solver::solve`] is a numeric refactor and triangular solves. [`Solver::adjoint`]
+//! and [`Solver::coefficient_gradients`] reuse the factor to differentiate a loss
+//! through the solve.
 //!
 //! Dynamic range. `z` decays like `exp(−√(c/k)·distance)`, so over a room it can span
 //! hundreds of orders of magnitude, and `V = −log z` is meaningful only where `z` is
