@@ -83,8 +83,10 @@ fn check_mesh_of(
     let inflation = scene.inflation_m();
     for p in &mesh.nodes {
         let c = scene.clearance_m(*p);
+        // Merging the bevels of an opened space may move its boundary by up to 9 µm into
+        // the inflation margin (`mesh::generate`'s `Bevels`).
         assert!(
-            c >= inflation - 1e-9,
+            c >= inflation - 1e-5,
             "{label}: node {p:?} has clearance {c}, below the inflation {inflation}"
         );
     }
@@ -102,8 +104,12 @@ fn check_mesh_of(
         boundary_nodes >= perimeter / max_edge_m,
         "{label}: too few boundary nodes"
     );
+    // An acute input corner (no angle floor asked for: overlapping obstacles) is a
+    // wedge that refinement resolves towards its tip, splitting its sides as often as
+    // the wedge is thin (an 8° wedge between a tilted box and a wall takes 9.5 nodes per
+    // edge length); there only the mesher's own vertex budget bounds the count.
     assert!(
-        boundary_nodes <= 4.0 * perimeter / max_edge_m + 100.0,
+        min_angle_bound_deg == 0.0 || boundary_nodes <= 4.0 * perimeter / max_edge_m + 100.0,
         "{label}: {boundary_nodes} boundary nodes for perimeter {perimeter}"
     );
     for (edge, &b) in mesh.edges.iter().zip(&mesh.boundary_edge) {
@@ -240,13 +246,11 @@ proptest! {
 }
 
 #[test]
-#[ignore = "known gap: a boundary vertex 2e-9 m from another boundary piece (an inflated \
-            rectangle's corner against the inflated wall) keeps its edges encroached; \
-            opening the free space does not remove it"]
-fn a_room_whose_boundary_stays_encroached_meshes_with_its_slivers_closed() {
+fn a_corner_that_almost_touches_a_wall_is_parted_and_the_room_meshes() {
     // Found by the property above (2026-12-18): near (0.89975, −0.27228) an inflated
     // rectangle's corner comes within 2e-9 m of the inflated wall, and the boundary edges
-    // there stay encroached however often they are split.
+    // there stay encroached however often they are split, also after a mitred opening
+    // (which grows the corner back into the pinch); the round opening parts them.
     let scene = random_scene(vec![
         Obstacle::Circle {
             center: [0.7342567343861928, 0.828617602417662],
@@ -270,5 +274,50 @@ fn a_room_whose_boundary_stays_encroached_meshes_with_its_slivers_closed() {
         ..MeshOptions::default()
     };
     let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
+    check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
+}
+
+#[test]
+fn a_thin_wedge_between_a_tilted_box_and_a_wall_is_resolved_along_its_sides() {
+    // Found by the property above (2026-12-20): the box's long side runs at 8° to the
+    // inflated floor, leaving a wedge of free space that refinement splits towards its tip.
+    let scene = random_scene(vec![Obstacle::Rectangle {
+        center: [0.0, -0.6862837926070101],
+        size_m: [0.1420270960371911, 0.6292783105984829],
+        angle_deg: 82.15557350546298,
+    }]);
+    let space = scene.config_space();
+    let max_edge_m = 0.1;
+    let opts = MeshOptions {
+        max_edge_m,
+        ..MeshOptions::default()
+    };
+    let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
+    check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
+}
+
+#[test]
+fn a_circle_a_millimetre_above_the_floor_is_meshed_with_the_gap_closed() {
+    // Found by the property above (2026-12-20): the inflated circle passes 1.3 mm above
+    // the inflated floor, and merging the floor's stubs cut a segment across the gap.
+    let scene = random_scene(vec![
+        Obstacle::Circle {
+            center: [0.0, -0.40386809985383504],
+            radius_m: 0.39512457197955025,
+        },
+        Obstacle::Rectangle {
+            center: [-0.6223337600019315, -0.9128557415654218],
+            size_m: [0.1723887884428067, 0.2090561939240647],
+            angle_deg: -49.53149418785735,
+        },
+    ]);
+    let space = scene.config_space();
+    let max_edge_m = 0.1;
+    let opts = MeshOptions {
+        max_edge_m,
+        ..MeshOptions::default()
+    };
+    let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
+    assert!(matches!(meshed, std::borrow::Cow::Owned(_)), "the gap was closed");
     check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
 }

@@ -76,34 +76,34 @@ pub fn generate_with_space<'a>(
         )));
     }
     let min_edge = SHORTEST_EDGE_FRACTION * opts.max_edge_m;
-    let space = without_stubs(space, min_edge);
-    // Out of budget or still encroached: both come from slivers of free space, so the
-    // second attempt closes passages narrower than 2 · NARROW_FRACTION of an edge.
-    let first = match refine(&space, opts) {
+    let space = without_stubs(space, min_edge, Bevels::Keep);
+    // Out of budget, still encroached or crossing: all come from slivers of free space, so the
+    // second attempt closes passages narrower than 2 · NARROW_FRACTION of an edge, and
+    // the tips of acute corners of free space where they are that narrow.
+    match refine(&space, opts) {
         Ok(mesh) => return Ok((mesh, space)),
         Err(Refinement::Failed(e)) => return Err(e),
+        Err(_) => {}
+    }
+    let delta = NARROW_FRACTION * opts.max_edge_m;
+    let opened = without_narrow_passages(&space, delta);
+    let opened = without_stubs(&opened, min_edge, Bevels::Merge).into_owned();
+    let narrow = 2.0 * delta;
+    let last = match refine(&opened, opts) {
+        Ok(mesh) => return Ok((mesh, Cow::Owned(opened))),
+        Err(Refinement::Failed(e) | Refinement::Crossing(e)) => return Err(e),
         Err(other) => other,
     };
-    let opened = without_narrow_passages(&space, NARROW_FRACTION * opts.max_edge_m);
-    let opened = without_stubs(&opened, min_edge).into_owned();
-    let narrow = 2.0 * NARROW_FRACTION * opts.max_edge_m;
-    match refine(&opened, opts) {
-        Ok(mesh) => Ok((mesh, Cow::Owned(opened))),
-        Err(Refinement::Failed(e)) => Err(e),
-        Err(Refinement::OutOfBudget(_)) => Err(MeshError::Triangulation(match first {
-            Refinement::OutOfBudget(budget) => format!(
-                "refinement ran out of its {budget} extra vertices, also with passages \
-                 narrower than {narrow:.4} m closed"
-            ),
-            _ => format!(
-                "refinement ran out of vertices with passages narrower than {narrow:.4} m closed"
-            ),
-        })),
-        Err(Refinement::StillEncroached) => Err(MeshError::Triangulation(format!(
+    Err(MeshError::Triangulation(match last {
+        Refinement::OutOfBudget(budget) => format!(
+            "refinement ran out of its {budget} extra vertices, also with passages \
+             narrower than {narrow:.4} m closed"
+        ),
+        _ => format!(
             "boundary edges still encroached after {MAX_ENCROACHMENT_ROUNDS} rounds of \
              splitting, also with passages narrower than {narrow:.4} m closed"
-        ))),
-    }
+        ),
+    }))
 }
 
 /// Passages of free space narrower than twice this fraction of the target edge are
@@ -118,6 +118,9 @@ enum Refinement {
     /// Boundary edges stayed encroached after [`MAX_ENCROACHMENT_ROUNDS`] rounds of
     /// splitting (seen where a sliver of free space runs between two boundary pieces).
     StillEncroached,
+    /// Boundary segments of different rings cross: merging a stub cut across a passage
+    /// narrower than the stub (a ring is only kept clear of itself).
+    Crossing(MeshError),
     /// Anything else.
     Failed(MeshError),
 }
@@ -128,25 +131,39 @@ impl From<MeshError> for Refinement {
     }
 }
 
-/// `space` opened by `delta` (shrunk, then grown back, with mitred corners): passages
-/// and slivers narrower than `2 delta` vanish, everything else keeps its shape. Of each
-/// polygon only the largest piece is kept: the others hung on it by a closed passage, so
-/// nothing could reach them any more.
+/// `space` opened by `delta` (shrunk with mitred corners, grown back with round ones):
+/// passages and slivers narrower than `2 delta` vanish, and so do the tips of acute
+/// corners of free space where they are that narrow (a mitred regrowth would restore
+/// them: a 4° wedge between a tilted obstacle's side and a wall stays encroached however
+/// often its edges are split). Everything else keeps its shape, convex corners rounded
+/// with radius `delta`. Of each polygon only the largest piece is kept: the others hung
+/// on it by a closed passage, so nothing could reach them any more.
 fn without_narrow_passages(space: &MultiPolygon<f64>, delta: f64) -> MultiPolygon<f64> {
     use geo::algorithm::buffer::{BufferStyle, LineJoin};
     use geo::Buffer;
-    // Mitre up to the sharpest corner i_overlay allows (1.8°), so corners come back sharp.
-    let style =
-        |d: f64| BufferStyle::new(d).line_join(LineJoin::Miter(0.01 * std::f64::consts::PI));
-    let pieces = space.0.iter().filter_map(|polygon| {
+    // Mitred up to the sharpest corner i_overlay allows (1.8°): a round join here would
+    // put a small arc at every vertex of an inflated obstacle's polygonised arc.
+    let shrink = BufferStyle::new(-delta).line_join(LineJoin::Miter(0.01 * std::f64::consts::PI));
+    // Arcs in steps of 1/16 turn, every one at a convex corner of free space, where
+    // the stubs they leave merge away.
+    let grow = BufferStyle::new(delta).line_join(LineJoin::Round(std::f64::consts::PI / 8.0));
+    largest_pieces(space.0.iter().map(|polygon| {
         polygon
-            .buffer_with_style(style(-delta))
-            .buffer_with_style(style(delta))
-            .0
-            .into_iter()
-            .max_by(|a, b| a.unsigned_area().total_cmp(&b.unsigned_area()))
-    });
-    MultiPolygon::new(pieces.collect())
+            .buffer_with_style(shrink.clone())
+            .buffer_with_style(grow.clone())
+    }))
+}
+
+/// Of each multipolygon, its largest polygon.
+fn largest_pieces(parts: impl Iterator<Item = MultiPolygon<f64>>) -> MultiPolygon<f64> {
+    MultiPolygon::new(
+        parts
+            .filter_map(|m| {
+                m.0.into_iter()
+                    .max_by(|a, b| a.unsigned_area().total_cmp(&b.unsigned_area()))
+            })
+            .collect(),
+    )
 }
 
 /// One constrained triangulation and refinement of `space`.
@@ -166,11 +183,10 @@ fn refine(space: &MultiPolygon<f64>, opts: &MeshOptions) -> Result<Mesh, Refinem
         })
         .map_err(|e| MeshError::Triangulation(format!("{e:?}")))?;
         if let Some([a, b]) = conflict {
-            return Err(MeshError::Triangulation(format!(
+            return Err(Refinement::Crossing(MeshError::Triangulation(format!(
                 "boundary segments cross near {:?} - {:?}",
                 vertices[a], vertices[b]
-            ))
-            .into());
+            ))));
         }
         let result = cdt.refine(
             RefinementParameters::new()
@@ -237,9 +253,13 @@ const SHORTEST_EDGE_FRACTION: f64 = 0.02;
 
 /// `space` with its ring edges shorter than `min_len` merged away ([`ring_without_stubs`]);
 /// borrowed when there was none. The result lies inside `space`.
-fn without_stubs(space: &MultiPolygon<f64>, min_len: f64) -> Cow<'_, MultiPolygon<f64>> {
+fn without_stubs(
+    space: &MultiPolygon<f64>,
+    min_len: f64,
+    bevels: Bevels,
+) -> Cow<'_, MultiPolygon<f64>> {
     let ring = |r: &LineString<f64>, free_inside: bool| {
-        let mut kept: LineString<f64> = ring_without_stubs(r, min_len, free_inside)
+        let mut kept: LineString<f64> = ring_without_stubs(r, min_len, free_inside, bevels)
             .into_iter()
             .map(|[x, y]| (x, y))
             .collect();
@@ -269,7 +289,12 @@ fn without_stubs(space: &MultiPolygon<f64>, min_len: f64) -> Cow<'_, MultiPolygo
 /// dropping an endpoint at which the free space (inside the ring when `free_inside`) is
 /// convex: the new edge then cuts a sliver off the free space, never adds to it. An edge
 /// between two reflex vertices stays; so does a ring that would fall below three.
-fn ring_without_stubs(ring: &LineString<f64>, min_len: f64, free_inside: bool) -> Vec<[f64; 2]> {
+fn ring_without_stubs(
+    ring: &LineString<f64>,
+    min_len: f64,
+    free_inside: bool,
+    bevels: Bevels,
+) -> Vec<[f64; 2]> {
     let mut points: Vec<[f64; 2]> = ring.0.iter().map(|c| [c.x, c.y]).collect();
     if points.len() > 1 && points.first() == points.last() {
         points.pop();
@@ -297,26 +322,74 @@ fn ring_without_stubs(ring: &LineString<f64>, min_len: f64, free_inside: bool) -
             let turn = if free_left { turn } else { -turn };
             (turn >= 0.0).then_some(turn)
         };
+        // Whether the boundary turns by less than BEVEL_MAX_TURN_DEG at vertex k.
+        let slight = |k: usize| {
+            let (p, v, q) = (at(k + n - 1), at(k), at(k + 1));
+            let (u, w) = ([v[0] - p[0], v[1] - p[1]], [q[0] - v[0], q[1] - v[1]]);
+            let turn = (u[0] * w[1] - u[1] * w[0]).atan2(u[0] * w[0] + u[1] * w[1]);
+            turn.abs() < BEVEL_MAX_TURN_DEG.to_radians()
+        };
         let drop = (0..n).find_map(|k| {
             let (a, b) = (at(k), at(k + 1));
-            if (b[0] - a[0]).hypot(b[1] - a[1]) >= min_len {
+            let length = (b[0] - a[0]).hypot(b[1] - a[1]);
+            if length >= min_len {
                 return None;
             }
             match (cut(k), cut(k + 1)) {
-                (Some(x), Some(y)) if y < x => Some((k + 1) % n),
-                (Some(_), _) => Some(k),
-                (None, Some(_)) => Some((k + 1) % n),
+                (Some(x), Some(y)) if y < x => Some(Merge::Drop((k + 1) % n)),
+                (Some(_), _) => Some(Merge::Drop(k)),
+                (None, Some(_)) => Some(Merge::Drop((k + 1) % n)),
+                (None, None)
+                    if matches!(bevels, Bevels::Merge)
+                        && length < BEVEL_FRACTION * min_len
+                        && slight(k)
+                        && slight(k + 1) =>
+                {
+                    Some(Merge::Midpoint(k))
+                }
                 (None, None) => None,
             }
         });
         match drop {
-            Some(k) => {
+            Some(Merge::Drop(k)) => {
                 points.remove(k);
+            }
+            Some(Merge::Midpoint(k)) => {
+                let (a, b) = (at(k), at(k + 1));
+                points[k] = [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])];
+                points.remove((k + 1) % n);
             }
             None => return points,
         }
     }
 }
+
+/// How [`ring_without_stubs`] merges a stub.
+enum Merge {
+    /// Drop this vertex (a convex or straight one).
+    Drop(usize),
+    /// Replace the stub from this vertex to the next (both reflex) by its midpoint.
+    Midpoint(usize),
+}
+
+/// Whether [`without_stubs`] also merges bevels: stubs between two reflex vertices
+/// shorter than [`BEVEL_FRACTION`] of the shortest edge kept, where the boundary turns
+/// by less than [`BEVEL_MAX_TURN_DEG`] at both ends, are replaced by their midpoint.
+/// Polygon offsetting bevels the slight turns of an inflated obstacle's polygonised arc
+/// into such pairs (nanometres to a tenth of a millimetre apart), which refinement would
+/// otherwise chase. Only the opened space of the second attempt has them; the merge
+/// moves the boundary into the inflation margin by at most half the stub times the sine
+/// of the turn: under 9 µm at the 0.1 m edge.
+#[derive(Debug, Clone, Copy)]
+enum Bevels {
+    Keep,
+    Merge,
+}
+
+/// See [`Bevels`]: 0.1 mm at the 0.1 m edge.
+const BEVEL_FRACTION: f64 = 0.05;
+/// See [`Bevels`], degrees.
+const BEVEL_MAX_TURN_DEG: f64 = 10.0;
 
 /// The open ring's points with each segment split evenly into pieces <= max_edge.
 fn resample(ring: &LineString<f64>, max_edge: f64) -> Vec<[f64; 2]> {
@@ -434,7 +507,7 @@ mod tests {
             [0.0, 0.0005],
         ]);
         for free_inside in [true, false] {
-            let kept = ring_without_stubs(&square_with_stubs, 0.002, free_inside);
+            let kept = ring_without_stubs(&square_with_stubs, 0.002, free_inside, Bevels::Keep);
             let n = kept.len();
             let shortest = (0..n)
                 .map(|k| {
@@ -464,7 +537,7 @@ mod tests {
     #[test]
     fn a_ring_too_small_to_merge_is_left_alone() {
         let tiny = ring(&[[0.0, 0.0], [0.001, 0.0], [0.0, 0.001]]);
-        assert_eq!(ring_without_stubs(&tiny, 0.01, true).len(), 3);
+        assert_eq!(ring_without_stubs(&tiny, 0.01, true, Bevels::Keep).len(), 3);
     }
 
     #[test]
