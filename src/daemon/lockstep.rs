@@ -4,15 +4,14 @@
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::summary::SummaryBuilder;
-use super::{
-    poses_from_sim, tick_packets, FlightPlan, FlightSummary, FlyError, Interrupts, TickPackets,
-};
-use crate::control::{FlightPhase, OperatorRequest, Pilot, TickInput, TickOutput};
+use super::tick::TickFrame;
+use super::{poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts, TickPackets};
+use crate::control::{FlightPhase, OperatorRequest, Pilot, TickOutput};
 use crate::field::NavigationField;
 use crate::link::params::{push_params, PushTiming};
 use crate::link::Link;
 use crate::mocap::MocapPose;
-use crate::record::{tick_records, Record, TruthSample};
+use crate::record::{Record, TruthSample};
 use crate::scene::ClearanceMap;
 use crate::sim::Sitl;
 use crate::sim::SitlLink;
@@ -90,13 +89,7 @@ pub fn run_lockstep(
     let t_start = lock(&sitl).time_s();
     let dt = 1.0 / plan.control.phases.control_rate_hz;
     let mut summary = SummaryBuilder::new(plan.mission.goal, plan.mission.mode);
-    let mut on_record = hooks.on_record.take();
-    let recording = on_record.is_some();
-    let mut emit = |r: Record| {
-        if let Some(f) = on_record.as_mut() {
-            f(&r);
-        }
-    };
+    let mut on_record = hooks.on_record.take().map(|f| move |r: Record| f(&r));
     let mut done_at: Option<f64> = None;
     let mut k: u64 = 0;
     loop {
@@ -111,52 +104,32 @@ pub fn run_lockstep(
         if let Some(tamper) = hooks.tamper_mocap.as_mut() {
             tamper(now, &mut poses);
         }
-        summary.poses_received(now, poses.len(), pilot.phase().is_airborne());
-        for pose in &poses {
-            emit(Record::MocapRaw {
-                t_s: now,
-                pose: *pose,
-            });
-        }
         // Drone → ground traffic (parameter echoes) carries nothing for the pilot.
         link.receive(now)?;
-        let stats = link.stats(now);
-        summary.link_sample(&stats, pilot.phase().is_airborne());
-        let input = TickInput {
+        let frame = TickFrame {
             now_s: now,
             poses: &poses,
-            battery_v: stats.battery_v,
-            link_silent_s: stats.silent_s,
-            operator: operator_request(&hooks, now),
+            stats: link.stats(now),
         };
+        let airborne = pilot.phase().is_airborne();
+        let input = frame.input(&mut summary, airborne, operator_request(&hooks, now));
         let out = pilot.tick(&input, field, room);
-        let TickPackets {
-            setpoint: bytes,
-            extra,
-        } = tick_packets(&out, &poses, forwards_ext_pose);
-        for p in std::iter::once(&bytes)
+        let TickPackets { setpoint, extra } = frame.packets(&out, forwards_ext_pose);
+        for p in std::iter::once(&setpoint)
             .filter(|b| !b.is_empty())
             .chain(&extra)
         {
             link.send(now, p)?;
         }
-        summary.tick(&out, Some((truth.position_m.into(), crashed)), room);
-        if recording {
-            for r in tick_records(now, &out, &bytes) {
-                emit(r);
-            }
-            emit(Record::Truth {
-                t_s: now,
-                truth: TruthSample::from_body(&truth, crashed),
-            });
-            if let Some(v) = stats.battery_v {
-                emit(Record::Battery {
-                    t_s: now,
-                    voltage_v: v,
-                });
-            }
-            emit(Record::Link { t_s: now, stats });
-        }
+        frame.conclude(
+            &mut summary,
+            &out,
+            &setpoint,
+            Some((truth, crashed)),
+            None,
+            room,
+            on_record.as_mut().map(|f| f as &mut dyn FnMut(Record)),
+        );
         if let Some(f) = hooks.on_tick.as_mut() {
             f(&lock(&sitl), &out);
         }

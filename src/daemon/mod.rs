@@ -16,6 +16,7 @@ mod paced;
 pub mod pacer;
 
 mod summary;
+mod tick;
 
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;

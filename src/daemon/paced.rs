@@ -21,9 +21,9 @@ use tokio::time::MissedTickBehavior;
 
 use super::pacer::{ask_realtime, Deadlines, Pacer, Pacing};
 use super::summary::SummaryBuilder;
+use super::tick::{TickFrame, TickTiming};
 use super::{
-    panic_message, poses_from_sim, tick_packets, FlightPlan, FlightSummary, FlyError, Interrupts,
-    TickPackets,
+    panic_message, poses_from_sim, FlightPlan, FlightSummary, FlyError, Interrupts, TickPackets,
 };
 use crate::control::{FailsafeReason, FlightEvent, FlightPhase, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
@@ -33,7 +33,7 @@ use crate::link::udp::UdpLink;
 use crate::link::uplink::Uplink;
 use crate::link::{Link, LinkError, LinkStats, LinkUri};
 use crate::mocap::{MocapError, MocapPose, MocapStats, SenderFilter, ViconSource};
-use crate::record::{tick_records, Record, TruthSample};
+use crate::record::{Record, TruthSample};
 use crate::scene::ClearanceMap;
 use crate::sim::SitlLink;
 use crate::sim::{MocapFrame, Sitl};
@@ -618,9 +618,8 @@ pub async fn fly(
         });
         tasks.push(&signals);
     }
-    let recording = records.is_some();
-    let mut recorder_alive = recording;
-    let emit = |r: Record| {
+    let mut recorder_alive = records.is_some();
+    let mut emit = |r: Record| {
         if let Some(tx) = records.as_ref() {
             // No subscriber is not an error here; the loop checks for a lost reader.
             let _ = tx.send(r);
@@ -685,20 +684,17 @@ pub async fn fly(
             while let Ok(p) = mocap_rx.try_recv() {
                 poses.push(p);
             }
-            summary.poses_received(now, poses.len(), pilot.pilot.phase().is_airborne());
             if let Some(p) = poses.last() {
                 last_pose_s = Some(p.t_valid_s);
             }
-            let stats = link.stats(now, &stats_rx);
-            summary.link_sample(&stats, pilot.pilot.phase().is_airborne());
-            let presses = interrupts.presses();
-            let input = TickInput {
+            let frame = TickFrame {
                 now_s: now,
                 poses: &poses,
-                battery_v: stats.battery_v,
-                link_silent_s: stats.silent_s,
-                operator: interrupts.request(),
+                stats: link.stats(now, &stats_rx),
             };
+            let presses = interrupts.presses();
+            let airborne = pilot.pilot.phase().is_airborne();
+            let input = frame.input(&mut summary, airborne, interrupts.request());
             let Some(mut out) = pilot.tick(&input, field.as_ref(), room.as_ref(), mocap_alive)
             else {
                 if endpoints.status_lines {
@@ -707,52 +703,33 @@ pub async fn fly(
                 break;
             };
             out.events.splice(0..0, fault_events);
-            let TickPackets {
-                setpoint: bytes,
-                extra,
-            } = tick_packets(&out, &poses, forwards_ext_pose);
-            let sent = bytes.is_empty() || link.send(now, bytes.clone());
+            let TickPackets { setpoint, extra } = frame.packets(&out, forwards_ext_pose);
+            let sent = setpoint.is_empty() || link.send(now, setpoint.clone());
             for p in extra {
                 let _ = link.send(now, p);
             }
+            // The tick's work ends with its packets handed to the link; the simulator's
+            // truth and the bookkeeping below are not the ground station's control path.
+            let timing = TickTiming {
+                lateness_s,
+                compute_s: compute_start.elapsed().as_secs_f64(),
+            };
             let truth = sitl.as_ref().map(|s| {
                 let s = lock(s);
                 (*s.truth(), s.crashed())
             });
-            summary.tick(
+            frame.conclude(
+                &mut summary,
                 &out,
-                truth.map(|(b, c)| (b.position_m.into(), c)),
+                &setpoint,
+                truth,
+                Some(timing),
                 room.as_ref(),
+                records
+                    .as_ref()
+                    .map(|_| &mut emit as &mut dyn FnMut(Record)),
             );
-            let compute_s = compute_start.elapsed().as_secs_f64();
-            summary.timing(lateness_s, compute_s);
-            if recording {
-                for p in &poses {
-                    emit(Record::MocapRaw { t_s: now, pose: *p });
-                }
-                for r in tick_records(now, &out, &bytes) {
-                    emit(r);
-                }
-                if let Some((b, c)) = truth {
-                    emit(Record::Truth {
-                        t_s: now,
-                        truth: TruthSample::from_body(&b, c),
-                    });
-                }
-                if let Some(v) = stats.battery_v {
-                    emit(Record::Battery {
-                        t_s: now,
-                        voltage_v: v,
-                    });
-                }
-                emit(Record::Link { t_s: now, stats });
-                emit(Record::Tick {
-                    t_s: now,
-                    phase: out.phase,
-                    jitter_s: Some(lateness_s),
-                    compute_s,
-                });
-            }
+            let stats = frame.stats;
             if endpoints.status_lines {
                 for e in &out.events {
                     eprintln!("{e}");

@@ -286,9 +286,6 @@ impl Field {
     fn from_data(data: FieldData) -> Result<Self, FieldError> {
         check_consistent(&data)?;
         let mesh = &data.mesh;
-        let entries = (0..mesh.triangles.len())
-            .map(|t| TriangleEntry::new(t as u32, mesh.corners(t)))
-            .collect();
         let lines = mesh
             .edges
             .iter()
@@ -298,7 +295,7 @@ impl Field {
             .collect();
         let grad_wall = wall_projected_gradients(mesh, &data.grad_node);
         Ok(Self {
-            triangles: TriangleGrid::new(entries),
+            triangles: TriangleGrid::new(mesh),
             boundary: RTree::bulk_load(lines),
             grad_wall,
             data,
@@ -424,7 +421,7 @@ impl Field {
     pub fn locate(&self, point: [f64; 2]) -> Option<(usize, [f64; 3])> {
         self.triangles
             .locate(point)
-            .map(|t| (t.index as usize, t.barycentric(point)))
+            .map(|(t, bary)| (t.index as usize, bary))
     }
 
     /// Distance from `point` to the nearest boundary edge of the mesh, metres.
@@ -623,12 +620,15 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
-/// A mesh triangle in the R*-tree: its index, corners and bounding box.
+/// A mesh triangle for point location: its index, its first corner and the linear map
+/// from a point's offset to that corner to its barycentric coordinates of the other two
+/// corners (no division per query; offsets keep the rounding relative to the triangle).
 #[derive(Debug, Clone)]
 struct TriangleEntry {
     index: u32,
-    corners: [[f64; 2]; 3],
-    envelope: AABB<[f64; 2]>,
+    origin: [f64; 2],
+    /// `l_1 = m[0] · (p - origin)`, `l_2 = m[1] · (p - origin)`, `l_0 = 1 - l_1 - l_2`.
+    map: [[f64; 2]; 2],
 }
 
 /// Barycentric tolerance: points this far outside an edge (relative) still count
@@ -636,26 +636,37 @@ struct TriangleEntry {
 const BARY_TOL: f64 = 1e-12;
 
 impl TriangleEntry {
-    fn new(index: u32, corners: [[f64; 2]; 3]) -> Self {
-        let envelope = AABB::from_points(corners.iter());
+    fn new(index: u32, [a, b, c]: [[f64; 2]; 3]) -> Self {
+        let (e1, e2) = ([b[0] - a[0], b[1] - a[1]], [c[0] - a[0], c[1] - a[1]]);
+        let area2 = e1[0] * e2[1] - e1[1] * e2[0];
+        // p - a = l_1 e1 + l_2 e2, solved by Cramer's rule.
         Self {
             index,
-            corners,
-            envelope,
+            origin: a,
+            map: [
+                [e2[1] / area2, -e2[0] / area2],
+                [-e1[1] / area2, e1[0] / area2],
+            ],
         }
     }
 
     fn barycentric(&self, p: [f64; 2]) -> [f64; 3] {
-        let [a, b, c] = self.corners;
-        let area2 = crate::mesh::signed_area2(a, b, c);
-        let l0 = crate::mesh::signed_area2(p, b, c) / area2;
-        let l1 = crate::mesh::signed_area2(a, p, c) / area2;
-        [l0, l1, 1.0 - l0 - l1]
+        let d = [p[0] - self.origin[0], p[1] - self.origin[1]];
+        let [m1, m2] = &self.map;
+        let l1 = m1[0] * d[0] + m1[1] * d[1];
+        let l2 = m2[0] * d[0] + m2[1] * d[1];
+        [1.0 - l1 - l2, l1, l2]
     }
 
+    #[cfg(test)]
     fn contains_point(&self, point: [f64; 2]) -> bool {
-        self.barycentric(point).iter().all(|&l| l >= -BARY_TOL)
+        within_tolerance(&self.barycentric(point))
     }
+}
+
+/// Whether barycentric coordinates place their point in the triangle, to [`BARY_TOL`].
+fn within_tolerance(bary: &[f64; 3]) -> bool {
+    bary.iter().all(|&l| l >= -BARY_TOL)
 }
 
 /// Point location by a uniform grid of buckets over the mesh's bounding box: each cell
@@ -678,10 +689,21 @@ struct TriangleGrid {
 }
 
 impl TriangleGrid {
-    fn new(entries: Vec<TriangleEntry>) -> Self {
+    fn new(mesh: &Mesh) -> Self {
+        let corners: Vec<[[f64; 2]; 3]> =
+            (0..mesh.triangles.len()).map(|t| mesh.corners(t)).collect();
+        let entries: Vec<TriangleEntry> = corners
+            .iter()
+            .enumerate()
+            .map(|(t, &c)| TriangleEntry::new(t as u32, c))
+            .collect();
+        let envelopes: Vec<AABB<[f64; 2]>> = corners
+            .iter()
+            .map(|c| AABB::from_points(c.iter()))
+            .collect();
         let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for e in &entries {
-            let (a, b) = (e.envelope.lower(), e.envelope.upper());
+        for e in &envelopes {
+            let (a, b) = (e.lower(), e.upper());
             for k in 0..2 {
                 lo[k] = lo[k].min(a[k]);
                 hi[k] = hi[k].max(b[k]);
@@ -705,8 +727,8 @@ impl TriangleGrid {
         };
         let mut counts = vec![0u32; dims[0] * dims[1] + 1];
         let mut ranges = Vec::with_capacity(entries.len());
-        for e in &entries {
-            let (a, b) = (cell_of(e.envelope.lower()), cell_of(e.envelope.upper()));
+        for e in &envelopes {
+            let (a, b) = (cell_of(e.lower()), cell_of(e.upper()));
             for y in a[1]..=b[1] {
                 for x in a[0]..=b[0] {
                     counts[y * dims[0] + x + 1] += 1;
@@ -740,8 +762,8 @@ impl TriangleGrid {
     }
 
     /// A triangle containing `p` (to [`BARY_TOL`]), the lowest index among those listed
-    /// in `p`'s cell; `None` outside the mesh.
-    fn locate(&self, p: [f64; 2]) -> Option<&TriangleEntry> {
+    /// in `p`'s cell, with `p`'s barycentric coordinates in it; `None` outside the mesh.
+    fn locate(&self, p: [f64; 2]) -> Option<(&TriangleEntry, [f64; 3])> {
         let mut cell = [0usize; 2];
         for k in 0..2 {
             let c = ((p[k] - self.origin[k]) / self.cell_m).floor();
@@ -753,10 +775,11 @@ impl TriangleGrid {
         }
         let i = cell[1] * self.dims[0] + cell[0];
         let (a, b) = (self.start[i] as usize, self.start[i + 1] as usize);
-        self.items[a..b]
-            .iter()
-            .map(|&t| &self.entries[t as usize])
-            .find(|e| e.contains_point(p))
+        self.items[a..b].iter().find_map(|&t| {
+            let e = &self.entries[t as usize];
+            let bary = e.barycentric(p);
+            within_tolerance(&bary).then_some((e, bary))
+        })
     }
 }
 
@@ -775,10 +798,8 @@ mod tests {
                 p[1] += 0.02 * ((i * 53 % 13) as f64 / 13.0 - 0.5);
             }
         }
-        let entries: Vec<TriangleEntry> = (0..mesh.triangles.len())
-            .map(|t| TriangleEntry::new(t as u32, mesh.corners(t)))
-            .collect();
-        let grid = TriangleGrid::new(entries.clone());
+        let grid = TriangleGrid::new(&mesh);
+        let entries = &grid.entries;
         let mut probes: Vec<[f64; 2]> = mesh.nodes.clone();
         probes.extend(mesh.edges.iter().map(|e| {
             let (a, b) = (mesh.nodes[e[0] as usize], mesh.nodes[e[1] as usize]);
@@ -794,7 +815,9 @@ mod tests {
         for p in probes {
             let any = entries.iter().any(|e| e.contains_point(p));
             match grid.locate(p) {
-                Some(e) => assert!(e.contains_point(p), "{p:?}: located a triangle without it"),
+                Some((e, _)) => {
+                    assert!(e.contains_point(p), "{p:?}: located a triangle without it")
+                }
                 None => assert!(!any, "{p:?}: inside a triangle but not located"),
             }
         }

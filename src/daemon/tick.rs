@@ -1,0 +1,112 @@
+//! One control tick as both runners fly it: the poses and link health that came in go
+//! into the summary and become the [`Pilot`](crate::control::Pilot)'s input; its output
+//! becomes the tick's packets; then the summary and the record stream take in what the
+//! tick did. The lock-step runner and the paced daemon differ only in where the poses,
+//! the link and the clock come from, and in what they do around a tick (fault handling,
+//! pacing, status lines).
+
+use super::summary::SummaryBuilder;
+use super::{tick_packets, TickPackets};
+use crate::control::{OperatorRequest, TickInput, TickOutput};
+use crate::link::LinkStats;
+use crate::mocap::MocapPose;
+use crate::record::{tick_records, Record, TruthSample};
+use crate::scene::ClearanceMap;
+use crate::sim::BodyState;
+
+/// What came in for one tick.
+pub(super) struct TickFrame<'a> {
+    /// The flight clock at the tick, s.
+    pub(super) now_s: f64,
+    /// The poses received since the last tick, oldest first.
+    pub(super) poses: &'a [MocapPose],
+    /// The link's health now.
+    pub(super) stats: LinkStats,
+}
+
+/// How long the paced daemon's tick took (the lock-step runner keeps no time).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct TickTiming {
+    /// Lateness against the schedule, s.
+    pub(super) lateness_s: f64,
+    /// From the tick's start to its packets handed to the link, s.
+    pub(super) compute_s: f64,
+}
+
+/// The simulator's state after the tick (SITL runs only).
+pub(super) type Truth = (BodyState, bool);
+
+impl<'a> TickFrame<'a> {
+    /// Counts the frame into `summary` (`airborne`: the pilot's phase before the tick)
+    /// and makes the pilot's input.
+    pub(super) fn input(
+        &self,
+        summary: &mut SummaryBuilder,
+        airborne: bool,
+        operator: OperatorRequest,
+    ) -> TickInput<'a> {
+        summary.poses_received(self.now_s, self.poses.len(), airborne);
+        summary.link_sample(&self.stats, airborne);
+        TickInput {
+            now_s: self.now_s,
+            poses: self.poses,
+            battery_v: self.stats.battery_v,
+            link_silent_s: self.stats.silent_s,
+            operator,
+        }
+    }
+
+    /// The packets of the pilot's output, in the order they go out.
+    pub(super) fn packets(&self, out: &TickOutput, forwards_ext_pose: bool) -> TickPackets {
+        tick_packets(out, self.poses, forwards_ext_pose)
+    }
+
+    /// Takes what the tick did into `summary` and, when `emit` is given, into the record
+    /// stream: the raw poses, the tick's own records, the truth, the battery, the link
+    /// and, for a paced tick, its timing.
+    #[allow(clippy::too_many_arguments)] // one tick's whole outcome
+    pub(super) fn conclude(
+        &self,
+        summary: &mut SummaryBuilder,
+        out: &TickOutput,
+        setpoint: &[u8],
+        truth: Option<Truth>,
+        timing: Option<TickTiming>,
+        room: &dyn ClearanceMap,
+        emit: Option<&mut dyn FnMut(Record)>,
+    ) {
+        summary.tick(out, truth.map(|(b, c)| (b.position_m.into(), c)), room);
+        if let Some(t) = timing {
+            summary.timing(t.lateness_s, t.compute_s);
+        }
+        let Some(emit) = emit else { return };
+        let t_s = self.now_s;
+        for pose in self.poses {
+            emit(Record::MocapRaw { t_s, pose: *pose });
+        }
+        for r in tick_records(t_s, out, setpoint) {
+            emit(r);
+        }
+        if let Some((body, crashed)) = truth {
+            emit(Record::Truth {
+                t_s,
+                truth: TruthSample::from_body(&body, crashed),
+            });
+        }
+        if let Some(voltage_v) = self.stats.battery_v {
+            emit(Record::Battery { t_s, voltage_v });
+        }
+        emit(Record::Link {
+            t_s,
+            stats: self.stats,
+        });
+        if let Some(t) = timing {
+            emit(Record::Tick {
+                t_s,
+                phase: out.phase,
+                jitter_s: Some(t.lateness_s),
+                compute_s: t.compute_s,
+            });
+        }
+    }
+}
