@@ -20,6 +20,7 @@ mod crtp_bytes;
 mod eigen_spectrum;
 mod features_invariance;
 mod fem_convergence;
+mod field_equilibria;
 mod flight_crash_safety;
 mod flight_dead_reckoning;
 mod flight_failsafes;

@@ -318,6 +318,9 @@ fn a_circle_a_millimetre_above_the_floor_is_meshed_with_the_gap_closed() {
         ..MeshOptions::default()
     };
     let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
-    assert!(matches!(meshed, std::borrow::Cow::Owned(_)), "the gap was closed");
+    assert!(
+        matches!(meshed, std::borrow::Cow::Owned(_)),
+        "the gap was closed"
+    );
     check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
 }

@@ -4,10 +4,11 @@
 //! navigation function V = −log z at its nodes, its gradient and the policy
 //! u = −K ∇V, plus the provenance (scene hash, model id, operator variant). It is
 //! written to disk by `plan` and read back by `fly`, `field export` and
-//! `field query`. Point queries locate the triangle holding the point in
-//! O(log n) with an R*-tree and interpolate barycentrically; a point outside
+//! `field query`. Point queries locate the triangle holding the point through a
+//! uniform grid of triangle buckets and interpolate barycentrically; a point outside
 //! the meshed free space is an explicit [`FieldQuery::Outside`] with its distance
-//! to free space, never a panic or a silent zero.
+//! to free space, never a panic or a silent zero. [`Field::policy_equilibria`]
+//! finds the zeros of the flown policy exactly (it is affine per triangle).
 
 use std::io::Write;
 use std::path::Path;
@@ -18,6 +19,9 @@ use thiserror::Error;
 
 use crate::mesh::Mesh;
 use crate::scene::Goal;
+
+mod equilibria;
+pub use equilibria::{Equilibrium, EquilibriumKind};
 
 /// The answer to a field query at a point of the plane (serializable: flight records
 /// carry it as queried).
