@@ -47,7 +47,7 @@ fn bench_training_step(c: &mut Criterion) {
     group.bench_function("inference_network_and_solve", |b| {
         b.iter(|| {
             let (k, cc) = net.coefficients(&s.features, s.rows()).expect("forward");
-            score_coefficients(s, Variant::Diagonal, &k, &cc).expect("solve")
+            score_coefficients(s, Variant::Diagonal, 1.0, &k, &cc).expect("solve")
         })
     });
     group.finish();

@@ -150,6 +150,7 @@ fn a_neural_nf_file_is_not_taken_for_a_baseline() {
         name: "disk".into(),
         features: data.feature_names().to_vec(),
         variant: groundstation::fem::Variant::Diagonal,
+        temperature_m: 1.0,
         objective: groundstation::targets::Objective::Eikonal,
         training_data: data.manifest.id.clone(),
         steps: 0,

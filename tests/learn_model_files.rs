@@ -23,6 +23,7 @@ fn model() -> NeuralModel {
         name: "unit".into(),
         features: vec!["a".into(), "b".into(), "c".into()],
         variant: Variant::Diagonal,
+        temperature_m: 1.0,
         objective: Objective::Eikonal,
         training_data: "none".into(),
         steps: 0,

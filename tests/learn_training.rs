@@ -63,7 +63,10 @@ fn short_training_lowers_the_loss_and_resumes_exactly() {
     let trained = evaluate(&model, &dataset, Variant::Diagonal);
     assert!(trained.failed.is_empty(), "{:?}", trained.failed);
     let untrained = evaluate(
-        &groundstation::model::UnlearnedPde { k: 1.0, c: 1.0 },
+        &groundstation::model::UnlearnedPde {
+            c: 1.0,
+            ..Default::default()
+        },
         &dataset,
         Variant::Diagonal,
     );

@@ -61,3 +61,53 @@ fn the_default_model_stays_within_eight_percent_on_every_unseen_room() {
         );
     }
 }
+
+#[test]
+fn lowering_the_temperature_brings_the_unlearned_pde_to_the_geodesic_on_every_unseen_room() {
+    // V = −ε ln z with k = c = 1 tends to the geodesic distance as ε → 0 (the wall and
+    // cut-locus layers are about ε wide), so both errors fall with ε in every room.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
+    let scenes: Vec<Scene> = ROOMS
+        .iter()
+        .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("shipped scene"))
+        .collect();
+    let features = FeatureOptions::default();
+    let reports: Vec<_> = [1.0, 0.25, 0.05]
+        .iter()
+        .map(|&t| {
+            let model = UnlearnedPde::at_temperature(t);
+            let report = evaluate_scenes(&model, &scenes, None, Variant::Diagonal, &features)
+                .expect("scores");
+            assert!(report.failed.is_empty(), "ε {t}: {:?}", report.failed);
+            (t, report)
+        })
+        .collect();
+    for room in 0..ROOMS.len() {
+        let scores: Vec<_> = reports.iter().map(|(t, r)| (t, &r.samples[room])).collect();
+        for pair in scores.windows(2) {
+            let ((ta, a), (tb, b)) = (pair[0], pair[1]);
+            println!(
+                "{:8} ε {ta} → {tb}: L2 {:5.2} → {:5.2} %, cosine {:.4} → {:.4}",
+                a.label, a.relative_l2_pct, b.relative_l2_pct, a.policy_cosine, b.policy_cosine
+            );
+            assert!(
+                b.relative_l2_pct < a.relative_l2_pct,
+                "{}: L2 rose",
+                a.label
+            );
+            assert!(
+                b.policy_cosine < a.policy_cosine,
+                "{}: cosine rose",
+                a.label
+            );
+        }
+        let (_, coldest) = scores[scores.len() - 1];
+        assert!(
+            coldest.relative_l2_pct <= 5.0 && coldest.policy_cosine <= 0.03,
+            "{} at ε 0.05: L2 {:.2} %, cosine {:.4}",
+            coldest.label,
+            coldest.relative_l2_pct,
+            coldest.policy_cosine
+        );
+    }
+}

@@ -271,12 +271,22 @@ fn coefficient_gradients_match_central_differences() {
         position: [0.5, 2.5],
         radius_m: 0.3,
     };
-    for variant in [Variant::Diagonal, Variant::Whitney] {
+    // At the paper's temperature and at ε = 0.4 m (the system carries c / ε²).
+    for (variant, temperature_m) in [
+        (Variant::Diagonal, 1.0),
+        (Variant::Whitney, 1.0),
+        (Variant::Diagonal, 0.4),
+    ] {
         for condition in [
             GoalCondition::Forcing { goal },
             GoalCondition::Dirichlet { goal },
         ] {
-            let mut solver = Solver::new(&mesh, variant).expect("solver");
+            let new_solver = || {
+                Solver::new(&mesh, variant)
+                    .and_then(|s| s.with_temperature(temperature_m))
+                    .expect("solver")
+            };
+            let mut solver = new_solver();
             let sol = solver.solve(&k, &c, &condition).expect("solve");
             let dl_dz: Vec<f64> = sol.z.iter().zip(&weights).map(|(z, w)| w / z).collect();
             let lambda = solver.adjoint(&dl_dz).expect("adjoint");
@@ -284,7 +294,7 @@ fn coefficient_gradients_match_central_differences() {
                 .coefficient_gradients(&sol.z, &lambda)
                 .expect("gradients");
             // L(z) = Σ w_i ln z_i, re-solved on a second solver for the differences.
-            let mut fd_solver = Solver::new(&mesh, variant).expect("solver");
+            let mut fd_solver = new_solver();
             let mut loss = |k: &[f64], c: &[f64]| -> f64 {
                 let sol = fd_solver.solve(k, c, &condition).expect("solve");
                 sol.z.iter().zip(&weights).map(|(z, w)| w * z.ln()).sum()
@@ -298,7 +308,7 @@ fn coefficient_gradients_match_central_differences() {
                 assert!(
                     (fd - dk[i]).abs()
                         <= 1e-5 * (fd.abs() + dk.iter().map(|v| v.abs()).fold(0.0, f64::max)),
-                    "{variant:?} {condition:?}: dL/dk[{i}] = {}, finite difference {fd}",
+                    "{variant:?} ε {temperature_m} {condition:?}: dL/dk[{i}] = {}, finite difference {fd}",
                     dk[i]
                 );
                 let h = 1e-6 * c[i];
@@ -309,7 +319,7 @@ fn coefficient_gradients_match_central_differences() {
                 assert!(
                     (fd - dc[i]).abs()
                         <= 1e-5 * (fd.abs() + dc.iter().map(|v| v.abs()).fold(0.0, f64::max)),
-                    "{variant:?} {condition:?}: dL/dc[{i}] = {}, finite difference {fd}",
+                    "{variant:?} ε {temperature_m} {condition:?}: dL/dc[{i}] = {}, finite difference {fd}",
                     dc[i]
                 );
             }

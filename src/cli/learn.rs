@@ -89,6 +89,10 @@ pub(super) struct TrainArgs {
     /// Operator variant of the solve.
     #[arg(long, value_parser = choice::<Variant>(), default_value_t = Variant::Diagonal)]
     variant: Variant,
+    /// Temperature ε of the solve, metres: V = −ε ln z, the system carrying c / ε²
+    /// (1 is the paper's V = −ln z). The model file records it.
+    #[arg(long, default_value_t = 1.0)]
+    temperature: f64,
     /// Write a checkpoint every this many steps (0: only at the end).
     #[arg(long, default_value_t = 250)]
     checkpoint_every: usize,
@@ -203,6 +207,10 @@ impl LoadedModel {
     fn load(choice: &ModelChoice) -> Result<Self, CliError> {
         match choice {
             ModelChoice::Unlearned => Ok(Self::unlearned()),
+            ModelChoice::UnlearnedAt(_) => Ok(Self {
+                model: choice.load().map_err(CliError::input)?,
+                variant: Variant::Diagonal,
+            }),
             ModelChoice::File(path) => {
                 let net = NeuralModel::load(path).map_err(CliError::input)?;
                 let variant = net.metadata().variant;
@@ -315,6 +323,7 @@ pub(super) fn train(args: TrainArgs) -> Result<(), CliError> {
         dataset: args.dataset,
         objective,
         variant: args.variant,
+        temperature_m: args.temperature,
         steps: args.steps,
         batch_size: args.batch,
         learning_rate: args.lr,

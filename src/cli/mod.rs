@@ -358,7 +358,9 @@ fn usage_error(e: &clap::Error) -> ExitCode {
 fn load_model(choice: Option<&ModelChoice>) -> Result<Box<dyn CoefficientModel>, CliError> {
     let choice = choice.cloned().unwrap_or_default();
     choice.load().map_err(|e| match choice {
-        ModelChoice::File(_) => CliError::input(format!("--model: {e}")),
+        ModelChoice::File(_) | ModelChoice::UnlearnedAt(_) => {
+            CliError::input(format!("--model: {e}"))
+        }
         ModelChoice::Unlearned => CliError::failure(e),
     })
 }

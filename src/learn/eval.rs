@@ -121,23 +121,31 @@ impl ValueModel for SolvedValues<'_> {
 
     fn values_and_trust(&self, sample: &Sample) -> Result<(Vec<f64>, f64), LearnError> {
         let (k, c) = model_coefficients(self.model, sample)?;
-        solved_values(sample, self.variant, &k, &c)
+        solved_values(sample, self.variant, self.model.temperature_m(), &k, &c)
     }
 }
 
-/// `V = −ln z` of the goal-forced solve with `(k, c)`, and the trusted fraction.
+/// `V = −ε ln z` of the goal-forced solve with `(k, c)` at temperature ε
+/// (`temperature_m`), and the trusted fraction.
 fn solved_values(
     sample: &Sample,
     variant: Variant,
+    temperature_m: f64,
     k: &[f64],
     c: &[f64],
 ) -> Result<(Vec<f64>, f64), LearnError> {
-    let mut solver = Solver::new(&sample.mesh, variant)?;
+    let mut solver = Solver::new(&sample.mesh, variant)?.with_temperature(temperature_m)?;
     let solution = solver.solve(k, c, &GoalCondition::Forcing { goal: sample.goal })?;
     let value: Vec<f64> = solution
         .z
         .iter()
-        .map(|&z| if z > 0.0 { -z.ln() } else { f64::INFINITY })
+        .map(|&z| {
+            if z > 0.0 {
+                -temperature_m * z.ln()
+            } else {
+                f64::INFINITY
+            }
+        })
         .collect();
     if let Some(node) = value.iter().position(|v| !v.is_finite()) {
         return Err(LearnError::DegenerateSample(format!(
@@ -149,14 +157,16 @@ fn solved_values(
     Ok((value, trusted as f64 / sample.rows().max(1) as f64))
 }
 
-/// Solves `sample` with coefficients `(k, c)` and scores `V = −ln z` against its target.
+/// Solves `sample` with coefficients `(k, c)` at temperature `temperature_m` and scores
+/// `V = −ε ln z` against its target.
 pub fn score_coefficients(
     sample: &Sample,
     variant: Variant,
+    temperature_m: f64,
     k: &[f64],
     c: &[f64],
 ) -> Result<SampleScore, LearnError> {
-    let (value, trusted_fraction) = solved_values(sample, variant, k, c)?;
+    let (value, trusted_fraction) = solved_values(sample, variant, temperature_m, k, c)?;
     score_values(sample, &value, trusted_fraction)
 }
 
@@ -270,19 +280,21 @@ where
     }
 }
 
-/// Scores a model given as `coefficients(sample) -> (k, c)` on `samples` (in parallel).
+/// Scores a model given as `coefficients(sample) -> (k, c)` at temperature
+/// `temperature_m` on `samples` (in parallel).
 pub fn evaluate_with<F>(
     model_id: &str,
     data: &str,
     samples: &[Sample],
     variant: Variant,
+    temperature_m: f64,
     coefficients: F,
 ) -> EvalReport
 where
     F: Fn(&Sample) -> Result<(Vec<f64>, Vec<f64>), LearnError> + Sync,
 {
     collect_report(model_id, data, samples, |s| {
-        coefficients(s).and_then(|(k, c)| score_coefficients(s, variant, &k, &c))
+        coefficients(s).and_then(|(k, c)| score_coefficients(s, variant, temperature_m, &k, &c))
     })
 }
 
@@ -318,6 +330,7 @@ pub fn evaluate(model: &dyn CoefficientModel, dataset: &Dataset, variant: Varian
         &dataset.manifest.id,
         &dataset.samples,
         variant,
+        model.temperature_m(),
         |s| model_coefficients(model, s),
     )
 }
@@ -340,6 +353,7 @@ pub fn evaluate_scenes(
         "scenes",
         &samples,
         variant,
+        model.temperature_m(),
         |s| model_coefficients(model, s),
     ))
 }

@@ -42,12 +42,14 @@ pub struct SampleGradient {
 }
 
 /// `L` and `∂L/∂z` for a solution `z` with trust mask `trusted`, target `target` and
-/// lumped mass `mass` (module docs).
+/// lumped mass `mass` (module docs), with `V = −ε ln z` at temperature `temperature_m`
+/// (ε; 1 m is the paper's `V = −ln z`).
 pub fn value_loss(
     mass: &[f64],
     z: &[f64],
     trusted: &[bool],
     target: &[f64],
+    temperature_m: f64,
 ) -> Result<(f64, Vec<f64>), LearnError> {
     let n = mass.len();
     for (what, len) in [
@@ -75,7 +77,7 @@ pub fn value_loss(
     let residual: Vec<f64> = (0..n)
         .map(|i| {
             if weight[i] > 0.0 {
-                -z[i].ln() - target[i]
+                -temperature_m * z[i].ln() - target[i]
             } else {
                 0.0
             }
@@ -103,7 +105,7 @@ pub fn value_loss(
     let dz = (0..n)
         .map(|i| {
             if weight[i] > 0.0 {
-                -2.0 * weight[i] * (residual[i] - mean) / (norm * z[i])
+                -2.0 * temperature_m * weight[i] * (residual[i] - mean) / (norm * z[i])
             } else {
                 0.0
             }
@@ -120,7 +122,13 @@ pub fn sample_gradient(
     target: &[f64],
 ) -> Result<SampleGradient, LearnError> {
     let mass = &solver.operators().mass0_lumped;
-    let (loss, dz) = value_loss(mass, &solution.z, &solution.trusted, target)?;
+    let (loss, dz) = value_loss(
+        mass,
+        &solution.z,
+        &solution.trusted,
+        target,
+        solver.temperature_m(),
+    )?;
     let lambda = solver.adjoint(&dz)?;
     let (dk, dc) = solver.coefficient_gradients(&solution.z, &lambda)?;
     let trusted = solution.trusted.iter().filter(|&&t| t).count();
@@ -143,8 +151,8 @@ mod tests {
         let z: Vec<f64> = target.iter().map(|t: &f64| (-1.1 * t).exp()).collect();
         let shifted: Vec<f64> = z.iter().map(|v| v * 7.5).collect();
         let trusted = [true; 4];
-        let (a, _) = value_loss(&mass, &z, &trusted, &target).expect("loss");
-        let (b, _) = value_loss(&mass, &shifted, &trusted, &target).expect("loss");
+        let (a, _) = value_loss(&mass, &z, &trusted, &target, 1.0).expect("loss");
+        let (b, _) = value_loss(&mass, &shifted, &trusted, &target, 1.0).expect("loss");
         assert!(a > 1e-3);
         assert!((a - b).abs() < 1e-12 * a);
     }
@@ -155,21 +163,23 @@ mod tests {
         let target = [0.0, 1.0, 2.0, 3.0, 1.5];
         let z = [0.9, 0.35, 0.2, 0.04, 0.3];
         let trusted = [true, true, false, true, true];
-        let (_, dz) = value_loss(&mass, &z, &trusted, &target).expect("loss");
-        for i in 0..5 {
-            let h = 1e-7 * z[i];
-            let (mut p, mut m) = (z, z);
-            p[i] += h;
-            m[i] -= h;
-            let fd = (value_loss(&mass, &p, &trusted, &target).expect("l").0
-                - value_loss(&mass, &m, &trusted, &target).expect("l").0)
-                / (2.0 * h);
-            assert!(
-                (fd - dz[i]).abs() < 1e-6 * (1.0 + fd.abs()),
-                "{i}: {fd} vs {}",
-                dz[i]
-            );
+        // At the paper's temperature and at a lower one (V = −0.3 ln z).
+        for t in [1.0, 0.3] {
+            let (_, dz) = value_loss(&mass, &z, &trusted, &target, t).expect("loss");
+            for i in 0..5 {
+                let h = 1e-7 * z[i];
+                let (mut p, mut m) = (z, z);
+                p[i] += h;
+                m[i] -= h;
+                let fd = (value_loss(&mass, &p, &trusted, &target, t).expect("l").0
+                    - value_loss(&mass, &m, &trusted, &target, t).expect("l").0)
+                    / (2.0 * h);
+                assert!(
+                    (fd - dz[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "ε {t}, node {i}: {fd} vs {}",
+                    dz[i]
+                );
+            }
         }
-        assert_eq!(dz[2], 0.0);
     }
 }

@@ -439,6 +439,7 @@ mod tests {
             name: "t".into(),
             features: (0..inputs).map(|i| format!("f{i}")).collect(),
             variant: crate::fem::Variant::Diagonal,
+            temperature_m: 1.0,
             objective: crate::targets::Objective::Eikonal,
             training_data: "none".into(),
             steps: 0,

@@ -434,6 +434,8 @@ fn trained_model(
                     dataset: opts.out.clone(),
                     objective: Objective::Eikonal,
                     variant: opts.variant,
+                    // The paper's V = −ln z: its tables are at 1 m.
+                    temperature_m: 1.0,
                     steps: opts.steps,
                     batch_size: 1,
                     learning_rate: opts.learning_rate,

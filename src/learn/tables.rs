@@ -207,6 +207,8 @@ impl TablesOptions {
             dataset: self.train.clone(),
             objective: train.manifest.objective,
             variant: self.variant,
+            // The paper's V = −ln z: its tables are at 1 m.
+            temperature_m: 1.0,
             steps: self.steps,
             batch_size: self.batch_size,
             learning_rate: self.learning_rate,

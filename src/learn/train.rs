@@ -60,6 +60,9 @@ pub struct TrainOptions {
     pub objective: Objective,
     /// Operator variant of the solve; default diagonal.
     pub variant: Variant,
+    /// Temperature ε of the solve, metres (`V = −ε ln z`, the system carrying `c / ε²`);
+    /// default 1, the paper's `V = −ln z`. The model file records it.
+    pub temperature_m: f64,
     /// Optimiser steps in total (a resumed run continues to this count); default 10 000.
     pub steps: usize,
     /// Samples per step; default 8.
@@ -88,6 +91,7 @@ impl Default for TrainOptions {
             dataset: PathBuf::from("datasets/flight-train"),
             objective: Objective::Eikonal,
             variant: Variant::Diagonal,
+            temperature_m: 1.0,
             steps: DEFAULT_STEPS,
             batch_size: DEFAULT_BATCH_SIZE,
             learning_rate: DEFAULT_LEARNING_RATE,
@@ -111,6 +115,12 @@ impl TrainOptions {
         }
         if self.batch_size == 0 {
             return bad("batch_size", "must be at least 1".into());
+        }
+        if !(self.temperature_m.is_finite() && self.temperature_m > 0.0) {
+            return bad(
+                "temperature_m",
+                format!("{} is not a positive length", self.temperature_m),
+            );
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
             return bad(
@@ -175,6 +185,7 @@ impl Problem<'_> {
 pub(crate) fn problems(
     samples: &[Sample],
     variant: Variant,
+    temperature_m: f64,
 ) -> Result<Vec<Problem<'_>>, LearnError> {
     let mut groups: HashMap<usize, Vec<usize>> = HashMap::new();
     for (i, s) in samples.iter().enumerate() {
@@ -200,7 +211,9 @@ pub(crate) fn problems(
                         system
                     }
                 };
-                solvers.push((i, Solver::on_system(mesh, system, variant)?));
+                let solver =
+                    Solver::on_system(mesh, system, variant)?.with_temperature(temperature_m)?;
+                solvers.push((i, solver));
             }
             Ok(solvers)
         })
@@ -239,10 +252,21 @@ pub struct TrainingSet<'a, T> {
 }
 
 impl<'a, T: Real> TrainingSet<'a, T> {
-    /// Builds every sample's solver (solved goal-forced with `variant`).
+    /// Builds every sample's solver (solved goal-forced with `variant`, at the paper's
+    /// temperature of 1 m).
     pub fn new(samples: &'a [Sample], variant: Variant) -> Result<Self, LearnError> {
+        Self::at_temperature(samples, variant, 1.0)
+    }
+
+    /// [`TrainingSet::new`] at temperature `temperature_m` (ε, metres): the solves carry
+    /// `c / ε²` and the loss compares `V = −ε ln z` with the targets.
+    pub fn at_temperature(
+        samples: &'a [Sample],
+        variant: Variant,
+        temperature_m: f64,
+    ) -> Result<Self, LearnError> {
         Ok(Self {
-            problems: problems(samples, variant)?,
+            problems: problems(samples, variant, temperature_m)?,
             stacked: Vec::new(),
             workspace: MlpWorkspace::new(),
             bar_k: Vec::new(),
@@ -565,7 +589,8 @@ pub fn train_on(opts: &TrainOptions, dataset: &Dataset) -> Result<TrainReport, L
             ),
         });
     }
-    let mut set = TrainingSet::<f32>::new(&dataset.samples, opts.variant)?;
+    let mut set =
+        TrainingSet::<f32>::at_temperature(&dataset.samples, opts.variant, opts.temperature_m)?;
     let cols = dataset.feature_names().len();
     let normalisation =
         Normalisation::measure(cols, dataset.samples.iter().map(|s| s.features.as_slice()));
@@ -649,6 +674,7 @@ fn initial_metadata(opts: &TrainOptions, dataset: &Dataset) -> ModelMetadata {
             .unwrap_or_else(|| dataset.manifest.family.to_string()),
         features: dataset.feature_names().to_vec(),
         variant: opts.variant,
+        temperature_m: opts.temperature_m,
         objective: opts.objective,
         training_data: dataset.manifest.id.clone(),
         steps: 0,

@@ -173,8 +173,10 @@ pub fn follow_policy(
 
 /// File magic of a field artifact: 8 bytes, then a little-endian u32 format version.
 pub const FIELD_MAGIC: &[u8; 8] = b"GSFIELD\0";
-/// Current field file format version; bumped on any layout change.
-pub const FIELD_FORMAT_VERSION: u32 = 1;
+/// Current field file format version; bumped on any layout change (2: the provenance
+/// records the temperature; a version-1 file is refused with a message to plan again,
+/// and `fly` plans again by itself).
+pub const FIELD_FORMAT_VERSION: u32 = 2;
 /// Largest field file `Field::load` accepts (guards against hostile sizes).
 pub const MAX_FIELD_FILE_BYTES: u64 = 1 << 30;
 
@@ -221,6 +223,9 @@ pub struct FieldProvenance {
     pub scene_sha256: String,
     /// Identifier of the coefficient model (e.g. `unlearned-pde(k=1,c=4)`).
     pub model_id: String,
+    /// The temperature ε the value was solved at (`V = −ε ln z`), metres (format 2 on;
+    /// every version-1 field was solved at 1 m).
+    pub temperature_m: f64,
     /// Operator variant (`diagonal` or `whitney`).
     pub variant: String,
     /// Goal condition (`forcing` or `dirichlet`).
@@ -854,6 +859,7 @@ mod tests {
             scene_name: "unit".into(),
             scene_sha256: String::new(),
             model_id: "test".into(),
+            temperature_m: 1.0,
             variant: "diagonal".into(),
             goal_condition: "forcing".into(),
             groundstation_version: "test".into(),

@@ -160,31 +160,71 @@ pub trait CoefficientModel: Send + Sync {
     fn id(&self) -> String;
     /// One positive finite `k` and `c` per feature row.
     fn coefficients(&self, features: &Features) -> Result<Coefficients, ModelError>;
+    /// The temperature ε the coefficients are meant for, metres: the solve carries
+    /// `c / ε²` and reports `V = −ε ln z` ([`crate::solve::Solver::with_temperature`]).
+    /// The paper's `V = −ln z` is 1 m.
+    fn temperature_m(&self) -> f64 {
+        1.0
+    }
 }
 
-/// The "unlearned PDE" ablation: the same constant `k` and `c` at every node.
+/// The "unlearned PDE" ablation: the same constant `k` and `c` at every node, solved at
+/// temperature `temperature_m`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct UnlearnedPde {
     /// Conductivity, dimensionless (default 1).
     pub k: f64,
-    /// Running cost, 1/m² (default 4).
+    /// Running cost in units of 1/ε² (default 4).
     pub c: f64,
+    /// Temperature ε, metres (default 1, the paper's `V = −ln z`).
+    pub temperature_m: f64,
 }
 
 impl Default for UnlearnedPde {
     fn default() -> Self {
-        Self { k: 1.0, c: 4.0 }
+        Self {
+            k: 1.0,
+            c: 4.0,
+            temperature_m: 1.0,
+        }
+    }
+}
+
+impl UnlearnedPde {
+    /// The unlearned PDE re-baselined at temperature `temperature_m`: `k = c = 1`, so
+    /// `z ≈ exp(−d / ε)` and `V = −ε ln z` approaches the distance `d` as ε shrinks.
+    pub fn at_temperature(temperature_m: f64) -> Self {
+        Self {
+            k: 1.0,
+            c: 1.0,
+            temperature_m,
+        }
     }
 }
 
 impl CoefficientModel for UnlearnedPde {
     fn id(&self) -> String {
-        format!("unlearned-pde(k={},c={})", self.k, self.c)
+        if self.temperature_m == 1.0 {
+            format!("unlearned-pde(k={},c={})", self.k, self.c)
+        } else {
+            format!(
+                "unlearned-pde(k={},c={},T={})",
+                self.k, self.c, self.temperature_m
+            )
+        }
+    }
+
+    fn temperature_m(&self) -> f64 {
+        self.temperature_m
     }
 
     fn coefficients(&self, features: &Features) -> Result<Coefficients, ModelError> {
-        for (key, value) in [("k", self.k), ("c", self.c)] {
+        for (key, value) in [
+            ("k", self.k),
+            ("c", self.c),
+            ("temperature_m", self.temperature_m),
+        ] {
             if !(value.is_finite() && value > 0.0) {
                 return Err(ModelError::InvalidParameter {
                     key,
@@ -212,11 +252,14 @@ pub fn default_model_path() -> PathBuf {
     crate::repository_dir().join(DEFAULT_MODEL_FILE)
 }
 
-/// Which coefficient model plans a field (`--model unlearned|PATH`).
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// Which coefficient model plans a field (`--model unlearned|unlearned:ε|PATH`).
+#[derive(Debug, Clone, PartialEq)]
 pub enum ModelChoice {
-    /// The unlearned PDE with its default constants (k = 1, c = 4).
+    /// The unlearned PDE with its default constants (k = 1, c = 4, ε = 1 m).
     Unlearned,
+    /// The unlearned PDE re-baselined at temperature ε, metres
+    /// ([`UnlearnedPde::at_temperature`]).
+    UnlearnedAt(f64),
     /// A trained Neural-NF model file (`.safetensors`).
     File(PathBuf),
 }
@@ -231,12 +274,19 @@ impl Default for ModelChoice {
 impl std::str::FromStr for ModelChoice {
     type Err = std::convert::Infallible;
 
-    /// `unlearned` (any case) is the unlearned PDE; anything else is a model file path.
+    /// `unlearned` (any case) is the unlearned PDE, `unlearned:ε` the one re-baselined
+    /// at temperature ε metres (a positive number); anything else is a model file path.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Ok(if s.eq_ignore_ascii_case("unlearned") {
-            Self::Unlearned
-        } else {
-            Self::File(PathBuf::from(s))
+        if s.eq_ignore_ascii_case("unlearned") {
+            return Ok(Self::Unlearned);
+        }
+        let temperature = s
+            .split_once(':')
+            .filter(|(head, _)| head.eq_ignore_ascii_case("unlearned"))
+            .and_then(|(_, t)| t.parse::<f64>().ok());
+        Ok(match temperature {
+            Some(t) => Self::UnlearnedAt(t),
+            None => Self::File(PathBuf::from(s)),
         })
     }
 }
@@ -245,6 +295,7 @@ impl std::fmt::Display for ModelChoice {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Self::Unlearned => f.write_str("unlearned"),
+            Self::UnlearnedAt(t) => write!(f, "unlearned:{t}"),
             Self::File(path) => write!(f, "{}", path.display()),
         }
     }
@@ -256,6 +307,16 @@ impl ModelChoice {
     pub fn load(&self) -> Result<Box<dyn CoefficientModel>, ModelError> {
         Ok(match self {
             Self::Unlearned => Box::new(UnlearnedPde::default()),
+            Self::UnlearnedAt(t) => {
+                let model = UnlearnedPde::at_temperature(*t);
+                // Refuses a bad temperature here, with the parameter's name.
+                model.coefficients(&Features {
+                    names: Vec::new(),
+                    rows: 0,
+                    data: Vec::new(),
+                })?;
+                Box::new(model)
+            }
             Self::File(path) => Box::new(NeuralModel::load(path)?),
         })
     }
@@ -285,11 +346,30 @@ mod tests {
 
     #[test]
     fn rejects_non_positive_parameters() {
-        let model = UnlearnedPde { k: 1.0, c: 0.0 };
+        let model = UnlearnedPde {
+            c: 0.0,
+            ..UnlearnedPde::default()
+        };
         assert!(matches!(
             model.coefficients(&features(3)),
             Err(ModelError::InvalidParameter { key: "c", .. })
         ));
+    }
+
+    #[test]
+    fn the_unlearned_pde_at_a_temperature_is_named_by_it_and_refuses_a_bad_one() {
+        let model = UnlearnedPde::at_temperature(0.25);
+        assert_eq!(model.id(), "unlearned-pde(k=1,c=1,T=0.25)");
+        assert_eq!(model.temperature_m(), 0.25);
+        assert_eq!(
+            "unlearned:0.25".parse::<ModelChoice>(),
+            Ok(ModelChoice::UnlearnedAt(0.25))
+        );
+        assert_eq!(ModelChoice::UnlearnedAt(0.25).to_string(), "unlearned:0.25");
+        let Err(e) = ModelChoice::UnlearnedAt(-1.0).load() else {
+            panic!("a negative temperature loads");
+        };
+        assert!(e.to_string().contains("temperature_m"), "{e}");
     }
 
     #[test]

@@ -301,6 +301,7 @@ impl Planner {
             GoalMode::Forcing => GoalCondition::Forcing { goal: *goal },
             GoalMode::Dirichlet => GoalCondition::Dirichlet { goal: *goal },
         };
+        self.solver.set_temperature(model.temperature_m())?;
         let solution = self.solver.solve(&coeffs.k, &coeffs.c, &condition)?;
         let nodes = &self.mesh.nodes;
         let untrusted: Vec<usize> = (0..nodes.len()).filter(|&i| !solution.trusted[i]).collect();
@@ -322,6 +323,7 @@ impl Planner {
             scene_name: self.scene.name.clone(),
             scene_sha256: self.scene.sha256.clone(),
             model_id: model.id(),
+            temperature_m: model.temperature_m(),
             variant: variant_name(self.opts.variant).to_string(),
             goal_condition: self.opts.goal_mode.name().to_string(),
             groundstation_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -373,6 +375,7 @@ pub fn is_current(
     let p = field.provenance();
     p.scene_sha256 == scene.sha256
         && p.model_id == model.id()
+        && p.temperature_m == model.temperature_m()
         && p.variant == variant_name(opts.variant)
         && p.goal_condition == opts.goal_mode.name()
         && p.groundstation_version == env!("CARGO_PKG_VERSION")

@@ -94,6 +94,12 @@ pub enum SolveError {
     /// An adjoint or gradient was asked for before any successful solve.
     #[error("no factorization yet: call Solver::solve first")]
     NotFactored,
+    /// The temperature is not a positive finite length.
+    #[error("temperature {temperature_m} m must be positive and finite")]
+    InvalidTemperature {
+        /// The value given, metres.
+        temperature_m: f64,
+    },
 }
 
 /// How the goal region enters the problem.
@@ -130,9 +136,9 @@ impl GoalCondition {
 pub struct Solution {
     /// Desirability at each node (dimensionless up to the forcing's scale).
     pub z: Vec<f64>,
-    /// `V_i = −ln(z_i / z_ref)` with `z_ref` the largest `z` over the goal nodes, so the
-    /// best goal node has `V = 0` (for `Dirichlet`, `z_ref = 1` and `V = −ln z`);
-    /// `+∞` at untrusted nodes.
+    /// `V_i = −ε ln(z_i / z_ref)` (ε the solver's temperature, 1 m unless set) with
+    /// `z_ref` the largest `z` over the goal nodes, so the best goal node has `V = 0`
+    /// (for `Dirichlet`, `z_ref = 1` and `V = −ε ln z`); `+∞` at untrusted nodes.
     pub value: Vec<f64>,
     /// True where `z` is resolved to [`TRUST_RELATIVE_ERROR`] and above
     /// [`MIN_RESOLVED_Z`].
@@ -163,6 +169,10 @@ pub struct Solver {
     c: Vec<f64>,
     /// Nodes eliminated by a Dirichlet goal in the current factor.
     eliminated: Vec<bool>,
+    /// The temperature ε, metres: the system carries `c / ε²` and `V = −ε ln z`.
+    temperature_m: f64,
+    /// `c / ε²` of the current factor.
+    c_scaled: Vec<f64>,
 }
 
 impl Solver {
@@ -205,7 +215,34 @@ impl Solver {
             k: Vec::new(),
             c: Vec::new(),
             eliminated: vec![false; n],
+            temperature_m: 1.0,
+            c_scaled: Vec::new(),
         })
+    }
+
+    /// Solves at temperature `temperature_m` (ε, metres; default 1): the system is
+    /// `d0ᵀ M1(k) d0 + M0(c / ε²)` and the value `V = −ε ln(z / z_ref)`. With `k = c = 1`
+    /// that is `z ≈ exp(−d / ε)`, so `V` approaches the distance `d` as ε shrinks, and
+    /// the viscous layers at walls and cut loci are about ε wide. `V` is a monotone map
+    /// of `z` whatever ε is, so the guarantees on `z` (no spurious minima) hold at every
+    /// temperature; the dynamic range needed grows like `exp(d_max / ε)`.
+    pub fn with_temperature(mut self, temperature_m: f64) -> Result<Self, SolveError> {
+        self.set_temperature(temperature_m)?;
+        Ok(self)
+    }
+
+    /// Sets the temperature of the next solves ([`Solver::with_temperature`]).
+    pub fn set_temperature(&mut self, temperature_m: f64) -> Result<(), SolveError> {
+        if !(temperature_m.is_finite() && temperature_m > 0.0) {
+            return Err(SolveError::InvalidTemperature { temperature_m });
+        }
+        self.temperature_m = temperature_m;
+        Ok(())
+    }
+
+    /// The temperature ε, metres.
+    pub fn temperature_m(&self) -> f64 {
+        self.temperature_m
     }
 
     /// Uses `par` for factorization and solves (default `Par::Seq`).
@@ -268,7 +305,10 @@ impl Solver {
         goal_nodes: &[u32],
     ) -> Result<(), SolveError> {
         let ops = self.system.operators();
-        ops.fill_system(self.variant, k, c, &mut self.a_values)?;
+        let inv_t2 = self.temperature_m.powi(-2);
+        self.c_scaled.clear();
+        self.c_scaled.extend(c.iter().map(|v| v * inv_t2));
+        ops.fill_system(self.variant, k, &self.c_scaled, &mut self.a_values)?;
         self.k.clear();
         self.k.extend_from_slice(k);
         self.c.clear();
@@ -415,10 +455,11 @@ impl Solver {
             });
         }
         let z_ref = z[best];
+        let t = self.temperature_m;
         let value = (0..z.len())
             .map(|i| {
                 if trusted[i] {
-                    -(z[i] / z_ref).ln()
+                    -t * (z[i] / z_ref).ln()
                 } else {
                     f64::INFINITY
                 }
@@ -464,11 +505,14 @@ impl Solver {
         let (mut dk, mut dc) = self.operators().bilinear_coefficient_gradients(
             self.variant,
             &self.k,
-            &self.c,
+            &self.c_scaled,
             z,
             lambda,
         )?;
-        dk.iter_mut().chain(dc.iter_mut()).for_each(|v| *v = -*v);
+        // The system carries c / ε²: ∂A/∂c = ∂A/∂(c/ε²) / ε².
+        let inv_t2 = self.temperature_m.powi(-2);
+        dk.iter_mut().for_each(|v| *v = -*v);
+        dc.iter_mut().for_each(|v| *v = -*v * inv_t2);
         Ok((dk, dc))
     }
 }

@@ -724,7 +724,7 @@ mod tests {
         let target = [0.0, 1.0, 2.0, 3.0, 1.5];
         let value = [0.3, 1.4, 1.7, 3.9, 1.1];
         let z: Vec<f64> = value.iter().map(|v: &f64| (-v).exp()).collect();
-        let (want, _) = value_loss(&mass, &z, &[true; 5], &target).expect("loss");
+        let (want, _) = value_loss(&mass, &z, &[true; 5], &target, 1.0).expect("loss");
         let t = |v: &[f64]| {
             Tensor::from_vec(
                 v.iter().map(|&x| x as f32).collect::<Vec<_>>(),

@@ -104,6 +104,10 @@ pub struct ModelMetadata {
     pub features: Vec<String>,
     /// Operator variant the model was trained with.
     pub variant: Variant,
+    /// Temperature ε it was trained at, metres (`V = −ε ln z`); files written before
+    /// it was recorded were all trained at 1 m.
+    #[serde(default = "paper_temperature_m")]
+    pub temperature_m: f64,
     /// Objective the model was trained for.
     pub objective: Objective,
     /// Identifier of the training dataset (its manifest's `id`).
@@ -122,6 +126,11 @@ pub struct ModelMetadata {
     pub coefficient_floor: f64,
     /// The command that reproduces this model (free text).
     pub command: String,
+}
+
+/// The paper's temperature, 1 m (`V = −ln z`).
+fn paper_temperature_m() -> f64 {
+    1.0
 }
 
 /// The layer widths of the paper's network for `inputs` features.
@@ -343,6 +352,10 @@ impl CoefficientModel for NeuralModel {
         out.validate(features.rows)?;
         Ok(out)
     }
+
+    fn temperature_m(&self) -> f64 {
+        self.metadata.temperature_m
+    }
 }
 
 /// The values of the F32 tensor `name` of shape `shape`; a missing, misshapen or
@@ -503,6 +516,7 @@ mod tests {
             name: "test".into(),
             features: (0..inputs).map(|i| format!("f{i}")).collect(),
             variant: Variant::Diagonal,
+            temperature_m: 1.0,
             objective: Objective::Eikonal,
             training_data: "none".into(),
             steps: 0,
