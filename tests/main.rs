@@ -26,6 +26,7 @@ mod flight_dead_reckoning;
 mod flight_failsafes;
 mod flight_fault_matrix;
 mod flight_loopback;
+mod flight_off_centre_goals;
 mod flight_planned_rooms;
 mod flight_radio_link;
 mod flight_random_starts;

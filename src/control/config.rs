@@ -228,7 +228,9 @@ pub struct PhaseConfig {
     pub hover_at_goal_s: f64,
     /// Height at which the motors are cut when landing, m. Default 0.03.
     pub touchdown_height_m: f64,
-    /// Distance to the goal counted as arrived (then hover), m. Default 0.03.
+    /// Reactive mode: distance to the goal point counted as arrived (then hover), m; the
+    /// vehicle has also arrived where the policy stalls under it inside the goal disk
+    /// ([`arrived_at_goal`](super::arrived_at_goal)). Default 0.03.
     pub arrival_m: f64,
     /// Longest flight before the state machine lands anyway, s. Default 120.
     pub max_flight_s: f64,

@@ -8,14 +8,14 @@
 //! onboard IMU keeps the vehicle level, which body-rate commands on a stale attitude
 //! could not).
 
-use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
 use super::config::ControlConfig;
 use super::controller::{ControlOutput, Controller};
 use super::estimator::{Estimator, PoseRejection, StateEstimate};
 use super::reference::{
-    min_jerk, min_jerk_duration, Reactive, RefPoint, ReferenceMode, Trajectory,
+    arrived_at_goal, min_jerk, min_jerk_duration, policy_stalls_at, Reactive, RefPoint,
+    ReferenceMode, Trajectory,
 };
 use super::ControlError;
 use crate::field::{FieldQuery, NavigationField};
@@ -1031,29 +1031,37 @@ impl Pilot {
                         reactive.sample(field, xy, v, dt, &self.config.reference)
                     }
                 };
-                match result {
-                    Ok(r) => {
-                        let arrived = match self.mission.mode {
-                            ReferenceMode::Trajectory => self
+                // The trajectory ends where `policy_path` found the goal region; the
+                // reactive vehicle arrives by the same rule where it is, also where the
+                // policy vanishes under it inside the goal disk.
+                let arrived = match (self.mission.mode, &result) {
+                    (_, Err(e)) if !matches!(e, ControlError::CriticalPoint { .. }) => false,
+                    (ReferenceMode::Trajectory, result) => {
+                        result.is_ok()
+                            && self
                                 .trajectory
                                 .as_ref()
-                                .is_some_and(|t| now - self.trajectory_t0_s >= t.duration_s()),
-                            ReferenceMode::Reactive => {
-                                (Vector2::from(xy) - Vector2::from(goal)).norm()
-                                    <= self.config.phases.arrival_m
-                            }
-                        };
-                        if arrived {
-                            self.hold_point = [goal[0], goal[1], self.mission.height_m];
-                            self.transition(
-                                now,
-                                FlightPhase::HoveringAtGoal,
-                                EventCause::Sequence,
-                                events,
-                            );
-                        }
-                        Some(r)
+                                .is_some_and(|t| now - self.trajectory_t0_s >= t.duration_s())
                     }
+                    (ReferenceMode::Reactive, _) => arrived_at_goal(
+                        &self.mission.goal,
+                        xy,
+                        self.config.phases.arrival_m,
+                        policy_stalls_at(field, xy, self.config.reference.step_m),
+                    ),
+                };
+                if arrived {
+                    self.hold_point = [goal[0], goal[1], self.mission.height_m];
+                    self.transition(
+                        now,
+                        FlightPhase::HoveringAtGoal,
+                        EventCause::Sequence,
+                        events,
+                    );
+                }
+                match result {
+                    Ok(r) => Some(r),
+                    Err(_) if arrived => Some(RefPoint::hover(self.hold_point)),
                     Err(err) => {
                         let reason = match err {
                             ControlError::LeftField { distance_m, .. } => {

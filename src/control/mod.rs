@@ -24,7 +24,9 @@ pub use flight::{
     EventCause, FailsafeReason, FlightEvent, FlightPhase, Mission, OperatorRequest, Pilot,
     TickInput, TickOutput,
 };
-pub use reference::{policy_path, Reactive, RefPoint, ReferenceMode, Trajectory};
+pub use reference::{
+    arrived_at_goal, policy_path, policy_stalls_at, Reactive, RefPoint, ReferenceMode, Trajectory,
+};
 
 use crate::scene::Point2;
 

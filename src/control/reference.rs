@@ -8,6 +8,13 @@
 //!   limit.
 //!
 //! Both take the field as `&dyn NavigationField` per call and hand on [`RefPoint`]s.
+//!
+//! The goal is the goal region, by one rule ([`arrived_at_goal`]) for the trajectory's
+//! end, the reactive mode's arrival and the flight summary: a point has arrived when it
+//! is within a snap distance of the goal point, or inside the goal disk where the
+//! approach along the policy ends (the policy's sink, the maximum of z, can sit
+//! centimetres off the goal point; the streamline stalls there, and so would a reactive
+//! vehicle, which [`policy_stalls_at`] tells).
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
@@ -93,6 +100,37 @@ fn policy_direction(field: &dyn NavigationField, p: Point2) -> Result<Vector2<f6
             }
         }
         FieldQuery::Outside { distance_m } => Err(ControlError::LeftField { at: p, distance_m }),
+    }
+}
+
+/// The goal is the goal region: `p` has arrived at `goal` when it lies within `snap_m` of
+/// the goal point, or inside the goal disk (`goal.radius_m`) where the approach along the
+/// policy ended (`approach_ended`: the streamline stopped there, the policy stalls under
+/// the vehicle, [`policy_stalls_at`], or the pilot hovered there). The one rule of
+/// [`policy_path`] (where the trajectory is closed), the pilot's arrival in reactive mode
+/// and the flight summary's verdict; no mode pushes on for the exact goal point once the
+/// policy, whose sink can sit centimetres off it, ends elsewhere in the disk.
+pub fn arrived_at_goal(goal: &Goal, p: Point2, snap_m: f64, approach_ended: bool) -> bool {
+    let d = (p[0] - goal.position[0]).hypot(p[1] - goal.position[1]);
+    d <= snap_m || (approach_ended && d <= goal.radius_m)
+}
+
+/// Whether the policy's approach ends at `p`: the policy vanishes there, or one step of
+/// `step_m` along it lands where it points back by more than a right angle (its sink lies
+/// within the step). A streamline of that step stalls there, going back and forth across
+/// the sink; a vehicle following the policy dithers there.
+pub fn policy_stalls_at(field: &dyn NavigationField, p: Point2, step_m: f64) -> bool {
+    match policy_direction(field, p) {
+        Ok(u) => {
+            let q = Vector2::from(p) + u * step_m;
+            match policy_direction(field, [q.x, q.y]) {
+                Ok(w) => u.dot(&w) < 0.0,
+                Err(ControlError::CriticalPoint { .. }) => true,
+                Err(_) => false,
+            }
+        }
+        Err(ControlError::CriticalPoint { .. }) => true,
+        Err(_) => false,
     }
 }
 
@@ -244,12 +282,12 @@ impl Trajectory {
 /// arc-length step `config.step_m`, closed with a straight segment to the goal point.
 /// [`Trajectory::plan`] smooths and times it; `fly` records it as the planned path.
 ///
-/// The goal is the goal region: a streamline that never comes within `goal_snap_m` of the
-/// goal point but ends inside the goal disk (the policy's sink, the maximum of z, can sit
-/// centimetres off the goal point, where the streamline stalls or circles) is cut at its
-/// point nearest the goal point after it entered the disk, and closed from there: the
-/// straight segment stays inside the disk. Otherwise the error says why the streamline
-/// stopped, beside the points it went through.
+/// The goal is the goal region ([`arrived_at_goal`]): a streamline that never comes within
+/// `goal_snap_m` of the goal point but ends inside the goal disk (the policy's sink, the
+/// maximum of z, can sit centimetres off the goal point, where the streamline stalls or
+/// circles) is cut at its point nearest the goal point after it entered the disk, and
+/// closed from there: the straight segment stays inside the disk. Otherwise the error
+/// says why the streamline stopped, beside the points it went through.
 pub fn policy_path(
     field: &dyn NavigationField,
     start: Point2,
@@ -282,7 +320,10 @@ pub fn policy_path(
     let distance = |p: &Point2| (p[0] - g[0]).hypot(p[1] - g[1]);
     let outcome = match stopped {
         None => Ok(()),
-        Some(error) => match points.iter().position(|p| distance(p) <= goal.radius_m) {
+        Some(error) => match points
+            .iter()
+            .position(|p| arrived_at_goal(goal, *p, config.goal_snap_m, true))
+        {
             Some(entered) => {
                 let nearest = (entered..points.len())
                     .min_by(|&a, &b| distance(&points[a]).total_cmp(&distance(&points[b])))
@@ -790,6 +831,35 @@ mod tests {
             ),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_vehicle_at_a_sink_off_the_goal_point_has_arrived_only_inside_the_goal_disk() {
+        // The sink 6 cm from the goal point, inside the 10 cm disk: the policy stalls at
+        // the sink, not on the way there, and the vehicle there has arrived although it
+        // is farther than the 3 cm arrival distance from the goal point.
+        let sink = [1.06, 1.0];
+        let field = Cone { goal: sink };
+        let goal = Goal {
+            position: [1.0, 1.0],
+            radius_m: 0.1,
+        };
+        let step = ReferenceConfig::default().step_m;
+        let at_sink = [1.062, 1.0];
+        assert!(policy_stalls_at(&field, at_sink, step));
+        assert!(!policy_stalls_at(&field, [1.03, 1.0], step));
+        assert!(arrived_at_goal(&goal, at_sink, 0.03, true));
+        // On the way in, or with the sink outside a smaller disk: not yet, or never.
+        assert!(!arrived_at_goal(&goal, [1.03, 1.05], 0.03, false));
+        let tight = Goal {
+            radius_m: 0.05,
+            ..goal
+        };
+        assert!(!arrived_at_goal(&tight, at_sink, 0.03, true));
+        // Within the snap distance the goal point itself counts, stalled or not.
+        assert!(arrived_at_goal(&tight, [1.02, 1.0], 0.03, false));
+        // Where the policy vanishes the approach ends too.
+        assert!(policy_stalls_at(&field, sink, step));
     }
 
     #[test]

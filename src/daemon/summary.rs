@@ -2,7 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::control::{EventCause, FlightEvent, FlightPhase, ReferenceMode, TickOutput};
+use crate::control::{
+    arrived_at_goal, EventCause, FlightEvent, FlightPhase, ReferenceMode, TickOutput,
+};
 use crate::link::LinkStats;
 use crate::mocap::MocapStats;
 use crate::record::JitterSummary;
@@ -29,8 +31,9 @@ pub struct MocapSummary {
 /// How a flight went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FlightSummary {
-    /// Reached the goal region, hovered there, landed, with no crash and no failsafe
-    /// other than holds it rode out (a hold on stale mocap that recovered to the phase it
+    /// Reached the goal region ([`arrived_at_goal`](crate::control::arrived_at_goal): the
+    /// hover at the goal ended inside the goal disk), hovered there, landed, with no crash
+    /// and no failsafe other than holds it rode out (a hold on stale mocap that recovered to the phase it
     /// interrupted; those are still listed in [`failsafes`](Self::failsafes)).
     pub reached_goal: bool,
     /// Horizontal distance to the goal centre when the hover at the goal ended (or at the
@@ -201,7 +204,8 @@ pub(crate) struct SummaryBuilder {
     min_clearance_m: f64,
     tracking_sq: f64,
     tracking_n: u64,
-    goal_error_m: Option<f64>,
+    /// Where the hover at the goal ended (the goal error's point).
+    hover_end_xy: Option<[f64; 2]>,
     last_xy: [f64; 2],
     mocap: MocapSummary,
     last_pose_rx_s: Option<f64>,
@@ -224,7 +228,7 @@ impl SummaryBuilder {
             min_clearance_m: f64::INFINITY,
             tracking_sq: 0.0,
             tracking_n: 0,
-            goal_error_m: None,
+            hover_end_xy: None,
             last_xy: [f64::NAN; 2],
             mocap: MocapSummary::default(),
             last_pose_rx_s: None,
@@ -283,8 +287,8 @@ impl SummaryBuilder {
             if e.to == FlightPhase::Done {
                 self.done_s = Some(e.t_s);
             }
-            if e.from == FlightPhase::HoveringAtGoal && self.goal_error_m.is_none() {
-                self.goal_error_m = Some(self.goal_distance(self.last_xy));
+            if e.from == FlightPhase::HoveringAtGoal && self.hover_end_xy.is_none() {
+                self.hover_end_xy = Some(self.last_xy);
             }
         }
         self.events.extend(out.events.iter().cloned());
@@ -326,20 +330,20 @@ impl SummaryBuilder {
                 _ => None,
             })
             .collect();
-        let goal_error_m = self
-            .goal_error_m
-            .unwrap_or_else(|| self.goal_distance(self.last_xy));
+        let end_xy = self.hover_end_xy.unwrap_or(self.last_xy);
+        let goal_error_m = self.goal_distance(end_xy);
         let hovered = self
             .events
             .iter()
             .any(|e| e.from == FlightPhase::HoveringAtGoal);
         let landed = self.done_s.is_some();
         let crashed = self.crashed.unwrap_or(false);
-        let reached_goal = hovered
+        // The pilot hovered at the goal where its approach ended; the goal region rule
+        // then asks for the goal disk (no snap distance: only that hover counts).
+        let reached_goal = arrived_at_goal(&self.goal, end_xy, 0.0, hovered)
             && landed
             && rode_out_every_failsafe(&self.events)
-            && !crashed
-            && goal_error_m <= self.goal.radius_m;
+            && !crashed;
         let duration_s = match self.takeoff_s {
             Some(t0) => self.done_s.unwrap_or(end_s) - t0,
             None => 0.0,
