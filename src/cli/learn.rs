@@ -147,7 +147,8 @@ pub(super) struct EvalArgs {
     /// Scene files (or shipped scene names) to score zero-shot against their exact geodesic.
     #[arg(long, num_args = 1..)]
     scene: Vec<String>,
-    /// Model: `unlearned` or a .safetensors file; repeatable (default:
+    /// Model: `unlearned`, `unlearned:ε` (k = c = 1 at temperature ε metres) or a
+    /// .safetensors file; repeatable (default:
     /// models/rooms.safetensors). The unlearned PDE is always scored beside it.
     #[arg(long)]
     model: Vec<String>,

@@ -217,8 +217,9 @@ fn parse_crop(text: &str) -> Result<[usize; 4], String> {
 struct FlyArgs {
     #[command(flatten)]
     opts: fly::FlyOptions,
-    /// Coefficient model when the field must be planned: `unlearned` or a .safetensors
-    /// file (default: the shipped models/rooms.safetensors).
+    /// Coefficient model when the field must be planned: `unlearned`, `unlearned:ε`
+    /// (k = c = 1 at temperature ε metres) or a .safetensors file (default: the shipped
+    /// models/rooms.safetensors).
     #[arg(long)]
     model: Option<ModelChoice>,
 }
@@ -243,8 +244,9 @@ struct PlanArgs {
     /// Target mesh edge length in metres (default: the scene's, else chosen from its size).
     #[arg(long)]
     max_edge: Option<f64>,
-    /// Coefficient model: `unlearned` (k = 1, c = 4) or a .safetensors file (default: the
-    /// shipped models/rooms.safetensors).
+    /// Coefficient model: `unlearned` (k = 1, c = 4), `unlearned:ε` (k = c = 1 at
+    /// temperature ε metres) or a .safetensors file (default: the shipped
+    /// models/rooms.safetensors).
     #[arg(long)]
     model: Option<ModelChoice>,
 }

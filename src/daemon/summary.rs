@@ -79,19 +79,22 @@ pub struct FlightSummary {
     pub max_setpoint_latency_s: Option<f64>,
 }
 
-/// Whether every failsafe in `events` was a hold that later recovered: the flight was
-/// interrupted, not aborted.
+/// Whether every failsafe in `events` was an interruption that later recovered (a hold
+/// on stale mocap, or a radio silence the link came back from): the flight was
+/// interrupted, not aborted. A loaded host can stall the stream for a tenth of a second.
 fn rode_out_every_failsafe(events: &[FlightEvent]) -> bool {
-    let mut holding = false;
+    let interruption =
+        |phase: FlightPhase| matches!(phase, FlightPhase::Holding | FlightPhase::RadioLost);
+    let mut interrupted = false;
     for e in events {
         match e.cause {
-            EventCause::Failsafe(_) if e.to == FlightPhase::Holding => holding = true,
+            EventCause::Failsafe(_) if interruption(e.to) => interrupted = true,
             EventCause::Failsafe(_) => return false,
-            EventCause::Recovered if e.from == FlightPhase::Holding => holding = false,
+            EventCause::Recovered if interruption(e.from) => interrupted = false,
             _ => {}
         }
     }
-    !holding
+    !interrupted
 }
 
 impl std::fmt::Display for FlightSummary {
@@ -428,6 +431,22 @@ mod tests {
             event(HoveringAtGoal, Landing, EventCause::Sequence),
         ];
         assert!(rode_out_every_failsafe(&events));
+    }
+
+    #[test]
+    fn a_radio_silence_the_link_came_back_from_does_not_spoil_the_mission() {
+        // The loopback flight on a loaded host: the stream stalled 0.12 s while landing.
+        let silent = EventCause::Failsafe(FailsafeReason::RadioLost { silent_s: 0.12 });
+        let events = [
+            event(Following, HoveringAtGoal, EventCause::Sequence),
+            event(HoveringAtGoal, Landing, EventCause::Sequence),
+            event(Landing, RadioLost, silent.clone()),
+            event(RadioLost, Landing, EventCause::Recovered),
+            event(Landing, Done, EventCause::Sequence),
+        ];
+        assert!(rode_out_every_failsafe(&events));
+        // Still silent at the end: spoiled.
+        assert!(!rode_out_every_failsafe(&events[..3]));
     }
 
     #[test]
