@@ -1,13 +1,14 @@
 //! The goal is the goal region, also where the policy's sink sits off the goal point:
 //! rooms whose goal is off-centre in a narrow corridor between two long blocks (the
 //! corridor 0.5–0.7 m wide, the goal 0.2–0.3 m from one wall, as in a city street) are
-//! planned with the shipped model and flown in the lock-step SITL in both reference
-//! modes from starts on both sides of the corridor and inside it. Every flight must end
-//! with the summary saying it reached the goal, its goal error within the goal disk, no
-//! crash and no failsafe. In the narrowest corridor the shipped model's sink sits about
-//! 6 cm off the goal point, inside the disk: a reactive vehicle that waited to come
-//! within the 3 cm arrival distance of the goal point hovered at the sink until the
-//! flight timed out.
+//! planned with the `rooms` model at the paper's temperature (`models/rooms-t1`: at 1 m
+//! its sinks sit off the goal point; the default, at 0.05 m, puts them within the arrival
+//! distance of it) and flown in the lock-step SITL in both reference modes from starts on
+//! both sides of the corridor and inside it. Every flight must end with the summary saying
+//! it reached the goal, its goal error within the goal disk, no crash and no failsafe. In
+//! the narrowest corridor the sink sits about 6 cm off the goal point, inside the disk: a
+//! reactive vehicle that waited to come within the 3 cm arrival distance of the goal point
+//! hovered at the sink until the flight timed out.
 
 use crate::flight_support;
 
@@ -85,7 +86,8 @@ fn sink_offset_m(scene: &Scene, field: &Field) -> f64 {
 /// Plans `scene` with the shipped model and flies it from every start in both modes;
 /// returns the sink's offset from the goal point.
 fn plan_and_fly(scene: &Scene, seed: u64) -> f64 {
-    let model = ModelChoice::default().load().expect("the shipped model");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/rooms-t1.safetensors");
+    let model = ModelChoice::File(path).load().expect("the 1 m rooms model");
     let (field, _) =
         plan_with(scene, &PlanOptions::default(), model.as_ref(), &mut |_| {}).expect("plans");
     assert!(field.provenance().model_id.starts_with("neural-nf:"));
