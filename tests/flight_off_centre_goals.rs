@@ -13,7 +13,7 @@
 use crate::flight_support;
 
 use flight_support::{faulty_sim, fly_starts, report_and_check};
-use groundstation::control::{Mission, ReferenceMode};
+use groundstation::control::ReferenceMode;
 use groundstation::daemon::{FlightPlan, FlightSummary};
 use groundstation::field::{EquilibriumKind, Field};
 use groundstation::plan::{plan_with, ModelChoice, PlanOptions};
@@ -100,13 +100,7 @@ fn plan_and_fly(scene: &Scene, seed: u64) -> f64 {
         starts.len()
     );
     for mode in [ReferenceMode::Trajectory, ReferenceMode::Reactive] {
-        let mission = Mission {
-            goal: scene.goal,
-            height_m: scene.flight.height_m,
-            max_speed_m_s: scene.flight.max_speed_m_s,
-            robot_radius_m: scene.flight.robot_radius_m,
-            mode,
-        };
+        let mission = flight_support::scene_mission(scene, mode);
         let flights: Vec<FlightSummary> = fly_starts(&field, scene, &starts, |start, i| {
             let mut plan = FlightPlan::new(mission, start);
             plan.sim = faulty_sim(start, seed * 1000 + i as u64);

@@ -8,7 +8,7 @@
 use crate::flight_support;
 
 use flight_support::{faulty_sim, fly_starts, report_and_check};
-use groundstation::control::{Mission, ReferenceMode};
+use groundstation::control::ReferenceMode;
 use groundstation::daemon::FlightPlan;
 use groundstation::plan::{plan_with, ModelChoice, PlanOptions};
 use groundstation::scene::Scene;
@@ -33,13 +33,7 @@ fn fly_room(name: &str, seed: u64) {
         .collect();
     assert_eq!(starts.len(), STARTS);
     for mode in [ReferenceMode::Trajectory, ReferenceMode::Reactive] {
-        let mission = Mission {
-            goal: scene.goal,
-            height_m: scene.flight.height_m,
-            max_speed_m_s: scene.flight.max_speed_m_s,
-            robot_radius_m: scene.flight.robot_radius_m,
-            mode,
-        };
+        let mission = flight_support::scene_mission(&scene, mode);
         let flights = fly_starts(&field, &scene, &starts, |start, i| {
             let mut plan = FlightPlan::new(mission, start);
             plan.sim = faulty_sim(start, seed * 1000 + i as u64);

@@ -245,6 +245,20 @@ proptest! {
     }
 }
 
+/// Meshes `scene` at 0.1 m and runs every mesh check (no angle floor: the rooms the
+/// property found have acute input corners); true when the space had to be opened.
+fn mesh_and_check_at_a_tenth(scene: &Scene) -> bool {
+    let space = scene.config_space();
+    let max_edge_m = 0.1;
+    let opts = MeshOptions {
+        max_edge_m,
+        ..MeshOptions::default()
+    };
+    let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
+    check_mesh_of(scene, &meshed, &mesh, max_edge_m, 0.0);
+    matches!(meshed, std::borrow::Cow::Owned(_))
+}
+
 #[test]
 fn a_corner_that_almost_touches_a_wall_is_parted_and_the_room_meshes() {
     // Found by the property above (2026-12-18): near (0.89975, −0.27228) an inflated
@@ -267,14 +281,7 @@ fn a_corner_that_almost_touches_a_wall_is_parted_and_the_room_meshes() {
             angle_deg: -50.773381003175146,
         },
     ]);
-    let space = scene.config_space();
-    let max_edge_m = 0.1;
-    let opts = MeshOptions {
-        max_edge_m,
-        ..MeshOptions::default()
-    };
-    let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
-    check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
+    mesh_and_check_at_a_tenth(&scene);
 }
 
 #[test]
@@ -286,14 +293,7 @@ fn a_thin_wedge_between_a_tilted_box_and_a_wall_is_resolved_along_its_sides() {
         size_m: [0.1420270960371911, 0.6292783105984829],
         angle_deg: 82.15557350546298,
     }]);
-    let space = scene.config_space();
-    let max_edge_m = 0.1;
-    let opts = MeshOptions {
-        max_edge_m,
-        ..MeshOptions::default()
-    };
-    let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
-    check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
+    mesh_and_check_at_a_tenth(&scene);
 }
 
 #[test]
@@ -311,16 +311,5 @@ fn a_circle_a_millimetre_above_the_floor_is_meshed_with_the_gap_closed() {
             angle_deg: -49.53149418785735,
         },
     ]);
-    let space = scene.config_space();
-    let max_edge_m = 0.1;
-    let opts = MeshOptions {
-        max_edge_m,
-        ..MeshOptions::default()
-    };
-    let (mesh, meshed) = generate_with_space(&space, &opts).unwrap_or_else(|e| panic!("{e}"));
-    assert!(
-        matches!(meshed, std::borrow::Cow::Owned(_)),
-        "the gap was closed"
-    );
-    check_mesh_of(&scene, &meshed, &mesh, max_edge_m, 0.0);
+    assert!(mesh_and_check_at_a_tenth(&scene), "the gap was closed");
 }

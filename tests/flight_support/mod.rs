@@ -122,6 +122,17 @@ impl NavigationField for Room {
     }
 }
 
+/// A scene's own mission (goal, height, speed, robot radius) flown in `mode`.
+pub fn scene_mission(scene: &groundstation::scene::Scene, mode: ReferenceMode) -> Mission {
+    Mission {
+        goal: scene.goal,
+        height_m: scene.flight.height_m,
+        max_speed_m_s: scene.flight.max_speed_m_s,
+        robot_radius_m: scene.flight.robot_radius_m,
+        mode,
+    }
+}
+
 /// The fault model: mocap noise 1 mm, 10 ms latency, 5 % radio loss.
 pub fn faulty_sim(start: Point2, seed: u64) -> SimConfig {
     SimConfig {

@@ -37,11 +37,5 @@ pub fn shipped_room(name: &str, seed: u64, count: usize) -> ShippedRoom {
 
 /// The scene's own mission, flown in trajectory mode.
 pub fn trajectory_mission(scene: &Scene) -> Mission {
-    Mission {
-        goal: scene.goal,
-        height_m: scene.flight.height_m,
-        max_speed_m_s: scene.flight.max_speed_m_s,
-        robot_radius_m: scene.flight.robot_radius_m,
-        mode: ReferenceMode::Trajectory,
-    }
+    crate::flight_support::scene_mission(scene, ReferenceMode::Trajectory)
 }
