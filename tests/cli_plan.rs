@@ -78,6 +78,14 @@ fn plan_writes_a_field_and_a_picture_that_field_commands_read() {
         String::from_utf8_lossy(&out.stdout).starts_with("outside "),
         "{out:?}"
     );
+    // The flown policy's only sink is in the goal.
+    let out = groundstation(
+        &["field", "check", field.to_str().expect("utf-8")],
+        dir.path(),
+    );
+    let stdout = stdout_of(&out, "field check");
+    assert!(stdout.contains("in the goal"), "{stdout}");
+    assert!(stdout.contains("0 outside the goal"), "{stdout}");
 }
 
 #[test]

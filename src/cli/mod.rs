@@ -272,6 +272,12 @@ enum FieldCommand {
         #[arg(allow_hyphen_values = true)]
         y: f64,
     },
+    /// List the equilibria of the policy a drone flies (found exactly: it is affine per
+    /// triangle) with their kind; exit 1 when a sink lies outside the goal disk.
+    Check {
+        /// Field file.
+        field: PathBuf,
+    },
     /// Time the planner core on the field's mesh, stage by stage (medians), for the side
     /// by side comparison with the paper's Python stack (`benches/peer/compare.py`).
     Time {
@@ -378,6 +384,7 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Eval(args) => learn::eval(args),
         Command::Field(FieldCommand::Export { field, out }) => export(&field, &out),
         Command::Field(FieldCommand::Query { field, x, y }) => query(&field, x, y),
+        Command::Field(FieldCommand::Check { field }) => check_field(&field),
         Command::Field(FieldCommand::Time {
             field,
             repeats,
@@ -742,6 +749,41 @@ fn query(field_path: &Path, x: f64, y: f64) -> Result<(), CliError> {
             grad_value[0], grad_value[1], policy[0], policy[1]
         ),
         FieldQuery::Outside { distance_m } => println!("outside {distance_m:.6}"),
+    }
+    Ok(())
+}
+
+fn check_field(field_path: &Path) -> Result<(), CliError> {
+    use crate::field::EquilibriumKind;
+    let field = Field::load(field_path).map_err(CliError::input)?;
+    let equilibria = field.policy_equilibria();
+    for e in &equilibria {
+        println!(
+            "{:<10} ({:+.4}, {:+.4}) m{}",
+            format!("{:?}", e.kind).to_lowercase(),
+            e.position_m[0],
+            e.position_m[1],
+            if e.in_goal { "  in the goal" } else { "" }
+        );
+    }
+    let count = |kind| equilibria.iter().filter(|e| e.kind == kind).count();
+    let stray = equilibria
+        .iter()
+        .filter(|e| e.kind == EquilibriumKind::Sink && !e.in_goal)
+        .count();
+    println!(
+        "{}: {} sink(s), {stray} outside the goal; {} saddle(s), {} source(s), {} degenerate",
+        field_path.display(),
+        count(EquilibriumKind::Sink),
+        count(EquilibriumKind::Saddle),
+        count(EquilibriumKind::Source),
+        count(EquilibriumKind::Degenerate)
+    );
+    if stray > 0 {
+        return Err(CliError::failure(format!(
+            "{}: {stray} sink(s) of the flown policy outside the goal: a drone can stop there",
+            field_path.display()
+        )));
     }
     Ok(())
 }
