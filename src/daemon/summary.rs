@@ -33,9 +33,9 @@ pub struct MocapSummary {
 pub struct FlightSummary {
     /// Reached the goal region ([`arrived_at_goal`](crate::control::arrived_at_goal): the
     /// hover at the goal ended inside the goal disk), hovered there, landed, with no crash
-    /// and no failsafe other than holds it rode out (a hold on stale mocap that recovered
-    /// to the phase it interrupted; those are still listed in
-    /// [`failsafes`](Self::failsafes)).
+    /// and no failsafe other than interruptions it rode out (a hold on stale mocap or a
+    /// radio silence that recovered to the phase it interrupted; those are still listed
+    /// in [`failsafes`](Self::failsafes)).
     pub reached_goal: bool,
     /// Horizontal distance to the goal centre when the hover at the goal ended (or at the
     /// end of the flight if it never got there), m.

@@ -192,6 +192,23 @@ impl Default for UnlearnedPde {
 }
 
 impl UnlearnedPde {
+    /// Checks that `k`, `c` and the temperature are positive and finite, naming the bad one.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        for (key, value) in [
+            ("k", self.k),
+            ("c", self.c),
+            ("temperature_m", self.temperature_m),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ModelError::InvalidParameter {
+                    key,
+                    reason: format!("{value} is not a positive finite number"),
+                });
+            }
+        }
+        Ok(())
+    }
+
     /// The unlearned PDE re-baselined at temperature `temperature_m`: `k = c = 1`, so
     /// `z ≈ exp(−d / ε)` and `V = −ε ln z` approaches the distance `d` as ε shrinks.
     pub fn at_temperature(temperature_m: f64) -> Self {
@@ -220,18 +237,7 @@ impl CoefficientModel for UnlearnedPde {
     }
 
     fn coefficients(&self, features: &Features) -> Result<Coefficients, ModelError> {
-        for (key, value) in [
-            ("k", self.k),
-            ("c", self.c),
-            ("temperature_m", self.temperature_m),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(ModelError::InvalidParameter {
-                    key,
-                    reason: format!("{value} is not a positive finite number"),
-                });
-            }
-        }
+        self.validate()?;
         Ok(Coefficients {
             k: vec![self.k; features.rows],
             c: vec![self.c; features.rows],
@@ -309,12 +315,7 @@ impl ModelChoice {
             Self::Unlearned => Box::new(UnlearnedPde::default()),
             Self::UnlearnedAt(t) => {
                 let model = UnlearnedPde::at_temperature(*t);
-                // Refuses a bad temperature here, with the parameter's name.
-                model.coefficients(&Features {
-                    names: Vec::new(),
-                    rows: 0,
-                    data: Vec::new(),
-                })?;
+                model.validate()?;
                 Box::new(model)
             }
             Self::File(path) => Box::new(NeuralModel::load(path)?),

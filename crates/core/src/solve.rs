@@ -164,9 +164,8 @@ pub struct Solver {
     a_values: Vec<f64>,
     /// The factored matrix: `A` with eliminated goal rows and columns.
     system_values: Vec<f64>,
-    /// Coefficients of the current factor.
+    /// `k` of the current factor.
     k: Vec<f64>,
-    c: Vec<f64>,
     /// Nodes eliminated by a Dirichlet goal in the current factor.
     eliminated: Vec<bool>,
     /// The temperature ε, metres: the system carries `c / ε²` and `V = −ε ln z`.
@@ -213,7 +212,6 @@ impl Solver {
             a_values: vec![0.0; nnz],
             system_values: vec![0.0; nnz],
             k: Vec::new(),
-            c: Vec::new(),
             eliminated: vec![false; n],
             temperature_m: 1.0,
             c_scaled: Vec::new(),
@@ -231,12 +229,17 @@ impl Solver {
         Ok(self)
     }
 
-    /// Sets the temperature of the next solves ([`Solver::with_temperature`]).
+    /// Sets the temperature of the next solves ([`Solver::with_temperature`]). A new
+    /// value drops the current factor, so the adjoint and the gradients are never taken
+    /// at a temperature other than the factor's; the same value keeps it.
     pub fn set_temperature(&mut self, temperature_m: f64) -> Result<(), SolveError> {
         if !(temperature_m.is_finite() && temperature_m > 0.0) {
             return Err(SolveError::InvalidTemperature { temperature_m });
         }
-        self.temperature_m = temperature_m;
+        if temperature_m != self.temperature_m {
+            self.temperature_m = temperature_m;
+            self.factor = None;
+        }
         Ok(())
     }
 
@@ -311,8 +314,6 @@ impl Solver {
         ops.fill_system(self.variant, k, &self.c_scaled, &mut self.a_values)?;
         self.k.clear();
         self.k.extend_from_slice(k);
-        self.c.clear();
-        self.c.extend_from_slice(c);
         self.system_values.copy_from_slice(&self.a_values);
         self.eliminated.fill(false);
         if let GoalCondition::Dirichlet { .. } = goal {

@@ -147,23 +147,15 @@ fn without_narrow_passages(space: &MultiPolygon<f64>, delta: f64) -> MultiPolygo
     // Arcs in steps of 1/16 turn, every one at a convex corner of free space, where
     // the stubs they leave merge away.
     let grow = BufferStyle::new(delta).line_join(LineJoin::Round(std::f64::consts::PI / 8.0));
-    largest_pieces(space.0.iter().map(|polygon| {
+    let pieces = space.0.iter().filter_map(|polygon| {
         polygon
             .buffer_with_style(shrink.clone())
             .buffer_with_style(grow.clone())
-    }))
-}
-
-/// Of each multipolygon, its largest polygon.
-fn largest_pieces(parts: impl Iterator<Item = MultiPolygon<f64>>) -> MultiPolygon<f64> {
-    MultiPolygon::new(
-        parts
-            .filter_map(|m| {
-                m.0.into_iter()
-                    .max_by(|a, b| a.unsigned_area().total_cmp(&b.unsigned_area()))
-            })
-            .collect(),
-    )
+            .0
+            .into_iter()
+            .max_by(|a, b| a.unsigned_area().total_cmp(&b.unsigned_area()))
+    });
+    MultiPolygon::new(pieces.collect())
 }
 
 /// One constrained triangulation and refinement of `space`.
@@ -252,7 +244,8 @@ fn boundary_loops(space: &MultiPolygon<f64>, max_edge: f64) -> (Vec<Point2<f64>>
 const SHORTEST_EDGE_FRACTION: f64 = 0.02;
 
 /// `space` with its ring edges shorter than `min_len` merged away ([`ring_without_stubs`]);
-/// borrowed when there was none. The result lies inside `space`.
+/// borrowed when there was none. The result lies inside `space`, but for the merged
+/// bevels of [`Bevels::Merge`] (under 9 µm outside it).
 fn without_stubs(
     space: &MultiPolygon<f64>,
     min_len: f64,
