@@ -8,9 +8,11 @@
 
 use crate::common;
 
+use faer::Mat;
 use groundstation::eigen::{
-    lowest_eigenpairs, lowest_eigenpairs_dense, EigenError, EigenOptions, EigenPairs,
+    lowest_eigenpairs, lowest_eigenpairs_dense, ritz_pairs_on, EigenError, EigenOptions, EigenPairs,
 };
+use groundstation::factor::MeshSystem;
 use groundstation::fem::Operators;
 use groundstation::mesh::Mesh;
 use std::f64::consts::PI;
@@ -205,4 +207,77 @@ fn reports_how_many_converged() {
         }
         other => panic!("expected non-convergence, got {other:?}"),
     }
+}
+
+#[test]
+fn ritz_pairs_on_a_basis_holding_the_eigenvectors_are_the_eigenpairs() {
+    let mesh = rectangle(1.3, 1.0, 18, 14, 0.2);
+    let system = MeshSystem::new(&mesh).expect("pattern");
+    let ops = system.operators();
+    let exact =
+        lowest_eigenpairs_dense(ops.stiffness.as_ref(), &ops.mass0_lumped, 12).expect("dense");
+    // The 12 lowest eigenvectors mixed by a fixed diagonally dominant (so invertible)
+    // matrix: the span holds them exactly, but no column is one of them.
+    let mix = |k: usize, j: usize| f64::from(u8::from(k == j)) + 0.03 * ((j + 2 * k) % 3) as f64;
+    let basis = Mat::from_fn(mesh.node_count(), 12, |i, j| {
+        (0..12)
+            .map(|k| exact.vectors[(i, k)] * mix(k, j))
+            .sum::<f64>()
+    });
+    for refine_steps in [0, 1] {
+        let ritz = ritz_pairs_on(
+            &system,
+            basis.clone(),
+            10,
+            refine_steps,
+            &EigenOptions::default(),
+        )
+        .expect("ritz");
+        for k in 0..10 {
+            let (got, want) = (ritz.values[k], exact.values[k]);
+            assert!(
+                (got - want).abs() <= 1e-9 * (1.0 + want),
+                "pair {k}: {got} against {want}"
+            );
+        }
+        assert!(orthonormality_defect(&ritz, &ops.mass0_lumped) < 1e-10);
+    }
+}
+
+#[test]
+fn ritz_values_bound_the_eigenvalues_from_above_and_refinement_tightens_them() {
+    let mesh = rectangle(1.3, 1.0, 18, 14, 0.2);
+    let system = MeshSystem::new(&mesh).expect("pattern");
+    let ops = system.operators();
+    let exact =
+        lowest_eigenpairs_dense(ops.stiffness.as_ref(), &ops.mass0_lumped, 8).expect("dense");
+    // Smooth but inexact trial functions: low products of cosines.
+    let basis = Mat::from_fn(mesh.node_count(), 16, |i, j| {
+        let [x, y] = mesh.nodes[i];
+        let (m, l) = (j % 4, j / 4);
+        (m as f64 * 2.3 * x).cos() * (l as f64 * 2.9 * y).cos()
+            + 0.05 * (x * y * (j + 1) as f64).sin()
+    });
+    let gap = |refine_steps: usize| {
+        let ritz = ritz_pairs_on(
+            &system,
+            basis.clone(),
+            8,
+            refine_steps,
+            &EigenOptions::default(),
+        )
+        .expect("ritz");
+        (1..8)
+            .map(|k| {
+                let (got, want) = (ritz.values[k], exact.values[k]);
+                assert!(got >= want - 1e-9 * want, "pair {k}: {got} below {want}");
+                (got - want) / want
+            })
+            .fold(0.0, f64::max)
+    };
+    let (rough, refined) = (gap(0), gap(1));
+    assert!(
+        refined < 0.5 * rough,
+        "refined {refined:e} against {rough:e}"
+    );
 }

@@ -210,3 +210,65 @@ fn goal_reuse_matches_a_fresh_computation() {
     }
     assert!(geometry.hks_truncation_weight() < 1e-3);
 }
+
+#[test]
+fn eigenpairs_from_a_coarser_mesh_leave_the_hks_where_the_exact_pairs_put_it() {
+    // case1 at a 0.04 m edge: the default options take the pairs from a mesh of its
+    // outline at about 0.084 m and refine them on this one.
+    let scene = groundstation::scene::Scene::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenes/case1.toml"
+    )))
+    .expect("shipped scene");
+    let mesh = groundstation::mesh::generate(
+        &scene.config_space(),
+        &groundstation::mesh::MeshOptions {
+            max_edge_m: 0.04,
+            ..Default::default()
+        },
+    )
+    .expect("meshes");
+    let two_grid = FeatureOptions::default();
+    let exact = FeatureOptions {
+        spectrum: features::SpectrumOptions {
+            coarse_elements_per_wavelength: 0.0,
+            ..two_grid.spectrum
+        },
+        ..two_grid
+    };
+    let a = GeometryFeatures::compute(&mesh, &two_grid).expect("features");
+    let b = GeometryFeatures::compute(&mesh, &exact).expect("features");
+    match a.spectrum_source() {
+        features::SpectrumSource::Coarse { nodes, .. } => {
+            assert!(2 * nodes < mesh.node_count(), "{nodes} coarse nodes")
+        }
+        other => panic!("expected the coarse spectrum, got {other:?}"),
+    }
+    assert_eq!(b.spectrum_source(), features::SpectrumSource::Mesh);
+    // The channels average 1; measured 3e-5 at 0.03 m (lanczos_probe).
+    let hks = a
+        .hks()
+        .iter()
+        .zip(b.hks())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(hks < 1e-3, "max |ΔHKS| {hks:e}");
+    assert_eq!(a.eigenvalues().len(), b.eigenvalues().len());
+    for (k, (ritz, exact)) in a
+        .eigenvalues()
+        .iter()
+        .zip(b.eigenvalues())
+        .enumerate()
+        .skip(1)
+    {
+        // Ritz values bound the eigenvalues from above, and sit close here.
+        assert!(
+            *ritz >= exact * (1.0 - 1e-9),
+            "pair {k}: {ritz} below {exact}"
+        );
+        assert!(
+            (ritz - exact) / exact < 1e-3,
+            "pair {k}: {ritz} against {exact}"
+        );
+    }
+}

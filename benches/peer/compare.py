@@ -149,10 +149,16 @@ def main():
           f" factor here), medians of {args.repeats}; SciPy {scipy.__version__}, "
           f"CHOLMOD via scikit-sparse")
     print(f"{'stage':<22}{'groundstation ms':>18}{'peer ms':>12}{'peer/ours':>12}")
-    for key, name in [("features_ms", "features"), ("eigen_ms", "eigenpairs (65)"),
-                      ("cold_factor_solve_ms", "cold factor + solve"),
-                      ("refactor_solve_ms", "refactor + solve")]:
-        print(f"{name:<22}{ours[key]:>18.2f}{peer[key]:>12.2f}{peer[key] / ours[key]:>11.2f}x")
+    print(f"(our features take the eigenpairs from a {ours['spectrum_nodes']}-node mesh; "
+          f"'features, exact' computes them on this mesh as the peer does)")
+    for key, peer_key, name in [
+            ("features_ms", "features_ms", "features"),
+            ("features_exact_ms", "features_ms", "features, exact"),
+            ("eigen_ms", "eigen_ms", "eigenpairs (65)"),
+            ("cold_factor_solve_ms", "cold_factor_solve_ms", "cold factor + solve"),
+            ("refactor_solve_ms", "refactor_solve_ms", "refactor + solve")]:
+        print(f"{name:<22}{ours[key]:>18.2f}{peer[peer_key]:>12.2f}"
+              f"{peer[peer_key] / ours[key]:>11.2f}x")
     print(f"{'plan solve (+bound)':<22}{ours['plan_solve_ms']:>18.2f}")
     return 0
 

@@ -23,7 +23,7 @@ use faer::Par;
 
 use crate::eigen::lowest_eigenpairs_on;
 use crate::factor::{FactorKind, FactorUse, MeshSystem};
-use crate::features::{FeatureOptions, GeometryFeatures};
+use crate::features::{FeatureOptions, GeometryFeatures, SpectrumOptions, SpectrumSource};
 use crate::fem::Variant;
 use crate::field::Field;
 use crate::solve::{GoalCondition, Solver};
@@ -36,11 +36,41 @@ struct StageTimes {
     nodes: usize,
     repeats: usize,
     supernodal: bool,
+    /// Nodes of the mesh the HKS eigenpairs came from (this mesh's own count when the
+    /// pairs were computed on it, else the coarse mesh's).
+    spectrum_nodes: usize,
     features_ms: f64,
+    /// The features with the eigenpairs computed on this mesh itself.
+    features_exact_ms: f64,
     eigen_ms: f64,
     cold_factor_solve_ms: f64,
     refactor_solve_ms: f64,
     plan_solve_ms: f64,
+}
+
+impl StageTimes {
+    /// Prints the times as one line.
+    fn print_line(&self) {
+        println!(
+            "{} nodes ({} factor), median of {}: features {:.1} ms (eigenpairs from {} \
+             nodes; {:.1} ms with them on this mesh, the pairs alone {:.1} ms), \
+             cold factor+solve {:.2} ms, refactor+solve {:.2} ms, plan solve {:.2} ms",
+            self.nodes,
+            if self.supernodal {
+                "supernodal"
+            } else {
+                "simplicial"
+            },
+            self.repeats,
+            self.features_ms,
+            self.spectrum_nodes,
+            self.features_exact_ms,
+            self.eigen_ms,
+            self.cold_factor_solve_ms,
+            self.refactor_solve_ms,
+            self.plan_solve_ms
+        );
+    }
 }
 
 /// Median of `repeats` timings of `f`, milliseconds.
@@ -64,8 +94,21 @@ pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), 
     let mesh = field.mesh();
     let (k, c) = (field.conductivity(), field.running_cost());
     let opts = FeatureOptions::default();
+    let mut spectrum = SpectrumSource::Mesh;
     let features_ms = median_ms(repeats, || {
         GeometryFeatures::compute(mesh, &opts)
+            .map(|g| spectrum = g.spectrum_source())
+            .map_err(CliError::failure)
+    })?;
+    let exact = FeatureOptions {
+        spectrum: SpectrumOptions {
+            coarse_elements_per_wavelength: 0.0,
+            ..opts.spectrum
+        },
+        ..opts
+    };
+    let features_exact_ms = median_ms(repeats, || {
+        GeometryFeatures::compute(mesh, &exact)
             .map(drop)
             .map_err(CliError::failure)
     })?;
@@ -110,7 +153,12 @@ pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), 
         nodes: mesh.node_count(),
         repeats,
         supernodal: system.is_supernodal(),
+        spectrum_nodes: match spectrum {
+            SpectrumSource::Mesh => mesh.node_count(),
+            SpectrumSource::Coarse { nodes, .. } => nodes,
+        },
         features_ms,
+        features_exact_ms,
         eigen_ms,
         cold_factor_solve_ms,
         refactor_solve_ms,
@@ -120,22 +168,7 @@ pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), 
         let line = serde_json::to_string(&times).map_err(CliError::failure)?;
         println!("{line}");
     } else {
-        println!(
-            "{} nodes ({} factor), median of {}: features {:.1} ms (eigenpairs {:.1} ms), \
-             cold factor+solve {:.2} ms, refactor+solve {:.2} ms, plan solve {:.2} ms",
-            times.nodes,
-            if times.supernodal {
-                "supernodal"
-            } else {
-                "simplicial"
-            },
-            repeats,
-            features_ms,
-            eigen_ms,
-            cold_factor_solve_ms,
-            refactor_solve_ms,
-            plan_solve_ms
-        );
+        times.print_line();
     }
     Ok(())
 }

@@ -1,6 +1,8 @@
 //! Tuning the eigensolver for the heat kernel signature: for a planned field's mesh,
 //! times the 65 lowest eigenpairs for each factorization kind, block size and tolerance,
-//! and reports how far the HKS channels and the eigenvalues move from the defaults.
+//! then the geometry features with the eigenpairs from coarser meshes (the two-grid
+//! path of `SpectrumOptions`), and reports how far the HKS channels and the
+//! eigenvalues move from the exact pairs of the mesh itself.
 //!
 //! Run: `cargo run -p groundstation-core --example lanczos_probe -- logs/case1.field`
 //! (fastest of three runs per setting; the machine is shared, so compare within a run).
@@ -9,7 +11,7 @@ use std::time::Instant;
 
 use groundstation_core::eigen::{lowest_eigenpairs_on, EigenOptions};
 use groundstation_core::factor::{FactorKind, MeshSystem};
-use groundstation_core::features::{FeatureOptions, GeometryFeatures};
+use groundstation_core::features::{FeatureOptions, GeometryFeatures, SpectrumOptions};
 use groundstation_core::fem::Operators;
 use groundstation_core::field::Field;
 
@@ -19,8 +21,30 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .ok_or("usage: lanczos_probe FIELD")?;
     let field = Field::load(std::path::Path::new(&path))?;
     let mesh = field.mesh();
-    let defaults = FeatureOptions::default();
+    let defaults = FeatureOptions {
+        spectrum: SpectrumOptions {
+            coarse_elements_per_wavelength: 0.0,
+            ..SpectrumOptions::default()
+        },
+        ..FeatureOptions::default()
+    };
     let reference = GeometryFeatures::compute(mesh, &defaults)?;
+    let moved = |g: &GeometryFeatures| {
+        let hks = g
+            .hks()
+            .iter()
+            .zip(reference.hks())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        let lambda = g
+            .eigenvalues()
+            .iter()
+            .zip(reference.eigenvalues())
+            .skip(1)
+            .map(|(a, b)| ((a - b) / b).abs())
+            .fold(0.0, f64::max);
+        format!("max |ΔHKS| {hks:.1e}, max relative Δλ {lambda:.1e}")
+    };
     println!(
         "{} nodes; against the defaults {:?}",
         mesh.node_count(),
@@ -43,24 +67,45 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 }
                 let opts = FeatureOptions { eigen, ..defaults };
                 let g = GeometryFeatures::on_system(mesh, &system, &opts)?;
-                let hks = g
-                    .hks()
-                    .iter()
-                    .zip(reference.hks())
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f64::max);
-                let lambda = g
-                    .eigenvalues()
-                    .iter()
-                    .zip(reference.eigenvalues())
-                    .skip(1)
-                    .map(|(a, b)| ((a - b) / b).abs())
-                    .fold(0.0, f64::max);
                 println!(
-                    "{kind:?} block {block_size} tolerance {tolerance_rel:e}: {best_ms:.1} ms, \
-                     max |ΔHKS| {hks:.1e}, max relative Δλ {lambda:.1e}"
+                    "{kind:?} block {block_size} tolerance {tolerance_rel:e}: {best_ms:.1} ms, {}",
+                    moved(&g)
                 );
             }
+        }
+    }
+    let system = MeshSystem::new(mesh)?;
+    let time_features =
+        |opts: &FeatureOptions| -> Result<(f64, GeometryFeatures), Box<dyn std::error::Error>> {
+            let mut best_ms = f64::INFINITY;
+            let mut last = None;
+            for _ in 0..3 {
+                let t = Instant::now();
+                last = Some(GeometryFeatures::on_system(mesh, &system, opts)?);
+                best_ms = best_ms.min(t.elapsed().as_secs_f64() * 1e3);
+            }
+            Ok((best_ms, last.ok_or("no run")?))
+        };
+    let (exact_ms, _) = time_features(&defaults)?;
+    println!("geometry features, pairs on the mesh itself: {exact_ms:.1} ms");
+    for per_wavelength in [6.0, 8.0, 10.0, 14.0] {
+        for refine_steps in [0, 1] {
+            let opts = FeatureOptions {
+                spectrum: SpectrumOptions {
+                    coarse_elements_per_wavelength: per_wavelength,
+                    min_coarsening: 1.0,
+                    refine_steps,
+                    ..SpectrumOptions::default()
+                },
+                ..defaults
+            };
+            let (ms, g) = time_features(&opts)?;
+            println!(
+                "{per_wavelength} elements per wavelength, {refine_steps} refine steps \
+                 ({:?}): {ms:.1} ms, {}",
+                g.spectrum_source(),
+                moved(&g)
+            );
         }
     }
     Ok(())

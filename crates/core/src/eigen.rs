@@ -31,13 +31,14 @@ use std::sync::Arc;
 
 use faer::linalg::matmul::matmul;
 use faer::linalg::solvers::Solve;
+use faer::sparse::linalg::matmul::sparse_dense_matmul;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMat, SparseColMatRef, Triplet};
 use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
 use rand::{Rng, SeedableRng};
 use thiserror::Error;
 
-use crate::factor::{Cholesky, MeshSystem};
+use crate::factor::{Cholesky, FactorUse, MeshSystem};
 
 /// Errors from the eigensolver.
 #[derive(Debug, Error)]
@@ -201,6 +202,158 @@ pub fn lowest_eigenpairs_on(
             .map_err(|e| EigenError::Factorization(e.to_string()))?;
         Ok(Box::new(factor))
     })
+}
+
+/// The lowest `count` Rayleigh–Ritz pairs of `L φ = λ D φ` of `system` on the span of
+/// the columns of `basis` (N × m, m ≥ count, e.g. eigenvectors of a coarser mesh of
+/// the same domain interpolated onto this one), after `refine_steps` steps of
+/// shift-invert subspace iteration `V ← (L + σD)^{-1} D V` (σ as the Lanczos path sets
+/// it). Values ascending, vectors `D`-orthonormal with the signs of
+/// [`lowest_eigenpairs`]. Each Ritz value is at least the exact eigenvalue of the same
+/// index (Courant–Fischer), and the pairs are exact when the span holds the
+/// eigenvectors.
+pub fn ritz_pairs_on(
+    system: &Arc<MeshSystem>,
+    mut basis: Mat<f64>,
+    count: usize,
+    refine_steps: usize,
+    opts: &EigenOptions,
+) -> Result<EigenPairs, EigenError> {
+    opts.validate()?;
+    let ops = system.operators();
+    let mass = ops.mass0_lumped.as_slice();
+    let (n, m) = (basis.nrows(), basis.ncols());
+    check_problem(ops.stiffness.as_ref(), mass, count)?;
+    if n != mass.len() || m < count {
+        return Err(EigenError::Dense(format!(
+            "a Ritz basis of {n} × {m} for {count} pairs of a {}-node problem",
+            mass.len()
+        )));
+    }
+    if refine_steps > 0 {
+        let area_m2: f64 = mass.iter().sum();
+        let sigma = opts.shift_rel * weyl_eigenvalue(1, area_m2);
+        let factor = system
+            .factor_for(
+                FactorUse::Refactors,
+                &system.shifted_stiffness(sigma, mass),
+                Par::Seq,
+            )
+            .map_err(|e| EigenError::Factorization(e.to_string()))?;
+        for _ in 0..refine_steps {
+            scale_rows(&mut basis, mass);
+            factor.solve_block(basis.as_mut());
+        }
+    }
+    rayleigh_ritz(ops.stiffness.as_ref(), mass, &basis, count)
+}
+
+/// The `count` lowest Ritz pairs of `L φ = λ D φ` on the span of `basis`.
+fn rayleigh_ritz(
+    stiffness: SparseColMatRef<'_, usize, f64>,
+    mass: &[f64],
+    basis: &Mat<f64>,
+    count: usize,
+) -> Result<EigenPairs, EigenError> {
+    let (n, m) = (basis.nrows(), basis.ncols());
+    // Projections: G = Vᵀ D V and H = Vᵀ L V.
+    let par = faer::get_global_parallelism();
+    let mut dv = basis.clone();
+    scale_rows(&mut dv, mass);
+    let mut gram = Mat::<f64>::zeros(m, m);
+    matmul(
+        gram.as_mut(),
+        Accum::Replace,
+        basis.transpose(),
+        dv.as_ref(),
+        1.0,
+        par,
+    );
+    drop(dv);
+    let mut lv = Mat::<f64>::zeros(n, m);
+    sparse_dense_matmul(
+        lv.as_mut(),
+        Accum::Replace,
+        stiffness,
+        basis.as_ref(),
+        1.0,
+        par,
+    );
+    let mut proj = Mat::<f64>::zeros(m, m);
+    matmul(
+        proj.as_mut(),
+        Accum::Replace,
+        basis.transpose(),
+        lv.as_ref(),
+        1.0,
+        par,
+    );
+    drop(lv);
+    // G^{-1/2} from G's eigendecomposition, directions G barely sees dropped.
+    let dense = |e: faer::linalg::evd::EvdError| EigenError::Dense(format!("{e:?}"));
+    let g = gram.self_adjoint_eigen(Side::Lower).map_err(dense)?;
+    let (gs, gu) = (g.S().column_vector(), g.U());
+    let g_max = (0..m).map(|k| gs[k]).fold(0.0_f64, f64::max);
+    let kept: Vec<usize> = (0..m).filter(|&k| gs[k] > 1e-10 * g_max).collect();
+    if kept.len() < count {
+        return Err(EigenError::Dense(format!(
+            "the Ritz basis spans only {} of the {count} wanted directions",
+            kept.len()
+        )));
+    }
+    let whiten = Mat::from_fn(m, kept.len(), |i, j| gu[(i, kept[j])] / gs[kept[j]].sqrt());
+    let mut half = Mat::<f64>::zeros(m, kept.len());
+    matmul(
+        half.as_mut(),
+        Accum::Replace,
+        proj.as_ref(),
+        whiten.as_ref(),
+        1.0,
+        Par::Seq,
+    );
+    let mut reduced = Mat::<f64>::zeros(kept.len(), kept.len());
+    matmul(
+        reduced.as_mut(),
+        Accum::Replace,
+        whiten.transpose(),
+        half.as_ref(),
+        1.0,
+        Par::Seq,
+    );
+    let r = reduced.self_adjoint_eigen(Side::Lower).map_err(dense)?;
+    let (rs, ru) = (r.S().column_vector(), r.U());
+    let mut coeffs = Mat::<f64>::zeros(m, count);
+    matmul(
+        coeffs.as_mut(),
+        Accum::Replace,
+        whiten.as_ref(),
+        ru.subcols(0, count),
+        1.0,
+        Par::Seq,
+    );
+    let mut vectors = Mat::<f64>::zeros(n, count);
+    matmul(
+        vectors.as_mut(),
+        Accum::Replace,
+        basis.as_ref(),
+        coeffs.as_ref(),
+        1.0,
+        par,
+    );
+    normalize_signs(vectors.as_mut());
+    Ok(EigenPairs {
+        values: (0..count).map(|k| rs[k]).collect(),
+        vectors,
+    })
+}
+
+/// Multiplies row `i` of `x` by `d[i]`.
+fn scale_rows(x: &mut Mat<f64>, d: &[f64]) {
+    for j in 0..x.ncols() {
+        for (v, s) in x.col_as_slice_mut(j).iter_mut().zip(d) {
+            *v *= s;
+        }
+    }
 }
 
 /// The pairs, densely for small problems, else by shift-invert Lanczos with

@@ -34,14 +34,24 @@
 //! - **Alignment** `(∇g·∇d) / (|∇g| |∇d| + ε)` with `g`, `d` the two channels above and
 //!   the gradients (per-triangle P1, area-averaged to nodes) multiplied by `√A`, so `ε`
 //!   is dimensionless.
+//!
+//! The eigenpairs of a mesh finer than the HKS needs come from a coarser mesh of its own
+//! outline ([`SpectrumOptions`]): computed there, interpolated, refined by one
+//! shift-invert step on the mesh and projected onto its problem (a two-grid eigensolve).
+//! On case1 at 19.6k nodes the HKS moves by 3e-5 (the channels average 1) and the
+//! eigenvalues by 2e-5 relative from the mesh's own exact pairs, with a coarse mesh of
+//! 2.9k nodes.
 
 use std::sync::Arc;
 
 use faer::Par;
 use thiserror::Error;
 
-use crate::eigen::{lowest_eigenpairs_on, EigenError, EigenOptions};
+use faer::Mat;
+
+use crate::eigen::{lowest_eigenpairs_on, ritz_pairs_on, EigenError, EigenOptions, EigenPairs};
 use crate::factor::{Cholesky, FactorError, MeshSystem};
+use crate::mesh::locate::TriangleGrid;
 use crate::mesh::Mesh;
 use crate::scene::Goal;
 
@@ -111,6 +121,67 @@ pub struct FeatureOptions {
     pub align_eps: f64,
     /// Eigensolver tuning.
     pub eigen: EigenOptions,
+    /// Where the eigenpairs are computed: on this mesh, or on a coarser mesh of the
+    /// same domain and carried back.
+    pub spectrum: SpectrumOptions,
+}
+
+/// The eigenpairs from a coarser mesh (a two-grid eigensolve): the HKS weighs the
+/// `k`-th pair by `e^{−λ_k t}`, so it needs the low end of the spectrum only as finely
+/// as the last wanted eigenfunction varies, not at the resolution a fine plan meshes
+/// at. When the mesh is finer than that, its outline is meshed again at the coarse
+/// edge, the lowest `K + 1 + extra_pairs` pairs are computed there, interpolated onto
+/// this mesh (P1), improved by `refine_steps` shift-invert steps on this mesh and
+/// projected (Rayleigh–Ritz) onto this mesh's problem. How far the HKS moves is
+/// measured by `cargo run -p groundstation-core --example lanczos_probe` and bounded in
+/// `tests/features_invariance.rs`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SpectrumOptions {
+    /// Elements per wavelength of the last wanted eigenfunction on the coarse mesh
+    /// (default 8; 0 never coarsens). The wavelength is Weyl's `√(π A / K)`, so the
+    /// coarse edge is `√(π A / K) / coarse_elements_per_wavelength` (0.082 m for a 3 m
+    /// square room and K = 65).
+    pub coarse_elements_per_wavelength: f64,
+    /// The coarse mesh is used only when its edge is at least this many times the
+    /// mesh's mean edge (default 1.5), so a mesh near the coarse resolution keeps its
+    /// own exact pairs.
+    pub min_coarsening: f64,
+    /// Coarse pairs beyond the wanted ones in the Ritz basis (default 16).
+    pub extra_pairs: usize,
+    /// Shift-invert subspace steps on the mesh before the projection (default 1).
+    pub refine_steps: usize,
+    /// Lanczos tolerance on the coarse mesh, relative as in [`EigenOptions`] (default
+    /// 1e-4): the refinement and projection on the mesh decide the accuracy, so the
+    /// coarse pairs need not be converged far (on case1 at 19.6k nodes the HKS moved
+    /// by the same 3e-5 from the exact pairs with 1e-9, 1e-6, 1e-4 and 1e-2).
+    pub coarse_tolerance_rel: f64,
+}
+
+impl Default for SpectrumOptions {
+    fn default() -> Self {
+        Self {
+            coarse_elements_per_wavelength: 8.0,
+            min_coarsening: 1.5,
+            extra_pairs: 16,
+            refine_steps: 1,
+            coarse_tolerance_rel: 1e-4,
+        }
+    }
+}
+
+/// Where [`GeometryFeatures`] took its eigenpairs from.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub enum SpectrumSource {
+    /// Computed on the mesh itself.
+    Mesh,
+    /// Computed on a coarser mesh of the same domain and projected onto this one.
+    Coarse {
+        /// Nodes of the coarse mesh.
+        nodes: usize,
+        /// Its target edge, metres.
+        max_edge_m: f64,
+    },
 }
 
 impl Default for FeatureOptions {
@@ -124,6 +195,7 @@ impl Default for FeatureOptions {
             goal_c_min: 1.0,
             align_eps: 1e-3,
             eigen: EigenOptions::default(),
+            spectrum: SpectrumOptions::default(),
         }
     }
 }
@@ -169,6 +241,20 @@ impl FeatureOptions {
         positive("goal_c_min", self.goal_c_min)?;
         positive("align_eps", self.align_eps)?;
         self.eigen.validate()?;
+        let sp = &self.spectrum;
+        if !(sp.coarse_elements_per_wavelength.is_finite()
+            && sp.coarse_elements_per_wavelength >= 0.0)
+        {
+            return Err(FeatureError::InvalidOption {
+                key: "spectrum.coarse_elements_per_wavelength",
+                reason: format!(
+                    "{} is not a nonnegative finite number",
+                    sp.coarse_elements_per_wavelength
+                ),
+            });
+        }
+        positive("spectrum.min_coarsening", sp.min_coarsening)?;
+        positive("spectrum.coarse_tolerance_rel", sp.coarse_tolerance_rel)?;
         Ok(())
     }
 
@@ -228,6 +314,7 @@ pub struct GeometryFeatures {
     hks_times_s: Vec<f64>,
     eigenvalues: Vec<f64>,
     hks_truncation_weight: f64,
+    spectrum_source: SpectrumSource,
 }
 
 impl GeometryFeatures {
@@ -263,7 +350,7 @@ impl GeometryFeatures {
         let area_m2: f64 = ops.mass0_lumped.iter().sum();
         // The eigensolve beside the two factorizations that do not need it.
         let (hks, others) = rayon::join(
-            || HeatKernel::compute(system, opts, area_m2),
+            || HeatKernel::compute(mesh, system, opts, area_m2),
             || {
                 let depth = poisson_depth(mesh, system)?;
                 let reaction =
@@ -290,6 +377,7 @@ impl GeometryFeatures {
             hks_times_s: hks.times,
             eigenvalues: hks.eigenvalues,
             hks_truncation_weight: hks.truncation_weight,
+            spectrum_source: hks.source,
         })
     }
 
@@ -327,6 +415,11 @@ impl GeometryFeatures {
     /// `e^{−(λ_last − λ_1) t_0}`: small means the truncation is harmless.
     pub fn hks_truncation_weight(&self) -> f64 {
         self.hks_truncation_weight
+    }
+
+    /// Where the eigenpairs came from.
+    pub fn spectrum_source(&self) -> SpectrumSource {
+        self.spectrum_source
     }
 
     /// The full feature matrix for `goal`.
@@ -379,10 +472,12 @@ struct HeatKernel {
     times: Vec<f64>,
     eigenvalues: Vec<f64>,
     truncation_weight: f64,
+    source: SpectrumSource,
 }
 
 impl HeatKernel {
     fn compute(
+        mesh: &Mesh,
         system: &Arc<MeshSystem>,
         opts: &FeatureOptions,
         area_m2: f64,
@@ -390,7 +485,13 @@ impl HeatKernel {
         let n = system.node_count();
         // One pair beyond K shows whether the last cluster continues past the cut.
         let requested = (opts.eigenpairs + 1).min(n);
-        let pairs = lowest_eigenpairs_on(system, requested, &opts.eigen)?;
+        let (pairs, source) = match coarse_pairs(mesh, system, requested, opts, area_m2) {
+            Some(found) => found,
+            None => (
+                lowest_eigenpairs_on(system, requested, &opts.eigen)?,
+                SpectrumSource::Mesh,
+            ),
+        };
         let lambda = &pairs.values;
         let mut end = opts.eigenpairs.min(requested);
         if requested > opts.eigenpairs {
@@ -449,8 +550,81 @@ impl HeatKernel {
             times,
             eigenvalues: lambda[..end].to_vec(),
             truncation_weight,
+            source,
         })
     }
+}
+
+/// The `requested` lowest pairs of `system` through a coarser mesh of `mesh`'s domain
+/// ([`SpectrumOptions`]), or `None` when the mesh is not fine enough for that to pay,
+/// or any step of it fails (the caller then solves on the mesh itself, which is exact).
+fn coarse_pairs(
+    mesh: &Mesh,
+    system: &Arc<MeshSystem>,
+    requested: usize,
+    opts: &FeatureOptions,
+    area_m2: f64,
+) -> Option<(EigenPairs, SpectrumSource)> {
+    let sp = &opts.spectrum;
+    if sp.coarse_elements_per_wavelength <= 0.0 || mesh.edges.is_empty() {
+        return None;
+    }
+    let wavelength_m = (std::f64::consts::PI * area_m2 / requested as f64).sqrt();
+    let coarse_edge_m = wavelength_m / sp.coarse_elements_per_wavelength;
+    let mean_edge_m = mesh
+        .edges
+        .iter()
+        .map(|&[a, b]| {
+            let (p, q) = (mesh.nodes[a as usize], mesh.nodes[b as usize]);
+            (p[0] - q[0]).hypot(p[1] - q[1])
+        })
+        .sum::<f64>()
+        / mesh.edges.len() as f64;
+    if coarse_edge_m < sp.min_coarsening * mean_edge_m {
+        return None;
+    }
+    let coarse = mesh.coarsened(coarse_edge_m)?.ok()?;
+    let wanted = requested + sp.extra_pairs;
+    if wanted > coarse.node_count() {
+        return None;
+    }
+    let coarse_system = MeshSystem::new(&coarse).ok()?;
+    let coarse_eigen = EigenOptions {
+        tolerance_rel: sp.coarse_tolerance_rel,
+        ..opts.eigen
+    };
+    let coarse_pairs = lowest_eigenpairs_on(&coarse_system, wanted, &coarse_eigen).ok()?;
+    let basis = interpolate_columns(&coarse, &coarse_pairs.vectors, mesh)?;
+    let pairs = ritz_pairs_on(system, basis, requested, sp.refine_steps, &opts.eigen).ok()?;
+    Some((
+        pairs,
+        SpectrumSource::Coarse {
+            nodes: coarse.node_count(),
+            max_edge_m: coarse_edge_m,
+        },
+    ))
+}
+
+/// The P1 interpolants of the columns of `values` (nodal on `from`) at the nodes of
+/// `to`; a node of `to` outside `from` takes the value at the nearest point of `from`.
+fn interpolate_columns(from: &Mesh, values: &Mat<f64>, to: &Mesh) -> Option<Mat<f64>> {
+    let grid = TriangleGrid::new(from);
+    let stencils: Vec<([u32; 3], [f64; 3])> = to
+        .nodes
+        .iter()
+        .map(|&p| {
+            grid.locate_or_nearest(p)
+                .map(|(t, bary)| (from.triangles[t as usize], bary))
+        })
+        .collect::<Option<_>>()?;
+    let mut out = Mat::<f64>::zeros(to.node_count(), values.ncols());
+    for k in 0..values.ncols() {
+        let src = values.col_as_slice(k);
+        for (v, (tri, bary)) in out.col_as_slice_mut(k).iter_mut().zip(&stencils) {
+            *v = (0..3).map(|c| bary[c] * src[tri[c] as usize]).sum();
+        }
+    }
+    Some(out)
 }
 
 /// `−Δu = 1` with `u = 0` on boundary nodes, divided by its maximum: the stiffness with

@@ -6,6 +6,8 @@
 //! with every cotangent weight nonnegative; [`Mesh::quality`] checks that.
 
 mod generate;
+pub(crate) mod locate;
+mod outline;
 mod quality;
 
 pub use generate::{

@@ -10,7 +10,8 @@
 //! no guarantee of its own (area averaging and the projection at reflex wall corners
 //! can make an equilibrium), hence this check.
 
-use super::{Field, TriangleEntry};
+use super::Field;
+use crate::mesh::locate::TriangleEntry;
 
 /// What an equilibrium of the flown policy does to the flow around it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
