@@ -508,7 +508,7 @@ impl<T: Real> Mlp<T> {
             let gw = MatMut::from_row_major_slice_mut(&mut g.weight, fan_in, fan_out);
             matmul(gw, Accum::Replace, am.transpose(), dzm, T::ONE, par);
             for (b, column) in g.bias.iter_mut().zip(dz.chunks_exact(rows)) {
-                *b = column.iter().fold(T::ZERO, |s, &x| s + x);
+                *b = sum(column);
             }
             if l == 0 {
                 break;
@@ -534,9 +534,14 @@ impl<T: Real> Mlp<T> {
 }
 
 /// `f` on each pair of `a` and `b` (equal lengths), in parallel chunks unless `par` is
-/// sequential.
+/// sequential, on the widest vector unit the CPU has ([`widest_simd`]).
 fn elementwise<T: Real>(a: &mut [T], b: &mut [T], par: Par, f: impl Fn(&mut T, &mut T) + Sync) {
-    let run = |(a, b): (&mut [T], &mut [T])| a.iter_mut().zip(b).for_each(|(x, y)| f(x, y));
+    let run = |(a, b): (&mut [T], &mut [T])| {
+        widest_simd(
+            #[inline(always)]
+            || a.iter_mut().zip(b).for_each(|(x, y)| f(x, y)),
+        );
+    };
     match par {
         Par::Seq => run((a, b)),
         _ => a
@@ -546,7 +551,8 @@ fn elementwise<T: Real>(a: &mut [T], b: &mut [T], par: Par, f: impl Fn(&mut T, &
     }
 }
 
-/// `f(a_i, b_i, c_i)` updating `a` in place, in parallel chunks unless `par` is sequential.
+/// `f(a_i, b_i, c_i)` updating `a` in place, in parallel chunks unless `par` is
+/// sequential, on the widest vector unit the CPU has ([`widest_simd`]).
 fn elementwise_with<T: Real>(
     a: &mut [T],
     b: &[T],
@@ -555,9 +561,14 @@ fn elementwise_with<T: Real>(
     f: impl Fn(&mut T, T, T) + Sync,
 ) {
     let run = |(a, (b, c)): (&mut [T], (&[T], &[T]))| {
-        for ((x, &y), &z) in a.iter_mut().zip(b).zip(c) {
-            f(x, y, z);
-        }
+        widest_simd(
+            #[inline(always)]
+            || {
+                for ((x, &y), &z) in a.iter_mut().zip(b).zip(c) {
+                    f(x, y, z);
+                }
+            },
+        );
     };
     match par {
         Par::Seq => run((a, (b, c))),
@@ -566,6 +577,60 @@ fn elementwise_with<T: Real>(
             .zip(b.par_chunks(CHUNK).zip(c.par_chunks(CHUNK)))
             .for_each(run),
     }
+}
+
+/// The sum of `x` in eight interleaved partial sums, which vectorise (one running sum
+/// is a chain of dependent additions).
+fn sum<T: Real>(x: &[T]) -> T {
+    widest_simd(
+        #[inline(always)]
+        || {
+            let mut acc = [T::ZERO; 16];
+            let chunks = x.chunks_exact(16);
+            let tail = chunks.remainder().iter().fold(T::ZERO, |s, &v| s + v);
+            for c in chunks {
+                for k in 0..16 {
+                    acc[k] += c[k];
+                }
+            }
+            acc.iter().fold(tail, |s, &v| s + v)
+        },
+    )
+}
+
+/// Runs `f` compiled for the widest vector instructions this CPU has (AVX-512, else
+/// AVX2, else the baseline SSE2 the build targets): the element-wise loops of the
+/// passes (the SiLU with its polynomial `exp`) then run 16 or 8 lanes wide instead of
+/// 4. The loops use no fused multiply-add and the same operations in the same order at
+/// every width, so the results are the same bits on every CPU.
+#[inline(always)]
+fn widest_simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, checked on the line above.
+            return unsafe { simd_avx512(f) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked on the line above.
+            return unsafe { simd_avx2(f) };
+        }
+    }
+    f()
+}
+
+/// `f()` compiled with AVX-512F enabled (`f` is inlined here).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn simd_avx512<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+/// `f()` compiled with AVX2 enabled (`f` is inlined here).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn simd_avx2<R>(f: impl FnOnce() -> R) -> R {
+    f()
 }
 
 /// The buffers of one forward and backward pass, grown to the largest row count seen.
@@ -772,6 +837,35 @@ mod tests {
                 assert!((x - y).abs() <= 1e-12 * (1.0 + y.abs()), "{x} vs {y}");
             }
         }
+    }
+
+    #[test]
+    fn the_wide_vector_loops_give_the_same_bits_as_the_baseline_ones() {
+        let xs: Vec<f32> = (0..10_007)
+            .map(|i| ((i * 7919) % 2003) as f32 / 100.0 - 10.0)
+            .collect();
+        let silu = |h: &mut f32, s: &mut f32| {
+            let sig = 1.0 / (1.0 + (-*h).exp());
+            *s = sig;
+            *h *= sig;
+        };
+        let (mut wide, mut wide_gate) = (xs.clone(), vec![0.0_f32; xs.len()]);
+        elementwise(&mut wide, &mut wide_gate, Par::Seq, silu);
+        let (mut base, mut base_gate) = (xs.clone(), vec![0.0_f32; xs.len()]);
+        // The baseline build's loop, outside `widest_simd`.
+        base.iter_mut()
+            .zip(&mut base_gate)
+            .for_each(|(h, s)| silu(h, s));
+        assert!(wide
+            .iter()
+            .zip(&base)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert!(wide_gate
+            .iter()
+            .zip(&base_gate)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+        let exact: f64 = xs.iter().map(|&x| f64::from(x)).sum();
+        assert!((f64::from(sum(&xs)) - exact).abs() < 1e-3 * exact.abs().max(1.0));
     }
 
     #[test]
