@@ -123,10 +123,16 @@ pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), 
     ops.fill_system(Variant::Diagonal, k, c, &mut values)
         .map_err(CliError::failure)?;
     let b: Vec<f64> = ops.mass0_lumped.clone();
+    // The plan's own cold path: the analysis of the pattern, the structure for
+    // refactors on its ordering (supernodal), the numeric factor and a solve. The
+    // operators each analysis takes are copied before the clock starts.
+    let mut copies: Vec<_> = (0..repeats).map(|_| ops.clone()).collect();
     let cold_factor_solve_ms = median_ms(repeats, || {
-        let cold =
-            MeshSystem::from_operators(ops.clone(), FactorKind::Auto).map_err(CliError::failure)?;
-        let factor = cold.factor(&values, Par::Seq).map_err(CliError::failure)?;
+        let copy = copies.pop().ok_or_else(|| CliError::failure("no operators left"))?;
+        let cold = MeshSystem::from_operators(copy, FactorKind::Auto).map_err(CliError::failure)?;
+        let factor = cold
+            .factor_for(FactorUse::Refactors, &values, Par::Seq)
+            .map_err(CliError::failure)?;
         let mut x = b.clone();
         factor.solve_vec_in_place(&mut x);
         Ok(())
