@@ -257,7 +257,10 @@ fn rayleigh_ritz(
 ) -> Result<EigenPairs, EigenError> {
     let (n, m) = (basis.nrows(), basis.ncols());
     // Projections: G = Vᵀ D V and H = Vᵀ L V.
-    let par = faer::get_global_parallelism();
+    // Sequential products: the features run this beside the depth and goal
+    // factorizations, which hold the other core, and split products spin in barriers
+    // when a core is taken.
+    let par = Par::Seq;
     let mut dv = basis.clone();
     scale_rows(&mut dv, mass);
     let mut gram = Mat::<f64>::zeros(m, m);
