@@ -214,7 +214,7 @@ fn goal_reuse_matches_a_fresh_computation() {
 #[test]
 fn eigenpairs_from_a_coarser_mesh_leave_the_hks_where_the_exact_pairs_put_it() {
     // case1 at a 0.04 m edge: the default options take the pairs from a mesh of its
-    // outline at about 0.084 m and refine them on this one.
+    // outline at about 0.11 m and refine them on this one.
     let scene = groundstation::scene::Scene::load(std::path::Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/scenes/case1.toml"
@@ -245,7 +245,7 @@ fn eigenpairs_from_a_coarser_mesh_leave_the_hks_where_the_exact_pairs_put_it() {
         other => panic!("expected the coarse spectrum, got {other:?}"),
     }
     assert_eq!(b.spectrum_source(), features::SpectrumSource::Mesh);
-    // The channels average 1; measured 3e-5 at 0.03 m (lanczos_probe).
+    // The channels average 1; measured 7.5e-5 at 0.03 m (lanczos_probe).
     let hks = a
         .hks()
         .iter()

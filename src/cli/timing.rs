@@ -128,7 +128,9 @@ pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), 
     // operators each analysis takes are copied before the clock starts.
     let mut copies: Vec<_> = (0..repeats).map(|_| ops.clone()).collect();
     let cold_factor_solve_ms = median_ms(repeats, || {
-        let copy = copies.pop().ok_or_else(|| CliError::failure("no operators left"))?;
+        let copy = copies
+            .pop()
+            .ok_or_else(|| CliError::failure("no operators left"))?;
         let cold = MeshSystem::from_operators(copy, FactorKind::Auto).map_err(CliError::failure)?;
         let factor = cold
             .factor_for(FactorUse::Refactors, &values, Par::Seq)

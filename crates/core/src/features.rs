@@ -38,9 +38,9 @@
 //! The eigenpairs of a mesh finer than the HKS needs come from a coarser mesh of its own
 //! outline ([`SpectrumOptions`]): computed there, interpolated, refined by one
 //! shift-invert step on the mesh and projected onto its problem (a two-grid eigensolve).
-//! On case1 at 19.6k nodes the HKS moves by 3e-5 (the channels average 1) and the
-//! eigenvalues by 2e-5 relative from the mesh's own exact pairs, with a coarse mesh of
-//! 2.9k nodes.
+//! On case1 at 19.6k nodes the HKS moves by 7.5e-5 (the channels average 1) and the
+//! eigenvalues by 1.6e-4 relative from the mesh's own exact pairs, with a coarse mesh of
+//! 2.1k nodes (5e-5 on case2 and forest).
 
 use std::sync::Arc;
 
@@ -139,15 +139,18 @@ pub struct FeatureOptions {
 #[serde(default, deny_unknown_fields)]
 pub struct SpectrumOptions {
     /// Elements per wavelength of the last wanted eigenfunction on the coarse mesh
-    /// (default 8; 0 never coarsens). The wavelength is Weyl's `√(π A / K)`, so the
-    /// coarse edge is `√(π A / K) / coarse_elements_per_wavelength` (0.082 m for a 3 m
-    /// square room and K = 65).
+    /// (default 6; 0 never coarsens). The wavelength is Weyl's `√(π A / K)`, so the
+    /// coarse edge is `√(π A / K) / coarse_elements_per_wavelength` (0.11 m for a 3 m
+    /// square room and K = 65). On case1 at 19.6k nodes, 6 per wavelength (a 2.1k-node
+    /// coarse mesh) moved the HKS by 7.5e-5 and 8 (2.9k nodes) by 3.6e-5, at 236 and
+    /// 325 ms against 536 ms with the pairs on the mesh itself (`lanczos_probe`).
     pub coarse_elements_per_wavelength: f64,
     /// The coarse mesh is used only when its edge is at least this many times the
     /// mesh's mean edge (default 1.5), so a mesh near the coarse resolution keeps its
     /// own exact pairs.
     pub min_coarsening: f64,
-    /// Coarse pairs beyond the wanted ones in the Ritz basis (default 16).
+    /// Coarse pairs beyond the wanted ones in the Ritz basis (default 8; 16 and 32 moved
+    /// the HKS by the same to within 20 % and cost more).
     pub extra_pairs: usize,
     /// Shift-invert subspace steps on the mesh before the projection (default 1).
     pub refine_steps: usize,
@@ -161,9 +164,9 @@ pub struct SpectrumOptions {
 impl Default for SpectrumOptions {
     fn default() -> Self {
         Self {
-            coarse_elements_per_wavelength: 8.0,
+            coarse_elements_per_wavelength: 6.0,
             min_coarsening: 1.5,
-            extra_pairs: 16,
+            extra_pairs: 8,
             refine_steps: 1,
             coarse_tolerance_rel: 1e-4,
         }
