@@ -59,6 +59,7 @@ fn tick(c: &mut Criterion) {
                 battery_v: None,
                 link_silent_s: None,
                 operator: groundstation::control::OperatorRequest::Fly,
+                velocity_filter: None,
             };
             pilot.tick(&input, &Cone, &Cone);
         };
@@ -86,6 +87,7 @@ fn tick(c: &mut Criterion) {
                             battery_v: None,
                             link_silent_s: None,
                             operator: groundstation::control::OperatorRequest::Fly,
+                            velocity_filter: None,
                         };
                         let out = pilot.tick(&input, &Cone, &Cone);
                         std::hint::black_box(out.setpoint.map(|s| s.encode().to_bytes()))

@@ -21,3 +21,4 @@ pub mod mocap;
 pub mod plot;
 pub mod record;
 pub mod sim;
+pub mod swarm;

@@ -15,7 +15,7 @@ use super::controller::{ControlOutput, Controller};
 use super::estimator::{Estimator, PoseRejection, StateEstimate};
 use super::reference::{
     arrived_at_goal, min_jerk, min_jerk_duration, policy_stalls_at, Reactive, RefPoint,
-    ReferenceMode, Trajectory,
+    ReferenceMode, Trajectory, VelocityFilter,
 };
 use super::ControlError;
 use crate::field::{FieldQuery, NavigationField};
@@ -289,6 +289,9 @@ pub struct TickInput<'a> {
     pub link_silent_s: Option<f64>,
     /// What the operator asks for.
     pub operator: OperatorRequest,
+    /// A filter on the reactive reference's velocity this tick (a swarm's separation
+    /// layer); `None` flies the policy as it is.
+    pub velocity_filter: Option<&'a dyn VelocityFilter>,
 }
 
 /// What one tick hands on.
@@ -569,9 +572,9 @@ impl Pilot {
         if let (Some(e), false) = (estimate.as_ref(), self.degraded) {
             self.check_space(now, e, field_q, clearance_m, &mut events);
         }
-        let reference = estimate
-            .as_ref()
-            .and_then(|e| self.reference(now, dt, e, field, room, &mut events));
+        let reference = estimate.as_ref().and_then(|e| {
+            self.reference(now, dt, e, field, room, input.velocity_filter, &mut events)
+        });
         let dead_reckoning = !(self.mocap_trusted && staleness == Staleness::Fresh);
         let (setpoint, control) = if self.phase == FlightPhase::RadioLost {
             // The drone flies itself; between poses predict it as unforced (it brakes
@@ -997,6 +1000,7 @@ impl Pilot {
     }
 
     /// The reference for this tick (and the Following → HoveringAtGoal transition).
+    #[allow(clippy::too_many_arguments)] // one tick's inputs
     fn reference(
         &mut self,
         now: f64,
@@ -1004,6 +1008,7 @@ impl Pilot {
         estimate: &StateEstimate,
         field: &dyn NavigationField,
         room: &dyn ClearanceMap,
+        velocity_filter: Option<&dyn VelocityFilter>,
         events: &mut Vec<FlightEvent>,
     ) -> Option<RefPoint> {
         let goal = self.mission.goal.position;
@@ -1028,7 +1033,14 @@ impl Pilot {
                             .reactive
                             .get_or_insert_with(|| Reactive::new(goal, h, v, tol));
                         let v = [estimate.velocity_m_s[0], estimate.velocity_m_s[1]];
-                        reactive.sample(field, xy, v, dt, &self.config.reference)
+                        reactive.sample_filtered(
+                            field,
+                            xy,
+                            v,
+                            dt,
+                            &self.config.reference,
+                            velocity_filter,
+                        )
                     }
                 };
                 // The trajectory ends where `policy_path` found the goal region; the

@@ -27,6 +27,7 @@ pub use flight::{
 };
 pub use reference::{
     arrived_at_goal, policy_path, policy_stalls_at, Reactive, RefPoint, ReferenceMode, Trajectory,
+    VelocityFilter,
 };
 
 use crate::scene::Point2;

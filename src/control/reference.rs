@@ -477,6 +477,16 @@ pub struct Reactive {
     last_velocity: Vector2<f64>,
 }
 
+/// A per-tick filter on the reactive reference's horizontal velocity: the velocity the
+/// policy asks for goes in, the one the vehicle is to fly comes out (a swarm's
+/// separation layer keeps drones apart this way). The pilot applies it after the policy
+/// and its speed shaping, before the acceleration feed-forward and the controller; a
+/// tick without one flies the policy unchanged.
+pub trait VelocityFilter: std::fmt::Debug {
+    /// The horizontal velocity to fly at `position_xy` instead of `preferred_m_s`, m/s.
+    fn filter(&self, position_xy: Point2, preferred_m_s: [f64; 2]) -> [f64; 2];
+}
+
 /// Probe length for the reactive mode's curvature estimate, m.
 const REACTIVE_PROBE_M: f64 = 0.1;
 
@@ -568,6 +578,21 @@ impl Reactive {
         dt_s: f64,
         config: &ReferenceConfig,
     ) -> Result<RefPoint, ControlError> {
+        self.sample_filtered(field, position_xy, velocity_xy, dt_s, config, None)
+    }
+
+    /// [`Reactive::sample`] with the policy's velocity passed through `filter` (when
+    /// given) before it becomes the reference; the rate limit of the next call starts
+    /// from the filtered velocity.
+    pub fn sample_filtered(
+        &mut self,
+        field: &dyn NavigationField,
+        position_xy: Point2,
+        velocity_xy: [f64; 2],
+        dt_s: f64,
+        config: &ReferenceConfig,
+        filter: Option<&dyn VelocityFilter>,
+    ) -> Result<RefPoint, ControlError> {
         let p = Vector2::from(position_xy);
         let to_goal = Vector2::from(self.goal) - p;
         let d = to_goal.norm();
@@ -607,7 +632,10 @@ impl Reactive {
         let speed = wanted_speed
             .clamp(last_speed - max_dv, last_speed + max_dv)
             .max(0.0);
-        let velocity = direction * speed;
+        let mut velocity = direction * speed;
+        if let Some(filter) = filter {
+            velocity = Vector2::from(filter.filter(position_xy, [velocity.x, velocity.y]));
+        }
         let mut accel = if dt_s > 0.0 {
             (velocity - self.last_velocity) / dt_s
         } else {

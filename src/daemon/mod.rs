@@ -9,13 +9,15 @@
 //!   link task (SITL, UDP or Crazyradio), Ctrl-C handling, ≈1 Hz status lines on stderr,
 //!   and a [`tokio::sync::broadcast`] stream of [`Record`]s for a recorder.
 //!
-//! Both end with a [`FlightSummary`].
+//! Both end with a [`FlightSummary`]. [`run_swarm_lockstep`] flies several drones in
+//! one room lock-step, one lock-step drone each, and ends with a [`SwarmSummary`].
 
 mod lockstep;
 mod paced;
 pub mod pacer;
 
 mod summary;
+mod swarm;
 mod tick;
 
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -27,6 +29,9 @@ pub use crate::record::{JitterSummary, Record, TruthSample};
 pub use lockstep::{fly_sitl_fast, run_lockstep, LockstepHooks};
 pub use paced::{fly, Endpoints, LinkTamper, PacedHooks, PoseTamper};
 pub use summary::{FlightSummary, MocapSummary};
+pub use swarm::{
+    run_swarm_lockstep, DroneSummary, SwarmDrone, SwarmHooks, SwarmPlan, SwarmSummary,
+};
 
 use crate::control::{ControlConfig, ControlError, Mission, OperatorRequest};
 use crate::link::params::ParamSetting;
@@ -263,8 +268,11 @@ fn sim_pose(f: &MocapFrame, object: &str) -> Option<MocapPose> {
     })
 }
 
-/// Writes `summary` as pretty JSON to `path`.
-pub fn write_summary_json(summary: &FlightSummary, path: &std::path::Path) -> Result<(), FlyError> {
+/// Writes `summary` (a [`FlightSummary`] or a [`SwarmSummary`]) as pretty JSON to `path`.
+pub fn write_summary_json<S: serde::Serialize>(
+    summary: &S,
+    path: &std::path::Path,
+) -> Result<(), FlyError> {
     let text = serde_json::to_string_pretty(summary).map_err(|e| FlyError::Other(e.to_string()))?;
     std::fs::write(path, text).map_err(|e| FlyError::Other(format!("{}: {e}", path.display())))
 }

@@ -728,6 +728,7 @@ pub async fn fly(
                 poses: &poses,
                 stats: link.stats(now, &stats_rx),
                 console: &console,
+                velocity_filter: None,
             };
             let presses = interrupts.presses();
             let airborne = pilot.pilot.phase().is_airborne();

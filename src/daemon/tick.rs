@@ -8,7 +8,7 @@
 
 use super::summary::SummaryBuilder;
 use super::{tick_packets, PacketRules, TickPackets};
-use crate::control::{OperatorRequest, TickInput, TickOutput};
+use crate::control::{OperatorRequest, TickInput, TickOutput, VelocityFilter};
 use crate::link::LinkStats;
 use crate::mocap::MocapPose;
 use crate::record::{tick_records, Record, TruthSample};
@@ -25,6 +25,8 @@ pub(super) struct TickFrame<'a> {
     pub(super) stats: LinkStats,
     /// The drone's console lines read since the last tick.
     pub(super) console: &'a [String],
+    /// The separation layer's filter of this tick (swarm flights), else `None`.
+    pub(super) velocity_filter: Option<&'a dyn VelocityFilter>,
 }
 
 /// How long the paced daemon's tick took (the lock-step runner keeps no time).
@@ -57,6 +59,7 @@ impl<'a> TickFrame<'a> {
             battery_v: self.stats.battery_v,
             link_silent_s: self.stats.silent_s,
             operator,
+            velocity_filter: self.velocity_filter,
         }
     }
 

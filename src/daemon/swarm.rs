@@ -1,0 +1,259 @@
+//! The lock-step swarm runner: several drones in one room, each its own
+//! [`LockstepDrone`] (pilot, simulated Crazyflie and link, summary) on one simulated
+//! clock, ticked one after the other every control period.
+//!
+//! The SITL simulates every drone (one `Sitl` each, with its own radio, fault seed and
+//! mocap object); their mocap frames are merged into one stream per tick, in delivery
+//! order, as one Vicon Tracker frame carries every object, and each drone's pilot picks
+//! its own object by name. Before a drone's tick the others' estimates (taken at the
+//! tick's time, before any drone ticks) become its neighbours, and its reactive reference
+//! goes through a [`SeparationFilter`]. Every drone keeps its own failsafes: one whose
+//! mocap fails lands alone while the others go on. The run ends when every drone is done
+//! (or at the time limit) with a [`SwarmSummary`].
+
+use serde::Serialize;
+
+use super::lockstep::LockstepDrone;
+use super::{FlightPlan, FlightSummary, FlyError, Record};
+use crate::control::{ControlConfig, FlightPhase, Mission, OperatorRequest, ReferenceMode};
+use crate::field::NavigationField;
+use crate::link::params::ParamSetting;
+use crate::scene::{ClearanceMap, Scene};
+use crate::sim::MocapFrame;
+use crate::swarm::{neighbours_of, DroneState, SeparationConfig, SeparationFilter, Swarm};
+
+/// One drone of a swarm flight.
+#[derive(Debug, Clone)]
+pub struct SwarmDrone {
+    /// Its name (the swarm file's).
+    pub name: String,
+    /// Its flight: mission, control, simulator, mocap object.
+    pub plan: FlightPlan,
+}
+
+/// Everything a swarm flight needs besides the fields and the room.
+#[derive(Debug, Clone)]
+pub struct SwarmPlan {
+    /// The drones, in file order.
+    pub drones: Vec<SwarmDrone>,
+    /// The separation layer.
+    pub separation: SeparationConfig,
+    /// Clearance to the true walls the separation layer keeps (the planner's
+    /// inflation, robot radius + margin), m.
+    pub wall_clearance_m: f64,
+    /// Give up after this long on the flight clock, s.
+    pub max_duration_s: f64,
+}
+
+impl SwarmPlan {
+    /// The plan of `swarm` in `scene`: each drone in reactive mode (the separation layer
+    /// filters the reactive reference; a precomputed trajectory could not yield) with
+    /// `control` and `params`, its simulator seeded `seed + index`, on the floor at its
+    /// start, tracked by its mocap object.
+    pub fn new(
+        scene: &Scene,
+        swarm: &Swarm,
+        control: &ControlConfig,
+        params: &[ParamSetting],
+        seed: u64,
+    ) -> Self {
+        let drones = swarm
+            .drones
+            .iter()
+            .zip(0u64..)
+            .map(|(d, i)| {
+                let mission = Mission {
+                    goal: d.goal(scene),
+                    height_m: d.height_m(scene),
+                    max_speed_m_s: d.max_speed_m_s(scene),
+                    robot_radius_m: scene.flight.robot_radius_m,
+                    mode: ReferenceMode::Reactive,
+                };
+                let mut plan = FlightPlan::new(mission, d.start);
+                plan.control = control.clone();
+                plan.params = params.to_vec();
+                plan.sim.seed = seed.wrapping_add(i);
+                plan.mocap_object = d.mocap_object().to_string();
+                plan.sim.object_name = d.mocap_object().to_string();
+                SwarmDrone {
+                    name: d.name.clone(),
+                    plan,
+                }
+            })
+            .collect();
+        Self {
+            drones,
+            separation: swarm.separation,
+            wall_clearance_m: scene.inflation_m(),
+            max_duration_s: 180.0,
+        }
+    }
+}
+
+/// How one drone of a swarm flight went.
+#[derive(Debug, Clone, Serialize)]
+pub struct DroneSummary {
+    /// Its name.
+    pub name: String,
+    /// Reached its goal ([`FlightSummary::reached_goal`]).
+    pub reached_goal: bool,
+    /// Least clearance of its centre to the true walls while airborne, m.
+    pub min_clearance_m: f64,
+    /// Every failsafe that fired, in order.
+    pub failsafes: Vec<String>,
+    /// Its whole summary (not written to `--summary-json`; the record has it).
+    #[serde(skip)]
+    pub flight: FlightSummary,
+}
+
+/// How a swarm flight went.
+#[derive(Debug, Clone, Serialize)]
+pub struct SwarmSummary {
+    /// Each drone, in file order.
+    pub drones: Vec<DroneSummary>,
+    /// Least centre distance between any two drones over the flight (simulator truth,
+    /// in 3-D), m.
+    pub min_separation_m: f64,
+    /// Every drone reached its goal.
+    pub reached_goal: bool,
+}
+
+impl std::fmt::Display for SwarmSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let reached = self.drones.iter().filter(|d| d.reached_goal).count();
+        writeln!(
+            f,
+            "swarm of {}: {reached} reached their goals, least separation {:.3} m (truth)",
+            self.drones.len(),
+            self.min_separation_m
+        )?;
+        for d in &self.drones {
+            writeln!(
+                f,
+                "  {:<12} {:<20} min clearance {:.3} m{}",
+                d.name,
+                if d.reached_goal {
+                    "reached the goal"
+                } else {
+                    "did NOT reach it"
+                },
+                d.min_clearance_m,
+                if d.failsafes.is_empty() {
+                    String::new()
+                } else {
+                    format!(", failsafes: {}", d.failsafes.join("; "))
+                }
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// Optional observers of a swarm run.
+#[derive(Default)]
+#[allow(clippy::type_complexity)] // plain callback slots
+pub struct SwarmHooks<'a> {
+    /// Sees every record, with the index of the drone it is about.
+    pub on_record: Option<&'a mut dyn FnMut(usize, &Record)>,
+}
+
+/// What the swarm knows of drone `d` at `now_s`: its estimate, and whether it filters.
+fn drone_state(d: &LockstepDrone, now_s: f64) -> Option<DroneState> {
+    let e = d.pilot.estimate_at(now_s)?;
+    Some(DroneState {
+        position_m: e.position_m,
+        velocity_m_s: e.velocity_m_s,
+        cooperative: d.pilot.phase() == FlightPhase::Following,
+    })
+}
+
+/// The least 3-D distance between any two of `drones`' true positions, m.
+fn least_separation_m(drones: &[LockstepDrone]) -> f64 {
+    let mut least = f64::INFINITY;
+    for (i, a) in drones.iter().enumerate() {
+        for b in &drones[i + 1..] {
+            let d = (a.truth().0.position_m - b.truth().0.position_m).norm();
+            least = least.min(d);
+        }
+    }
+    least
+}
+
+/// Flies `plan` lock-step in the SITL, drone `i` on `fields[i]`, all in `room`.
+pub fn run_swarm_lockstep(
+    plan: &SwarmPlan,
+    fields: &[&dyn NavigationField],
+    room: &dyn ClearanceMap,
+    mut hooks: SwarmHooks<'_>,
+) -> Result<SwarmSummary, FlyError> {
+    if fields.len() != plan.drones.len() {
+        return Err(FlyError::Other(format!(
+            "swarm: {} drones but {} fields",
+            plan.drones.len(),
+            fields.len()
+        )));
+    }
+    let mut drones = plan
+        .drones
+        .iter()
+        .map(|d| LockstepDrone::new(&d.plan))
+        .collect::<Result<Vec<_>, _>>()?;
+    // Parameter pushes took each simulator its own while: the flight clock starts once
+    // the last is done.
+    let t_start = drones.iter().map(LockstepDrone::time_s).fold(0.0, f64::max);
+    let dt = drones.first().map_or(0.01, LockstepDrone::period_s);
+    let mut min_separation_m = f64::INFINITY;
+    let mut k: u64 = 0;
+    loop {
+        let now = t_start + k as f64 * dt;
+        k += 1;
+        let mut frames: Vec<MocapFrame> =
+            drones.iter_mut().flat_map(|d| d.advance_to(now)).collect();
+        frames.sort_by(|a, b| a.delivered_s.total_cmp(&b.delivered_s));
+        min_separation_m = min_separation_m.min(least_separation_m(&drones));
+        let states: Vec<Option<DroneState>> = drones.iter().map(|d| drone_state(d, now)).collect();
+        for (i, drone) in drones.iter_mut().enumerate() {
+            let poses = drone.poses(&frames);
+            let neighbours = neighbours_of(&states, i, plan.separation.vertical_band_m);
+            let filter = SeparationFilter::new(
+                plan.separation,
+                plan.drones[i].plan.mission.robot_radius_m,
+                plan.wall_clearance_m,
+                &neighbours,
+                room,
+            );
+            let mut emit = hooks.on_record.as_mut().map(|f| move |r: Record| f(i, &r));
+            drone.tick(
+                now,
+                &poses,
+                OperatorRequest::Fly,
+                Some(&filter),
+                fields[i],
+                room,
+                emit.as_mut().map(|f| f as &mut dyn FnMut(Record)),
+            )?;
+        }
+        let finished = drones.iter().all(|d| d.finished(now));
+        if finished || now - t_start > plan.max_duration_s {
+            let drones: Vec<DroneSummary> = drones
+                .into_iter()
+                .zip(&plan.drones)
+                .map(|(d, spec)| {
+                    let flight = d.finish(now);
+                    DroneSummary {
+                        name: spec.name.clone(),
+                        reached_goal: flight.reached_goal,
+                        min_clearance_m: flight.min_clearance_m,
+                        failsafes: flight.failsafes.clone(),
+                        flight,
+                    }
+                })
+                .collect();
+            return Ok(SwarmSummary {
+                reached_goal: drones.iter().all(|d| d.reached_goal),
+                drones,
+                min_separation_m,
+            });
+        }
+    }
+}

@@ -1,0 +1,240 @@
+//! The swarm file: one `[[drone]]` table per drone (name, link, mocap object, start,
+//! goal, optional flight settings) and an optional `[separation]` table, TOML, read
+//! with serde (`deny_unknown_fields`) and checked against its scene ([`Swarm::validate`]);
+//! every failure is one line naming the file, the key and the reason (README, "Swarm").
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::separation::SeparationConfig;
+use super::SwarmError;
+use crate::scene::{Goal, Point2, Scene, SceneError};
+
+/// One drone of a swarm (`[[drone]]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DroneSpec {
+    /// Unique name, `[A-Za-z0-9_-]+`, at most 23 bytes (a Vicon object name). Required.
+    pub name: String,
+    /// Link: `sitl`, `udp://HOST:PORT` or `radio://…` (as `fly --uri`). Required.
+    pub uri: String,
+    /// Name of its object in the mocap stream. Default: `name`.
+    #[serde(default)]
+    pub mocap_object: Option<String>,
+    /// Start on the floor, m. Required.
+    pub start: Point2,
+    /// Goal centre, m. Required.
+    pub goal: Point2,
+    /// Goal radius, m. Default: the scene's `goal.radius`.
+    #[serde(default)]
+    pub goal_radius: Option<f64>,
+    /// Flight height, m. Default: the scene's `flight.height`.
+    #[serde(default)]
+    pub height: Option<f64>,
+    /// Speed limit, m/s. Default: the scene's `flight.max_speed`.
+    #[serde(default)]
+    pub max_speed: Option<f64>,
+}
+
+impl DroneSpec {
+    /// The mocap object it is tracked by.
+    pub fn mocap_object(&self) -> &str {
+        self.mocap_object.as_deref().unwrap_or(&self.name)
+    }
+
+    /// Its goal region in `scene` (the scene's radius unless given).
+    pub fn goal(&self, scene: &Scene) -> Goal {
+        Goal {
+            position: self.goal,
+            radius_m: self.goal_radius.unwrap_or(scene.goal.radius_m),
+        }
+    }
+
+    /// Its flight height in `scene`, m.
+    pub fn height_m(&self, scene: &Scene) -> f64 {
+        self.height.unwrap_or(scene.flight.height_m)
+    }
+
+    /// Its speed limit in `scene`, m/s.
+    pub fn max_speed_m_s(&self, scene: &Scene) -> f64 {
+        self.max_speed.unwrap_or(scene.flight.max_speed_m_s)
+    }
+}
+
+/// A swarm file's contents.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Swarm {
+    /// The drones, in file order. At least one.
+    #[serde(rename = "drone", default)]
+    pub drones: Vec<DroneSpec>,
+    /// The separation layer. Default: [`SeparationConfig::default`].
+    #[serde(default)]
+    pub separation: SeparationConfig,
+    /// Where it came from (not a key).
+    #[serde(skip)]
+    pub source: String,
+}
+
+/// Longest object name a Vicon frame carries, bytes (its name field less the NUL).
+const MAX_NAME_BYTES: usize = crate::mocap::vicon::NAME_LEN - 1;
+
+impl Swarm {
+    /// Reads `path` and checks it against `scene`.
+    pub fn load(path: &Path, scene: &Scene) -> Result<Self, SwarmError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| SwarmError::Io {
+            file: file.clone(),
+            reason: e.to_string(),
+        })?;
+        Self::from_toml_str(&text, &file, scene)
+    }
+
+    /// Parses swarm text (`source` names it in errors) and checks it against `scene`.
+    pub fn from_toml_str(text: &str, source: &str, scene: &Scene) -> Result<Self, SwarmError> {
+        let mut swarm: Swarm = toml::from_str(text).map_err(|e: toml::de::Error| {
+            let offset = e.span().map_or(0, |s| s.start);
+            let before = &text[..offset.min(text.len())];
+            SwarmError::Syntax {
+                file: source.to_string(),
+                line: before.matches('\n').count() + 1,
+                column: before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1,
+                reason: e.message().replace('\n', " "),
+            }
+        })?;
+        swarm.source = source.to_string();
+        swarm.validate(scene)?;
+        Ok(swarm)
+    }
+
+    fn invalid(&self, key: String, reason: impl Into<String>) -> SwarmError {
+        SwarmError::Invalid {
+            file: self.source.clone(),
+            key,
+            reason: reason.into(),
+        }
+    }
+
+    /// Checks every rule against `scene`, naming the first bad key: names and mocap
+    /// objects unique and well formed, links that parse, each start and goal placed as a
+    /// scene's own (inside the arena, clear of the inflated obstacles, the goal reachable
+    /// from the start), starts and goals kept apart by the separation distance, positive
+    /// optional settings, the separation settings in range.
+    pub fn validate(&self, scene: &Scene) -> Result<(), SwarmError> {
+        if self.drones.is_empty() {
+            return Err(self.invalid("drone".into(), "no [[drone]] table: a swarm needs one"));
+        }
+        self.separation.validate().map_err(|e| match e {
+            SwarmError::Config(m) => match m.split_once(": ") {
+                Some((key, reason)) => self.invalid(key.into(), reason),
+                None => self.invalid("separation".into(), m),
+            },
+            other => other,
+        })?;
+        let d_min = self.separation.min_distance_m(scene.flight.robot_radius_m);
+        for (i, d) in self.drones.iter().enumerate() {
+            let key = |k: &str| format!("drone[{i}].{k}");
+            self.check_names(i, d)?;
+            d.uri
+                .parse::<crate::link::LinkUri>()
+                .map_err(|e| self.invalid(key("uri"), e.to_string()))?;
+            for (k, v) in [
+                ("goal_radius", d.goal_radius),
+                ("height", d.height),
+                ("max_speed", d.max_speed),
+            ] {
+                if let Some(v) = v.filter(|v| !(v.is_finite() && *v > 0.0)) {
+                    return Err(self.invalid(key(k), format!("must be > 0, got {v}")));
+                }
+            }
+            let mut own = scene.clone();
+            own.goal = d.goal(scene);
+            own.flight.start = Some(d.start);
+            own.validate()
+                .map_err(|e| self.placement_error(i, d, &scene.name, e))?;
+            for (j, other) in self.drones[..i].iter().enumerate() {
+                for (k, p, q) in [
+                    ("start", d.start, other.start),
+                    ("goal", d.goal, other.goal),
+                ] {
+                    let gap = (p[0] - q[0]).hypot(p[1] - q[1]);
+                    if gap < d_min {
+                        return Err(self.invalid(
+                            key(k),
+                            format!(
+                                "{gap:.3} m from drone[{j}] (\"{}\")'s, closer than 2 robot radii + separation.margin_m = {d_min} m",
+                                other.name
+                            ),
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Drone `i`'s name and mocap object: well formed and not used by an earlier drone.
+    fn check_names(&self, i: usize, d: &DroneSpec) -> Result<(), SwarmError> {
+        let key = |k: &str| format!("drone[{i}].{k}");
+        for (k, name) in [
+            ("name", d.name.as_str()),
+            ("mocap_object", d.mocap_object()),
+        ] {
+            let ok = !name.is_empty()
+                && name.len() <= MAX_NAME_BYTES
+                && name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+            if !ok {
+                return Err(self.invalid(
+                    key(k),
+                    format!("\"{name}\": must be 1 to {MAX_NAME_BYTES} of [A-Za-z0-9_-]"),
+                ));
+            }
+        }
+        for (j, other) in self.drones[..i].iter().enumerate() {
+            if other.name == d.name {
+                return Err(self.invalid(
+                    key("name"),
+                    format!("\"{}\" is drone[{j}]'s name too", d.name),
+                ));
+            }
+            if other.mocap_object() == d.mocap_object() {
+                return Err(self.invalid(
+                    key("mocap_object"),
+                    format!("\"{}\" is drone[{j}]'s mocap object too", d.mocap_object()),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// A scene rule broken by drone `i`'s start or goal, said of the drone's key.
+    fn placement_error(
+        &self,
+        i: usize,
+        d: &DroneSpec,
+        scene_name: &str,
+        e: SceneError,
+    ) -> SwarmError {
+        let (key, reason) = match e {
+            SceneError::Invalid { key, reason, .. } => {
+                let own = match key.as_str() {
+                    "flight.start" => "start",
+                    "goal.position" => "goal",
+                    "goal.radius" => "goal_radius",
+                    "flight.height" => "height",
+                    "flight.max_speed" => "max_speed",
+                    other => other,
+                };
+                (format!("drone[{i}].{own}"), reason)
+            }
+            other => (format!("drone[{i}]"), other.to_string()),
+        };
+        self.invalid(
+            key,
+            format!("drone \"{}\" {reason} (scene {scene_name})", d.name),
+        )
+    }
+}
