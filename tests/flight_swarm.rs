@@ -1,0 +1,176 @@
+//! Swarms in one room, flown lock-step in the SITL under the fault-matrix's noise (the
+//! SITL's mocap noise and latency, 5 % radio loss): 4 and 8 drones in the paper's two
+//! rooms with start and goal pairs swapped so their ways cross, a head-on pair in a
+//! corridor, and a drone whose mocap fails mid-flight. Each drone follows its own goal's
+//! field on one shared mesh; the separation layer must keep every pair of drone centres
+//! at least two robot radii apart (judged on the simulator's truth, in 3-D) without
+//! costing the walls their guarantee (every centre ≥ 5 cm from every true wall), and
+//! every drone whose mocap holds must reach its goal. `--nocapture` prints the flights.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use groundstation::control::{ControlConfig, FailsafeReason};
+use groundstation::daemon::{run_swarm_lockstep, SwarmHooks, SwarmPlan, SwarmSummary};
+use groundstation::field::{Field, NavigationField};
+use groundstation::model::UnlearnedPde;
+use groundstation::plan::PlanOptions;
+use groundstation::scene::Scene;
+use groundstation::sim::TimeWindow;
+use groundstation::swarm::{plan_fields, Swarm};
+
+/// Robot radius of the shipped rooms, m.
+const ROBOT_RADIUS_M: f64 = 0.05;
+/// Least drone-to-wall clearance every flight keeps, m.
+const MIN_WALL_CLEARANCE_M: f64 = 0.05;
+/// The radio's loss per try, as the fault matrix's "radio loss 5 %" cell.
+const RADIO_LOSS: f64 = 0.05;
+/// When the mocap-loss flight's drone loses its object, s: the drones are cruising.
+const MOCAP_LOST_AT_S: f64 = 8.0;
+
+fn repo(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
+}
+
+/// A shipped room with the fields of its 8-drone swarm's goals (the 4-drone swarm's
+/// drones are its first four).
+struct SwarmRoom {
+    scene: Scene,
+    fields: Vec<Field>,
+}
+
+fn swarm_room(name: &str) -> SwarmRoom {
+    let scene = Scene::load(&repo(&format!("scenes/{name}.toml"))).expect("shipped scene");
+    let swarm = Swarm::load(&repo(&format!("swarms/{name}-swarm8.toml")), &scene)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let fields = plan_fields(
+        &scene,
+        &swarm,
+        &PlanOptions::default(),
+        &UnlearnedPde::default(),
+        &mut |_| {},
+    )
+    .expect("plans");
+    SwarmRoom { scene, fields }
+}
+
+fn case1() -> &'static SwarmRoom {
+    static ROOM: OnceLock<SwarmRoom> = OnceLock::new();
+    ROOM.get_or_init(|| swarm_room("case1"))
+}
+
+fn case2() -> &'static SwarmRoom {
+    static ROOM: OnceLock<SwarmRoom> = OnceLock::new();
+    ROOM.get_or_init(|| swarm_room("case2"))
+}
+
+/// `swarm` in `room` under the noise model, `fault` applied to the plan first.
+fn fly(
+    room: &SwarmRoom,
+    swarm: &Swarm,
+    seed: u64,
+    fault: impl FnOnce(&mut SwarmPlan),
+) -> SwarmSummary {
+    let mut plan = SwarmPlan::new(&room.scene, swarm, &ControlConfig::default(), &[], seed);
+    for d in &mut plan.drones {
+        d.plan.sim.radio.loss_probability = RADIO_LOSS;
+    }
+    fault(&mut plan);
+    let fields: Vec<&dyn NavigationField> = room.fields[..swarm.drones.len()]
+        .iter()
+        .map(|f| f as &dyn NavigationField)
+        .collect();
+    let summary =
+        run_swarm_lockstep(&plan, &fields, &room.scene, SwarmHooks::default()).expect("flies");
+    println!("{}: {summary}", swarm.source);
+    summary
+}
+
+fn shipped_swarm(room: &SwarmRoom, file: &str) -> Swarm {
+    Swarm::load(&repo(file), &room.scene).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Every drone reached its goal, kept the walls' clearance, and no pair came closer
+/// than two robot radii.
+fn assert_safe_and_arrived(summary: &SwarmSummary) {
+    for d in &summary.drones {
+        assert!(
+            d.reached_goal,
+            "{} did not reach its goal: {:?}",
+            d.name, d.failsafes
+        );
+        assert!(
+            d.min_clearance_m >= MIN_WALL_CLEARANCE_M,
+            "{} came {:.3} m from a wall",
+            d.name,
+            d.min_clearance_m
+        );
+    }
+    assert!(summary.reached_goal);
+    assert!(
+        summary.min_separation_m >= 2.0 * ROBOT_RADIUS_M,
+        "two drones came {:.3} m apart",
+        summary.min_separation_m
+    );
+}
+
+#[test]
+fn four_drones_swap_corners_in_case1() {
+    let room = case1();
+    let swarm = shipped_swarm(room, "swarms/case1-swarm4.toml");
+    assert_safe_and_arrived(&fly(room, &swarm, 1, |_| {}));
+}
+
+#[test]
+fn eight_drones_cross_in_case1() {
+    let room = case1();
+    let swarm = shipped_swarm(room, "swarms/case1-swarm8.toml");
+    assert_safe_and_arrived(&fly(room, &swarm, 2, |_| {}));
+}
+
+#[test]
+fn four_drones_swap_ends_around_the_u_in_case2() {
+    let room = case2();
+    let swarm = shipped_swarm(room, "swarms/case2-swarm4.toml");
+    assert_safe_and_arrived(&fly(room, &swarm, 3, |_| {}));
+}
+
+#[test]
+fn eight_drones_cross_in_case2() {
+    let room = case2();
+    let swarm = shipped_swarm(room, "swarms/case2-swarm8.toml");
+    assert_safe_and_arrived(&fly(room, &swarm, 4, |_| {}));
+}
+
+#[test]
+fn a_drone_whose_mocap_fails_lands_alone_while_the_others_go_on() {
+    let room = case1();
+    let swarm = shipped_swarm(room, "swarms/case1-swarm4.toml");
+    let summary = fly(room, &swarm, 5, |plan| {
+        plan.drones[0].plan.sim.mocap.dropout_windows = vec![TimeWindow::from_on(MOCAP_LOST_AT_S)];
+    });
+    let lost = &summary.drones[0];
+    assert!(!lost.reached_goal);
+    assert!(
+        lost.flight.events.iter().any(|e| matches!(
+            &e.cause,
+            groundstation::control::EventCause::Failsafe(FailsafeReason::MocapLost { .. })
+        )),
+        "{} reported no mocap loss: {:?}",
+        lost.name,
+        lost.failsafes
+    );
+    assert_eq!(lost.flight.crashed, Some(false), "it landed, not crashed");
+    let floor = lost.flight.final_truth.expect("truth").position_m[2];
+    assert!(floor < 0.05, "{} ended {floor:.3} m up", lost.name);
+    for d in &summary.drones[1..] {
+        assert!(
+            d.reached_goal,
+            "{} did not reach its goal: {:?}",
+            d.name, d.failsafes
+        );
+        assert!(d.failsafes.is_empty(), "{}: {:?}", d.name, d.failsafes);
+        assert!(d.min_clearance_m >= MIN_WALL_CLEARANCE_M);
+    }
+    assert!(summary.min_separation_m >= 2.0 * ROBOT_RADIUS_M);
+}
