@@ -71,6 +71,17 @@ fn fly(
     seed: u64,
     fault: impl FnOnce(&mut SwarmPlan),
 ) -> SwarmSummary {
+    fly_with(room, swarm, seed, fault, SwarmHooks::default())
+}
+
+/// [`fly`] with hooks.
+fn fly_with(
+    room: &SwarmRoom,
+    swarm: &Swarm,
+    seed: u64,
+    fault: impl FnOnce(&mut SwarmPlan),
+    hooks: SwarmHooks<'_>,
+) -> SwarmSummary {
     let mut plan = SwarmPlan::new(&room.scene, swarm, &ControlConfig::default(), &[], seed);
     for d in &mut plan.drones {
         d.plan.sim.radio.loss_probability = RADIO_LOSS;
@@ -80,8 +91,7 @@ fn fly(
         .iter()
         .map(|f| f as &dyn NavigationField)
         .collect();
-    let summary =
-        run_swarm_lockstep(&plan, &fields, &room.scene, SwarmHooks::default()).expect("flies");
+    let summary = run_swarm_lockstep(&plan, &fields, &room.scene, hooks).expect("flies");
     println!("{}: {summary}", swarm.source);
     summary
 }
@@ -173,4 +183,110 @@ fn a_drone_whose_mocap_fails_lands_alone_while_the_others_go_on() {
         assert!(d.min_clearance_m >= MIN_WALL_CLEARANCE_M);
     }
     assert!(summary.min_separation_m >= 2.0 * ROBOT_RADIUS_M);
+}
+
+/// A room 1.2 m wide with nothing in it, its goal at the east end.
+const CORRIDOR: &str = r#"
+name = "corridor"
+[arena]
+polygon = [[-2.0, -0.6], [2.0, -0.6], [2.0, 0.6], [-2.0, 0.6]]
+[goal]
+position = [1.5, 0.0]
+"#;
+
+/// Two drones exactly head-on: west → east and east → west along the corridor's axis.
+const HEAD_ON: &str = r#"
+[[drone]]
+name = "east"
+uri = "sitl"
+start = [-1.5, 0.0]
+goal = [1.5, 0.0]
+
+[[drone]]
+name = "west"
+uri = "sitl"
+start = [1.5, 0.0]
+goal = [-1.5, 0.0]
+"#;
+
+/// Flies `swarm_text` in `scene_text`, returning the summary and each drone's true
+/// horizontal track `(t, x, y)`.
+fn fly_tracks(scene_text: &str, swarm_text: &str, seed: u64) -> (SwarmSummary, Vec<Vec<[f64; 3]>>) {
+    let scene = Scene::from_toml_str(scene_text, "test scene").expect("scene");
+    let swarm =
+        Swarm::from_toml_str(swarm_text, "test swarm", &scene).unwrap_or_else(|e| panic!("{e}"));
+    let fields = plan_fields(
+        &scene,
+        &swarm,
+        &PlanOptions::default(),
+        &UnlearnedPde::default(),
+        &mut |_| {},
+    )
+    .expect("plans");
+    let room = SwarmRoom { scene, fields };
+    let mut tracks = vec![Vec::new(); swarm.drones.len()];
+    let mut on_record = |i: usize, r: &groundstation::daemon::Record| {
+        if let groundstation::daemon::Record::Truth { t_s, truth } = r {
+            tracks[i].push([*t_s, truth.position_m[0], truth.position_m[1]]);
+        }
+    };
+    let hooks = SwarmHooks {
+        on_record: Some(&mut on_record),
+    };
+    let summary = fly_with(&room, &swarm, seed, |_| {}, hooks);
+    (summary, tracks)
+}
+
+/// Where the two drones of a head-on pair (the first bound east, the second west) are
+/// level along x, each must be on its own right: the east-bound one south of the
+/// west-bound one.
+fn assert_passed_on_the_right(tracks: &[Vec<[f64; 3]>]) {
+    let (east, west) = (&tracks[0], &tracks[1]);
+    let (e, w) = east
+        .iter()
+        .zip(west)
+        .min_by(|a, b| (a.0[1] - a.1[1]).abs().total_cmp(&(b.0[1] - b.1[1]).abs()))
+        .expect("tracks");
+    println!(
+        "level at t = {:.2} s: east-bound at y = {:.3}, west-bound at y = {:.3}",
+        e[0], e[2], w[2]
+    );
+    assert!(
+        e[2] < w[2] - 0.1,
+        "east-bound y {:.3}, west-bound y {:.3}: not passed on the right",
+        e[2],
+        w[2]
+    );
+}
+
+#[test]
+fn a_head_on_pair_in_a_corridor_passes_by_yielding_right() {
+    let (summary, tracks) = fly_tracks(CORRIDOR, HEAD_ON, 6);
+    assert_safe_and_arrived(&summary);
+    assert_passed_on_the_right(&tracks);
+}
+
+/// The pair head-on through the door of `scenes/door.toml` (0.4 m between the wall's
+/// ends: two drone centres fit side by side with 0.2 m between them and 0.1 m from
+/// each end).
+const DOOR_PAIR: &str = r#"
+[[drone]]
+name = "east"
+uri = "sitl"
+start = [-1.0, -1.1]
+goal = [1.0, -1.1]
+
+[[drone]]
+name = "west"
+uri = "sitl"
+start = [1.0, -1.1]
+goal = [-1.0, -1.1]
+"#;
+
+#[test]
+fn a_head_on_pair_in_the_door_passes_by_yielding_right() {
+    let scene = std::fs::read_to_string(repo("scenes/door.toml")).expect("door");
+    let (summary, tracks) = fly_tracks(&scene, DOOR_PAIR, 7);
+    assert_safe_and_arrived(&summary);
+    assert_passed_on_the_right(&tracks);
 }

@@ -474,7 +474,12 @@ pub struct Reactive {
     height_m: f64,
     max_speed_m_s: f64,
     outside_tolerance_m: f64,
+    /// The policy's velocity of the last call (before any filter): the speed's rate
+    /// limit starts from it.
     last_velocity: Vector2<f64>,
+    /// The velocity flown at the last call (after the filter): the acceleration
+    /// feed-forward starts from it. Equal to `last_velocity` without a filter.
+    last_flown: Vector2<f64>,
 }
 
 /// A per-tick filter on the reactive reference's horizontal velocity: the velocity the
@@ -541,6 +546,7 @@ impl Reactive {
             max_speed_m_s,
             outside_tolerance_m,
             last_velocity: Vector2::zeros(),
+            last_flown: Vector2::zeros(),
         }
     }
 
@@ -582,8 +588,7 @@ impl Reactive {
     }
 
     /// [`Reactive::sample`] with the policy's velocity passed through `filter` (when
-    /// given) before it becomes the reference; the rate limit of the next call starts
-    /// from the filtered velocity.
+    /// given) before it becomes the reference.
     pub fn sample_filtered(
         &mut self,
         field: &dyn NavigationField,
@@ -632,12 +637,15 @@ impl Reactive {
         let speed = wanted_speed
             .clamp(last_speed - max_dv, last_speed + max_dv)
             .max(0.0);
-        let mut velocity = direction * speed;
-        if let Some(filter) = filter {
-            velocity = Vector2::from(filter.filter(position_xy, [velocity.x, velocity.y]));
-        }
+        let preferred = direction * speed;
+        // The filter's cut does not slow the policy's own speed ramp: a drone held back
+        // by a neighbour (or yielding sideways to it) goes on at the policy's speed once
+        // released, instead of ramping up from the filtered speed.
+        let velocity = filter.map_or(preferred, |f| {
+            Vector2::from(f.filter(position_xy, [preferred.x, preferred.y]))
+        });
         let mut accel = if dt_s > 0.0 {
-            (velocity - self.last_velocity) / dt_s
+            (velocity - self.last_flown) / dt_s
         } else {
             Vector2::zeros()
         };
@@ -645,7 +653,8 @@ impl Reactive {
         if accel.norm() > max_accel {
             accel *= max_accel / accel.norm();
         }
-        self.last_velocity = velocity;
+        self.last_velocity = preferred;
+        self.last_flown = velocity;
         Ok(RefPoint {
             position_m: [p.x, p.y, self.height_m],
             velocity_m_s: [velocity.x, velocity.y, 0.0],
