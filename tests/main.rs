@@ -69,4 +69,5 @@ mod regressions_fuzz;
 mod scene_loading;
 mod sim_dynamics;
 mod solve_guarantees;
+mod swarm_loading;
 mod targets_convergence;

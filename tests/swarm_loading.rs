@@ -1,0 +1,170 @@
+//! Swarm files: the shipped ones load against their scenes, and each broken rule is one
+//! line naming the file, the key (the drone's index) and the reason, as scene files do.
+
+use std::path::Path;
+
+use groundstation::scene::Scene;
+use groundstation::swarm::{Swarm, SwarmError};
+
+fn case1() -> Scene {
+    Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml")).expect("case1")
+}
+
+const GOOD: &str = r#"
+[[drone]]
+name = "cf1"
+uri = "sitl"
+start = [-1.6, -1.1]
+goal = [1.6, 1.1]
+
+[[drone]]
+name = "cf2"
+uri = "udp://127.0.0.1:19850"
+mocap_object = "crazy2"
+start = [1.6, 1.1]
+goal = [-1.6, -1.1]
+goal_radius = 0.15
+max_speed = 0.3
+"#;
+
+/// `GOOD` with its second drone's `line` replaced by `with`.
+fn broken(line: &str, with: &str) -> String {
+    let (head, tail) = GOOD.split_at(GOOD.find("name = \"cf2\"").expect("cf2"));
+    assert!(tail.contains(line), "{line}");
+    format!("{head}{}", tail.replacen(line, with, 1))
+}
+
+fn error_of(text: &str) -> SwarmError {
+    Swarm::from_toml_str(text, "test.toml", &case1()).expect_err("must be refused")
+}
+
+fn assert_one_line(e: &SwarmError) -> String {
+    let message = e.to_string();
+    assert!(!message.contains('\n'), "{message:?}");
+    assert!(message.starts_with("test.toml: "), "{message}");
+    message
+}
+
+#[test]
+fn loads_a_good_swarm_file_with_defaults_from_the_scene() {
+    let scene = case1();
+    let swarm = Swarm::from_toml_str(GOOD, "test.toml", &scene).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(swarm.drones.len(), 2);
+    let (a, b) = (&swarm.drones[0], &swarm.drones[1]);
+    assert_eq!(a.mocap_object(), "cf1");
+    assert_eq!(b.mocap_object(), "crazy2");
+    assert_eq!(a.goal(&scene).radius_m, scene.goal.radius_m);
+    assert_eq!(b.goal(&scene).radius_m, 0.15);
+    assert_eq!(a.max_speed_m_s(&scene), scene.flight.max_speed_m_s);
+    assert_eq!(b.max_speed_m_s(&scene), 0.3);
+    assert_eq!(a.height_m(&scene), scene.flight.height_m);
+}
+
+#[test]
+fn loads_every_shipped_swarm_file() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("swarms");
+    let mut count = 0;
+    for entry in std::fs::read_dir(&dir).expect("swarms/") {
+        let path = entry.expect("entry").path();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default();
+        // `<scene>-swarm<N>.toml` flies `scenes/<scene>.toml`.
+        let scene_name = name.split("-swarm").next().expect("scene prefix");
+        let scene = Scene::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("scenes")
+                .join(format!("{scene_name}.toml")),
+        )
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        Swarm::load(&path, &scene).unwrap_or_else(|e| panic!("{e}"));
+        count += 1;
+    }
+    assert!(count >= 4, "{count} swarm files");
+}
+
+#[test]
+fn rejects_an_unknown_key_naming_it() {
+    let e = error_of(&broken("max_speed = 0.3", "max_sped = 0.3"));
+    let message = assert_one_line(&e);
+    assert!(message.contains("max_sped"), "{message}");
+    assert!(
+        matches!(e, SwarmError::Syntax { line: 15, .. }),
+        "{message}"
+    );
+    let e = error_of(&format!("{GOOD}\n[separation]\nmargin = 0.1\n"));
+    assert!(assert_one_line(&e).contains("`margin`"));
+}
+
+#[test]
+fn rejects_a_duplicate_name_naming_the_drone() {
+    let e = error_of(&broken("name = \"cf2\"", "name = \"cf1\""));
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].name"), "{message}");
+    assert!(message.contains("drone[0]"), "{message}");
+}
+
+#[test]
+fn rejects_a_duplicate_mocap_object() {
+    let e = error_of(&broken(
+        "mocap_object = \"crazy2\"",
+        "mocap_object = \"cf1\"",
+    ));
+    assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].mocap_object"));
+}
+
+#[test]
+fn rejects_a_start_inside_an_obstacle_naming_the_drone() {
+    // The cylinder at (0, −0.2).
+    let e = error_of(&broken("start = [1.6, 1.1]", "start = [0.0, -0.2]"));
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].start"), "{message}");
+    assert!(
+        message.contains("\"cf2\"") && message.contains("obstacles[2]"),
+        "{message}"
+    );
+}
+
+#[test]
+fn rejects_a_start_outside_the_arena() {
+    let e = error_of(&broken("start = [1.6, 1.1]", "start = [2.5, 0.0]"));
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].start"), "{message}");
+    assert!(message.contains("outside the arena"), "{message}");
+}
+
+#[test]
+fn rejects_a_goal_inside_an_obstacle() {
+    let e = error_of(&broken("goal = [-1.6, -1.1]", "goal = [1.1, 0.2]"));
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].goal"), "{message}");
+}
+
+#[test]
+fn rejects_starts_closer_than_the_separation_distance() {
+    let e = error_of(&broken("start = [1.6, 1.1]", "start = [-1.55, -1.1]"));
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].start"), "{message}");
+}
+
+#[test]
+fn rejects_a_bad_uri_and_a_bad_separation_setting() {
+    let e = error_of(&broken(
+        "uri = \"udp://127.0.0.1:19850\"",
+        "uri = \"carrier-pigeon\"",
+    ));
+    assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].uri"));
+    let e = error_of(&format!("{GOOD}\n[separation]\ngain_per_s = -1.0\n"));
+    assert_one_line(&e);
+    assert_eq!(e.key(), Some("separation.gain_per_s"));
+}
+
+#[test]
+fn rejects_a_file_without_drones() {
+    let e = error_of("[separation]\nmargin_m = 0.1\n");
+    assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone"));
+}
