@@ -88,13 +88,20 @@ fn loads_every_shipped_swarm_file() {
 fn rejects_an_unknown_key_naming_it() {
     let e = error_of(&broken("max_speed = 0.3", "max_sped = 0.3"));
     let message = assert_one_line(&e);
-    assert!(message.contains("max_sped"), "{message}");
+    assert!(
+        message.contains("drone[1]: unknown field `max_sped`"),
+        "{message}"
+    );
     assert!(
         matches!(e, SwarmError::Syntax { line: 15, .. }),
         "{message}"
     );
     let e = error_of(&format!("{GOOD}\n[separation]\nmargin = 0.1\n"));
-    assert!(assert_one_line(&e).contains("`margin`"));
+    let message = assert_one_line(&e);
+    assert!(
+        message.contains("separation: unknown field `margin`"),
+        "{message}"
+    );
 }
 
 #[test]

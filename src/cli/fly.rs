@@ -48,6 +48,10 @@ pub(super) struct FlyOptions {
     /// Run the SITL lock-step, as fast as possible (SITL link only).
     #[arg(long)]
     pub(super) fast: bool,
+    /// Fly several drones in the scene's room: a swarm file (path, or a name in
+    /// swarms/). Needs --fast and `uri = "sitl"` for every drone.
+    #[arg(long)]
+    pub(super) swarm: Option<String>,
     /// Seed of the simulator's faults.
     #[arg(long, default_value_t = 0)]
     pub(super) seed: u64,
@@ -94,7 +98,9 @@ fn read_config<T, E: std::fmt::Display>(
 
 /// The controller configuration (`--control-config`, else the defaults) and the
 /// firmware parameters pushed on connect (`--params`, else `firmware-config/params.toml`).
-fn flight_config(opts: &FlyOptions) -> Result<(ControlConfig, Vec<ParamSetting>), CliError> {
+pub(super) fn flight_config(
+    opts: &FlyOptions,
+) -> Result<(ControlConfig, Vec<ParamSetting>), CliError> {
     let control = match &opts.control_config {
         Some(path) => read_config(path, ControlConfig::from_toml_str)?,
         None => ControlConfig::default(),
@@ -121,7 +127,7 @@ fn start_point(opts: &FlyOptions, scene: &Scene, sitl: bool) -> Result<[f64; 2],
 
 /// The record's metadata: scene and its hash, field and model ids, gains, revision,
 /// command line, seed, and the planned path (the policy followed from the start).
-fn run_metadata(
+pub(super) fn run_metadata(
     scene: &Scene,
     field: &Field,
     plan: &FlightPlan,
@@ -148,7 +154,7 @@ fn run_metadata(
         let (path, _) = crate::control::policy_path(
             field,
             [start[0], start[1]],
-            &scene.goal,
+            &plan.mission.goal,
             &plan.control.reference,
         );
         outline.planned_path_m = path;
@@ -158,6 +164,9 @@ fn run_metadata(
 
 /// Runs `fly`: exit 0 when the goal was reached, 1 when the flight did not reach it.
 pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), CliError> {
+    if let Some(swarm) = &opts.swarm {
+        return super::fly_swarm::fly_swarm(&opts, swarm, model);
+    }
     let scene = load_scene(&opts.scene)?;
     let model = load_model(model)?;
     let rerun_target = match &opts.rerun {

@@ -11,6 +11,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod fly;
+mod fly_swarm;
 #[cfg(feature = "learn")]
 mod learn;
 mod timing;
@@ -641,16 +642,22 @@ fn scene_name_from(path: &Path) -> String {
 /// Resolves `--scene`: an existing path, else a shipped scene name under `scenes/`
 /// (relative to the working directory, then to the package's own directory).
 pub fn resolve_scene_path(arg: &str) -> PathBuf {
+    resolve_named_path(arg, "scenes")
+}
+
+/// A path, or the name of a file shipped in `dir` (`dir/NAME.toml`, here, else in the
+/// source tree).
+pub(crate) fn resolve_named_path(arg: &str, dir: &str) -> PathBuf {
     let direct = PathBuf::from(arg);
     if direct.exists() || arg.ends_with(".toml") || arg.contains('/') {
         return direct;
     }
-    let local = Path::new("scenes").join(format!("{arg}.toml"));
+    let local = Path::new(dir).join(format!("{arg}.toml"));
     if local.exists() {
         return local;
     }
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("scenes")
+        .join(dir)
         .join(format!("{arg}.toml"))
 }
 

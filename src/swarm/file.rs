@@ -77,6 +77,22 @@ pub struct Swarm {
     pub source: String,
 }
 
+/// The table the text `before` an error ends in: `drone[i]` inside the i-th
+/// `[[drone]]`, the header's name inside another table, `None` at the top.
+fn table_at(before: &str) -> Option<String> {
+    let mut drones = 0;
+    let mut table = None;
+    for line in before.lines().map(str::trim) {
+        if line.starts_with("[[drone]]") {
+            table = Some(format!("drone[{drones}]"));
+            drones += 1;
+        } else if line.starts_with('[') {
+            table = Some(line.trim_matches(|c| c == '[' || c == ']').to_string());
+        }
+    }
+    table
+}
+
 /// Longest object name a Vicon frame carries, bytes (its name field less the NUL).
 const MAX_NAME_BYTES: usize = crate::mocap::vicon::NAME_LEN - 1;
 
@@ -96,11 +112,15 @@ impl Swarm {
         let mut swarm: Swarm = toml::from_str(text).map_err(|e: toml::de::Error| {
             let offset = e.span().map_or(0, |s| s.start);
             let before = &text[..offset.min(text.len())];
+            let reason = e.message().replace('\n', " ");
             SwarmError::Syntax {
                 file: source.to_string(),
                 line: before.matches('\n').count() + 1,
                 column: before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1,
-                reason: e.message().replace('\n', " "),
+                reason: match table_at(before) {
+                    Some(table) => format!("{table}: {reason}"),
+                    None => reason,
+                },
             }
         })?;
         swarm.source = source.to_string();

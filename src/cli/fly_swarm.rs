@@ -1,0 +1,114 @@
+//! `groundstation fly --swarm FILE`: several drones in the scene's room from one
+//! process. Reads the swarm file against the scene, plans one field per drone on one
+//! mesh (the geometry features once, one goal solve each), opens one flight record per
+//! drone and flies them all lock-step in the SITL.
+//!
+//! Only that combination is built: `--fast`, and `uri = "sitl"` for every drone. The
+//! paced swarm and a swarm on real radios are refused with one line saying so, as are
+//! the single-drone options the swarm file replaces (`--uri`, `--mocap`, `--start`).
+
+use std::path::Path;
+
+use super::fly::{flight_config, run_metadata, FlyOptions};
+use super::{load_model, load_scene, resolve_named_path, write_parent, CliError};
+use crate::daemon::{run_swarm_lockstep, SwarmHooks, SwarmPlan};
+use crate::field::NavigationField;
+use crate::link::LinkUri;
+use crate::plan::{ModelChoice, PlanOptions};
+use crate::record::{Record, Recorder};
+use crate::swarm::{plan_fields, Swarm};
+
+/// Refuses what the swarm runner does not fly yet, naming the option or the drone.
+fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<(), CliError> {
+    let not_built = "the paced and real-radio swarm is not built yet";
+    if !opts.fast {
+        return Err(CliError::input(format!(
+            "--swarm: needs --fast (the lock-step SITL swarm); {not_built}"
+        )));
+    }
+    for (flag, given) in [
+        ("--uri", opts.uri.is_some()),
+        ("--mocap", opts.mocap.is_some()),
+        ("--start", opts.start.is_some()),
+    ] {
+        if given {
+            return Err(CliError::input(format!(
+                "{flag}: not with --swarm: the swarm file gives each drone's link, mocap object and start"
+            )));
+        }
+    }
+    for (i, d) in swarm.drones.iter().enumerate() {
+        let sitl = d.uri.parse::<LinkUri>().is_ok_and(|u| u.is_sitl());
+        if !sitl {
+            return Err(CliError::input(format!(
+                "{}: drone[{i}].uri: \"{}\" (drone \"{}\"): a swarm flies uri = \"sitl\" only; {not_built}",
+                swarm.source, d.uri, d.name
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Runs `fly --swarm`: exit 0 when every drone reached its goal, 1 otherwise.
+pub(super) fn fly_swarm(
+    opts: &FlyOptions,
+    swarm_arg: &str,
+    model: Option<&ModelChoice>,
+) -> Result<(), CliError> {
+    let scene = load_scene(&opts.scene)?;
+    let swarm =
+        Swarm::load(&resolve_named_path(swarm_arg, "swarms"), &scene).map_err(CliError::input)?;
+    check_supported(opts, &swarm)?;
+    let model = load_model(model)?;
+    let (control, params) = flight_config(opts)?;
+    let plan = SwarmPlan::new(&scene, &swarm, &control, &params, opts.seed);
+    let start = std::time::Instant::now();
+    let fields = plan_fields(
+        &scene,
+        &swarm,
+        &PlanOptions::default(),
+        model.as_ref(),
+        &mut |_| {},
+    )
+    .map_err(|e| CliError::failure(format!("planning {}: {e}", scene.source)))?;
+    eprintln!(
+        "planned {} fields on one mesh in {:.2} s",
+        fields.len(),
+        start.elapsed().as_secs_f64()
+    );
+    let now = std::time::SystemTime::now();
+    let mut recorders = Vec::new();
+    for (d, field) in plan.drones.iter().zip(&fields) {
+        let name = format!("{}-{}", scene.name, d.name);
+        let path = crate::record::default_log_path(Path::new("logs"), &name, now);
+        write_parent(&path)?;
+        let meta = run_metadata(&scene, field, &d.plan, opts, true);
+        recorders.push(Recorder::start(&path, meta).map_err(CliError::failure)?);
+    }
+    let sinks: Vec<_> = recorders.iter().map(|r| r.sink()).collect();
+    let mut on_record = |i: usize, r: &Record| sinks[i].push(r.clone());
+    let hooks = SwarmHooks {
+        on_record: Some(&mut on_record),
+    };
+    let field_refs: Vec<&dyn NavigationField> =
+        fields.iter().map(|f| f as &dyn NavigationField).collect();
+    let summary =
+        run_swarm_lockstep(&plan, &field_refs, &scene, hooks).map_err(CliError::failure)?;
+    for recorder in recorders {
+        let stats = recorder.finish().map_err(CliError::failure)?;
+        eprintln!("{stats}");
+    }
+    println!("{summary}");
+    if let Some(path) = &opts.summary_json {
+        write_parent(path)?;
+        crate::daemon::write_summary_json(&summary, path).map_err(CliError::failure)?;
+    }
+    if summary.reached_goal {
+        Ok(())
+    } else {
+        Err(CliError::failure(format!(
+            "{}: not every drone of {} reached its goal",
+            scene.name, swarm.source
+        )))
+    }
+}
