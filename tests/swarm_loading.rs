@@ -175,3 +175,87 @@ fn rejects_a_file_without_drones() {
     assert_one_line(&e);
     assert_eq!(e.key(), Some("drone"));
 }
+
+fn shipped_swarm(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("swarms")
+        .join(name)
+        .display()
+        .to_string()
+}
+
+#[test]
+fn fly_refuses_the_swarm_combinations_not_built_yet() {
+    use crate::cli_support::{assert_bad_input, groundstation};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let swarm4 = shipped_swarm("case1-swarm4.toml");
+    let paced = groundstation(&["fly", "--scene", "case1", "--swarm", &swarm4], dir.path());
+    let line = assert_bad_input(&paced, "--swarm without --fast");
+    assert!(
+        line.contains("--fast") && line.contains("not built yet"),
+        "{line}"
+    );
+    let radio = dir.path().join("radio.toml");
+    let text = std::fs::read_to_string(&swarm4).expect("swarm file");
+    std::fs::write(
+        &radio,
+        text.replacen("uri = \"sitl\"", "uri = \"radio://0/80/2M/E7E7E7E7E7\"", 1),
+    )
+    .expect("write");
+    let radio = radio.display().to_string();
+    let out = groundstation(
+        &["fly", "--scene", "case1", "--swarm", &radio, "--fast"],
+        dir.path(),
+    );
+    let line = assert_bad_input(&out, "--swarm with a radio drone");
+    assert!(
+        line.contains("drone[0].uri") && line.contains("not built yet"),
+        "{line}"
+    );
+    assert!(
+        !dir.path().join("logs").exists(),
+        "nothing is written on bad input"
+    );
+}
+
+#[test]
+fn fly_swarm_writes_a_summary_of_every_drone() {
+    use crate::cli_support::{groundstation, stdout_of};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let summary = dir.path().join("swarm.json");
+    let out = groundstation(
+        &[
+            "fly",
+            "--scene",
+            "case1",
+            "--swarm",
+            "case1-swarm4",
+            "--fast",
+            "--model",
+            "unlearned",
+            "--summary-json",
+            &summary.display().to_string(),
+        ],
+        dir.path(),
+    );
+    let stdout = stdout_of(&out, "fly --swarm");
+    assert!(
+        stdout.contains("swarm of 4: 4 reached their goals"),
+        "{stdout}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("JSON");
+    assert_eq!(json["reached_goal"], true);
+    assert!(json["min_separation_m"].as_f64().expect("number") >= 0.1);
+    let drones = json["drones"].as_array().expect("drones");
+    assert_eq!(drones.len(), 4);
+    for d in drones {
+        for key in ["name", "reached_goal", "min_clearance_m", "failsafes"] {
+            assert!(d.get(key).is_some(), "{key} missing: {d}");
+        }
+    }
+    let records = std::fs::read_dir(dir.path().join("logs"))
+        .expect("logs")
+        .count();
+    assert_eq!(records, 4, "one flight record per drone");
+}
