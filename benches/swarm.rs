@@ -1,0 +1,199 @@
+//! One control tick of a 16-drone swarm: for every drone its neighbours from the others'
+//! estimates, its separation filter (the exact two-variable QP) and its pilot's tick
+//! (estimator, reactive reference through the filter, controller, state machine) with
+//! the setpoint encoded; mid-flight in case1 on its planned field, the drones 0.3 m
+//! apart so that the neighbours' constraints are live. What the lock-step swarm runner
+//! spends per control period outside the simulator.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use groundstation::control::{
+    ControlConfig, FlightPhase, Mission, OperatorRequest, Pilot, ReferenceMode, TickInput,
+};
+use groundstation::field::{FieldQuery, NavigationField};
+use groundstation::mocap::MocapPose;
+use groundstation::plan::{plan, PlanOptions};
+use groundstation::scene::{ClearanceMap, Point2, Scene};
+use groundstation::swarm::{neighbours_of, DroneState, SeparationConfig, SeparationFilter};
+
+const DRONES: usize = 16;
+const SPACING_M: f64 = 0.3;
+
+/// A pose at `p` with a tenth of a millimetre of deterministic jitter (identical poses
+/// in a row would read as a frozen tracker).
+fn pose(t: f64, p: Point2, z: f64) -> MocapPose {
+    let jitter_m = 1e-4 * (1000.0 * t).sin();
+    MocapPose {
+        t_valid_s: t,
+        frame_number: 0,
+        position_m: [p[0] + jitter_m, p[1] - jitter_m, z],
+        quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+        t_received_s: None,
+    }
+}
+
+fn input(t: f64, poses: &[MocapPose]) -> TickInput<'_> {
+    TickInput {
+        now_s: t,
+        poses,
+        battery_v: None,
+        link_silent_s: None,
+        operator: OperatorRequest::Fly,
+        velocity_filter: None,
+    }
+}
+
+/// The first `DRONES` points of a `SPACING_M` grid over case1 well inside its field.
+fn positions(scene: &Scene, field: &dyn NavigationField) -> Vec<Point2> {
+    let mut out = Vec::new();
+    for i in 0..14 {
+        for j in 0..10 {
+            let p = [
+                -1.8 + SPACING_M * f64::from(i),
+                -1.3 + SPACING_M * f64::from(j),
+            ];
+            let inside = matches!(field.query(p), FieldQuery::Inside { .. });
+            if inside && scene.clearance_m(p) > 0.25 && out.len() < DRONES {
+                out.push(p);
+            }
+        }
+    }
+    assert_eq!(out.len(), DRONES, "room for the swarm");
+    out
+}
+
+/// The 16 pilots following, each held at its point.
+fn pilots(scene: &Scene, field: &dyn NavigationField, at: &[Point2]) -> (Vec<Pilot>, f64) {
+    let mission = Mission {
+        goal: scene.goal,
+        height_m: 1.0,
+        max_speed_m_s: 0.5,
+        robot_radius_m: scene.flight.robot_radius_m,
+        mode: ReferenceMode::Reactive,
+    };
+    let mut t = 0.0;
+    let mut pilots: Vec<Pilot> = at
+        .iter()
+        .map(|_| Pilot::new(ControlConfig::default(), mission).expect("valid"))
+        .collect();
+    while pilots.iter().any(|p| p.phase() != FlightPhase::Following) && t < 20.0 {
+        for (pilot, p) in pilots.iter_mut().zip(at) {
+            let z = pilot
+                .estimate_at(t)
+                .map_or(0.0, |e| e.position_m[2])
+                .max(0.0);
+            let poses = [pose(t, *p, z)];
+            pilot.tick(&input(t, &poses), field, scene);
+        }
+        t += 0.01;
+    }
+    // Half a second into following: the reference has ramped up to speed, towards
+    // neighbours as often as not.
+    for _ in 0..50 {
+        for (pilot, p) in pilots.iter_mut().zip(at) {
+            let poses = [pose(t, *p, 1.0)];
+            pilot.tick(&input(t, &poses), field, scene);
+        }
+        t += 0.01;
+    }
+    assert!(
+        pilots.iter().all(|p| p.phase() == FlightPhase::Following),
+        "every pilot following"
+    );
+    (pilots, t)
+}
+
+fn swarm_tick(c: &mut Criterion) {
+    let scene =
+        Scene::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml"))
+            .expect("case1");
+    let field = plan(&scene, &PlanOptions::default()).expect("plans");
+    let at = positions(&scene, &field);
+    let (pilots, t) = pilots(&scene, &field, &at);
+    let separation = SeparationConfig::default();
+    let wall_clearance_m = scene.inflation_m();
+    c.bench_function(
+        &format!("swarm tick ({DRONES} drones): neighbours, filter, pilot tick, setpoint bytes"),
+        |b| {
+            b.iter_batched(
+                || pilots.clone(),
+                |mut pilots| {
+                    let states: Vec<Option<DroneState>> = pilots
+                        .iter()
+                        .map(|p| {
+                            p.estimate_at(t).map(|e| DroneState {
+                                position_m: e.position_m,
+                                velocity_m_s: e.velocity_m_s,
+                                cooperative: true,
+                            })
+                        })
+                        .collect();
+                    let mut bytes = 0;
+                    for (i, (pilot, p)) in pilots.iter_mut().zip(&at).enumerate() {
+                        let neighbours = neighbours_of(&states, i, separation.vertical_band_m);
+                        let filter = SeparationFilter::new(
+                            separation,
+                            scene.flight.robot_radius_m,
+                            wall_clearance_m,
+                            &neighbours,
+                            &scene,
+                        );
+                        let poses = [pose(t, *p, 1.0)];
+                        let input = TickInput {
+                            velocity_filter: Some(&filter),
+                            ..input(t, &poses)
+                        };
+                        let out = pilot.tick(&input, &field, &scene);
+                        bytes += out.setpoint.map_or(0, |s| s.encode().to_bytes().len());
+                    }
+                    std::hint::black_box(bytes)
+                },
+                criterion::BatchSize::SmallInput,
+            );
+        },
+    );
+    // The separation layer alone: 16 neighbour lists and filters on the policy's
+    // velocity at full speed towards the goal.
+    let states: Vec<Option<DroneState>> = at
+        .iter()
+        .map(|p| {
+            Some(DroneState {
+                position_m: [p[0], p[1], 1.0],
+                velocity_m_s: [0.0; 3],
+                cooperative: true,
+            })
+        })
+        .collect();
+    let mut active = 0;
+    c.bench_function(
+        &format!("swarm separation ({DRONES} drones): neighbours and filter"),
+        |b| {
+            b.iter(|| {
+                let mut sum = [0.0; 2];
+                for (i, p) in at.iter().enumerate() {
+                    let neighbours = neighbours_of(&states, i, separation.vertical_band_m);
+                    let filter = SeparationFilter::new(
+                        separation,
+                        0.05,
+                        wall_clearance_m,
+                        &neighbours,
+                        &scene,
+                    );
+                    let to_goal = [scene.goal.position[0] - p[0], scene.goal.position[1] - p[1]];
+                    let n = to_goal[0].hypot(to_goal[1]);
+                    let preferred = [0.5 * to_goal[0] / n, 0.5 * to_goal[1] / n];
+                    let v = groundstation::control::VelocityFilter::filter(&filter, *p, preferred);
+                    sum[0] += v[0];
+                    sum[1] += v[1];
+                    if v != preferred {
+                        active += 1;
+                    }
+                }
+                std::hint::black_box(sum)
+            });
+        },
+    );
+    println!("filters that changed the velocity: {active} of the calls' drones");
+}
+
+criterion_group!(benches, swarm_tick);
+criterion_main!(benches);
