@@ -43,9 +43,14 @@ fn swarm_room(name: &str) -> SwarmRoom {
     let scene = Scene::load(&repo(&format!("scenes/{name}.toml"))).expect("shipped scene");
     let swarm = Swarm::load(&repo(&format!("swarms/{name}-swarm8.toml")), &scene)
         .unwrap_or_else(|e| panic!("{e}"));
+    planned(scene, &swarm)
+}
+
+/// `scene` with the fields of `swarm`'s goals, planned on one mesh.
+fn planned(scene: Scene, swarm: &Swarm) -> SwarmRoom {
     let fields = plan_fields(
         &scene,
-        &swarm,
+        swarm,
         &PlanOptions::default(),
         &UnlearnedPde::default(),
         &mut |_| {},
@@ -124,32 +129,23 @@ fn assert_safe_and_arrived(summary: &SwarmSummary) {
     );
 }
 
-#[test]
-fn four_drones_swap_corners_in_case1() {
-    let room = case1();
-    let swarm = shipped_swarm(room, "swarms/case1-swarm4.toml");
-    assert_safe_and_arrived(&fly(room, &swarm, 1, |_| {}));
+/// The shipped 4- and 8-drone swarms of `room` (`swarms/<room>-swarm{4,8}.toml`), each
+/// flown with its seed: safe, and every drone arrives.
+fn fly_four_and_eight(room: &SwarmRoom, seeds: [u64; 2]) {
+    for (n, seed) in [4, 8].into_iter().zip(seeds) {
+        let file = format!("swarms/{}-swarm{n}.toml", room.scene.name);
+        assert_safe_and_arrived(&fly(room, &shipped_swarm(room, &file), seed, |_| {}));
+    }
 }
 
 #[test]
-fn eight_drones_cross_in_case1() {
-    let room = case1();
-    let swarm = shipped_swarm(room, "swarms/case1-swarm8.toml");
-    assert_safe_and_arrived(&fly(room, &swarm, 2, |_| {}));
+fn four_and_eight_drones_swap_corners_and_cross_in_case1() {
+    fly_four_and_eight(case1(), [1, 2]);
 }
 
 #[test]
-fn four_drones_swap_ends_around_the_u_in_case2() {
-    let room = case2();
-    let swarm = shipped_swarm(room, "swarms/case2-swarm4.toml");
-    assert_safe_and_arrived(&fly(room, &swarm, 3, |_| {}));
-}
-
-#[test]
-fn eight_drones_cross_in_case2() {
-    let room = case2();
-    let swarm = shipped_swarm(room, "swarms/case2-swarm8.toml");
-    assert_safe_and_arrived(&fly(room, &swarm, 4, |_| {}));
+fn four_and_eight_drones_swap_ends_around_the_u_and_l_in_case2() {
+    fly_four_and_eight(case2(), [3, 4]);
 }
 
 #[test]
@@ -215,15 +211,7 @@ fn fly_tracks(scene_text: &str, swarm_text: &str, seed: u64) -> (SwarmSummary, V
     let scene = Scene::from_toml_str(scene_text, "test scene").expect("scene");
     let swarm =
         Swarm::from_toml_str(swarm_text, "test swarm", &scene).unwrap_or_else(|e| panic!("{e}"));
-    let fields = plan_fields(
-        &scene,
-        &swarm,
-        &PlanOptions::default(),
-        &UnlearnedPde::default(),
-        &mut |_| {},
-    )
-    .expect("plans");
-    let room = SwarmRoom { scene, fields };
+    let room = planned(scene, &swarm);
     let mut tracks = vec![Vec::new(); swarm.drones.len()];
     let mut on_record = |i: usize, r: &groundstation::daemon::Record| {
         if let groundstation::daemon::Record::Truth { t_s, truth } = r {

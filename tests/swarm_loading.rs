@@ -45,6 +45,15 @@ fn assert_one_line(e: &SwarmError) -> String {
     message
 }
 
+/// `GOOD` with `line` of its second drone replaced by `with` is refused in one line
+/// naming `key`; the line.
+fn refused_at(line: &str, with: &str, key: &str) -> String {
+    let e = error_of(&broken(line, with));
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some(key), "{message}");
+    message
+}
+
 #[test]
 fn loads_a_good_swarm_file_with_defaults_from_the_scene() {
     let scene = case1();
@@ -106,28 +115,24 @@ fn rejects_an_unknown_key_naming_it() {
 
 #[test]
 fn rejects_a_duplicate_name_naming_the_drone() {
-    let e = error_of(&broken("name = \"cf2\"", "name = \"cf1\""));
-    let message = assert_one_line(&e);
-    assert_eq!(e.key(), Some("drone[1].name"), "{message}");
+    let message = refused_at("name = \"cf2\"", "name = \"cf1\"", "drone[1].name");
     assert!(message.contains("drone[0]"), "{message}");
 }
 
 #[test]
 fn rejects_a_duplicate_mocap_object() {
-    let e = error_of(&broken(
-        "mocap_object = \"crazy2\"",
-        "mocap_object = \"cf1\"",
-    ));
-    assert_one_line(&e);
-    assert_eq!(e.key(), Some("drone[1].mocap_object"));
+    let with = "mocap_object = \"cf1\"";
+    refused_at("mocap_object = \"crazy2\"", with, "drone[1].mocap_object");
 }
 
 #[test]
 fn rejects_a_start_inside_an_obstacle_naming_the_drone() {
     // The cylinder at (0, −0.2).
-    let e = error_of(&broken("start = [1.6, 1.1]", "start = [0.0, -0.2]"));
-    let message = assert_one_line(&e);
-    assert_eq!(e.key(), Some("drone[1].start"), "{message}");
+    let message = refused_at(
+        "start = [1.6, 1.1]",
+        "start = [0.0, -0.2]",
+        "drone[1].start",
+    );
     assert!(
         message.contains("\"cf2\"") && message.contains("obstacles[2]"),
         "{message}"
@@ -136,24 +141,22 @@ fn rejects_a_start_inside_an_obstacle_naming_the_drone() {
 
 #[test]
 fn rejects_a_start_outside_the_arena() {
-    let e = error_of(&broken("start = [1.6, 1.1]", "start = [2.5, 0.0]"));
-    let message = assert_one_line(&e);
-    assert_eq!(e.key(), Some("drone[1].start"), "{message}");
+    let message = refused_at("start = [1.6, 1.1]", "start = [2.5, 0.0]", "drone[1].start");
     assert!(message.contains("outside the arena"), "{message}");
 }
 
 #[test]
 fn rejects_a_goal_inside_an_obstacle() {
-    let e = error_of(&broken("goal = [-1.6, -1.1]", "goal = [1.1, 0.2]"));
-    let message = assert_one_line(&e);
-    assert_eq!(e.key(), Some("drone[1].goal"), "{message}");
+    refused_at("goal = [-1.6, -1.1]", "goal = [1.1, 0.2]", "drone[1].goal");
 }
 
 #[test]
 fn rejects_starts_closer_than_the_separation_distance() {
-    let e = error_of(&broken("start = [1.6, 1.1]", "start = [-1.55, -1.1]"));
-    let message = assert_one_line(&e);
-    assert_eq!(e.key(), Some("drone[1].start"), "{message}");
+    refused_at(
+        "start = [1.6, 1.1]",
+        "start = [-1.55, -1.1]",
+        "drone[1].start",
+    );
 }
 
 #[test]

@@ -237,18 +237,27 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         Some(Err(e)) => eprintln!("warning: {e}"),
         None => {}
     }
+    let failure = format!("{}: the flight did not reach the goal", scene.name);
+    conclude(&summary, summary.reached_goal, &opts, failure)
+}
+
+/// Prints `summary`, writes it to `--summary-json` when asked, and fails with `failure`
+/// (exit 1) unless the goal was `reached`.
+pub(super) fn conclude<S: std::fmt::Display + serde::Serialize>(
+    summary: &S,
+    reached: bool,
+    opts: &FlyOptions,
+    failure: String,
+) -> Result<(), CliError> {
     println!("{summary}");
     if let Some(path) = &opts.summary_json {
         write_parent(path)?;
-        crate::daemon::write_summary_json(&summary, path).map_err(CliError::failure)?;
+        crate::daemon::write_summary_json(summary, path).map_err(CliError::failure)?;
     }
-    if summary.reached_goal {
+    if reached {
         Ok(())
     } else {
-        Err(CliError::failure(format!(
-            "{}: the flight did not reach the goal",
-            scene.name
-        )))
+        Err(CliError::failure(failure))
     }
 }
 

@@ -9,7 +9,7 @@
 
 use std::path::Path;
 
-use super::fly::{flight_config, run_metadata, FlyOptions};
+use super::fly::{conclude, flight_config, run_metadata, FlyOptions};
 use super::{load_model, load_scene, resolve_named_path, write_parent, CliError};
 use crate::daemon::{run_swarm_lockstep, SwarmHooks, SwarmPlan};
 use crate::field::NavigationField;
@@ -98,17 +98,9 @@ pub(super) fn fly_swarm(
         let stats = recorder.finish().map_err(CliError::failure)?;
         eprintln!("{stats}");
     }
-    println!("{summary}");
-    if let Some(path) = &opts.summary_json {
-        write_parent(path)?;
-        crate::daemon::write_summary_json(&summary, path).map_err(CliError::failure)?;
-    }
-    if summary.reached_goal {
-        Ok(())
-    } else {
-        Err(CliError::failure(format!(
-            "{}: not every drone of {} reached its goal",
-            scene.name, swarm.source
-        )))
-    }
+    let failure = format!(
+        "{}: not every drone of {} reached its goal",
+        scene.name, swarm.source
+    );
+    conclude(&summary, summary.reached_goal, opts, failure)
 }

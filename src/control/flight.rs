@@ -1033,14 +1033,7 @@ impl Pilot {
                             .reactive
                             .get_or_insert_with(|| Reactive::new(goal, h, v, tol));
                         let v = [estimate.velocity_m_s[0], estimate.velocity_m_s[1]];
-                        reactive.sample_filtered(
-                            field,
-                            xy,
-                            v,
-                            dt,
-                            &self.config.reference,
-                            velocity_filter,
-                        )
+                        reactive.sample(field, xy, v, dt, &self.config.reference, velocity_filter)
                     }
                 };
                 // The trajectory ends where `policy_path` found the goal region; the

@@ -576,20 +576,9 @@ impl Reactive {
     ///
     /// The policy is read `config.reactive_lookahead_s` ahead along `velocity_xy`: where
     /// the velocity loop's lag will have carried the vehicle by the time it responds.
+    /// With a `filter` (a swarm's separation layer) the policy's velocity passes
+    /// through it before it becomes the reference.
     pub fn sample(
-        &mut self,
-        field: &dyn NavigationField,
-        position_xy: Point2,
-        velocity_xy: [f64; 2],
-        dt_s: f64,
-        config: &ReferenceConfig,
-    ) -> Result<RefPoint, ControlError> {
-        self.sample_filtered(field, position_xy, velocity_xy, dt_s, config, None)
-    }
-
-    /// [`Reactive::sample`] with the policy's velocity passed through `filter` (when
-    /// given) before it becomes the reference.
-    pub fn sample_filtered(
         &mut self,
         field: &dyn NavigationField,
         position_xy: Point2,
@@ -906,25 +895,25 @@ mod tests {
         let mut reactive = Reactive::new(goal, 1.0, 0.5, 0.03);
         let field = Cone { goal };
         let first = reactive
-            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config, None)
             .expect("inside");
         assert!((first.velocity_m_s[0] - 0.008).abs() < 1e-12, "{first:?}");
         for _ in 0..200 {
             reactive
-                .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+                .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config, None)
                 .expect("inside");
         }
         let cruise = reactive
-            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config, None)
             .expect("inside");
         assert!((cruise.velocity_m_s[0] - 0.5).abs() < 1e-9);
         let mut near = Reactive::new(goal, 1.0, 0.5, 0.03);
         for _ in 0..300 {
-            near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config)
+            near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config, None)
                 .expect("inside");
         }
         let slow = near
-            .sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config, None)
             .expect("inside");
         assert!((slow.velocity_m_s[0] - 0.1).abs() < 1e-6, "{slow:?}");
     }
@@ -976,17 +965,24 @@ mod tests {
         let config = ReferenceConfig::default();
         let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
         let r = reactive
-            .sample(&ALONG, [0.02, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&ALONG, [0.02, 0.0], [0.0; 2], 0.01, &config, None)
             .expect("within tolerance");
         assert!(r.velocity_m_s[0] < 0.0 && r.velocity_m_s[1] > 0.0, "{r:?}");
         // From out here the nearest wall point lies inwards: the wall guard must not take
         // the steer-back's inward part away, so the walls change nothing.
         let unguarded = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03)
-            .sample(&Unwalled(&ALONG), [0.02, 0.0], [0.0; 2], 0.01, &config)
+            .sample(
+                &Unwalled(&ALONG),
+                [0.02, 0.0],
+                [0.0; 2],
+                0.01,
+                &config,
+                None,
+            )
             .expect("within tolerance");
         assert_eq!(r.velocity_m_s, unguarded.velocity_m_s);
         let err = reactive
-            .sample(&ALONG, [0.05, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&ALONG, [0.05, 0.0], [0.0; 2], 0.01, &config, None)
             .unwrap_err();
         assert!(matches!(err, ControlError::LeftField { .. }));
     }
@@ -1025,7 +1021,7 @@ mod tests {
         let config = ReferenceConfig::default();
         let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
         let r = reactive
-            .sample(&SLANTED, [-0.04, 0.0], [0.5, 0.0], 0.01, &config)
+            .sample(&SLANTED, [-0.04, 0.0], [0.5, 0.0], 0.01, &config, None)
             .expect("the vehicle is inside");
         // Guarded at 0.04 m into a 0.1 m band: the x part shrinks to 40 % of the y part.
         let (vx, vy) = (r.velocity_m_s[0], r.velocity_m_s[1]);
