@@ -278,3 +278,23 @@ fn a_head_on_pair_in_the_door_passes_by_yielding_right() {
     assert_safe_and_arrived(&summary);
     assert_passed_on_the_right(&tracks);
 }
+
+#[test]
+fn without_the_separation_layer_the_crossing_collides() {
+    // The check above is not vacuous: with every neighbour out of the vertical band
+    // (no constraints, the filter passes the policy through), the same swarms come
+    // closer than two robot radii.
+    for (room, file) in [
+        (case1(), "swarms/case1-swarm4.toml"),
+        (case2(), "swarms/case2-swarm4.toml"),
+    ] {
+        let summary = fly(room, &shipped_swarm(room, file), 1, |plan| {
+            plan.separation.vertical_band_m = f64::MIN_POSITIVE;
+        });
+        assert!(
+            summary.min_separation_m < 2.0 * ROBOT_RADIUS_M,
+            "{file}: {:.3} m apart without separation",
+            summary.min_separation_m
+        );
+    }
+}

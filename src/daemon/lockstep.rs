@@ -1,5 +1,7 @@
 //! The synchronous lock-step runner: the SITL in process, advanced exactly one control
 //! period per tick, no tokio, no wall clock. The same [`Pilot`] as the paced daemon.
+//! One drone's part of it ([`LockstepDrone`]: its pilot, simulator, link and summary,
+//! one tick at a time) is shared with the swarm runner, which flies several.
 
 use std::sync::{Arc, Mutex, MutexGuard};
 

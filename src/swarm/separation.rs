@@ -481,6 +481,37 @@ mod tests {
         assert!(f.filter([0.0, 0.0], [0.3, 0.0])[1] < -0.1);
     }
 
+    #[test]
+    fn neighbours_are_the_others_within_the_vertical_band() {
+        let at = |x: f64, z: f64, cooperative: bool| {
+            Some(DroneState {
+                position_m: [x, 0.0, z],
+                velocity_m_s: [0.1, 0.2, 0.0],
+                cooperative,
+            })
+        };
+        // Drone 0 flies at 1 m; 1 beside it, 2 on the floor under it, 3 not yet seen.
+        let states = [
+            at(0.0, 1.0, true),
+            at(0.5, 1.1, false),
+            at(0.0, 0.0, true),
+            None,
+        ];
+        let n = neighbours_of(&states, 0, 0.3);
+        assert_eq!(
+            n,
+            vec![Neighbour {
+                position_m: [0.5, 0.0],
+                velocity_m_s: [0.1, 0.2],
+                cooperative: false,
+            }]
+        );
+        assert!(
+            neighbours_of(&states, 3, 0.3).is_empty(),
+            "no estimate, no neighbours"
+        );
+    }
+
     fn point() -> impl Strategy<Value = [f64; 2]> {
         [-2.0..2.0f64, -2.0..2.0f64]
     }
