@@ -149,6 +149,15 @@ fn four_and_eight_drones_swap_ends_around_the_u_and_l_in_case2() {
 }
 
 #[test]
+fn the_crossings_hold_over_more_seeds() {
+    // Other draws of the noise and the radio losses: the same outcome every time.
+    for seed in 10..14 {
+        fly_four_and_eight(case1(), [seed, seed + 100]);
+        fly_four_and_eight(case2(), [seed + 200, seed + 300]);
+    }
+}
+
+#[test]
 fn a_drone_whose_mocap_fails_lands_alone_while_the_others_go_on() {
     let room = case1();
     let swarm = shipped_swarm(room, "swarms/case1-swarm4.toml");

@@ -8,9 +8,14 @@
 //! whole. A neighbour that does not (taking off, hovering at its goal, landing, failing)
 //! is treated as moving on at its estimated velocity v_j, and drone i takes all of it:
 //! 2Δ·v_i ≥ 2Δ·v_j − α h. The walls give one more half-plane from the room's true
-//! clearance c (gradient n, by central differences): n·v ≥ min(n·v_pref, −α_w (c − c_w)),
-//! c_w the planner's inflation, so the filter may slow a drone's approach to a wall but
-//! never make it steeper than the policy's own, which keeps the walls' guarantee.
+//! clearance c (gradient n, by central differences): n·v ≥ −α_w (c − c_w), c_w the
+//! planner's inflation. It lets a drone approach a wall no faster than that: nothing at
+//! the inflated boundary the policy is tangent to, and only outwards inside it, so
+//! however the neighbours push, the filter never carries a drone into a wall and the
+//! walls' guarantee holds. (A bound relative to the policy's own approach speed is not
+//! enough: a neighbour that takes away a drone's sideways motion along a wall leaves
+//! its approach, and the drone flies straight in.) A drone with no neighbour within
+//! its vertical band is not filtered at all: it flies its policy as a lone drone does.
 //!
 //! The filtered velocity is the point nearest to the policy's velocity that satisfies
 //! every half-plane: a QP in two unknowns with a handful of constraints. It is solved
@@ -18,8 +23,9 @@
 //! rather than with a solver crate: for two unknowns that is exact, deterministic (the
 //! same inputs give the same bits, which the lock-step runs and their tests rely on),
 //! takes microseconds, and adds no dependency. When the constraints admit no velocity
-//! (drones already closer than d and squeezed against a wall) the candidate with the
-//! smallest worst violation is flown.
+//! (drones already closer than d and squeezed against a wall) the candidate that keeps
+//! the wall's half-plane, then has the smallest worst violation, is flown: the wall
+//! comes first.
 //!
 //! Deadlocks (a head-on pair, two drones meeting in a door) are broken by one rule:
 //! **everyone yields to the right**. When a neighbour's constraint is active and the
@@ -193,9 +199,9 @@ impl HalfPlane {
 
 /// The velocity nearest to `preferred` (Euclidean) in every half-plane of `constraints`:
 /// the exact solution of the two-variable QP, by enumerating its active sets (none, one,
-/// two). When no velocity satisfies them all, the candidate with the smallest worst
-/// violation (then the nearest one).
-pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane]) -> [f64; 2] {
+/// two). When no velocity satisfies them all, the candidate that least violates the first
+/// `hard` constraints, then has the smallest worst violation, then is the nearest.
+pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane], hard: usize) -> [f64; 2] {
     let v0 = Vector2::from(preferred);
     let mut candidates = vec![v0, Vector2::zeros()];
     for c in constraints {
@@ -217,21 +223,26 @@ pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane]) -> [f64;
             }
         }
     }
-    let worst = |v: &Vector2<f64>| {
-        constraints
-            .iter()
-            .map(|c| c.violation(*v))
-            .fold(0.0, f64::max)
+    let worst = |cs: &[HalfPlane], v: &Vector2<f64>| {
+        let w = cs.iter().map(|c| c.violation(*v)).fold(0.0, f64::max);
+        if w <= FEASIBLE_TOLERANCE {
+            0.0
+        } else {
+            w
+        }
     };
+    let hard = &constraints[..hard.min(constraints.len())];
     let mut best = v0;
-    let mut best_key = (f64::INFINITY, f64::INFINITY);
+    let mut best_key = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
     for v in candidates
         .iter()
         .filter(|v| v.iter().all(|x| x.is_finite()))
     {
-        let w = worst(v);
-        let w = if w <= FEASIBLE_TOLERANCE { 0.0 } else { w };
-        let key = (w, (v - v0).norm_squared());
+        let key = (
+            worst(hard, v),
+            worst(constraints, v),
+            (v - v0).norm_squared(),
+        );
         if key < best_key {
             best_key = key;
             best = *v;
@@ -305,10 +316,9 @@ impl<'a> SeparationFilter<'a> {
             .collect()
     }
 
-    /// The wall's half-plane at `p` for the preferred velocity `preferred`: no steeper
-    /// approach than the policy's own, nor than the wall barrier allows. `None` where the
-    /// clearance has no usable gradient.
-    pub fn wall_constraint(&self, p: Point2, preferred: [f64; 2]) -> Option<HalfPlane> {
+    /// The wall's half-plane at `p`: no faster approach to the nearest wall than
+    /// α_w (c − c_w). `None` where the clearance has no usable gradient.
+    pub fn wall_constraint(&self, p: Point2) -> Option<HalfPlane> {
         let s = GRADIENT_STEP_M;
         let c = |x: f64, y: f64| self.room.clearance_m([x, y]);
         let g = Vector2::new(
@@ -324,24 +334,25 @@ impl<'a> SeparationFilter<'a> {
             -self.config.wall_gain_per_s * (self.room.clearance_m(p) - self.wall_clearance_m);
         Some(HalfPlane {
             normal: [n.x, n.y],
-            bound: n.dot(&Vector2::from(preferred)).min(barrier),
+            bound: barrier,
         })
     }
 
-    /// Every half-plane at `p` for `preferred`, the neighbours' first.
-    pub fn constraints(&self, p: Point2, preferred: [f64; 2]) -> Vec<HalfPlane> {
-        let mut all = self.neighbour_constraints(p);
-        all.extend(self.wall_constraint(p, preferred));
-        all
+    /// Every half-plane at `p`, the wall's (if any) first, and how many come before the
+    /// neighbours' (0 or 1).
+    pub fn constraints(&self, p: Point2) -> (Vec<HalfPlane>, usize) {
+        let mut all: Vec<HalfPlane> = self.wall_constraint(p).into_iter().collect();
+        let walls = all.len();
+        all.extend(self.neighbour_constraints(p));
+        (all, walls)
     }
 
-    /// The velocity nearest to `objective` in every half-plane at `p` for the policy's
-    /// velocity `policy` (the wall's bound comes from it), and whether a neighbour's
-    /// constraint is active there.
-    fn solve(&self, p: Point2, objective: [f64; 2], policy: [f64; 2]) -> ([f64; 2], bool) {
-        let constraints = self.constraints(p, policy);
-        let v = project_velocity(objective, &constraints);
-        let neighbour_active = constraints[..self.neighbours.len()]
+    /// The velocity nearest to `objective` in every half-plane at `p` (the wall kept
+    /// first when not all can be), and whether a neighbour's constraint is active there.
+    fn solve(&self, p: Point2, objective: [f64; 2]) -> ([f64; 2], bool) {
+        let (constraints, walls) = self.constraints(p);
+        let v = project_velocity(objective, &constraints, walls);
+        let neighbour_active = constraints[walls..]
             .iter()
             .any(|c| c.is_active(Vector2::from(v)));
         (v, neighbour_active)
@@ -359,13 +370,12 @@ impl VelocityFilter for SeparationFilter<'_> {
         if self.neighbours.is_empty() {
             return preferred_m_s;
         }
-        let (v, neighbour_active) = self.solve(position_xy, preferred_m_s, preferred_m_s);
+        let (v, neighbour_active) = self.solve(position_xy, preferred_m_s);
         let preferred_speed = Vector2::from(preferred_m_s).norm();
         let collapsed = Vector2::from(v).norm() < self.config.collapse_ratio * preferred_speed;
         if neighbour_active && collapsed && preferred_speed > MIN_YIELD_SPEED_M_S {
             let turned = turn_right(preferred_m_s, self.config.yield_angle_deg.to_radians());
-            // The wall's bound stays the policy's own: yielding never steepens an approach.
-            return self.solve(position_xy, turned, preferred_m_s).0;
+            return self.solve(position_xy, turned).0;
         }
         v
     }
@@ -428,13 +438,13 @@ mod tests {
                 bound: -0.2,
             },
         ];
-        let v = project_velocity([1.0, 1.0], &cs);
+        let v = project_velocity([1.0, 1.0], &cs, 0);
         assert!(
             (v[0] - 0.1).abs() < 1e-12 && (v[1] - 0.2).abs() < 1e-12,
             "{v:?}"
         );
         // Only one active: the projection onto it.
-        let v = project_velocity([1.0, 0.0], &cs);
+        let v = project_velocity([1.0, 0.0], &cs, 0);
         assert!((v[0] - 0.1).abs() < 1e-12 && v[1].abs() < 1e-12, "{v:?}");
     }
 
@@ -476,7 +486,7 @@ mod tests {
             cooperative: true,
         }];
         let f = SeparationFilter::new(config, 0.05, 0.1, &of_a, &OpenRoom);
-        let (v, active) = f.solve([0.0, 0.0], [0.3, 0.0], [0.3, 0.0]);
+        let (v, active) = f.solve([0.0, 0.0], [0.3, 0.0]);
         assert!(active && v[0].abs() < 1e-9 && v[1].abs() < 1e-9, "{v:?}");
         assert!(f.filter([0.0, 0.0], [0.3, 0.0])[1] < -0.1);
     }
@@ -512,6 +522,13 @@ mod tests {
         );
     }
 
+    /// A neighbour out of reach of every constraint.
+    const FAR: Neighbour = Neighbour {
+        position_m: [-50.0, 50.0],
+        velocity_m_s: [0.0; 2],
+        cooperative: true,
+    };
+
     fn point() -> impl Strategy<Value = [f64; 2]> {
         [-2.0..2.0f64, -2.0..2.0f64]
     }
@@ -531,42 +548,47 @@ mod tests {
                 .into_iter()
                 .map(|(q, v, cooperative)| Neighbour { position_m: q, velocity_m_s: v, cooperative })
                 .filter(|n| (n.position_m[0] - p[0]).hypot(n.position_m[1] - p[1]) > d)
+                // One far away at least: a drone without neighbours is not filtered.
+                .chain(std::iter::once(FAR))
                 // Non-cooperative neighbours moving towards the drone can make the
                 // origin infeasible; those are covered by the least-violation fallback.
                 .map(|n| Neighbour { cooperative: true, ..n })
                 .collect();
             let f = SeparationFilter::new(config, 0.05, 0.1, &neighbours, &WallAtX1);
             let v = f.filter(p, preferred);
-            prop_assert!(satisfies(v, &f.constraints(p, preferred)), "{v:?} breaks a constraint");
+            prop_assert!(satisfies(v, &f.constraints(p).0), "{v:?} breaks a constraint");
             prop_assert!(satisfies(v, &f.neighbour_constraints(p)));
         }
 
-        /// The filter never makes the approach to a wall steeper than the policy's own,
-        /// beyond what the wall barrier allows: the wall's guarantee is kept, with
-        /// neighbours pushing or not.
+        /// The filter never lets a drone approach a wall faster than the wall barrier
+        /// allows, α_w (c − c_w), neighbours pushing or not: off the band the approach
+        /// slows to nothing at the inflated boundary the policy is tangent to, and inside
+        /// the band (c < c_w) the drone only ever moves out, so the filter never
+        /// deepens a wall penetration.
         #[test]
         fn never_increases_wall_penetration(
-            x in 0.3..0.9f64,
-            in_band in 0.9..1.0f64,
+            x in 0.3..1.0f64,
             preferred in [-0.6..0.6f64, -0.6..0.6f64],
-            others in proptest::collection::vec((point(), [-0.5..0.5f64, -0.5..0.5f64]), 0..6),
+            others in proptest::collection::vec((point(), [-0.5..0.5f64, -0.5..0.5f64], any::<bool>()), 0..6),
         ) {
             let config = SeparationConfig::default();
             let d = config.min_distance_m(0.05);
             let p = [x, 0.0];
             let neighbours: Vec<Neighbour> = others
                 .into_iter()
-                .map(|(q, v)| Neighbour { position_m: q, velocity_m_s: v, cooperative: true })
+                .map(|(q, v, cooperative)| Neighbour { position_m: q, velocity_m_s: v, cooperative })
                 .filter(|n| (n.position_m[0] - p[0]).hypot(n.position_m[1] - p[1]) > d)
+                // One far away at least: a drone without neighbours is not filtered.
+                .chain(std::iter::once(FAR))
                 .collect();
             let f = SeparationFilter::new(config, 0.05, 0.1, &neighbours, &WallAtX1);
             let v = f.filter(p, preferred);
-            // Towards the wall is +x; the barrier allows α_w (c − c_w) there.
-            let allowed = preferred[0].max(config.wall_gain_per_s * ((1.0 - x) - 0.1));
-            prop_assert!(v[0] <= allowed + 1e-7, "v = {v:?}, allowed {allowed}");
-            // Inside the wall's band, alone: never steeper than the policy.
-            let alone = SeparationFilter::new(config, 0.05, 0.1, &[], &WallAtX1);
-            prop_assert!(alone.filter([in_band, 0.0], preferred)[0] <= preferred[0] + 1e-12);
+            // Towards the wall is +x, the clearance 1 − x, c_w = 0.1.
+            let barrier = config.wall_gain_per_s * ((1.0 - x) - 0.1);
+            prop_assert!(v[0] <= barrier + 1e-7, "v = {v:?}, barrier {barrier}");
+            if x >= 0.9 {
+                prop_assert!(v[0] <= 1e-7, "deeper into the band: {v:?}");
+            }
         }
 
         /// The QP's answer is optimal: no feasible candidate nearby is closer to the
@@ -578,7 +600,7 @@ mod tests {
             probes in proptest::collection::vec([-1.5..1.5f64, -1.5..1.5f64], 50),
         ) {
             let cs: Vec<HalfPlane> = planes.into_iter().map(|(normal, bound)| HalfPlane { normal, bound }).collect();
-            let v = project_velocity(preferred, &cs);
+            let v = project_velocity(preferred, &cs, 0);
             prop_assert!(satisfies(v, &cs));
             let cost = |w: [f64; 2]| (w[0] - preferred[0]).powi(2) + (w[1] - preferred[1]).powi(2);
             for q in probes {
