@@ -180,17 +180,6 @@ pub struct HalfPlane {
 }
 
 impl HalfPlane {
-    /// How far `v` falls short of the half-plane (0 inside), in the bound's units over
-    /// the normal's length.
-    fn violation(&self, v: Vector2<f64>) -> f64 {
-        let a = Vector2::from(self.normal);
-        let n = a.norm();
-        if n == 0.0 {
-            return (self.bound).max(0.0);
-        }
-        ((self.bound - a.dot(&v)) / n).max(0.0)
-    }
-
     fn is_active(&self, v: Vector2<f64>) -> bool {
         let a = Vector2::from(self.normal);
         (a.dot(&v) - self.bound).abs() <= ACTIVE_TOLERANCE * a.norm().max(1.0)
@@ -203,6 +192,20 @@ impl HalfPlane {
 /// `hard` constraints, then has the smallest worst violation, then is the nearest.
 pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane], hard: usize) -> [f64; 2] {
     let v0 = Vector2::from(preferred);
+    let hard = hard.min(constraints.len());
+    // Unit normals once, so that a candidate's violation of each is one dot product.
+    let unit: Vec<(Vector2<f64>, f64)> = constraints
+        .iter()
+        .map(|c| {
+            let a = Vector2::from(c.normal);
+            let n = a.norm();
+            if n > 0.0 {
+                (a / n, c.bound / n)
+            } else {
+                (Vector2::zeros(), c.bound)
+            }
+        })
+        .collect();
     let mut candidates = vec![v0, Vector2::zeros()];
     for c in constraints {
         let a = Vector2::from(c.normal);
@@ -223,26 +226,22 @@ pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane], hard: us
             }
         }
     }
-    let worst = |cs: &[HalfPlane], v: &Vector2<f64>| {
-        let w = cs.iter().map(|c| c.violation(*v)).fold(0.0, f64::max);
+    let worst = |cs: &[(Vector2<f64>, f64)], v: &Vector2<f64>| {
+        let w = cs.iter().map(|(a, b)| b - a.dot(v)).fold(0.0, f64::max);
         if w <= FEASIBLE_TOLERANCE {
             0.0
         } else {
             w
         }
     };
-    let hard = &constraints[..hard.min(constraints.len())];
+    let (hard, all) = (&unit[..hard], unit.as_slice());
     let mut best = v0;
     let mut best_key = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
     for v in candidates
         .iter()
         .filter(|v| v.iter().all(|x| x.is_finite()))
     {
-        let key = (
-            worst(hard, v),
-            worst(constraints, v),
-            (v - v0).norm_squared(),
-        );
+        let key = (worst(hard, v), worst(all, v), (v - v0).norm_squared());
         if key < best_key {
             best_key = key;
             best = *v;
