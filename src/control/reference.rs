@@ -474,7 +474,22 @@ pub struct Reactive {
     height_m: f64,
     max_speed_m_s: f64,
     outside_tolerance_m: f64,
+    /// The policy's velocity of the last call (before any filter): the speed's rate
+    /// limit starts from it.
     last_velocity: Vector2<f64>,
+    /// The velocity flown at the last call (after the filter): the acceleration
+    /// feed-forward starts from it. Equal to `last_velocity` without a filter.
+    last_flown: Vector2<f64>,
+}
+
+/// A per-tick filter on the reactive reference's horizontal velocity: the velocity the
+/// policy asks for goes in, the one the vehicle is to fly comes out (a swarm's
+/// separation layer keeps drones apart this way). The pilot applies it after the policy
+/// and its speed shaping, before the acceleration feed-forward and the controller; a
+/// tick without one flies the policy unchanged.
+pub trait VelocityFilter: std::fmt::Debug {
+    /// The horizontal velocity to fly at `position_xy` instead of `preferred_m_s`, m/s.
+    fn filter(&self, position_xy: Point2, preferred_m_s: [f64; 2]) -> [f64; 2];
 }
 
 /// Probe length for the reactive mode's curvature estimate, m.
@@ -531,6 +546,7 @@ impl Reactive {
             max_speed_m_s,
             outside_tolerance_m,
             last_velocity: Vector2::zeros(),
+            last_flown: Vector2::zeros(),
         }
     }
 
@@ -560,6 +576,8 @@ impl Reactive {
     ///
     /// The policy is read `config.reactive_lookahead_s` ahead along `velocity_xy`: where
     /// the velocity loop's lag will have carried the vehicle by the time it responds.
+    /// With a `filter` (a swarm's separation layer) the policy's velocity passes
+    /// through it before it becomes the reference.
     pub fn sample(
         &mut self,
         field: &dyn NavigationField,
@@ -567,6 +585,7 @@ impl Reactive {
         velocity_xy: [f64; 2],
         dt_s: f64,
         config: &ReferenceConfig,
+        filter: Option<&dyn VelocityFilter>,
     ) -> Result<RefPoint, ControlError> {
         let p = Vector2::from(position_xy);
         let to_goal = Vector2::from(self.goal) - p;
@@ -607,9 +626,15 @@ impl Reactive {
         let speed = wanted_speed
             .clamp(last_speed - max_dv, last_speed + max_dv)
             .max(0.0);
-        let velocity = direction * speed;
+        let preferred = direction * speed;
+        // The filter's cut does not slow the policy's own speed ramp: a drone held back
+        // by a neighbour (or yielding sideways to it) goes on at the policy's speed once
+        // released, instead of ramping up from the filtered speed.
+        let velocity = filter.map_or(preferred, |f| {
+            Vector2::from(f.filter(position_xy, [preferred.x, preferred.y]))
+        });
         let mut accel = if dt_s > 0.0 {
-            (velocity - self.last_velocity) / dt_s
+            (velocity - self.last_flown) / dt_s
         } else {
             Vector2::zeros()
         };
@@ -617,7 +642,8 @@ impl Reactive {
         if accel.norm() > max_accel {
             accel *= max_accel / accel.norm();
         }
-        self.last_velocity = velocity;
+        self.last_velocity = preferred;
+        self.last_flown = velocity;
         Ok(RefPoint {
             position_m: [p.x, p.y, self.height_m],
             velocity_m_s: [velocity.x, velocity.y, 0.0],
@@ -869,25 +895,25 @@ mod tests {
         let mut reactive = Reactive::new(goal, 1.0, 0.5, 0.03);
         let field = Cone { goal };
         let first = reactive
-            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config, None)
             .expect("inside");
         assert!((first.velocity_m_s[0] - 0.008).abs() < 1e-12, "{first:?}");
         for _ in 0..200 {
             reactive
-                .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+                .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config, None)
                 .expect("inside");
         }
         let cruise = reactive
-            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&field, [-1.0, 0.0], [0.0; 2], 0.01, &config, None)
             .expect("inside");
         assert!((cruise.velocity_m_s[0] - 0.5).abs() < 1e-9);
         let mut near = Reactive::new(goal, 1.0, 0.5, 0.03);
         for _ in 0..300 {
-            near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config)
+            near.sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config, None)
                 .expect("inside");
         }
         let slow = near
-            .sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&field, [0.9, 0.0], [0.0; 2], 0.01, &config, None)
             .expect("inside");
         assert!((slow.velocity_m_s[0] - 0.1).abs() < 1e-6, "{slow:?}");
     }
@@ -939,17 +965,24 @@ mod tests {
         let config = ReferenceConfig::default();
         let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
         let r = reactive
-            .sample(&ALONG, [0.02, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&ALONG, [0.02, 0.0], [0.0; 2], 0.01, &config, None)
             .expect("within tolerance");
         assert!(r.velocity_m_s[0] < 0.0 && r.velocity_m_s[1] > 0.0, "{r:?}");
         // From out here the nearest wall point lies inwards: the wall guard must not take
         // the steer-back's inward part away, so the walls change nothing.
         let unguarded = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03)
-            .sample(&Unwalled(&ALONG), [0.02, 0.0], [0.0; 2], 0.01, &config)
+            .sample(
+                &Unwalled(&ALONG),
+                [0.02, 0.0],
+                [0.0; 2],
+                0.01,
+                &config,
+                None,
+            )
             .expect("within tolerance");
         assert_eq!(r.velocity_m_s, unguarded.velocity_m_s);
         let err = reactive
-            .sample(&ALONG, [0.05, 0.0], [0.0; 2], 0.01, &config)
+            .sample(&ALONG, [0.05, 0.0], [0.0; 2], 0.01, &config, None)
             .unwrap_err();
         assert!(matches!(err, ControlError::LeftField { .. }));
     }
@@ -988,7 +1021,7 @@ mod tests {
         let config = ReferenceConfig::default();
         let mut reactive = Reactive::new([0.0, 10.0], 1.0, 0.5, 0.03);
         let r = reactive
-            .sample(&SLANTED, [-0.04, 0.0], [0.5, 0.0], 0.01, &config)
+            .sample(&SLANTED, [-0.04, 0.0], [0.5, 0.0], 0.01, &config, None)
             .expect("the vehicle is inside");
         // Guarded at 0.04 m into a 0.1 m band: the x part shrinks to 40 % of the y part.
         let (vx, vy) = (r.velocity_m_s[0], r.velocity_m_s[1]);

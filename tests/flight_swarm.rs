@@ -1,0 +1,309 @@
+//! Swarms in one room, flown lock-step in the SITL under the fault-matrix's noise (the
+//! SITL's mocap noise and latency, 5 % radio loss): 4 and 8 drones in the paper's two
+//! rooms with start and goal pairs swapped so their ways cross, a head-on pair in a
+//! corridor, and a drone whose mocap fails mid-flight. Each drone follows its own goal's
+//! field on one shared mesh; the separation layer must keep every pair of drone centres
+//! at least two robot radii apart (judged on the simulator's truth, in 3-D) without
+//! costing the walls their guarantee (every centre ≥ 5 cm from every true wall), and
+//! every drone whose mocap holds must reach its goal. `--nocapture` prints the flights.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use groundstation::control::{ControlConfig, FailsafeReason};
+use groundstation::daemon::{run_swarm_lockstep, SwarmHooks, SwarmPlan, SwarmSummary};
+use groundstation::field::{Field, NavigationField};
+use groundstation::model::UnlearnedPde;
+use groundstation::plan::PlanOptions;
+use groundstation::scene::Scene;
+use groundstation::sim::TimeWindow;
+use groundstation::swarm::{plan_fields, Swarm};
+
+/// Robot radius of the shipped rooms, m.
+const ROBOT_RADIUS_M: f64 = 0.05;
+/// Least drone-to-wall clearance every flight keeps, m.
+const MIN_WALL_CLEARANCE_M: f64 = 0.05;
+/// The radio's loss per try, as the fault matrix's "radio loss 5 %" cell.
+const RADIO_LOSS: f64 = 0.05;
+/// When the mocap-loss flight's drone loses its object, s: the drones are cruising.
+const MOCAP_LOST_AT_S: f64 = 8.0;
+
+fn repo(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
+}
+
+/// A shipped room with the fields of its 8-drone swarm's goals (the 4-drone swarm's
+/// drones are its first four).
+struct SwarmRoom {
+    scene: Scene,
+    fields: Vec<Field>,
+}
+
+fn swarm_room(name: &str) -> SwarmRoom {
+    let scene = Scene::load(&repo(&format!("scenes/{name}.toml"))).expect("shipped scene");
+    let swarm = Swarm::load(&repo(&format!("swarms/{name}-swarm8.toml")), &scene)
+        .unwrap_or_else(|e| panic!("{e}"));
+    planned(scene, &swarm)
+}
+
+/// `scene` with the fields of `swarm`'s goals, planned on one mesh.
+fn planned(scene: Scene, swarm: &Swarm) -> SwarmRoom {
+    let fields = plan_fields(
+        &scene,
+        swarm,
+        &PlanOptions::default(),
+        &UnlearnedPde::default(),
+        &mut |_| {},
+    )
+    .expect("plans");
+    SwarmRoom { scene, fields }
+}
+
+fn case1() -> &'static SwarmRoom {
+    static ROOM: OnceLock<SwarmRoom> = OnceLock::new();
+    ROOM.get_or_init(|| swarm_room("case1"))
+}
+
+fn case2() -> &'static SwarmRoom {
+    static ROOM: OnceLock<SwarmRoom> = OnceLock::new();
+    ROOM.get_or_init(|| swarm_room("case2"))
+}
+
+/// `swarm` in `room` under the noise model, `fault` applied to the plan first.
+fn fly(
+    room: &SwarmRoom,
+    swarm: &Swarm,
+    seed: u64,
+    fault: impl FnOnce(&mut SwarmPlan),
+) -> SwarmSummary {
+    fly_with(room, swarm, seed, fault, SwarmHooks::default())
+}
+
+/// [`fly`] with hooks.
+fn fly_with(
+    room: &SwarmRoom,
+    swarm: &Swarm,
+    seed: u64,
+    fault: impl FnOnce(&mut SwarmPlan),
+    hooks: SwarmHooks<'_>,
+) -> SwarmSummary {
+    let mut plan = SwarmPlan::new(&room.scene, swarm, &ControlConfig::default(), &[], seed);
+    for d in &mut plan.drones {
+        d.plan.sim.radio.loss_probability = RADIO_LOSS;
+    }
+    fault(&mut plan);
+    let fields: Vec<&dyn NavigationField> = room.fields[..swarm.drones.len()]
+        .iter()
+        .map(|f| f as &dyn NavigationField)
+        .collect();
+    let summary = run_swarm_lockstep(&plan, &fields, &room.scene, hooks).expect("flies");
+    println!("{}: {summary}", swarm.source);
+    summary
+}
+
+fn shipped_swarm(room: &SwarmRoom, file: &str) -> Swarm {
+    Swarm::load(&repo(file), &room.scene).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Every drone reached its goal, kept the walls' clearance, and no pair came closer
+/// than two robot radii.
+fn assert_safe_and_arrived(summary: &SwarmSummary) {
+    for d in &summary.drones {
+        assert!(
+            d.reached_goal,
+            "{} did not reach its goal: {:?}",
+            d.name, d.failsafes
+        );
+        assert!(
+            d.min_clearance_m >= MIN_WALL_CLEARANCE_M,
+            "{} came {:.3} m from a wall",
+            d.name,
+            d.min_clearance_m
+        );
+    }
+    assert!(summary.reached_goal);
+    assert!(
+        summary.min_separation_m >= 2.0 * ROBOT_RADIUS_M,
+        "two drones came {:.3} m apart",
+        summary.min_separation_m
+    );
+}
+
+/// The shipped 4- and 8-drone swarms of `room` (`swarms/<room>-swarm{4,8}.toml`), each
+/// flown with its seed: safe, and every drone arrives.
+fn fly_four_and_eight(room: &SwarmRoom, seeds: [u64; 2]) {
+    for (n, seed) in [4, 8].into_iter().zip(seeds) {
+        let file = format!("swarms/{}-swarm{n}.toml", room.scene.name);
+        assert_safe_and_arrived(&fly(room, &shipped_swarm(room, &file), seed, |_| {}));
+    }
+}
+
+#[test]
+fn four_and_eight_drones_swap_corners_and_cross_in_case1() {
+    fly_four_and_eight(case1(), [1, 2]);
+}
+
+#[test]
+fn four_and_eight_drones_swap_ends_around_the_u_and_l_in_case2() {
+    fly_four_and_eight(case2(), [3, 4]);
+}
+
+#[test]
+fn the_crossings_hold_over_more_seeds() {
+    // Other draws of the noise and the radio losses: the same outcome every time.
+    for seed in 10..14 {
+        fly_four_and_eight(case1(), [seed, seed + 100]);
+        fly_four_and_eight(case2(), [seed + 200, seed + 300]);
+    }
+}
+
+#[test]
+fn a_drone_whose_mocap_fails_lands_alone_while_the_others_go_on() {
+    let room = case1();
+    let swarm = shipped_swarm(room, "swarms/case1-swarm4.toml");
+    let summary = fly(room, &swarm, 5, |plan| {
+        plan.drones[0].plan.sim.mocap.dropout_windows = vec![TimeWindow::from_on(MOCAP_LOST_AT_S)];
+    });
+    let lost = &summary.drones[0];
+    assert!(!lost.reached_goal);
+    assert!(
+        lost.flight.events.iter().any(|e| matches!(
+            &e.cause,
+            groundstation::control::EventCause::Failsafe(FailsafeReason::MocapLost { .. })
+        )),
+        "{} reported no mocap loss: {:?}",
+        lost.name,
+        lost.failsafes
+    );
+    assert_eq!(lost.flight.crashed, Some(false), "it landed, not crashed");
+    let floor = lost.flight.final_truth.expect("truth").position_m[2];
+    assert!(floor < 0.05, "{} ended {floor:.3} m up", lost.name);
+    for d in &summary.drones[1..] {
+        assert!(
+            d.reached_goal,
+            "{} did not reach its goal: {:?}",
+            d.name, d.failsafes
+        );
+        assert!(d.failsafes.is_empty(), "{}: {:?}", d.name, d.failsafes);
+        assert!(d.min_clearance_m >= MIN_WALL_CLEARANCE_M);
+    }
+    assert!(summary.min_separation_m >= 2.0 * ROBOT_RADIUS_M);
+}
+
+/// A room 1.2 m wide with nothing in it, its goal at the east end.
+const CORRIDOR: &str = r#"
+name = "corridor"
+[arena]
+polygon = [[-2.0, -0.6], [2.0, -0.6], [2.0, 0.6], [-2.0, 0.6]]
+[goal]
+position = [1.5, 0.0]
+"#;
+
+/// Two drones exactly head-on: west → east and east → west along the corridor's axis.
+const HEAD_ON: &str = r#"
+[[drone]]
+name = "east"
+uri = "sitl"
+start = [-1.5, 0.0]
+goal = [1.5, 0.0]
+
+[[drone]]
+name = "west"
+uri = "sitl"
+start = [1.5, 0.0]
+goal = [-1.5, 0.0]
+"#;
+
+/// Flies `swarm_text` in `scene_text`, returning the summary and each drone's true
+/// horizontal track `(t, x, y)`.
+fn fly_tracks(scene_text: &str, swarm_text: &str, seed: u64) -> (SwarmSummary, Vec<Vec<[f64; 3]>>) {
+    let scene = Scene::from_toml_str(scene_text, "test scene").expect("scene");
+    let swarm =
+        Swarm::from_toml_str(swarm_text, "test swarm", &scene).unwrap_or_else(|e| panic!("{e}"));
+    let room = planned(scene, &swarm);
+    let mut tracks = vec![Vec::new(); swarm.drones.len()];
+    let mut on_record = |i: usize, r: &groundstation::daemon::Record| {
+        if let groundstation::daemon::Record::Truth { t_s, truth } = r {
+            tracks[i].push([*t_s, truth.position_m[0], truth.position_m[1]]);
+        }
+    };
+    let hooks = SwarmHooks {
+        on_record: Some(&mut on_record),
+    };
+    let summary = fly_with(&room, &swarm, seed, |_| {}, hooks);
+    (summary, tracks)
+}
+
+/// Where the two drones of a head-on pair (the first bound east, the second west) are
+/// level along x, each must be on its own right: the east-bound one south of the
+/// west-bound one.
+fn assert_passed_on_the_right(tracks: &[Vec<[f64; 3]>]) {
+    let (east, west) = (&tracks[0], &tracks[1]);
+    let (e, w) = east
+        .iter()
+        .zip(west)
+        .min_by(|a, b| (a.0[1] - a.1[1]).abs().total_cmp(&(b.0[1] - b.1[1]).abs()))
+        .expect("tracks");
+    println!(
+        "level at t = {:.2} s: east-bound at y = {:.3}, west-bound at y = {:.3}",
+        e[0], e[2], w[2]
+    );
+    assert!(
+        e[2] < w[2] - 0.1,
+        "east-bound y {:.3}, west-bound y {:.3}: not passed on the right",
+        e[2],
+        w[2]
+    );
+}
+
+#[test]
+fn a_head_on_pair_in_a_corridor_passes_by_yielding_right() {
+    let (summary, tracks) = fly_tracks(CORRIDOR, HEAD_ON, 6);
+    assert_safe_and_arrived(&summary);
+    assert_passed_on_the_right(&tracks);
+}
+
+/// The pair head-on through the door of `scenes/door.toml` (0.4 m between the wall's
+/// ends: two drone centres fit side by side with 0.2 m between them and 0.1 m from
+/// each end).
+const DOOR_PAIR: &str = r#"
+[[drone]]
+name = "east"
+uri = "sitl"
+start = [-1.0, -1.1]
+goal = [1.0, -1.1]
+
+[[drone]]
+name = "west"
+uri = "sitl"
+start = [1.0, -1.1]
+goal = [-1.0, -1.1]
+"#;
+
+#[test]
+fn a_head_on_pair_in_the_door_passes_by_yielding_right() {
+    let scene = std::fs::read_to_string(repo("scenes/door.toml")).expect("door");
+    let (summary, tracks) = fly_tracks(&scene, DOOR_PAIR, 7);
+    assert_safe_and_arrived(&summary);
+    assert_passed_on_the_right(&tracks);
+}
+
+#[test]
+fn without_the_separation_layer_the_crossing_collides() {
+    // The check above is not vacuous: with every neighbour out of the vertical band
+    // (no constraints, the filter passes the policy through), the same swarms come
+    // closer than two robot radii.
+    for (room, file) in [
+        (case1(), "swarms/case1-swarm4.toml"),
+        (case2(), "swarms/case2-swarm4.toml"),
+    ] {
+        let summary = fly(room, &shipped_swarm(room, file), 1, |plan| {
+            plan.separation.vertical_band_m = f64::MIN_POSITIVE;
+        });
+        assert!(
+            summary.min_separation_m < 2.0 * ROBOT_RADIUS_M,
+            "{file}: {:.3} m apart without separation",
+            summary.min_separation_m
+        );
+    }
+}

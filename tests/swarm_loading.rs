@@ -1,0 +1,264 @@
+//! Swarm files: the shipped ones load against their scenes, and each broken rule is one
+//! line naming the file, the key (the drone's index) and the reason, as scene files do.
+
+use std::path::Path;
+
+use groundstation::scene::Scene;
+use groundstation::swarm::{Swarm, SwarmError};
+
+fn case1() -> Scene {
+    Scene::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml")).expect("case1")
+}
+
+const GOOD: &str = r#"
+[[drone]]
+name = "cf1"
+uri = "sitl"
+start = [-1.6, -1.1]
+goal = [1.6, 1.1]
+
+[[drone]]
+name = "cf2"
+uri = "udp://127.0.0.1:19850"
+mocap_object = "crazy2"
+start = [1.6, 1.1]
+goal = [-1.6, -1.1]
+goal_radius = 0.15
+max_speed = 0.3
+"#;
+
+/// `GOOD` with its second drone's `line` replaced by `with`.
+fn broken(line: &str, with: &str) -> String {
+    let (head, tail) = GOOD.split_at(GOOD.find("name = \"cf2\"").expect("cf2"));
+    assert!(tail.contains(line), "{line}");
+    format!("{head}{}", tail.replacen(line, with, 1))
+}
+
+fn error_of(text: &str) -> SwarmError {
+    Swarm::from_toml_str(text, "test.toml", &case1()).expect_err("must be refused")
+}
+
+fn assert_one_line(e: &SwarmError) -> String {
+    let message = e.to_string();
+    assert!(!message.contains('\n'), "{message:?}");
+    assert!(message.starts_with("test.toml: "), "{message}");
+    message
+}
+
+/// `GOOD` with `line` of its second drone replaced by `with` is refused in one line
+/// naming `key`; the line.
+fn refused_at(line: &str, with: &str, key: &str) -> String {
+    let e = error_of(&broken(line, with));
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some(key), "{message}");
+    message
+}
+
+#[test]
+fn loads_a_good_swarm_file_with_defaults_from_the_scene() {
+    let scene = case1();
+    let swarm = Swarm::from_toml_str(GOOD, "test.toml", &scene).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(swarm.drones.len(), 2);
+    let (a, b) = (&swarm.drones[0], &swarm.drones[1]);
+    assert_eq!(a.mocap_object(), "cf1");
+    assert_eq!(b.mocap_object(), "crazy2");
+    assert_eq!(a.goal(&scene).radius_m, scene.goal.radius_m);
+    assert_eq!(b.goal(&scene).radius_m, 0.15);
+    assert_eq!(a.max_speed_m_s(&scene), scene.flight.max_speed_m_s);
+    assert_eq!(b.max_speed_m_s(&scene), 0.3);
+    assert_eq!(a.height_m(&scene), scene.flight.height_m);
+}
+
+#[test]
+fn loads_every_shipped_swarm_file() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("swarms");
+    let mut count = 0;
+    for entry in std::fs::read_dir(&dir).expect("swarms/") {
+        let path = entry.expect("entry").path();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default();
+        // `<scene>-swarm<N>.toml` flies `scenes/<scene>.toml`.
+        let scene_name = name.split("-swarm").next().expect("scene prefix");
+        let scene = Scene::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("scenes")
+                .join(format!("{scene_name}.toml")),
+        )
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        Swarm::load(&path, &scene).unwrap_or_else(|e| panic!("{e}"));
+        count += 1;
+    }
+    assert!(count >= 4, "{count} swarm files");
+}
+
+#[test]
+fn rejects_an_unknown_key_naming_it() {
+    let e = error_of(&broken("max_speed = 0.3", "max_sped = 0.3"));
+    let message = assert_one_line(&e);
+    assert!(
+        message.contains("drone[1]: unknown field `max_sped`"),
+        "{message}"
+    );
+    assert!(
+        matches!(e, SwarmError::Syntax { line: 15, .. }),
+        "{message}"
+    );
+    let e = error_of(&format!("{GOOD}\n[separation]\nmargin = 0.1\n"));
+    let message = assert_one_line(&e);
+    assert!(
+        message.contains("separation: unknown field `margin`"),
+        "{message}"
+    );
+}
+
+#[test]
+fn rejects_a_duplicate_name_naming_the_drone() {
+    let message = refused_at("name = \"cf2\"", "name = \"cf1\"", "drone[1].name");
+    assert!(message.contains("drone[0]"), "{message}");
+}
+
+#[test]
+fn rejects_a_duplicate_mocap_object() {
+    let with = "mocap_object = \"cf1\"";
+    refused_at("mocap_object = \"crazy2\"", with, "drone[1].mocap_object");
+}
+
+#[test]
+fn rejects_a_start_inside_an_obstacle_naming_the_drone() {
+    // The cylinder at (0, −0.2).
+    let message = refused_at(
+        "start = [1.6, 1.1]",
+        "start = [0.0, -0.2]",
+        "drone[1].start",
+    );
+    assert!(
+        message.contains("\"cf2\"") && message.contains("obstacles[2]"),
+        "{message}"
+    );
+}
+
+#[test]
+fn rejects_a_start_outside_the_arena() {
+    let message = refused_at("start = [1.6, 1.1]", "start = [2.5, 0.0]", "drone[1].start");
+    assert!(message.contains("outside the arena"), "{message}");
+}
+
+#[test]
+fn rejects_a_goal_inside_an_obstacle() {
+    refused_at("goal = [-1.6, -1.1]", "goal = [1.1, 0.2]", "drone[1].goal");
+}
+
+#[test]
+fn rejects_starts_closer_than_the_separation_distance() {
+    refused_at(
+        "start = [1.6, 1.1]",
+        "start = [-1.55, -1.1]",
+        "drone[1].start",
+    );
+}
+
+#[test]
+fn rejects_a_bad_uri_and_a_bad_separation_setting() {
+    let e = error_of(&broken(
+        "uri = \"udp://127.0.0.1:19850\"",
+        "uri = \"carrier-pigeon\"",
+    ));
+    assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].uri"));
+    let e = error_of(&format!("{GOOD}\n[separation]\ngain_per_s = -1.0\n"));
+    assert_one_line(&e);
+    assert_eq!(e.key(), Some("separation.gain_per_s"));
+}
+
+#[test]
+fn rejects_a_file_without_drones() {
+    let e = error_of("[separation]\nmargin_m = 0.1\n");
+    assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone"));
+}
+
+fn shipped_swarm(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("swarms")
+        .join(name)
+        .display()
+        .to_string()
+}
+
+#[test]
+fn fly_refuses_the_swarm_combinations_not_built_yet() {
+    use crate::cli_support::{assert_bad_input, groundstation};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let swarm4 = shipped_swarm("case1-swarm4.toml");
+    let paced = groundstation(&["fly", "--scene", "case1", "--swarm", &swarm4], dir.path());
+    let line = assert_bad_input(&paced, "--swarm without --fast");
+    assert!(
+        line.contains("--fast") && line.contains("not built yet"),
+        "{line}"
+    );
+    let radio = dir.path().join("radio.toml");
+    let text = std::fs::read_to_string(&swarm4).expect("swarm file");
+    std::fs::write(
+        &radio,
+        text.replacen("uri = \"sitl\"", "uri = \"radio://0/80/2M/E7E7E7E7E7\"", 1),
+    )
+    .expect("write");
+    let radio = radio.display().to_string();
+    let out = groundstation(
+        &["fly", "--scene", "case1", "--swarm", &radio, "--fast"],
+        dir.path(),
+    );
+    let line = assert_bad_input(&out, "--swarm with a radio drone");
+    assert!(
+        line.contains("drone[0].uri") && line.contains("not built yet"),
+        "{line}"
+    );
+    assert!(
+        !dir.path().join("logs").exists(),
+        "nothing is written on bad input"
+    );
+}
+
+#[test]
+fn fly_swarm_writes_a_summary_of_every_drone() {
+    use crate::cli_support::{groundstation, stdout_of};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let summary = dir.path().join("swarm.json");
+    let out = groundstation(
+        &[
+            "fly",
+            "--scene",
+            "case1",
+            "--swarm",
+            "case1-swarm4",
+            "--fast",
+            "--model",
+            "unlearned",
+            "--summary-json",
+            &summary.display().to_string(),
+        ],
+        dir.path(),
+    );
+    let stdout = stdout_of(&out, "fly --swarm");
+    assert!(
+        stdout.contains("swarm of 4: 4 reached their goals"),
+        "{stdout}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("JSON");
+    assert_eq!(json["reached_goal"], true);
+    assert!(json["min_separation_m"].as_f64().expect("number") >= 0.1);
+    let drones = json["drones"].as_array().expect("drones");
+    assert_eq!(drones.len(), 4);
+    for d in drones {
+        for key in ["name", "reached_goal", "min_clearance_m", "failsafes"] {
+            assert!(d.get(key).is_some(), "{key} missing: {d}");
+        }
+    }
+    let records = std::fs::read_dir(dir.path().join("logs"))
+        .expect("logs")
+        .count();
+    assert_eq!(records, 4, "one flight record per drone");
+}
