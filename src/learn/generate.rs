@@ -110,7 +110,8 @@ pub struct DatasetOptions {
     pub max_edge_m: f64,
     /// Objective of the targets; default eikonal.
     pub objective: Objective,
-    /// Feature options; default the `features` defaults.
+    /// Feature options; default the `features` defaults with the eigenpairs computed on
+    /// each sample's own mesh ([`FeatureOptions::with_exact_spectrum`]).
     pub features: FeatureOptions,
     /// Rebuild even when a matching dataset is on disk; default false.
     pub force: bool,
@@ -130,7 +131,9 @@ impl Default for DatasetOptions {
             seed: None,
             max_edge_m: 0.07,
             objective: Objective::Eikonal,
-            features: FeatureOptions::default(),
+            // The pairs on each sample's own mesh, as the shipped models' training
+            // sets were computed (`SpectrumOptions::exact`).
+            features: FeatureOptions::default().with_exact_spectrum(),
             force: false,
             street_maps: None,
         }

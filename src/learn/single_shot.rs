@@ -337,7 +337,7 @@ fn sweep_sample(sweep: Sweep, value: f64, opts: &SingleShotOptions) -> Result<Sa
         &sweep.scene(value),
         Some(opts.max_edge_m),
         Objective::Eikonal,
-        &FeatureOptions::default(),
+        &FeatureOptions::default().with_exact_spectrum(),
     )?;
     if opts.features.is_empty() {
         Ok(sample)
@@ -350,7 +350,8 @@ fn sweep_sample(sweep: Sweep, value: f64, opts: &SingleShotOptions) -> Result<Sa
 fn training_set(opts: &SingleShotOptions) -> Result<Dataset, LearnError> {
     let sample = sweep_sample(Sweep::Goal, 0.0, opts)?;
     let nodes = sample.rows();
-    let features = serde_json::to_value(FeatureOptions::default()).unwrap_or_default();
+    let features =
+        serde_json::to_value(FeatureOptions::default().with_exact_spectrum()).unwrap_or_default();
     let manifest = Manifest {
         format: DATASET_FORMAT.to_string(),
         id: if opts.features.is_empty() {

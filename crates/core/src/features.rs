@@ -122,7 +122,14 @@ pub struct FeatureOptions {
     /// Eigensolver tuning.
     pub eigen: EigenOptions,
     /// Where the eigenpairs are computed: on this mesh, or on a coarser mesh of the
-    /// same domain and carried back.
+    /// same domain and carried back. Files written before this option (datasets, their
+    /// manifests) computed them on the mesh, so a missing key reads as
+    /// [`SpectrumOptions::exact`], and that value is left out when written, so those
+    /// files' content hashes stay what they were.
+    #[serde(
+        default = "SpectrumOptions::exact",
+        skip_serializing_if = "SpectrumOptions::is_exact"
+    )]
     pub spectrum: SpectrumOptions,
 }
 
@@ -169,6 +176,32 @@ impl Default for SpectrumOptions {
             extra_pairs: 8,
             refine_steps: 1,
             coarse_tolerance_rel: 1e-4,
+        }
+    }
+}
+
+impl SpectrumOptions {
+    /// The pairs always computed on the mesh itself (what training data uses, so that
+    /// the documented datasets stay the shipped models' training sets).
+    pub fn exact() -> Self {
+        Self {
+            coarse_elements_per_wavelength: 0.0,
+            ..Self::default()
+        }
+    }
+
+    /// Whether the pairs are always computed on the mesh itself.
+    pub fn is_exact(&self) -> bool {
+        self.coarse_elements_per_wavelength == 0.0
+    }
+}
+
+impl FeatureOptions {
+    /// These options with the eigenpairs always computed on the mesh itself.
+    pub fn with_exact_spectrum(self) -> Self {
+        Self {
+            spectrum: SpectrumOptions::exact(),
+            ..self
         }
     }
 }
@@ -764,6 +797,22 @@ mod tests {
                 "{g:?}"
             );
         }
+    }
+
+    #[test]
+    fn options_written_before_the_coarse_spectrum_read_as_the_exact_one_and_keep_their_text() {
+        let old = serde_json::json!({ "hks_times": 8, "eigenpairs": 64 });
+        let read: FeatureOptions = serde_json::from_value(old).expect("old options load");
+        assert!(read.spectrum.is_exact());
+        let exact = FeatureOptions::default().with_exact_spectrum();
+        let text = serde_json::to_value(exact).expect("serializes");
+        assert!(text.get("spectrum").is_none(), "{text}");
+        let coarse = FeatureOptions::default();
+        let back: FeatureOptions =
+            serde_json::from_value(serde_json::to_value(coarse).expect("serializes"))
+                .expect("loads");
+        assert_eq!(back, coarse);
+        assert!(!coarse.spectrum.is_exact());
     }
 
     #[test]
