@@ -1,5 +1,5 @@
 //! Swarms in one room, flown lock-step in the SITL under the fault-matrix's noise (the
-//! SITL's mocap noise and latency, 5 % radio loss): 4 and 8 drones in the paper's two
+//! SITL's mocap noise and latency, 5 % radio loss): 4, 8 and 16 drones in the paper's two
 //! rooms with start and goal pairs swapped so their ways cross, a head-on pair in a
 //! corridor, and a drone whose mocap fails mid-flight. Each drone follows its own goal's
 //! field on one shared mesh; the separation layer must keep every pair of drone centres
@@ -146,6 +146,20 @@ fn four_and_eight_drones_swap_corners_and_cross_in_case1() {
 #[test]
 fn four_and_eight_drones_swap_ends_around_the_u_and_l_in_case2() {
     fly_four_and_eight(case2(), [3, 4]);
+}
+
+#[test]
+fn sixteen_drones_cross_from_wall_to_wall_in_case1_and_case2() {
+    // Eight drones along each short wall fly to the opposite wall at the mirrored
+    // height, so every way crosses the middle of the room.
+    for (name, seed) in [("case1", 5), ("case2", 6)] {
+        let scene = Scene::load(&repo(&format!("scenes/{name}.toml"))).expect("shipped scene");
+        let swarm = Swarm::load(&repo(&format!("swarms/{name}-swarm16.toml")), &scene)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(swarm.drones.len(), 16);
+        let room = planned(scene, &swarm);
+        assert_safe_and_arrived(&fly(&room, &swarm, seed, |_| {}));
+    }
 }
 
 #[test]

@@ -68,7 +68,9 @@ pub struct SeparationConfig {
     /// Default 45.
     pub yield_angle_deg: f64,
     /// A drone yields when its filtered speed falls below this fraction of the
-    /// preferred speed while a neighbour's constraint is active. Default 0.25.
+    /// preferred speed while a neighbour's constraint is active. Default 0.5 (at 0.25,
+    /// 9 of the 16 drones of `swarms/case1-swarm16.toml` stayed jammed in the middle
+    /// until their flights timed out; at 0.5 all arrived).
     pub collapse_ratio: f64,
 }
 
@@ -80,7 +82,7 @@ impl Default for SeparationConfig {
             wall_gain_per_s: 2.0,
             vertical_band_m: 0.3,
             yield_angle_deg: 45.0,
-            collapse_ratio: 0.25,
+            collapse_ratio: 0.5,
         }
     }
 }
