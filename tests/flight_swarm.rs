@@ -173,35 +173,62 @@ fn the_crossings_hold_over_more_seeds() {
 
 #[test]
 fn a_drone_whose_mocap_fails_lands_alone_while_the_others_go_on() {
-    let room = case1();
-    let swarm = shipped_swarm(room, "swarms/case1-swarm4.toml");
-    let summary = fly(room, &swarm, 5, |plan| {
-        plan.drones[0].plan.sim.mocap.dropout_windows = vec![TimeWindow::from_on(MOCAP_LOST_AT_S)];
-    });
-    let lost = &summary.drones[0];
-    assert!(!lost.reached_goal);
-    assert!(
-        lost.flight.events.iter().any(|e| matches!(
-            &e.cause,
-            groundstation::control::EventCause::Failsafe(FailsafeReason::MocapLost { .. })
-        )),
-        "{} reported no mocap loss: {:?}",
-        lost.name,
-        lost.failsafes
-    );
-    assert_eq!(lost.flight.crashed, Some(false), "it landed, not crashed");
-    let floor = lost.flight.final_truth.expect("truth").position_m[2];
-    assert!(floor < 0.05, "{} ended {floor:.3} m up", lost.name);
-    for d in &summary.drones[1..] {
+    // 4 drones in case1, 8 in case2 and 16 in case1: the first drone's object leaves the
+    // mocap stream in cruise.
+    let sixteen = {
+        let scene = Scene::load(&repo("scenes/case1.toml")).expect("shipped scene");
+        let swarm = Swarm::load(&repo("swarms/case1-swarm16.toml"), &scene)
+            .unwrap_or_else(|e| panic!("{e}"));
+        planned(scene, &swarm)
+    };
+    for (room, file, seed) in [
+        (case1(), "swarms/case1-swarm4.toml", 5),
+        (case2(), "swarms/case2-swarm8.toml", 7),
+        (&sixteen, "swarms/case1-swarm16.toml", 8),
+    ] {
+        let swarm = shipped_swarm(room, file);
+        let summary = fly(room, &swarm, seed, |plan| {
+            plan.drones[0].plan.sim.mocap.dropout_windows =
+                vec![TimeWindow::from_on(MOCAP_LOST_AT_S)];
+        });
+        let lost = &summary.drones[0];
+        assert!(!lost.reached_goal, "{file}");
         assert!(
-            d.reached_goal,
-            "{} did not reach its goal: {:?}",
-            d.name, d.failsafes
+            lost.flight.events.iter().any(|e| matches!(
+                &e.cause,
+                groundstation::control::EventCause::Failsafe(FailsafeReason::MocapLost { .. })
+            )),
+            "{file}: {} reported no mocap loss: {:?}",
+            lost.name,
+            lost.failsafes
         );
-        assert!(d.failsafes.is_empty(), "{}: {:?}", d.name, d.failsafes);
-        assert!(d.min_clearance_m >= MIN_WALL_CLEARANCE_M);
+        assert_eq!(
+            lost.flight.crashed,
+            Some(false),
+            "{file}: it landed, not crashed"
+        );
+        let floor = lost.flight.final_truth.expect("truth").position_m[2];
+        assert!(floor < 0.05, "{file}: {} ended {floor:.3} m up", lost.name);
+        for d in &summary.drones[1..] {
+            assert!(
+                d.reached_goal,
+                "{file}: {} did not reach its goal: {:?}",
+                d.name, d.failsafes
+            );
+            assert!(
+                d.failsafes.is_empty(),
+                "{file}: {}: {:?}",
+                d.name,
+                d.failsafes
+            );
+            assert!(
+                d.min_clearance_m >= MIN_WALL_CLEARANCE_M,
+                "{file}: {}",
+                d.name
+            );
+        }
+        assert!(summary.min_separation_m >= 2.0 * ROBOT_RADIUS_M, "{file}");
     }
-    assert!(summary.min_separation_m >= 2.0 * ROBOT_RADIUS_M);
 }
 
 /// A room 1.2 m wide with nothing in it, its goal at the east end.
