@@ -229,13 +229,7 @@ fn eigenpairs_from_a_coarser_mesh_leave_the_hks_where_the_exact_pairs_put_it() {
     )
     .expect("meshes");
     let two_grid = FeatureOptions::default();
-    let exact = FeatureOptions {
-        spectrum: features::SpectrumOptions {
-            coarse_elements_per_wavelength: 0.0,
-            ..two_grid.spectrum
-        },
-        ..two_grid
-    };
+    let exact = two_grid.with_exact_spectrum();
     let a = GeometryFeatures::compute(&mesh, &two_grid).expect("features");
     let b = GeometryFeatures::compute(&mesh, &exact).expect("features");
     match a.spectrum_source() {

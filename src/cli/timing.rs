@@ -23,7 +23,7 @@ use faer::Par;
 
 use crate::eigen::lowest_eigenpairs_on;
 use crate::factor::{FactorKind, FactorUse, MeshSystem};
-use crate::features::{FeatureOptions, GeometryFeatures, SpectrumOptions, SpectrumSource};
+use crate::features::{FeatureOptions, GeometryFeatures, SpectrumSource};
 use crate::fem::Variant;
 use crate::field::Field;
 use crate::solve::{GoalCondition, Solver};
@@ -100,13 +100,7 @@ pub(super) fn time_field(path: &Path, repeats: usize, json: bool) -> Result<(), 
             .map(|g| spectrum = g.spectrum_source())
             .map_err(CliError::failure)
     })?;
-    let exact = FeatureOptions {
-        spectrum: SpectrumOptions {
-            coarse_elements_per_wavelength: 0.0,
-            ..opts.spectrum
-        },
-        ..opts
-    };
+    let exact = opts.with_exact_spectrum();
     let features_exact_ms = median_ms(repeats, || {
         GeometryFeatures::compute(mesh, &exact)
             .map(drop)

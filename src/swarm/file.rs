@@ -110,13 +110,14 @@ impl Swarm {
     /// Parses swarm text (`source` names it in errors) and checks it against `scene`.
     pub fn from_toml_str(text: &str, source: &str, scene: &Scene) -> Result<Self, SwarmError> {
         let mut swarm: Swarm = toml::from_str(text).map_err(|e: toml::de::Error| {
+            let (line, column) = crate::scene::toml_error_position(text, &e);
             let offset = e.span().map_or(0, |s| s.start);
             let before = &text[..offset.min(text.len())];
             let reason = e.message().replace('\n', " ");
             SwarmError::Syntax {
                 file: source.to_string(),
-                line: before.matches('\n').count() + 1,
-                column: before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1,
+                line,
+                column,
                 reason: match table_at(before) {
                     Some(table) => format!("{table}: {reason}"),
                     None => reason,

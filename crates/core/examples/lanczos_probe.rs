@@ -21,13 +21,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .ok_or("usage: lanczos_probe FIELD")?;
     let field = Field::load(std::path::Path::new(&path))?;
     let mesh = field.mesh();
-    let defaults = FeatureOptions {
-        spectrum: SpectrumOptions {
-            coarse_elements_per_wavelength: 0.0,
-            ..SpectrumOptions::default()
-        },
-        ..FeatureOptions::default()
-    };
+    let defaults = FeatureOptions::default().with_exact_spectrum();
     let reference = GeometryFeatures::compute(mesh, &defaults)?;
     let moved = |g: &GeometryFeatures| {
         let hks = g

@@ -256,11 +256,9 @@ fn rayleigh_ritz(
     count: usize,
 ) -> Result<EigenPairs, EigenError> {
     let (n, m) = (basis.nrows(), basis.ncols());
-    // Projections: G = Vᵀ D V and H = Vᵀ L V.
-    // Sequential products: the features run this beside the depth and goal
-    // factorizations, which hold the other core, and split products spin in barriers
-    // when a core is taken.
-    let par = Par::Seq;
+    // Projections: G = Vᵀ D V and H = Vᵀ L V. Every product here is sequential: the
+    // features run this beside the depth and goal factorizations, which hold the other
+    // core, and split products spin in barriers when a core is taken.
     let mut dv = basis.clone();
     scale_rows(&mut dv, mass);
     let mut gram = Mat::<f64>::zeros(m, m);
@@ -270,7 +268,7 @@ fn rayleigh_ritz(
         basis.transpose(),
         dv.as_ref(),
         1.0,
-        par,
+        Par::Seq,
     );
     drop(dv);
     let mut lv = Mat::<f64>::zeros(n, m);
@@ -280,7 +278,7 @@ fn rayleigh_ritz(
         stiffness,
         basis.as_ref(),
         1.0,
-        par,
+        Par::Seq,
     );
     let mut proj = Mat::<f64>::zeros(m, m);
     matmul(
@@ -289,7 +287,7 @@ fn rayleigh_ritz(
         basis.transpose(),
         lv.as_ref(),
         1.0,
-        par,
+        Par::Seq,
     );
     drop(lv);
     // G^{-1/2} from G's eigendecomposition, directions G barely sees dropped.
@@ -341,7 +339,7 @@ fn rayleigh_ritz(
         basis.as_ref(),
         coeffs.as_ref(),
         1.0,
-        par,
+        Par::Seq,
     );
     normalize_signs(vectors.as_mut());
     Ok(EigenPairs {

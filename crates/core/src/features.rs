@@ -44,10 +44,8 @@
 
 use std::sync::Arc;
 
-use faer::Par;
+use faer::{Mat, Par};
 use thiserror::Error;
-
-use faer::Mat;
 
 use crate::eigen::{lowest_eigenpairs_on, ritz_pairs_on, EigenError, EigenOptions, EigenPairs};
 use crate::factor::{Cholesky, FactorError, MeshSystem};
@@ -163,8 +161,10 @@ pub struct SpectrumOptions {
     pub refine_steps: usize,
     /// Lanczos tolerance on the coarse mesh, relative as in [`EigenOptions`] (default
     /// 1e-4): the refinement and projection on the mesh decide the accuracy, so the
-    /// coarse pairs need not be converged far (on case1 at 19.6k nodes the HKS moved
-    /// by the same 3e-5 from the exact pairs with 1e-9, 1e-6, 1e-4 and 1e-2).
+    /// coarse pairs need not be converged far (on case1 at 19.6k nodes, with 16 extra
+    /// pairs, the HKS moved from the exact pairs by the same 7.1e-5 at 6 elements per
+    /// wavelength and 2.5e-5 at 10 whether the coarse tolerance was 1e-9, 1e-6, 1e-4
+    /// or 1e-2).
     pub coarse_tolerance_rel: f64,
 }
 
@@ -607,15 +607,7 @@ fn coarse_pairs(
     }
     let wavelength_m = (std::f64::consts::PI * area_m2 / requested as f64).sqrt();
     let coarse_edge_m = wavelength_m / sp.coarse_elements_per_wavelength;
-    let mean_edge_m = mesh
-        .edges
-        .iter()
-        .map(|&[a, b]| {
-            let (p, q) = (mesh.nodes[a as usize], mesh.nodes[b as usize]);
-            (p[0] - q[0]).hypot(p[1] - q[1])
-        })
-        .sum::<f64>()
-        / mesh.edges.len() as f64;
+    let mean_edge_m = mesh.edge_lengths().sum::<f64>() / mesh.edges.len() as f64;
     if coarse_edge_m < sp.min_coarsening * mean_edge_m {
         return None;
     }
@@ -649,7 +641,7 @@ fn interpolate_columns(from: &Mesh, values: &Mat<f64>, to: &Mesh) -> Option<Mat<
         .nodes
         .iter()
         .map(|&p| {
-            grid.locate_or_nearest(p)
+            grid.locate_or_nearest(from, p)
                 .map(|(t, bary)| (from.triangles[t as usize], bary))
         })
         .collect::<Option<_>>()?;

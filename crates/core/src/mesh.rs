@@ -136,6 +136,14 @@ impl Mesh {
         self.nodes.len()
     }
 
+    /// The length of each edge, in the order of `edges`, metres.
+    pub fn edge_lengths(&self) -> impl Iterator<Item = f64> + '_ {
+        self.edges.iter().map(|&[a, b]| {
+            let (p, q) = (self.nodes[a as usize], self.nodes[b as usize]);
+            (p[0] - q[0]).hypot(p[1] - q[1])
+        })
+    }
+
     /// The three corner positions of triangle `t`.
     pub fn corners(&self, t: usize) -> [[f64; 2]; 3] {
         let tri = self.triangles[t];

@@ -19,7 +19,9 @@ use geo::{BoundingRect, Contains};
 use rand::{Rng, SeedableRng};
 use thiserror::Error;
 
+pub(crate) use geometry::segment_parameter;
 pub use geometry::CHORD_TOLERANCE_M;
+pub use loader::toml_error_position;
 
 /// A point in the horizontal plane, metres in the world frame.
 pub type Point2 = [f64; 2];

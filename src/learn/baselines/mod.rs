@@ -621,12 +621,7 @@ fn pooled_sdf(mut norm: Normalisation) -> Normalisation {
 fn mean_edge_length(samples: &[Sample]) -> f64 {
     let (sum, count) = samples
         .iter()
-        .flat_map(|s| {
-            s.mesh.edges.iter().map(|&[a, b]| {
-                let (p, q) = (s.mesh.nodes[a as usize], s.mesh.nodes[b as usize]);
-                (p[0] - q[0]).hypot(p[1] - q[1])
-            })
-        })
+        .flat_map(|s| s.mesh.edge_lengths())
         .fold((0.0, 0usize), |(s, n), l| (s + l, n + 1));
     if count > 0 && sum > 0.0 {
         sum / count as f64

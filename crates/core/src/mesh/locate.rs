@@ -6,6 +6,7 @@
 use rstar::AABB;
 
 use super::Mesh;
+use crate::scene::segment_parameter;
 
 /// A mesh triangle for point location: its index, its first corner and the linear map
 /// from a point's offset to that corner to its barycentric coordinates of the other two
@@ -45,28 +46,19 @@ impl TriangleEntry {
         [1.0 - l1 - l2, l1, l2]
     }
 
-    /// The squared distance from `p` to the triangle and the barycentric coordinates
-    /// of the triangle's point closest to `p` (`p`'s own when it lies inside).
-    fn closest(&self, p: [f64; 2]) -> (f64, [f64; 3]) {
+    /// The squared distance from `p` to the triangle with `corners` (this entry's) and
+    /// the barycentric coordinates of the triangle's point closest to `p` (`p`'s own
+    /// when it lies inside).
+    fn closest(&self, corners: [[f64; 2]; 3], p: [f64; 2]) -> (f64, [f64; 3]) {
         let bary = self.barycentric(p);
         if within_tolerance(&bary) {
             return (0.0, bary);
         }
-        let corner = |l: [f64; 3]| self.point(l);
         let mut best = (f64::INFINITY, bary);
         for (i, j) in [(0, 1), (1, 2), (2, 0)] {
-            let (mut li, mut lj) = ([0.0; 3], [0.0; 3]);
-            li[i] = 1.0;
-            lj[j] = 1.0;
-            let (a, b) = (corner(li), corner(lj));
-            let ab = [b[0] - a[0], b[1] - a[1]];
-            let len2 = ab[0] * ab[0] + ab[1] * ab[1];
-            let s = if len2 > 0.0 {
-                (((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / len2).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
-            let q = [a[0] + s * ab[0], a[1] + s * ab[1]];
+            let (a, b) = (corners[i], corners[j]);
+            let s = segment_parameter(p, a, b);
+            let q = [a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1])];
             let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
             if d2 < best.0 {
                 let mut l = [0.0; 3];
@@ -76,18 +68,6 @@ impl TriangleEntry {
             }
         }
         best
-    }
-
-    /// The point with barycentric coordinates `l`.
-    fn point(&self, l: [f64; 3]) -> [f64; 2] {
-        // Inverse of the map: p - origin = l_1 e1 + l_2 e2, e1, e2 from the map's inverse.
-        let [[a, b], [c, d]] = self.map;
-        let det = a * d - b * c;
-        let (e1, e2) = ([d / det, -c / det], [-b / det, a / det]);
-        [
-            self.origin[0] + l[1] * e1[0] + l[2] * e2[0],
-            self.origin[1] + l[1] * e1[1] + l[2] * e2[1],
-        ]
     }
 
     #[cfg(test)]
@@ -214,11 +194,12 @@ impl TriangleGrid {
         })
     }
 
-    /// As [`TriangleGrid::locate`], and for a point outside the mesh the triangle
-    /// nearest to it with the barycentric coordinates of its closest point (a node of a
-    /// finer mesh of the same domain can lie a little outside a coarser one where the
-    /// boundary is curved). `None` only for an empty mesh.
-    pub(crate) fn locate_or_nearest(&self, p: [f64; 2]) -> Option<(u32, [f64; 3])> {
+    /// As [`TriangleGrid::locate`] in `mesh` (the mesh this grid was made of), and for a
+    /// point outside it the triangle nearest to it with the barycentric coordinates of
+    /// its closest point (a node of a finer mesh of the same domain can lie a little
+    /// outside a coarser one where the boundary is curved). `None` only for an empty
+    /// mesh.
+    pub(crate) fn locate_or_nearest(&self, mesh: &Mesh, p: [f64; 2]) -> Option<(u32, [f64; 3])> {
         if let Some((e, bary)) = self.locate(p) {
             return Some((e.index, bary));
         }
@@ -247,7 +228,7 @@ impl TriangleGrid {
                     let (a, b) = (self.start[i] as usize, self.start[i + 1] as usize);
                     for &t in &self.items[a..b] {
                         let e = &self.entries[t as usize];
-                        let (d2, bary) = e.closest(p);
+                        let (d2, bary) = e.closest(mesh.corners(e.index as usize), p);
                         if best.is_none_or(|(b2, _, _)| d2 < b2) {
                             best = Some((d2, e.index, bary));
                             found_at.get_or_insert(ring);
@@ -310,7 +291,7 @@ mod tests {
             ([0.37, 1.05], [0.37, 1.0]),
             ([2.5, 3.0], [1.0, 1.0]),
         ] {
-            let (t, bary) = grid.locate_or_nearest(p).expect("a triangle");
+            let (t, bary) = grid.locate_or_nearest(&mesh, p).expect("a triangle");
             let c = mesh.corners(t as usize);
             let q = [0, 1].map(|k| (0..3).map(|v| bary[v] * c[v][k]).sum::<f64>());
             assert!(bary.iter().all(|&l| l >= -1e-12), "{p:?}: {bary:?}");
@@ -320,7 +301,7 @@ mod tests {
             );
         }
         let inside = [0.31, 0.62];
-        let (t, bary) = grid.locate_or_nearest(inside).expect("a triangle");
+        let (t, bary) = grid.locate_or_nearest(&mesh, inside).expect("a triangle");
         let c = mesh.corners(t as usize);
         let q = [0, 1].map(|k| (0..3).map(|v| bary[v] * c[v][k]).sum::<f64>());
         assert!((q[0] - inside[0]).abs() < 1e-12 && (q[1] - inside[1]).abs() < 1e-12);

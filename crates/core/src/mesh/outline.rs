@@ -3,7 +3,7 @@
 //! work that needs less resolution than the mesh has (the heat kernel's low eigenpairs,
 //! see `features`).
 
-use geo::{Contains, Coord, LineString, MultiPolygon, Point, Polygon, Simplify};
+use geo::{Area, Contains, Coord, LineString, MultiPolygon, Point, Polygon, Simplify, Winding};
 
 use super::{generate, Mesh, MeshError, MeshOptions};
 
@@ -43,19 +43,21 @@ impl Mesh {
                 return None;
             }
             ring.push(ring[0]);
-            let twice_area: f64 = ring
-                .windows(2)
-                .map(|w| w[0].x * w[1].y - w[1].x * w[0].y)
-                .sum();
-            if twice_area > 0.0 {
-                exteriors.push(LineString::new(ring));
+            let ring = LineString::new(ring);
+            if ring.is_ccw() {
+                exteriors.push(ring);
             } else {
-                holes.push(LineString::new(ring));
+                holes.push(ring);
             }
         }
-        let mut polygons: Vec<(Polygon<f64>, Vec<LineString<f64>>)> = exteriors
+        // Each exterior as a polygon (for the containment test), its area, its holes.
+        let mut polygons: Vec<(Polygon<f64>, f64, Vec<LineString<f64>>)> = exteriors
             .into_iter()
-            .map(|e| (Polygon::new(e, Vec::new()), Vec::new()))
+            .map(|e| {
+                let p = Polygon::new(e, Vec::new());
+                let area = p.unsigned_area();
+                (p, area, Vec::new())
+            })
             .collect();
         for hole in holes {
             let probe = Point::from(hole.0[0]);
@@ -63,17 +65,14 @@ impl Mesh {
             // holding one of its points is the one around it.
             let owner = polygons
                 .iter_mut()
-                .filter(|(p, _)| p.contains(&probe))
-                .min_by(|a, b| {
-                    use geo::Area;
-                    a.0.unsigned_area().total_cmp(&b.0.unsigned_area())
-                })?;
-            owner.1.push(hole);
+                .filter(|(p, _, _)| p.contains(&probe))
+                .min_by(|a, b| a.1.total_cmp(&b.1))?;
+            owner.2.push(hole);
         }
         Some(MultiPolygon::new(
             polygons
                 .into_iter()
-                .map(|(p, holes)| Polygon::new(p.exterior().clone(), holes))
+                .map(|(p, _, holes)| Polygon::new(p.into_inner().0, holes))
                 .collect(),
         ))
     }
@@ -94,8 +93,6 @@ impl Mesh {
 
 #[cfg(test)]
 mod tests {
-    use geo::Area;
-
     use super::*;
 
     #[test]

@@ -579,7 +579,7 @@ fn elementwise_with<T: Real>(
     }
 }
 
-/// The sum of `x` in eight interleaved partial sums, which vectorise (one running sum
+/// The sum of `x` in sixteen interleaved partial sums, which vectorise (one running sum
 /// is a chain of dependent additions).
 fn sum<T: Real>(x: &[T]) -> T {
     widest_simd(

@@ -154,14 +154,21 @@ pub(crate) fn bounds(points: &[Point2]) -> (Point2, Point2) {
     )
 }
 
-fn segment_distance(p: Point2, a: Point2, b: Point2) -> f64 {
+/// The parameter `t ∈ [0, 1]` of the point of the segment `a b` closest to `p`
+/// (`a + t (b − a)`; 0 for a segment of zero length).
+pub(crate) fn segment_parameter(p: Point2, a: Point2, b: Point2) -> f64 {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len2 = dx * dx + dy * dy;
-    let t = if len2 > 0.0 {
+    if len2 > 0.0 {
         (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
     } else {
         0.0
-    };
+    }
+}
+
+fn segment_distance(p: Point2, a: Point2, b: Point2) -> f64 {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let t = segment_parameter(p, a, b);
     (p[0] - a[0] - t * dx).hypot(p[1] - a[1] - t * dy)
 }
 

@@ -353,10 +353,7 @@ fn open_ring(mut points: Vec<Point2>) -> Vec<Point2> {
 pub(super) fn parse(text: &str, source: &str) -> Result<Scene, SceneError> {
     let report = Reporter { file: source };
     let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
-        let (line, column) = e
-            .span()
-            .map(|s| line_column(text, s.start))
-            .unwrap_or((1, 1));
+        let (line, column) = toml_error_position(text, &e);
         SceneError::Syntax {
             file: source.to_string(),
             line,
@@ -375,7 +372,10 @@ pub(super) fn parse(text: &str, source: &str) -> Result<Scene, SceneError> {
     Ok(raw.into_scene(source, sha256))
 }
 
-fn line_column(text: &str, offset: usize) -> (usize, usize) {
+/// The 1-based line and column in `text` where the TOML error `e` points (its span's
+/// start; line 1, column 1 when it has none), as every one-line file error names them.
+pub fn toml_error_position(text: &str, e: &toml::de::Error) -> (usize, usize) {
+    let offset = e.span().map_or(0, |s| s.start);
     let before = &text[..offset.min(text.len())];
     let line = before.matches('\n').count() + 1;
     let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;

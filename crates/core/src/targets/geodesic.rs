@@ -24,7 +24,7 @@ use rstar::{primitives::GeomWithData, primitives::Line, RTree, AABB};
 
 use super::vec2::{cross, dist, dot, norm, sub};
 use super::TargetError;
-use crate::scene::Goal;
+use crate::scene::{segment_parameter, Goal};
 
 /// Relative tolerance of the visibility predicates, times the domain's bounding diagonal.
 const RELATIVE_TOLERANCE: f64 = 1e-9;
@@ -316,12 +316,7 @@ fn ccw_angle(from: [f64; 2], to: [f64; 2]) -> f64 {
 
 fn point_segment_distance(x: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     let ab = sub(b, a);
-    let l2 = dot(ab, ab);
-    let s = if l2 > 0.0 {
-        (dot(sub(x, a), ab) / l2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
+    let s = segment_parameter(x, a, b);
     dist(x, [a[0] + s * ab[0], a[1] + s * ab[1]])
 }
 

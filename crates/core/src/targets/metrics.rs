@@ -5,6 +5,7 @@
 
 use super::TargetError;
 use crate::mesh::Mesh;
+use crate::scene::segment_parameter;
 
 /// Whether a metric ignores an additive constant between V and V*.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -312,14 +313,9 @@ fn triangle_neighbours(mesh: &Mesh) -> Vec<Vec<usize>> {
 /// Distance from `x` to the segment `p q`, and the segment's unit tangent.
 fn segment_distance_and_tangent(x: [f64; 2], p: [f64; 2], q: [f64; 2]) -> (f64, [f64; 2]) {
     let d = [q[0] - p[0], q[1] - p[1]];
-    let len2 = d[0] * d[0] + d[1] * d[1];
-    let s = if len2 > 0.0 {
-        (((x[0] - p[0]) * d[0] + (x[1] - p[1]) * d[1]) / len2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
+    let s = segment_parameter(x, p, q);
     let foot = [p[0] + s * d[0], p[1] + s * d[1]];
-    let len = len2.sqrt();
+    let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
     let tangent = if len > 0.0 {
         [d[0] / len, d[1] / len]
     } else {
