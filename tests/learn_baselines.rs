@@ -160,6 +160,7 @@ fn a_neural_nf_file_is_not_taken_for_a_baseline() {
         hidden_layers: 0,
         coefficient_floor: 0.0,
         command: String::new(),
+        loss: String::new(),
     };
     let path = dir.path().join("nnf.safetensors");
     net.to_model(metadata)

@@ -33,6 +33,7 @@ fn model() -> NeuralModel {
         hidden_layers: 0,
         coefficient_floor: 0.0,
         command: String::new(),
+        loss: String::new(),
     };
     net.to_model(meta).expect("model")
 }

@@ -96,3 +96,52 @@ fn short_training_lowers_the_loss_and_resumes_exactly() {
         assert!((a - b).abs() <= 1e-4 * b.abs(), "resumed {a} vs {b}");
     }
 }
+
+#[test]
+fn training_with_the_goal_anchor_lowers_the_raw_error_the_best_constant_leaves() {
+    use groundstation::learn::{Anchor, LossWeights};
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = tiny_dataset(dir.path());
+    let dataset = Dataset::load(&data).expect("load");
+    let trained = |anchor: Anchor, file: &str| {
+        let opts = TrainOptions {
+            dataset: data.clone(),
+            objective: Objective::Eikonal,
+            variant: Variant::Diagonal,
+            temperature_m: 0.05,
+            loss: LossWeights {
+                anchor,
+                ..LossWeights::default()
+            },
+            steps: 60,
+            batch_size: 4,
+            learning_rate: 2e-3,
+            seed: 3,
+            out: dir.path().join(file),
+            progress: false,
+            ..TrainOptions::default()
+        };
+        train(&opts).expect("train");
+        let model = NeuralModel::load(&opts.out).expect("model");
+        let report = evaluate(&model, &dataset, Variant::Diagonal);
+        assert!(report.failed.is_empty(), "{:?}", report.failed);
+        (model.metadata().loss.clone(), report)
+    };
+    let (best_loss, best) = trained(Anchor::BestConstant, "best.safetensors");
+    let (goal_loss, goal) = trained(Anchor::Goal, "goal.safetensors");
+    assert_eq!(
+        best_loss, "",
+        "the paper's loss is recorded as nothing extra"
+    );
+    assert_eq!(goal_loss, "anchor=goal");
+    // Each measure is at least the shifted one (the best constant is the least error).
+    for r in [&best, &goal] {
+        assert!(r.relative_l2_raw_pct.mean >= r.relative_l2_pct.mean - 1e-9);
+    }
+    assert!(
+        goal.relative_l2_raw_pct.mean < best.relative_l2_raw_pct.mean,
+        "raw error: goal anchor {} vs best constant {}",
+        goal.relative_l2_raw_pct,
+        best.relative_l2_raw_pct
+    );
+}

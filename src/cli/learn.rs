@@ -12,7 +12,8 @@ use std::path::{Path, PathBuf};
 
 use crate::fem::Variant;
 use crate::learn::{
-    DatasetOptions, EvalReport, Family, LearnError, Manifest, NeuralModel, Split, TrainOptions,
+    Anchor, DatasetOptions, EvalReport, Family, LearnError, Manifest, NeuralModel, Split,
+    TrainOptions,
 };
 use crate::model::ModelChoice;
 use crate::model::{CoefficientModel, UnlearnedPde};
@@ -160,6 +161,11 @@ pub(super) struct TrainArgs {
     /// speed) beside the L2 one (0: the paper's loss).
     #[arg(long, default_value_t = 0.0)]
     h1: f64,
+    /// The constant the loss removes from V before comparing it with the target:
+    /// `best-constant` (the shifted L2) or `goal` (V anchored at 0 on the goal disk, the
+    /// paper's raw L2).
+    #[arg(long, value_parser = choice::<Anchor>(), default_value_t = Anchor::BestConstant)]
+    anchor: Anchor,
     /// Write a checkpoint every this many steps (0: only at the end).
     #[arg(long, default_value_t = 250)]
     checkpoint_every: usize,
@@ -207,6 +213,15 @@ pub(super) struct EvalArgs {
     /// Tables: skip the feature ablation (two more Neural-NF trainings).
     #[arg(long)]
     no_ablation: bool,
+    /// Tables and single shot: temperature ε of Neural-NF's `V = −ε ln z`, metres (the
+    /// unlearned row then is k = c = 1 at that ε; default 1, the paper's `V = −ln z`
+    /// with its c = 4).
+    #[arg(long, conflicts_with = "scene")]
+    temperature: Option<f64>,
+    /// Tables and single shot: the constant every model's training loss removes from V
+    /// (`best-constant`, the default, or `goal`: the paper's raw L2).
+    #[arg(long, value_parser = choice::<Anchor>(), conflicts_with = "scene")]
+    anchor: Option<Anchor>,
     /// Tables: reuse models already trained into `<out>/models` for these splits and
     /// steps (an interrupted run resumes model by model).
     #[arg(long)]
@@ -430,7 +445,10 @@ pub(super) fn train(args: TrainArgs) -> Result<(), CliError> {
         objective,
         variant: args.variant,
         temperature_m: args.temperature,
-        loss: crate::learn::LossWeights { h1: args.h1 },
+        loss: crate::learn::LossWeights {
+            h1: args.h1,
+            anchor: args.anchor,
+        },
         steps: args.steps,
         batch_size: args.batch,
         learning_rate: args.lr,
@@ -573,6 +591,11 @@ fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
             .clone()
             .unwrap_or_else(|| PathBuf::from(format!("results/{family}"))),
         reuse_models: args.reuse,
+        temperature_m: args.temperature.unwrap_or(defaults.temperature_m),
+        unlearned: args
+            .temperature
+            .map_or(defaults.unlearned, UnlearnedPde::at_temperature),
+        anchor: args.anchor.unwrap_or(defaults.anchor),
         ..defaults
     };
     let tables = run_tables(&opts).map_err(learn_error)?;
@@ -590,6 +613,11 @@ fn eval_single_shot(args: &EvalArgs) -> Result<(), CliError> {
         steps: args.steps.unwrap_or(defaults.steps),
         out: args.out.clone().unwrap_or_else(|| defaults.out.clone()),
         features: args.features.clone(),
+        temperature_m: args.temperature.unwrap_or(defaults.temperature_m),
+        unlearned: args
+            .temperature
+            .map_or(defaults.unlearned, UnlearnedPde::at_temperature),
+        anchor: args.anchor.unwrap_or(defaults.anchor),
         ..defaults
     };
     let result = run_single_shot(&opts).map_err(learn_error)?;
@@ -656,15 +684,23 @@ fn eval_scenes(
 fn print_reports(data: &str, reports: &[EvalReport], per_sample: bool) {
     println!("data {data}");
     println!(
-        "{:<34} {:>8} {:>18} {:>16} {:>16} {:>16} {:>7}",
-        "model", "samples", "relative L2 %", "cosine", "cosine bulk", "cosine wall", "failed"
+        "{:<34} {:>8} {:>18} {:>18} {:>16} {:>16} {:>16} {:>7}",
+        "model",
+        "samples",
+        "relative L2 %",
+        "raw L2 %",
+        "cosine",
+        "cosine bulk",
+        "cosine wall",
+        "failed"
     );
     for r in reports {
         println!(
-            "{:<34} {:>8} {:>18} {:>16} {:>16} {:>16} {:>7}",
+            "{:<34} {:>8} {:>18} {:>18} {:>16} {:>16} {:>16} {:>7}",
             r.model,
             r.samples.len(),
             r.relative_l2_pct.to_string(),
+            r.relative_l2_raw_pct.to_string(),
             r.policy_cosine.to_string(),
             r.policy_cosine_bulk.to_string(),
             r.policy_cosine_wall_tangent.to_string(),
@@ -675,11 +711,12 @@ fn print_reports(data: &str, reports: &[EvalReport], per_sample: bool) {
         for r in reports {
             for s in &r.samples {
                 println!(
-                    "  {:<32} {:<24} {:>6} nodes  L2 {:>7.2} %  cosine {:.4}  bulk {:.4}  wall {:.4}",
+                    "  {:<32} {:<24} {:>6} nodes  L2 {:>7.2} %  raw {:>7.2} %  cosine {:.4}  bulk {:.4}  wall {:.4}",
                     r.model,
                     s.label,
                     s.nodes,
                     s.relative_l2_pct,
+                    s.relative_l2_raw_pct,
                     s.policy_cosine,
                     s.policy_cosine_bulk,
                     s.policy_cosine_wall_tangent

@@ -3,7 +3,8 @@
 //! Takes a model (anything that turns a sample's features into `(k, c)`) and samples
 //! with targets; solves each sample's PDE (goal-forced, the variant given) and hands on
 //! an [`EvalReport`]: per sample the relative L2 error of `V = −ln z` against V* in %
-//! (lumped mass, best additive constant removed, as the training loss) and the policy
+//! (lumped mass, best additive constant removed, as the training loss; and raw, with V
+//! anchored at the goal and no constant removed, the paper's measure) and the policy
 //! cosine distance between −∇V and −∇V* (`targets::policy_cosine_measures`: over every
 //! triangle, over the bulk with the wall and cut-locus bands masked, and against ∇V*
 //! made tangent at walls), with their
@@ -33,6 +34,10 @@ pub struct SampleScore {
     pub nodes: usize,
     /// Relative L2 error of V against V*, percent (best constant removed).
     pub relative_l2_pct: f64,
+    /// The same with no constant removed, V anchored at the goal (its mean over the goal
+    /// disk's nodes 0, as V* is 0 on the disk): the paper's "normalized value function
+    /// error" ‖V − V*‖ / ‖V*‖.
+    pub relative_l2_raw_pct: f64,
     /// Policy cosine distance, in [0, 2].
     pub policy_cosine: f64,
     /// The same over the bulk: the wall band and the cut-locus band of V* masked
@@ -86,8 +91,10 @@ pub struct EvalReport {
     pub samples: Vec<SampleScore>,
     /// Samples whose model or solve failed: `(label, error)`.
     pub failed: Vec<(String, String)>,
-    /// Relative L2 error, percent.
+    /// Relative L2 error, percent (best constant removed).
     pub relative_l2_pct: Summary,
+    /// Relative L2 error with no constant removed (the paper's measure), percent.
+    pub relative_l2_raw_pct: Summary,
     /// Policy cosine distance.
     pub policy_cosine: Summary,
     /// Policy cosine distance over the bulk (wall and cut-locus bands masked).
@@ -201,12 +208,34 @@ pub fn score_values(
         nodes: sample.rows(),
         relative_l2_pct: 100.0
             * relative_l2(&sample.mesh, value, &sample.target, Shift::BestConstant)?,
+        relative_l2_raw_pct: 100.0
+            * relative_l2(
+                &sample.mesh,
+                &anchored_at_goal(sample, value)?,
+                &sample.target,
+                Shift::None,
+            )?,
         policy_cosine: cosine.full,
         policy_cosine_bulk: cosine.bulk,
         policy_cosine_wall_tangent: cosine.wall_tangent,
         smoothness_per_m: policy_smoothness(&sample.mesh, value)?,
         trusted_fraction,
     })
+}
+
+/// `value` less its mass-weighted mean over the goal disk's nodes, so the goal is at
+/// `V = 0` as V* is (`gradient::Anchor::Goal`, which trains for this measure): applied
+/// alike to solved and directly predicted values, which are otherwise known only up to
+/// a constant (the forcing's scale, the centred loss).
+fn anchored_at_goal(sample: &Sample, value: &[f64]) -> Result<Vec<f64>, LearnError> {
+    let goal = crate::solve::goal_nodes(&sample.mesh.nodes, &sample.goal)?;
+    let mass = crate::targets::lumped_mass(&sample.mesh);
+    let (sum, total) = goal.iter().fold((0.0, 0.0), |(s, t), &g| {
+        let (v, m) = (value[g as usize], mass[g as usize]);
+        (s + m * v, t + m)
+    });
+    let anchor = if total > 0.0 { sum / total } else { 0.0 };
+    Ok(value.iter().map(|v| v - anchor).collect())
 }
 
 /// Gradient smoothness of the policy of `value`, 1/m: the area-weighted mean over
@@ -288,6 +317,7 @@ where
         model: model_id.to_string(),
         data: data.to_string(),
         relative_l2_pct: of(|s| s.relative_l2_pct),
+        relative_l2_raw_pct: of(|s| s.relative_l2_raw_pct),
         policy_cosine: of(|s| s.policy_cosine),
         policy_cosine_bulk: of(|s| s.policy_cosine_bulk),
         policy_cosine_wall_tangent: of(|s| s.policy_cosine_wall_tangent),

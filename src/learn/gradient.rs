@@ -24,6 +24,12 @@
 //! `∂L/∂z_i = −∂L/∂r_i / z_i`, `λ = A⁻¹ ∂L/∂z` by [`Solver::adjoint`] (A symmetric, the
 //! same Cholesky factor) and `∂L/∂(k, c)` by [`Solver::coefficient_gradients`].
 //!
+//! Anchor. [`LossWeights::anchor`] = [`Anchor::Goal`] takes `r̄` instead as the mean of
+//! `r` over the goal disk's trusted nodes (`r̄ = Σ a_i r_i`, `a_i = w_i χ_G(i) / Σ_G w`):
+//! V is anchored at 0 on the goal, where V* is 0, and `√L` is the raw relative L2 that
+//! the paper reports (`eval`'s raw column). `Σ w (r − r̄)` no longer vanishes, so
+//! `∂L/∂r_i = 2 (w_i (r_i − r̄) − a_i Σ_j w_j (r_j − r̄)) / Σ w V*²`, which covers both.
+//!
 //! Direction. The L2 term never sees the policy's direction. [`LossWeights::h1`] adds the
 //! relative H¹ seminorm of the same residual, with `S` the P1 stiffness matrix (so
 //! `rᵀ S r = ∫ |∇(V − V*)|²`, blind to the constant):
@@ -59,26 +65,88 @@ pub struct LossWeights {
     /// Weight of the relative H¹ seminorm term beside the L2 one; default 0 (the paper's
     /// loss).
     pub h1: f64,
+    /// Which constant the residual is taken relative to; default the best one.
+    #[serde(default)]
+    pub anchor: Anchor,
 }
 
-/// The best-constant residual of `V = −ε ln z` against the target on the nodes that
-/// carry loss (trusted, `z > 0`): what both terms of the loss are made of.
+impl LossWeights {
+    /// The terms beyond the paper's loss, as a model file records them (`anchor=goal`,
+    /// `h1=0.5`, space-separated; empty for the paper's loss).
+    pub fn describe(&self) -> String {
+        let mut terms = Vec::new();
+        if self.anchor != Anchor::BestConstant {
+            terms.push(format!("anchor={}", self.anchor));
+        }
+        if self.h1 != 0.0 {
+            terms.push(format!("h1={}", self.h1));
+        }
+        terms.join(" ")
+    }
+}
+
+/// The constant `r̄` removed from the residual `r = V − V*` before it is measured
+/// (module docs).
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Anchor {
+    /// The mass-weighted mean of `r` over the trusted nodes: the constant that minimises
+    /// the error, so `L` is the shifted relative L2.
+    #[default]
+    BestConstant,
+    /// The mass-weighted mean of `r` over the goal disk's trusted nodes, where V* = 0: V
+    /// is anchored at the goal and `L` is the raw relative L2 the paper reports
+    /// (`eval`'s raw measure).
+    Goal,
+}
+
+impl crate::Choice for Anchor {
+    const ALL: &'static [Self] = &[Self::BestConstant, Self::Goal];
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::BestConstant => "best-constant",
+            Self::Goal => "goal",
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::BestConstant => "V compared after removing the best constant (shifted L2)",
+            Self::Goal => "V anchored at 0 on the goal disk, as V* is (the paper's raw L2)",
+        }
+    }
+}
+
+impl std::fmt::Display for Anchor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(crate::Choice::name(*self))
+    }
+}
+
+/// The residual of `V = −ε ln z` against the target relative to its anchor, on the
+/// nodes that carry loss (trusted, `z > 0`): what both terms of the loss are made of.
 struct Residual {
     /// `w_i = m_i t_i`.
     weight: Vec<f64>,
     /// `r̃_i = t_i (r_i − r̄)`.
     centred: Vec<f64>,
-    /// `Σ w`.
-    total: f64,
+    /// `a_i = ∂r̄/∂r_i`: `w_i / Σ w` for the best constant, `w_i χ_G(i) / Σ_G w` for
+    /// the goal.
+    anchor: Vec<f64>,
 }
 
 impl Residual {
+    /// `goal`: the goal disk's nodes, to anchor there; `None` for the best constant.
     fn new(
         mass: &[f64],
         z: &[f64],
         trusted: &[bool],
         target: &[f64],
         temperature_m: f64,
+        goal: Option<&[u32]>,
     ) -> Result<Self, LearnError> {
         let n = mass.len();
         for (what, len) in [
@@ -112,16 +180,39 @@ impl Residual {
                 }
             })
             .collect();
-        let total: f64 = weight.iter().sum();
+        let mut anchor = match goal {
+            None => weight.clone(),
+            Some(nodes) => {
+                let mut a = vec![0.0; n];
+                for &g in nodes {
+                    let g = g as usize;
+                    if g >= n {
+                        return Err(LearnError::Length {
+                            what: "goal node",
+                            got: g,
+                            expected: n,
+                        });
+                    }
+                    a[g] = weight[g];
+                }
+                a
+            }
+        };
+        let total: f64 = anchor.iter().sum();
         if total <= 0.0 {
-            return Err(no_trusted_target());
+            return Err(match goal {
+                None => no_trusted_target(),
+                Some(_) => LearnError::DegenerateSample(
+                    "no trusted node in the goal disk to anchor V at".into(),
+                ),
+            });
         }
-        let mean = weight
+        anchor.iter_mut().for_each(|a| *a /= total);
+        let mean = anchor
             .iter()
             .zip(&residual)
-            .map(|(w, r)| w * r)
-            .sum::<f64>()
-            / total;
+            .map(|(a, r)| a * r)
+            .sum::<f64>();
         let centred = (0..n)
             .map(|i| {
                 if weight[i] > 0.0 {
@@ -134,7 +225,7 @@ impl Residual {
         Ok(Self {
             weight,
             centred,
-            total,
+            anchor,
         })
     }
 
@@ -156,10 +247,21 @@ impl Residual {
             .map(|(w, r)| w * r.powi(2))
             .sum::<f64>()
             / norm;
+        // ∂L/∂V_i = 2 (w_i r̃_i − a_i Σ_j w_j r̃_j) / norm; the sum vanishes for the best
+        // constant, not for the goal anchor.
+        let weighted_sum: f64 = self
+            .weight
+            .iter()
+            .zip(&self.centred)
+            .map(|(w, r)| w * r)
+            .sum();
         let dz = (0..z.len())
             .map(|i| {
                 if self.weight[i] > 0.0 {
-                    -2.0 * temperature_m * self.weight[i] * self.centred[i] / (norm * z[i])
+                    let dv = 2.0
+                        * (self.weight[i] * self.centred[i] - self.anchor[i] * weighted_sum)
+                        / norm;
+                    -temperature_m * dv / z[i]
                 } else {
                     0.0
                 }
@@ -214,12 +316,12 @@ impl Residual {
                 .sum::<f64>()
             / norm;
         // r̃ depends on every V_j through r̄: ∂(r̃ᵀSr̃)/∂V_i = 2 t_i (S r̃)_i
-        // − 2 w_i/Σw Σ_j t_j (S r̃)_j. S·1 = 0 makes the full sum of S r̃ vanish, but not
+        // − 2 a_i Σ_j t_j (S r̃)_j. S·1 = 0 makes the full sum of S r̃ vanish, but not
         // its sum over the trusted nodes when some are untrusted.
         let trusted_sum: f64 = (0..n).filter(|&i| active(i)).map(|i| sr[i]).sum();
         for i in 0..n {
             if active(i) {
-                let dv = 2.0 * weight * (sr[i] - self.weight[i] / self.total * trusted_sum) / norm;
+                let dv = 2.0 * weight * (sr[i] - self.anchor[i] * trusted_sum) / norm;
                 dz[i] += -temperature_m * dv / z[i];
             }
         }
@@ -241,7 +343,7 @@ pub fn value_loss(
     target: &[f64],
     temperature_m: f64,
 ) -> Result<(f64, Vec<f64>), LearnError> {
-    Residual::new(mass, z, trusted, target, temperature_m)?.l2(z, target, temperature_m)
+    Residual::new(mass, z, trusted, target, temperature_m, None)?.l2(z, target, temperature_m)
 }
 
 /// The H¹ term of the module docs, added to `loss` and `dz` (as [`value_loss`] made them)
@@ -259,7 +361,7 @@ pub fn add_h1_term(
     dz: &mut [f64],
 ) -> Result<(), LearnError> {
     check_stiffness(stiffness, mass.len())?;
-    Residual::new(mass, z, trusted, target, temperature_m)?.add_h1(
+    Residual::new(mass, z, trusted, target, temperature_m, None)?.add_h1(
         stiffness,
         z,
         target,
@@ -296,7 +398,18 @@ pub fn sample_gradient(
     let operators = solver.operators();
     let mass = &operators.mass0_lumped;
     let temperature_m = solver.temperature_m();
-    let residual = Residual::new(mass, &solution.z, &solution.trusted, target, temperature_m)?;
+    let goal = match weights.anchor {
+        Anchor::BestConstant => None,
+        Anchor::Goal => Some(solution.goal_nodes.as_slice()),
+    };
+    let residual = Residual::new(
+        mass,
+        &solution.z,
+        &solution.trusted,
+        target,
+        temperature_m,
+        goal,
+    )?;
     let (mut loss, mut dz) = residual.l2(&solution.z, target, temperature_m)?;
     if weights.h1 > 0.0 {
         check_stiffness(&operators.stiffness, mass.len())?;
@@ -362,6 +475,57 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_goal_anchored_loss_and_its_gradient_match_finite_differences() {
+        let mass = [1.0, 2.0, 0.5, 1.5, 0.7, 0.9];
+        let target = [0.0, 0.0, 1.0, 2.0, 3.0, 1.5];
+        let z = [0.95, 0.8, 0.35, 0.2, 0.04, 0.3];
+        let trusted = [true, true, true, false, true, true];
+        let goal = [0u32, 1];
+        let loss = |z: &[f64]| {
+            Residual::new(&mass, z, &trusted, &target, 0.3, Some(&goal))
+                .and_then(|r| r.l2(z, &target, 0.3))
+                .expect("loss")
+        };
+        let (anchored, dz) = loss(&z);
+        let (best, _) = value_loss(&mass, &z, &trusted, &target, 0.3).expect("loss");
+        assert!(
+            anchored > best * 1.01,
+            "the best constant is the least error: {anchored} vs {best}"
+        );
+        // V anchored at the goal's mean, then measured raw.
+        let v: Vec<f64> = z.iter().map(|z| -0.3 * z.ln()).collect();
+        let goal_mean = (mass[0] * v[0] + mass[1] * v[1]) / (mass[0] + mass[1]);
+        let (mut err, mut norm) = (0.0, 0.0);
+        for i in (0..6).filter(|&i| trusted[i]) {
+            err += mass[i] * (v[i] - goal_mean - target[i]).powi(2);
+            norm += mass[i] * target[i].powi(2);
+        }
+        assert!(
+            (anchored - err / norm).abs() < 1e-12,
+            "{anchored} vs {}",
+            err / norm
+        );
+        assert_eq!(dz[3], 0.0, "an untrusted node gets no gradient");
+        for i in 0..6 {
+            let h = 1e-7 * z[i];
+            let (mut p, mut m) = (z, z);
+            p[i] += h;
+            m[i] -= h;
+            let fd = (loss(&p).0 - loss(&m).0) / (2.0 * h);
+            assert!(
+                (fd - dz[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "node {i}: {fd} vs {}",
+                dz[i]
+            );
+        }
+        let none = [false, false, true, false, true, true];
+        assert!(
+            Residual::new(&mass, &z, &none, &target, 0.3, Some(&goal)).is_err(),
+            "a goal with no trusted node cannot anchor V"
+        );
     }
 
     #[test]

@@ -40,7 +40,7 @@ pub use generate::{
     build_dataset, build_dataset_with, default_street_maps_dir, street_maps, DatasetOptions,
     STREET_MAPS_ENV,
 };
-pub use gradient::{add_h1_term, sample_gradient, value_loss, LossWeights, SampleGradient};
+pub use gradient::{add_h1_term, sample_gradient, value_loss, Anchor, LossWeights, SampleGradient};
 pub use network::{CoefficientNet, TrainingNet};
 pub use tables::{run_tables, TableModel, TableRow, Tables, TablesOptions};
 pub use train::{

@@ -448,6 +448,7 @@ mod tests {
             hidden_width: 0,
             hidden_layers: 0,
             coefficient_floor: 0.0,
+            loss: String::new(),
             command: String::new(),
         }
     }

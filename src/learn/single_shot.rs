@@ -21,7 +21,7 @@ use super::baselines::{train_baseline, BaselineConfig, BaselineOptions};
 use super::dataset::{Dataset, Family, Manifest, Sample, Split, DATASET_FORMAT};
 use super::eval::{score_values, SolvedValues, ValueModel};
 use super::generate::{generated_scene, square_arena};
-use super::gradient::LossWeights;
+use super::gradient::{Anchor, LossWeights};
 use super::tables::{validate_training, Stages, TableModel};
 use super::train::{train_on, TrainOptions};
 use super::{write_file, LearnError};
@@ -63,6 +63,11 @@ pub struct SingleShotOptions {
     pub features: Vec<String>,
     /// Operator variant of every solve; default diagonal.
     pub variant: Variant,
+    /// Temperature ε of Neural-NF's `V = −ε ln z`, metres; default 1 (the paper's). The
+    /// unlearned PDE is solved at the same ε.
+    pub temperature_m: f64,
+    /// The constant every model's training loss removes from `V`; default the best one.
+    pub anchor: Anchor,
     /// Sizes of the direct predictors; default [`BaselineConfig::default`].
     pub baseline: BaselineConfig,
     /// Coefficients of the unlearned PDE; default k = 1, c = 4.
@@ -90,6 +95,8 @@ impl Default for SingleShotOptions {
             max_edge_m: 0.07,
             features: Vec::new(),
             variant: Variant::Diagonal,
+            temperature_m: 1.0,
+            anchor: Anchor::BestConstant,
             baseline: BaselineConfig::default(),
             unlearned: UnlearnedPde::default(),
             out: PathBuf::from("results/single-shot"),
@@ -108,6 +115,9 @@ impl SingleShotOptions {
             })
         };
         validate_training(&self.models, self.steps, 1, self.learning_rate)?;
+        if !(self.temperature_m.is_finite() && self.temperature_m > 0.0) {
+            return bad("temperature_m", "must be a positive number of metres");
+        }
         if self.points < 3 || self.points.is_multiple_of(2) {
             return bad("points", "must be odd and at least 3");
         }
@@ -190,8 +200,11 @@ pub struct SweepPoint {
     pub value: f64,
     /// The model's table label.
     pub model: String,
-    /// Relative L2 error of V, %; NaN where the model failed on the sample.
+    /// Relative L2 error of V, % (best constant removed); NaN where the model failed on
+    /// the sample.
     pub relative_l2_pct: f64,
+    /// The same with no constant removed (the paper's measure); NaN where it failed.
+    pub relative_l2_raw_pct: f64,
     /// Policy cosine distance; NaN where the model failed.
     pub policy_cosine: f64,
 }
@@ -201,6 +214,8 @@ pub struct SweepPoint {
 pub struct SingleShot {
     /// Optimiser steps of every trained model.
     pub steps: usize,
+    /// Temperature ε of the solved models, metres.
+    pub temperature_m: f64,
     /// Nodes of the training sample's mesh.
     pub training_nodes: usize,
     /// Every score, sweep by sweep, value by value, model by model.
@@ -221,10 +236,11 @@ impl SingleShot {
     pub fn to_markdown(&self) -> String {
         let models = self.models();
         let mut text = format!(
-            "Every model trained on one sample ({} nodes) for {} steps; relative L2 error of V (%) \
-             against the exact geodesic. The training sample is the goal sweep's 0° and the \
+            "Every model trained on one sample ({} nodes) for {} steps at ε = {} m; relative L2 \
+             error of V (%) against the exact geodesic, raw (the paper's measure) / with the best \
+             constant removed. The training sample is the goal sweep's 0° and the \
              obstacle sweep's y = 0.\n",
-            self.training_nodes, self.steps
+            self.training_nodes, self.steps, self.temperature_m
         );
         for sweep in [Sweep::Goal, Sweep::Obstacle] {
             let _ = write!(
@@ -242,7 +258,9 @@ impl SingleShot {
                         self.points
                             .iter()
                             .find(|p| p.sweep == sweep && p.value == value && &p.model == m)
-                            .map_or("—".into(), |p| format!("{:.2}", p.relative_l2_pct))
+                            .map_or("—".into(), |p| {
+                                format!("{:.2} / {:.2}", p.relative_l2_raw_pct, p.relative_l2_pct)
+                            })
                     })
                     .collect();
                 let _ = writeln!(text, "| {value:.2} | {} |", cells.join(" | "));
@@ -251,17 +269,19 @@ impl SingleShot {
         text
     }
 
-    /// `sweeps.csv`: `sweep,value,model,relative_l2_pct,policy_cosine`.
+    /// `sweeps.csv`: `sweep,value,model,relative_l2_pct,relative_l2_raw_pct,policy_cosine`.
     pub fn to_csv(&self) -> String {
-        let mut text = String::from("sweep,value,model,relative_l2_pct,policy_cosine\n");
+        let mut text =
+            String::from("sweep,value,model,relative_l2_pct,relative_l2_raw_pct,policy_cosine\n");
         for p in &self.points {
             let _ = writeln!(
                 text,
-                "{},{},{},{},{}",
+                "{},{},{},{},{},{}",
                 p.sweep.name(),
                 p.value,
                 p.model,
                 p.relative_l2_pct,
+                p.relative_l2_raw_pct,
                 p.policy_cosine
             );
         }
@@ -419,6 +439,7 @@ fn trained_model(
                     name: Some("single-shot".into()),
                     progress: false,
                     command,
+                    anchor: opts.anchor,
                 },
                 train,
             )?;
@@ -428,7 +449,10 @@ fn trained_model(
             Ok(Trained::Direct(Box::new(trained.model)))
         }
         None if which == TableModel::Unlearned => {
-            Ok(Trained::Coefficients(Box::new(opts.unlearned)))
+            Ok(Trained::Coefficients(Box::new(UnlearnedPde {
+                temperature_m: opts.temperature_m,
+                ..opts.unlearned
+            })))
         }
         None => {
             let report = train_on(
@@ -436,9 +460,11 @@ fn trained_model(
                     dataset: opts.out.clone(),
                     objective: Objective::Eikonal,
                     variant: opts.variant,
-                    // The paper's V = −ln z: its tables are at 1 m.
-                    temperature_m: 1.0,
-                    loss: LossWeights::default(),
+                    temperature_m: opts.temperature_m,
+                    loss: LossWeights {
+                        anchor: opts.anchor,
+                        ..LossWeights::default()
+                    },
                     steps: opts.steps,
                     batch_size: 1,
                     learning_rate: opts.learning_rate,
@@ -500,14 +526,15 @@ pub fn run_single_shot(opts: &SingleShotOptions) -> Result<SingleShot, LearnErro
                 let score = model
                     .values_and_trust(sample)
                     .and_then(|(v, trust)| score_values(sample, &v, trust));
-                let (l2, cos) = score.map_or((f64::NAN, f64::NAN), |s| {
-                    (s.relative_l2_pct, s.policy_cosine)
+                let (l2, raw, cos) = score.map_or((f64::NAN, f64::NAN, f64::NAN), |s| {
+                    (s.relative_l2_pct, s.relative_l2_raw_pct, s.policy_cosine)
                 });
                 SweepPoint {
                     sweep: *sweep,
                     value: *value,
                     model: which.label().to_string(),
                     relative_l2_pct: l2,
+                    relative_l2_raw_pct: raw,
                     policy_cosine: cos,
                 }
             })
@@ -518,6 +545,7 @@ pub fn run_single_shot(opts: &SingleShotOptions) -> Result<SingleShot, LearnErro
     stages.finish();
     let result = SingleShot {
         steps: opts.steps,
+        temperature_m: opts.temperature_m,
         training_nodes: train.samples[0].rows(),
         points,
     };

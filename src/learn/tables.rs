@@ -21,12 +21,12 @@ use super::dataset::{Dataset, Sample};
 use super::eval::{
     evaluate_values, policy_smoothness, EvalReport, SolvedValues, Summary, ValueModel,
 };
-use super::gradient::LossWeights;
+use super::gradient::{Anchor, LossWeights};
 use super::train::{train_on, TrainOptions};
 use super::{write_file, LearnError};
 use crate::fem::Variant;
 use crate::model::UnlearnedPde;
-use crate::model::{ModelError, NeuralModel};
+use crate::model::{CoefficientModel, ModelError, NeuralModel};
 
 /// The depth channel's feature name.
 const DEPTH_FEATURE: &str = "poisson_depth";
@@ -140,6 +140,11 @@ pub struct TablesOptions {
     pub feature_ablation: bool,
     /// Operator variant of every solve; default diagonal.
     pub variant: Variant,
+    /// Temperature ε of Neural-NF's `V = −ε ln z`, metres; default 1 (the paper's
+    /// `V = −ln z`). The unlearned row is solved at the same ε.
+    pub temperature_m: f64,
+    /// The constant every model's training loss removes from `V`; default the best one.
+    pub anchor: Anchor,
     /// Sizes of the direct predictors; default [`BaselineConfig::default`].
     pub baseline: BaselineConfig,
     /// Coefficients of the unlearned PDE row; default k = 1, c = 4.
@@ -169,6 +174,8 @@ impl Default for TablesOptions {
             neural_model: None,
             feature_ablation: true,
             variant: Variant::Diagonal,
+            temperature_m: 1.0,
+            anchor: Anchor::BestConstant,
             baseline: BaselineConfig::default(),
             unlearned: UnlearnedPde::default(),
             out: PathBuf::from("results/tables"),
@@ -181,6 +188,12 @@ impl Default for TablesOptions {
 impl TablesOptions {
     /// Checks every field's range, naming the bad key.
     pub fn validate(&self) -> Result<(), LearnError> {
+        if !(self.temperature_m.is_finite() && self.temperature_m > 0.0) {
+            return Err(LearnError::Config {
+                key: "temperature_m",
+                reason: format!("{} is not a positive number of metres", self.temperature_m),
+            });
+        }
         validate_training(
             &self.models,
             self.steps,
@@ -200,6 +213,15 @@ impl TablesOptions {
             name: None,
             progress: false,
             command: format!("tables: {}", self.command_line()),
+            anchor: self.anchor,
+        }
+    }
+
+    /// The loss every Neural-NF of the tables trains with.
+    fn loss_weights(&self) -> LossWeights {
+        LossWeights {
+            anchor: self.anchor,
+            ..LossWeights::default()
         }
     }
 
@@ -208,9 +230,8 @@ impl TablesOptions {
             dataset: self.train.clone(),
             objective: train.manifest.objective,
             variant: self.variant,
-            // The paper's V = −ln z: its tables are at 1 m.
-            temperature_m: 1.0,
-            loss: LossWeights::default(),
+            temperature_m: self.temperature_m,
+            loss: self.loss_weights(),
             steps: self.steps,
             batch_size: self.batch_size,
             learning_rate: self.learning_rate,
@@ -282,6 +303,8 @@ pub struct Tables {
     pub ood_data: (String, usize),
     /// Optimiser steps of the models trained here.
     pub steps: usize,
+    /// Temperature ε of the solved rows, metres.
+    pub temperature_m: f64,
     /// The Table 1 rows, in [`TablesOptions::models`] order.
     pub rows: Vec<TableRow>,
     /// The feature-ablation rows (depth; depth + HKS; full), empty when not run.
@@ -478,7 +501,11 @@ fn neural_model(
             if opts.reuse_models && out.exists() {
                 let model = NeuralModel::load(&out)?;
                 let m = model.metadata();
-                if m.steps == opts.steps && m.training_data == splits.train.manifest.id {
+                if m.steps == opts.steps
+                    && m.training_data == splits.train.manifest.id
+                    && CoefficientModel::temperature_m(&model) == opts.temperature_m
+                    && m.loss == opts.loss_weights().describe()
+                {
                     return Ok(model);
                 }
             }
@@ -506,6 +533,7 @@ fn baseline_model(
         if m.steps == opts.steps
             && m.training_data == splits.train.manifest.id
             && m.config == opts.baseline
+            && m.anchor == opts.anchor
         {
             return Ok(model);
         }
@@ -534,7 +562,10 @@ pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
             None if which == TableModel::Unlearned => splits.row(
                 which.label(),
                 &SolvedValues {
-                    model: &opts.unlearned,
+                    model: &UnlearnedPde {
+                        temperature_m: opts.temperature_m,
+                        ..opts.unlearned
+                    },
                     variant: opts.variant,
                 },
             ),
@@ -599,6 +630,7 @@ pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
         test_data: (splits.test.manifest.id.clone(), splits.test.samples.len()),
         ood_data: (splits.ood.manifest.id.clone(), splits.ood.samples.len()),
         steps: opts.steps,
+        temperature_m: opts.temperature_m,
         rows,
         feature_ablation,
         target_smoothness_per_m: (smoothness(&splits.test), smoothness(&splits.ood)),
@@ -632,6 +664,9 @@ type Metric = fn(&EvalReport) -> (Summary, usize);
 
 fn rel_l2(r: &EvalReport) -> (Summary, usize) {
     (r.relative_l2_pct, 2)
+}
+fn rel_l2_raw(r: &EvalReport) -> (Summary, usize) {
+    (r.relative_l2_raw_pct, 2)
 }
 fn cosine(r: &EvalReport) -> (Summary, usize) {
     (r.policy_cosine, 4)
@@ -705,15 +740,16 @@ impl Tables {
         vec![
             Table {
                 name: "table1",
-                title: "Table 1: relative L2 error of V (%), mean ± std",
-                header: vec!["Model", "ID", "OOD"],
-                rows: Self::metric_rows(&all, &[rel_l2]),
+                title: "Table 1: relative L2 error of V (%), mean ± std: raw ‖V − V*‖ / ‖V*‖ \
+                        (the paper's measure), and with the best constant removed (shifted)",
+                header: vec!["Model", "ID", "OOD", "ID shifted", "OOD shifted"],
+                rows: Self::metric_rows(&all, &[rel_l2_raw, rel_l2]),
             },
             Table {
                 name: "table3",
-                title: "Table 3: ablation, relative L2 error of V (%)",
-                header: vec!["Model", "ID", "OOD"],
-                rows: Self::metric_rows(&table3, &[rel_l2]),
+                title: "Table 3: ablation, relative L2 error of V (%), raw and shifted",
+                header: vec!["Model", "ID", "OOD", "ID shifted", "OOD shifted"],
+                rows: Self::metric_rows(&table3, &[rel_l2_raw, rel_l2]),
             },
             Table {
                 name: "table4",
@@ -730,9 +766,9 @@ impl Tables {
             },
             Table {
                 name: "feature_ablation",
-                title: "Feature ablation: Neural-NF relative L2 error of V (%)",
-                header: vec!["Features", "ID", "OOD"],
-                rows: Self::metric_rows(&features, &[rel_l2]),
+                title: "Feature ablation: Neural-NF relative L2 error of V (%), raw and shifted",
+                header: vec!["Features", "ID", "OOD", "ID shifted", "OOD shifted"],
+                rows: Self::metric_rows(&features, &[rel_l2_raw, rel_l2]),
             },
         ]
     }
@@ -741,14 +777,15 @@ impl Tables {
     pub fn to_markdown(&self) -> String {
         let mut out = format!(
             "Train `{}` ({} samples), ID test `{}` ({}), OOD `{}` ({}); \
-             {} steps per model trained here.\n",
+             {} steps per model trained here; the solved rows at ε = {} m.\n",
             self.train_data.0,
             self.train_data.1,
             self.test_data.0,
             self.test_data.1,
             self.ood_data.0,
             self.ood_data.1,
-            self.steps
+            self.steps,
+            self.temperature_m
         );
         for table in self.tables().iter().filter(|t| !t.rows.is_empty()) {
             out.push_str(&format!("\n## {}\n\n", table.title));

@@ -711,6 +711,7 @@ fn initial_metadata(opts: &TrainOptions, dataset: &Dataset) -> ModelMetadata {
         hidden_layers: 0,
         coefficient_floor: 0.0,
         command: opts.command.clone(),
+        loss: opts.loss.describe(),
     }
 }
 

@@ -32,6 +32,7 @@ use rayon::prelude::*;
 
 use super::dataset::{Dataset, Sample};
 use super::eval::ValueModel;
+use super::gradient::Anchor;
 use super::network::tensor_error;
 use super::train::{draw_batch, git_revision, mean_of, Progress, VarAdam};
 use super::LearnError;
@@ -148,6 +149,8 @@ pub struct BaselineOptions {
     pub progress: bool,
     /// Free text stored as the model's reproducing command; default empty.
     pub command: String,
+    /// The constant the loss removes from `V` (`gradient::Anchor`); default the best one.
+    pub anchor: Anchor,
 }
 
 impl Default for BaselineOptions {
@@ -162,6 +165,7 @@ impl Default for BaselineOptions {
             name: None,
             progress: false,
             command: String::new(),
+            anchor: Anchor::BestConstant,
         }
     }
 }
@@ -225,6 +229,9 @@ pub struct BaselineMetadata {
     pub git_revision: String,
     /// The command that reproduces this model (free text).
     pub command: String,
+    /// The constant its training loss removed from `V` (files before it: the best one).
+    #[serde(default)]
+    pub anchor: Anchor,
 }
 
 /// A GNN's view of a mesh: directed edges both ways, their geometry, in-degrees.
@@ -284,17 +291,20 @@ pub(crate) struct Prepared {
     mass: Tensor,
     /// Target V* per node, `N`.
     target: Tensor,
-    /// `Σ m`.
-    total_mass: f64,
+    /// The anchor's weights `a` (`N`, summing to 1): `m / Σ m` for the best constant,
+    /// the mass of the goal disk's nodes over its total for the goal.
+    anchor: Tensor,
+    /// `Σ a` before normalising (0 when the anchor has no node).
+    anchor_mass: f64,
     /// `Σ m V*²`.
     target_norm: f64,
 }
 
-/// The loss of `gradient::value_loss` with every node trusted, on tensors:
-/// `r = V − V*`, `r̄ = Σ m r / Σ m`, `L = Σ m (r − r̄)² / Σ m V*²`.
+/// The loss of `gradient::sample_gradient` with every node trusted, on tensors:
+/// `r = V − V*`, `r̄ = Σ a r` (the anchor's weights), `L = Σ m (r − r̄)² / Σ m V*²`.
 fn relative_loss(value: &Tensor, p: &Prepared) -> candle_core::Result<Tensor> {
     let r = (value - &p.target)?;
-    let mean = (r.mul(&p.mass)?.sum_all()? / p.total_mass)?;
+    let mean = r.mul(&p.anchor)?.sum_all()?;
     let centred = r.broadcast_sub(&mean)?;
     centred.sqr()?.mul(&p.mass)?.sum_all()? / p.target_norm
 }
@@ -421,6 +431,7 @@ impl BaselineModel {
             steps: 0,
             git_revision: git_revision(),
             command: String::new(),
+            anchor: Anchor::BestConstant,
         };
         let mut params = Params::init(seed);
         let net = Net::build(&mut params, &metadata)?;
@@ -482,7 +493,20 @@ impl BaselineModel {
             });
         }
         let mass = lumped_mass(&sample.mesh);
-        let total_mass = mass.iter().sum();
+        let mut anchor = match meta.anchor {
+            Anchor::BestConstant => mass.clone(),
+            Anchor::Goal => {
+                let mut a = vec![0.0; rows];
+                for g in crate::solve::goal_nodes(&sample.mesh.nodes, &sample.goal)? {
+                    a[g as usize] = mass[g as usize];
+                }
+                a
+            }
+        };
+        let anchor_mass: f64 = anchor.iter().sum();
+        if anchor_mass > 0.0 {
+            anchor.iter_mut().for_each(|a| *a /= anchor_mass);
+        }
         let target_norm = mass
             .iter()
             .zip(&sample.target)
@@ -496,7 +520,8 @@ impl BaselineModel {
             mass: Tensor::from_vec(f32s(&mass), rows, &Device::Cpu).map_err(tensor_error)?,
             target: Tensor::from_vec(f32s(&sample.target), rows, &Device::Cpu)
                 .map_err(tensor_error)?,
-            total_mass,
+            anchor: Tensor::from_vec(f32s(&anchor), rows, &Device::Cpu).map_err(tensor_error)?,
+            anchor_mass,
             target_norm,
         })
     }
@@ -513,7 +538,7 @@ impl BaselineModel {
     }
 
     fn loss_tensor(&self, p: &Prepared) -> Result<Tensor, LearnError> {
-        if !(p.total_mass > 0.0 && p.target_norm > 0.0) {
+        if !(p.anchor_mass > 0.0 && p.target_norm > 0.0) {
             return Err(LearnError::DegenerateSample(
                 "no mass or a zero target".into(),
             ));
@@ -650,6 +675,7 @@ pub fn train_baseline(
     let mut model = BaselineModel::untrained(opts.kind, &opts.config, &dataset.samples, opts.seed)?;
     model.metadata.training_data = dataset.manifest.id.clone();
     model.metadata.command = opts.command.clone();
+    model.metadata.anchor = opts.anchor;
     model.metadata.name = opts
         .name
         .clone()
@@ -734,7 +760,8 @@ mod tests {
             graph: None,
             mass: t(&mass),
             target: t(&target),
-            total_mass: mass.iter().sum(),
+            anchor: t(&mass.map(|m| m / mass.iter().sum::<f64>())),
+            anchor_mass: mass.iter().sum(),
             target_norm: mass.iter().zip(&target).map(|(m, t)| m * t * t).sum(),
         };
         let got = scalar(&relative_loss(&t(&value), &p).expect("loss")).expect("scalar");

@@ -126,6 +126,10 @@ pub struct ModelMetadata {
     pub coefficient_floor: f64,
     /// The command that reproduces this model (free text).
     pub command: String,
+    /// The training loss's terms beyond the paper's best-constant L2 (`anchor=goal`,
+    /// `h1=0.5`; empty for the paper's loss and in files written before it was recorded).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub loss: String,
 }
 
 /// The paper's temperature, 1 m (`V = −ln z`).
@@ -528,6 +532,7 @@ mod tests {
             hidden_width: HIDDEN_WIDTH,
             hidden_layers: HIDDEN_LAYERS,
             coefficient_floor: COEFFICIENT_FLOOR,
+            loss: String::new(),
             command: String::new(),
         }
     }
