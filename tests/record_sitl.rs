@@ -211,7 +211,7 @@ fn recording_converts_to_an_rrd_that_rerun_decodes() {
     let path = dir.path().join("flight.mcap");
     let flight = record_flight(&plan, &room, &room, metadata(&scene, 11), &path, None);
     let rrd = dir.path().join("flight.rrd");
-    let written = convert(&path, &rrd).expect("converts");
+    let written = convert(&path, &rrd, None).expect("converts");
     let ticks = flight
         .produced
         .iter()

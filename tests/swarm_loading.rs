@@ -257,8 +257,91 @@ fn fly_swarm_writes_a_summary_of_every_drone() {
             assert!(d.get(key).is_some(), "{key} missing: {d}");
         }
     }
-    let records = std::fs::read_dir(dir.path().join("logs"))
+    let records: Vec<_> = std::fs::read_dir(dir.path().join("logs"))
         .expect("logs")
-        .count();
-    assert_eq!(records, 4, "one flight record per drone");
+        .map(|e| e.expect("entry").path())
+        .collect();
+    assert_eq!(records.len(), 1, "one mission record: {records:?}");
+    check_mission_record(&records[0], dir.path());
+}
+
+/// The 4-drone mission record of case1: refused as one flight, read drone by drone
+/// (each its own goal, its own channels), reported with one picture of every path.
+fn check_mission_record(record: &Path, dir: &Path) {
+    use crate::cli_support::{groundstation, stdout_of};
+    // A mission is not one flight: refused by name, read drone by drone.
+    match groundstation::record::read_flight(record) {
+        Err(groundstation::record::RecordError::Mission { drones, .. }) => {
+            assert_eq!(drones, ["cf1", "cf2", "cf3", "cf4"]);
+        }
+        other => panic!("a mission read as one flight: {other:?}"),
+    }
+    let flights = groundstation::record::read_mission(record).expect("mission");
+    assert_eq!(flights.len(), 4);
+    let mut starts = Vec::new();
+    for (name, log) in &flights {
+        let meta = log
+            .summary
+            .metadata
+            .as_ref()
+            .expect("the drone's run metadata");
+        assert!(
+            meta.drones.is_empty(),
+            "{name}: a drone's run is one flight"
+        );
+        let rows = log.ticks();
+        assert!(rows.len() > 100, "{name}: {} ticks", rows.len());
+        let first = rows
+            .iter()
+            .find_map(|r| r.position_m())
+            .expect("a position");
+        let last = rows
+            .iter()
+            .rev()
+            .find_map(|r| r.position_m())
+            .expect("a position");
+        let goal = meta.scene.as_ref().expect("outline").goal;
+        let to_goal = (last[0] - goal.position[0]).hypot(last[1] - goal.position[1]);
+        assert!(
+            to_goal < 0.15,
+            "{name} ended {to_goal:.3} m from its own goal"
+        );
+        assert!(
+            log.summary.messages_per_topic.contains_key("/estimate"),
+            "{name}: its channels under their one-drone names: {:?}",
+            log.summary.messages_per_topic.keys()
+        );
+        starts.push(first);
+    }
+    for (i, a) in starts.iter().enumerate() {
+        for b in &starts[i + 1..] {
+            assert!(
+                (a[0] - b[0]).hypot(a[1] - b[1]) > 0.2,
+                "two drones' records mixed up"
+            );
+        }
+    }
+    let out = groundstation(
+        &["report", &record.display().to_string(), "--out", "plots"],
+        dir,
+    );
+    let stdout = stdout_of(&out, "report of a mission");
+    assert!(stdout.contains("mission: 4 drones"), "{stdout}");
+    for name in ["cf1", "cf4"] {
+        assert!(stdout.contains(&format!("== drone {name}")), "{stdout}");
+    }
+    assert!(dir.join("plots").read_dir().expect("plots").any(|e| e
+        .expect("entry")
+        .file_name()
+        .to_string_lossy()
+        .ends_with("-mission.png")));
+    let unknown = groundstation(
+        &["report", &record.display().to_string(), "--drone", "cf9"],
+        dir,
+    );
+    let line = crate::cli_support::assert_bad_input(&unknown, "report --drone cf9");
+    assert!(
+        line.contains("cf1, cf2, cf3, cf4") && line.contains("cf9"),
+        "{line}"
+    );
 }

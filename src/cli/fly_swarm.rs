@@ -1,7 +1,8 @@
 //! `groundstation fly --swarm FILE`: several drones in the scene's room from one
 //! process. Reads the swarm file against the scene, plans one field per drone on one
-//! mesh (the geometry features once, one goal solve each), opens one flight record per
-//! drone and flies them all lock-step in the SITL.
+//! mesh (the geometry features once, one goal solve each), opens one mission record
+//! (every drone's channels under `/<name>/…`, its run metadata in the mission's) and
+//! flies them all lock-step in the SITL.
 //!
 //! Only that combination is built: `--fast`, and `uri = "sitl"` for every drone. The
 //! paced swarm and a swarm on real radios are refused with one line saying so, as are
@@ -15,7 +16,7 @@ use crate::daemon::{run_swarm_lockstep, SwarmHooks, SwarmPlan};
 use crate::field::NavigationField;
 use crate::link::LinkUri;
 use crate::plan::{ModelChoice, PlanOptions};
-use crate::record::{Record, Recorder};
+use crate::record::{MissionDrone, Record, Recorder, RunMetadata};
 use crate::swarm::{plan_fields, Swarm};
 
 /// Refuses what the swarm runner does not fly yet, naming the option or the drone.
@@ -77,16 +78,40 @@ pub(super) fn fly_swarm(
         start.elapsed().as_secs_f64()
     );
     let now = std::time::SystemTime::now();
-    let mut recorders = Vec::new();
-    for (d, field) in plan.drones.iter().zip(&fields) {
-        let name = format!("{}-{}", scene.name, d.name);
-        let path = crate::record::default_log_path(Path::new("logs"), &name, now);
-        write_parent(&path)?;
-        let meta = run_metadata(&scene, field, &d.plan, opts, true);
-        recorders.push(Recorder::start(&path, meta).map_err(CliError::failure)?);
-    }
-    let sinks: Vec<_> = recorders.iter().map(|r| r.sink()).collect();
-    let mut on_record = |i: usize, r: &Record| sinks[i].push(r.clone());
+    let path = crate::record::default_log_path(
+        Path::new("logs"),
+        &format!("{}-swarm{}", scene.name, plan.drones.len()),
+        now,
+    );
+    write_parent(&path)?;
+    let mut mission = RunMetadata::new(&scene.name).with_scene(&scene);
+    mission.git_revision = RunMetadata::detect_git_revision();
+    mission.seed = opts.seed;
+    mission.drones = plan
+        .drones
+        .iter()
+        .zip(&fields)
+        .map(|(d, field)| {
+            let mut run = run_metadata(&scene, field, &d.plan, opts, true);
+            // Each drone's field is planned for its own goal and not saved: the scene's
+            // field file is not it.
+            run.field_file = None;
+            if let Some(outline) = run.scene.as_mut() {
+                outline.goal = d.plan.mission.goal;
+            }
+            MissionDrone {
+                name: d.name.clone(),
+                run,
+            }
+        })
+        .collect();
+    let recorder = Recorder::start(&path, mission).map_err(CliError::failure)?;
+    let sinks: Vec<_> = (0..plan.drones.len())
+        .map(|i| recorder.sink().for_drone(i))
+        .collect();
+    // Lock-step: the simulated clock may run ahead of the writer, so wait for room
+    // rather than drop.
+    let mut on_record = |i: usize, r: &Record| sinks[i].push_waiting(r.clone());
     let hooks = SwarmHooks {
         on_record: Some(&mut on_record),
     };
@@ -94,10 +119,9 @@ pub(super) fn fly_swarm(
         fields.iter().map(|f| f as &dyn NavigationField).collect();
     let summary =
         run_swarm_lockstep(&plan, &field_refs, &scene, hooks).map_err(CliError::failure)?;
-    for recorder in recorders {
-        let stats = recorder.finish().map_err(CliError::failure)?;
-        eprintln!("{stats}");
-    }
+    drop(sinks);
+    let stats = recorder.finish().map_err(CliError::failure)?;
+    eprintln!("{stats}");
     let failure = format!(
         "{}: not every drone of {} reached its goal",
         scene.name, swarm.source

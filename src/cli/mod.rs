@@ -71,6 +71,9 @@ enum Command {
         /// Open the rerun viewer on the recording (needs `rerun` on PATH).
         #[arg(long, requires = "rrd")]
         spawn: bool,
+        /// The drone of a mission record (`fly --swarm`) to convert with `--rrd`.
+        #[arg(long, requires = "rrd")]
+        drone: Option<String>,
     },
     /// Latch a Crazyflie's emergency stop (supervisor, port 9): motors off until it is
     /// rebooted. For a drone left flying by another program, or to lock one before
@@ -88,6 +91,10 @@ enum Command {
         /// Directory for the plots (default: beside the record).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// One drone of a mission record (`fly --swarm`); without it a mission is
+        /// reported drone by drone, with one picture of every drone's path.
+        #[arg(long)]
+        drone: Option<String>,
     },
 }
 
@@ -415,12 +422,31 @@ fn run(cli: Cli) -> Result<(), CliError> {
         Command::Fly(args) => fly::fly(args.opts, args.model.as_ref()),
         Command::Sitl(args) => sitl(args),
         Command::Stop { uri } => emergency_stop(&uri),
-        Command::Replay { record, rrd, spawn } => replay(&record, rrd.as_deref(), spawn),
-        Command::Report { record, out } => {
+        Command::Replay {
+            record,
+            rrd,
+            spawn,
+            drone,
+        } => replay(&record, rrd.as_deref(), spawn, drone.as_deref()),
+        Command::Report { record, out, drone } => {
             let out =
                 out.unwrap_or_else(|| record.parent().map_or_else(PathBuf::new, Path::to_path_buf));
-            let summary = crate::record::report(&record, &out).map_err(CliError::input)?;
-            println!("{summary}");
+            match drone {
+                Some(name) => {
+                    let summary = crate::record::report_drone(&record, &name, &out)
+                        .map_err(CliError::input)?;
+                    println!("{summary}");
+                }
+                None => match crate::record::report(&record, &out) {
+                    Ok(summary) => println!("{summary}"),
+                    Err(crate::record::RecordError::Mission { .. }) => {
+                        let mission = crate::record::report_mission(&record, &out)
+                            .map_err(CliError::input)?;
+                        print!("{mission}");
+                    }
+                    Err(e) => return Err(CliError::input(e)),
+                },
+            }
             Ok(())
         }
         Command::Scene(SceneCommand::Check { scene }) => check_scene(&scene),
@@ -470,19 +496,32 @@ pub(crate) fn current_field(
     Ok(field)
 }
 
-fn replay(record: &Path, rrd: Option<&Path>, spawn: bool) -> Result<(), CliError> {
+fn replay(
+    record: &Path,
+    rrd: Option<&Path>,
+    spawn: bool,
+    drone: Option<&str>,
+) -> Result<(), CliError> {
     let summary = crate::record::replay(record).map_err(CliError::input)?;
     print!("{summary}");
     if let Some(rrd) = rrd {
-        rrd_convert(record, rrd, spawn)?;
+        rrd_convert(record, rrd, spawn, drone)?;
     }
     Ok(())
 }
 
 #[cfg(feature = "rerun")]
-fn rrd_convert(record: &Path, rrd: &Path, spawn: bool) -> Result<(), CliError> {
+fn rrd_convert(
+    record: &Path,
+    rrd: &Path,
+    spawn: bool,
+    drone: Option<&str>,
+) -> Result<(), CliError> {
     write_parent(rrd)?;
-    let summary = crate::record::rrd::convert(record, rrd).map_err(CliError::failure)?;
+    let summary = crate::record::rrd::convert(record, rrd, drone).map_err(|e| match e {
+        crate::record::RecordError::Mission { .. } => CliError::input(e),
+        other => CliError::failure(other),
+    })?;
     println!("wrote {}: {summary:?}", rrd.display());
     if spawn {
         crate::record::rrd::spawn_viewer(rrd).map_err(CliError::failure)?;
@@ -491,7 +530,12 @@ fn rrd_convert(record: &Path, rrd: &Path, spawn: bool) -> Result<(), CliError> {
 }
 
 #[cfg(not(feature = "rerun"))]
-fn rrd_convert(_record: &Path, _rrd: &Path, _spawn: bool) -> Result<(), CliError> {
+fn rrd_convert(
+    _record: &Path,
+    _rrd: &Path,
+    _spawn: bool,
+    _drone: Option<&str>,
+) -> Result<(), CliError> {
     Err(CliError::input(
         "--rrd: this build has no rerun support (build with --features rerun)",
     ))

@@ -584,7 +584,8 @@ impl std::fmt::Display for RecordStats {
 }
 
 enum Msg {
-    Record(Record),
+    /// A record about the drone of this index (0 for a one-drone flight).
+    Record(usize, Record),
     Finish,
 }
 
@@ -599,16 +600,37 @@ struct Shared {
 pub struct RecordSink {
     tx: SyncSender<Msg>,
     shared: Arc<Shared>,
+    /// The drone the records are about (its index in the mission; 0 for one drone).
+    drone: usize,
 }
 
 impl RecordSink {
     /// Queues `record`; drops (and counts) it if the queue is full or the writer stopped.
     pub fn push(&self, record: Record) {
-        match self.tx.try_send(Msg::Record(record)) {
+        match self.tx.try_send(Msg::Record(self.drone, record)) {
             Ok(()) => {}
             Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
                 self.shared.drops.fetch_add(1, Ordering::Relaxed);
             }
+        }
+    }
+
+    /// Queues `record`, waiting for room in the queue: for the lock-step runners, whose
+    /// clock is simulated and may run far ahead of the writer; counts it as dropped only
+    /// if the writer has stopped.
+    pub fn push_waiting(&self, record: Record) {
+        if self.tx.send(Msg::Record(self.drone, record)).is_err() {
+            self.shared.drops.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// A sink of the same recorder for the mission's drone `index`
+    /// ([`super::RunMetadata::drones`]); records of an index the mission does not have
+    /// are counted as drops by the writer.
+    pub fn for_drone(&self, index: usize) -> RecordSink {
+        RecordSink {
+            drone: index,
+            ..self.clone()
         }
     }
 
@@ -674,7 +696,11 @@ impl Recorder {
                 .map_err(|e| RecordError::io(path, e))?
         };
         Ok(RecorderHandle {
-            sink: RecordSink { tx, shared },
+            sink: RecordSink {
+                tx,
+                shared,
+                drone: 0,
+            },
             thread: Some(thread),
             path: path.to_path_buf(),
         })
@@ -743,18 +769,63 @@ impl Drop for RecorderHandle {
     }
 }
 
+/// A channel of the file: the drone it is about (0 for one drone and for the shared
+/// scene and recorder channels) and its topic.
+type ChannelKey = (usize, Topic);
+
 /// The writer thread's state: the MCAP writer and its channels.
 struct FileWriter {
     mcap: mcap::Writer<BufWriter<File>>,
     path: PathBuf,
-    channel_ids: BTreeMap<Topic, u16>,
-    sequence: BTreeMap<Topic, u32>,
-    counts: BTreeMap<Topic, u64>,
+    channel_ids: BTreeMap<ChannelKey, u16>,
+    /// Topic name of each channel: `/estimate`, or `/<drone>/estimate` in a mission.
+    channel_names: BTreeMap<ChannelKey, String>,
+    /// Channel-name prefixes of a mission's drones (`/<name>`; one empty one otherwise).
+    drone_prefixes: Vec<String>,
+    sequence: BTreeMap<ChannelKey, u32>,
+    counts: BTreeMap<ChannelKey, u64>,
     epoch_ns: u64,
     last_t_s: f64,
-    reference_path: Vec<[f64; 3]>,
+    /// Each drone's reference positions, for the scene's closing path.
+    reference_paths: BTreeMap<usize, Vec<[f64; 3]>>,
     flushes: u64,
     written: u64,
+    /// Records for a drone index the mission does not have.
+    unknown_drone: u64,
+}
+
+/// The channel-name prefixes of `metadata`'s drones, checked: names non-empty, unique,
+/// without `/` or whitespace (they become topic names).
+fn drone_prefixes(metadata: &RunMetadata) -> Result<Vec<String>, String> {
+    if metadata.drones.is_empty() {
+        return Ok(vec![String::new()]);
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    metadata
+        .drones
+        .iter()
+        .map(|d| {
+            let name = d.name.as_str();
+            if name.is_empty() || name.contains('/') || name.chars().any(char::is_whitespace) {
+                return Err(format!(
+                    "drone name {name:?} cannot name channels (empty, or holds '/' or a space)"
+                ));
+            }
+            if !seen.insert(name) {
+                return Err(format!("drone name {name:?} appears twice"));
+            }
+            Ok(format!("/{name}"))
+        })
+        .collect()
+}
+
+/// The key of the channel a record about drone `drone` on `topic` goes to.
+fn channel_key(drone: usize, topic: Topic) -> ChannelKey {
+    if topic.carries_records() {
+        (drone, topic)
+    } else {
+        (0, topic)
+    }
 }
 
 impl FileWriter {
@@ -774,17 +845,24 @@ impl FileWriter {
             .profile(MCAP_PROFILE)
             .create(BufWriter::new(file))
             .map_err(werr)?;
+        let drone_prefixes = drone_prefixes(&metadata).map_err(|reason| RecordError::Write {
+            path: path.to_path_buf(),
+            reason,
+        })?;
         let mut w = Self {
             mcap,
             path: path.to_path_buf(),
             channel_ids: BTreeMap::new(),
+            channel_names: BTreeMap::new(),
+            drone_prefixes,
             sequence: BTreeMap::new(),
             counts: BTreeMap::new(),
             epoch_ns: metadata.start_unix_ns,
             last_t_s: 0.0,
-            reference_path: Vec::new(),
+            reference_paths: BTreeMap::new(),
             flushes: 0,
             written: 0,
+            unknown_drone: 0,
         };
         w.write_run_metadata(&metadata)?;
         for topic in Topic::ALL {
@@ -793,11 +871,24 @@ impl FileWriter {
                 .mcap
                 .add_schema(topic.schema_name(), SCHEMA_ENCODING, &schema)
                 .map_err(werr)?;
-            let id = w
-                .mcap
-                .add_channel(schema_id, topic.name(), MESSAGE_ENCODING, &BTreeMap::new())
-                .map_err(werr)?;
-            w.channel_ids.insert(topic, id);
+            let drones = if topic.carries_records() {
+                w.drone_prefixes.len()
+            } else {
+                1
+            };
+            for drone in 0..drones {
+                let name = if topic.carries_records() {
+                    format!("{}{}", w.drone_prefixes[drone], topic.name())
+                } else {
+                    topic.name().to_string()
+                };
+                let id = w
+                    .mcap
+                    .add_channel(schema_id, &name, MESSAGE_ENCODING, &BTreeMap::new())
+                    .map_err(werr)?;
+                w.channel_ids.insert((drone, topic), id);
+                w.channel_names.insert((drone, topic), name);
+            }
         }
         if let Some(outline) = &metadata.scene {
             let stamp = w.epoch_ns;
@@ -853,16 +944,21 @@ impl FileWriter {
         message: &Value,
     ) -> Result<(), RecordError> {
         let data = serde_json::to_vec(message).map_err(|e| self.err(e))?;
-        self.write_bytes(topic, log_time, &data)
+        self.write_bytes((0, topic), log_time, &data)
     }
 
-    fn write_bytes(&mut self, topic: Topic, log_time: u64, data: &[u8]) -> Result<(), RecordError> {
+    fn write_bytes(
+        &mut self,
+        key: ChannelKey,
+        log_time: u64,
+        data: &[u8],
+    ) -> Result<(), RecordError> {
         let channel_id = self
             .channel_ids
-            .get(&topic)
+            .get(&key)
             .copied()
             .ok_or_else(|| self.err("unknown channel"))?;
-        let seq = self.sequence.entry(topic).or_insert(0);
+        let seq = self.sequence.entry(key).or_insert(0);
         *seq = seq.wrapping_add(1);
         let header = ::mcap::records::MessageHeader {
             channel_id,
@@ -873,17 +969,24 @@ impl FileWriter {
         self.mcap
             .write_to_known_channel(&header, data)
             .map_err(|e| self.err(e))?;
-        *self.counts.entry(topic).or_insert(0) += 1;
+        *self.counts.entry(key).or_insert(0) += 1;
         Ok(())
     }
 
-    fn write_record(&mut self, record: &Record) -> Result<(), RecordError> {
+    fn write_record(&mut self, drone: usize, record: &Record) -> Result<(), RecordError> {
+        if drone >= self.drone_prefixes.len() {
+            self.unknown_drone += 1;
+            return Ok(());
+        }
         if let Record::Reference { reference, .. } = record {
-            self.reference_path.push(reference.position_m);
+            self.reference_paths
+                .entry(drone)
+                .or_default()
+                .push(reference.position_m);
         }
         self.last_t_s = self.last_t_s.max(record_time_s(record));
         let (log_time, data) = encode_record(record, self.epoch_ns).map_err(|e| self.err(e))?;
-        self.write_bytes(Topic::of(record), log_time, &data)?;
+        self.write_bytes(channel_key(drone, Topic::of(record)), log_time, &data)?;
         self.written += 1;
         Ok(())
     }
@@ -920,8 +1023,8 @@ impl FileWriter {
         loop {
             let wait = next_flush.saturating_duration_since(Instant::now());
             match rx.recv_timeout(wait) {
-                Ok(Msg::Record(r)) => {
-                    self.write_record(&r)?;
+                Ok(Msg::Record(drone, r)) => {
+                    self.write_record(drone, &r)?;
                     dirty = true;
                 }
                 Ok(Msg::Finish) | Err(RecvTimeoutError::Disconnected) => break,
@@ -944,29 +1047,32 @@ impl FileWriter {
                 next_flush = Instant::now() + period;
             }
         }
-        while let Ok(Msg::Record(r)) = rx.try_recv() {
-            self.write_record(&r)?;
+        while let Ok(Msg::Record(drone, r)) = rx.try_recv() {
+            self.write_record(drone, &r)?;
         }
-        self.close(shared.drops.load(Ordering::Relaxed))
+        let drops = shared.drops.load(Ordering::Relaxed) + self.unknown_drone;
+        self.close(drops)
     }
 
     fn close(mut self, drops: u64) -> Result<RecordStats, RecordError> {
-        if !self.reference_path.is_empty() {
-            let stamp = log_time_ns(self.epoch_ns, self.last_t_s);
-            let path = std::mem::take(&mut self.reference_path);
-            self.write_json(
-                Topic::Scene,
-                stamp,
-                &path_update_json("reference_path", &path, stamp),
-            )?;
+        let stamp = log_time_ns(self.epoch_ns, self.last_t_s);
+        for (drone, path) in std::mem::take(&mut self.reference_paths) {
+            // `reference_path`, or `<drone>/reference_path` in a mission.
+            let id = format!(
+                "{}reference_path",
+                self.drone_prefixes[drone]
+                    .strip_prefix('/')
+                    .map_or(String::new(), |n| format!("{n}/"))
+            );
+            self.write_json(Topic::Scene, stamp, &path_update_json(&id, &path, stamp))?;
         }
         let stats = RecordStats {
             path: self.path.clone(),
             messages_per_topic: self
                 .counts
                 .iter()
-                .filter(|(t, _)| t.carries_records())
-                .map(|(t, n)| (t.name().to_string(), *n))
+                .filter(|((_, t), _)| t.carries_records())
+                .map(|(key, n)| (self.channel_names[key].clone(), *n))
                 .collect(),
             records_written: self.written,
             drops,

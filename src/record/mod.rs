@@ -35,9 +35,10 @@ use thiserror::Error;
 pub use self::live::{LiveRerun, LiveStats, LoggedCounts, RerunTarget, DEFAULT_VIEWER_URL};
 pub use self::mcap::{RecordSink, RecordStats, Recorder, RecorderHandle, RecorderOptions, Topic};
 pub use self::replay::{
-    read_flight, read_flight_bytes, replay, FlightLog, ReplaySummary, TickAssembler, TickRow,
+    read_drone, read_flight, read_flight_bytes, read_mission, replay, FlightLog, ReplaySummary,
+    TickAssembler, TickRow,
 };
-pub use self::report::{report, ReportSummary};
+pub use self::report::{report, report_drone, report_mission, MissionReport, ReportSummary};
 pub(crate) use self::stream::tick_records;
 pub use self::stream::{JitterSummary, Record, TruthSample};
 use crate::scene::{Goal, Point2, Scene};
@@ -104,6 +105,17 @@ pub enum RecordError {
         /// The picture file.
         path: PathBuf,
         /// What failed.
+        reason: String,
+    },
+    /// A mission record was opened as one flight without naming a drone, or with a
+    /// name it does not hold.
+    #[error("{path}: a mission record of {} drones ({}): {reason}", drones.len(), drones.join(", "))]
+    Mission {
+        /// The file.
+        path: PathBuf,
+        /// The drones it holds.
+        drones: Vec<String>,
+        /// What was asked of it.
         reason: String,
     },
     /// The rerun recording could not be written or read back.
@@ -215,6 +227,28 @@ pub struct RunMetadata {
     pub start_unix_ns: u64,
     /// The room, for drawing.
     pub scene: Option<SceneOutline>,
+    /// A mission's drones (`fly --swarm`), each with its own run metadata (field,
+    /// planned path, goal) and its own set of channels, `/<name>/estimate` and so on;
+    /// empty for a one-drone flight, whose channels are `/estimate` and so on.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub drones: Vec<MissionDrone>,
+}
+
+/// One drone of a mission record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MissionDrone {
+    /// The drone's name in the swarm file: the prefix of its channels.
+    pub name: String,
+    /// Its run, as a one-drone flight file would hold it (no `drones` of its own).
+    pub run: RunMetadata,
+}
+
+impl RunMetadata {
+    /// The names of a mission's drones, in channel order (empty for one drone).
+    pub fn drone_names(&self) -> Vec<&str> {
+        self.drones.iter().map(|d| d.name.as_str()).collect()
+    }
 }
 
 impl RunMetadata {
@@ -235,6 +269,7 @@ impl RunMetadata {
             simulated: true,
             start_unix_ns: unix_ns(SystemTime::now()),
             scene: None,
+            drones: Vec::new(),
         }
     }
 

@@ -228,7 +228,8 @@ impl TickAssembler {
 
 /// Reads `path` and summarizes it (the `groundstation replay` command).
 pub fn replay(path: &Path) -> Result<ReplaySummary, RecordError> {
-    read_flight(path).map(|log| log.summary)
+    let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
+    walk_file(&buf, path).map(|(log, _)| log.summary)
 }
 
 /// One top-level record: its offset, opcode and body.
@@ -269,6 +270,19 @@ struct Walk<'a> {
     schemas: BTreeMap<u16, (String, Vec<u8>)>,
     channels: BTreeMap<u16, String>,
     log: FlightLog,
+    /// A mission's records, per drone name (from its channels' `/<name>/…` prefix).
+    by_drone: BTreeMap<String, Vec<Record>>,
+}
+
+/// The drone and topic of a channel name: `/estimate` is `(None, Estimate)`,
+/// `/cf1/estimate` is `(Some("cf1"), Estimate)`; `None` for names of neither form.
+fn split_topic(name: &str) -> Option<(Option<&str>, Topic)> {
+    if let Some(topic) = Topic::from_name(name) {
+        return Some((None, topic));
+    }
+    let (drone, rest) = name.strip_prefix('/')?.split_once('/')?;
+    let topic = Topic::from_name(&name[drone.len() + 1..]).filter(|t| t.carries_records())?;
+    (!drone.is_empty() && !rest.is_empty()).then_some((Some(drone), topic))
 }
 
 impl Walk<'_> {
@@ -315,10 +329,17 @@ impl Walk<'_> {
                         format!("message on unknown channel {}", header.channel_id),
                     ));
                 };
-                if Topic::from_name(&topic).is_some_and(Topic::carries_records) {
+                if let Some((drone, _)) = split_topic(&topic).filter(|(_, t)| t.carries_records()) {
                     let record = decode_message(&data)
                         .map_err(|e| self.corrupt(offset, format!("message on {topic}: {e}")))?;
-                    self.log.records.push(record);
+                    match drone {
+                        None => self.log.records.push(record),
+                        Some(name) => self
+                            .by_drone
+                            .entry(name.to_string())
+                            .or_default()
+                            .push(record),
+                    }
                 }
                 *self
                     .log
@@ -407,7 +428,9 @@ fn decode_message(data: &[u8]) -> Result<Record, serde_json::Error> {
     serde_json::from_slice::<Carrier>(data).map(|c| c.record)
 }
 
-/// Reads and decodes `path`, recovering what a cut-off file holds.
+/// Reads and decodes `path`, recovering what a cut-off file holds. A mission record
+/// (`fly --swarm`) is refused, naming its drones: read one with [`read_drone`] or all
+/// with [`read_mission`].
 pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
     let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
     read_flight_bytes(&buf, path)
@@ -416,6 +439,145 @@ pub fn read_flight(path: &Path) -> Result<FlightLog, RecordError> {
 /// Decodes the bytes of a flight record as [`read_flight`] does; `path` only names the
 /// file in errors and in the summary.
 pub fn read_flight_bytes(buf: &[u8], path: &Path) -> Result<FlightLog, RecordError> {
+    let (log, _) = walk_file(buf, path)?;
+    if log.is_mission() {
+        return Err(mission_error(&log, path, "name one drone (--drone NAME)"));
+    }
+    Ok(log)
+}
+
+/// The flight of drone `name` in the mission record `path`, as a one-drone file would
+/// hold it (its run metadata, its records, its channels without the `/<name>` prefix);
+/// a one-drone file is read whole when `name` is `None`.
+pub fn read_drone(path: &Path, name: Option<&str>) -> Result<FlightLog, RecordError> {
+    let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
+    let (log, by_drone) = walk_file(&buf, path)?;
+    match name {
+        None if !log.is_mission() => Ok(log),
+        None => Err(mission_error(&log, path, "name one drone (--drone NAME)")),
+        Some(name) => {
+            let found = log
+                .summary
+                .metadata
+                .as_ref()
+                .is_some_and(|m| m.drones.iter().any(|d| d.name == name));
+            if !found {
+                let reason = format!("it holds no drone {name:?}");
+                return Err(if log.is_mission() {
+                    mission_error(&log, path, &reason)
+                } else {
+                    RecordError::Mission {
+                        path: path.to_path_buf(),
+                        drones: Vec::new(),
+                        reason: format!("a one-drone flight: --drone {name:?} names nothing"),
+                    }
+                });
+            }
+            Ok(drone_log(&log, &by_drone, name))
+        }
+    }
+}
+
+/// Every drone's flight in `path`, in the mission's order, as [`read_drone`] gives each;
+/// a one-drone file is one flight named by its scene.
+pub fn read_mission(path: &Path) -> Result<Vec<(String, FlightLog)>, RecordError> {
+    let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
+    let (log, by_drone) = walk_file(&buf, path)?;
+    let Some(meta) = log
+        .summary
+        .metadata
+        .clone()
+        .filter(|m| !m.drones.is_empty())
+    else {
+        let name = log
+            .summary
+            .metadata
+            .as_ref()
+            .map_or(String::new(), |m| m.scene_name.clone());
+        return Ok(vec![(name, log)]);
+    };
+    Ok(meta
+        .drones
+        .iter()
+        .map(|d| (d.name.clone(), drone_log(&log, &by_drone, &d.name)))
+        .collect())
+}
+
+impl FlightLog {
+    /// Whether the file is a mission record (drones in its run metadata).
+    pub fn is_mission(&self) -> bool {
+        self.summary
+            .metadata
+            .as_ref()
+            .is_some_and(|m| !m.drones.is_empty())
+    }
+}
+
+fn mission_error(log: &FlightLog, path: &Path, reason: &str) -> RecordError {
+    RecordError::Mission {
+        path: path.to_path_buf(),
+        drones: log.summary.metadata.as_ref().map_or(Vec::new(), |m| {
+            m.drones.iter().map(|d| d.name.clone()).collect()
+        }),
+        reason: reason.to_string(),
+    }
+}
+
+/// Drone `name`'s part of a mission's `log`: its records and its channels under their
+/// one-drone names, its run metadata.
+fn drone_log(log: &FlightLog, by_drone: &BTreeMap<String, Vec<Record>>, name: &str) -> FlightLog {
+    let own = |topic: &str| -> Option<String> {
+        match split_topic(topic) {
+            Some((Some(d), t)) if d == name => Some(t.name().to_string()),
+            Some((None, t)) if !t.carries_records() => Some(topic.to_string()),
+            _ => None,
+        }
+    };
+    let rename = |m: &BTreeMap<String, u64>| -> BTreeMap<String, u64> {
+        m.iter()
+            .filter_map(|(k, v)| own(k).map(|k| (k, *v)))
+            .collect()
+    };
+    let records = by_drone.get(name).cloned().unwrap_or_default();
+    let mut summary = log.summary.clone();
+    summary.messages_per_topic = rename(&log.summary.messages_per_topic);
+    summary.metadata = log
+        .summary
+        .metadata
+        .as_ref()
+        .and_then(|m| m.drones.iter().find(|d| d.name == name))
+        .map(|d| d.run.clone());
+    summary.records = records.len() as u64;
+    summary.span_s = span_of(&records);
+    FlightLog {
+        summary,
+        records,
+        log_times_ns: log
+            .log_times_ns
+            .iter()
+            .filter_map(|(k, v)| own(k).map(|k| (k, v.clone())))
+            .collect(),
+        schemas: log
+            .schemas
+            .iter()
+            .filter_map(|(k, v)| own(k).map(|k| (k, v.clone())))
+            .collect(),
+    }
+}
+
+/// First and last record time.
+fn span_of(records: &[Record]) -> Option<(f64, f64)> {
+    records.iter().map(record_time_s).fold(None, |acc, t| {
+        Some(acc.map_or((t, t), |(a, b): (f64, f64)| (a.min(t), b.max(t))))
+    })
+}
+
+/// Walks the whole file: the log of its unprefixed channels (every record of a
+/// one-drone flight) and a mission's records per drone.
+fn walk_file(
+    buf: &[u8],
+    path: &Path,
+) -> Result<(FlightLog, BTreeMap<String, Vec<Record>>), RecordError> {
     if buf.is_empty() {
         return Err(RecordError::Empty {
             path: path.to_path_buf(),
@@ -457,10 +619,12 @@ pub fn read_flight_bytes(buf: &[u8], path: &Path) -> Result<FlightLog, RecordErr
         schemas: BTreeMap::new(),
         channels: BTreeMap::new(),
         log,
+        by_drone: BTreeMap::new(),
     };
     for (offset, opcode, body) in framed {
         walk.parse_and_take(offset, opcode, body)?;
     }
+    let by_drone = walk.by_drone;
     let mut log = walk.log;
     if log.summary.metadata.is_none() {
         let reason = if log.summary.messages_per_topic.is_empty() && !complete {
@@ -473,15 +637,18 @@ pub fn read_flight_bytes(buf: &[u8], path: &Path) -> Result<FlightLog, RecordErr
             reason: reason.into(),
         });
     }
-    log.summary.records = log.records.len() as u64;
-    let times = log.records.iter().map(record_time_s);
-    log.summary.span_s = times.fold(None, |acc: Option<(f64, f64)>, t| {
-        Some(acc.map_or((t, t), |(a, b)| (a.min(t), b.max(t))))
+    log.summary.records =
+        (log.records.len() + by_drone.values().map(Vec::len).sum::<usize>()) as u64;
+    log.summary.span_s = span_of(&log.records).or_else(|| {
+        by_drone
+            .values()
+            .filter_map(|r| span_of(r))
+            .reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)))
     });
     if complete {
         check_summary_counts(path, buf, &log)?;
     }
-    Ok(log)
+    Ok((log, by_drone))
 }
 
 /// In a finished file, the summary's per-channel counts must match what was read.

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
 
-use super::replay::{read_flight, FlightLog, ReplaySummary, TickRow};
+use super::replay::{read_drone, read_flight, read_mission, FlightLog, ReplaySummary, TickRow};
 use super::{RecordError, SceneOutline};
 use crate::control::{EventCause, FlightPhase};
 use crate::field::Field;
@@ -96,20 +96,90 @@ impl std::fmt::Display for ReportSummary {
 }
 
 /// Reads `path`, prints nothing, writes the plots into `out_dir` (created) and returns
-/// the figures (the `groundstation report` command).
+/// the figures (the `groundstation report` command). A mission record is refused,
+/// naming its drones ([`report_mission`] reports it).
 pub fn report(path: &Path, out_dir: &Path) -> Result<ReportSummary, RecordError> {
-    let log = read_flight(path)?;
+    report_log(&read_flight(path)?, &file_stem(path), out_dir)
+}
+
+/// What `groundstation report` made of a mission record: every drone's figures, and the
+/// picture of every drone's path in the room.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MissionReport {
+    /// Each drone's name and figures (its plots named `<record>-<drone>-*.png`).
+    pub drones: Vec<(String, ReportSummary)>,
+    /// Every drone's flown path and goal over the room: `<record>-mission.png`.
+    pub picture: PathBuf,
+}
+
+impl std::fmt::Display for MissionReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for (name, summary) in &self.drones {
+            writeln!(f, "== drone {name}")?;
+            write!(f, "{summary}")?;
+        }
+        writeln!(
+            f,
+            "mission: {} drones; every path in {}",
+            self.drones.len(),
+            self.picture.display()
+        )
+    }
+}
+
+/// Reports every drone of the mission record `path` (or the one flight of a one-drone
+/// file) into `out_dir`, with one picture of them all.
+pub fn report_mission(path: &Path, out_dir: &Path) -> Result<MissionReport, RecordError> {
+    let flights = read_mission(path)?;
+    let stem = file_stem(path);
+    let mut drones = Vec::new();
+    let mut paths = Vec::new();
+    for (name, log) in &flights {
+        let summary = report_log(log, &format!("{stem}-{name}"), out_dir)?;
+        let flown: Vec<Point2> = log
+            .ticks()
+            .iter()
+            .filter_map(|r| r.position_m().map(|p| [p[0], p[1]]))
+            .collect();
+        let goal = log
+            .summary
+            .metadata
+            .as_ref()
+            .and_then(|m| m.scene.as_ref())
+            .map(|o| o.goal);
+        paths.push((name.clone(), flown, goal));
+        drones.push((name.clone(), summary));
+    }
+    let outline = flights
+        .first()
+        .and_then(|(_, l)| l.summary.metadata.as_ref())
+        .and_then(|m| m.scene.clone());
+    let picture = out_dir.join(format!("{stem}-mission.png"));
+    mission_picture(&picture, outline.as_ref(), &paths)?;
+    Ok(MissionReport { drones, picture })
+}
+
+/// Drone `name`'s figures from the mission record `path` (plots `<record>-<name>-*.png`).
+pub fn report_drone(path: &Path, name: &str, out_dir: &Path) -> Result<ReportSummary, RecordError> {
+    let log = read_drone(path, Some(name))?;
+    report_log(&log, &format!("{}-{name}", file_stem(path)), out_dir)
+}
+
+fn file_stem(path: &Path) -> String {
+    path.file_stem()
+        .map_or("flight".into(), |s| s.to_string_lossy().into_owned())
+}
+
+/// The figures of one flight's `log`, its plots `<stem>-*.png` in `out_dir`.
+fn report_log(log: &FlightLog, stem: &str, out_dir: &Path) -> Result<ReportSummary, RecordError> {
     let rows = log.ticks();
     let meta = log.summary.metadata.clone();
     let outline = meta.as_ref().and_then(|m| m.scene.clone());
     let scene = meta
         .as_ref()
         .and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
-    let figures = figures(&log, &rows, outline.as_ref(), scene.as_ref());
+    let figures = figures(log, &rows, outline.as_ref(), scene.as_ref());
     std::fs::create_dir_all(out_dir).map_err(|e| RecordError::io(out_dir, e))?;
-    let stem = path
-        .file_stem()
-        .map_or("flight".into(), |s| s.to_string_lossy().into_owned());
     let mut plots = Vec::new();
     let top = out_dir.join(format!("{stem}-topdown.png"));
     let field_file = meta.as_ref().and_then(|m| m.field_file.clone());
@@ -154,7 +224,7 @@ pub fn report(path: &Path, out_dir: &Path) -> Result<ReportSummary, RecordError>
     plots.push(thrust);
     Ok(ReportSummary {
         drops: log.summary.recorder.as_ref().map(|r| r.drops),
-        replay: log.summary,
+        replay: log.summary.clone(),
         plots,
         ..figures
     })
@@ -386,6 +456,127 @@ fn top_down(
     outline_picture(path, &flown, &reference, outline)
 }
 
+/// Colours of a mission's drones, in turn.
+const DRONE_COLOURS: [RGBColor; 8] = [
+    RGBColor(220, 40, 40),
+    RGBColor(40, 90, 220),
+    RGBColor(30, 150, 60),
+    RGBColor(200, 120, 0),
+    RGBColor(140, 50, 170),
+    RGBColor(0, 150, 160),
+    RGBColor(120, 80, 40),
+    RGBColor(230, 60, 160),
+];
+
+/// A mission's picture: the room's outline, then each drone's flown path (a dot at its
+/// start) and goal disk in its own colour.
+fn mission_picture(
+    path: &Path,
+    outline: Option<&SceneOutline>,
+    drones: &[(String, Vec<Point2>, Option<crate::scene::Goal>)],
+) -> Result<(), RecordError> {
+    let err = plot_err(path);
+    let points: Vec<Point2> = outline
+        .map(|o| o.free_boundary_m.iter().flatten().copied().collect())
+        .unwrap_or_default();
+    let all = || {
+        points
+            .iter()
+            .chain(drones.iter().flat_map(|(_, p, _)| p.iter()))
+    };
+    let (x0, x1) = range(all().map(|p| p[0]));
+    let (y0, y1) = range(all().map(|p| p[1]));
+    let height = ((f64::from(TOP_DOWN_PX) * (y1 - y0) / (x1 - x0)).round() as u32)
+        .clamp(200, 2 * TOP_DOWN_PX);
+    let root = BitMapBackend::new(path, (TOP_DOWN_PX, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .margin(10)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| err(&e))?;
+    if let Some(o) = outline {
+        draw_walls(&mut chart, o, path)?;
+    }
+    for (i, (name, flown, goal)) in drones.iter().enumerate() {
+        let colour = DRONE_COLOURS[i % DRONE_COLOURS.len()];
+        if let Some(g) = goal {
+            chart
+                .draw_series(LineSeries::new(goal_circle(*g), colour.stroke_width(2)))
+                .map_err(|e| err(&e))?;
+        }
+        chart
+            .draw_series(LineSeries::new(
+                flown.iter().map(|p| (p[0], p[1])),
+                colour.stroke_width(2),
+            ))
+            .map_err(|e| err(&e))?
+            .label(name.as_str())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
+        if let Some(p) = flown.first() {
+            chart
+                .draw_series(std::iter::once(Circle::new(
+                    (p[0], p[1]),
+                    4,
+                    colour.filled(),
+                )))
+                .map_err(|e| err(&e))?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))
+}
+
+/// The room's walls (thick) and the planner's inflated boundary (thin) on `chart`.
+fn draw_walls<DB: DrawingBackend>(
+    chart: &mut ChartContext<
+        '_,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    o: &SceneOutline,
+    path: &Path,
+) -> Result<(), RecordError> {
+    let err = plot_err(path);
+    let closed = |r: &Vec<Point2>| {
+        r.iter()
+            .chain(r.first())
+            .map(|p| (p[0], p[1]))
+            .collect::<Vec<_>>()
+    };
+    for r in &o.config_boundary_m {
+        chart
+            .draw_series(LineSeries::new(
+                closed(r),
+                RGBColor(230, 150, 60).stroke_width(1),
+            ))
+            .map_err(|e| err(&e))?;
+    }
+    for r in &o.free_boundary_m {
+        chart
+            .draw_series(LineSeries::new(closed(r), BLACK.stroke_width(3)))
+            .map_err(|e| err(&e))?;
+    }
+    Ok(())
+}
+
+/// The goal disk's rim, closed.
+fn goal_circle(g: crate::scene::Goal) -> Vec<(f64, f64)> {
+    (0..=48)
+        .map(|k| {
+            let a = std::f64::consts::TAU * f64::from(k) / 48.0;
+            (
+                g.position[0] + g.radius_m * a.cos(),
+                g.position[1] + g.radius_m * a.sin(),
+            )
+        })
+        .collect()
+}
+
 /// Without the field: the stored outline, the goal and the two paths.
 fn outline_picture(
     path: &Path,
@@ -414,38 +605,10 @@ fn outline_picture(
         .margin(10)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(|e| err(&e))?;
-    let closed = |r: &Vec<Point2>| {
-        r.iter()
-            .chain(r.first())
-            .map(|p| (p[0], p[1]))
-            .collect::<Vec<_>>()
-    };
     if let Some(o) = outline {
-        for r in &o.config_boundary_m {
-            chart
-                .draw_series(LineSeries::new(
-                    closed(r),
-                    RGBColor(230, 150, 60).stroke_width(1),
-                ))
-                .map_err(|e| err(&e))?;
-        }
-        for r in &o.free_boundary_m {
-            chart
-                .draw_series(LineSeries::new(closed(r), BLACK.stroke_width(3)))
-                .map_err(|e| err(&e))?;
-        }
-        let g = o.goal;
-        let goal: Vec<Point2> = (0..=48)
-            .map(|k| {
-                let a = std::f64::consts::TAU * f64::from(k) / 48.0;
-                [
-                    g.position[0] + g.radius_m * a.cos(),
-                    g.position[1] + g.radius_m * a.sin(),
-                ]
-            })
-            .collect();
+        draw_walls(&mut chart, o, path)?;
         chart
-            .draw_series(LineSeries::new(closed(&goal), GREEN.stroke_width(2)))
+            .draw_series(LineSeries::new(goal_circle(o.goal), GREEN.stroke_width(2)))
             .map_err(|e| err(&e))?;
         if !o.planned_path_m.is_empty() {
             let planned: Vec<_> = o.planned_path_m.iter().map(|p| (p[0], p[1])).collect();

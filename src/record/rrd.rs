@@ -622,9 +622,9 @@ pub fn spawn_viewer(path: &Path) -> Result<(), RecordError> {
         })
 }
 
-/// Reads the flight file `mcap` and writes it as a rerun recording at `rrd` (the
-/// `groundstation replay --rrd` command).
-pub fn convert(mcap: &Path, rrd: &Path) -> Result<RrdSummary, RecordError> {
-    let log = super::read_flight(mcap)?;
+/// Reads the flight file `mcap` (drone `drone` of a mission record) and writes it as a
+/// rerun recording at `rrd` (the `groundstation replay --rrd` command).
+pub fn convert(mcap: &Path, rrd: &Path, drone: Option<&str>) -> Result<RrdSummary, RecordError> {
+    let log = super::read_drone(mcap, drone)?;
     write_rrd(&log, rrd)
 }
