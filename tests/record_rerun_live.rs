@@ -206,6 +206,67 @@ mod with_rerun {
     }
 
     #[test]
+    fn a_mission_record_becomes_one_recording_of_every_drone() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = groundstation(
+            &[
+                "fly",
+                "--scene",
+                &scene_path("case1"),
+                "--swarm",
+                "case1-swarm4",
+                "--fast",
+                "--model",
+                "unlearned",
+            ],
+            dir.path(),
+        );
+        assert!(
+            out.status.success(),
+            "fly --swarm: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let mcap = the_mcap(dir.path());
+        let rrd = dir.path().join("mission.rrd");
+        let out = groundstation(
+            &[
+                "replay",
+                &mcap.display().to_string(),
+                "--rrd",
+                &rrd.display().to_string(),
+            ],
+            dir.path(),
+        );
+        stdout_of(&out, "replay --rrd of a mission");
+        let check = verify_rrd(&rrd).expect("reads back");
+        for name in ["cf1", "cf2", "cf3", "cf4"] {
+            assert_holds(&check, &format!("/world/drones/{name}"), TRANSFORM, true);
+            assert_holds(&check, &format!("/world/paths/{name}/flown"), STRIPS, true);
+            assert_holds(&check, &format!("/world/goals/{name}"), STRIPS, false);
+            assert_holds(&check, &format!("/plots/thrust_n/{name}"), SCALARS, true);
+        }
+        assert_holds(&check, "/world/room/walls", STRIPS, false);
+        assert_holds(&check, "/events", TEXT_LOG, true);
+        // One drone alone, as a one-drone flight's recording.
+        let one = dir.path().join("cf2.rrd");
+        let out = groundstation(
+            &[
+                "replay",
+                &mcap.display().to_string(),
+                "--rrd",
+                &one.display().to_string(),
+                "--drone",
+                "cf2",
+            ],
+            dir.path(),
+        );
+        stdout_of(&out, "replay --rrd --drone cf2");
+        let check = verify_rrd(&one).expect("reads back");
+        assert_holds(&check, "/world/drone", TRANSFORM, true);
+        assert!(!check.entities.contains_key("/world/drones/cf1"));
+    }
+
+    #[test]
     fn a_target_that_is_neither_a_url_nor_an_rrd_is_bad_input() {
         let dir = tempfile::tempdir().expect("tempdir");
         let out = fly_case1_with_rerun("flight.mcap", dir.path());

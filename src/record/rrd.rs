@@ -168,7 +168,30 @@ fn blueprint() -> Blueprint {
     )
 }
 
+/// The world's z-up frame.
+fn log_frame(rec: &RecordingStream, path: &Path) -> Result<(), RecordError> {
+    rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
+        .map_err(|e| rerr(path)(&e))
+}
+
+/// The quadrotor shape carried by a drone's pose.
+fn log_shape(rec: &RecordingStream, names: &EntityNames, path: &Path) -> Result<(), RecordError> {
+    rec.log_static(format!("{}/shape", names.drone), &quad_shape())
+        .map_err(|e| rerr(path)(&e))
+}
+
+/// The room of one flight: walls, inflated boundary, goal and planned path.
 fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Result<(), RecordError> {
+    log_walls(rec, outline, path)?;
+    log_goal_and_plan(rec, outline, &EntityNames::single(), path)
+}
+
+/// The walls (floor and flight height) and the planner's inflated boundary.
+fn log_walls(
+    rec: &RecordingStream,
+    outline: &SceneOutline,
+    path: &Path,
+) -> Result<(), RecordError> {
     let err = rerr(path);
     let h = outline.height_m;
     let mut walls = rings_3d(&outline.free_boundary_m, 0.0);
@@ -187,6 +210,18 @@ fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Resul
             .with_radii([0.003f32]),
     )
     .map_err(|e| err(&e))?;
+    Ok(())
+}
+
+/// The goal disk and the planned path of `outline`, under `names`' room and paths.
+fn log_goal_and_plan(
+    rec: &RecordingStream,
+    outline: &SceneOutline,
+    names: &EntityNames,
+    path: &Path,
+) -> Result<(), RecordError> {
+    let err = rerr(path);
+    let h = outline.height_m;
     let g = outline.goal;
     let circle: Vec<[f32; 3]> = (0..=48)
         .map(|k| {
@@ -199,7 +234,7 @@ fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Resul
         })
         .collect();
     rec.log_static(
-        "world/room/goal",
+        names.goal.as_str(),
         &LineStrips3D::new([circle]).with_colors([Color::from_rgb(30, 170, 60)]),
     )
     .map_err(|e| err(&e))?;
@@ -210,7 +245,7 @@ fn log_room(rec: &RecordingStream, outline: &SceneOutline, path: &Path) -> Resul
             .map(|p| f3([p[0], p[1], h]))
             .collect();
         rec.log_static(
-            "world/paths/planned",
+            names.planned.as_str(),
             &LineStrips3D::new([planned]).with_colors([Color::from_rgb(120, 200, 240)]),
         )
         .map_err(|e| err(&e))?;
@@ -309,8 +344,60 @@ fn pose_of(row: &TickRow) -> Option<([f64; 3], [f64; 4])> {
         .or(row.estimate.map(|e| (e.position_m, e.quat_xyzw)))
 }
 
+/// The entity paths of one drone's part of a recording: the one drone's own
+/// (`world/drone`, `plots/thrust_n`, …), or a mission drone's under its name
+/// (`world/drones/cf1`, `plots/thrust_n/cf1`, …) so each time-series view shows every
+/// drone's line.
+#[derive(Debug, Clone, PartialEq)]
+struct EntityNames {
+    drone: String,
+    flown: String,
+    reference: String,
+    planned: String,
+    goal: String,
+    /// Appended to each plot's entity path (`""` or `/cf1`).
+    plot_suffix: String,
+    /// Put before each event's text (`""` or `cf1: `).
+    event_prefix: String,
+}
+
+impl EntityNames {
+    fn single() -> Self {
+        Self {
+            drone: "world/drone".into(),
+            flown: "world/paths/flown".into(),
+            reference: "world/paths/reference".into(),
+            planned: "world/paths/planned".into(),
+            goal: "world/room/goal".into(),
+            plot_suffix: String::new(),
+            event_prefix: String::new(),
+        }
+    }
+
+    fn of_drone(name: &str) -> Self {
+        Self {
+            drone: format!("world/drones/{name}"),
+            flown: format!("world/paths/{name}/flown"),
+            reference: format!("world/paths/{name}/reference"),
+            planned: format!("world/paths/{name}/planned"),
+            goal: format!("world/goals/{name}"),
+            plot_suffix: format!("/{name}"),
+            event_prefix: format!("{name}: "),
+        }
+    }
+
+    fn plot(&self, entity: &str) -> String {
+        format!("{entity}{}", self.plot_suffix)
+    }
+}
+
 /// Logs one tick's pose and time series at its time; says whether a pose was logged.
-fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<bool, RecordError> {
+fn log_tick(
+    rec: &RecordingStream,
+    row: &TickRow,
+    names: &EntityNames,
+    path: &Path,
+) -> Result<bool, RecordError> {
     let err = rerr(path);
     rec.set_duration_secs(TIMELINE, row.t_s);
     let pose = pose_of(row);
@@ -319,12 +406,14 @@ fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<bool, R
             f3(p),
             rerun::Quaternion::from_xyzw(q.map(|v| v as f32)),
         );
-        rec.log("world/drone", &transform).map_err(|e| err(&e))?;
+        rec.log(names.drone.as_str(), &transform)
+            .map_err(|e| err(&e))?;
     }
     if let Some(c) = row.control {
-        log_scalar(rec, "plots/thrust_n", c.thrust_n, path)?;
+        log_scalar(rec, &names.plot("plots/thrust_n"), c.thrust_n, path)?;
         for (axis, v) in ["x", "y", "z"].iter().zip(c.body_rates_rad_s) {
-            log_scalar(rec, &format!("plots/body_rates_rad_s/{axis}"), v, path)?;
+            let entity = format!("plots/body_rates_rad_s{}/{axis}", names.plot_suffix);
+            log_scalar(rec, &entity, v, path)?;
         }
     }
     if let (Some(r), Some(p)) = (row.reference, row.position_m()) {
@@ -332,21 +421,21 @@ fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<bool, R
             .map(|i| (r.position_m[i] - p[i]).powi(2))
             .sum::<f64>()
             .sqrt();
-        log_scalar(rec, "plots/distance_m/tracking_error", e, path)?;
+        log_scalar(rec, &names.plot("plots/distance_m/tracking_error"), e, path)?;
     }
     if let Some((sample, clearance)) = row.field {
         if let Some(c) = clearance {
-            log_scalar(rec, "plots/distance_m/clearance", c, path)?;
+            log_scalar(rec, &names.plot("plots/distance_m/clearance"), c, path)?;
         }
         if let FieldQuery::Inside { value, .. } = sample {
-            log_scalar(rec, "plots/field_value", value, path)?;
+            log_scalar(rec, &names.plot("plots/field_value"), value, path)?;
         }
     }
     if let Some(q) = row.link.and_then(|l| l.link_quality) {
-        log_scalar(rec, "plots/link/quality", q, path)?;
+        log_scalar(rec, &names.plot("plots/link/quality"), q, path)?;
     }
     if let Some(v) = row.battery_v {
-        log_scalar(rec, "plots/link/battery_v", v, path)?;
+        log_scalar(rec, &names.plot("plots/link/battery_v"), v, path)?;
     }
     Ok(pose.is_some())
 }
@@ -355,7 +444,7 @@ fn log_tick(rec: &RecordingStream, row: &TickRow, path: &Path) -> Result<bool, R
 /// newest point) logged every [`TRAIL_PERIOD_S`] and once more at the end.
 #[derive(Debug)]
 struct GrowingPath {
-    entity: &'static str,
+    entity: String,
     color: Color,
     radius_m: f32,
     kept: Vec<[f32; 3]>,
@@ -365,7 +454,7 @@ struct GrowingPath {
 }
 
 impl GrowingPath {
-    fn new(entity: &'static str, color: Color, radius_m: f32) -> Self {
+    fn new(entity: String, color: Color, radius_m: f32) -> Self {
         Self {
             entity,
             color,
@@ -401,7 +490,7 @@ impl GrowingPath {
         self.last = Some(p);
         if t_s >= self.next_log_s {
             self.next_log_s = t_s + TRAIL_PERIOD_S;
-            rec.log(self.entity, &self.strip())
+            rec.log(self.entity.as_str(), &self.strip())
                 .map_err(|e| rerr(path)(&e))?;
         }
         Ok(())
@@ -412,20 +501,45 @@ impl GrowingPath {
         if self.last.is_none() {
             return Ok(());
         }
-        rec.log(self.entity, &self.strip())
+        rec.log(self.entity.as_str(), &self.strip())
             .map_err(|e| rerr(path)(&e))
     }
 }
 
-/// Logs a flight into a rerun recording stream, record by record (see the module
-/// documentation): the shared core of `replay --rrd` and `fly --rerun`.
-pub struct RrdLogger {
-    rec: RecordingStream,
-    label: PathBuf,
+/// One drone's part of a recording: its entity paths, the tick it is gathering and its
+/// growing paths.
+#[derive(Debug)]
+struct Track {
+    names: EntityNames,
     ticks: TickAssembler,
     trail: GrowingPath,
     reference: GrowingPath,
     last_t_s: f64,
+}
+
+impl Track {
+    fn new(names: EntityNames) -> Self {
+        Self {
+            trail: GrowingPath::new(names.flown.clone(), Color::from_rgb(220, 40, 40), 0.004),
+            reference: GrowingPath::new(
+                names.reference.clone(),
+                Color::from_rgb(60, 110, 230),
+                0.003,
+            ),
+            names,
+            ticks: TickAssembler::default(),
+            last_t_s: 0.0,
+        }
+    }
+}
+
+/// Logs a flight into a rerun recording stream, record by record (see the module
+/// documentation): the shared core of `replay --rrd` and `fly --rerun`. A mission's
+/// logger ([`RrdLogger::new_mission`]) keeps one track per drone.
+pub struct RrdLogger {
+    rec: RecordingStream,
+    label: PathBuf,
+    tracks: Vec<Track>,
     counts: LoggedCounts,
 }
 
@@ -443,46 +557,68 @@ impl RrdLogger {
         scene: StaticScene<'_>,
     ) -> Result<Self, RecordError> {
         let label = label.into();
-        {
-            let err = rerr(&label);
-            rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
-                .map_err(|e| err(&e))?;
-            rec.log_static("world/drone/shape", &quad_shape())
-                .map_err(|e| err(&e))?;
-        }
+        log_frame(&rec, &label)?;
         if let Some(outline) = scene.outline {
             log_room(&rec, outline, &label)?;
         }
         if let Some((field, field_scene)) = scene.field {
             log_field(&rec, field, field_scene, &label)?;
         }
+        let track = Track::new(EntityNames::single());
+        log_shape(&rec, &track.names, &label)?;
         Ok(Self {
             rec,
             label,
-            ticks: TickAssembler::default(),
-            trail: GrowingPath::new("world/paths/flown", Color::from_rgb(220, 40, 40), 0.004),
-            reference: GrowingPath::new(
-                "world/paths/reference",
-                Color::from_rgb(60, 110, 230),
-                0.003,
-            ),
-            last_t_s: 0.0,
+            tracks: vec![track],
             counts: LoggedCounts::default(),
         })
     }
 
-    fn log_row(&mut self, row: &TickRow) -> Result<(), RecordError> {
+    /// A logger for a mission's drones: the room of `outline` once, then per drone (in
+    /// the order given, with its outline's goal and planned path) a track under its
+    /// name. Feed it with [`RrdLogger::log_drone`].
+    pub fn new_mission(
+        rec: RecordingStream,
+        label: impl Into<PathBuf>,
+        outline: Option<&SceneOutline>,
+        drones: &[(&str, Option<&SceneOutline>)],
+    ) -> Result<Self, RecordError> {
+        let label = label.into();
+        log_frame(&rec, &label)?;
+        if let Some(outline) = outline {
+            log_walls(&rec, outline, &label)?;
+        }
+        let mut tracks = Vec::new();
+        for (name, own) in drones {
+            let track = Track::new(EntityNames::of_drone(name));
+            log_shape(&rec, &track.names, &label)?;
+            if let Some(o) = own {
+                log_goal_and_plan(&rec, o, &track.names, &label)?;
+            }
+            tracks.push(track);
+        }
+        Ok(Self {
+            rec,
+            label,
+            tracks,
+            counts: LoggedCounts::default(),
+        })
+    }
+
+    fn log_row(&mut self, drone: usize, row: &TickRow) -> Result<(), RecordError> {
         let path = &self.label;
-        if log_tick(&self.rec, row, path)? {
+        let track = &mut self.tracks[drone];
+        if log_tick(&self.rec, row, &track.names, path)? {
             self.counts.poses += 1;
         }
         self.counts.ticks += 1;
-        self.last_t_s = row.t_s;
+        track.last_t_s = row.t_s;
         if let Some(p) = row.position_m() {
-            self.trail.push(&self.rec, row.t_s, p, path)?;
+            track.trail.push(&self.rec, row.t_s, p, path)?;
         }
         if let Some(r) = row.reference {
-            self.reference
+            track
+                .reference
                 .push(&self.rec, row.t_s, r.position_m, path)?;
         }
         Ok(())
@@ -491,9 +627,21 @@ impl RrdLogger {
     /// Takes in one record of the flight. A tick is logged once its last record is in
     /// (when the next stamp starts, or at [`RrdLogger::finish`]); events at once.
     pub fn log(&mut self, record: &Record) -> Result<(), RecordError> {
+        self.log_drone(0, record)
+    }
+
+    /// [`RrdLogger::log`] for the mission's drone `drone` (its index in
+    /// [`RrdLogger::new_mission`]'s list).
+    pub fn log_drone(&mut self, drone: usize, record: &Record) -> Result<(), RecordError> {
+        if drone >= self.tracks.len() {
+            return Err(rerr(&self.label)(&format!(
+                "drone {drone} of a recording of {}",
+                self.tracks.len()
+            )));
+        }
         self.counts.records += 1;
-        if let Some(row) = self.ticks.push(record) {
-            self.log_row(&row)?;
+        if let Some(row) = self.tracks[drone].ticks.push(record) {
+            self.log_row(drone, &row)?;
         }
         if let Record::Event { event } = record {
             self.rec.set_duration_secs(TIMELINE, event.t_s);
@@ -502,8 +650,9 @@ impl RrdLogger {
             } else {
                 "INFO"
             };
+            let text = format!("{}{event}", self.tracks[drone].names.event_prefix);
             self.rec
-                .log("events", &TextLog::new(event.to_string()).with_level(level))
+                .log("events", &TextLog::new(text).with_level(level))
                 .map_err(|e| rerr(&self.label)(&e))?;
         }
         Ok(())
@@ -512,12 +661,15 @@ impl RrdLogger {
     /// Logs the last tick and the whole paths, and flushes the sink (waiting at most
     /// `flush_timeout`, or until done when `None`).
     pub fn finish(mut self, flush_timeout: Option<Duration>) -> Result<LoggedCounts, RecordError> {
-        if let Some(row) = std::mem::take(&mut self.ticks).finish() {
-            self.log_row(&row)?;
+        for drone in 0..self.tracks.len() {
+            if let Some(row) = std::mem::take(&mut self.tracks[drone].ticks).finish() {
+                self.log_row(drone, &row)?;
+            }
+            let track = &self.tracks[drone];
+            self.rec.set_duration_secs(TIMELINE, track.last_t_s);
+            track.trail.finish(&self.rec, &self.label)?;
+            track.reference.finish(&self.rec, &self.label)?;
         }
-        self.rec.set_duration_secs(TIMELINE, self.last_t_s);
-        self.trail.finish(&self.rec, &self.label)?;
-        self.reference.finish(&self.rec, &self.label)?;
         let err = rerr(&self.label);
         match flush_timeout {
             Some(t) => self.rec.flush_with_timeout(t).map_err(|e| err(&e))?,
@@ -625,6 +777,44 @@ pub fn spawn_viewer(path: &Path) -> Result<(), RecordError> {
 /// Reads the flight file `mcap` (drone `drone` of a mission record) and writes it as a
 /// rerun recording at `rrd` (the `groundstation replay --rrd` command).
 pub fn convert(mcap: &Path, rrd: &Path, drone: Option<&str>) -> Result<RrdSummary, RecordError> {
-    let log = super::read_drone(mcap, drone)?;
-    write_rrd(&log, rrd)
+    match super::read_drone(mcap, drone) {
+        Ok(log) => write_rrd(&log, rrd),
+        Err(RecordError::Mission { .. }) if drone.is_none() => {
+            write_mission_rrd(&super::read_mission(mcap)?, rrd)
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// The room outline a flight's metadata carries.
+fn outline_of(log: &FlightLog) -> Option<&SceneOutline> {
+    log.summary.metadata.as_ref().and_then(|m| m.scene.as_ref())
+}
+
+/// Writes a mission's flights (as [`super::read_mission`] gives them) as one rerun
+/// recording at `out`: the room once, each drone's pose, trail, reference, goal and
+/// planned path under its name, its time series beside the others'.
+pub fn write_mission_rrd(
+    flights: &[(String, FlightLog)],
+    out: &Path,
+) -> Result<RrdSummary, RecordError> {
+    let rec = RrdLogger::builder().save(out).map_err(|e| rerr(out)(&e))?;
+    let drones: Vec<(&str, Option<&SceneOutline>)> = flights
+        .iter()
+        .map(|(name, log)| (name.as_str(), outline_of(log)))
+        .collect();
+    let room = flights.first().and_then(|(_, log)| outline_of(log));
+    let mut logger = RrdLogger::new_mission(rec, out, room, &drones)?;
+    for (i, (_, log)) in flights.iter().enumerate() {
+        for r in &log.records {
+            logger.log_drone(i, r)?;
+        }
+    }
+    let counts = logger.finish(None)?;
+    Ok(RrdSummary {
+        path: out.to_path_buf(),
+        ticks: counts.ticks,
+        poses: counts.poses,
+        with_field: false,
+    })
 }
