@@ -244,6 +244,7 @@ mod with_rerun {
             assert_holds(&check, &format!("/world/paths/{name}/flown"), STRIPS, true);
             assert_holds(&check, &format!("/world/goals/{name}"), STRIPS, false);
             assert_holds(&check, &format!("/plots/thrust_n/{name}"), SCALARS, true);
+            assert_holds(&check, &format!("/world/fields/{name}/mesh"), MESH, false);
         }
         assert_holds(&check, "/world/room/walls", STRIPS, false);
         assert_holds(&check, "/events", TEXT_LOG, true);

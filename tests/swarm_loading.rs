@@ -257,11 +257,21 @@ fn fly_swarm_writes_a_summary_of_every_drone() {
             assert!(d.get(key).is_some(), "{key} missing: {d}");
         }
     }
-    let records: Vec<_> = std::fs::read_dir(dir.path().join("logs"))
+    let files: Vec<_> = std::fs::read_dir(dir.path().join("logs"))
         .expect("logs")
         .map(|e| e.expect("entry").path())
         .collect();
-    assert_eq!(records.len(), 1, "one mission record: {records:?}");
+    let records: Vec<_> = files
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .cloned()
+        .collect();
+    assert_eq!(records.len(), 1, "one mission record: {files:?}");
+    let fields = files
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "field"))
+        .count();
+    assert_eq!(fields, 4, "each drone's field beside the record: {files:?}");
     check_mission_record(&records[0], dir.path());
 }
 
@@ -301,6 +311,20 @@ fn check_mission_record(record: &Path, dir: &Path) {
             .find_map(|r| r.position_m())
             .expect("a position");
         let goal = meta.scene.as_ref().expect("outline").goal;
+        // Paths in the record are as the run saw them, from its working directory.
+        let field = groundstation::field::Field::load(
+            &dir.join(meta.field_file.as_deref().expect("the drone's field file")),
+        )
+        .expect("the drone's field loads");
+        let value = |p: [f64; 2]| match groundstation::field::NavigationField::query(&field, p) {
+            groundstation::field::FieldQuery::Inside { value, .. } => value,
+            outside => panic!("{name}: {p:?} is outside its field: {outside:?}"),
+        };
+        let (at_goal, at_start) = (value(goal.position), value([first[0], first[1]]));
+        assert!(
+            at_goal < 0.1 * at_start,
+            "{name}'s field is not planned to its goal: V = {at_goal} there, {at_start} at its start"
+        );
         let to_goal = (last[0] - goal.position[0]).hypot(last[1] - goal.position[1]);
         assert!(
             to_goal < 0.15,

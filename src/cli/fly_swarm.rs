@@ -50,6 +50,14 @@ fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<(), CliError> {
     Ok(())
 }
 
+/// Where drone `name`'s field of the mission recorded at `record` is saved.
+fn drone_field_path(record: &Path, name: &str) -> std::path::PathBuf {
+    let stem = record
+        .file_stem()
+        .map_or_else(|| "mission".into(), |s| s.to_string_lossy().into_owned());
+    record.with_file_name(format!("{stem}-{name}.field"))
+}
+
 /// Runs `fly --swarm`: exit 0 when every drone reached its goal, 1 otherwise.
 pub(super) fn fly_swarm(
     opts: &FlyOptions,
@@ -93,18 +101,20 @@ pub(super) fn fly_swarm(
         .zip(&fields)
         .map(|(d, field)| {
             let mut run = run_metadata(&scene, field, &d.plan, opts, true);
-            // Each drone's field is planned for its own goal and not saved: the scene's
-            // field file is not it.
-            run.field_file = None;
+            // Each drone's field is planned for its own goal: saved beside the record
+            // (`<record>-<name>.field`) for the review, not the scene's field file.
+            let field_path = drone_field_path(&path, &d.name);
+            field.save(&field_path).map_err(CliError::failure)?;
+            run.field_file = Some(field_path.display().to_string());
             if let Some(outline) = run.scene.as_mut() {
                 outline.goal = d.plan.mission.goal;
             }
-            MissionDrone {
+            Ok(MissionDrone {
                 name: d.name.clone(),
                 run,
-            }
+            })
         })
-        .collect();
+        .collect::<Result<_, CliError>>()?;
     let recorder = Recorder::start(&path, mission).map_err(CliError::failure)?;
     let sinks: Vec<_> = (0..plan.drones.len())
         .map(|i| recorder.sink().for_drone(i))

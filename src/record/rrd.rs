@@ -258,6 +258,7 @@ fn log_field(
     rec: &RecordingStream,
     field: &Field,
     scene: &crate::scene::Scene,
+    entity: &str,
     path: &Path,
 ) -> Result<(), RecordError> {
     let err = rerr(path);
@@ -274,7 +275,7 @@ fn log_field(
         .collect();
     let triangles: Vec<[u32; 3]> = mesh.triangles.clone();
     rec.log_static(
-        "world/field/mesh",
+        format!("{entity}/mesh"),
         &Mesh3D::new(positions)
             .with_triangle_indices(triangles)
             .with_vertex_colors(colors),
@@ -286,7 +287,7 @@ fn log_field(
         .map(|l| l.iter().map(|p| f3([p[0], p[1], h])).collect())
         .collect();
     rec.log_static(
-        "world/field/streamlines",
+        format!("{entity}/streamlines"),
         &LineStrips3D::new(lines)
             .with_colors([Color::from_unmultiplied_rgba(250, 250, 250, 110)])
             .with_radii([0.0015f32]),
@@ -562,7 +563,7 @@ impl RrdLogger {
             log_room(&rec, outline, &label)?;
         }
         if let Some((field, field_scene)) = scene.field {
-            log_field(&rec, field, field_scene, &label)?;
+            log_field(&rec, field, field_scene, "world/field", &label)?;
         }
         let track = Track::new(EntityNames::single());
         log_shape(&rec, &track.names, &label)?;
@@ -804,6 +805,20 @@ pub fn write_mission_rrd(
         .map(|(name, log)| (name.as_str(), outline_of(log)))
         .collect();
     let room = flights.first().and_then(|(_, log)| outline_of(log));
+    // Each drone's own field (planned for its goal), where its file is still there.
+    let mut with_field = false;
+    for (name, log) in flights {
+        let meta = log.summary.metadata.as_ref();
+        let scene =
+            meta.and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
+        let field = meta
+            .and_then(|m| m.field_file.as_deref())
+            .and_then(|f| Field::load(Path::new(f)).ok());
+        if let (Some(field), Some(scene)) = (field, scene) {
+            log_field(&rec, &field, &scene, &format!("world/fields/{name}"), out)?;
+            with_field = true;
+        }
+    }
     let mut logger = RrdLogger::new_mission(rec, out, room, &drones)?;
     for (i, (_, log)) in flights.iter().enumerate() {
         for r in &log.records {
@@ -815,6 +830,6 @@ pub fn write_mission_rrd(
         path: out.to_path_buf(),
         ticks: counts.ticks,
         poses: counts.poses,
-        with_field: false,
+        with_field,
     })
 }
