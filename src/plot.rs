@@ -55,6 +55,19 @@ impl Default for PlotOptions {
 
 /// Where a sans-serif TrueType font is looked for (Debian/Ubuntu, Arch, other Linux,
 /// Fedora, macOS): plotters' `ab_glyph` backend does not look fonts up itself.
+/// Line colours for pictures with several lines (one per model, one per drone), in turn
+/// (matplotlib's "tab" colours).
+pub const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(23, 190, 207),
+    RGBColor(227, 119, 194),
+];
+
 const FONT_CANDIDATES: &[&str] = &[
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
     "/usr/share/fonts/TTF/DejaVuSans.ttf",

@@ -83,16 +83,6 @@ pub(crate) struct Panel {
     pub lines: Vec<(String, Vec<(f64, f64)>)>,
 }
 
-/// Line colours of [`error_panels`], in line order.
-const LINE_COLOURS: [RGBColor; 6] = [
-    RGBColor(31, 119, 180),
-    RGBColor(214, 39, 40),
-    RGBColor(44, 160, 44),
-    RGBColor(255, 127, 14),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-];
-
 /// Panels side by side, each with lines of an error on a log `y` axis (`y_label`), and
 /// a legend naming the lines.
 pub(crate) fn error_panels(path: &Path, y_label: &str, panels: &[Panel]) -> Result<(), LearnError> {
@@ -148,7 +138,7 @@ pub(crate) fn error_panels(path: &Path, y_label: &str, panels: &[Panel]) -> Resu
                 .map_err(|e| fail(e.to_string()))?;
         }
         for (i, (name, line)) in panel.lines.iter().enumerate() {
-            let colour = LINE_COLOURS[i % LINE_COLOURS.len()];
+            let colour = crate::plot::PALETTE[i % crate::plot::PALETTE.len()];
             let series = chart
                 .draw_series(LineSeries::new(positive(line), colour.stroke_width(2)))
                 .map_err(|e| fail(e.to_string()))?;

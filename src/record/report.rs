@@ -456,18 +456,6 @@ fn top_down(
     outline_picture(path, &flown, &reference, outline)
 }
 
-/// Colours of a mission's drones, in turn.
-const DRONE_COLOURS: [RGBColor; 8] = [
-    RGBColor(220, 40, 40),
-    RGBColor(40, 90, 220),
-    RGBColor(30, 150, 60),
-    RGBColor(200, 120, 0),
-    RGBColor(140, 50, 170),
-    RGBColor(0, 150, 160),
-    RGBColor(120, 80, 40),
-    RGBColor(230, 60, 160),
-];
-
 /// A mission's picture: the room's outline, then each drone's flown path (a dot at its
 /// start) and goal disk in its own colour.
 fn mission_picture(
@@ -475,30 +463,29 @@ fn mission_picture(
     outline: Option<&SceneOutline>,
     drones: &[(String, Vec<Point2>, Option<crate::scene::Goal>)],
 ) -> Result<(), RecordError> {
-    let err = plot_err(path);
     let points: Vec<Point2> = outline
         .map(|o| o.free_boundary_m.iter().flatten().copied().collect())
         .unwrap_or_default();
-    let all = || {
-        points
-            .iter()
-            .chain(drones.iter().flat_map(|(_, p, _)| p.iter()))
-    };
-    let (x0, x1) = range(all().map(|p| p[0]));
-    let (y0, y1) = range(all().map(|p| p[1]));
-    let height = ((f64::from(TOP_DOWN_PX) * (y1 - y0) / (x1 - x0)).round() as u32)
-        .clamp(200, 2 * TOP_DOWN_PX);
-    let root = BitMapBackend::new(path, (TOP_DOWN_PX, height)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .margin(10)
-        .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(|e| err(&e))?;
-    if let Some(o) = outline {
-        draw_walls(&mut chart, o, path)?;
-    }
+    let extent = points
+        .iter()
+        .chain(drones.iter().flat_map(|(_, p, _)| p.iter()));
+    room_chart(path, extent, |chart| {
+        if let Some(o) = outline {
+            draw_walls(chart, o, path)?;
+        }
+        draw_drones(chart, drones, path)
+    })
+}
+
+/// Each drone's goal, path and start in its colour, with a legend.
+fn draw_drones(
+    chart: &mut RoomChart<'_, '_>,
+    drones: &[(String, Vec<Point2>, Option<crate::scene::Goal>)],
+    path: &Path,
+) -> Result<(), RecordError> {
+    let err = plot_err(path);
     for (i, (name, flown, goal)) in drones.iter().enumerate() {
-        let colour = DRONE_COLOURS[i % DRONE_COLOURS.len()];
+        let colour = crate::plot::PALETTE[i % crate::plot::PALETTE.len()];
         if let Some(g) = goal {
             chart
                 .draw_series(LineSeries::new(goal_circle(*g), colour.stroke_width(2)))
@@ -509,35 +496,54 @@ fn mission_picture(
                 flown.iter().map(|p| (p[0], p[1])),
                 colour.stroke_width(2),
             ))
-            .map_err(|e| err(&e))?
-            .label(name.as_str())
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
+            .map_err(|e| err(&e))?;
         if let Some(p) = flown.first() {
             chart
-                .draw_series(std::iter::once(Circle::new(
-                    (p[0], p[1]),
-                    4,
-                    colour.filled(),
-                )))
+                .draw_series([EmptyElement::at((p[0], p[1]))
+                    + Circle::new((0, 0), 4, colour.filled())
+                    + Text::new(
+                        name.clone(),
+                        (6, -14),
+                        ("sans-serif", 14).into_font().color(&colour),
+                    )])
                 .map_err(|e| err(&e))?;
         }
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
+    Ok(())
+}
+
+/// The top-down chart of a room picture.
+type RoomChart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// A top-down picture at `path` spanning the points of `extent`, `TOP_DOWN_PX` wide and
+/// as tall as their aspect asks; `draw` draws on it.
+fn room_chart<'p>(
+    path: &Path,
+    extent: impl Iterator<Item = &'p Point2> + Clone,
+    draw: impl FnOnce(&mut RoomChart<'_, '_>) -> Result<(), RecordError>,
+) -> Result<(), RecordError> {
+    let err = plot_err(path);
+    let (x0, x1) = range(extent.clone().map(|p| p[0]));
+    let (y0, y1) = range(extent.map(|p| p[1]));
+    let height = ((f64::from(TOP_DOWN_PX) * (y1 - y0) / (x1 - x0)).round() as u32)
+        .clamp(200, 2 * TOP_DOWN_PX);
+    let root = BitMapBackend::new(path, (TOP_DOWN_PX, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .margin(10)
+        .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(|e| err(&e))?;
+    draw(&mut chart)?;
     root.present().map_err(|e| err(&e))
 }
 
 /// The room's walls (thick) and the planner's inflated boundary (thin) on `chart`.
-fn draw_walls<DB: DrawingBackend>(
-    chart: &mut ChartContext<
-        '_,
-        DB,
-        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
-    >,
+fn draw_walls(
+    chart: &mut RoomChart<'_, '_>,
     o: &SceneOutline,
     path: &Path,
 ) -> Result<(), RecordError> {
@@ -584,29 +590,30 @@ fn outline_picture(
     reference: &[Point2],
     outline: Option<&SceneOutline>,
 ) -> Result<(), RecordError> {
-    let err = plot_err(path);
     let rings: Vec<&Vec<Point2>> = outline
         .map(|o| o.free_boundary_m.iter().collect())
         .unwrap_or_default();
-    let all = || {
-        rings
-            .iter()
-            .flat_map(|r| r.iter())
-            .chain(flown)
-            .chain(reference)
-    };
-    let (x0, x1) = range(all().map(|p| p[0]));
-    let (y0, y1) = range(all().map(|p| p[1]));
-    let height = ((f64::from(TOP_DOWN_PX) * (y1 - y0) / (x1 - x0)).round() as u32)
-        .clamp(200, 2 * TOP_DOWN_PX);
-    let root = BitMapBackend::new(path, (TOP_DOWN_PX, height)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .margin(10)
-        .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(|e| err(&e))?;
+    let extent = rings
+        .iter()
+        .flat_map(|r| r.iter())
+        .chain(flown)
+        .chain(reference);
+    room_chart(path, extent, |chart| {
+        draw_flight(chart, flown, reference, outline, path)
+    })
+}
+
+/// One flight's room, goal, planned path, reference and flown path.
+fn draw_flight(
+    chart: &mut RoomChart<'_, '_>,
+    flown: &[Point2],
+    reference: &[Point2],
+    outline: Option<&SceneOutline>,
+    path: &Path,
+) -> Result<(), RecordError> {
+    let err = plot_err(path);
     if let Some(o) = outline {
-        draw_walls(&mut chart, o, path)?;
+        draw_walls(chart, o, path)?;
         chart
             .draw_series(LineSeries::new(goal_circle(o.goal), GREEN.stroke_width(2)))
             .map_err(|e| err(&e))?;
@@ -624,5 +631,5 @@ fn outline_picture(
     chart
         .draw_series(LineSeries::new(pts(flown), RED.stroke_width(2)))
         .map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e))
+    Ok(())
 }
