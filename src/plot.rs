@@ -189,8 +189,14 @@ pub fn render_field_png(
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         draw_vectors(&root, field, scene, &view, opts).map_err(|e| err(&e))?;
         if font_available() {
+            let eps = field.provenance().temperature_m;
+            let law = if eps == 1.0 {
+                "V = -ln z".to_string()
+            } else {
+                format!("V = -{eps} ln z")
+            };
             let title = format!(
-                "{}: V = -log z ({}, {}), {} nodes; max V {:.2}",
+                "{}: {law} ({}, {}), {} nodes; max V {:.2} m",
                 scene.name,
                 field.provenance().model_id,
                 field.provenance().variant,
