@@ -35,8 +35,9 @@
 //! (<https://python-natnet.readthedocs.io/en/latest/reference/natnet.protocol.MocapFrameMessage.html>):
 //! [`UpAxis`] turns them into the ground station's z-up world.
 //!
-//! Rigid bodies are identified by their streaming id; names come only from the model
-//! definitions (`NAT_MODELDEF`, 5), which this module does not read. Parsing never panics:
+//! Rigid bodies are identified by their streaming id; names come from the model
+//! definitions (`NAT_MODELDEF`, 5, the answer to `NAT_REQUEST_MODELDEF`, 4, on the
+//! server's command port), which [`parse_model_definitions`] reads. Parsing never panics:
 //! truncated data, negative or impossible counts (each is checked against the bytes left
 //! before anything is allocated), a section size that disagrees with its contents, a
 //! wrong message id and non-finite poses are [`NatNetError`]s. Bytes after the announced
@@ -122,6 +123,16 @@ pub enum NatNetError {
     /// A frame too large for the u16 payload size when encoding.
     #[error("natnet frame of {0} bytes exceeds the 65535-byte payload limit")]
     TooLarge(usize),
+    /// Not the model definitions.
+    #[error("natnet message id {0} is not the model definitions (5)")]
+    NotModelDefinitions(u16),
+    /// A description whose layout this parser does not read before NatNet 4.1 (which
+    /// sizes every description so that it can be skipped).
+    #[error(
+        "natnet model definitions: description type {0} (force plate, device, camera or \
+         asset) before NatNet 4.1 is not read: select the rigid body by ?id=N"
+    )]
+    UnsupportedDescription(i32),
 }
 
 /// The NatNet version whose frame layout is read (the server's announced version).
@@ -565,6 +576,168 @@ pub fn empty_frame_len(version: NatNetVersion) -> usize {
     HEADER_LEN + 4 + sections * per_section + SUFFIX_LEN + precision
 }
 
+/// Message id of the model-definition request (`NAT_REQUEST_MODELDEF`), sent to the
+/// server's command port; it answers with [`NAT_MODELDEF`].
+pub const NAT_REQUEST_MODELDEF: u16 = 4;
+/// Description type of a marker set in the model definitions.
+const DESCRIPTION_MARKER_SET: i32 = 0;
+/// Description type of a rigid body.
+const DESCRIPTION_RIGID_BODY: i32 = 1;
+/// Description type of a skeleton (its bones are rigid-body descriptions).
+const DESCRIPTION_SKELETON: i32 = 2;
+
+/// A rigid body as the model definitions describe it: how a name is turned into the
+/// streaming id the frames carry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NatNetRigidBodyDescription {
+    /// The name Motive shows (the asset's name).
+    pub name: String,
+    /// Streaming id: [`NatNetRigidBody::id`] in the frames.
+    pub id: i32,
+    /// Parent id (−1 for none).
+    pub parent_id: i32,
+    /// Offset from the parent, m.
+    pub offset_m: [f32; 3],
+}
+
+/// The request packet for the model definitions.
+pub fn model_definitions_request() -> [u8; HEADER_LEN] {
+    let mut out = [0u8; HEADER_LEN];
+    out[..2].copy_from_slice(&NAT_REQUEST_MODELDEF.to_le_bytes());
+    out
+}
+
+/// Reads a `NAT_MODELDEF` packet laid out as `version` and returns its top-level rigid
+/// bodies (skeleton bones are not flown and are left out).
+///
+/// The layout, as OptiTrack's NatNet SDK samples decode it (`PacketClient.cpp`,
+/// `NatNetClient.py` `__unpack_data_descriptions`): `i32 count`, then per description
+/// `i32 type` (0 marker set, 1 rigid body, 2 skeleton, 3 force plate, 4 device, 5
+/// camera, 6 asset) and, from 4.1 on, `i32 byte size`, then its body. A rigid body is
+/// `NUL-terminated name, i32 id, i32 parent id, 3 f32 offset, i32 n, n × 3 f32 marker
+/// offsets, n × i32 marker labels` and, in 4.0 and 4.1, `n` NUL-terminated marker names;
+/// a marker set `name, i32 n, n names`; a skeleton `name, i32 id, i32 n, n rigid-body
+/// descriptions`. From 4.1 every description is skipped by its size unless it is a rigid
+/// body; before 4.1 the force plate, device, camera and asset layouts are not read, and
+/// a packet holding one is [`NatNetError::UnsupportedDescription`].
+pub fn parse_model_definitions(
+    bytes: &[u8],
+    version: NatNetVersion,
+) -> Result<Vec<NatNetRigidBodyDescription>, NatNetError> {
+    let mut head = Reader { bytes, at: 0 };
+    let id = u16::from_le_bytes(head.array()?);
+    let size = usize::from(u16::from_le_bytes(head.array()?));
+    if id != NAT_MODELDEF {
+        return Err(NatNetError::NotModelDefinitions(id));
+    }
+    let payload = head.take(size)?;
+    let r = &mut Reader {
+        bytes: payload,
+        at: 0,
+    };
+    // Each description is at least its type (and size) and one byte of body.
+    let per = if version.sized_sections() { 9 } else { 5 };
+    let n = r.count("descriptions", per)?;
+    let mut out = Vec::new();
+    for _ in 0..n {
+        let kind = r.i32()?;
+        if version.sized_sections() {
+            let declared = r.i32()?;
+            let len = usize::try_from(declared).map_err(|_| NatNetError::BadCount {
+                section: "description size",
+                count: declared,
+            })?;
+            let body = r.take(len)?;
+            if kind == DESCRIPTION_RIGID_BODY {
+                let b = &mut Reader { bytes: body, at: 0 };
+                out.push(rigid_body_description(b, version)?);
+                if b.left() != 0 {
+                    return Err(NatNetError::BadSectionSize {
+                        section: "rigid body description",
+                        declared,
+                        actual: b.at,
+                    });
+                }
+            }
+            continue;
+        }
+        match kind {
+            DESCRIPTION_MARKER_SET => {
+                r.c_string()?;
+                for _ in 0..r.count("marker set names", 1)? {
+                    r.c_string()?;
+                }
+            }
+            DESCRIPTION_RIGID_BODY => out.push(rigid_body_description(r, version)?),
+            DESCRIPTION_SKELETON => {
+                r.c_string()?;
+                r.i32()?;
+                for _ in 0..r.count("skeleton bones", 21)? {
+                    rigid_body_description(r, version)?;
+                }
+            }
+            other => return Err(NatNetError::UnsupportedDescription(other)),
+        }
+    }
+    Ok(out)
+}
+
+fn rigid_body_description(
+    r: &mut Reader<'_>,
+    version: NatNetVersion,
+) -> Result<NatNetRigidBodyDescription, NatNetError> {
+    let name = r.c_string()?;
+    let id = r.i32()?;
+    let parent_id = r.i32()?;
+    let offset_m = [r.f32()?, r.f32()?, r.f32()?];
+    let markers = r.count("rigid body markers", MARKER_LEN + 4)?;
+    r.take(markers * (MARKER_LEN + 4))?;
+    if version.major >= 4 {
+        for _ in 0..markers {
+            r.c_string()?;
+        }
+    }
+    Ok(NatNetRigidBodyDescription {
+        name,
+        id,
+        parent_id,
+        offset_m,
+    })
+}
+
+/// Encodes a `NAT_MODELDEF` packet laid out as `version` holding `bodies` as rigid-body
+/// descriptions without markers (the SITL's answer to [`model_definitions_request`]).
+/// Names are cut at their first NUL.
+pub fn encode_model_definitions(
+    version: NatNetVersion,
+    bodies: &[NatNetRigidBodyDescription],
+) -> Result<Vec<u8>, NatNetError> {
+    let mut p = Vec::new();
+    p.extend_from_slice(&(bodies.len() as i32).to_le_bytes());
+    for b in bodies {
+        let mut body = Vec::new();
+        body.extend_from_slice(b.name.split('\0').next().unwrap_or_default().as_bytes());
+        body.push(0);
+        body.extend_from_slice(&b.id.to_le_bytes());
+        body.extend_from_slice(&b.parent_id.to_le_bytes());
+        for v in b.offset_m {
+            body.extend_from_slice(&v.to_le_bytes());
+        }
+        body.extend_from_slice(&0i32.to_le_bytes()); // no markers
+        p.extend_from_slice(&DESCRIPTION_RIGID_BODY.to_le_bytes());
+        if version.sized_sections() {
+            p.extend_from_slice(&(body.len() as i32).to_le_bytes());
+        }
+        p.extend_from_slice(&body);
+    }
+    let size = u16::try_from(p.len()).map_err(|_| NatNetError::TooLarge(p.len()))?;
+    let mut out = Vec::with_capacity(HEADER_LEN + p.len());
+    out.extend_from_slice(&NAT_MODELDEF.to_le_bytes());
+    out.extend_from_slice(&size.to_le_bytes());
+    out.extend_from_slice(&p);
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -574,6 +747,111 @@ mod tests {
     const V30: NatNetVersion = NatNetVersion { major: 3, minor: 0 };
     const V40: NatNetVersion = NatNetVersion { major: 4, minor: 0 };
     const V41: NatNetVersion = NatNetVersion { major: 4, minor: 1 };
+
+    fn description(name: &str, id: i32) -> NatNetRigidBodyDescription {
+        NatNetRigidBodyDescription {
+            name: name.into(),
+            id,
+            parent_id: -1,
+            offset_m: [0.0, 0.0, 0.0],
+        }
+    }
+
+    /// A NatNet 4.1 model-definition packet as Motive lays it out: a marker set, a
+    /// skeleton of one bone, a force plate (its body opaque, skipped by its size), then two
+    /// rigid bodies, one with three markers and their names.
+    fn motive_like_definitions() -> Vec<u8> {
+        let described = |kind: i32, body: Vec<u8>| {
+            let mut d = kind.to_le_bytes().to_vec();
+            d.extend_from_slice(&(body.len() as i32).to_le_bytes());
+            d.extend(body);
+            d
+        };
+        let rigid = |name: &str, id: i32, markers: usize| {
+            let mut b = name.as_bytes().to_vec();
+            b.push(0);
+            b.extend_from_slice(&id.to_le_bytes());
+            b.extend_from_slice(&(-1i32).to_le_bytes());
+            b.extend_from_slice(&[0; 12]);
+            b.extend_from_slice(&(markers as i32).to_le_bytes());
+            b.extend(std::iter::repeat_n(0u8, markers * 16));
+            for m in 0..markers {
+                b.extend_from_slice(format!("{name}_{m}").as_bytes());
+                b.push(0);
+            }
+            b
+        };
+        let mut marker_set = b"wand\0".to_vec();
+        marker_set.extend_from_slice(&2i32.to_le_bytes());
+        marker_set.extend_from_slice(b"wand_1\0wand_2\0");
+        let mut skeleton = b"walker\0".to_vec();
+        skeleton.extend_from_slice(&1i32.to_le_bytes());
+        skeleton.extend_from_slice(&1i32.to_le_bytes());
+        skeleton.extend(rigid("hip", 65537, 0));
+        let mut p = 5i32.to_le_bytes().to_vec();
+        p.extend(described(0, marker_set));
+        p.extend(described(2, skeleton));
+        p.extend(described(3, vec![0xAB; 700]));
+        p.extend(described(1, rigid("cf1", 3, 3)));
+        p.extend(described(1, rigid("cf2", 7, 0)));
+        let mut out = NAT_MODELDEF.to_le_bytes().to_vec();
+        out.extend_from_slice(&(p.len() as u16).to_le_bytes());
+        out.extend(p);
+        out
+    }
+
+    #[test]
+    fn model_definitions_give_each_rigid_bodys_name_and_id_in_every_version() {
+        let bodies = [description("cf1", 3), description("cf2", 7)];
+        for v in [V30, V40, V41] {
+            let bytes = encode_model_definitions(v, &bodies).expect("fits");
+            assert_eq!(
+                parse_model_definitions(&bytes, v).expect("parses"),
+                bodies,
+                "{v}"
+            );
+        }
+        let got = parse_model_definitions(&motive_like_definitions(), V41).expect("parses");
+        let names: Vec<(&str, i32)> = got.iter().map(|d| (d.name.as_str(), d.id)).collect();
+        assert_eq!(
+            names,
+            [("cf1", 3), ("cf2", 7)],
+            "skeleton bones are not flown"
+        );
+        assert_eq!(model_definitions_request(), [4, 0, 0, 0]);
+    }
+
+    #[test]
+    fn model_definitions_refuse_what_they_cannot_read_with_a_reason() {
+        let bytes = motive_like_definitions();
+        // Read as 4.0 the sizes are taken for bodies: an error, not a wrong name.
+        assert!(parse_model_definitions(&bytes, V40).is_err());
+        for cut in [3, 10, bytes.len() - 1] {
+            let mut short = bytes[..cut].to_vec();
+            if cut >= 4 {
+                short[2..4].copy_from_slice(&((cut - 4) as u16).to_le_bytes());
+            }
+            assert!(
+                parse_model_definitions(&short, V41).is_err(),
+                "cut at {cut}"
+            );
+        }
+        let frame = encode_frame(V41, 1, &[], &[], 0.0).expect("frame");
+        assert_eq!(
+            parse_model_definitions(&frame, V41),
+            Err(NatNetError::NotModelDefinitions(NAT_FRAMEOFDATA))
+        );
+        // Before 4.1 a force plate has no size to skip it by.
+        let mut p = 1i32.to_le_bytes().to_vec();
+        p.extend_from_slice(&3i32.to_le_bytes());
+        p.extend_from_slice(&[0; 64]);
+        let mut plate = NAT_MODELDEF.to_le_bytes().to_vec();
+        plate.extend_from_slice(&(p.len() as u16).to_le_bytes());
+        plate.extend(p);
+        let e = parse_model_definitions(&plate, V30).expect_err("refused");
+        assert_eq!(e, NatNetError::UnsupportedDescription(3));
+        assert!(e.to_string().contains("?id=N"), "{e}");
+    }
 
     fn body(id: i32, x: f32) -> NatNetRigidBody {
         NatNetRigidBody {
@@ -744,6 +1022,22 @@ mod tests {
             sized in any::<bool>(),
         ) {
             let _ = parse_frame(&bytes, if sized { V41 } else { V30 });
+            let _ = parse_model_definitions(&bytes, if sized { V41 } else { V30 });
+        }
+
+        #[test]
+        fn model_definitions_never_panic_when_mutated(
+            flips in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..6),
+            version in 0usize..3,
+        ) {
+            let v = [V30, V40, V41][version];
+            let mut bytes = encode_model_definitions(v, &[description("cf1", 3), description("cf2", 7)])
+                .expect("fits");
+            for (at, value) in flips {
+                let i = at % bytes.len();
+                bytes[i] = value;
+            }
+            let _ = parse_model_definitions(&bytes, v);
         }
 
         #[test]
