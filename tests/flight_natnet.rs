@@ -1,7 +1,9 @@
 //! A NatNet flight end to end over loopback sockets: `groundstation sitl --natnet …`
 //! streams the simulated drone's pose as OptiTrack NatNet 4.1 frames of data (rigid
-//! body 7, Motive's default y-up frame) beside its CRTP over UDP, and
-//! `groundstation fly --mocap natnet://…?id=7` flies it by them, paced in real time: it
+//! body 7, Motive's default y-up frame) beside its CRTP over UDP and answers
+//! model-definition requests on its command port (`--natnet-command`), and
+//! `groundstation fly --mocap natnet://…?name=cf1&server=…` finds the rigid body's id by
+//! its name there and flies it by the frames, paced in real time: it
 //! must reach the goal with no failsafe but a loaded host's stalls, having read its poses
 //! from the NatNet socket (the summary's source counters say `natnet`) at the SITL's
 //! 120 Hz.
@@ -13,13 +15,25 @@ fn flies_case1_by_a_natnet_stream_from_the_sitl_process_over_loopback() {
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
     let natnet = format!("127.0.0.1:{}", free_port());
+    let command = format!("127.0.0.1:{}", free_port());
     let (_sitl, crtp, _vicon) = sitl_process(
         bin,
         dir.path(),
-        &["--natnet", &natnet, "--natnet-id", "7", "--natnet-up", "y"],
+        &[
+            "--natnet",
+            &natnet,
+            "--natnet-id",
+            "7",
+            "--natnet-up",
+            "y",
+            "--natnet-command",
+            &command,
+        ],
     );
-    let mocap = format!("natnet://{natnet}?id=7&version=4.1");
+    let mocap = format!("natnet://{natnet}?name=cf1&server={command}&version=4.1");
     let uri = format!("udp://127.0.0.1:{crtp}");
+    // No id is given: the flight reads rigid body 7's frames only if the name was
+    // looked up (a failed lookup is exit 2, a wrong id a flight without poses).
     let (stdout, json) = fly_case1(bin, dir.path(), &["--uri", &uri, "--mocap", &mocap], &[]);
     // A loaded host (two shared cores, flights beside this one) can stall either process
     // past the mocap stale limit (a hold) or the link's silence limit (the ground takes

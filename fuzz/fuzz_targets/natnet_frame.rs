@@ -1,10 +1,14 @@
 //! The NatNet frame-of-data parser (`mocap::natnet::parse_frame`) on arbitrary bytes,
 //! read as every supported layout (3.0, 4.0, 4.1): it must answer `Ok` or `Err`, never
 //! panic, and a frame it accepts re-encodes to one that parses back to the same frame
-//! number, rigid bodies and marker-set sizes.
+//! number, rigid bodies and marker-set sizes. The model-definition parser
+//! (`parse_model_definitions`) gets the same bytes: never a panic, and the rigid bodies
+//! it reads re-encode to definitions that parse back to them.
 #![no_main]
 
-use groundstation::mocap::natnet::{encode_frame, parse_frame, NatNetVersion};
+use groundstation::mocap::natnet::{
+    encode_frame, encode_model_definitions, parse_frame, parse_model_definitions, NatNetVersion,
+};
 use libfuzzer_sys::fuzz_target;
 
 const VERSIONS: [NatNetVersion; 3] = [
@@ -15,6 +19,20 @@ const VERSIONS: [NatNetVersion; 3] = [
 
 fuzz_target!(|bytes: &[u8]| {
     for version in VERSIONS {
+        if let Ok(bodies) = parse_model_definitions(bytes, version) {
+            // Names are read up to their NUL, so they hold none and re-encode as read.
+            if let Ok(again) = encode_model_definitions(version, &bodies) {
+                let reparsed =
+                    parse_model_definitions(&again, version).expect("encoded definitions parse");
+                let key = |b: &groundstation::mocap::natnet::NatNetRigidBodyDescription| {
+                    (b.name.clone(), b.id, b.parent_id, b.offset_m.map(f32::to_bits))
+                };
+                assert_eq!(
+                    reparsed.iter().map(key).collect::<Vec<_>>(),
+                    bodies.iter().map(key).collect::<Vec<_>>()
+                );
+            }
+        }
         let Ok(frame) = parse_frame(bytes, version) else {
             continue;
         };

@@ -162,6 +162,31 @@ pub(super) fn run_metadata(
     meta
 }
 
+/// How long to wait for the model definitions after each request.
+const MODEL_DEFINITIONS_TIMEOUT: std::time::Duration = std::time::Duration::from_millis(700);
+/// Model-definition requests sent before giving up (UDP may lose one).
+const MODEL_DEFINITIONS_TRIES: u32 = 3;
+
+/// `--mocap URI` parsed, a NatNet rigid body given by name looked up on its server.
+fn mocap_source(uri: &str) -> Result<crate::mocap::MocapUri, CliError> {
+    let mut mocap = crate::mocap::parse_mocap_uri(uri).map_err(CliError::input)?;
+    if let crate::mocap::MocapUri::NatNet(n) = &mut mocap {
+        if let (Some(name), Some(server)) = (n.name.clone(), n.server) {
+            crate::mocap::resolve_rigid_body_name(
+                n,
+                MODEL_DEFINITIONS_TRIES,
+                MODEL_DEFINITIONS_TIMEOUT,
+            )
+            .map_err(CliError::input)?;
+            eprintln!(
+                "natnet: rigid body {name:?} is streaming id {} (model definitions of {server})",
+                n.rigid_body_id
+            );
+        }
+    }
+    Ok(mocap)
+}
+
 /// Runs `fly`: exit 0 when the goal was reached, 1 when the flight did not reach it.
 pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), CliError> {
     if let Some(swarm) = &opts.swarm {
@@ -179,7 +204,7 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         None => LinkUri::sitl(),
     };
     let mocap = match &opts.mocap {
-        Some(uri) => Some(crate::mocap::parse_mocap_uri(uri).map_err(CliError::input)?),
+        Some(uri) => Some(mocap_source(uri)?),
         None => None,
     };
     let sitl = link.is_sitl();

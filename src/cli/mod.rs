@@ -125,6 +125,11 @@ struct SitlArgs {
     /// Up axis of the NatNet stream, as Motive's streaming setting: y (Motive's default) or z.
     #[arg(long, default_value = "y", value_parser = parse_up_axis, requires = "natnet")]
     natnet_up: crate::mocap::natnet::UpAxis,
+    /// Also answer NatNet model-definition requests on this UDP address, as Motive's
+    /// command port (1510) does: the rigid body is named `cf1`, so `fly --mocap
+    /// natnet://…?name=cf1&server=ADDR` finds it by name.
+    #[arg(long, requires = "natnet")]
+    natnet_command: Option<std::net::SocketAddr>,
     /// Also answer Crazyradio transactions on this UDP address, one per datagram (the
     /// dongle's place for `--uri radio+udp://ADDR`).
     #[arg(long)]
@@ -591,10 +596,31 @@ fn sitl(args: SitlArgs) -> Result<(), CliError> {
         "simulated Crazyflie at ({:.2}, {:.2}): CRTP on udp://{}{air}, Vicon stream to {}{natnet_line}",
         start[0], start[1], args.crtp, args.vicon
     );
+    let bodies = vec![crate::mocap::natnet::NatNetRigidBodyDescription {
+        name: cfg.object_name.clone(),
+        id: args.natnet_id,
+        parent_id: -1,
+        offset_m: [0.0; 3],
+    }];
     let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
     runtime.block_on(async {
+        let commands = async {
+            match args.natnet_command {
+                Some(addr) => {
+                    let socket = tokio::net::UdpSocket::bind(addr).await?;
+                    eprintln!(
+                        "NatNet model definitions (rigid body {:?}, id {}) on udp://{addr}",
+                        bodies[0].name, bodies[0].id
+                    );
+                    crate::sim::serve::serve_natnet_commands(socket, args.natnet_version, bodies)
+                        .await
+                }
+                None => std::future::pending().await,
+            }
+        };
         tokio::select! {
             r = crate::sim::serve::serve(cfg, args.crtp, args.air, args.vicon, natnet, args.speed) => r.map_err(CliError::failure),
+            r = commands => r.map_err(CliError::failure),
             _ = tokio::signal::ctrl_c() => Ok(()),
         }
     })

@@ -511,7 +511,7 @@ async fn start_mocap(
         let world = spawn_sim(sitl.clone(), clock, frames_tx);
         tasks.push(&world);
     }
-    let mocap = match (endpoints.mocap, sitl) {
+    let mocap = match (endpoints.mocap.clone(), sitl) {
         (Some(uri), _) => {
             // The SITL still runs in time; its own frames go nowhere.
             drop(frames_rx);

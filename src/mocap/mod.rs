@@ -80,6 +80,37 @@ pub enum MocapError {
         /// Underlying error.
         source: std::io::Error,
     },
+    /// The NatNet server did not answer the model-definition request.
+    #[error(
+        "natnet: no model definitions from {server} after {tries} requests ({timeout_ms} ms \
+         each): is Motive streaming and its command port reachable? (or select the body by ?id=N)"
+    )]
+    NoModelDefinitions {
+        /// The server's command address.
+        server: SocketAddr,
+        /// Requests sent.
+        tries: u32,
+        /// Wait after each, ms.
+        timeout_ms: u64,
+    },
+    /// The model definitions hold no rigid body of that name.
+    #[error("natnet: no rigid body named {name:?} in the model definitions of {server} (it has: {known})")]
+    UnknownRigidBody {
+        /// The name asked for.
+        name: String,
+        /// The server.
+        server: SocketAddr,
+        /// `name (id)` of each rigid body it has, comma-separated.
+        known: String,
+    },
+    /// The model definitions the server sent do not parse.
+    #[error("natnet: model definitions from {server}: {source}")]
+    BadModelDefinitions {
+        /// The server.
+        server: SocketAddr,
+        /// What failed.
+        source: natnet::NatNetError,
+    },
 }
 
 /// What a datagram of some format failed on (counted as malformed).
@@ -104,7 +135,7 @@ pub fn parse_vicon_uri(uri: &str) -> Result<SocketAddr, MocapError> {
 }
 
 /// A `--mocap` address: which stream, where it arrives.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum MocapUri {
     /// `vicon://BIND:PORT`: Vicon Tracker's UDP object stream on this local address.
     Vicon(SocketAddr),
@@ -113,13 +144,19 @@ pub enum MocapUri {
 }
 
 /// Where a NatNet data stream arrives and which rigid body is flown.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct NatNetUri {
     /// A multicast group (joined, the port bound on every interface) or a local address
     /// (bound: Motive's unicast stream, or the SITL's).
     pub addr: SocketAddr,
-    /// Streaming id of the rigid body (`id`, required).
+    /// Streaming id of the rigid body (`id`; with `name` instead, what
+    /// [`resolve_rigid_body_name`] found, 0 before).
     pub rigid_body_id: i32,
+    /// The rigid body's name in Motive (`name`, with `server`): looked up in the server's
+    /// model definitions before the stream is read.
+    pub name: Option<String>,
+    /// The NatNet server's command address (`server=IP[:PORT]`, port default 1510).
+    pub server: Option<SocketAddr>,
     /// The layout's NatNet version (`version`, default 4.1).
     pub version: natnet::NatNetVersion,
     /// Local interface the multicast group is joined on (`iface`, default any).
@@ -163,8 +200,11 @@ impl MocapUri {
 }
 
 /// Parses `vicon://HOST:PORT` (the scheme optional, as before) or
-/// `natnet://HOST[:PORT]?id=N[&version=4.1][&iface=IP]`. A NatNet host left out is
-/// Motive's default multicast group 239.255.42.99, a port left out its data port 1511.
+/// `natnet://HOST[:PORT]?id=N[&version=4.1][&iface=IP]` (or `?name=NAME&server=IP[:PORT]`
+/// instead of `id`: the rigid body by its Motive name, looked up in the server's model
+/// definitions by [`resolve_rigid_body_name`]). A NatNet host left out is Motive's default
+/// multicast group 239.255.42.99, a port left out its data port 1511; a server port left
+/// out its command port 1510.
 pub fn parse_mocap_uri(uri: &str) -> Result<MocapUri, MocapError> {
     let Some(rest) = uri.strip_prefix("natnet://") else {
         return parse_vicon_uri(uri).map(MocapUri::Vicon);
@@ -185,6 +225,8 @@ pub fn parse_mocap_uri(uri: &str) -> Result<MocapUri, MocapError> {
         return Err(MocapError::BadAddress(uri.to_string()));
     };
     let mut id = None;
+    let mut name = None;
+    let mut server = None;
     let mut version = natnet::NatNetVersion::default();
     let mut interface = Ipv4Addr::UNSPECIFIED;
     for pair in query.split('&').filter(|p| !p.is_empty()) {
@@ -198,6 +240,20 @@ pub fn parse_mocap_uri(uri: &str) -> Result<MocapUri, MocapError> {
                     )
                 })?);
             }
+            "name" if !value.is_empty() => name = Some(value.to_string()),
+            "name" => return Err(bad(key, "empty: give the rigid body's name".into())),
+            "server" => {
+                server = Some(
+                    value
+                        .parse::<SocketAddr>()
+                        .or_else(|_| {
+                            value
+                                .parse::<IpAddr>()
+                                .map(|ip| SocketAddr::new(ip, natnet::DEFAULT_COMMAND_PORT))
+                        })
+                        .map_err(|_| bad(key, format!("{value:?} is not IP or IP:PORT")))?,
+                );
+            }
             "version" => version = value.parse().map_err(|e| bad(key, format!("{e}")))?,
             "iface" => {
                 interface = value
@@ -207,23 +263,105 @@ pub fn parse_mocap_uri(uri: &str) -> Result<MocapUri, MocapError> {
             _ => {
                 return Err(bad(
                     key,
-                    "unknown key (expected id, version or iface)".to_string(),
+                    "unknown key (expected id, name, server, version or iface)".to_string(),
                 ))
             }
         }
     }
-    let rigid_body_id = id.ok_or_else(|| {
-        bad(
-            "id",
-            "missing: give the rigid body's streaming id, ?id=N".into(),
-        )
-    })?;
+    let rigid_body_id = match (id, &name, server) {
+        (Some(_), Some(_), _) => {
+            return Err(bad(
+                "name",
+                "give the rigid body by id or by name, not both".into(),
+            ))
+        }
+        (Some(id), None, _) => id,
+        (None, Some(_), Some(_)) => 0,
+        (None, Some(_), None) => {
+            return Err(bad(
+                "server",
+                "missing: a name is looked up on the Motive host, ?name=NAME&server=IP".into(),
+            ))
+        }
+        (None, None, _) => {
+            return Err(bad(
+                "id",
+                "missing: give the rigid body's streaming id, ?id=N (or ?name=NAME&server=IP)"
+                    .into(),
+            ))
+        }
+    };
     Ok(MocapUri::NatNet(NatNetUri {
         addr,
         rigid_body_id,
+        name,
+        server,
         version,
         interface,
     }))
+}
+
+/// Looks `uri`'s rigid-body name up in its server's model definitions and sets
+/// `rigid_body_id` to the id found: `NAT_REQUEST_MODELDEF` from an ephemeral UDP socket
+/// to the server's command port, up to `tries` times, waiting `timeout` for the
+/// `NAT_MODELDEF` answer after each. A URI that gives `id` is left as it is.
+pub fn resolve_rigid_body_name(
+    uri: &mut NatNetUri,
+    tries: u32,
+    timeout: std::time::Duration,
+) -> Result<(), MocapError> {
+    let (Some(name), Some(server)) = (uri.name.clone(), uri.server) else {
+        return Ok(());
+    };
+    let bind = match server.ip() {
+        IpAddr::V4(ip) if ip.is_loopback() => SocketAddr::from((Ipv4Addr::LOCALHOST, 0)),
+        IpAddr::V4(_) => SocketAddr::from((Ipv4Addr::UNSPECIFIED, 0)),
+        IpAddr::V6(_) => SocketAddr::from((std::net::Ipv6Addr::UNSPECIFIED, 0)),
+    };
+    let socket_err = |source| MocapError::Socket {
+        addr: bind.to_string(),
+        source,
+    };
+    let socket = UdpSocket::bind(bind).map_err(socket_err)?;
+    socket.set_read_timeout(Some(timeout)).map_err(socket_err)?;
+    let mut buf = vec![0u8; 65_536];
+    for _ in 0..tries.max(1) {
+        socket
+            .send_to(&natnet::model_definitions_request(), server)
+            .map_err(socket_err)?;
+        let deadline = std::time::Instant::now() + timeout;
+        while std::time::Instant::now() < deadline {
+            let Ok((n, from)) = socket.recv_from(&mut buf) else {
+                break;
+            };
+            let is_definitions = buf[..n.min(2)] == natnet::NAT_MODELDEF.to_le_bytes();
+            if from.ip() != server.ip() || !is_definitions {
+                continue;
+            }
+            let bodies = natnet::parse_model_definitions(&buf[..n], uri.version)
+                .map_err(|source| MocapError::BadModelDefinitions { server, source })?;
+            return match bodies.iter().find(|b| b.name == name) {
+                Some(b) => {
+                    uri.rigid_body_id = b.id;
+                    Ok(())
+                }
+                None => Err(MocapError::UnknownRigidBody {
+                    name,
+                    server,
+                    known: bodies
+                        .iter()
+                        .map(|b| format!("{} ({})", b.name, b.id))
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                }),
+            };
+        }
+    }
+    Err(MocapError::NoModelDefinitions {
+        server,
+        tries: tries.max(1),
+        timeout_ms: timeout.as_millis() as u64,
+    })
 }
 
 /// A UDP socket bound to `bind`, joined to `multicast` (group, interface) when given,
@@ -979,11 +1117,86 @@ mod tests {
             ("natnet://127.0.0.1:1511?id=1&version=2.9", "version"),
             ("natnet://127.0.0.1:1511?id=1&iface=eth0", "iface"),
             ("natnet://127.0.0.1:1511?id=1&name=cf1", "name"),
+            ("natnet://127.0.0.1:1511?name=cf1", "server"),
+            ("natnet://127.0.0.1:1511?name=cf1&server=motive", "server"),
+            ("natnet://127.0.0.1:1511?name=&server=10.0.0.5", "name"),
             ("natnet://nowhere:1511?id=1", "natnet://nowhere"),
         ] {
             let err = parse_mocap_uri(bad).expect_err(bad).to_string();
             assert!(err.contains(names) && !err.contains('\n'), "{bad}: {err}");
         }
+    }
+
+    /// A Motive stand-in on loopback that answers model-definition requests with `cf1`
+    /// (id 3) and `cf2` (id 7), ignoring the first `ignore` of them (lost datagrams).
+    fn model_definition_server(ignore: usize) -> SocketAddr {
+        let socket = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let addr = socket.local_addr().expect("addr");
+        std::thread::spawn(move || {
+            let bodies: Vec<_> = [("cf1", 3), ("cf2", 7)]
+                .map(|(name, id)| natnet::NatNetRigidBodyDescription {
+                    name: name.into(),
+                    id,
+                    parent_id: -1,
+                    offset_m: [0.0; 3],
+                })
+                .into();
+            let reply = natnet::encode_model_definitions(natnet::NatNetVersion::default(), &bodies)
+                .expect("fits");
+            let mut buf = [0u8; 64];
+            let mut seen = 0;
+            while let Ok((n, from)) = socket.recv_from(&mut buf) {
+                if buf[..n] == natnet::model_definitions_request() {
+                    seen += 1;
+                    if seen > ignore {
+                        let _ = socket.send_to(&reply, from);
+                    }
+                }
+            }
+        });
+        addr
+    }
+
+    #[test]
+    fn a_rigid_body_name_is_looked_up_in_the_servers_model_definitions() {
+        let timeout = std::time::Duration::from_millis(200);
+        let server = model_definition_server(1);
+        let uri = format!("natnet://127.0.0.1:1511?name=cf2&server={server}");
+        let Ok(MocapUri::NatNet(mut n)) = parse_mocap_uri(&uri) else {
+            panic!("parses");
+        };
+        resolve_rigid_body_name(&mut n, 3, timeout).expect("found after one lost request");
+        assert_eq!(n.rigid_body_id, 7);
+        let uri = format!("natnet://127.0.0.1:1511?name=cf9&server={server}");
+        let Ok(MocapUri::NatNet(mut n)) = parse_mocap_uri(&uri) else {
+            panic!("parses");
+        };
+        let e = resolve_rigid_body_name(&mut n, 3, timeout)
+            .expect_err("no cf9")
+            .to_string();
+        assert!(
+            e.contains("\"cf9\"") && e.contains("cf1 (3), cf2 (7)"),
+            "{e}"
+        );
+        // Nobody answers: an error naming the server, after every try.
+        let silent = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let uri = format!(
+            "natnet://127.0.0.1:1511?name=cf1&server={}",
+            silent.local_addr().expect("addr")
+        );
+        let Ok(MocapUri::NatNet(mut n)) = parse_mocap_uri(&uri) else {
+            panic!("parses");
+        };
+        let e = resolve_rigid_body_name(&mut n, 2, timeout)
+            .expect_err("silence")
+            .to_string();
+        assert!(e.contains("2 requests") && e.contains("?id=N"), "{e}");
+        // An id needs no lookup.
+        let Ok(MocapUri::NatNet(mut n)) = parse_mocap_uri("natnet://127.0.0.1?id=5") else {
+            panic!("parses");
+        };
+        resolve_rigid_body_name(&mut n, 1, timeout).expect("nothing to look up");
+        assert_eq!(n.rigid_body_id, 5);
     }
 
     /// A NatNet receiver opened as `uri` says (z-up, body 2 of a NatNet 3.0 stream).

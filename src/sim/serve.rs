@@ -28,7 +28,10 @@ use tokio::time::{Instant, MissedTickBehavior};
 use super::{MocapFrame, SimConfig, SimError, Sitl};
 use crate::link::air::{decode_request, encode_reply};
 use crate::link::crtp::NULL_PACKET_HEADER;
-use crate::mocap::natnet::{encode_frame, NatNetError, NatNetRigidBody, NatNetVersion, UpAxis};
+use crate::mocap::natnet::{
+    encode_frame, encode_model_definitions, NatNetError, NatNetRigidBody,
+    NatNetRigidBodyDescription, NatNetVersion, UpAxis, NAT_REQUEST_MODELDEF,
+};
 use crate::mocap::vicon::{encode_datagram, ViconObject};
 
 /// Real-time period at which the server advances the simulation, s.
@@ -47,6 +50,26 @@ pub struct NatNetTarget {
     pub version: NatNetVersion,
     /// Motive's up axis the poses are streamed in.
     pub up: UpAxis,
+}
+
+/// Answers NatNet model-definition requests (`NAT_REQUEST_MODELDEF`) arriving on
+/// `socket` with the definitions of `bodies` laid out as `version`, as Motive's command
+/// port does (so a ground station can find the drone's rigid body by name); other
+/// datagrams are ignored. Runs until an I/O error.
+pub async fn serve_natnet_commands(
+    socket: UdpSocket,
+    version: NatNetVersion,
+    bodies: Vec<NatNetRigidBodyDescription>,
+) -> Result<(), SimError> {
+    let reply = encode_model_definitions(version, &bodies)
+        .map_err(|e| SimError::Config(format!("natnet model definitions: {e}")))?;
+    let mut buf = [0u8; MAX_DATAGRAM];
+    loop {
+        let (n, from) = socket.recv_from(&mut buf).await?;
+        if buf[..n.min(2)] == NAT_REQUEST_MODELDEF.to_le_bytes() {
+            socket.send_to(&reply, from).await?;
+        }
+    }
 }
 
 /// Binds `crtp_addr` (and `air_addr`, if given) and runs [`serve_socket`] on them. Runs
