@@ -428,16 +428,36 @@ fn skip_analog(r: &mut Reader<'_>, name: &'static str) -> Result<(), NatNetError
     Ok(())
 }
 
-/// Parses one frame-of-data packet laid out as `version` (see the module docs).
-pub fn parse_frame(bytes: &[u8], version: NatNetVersion) -> Result<NatNetFrame, NatNetError> {
+/// The payload of a packet whose message id must be `expected` (else `wrong(id)`), and
+/// how many bytes follow it.
+fn payload_of(
+    bytes: &[u8],
+    expected: u16,
+    wrong: fn(u16) -> NatNetError,
+) -> Result<(&[u8], usize), NatNetError> {
     let mut head = Reader { bytes, at: 0 };
     let id = u16::from_le_bytes(head.array()?);
     let size = usize::from(u16::from_le_bytes(head.array()?));
-    if id != NAT_FRAMEOFDATA {
-        return Err(NatNetError::NotAFrame(id));
+    if id != expected {
+        return Err(wrong(id));
     }
     let payload = head.take(size)?;
-    let trailing_bytes = head.left();
+    Ok((payload, head.left()))
+}
+
+/// A packet of message `id` around `payload`.
+fn packet(id: u16, payload: &[u8]) -> Result<Vec<u8>, NatNetError> {
+    let size = u16::try_from(payload.len()).map_err(|_| NatNetError::TooLarge(payload.len()))?;
+    let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
+    out.extend_from_slice(&id.to_le_bytes());
+    out.extend_from_slice(&size.to_le_bytes());
+    out.extend_from_slice(payload);
+    Ok(out)
+}
+
+/// Parses one frame-of-data packet laid out as `version` (see the module docs).
+pub fn parse_frame(bytes: &[u8], version: NatNetVersion) -> Result<NatNetFrame, NatNetError> {
+    let (payload, trailing_bytes) = payload_of(bytes, NAT_FRAMEOFDATA, NatNetError::NotAFrame)?;
     let r = &mut Reader {
         bytes: payload,
         at: 0,
@@ -556,12 +576,7 @@ pub fn encode_frame(
         p.extend_from_slice(&[0; PRECISION_STAMP_LEN]);
     }
     p.extend_from_slice(&[0; 2 + 4]); // params, end of data
-    let size = u16::try_from(p.len()).map_err(|_| NatNetError::TooLarge(p.len()))?;
-    let mut out = Vec::with_capacity(HEADER_LEN + p.len());
-    out.extend_from_slice(&NAT_FRAMEOFDATA.to_le_bytes());
-    out.extend_from_slice(&size.to_le_bytes());
-    out.extend_from_slice(&p);
-    Ok(out)
+    packet(NAT_FRAMEOFDATA, &p)
 }
 
 /// The smallest frame a version lays out (no entries), bytes.
@@ -624,13 +639,7 @@ pub fn parse_model_definitions(
     bytes: &[u8],
     version: NatNetVersion,
 ) -> Result<Vec<NatNetRigidBodyDescription>, NatNetError> {
-    let mut head = Reader { bytes, at: 0 };
-    let id = u16::from_le_bytes(head.array()?);
-    let size = usize::from(u16::from_le_bytes(head.array()?));
-    if id != NAT_MODELDEF {
-        return Err(NatNetError::NotModelDefinitions(id));
-    }
-    let payload = head.take(size)?;
+    let (payload, _) = payload_of(bytes, NAT_MODELDEF, NatNetError::NotModelDefinitions)?;
     let r = &mut Reader {
         bytes: payload,
         at: 0,
@@ -730,12 +739,7 @@ pub fn encode_model_definitions(
         }
         p.extend_from_slice(&body);
     }
-    let size = u16::try_from(p.len()).map_err(|_| NatNetError::TooLarge(p.len()))?;
-    let mut out = Vec::with_capacity(HEADER_LEN + p.len());
-    out.extend_from_slice(&NAT_MODELDEF.to_le_bytes());
-    out.extend_from_slice(&size.to_le_bytes());
-    out.extend_from_slice(&p);
-    Ok(out)
+    packet(NAT_MODELDEF, &p)
 }
 
 #[cfg(test)]
