@@ -92,7 +92,24 @@ fn natnet_seeds() -> Vec<(&'static str, NatNetVersion, Vec<u8>)> {
 
 #[test]
 fn the_committed_natnet_seeds_are_the_encoders_frames_and_parse_as_their_version() {
-    let committed = seeds("natnet_frame");
+    let (definitions, committed): (Vec<_>, Vec<_>) = seeds("natnet_frame")
+        .into_iter()
+        .partition(|(p, _)| p.to_string_lossy().ends_with("-model-definitions"));
+    // The model-definition seeds are laid out by hand as Motive sends them (marker names,
+    // a marker set, a skeleton or a force plate beside the rigid body).
+    assert_eq!(definitions.len(), 2, "{definitions:?}");
+    for (path, seed) in &definitions {
+        let name = path.file_name().expect("name").to_string_lossy();
+        let version = if name.starts_with("v41") {
+            NatNetVersion { major: 4, minor: 1 }
+        } else {
+            NatNetVersion { major: 3, minor: 0 }
+        };
+        let bodies = groundstation::mocap::natnet::parse_model_definitions(seed, version)
+            .unwrap_or_else(|e| panic!("{path:?}: {e}"));
+        let found: Vec<_> = bodies.iter().map(|b| (b.name.as_str(), b.id)).collect();
+        assert_eq!(found, [("cf1", 3)], "{path:?}");
+    }
     let made = natnet_seeds();
     assert_eq!(committed.len(), made.len());
     for (name, version, bytes) in made {
