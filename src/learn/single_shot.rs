@@ -114,10 +114,13 @@ impl SingleShotOptions {
                 reason: reason.into(),
             })
         };
-        validate_training(&self.models, self.steps, 1, self.learning_rate)?;
-        if !(self.temperature_m.is_finite() && self.temperature_m > 0.0) {
-            return bad("temperature_m", "must be a positive number of metres");
-        }
+        validate_training(
+            &self.models,
+            self.steps,
+            1,
+            self.learning_rate,
+            self.temperature_m,
+        )?;
         if self.points < 3 || self.points.is_multiple_of(2) {
             return bad("points", "must be odd and at least 3");
         }

@@ -188,17 +188,12 @@ impl Default for TablesOptions {
 impl TablesOptions {
     /// Checks every field's range, naming the bad key.
     pub fn validate(&self) -> Result<(), LearnError> {
-        if !(self.temperature_m.is_finite() && self.temperature_m > 0.0) {
-            return Err(LearnError::Config {
-                key: "temperature_m",
-                reason: format!("{} is not a positive number of metres", self.temperature_m),
-            });
-        }
         validate_training(
             &self.models,
             self.steps,
             self.batch_size,
             self.learning_rate,
+            self.temperature_m,
         )
     }
 
@@ -257,6 +252,7 @@ pub(crate) fn validate_training(
     steps: usize,
     batch_size: usize,
     learning_rate: f64,
+    temperature_m: f64,
 ) -> Result<(), LearnError> {
     let bad = |key: &'static str, reason: &str| {
         Err(LearnError::Config {
@@ -275,6 +271,9 @@ pub(crate) fn validate_training(
     }
     if !(learning_rate.is_finite() && learning_rate > 0.0) {
         return bad("learning_rate", "must be a positive number");
+    }
+    if !(temperature_m.is_finite() && temperature_m > 0.0) {
+        return bad("temperature_m", "must be a positive number of metres");
     }
     Ok(())
 }

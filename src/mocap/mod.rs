@@ -301,6 +301,17 @@ pub fn parse_mocap_uri(uri: &str) -> Result<MocapUri, MocapError> {
     }))
 }
 
+/// The local address to send to `target` from: loopback for loopback, else any (an
+/// ephemeral port).
+pub fn sender_bind(target: SocketAddr) -> SocketAddr {
+    match target.ip() {
+        IpAddr::V4(ip) if ip.is_loopback() => SocketAddr::from((Ipv4Addr::LOCALHOST, 0)),
+        IpAddr::V4(_) => SocketAddr::from((Ipv4Addr::UNSPECIFIED, 0)),
+        IpAddr::V6(ip) if ip.is_loopback() => SocketAddr::from((std::net::Ipv6Addr::LOCALHOST, 0)),
+        IpAddr::V6(_) => SocketAddr::from((std::net::Ipv6Addr::UNSPECIFIED, 0)),
+    }
+}
+
 /// Looks `uri`'s rigid-body name up in its server's model definitions and sets
 /// `rigid_body_id` to the id found: `NAT_REQUEST_MODELDEF` from an ephemeral UDP socket
 /// to the server's command port, up to `tries` times, waiting `timeout` for the
@@ -313,11 +324,7 @@ pub fn resolve_rigid_body_name(
     let (Some(name), Some(server)) = (uri.name.clone(), uri.server) else {
         return Ok(());
     };
-    let bind = match server.ip() {
-        IpAddr::V4(ip) if ip.is_loopback() => SocketAddr::from((Ipv4Addr::LOCALHOST, 0)),
-        IpAddr::V4(_) => SocketAddr::from((Ipv4Addr::UNSPECIFIED, 0)),
-        IpAddr::V6(_) => SocketAddr::from((std::net::Ipv6Addr::UNSPECIFIED, 0)),
-    };
+    let bind = sender_bind(server);
     let socket_err = |source| MocapError::Socket {
         addr: bind.to_string(),
         source,

@@ -451,7 +451,7 @@ pub fn read_flight_bytes(buf: &[u8], path: &Path) -> Result<FlightLog, RecordErr
 /// a one-drone file is read whole when `name` is `None`.
 pub fn read_drone(path: &Path, name: Option<&str>) -> Result<FlightLog, RecordError> {
     let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
-    let (log, by_drone) = walk_file(&buf, path)?;
+    let (log, mut by_drone) = walk_file(&buf, path)?;
     match name {
         None if !log.is_mission() => Ok(log),
         None => Err(mission_error(&log, path, "name one drone (--drone NAME)")),
@@ -473,7 +473,8 @@ pub fn read_drone(path: &Path, name: Option<&str>) -> Result<FlightLog, RecordEr
                     }
                 });
             }
-            Ok(drone_log(&log, &by_drone, name))
+            let records = by_drone.remove(name).unwrap_or_default();
+            Ok(drone_log(&log, records, name))
         }
     }
 }
@@ -482,7 +483,7 @@ pub fn read_drone(path: &Path, name: Option<&str>) -> Result<FlightLog, RecordEr
 /// a one-drone file is one flight named by its scene.
 pub fn read_mission(path: &Path) -> Result<Vec<(String, FlightLog)>, RecordError> {
     let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
-    let (log, by_drone) = walk_file(&buf, path)?;
+    let (log, mut by_drone) = walk_file(&buf, path)?;
     let Some(meta) = log
         .summary
         .metadata
@@ -499,7 +500,10 @@ pub fn read_mission(path: &Path) -> Result<Vec<(String, FlightLog)>, RecordError
     Ok(meta
         .drones
         .iter()
-        .map(|d| (d.name.clone(), drone_log(&log, &by_drone, &d.name)))
+        .map(|d| {
+            let records = by_drone.remove(&d.name).unwrap_or_default();
+            (d.name.clone(), drone_log(&log, records, &d.name))
+        })
         .collect())
 }
 
@@ -523,9 +527,9 @@ fn mission_error(log: &FlightLog, path: &Path, reason: &str) -> RecordError {
     }
 }
 
-/// Drone `name`'s part of a mission's `log`: its records and its channels under their
-/// one-drone names, its run metadata.
-fn drone_log(log: &FlightLog, by_drone: &BTreeMap<String, Vec<Record>>, name: &str) -> FlightLog {
+/// Drone `name`'s part of a mission's `log`, given its `records`: its channels under
+/// their one-drone names, its run metadata.
+fn drone_log(log: &FlightLog, records: Vec<Record>, name: &str) -> FlightLog {
     let own = |topic: &str| -> Option<String> {
         match split_topic(topic) {
             Some((Some(d), t)) if d == name => Some(t.name().to_string()),
@@ -538,7 +542,6 @@ fn drone_log(log: &FlightLog, by_drone: &BTreeMap<String, Vec<Record>>, name: &s
             .filter_map(|(k, v)| own(k).map(|k| (k, *v)))
             .collect()
     };
-    let records = by_drone.get(name).cloned().unwrap_or_default();
     let mut summary = log.summary.clone();
     summary.messages_per_topic = rename(&log.summary.messages_per_topic);
     summary.metadata = log

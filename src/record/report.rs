@@ -99,7 +99,8 @@ impl std::fmt::Display for ReportSummary {
 /// the figures (the `groundstation report` command). A mission record is refused,
 /// naming its drones ([`report_mission`] reports it).
 pub fn report(path: &Path, out_dir: &Path) -> Result<ReportSummary, RecordError> {
-    report_log(&read_flight(path)?, &file_stem(path), out_dir)
+    let log = read_flight(path)?;
+    report_log(&log, &log.ticks(), &file_stem(path), out_dir)
 }
 
 /// What `groundstation report` made of a mission record: every drone's figures, and the
@@ -135,9 +136,9 @@ pub fn report_mission(path: &Path, out_dir: &Path) -> Result<MissionReport, Reco
     let mut drones = Vec::new();
     let mut paths = Vec::new();
     for (name, log) in &flights {
-        let summary = report_log(log, &format!("{stem}-{name}"), out_dir)?;
-        let flown: Vec<Point2> = log
-            .ticks()
+        let rows = log.ticks();
+        let summary = report_log(log, &rows, &format!("{stem}-{name}"), out_dir)?;
+        let flown: Vec<Point2> = rows
             .iter()
             .filter_map(|r| r.position_m().map(|p| [p[0], p[1]]))
             .collect();
@@ -162,7 +163,12 @@ pub fn report_mission(path: &Path, out_dir: &Path) -> Result<MissionReport, Reco
 /// Drone `name`'s figures from the mission record `path` (plots `<record>-<name>-*.png`).
 pub fn report_drone(path: &Path, name: &str, out_dir: &Path) -> Result<ReportSummary, RecordError> {
     let log = read_drone(path, Some(name))?;
-    report_log(&log, &format!("{}-{name}", file_stem(path)), out_dir)
+    report_log(
+        &log,
+        &log.ticks(),
+        &format!("{}-{name}", file_stem(path)),
+        out_dir,
+    )
 }
 
 fn file_stem(path: &Path) -> String {
@@ -170,22 +176,27 @@ fn file_stem(path: &Path) -> String {
         .map_or("flight".into(), |s| s.to_string_lossy().into_owned())
 }
 
-/// The figures of one flight's `log`, its plots `<stem>-*.png` in `out_dir`.
-fn report_log(log: &FlightLog, stem: &str, out_dir: &Path) -> Result<ReportSummary, RecordError> {
-    let rows = log.ticks();
+/// The figures of one flight's `log` (its ticks `rows`), its plots `<stem>-*.png` in
+/// `out_dir`.
+fn report_log(
+    log: &FlightLog,
+    rows: &[TickRow],
+    stem: &str,
+    out_dir: &Path,
+) -> Result<ReportSummary, RecordError> {
     let meta = log.summary.metadata.clone();
     let outline = meta.as_ref().and_then(|m| m.scene.clone());
     let scene = meta
         .as_ref()
         .and_then(|m| load_scene(m.scene_file.as_deref(), m.scene_sha256.as_deref()));
-    let figures = figures(log, &rows, outline.as_ref(), scene.as_ref());
+    let figures = figures(log, rows, outline.as_ref(), scene.as_ref());
     std::fs::create_dir_all(out_dir).map_err(|e| RecordError::io(out_dir, e))?;
     let mut plots = Vec::new();
     let top = out_dir.join(format!("{stem}-topdown.png"));
     let field_file = meta.as_ref().and_then(|m| m.field_file.clone());
     top_down(
         &top,
-        &rows,
+        rows,
         outline.as_ref(),
         scene.as_ref(),
         field_file.as_deref(),
@@ -477,13 +488,15 @@ fn mission_picture(
     })
 }
 
-/// Each drone's goal, path and start in its colour, with a legend.
+/// Each drone's goal, path and start in its colour, the start labelled with its name
+/// when a font is found.
 fn draw_drones(
     chart: &mut RoomChart<'_, '_>,
     drones: &[(String, Vec<Point2>, Option<crate::scene::Goal>)],
     path: &Path,
 ) -> Result<(), RecordError> {
     let err = plot_err(path);
+    let labels = crate::plot::font_available();
     for (i, (name, flown, goal)) in drones.iter().enumerate() {
         let colour = crate::plot::PALETTE[i % crate::plot::PALETTE.len()];
         if let Some(g) = goal {
@@ -498,15 +511,18 @@ fn draw_drones(
             ))
             .map_err(|e| err(&e))?;
         if let Some(p) = flown.first() {
-            chart
-                .draw_series([EmptyElement::at((p[0], p[1]))
-                    + Circle::new((0, 0), 4, colour.filled())
+            let start = EmptyElement::at((p[0], p[1])) + Circle::new((0, 0), 4, colour.filled());
+            if labels {
+                chart.draw_series([start
                     + Text::new(
                         name.clone(),
                         (6, -14),
                         ("sans-serif", 14).into_font().color(&colour),
                     )])
-                .map_err(|e| err(&e))?;
+            } else {
+                chart.draw_series([start])
+            }
+            .map_err(|e| err(&e))?;
         }
     }
     Ok(())

@@ -19,7 +19,7 @@
 //!
 //! The simulator itself stays synchronous; this module is only the task adapter.
 
-use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
+use std::net::SocketAddr;
 use std::time::Duration;
 
 use tokio::net::UdpSocket;
@@ -90,16 +90,6 @@ pub async fn serve(
     serve_socket(cfg, socket, air, vicon_target, natnet, speed).await
 }
 
-/// The local address to send to `target` from: loopback for loopback, else any.
-fn sender_bind(target: SocketAddr) -> SocketAddr {
-    match target.ip() {
-        IpAddr::V4(ip) if ip.is_loopback() => SocketAddr::from((Ipv4Addr::LOCALHOST, 0)),
-        IpAddr::V4(_) => SocketAddr::from((Ipv4Addr::UNSPECIFIED, 0)),
-        IpAddr::V6(ip) if ip.is_loopback() => SocketAddr::from((Ipv6Addr::LOCALHOST, 0)),
-        IpAddr::V6(_) => SocketAddr::from((Ipv6Addr::UNSPECIFIED, 0)),
-    }
-}
-
 /// Runs the simulation at `speed` × real time, answering CRTP on `crtp`, Crazyradio
 /// transactions on `air` (if any), and streaming Vicon datagrams to `vicon_target` (and
 /// NatNet frames to `natnet`, if given). Runs until an I/O error; abort the task to stop
@@ -116,9 +106,9 @@ pub async fn serve_socket(
     if !(speed.is_finite() && speed > 0.0) {
         return Err(SimError::Config("speed".into()));
     }
-    let vicon = UdpSocket::bind(sender_bind(vicon_target)).await?;
+    let vicon = UdpSocket::bind(crate::mocap::sender_bind(vicon_target)).await?;
     let natnet = match natnet {
-        Some(t) => Some((t, UdpSocket::bind(sender_bind(t.addr)).await?)),
+        Some(t) => Some((t, UdpSocket::bind(crate::mocap::sender_bind(t.addr)).await?)),
         None => None,
     };
     let object_name = cfg.object_name.clone();
@@ -244,6 +234,7 @@ mod tests {
     use super::*;
     use crate::link::crtp::{Decoded, Packet, ParamToc};
     use crate::mocap::vicon::parse_datagram;
+    use std::net::Ipv4Addr;
 
     #[tokio::test(flavor = "current_thread")]
     async fn answers_probes_and_param_requests_and_streams_vicon() {
