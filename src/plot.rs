@@ -11,9 +11,10 @@ use std::path::Path;
 
 use plotters::prelude::*;
 use plotters::style::colors::colormaps::ViridisRGB;
+use rayon::prelude::*;
 use thiserror::Error;
 
-use crate::field::{follow_policy, Field, FieldQuery, NavigationField, StreamlineOptions};
+use crate::field::{follow_policy, Field, NavigationField, StreamlineOptions};
 use crate::scene::{ClearanceMap, Point2, Scene};
 
 /// Errors from drawing a picture.
@@ -154,23 +155,30 @@ pub fn render_field_png(
         .max(1e-12);
     let levels = opts.contour_levels.max(1) as f64;
     let mut level = vec![i64::MIN; (w * h) as usize];
-    for y in top_px..top_px + plot_h {
+    // One row of pixels per task: the rows are independent.
+    let rows = buf
+        .par_chunks_exact_mut((w * 3) as usize)
+        .zip(level.par_chunks_exact_mut(w as usize))
+        .enumerate()
+        .skip(top_px as usize)
+        .take(plot_h as usize);
+    rows.for_each(|(y, (row, row_level))| {
         for x in margin_px..margin_px + plot_w {
-            let p = view.world(x, y);
-            let rgb = match field.query(p) {
-                FieldQuery::Inside { value, .. } => {
+            let p = view.world(x, y as u32);
+            let rgb = match field.value_at(p) {
+                Some(value) => {
                     let s = (value / vmax).clamp(0.0, 1.0);
-                    level[(y * w + x) as usize] = (s * levels).floor() as i64;
+                    row_level[x as usize] = (s * levels).floor() as i64;
                     let c = ViridisRGB.get_color(s);
                     [c.0, c.1, c.2]
                 }
-                FieldQuery::Outside { .. } if scene.clearance_m(p) < 0.0 => [70, 70, 70],
-                FieldQuery::Outside { .. } => [205, 205, 205],
+                None if scene.clearance_m(p) < 0.0 => [70, 70, 70],
+                None => [205, 205, 205],
             };
-            let i = ((y * w + x) * 3) as usize;
-            buf[i..i + 3].copy_from_slice(&rgb);
+            let i = (x * 3) as usize;
+            row[i..i + 3].copy_from_slice(&rgb);
         }
-    }
+    });
     for y in top_px..top_px + plot_h - 1 {
         for x in margin_px..margin_px + plot_w - 1 {
             let l = level[(y * w + x) as usize];

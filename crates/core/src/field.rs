@@ -434,6 +434,20 @@ impl Field {
             .map(|(t, bary)| (t.index as usize, bary))
     }
 
+    /// V at `point` (P1 interpolation), or `None` outside the mesh: the value alone,
+    /// without the distance to free space that [`NavigationField::query`] measures for
+    /// points outside (a picture asks this once per pixel).
+    pub fn value_at(&self, point: [f64; 2]) -> Option<f64> {
+        let (t, bary) = self.locate(point)?;
+        let tri = self.data.mesh.triangles[t];
+        Some(
+            bary.iter()
+                .zip(&tri)
+                .map(|(w, &v)| w * self.data.value[v as usize])
+                .sum(),
+        )
+    }
+
     /// Distance from `point` to the nearest boundary edge of the mesh, metres.
     pub fn distance_to_boundary_m(&self, point: [f64; 2]) -> f64 {
         self.boundary
