@@ -161,6 +161,7 @@ fn a_neural_nf_file_is_not_taken_for_a_baseline() {
         coefficient_floor: 0.0,
         command: String::new(),
         loss: String::new(),
+        schedule: String::new(),
     };
     let path = dir.path().join("nnf.safetensors");
     net.to_model(metadata)

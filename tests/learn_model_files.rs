@@ -34,6 +34,7 @@ fn model() -> NeuralModel {
         coefficient_floor: 0.0,
         command: String::new(),
         loss: String::new(),
+        schedule: String::new(),
     };
     net.to_model(meta).expect("model")
 }

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use crate::fem::Variant;
 use crate::learn::{
-    Anchor, DatasetOptions, EvalReport, Family, LearnError, Manifest, NeuralModel, Split,
+    Anchor, DatasetOptions, LrSchedule, EvalReport, Family, LearnError, Manifest, NeuralModel, Split,
     TrainOptions,
 };
 use crate::model::ModelChoice;
@@ -166,6 +166,10 @@ pub(super) struct TrainArgs {
     /// paper's raw L2).
     #[arg(long, value_parser = choice::<Anchor>(), default_value_t = Anchor::BestConstant)]
     anchor: Anchor,
+    /// How the learning rate moves over the steps: `constant` (the paper's) or `cosine`
+    /// (half a cosine down to 1 % of --lr at the last step). The model file records it.
+    #[arg(long, value_parser = choice::<LrSchedule>(), default_value_t = LrSchedule::Constant)]
+    lr_schedule: LrSchedule,
     /// Write a checkpoint every this many steps (0: only at the end).
     #[arg(long, default_value_t = 250)]
     checkpoint_every: usize,
@@ -222,6 +226,10 @@ pub(super) struct EvalArgs {
     /// (`best-constant`, the default, or `goal`: the paper's raw L2).
     #[arg(long, value_parser = choice::<Anchor>(), conflicts_with = "scene")]
     anchor: Option<Anchor>,
+    /// Tables and single shot: how every Neural-NF's learning rate moves over its steps
+    /// (`constant`, the paper's and the default, or `cosine`: down to 1 % at the last).
+    #[arg(long, value_parser = choice::<LrSchedule>(), conflicts_with = "scene")]
+    lr_schedule: Option<LrSchedule>,
     /// Tables: reuse models already trained into `<out>/models` for these splits and
     /// steps (an interrupted run resumes model by model).
     #[arg(long)]
@@ -452,6 +460,7 @@ pub(super) fn train(args: TrainArgs) -> Result<(), CliError> {
         steps: args.steps,
         batch_size: args.batch,
         learning_rate: args.lr,
+        lr_schedule: args.lr_schedule,
         seed: args.seed,
         checkpoint_every: args.checkpoint_every,
         resume: args.resume,
@@ -596,6 +605,7 @@ fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
             .temperature
             .map_or(defaults.unlearned, UnlearnedPde::at_temperature),
         anchor: args.anchor.unwrap_or(defaults.anchor),
+        lr_schedule: args.lr_schedule.unwrap_or(defaults.lr_schedule),
         ..defaults
     };
     let tables = run_tables(&opts).map_err(learn_error)?;
@@ -618,6 +628,7 @@ fn eval_single_shot(args: &EvalArgs) -> Result<(), CliError> {
             .temperature
             .map_or(defaults.unlearned, UnlearnedPde::at_temperature),
         anchor: args.anchor.unwrap_or(defaults.anchor),
+        lr_schedule: args.lr_schedule.unwrap_or(defaults.lr_schedule),
         ..defaults
     };
     let result = run_single_shot(&opts).map_err(learn_error)?;

@@ -44,8 +44,8 @@ pub use gradient::{add_h1_term, sample_gradient, value_loss, Anchor, LossWeights
 pub use network::{CoefficientNet, TrainingNet};
 pub use tables::{run_tables, TableModel, TableRow, Tables, TablesOptions};
 pub use train::{
-    batch_loss_and_gradients, train, train_on, StepLoss, TrainOptions, TrainReport, TrainingSet,
-    DEFAULT_BATCH_SIZE, DEFAULT_LEARNING_RATE, DEFAULT_STEPS,
+    batch_loss_and_gradients, train, train_on, LrSchedule, StepLoss, TrainOptions, TrainReport,
+    TrainingSet, COSINE_FLOOR, DEFAULT_BATCH_SIZE, DEFAULT_LEARNING_RATE, DEFAULT_STEPS,
 };
 
 use std::path::Path;

@@ -449,6 +449,7 @@ mod tests {
             hidden_layers: 0,
             coefficient_floor: 0.0,
             loss: String::new(),
+            schedule: String::new(),
             command: String::new(),
         }
     }

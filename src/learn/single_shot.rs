@@ -23,7 +23,7 @@ use super::eval::{score_values, SolvedValues, ValueModel};
 use super::generate::{generated_scene, square_arena};
 use super::gradient::{Anchor, LossWeights};
 use super::tables::{validate_training, Stages, TableModel};
-use super::train::{train_on, TrainOptions};
+use super::train::{train_on, LrSchedule, TrainOptions};
 use super::{write_file, LearnError};
 use crate::features::FeatureOptions;
 use crate::fem::Variant;
@@ -68,6 +68,9 @@ pub struct SingleShotOptions {
     pub temperature_m: f64,
     /// The constant every model's training loss removes from `V`; default the best one.
     pub anchor: Anchor,
+    /// How Neural-NF's learning rate moves over its steps; default constant (the
+    /// paper's). The direct predictors keep a constant rate.
+    pub lr_schedule: LrSchedule,
     /// Sizes of the direct predictors; default [`BaselineConfig::default`].
     pub baseline: BaselineConfig,
     /// Coefficients of the unlearned PDE; default k = 1, c = 4.
@@ -97,6 +100,7 @@ impl Default for SingleShotOptions {
             variant: Variant::Diagonal,
             temperature_m: 1.0,
             anchor: Anchor::BestConstant,
+            lr_schedule: LrSchedule::Constant,
             baseline: BaselineConfig::default(),
             unlearned: UnlearnedPde::default(),
             out: PathBuf::from("results/single-shot"),
@@ -471,6 +475,7 @@ fn trained_model(
                     steps: opts.steps,
                     batch_size: 1,
                     learning_rate: opts.learning_rate,
+                    lr_schedule: opts.lr_schedule,
                     seed: opts.seed,
                     checkpoint_every: 0,
                     resume: false,

@@ -22,7 +22,7 @@ use super::eval::{
     evaluate_values, policy_smoothness, EvalReport, SolvedValues, Summary, ValueModel,
 };
 use super::gradient::{Anchor, LossWeights};
-use super::train::{train_on, TrainOptions};
+use super::train::{train_on, LrSchedule, TrainOptions};
 use super::{write_file, LearnError};
 use crate::fem::Variant;
 use crate::model::UnlearnedPde;
@@ -145,6 +145,9 @@ pub struct TablesOptions {
     pub temperature_m: f64,
     /// The constant every model's training loss removes from `V`; default the best one.
     pub anchor: Anchor,
+    /// How every Neural-NF's learning rate moves over its steps; default constant (the
+    /// paper's). The direct predictors keep a constant rate.
+    pub lr_schedule: LrSchedule,
     /// Sizes of the direct predictors; default [`BaselineConfig::default`].
     pub baseline: BaselineConfig,
     /// Coefficients of the unlearned PDE row; default k = 1, c = 4.
@@ -176,6 +179,7 @@ impl Default for TablesOptions {
             variant: Variant::Diagonal,
             temperature_m: 1.0,
             anchor: Anchor::BestConstant,
+            lr_schedule: LrSchedule::Constant,
             baseline: BaselineConfig::default(),
             unlearned: UnlearnedPde::default(),
             out: PathBuf::from("results/tables"),
@@ -230,6 +234,7 @@ impl TablesOptions {
             steps: self.steps,
             batch_size: self.batch_size,
             learning_rate: self.learning_rate,
+            lr_schedule: self.lr_schedule,
             seed: self.seed,
             checkpoint_every: 0,
             resume: false,
@@ -504,6 +509,7 @@ fn neural_model(
                     && m.training_data == splits.train.manifest.id
                     && CoefficientModel::temperature_m(&model) == opts.temperature_m
                     && m.loss == opts.loss_weights().describe()
+                    && m.schedule == opts.lr_schedule.describe()
                 {
                     return Ok(model);
                 }

@@ -49,6 +49,73 @@ const ADAM_BETA1: f64 = 0.9;
 const ADAM_BETA2: f64 = 0.999;
 /// Adam's denominator guard.
 const ADAM_EPSILON: f64 = 1e-8;
+/// Where [`LrSchedule::Cosine`] ends, as a fraction of the initial learning rate.
+pub const COSINE_FLOOR: f64 = 0.01;
+
+/// How the learning rate moves over a run.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// The rate given, at every step: the paper's (appendix E).
+    #[default]
+    Constant,
+    /// Half a cosine from the rate given at the first step down to [`COSINE_FLOOR`] of
+    /// it at the last (Loshchilov & Hutter's SGDR without restarts): large steps early,
+    /// small ones to settle at the end.
+    Cosine,
+}
+
+impl LrSchedule {
+    /// The rate of step `step` (0-based) of `total` from the initial rate `rate`.
+    pub fn rate_at(self, rate: f64, step: usize, total: usize) -> f64 {
+        match self {
+            Self::Constant => rate,
+            Self::Cosine => {
+                let f = if total > 1 {
+                    step.min(total - 1) as f64 / (total - 1) as f64
+                } else {
+                    1.0
+                };
+                let half_cosine = 0.5 * (1.0 + (std::f64::consts::PI * f).cos());
+                rate * (COSINE_FLOOR + (1.0 - COSINE_FLOOR) * half_cosine)
+            }
+        }
+    }
+
+    /// How a model file records it (`ModelMetadata::schedule`): empty for the paper's.
+    pub fn describe(self) -> String {
+        match self {
+            Self::Constant => String::new(),
+            Self::Cosine => "cosine".into(),
+        }
+    }
+}
+
+impl std::fmt::Display for LrSchedule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(crate::Choice::name(*self))
+    }
+}
+
+impl crate::Choice for LrSchedule {
+    const ALL: &'static [Self] = &[Self::Constant, Self::Cosine];
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Constant => "constant",
+            Self::Cosine => "cosine",
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            Self::Constant => "the rate given at every step (the paper's)",
+            Self::Cosine => "half a cosine from the rate given down to 1 % of it at the last step",
+        }
+    }
+}
 
 /// How to train (`groundstation train`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -71,6 +138,8 @@ pub struct TrainOptions {
     pub batch_size: usize,
     /// Adam learning rate; default 1e-4.
     pub learning_rate: f64,
+    /// How the learning rate moves over the `steps`; default constant (the paper's).
+    pub lr_schedule: LrSchedule,
     /// Seed of the initial weights and of the batch draws; default 0.
     pub seed: u64,
     /// Write a checkpoint every this many steps (0: only at the end); default 250.
@@ -98,6 +167,7 @@ impl Default for TrainOptions {
             steps: DEFAULT_STEPS,
             batch_size: DEFAULT_BATCH_SIZE,
             learning_rate: DEFAULT_LEARNING_RATE,
+            lr_schedule: LrSchedule::Constant,
             seed: 0,
             checkpoint_every: 250,
             resume: false,
@@ -415,11 +485,23 @@ pub(crate) struct Adam {
     v: Vec<Vec<f64>>,
     step: usize,
     learning_rate: f64,
+    schedule: LrSchedule,
+    total_steps: usize,
 }
 
 impl Adam {
-    /// Zero moments for parameter tensors of `shapes`.
+    /// Zero moments for parameter tensors of `shapes`, at a fixed `learning_rate`.
     pub(crate) fn new(shapes: Vec<Vec<usize>>, learning_rate: f64) -> Self {
+        Self::scheduled(shapes, learning_rate, LrSchedule::Constant, 1)
+    }
+
+    /// As [`Adam::new`], the rate following `schedule` over `total_steps` steps.
+    pub(crate) fn scheduled(
+        shapes: Vec<Vec<usize>>,
+        learning_rate: f64,
+        schedule: LrSchedule,
+        total_steps: usize,
+    ) -> Self {
         let zeros = |s: &Vec<usize>| vec![0.0; s.iter().product()];
         Self {
             m: shapes.iter().map(zeros).collect(),
@@ -427,7 +509,15 @@ impl Adam {
             shapes,
             step: 0,
             learning_rate,
+            schedule,
+            total_steps,
         }
+    }
+
+    /// The rate the next step takes.
+    pub(crate) fn next_rate(&self) -> f64 {
+        self.schedule
+            .rate_at(self.learning_rate, self.step, self.total_steps)
     }
 
     /// One step over `(parameters, gradient)` of each tensor in order; a `None` (no
@@ -436,6 +526,7 @@ impl Adam {
         &mut self,
         tensors: impl IntoIterator<Item = Option<(&'p mut [T], &'p [T])>>,
     ) -> Result<(), LearnError> {
+        let rate = self.next_rate();
         self.step += 1;
         let t = self.step as i32;
         let correction1 = 1.0 - ADAM_BETA1.powi(t);
@@ -460,7 +551,7 @@ impl Adam {
                 *m = ADAM_BETA1 * *m + (1.0 - ADAM_BETA1) * g;
                 *v = ADAM_BETA2 * *v + (1.0 - ADAM_BETA2) * g * g;
                 let update = (*m / correction1) / ((*v / correction2).sqrt() + ADAM_EPSILON);
-                *p = T::of(p.wide() - self.learning_rate * update);
+                *p = T::of(p.wide() - rate * update);
             }
         }
         if count != self.m.len() {
@@ -632,13 +723,21 @@ pub fn train_on(opts: &TrainOptions, dataset: &Dataset) -> Result<TrainReport, L
         Normalisation::measure(cols, dataset.samples.iter().map(|s| s.features.as_slice()));
     let mut net = TrainingNet::<f32>::new(normalisation, opts.seed)?;
     let metadata = initial_metadata(opts, dataset);
-    let mut adam = Adam::new(net.mlp().parameter_shapes(), opts.learning_rate);
+    let new_adam = |net: &TrainingNet<f32>| {
+        Adam::scheduled(
+            net.mlp().parameter_shapes(),
+            opts.learning_rate,
+            opts.lr_schedule,
+            opts.steps,
+        )
+    };
+    let mut adam = new_adam(&net);
     let mut losses: Vec<f64> = Vec::new();
     let checkpoint = opts.checkpoint_dir();
     if opts.resume && checkpoint.join("model.safetensors").exists() {
         let (restored, state) = load_checkpoint(&checkpoint, &dataset.manifest.id)?;
         net = restored;
-        adam = Adam::new(net.mlp().parameter_shapes(), opts.learning_rate);
+        adam = new_adam(&net);
         adam.restore(&checkpoint.join("optimizer.safetensors"), state.step)?;
         losses = state.losses;
     }
@@ -712,6 +811,7 @@ fn initial_metadata(opts: &TrainOptions, dataset: &Dataset) -> ModelMetadata {
         coefficient_floor: 0.0,
         command: opts.command.clone(),
         loss: opts.loss.describe(),
+        schedule: opts.lr_schedule.describe(),
     }
 }
 
@@ -892,4 +992,41 @@ fn fused_loss_and_gradients<T: Real>(
         .map(|p| p.iter().map(|v| v.wide()).collect())
         .collect();
     Ok((g.loss, grads))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cosine_schedule_falls_from_the_rate_to_its_floor_and_never_rises() {
+        let (rate, total) = (1e-3, 101);
+        let rates: Vec<f64> = (0..total)
+            .map(|s| LrSchedule::Cosine.rate_at(rate, s, total))
+            .collect();
+        assert_eq!(rates[0], rate);
+        assert!((rates[total - 1] - COSINE_FLOOR * rate).abs() < 1e-18);
+        let midway = COSINE_FLOOR * rate + (1.0 - COSINE_FLOOR) * rate / 2.0;
+        assert!((rates[50] - midway).abs() < 1e-15);
+        assert!(rates.windows(2).all(|w| w[1] <= w[0]));
+        // Past the end (a run resumed with fewer steps) it stays at the floor.
+        assert_eq!(LrSchedule::Cosine.rate_at(rate, 500, total), rates[total - 1]);
+        assert!((0..total).all(|s| LrSchedule::Constant.rate_at(rate, s, total) == rate));
+    }
+
+    #[test]
+    fn adam_takes_the_scheduled_rate_at_each_step() {
+        // Adam's first step moves each parameter by the rate (m̂ / √v̂ = sign of g), and
+        // with a constant gradient every later step does too (up to ε).
+        let total = 5;
+        let mut adam = Adam::scheduled(vec![vec![1]], 0.1, LrSchedule::Cosine, total);
+        let mut p = [0.0f64];
+        for s in 0..total {
+            let before = p[0];
+            let expected = LrSchedule::Cosine.rate_at(0.1, s, total);
+            assert_eq!(adam.next_rate(), expected);
+            adam.step([Some((&mut p[..], &[2.0f64][..]))]).unwrap();
+            assert!(((before - p[0]) - expected).abs() < 1e-6, "step {s}");
+        }
+    }
 }

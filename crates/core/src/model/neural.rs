@@ -130,6 +130,10 @@ pub struct ModelMetadata {
     /// `h1=0.5`; empty for the paper's loss and in files written before it was recorded).
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub loss: String,
+    /// The learning-rate schedule beyond the paper's fixed rate (`cosine`; empty for a
+    /// fixed rate and in files written before it was recorded).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub schedule: String,
 }
 
 /// The paper's temperature, 1 m (`V = −ln z`).
@@ -533,6 +537,7 @@ mod tests {
             hidden_layers: HIDDEN_LAYERS,
             coefficient_floor: COEFFICIENT_FLOOR,
             loss: String::new(),
+            schedule: String::new(),
             command: String::new(),
         }
     }
