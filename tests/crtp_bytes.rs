@@ -6,7 +6,8 @@
 //! would misread every command: these vectors are the contract.
 
 use groundstation::link::crtp::{
-    param_write, CrtpError, Decoded, ExtPose, ExtPosition, Packet, ParamToc, ParamValue, Setpoint,
+    ext_pose_packed, param_write, quat_compress, quat_decompress, CrtpError, Decoded, ExtPose,
+    ExtPosition, PackedPoseItem, Packet, ParamToc, ParamValue, Setpoint,
 };
 use proptest::prelude::*;
 
@@ -238,6 +239,95 @@ fn unknown_ports_pass_through_as_other() {
     }
 }
 
+#[test]
+fn packed_poses_are_localization_type_9_with_two_eleven_byte_items_a_packet() {
+    let pose = |x: f32, y: f32, z: f32| ExtPose {
+        pos_in_world_m: [x, y, z],
+        quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+    };
+    let items = [
+        PackedPoseItem::new(0x01, &pose(1.234, -0.5, 1.0)).expect("in range"),
+        PackedPoseItem::new(0x02, &pose(-32.767, 32.767, 0.0)).expect("in range"),
+        PackedPoseItem::new(0xE7, &pose(0.0, 0.0004, -0.0006)).expect("in range"),
+    ];
+    let packets: Vec<Vec<u8>> = ext_pose_packed(&items).iter().map(Packet::to_bytes).collect();
+    assert_eq!(packets.len(), 2);
+    // Header port 6 << 4 | channel 1, type 9; per item u8 id, i16 x, y, z (mm), u32 quat.
+    // The identity's largest element is w (index 3), the others 0: 3 << 30.
+    let mut first = vec![0x61, 9];
+    first.push(0x01);
+    for mm in [1234i16, -500, 1000] {
+        first.extend(mm.to_le_bytes());
+    }
+    first.extend(0xC000_0000u32.to_le_bytes());
+    first.push(0x02);
+    for mm in [-32767i16, 32767, 0] {
+        first.extend(mm.to_le_bytes());
+    }
+    first.extend(0xC000_0000u32.to_le_bytes());
+    assert_eq!(packets[0], first);
+    assert_eq!(packets[0].len(), 1 + 1 + 2 * 11);
+    let mut second = vec![0x61, 9, 0xE7];
+    for mm in [0i16, 0, -1] {
+        second.extend(mm.to_le_bytes());
+    }
+    second.extend(0xC000_0000u32.to_le_bytes());
+    assert_eq!(packets[1], second);
+    match Packet::decode(&packets[0]) {
+        Ok(Decoded::ExtPosePacked(decoded)) => assert_eq!(decoded, items[..2]),
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn packed_poses_refuse_what_a_millimetre_i16_cannot_carry_and_decode_as_the_firmware_reads() {
+    let far = ExtPose {
+        pos_in_world_m: [32.768, 0.0, 0.0],
+        quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+    };
+    assert!(matches!(
+        PackedPoseItem::new(1, &far),
+        Err(CrtpError::OutOfRange { .. })
+    ));
+    let nan = ExtPose {
+        pos_in_world_m: [0.0, f32::NAN, 0.0],
+        ..far
+    };
+    assert!(PackedPoseItem::new(1, &nan).is_err());
+    // `extPosePackedHandler`: numItems = (size - 1) / 11, the rest ignored.
+    let mut bytes = vec![0x61, 9];
+    bytes.extend([7u8; 11]);
+    bytes.extend([1u8; 10]);
+    match Packet::decode(&bytes) {
+        Ok(Decoded::ExtPosePacked(items)) => {
+            assert_eq!(items.len(), 1);
+            assert_eq!(items[0].id, 7);
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        Packet::decode(&[0x61, 9]),
+        Ok(Decoded::ExtPosePacked(Vec::new()))
+    );
+}
+
+#[test]
+fn compressed_quaternions_match_the_firmware_bit_layout() {
+    // q = (x, y, z, w) = (0.5, -0.5, 0.5, -0.5): the largest magnitude first found is x
+    // (index 0), positive, so no negation; y, z, w follow with sign bits 1, 0, 1 and
+    // magnitude round(511 · 0.5 / (1/√2) + 0.5 − 0.5) = 361.
+    let mag = (511.0f32 * (0.5 / std::f32::consts::FRAC_1_SQRT_2) + 0.5) as u32;
+    assert_eq!(mag, 361);
+    let first = (1 << 9) | mag;
+    let expected = (((first << 10) | mag) << 10) | (1 << 9) | mag;
+    assert_eq!(quat_compress([0.5, -0.5, 0.5, -0.5]), expected);
+    // A negative largest element flips every sign: −q is the same rotation.
+    assert_eq!(
+        quat_compress([-0.5, 0.5, -0.5, 0.5]),
+        quat_compress([0.5, -0.5, 0.5, -0.5])
+    );
+}
+
 proptest! {
     #[test]
     fn decode_never_panics_on_random_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..40)) {
@@ -275,5 +365,34 @@ proptest! {
         prop_assert_eq!(back.port(), port);
         prop_assert_eq!(back.channel(), channel);
         prop_assert_eq!(back.payload(), &payload[..]);
+    }
+
+    #[test]
+    fn compressed_quaternions_come_back_within_the_nine_bit_step(
+        raw in proptest::array::uniform4(-1f32..1.0),
+    ) {
+        let norm = raw.iter().map(|v| v * v).sum::<f32>().sqrt();
+        prop_assume!(norm > 0.1);
+        let q = raw.map(|v| v / norm);
+        let back = quat_decompress(quat_compress(q));
+        // Same rotation: q and −q alike; |⟨q, back⟩| = cos(half the angle between them).
+        let dot: f32 = q.iter().zip(&back).map(|(a, b)| a * b).sum();
+        let angle_deg = 2.0 * dot.abs().min(1.0).acos().to_degrees();
+        prop_assert!(angle_deg < 0.6, "{q:?} came back as {back:?}: {angle_deg}°");
+        let back_norm: f32 = back.iter().map(|v| v * v).sum::<f32>().sqrt();
+        prop_assert!((back_norm - 1.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn packed_positions_come_back_to_the_millimetre(
+        id in any::<u8>(), pos in proptest::array::uniform3(-32.7f32..32.7),
+    ) {
+        let pose = ExtPose { pos_in_world_m: pos, quat_xyzw: [0.0, 0.0, 0.0, 1.0] };
+        let item = PackedPoseItem::new(id, &pose).expect("in range");
+        let back = item.pose();
+        for (a, b) in pos.iter().zip(&back.pos_in_world_m) {
+            prop_assert!((a - b).abs() <= 0.0005 + 1e-6);
+        }
+        prop_assert_eq!(item.id, id);
     }
 }

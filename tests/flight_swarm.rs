@@ -11,13 +11,15 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use groundstation::control::{ControlConfig, FailsafeReason};
-use groundstation::daemon::{run_swarm_lockstep, SwarmHooks, SwarmPlan, SwarmSummary};
+use groundstation::daemon::{
+    run_swarm_lockstep, Interrupts, SwarmHooks, SwarmPlan, SwarmSummary,
+};
 use groundstation::field::{Field, NavigationField};
 use groundstation::model::UnlearnedPde;
 use groundstation::plan::PlanOptions;
 use groundstation::scene::Scene;
-use groundstation::sim::TimeWindow;
-use groundstation::swarm::{plan_fields, Swarm};
+use groundstation::sim::{Sitl, TimeWindow};
+use groundstation::swarm::{plan_fields, PoseDelivery, Swarm};
 
 /// Robot radius of the shipped rooms, m.
 const ROBOT_RADIUS_M: f64 = 0.05;
@@ -231,6 +233,89 @@ fn a_drone_whose_mocap_fails_lands_alone_while_the_others_go_on() {
     }
 }
 
+#[test]
+fn eight_drones_fly_on_packed_broadcast_poses_under_radio_loss() {
+    // The same crossing as unicast, but every pose rides a broadcast, two drones a
+    // packet, with no ack and no retry: 5 % of them are lost for good, and each drone's
+    // estimator must fly on the rest.
+    for (room, seed) in [(case1(), 21), (case2(), 22)] {
+        let mut swarm = shipped_swarm(room, &format!("swarms/{}-swarm8.toml", room.scene.name));
+        swarm.radio.poses = PoseDelivery::PackedBroadcast;
+        let mut seen = Vec::new();
+        let mut on_tick = |_t: f64, sitls: &[&Sitl]| {
+            seen = sitls
+                .iter()
+                .map(|s| (s.broadcasts(), s.firmware().ext_pose.is_some()))
+                .collect();
+        };
+        let hooks = SwarmHooks {
+            on_tick: Some(&mut on_tick),
+            ..SwarmHooks::default()
+        };
+        let summary = fly_with(room, &swarm, seed, |_| {}, hooks);
+        assert_safe_and_arrived(&summary);
+        for (i, ((received, lost), posed)) in seen.iter().enumerate() {
+            assert!(*posed, "drone {i} never took a pose");
+            // Four packets a tick reach each drone; about 5 % of them are lost.
+            let share = *lost as f64 / (*received + *lost) as f64;
+            assert!(
+                (0.02..0.09).contains(&share),
+                "drone {i}: {received} broadcasts in, {lost} lost"
+            );
+        }
+    }
+}
+
+/// `swarm` (4 drones of case1) with Ctrl-C pressed twice in cruise: whether every
+/// drone's supervisor latched its emergency stop, the broadcasts each drone took, and the
+/// summary.
+fn abort_in_cruise(broadcast_estop: bool) -> (Vec<bool>, Vec<u64>, SwarmSummary) {
+    let room = case1();
+    let mut swarm = shipped_swarm(room, "swarms/case1-swarm4.toml");
+    swarm.radio.broadcast_estop = broadcast_estop;
+    let interrupts = Interrupts::default();
+    let pressed = interrupts.clone();
+    let mut latched = Vec::new();
+    let mut received = Vec::new();
+    let mut on_tick = |t: f64, sitls: &[&Sitl]| {
+        if t >= MOCAP_LOST_AT_S && pressed.presses() == 0 {
+            pressed.press();
+            pressed.press();
+        }
+        latched = sitls
+            .iter()
+            .map(|s| s.firmware().emergency_stopped)
+            .collect();
+        received = sitls.iter().map(|s| s.broadcasts().0).collect();
+    };
+    let hooks = SwarmHooks {
+        on_tick: Some(&mut on_tick),
+        interrupts: Some(interrupts),
+        ..SwarmHooks::default()
+    };
+    let summary = fly_with(room, &swarm, 31, |_| {}, hooks);
+    (latched, received, summary)
+}
+
+#[test]
+fn a_double_ctrl_c_stops_every_motor_with_a_broadcast_emergency_stop_beside_each_own() {
+    let (latched, received, summary) = abort_in_cruise(true);
+    assert!(latched.iter().all(|&l| l), "{latched:?}");
+    // Unicast poses: the only broadcasts are the emergency stop, every tick of the abort.
+    assert!(received.iter().all(|&n| n > 0), "{received:?}");
+    assert!(!summary.reached_goal);
+    for d in &summary.drones {
+        assert_eq!(d.flight.final_motor_pwm, Some([0; 4]), "{}", d.name);
+        // An emergency stop cuts the motors in the air: each drone falls to the floor.
+        let z = d.flight.final_truth.expect("truth").position_m[2];
+        assert!(z < 0.05, "{} ended {z:.3} m up", d.name);
+    }
+    // Without it each drone's own emergency stop still latches, and nothing is broadcast.
+    let (latched, received, _) = abort_in_cruise(false);
+    assert!(latched.iter().all(|&l| l), "{latched:?}");
+    assert!(received.iter().all(|&n| n == 0), "{received:?}");
+}
+
 /// A room 1.2 m wide with nothing in it, its goal at the east end.
 const CORRIDOR: &str = r#"
 name = "corridor"
@@ -270,6 +355,7 @@ fn fly_tracks(scene_text: &str, swarm_text: &str, seed: u64) -> (SwarmSummary, V
     };
     let hooks = SwarmHooks {
         on_record: Some(&mut on_record),
+        ..SwarmHooks::default()
     };
     let summary = fly_with(&room, &swarm, seed, |_| {}, hooks);
     (summary, tracks)

@@ -173,6 +173,40 @@ fn rejects_a_bad_uri_and_a_bad_separation_setting() {
 }
 
 #[test]
+fn packed_poses_need_a_distinct_radio_id_per_drone_and_an_id_its_address_agrees_with() {
+    let packed = |text: &str| format!("{text}\n[radio]\nposes = \"packed-broadcast\"\n");
+    // By default the ids are the drones' places in the file plus one.
+    let swarm = Swarm::from_toml_str(&packed(GOOD), "test.toml", &case1())
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        (swarm.drones[0].packed_id(0), swarm.drones[1].packed_id(1)),
+        (1, 2)
+    );
+    let same = broken("max_speed = 0.3", "max_speed = 0.3\nradio_id = 1");
+    let e = error_of(&packed(&same));
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].radio_id"), "{message}");
+    assert!(message.contains("0x01") && message.contains("cf1"), "{message}");
+    // Unicast poses do not care.
+    Swarm::from_toml_str(&same, "test.toml", &case1()).unwrap_or_else(|e| panic!("{e}"));
+    // A radio URI's address gives the id, and a radio_id must agree with it.
+    let radio = broken(
+        "uri = \"udp://127.0.0.1:19850\"",
+        "uri = \"radio://0/80/2M/E7E7E7E70A\"",
+    );
+    let swarm = Swarm::from_toml_str(&packed(&radio), "test.toml", &case1())
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(swarm.drones[1].packed_id(1), 0x0A);
+    let contradicts = radio.replacen("max_speed = 0.3", "max_speed = 0.3\nradio_id = 11", 1);
+    let e = error_of(&contradicts);
+    let message = assert_one_line(&e);
+    assert_eq!(e.key(), Some("drone[1].radio_id"), "{message}");
+    assert!(message.contains("0x0A"), "{message}");
+    let e = error_of(&format!("{GOOD}\n[radio]\nposes = \"smoke-signals\"\n"));
+    assert_one_line(&e);
+}
+
+#[test]
 fn rejects_a_file_without_drones() {
     let e = error_of("[separation]\nmargin_m = 0.1\n");
     assert_one_line(&e);

@@ -124,6 +124,7 @@ pub(super) fn fly_swarm(
     let mut on_record = |i: usize, r: &Record| sinks[i].push_waiting(r.clone());
     let hooks = SwarmHooks {
         on_record: Some(&mut on_record),
+        ..SwarmHooks::default()
     };
     let field_refs: Vec<&dyn NavigationField> =
         fields.iter().map(|f| f as &dyn NavigationField).collect();

@@ -178,6 +178,22 @@ impl LockstepDrone {
         s.poll_mocap()
     }
 
+    /// Leaves this drone's pose to the swarm's packed broadcasts: its own link no
+    /// longer forwards it.
+    pub(super) fn stop_forwarding_poses(&mut self) {
+        self.rules.forwards_ext_pose = false;
+    }
+
+    /// Puts `packet` on its simulator's broadcast address (one try, no ack).
+    pub(super) fn broadcast(&self, packet: &[u8]) -> bool {
+        lock(&self.sitl).broadcast_crtp(packet)
+    }
+
+    /// Its simulator, locked.
+    pub(super) fn sitl(&self) -> MutexGuard<'_, Sitl> {
+        lock(&self.sitl)
+    }
+
     /// This drone's poses among `frames` (its mocap object's), as the ground reads them.
     pub(super) fn poses(&mut self, frames: &[crate::sim::MocapFrame]) -> Vec<MocapPose> {
         self.sim_poses.poses(frames)

@@ -14,19 +14,26 @@
 use serde::Serialize;
 
 use super::lockstep::LockstepDrone;
-use super::{FlightPlan, FlightSummary, FlyError, Record};
+use crate::mocap::MocapPose;
+use super::{FlightPlan, FlightSummary, FlyError, Interrupts, Record};
 use crate::control::{ControlConfig, FlightPhase, Mission, OperatorRequest, ReferenceMode};
 use crate::field::NavigationField;
 use crate::link::params::ParamSetting;
 use crate::scene::{ClearanceMap, Scene};
-use crate::sim::MocapFrame;
-use crate::swarm::{neighbours_of, DroneState, SeparationConfig, SeparationFilter, Swarm};
+use crate::link::crtp;
+use crate::sim::{MocapFrame, Sitl};
+use crate::swarm::{
+    neighbours_of, DroneState, PoseDelivery, RadioConfig, SeparationConfig, SeparationFilter, Swarm,
+};
 
 /// One drone of a swarm flight.
 #[derive(Debug, Clone)]
 pub struct SwarmDrone {
     /// Its name (the swarm file's).
     pub name: String,
+    /// The id it takes its pose by from packed broadcasts (its radio address's low byte;
+    /// the simulator's address ends in it).
+    pub radio_id: u8,
     /// Its flight: mission, control, simulator, mocap object.
     pub plan: FlightPlan,
 }
@@ -43,6 +50,8 @@ pub struct SwarmPlan {
     pub wall_clearance_m: f64,
     /// Give up after this long on the flight clock, s.
     pub max_duration_s: f64,
+    /// How poses reach the drones, and the broadcast emergency stop.
+    pub radio: RadioConfig,
 }
 
 impl SwarmPlan {
@@ -62,6 +71,7 @@ impl SwarmPlan {
             .iter()
             .zip(0u64..)
             .map(|(d, i)| {
+                let radio_id = d.packed_id(i as usize);
                 let mission = Mission {
                     goal: d.goal(scene),
                     height_m: d.height_m(scene),
@@ -75,8 +85,11 @@ impl SwarmPlan {
                 plan.sim.seed = seed.wrapping_add(i);
                 plan.mocap_object = d.mocap_object().to_string();
                 plan.sim.object_name = d.mocap_object().to_string();
+                plan.sim.radio_address =
+                    (crate::sim::DEFAULT_RADIO_ADDRESS & !0xFF) | u64::from(radio_id);
                 SwarmDrone {
                     name: d.name.clone(),
+                    radio_id,
                     plan,
                 }
             })
@@ -86,6 +99,7 @@ impl SwarmPlan {
             separation: swarm.separation,
             wall_clearance_m: scene.inflation_m(),
             max_duration_s: 180.0,
+            radio: swarm.radio,
         }
     }
 }
@@ -155,6 +169,11 @@ impl std::fmt::Display for SwarmSummary {
 pub struct SwarmHooks<'a> {
     /// Sees every record, with the index of the drone it is about.
     pub on_record: Option<&'a mut dyn FnMut(usize, &Record)>,
+    /// The operator's Ctrl-C presses, read every tick and asked of every drone (one:
+    /// land, two: abort, with the swarm's broadcast emergency stop).
+    pub interrupts: Option<Interrupts>,
+    /// Sees every drone's simulator after each tick of the swarm.
+    pub on_tick: Option<&'a mut dyn FnMut(f64, &[&Sitl])>,
 }
 
 /// What the swarm knows of drone `d` at `now_s`: its estimate, and whether it filters.
@@ -179,6 +198,31 @@ fn least_separation_m(drones: &[LockstepDrone]) -> f64 {
     least
 }
 
+/// The packed-broadcast packets of one tick: each drone's newest pose under its id, two
+/// drones a packet. A drone with no pose this tick is left out; a pose the packed form
+/// cannot carry (beyond ±32.767 m) is left out too, and that drone's pilot sees its mocap
+/// as usual, so its failsafes decide.
+#[allow(clippy::cast_possible_truncation)] // the packed pose carries f32 before mm
+fn packed_poses(plan: &SwarmPlan, poses: &[Vec<MocapPose>]) -> Vec<Vec<u8>> {
+    let items: Vec<crtp::PackedPoseItem> = plan
+        .drones
+        .iter()
+        .zip(poses)
+        .filter_map(|(d, poses)| {
+            let p = poses.last()?;
+            let pose = crtp::ExtPose {
+                pos_in_world_m: p.position_m.map(|v| v as f32),
+                quat_xyzw: p.quat_xyzw.map(|v| v as f32),
+            };
+            crtp::PackedPoseItem::new(d.radio_id, &pose).ok()
+        })
+        .collect();
+    crtp::ext_pose_packed(&items)
+        .iter()
+        .map(crtp::Packet::to_bytes)
+        .collect()
+}
+
 /// Flies `plan` lock-step in the SITL, drone `i` on `fields[i]`, all in `room`.
 pub fn run_swarm_lockstep(
     plan: &SwarmPlan,
@@ -198,6 +242,12 @@ pub fn run_swarm_lockstep(
         .iter()
         .map(|d| LockstepDrone::new(&d.plan))
         .collect::<Result<Vec<_>, _>>()?;
+    let packed = plan.radio.poses == PoseDelivery::PackedBroadcast;
+    if packed {
+        for d in &mut drones {
+            d.stop_forwarding_poses();
+        }
+    }
     // Parameter pushes took each simulator its own while: the flight clock starts once
     // the last is done.
     let t_start = drones.iter().map(LockstepDrone::time_s).fold(0.0, f64::max);
@@ -212,8 +262,26 @@ pub fn run_swarm_lockstep(
         frames.sort_by(|a, b| a.delivered_s.total_cmp(&b.delivered_s));
         min_separation_m = min_separation_m.min(least_separation_m(&drones));
         let states: Vec<Option<DroneState>> = drones.iter().map(|d| drone_state(d, now)).collect();
+        let operator = hooks
+            .interrupts
+            .as_ref()
+            .map_or(OperatorRequest::Fly, Interrupts::request);
+        let poses: Vec<Vec<MocapPose>> = drones.iter_mut().map(|d| d.poses(&frames)).collect();
+        let mut broadcasts = Vec::new();
+        if operator == OperatorRequest::StopMotors && plan.radio.broadcast_estop {
+            broadcasts
+                .push(crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes());
+        }
+        if packed {
+            broadcasts.extend(packed_poses(plan, &poses));
+        }
+        for packet in &broadcasts {
+            for d in &drones {
+                d.broadcast(packet);
+            }
+        }
         for (i, drone) in drones.iter_mut().enumerate() {
-            let poses = drone.poses(&frames);
+            let poses = &poses[i];
             let neighbours = neighbours_of(&states, i, plan.separation.vertical_band_m);
             let filter = SeparationFilter::new(
                 plan.separation,
@@ -225,13 +293,18 @@ pub fn run_swarm_lockstep(
             let mut emit = hooks.on_record.as_mut().map(|f| move |r: Record| f(i, &r));
             drone.tick(
                 now,
-                &poses,
-                OperatorRequest::Fly,
+                poses,
+                operator,
                 Some(&filter),
                 fields[i],
                 room,
                 emit.as_mut().map(|f| f as &mut dyn FnMut(Record)),
             )?;
+        }
+        if let Some(f) = hooks.on_tick.as_mut() {
+            let guards: Vec<_> = drones.iter().map(LockstepDrone::sitl).collect();
+            let sitls: Vec<&Sitl> = guards.iter().map(|g| &**g).collect();
+            f(now, &sitls);
         }
         let finished = drones.iter().all(|d| d.finished(now));
         if finished || now - t_start > plan.max_duration_s {

@@ -97,6 +97,13 @@ pub const CHANNEL_LOC_EXT_POSITION: u8 = 0;
 pub const CHANNEL_LOC_GENERIC: u8 = 1;
 /// Localization generic type "external pose" (`crtp_localization_service.h`, `EXT_POSE`).
 pub const LOC_TYPE_EXT_POSE: u8 = 8;
+/// Localization generic type "packed external poses" (`crtp_localization_service.h`,
+/// `EXT_POSE_PACKED`): several drones' poses in one packet, each drone taking the item
+/// whose id is its radio address's low byte (`extPosePackedHandler`).
+pub const LOC_TYPE_EXT_POSE_PACKED: u8 = 9;
+/// Items of a packed external pose in one packet (`crtp_localization_service.c`: "up
+/// to 2 items per CRTP packet"; 1 type byte + 2 × 11 bytes fit CRTP's 30).
+pub const EXT_POSE_PACKED_ITEMS: usize = 2;
 
 /// Parameter TOC channel (`param.h`, `TOC_CH`).
 pub const CHANNEL_PARAM_TOC: u8 = 0;
@@ -126,6 +133,9 @@ const NOTIFY_STOP_LEN: usize = 1 + 4;
 const EXT_POSITION_LEN: usize = 4 * 3;
 /// Payload length of `struct CrtpExtPose` plus the type byte (`crtp_localization_service.h`).
 const EXT_POSE_LEN: usize = 1 + 4 * 7;
+/// Length of one `extPosePackedItem` (`crtp_localization_service.c`: `u8 id`,
+/// `i16 x, y, z` in mm, `u32 quat` compressed), packed.
+const EXT_POSE_PACKED_ITEM_LEN: usize = 1 + 2 * 3 + 4;
 
 /// What can go wrong turning bytes into a CRTP packet or command.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
@@ -165,6 +175,14 @@ pub enum CrtpError {
     /// A float field was NaN or infinite.
     #[error("{0}: non-finite float field")]
     NonFinite(&'static str),
+    /// A value the message's fixed-point field cannot carry.
+    #[error("{what}: {value} is out of range")]
+    OutOfRange {
+        /// The field.
+        what: &'static str,
+        /// The value asked for.
+        value: String,
+    },
 }
 
 /// One CRTP packet: port, channel and payload. Built only through [`Packet::new`] or
@@ -283,6 +301,9 @@ impl Packet {
             }
             (PORT_LOCALIZATION, CHANNEL_LOC_GENERIC) => match p.first() {
                 Some(&LOC_TYPE_EXT_POSE) => decode_ext_pose(p).map(Decoded::ExtPose),
+                Some(&LOC_TYPE_EXT_POSE_PACKED) => Ok(Decoded::ExtPosePacked(
+                    decode_ext_pose_packed(p),
+                )),
                 _ => Ok(Decoded::Other(self)),
             },
             (PORT_PARAM, CHANNEL_PARAM_WRITE) => decode_param_write(p),
@@ -421,6 +442,8 @@ pub enum Decoded {
     ExtPosition(ExtPosition),
     /// External pose (localization channel 1, type 8).
     ExtPose(ExtPose),
+    /// Packed external poses of several drones (localization channel 1, type 9).
+    ExtPosePacked(Vec<PackedPoseItem>),
     /// Parameter write by id (`param_logic.c`, `paramWriteProcess`: `u16 id` + value bytes).
     ParamWrite {
         /// Index of the parameter in the firmware's TOC.
@@ -583,6 +606,125 @@ impl ExtPose {
         }
         Packet::known(PORT_LOCALIZATION, CHANNEL_LOC_GENERIC, w.0)
     }
+}
+
+/// One drone's pose in a packed external pose (`extPosePackedItem`): millimetres and a
+/// quaternion compressed to 32 bits ([`quat_compress`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PackedPoseItem {
+    /// The drone it is for: the low byte of its radio address (`my_id = address & 0xFF`
+    /// in `locSrvInit`).
+    pub id: u8,
+    /// Position, mm.
+    pub pos_mm: [i16; 3],
+    /// Attitude `world_from_body`, compressed.
+    pub quat: u32,
+}
+
+impl PackedPoseItem {
+    /// `pose` for drone `id`, rounded to the millimetre; positions beyond ±32.767 m (an
+    /// `i16` of mm) and non-finite values are refused.
+    pub fn new(id: u8, pose: &ExtPose) -> Result<Self, CrtpError> {
+        let mut pos_mm = [0i16; 3];
+        for (mm, &m) in pos_mm.iter_mut().zip(&pose.pos_in_world_m) {
+            let v = (f64::from(m) * 1000.0).round();
+            if !(v.is_finite() && (f64::from(i16::MIN)..=f64::from(i16::MAX)).contains(&v)) {
+                return Err(CrtpError::OutOfRange {
+                    what: "packed ext pose position, mm",
+                    value: v.to_string(),
+                });
+            }
+            #[allow(clippy::cast_possible_truncation)] // checked just above
+            {
+                *mm = v as i16;
+            }
+        }
+        finite("packed ext pose", &pose.quat_xyzw)?;
+        Ok(Self {
+            id,
+            pos_mm,
+            quat: quat_compress(pose.quat_xyzw),
+        })
+    }
+
+    /// The pose the firmware makes of it (`extPosePackedHandler`: `x / 1000.0f`, then
+    /// `quatdecompress`).
+    pub fn pose(&self) -> ExtPose {
+        ExtPose {
+            pos_in_world_m: self.pos_mm.map(|mm| f32::from(mm) / 1000.0),
+            quat_xyzw: quat_decompress(self.quat),
+        }
+    }
+}
+
+/// The packets of packed external poses for `items`: [`EXT_POSE_PACKED_ITEMS`] to a
+/// packet, in order (Crazyswarm's broadcaster packs a mocap frame this way).
+pub fn ext_pose_packed(items: &[PackedPoseItem]) -> Vec<Packet> {
+    items
+        .chunks(EXT_POSE_PACKED_ITEMS)
+        .map(|chunk| {
+            let mut w = Writer::with_capacity(1 + chunk.len() * EXT_POSE_PACKED_ITEM_LEN);
+            w.u8(LOC_TYPE_EXT_POSE_PACKED);
+            for item in chunk {
+                w.u8(item.id);
+                for v in item.pos_mm {
+                    w.u16(v as u16);
+                }
+                w.u32(item.quat);
+            }
+            Packet::known(PORT_LOCALIZATION, CHANNEL_LOC_GENERIC, w.0)
+        })
+        .collect()
+}
+
+/// A unit quaternion (x, y, z, w) in 32 bits, as the firmware's `quatcompress`
+/// (`quatcompress.h`) packs it: the index of the largest-magnitude element in the top
+/// two bits, then each other element in order as a sign bit and 9 bits of
+/// `|q_i| / (1/√2)` (the sign flipped when the largest is negative, since −q is the same
+/// rotation).
+pub fn quat_compress(q: [f32; 4]) -> u32 {
+    let mut largest = 0;
+    for i in 1..4 {
+        if q[i].abs() > q[largest].abs() {
+            largest = i;
+        }
+    }
+    let negate = q[largest] < 0.0;
+    let mask = (1u32 << 9) - 1;
+    let mut comp = largest as u32;
+    for (i, &v) in q.iter().enumerate() {
+        if i != largest {
+            let negbit = u32::from((v < 0.0) ^ negate);
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // 0..=511
+            let mag = ((mask as f32) * (v.abs() / std::f32::consts::FRAC_1_SQRT_2) + 0.5) as u32;
+            comp = (comp << 10) | (negbit << 9) | mag.min(mask);
+        }
+    }
+    comp
+}
+
+/// The quaternion (x, y, z, w) of [`quat_compress`]'s bits, as the firmware's
+/// `quatdecompress` makes it: the three small elements from their 10 bits, the largest
+/// as `√(1 − Σ others²)`.
+pub fn quat_decompress(comp: u32) -> [f32; 4] {
+    let mask = (1u32 << 9) - 1;
+    let largest = (comp >> 30) as usize;
+    let mut bits = comp;
+    let mut q = [0.0f32; 4];
+    let mut sum_squares = 0.0f32;
+    for i in (0..4).rev() {
+        if i != largest {
+            let mag = bits & mask;
+            let negative = (bits >> 9) & 1 == 1;
+            bits >>= 10;
+            #[allow(clippy::cast_precision_loss)] // at most 511
+            let v = std::f32::consts::FRAC_1_SQRT_2 * (mag as f32) / (mask as f32);
+            q[i] = if negative { -v } else { v };
+            sum_squares += q[i] * q[i];
+        }
+    }
+    q[largest] = (1.0 - sum_squares).max(0.0).sqrt();
+    q
 }
 
 /// A parameter value as the firmware stores it (the bytes after the id in a write).
@@ -792,6 +934,23 @@ fn decode_ext_pose(p: &[u8]) -> Result<ExtPose, CrtpError> {
         pos_in_world_m: pos,
         quat_xyzw: quat,
     })
+}
+
+/// The items of a packed external pose, as `extPosePackedHandler` reads them: as many
+/// whole items as follow the type byte, trailing bytes ignored.
+fn decode_ext_pose_packed(p: &[u8]) -> Vec<PackedPoseItem> {
+    p.get(1..)
+        .unwrap_or_default()
+        .chunks_exact(EXT_POSE_PACKED_ITEM_LEN)
+        .map(|b| {
+            let i16_at = |k: usize| i16::from_le_bytes([b[k], b[k + 1]]);
+            PackedPoseItem {
+                id: b[0],
+                pos_mm: [i16_at(1), i16_at(3), i16_at(5)],
+                quat: u32::from_le_bytes([b[7], b[8], b[9], b[10]]),
+            }
+        })
+        .collect()
 }
 
 fn decode_param_write(p: &[u8]) -> Result<Decoded, CrtpError> {

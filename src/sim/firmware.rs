@@ -126,6 +126,9 @@ pub struct FirmwareState {
     pub ext_pose: Option<(f64, ExtPose)>,
     /// The newest external position and its arrival time, s.
     pub ext_position: Option<(f64, ExtPosition)>,
+    /// Other drones' items of packed external poses (`peerLocalizationTellPosition`):
+    /// counted, not used (nothing here flies on its peers' positions).
+    pub peer_poses: u64,
     /// Packets decoded and acted on.
     pub packets_accepted: u64,
     /// Packets rejected as malformed (the real firmware would assert on some).
@@ -292,6 +295,8 @@ pub(crate) struct Firmware {
     /// The platform needs an arming request before its motors run (CF2.1 Brushless,
     /// Bolt: `CONFIG_MOTORS_REQUIRE_ARMING`); a CF2 arms itself.
     requires_arming: bool,
+    /// The id it takes from packed external poses: its radio address's low byte.
+    radio_id: u8,
     /// The log, memory and console ports ([`super::telemetry`]).
     telemetry: Telemetry,
 }
@@ -324,6 +329,7 @@ impl Firmware {
                 flying: false,
                 ext_pose: None,
                 ext_position: None,
+                peer_poses: 0,
                 packets_accepted: 0,
                 packets_rejected: 0,
                 commander_priority: PRIORITY_DISABLE,
@@ -356,7 +362,14 @@ impl Firmware {
             yaw_rad: 0.0,
             requires_arming,
             telemetry: Telemetry::new(with_app, requires_arming),
+            radio_id: (super::DEFAULT_RADIO_ADDRESS & 0xFF) as u8,
         }
+    }
+
+    /// The same firmware on a Crazyflie whose radio address is `address`.
+    pub(crate) fn with_radio_address(mut self, address: u64) -> Self {
+        self.radio_id = (address & 0xFF) as u8;
+        self
     }
 
     pub(crate) fn state(&self) -> &FirmwareState {
@@ -411,6 +424,20 @@ impl Firmware {
             Decoded::ExtPose(p) => {
                 self.fuse_external(now_s, p.pos_in_world_m);
                 self.state.ext_pose = Some((now_s, p));
+                Vec::new()
+            }
+            Decoded::ExtPosePacked(items) => {
+                // `extPosePackedHandler`: this drone's item into the estimator as an
+                // external pose, every other one to peer localization.
+                for item in items {
+                    if item.id == self.radio_id {
+                        let pose = item.pose();
+                        self.fuse_external(now_s, pose.pos_in_world_m);
+                        self.state.ext_pose = Some((now_s, pose));
+                    } else {
+                        self.state.peer_poses += 1;
+                    }
+                }
                 Vec::new()
             }
             Decoded::ExtPosition(p) => {
@@ -1066,6 +1093,30 @@ mod tests {
         fw.receive(5.1, &feed);
         run(&mut fw, 5.1, 5.2);
         assert!(fw.state().locked);
+    }
+
+    #[test]
+    fn a_packed_pose_is_taken_by_the_drone_whose_address_ends_in_its_id() {
+        let pose = |x: f32| crtp::ExtPose {
+            pos_in_world_m: [x, 0.5, 1.0],
+            quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+        };
+        let items = [
+            crtp::PackedPoseItem::new(0x03, &pose(-1.0)).unwrap(),
+            crtp::PackedPoseItem::new(0x07, &pose(2.0)).unwrap(),
+        ];
+        let packet = crtp::ext_pose_packed(&items)[0].to_bytes();
+        let mut fw = Firmware::new().with_radio_address(0xE7_E7E7_E707);
+        assert!(fw.receive(1.0, &packet).is_empty());
+        let (at, got) = fw.state().ext_pose.expect("its own item");
+        assert_eq!(at, 1.0);
+        assert_eq!(got.pos_in_world_m, [2.0, 0.5, 1.0]);
+        assert_eq!(fw.state().peer_poses, 1);
+        // The default address (…E7) takes neither.
+        let mut other = Firmware::new();
+        other.receive(1.0, &packet);
+        assert!(other.state().ext_pose.is_none());
+        assert_eq!(other.state().peer_poses, 2);
     }
 
     #[test]

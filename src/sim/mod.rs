@@ -58,6 +58,7 @@ const STREAM_UPLINK: u64 = 1;
 const STREAM_DOWNLINK: u64 = 2;
 const STREAM_MOCAP: u64 = 3;
 const STREAM_AIR: u64 = 4;
+const STREAM_BROADCAST: u64 = 5;
 
 /// A setpoint older than this when the drone acts on it counts as stale, s: two
 /// control periods at 100 Hz.
@@ -144,7 +145,14 @@ pub struct SimConfig {
     /// Whether the platform needs an arming request (supervisor port 9) before its
     /// motors run, as a CF2.1 Brushless or a Bolt does. Default false (a CF2 arms itself).
     pub requires_arming: bool,
+    /// The Crazyflie's radio address; its low byte is the id it takes from packed
+    /// external poses (`locSrvInit`: `my_id = address & 0xFF`). Default 0xE7E7E7E7E7,
+    /// the firmware's (`config.h`, `RADIO_ADDRESS`).
+    pub radio_address: u64,
 }
+
+/// The firmware's default radio address (`config.h`, `RADIO_ADDRESS`).
+pub const DEFAULT_RADIO_ADDRESS: u64 = 0xE7_E7E7_E7E7;
 
 impl Default for SimConfig {
     fn default() -> Self {
@@ -160,6 +168,7 @@ impl Default for SimConfig {
             protocol_version: firmware::CRTP_PROTOCOL_VERSION,
             onboard_app: true,
             requires_arming: false,
+            radio_address: DEFAULT_RADIO_ADDRESS,
         }
     }
 }
@@ -224,6 +233,7 @@ pub struct Sitl {
     uplink: radio::RadioChannel,
     downlink: radio::RadioChannel,
     air: radio::CrazyradioAir,
+    broadcast_air: radio::BroadcastAir,
     session: Option<RadioSession>,
     /// Drone packets that came back in acks, not yet polled.
     radio_rx: Vec<Vec<u8>>,
@@ -254,10 +264,12 @@ impl Sitl {
                 cfg.protocol_version,
                 cfg.onboard_app,
                 cfg.requires_arming,
-            ),
+            )
+            .with_radio_address(cfg.radio_address),
             uplink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_UPLINK),
             downlink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_DOWNLINK),
             air: radio::CrazyradioAir::new(cfg.radio.clone(), cfg.seed, STREAM_AIR),
+            broadcast_air: radio::BroadcastAir::new(cfg.radio.clone(), cfg.seed, STREAM_BROADCAST),
             session: None,
             radio_rx: Vec::new(),
             radio_report: RadioReport::default(),
@@ -290,6 +302,31 @@ impl Sitl {
     pub fn send_crtp(&mut self, packet: &[u8]) {
         let now = self.time_s();
         self.uplink.send(now, packet.to_vec());
+    }
+
+    /// Puts one CRTP packet (header + payload) on the radio's broadcast address now, as a
+    /// Crazyradio with acks off does for a swarm's packed poses and emergency stop:
+    /// one try, no ack ([`radio::BroadcastAir`]), the firmware acting on it at once when
+    /// it arrives (its replies, which no ack could carry, are dropped). Under the
+    /// independent-drop fault it takes the uplink's loss and delay as any datagram does.
+    /// Returns whether it reached the drone (`true` there: the delay line decides).
+    pub fn broadcast_crtp(&mut self, packet: &[u8]) -> bool {
+        let now = self.time_s();
+        if self.cfg.radio.model == radio::RadioModel::IndependentDrop {
+            self.uplink.send(now, packet.to_vec());
+            return true;
+        }
+        if !self.broadcast_air.arrives(now) {
+            return false;
+        }
+        let _no_ack_to_carry_them = self.firmware.receive(now, packet);
+        true
+    }
+
+    /// Broadcasts that reached this drone and that the air lost
+    /// ([`Sitl::broadcast_crtp`], Crazyradio model).
+    pub fn broadcasts(&self) -> (u64, u64) {
+        (self.broadcast_air.received, self.broadcast_air.lost)
     }
 
     /// Opens a Crazyradio connection now, dropping any earlier one: from here on the

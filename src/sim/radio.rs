@@ -194,6 +194,45 @@ impl CrazyradioAir {
     }
 }
 
+/// The air for broadcasts (Crazyradio, no ack): the nRF51 hands a packet on the
+/// broadcast address to the STM32 as `SYSLINK_RADIO_RAW_BROADCAST`, which takes it best
+/// effort and sends no ack (`radiolink.c`, `radiolinkSyslinkDispatch`: "broadcasts are
+/// best effort", "no ack for broadcasts"), so the ground cannot know to send it again:
+/// each broadcast is one try, lost with the air's loss probability or in a blackout,
+/// drawn from a stream of its own so broadcasts leave the unicast draws as they were.
+#[derive(Debug, Clone)]
+pub(crate) struct BroadcastAir {
+    faults: RadioFaults,
+    rng: ChaCha8Rng,
+    /// Broadcasts that reached the drone.
+    pub(crate) received: u64,
+    /// Broadcasts the air lost.
+    pub(crate) lost: u64,
+}
+
+impl BroadcastAir {
+    pub(crate) fn new(faults: RadioFaults, seed: u64, stream: u64) -> Self {
+        Self {
+            faults,
+            rng: rng_stream(seed, stream),
+            received: 0,
+            lost: 0,
+        }
+    }
+
+    /// Whether one broadcast at `now_s` reaches the drone (one draw whatever the outcome).
+    pub(crate) fn arrives(&mut self, now_s: f64) -> bool {
+        let up = self.rng.random::<f64>() >= self.faults.loss_probability;
+        let arrives = up && !in_any(&self.faults.burst_losses, now_s);
+        if arrives {
+            self.received += 1;
+        } else {
+            self.lost += 1;
+        }
+        arrives
+    }
+}
+
 /// Offset of the external-pose stream from a channel's own stream number.
 const POSE_STREAM_OFFSET: u64 = 1000;
 /// Offset of the supervisor port's stream (keep-alives, state requests) from a channel's

@@ -35,9 +35,29 @@ pub struct DroneSpec {
     /// Speed limit, m/s. Default: the scene's `flight.max_speed`.
     #[serde(default)]
     pub max_speed: Option<f64>,
+    /// The id it takes its pose by from packed broadcasts: its radio address's low byte
+    /// (the firmware's `my_id = address & 0xFF`). Default: that byte of a `radio://`
+    /// URI's address (which this key, if given, must equal), else its place in the file
+    /// plus one.
+    #[serde(default)]
+    pub radio_id: Option<u8>,
 }
 
 impl DroneSpec {
+    /// The low byte of its `radio://` URI's address, if it has one.
+    fn uri_radio_id(&self) -> Option<u8> {
+        crate::link::RadioTarget::parse(&self.uri)
+            .ok()
+            .map(|t| t.address[4])
+    }
+
+    /// Its packed-pose id ([`DroneSpec::radio_id`]) as drone `index` of the file.
+    pub fn packed_id(&self, index: usize) -> u8 {
+        self.radio_id
+            .or_else(|| self.uri_radio_id())
+            .unwrap_or(((index + 1) & 0xFF) as u8)
+    }
+
     /// The mocap object it is tracked by.
     pub fn mocap_object(&self) -> &str {
         self.mocap_object.as_deref().unwrap_or(&self.name)
@@ -62,6 +82,42 @@ impl DroneSpec {
     }
 }
 
+/// How the ground station gets each drone its pose (`[radio] poses`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseDelivery {
+    /// Each drone's own pose on its own link (localization type 8, acked and retried
+    /// like a setpoint).
+    #[default]
+    Unicast,
+    /// Every drone's pose in packed broadcasts, two drones a packet (localization type
+    /// 9, `extPosePackedHandler`), each drone taking the item with its id: 8 packets a
+    /// mocap frame for 16 drones instead of 16, but best effort: a broadcast has no ack,
+    /// so one lost on the air is not sent again.
+    PackedBroadcast,
+}
+
+/// The radio settings of a swarm (`[radio]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RadioConfig {
+    /// How poses reach the drones. Default [`PoseDelivery::Unicast`].
+    pub poses: PoseDelivery,
+    /// An operator's abort also goes out as one broadcast emergency stop (supervisor
+    /// port, `CMD_EMERGENCY_STOP`), every tick while it lasts, beside each drone's own:
+    /// it reaches a drone whose own link is lost. Default true.
+    pub broadcast_estop: bool,
+}
+
+impl Default for RadioConfig {
+    fn default() -> Self {
+        Self {
+            poses: PoseDelivery::Unicast,
+            broadcast_estop: true,
+        }
+    }
+}
+
 /// A swarm file's contents.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -72,6 +128,9 @@ pub struct Swarm {
     /// The separation layer. Default: [`SeparationConfig::default`].
     #[serde(default)]
     pub separation: SeparationConfig,
+    /// Radio settings. Default: [`RadioConfig::default`].
+    #[serde(default)]
+    pub radio: RadioConfig,
     /// Where it came from (not a key).
     #[serde(skip)]
     pub source: String,
@@ -160,6 +219,7 @@ impl Swarm {
             d.uri
                 .parse::<crate::link::LinkUri>()
                 .map_err(|e| self.invalid(key("uri"), e.to_string()))?;
+            self.check_radio_id(i, d)?;
             for (k, v) in [
                 ("goal_radius", d.goal_radius),
                 ("height", d.height),
@@ -190,6 +250,36 @@ impl Swarm {
                         ));
                     }
                 }
+            }
+        }
+        Ok(())
+    }
+
+    /// Drone `i`'s packed-pose id: as its `radio://` address says, and, when poses go
+    /// out packed, not an earlier drone's (it would fly on the other's pose).
+    fn check_radio_id(&self, i: usize, d: &DroneSpec) -> Result<(), SwarmError> {
+        let key = format!("drone[{i}].radio_id");
+        if let (Some(given), Some(own)) = (d.radio_id, d.uri_radio_id()) {
+            if given != own {
+                return Err(self.invalid(
+                    key,
+                    format!(
+                        "0x{given:02X}, but the firmware takes the low byte of its address in {}: 0x{own:02X}",
+                        d.uri
+                    ),
+                ));
+            }
+        }
+        if self.radio.poses == PoseDelivery::PackedBroadcast {
+            let id = d.packed_id(i);
+            if let Some(j) = (0..i).find(|&j| self.drones[j].packed_id(j) == id) {
+                return Err(self.invalid(
+                    key,
+                    format!(
+                        "0x{id:02X} is drone[{j}] (\"{}\")'s too, and packed poses tell drones apart by it: give each its own radio address",
+                        self.drones[j].name
+                    ),
+                ));
             }
         }
         Ok(())

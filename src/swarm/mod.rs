@@ -12,7 +12,7 @@ mod separation;
 
 use thiserror::Error;
 
-pub use file::{DroneSpec, Swarm};
+pub use file::{DroneSpec, PoseDelivery, RadioConfig, Swarm};
 pub use separation::{
     neighbours_of, project_velocity, DroneState, HalfPlane, Neighbour, SeparationConfig,
     SeparationFilter,
