@@ -250,7 +250,10 @@ fn packed_poses_are_localization_type_9_with_two_eleven_byte_items_a_packet() {
         PackedPoseItem::new(0x02, &pose(-32.767, 32.767, 0.0)).expect("in range"),
         PackedPoseItem::new(0xE7, &pose(0.0, 0.0004, -0.0006)).expect("in range"),
     ];
-    let packets: Vec<Vec<u8>> = ext_pose_packed(&items).iter().map(Packet::to_bytes).collect();
+    let packets: Vec<Vec<u8>> = ext_pose_packed(&items)
+        .iter()
+        .map(Packet::to_bytes)
+        .collect();
     assert_eq!(packets.len(), 2);
     // Header port 6 << 4 | channel 1, type 9; per item u8 id, i16 x, y, z (mm), u32 quat.
     // The identity's largest element is w (index 3), the others 0: 3 << 30.

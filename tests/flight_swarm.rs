@@ -11,9 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use groundstation::control::{ControlConfig, FailsafeReason};
-use groundstation::daemon::{
-    run_swarm_lockstep, Interrupts, SwarmHooks, SwarmPlan, SwarmSummary,
-};
+use groundstation::daemon::{run_swarm_lockstep, Interrupts, SwarmHooks, SwarmPlan, SwarmSummary};
 use groundstation::field::{Field, NavigationField};
 use groundstation::model::UnlearnedPde;
 use groundstation::plan::PlanOptions;

@@ -186,7 +186,10 @@ fn packed_poses_need_a_distinct_radio_id_per_drone_and_an_id_its_address_agrees_
     let e = error_of(&packed(&same));
     let message = assert_one_line(&e);
     assert_eq!(e.key(), Some("drone[1].radio_id"), "{message}");
-    assert!(message.contains("0x01") && message.contains("cf1"), "{message}");
+    assert!(
+        message.contains("0x01") && message.contains("cf1"),
+        "{message}"
+    );
     // Unicast poses do not care.
     Swarm::from_toml_str(&same, "test.toml", &case1()).unwrap_or_else(|e| panic!("{e}"));
     // A radio URI's address gives the id, and a radio_id must agree with it.

@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 
 use crate::fem::Variant;
 use crate::learn::{
-    Anchor, DatasetOptions, LrSchedule, EvalReport, Family, LearnError, Manifest, NeuralModel, Split,
-    TrainOptions,
+    Anchor, DatasetOptions, EvalReport, Family, LearnError, LrSchedule, Manifest, NeuralModel,
+    Split, TrainOptions,
 };
 use crate::model::ModelChoice;
 use crate::model::{CoefficientModel, UnlearnedPde};

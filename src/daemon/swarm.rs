@@ -14,13 +14,13 @@
 use serde::Serialize;
 
 use super::lockstep::LockstepDrone;
-use crate::mocap::MocapPose;
 use super::{FlightPlan, FlightSummary, FlyError, Interrupts, Record};
 use crate::control::{ControlConfig, FlightPhase, Mission, OperatorRequest, ReferenceMode};
 use crate::field::NavigationField;
-use crate::link::params::ParamSetting;
-use crate::scene::{ClearanceMap, Scene};
 use crate::link::crtp;
+use crate::link::params::ParamSetting;
+use crate::mocap::MocapPose;
+use crate::scene::{ClearanceMap, Scene};
 use crate::sim::{MocapFrame, Sitl};
 use crate::swarm::{
     neighbours_of, DroneState, PoseDelivery, RadioConfig, SeparationConfig, SeparationFilter, Swarm,

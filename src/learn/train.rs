@@ -1010,7 +1010,10 @@ mod tests {
         assert!((rates[50] - midway).abs() < 1e-15);
         assert!(rates.windows(2).all(|w| w[1] <= w[0]));
         // Past the end (a run resumed with fewer steps) it stays at the floor.
-        assert_eq!(LrSchedule::Cosine.rate_at(rate, 500, total), rates[total - 1]);
+        assert_eq!(
+            LrSchedule::Cosine.rate_at(rate, 500, total),
+            rates[total - 1]
+        );
         assert!((0..total).all(|s| LrSchedule::Constant.rate_at(rate, s, total) == rate));
     }
 

@@ -301,9 +301,9 @@ impl Packet {
             }
             (PORT_LOCALIZATION, CHANNEL_LOC_GENERIC) => match p.first() {
                 Some(&LOC_TYPE_EXT_POSE) => decode_ext_pose(p).map(Decoded::ExtPose),
-                Some(&LOC_TYPE_EXT_POSE_PACKED) => Ok(Decoded::ExtPosePacked(
-                    decode_ext_pose_packed(p),
-                )),
+                Some(&LOC_TYPE_EXT_POSE_PACKED) => {
+                    Ok(Decoded::ExtPosePacked(decode_ext_pose_packed(p)))
+                }
                 _ => Ok(Decoded::Other(self)),
             },
             (PORT_PARAM, CHANNEL_PARAM_WRITE) => decode_param_write(p),

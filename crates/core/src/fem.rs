@@ -106,19 +106,49 @@ struct TuplePattern {
 
 impl TuplePattern {
     fn build(n: usize, tuples: &[[u32; 3]]) -> Self {
-        let mut cols: Vec<Vec<usize>> = (0..n).map(|i| vec![i]).collect();
+        // Candidates of each column in one flat buffer (a counting sort by column, no
+        // allocation per column): the diagonal, then the members of every tuple holding
+        // the column; each column's run is then sorted and deduplicated in place.
+        let mut start = vec![0usize; n + 1];
+        for col in 0..n {
+            start[col + 1] = 1;
+        }
         for tuple in tuples {
             for &col in tuple {
-                cols[col as usize].extend(tuple.iter().map(|&r| r as usize));
+                start[col as usize + 1] += 3;
+            }
+        }
+        for i in 0..n {
+            start[i + 1] += start[i];
+        }
+        let mut candidates = vec![0usize; start[n]];
+        let mut next = start.clone();
+        for col in 0..n {
+            candidates[next[col]] = col;
+            next[col] += 1;
+        }
+        for tuple in tuples {
+            for &col in tuple {
+                let at = &mut next[col as usize];
+                for (slot, &row) in candidates[*at..*at + 3].iter_mut().zip(tuple) {
+                    *slot = row as usize;
+                }
+                *at += 3;
             }
         }
         let mut col_ptr = Vec::with_capacity(n + 1);
-        let mut row_idx = Vec::new();
+        let mut row_idx = Vec::with_capacity(candidates.len());
         col_ptr.push(0);
-        for rows in &mut cols {
+        for col in 0..n {
+            let rows = &mut candidates[start[col]..start[col + 1]];
             rows.sort_unstable();
-            rows.dedup();
-            row_idx.extend_from_slice(rows);
+            let mut last = None;
+            for &row in rows.iter() {
+                if last != Some(row) {
+                    row_idx.push(row);
+                    last = Some(row);
+                }
+            }
             col_ptr.push(row_idx.len());
         }
         Self { col_ptr, row_idx }
@@ -282,18 +312,26 @@ fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), FemE
 
 /// The signed incidence `d0` (`N1 × N0`) built column by column.
 fn incidence(n0: usize, edges: &[[u32; 2]]) -> SparseColMat<usize, f64> {
-    let mut cols: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n0];
-    for (e, &[i, j]) in edges.iter().enumerate() {
-        cols[i as usize].push((e, -1.0));
-        cols[j as usize].push((e, 1.0));
+    // Column (node) i holds the edges that start or end there; filled in edge order, so
+    // every column's rows come out sorted.
+    let mut col_ptr = vec![0usize; n0 + 1];
+    for &[i, j] in edges {
+        col_ptr[i as usize + 1] += 1;
+        col_ptr[j as usize + 1] += 1;
     }
-    let mut col_ptr = vec![0];
-    let (mut row_idx, mut values) = (Vec::new(), Vec::new());
-    for col in &mut cols {
-        col.sort_unstable_by_key(|&(e, _)| e);
-        row_idx.extend(col.iter().map(|&(e, _)| e));
-        values.extend(col.iter().map(|&(_, v)| v));
-        col_ptr.push(row_idx.len());
+    for k in 0..n0 {
+        col_ptr[k + 1] += col_ptr[k];
+    }
+    let mut next = col_ptr.clone();
+    let mut row_idx = vec![0usize; 2 * edges.len()];
+    let mut values = vec![0.0; 2 * edges.len()];
+    for (e, &[i, j]) in edges.iter().enumerate() {
+        for (node, sign) in [(i, -1.0), (j, 1.0)] {
+            let at = &mut next[node as usize];
+            row_idx[*at] = e;
+            values[*at] = sign;
+            *at += 1;
+        }
     }
     let symbolic = SymbolicSparseColMat::new_checked(edges.len(), n0, col_ptr, None, row_idx);
     SparseColMat::new(symbolic, values)
