@@ -88,6 +88,7 @@ fn tick(k: u64) -> Vec<Record> {
             phase: FlightPhase::Following,
             jitter_s: Some(2e-5),
             compute_s: 1e-4,
+            compute_cpu_s: None,
         },
     ]
 }

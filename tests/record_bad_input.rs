@@ -94,6 +94,7 @@ fn damaged_chunk_is_corruption_not_data() {
             phase: FlightPhase::Following,
             jitter_s: None,
             compute_s: 1e-4,
+            compute_cpu_s: None,
         });
     }
     handle.finish().expect("finishes");

@@ -38,6 +38,7 @@ fn child_writes_records_until_killed() {
             phase: FlightPhase::Following,
             jitter_s: Some(1e-5),
             compute_s: 1e-4,
+            compute_cpu_s: None,
         });
         handle.push(Record::Battery {
             t_s,

@@ -18,7 +18,7 @@ use tokio::sync::{broadcast, mpsc, watch};
 use tokio::task::JoinHandle;
 use tokio::time::MissedTickBehavior;
 
-use super::pacer::{ask_realtime, Deadlines, Pacer, Pacing};
+use super::pacer::{ask_realtime, thread_cpu_time_s, Deadlines, Pacer, Pacing};
 use super::summary::SummaryBuilder;
 use super::tick::{TickFrame, TickTiming};
 use super::{
@@ -686,6 +686,7 @@ pub async fn fly(
                 .saturating_duration_since(scheduled.due)
                 .as_secs_f64();
             let compute_start = Instant::now();
+            let cpu_start = thread_cpu_time_s();
             let now = clock.now_s();
             let mut fault_events: Vec<FlightEvent> = Vec::new();
             let mut task_faults = Vec::new();
@@ -748,6 +749,7 @@ pub async fn fly(
             let timing = TickTiming {
                 lateness_s,
                 compute_s: compute_start.elapsed().as_secs_f64(),
+                compute_cpu_s: cpu_start.zip(thread_cpu_time_s()).map(|(a, b)| b - a),
             };
             let truth = sitl.as_ref().map(|s| {
                 let s = lock(s);

@@ -117,6 +117,26 @@ pub fn ask_realtime() -> bool {
     false
 }
 
+/// The CPU time the calling thread has used, s (`CLOCK_THREAD_CPUTIME_ID`): what a
+/// stretch of code costs, without the time the thread waited or was preempted.
+#[cfg(unix)]
+#[allow(unsafe_code)]
+pub fn thread_cpu_time_s() -> Option<f64> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    let ok = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) } == 0;
+    ok.then(|| ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
+}
+
+/// The CPU time the calling thread has used: unknown on this OS.
+#[cfg(not(unix))]
+pub fn thread_cpu_time_s() -> Option<f64> {
+    None
+}
+
 impl Pacer {
     /// Starts ticking every `period`, the first tick one period from now.
     pub fn start(period: Duration) -> std::io::Result<Self> {

@@ -230,12 +230,14 @@ impl std::fmt::Display for FlightSummary {
         if let Some(j) = self.jitter {
             writeln!(
                 f,
-                "  loop jitter     p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs over {} ticks (compute p99 {:.0} µs{})",
+                "  loop jitter     p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs over {} ticks (compute p99 {:.0} µs{}{})",
                 j.p50_us,
                 j.p99_us,
                 j.max_us,
                 j.ticks,
                 j.compute_p99_us,
+                j.compute_cpu_p99_us
+                    .map_or_else(String::new, |c| format!(", {c:.0} µs of it on the CPU")),
                 match j.realtime_priority {
                     Some(true) => "; deadline thread at SCHED_FIFO",
                     Some(false) => "; deadline thread, no real-time priority granted",
@@ -304,6 +306,7 @@ pub(crate) struct SummaryBuilder {
     crashed: Option<bool>,
     lateness_s: Vec<f64>,
     compute_s: Vec<f64>,
+    compute_cpu_s: Vec<f64>,
     battery_min_v: Option<f64>,
     max_setpoint_latency_s: Option<f64>,
     supervisor: Vec<SupervisorChange>,
@@ -330,6 +333,7 @@ impl SummaryBuilder {
             crashed: None,
             lateness_s: Vec::new(),
             compute_s: Vec::new(),
+            compute_cpu_s: Vec::new(),
             battery_min_v: None,
             max_setpoint_latency_s: None,
             supervisor: Vec::new(),
@@ -379,9 +383,10 @@ impl SummaryBuilder {
         self.last_pose_rx_s = Some(t_s);
     }
 
-    pub(crate) fn timing(&mut self, lateness_s: f64, compute_s: f64) {
+    pub(crate) fn timing(&mut self, lateness_s: f64, compute_s: f64, compute_cpu_s: Option<f64>) {
         self.lateness_s.push(lateness_s);
         self.compute_s.push(compute_s);
+        self.compute_cpu_s.extend(compute_cpu_s);
     }
 
     /// One tick; `truth` is the simulator's position (SITL) and crash flag.
@@ -470,6 +475,10 @@ impl SummaryBuilder {
         let jitter = (!self.lateness_s.is_empty()).then(|| {
             let (p50, p99, max) = percentiles(&mut self.lateness_s);
             let (c50, c99, _) = percentiles(&mut self.compute_s);
+            let cpu = (self.compute_cpu_s.len() == self.compute_s.len()).then(|| {
+                let (p50, p99, _) = percentiles(&mut self.compute_cpu_s);
+                (p50 * 1e6, p99 * 1e6)
+            });
             JitterSummary {
                 ticks: self.lateness_s.len() as u64,
                 p50_us: p50 * 1e6,
@@ -477,6 +486,8 @@ impl SummaryBuilder {
                 max_us: max * 1e6,
                 compute_p50_us: c50 * 1e6,
                 compute_p99_us: c99 * 1e6,
+                compute_cpu_p50_us: cpu.map(|c| c.0),
+                compute_cpu_p99_us: cpu.map(|c| c.1),
                 realtime_priority: None,
             }
         });

@@ -34,8 +34,11 @@ pub(super) struct TickFrame<'a> {
 pub(super) struct TickTiming {
     /// Lateness against the schedule, s.
     pub(super) lateness_s: f64,
-    /// From the tick's start to its packets handed to the link, s.
+    /// From the tick's start to its packets handed to the link, s (wall clock).
     pub(super) compute_s: f64,
+    /// The CPU time the control thread spent over the same span, s (without the time
+    /// it was preempted); `None` where the OS does not say.
+    pub(super) compute_cpu_s: Option<f64>,
 }
 
 /// The simulator's state after the tick (SITL runs only).
@@ -84,7 +87,7 @@ impl<'a> TickFrame<'a> {
     ) {
         summary.tick(out, truth.map(|(b, c)| (b.position_m.into(), c)), room);
         if let Some(t) = timing {
-            summary.timing(t.lateness_s, t.compute_s);
+            summary.timing(t.lateness_s, t.compute_s, t.compute_cpu_s);
         }
         let Some(emit) = emit else { return };
         let t_s = self.now_s;
@@ -119,6 +122,7 @@ impl<'a> TickFrame<'a> {
                 phase: out.phase,
                 jitter_s: Some(t.lateness_s),
                 compute_s: t.compute_s,
+                compute_cpu_s: t.compute_cpu_s,
             });
         }
     }

@@ -332,6 +332,8 @@ fn figures(
             max_us: q(1.0),
             compute_p50_us: 0.0,
             compute_p99_us: 0.0,
+            compute_cpu_p50_us: None,
+            compute_cpu_p99_us: None,
             realtime_priority: None,
         }
     });

@@ -134,8 +134,13 @@ pub enum Record {
         phase: FlightPhase,
         /// Lateness of the tick against its schedule, s (paced runs).
         jitter_s: Option<f64>,
-        /// Compute time of the tick, s.
+        /// Compute time of the tick, s (wall clock, from its start to its packets handed
+        /// to the link).
         compute_s: f64,
+        /// CPU time the control thread spent on it, s (records written before it was
+        /// kept have none).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        compute_cpu_s: Option<f64>,
     },
     /// A line the drone printed on its console (port 0).
     Console {
@@ -207,6 +212,13 @@ pub struct JitterSummary {
     pub compute_p50_us: f64,
     /// 99th percentile compute time of a tick, µs.
     pub compute_p99_us: f64,
+    /// Median CPU time of a tick, µs (the compute time less the time the control thread
+    /// was preempted); `None` where unknown.
+    #[serde(default)]
+    pub compute_cpu_p50_us: Option<f64>,
+    /// 99th percentile CPU time of a tick, µs.
+    #[serde(default)]
+    pub compute_cpu_p99_us: Option<f64>,
     /// Whether the pacing thread got a real-time priority (`SCHED_FIFO`); `None` where
     /// unknown (timings rebuilt from a record).
     #[serde(default)]
