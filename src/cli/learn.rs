@@ -226,6 +226,9 @@ pub(super) struct EvalArgs {
     /// (`best-constant`, the default, or `goal`: the paper's raw L2).
     #[arg(long, value_parser = choice::<Anchor>(), conflicts_with = "scene")]
     anchor: Option<Anchor>,
+    /// Tables and single shot: Adam's learning rate of every model trained (default 1e-3).
+    #[arg(long, conflicts_with = "scene")]
+    lr: Option<f64>,
     /// Tables and single shot: how every Neural-NF's learning rate moves over its steps
     /// (`constant`, the paper's and the default, or `cosine`: down to 1 % at the last).
     #[arg(long, value_parser = choice::<LrSchedule>(), conflicts_with = "scene")]
@@ -606,6 +609,7 @@ fn eval_tables(family: Family, args: &EvalArgs) -> Result<(), CliError> {
             .map_or(defaults.unlearned, UnlearnedPde::at_temperature),
         anchor: args.anchor.unwrap_or(defaults.anchor),
         lr_schedule: args.lr_schedule.unwrap_or(defaults.lr_schedule),
+        learning_rate: args.lr.unwrap_or(defaults.learning_rate),
         ..defaults
     };
     let tables = run_tables(&opts).map_err(learn_error)?;
@@ -629,6 +633,7 @@ fn eval_single_shot(args: &EvalArgs) -> Result<(), CliError> {
             .map_or(defaults.unlearned, UnlearnedPde::at_temperature),
         anchor: args.anchor.unwrap_or(defaults.anchor),
         lr_schedule: args.lr_schedule.unwrap_or(defaults.lr_schedule),
+        learning_rate: args.lr.unwrap_or(defaults.learning_rate),
         ..defaults
     };
     let result = run_single_shot(&opts).map_err(learn_error)?;
