@@ -219,6 +219,21 @@ impl Sample {
     pub fn rows(&self) -> usize {
         self.mesh.node_count()
     }
+
+    /// The goal disk's nodes weighted by their lumped mass (`mass`, the mesh's), scaled
+    /// to a unit sum, 0 elsewhere: the goal forcing's load, and the weights of V's
+    /// goal-anchored mean (`Anchor::Goal`). All zero when no node has mass.
+    pub fn goal_weights(&self, mass: &[f64]) -> Result<Vec<f64>, LearnError> {
+        let mut weights = vec![0.0; self.rows()];
+        for g in crate::solve::goal_nodes(&self.mesh.nodes, &self.goal)? {
+            weights[g as usize] = mass[g as usize];
+        }
+        let total: f64 = weights.iter().sum();
+        if total > 0.0 {
+            weights.iter_mut().for_each(|w| *w /= total);
+        }
+        Ok(weights)
+    }
 }
 
 /// What [`build_dataset`] made (or found).

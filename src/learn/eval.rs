@@ -228,13 +228,8 @@ pub fn score_values(
 /// alike to solved and directly predicted values, which are otherwise known only up to
 /// a constant (the forcing's scale, the centred loss).
 fn anchored_at_goal(sample: &Sample, value: &[f64]) -> Result<Vec<f64>, LearnError> {
-    let goal = crate::solve::goal_nodes(&sample.mesh.nodes, &sample.goal)?;
-    let mass = crate::targets::lumped_mass(&sample.mesh);
-    let (sum, total) = goal.iter().fold((0.0, 0.0), |(s, t), &g| {
-        let (v, m) = (value[g as usize], mass[g as usize]);
-        (s + m * v, t + m)
-    });
-    let anchor = if total > 0.0 { sum / total } else { 0.0 };
+    let weights = sample.goal_weights(&crate::targets::lumped_mass(&sample.mesh))?;
+    let anchor: f64 = weights.iter().zip(value).map(|(w, v)| w * v).sum();
     Ok(value.iter().map(|v| v - anchor).collect())
 }
 

@@ -34,7 +34,6 @@ use super::{write_file, LearnError, DEFAULT_LEARNING_RATE};
 use crate::fem::Variant;
 use crate::model::neural::COEFFICIENT_FLOOR;
 use crate::model::Normalisation;
-use crate::solve::goal_nodes;
 
 /// The value of `batch.json`'s `format` this build writes.
 pub const BATCH_FORMAT: &str = "groundstation-train-batch/1";
@@ -164,12 +163,7 @@ pub fn export_batch(
         let ops = system.operators();
         let n = s.rows();
         let cols = s.feature_names.len();
-        let mut rhs = vec![0.0; n];
-        for g in goal_nodes(&s.mesh.nodes, &s.goal)? {
-            rhs[g as usize] = ops.mass0_lumped[g as usize];
-        }
-        let total: f64 = rhs.iter().sum();
-        rhs.iter_mut().for_each(|v| *v /= total);
+        let rhs = s.goal_weights(&ops.mass0_lumped)?;
         let edges: Vec<i64> = s.mesh.edges.iter().flat_map(|e| e.map(i64::from)).collect();
         write_npy(
             &file(format!("sample{i}.features.npy")),

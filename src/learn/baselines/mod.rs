@@ -294,7 +294,7 @@ pub(crate) struct Prepared {
     /// The anchor's weights `a` (`N`, summing to 1): `m / Σ m` for the best constant,
     /// the mass of the goal disk's nodes over its total for the goal.
     anchor: Tensor,
-    /// `Σ a` before normalising (0 when the anchor has no node).
+    /// `Σ a`: 1, or 0 when the anchor has no node with mass.
     anchor_mass: f64,
     /// `Σ m V*²`.
     target_norm: f64,
@@ -493,20 +493,14 @@ impl BaselineModel {
             });
         }
         let mass = lumped_mass(&sample.mesh);
-        let mut anchor = match meta.anchor {
-            Anchor::BestConstant => mass.clone(),
-            Anchor::Goal => {
-                let mut a = vec![0.0; rows];
-                for g in crate::solve::goal_nodes(&sample.mesh.nodes, &sample.goal)? {
-                    a[g as usize] = mass[g as usize];
-                }
-                a
+        let anchor = match meta.anchor {
+            Anchor::BestConstant => {
+                let total: f64 = mass.iter().sum();
+                let scale = if total > 0.0 { 1.0 / total } else { 0.0 };
+                mass.iter().map(|m| m * scale).collect()
             }
+            Anchor::Goal => sample.goal_weights(&mass)?,
         };
-        let anchor_mass: f64 = anchor.iter().sum();
-        if anchor_mass > 0.0 {
-            anchor.iter_mut().for_each(|a| *a /= anchor_mass);
-        }
         let target_norm = mass
             .iter()
             .zip(&sample.target)
@@ -520,8 +514,8 @@ impl BaselineModel {
             mass: Tensor::from_vec(f32s(&mass), rows, &Device::Cpu).map_err(tensor_error)?,
             target: Tensor::from_vec(f32s(&sample.target), rows, &Device::Cpu)
                 .map_err(tensor_error)?,
+            anchor_mass: anchor.iter().sum(),
             anchor: Tensor::from_vec(f32s(&anchor), rows, &Device::Cpu).map_err(tensor_error)?,
-            anchor_mass,
             target_norm,
         })
     }
