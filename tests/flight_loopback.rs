@@ -347,3 +347,84 @@ fn a_ground_station_killed_in_cruise_leaves_the_drone_landed_clear_and_locked() 
     let locked = groundstation::link::crtp::supervisor_bits::LOCKED;
     assert!(info & locked != 0, "not locked: {info:#06x}");
 }
+
+/// One `groundstation sitl` process per drone, each answering CRTP on its own port and
+/// streaming its own object to one shared Vicon port, as several drones in one Tracker
+/// stream; `fly --swarm` flies them paced over their own UDP links.
+#[test]
+fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() {
+    use crate::sitl_support::free_port;
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let vicon = free_port();
+    let drones = [
+        ("cf1", [-1.6, -1.1], [1.6, 1.1]),
+        ("cf2", [1.6, 1.1], [-1.6, -1.1]),
+    ];
+    let mut swarm = String::new();
+    let mut sims = Vec::new();
+    for (i, (name, start, goal)) in drones.iter().enumerate() {
+        let crtp = free_port();
+        sims.push(Killed(
+            Command::new(bin)
+                .args(["sitl", "--scene", "case1", "--object", name, "--seed"])
+                .arg(i.to_string())
+                .arg(format!("--start={},{}", start[0], start[1]))
+                .args(["--crtp", &format!("127.0.0.1:{crtp}")])
+                .args(["--vicon", &format!("127.0.0.1:{vicon}")])
+                .current_dir(dir.path())
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("sitl starts"),
+        ));
+        swarm.push_str(&format!(
+            "[[drone]]\nname = \"{name}\"\nuri = \"udp://127.0.0.1:{crtp}\"\nstart = [{}, {}]\ngoal = [{}, {}]\n\n",
+            start[0], start[1], goal[0], goal[1]
+        ));
+    }
+    let file = dir.path().join("swarm.toml");
+    std::fs::write(&file, swarm).expect("swarm file");
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let summary = dir.path().join("summary.json");
+    let out = Command::new(bin)
+        .args(["fly", "--scene", "case1", "--swarm"])
+        .arg(&file)
+        .args(["--mocap", &format!("vicon://127.0.0.1:{vicon}")])
+        .arg("--summary-json")
+        .arg(&summary)
+        .current_dir(dir.path())
+        .output()
+        .expect("fly runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "fly failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    assert_eq!(json["reached_goal"], true, "{json}");
+    for d in json["drones"].as_array().expect("drones") {
+        assert!(
+            d["min_clearance_m"].as_f64().expect("number") >= 0.05,
+            "{d}"
+        );
+        // As for one drone: a loaded host may stall a process past the stale limit.
+        for f in d["failsafes"].as_array().expect("failsafes") {
+            let f = f.as_str().expect("text");
+            assert!(f.starts_with("mocap stale"), "{}: {f}", d["name"]);
+        }
+    }
+    assert!(
+        json["min_separation_m"].as_f64().expect("number") >= 0.1,
+        "{json}"
+    );
+    assert!(stdout.contains("(estimates)"), "{stdout}");
+    let logs: Vec<_> = std::fs::read_dir(dir.path().join("logs"))
+        .expect("logs")
+        .filter_map(Result::ok)
+        .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    assert_eq!(logs.len(), 1, "one mission record");
+}

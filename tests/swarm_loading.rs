@@ -225,21 +225,21 @@ fn shipped_swarm(name: &str) -> String {
 }
 
 #[test]
-fn fly_refuses_the_swarm_combinations_not_built_yet() {
+fn fly_refuses_the_swarm_combinations_it_does_not_fly() {
     use crate::cli_support::{assert_bad_input, groundstation};
     let dir = tempfile::tempdir().expect("tempdir");
     let swarm4 = shipped_swarm("case1-swarm4.toml");
     let paced = groundstation(&["fly", "--scene", "case1", "--swarm", &swarm4], dir.path());
-    let line = assert_bad_input(&paced, "--swarm without --fast");
+    let line = assert_bad_input(&paced, "a paced swarm of sitl drones");
     assert!(
-        line.contains("--fast") && line.contains("not built yet"),
+        line.contains("drone[0].uri") && line.contains("--fast"),
         "{line}"
     );
     let radio = dir.path().join("radio.toml");
     let text = std::fs::read_to_string(&swarm4).expect("swarm file");
     std::fs::write(
         &radio,
-        text.replacen("uri = \"sitl\"", "uri = \"radio://0/80/2M/E7E7E7E7E7\"", 1),
+        text.replace("uri = \"sitl\"", "uri = \"udp://127.0.0.1:19850\""),
     )
     .expect("write");
     let radio = radio.display().to_string();
@@ -247,11 +247,28 @@ fn fly_refuses_the_swarm_combinations_not_built_yet() {
         &["fly", "--scene", "case1", "--swarm", &radio, "--fast"],
         dir.path(),
     );
-    let line = assert_bad_input(&out, "--swarm with a radio drone");
+    let line = assert_bad_input(&out, "--swarm --fast with a udp drone");
     assert!(
-        line.contains("drone[0].uri") && line.contains("not built yet"),
+        line.contains("drone[0].uri") && line.contains("sitl"),
         "{line}"
     );
+    let out = groundstation(&["fly", "--scene", "case1", "--swarm", &radio], dir.path());
+    let line = assert_bad_input(&out, "a paced swarm without --mocap");
+    assert!(line.contains("--mocap"), "{line}");
+    let out = groundstation(
+        &[
+            "fly",
+            "--scene",
+            "case1",
+            "--swarm",
+            &radio,
+            "--mocap",
+            "natnet://127.0.0.1:1511?id=1",
+        ],
+        dir.path(),
+    );
+    let line = assert_bad_input(&out, "a paced swarm on NatNet");
+    assert!(line.contains("vicon://"), "{line}");
     assert!(
         !dir.path().join("logs").exists(),
         "nothing is written on bad input"

@@ -168,7 +168,7 @@ const MODEL_DEFINITIONS_TIMEOUT: std::time::Duration = std::time::Duration::from
 const MODEL_DEFINITIONS_TRIES: u32 = 3;
 
 /// `--mocap URI` parsed, a NatNet rigid body given by name looked up on its server.
-fn mocap_source(uri: &str) -> Result<crate::mocap::MocapUri, CliError> {
+pub(super) fn mocap_source(uri: &str) -> Result<crate::mocap::MocapUri, CliError> {
     let mut mocap = crate::mocap::parse_mocap_uri(uri).map_err(CliError::input)?;
     if let crate::mocap::MocapUri::NatNet(n) = &mut mocap {
         if let (Some(name), Some(server)) = (n.name.clone(), n.server) {

@@ -2,52 +2,93 @@
 //! process. Reads the swarm file against the scene, plans one field per drone on one
 //! mesh (the geometry features once, one goal solve each), opens one mission record
 //! (every drone's channels under `/<name>/…`, its run metadata in the mission's) and
-//! flies them all lock-step in the SITL.
-//!
-//! Only that combination is built: `--fast`, and `uri = "sitl"` for every drone. The
-//! paced swarm and a swarm on real radios are refused with one line saying so, as are
-//! the single-drone options the swarm file replaces (`--uri`, `--mocap`, `--start`).
+//! flies them: lock-step in the SITL with `--fast` (every drone `uri = "sitl"`), or paced
+//! in real time over each drone's own link (`udp://`, `radio://`, `radio+udp://`) with one
+//! Vicon stream for all (`--mocap vicon://…`). Anything else, and the single-drone
+//! options the swarm file replaces (`--uri`, `--start`), are refused with one line.
 
 use std::path::Path;
+use std::sync::Arc;
 
-use super::fly::{conclude, flight_config, run_metadata, FlyOptions};
+use super::fly::{conclude, flight_config, mocap_source, run_metadata, FlyOptions};
 use super::{load_model, load_scene, resolve_named_path, write_parent, CliError};
-use crate::daemon::{run_swarm_lockstep, SwarmHooks, SwarmPlan};
-use crate::field::NavigationField;
+use crate::daemon::{fly_swarm as fly_paced_swarm, run_swarm_lockstep, SwarmEndpoints};
+use crate::daemon::{SwarmHooks, SwarmPlan, SwarmSummary};
+use crate::field::{Field, NavigationField};
 use crate::link::LinkUri;
+use crate::mocap::MocapUri;
 use crate::plan::{ModelChoice, PlanOptions};
 use crate::record::{MissionDrone, Record, Recorder, RunMetadata};
+use crate::scene::Scene;
 use crate::swarm::{plan_fields, Swarm};
 
-/// Refuses what the swarm runner does not fly yet, naming the option or the drone.
-fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<(), CliError> {
-    let not_built = "the paced and real-radio swarm is not built yet";
-    if !opts.fast {
-        return Err(CliError::input(format!(
-            "--swarm: needs --fast (the lock-step SITL swarm); {not_built}"
-        )));
-    }
+/// How a swarm flies, from the options and the swarm file.
+enum SwarmRun {
+    /// `--fast`: lock-step in the SITL.
+    Lockstep,
+    /// Paced over each drone's link, with this mocap stream.
+    Paced(Vec<LinkUri>, MocapUri),
+}
+
+/// Refuses what the swarm runners do not fly, naming the option or the drone.
+fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<SwarmRun, CliError> {
     for (flag, given) in [
         ("--uri", opts.uri.is_some()),
-        ("--mocap", opts.mocap.is_some()),
         ("--start", opts.start.is_some()),
     ] {
         if given {
             return Err(CliError::input(format!(
-                "{flag}: not with --swarm: the swarm file gives each drone's link, mocap object and start"
+                "{flag}: not with --swarm: the swarm file gives each drone's link and start"
             )));
         }
     }
-    for (i, d) in swarm.drones.iter().enumerate() {
-        let sitl = d.uri.parse::<LinkUri>().is_ok_and(|u| u.is_sitl());
-        if !sitl {
+    let links: Vec<LinkUri> = swarm
+        .drones
+        .iter()
+        .map(|d| d.uri.parse::<LinkUri>().map_err(CliError::input))
+        .collect::<Result<_, _>>()?;
+    if opts.fast {
+        if opts.mocap.is_some() {
+            return Err(CliError::input(
+                "--mocap: not with --swarm --fast: the lock-step SITL swarm is its own mocap",
+            ));
+        }
+        if let Some((i, d)) = swarm
+            .drones
+            .iter()
+            .enumerate()
+            .find(|(i, _)| !links[*i].is_sitl())
+        {
             return Err(CliError::input(format!(
-                "{}: drone[{i}].uri: \"{}\" (drone \"{}\"): a swarm flies uri = \"sitl\" only; {not_built}",
+                "{}: drone[{i}].uri: \"{}\" (drone \"{}\"): --fast flies uri = \"sitl\" only (drop --fast to fly real links paced)",
                 swarm.source, d.uri, d.name
             )));
         }
+        return Ok(SwarmRun::Lockstep);
     }
-    Ok(())
+    if let Some((i, d)) = swarm
+        .drones
+        .iter()
+        .enumerate()
+        .find(|(i, _)| links[*i].is_sitl())
+    {
+        return Err(CliError::input(format!(
+            "{}: drone[{i}].uri: \"sitl\" (drone \"{}\"): the paced swarm flies real links (udp://, radio://, radio+udp://); the in-process SITL swarm needs --fast",
+            swarm.source, d.name
+        )));
+    }
+    let Some(uri) = opts.mocap.as_deref() else {
+        return Err(CliError::input(
+            "--swarm without --fast: needs --mocap vicon://BIND:PORT, the stream every drone's object is in",
+        ));
+    };
+    let mocap = mocap_source(uri)?;
+    if matches!(mocap, MocapUri::NatNet(_)) {
+        return Err(CliError::input(
+            "--mocap: the paced swarm reads Vicon Tracker's stream (vicon://); a NatNet swarm is not built yet",
+        ));
+    }
+    Ok(SwarmRun::Paced(links, mocap))
 }
 
 /// Where drone `name`'s field of the mission recorded at `record` is saved.
@@ -67,7 +108,7 @@ pub(super) fn fly_swarm(
     let scene = load_scene(&opts.scene)?;
     let swarm =
         Swarm::load(&resolve_named_path(swarm_arg, "swarms"), &scene).map_err(CliError::input)?;
-    check_supported(opts, &swarm)?;
+    let run = check_supported(opts, &swarm)?;
     let model = load_model(model)?;
     let (control, params) = flight_config(opts)?;
     let plan = SwarmPlan::new(&scene, &swarm, &control, &params, opts.seed);
@@ -119,18 +160,26 @@ pub(super) fn fly_swarm(
     let sinks: Vec<_> = (0..plan.drones.len())
         .map(|i| recorder.sink().for_drone(i))
         .collect();
-    // Lock-step: the simulated clock may run ahead of the writer, so wait for room
-    // rather than drop.
-    let mut on_record = |i: usize, r: &Record| sinks[i].push_waiting(r.clone());
-    let hooks = SwarmHooks {
-        on_record: Some(&mut on_record),
-        ..SwarmHooks::default()
+    let summary = match run {
+        SwarmRun::Lockstep => {
+            // Lock-step: the simulated clock may run ahead of the writer, so wait for
+            // room rather than drop.
+            let mut on_record = |i: usize, r: &Record| sinks[i].push_waiting(r.clone());
+            let hooks = SwarmHooks {
+                on_record: Some(&mut on_record),
+                ..SwarmHooks::default()
+            };
+            let field_refs: Vec<&dyn NavigationField> =
+                fields.iter().map(|f| f as &dyn NavigationField).collect();
+            run_swarm_lockstep(&plan, &field_refs, &scene, hooks).map_err(CliError::failure)?
+        }
+        SwarmRun::Paced(links, mocap) => {
+            // Real time: a record the writer has no room for is dropped and counted,
+            // never waited for.
+            let records = Box::new(move |i: usize, r: Record| sinks[i].push(r));
+            fly_paced(plan, links, mocap, opts, fields, &scene, records)?
+        }
     };
-    let field_refs: Vec<&dyn NavigationField> =
-        fields.iter().map(|f| f as &dyn NavigationField).collect();
-    let summary =
-        run_swarm_lockstep(&plan, &field_refs, &scene, hooks).map_err(CliError::failure)?;
-    drop(sinks);
     let stats = recorder.finish().map_err(CliError::failure)?;
     eprintln!("{stats}");
     let failure = format!(
@@ -138,4 +187,38 @@ pub(super) fn fly_swarm(
         scene.name, swarm.source
     );
     conclude(&summary, summary.reached_goal, opts, failure)
+}
+
+/// The paced swarm daemon on a runtime of its own.
+fn fly_paced(
+    plan: SwarmPlan,
+    links: Vec<LinkUri>,
+    mocap: MocapUri,
+    opts: &FlyOptions,
+    fields: Vec<Field>,
+    scene: &Scene,
+    records: crate::daemon::SwarmRecords,
+) -> Result<SwarmSummary, CliError> {
+    let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
+    let fields: Vec<Arc<dyn NavigationField>> = fields
+        .into_iter()
+        .map(|f| Arc::new(f) as Arc<dyn NavigationField>)
+        .collect();
+    let endpoints = SwarmEndpoints {
+        links,
+        mocap,
+        mocap_sender: opts.mocap_source,
+        status_lines: true,
+        interrupts: crate::daemon::Interrupts::default(),
+    };
+    let room: Arc<dyn crate::scene::ClearanceMap> = Arc::new(scene.clone());
+    runtime
+        .block_on(fly_paced_swarm(
+            plan,
+            endpoints,
+            fields,
+            room,
+            Some(records),
+        ))
+        .map_err(CliError::failure)
 }

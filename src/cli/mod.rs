@@ -112,6 +112,11 @@ struct SitlArgs {
     /// Where the Vicon-style pose stream is sent.
     #[arg(long, default_value = "127.0.0.1:51001")]
     vicon: std::net::SocketAddr,
+    /// Name of the drone's object in the Vicon stream (and of its NatNet rigid body):
+    /// several simulators streaming to one port, each its own object, are one swarm's
+    /// mocap.
+    #[arg(long, default_value = "cf1")]
+    object: String,
     /// Also stream the pose as OptiTrack NatNet frames of data to this address (a host's
     /// data port or a multicast group, e.g. 239.255.42.99:1511).
     #[arg(long)]
@@ -126,7 +131,7 @@ struct SitlArgs {
     #[arg(long, default_value = "y", value_parser = parse_up_axis, requires = "natnet")]
     natnet_up: crate::mocap::natnet::UpAxis,
     /// Also answer NatNet model-definition requests on this UDP address, as Motive's
-    /// command port (1510) does: the rigid body is named `cf1`, so `fly --mocap
+    /// command port (1510) does: the rigid body is named as `--object` (default `cf1`), so `fly --mocap
     /// natnet://…?name=cf1&server=ADDR` finds it by name.
     #[arg(long, requires = "natnet")]
     natnet_command: Option<std::net::SocketAddr>,
@@ -572,6 +577,7 @@ fn sitl(args: SitlArgs) -> Result<(), CliError> {
     let cfg = crate::sim::SimConfig {
         seed: args.seed,
         initial_position_m: [start[0], start[1], 0.0],
+        object_name: args.object.clone(),
         ..crate::sim::SimConfig::default()
     };
     let air = args

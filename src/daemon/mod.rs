@@ -14,6 +14,7 @@
 
 mod lockstep;
 mod paced;
+mod paced_swarm;
 pub mod pacer;
 
 mod summary;
@@ -28,6 +29,7 @@ use thiserror::Error;
 pub use crate::record::{JitterSummary, Record, TruthSample};
 pub use lockstep::{fly_sitl_fast, run_lockstep, LockstepHooks};
 pub use paced::{fly, Endpoints, LinkTamper, PacedHooks, PoseTamper};
+pub use paced_swarm::{fly_swarm, SwarmEndpoints, SwarmRecords};
 pub use summary::{FlightSummary, MocapSummary};
 pub use swarm::{
     run_swarm_lockstep, DroneSummary, SwarmDrone, SwarmHooks, SwarmPlan, SwarmSummary,

@@ -43,13 +43,13 @@ const SIM_PERIOD_S: f64 = 0.001;
 /// Period at which the link task polls for downlink packets, s.
 const LINK_POLL_PERIOD_S: f64 = 0.005;
 /// Period of the status lines on stderr, s.
-const STATUS_PERIOD_S: f64 = 1.0;
+pub(super) const STATUS_PERIOD_S: f64 = 1.0;
 /// Keep ticking this long after the flight is done, s.
-const AFTER_DONE_S: f64 = 0.3;
+pub(super) const AFTER_DONE_S: f64 = 0.3;
 /// Stop packets sent when the daemon exits.
 const FINAL_STOP_PACKETS: usize = 5;
 /// Capacity of the channel from the mocap task.
-const MOCAP_CHANNEL: usize = 1024;
+pub(super) const MOCAP_CHANNEL: usize = 1024;
 /// How long the SITL runs on after the last packet, before its final state is read, s.
 const SITL_SETTLE_S: f64 = 0.05;
 /// How long to wait for the UDP peer's probe answer, s.
@@ -103,9 +103,9 @@ impl std::fmt::Debug for PacedHooks {
 
 /// A task that ended by panicking, as the control loop learns of it.
 #[derive(Debug)]
-struct TaskFault {
-    task: &'static str,
-    message: String,
+pub(super) struct TaskFault {
+    pub(super) task: &'static str,
+    pub(super) message: String,
 }
 
 /// Watches `handle`; a panic becomes a [`TaskFault`] on `faults`.
@@ -124,25 +124,25 @@ fn watch_task(
     })
 }
 
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// The flight clock: seconds since the daemon started.
 #[derive(Debug, Clone, Copy)]
-struct Clock(Instant);
+pub(super) struct Clock(pub(super) Instant);
 
 impl Clock {
-    fn now_s(self) -> f64 {
+    pub(super) fn now_s(self) -> f64 {
         self.0.elapsed().as_secs_f64()
     }
 }
 
 /// Aborts the tasks it holds when dropped.
-struct Tasks(Vec<tokio::task::AbortHandle>);
+pub(super) struct Tasks(pub(super) Vec<tokio::task::AbortHandle>);
 
 impl Tasks {
-    fn push<T>(&mut self, handle: &JoinHandle<T>) {
+    pub(super) fn push<T>(&mut self, handle: &JoinHandle<T>) {
         self.0.push(handle.abort_handle());
     }
 }
@@ -242,9 +242,9 @@ async fn spawn_socket_mocap(
 }
 
 /// The link shared by the link task and, once that is gone, the control loop.
-type SharedLink = Arc<Mutex<Box<dyn Link>>>;
+pub(super) type SharedLink = Arc<Mutex<Box<dyn Link>>>;
 
-fn spawn_link(
+pub(super) fn spawn_link(
     link: SharedLink,
     clock: Clock,
     uplink: Arc<Uplink>,
@@ -287,19 +287,19 @@ fn spawn_link(
 
 /// How the control loop reaches the link: through the link task, or itself once the
 /// task has panicked.
-struct LinkPath {
-    link: SharedLink,
+pub(super) struct LinkPath {
+    pub(super) link: SharedLink,
     /// Latest-only slots to the link task.
-    uplink: Arc<Uplink>,
-    task: JoinHandle<Result<(), LinkError>>,
-    task_alive: bool,
+    pub(super) uplink: Arc<Uplink>,
+    pub(super) task: JoinHandle<Result<(), LinkError>>,
+    pub(super) task_alive: bool,
 }
 
 impl LinkPath {
     /// Sends one tick's packets, the setpoint (empty: none) first, in one hand-over to the
     /// link task; false when the setpoint could not be sent because the link is closed
     /// for good (the rest is best effort).
-    fn send_tick(&self, now_s: f64, setpoint: Vec<u8>, extra: Vec<Vec<u8>>) -> bool {
+    pub(super) fn send_tick(&self, now_s: f64, setpoint: Vec<u8>, extra: Vec<Vec<u8>>) -> bool {
         let has_setpoint = !setpoint.is_empty();
         if self.task_alive {
             let packets = std::iter::once(setpoint)
@@ -317,7 +317,7 @@ impl LinkPath {
 
     /// Checks the link task: a panic is returned as a fault (and the loop takes the link
     /// over), a link error ends the flight.
-    async fn check(&mut self) -> Result<Option<TaskFault>, FlyError> {
+    pub(super) async fn check(&mut self) -> Result<Option<TaskFault>, FlyError> {
         if !self.task_alive || !self.task.is_finished() {
             return Ok(None);
         }
@@ -335,7 +335,7 @@ impl LinkPath {
 
     /// The drone's console lines since the last call: from the task while it runs, else
     /// from the link itself.
-    fn console(&self, from_task: &mut mpsc::UnboundedReceiver<String>) -> Vec<String> {
+    pub(super) fn console(&self, from_task: &mut mpsc::UnboundedReceiver<String>) -> Vec<String> {
         let mut lines = Vec::new();
         while let Ok(line) = from_task.try_recv() {
             lines.push(line);
@@ -347,7 +347,7 @@ impl LinkPath {
     }
 
     /// Stats: from the task's watch while it runs, else from the link itself.
-    fn stats(&self, now_s: f64, watched: &watch::Receiver<LinkStats>) -> LinkStats {
+    pub(super) fn stats(&self, now_s: f64, watched: &watch::Receiver<LinkStats>) -> LinkStats {
         if self.task_alive {
             *watched.borrow()
         } else {
@@ -361,7 +361,7 @@ impl LinkPath {
     /// Closes the link task (it sends what is waiting), then sends the final stop
     /// packets on the link itself: several, for transports without acks, which the
     /// uplink's single setpoint slot would fold into one.
-    async fn close(self, now_s: f64) -> Result<(), FlyError> {
+    pub(super) async fn close(self, now_s: f64) -> Result<(), FlyError> {
         self.uplink.close();
         let result = if self.task_alive {
             match self.task.await {
@@ -380,7 +380,7 @@ impl LinkPath {
 }
 
 /// Opens the link `uri` (pushing the plan's parameters where the link supports them).
-async fn open_link(
+pub(super) async fn open_link(
     plan: &FlightPlan,
     uri: &LinkUri,
     sitl: Option<&Arc<Mutex<Sitl>>>,
@@ -432,7 +432,12 @@ async fn open_link(
     Ok(link)
 }
 
-fn status_line(t: f64, out: &TickOutput, mocap_age_s: Option<f64>, link: &LinkStats) -> String {
+pub(super) fn status_line(
+    t: f64,
+    out: &TickOutput,
+    mocap_age_s: Option<f64>,
+    link: &LinkStats,
+) -> String {
     let pos = out.estimate.map_or("      —      ".to_string(), |e| {
         format!(
             "({:+.2}, {:+.2}, {:+.2})",
@@ -464,7 +469,7 @@ fn status_line(t: f64, out: &TickOutput, mocap_age_s: Option<f64>, link: &LinkSt
 /// Runs the control loop `control` to its end on a new thread with a runtime of its
 /// own, the caller's worker handed back to its runtime meanwhile; `realtime` says
 /// whether that thread got a real-time priority.
-fn on_deadline_thread<F>(
+pub(super) fn on_deadline_thread<F>(
     control: F,
     realtime: &std::sync::atomic::AtomicBool,
 ) -> Result<(), FlyError>
@@ -542,15 +547,15 @@ async fn start_mocap(
 }
 
 /// One control step, caught: a panic lands the drone (a second one stops the motors).
-struct GuardedPilot {
-    pilot: Pilot,
-    control_panics: u32,
+pub(super) struct GuardedPilot {
+    pub(super) pilot: Pilot,
+    pub(super) control_panics: u32,
 }
 
 impl GuardedPilot {
     /// The tick's output (with the failsafe event of a panic first), or `None` when the
     /// pilot cannot be trusted any more (the caller stops the motors).
-    fn tick(
+    pub(super) fn tick(
         &mut self,
         input: &TickInput<'_>,
         field: &dyn NavigationField,

@@ -125,9 +125,12 @@ pub struct DroneSummary {
 pub struct SwarmSummary {
     /// Each drone, in file order.
     pub drones: Vec<DroneSummary>,
-    /// Least centre distance between any two drones over the flight (simulator truth,
-    /// in 3-D), m.
+    /// Least centre distance between any two drones over the flight, in 3-D, m: the
+    /// simulator's truth in the lock-step SITL, the drones' estimates in a paced flight.
     pub min_separation_m: f64,
+    /// Whether [`SwarmSummary::min_separation_m`] is the simulator's truth.
+    #[serde(skip)]
+    pub separation_from_truth: bool,
     /// Every drone reached its goal.
     pub reached_goal: bool,
 }
@@ -137,9 +140,14 @@ impl std::fmt::Display for SwarmSummary {
         let reached = self.drones.iter().filter(|d| d.reached_goal).count();
         writeln!(
             f,
-            "swarm of {}: {reached} reached their goals, least separation {:.3} m (truth)",
+            "swarm of {}: {reached} reached their goals, least separation {:.3} m ({})",
             self.drones.len(),
-            self.min_separation_m
+            self.min_separation_m,
+            if self.separation_from_truth {
+                "truth"
+            } else {
+                "estimates"
+            }
         )?;
         for d in &self.drones {
             writeln!(
@@ -326,6 +334,7 @@ pub fn run_swarm_lockstep(
                 reached_goal: drones.iter().all(|d| d.reached_goal),
                 drones,
                 min_separation_m,
+                separation_from_truth: true,
             });
         }
     }

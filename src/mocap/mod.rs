@@ -737,6 +737,13 @@ impl MocapSource {
             self.stats.malformed += 1;
             return None;
         };
+        // A datagram without the object is another sender's or another part of the
+        // frame: it neither counts as a frame of this object nor moves its frame clock,
+        // so several senders (one simulator per drone) can share one port.
+        if frame.object == ObjectRead::Missing {
+            self.stats.missing_object += 1;
+            return None;
+        }
         let fitted_s = match self.clock.observe(frame.frame_number, t_rx_s) {
             Observed::Stale => {
                 self.stats.stale_frames += 1;
@@ -753,10 +760,6 @@ impl MocapSource {
                 fitted_s
             }
         };
-        if frame.object == ObjectRead::Missing {
-            self.stats.missing_object += 1;
-            return None;
-        }
         if frame.trailing_bytes > 0 {
             self.stats.padded += 1;
         }

@@ -1,0 +1,422 @@
+//! The paced swarm daemon: several drones, each on a link of its own (CRTP over UDP, a
+//! Crazyradio), tracked by one mocap stream that carries every object, flown by one
+//! control loop in real time.
+//!
+//! The single-drone daemon's parts, one set per drone: the link and its task
+//! ([`super::paced`]'s link path: latest-only uplink slots, stats, console, the final
+//! stop packets), the guarded pilot (a panicking control step lands that drone) and the
+//! summary. One mocap socket feeds every drone's [`MocapSource`] (each picks its own
+//! object, so a Vicon Tracker frame that carries several objects, or several senders on
+//! one port, serve them all). Every control period the loop ticks each drone in file
+//! order: its poses, its neighbours' estimates (taken at the tick's time, before any
+//! drone ticks) through the [`SeparationFilter`], its pilot, its packets handed to its
+//! link. A drone whose link closes for good is left to its firmware's failsafes and the
+//! others fly on; Ctrl-C lands every drone, a second one stops every motor. The loop runs
+//! on its own thread (at a real-time priority where granted), as the single daemon's.
+//! Without a simulator there is no truth: the least separation is taken from the
+//! drones' estimates.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
+
+use super::paced::{
+    lock, on_deadline_thread, open_link, spawn_link, status_line, Clock, GuardedPilot, LinkPath,
+    SharedLink, Tasks, AFTER_DONE_S, MOCAP_CHANNEL, STATUS_PERIOD_S,
+};
+use super::pacer::{thread_cpu_time_s, Deadlines};
+use super::summary::SummaryBuilder;
+use super::tick::{TickFrame, TickTiming};
+use super::{
+    DroneSummary, FlyError, Interrupts, PacketRules, Record, SwarmPlan, SwarmSummary, TickPackets,
+};
+use crate::control::{FailsafeReason, FlightPhase, Pilot};
+use crate::field::NavigationField;
+use crate::link::uplink::Uplink;
+use crate::link::{LinkStats, LinkUri};
+use crate::mocap::{MocapError, MocapPose, MocapSource, MocapStats, MocapUri, SenderFilter};
+use crate::scene::ClearanceMap;
+use crate::swarm::{neighbours_of, DroneState, SeparationFilter};
+
+/// Where a paced swarm's links and mocap are.
+#[derive(Debug, Clone)]
+pub struct SwarmEndpoints {
+    /// Each drone's link, in the plan's order (`udp://…`, `radio://…`,
+    /// `radio+udp://…`; not the in-process SITL).
+    pub links: Vec<LinkUri>,
+    /// The one mocap stream every drone's object is in (Vicon Tracker's).
+    pub mocap: MocapUri,
+    /// Accept mocap datagrams only from this sender.
+    pub mocap_sender: Option<SenderFilter>,
+    /// Print ≈1 Hz status lines on stderr, one per drone.
+    pub status_lines: bool,
+    /// Ctrl-C presses: the daemon's signal handler presses these; so may a test.
+    pub interrupts: Interrupts,
+}
+
+/// Sees every record with the index of the drone it is about (from the control thread).
+pub type SwarmRecords = Box<dyn FnMut(usize, Record) + Send>;
+
+/// One drone's part of the loop.
+struct PacedDrone {
+    name: String,
+    pilot: GuardedPilot,
+    link: LinkPath,
+    rules: PacketRules,
+    stats_rx: watch::Receiver<LinkStats>,
+    console_rx: mpsc::UnboundedReceiver<String>,
+    summary: SummaryBuilder,
+    /// Its poses of this tick.
+    poses: Vec<MocapPose>,
+    done_at: Option<f64>,
+    /// Its link closed for good (the reason): it is no longer ticked.
+    link_lost: Option<String>,
+}
+
+impl PacedDrone {
+    fn finished(&self, now_s: f64) -> bool {
+        self.link_lost.is_some() || self.done_at.is_some_and(|d| now_s - d >= AFTER_DONE_S)
+    }
+}
+
+/// The mocap task: every datagram to every drone's source; `(drone, pose)` out.
+async fn spawn_swarm_mocap(
+    uri: &MocapUri,
+    mut sources: Vec<MocapSource>,
+    clock: Clock,
+    stats: Arc<Mutex<Vec<MocapStats>>>,
+    tx: mpsc::Sender<(usize, MocapPose)>,
+) -> Result<JoinHandle<()>, MocapError> {
+    let bind = uri.bind_addr();
+    let socket = crate::mocap::open_socket(bind, uri.multicast())?;
+    let socket = tokio::net::UdpSocket::from_std(socket).map_err(|source| MocapError::Socket {
+        addr: bind.to_string(),
+        source,
+    })?;
+    Ok(tokio::spawn(async move {
+        let mut buf = vec![0u8; crate::mocap::MAX_DATAGRAM];
+        while let Ok((n, from)) = socket.recv_from(&mut buf).await {
+            let now = clock.now_s();
+            let mut out = Vec::new();
+            for (i, source) in sources.iter_mut().enumerate() {
+                out.extend(source.accept_from(&buf[..n], from, now).map(|p| (i, p)));
+            }
+            *lock(&stats) = sources.iter().map(MocapSource::stats).collect();
+            for item in out {
+                if tx.send(item).await.is_err() {
+                    return;
+                }
+            }
+        }
+    }))
+}
+
+/// What the swarm knows of drone `d` at `now_s`: its estimate, and whether it filters.
+fn drone_state(pilot: &Pilot, now_s: f64) -> Option<DroneState> {
+    let e = pilot.estimate_at(now_s)?;
+    Some(DroneState {
+        position_m: e.position_m,
+        velocity_m_s: e.velocity_m_s,
+        cooperative: pilot.phase() == FlightPhase::Following,
+    })
+}
+
+/// The least 3-D distance between any two of `states`, m.
+fn least_distance_m(states: &[Option<DroneState>]) -> f64 {
+    let mut least = f64::INFINITY;
+    for (i, a) in states.iter().enumerate() {
+        for b in &states[i + 1..] {
+            if let (Some(a), Some(b)) = (a, b) {
+                let d2: f64 = (0..3)
+                    .map(|k| (a.position_m[k] - b.position_m[k]).powi(2))
+                    .sum();
+                least = least.min(d2.sqrt());
+            }
+        }
+    }
+    least
+}
+
+/// Opens drone `i`'s link (pushing its parameters) and starts its link task.
+async fn open_drone(
+    plan: &SwarmPlan,
+    i: usize,
+    uri: &LinkUri,
+    clock: Clock,
+    tasks: &mut Tasks,
+) -> Result<PacedDrone, FlyError> {
+    let d = &plan.drones[i];
+    if uri.is_sitl() {
+        return Err(FlyError::Other(format!(
+            "drone {}: the paced swarm flies real links (udp://, radio://); the in-process SITL swarm is lock-step (--fast)",
+            d.name
+        )));
+    }
+    let link: SharedLink =
+        Arc::new(Mutex::new(open_link(&d.plan, uri, None).await.map_err(
+            |e| FlyError::Other(format!("drone {}: {e}", d.name)),
+        )?));
+    let rules = PacketRules::new(&**lock(&link), &d.plan.control.failsafe);
+    let uplink = Arc::new(Uplink::new());
+    let (stats_tx, stats_rx) = watch::channel(LinkStats::default());
+    let (console_tx, console_rx) = mpsc::unbounded_channel();
+    let task = spawn_link(
+        link.clone(),
+        clock,
+        uplink.clone(),
+        stats_tx,
+        console_tx,
+        None,
+    );
+    tasks.push(&task);
+    Ok(PacedDrone {
+        name: d.name.clone(),
+        pilot: GuardedPilot {
+            pilot: Pilot::new(d.plan.control.clone(), d.plan.mission)?,
+            control_panics: 0,
+        },
+        link: LinkPath {
+            link,
+            uplink,
+            task,
+            task_alive: true,
+        },
+        rules,
+        stats_rx,
+        console_rx,
+        summary: SummaryBuilder::new(d.plan.mission.goal, d.plan.mission.mode),
+        poses: Vec::new(),
+        done_at: None,
+        link_lost: None,
+    })
+}
+
+/// Flies `plan` paced in real time over `endpoints`, drone `i` on `fields[i]`, all in
+/// `room`; `records` sees every drone's records.
+#[allow(clippy::too_many_lines)] // the loop body is the daemon's whole schedule
+pub async fn fly_swarm(
+    plan: SwarmPlan,
+    endpoints: SwarmEndpoints,
+    fields: Vec<Arc<dyn NavigationField>>,
+    room: Arc<dyn ClearanceMap>,
+    mut records: Option<SwarmRecords>,
+) -> Result<SwarmSummary, FlyError> {
+    let n = plan.drones.len();
+    if fields.len() != n || endpoints.links.len() != n {
+        return Err(FlyError::Other(format!(
+            "swarm: {n} drones but {} fields and {} links",
+            fields.len(),
+            endpoints.links.len()
+        )));
+    }
+    if matches!(endpoints.mocap, MocapUri::NatNet(_)) {
+        return Err(FlyError::Other(
+            "the paced swarm reads Vicon Tracker's stream (vicon://); NatNet picks one rigid body per stream and is not built for swarms yet".into(),
+        ));
+    }
+    let clock = Clock(std::time::Instant::now());
+    let mut tasks = Tasks(Vec::new());
+    let sources: Vec<MocapSource> = plan
+        .drones
+        .iter()
+        .map(|d| {
+            let m = d.plan.control.mocap;
+            MocapSource::with_sender_filter(&d.plan.mocap_object, endpoints.mocap_sender)
+                .with_euler(m.euler)
+                .with_stamps(m.stamps, m.fit_window_frames)
+        })
+        .collect();
+    let mocap_stats = Arc::new(Mutex::new(vec![MocapStats::default(); n]));
+    let (mocap_tx, mut mocap_rx) = mpsc::channel(MOCAP_CHANNEL * n.max(1));
+    let mocap = spawn_swarm_mocap(
+        &endpoints.mocap,
+        sources,
+        clock,
+        mocap_stats.clone(),
+        mocap_tx,
+    )
+    .await?;
+    tasks.push(&mocap);
+    let mut drones = Vec::with_capacity(n);
+    for (i, uri) in endpoints.links.iter().enumerate() {
+        drones.push(open_drone(&plan, i, uri, clock, &mut tasks).await?);
+    }
+    let interrupts = endpoints.interrupts.clone();
+    {
+        let interrupts = interrupts.clone();
+        let signals = tokio::spawn(async move {
+            while tokio::signal::ctrl_c().await.is_ok() {
+                interrupts.press();
+            }
+        });
+        tasks.push(&signals);
+    }
+    let rate_hz = plan
+        .drones
+        .first()
+        .map_or(100.0, |d| d.plan.control.phases.control_rate_hz);
+    let mut deadlines = Deadlines::new(Duration::from_secs_f64(1.0 / rate_hz));
+    let realtime = std::sync::atomic::AtomicBool::new(false);
+    let mut min_separation_m = f64::INFINITY;
+    let mut last_status_s = f64::NEG_INFINITY;
+    let control = async {
+        loop {
+            let scheduled = deadlines.wait();
+            let now = clock.now_s();
+            let lateness_s = std::time::Instant::now()
+                .saturating_duration_since(scheduled.due)
+                .as_secs_f64();
+            for d in &mut drones {
+                d.poses.clear();
+            }
+            while let Ok((i, pose)) = mocap_rx.try_recv() {
+                drones[i].poses.push(pose);
+            }
+            let states: Vec<Option<DroneState>> = drones
+                .iter()
+                .map(|d| drone_state(&d.pilot.pilot, now))
+                .collect();
+            min_separation_m = min_separation_m.min(least_distance_m(&states));
+            let presses = interrupts.presses();
+            let operator = interrupts.request();
+            for (i, d) in drones.iter_mut().enumerate() {
+                if d.link_lost.is_some() {
+                    continue;
+                }
+                let started = std::time::Instant::now();
+                let cpu_start = thread_cpu_time_s();
+                let mut fault_events = Vec::new();
+                match d.link.check().await {
+                    Ok(None) => {}
+                    Ok(Some(fault)) => {
+                        let reason = FailsafeReason::TaskPanicked {
+                            task: fault.task.to_string(),
+                            message: fault.message,
+                        };
+                        fault_events.extend(d.pilot.pilot.land_after_fault(now, reason, true));
+                    }
+                    Err(e) => {
+                        if endpoints.status_lines {
+                            eprintln!(
+                                "{}: link closed: {e}; its firmware's failsafes take over",
+                                d.name
+                            );
+                        }
+                        d.link_lost = Some(e.to_string());
+                        continue;
+                    }
+                }
+                let neighbours = neighbours_of(&states, i, plan.separation.vertical_band_m);
+                let filter = SeparationFilter::new(
+                    plan.separation,
+                    plan.drones[i].plan.mission.robot_radius_m,
+                    plan.wall_clearance_m,
+                    &neighbours,
+                    room.as_ref(),
+                );
+                let console = d.link.console(&mut d.console_rx);
+                let frame = TickFrame {
+                    now_s: now,
+                    poses: &d.poses,
+                    stats: d.link.stats(now, &d.stats_rx),
+                    console: &console,
+                    velocity_filter: Some(&filter),
+                };
+                let airborne = d.pilot.pilot.phase().is_airborne();
+                let input = frame.input(&mut d.summary, airborne, operator);
+                let Some(mut out) = d
+                    .pilot
+                    .tick(&input, fields[i].as_ref(), room.as_ref(), true)
+                else {
+                    if endpoints.status_lines {
+                        eprintln!("{}: control step panicked again: motors stopped", d.name);
+                    }
+                    d.link.send_tick(
+                        now,
+                        crate::link::crtp::Setpoint::Stop.encode().to_bytes(),
+                        Vec::new(),
+                    );
+                    d.link_lost = Some("control step panicked twice".into());
+                    continue;
+                };
+                out.events.splice(0..0, fault_events);
+                let TickPackets { setpoint, extra } = frame.packets(&out, d.rules);
+                let sent = d.link.send_tick(now, setpoint.clone(), extra);
+                let timing = TickTiming {
+                    lateness_s,
+                    compute_s: started.elapsed().as_secs_f64(),
+                    compute_cpu_s: cpu_start.zip(thread_cpu_time_s()).map(|(a, b)| b - a),
+                };
+                let mut emit = records.as_mut().map(|f| move |r: Record| f(i, r));
+                frame.conclude(
+                    &mut d.summary,
+                    &out,
+                    &setpoint,
+                    None,
+                    Some(timing),
+                    room.as_ref(),
+                    emit.as_mut().map(|f| f as &mut dyn FnMut(Record)),
+                );
+                if endpoints.status_lines {
+                    for e in &out.events {
+                        eprintln!("{}: {e}", d.name);
+                    }
+                    if now - last_status_s >= STATUS_PERIOD_S {
+                        let age = d.poses.last().map(|p| now - p.t_valid_s);
+                        eprintln!(
+                            "{:<8} {}",
+                            d.name,
+                            status_line(now, &out, age, &frame.stats)
+                        );
+                    }
+                }
+                if out.phase == FlightPhase::Done && d.done_at.is_none() {
+                    d.done_at = Some(now);
+                }
+                if !sent {
+                    d.link_lost = Some("the link closed for good".into());
+                }
+            }
+            if now - last_status_s >= STATUS_PERIOD_S {
+                last_status_s = now;
+            }
+            let aborted = presses >= 2;
+            let longest = plan.max_duration_s;
+            if aborted || drones.iter().all(|d| d.finished(now)) || now > longest {
+                break;
+            }
+        }
+        Ok::<(), FlyError>(())
+    };
+    on_deadline_thread(control, &realtime)?;
+    let end = clock.now_s();
+    let stats = lock(&mocap_stats).clone();
+    let mut summaries = Vec::with_capacity(n);
+    for (d, source) in drones.into_iter().zip(stats) {
+        let final_stats = *d.stats_rx.borrow();
+        d.link.close(end).await?;
+        let mut flight = d.summary.finish(end, final_stats, Some(source));
+        if let Some(j) = flight.jitter.as_mut() {
+            j.realtime_priority = Some(realtime.load(std::sync::atomic::Ordering::Relaxed));
+        }
+        if let Some(reason) = &d.link_lost {
+            flight.failsafes.push(format!("link lost: {reason}"));
+        }
+        summaries.push(DroneSummary {
+            name: d.name,
+            reached_goal: flight.reached_goal,
+            min_clearance_m: flight.min_clearance_m,
+            failsafes: flight.failsafes.clone(),
+            flight,
+        });
+    }
+    drop(tasks);
+    Ok(SwarmSummary {
+        reached_goal: summaries.iter().all(|d| d.reached_goal),
+        drones: summaries,
+        min_separation_m,
+        separation_from_truth: false,
+    })
+}
