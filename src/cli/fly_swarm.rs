@@ -77,6 +77,12 @@ fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<SwarmRun, CliErro
             swarm.source, d.name
         )));
     }
+    if swarm.radio.poses == crate::swarm::PoseDelivery::PackedBroadcast {
+        return Err(CliError::input(format!(
+            "{}: radio.poses: \"packed-broadcast\" needs the drones on one shared Crazyradio, which the paced swarm does not have yet (each drone has its own link): use \"unicast\" or --fast",
+            swarm.source
+        )));
+    }
     let Some(uri) = opts.mocap.as_deref() else {
         return Err(CliError::input(
             "--swarm without --fast: needs --mocap vicon://BIND:PORT, the stream every drone's object is in",

@@ -10,7 +10,8 @@
 //!   and a [`tokio::sync::broadcast`] stream of [`Record`]s for a recorder.
 //!
 //! Both end with a [`FlightSummary`]. [`run_swarm_lockstep`] flies several drones in
-//! one room lock-step, one lock-step drone each, and ends with a [`SwarmSummary`].
+//! one room lock-step, one lock-step drone each, and [`fly_swarm`] flies them paced over
+//! their own links with one mocap stream; both end with a [`SwarmSummary`].
 
 mod lockstep;
 mod paced;

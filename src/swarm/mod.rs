@@ -5,7 +5,8 @@
 //! drones' estimates; hands on one [`crate::plan`] field per drone ([`plan_fields`]: the
 //! room's goal-independent work done once, one goal solve each) and, per drone and tick, a
 //! [`SeparationFilter`] the drone's [`crate::control::Pilot`] applies to its velocity
-//! reference. The lock-step runner that flies them is `crate::daemon::run_swarm_lockstep`.
+//! reference. The runners that fly them are `crate::daemon::run_swarm_lockstep` (the SITL,
+//! lock-step) and `crate::daemon::fly_swarm` (real links, paced).
 
 mod file;
 mod separation;
