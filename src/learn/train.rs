@@ -1028,7 +1028,8 @@ mod tests {
             let before = p[0];
             let expected = LrSchedule::Cosine.rate_at(0.1, s, total);
             assert_eq!(adam.next_rate(), expected);
-            adam.step([Some((&mut p[..], &[2.0f64][..]))]).unwrap();
+            adam.step([Some((&mut p[..], &[2.0f64][..]))])
+                .expect("one tensor of its shape");
             assert!(((before - p[0]) - expected).abs() < 1e-6, "step {s}");
         }
     }

@@ -1102,8 +1102,8 @@ mod tests {
             quat_xyzw: [0.0, 0.0, 0.0, 1.0],
         };
         let items = [
-            crtp::PackedPoseItem::new(0x03, &pose(-1.0)).unwrap(),
-            crtp::PackedPoseItem::new(0x07, &pose(2.0)).unwrap(),
+            crtp::PackedPoseItem::new(0x03, &pose(-1.0)).expect("in range"),
+            crtp::PackedPoseItem::new(0x07, &pose(2.0)).expect("in range"),
         ];
         let packet = crtp::ext_pose_packed(&items)[0].to_bytes();
         let mut fw = Firmware::new().with_radio_address(0xE7_E7E7_E707);
