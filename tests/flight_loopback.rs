@@ -348,19 +348,17 @@ fn a_ground_station_killed_in_cruise_leaves_the_drone_landed_clear_and_locked() 
     assert!(info & locked != 0, "not locked: {info:#06x}");
 }
 
-/// One `groundstation sitl` process per drone, each answering CRTP on its own port and
-/// streaming its own object to one shared Vicon port, as several drones in one Tracker
-/// stream; `fly --swarm` flies them paced over their own UDP links.
-#[test]
-fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() {
+/// One `groundstation sitl` process per drone of `drones` (name, start, goal) in case1,
+/// each answering CRTP on its own port and streaming its own object to one shared Vicon
+/// port, as several drones in one Tracker stream; the processes, the swarm file and the
+/// Vicon port.
+fn swarm_processes(
+    bin: &str,
+    dir: &std::path::Path,
+    drones: &[(&str, [f64; 2], [f64; 2])],
+) -> (Vec<Killed>, std::path::PathBuf, u16) {
     use crate::sitl_support::free_port;
-    let bin = env!("CARGO_BIN_EXE_groundstation");
-    let dir = tempfile::tempdir().expect("tempdir");
     let vicon = free_port();
-    let drones = [
-        ("cf1", [-1.6, -1.1], [1.6, 1.1]),
-        ("cf2", [1.6, 1.1], [-1.6, -1.1]),
-    ];
     let mut swarm = String::new();
     let mut sims = Vec::new();
     for (i, (name, start, goal)) in drones.iter().enumerate() {
@@ -372,7 +370,7 @@ fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() 
                 .arg(format!("--start={},{}", start[0], start[1]))
                 .args(["--crtp", &format!("127.0.0.1:{crtp}")])
                 .args(["--vicon", &format!("127.0.0.1:{vicon}")])
-                .current_dir(dir.path())
+                .current_dir(dir)
                 .stdout(Stdio::null())
                 .stderr(Stdio::null())
                 .spawn()
@@ -383,27 +381,66 @@ fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() 
             start[0], start[1], goal[0], goal[1]
         ));
     }
-    let file = dir.path().join("swarm.toml");
+    let file = dir.join("swarm.toml");
     std::fs::write(&file, swarm).expect("swarm file");
     std::thread::sleep(std::time::Duration::from_millis(500));
-    let summary = dir.path().join("summary.json");
+    (sims, file, vicon)
+}
+
+/// `fly --swarm FILE --mocap vicon://…` (paced) in `dir`; its exit success, stdout and
+/// summary JSON.
+fn fly_swarm_paced(
+    bin: &str,
+    dir: &std::path::Path,
+    file: &std::path::Path,
+    vicon: u16,
+) -> (bool, String, serde_json::Value) {
+    let summary = dir.join("summary.json");
     let out = Command::new(bin)
         .args(["fly", "--scene", "case1", "--swarm"])
-        .arg(&file)
+        .arg(file)
         .args(["--mocap", &format!("vicon://127.0.0.1:{vicon}")])
         .arg("--summary-json")
         .arg(&summary)
-        .current_dir(dir.path())
+        .current_dir(dir)
         .output()
         .expect("fly runs");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let text = std::fs::read_to_string(&summary).unwrap_or_else(|_| {
+        panic!(
+            "no summary:\n{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    });
+    (
         out.status.success(),
-        "fly failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+        stdout,
+        serde_json::from_str(&text).expect("json"),
+    )
+}
+
+/// The failsafes of drone `d` of a swarm summary, as text.
+fn failsafes_of(d: &serde_json::Value) -> Vec<String> {
+    d["failsafes"]
+        .as_array()
+        .expect("failsafes")
+        .iter()
+        .map(|f| f.as_str().expect("text").to_string())
+        .collect()
+}
+
+/// Two drones crossing case1, flown paced over one UDP link each and one Vicon port.
+#[test]
+fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() {
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let drones = [
+        ("cf1", [-1.6, -1.1], [1.6, 1.1]),
+        ("cf2", [1.6, 1.1], [-1.6, -1.1]),
+    ];
+    let (_sims, file, vicon) = swarm_processes(bin, dir.path(), &drones);
+    let (ok, stdout, json) = fly_swarm_paced(bin, dir.path(), &file, vicon);
+    assert!(ok, "{stdout}\n{json}");
     assert_eq!(json["reached_goal"], true, "{json}");
     for d in json["drones"].as_array().expect("drones") {
         assert!(
@@ -411,8 +448,7 @@ fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() 
             "{d}"
         );
         // As for one drone: a loaded host may stall a process past the stale limit.
-        for f in d["failsafes"].as_array().expect("failsafes") {
-            let f = f.as_str().expect("text");
+        for f in failsafes_of(d) {
             assert!(f.starts_with("mocap stale"), "{}: {f}", d["name"]);
         }
     }
@@ -427,4 +463,39 @@ fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() 
         .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
         .collect();
     assert_eq!(logs.len(), 1, "one mission record");
+}
+
+/// A drone whose simulator dies in cruise (its link and its mocap object gone at once)
+/// is left to its own failsafes while the other flies on to its goal.
+#[test]
+fn in_a_paced_swarm_a_drone_that_goes_silent_is_left_behind_and_the_other_arrives() {
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let drones = [
+        ("cf1", [-1.6, -1.1], [1.6, 1.1]),
+        ("cf2", [1.6, -1.1], [-1.6, 1.1]),
+    ];
+    let (mut sims, file, vicon) = swarm_processes(bin, dir.path(), &drones);
+    let mut silent = sims.pop().expect("cf2's simulator");
+    let killer = std::thread::spawn(move || {
+        std::thread::sleep(std::time::Duration::from_secs(10));
+        let _ = silent.0.kill();
+        let _ = silent.0.wait();
+    });
+    let (ok, stdout, json) = fly_swarm_paced(bin, dir.path(), &file, vicon);
+    killer.join().expect("killer");
+    assert!(!ok, "not every drone arrived: exit 1\n{stdout}");
+    let drones = json["drones"].as_array().expect("drones");
+    assert_eq!(drones[0]["reached_goal"], true, "{json}");
+    for f in failsafes_of(&drones[0]) {
+        assert!(f.starts_with("mocap stale"), "cf1: {f}");
+    }
+    assert_eq!(drones[1]["reached_goal"], false, "{json}");
+    let lost = failsafes_of(&drones[1]);
+    // Its downlink went quiet first: the ground stops its stream and leaves it to the
+    // on-board failsafe, as for one drone.
+    assert!(
+        lost.iter().any(|f| f.starts_with("radio silent")),
+        "cf2 noticed it: {lost:?}"
+    );
 }
