@@ -488,14 +488,16 @@ fn in_a_paced_swarm_a_drone_that_goes_silent_is_left_behind_and_the_other_arrive
     let drones = json["drones"].as_array().expect("drones");
     assert_eq!(drones[0]["reached_goal"], true, "{json}");
     for f in failsafes_of(&drones[0]) {
-        assert!(f.starts_with("mocap stale"), "cf1: {f}");
+        assert!(f.starts_with("mocap stale"), "cf1: {f}\n{json}");
     }
     assert_eq!(drones[1]["reached_goal"], false, "{json}");
     let lost = failsafes_of(&drones[1]);
-    // Its downlink went quiet first: the ground stops its stream and leaves it to the
-    // on-board failsafe, as for one drone.
+    // Its downlink and its mocap object went quiet together: whichever the ground sees
+    // first, it stops commanding it (the radio's failsafe leaves it to the on-board one,
+    // the mocap's lands it), as for one drone.
     assert!(
-        lost.iter().any(|f| f.starts_with("radio silent")),
-        "cf2 noticed it: {lost:?}"
+        lost.iter()
+            .any(|f| f.starts_with("radio silent") || f.starts_with("mocap lost")),
+        "cf2 noticed it: {lost:?}\n{json}"
     );
 }
