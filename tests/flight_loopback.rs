@@ -349,26 +349,28 @@ fn a_ground_station_killed_in_cruise_leaves_the_drone_landed_clear_and_locked() 
 }
 
 /// One `groundstation sitl` process per drone of `drones` (name, start, goal) in case1,
-/// each answering CRTP on its own port and streaming its own object to one shared Vicon
-/// port, as several drones in one Tracker stream; the processes, the swarm file and the
-/// Vicon port.
+/// each answering CRTP (or, with `radio`, Crazyradio transactions: `radio+udp://`) on its
+/// own port and streaming its own object to one shared Vicon port, as several drones in
+/// one Tracker stream; the processes, the swarm file and the Vicon port.
 fn swarm_processes(
     bin: &str,
     dir: &std::path::Path,
     drones: &[(&str, [f64; 2], [f64; 2])],
+    radio: bool,
 ) -> (Vec<Killed>, std::path::PathBuf, u16) {
     use crate::sitl_support::free_port;
     let vicon = free_port();
     let mut swarm = String::new();
     let mut sims = Vec::new();
     for (i, (name, start, goal)) in drones.iter().enumerate() {
-        let crtp = free_port();
+        let (crtp, air) = (free_port(), free_port());
         sims.push(Killed(
             Command::new(bin)
                 .args(["sitl", "--scene", "case1", "--object", name, "--seed"])
                 .arg(i.to_string())
                 .arg(format!("--start={},{}", start[0], start[1]))
                 .args(["--crtp", &format!("127.0.0.1:{crtp}")])
+                .args(["--air", &format!("127.0.0.1:{air}")])
                 .args(["--vicon", &format!("127.0.0.1:{vicon}")])
                 .current_dir(dir)
                 .stdout(Stdio::null())
@@ -376,8 +378,13 @@ fn swarm_processes(
                 .spawn()
                 .expect("sitl starts"),
         ));
+        let uri = if radio {
+            format!("radio+udp://127.0.0.1:{air}")
+        } else {
+            format!("udp://127.0.0.1:{crtp}")
+        };
         swarm.push_str(&format!(
-            "[[drone]]\nname = \"{name}\"\nuri = \"udp://127.0.0.1:{crtp}\"\nstart = [{}, {}]\ngoal = [{}, {}]\n\n",
+            "[[drone]]\nname = \"{name}\"\nuri = \"{uri}\"\nstart = [{}, {}]\ngoal = [{}, {}]\n\n",
             start[0], start[1], goal[0], goal[1]
         ));
     }
@@ -429,16 +436,17 @@ fn failsafes_of(d: &serde_json::Value) -> Vec<String> {
         .collect()
 }
 
-/// Two drones crossing case1, flown paced over one UDP link each and one Vicon port.
-#[test]
-fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() {
+/// Two drones crossing case1, flown paced over one link each and one Vicon port: CRTP
+/// over UDP, or (`radio`) the Crazyradio link's whole stack with each dongle replaced by
+/// a UDP air.
+fn paced_crossing(radio: bool) {
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
     let drones = [
         ("cf1", [-1.6, -1.1], [1.6, 1.1]),
         ("cf2", [1.6, 1.1], [-1.6, -1.1]),
     ];
-    let (_sims, file, vicon) = swarm_processes(bin, dir.path(), &drones);
+    let (_sims, file, vicon) = swarm_processes(bin, dir.path(), &drones, radio);
     let (ok, stdout, json) = fly_swarm_paced(bin, dir.path(), &file, vicon);
     assert!(ok, "{stdout}\n{json}");
     assert_eq!(json["reached_goal"], true, "{json}");
@@ -465,6 +473,17 @@ fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() 
     assert_eq!(logs.len(), 1, "one mission record");
 }
 
+#[test]
+fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() {
+    paced_crossing(false);
+}
+
+#[cfg(feature = "radio")]
+#[test]
+fn a_paced_swarm_crosses_case1_over_one_crazyradio_link_per_drone() {
+    paced_crossing(true);
+}
+
 /// A drone whose simulator dies in cruise (its link and its mocap object gone at once)
 /// is left to its own failsafes while the other flies on to its goal.
 #[test]
@@ -475,7 +494,7 @@ fn in_a_paced_swarm_a_drone_that_goes_silent_is_left_behind_and_the_other_arrive
         ("cf1", [-1.6, -1.1], [1.6, 1.1]),
         ("cf2", [1.6, -1.1], [-1.6, 1.1]),
     ];
-    let (mut sims, file, vicon) = swarm_processes(bin, dir.path(), &drones);
+    let (mut sims, file, vicon) = swarm_processes(bin, dir.path(), &drones, false);
     let mut silent = sims.pop().expect("cf2's simulator");
     let killer = std::thread::spawn(move || {
         std::thread::sleep(std::time::Duration::from_secs(10));
