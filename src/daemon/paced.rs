@@ -203,6 +203,16 @@ fn spawn_sim_mocap(
     })
 }
 
+/// The socket `uri` names, bound (and its multicast group joined), for tokio.
+pub(super) fn mocap_socket(uri: &MocapUri) -> Result<tokio::net::UdpSocket, MocapError> {
+    let bind = uri.bind_addr();
+    let socket = crate::mocap::open_socket(bind, uri.multicast())?;
+    tokio::net::UdpSocket::from_std(socket).map_err(|source| MocapError::Socket {
+        addr: bind.to_string(),
+        source,
+    })
+}
+
 /// The socket task of every mocap stream: the format is the source's.
 async fn spawn_socket_mocap(
     uri: MocapUri,
@@ -212,12 +222,7 @@ async fn spawn_socket_mocap(
     tamper: Option<PoseTamper>,
     tx: mpsc::Sender<MocapPose>,
 ) -> Result<JoinHandle<()>, MocapError> {
-    let bind = uri.bind_addr();
-    let socket = crate::mocap::open_socket(bind, uri.multicast())?;
-    let socket = tokio::net::UdpSocket::from_std(socket).map_err(|source| MocapError::Socket {
-        addr: bind.to_string(),
-        source,
-    })?;
+    let socket = mocap_socket(&uri)?;
     *lock(&stats) = source.stats();
     Ok(tokio::spawn(async move {
         let mut source = source;

@@ -23,8 +23,8 @@ use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 
 use super::paced::{
-    lock, on_deadline_thread, open_link, spawn_link, status_line, Clock, GuardedPilot, LinkPath,
-    SharedLink, Tasks, AFTER_DONE_S, MOCAP_CHANNEL, STATUS_PERIOD_S,
+    lock, mocap_socket, on_deadline_thread, open_link, spawn_link, status_line, Clock,
+    GuardedPilot, LinkPath, SharedLink, Tasks, AFTER_DONE_S, MOCAP_CHANNEL, STATUS_PERIOD_S,
 };
 use super::pacer::{thread_cpu_time_s, Deadlines};
 use super::summary::SummaryBuilder;
@@ -38,7 +38,7 @@ use crate::link::uplink::Uplink;
 use crate::link::{LinkStats, LinkUri};
 use crate::mocap::{MocapError, MocapPose, MocapSource, MocapStats, MocapUri, SenderFilter};
 use crate::scene::ClearanceMap;
-use crate::swarm::{neighbours_of, DroneState, SeparationFilter};
+use crate::swarm::{neighbours_of, DroneState};
 
 /// Where a paced swarm's links and mocap are.
 #[derive(Debug, Clone)]
@@ -89,12 +89,7 @@ async fn spawn_swarm_mocap(
     stats: Arc<Mutex<Vec<MocapStats>>>,
     tx: mpsc::Sender<(usize, MocapPose)>,
 ) -> Result<JoinHandle<()>, MocapError> {
-    let bind = uri.bind_addr();
-    let socket = crate::mocap::open_socket(bind, uri.multicast())?;
-    let socket = tokio::net::UdpSocket::from_std(socket).map_err(|source| MocapError::Socket {
-        addr: bind.to_string(),
-        source,
-    })?;
+    let socket = mocap_socket(uri)?;
     Ok(tokio::spawn(async move {
         let mut buf = vec![0u8; crate::mocap::MAX_DATAGRAM];
         while let Ok((n, from)) = socket.recv_from(&mut buf).await {
@@ -309,13 +304,7 @@ pub async fn fly_swarm(
                     }
                 }
                 let neighbours = neighbours_of(&states, i, plan.separation.vertical_band_m);
-                let filter = SeparationFilter::new(
-                    plan.separation,
-                    plan.drones[i].plan.mission.robot_radius_m,
-                    plan.wall_clearance_m,
-                    &neighbours,
-                    room.as_ref(),
-                );
+                let filter = plan.separation_filter(i, &neighbours, room.as_ref());
                 let console = d.link.console(&mut d.console_rx);
                 let frame = TickFrame {
                     now_s: now,

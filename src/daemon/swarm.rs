@@ -23,7 +23,8 @@ use crate::mocap::MocapPose;
 use crate::scene::{ClearanceMap, Scene};
 use crate::sim::{MocapFrame, Sitl};
 use crate::swarm::{
-    neighbours_of, DroneState, PoseDelivery, RadioConfig, SeparationConfig, SeparationFilter, Swarm,
+    neighbours_of, DroneState, Neighbour, PoseDelivery, RadioConfig, SeparationConfig,
+    SeparationFilter, Swarm,
 };
 
 /// One drone of a swarm flight.
@@ -101,6 +102,24 @@ impl SwarmPlan {
             max_duration_s: 180.0,
             radio: swarm.radio,
         }
+    }
+}
+
+impl SwarmPlan {
+    /// The separation layer of drone `i` against `neighbours` in `room`.
+    pub(super) fn separation_filter<'a>(
+        &self,
+        i: usize,
+        neighbours: &'a [Neighbour],
+        room: &'a dyn ClearanceMap,
+    ) -> SeparationFilter<'a> {
+        SeparationFilter::new(
+            self.separation,
+            self.drones[i].plan.mission.robot_radius_m,
+            self.wall_clearance_m,
+            neighbours,
+            room,
+        )
     }
 }
 
@@ -291,13 +310,7 @@ pub fn run_swarm_lockstep(
         for (i, drone) in drones.iter_mut().enumerate() {
             let poses = &poses[i];
             let neighbours = neighbours_of(&states, i, plan.separation.vertical_band_m);
-            let filter = SeparationFilter::new(
-                plan.separation,
-                plan.drones[i].plan.mission.robot_radius_m,
-                plan.wall_clearance_m,
-                &neighbours,
-                room,
-            );
+            let filter = plan.separation_filter(i, &neighbours, room);
             let mut emit = hooks.on_record.as_mut().map(|f| move |r: Record| f(i, &r));
             drone.tick(
                 now,
