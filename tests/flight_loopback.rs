@@ -358,6 +358,17 @@ fn swarm_processes(
     drones: &[(&str, [f64; 2], [f64; 2])],
     radio: bool,
 ) -> (Vec<Killed>, std::path::PathBuf, u16) {
+    swarm_processes_with(bin, dir, drones, radio, &|_| Vec::new())
+}
+
+/// [`swarm_processes`] with `extra(i)` arguments for drone `i`'s simulator.
+fn swarm_processes_with(
+    bin: &str,
+    dir: &std::path::Path,
+    drones: &[(&str, [f64; 2], [f64; 2])],
+    radio: bool,
+    extra: &dyn Fn(usize) -> Vec<String>,
+) -> (Vec<Killed>, std::path::PathBuf, u16) {
     use crate::sitl_support::free_port;
     let vicon = free_port();
     let mut swarm = String::new();
@@ -372,6 +383,7 @@ fn swarm_processes(
                 .args(["--crtp", &format!("127.0.0.1:{crtp}")])
                 .args(["--air", &format!("127.0.0.1:{air}")])
                 .args(["--vicon", &format!("127.0.0.1:{vicon}")])
+                .args(extra(i))
                 .current_dir(dir)
                 .stdout(Stdio::null())
                 .stderr(Stdio::null())
@@ -402,11 +414,22 @@ fn fly_swarm_paced(
     file: &std::path::Path,
     vicon: u16,
 ) -> (bool, String, serde_json::Value) {
+    fly_swarm_on(bin, dir, file, &format!("vicon://127.0.0.1:{vicon}"))
+}
+
+/// `fly --swarm FILE --mocap MOCAP` (paced) in `dir`; its exit success, stdout and
+/// summary JSON.
+fn fly_swarm_on(
+    bin: &str,
+    dir: &std::path::Path,
+    file: &std::path::Path,
+    mocap: &str,
+) -> (bool, String, serde_json::Value) {
     let summary = dir.join("summary.json");
     let out = Command::new(bin)
         .args(["fly", "--scene", "case1", "--swarm"])
         .arg(file)
-        .args(["--mocap", &format!("vicon://127.0.0.1:{vicon}")])
+        .args(["--mocap", mocap])
         .arg("--summary-json")
         .arg(&summary)
         .current_dir(dir)
@@ -519,4 +542,58 @@ fn in_a_paced_swarm_a_drone_that_goes_silent_is_left_behind_and_the_other_arrive
             .any(|f| f.starts_with("radio silent") || f.starts_with("mocap lost")),
         "cf2 noticed it: {lost:?}\n{json}"
     );
+}
+
+/// The same crossing tracked by NatNet: each simulator streams its rigid body (ids 1 and
+/// 2) to one data port, and a stand-in for Motive's command port answers the model
+/// definitions with both names, by which the swarm finds each drone's id.
+#[test]
+fn a_paced_swarm_finds_each_rigid_body_by_name_in_one_natnet_stream() {
+    use crate::sitl_support::free_port;
+    use groundstation::mocap::natnet::{
+        encode_model_definitions, NatNetRigidBodyDescription, NatNetVersion,
+    };
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = free_port();
+    let command = std::net::UdpSocket::bind("127.0.0.1:0").expect("command port");
+    let command_port = command.local_addr().expect("addr").port();
+    let bodies: Vec<NatNetRigidBodyDescription> = [("cf1", 1), ("cf2", 2)]
+        .iter()
+        .map(|&(name, id)| NatNetRigidBodyDescription {
+            name: name.into(),
+            id,
+            parent_id: -1,
+            offset_m: [0.0; 3],
+        })
+        .collect();
+    let answer = encode_model_definitions(NatNetVersion::default(), &bodies).expect("encodes");
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 64];
+        while let Ok((_, from)) = command.recv_from(&mut buf) {
+            let _ = command.send_to(&answer, from);
+        }
+    });
+    let drones = [
+        ("cf1", [-1.6, -1.1], [1.6, 1.1]),
+        ("cf2", [1.6, 1.1], [-1.6, -1.1]),
+    ];
+    let natnet = |i: usize| {
+        vec![
+            "--natnet".to_string(),
+            format!("127.0.0.1:{data}"),
+            "--natnet-id".to_string(),
+            (i + 1).to_string(),
+        ]
+    };
+    let (_sims, file, _vicon) = swarm_processes_with(bin, dir.path(), &drones, false, &natnet);
+    let mocap = format!("natnet://127.0.0.1:{data}?server=127.0.0.1:{command_port}");
+    let (ok, stdout, json) = fly_swarm_on(bin, dir.path(), &file, &mocap);
+    assert!(ok, "{stdout}\n{json}");
+    assert_eq!(json["reached_goal"], true, "{json}");
+    for d in json["drones"].as_array().expect("drones") {
+        for f in failsafes_of(d) {
+            assert!(f.starts_with("mocap stale"), "{}: {f}", d["name"]);
+        }
+    }
 }

@@ -267,8 +267,8 @@ fn fly_refuses_the_swarm_combinations_it_does_not_fly() {
         ],
         dir.path(),
     );
-    let line = assert_bad_input(&out, "a paced swarm on NatNet");
-    assert!(line.contains("vicon://"), "{line}");
+    let line = assert_bad_input(&out, "a paced swarm on one NatNet rigid body");
+    assert!(line.contains("mocap_object"), "{line}");
     assert!(
         !dir.path().join("logs").exists(),
         "nothing is written on bad input"

@@ -163,9 +163,10 @@ pub(super) fn run_metadata(
 }
 
 /// How long to wait for the model definitions after each request.
-const MODEL_DEFINITIONS_TIMEOUT: std::time::Duration = std::time::Duration::from_millis(700);
+pub(super) const MODEL_DEFINITIONS_TIMEOUT: std::time::Duration =
+    std::time::Duration::from_millis(700);
 /// Model-definition requests sent before giving up (UDP may lose one).
-const MODEL_DEFINITIONS_TRIES: u32 = 3;
+pub(super) const MODEL_DEFINITIONS_TRIES: u32 = 3;
 
 /// `--mocap URI` parsed, a NatNet rigid body given by name looked up on its server.
 pub(super) fn mocap_source(uri: &str) -> Result<crate::mocap::MocapUri, CliError> {

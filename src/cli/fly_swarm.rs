@@ -4,7 +4,8 @@
 //! (every drone's channels under `/<name>/…`, its run metadata in the mission's) and
 //! flies them: lock-step in the SITL with `--fast` (every drone `uri = "sitl"`), or paced
 //! in real time over each drone's own link (`udp://`, `radio://`, `radio+udp://`) with one
-//! Vicon stream for all (`--mocap vicon://…`). Anything else, and the single-drone
+//! mocap stream for all (`--mocap vicon://…`, or `natnet://…?server=IP`: each drone's
+//! rigid body found by its `mocap_object` in the server's model definitions). Anything else, and the single-drone
 //! options the swarm file replaces (`--uri`, `--start`), are refused with one line.
 
 use std::path::Path;
@@ -26,8 +27,9 @@ use crate::swarm::{plan_fields, Swarm};
 enum SwarmRun {
     /// `--fast`: lock-step in the SITL.
     Lockstep,
-    /// Paced over each drone's link, with this mocap stream.
-    Paced(Vec<LinkUri>, MocapUri),
+    /// Paced over each drone's link, with this mocap stream (and, for NatNet, each
+    /// drone's rigid-body id).
+    Paced(Vec<LinkUri>, MocapUri, Vec<i32>),
 }
 
 /// Refuses what the swarm runners do not fly, naming the option or the drone.
@@ -88,13 +90,32 @@ fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<SwarmRun, CliErro
             "--swarm without --fast: needs --mocap vicon://BIND:PORT, the stream every drone's object is in",
         ));
     };
-    let mocap = mocap_source(uri)?;
-    if matches!(mocap, MocapUri::NatNet(_)) {
-        return Err(CliError::input(
-            "--mocap: the paced swarm reads Vicon Tracker's stream (vicon://); a NatNet swarm is not built yet",
-        ));
+    if !uri.starts_with("natnet://") {
+        return Ok(SwarmRun::Paced(links, mocap_source(uri)?, Vec::new()));
     }
-    Ok(SwarmRun::Paced(links, mocap))
+    // NatNet: one stream, each drone's rigid body found by its mocap_object on the server.
+    let stream = crate::mocap::parse_natnet_stream(uri).map_err(CliError::input)?;
+    let mut ids = Vec::with_capacity(swarm.drones.len());
+    for d in &swarm.drones {
+        let mut body = crate::mocap::NatNetUri {
+            name: Some(d.mocap_object().to_string()),
+            ..stream.clone()
+        };
+        crate::mocap::resolve_rigid_body_name(
+            &mut body,
+            super::fly::MODEL_DEFINITIONS_TRIES,
+            super::fly::MODEL_DEFINITIONS_TIMEOUT,
+        )
+        .map_err(CliError::input)?;
+        eprintln!(
+            "natnet: {}'s rigid body {:?} is streaming id {}",
+            d.name,
+            d.mocap_object(),
+            body.rigid_body_id
+        );
+        ids.push(body.rigid_body_id);
+    }
+    Ok(SwarmRun::Paced(links, MocapUri::NatNet(stream), ids))
 }
 
 /// Where drone `name`'s field of the mission recorded at `record` is saved.
@@ -179,11 +200,18 @@ pub(super) fn fly_swarm(
                 fields.iter().map(|f| f as &dyn NavigationField).collect();
             run_swarm_lockstep(&plan, &field_refs, &scene, hooks).map_err(CliError::failure)?
         }
-        SwarmRun::Paced(links, mocap) => {
+        SwarmRun::Paced(links, mocap, natnet_ids) => {
             // Real time: a record the writer has no room for is dropped and counted,
             // never waited for.
             let records = Box::new(move |i: usize, r: Record| sinks[i].push(r));
-            fly_paced(plan, links, mocap, opts, fields, &scene, records)?
+            fly_paced(
+                plan,
+                (links, mocap, natnet_ids),
+                opts,
+                fields,
+                &scene,
+                records,
+            )?
         }
     };
     let stats = recorder.finish().map_err(CliError::failure)?;
@@ -198,8 +226,7 @@ pub(super) fn fly_swarm(
 /// The paced swarm daemon on a runtime of its own.
 fn fly_paced(
     plan: SwarmPlan,
-    links: Vec<LinkUri>,
-    mocap: MocapUri,
+    (links, mocap, natnet_ids): (Vec<LinkUri>, MocapUri, Vec<i32>),
     opts: &FlyOptions,
     fields: Vec<Field>,
     scene: &Scene,
@@ -213,6 +240,7 @@ fn fly_paced(
     let endpoints = SwarmEndpoints {
         links,
         mocap,
+        natnet_ids,
         mocap_sender: opts.mocap_source,
         status_lines: true,
         interrupts: crate::daemon::Interrupts::default(),

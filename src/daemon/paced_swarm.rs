@@ -14,7 +14,8 @@
 //! others fly on; Ctrl-C lands every drone, a second one stops every motor. The loop runs
 //! on its own thread (at a real-time priority where granted), as the single daemon's.
 //! Without a simulator there is no truth: the least separation is taken from the
-//! drones' estimates.
+//! drones' estimates. The stream is Vicon Tracker's (objects by name) or Motive's NatNet
+//! (rigid bodies by streaming id, found by name in the server's model definitions).
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -46,8 +47,13 @@ pub struct SwarmEndpoints {
     /// Each drone's link, in the plan's order (`udp://…`, `radio://…`,
     /// `radio+udp://…`; not the in-process SITL).
     pub links: Vec<LinkUri>,
-    /// The one mocap stream every drone's object is in (Vicon Tracker's).
+    /// The one mocap stream every drone's object is in: Vicon Tracker's (each drone's
+    /// object by its `mocap_object` name) or Motive's NatNet stream (each drone's rigid
+    /// body by `natnet_ids`).
     pub mocap: MocapUri,
+    /// With a NatNet stream, each drone's rigid-body streaming id, in the plan's order
+    /// (`resolve_rigid_body_name` finds them by name); unused for Vicon.
+    pub natnet_ids: Vec<i32>,
     /// Accept mocap datagrams only from this sender.
     pub mocap_sender: Option<SenderFilter>,
     /// Print ≈1 Hz status lines on stderr, one per drone.
@@ -206,21 +212,34 @@ pub async fn fly_swarm(
             endpoints.links.len()
         )));
     }
-    if matches!(endpoints.mocap, MocapUri::NatNet(_)) {
-        return Err(FlyError::Other(
-            "the paced swarm reads Vicon Tracker's stream (vicon://); NatNet picks one rigid body per stream and is not built for swarms yet".into(),
-        ));
+    if matches!(endpoints.mocap, MocapUri::NatNet(_)) && endpoints.natnet_ids.len() != n {
+        return Err(FlyError::Other(format!(
+            "swarm: {n} drones but {} NatNet rigid-body ids",
+            endpoints.natnet_ids.len()
+        )));
     }
     let clock = Clock(std::time::Instant::now());
     let mut tasks = Tasks(Vec::new());
     let sources: Vec<MocapSource> = plan
         .drones
         .iter()
-        .map(|d| {
+        .enumerate()
+        .map(|(i, d)| {
             let m = d.plan.control.mocap;
-            MocapSource::with_sender_filter(&d.plan.mocap_object, endpoints.mocap_sender)
-                .with_euler(m.euler)
-                .with_stamps(m.stamps, m.fit_window_frames)
+            match &endpoints.mocap {
+                MocapUri::Vicon(_) => {
+                    MocapSource::with_sender_filter(&d.plan.mocap_object, endpoints.mocap_sender)
+                        .with_euler(m.euler)
+                }
+                MocapUri::NatNet(stream) => {
+                    let body = crate::mocap::NatNetUri {
+                        rigid_body_id: endpoints.natnet_ids[i],
+                        ..stream.clone()
+                    };
+                    MocapSource::natnet(&body, m.natnet_up_axis, endpoints.mocap_sender)
+                }
+            }
+            .with_stamps(m.stamps, m.fit_window_frames)
         })
         .collect();
     let mocap_stats = Arc::new(Mutex::new(vec![MocapStats::default(); n]));

@@ -206,8 +206,65 @@ impl MocapUri {
 /// multicast group 239.255.42.99, a port left out its data port 1511; a server port left
 /// out its command port 1510.
 pub fn parse_mocap_uri(uri: &str) -> Result<MocapUri, MocapError> {
-    let Some(rest) = uri.strip_prefix("natnet://") else {
+    let Some((natnet, id)) = parse_natnet_parts(uri)? else {
         return parse_vicon_uri(uri).map(MocapUri::Vicon);
+    };
+    let bad = |key: &str, reason: String| MocapError::BadQuery {
+        uri: uri.to_string(),
+        key: key.to_string(),
+        reason,
+    };
+    let rigid_body_id = match (id, &natnet.name, natnet.server) {
+        (Some(_), Some(_), _) => {
+            return Err(bad(
+                "name",
+                "give the rigid body by id or by name, not both".into(),
+            ))
+        }
+        (Some(id), None, _) => id,
+        (None, Some(_), Some(_)) => 0,
+        (None, Some(_), None) => {
+            return Err(bad(
+                "server",
+                "missing: a name is looked up on the Motive host, ?name=NAME&server=IP".into(),
+            ))
+        }
+        (None, None, _) => {
+            return Err(bad(
+                "id",
+                "missing: give the rigid body's streaming id, ?id=N (or ?name=NAME&server=IP)"
+                    .into(),
+            ))
+        }
+    };
+    Ok(MocapUri::NatNet(NatNetUri {
+        rigid_body_id,
+        ..natnet
+    }))
+}
+
+/// A `natnet://HOST[:PORT]?server=IP[:PORT][&version=…][&iface=…]` stream without a
+/// rigid body (a swarm's: each drone's is looked up by its own name on `server`).
+pub fn parse_natnet_stream(uri: &str) -> Result<NatNetUri, MocapError> {
+    let bad = |key: &str, reason: &str| MocapError::BadQuery {
+        uri: uri.to_string(),
+        key: key.to_string(),
+        reason: reason.to_string(),
+    };
+    match parse_natnet_parts(uri)? {
+        None => Err(MocapError::BadAddress(uri.to_string())),
+        Some((_, Some(_))) => Err(bad("id", "a swarm's stream has no one rigid body: each drone's is looked up by its mocap_object")),
+        Some((n, None)) if n.name.is_some() => Err(bad("name", "a swarm's stream has no one rigid body: each drone's is looked up by its mocap_object")),
+        Some((n, None)) if n.server.is_none() => Err(bad("server", "missing: each drone's rigid body is looked up by its mocap_object on the Motive host, ?server=IP")),
+        Some((n, None)) => Ok(n),
+    }
+}
+
+/// A `natnet://` URI taken apart (its `id`, if any, beside), or `None` for another
+/// scheme.
+fn parse_natnet_parts(uri: &str) -> Result<Option<(NatNetUri, Option<i32>)>, MocapError> {
+    let Some(rest) = uri.strip_prefix("natnet://") else {
+        return Ok(None);
     };
     let bad = |key: &str, reason: String| MocapError::BadQuery {
         uri: uri.to_string(),
@@ -268,37 +325,17 @@ pub fn parse_mocap_uri(uri: &str) -> Result<MocapUri, MocapError> {
             }
         }
     }
-    let rigid_body_id = match (id, &name, server) {
-        (Some(_), Some(_), _) => {
-            return Err(bad(
-                "name",
-                "give the rigid body by id or by name, not both".into(),
-            ))
-        }
-        (Some(id), None, _) => id,
-        (None, Some(_), Some(_)) => 0,
-        (None, Some(_), None) => {
-            return Err(bad(
-                "server",
-                "missing: a name is looked up on the Motive host, ?name=NAME&server=IP".into(),
-            ))
-        }
-        (None, None, _) => {
-            return Err(bad(
-                "id",
-                "missing: give the rigid body's streaming id, ?id=N (or ?name=NAME&server=IP)"
-                    .into(),
-            ))
-        }
-    };
-    Ok(MocapUri::NatNet(NatNetUri {
-        addr,
-        rigid_body_id,
-        name,
-        server,
-        version,
-        interface,
-    }))
+    Ok(Some((
+        NatNetUri {
+            addr,
+            rigid_body_id: 0,
+            name,
+            server,
+            version,
+            interface,
+        },
+        id,
+    )))
 }
 
 /// The local address to send to `target` from: loopback for loopback, else any (an
