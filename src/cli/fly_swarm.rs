@@ -5,8 +5,9 @@
 //! flies them: lock-step in the SITL with `--fast` (every drone `uri = "sitl"`), or paced
 //! in real time over each drone's own link (`udp://`, `radio://`, `radio+udp://`) with one
 //! mocap stream for all (`--mocap vicon://…`, or `natnet://…?server=IP`: each drone's
-//! rigid body found by its `mocap_object` in the server's model definitions). Anything else, and the single-drone
-//! options the swarm file replaces (`--uri`, `--start`), are refused with one line.
+//! rigid body found by its `mocap_object` in the server's model definitions). Anything
+//! else, and the single-drone options the swarm file replaces (`--uri`, `--start`), are
+//! refused with one line.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -93,27 +94,22 @@ fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<SwarmRun, CliErro
     if !uri.starts_with("natnet://") {
         return Ok(SwarmRun::Paced(links, mocap_source(uri)?, Vec::new()));
     }
-    // NatNet: one stream, each drone's rigid body found by its mocap_object on the server.
+    // NatNet: one stream, each drone's rigid body found by its mocap_object in one look
+    // at the server's model definitions.
     let stream = crate::mocap::parse_natnet_stream(uri).map_err(CliError::input)?;
-    let mut ids = Vec::with_capacity(swarm.drones.len());
-    for d in &swarm.drones {
-        let mut body = crate::mocap::NatNetUri {
-            name: Some(d.mocap_object().to_string()),
-            ..stream.clone()
-        };
-        crate::mocap::resolve_rigid_body_name(
-            &mut body,
-            super::fly::MODEL_DEFINITIONS_TRIES,
-            super::fly::MODEL_DEFINITIONS_TIMEOUT,
-        )
-        .map_err(CliError::input)?;
+    let names: Vec<&str> = swarm.drones.iter().map(|d| d.mocap_object()).collect();
+    let ids = crate::mocap::rigid_body_ids(
+        &stream,
+        &names,
+        super::fly::MODEL_DEFINITIONS_TRIES,
+        super::fly::MODEL_DEFINITIONS_TIMEOUT,
+    )
+    .map_err(CliError::input)?;
+    for ((d, name), id) in swarm.drones.iter().zip(&names).zip(&ids) {
         eprintln!(
-            "natnet: {}'s rigid body {:?} is streaming id {}",
-            d.name,
-            d.mocap_object(),
-            body.rigid_body_id
+            "natnet: {}'s rigid body {name:?} is streaming id {id}",
+            d.name
         );
-        ids.push(body.rigid_body_id);
     }
     Ok(SwarmRun::Paced(links, MocapUri::NatNet(stream), ids))
 }
@@ -204,14 +200,15 @@ pub(super) fn fly_swarm(
             // Real time: a record the writer has no room for is dropped and counted,
             // never waited for.
             let records = Box::new(move |i: usize, r: Record| sinks[i].push(r));
-            fly_paced(
-                plan,
-                (links, mocap, natnet_ids),
-                opts,
-                fields,
-                &scene,
-                records,
-            )?
+            let endpoints = SwarmEndpoints {
+                links,
+                mocap,
+                natnet_ids,
+                mocap_sender: opts.mocap_source,
+                status_lines: true,
+                interrupts: crate::daemon::Interrupts::default(),
+            };
+            fly_paced(plan, endpoints, fields, &scene, records)?
         }
     };
     let stats = recorder.finish().map_err(CliError::failure)?;
@@ -226,8 +223,7 @@ pub(super) fn fly_swarm(
 /// The paced swarm daemon on a runtime of its own.
 fn fly_paced(
     plan: SwarmPlan,
-    (links, mocap, natnet_ids): (Vec<LinkUri>, MocapUri, Vec<i32>),
-    opts: &FlyOptions,
+    endpoints: SwarmEndpoints,
     fields: Vec<Field>,
     scene: &Scene,
     records: crate::daemon::SwarmRecords,
@@ -237,14 +233,6 @@ fn fly_paced(
         .into_iter()
         .map(|f| Arc::new(f) as Arc<dyn NavigationField>)
         .collect();
-    let endpoints = SwarmEndpoints {
-        links,
-        mocap,
-        natnet_ids,
-        mocap_sender: opts.mocap_source,
-        status_lines: true,
-        interrupts: crate::daemon::Interrupts::default(),
-    };
     let room: Arc<dyn crate::scene::ClearanceMap> = Arc::new(scene.clone());
     runtime
         .block_on(fly_paced_swarm(

@@ -185,8 +185,8 @@ impl LockstepDrone {
     }
 
     /// Puts `packet` on its simulator's broadcast address (one try, no ack).
-    pub(super) fn broadcast(&self, packet: &[u8]) -> bool {
-        lock(&self.sitl).broadcast_crtp(packet)
+    pub(super) fn broadcast(&self, packet: &[u8]) {
+        lock(&self.sitl).broadcast_crtp(packet);
     }
 
     /// Its simulator, locked.

@@ -240,11 +240,7 @@ pub(crate) fn tick_packets(
         extra.push(crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes());
     }
     if let Some(p) = poses.last().filter(|_| rules.forwards_ext_pose) {
-        let ext = crtp::ExtPose {
-            pos_in_world_m: p.position_m.map(|v| v as f32),
-            quat_xyzw: p.quat_xyzw.map(|v| v as f32),
-        };
-        extra.push(ext.encode().to_bytes());
+        extra.push(ext_pose(p).encode().to_bytes());
     }
     if rules.estop_watchdog && out.phase != crate::control::FlightPhase::WaitingForMocap {
         extra.push(
@@ -252,6 +248,16 @@ pub(crate) fn tick_packets(
         );
     }
     TickPackets { setpoint, extra }
+}
+
+/// A mocap pose as the firmware takes it (`struct CrtpExtPose`: f32 position and
+/// quaternion), for the unicast and the packed external pose alike.
+#[allow(clippy::cast_possible_truncation)] // the external pose carries f32
+pub(crate) fn ext_pose(p: &MocapPose) -> crate::link::crtp::ExtPose {
+    crate::link::crtp::ExtPose {
+        pos_in_world_m: p.position_m.map(|v| v as f32),
+        quat_xyzw: p.quat_xyzw.map(|v| v as f32),
+    }
 }
 
 /// The poses of `object` among the SITL's `frames`, stamped with their time of validity.

@@ -203,6 +203,15 @@ fn spawn_sim_mocap(
     })
 }
 
+/// The daemon's Ctrl-C handler: every press counts on `interrupts`.
+pub(super) fn spawn_ctrl_c(interrupts: Interrupts) -> JoinHandle<()> {
+    tokio::spawn(async move {
+        while tokio::signal::ctrl_c().await.is_ok() {
+            interrupts.press();
+        }
+    })
+}
+
 /// The socket `uri` names, bound (and its multicast group joined), for tokio.
 pub(super) fn mocap_socket(uri: &MocapUri) -> Result<tokio::net::UdpSocket, MocapError> {
     let bind = uri.bind_addr();
@@ -654,15 +663,7 @@ pub async fn fly(
         task_alive: true,
     };
     let interrupts = endpoints.hooks.interrupts.clone();
-    {
-        let interrupts = interrupts.clone();
-        let signals = tokio::spawn(async move {
-            while tokio::signal::ctrl_c().await.is_ok() {
-                interrupts.press();
-            }
-        });
-        tasks.push(&signals);
-    }
+    tasks.push(&spawn_ctrl_c(interrupts.clone()));
     let mut recorder_alive = records.is_some();
     let mut emit = |r: Record| {
         if let Some(tx) = records.as_ref() {

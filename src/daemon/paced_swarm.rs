@@ -24,8 +24,8 @@ use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 
 use super::paced::{
-    lock, mocap_socket, on_deadline_thread, open_link, spawn_link, status_line, Clock,
-    GuardedPilot, LinkPath, SharedLink, Tasks, AFTER_DONE_S, MOCAP_CHANNEL, STATUS_PERIOD_S,
+    lock, mocap_socket, on_deadline_thread, open_link, spawn_ctrl_c, spawn_link, status_line,
+    Clock, GuardedPilot, LinkPath, SharedLink, Tasks, AFTER_DONE_S, MOCAP_CHANNEL, STATUS_PERIOD_S,
 };
 use super::pacer::{thread_cpu_time_s, Deadlines};
 use super::summary::SummaryBuilder;
@@ -77,13 +77,13 @@ struct PacedDrone {
     /// Its poses of this tick.
     poses: Vec<MocapPose>,
     done_at: Option<f64>,
-    /// Its link closed for good (the reason): it is no longer ticked.
-    link_lost: Option<String>,
+    /// Why it is no longer ticked (its link closed for good, its pilot panicked twice).
+    retired: Option<String>,
 }
 
 impl PacedDrone {
     fn finished(&self, now_s: f64) -> bool {
-        self.link_lost.is_some() || self.done_at.is_some_and(|d| now_s - d >= AFTER_DONE_S)
+        self.retired.is_some() || self.done_at.is_some_and(|d| now_s - d >= AFTER_DONE_S)
     }
 }
 
@@ -104,7 +104,9 @@ async fn spawn_swarm_mocap(
             for (i, source) in sources.iter_mut().enumerate() {
                 out.extend(source.accept_from(&buf[..n], from, now).map(|p| (i, p)));
             }
-            *lock(&stats) = sources.iter().map(MocapSource::stats).collect();
+            for (slot, source) in lock(&stats).iter_mut().zip(&sources) {
+                *slot = source.stats();
+            }
             for item in out {
                 if tx.send(item).await.is_err() {
                     return;
@@ -112,16 +114,6 @@ async fn spawn_swarm_mocap(
             }
         }
     }))
-}
-
-/// What the swarm knows of drone `d` at `now_s`: its estimate, and whether it filters.
-fn drone_state(pilot: &Pilot, now_s: f64) -> Option<DroneState> {
-    let e = pilot.estimate_at(now_s)?;
-    Some(DroneState {
-        position_m: e.position_m,
-        velocity_m_s: e.velocity_m_s,
-        cooperative: pilot.phase() == FlightPhase::Following,
-    })
 }
 
 /// The least 3-D distance between any two of `states`, m.
@@ -190,7 +182,7 @@ async fn open_drone(
         summary: SummaryBuilder::new(d.plan.mission.goal, d.plan.mission.mode),
         poses: Vec::new(),
         done_at: None,
-        link_lost: None,
+        retired: None,
     })
 }
 
@@ -258,15 +250,7 @@ pub async fn fly_swarm(
         drones.push(open_drone(&plan, i, uri, clock, &mut tasks).await?);
     }
     let interrupts = endpoints.interrupts.clone();
-    {
-        let interrupts = interrupts.clone();
-        let signals = tokio::spawn(async move {
-            while tokio::signal::ctrl_c().await.is_ok() {
-                interrupts.press();
-            }
-        });
-        tasks.push(&signals);
-    }
+    tasks.push(&spawn_ctrl_c(interrupts.clone()));
     let rate_hz = plan
         .drones
         .first()
@@ -290,13 +274,13 @@ pub async fn fly_swarm(
             }
             let states: Vec<Option<DroneState>> = drones
                 .iter()
-                .map(|d| drone_state(&d.pilot.pilot, now))
+                .map(|d| super::swarm::drone_state(&d.pilot.pilot, now))
                 .collect();
             min_separation_m = min_separation_m.min(least_distance_m(&states));
             let presses = interrupts.presses();
             let operator = interrupts.request();
             for (i, d) in drones.iter_mut().enumerate() {
-                if d.link_lost.is_some() {
+                if d.retired.is_some() {
                     continue;
                 }
                 let started = std::time::Instant::now();
@@ -318,7 +302,7 @@ pub async fn fly_swarm(
                                 d.name
                             );
                         }
-                        d.link_lost = Some(e.to_string());
+                        d.retired = Some(format!("link lost: {e}"));
                         continue;
                     }
                 }
@@ -346,7 +330,7 @@ pub async fn fly_swarm(
                         crate::link::crtp::Setpoint::Stop.encode().to_bytes(),
                         Vec::new(),
                     );
-                    d.link_lost = Some("control step panicked twice".into());
+                    d.retired = Some("control step panicked twice: motors stopped".into());
                     continue;
                 };
                 out.events.splice(0..0, fault_events);
@@ -384,15 +368,14 @@ pub async fn fly_swarm(
                     d.done_at = Some(now);
                 }
                 if !sent {
-                    d.link_lost = Some("the link closed for good".into());
+                    d.retired = Some("link lost: the link closed for good".into());
                 }
             }
             if now - last_status_s >= STATUS_PERIOD_S {
                 last_status_s = now;
             }
             let aborted = presses >= 2;
-            let longest = plan.max_duration_s;
-            if aborted || drones.iter().all(|d| d.finished(now)) || now > longest {
+            if aborted || drones.iter().all(|d| d.finished(now)) || now > plan.max_duration_s {
                 break;
             }
         }
@@ -409,8 +392,8 @@ pub async fn fly_swarm(
         if let Some(j) = flight.jitter.as_mut() {
             j.realtime_priority = Some(realtime.load(std::sync::atomic::Ordering::Relaxed));
         }
-        if let Some(reason) = &d.link_lost {
-            flight.failsafes.push(format!("link lost: {reason}"));
+        if let Some(reason) = d.retired {
+            flight.failsafes.push(reason);
         }
         summaries.push(DroneSummary {
             name: d.name,

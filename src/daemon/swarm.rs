@@ -15,7 +15,7 @@ use serde::Serialize;
 
 use super::lockstep::LockstepDrone;
 use super::{FlightPlan, FlightSummary, FlyError, Interrupts, Record};
-use crate::control::{ControlConfig, FlightPhase, Mission, OperatorRequest, ReferenceMode};
+use crate::control::{ControlConfig, FlightPhase, Mission, OperatorRequest, Pilot, ReferenceMode};
 use crate::field::NavigationField;
 use crate::link::crtp;
 use crate::link::params::ParamSetting;
@@ -103,9 +103,7 @@ impl SwarmPlan {
             radio: swarm.radio,
         }
     }
-}
 
-impl SwarmPlan {
     /// The separation layer of drone `i` against `neighbours` in `room`.
     pub(super) fn separation_filter<'a>(
         &self,
@@ -204,12 +202,12 @@ pub struct SwarmHooks<'a> {
 }
 
 /// What the swarm knows of drone `d` at `now_s`: its estimate, and whether it filters.
-fn drone_state(d: &LockstepDrone, now_s: f64) -> Option<DroneState> {
-    let e = d.pilot.estimate_at(now_s)?;
+pub(super) fn drone_state(pilot: &Pilot, now_s: f64) -> Option<DroneState> {
+    let e = pilot.estimate_at(now_s)?;
     Some(DroneState {
         position_m: e.position_m,
         velocity_m_s: e.velocity_m_s,
-        cooperative: d.pilot.phase() == FlightPhase::Following,
+        cooperative: pilot.phase() == FlightPhase::Following,
     })
 }
 
@@ -229,19 +227,13 @@ fn least_separation_m(drones: &[LockstepDrone]) -> f64 {
 /// drones a packet. A drone with no pose this tick is left out; a pose the packed form
 /// cannot carry (beyond ±32.767 m) is left out too, and that drone's pilot sees its mocap
 /// as usual, so its failsafes decide.
-#[allow(clippy::cast_possible_truncation)] // the packed pose carries f32 before mm
 fn packed_poses(plan: &SwarmPlan, poses: &[Vec<MocapPose>]) -> Vec<Vec<u8>> {
     let items: Vec<crtp::PackedPoseItem> = plan
         .drones
         .iter()
         .zip(poses)
         .filter_map(|(d, poses)| {
-            let p = poses.last()?;
-            let pose = crtp::ExtPose {
-                pos_in_world_m: p.position_m.map(|v| v as f32),
-                quat_xyzw: p.quat_xyzw.map(|v| v as f32),
-            };
-            crtp::PackedPoseItem::new(d.radio_id, &pose).ok()
+            crtp::PackedPoseItem::new(d.radio_id, &super::ext_pose(poses.last()?)).ok()
         })
         .collect();
     crtp::ext_pose_packed(&items)
@@ -288,7 +280,8 @@ pub fn run_swarm_lockstep(
             drones.iter_mut().flat_map(|d| d.advance_to(now)).collect();
         frames.sort_by(|a, b| a.delivered_s.total_cmp(&b.delivered_s));
         min_separation_m = min_separation_m.min(least_separation_m(&drones));
-        let states: Vec<Option<DroneState>> = drones.iter().map(|d| drone_state(d, now)).collect();
+        let states: Vec<Option<DroneState>> =
+            drones.iter().map(|d| drone_state(&d.pilot, now)).collect();
         let operator = hooks
             .interrupts
             .as_ref()

@@ -243,6 +243,10 @@ pub fn parse_mocap_uri(uri: &str) -> Result<MocapUri, MocapError> {
     }))
 }
 
+/// Why a swarm's NatNet stream names no rigid body.
+const ONE_BODY_PER_DRONE: &str =
+    "a swarm's stream has no one rigid body: each drone's is looked up by its mocap_object";
+
 /// A `natnet://HOST[:PORT]?server=IP[:PORT][&version=…][&iface=…]` stream without a
 /// rigid body (a swarm's: each drone's is looked up by its own name on `server`).
 pub fn parse_natnet_stream(uri: &str) -> Result<NatNetUri, MocapError> {
@@ -253,8 +257,8 @@ pub fn parse_natnet_stream(uri: &str) -> Result<NatNetUri, MocapError> {
     };
     match parse_natnet_parts(uri)? {
         None => Err(MocapError::BadAddress(uri.to_string())),
-        Some((_, Some(_))) => Err(bad("id", "a swarm's stream has no one rigid body: each drone's is looked up by its mocap_object")),
-        Some((n, None)) if n.name.is_some() => Err(bad("name", "a swarm's stream has no one rigid body: each drone's is looked up by its mocap_object")),
+        Some((_, Some(_))) => Err(bad("id", ONE_BODY_PER_DRONE)),
+        Some((n, None)) if n.name.is_some() => Err(bad("name", ONE_BODY_PER_DRONE)),
         Some((n, None)) if n.server.is_none() => Err(bad("server", "missing: each drone's rigid body is looked up by its mocap_object on the Motive host, ?server=IP")),
         Some((n, None)) => Ok(n),
     }
@@ -350,17 +354,65 @@ pub fn sender_bind(target: SocketAddr) -> SocketAddr {
 }
 
 /// Looks `uri`'s rigid-body name up in its server's model definitions and sets
-/// `rigid_body_id` to the id found: `NAT_REQUEST_MODELDEF` from an ephemeral UDP socket
-/// to the server's command port, up to `tries` times, waiting `timeout` for the
-/// `NAT_MODELDEF` answer after each. A URI that gives `id` is left as it is.
+/// `rigid_body_id` to the id found ([`rigid_body_ids`]). A URI that gives `id` is left as
+/// it is.
 pub fn resolve_rigid_body_name(
     uri: &mut NatNetUri,
     tries: u32,
     timeout: std::time::Duration,
 ) -> Result<(), MocapError> {
-    let (Some(name), Some(server)) = (uri.name.clone(), uri.server) else {
+    let Some(name) = uri.name.clone() else {
         return Ok(());
     };
+    if uri.server.is_none() {
+        return Ok(());
+    }
+    uri.rigid_body_id = rigid_body_ids(uri, &[name.as_str()], tries, timeout)?[0];
+    Ok(())
+}
+
+/// The streaming ids of the rigid bodies `names`, in order, from one look at the model
+/// definitions of `stream`'s server: `NAT_REQUEST_MODELDEF` from an ephemeral UDP socket
+/// to its command port, up to `tries` times, waiting `timeout` for the `NAT_MODELDEF`
+/// answer after each. A name the server does not know is an error listing those it does.
+pub fn rigid_body_ids(
+    stream: &NatNetUri,
+    names: &[&str],
+    tries: u32,
+    timeout: std::time::Duration,
+) -> Result<Vec<i32>, MocapError> {
+    let Some(server) = stream.server else {
+        return Err(MocapError::BadQuery {
+            uri: format!("natnet://{}", stream.addr),
+            key: "server".into(),
+            reason: "missing: rigid bodies are looked up by name on the Motive host".into(),
+        });
+    };
+    let bodies = model_definitions(server, stream.version, tries, timeout)?;
+    names
+        .iter()
+        .map(|&name| match bodies.iter().find(|b| b.name == name) {
+            Some(b) => Ok(b.id),
+            None => Err(MocapError::UnknownRigidBody {
+                name: name.to_string(),
+                server,
+                known: bodies
+                    .iter()
+                    .map(|b| format!("{} ({})", b.name, b.id))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            }),
+        })
+        .collect()
+}
+
+/// The rigid bodies `server` defines, its answer laid out as `version`.
+fn model_definitions(
+    server: SocketAddr,
+    version: natnet::NatNetVersion,
+    tries: u32,
+    timeout: std::time::Duration,
+) -> Result<Vec<natnet::NatNetRigidBodyDescription>, MocapError> {
     let bind = sender_bind(server);
     let socket_err = |source| MocapError::Socket {
         addr: bind.to_string(),
@@ -382,23 +434,8 @@ pub fn resolve_rigid_body_name(
             if from.ip() != server.ip() || !is_definitions {
                 continue;
             }
-            let bodies = natnet::parse_model_definitions(&buf[..n], uri.version)
-                .map_err(|source| MocapError::BadModelDefinitions { server, source })?;
-            return match bodies.iter().find(|b| b.name == name) {
-                Some(b) => {
-                    uri.rigid_body_id = b.id;
-                    Ok(())
-                }
-                None => Err(MocapError::UnknownRigidBody {
-                    name,
-                    server,
-                    known: bodies
-                        .iter()
-                        .map(|b| format!("{} ({})", b.name, b.id))
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                }),
-            };
+            return natnet::parse_model_definitions(&buf[..n], version)
+                .map_err(|source| MocapError::BadModelDefinitions { server, source });
         }
     }
     Err(MocapError::NoModelDefinitions {

@@ -309,18 +309,14 @@ impl Sitl {
     /// one try, no ack ([`radio::BroadcastAir`]), the firmware acting on it at once when
     /// it arrives (its replies, which no ack could carry, are dropped). Under the
     /// independent-drop fault it takes the uplink's loss and delay as any datagram does.
-    /// Returns whether it reached the drone (`true` there: the delay line decides).
-    pub fn broadcast_crtp(&mut self, packet: &[u8]) -> bool {
+    /// [`Sitl::broadcasts`] counts what arrived.
+    pub fn broadcast_crtp(&mut self, packet: &[u8]) {
         let now = self.time_s();
         if self.cfg.radio.model == radio::RadioModel::IndependentDrop {
             self.uplink.send(now, packet.to_vec());
-            return true;
+        } else if self.broadcast_air.arrives(now) {
+            let _no_ack_to_carry_them = self.firmware.receive(now, packet);
         }
-        if !self.broadcast_air.arrives(now) {
-            return false;
-        }
-        let _no_ack_to_carry_them = self.firmware.receive(now, packet);
-        true
     }
 
     /// Broadcasts that reached this drone and that the air lost
