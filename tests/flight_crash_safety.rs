@@ -7,7 +7,6 @@
 
 use crate::flight_support;
 
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -23,26 +22,22 @@ use groundstation::scene::{ClearanceMap, Point2};
 
 /// Faults strike here, while following (which starts ≈ 6 s after power-up), s.
 const FAULT_AT_S: f64 = 7.0;
-/// Field queries before the panicking field panics: one per tick at 100 Hz from take-off
-/// (≈ 0.3 s), so ≈ 7 s into the flight.
-const QUERIES_BEFORE_PANIC: u64 = 670;
 /// Truth heights below which the vehicle is on the floor, m.
 const FLOOR_M: f64 = 0.05;
 
-/// The empty room's field, panicking on query number `after + 1`.
+/// The empty room's field, panicking on every query from `from` on (a wall-clock
+/// instant: the paced loop also asks a copy of its pilot before each tick, so a count
+/// of queries does not say when).
 struct PanickyField {
     room: Room,
-    calls: AtomicU64,
-    after: u64,
+    from: std::time::Instant,
 }
 
 impl NavigationField for PanickyField {
     fn query(&self, p: Point2) -> FieldQuery {
-        let n = self.calls.fetch_add(1, Ordering::SeqCst);
         assert!(
-            n < self.after,
-            "injected field panic after {} queries",
-            self.after
+            std::time::Instant::now() < self.from,
+            "injected field panic {FAULT_AT_S} s into the flight"
         );
         self.room.query(p)
     }
@@ -167,8 +162,7 @@ fn landed_after_panic(f: &Flown, task: &str, needle: &str) {
 fn a_panic_in_the_control_step_lands_the_drone_and_is_recorded() {
     let field = Arc::new(PanickyField {
         room: Room::empty(),
-        calls: AtomicU64::new(0),
-        after: QUERIES_BEFORE_PANIC,
+        from: std::time::Instant::now() + std::time::Duration::from_secs_f64(FAULT_AT_S),
     });
     let f = fly_paced(field, None, None, &[]);
     landed_after_panic(&f, "control", "injected field panic");

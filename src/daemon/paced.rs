@@ -20,7 +20,7 @@ use tokio::time::MissedTickBehavior;
 
 use super::pacer::{ask_realtime, thread_cpu_time_s, Deadlines, Pacer, Pacing};
 use super::summary::SummaryBuilder;
-use super::tick::{TickFrame, TickTiming};
+use super::tick::{rehearse, TickFrame, TickTiming};
 use super::{
     panic_message, FlightPlan, FlightSummary, FlyError, Interrupts, PacketRules, SimPoses,
     TickPackets,
@@ -86,8 +86,8 @@ pub struct PacedHooks {
     /// Runs in the mocap task on every batch of poses (a panic here is a mocap-task
     /// panic).
     pub tamper_mocap: Option<PoseTamper>,
-    /// Runs in the link task before each packet is sent (a panic here is a link-task
-    /// panic).
+    /// Runs in the link task whenever it takes the link, to send or to poll (a panic
+    /// here is a link-task panic).
     pub tamper_link: Option<LinkTamper>,
 }
 
@@ -135,6 +135,11 @@ pub(super) struct Clock(pub(super) Instant);
 impl Clock {
     pub(super) fn now_s(self) -> f64 {
         self.0.elapsed().as_secs_f64()
+    }
+
+    /// The flight clock's reading at `at`.
+    pub(super) fn at_s(self, at: Instant) -> f64 {
+        at.saturating_duration_since(self.0).as_secs_f64()
     }
 }
 
@@ -271,22 +276,26 @@ pub(super) fn spawn_link(
         poll.set_missed_tick_behavior(MissedTickBehavior::Skip);
         loop {
             tokio::select! {
-                packets = uplink.next() => match packets {
-                    Some(packets) => {
-                        let now = clock.now_s();
-                        let mut link = lock(&link);
-                        if let Some(tamper) = &tamper {
-                            tamper(now);
-                        }
-                        for bytes in packets {
-                            link.send(now, &bytes)?;
-                        }
+                open = uplink.ready() => {
+                    if !open {
+                        return Ok(());
                     }
-                    None => return Ok(()),
+                    let now = clock.now_s();
+                    let mut link = lock(&link);
+                    if let Some(tamper) = &tamper {
+                        tamper(now);
+                    }
+                    // Taken under the link's lock: see `LinkPath::send_tick`.
+                    for bytes in uplink.take() {
+                        link.send(now, &bytes)?;
+                    }
                 },
                 _ = poll.tick() => {
                     let now = clock.now_s();
                     let mut link = lock(&link);
+                    if let Some(tamper) = &tamper {
+                        tamper(now);
+                    }
                     link.receive(now)?;
                     let _ = stats.send(link.stats(now));
                     for line in link.console_lines() {
@@ -299,32 +308,69 @@ pub(super) fn spawn_link(
     })
 }
 
-/// How the control loop reaches the link: through the link task, or itself once the
-/// task has panicked.
+/// How the control loop reaches the link: straight, or through the link task, or itself
+/// once the task has panicked.
 pub(super) struct LinkPath {
     pub(super) link: SharedLink,
     /// Latest-only slots to the link task.
     pub(super) uplink: Arc<Uplink>,
     pub(super) task: JoinHandle<Result<(), LinkError>>,
     pub(super) task_alive: bool,
+    /// The error of a packet the loop sent straight to the link, reported by the next
+    /// [`Self::check`] as the link task's own would be.
+    sent_error: Option<LinkError>,
 }
 
 impl LinkPath {
-    /// Sends one tick's packets, the setpoint (empty: none) first, in one hand-over to the
-    /// link task; false when the setpoint could not be sent because the link is closed
-    /// for good (the rest is best effort).
-    pub(super) fn send_tick(&self, now_s: f64, setpoint: Vec<u8>, extra: Vec<Vec<u8>>) -> bool {
+    /// The path over `link`, whose task `task` reads `uplink`.
+    pub(super) fn new(
+        link: SharedLink,
+        uplink: Arc<Uplink>,
+        task: JoinHandle<Result<(), LinkError>>,
+    ) -> Self {
+        Self {
+            link,
+            uplink,
+            task,
+            task_alive: true,
+            sent_error: None,
+        }
+    }
+
+    /// Sends one tick's packets, the setpoint (empty: none) first; false when the
+    /// setpoint could not be sent because the link is closed for good (the rest is best
+    /// effort).
+    ///
+    /// While the link task runs, the packets go straight to the link when the task is
+    /// not holding it and nothing handed to the task is still waiting (so nothing
+    /// overtakes what it took: it takes only while it holds the link), else in one
+    /// hand-over to the task. Every [`Link::send`] returns at once, so the loop never
+    /// waits on the transport; only on the task's hold of it, which it skips.
+    pub(super) fn send_tick(&mut self, now_s: f64, setpoint: Vec<u8>, extra: Vec<Vec<u8>>) -> bool {
         let has_setpoint = !setpoint.is_empty();
+        let packets = std::iter::once(setpoint)
+            .filter(|b| !b.is_empty())
+            .chain(extra);
         if self.task_alive {
-            let packets = std::iter::once(setpoint)
-                .filter(|b| !b.is_empty())
-                .chain(extra);
+            if let Ok(mut link) = self.link.try_lock() {
+                if self.uplink.is_empty() {
+                    for bytes in packets {
+                        if let Err(e) = link.send(now_s, &bytes) {
+                            self.sent_error.get_or_insert(e);
+                        }
+                    }
+                    return true;
+                }
+            }
             return self.uplink.put_all(packets) || !has_setpoint;
         }
         let mut link = lock(&self.link);
-        let sent = !has_setpoint || link.send(now_s, &setpoint).is_ok();
-        for p in &extra {
-            let _ = link.send(now_s, p);
+        let mut sent = true;
+        for (k, bytes) in packets.enumerate() {
+            let ok = link.send(now_s, &bytes).is_ok();
+            if k == 0 && has_setpoint {
+                sent = ok;
+            }
         }
         sent
     }
@@ -332,6 +378,9 @@ impl LinkPath {
     /// Checks the link task: a panic is returned as a fault (and the loop takes the link
     /// over), a link error ends the flight.
     pub(super) async fn check(&mut self) -> Result<Option<TaskFault>, FlyError> {
+        if let Some(e) = self.sent_error.take() {
+            return Err(e.into());
+        }
         if !self.task_alive || !self.task.is_finished() {
             return Ok(None);
         }
@@ -656,12 +705,7 @@ pub async fn fly(
         endpoints.hooks.tamper_link.clone(),
     );
     tasks.push(&link_task);
-    let mut link = LinkPath {
-        link,
-        uplink,
-        task: link_task,
-        task_alive: true,
-    };
+    let mut link = LinkPath::new(link, uplink, link_task);
     let interrupts = endpoints.hooks.interrupts.clone();
     tasks.push(&spawn_ctrl_c(interrupts.clone()));
     let mut recorder_alive = records.is_some();
@@ -690,9 +734,21 @@ pub async fn fly(
     let mut done_at: Option<f64> = None;
     let mut mocap_alive = true;
     let mut poses = Vec::new();
+    let mut last_stats = LinkStats::default();
     let control = async {
         loop {
-            let scheduled = pacer.tick().await;
+            let scheduled = pacer
+                .tick_warming(|due| {
+                    rehearse(
+                        &pilot.pilot,
+                        clock.at_s(due),
+                        last_stats,
+                        interrupts.request(),
+                        (field.as_ref(), room.as_ref()),
+                        rules,
+                    );
+                })
+                .await;
             let lateness_s = Instant::now()
                 .saturating_duration_since(scheduled.due)
                 .as_secs_f64();
@@ -778,6 +834,7 @@ pub async fn fly(
                     .map(|_| &mut emit as &mut dyn FnMut(Record)),
             );
             let stats = frame.stats;
+            last_stats = stats;
             if endpoints.status_lines {
                 for e in &out.events {
                     eprintln!("{e}");
@@ -836,4 +893,91 @@ pub async fn fly(
     }
     drop(tasks);
     Ok(result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A link that keeps what it was sent, failing on packets that start with `0xFF`.
+    struct Kept(Arc<Mutex<Vec<Vec<u8>>>>);
+
+    impl Link for Kept {
+        fn send(&mut self, _now_s: f64, packet: &[u8]) -> Result<(), LinkError> {
+            if packet.first() == Some(&0xFF) {
+                return Err(LinkError::Io("refused".into()));
+            }
+            lock(&self.0).push(packet.to_vec());
+            Ok(())
+        }
+        fn receive(&mut self, _now_s: f64) -> Result<Vec<Vec<u8>>, LinkError> {
+            Ok(Vec::new())
+        }
+        fn stats(&self, _now_s: f64) -> LinkStats {
+            LinkStats::default()
+        }
+    }
+
+    /// A path over a [`Kept`] link whose task never takes anything (the test takes).
+    fn path() -> (LinkPath, Arc<Mutex<Vec<Vec<u8>>>>, tokio::runtime::Runtime) {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .expect("runtime");
+        let sent = Arc::new(Mutex::new(Vec::new()));
+        let link: SharedLink = Arc::new(Mutex::new(Box::new(Kept(sent.clone()))));
+        let task = runtime.spawn(std::future::pending());
+        (
+            LinkPath::new(link, Arc::new(Uplink::new()), task),
+            sent,
+            runtime,
+        )
+    }
+
+    fn setpoint(thrust: u16) -> Vec<u8> {
+        Setpoint::RateThrust {
+            roll_rate_deg_s: 0.0,
+            pitch_rate_deg_s: 0.0,
+            yaw_rate_deg_s: 0.0,
+            thrust,
+        }
+        .encode()
+        .to_bytes()
+    }
+
+    #[test]
+    fn a_tick_goes_straight_to_a_free_link_and_to_the_uplink_while_the_task_holds_it() {
+        let (mut path, sent, _rt) = path();
+        let param = vec![0x20, 1];
+        assert!(path.send_tick(0.0, setpoint(1000), vec![param.clone()]));
+        assert_eq!(*lock(&sent), vec![setpoint(1000), param.clone()]);
+        assert!(path.uplink.is_empty(), "nothing handed over");
+
+        // The task holds the link: the tick waits in the uplink.
+        let link = path.link.clone();
+        let held = lock(&link);
+        assert!(path.send_tick(0.01, setpoint(2000), vec![param.clone()]));
+        drop(held);
+        assert_eq!(lock(&sent).len(), 2, "nothing sent past the task's hold");
+
+        // The link is free again but the task has not taken the last tick: this one
+        // queues behind it instead of overtaking it.
+        assert!(path.send_tick(0.02, setpoint(3000), Vec::new()));
+        assert_eq!(lock(&sent).len(), 2);
+        assert_eq!(path.uplink.take(), vec![param, setpoint(3000)]);
+    }
+
+    #[test]
+    fn a_packet_the_link_refuses_ends_the_flight_at_the_next_check_as_the_tasks_would() {
+        let (mut path, _sent, rt) = path();
+        assert!(path.send_tick(0.0, setpoint(1000), vec![vec![0xFF]]));
+        let checked = rt.block_on(path.check());
+        assert!(
+            matches!(checked, Err(FlyError::Link(LinkError::Io(ref m))) if m == "refused"),
+            "{checked:?}"
+        );
+        assert!(
+            matches!(rt.block_on(path.check()), Ok(None)),
+            "reported once"
+        );
+    }
 }

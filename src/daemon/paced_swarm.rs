@@ -29,7 +29,7 @@ use super::paced::{
 };
 use super::pacer::{thread_cpu_time_s, Deadlines};
 use super::summary::SummaryBuilder;
-use super::tick::{TickFrame, TickTiming};
+use super::tick::{rehearse, TickFrame, TickTiming};
 use super::{
     DroneSummary, FlyError, Interrupts, PacketRules, Record, SwarmPlan, SwarmSummary, TickPackets,
 };
@@ -40,6 +40,10 @@ use crate::link::{LinkStats, LinkUri};
 use crate::mocap::{MocapError, MocapPose, MocapSource, MocapStats, MocapUri, SenderFilter};
 use crate::scene::ClearanceMap;
 use crate::swarm::{neighbours_of, DroneState};
+
+/// The time left before a deadline under which no more drones are rehearsed
+/// ([`rehearse`]): a rehearsal takes 5–20 µs when cold.
+const WARM_MARGIN: Duration = Duration::from_micros(100);
 
 /// Where a paced swarm's links and mocap are.
 #[derive(Debug, Clone)]
@@ -170,12 +174,7 @@ async fn open_drone(
             pilot: Pilot::new(d.plan.control.clone(), d.plan.mission)?,
             control_panics: 0,
         },
-        link: LinkPath {
-            link,
-            uplink,
-            task,
-            task_alive: true,
-        },
+        link: LinkPath::new(link, uplink, task),
         rules,
         stats_rx,
         console_rx,
@@ -261,7 +260,22 @@ pub async fn fly_swarm(
     let mut last_status_s = f64::NEG_INFINITY;
     let control = async {
         loop {
-            let scheduled = deadlines.wait();
+            let scheduled = deadlines.wait_warming(|due| {
+                let at_s = clock.at_s(due);
+                let operator = interrupts.request();
+                for (i, d) in drones.iter().enumerate() {
+                    // Rehearsals that would run into the tick are skipped.
+                    let left = due.saturating_duration_since(std::time::Instant::now());
+                    if left < WARM_MARGIN {
+                        break;
+                    }
+                    if d.retired.is_none() {
+                        let stats = *d.stats_rx.borrow();
+                        let map = (fields[i].as_ref(), room.as_ref());
+                        rehearse(&d.pilot.pilot, at_s, stats, operator, map, d.rules);
+                    }
+                }
+            });
             let now = clock.now_s();
             let lateness_s = std::time::Instant::now()
                 .saturating_duration_since(scheduled.due)

@@ -6,6 +6,14 @@
 //! hand-over between threads. [`Pacer`] waits on a thread of its own and wakes an async
 //! loop that shares its runtime with other tasks (a current-thread runtime, in tests).
 //!
+//! The spin before a deadline is also when the loop warms itself: [`Deadlines::wait_warming`]
+//! runs a caller's rehearsal there (the paced daemon ticks a copy of its pilot at the
+//! coming deadline and encodes its packets, then drops them). After 10 ms asleep the
+//! control thread finds its code and the field's data out of the caches, and a tick that
+//! takes 1.6 µs back to back took 21 µs (p50) and 92 µs (p99) after a sleep; with the
+//! rehearsal 3.1 and 12.6 µs (the pilot's trajectory tick on case1's planned field, this
+//! 2-core VM).
+//!
 //! tokio's own timer rounds to whole milliseconds, which is what the loop's lateness
 //! was made of before (p50 0.76 ms, p99 3.0 ms on `fly --scene case1`). Ticks the loop
 //! is too slow to take are skipped, never queued: the loop always gets the newest.
@@ -50,6 +58,15 @@ impl Deadlines {
 
     /// Blocks until the next deadline still ahead (those already past are skipped).
     pub fn wait(&mut self) -> Tick {
+        self.wait_warming(|_| {})
+    }
+
+    /// As [`Self::wait`], and runs `warm` once, with the deadline, when the sleep ends and
+    /// the spin begins (a late tick is not warmed). What `warm` does must have no effect
+    /// but on the caches: it runs [`SPIN_BEFORE`] before the deadline, and a `warm` that
+    /// takes longer makes the tick late.
+    pub fn wait_warming(&mut self, warm: impl FnOnce(Instant)) -> Tick {
+        let mut warm = Some(warm);
         loop {
             self.k += 1;
             let due = self.start + self.period.mul_f64(self.k as f64);
@@ -63,6 +80,9 @@ impl Deadlines {
             }
             if let Some(sleep) = (due - now).checked_sub(SPIN_BEFORE) {
                 std::thread::sleep(sleep);
+                if let Some(warm) = warm.take() {
+                    warm(due);
+                }
             }
             while Instant::now() < due {
                 std::hint::spin_loop();
@@ -84,8 +104,15 @@ pub enum Pacing {
 impl Pacing {
     /// The next tick.
     pub async fn tick(&mut self) -> Tick {
+        self.tick_warming(|_| {}).await
+    }
+
+    /// As [`Self::tick`], warming with `warm` before the deadline where the loop waits on
+    /// its own thread ([`Deadlines::wait_warming`]); a [`Pacer`] thread's loop is not
+    /// warmed (it waits on another thread).
+    pub async fn tick_warming(&mut self, warm: impl FnOnce(Instant)) -> Tick {
         match self {
-            Self::Inline(d) => d.wait(),
+            Self::Inline(d) => d.wait_warming(warm),
             Self::Thread(p) => p.tick().await,
         }
     }
@@ -212,6 +239,30 @@ mod tests {
             b.due - a.due,
             period * u32::try_from(b.k - a.k).expect("small")
         );
+    }
+
+    #[test]
+    fn the_warm_up_runs_once_before_its_deadline_and_at_most_once_after_late_ticks() {
+        let period = Duration::from_millis(5);
+        let mut d = Deadlines::new(period);
+        let mut warmed = Vec::new();
+        let tick = d.wait_warming(|due| warmed.push((Instant::now(), due)));
+        assert_eq!(warmed.len(), 1);
+        let (at, due) = warmed[0];
+        assert_eq!(due, tick.due);
+        assert!(at < due, "warmed before the deadline");
+        assert!(Instant::now() >= due);
+
+        // Asleep past the next deadlines: the late tick is skipped, the one after it
+        // is warmed at most once, before its deadline (not when it is too close to sleep).
+        std::thread::sleep(period * 2);
+        let mut calls = 0;
+        let late = d.wait_warming(|due| {
+            calls += 1;
+            assert!(Instant::now() < due);
+        });
+        assert!(late.k > tick.k + 1);
+        assert!(calls <= 1);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -8,7 +8,8 @@
 
 use super::summary::SummaryBuilder;
 use super::{tick_packets, PacketRules, TickPackets};
-use crate::control::{OperatorRequest, TickInput, TickOutput, VelocityFilter};
+use crate::control::{OperatorRequest, Pilot, TickInput, TickOutput, VelocityFilter};
+use crate::field::NavigationField;
 use crate::link::LinkStats;
 use crate::mocap::MocapPose;
 use crate::record::{tick_records, Record, TruthSample};
@@ -56,6 +57,11 @@ impl<'a> TickFrame<'a> {
         summary.poses_received(self.now_s, self.poses.len(), airborne);
         summary.link_sample(self.now_s, &self.stats, airborne);
         summary.console(self.now_s, self.console);
+        self.pilot_input(operator)
+    }
+
+    /// The pilot's input, nothing counted.
+    fn pilot_input(&self, operator: OperatorRequest) -> TickInput<'a> {
         TickInput {
             now_s: self.now_s,
             poses: self.poses,
@@ -126,4 +132,30 @@ impl<'a> TickFrame<'a> {
             });
         }
     }
+}
+
+/// Ticks a copy of `pilot` at `now_s` (no new poses, the link as in `stats`), encodes
+/// its packets and drops it all: the paced loop's warm-up before a deadline
+/// ([`super::pacer::Deadlines::wait_warming`]), so that the tick itself finds the
+/// pilot's code and the field's data in the caches. A panic here is left to the tick.
+pub(super) fn rehearse(
+    pilot: &Pilot,
+    now_s: f64,
+    stats: LinkStats,
+    operator: OperatorRequest,
+    (field, room): (&dyn NavigationField, &dyn ClearanceMap),
+    rules: PacketRules,
+) {
+    let frame = TickFrame {
+        now_s,
+        poses: &[],
+        stats,
+        console: &[],
+        velocity_filter: None,
+    };
+    let mut copy = pilot.clone();
+    let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        let out = copy.tick(&frame.pilot_input(operator), field, room);
+        std::hint::black_box(frame.packets(&out, rules));
+    }));
 }

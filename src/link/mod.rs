@@ -108,7 +108,9 @@ pub struct LinkStats {
 /// A bidirectional CRTP link. Synchronous and non-blocking, so the same object serves the
 /// lock-step runner and the daemon's link task.
 pub trait Link: Send {
-    /// Sends one CRTP packet (header + payload) at `now_s` on the flight clock.
+    /// Sends one CRTP packet (header + payload) at `now_s` on the flight clock. Returns
+    /// at once, never waiting on the transport (a queue slot, a non-blocking datagram):
+    /// the paced daemon's control loop calls it on its deadline thread.
     fn send(&mut self, now_s: f64, packet: &[u8]) -> Result<(), LinkError>;
     /// Every packet from the drone that has arrived by `now_s`.
     fn receive(&mut self, now_s: f64) -> Result<Vec<Vec<u8>>, LinkError>;

@@ -8,6 +8,11 @@
 //! overwritten by the next one (counted), never queued behind it: after a stall the
 //! transport gets the current setpoint, not a backlog. The lanes are
 //! [`super::session::Lane`]'s.
+//!
+//! The uplink is the slow path: the paced daemon's control loop sends straight to the
+//! transport when the link task is not holding it and nothing is waiting here, and
+//! puts its packets here only otherwise. Waking the link task for every tick cost the
+//! tick 15–21 µs (p50) of its ~25 µs, and up to 600 µs at p99 on a loaded VM.
 
 use std::collections::VecDeque;
 use std::sync::{Mutex, MutexGuard, PoisonError};
@@ -109,20 +114,28 @@ impl Uplink {
         out
     }
 
-    /// Waits until something was put (or the uplink closed), then takes it all;
-    /// `None` once closed and drained.
-    pub async fn next(&self) -> Option<Vec<Vec<u8>>> {
+    /// Whether nothing is waiting.
+    pub fn is_empty(&self) -> bool {
+        let slots = self.slots();
+        slots.control.is_empty()
+            && slots.setpoint.is_none()
+            && slots.ext_pose.is_none()
+            && slots.keepalive.is_none()
+    }
+
+    /// Waits until something was put: true; false once the uplink is closed and drained.
+    /// Takes nothing: the reader takes ([`Self::take`]) while it holds the transport, so
+    /// that a writer that sends straight to the transport when the uplink is empty
+    /// never overtakes what the reader took.
+    pub async fn ready(&self) -> bool {
         loop {
             // Register before looking, so a put between the look and the wait wakes us.
             let notified = self.ready.notified();
-            {
-                let taken = self.take();
-                if !taken.is_empty() {
-                    return Some(taken);
-                }
-                if self.slots().closed {
-                    return None;
-                }
+            if !self.is_empty() {
+                return true;
+            }
+            if self.slots().closed {
+                return false;
             }
             notified.await;
         }
@@ -182,8 +195,9 @@ mod tests {
         let rt = tokio::runtime::Builder::new_current_thread()
             .build()
             .expect("runtime");
-        assert_eq!(rt.block_on(up.next()), Some(vec![setpoint(1000)]));
-        assert_eq!(rt.block_on(up.next()), None);
+        assert!(rt.block_on(up.ready()));
+        assert_eq!(up.take(), vec![setpoint(1000)]);
+        assert!(!rt.block_on(up.ready()));
     }
 
     #[test]
@@ -201,10 +215,11 @@ mod tests {
             })
         };
         let got = rt.block_on(async {
-            tokio::time::timeout(std::time::Duration::from_secs(5), up.next()).await
+            tokio::time::timeout(std::time::Duration::from_secs(5), up.ready()).await
         });
         writer.join().expect("writer");
-        assert_eq!(got.expect("woken"), Some(vec![setpoint(1234)]));
+        assert!(got.expect("woken"));
+        assert_eq!(up.take(), vec![setpoint(1234)]);
     }
 
     #[test]
