@@ -348,17 +348,28 @@ fn a_ground_station_killed_in_cruise_leaves_the_drone_landed_clear_and_locked() 
     assert!(info & locked != 0, "not locked: {info:#06x}");
 }
 
+/// How a swarm's drones are linked to the ground station.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Links {
+    /// CRTP over UDP (`udp://`), one socket each.
+    Udp,
+    /// The Crazyradio link's whole stack (`radio+udp://`), an emulated dongle each.
+    RadioEach,
+    /// The same, every drone on one emulated dongle (`?dongle=0`).
+    RadioShared,
+}
+
 /// One `groundstation sitl` process per drone of `drones` (name, start, goal) in case1,
-/// each answering CRTP (or, with `radio`, Crazyradio transactions: `radio+udp://`) on its
-/// own port and streaming its own object to one shared Vicon port, as several drones in
-/// one Tracker stream; the processes, the swarm file and the Vicon port.
+/// each answering CRTP (or Crazyradio transactions, as `links` says) on its own port and
+/// streaming its own object to one shared Vicon port, as several drones in one Tracker
+/// stream; the processes, the swarm file and the Vicon port.
 fn swarm_processes(
     bin: &str,
     dir: &std::path::Path,
     drones: &[(&str, [f64; 2], [f64; 2])],
-    radio: bool,
+    links: Links,
 ) -> (Vec<Killed>, std::path::PathBuf, u16) {
-    swarm_processes_with(bin, dir, drones, radio, &|_| Vec::new())
+    swarm_processes_with(bin, dir, drones, links, &|_| Vec::new())
 }
 
 /// [`swarm_processes`] with `extra(i)` arguments for drone `i`'s simulator.
@@ -366,7 +377,7 @@ fn swarm_processes_with(
     bin: &str,
     dir: &std::path::Path,
     drones: &[(&str, [f64; 2], [f64; 2])],
-    radio: bool,
+    links: Links,
     extra: &dyn Fn(usize) -> Vec<String>,
 ) -> (Vec<Killed>, std::path::PathBuf, u16) {
     use crate::sitl_support::free_port;
@@ -390,10 +401,10 @@ fn swarm_processes_with(
                 .spawn()
                 .expect("sitl starts"),
         ));
-        let uri = if radio {
-            format!("radio+udp://127.0.0.1:{air}")
-        } else {
-            format!("udp://127.0.0.1:{crtp}")
+        let uri = match links {
+            Links::Udp => format!("udp://127.0.0.1:{crtp}"),
+            Links::RadioEach => format!("radio+udp://127.0.0.1:{air}"),
+            Links::RadioShared => format!("radio+udp://127.0.0.1:{air}?dongle=0"),
         };
         swarm.push_str(&format!(
             "[[drone]]\nname = \"{name}\"\nuri = \"{uri}\"\nstart = [{}, {}]\ngoal = [{}, {}]\n\n",
@@ -459,17 +470,15 @@ fn failsafes_of(d: &serde_json::Value) -> Vec<String> {
         .collect()
 }
 
-/// Two drones crossing case1, flown paced over one link each and one Vicon port: CRTP
-/// over UDP, or (`radio`) the Crazyradio link's whole stack with each dongle replaced by
-/// a UDP air.
-fn paced_crossing(radio: bool) {
+/// Two drones crossing case1, flown paced over `links` and one Vicon port.
+fn paced_crossing(links: Links) {
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
     let drones = [
         ("cf1", [-1.6, -1.1], [1.6, 1.1]),
         ("cf2", [1.6, 1.1], [-1.6, -1.1]),
     ];
-    let (_sims, file, vicon) = swarm_processes(bin, dir.path(), &drones, radio);
+    let (_sims, file, vicon) = swarm_processes(bin, dir.path(), &drones, links);
     let (ok, stdout, json) = fly_swarm_paced(bin, dir.path(), &file, vicon);
     assert!(ok, "{stdout}\n{json}");
     assert_eq!(json["reached_goal"], true, "{json}");
@@ -498,13 +507,19 @@ fn paced_crossing(radio: bool) {
 
 #[test]
 fn a_paced_swarm_crosses_case1_over_one_udp_link_per_drone_and_one_vicon_port() {
-    paced_crossing(false);
+    paced_crossing(Links::Udp);
 }
 
 #[cfg(feature = "radio")]
 #[test]
 fn a_paced_swarm_crosses_case1_over_one_crazyradio_link_per_drone() {
-    paced_crossing(true);
+    paced_crossing(Links::RadioEach);
+}
+
+#[cfg(feature = "radio")]
+#[test]
+fn a_paced_swarm_crosses_case1_with_both_drones_on_one_crazyradio() {
+    paced_crossing(Links::RadioShared);
 }
 
 /// A drone whose simulator dies in cruise (its link and its mocap object gone at once)
@@ -517,7 +532,7 @@ fn in_a_paced_swarm_a_drone_that_goes_silent_is_left_behind_and_the_other_arrive
         ("cf1", [-1.6, -1.1], [1.6, 1.1]),
         ("cf2", [1.6, -1.1], [-1.6, 1.1]),
     ];
-    let (mut sims, file, vicon) = swarm_processes(bin, dir.path(), &drones, false);
+    let (mut sims, file, vicon) = swarm_processes(bin, dir.path(), &drones, Links::Udp);
     let mut silent = sims.pop().expect("cf2's simulator");
     let killer = std::thread::spawn(move || {
         std::thread::sleep(std::time::Duration::from_secs(10));
@@ -586,7 +601,7 @@ fn a_paced_swarm_finds_each_rigid_body_by_name_in_one_natnet_stream() {
             (i + 1).to_string(),
         ]
     };
-    let (_sims, file, _vicon) = swarm_processes_with(bin, dir.path(), &drones, false, &natnet);
+    let (_sims, file, _vicon) = swarm_processes_with(bin, dir.path(), &drones, Links::Udp, &natnet);
     let mocap = format!("natnet://127.0.0.1:{data}?server=127.0.0.1:{command_port}");
     let (ok, stdout, json) = fly_swarm_on(bin, dir.path(), &file, &mocap);
     assert!(ok, "{stdout}\n{json}");

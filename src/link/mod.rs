@@ -141,9 +141,9 @@ pub enum LinkUri {
     Udp(std::net::SocketAddr),
     /// A Crazyradio URI as crazyflie-lib takes it (`radio://0/80/2M/E7E7E7E7E7`), with
     /// crazyflie-link's options `?timeout=MS`, `safelink=0|1`, `ackfilter=0|1`; or
-    /// `radio+udp://HOST:PORT[?timeout=MS&safelink=0|1]`, the same link's whole stack
-    /// with the dongle replaced by a UDP socket to `groundstation sitl --air`
-    /// ([`RadioEndpoint`]).
+    /// `radio+udp://HOST:PORT[?timeout=MS&safelink=0|1&dongle=N]`, the same link's whole
+    /// stack with the dongle replaced by a UDP socket to `groundstation sitl --air`
+    /// ([`RadioEndpoint`]). Links on one dongle (`radio://N/…`, or `dongle=N`) share it.
     Radio(String),
 }
 
@@ -195,6 +195,7 @@ impl RadioTarget {
         let LinkOptions {
             timeout_ms,
             safelink,
+            ..
         } = parse_link_options(query, &["timeout", "safelink", "ackfilter"])
             .map_err(|r| bad(&r))?;
         let parts: Vec<&str> = rest.split('/').collect();
@@ -237,10 +238,14 @@ impl RadioTarget {
 pub enum RadioEndpoint {
     /// `radio://DONGLE/CHANNEL/RATE/ADDRESS[?options]`.
     Dongle(RadioTarget),
-    /// `radio+udp://HOST:PORT[?timeout=MS&safelink=0|1]`.
+    /// `radio+udp://HOST:PORT[?timeout=MS&safelink=0|1&dongle=N]`.
     Udp {
         /// The simulator's air socket.
         air: std::net::SocketAddr,
+        /// `dongle=N`: the emulated Crazyradio this link shares with every other link
+        /// that names the same `N` (one driver thread, retuned per transaction, as the
+        /// links on one real dongle are); none: a dongle of its own.
+        dongle: Option<usize>,
         /// Link timeout, ms.
         timeout_ms: u64,
         /// Safelink on (default) or off.
@@ -265,7 +270,8 @@ impl RadioEndpoint {
         let LinkOptions {
             timeout_ms,
             safelink,
-        } = parse_link_options(query, &["timeout", "safelink"]).map_err(|r| bad(&r))?;
+            dongle,
+        } = parse_link_options(query, &["timeout", "safelink", "dongle"]).map_err(|r| bad(&r))?;
         use std::net::ToSocketAddrs;
         let air = host_port
             .to_socket_addrs()
@@ -274,6 +280,7 @@ impl RadioEndpoint {
             .ok_or_else(|| bad("expected radio+udp://HOST:PORT"))?;
         Ok(Self::Udp {
             air,
+            dongle,
             timeout_ms,
             safelink,
         })
@@ -313,6 +320,8 @@ struct LinkOptions {
     timeout_ms: u64,
     /// Safelink on (default) unless `safelink=0`.
     safelink: bool,
+    /// `dongle=N` (`radio+udp://` only).
+    dongle: Option<usize>,
 }
 
 /// Checks a URI's `?key=value&…` options against what crazyflie-link 0.5.1 reads
@@ -321,6 +330,7 @@ struct LinkOptions {
 fn parse_link_options(query: Option<&str>, allowed: &[&str]) -> Result<LinkOptions, String> {
     let mut timeout_ms = DEFAULT_TIMEOUT_MS;
     let mut safelink = true;
+    let mut dongle = None;
     for pair in query.into_iter().flat_map(|q| q.split('&')) {
         let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
         if !allowed.contains(&key) {
@@ -337,6 +347,13 @@ fn parse_link_options(query: Option<&str>, allowed: &[&str]) -> Result<LinkOptio
                     .filter(|&ms| ms > 0)
                     .ok_or_else(|| format!("timeout={value}: expected milliseconds > 0"))?;
             }
+            "dongle" => {
+                dongle = Some(
+                    value
+                        .parse::<usize>()
+                        .map_err(|_| format!("dongle={value}: expected a dongle number"))?,
+                );
+            }
             _ if !matches!(value, "0" | "1") => {
                 return Err(format!("{key}={value}: expected 0 or 1"));
             }
@@ -347,6 +364,7 @@ fn parse_link_options(query: Option<&str>, allowed: &[&str]) -> Result<LinkOptio
     Ok(LinkOptions {
         timeout_ms,
         safelink,
+        dongle,
     })
 }
 
@@ -429,9 +447,25 @@ mod tests {
                 .expect("parses"),
             RadioEndpoint::Udp {
                 air: "127.0.0.1:19851".parse().expect("addr"),
+                dongle: None,
                 timeout_ms: 300,
                 safelink: false,
             }
+        );
+        assert!(matches!(
+            RadioEndpoint::parse("radio+udp://127.0.0.1:19851?dongle=3").expect("parses"),
+            RadioEndpoint::Udp {
+                dongle: Some(3),
+                ..
+            }
+        ));
+        for bad in ["?dongle=x", "?dongle=-1"] {
+            let uri = format!("radio+udp://127.0.0.1:19851{bad}");
+            assert!(RadioEndpoint::parse(&uri).is_err(), "{uri}");
+        }
+        assert!(
+            RadioEndpoint::parse("radio://0/80/2M/E7E7E7E7E7?dongle=1").is_err(),
+            "a real dongle is named by the URI's first number"
         );
         let plain = RadioEndpoint::parse("radio+udp://127.0.0.1:19851").expect("parses");
         assert!(plain.safelink() && plain.timeout_ms() == DEFAULT_TIMEOUT_MS);

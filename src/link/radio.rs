@@ -19,6 +19,9 @@
 //! their CRC ([`super::toc_cache`]), so a connect downloads each at most once and a
 //! connect to an unchanged Crazyflie none.
 //!
+//! Every link on one dongle shares its driver thread ([`hub`]): several Crazyflies on
+//! one Crazyradio, each on its own address, taking turns transaction by transaction.
+//!
 //! The driver thread is generic over its [`Transceiver`]: the dongle, or for
 //! `radio+udp://HOST:PORT` a UDP socket to `groundstation sitl --air` ([`super::air`]),
 //! which replaces only the dongle's USB calls, so the whole stack above is flown against
@@ -34,8 +37,6 @@ use crazyflie_lib::crazyflie_link::{self, Connection, ConnectionStatus, Connecti
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 
-use super::air::UdpAir;
-use super::crtp::{Packet as CrtpPacket, PORT_CONSOLE};
 use super::driver::{Driver, Transceiver};
 use super::params::{push_params_cached, ParamSetting, PushReport, PushTiming};
 use super::session::SessionError;
@@ -55,6 +56,12 @@ const SUPERVISOR_LOG_VARIABLE: &str = "supervisor.info";
 const LIB_CONNECT_TIMEOUT_S: u64 = 20;
 /// Pause before opening a connection again after a USB error, s.
 const USB_ERROR_BACKOFF_S: f64 = 0.05;
+/// Longest a dropped link waits for its dongle's thread to take it off the air.
+const LEAVE_TIMEOUT: Duration = Duration::from_secs(2);
+
+mod hub;
+
+use hub::{AirSet, HubKey, Join, Joined, SharedTransceiver, Tuning};
 
 fn io(e: impl std::fmt::Display) -> LinkError {
     LinkError::Io(e.to_string())
@@ -68,6 +75,30 @@ impl Transceiver for Dongle {
         let mut ack = [0u8; 32];
         let a = self.0.send_packet(packet, &mut ack).map_err(io)?;
         Ok(a.received.then(|| ack[..a.length.min(ack.len())].to_vec()))
+    }
+}
+
+impl SharedTransceiver for Dongle {
+    fn tune(&mut self, tuning: &Tuning) -> Result<(), LinkError> {
+        let Tuning::Radio {
+            channel,
+            datarate,
+            address,
+        } = tuning
+        else {
+            return Err(LinkError::Io("a Crazyradio tuned to a UDP air".into()));
+        };
+        // crazyradio skips each USB transfer when the value is the one it last set.
+        self.0
+            .set_channel(Channel::from_number(*channel).map_err(io)?)
+            .map_err(io)?;
+        let rate = match datarate {
+            0 => Datarate::Dr250K,
+            1 => Datarate::Dr1M,
+            _ => Datarate::Dr2M,
+        };
+        self.0.set_datarate(rate).map_err(io)?;
+        self.0.set_address(address).map_err(io)
     }
 }
 
@@ -93,6 +124,22 @@ struct Shared {
     early_console: Vec<Vec<u8>>,
 }
 
+impl Shared {
+    fn new(driver: Driver) -> Self {
+        Self {
+            driver,
+            deaths: 0,
+            earlier_ack_s: None,
+            usb_errors: 0,
+            battery_v: None,
+            supervisor_info: None,
+            console: Vec::new(),
+            lib_tx: None,
+            early_console: Vec::new(),
+        }
+    }
+}
+
 /// Console packets kept for crazyflie-lib before it reads (about 30 lines).
 const EARLY_CONSOLE_PACKETS: usize = 64;
 
@@ -109,58 +156,6 @@ struct Clock(Instant);
 impl Clock {
     fn now_s(self) -> f64 {
         self.0.elapsed().as_secs_f64()
-    }
-}
-
-/// The driver thread: transactions back to back until `stop`.
-fn run_radio<T: Transceiver>(
-    mut dongle: T,
-    endpoint: RadioEndpoint,
-    shared: Arc<Mutex<Shared>>,
-    downlink: mpsc::UnboundedSender<Vec<u8>>,
-    clock: Clock,
-    stop: Arc<AtomicBool>,
-) {
-    let timeout_s = endpoint.timeout_ms() as f64 / 1000.0;
-    while !stop.load(Ordering::Relaxed) {
-        let now = clock.now_s();
-        let bytes = lock(&shared).driver.next_transmission(now);
-        let Some(bytes) = bytes else {
-            // Dead: open a new connection (crazyflie-link itself never does).
-            match Driver::connect(now, timeout_s, endpoint.safelink(), &mut dongle) {
-                Ok(d) => {
-                    let mut s = lock(&shared);
-                    s.earlier_ack_s = s.driver.session().last_ack_s().or(s.earlier_ack_s);
-                    s.driver = d;
-                    s.deaths += 1;
-                }
-                Err(_) => {
-                    lock(&shared).usb_errors += 1;
-                    std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
-                }
-            }
-            continue;
-        };
-        let ack = match dongle.transact(&bytes) {
-            Ok(ack) => ack,
-            Err(_) => {
-                lock(&shared).usb_errors += 1;
-                std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
-                None
-            }
-        };
-        let mut s = lock(&shared);
-        if let Some(packet) = s.driver.complete(clock.now_s(), ack) {
-            if let Some(lib) = &s.lib_tx {
-                // Nobody listening any more only means crazyflie-lib is gone.
-                let _ = lib.send(packet.clone());
-            } else if s.early_console.len() < EARLY_CONSOLE_PACKETS
-                && CrtpPacket::from_bytes(&packet).is_ok_and(|p| p.port() == PORT_CONSOLE)
-            {
-                s.early_console.push(packet.clone());
-            }
-            let _ = downlink.send(packet);
-        }
     }
 }
 
@@ -221,7 +216,8 @@ pub struct RadioLink {
     downlink: mpsc::UnboundedReceiver<Vec<u8>>,
     clock: Clock,
     stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
+    /// Set by the dongle's thread once this link is off the air.
+    gone: Arc<AtomicBool>,
     tasks: Vec<JoinHandle<()>>,
     stats: LinkStats,
     /// What the parameter push did.
@@ -243,8 +239,11 @@ impl Drop for RadioLink {
         for t in &self.tasks {
             t.abort();
         }
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
+        // Off the air before the link is gone (the thread leaves it between rounds);
+        // the last link to leave closes the dongle.
+        let deadline = Instant::now() + LEAVE_TIMEOUT;
+        while !self.gone.load(Ordering::Relaxed) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(1));
         }
     }
 }
@@ -266,63 +265,54 @@ fn open_dongle(target: &RadioTarget) -> Result<Dongle, LinkError> {
 }
 
 impl RadioLink {
-    /// Opens `uri` and starts the driver, nothing more: no parameter push, no
-    /// crazyflie-lib (`groundstation stop`).
+    /// Opens `uri` and joins its dongle's driver thread (starting it for the dongle's
+    /// first link), nothing more: no parameter push, no crazyflie-lib
+    /// (`groundstation stop`).
     pub async fn open(uri: &str) -> Result<Self, LinkError> {
-        match RadioEndpoint::parse(uri)? {
-            RadioEndpoint::Dongle(target) => {
-                let endpoint = RadioEndpoint::Dongle(target);
-                Self::start(endpoint, move || open_dongle(&target)).await
-            }
-            endpoint @ RadioEndpoint::Udp { air, .. } => {
-                let reply = Duration::from_millis(super::air::AIR_REPLY_TIMEOUT_MS);
-                Self::start(endpoint, move || UdpAir::connect(air, reply)).await
-            }
-        }
-    }
-
-    /// Opens the transceiver `open` makes, connects and starts the driver thread on it.
-    async fn start<T, F>(endpoint: RadioEndpoint, open: F) -> Result<Self, LinkError>
-    where
-        T: Transceiver + Send + 'static,
-        F: FnOnce() -> Result<T, LinkError> + Send + 'static,
-    {
+        let endpoint = RadioEndpoint::parse(uri)?;
         let clock = Clock(Instant::now());
-        let (radio, driver) = tokio::task::spawn_blocking(move || {
-            let mut radio = open()?;
-            let timeout_s = endpoint.timeout_ms() as f64 / 1000.0;
-            let driver =
-                Driver::connect(clock.now_s(), timeout_s, endpoint.safelink(), &mut radio)?;
-            Ok::<_, LinkError>((radio, driver))
+        let join = Join {
+            tuning: match &endpoint {
+                RadioEndpoint::Dongle(t) => Tuning::Radio {
+                    channel: t.channel,
+                    datarate: t.datarate,
+                    address: t.address,
+                },
+                RadioEndpoint::Udp { air, .. } => Tuning::Air(*air),
+            },
+            timeout_s: endpoint.timeout_ms() as f64 / 1000.0,
+            safelink: endpoint.safelink(),
+            clock,
+        };
+        let joined = tokio::task::spawn_blocking(move || match endpoint {
+            RadioEndpoint::Dongle(target) => hub::join(
+                HubKey::Dongle(target.dongle),
+                move || open_dongle(&target).map(|d| Box::new(d) as Box<dyn SharedTransceiver>),
+                join,
+            ),
+            RadioEndpoint::Udp { dongle, .. } => {
+                let reply = Duration::from_millis(super::air::AIR_REPLY_TIMEOUT_MS);
+                hub::join(
+                    dongle.map_or_else(HubKey::own, HubKey::Air),
+                    move || Ok(Box::new(AirSet::new(reply)) as Box<dyn SharedTransceiver>),
+                    join,
+                )
+            }
         })
         .await
         .map_err(io)??;
-        let shared = Arc::new(Mutex::new(Shared {
-            driver,
-            deaths: 0,
-            earlier_ack_s: None,
-            usb_errors: 0,
-            battery_v: None,
-            supervisor_info: None,
-            console: Vec::new(),
-            lib_tx: None,
-            early_console: Vec::new(),
-        }));
-        let stop = Arc::new(AtomicBool::new(false));
-        let (down_tx, down_rx) = mpsc::unbounded_channel();
-        let thread = {
-            let (shared, stop) = (shared.clone(), stop.clone());
-            std::thread::Builder::new()
-                .name("crazyradio".into())
-                .spawn(move || run_radio(radio, endpoint, shared, down_tx, clock, stop))
-                .map_err(io)?
-        };
+        let Joined {
+            shared,
+            downlink,
+            stop,
+            gone,
+        } = joined;
         Ok(Self {
             shared,
-            downlink: down_rx,
+            downlink,
             clock,
             stop,
-            thread: Some(thread),
+            gone,
             tasks: Vec::new(),
             stats: LinkStats::default(),
             push_report: PushReport::default(),
