@@ -12,7 +12,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use std::time::{Duration, Instant};
 
 use groundstation::control::{
-    ControlConfig, FlightPhase, Mission, OperatorRequest, Pilot, ReferenceMode, TickInput,
+    ControlConfig, FlightPhase, Mission, Pilot, ReferenceMode, TickInput,
 };
 use groundstation::field::{FieldQuery, NavigationField};
 use groundstation::mocap::MocapPose;
@@ -63,17 +63,9 @@ fn tick(c: &mut Criterion) {
         let mut t = 0.0;
         let tick_at = |pilot: &mut Pilot, t: f64, z: f64| {
             let p = [pose(t, z)];
-            let input = TickInput {
-                now_s: t,
-                poses: &p,
-                battery_v: None,
-                link_silent_s: None,
-                operator: groundstation::control::OperatorRequest::Fly,
-                velocity_filter: None,
-            };
-            pilot.tick(&input, &Cone, &Cone);
+            pilot.tick(&TickInput::flying(t, &p), &Cone, &Cone);
         };
-        while pilot.phase() != groundstation::control::FlightPhase::Following && t < 20.0 {
+        while pilot.phase() != FlightPhase::Following && t < 20.0 {
             let z = pilot.estimate_at(t).map_or(0.0, |e| e.position_m[2]);
             tick_at(&mut pilot, t, z.max(0.0));
             t += 0.01;
@@ -91,15 +83,7 @@ fn tick(c: &mut Criterion) {
                     || pilot.clone(),
                     |mut pilot| {
                         let p = [pose(t_follow, 1.0)];
-                        let input = TickInput {
-                            now_s: t_follow,
-                            poses: &p,
-                            battery_v: None,
-                            link_silent_s: None,
-                            operator: groundstation::control::OperatorRequest::Fly,
-                            velocity_filter: None,
-                        };
-                        let out = pilot.tick(&input, &Cone, &Cone);
+                        let out = pilot.tick(&TickInput::flying(t_follow, &p), &Cone, &Cone);
                         std::hint::black_box(out.setpoint.map(|s| s.encode().to_bytes()))
                     },
                     criterion::BatchSize::SmallInput,
@@ -121,17 +105,6 @@ fn jittered_pose(t: f64, frame: u32, p: [f64; 3]) -> MocapPose {
     }
 }
 
-fn fly_input(t: f64, poses: &[MocapPose]) -> TickInput<'_> {
-    TickInput {
-        now_s: t,
-        poses,
-        battery_v: None,
-        link_silent_s: None,
-        operator: OperatorRequest::Fly,
-        velocity_filter: None,
-    }
-}
-
 /// A case1 flight whose vehicle follows its reference exactly: the pilot, the next
 /// pose's position and the clock, advanced one 10 ms period per [`Self::step`].
 #[derive(Clone)]
@@ -145,7 +118,9 @@ struct PerfectFlight {
 impl PerfectFlight {
     fn step(&mut self, field: &dyn NavigationField, room: &dyn ClearanceMap) {
         let poses = [jittered_pose(self.t, self.frame, self.at)];
-        let out = self.pilot.tick(&fly_input(self.t, &poses), field, room);
+        let out = self
+            .pilot
+            .tick(&TickInput::flying(self.t, &poses), field, room);
         std::hint::black_box(out.setpoint.map(|s| s.encode().to_bytes()));
         if let Some(e) = self.pilot.estimate_at(self.t + 0.01) {
             self.at = [

@@ -7,7 +7,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use groundstation::control::{
-    ControlConfig, FlightPhase, Mission, OperatorRequest, Pilot, ReferenceMode, TickInput,
+    ControlConfig, FlightPhase, Mission, Pilot, ReferenceMode, TickInput,
 };
 use groundstation::field::{FieldQuery, NavigationField};
 use groundstation::mocap::MocapPose;
@@ -28,17 +28,6 @@ fn pose(t: f64, p: Point2, z: f64) -> MocapPose {
         position_m: [p[0] + jitter_m, p[1] - jitter_m, z],
         quat_xyzw: [0.0, 0.0, 0.0, 1.0],
         t_received_s: None,
-    }
-}
-
-fn input(t: f64, poses: &[MocapPose]) -> TickInput<'_> {
-    TickInput {
-        now_s: t,
-        poses,
-        battery_v: None,
-        link_silent_s: None,
-        operator: OperatorRequest::Fly,
-        velocity_filter: None,
     }
 }
 
@@ -82,7 +71,7 @@ fn pilots(scene: &Scene, field: &dyn NavigationField, at: &[Point2]) -> (Vec<Pil
                 .map_or(0.0, |e| e.position_m[2])
                 .max(0.0);
             let poses = [pose(t, *p, z)];
-            pilot.tick(&input(t, &poses), field, scene);
+            pilot.tick(&TickInput::flying(t, &poses), field, scene);
         }
         t += 0.01;
     }
@@ -91,7 +80,7 @@ fn pilots(scene: &Scene, field: &dyn NavigationField, at: &[Point2]) -> (Vec<Pil
     for _ in 0..50 {
         for (pilot, p) in pilots.iter_mut().zip(at) {
             let poses = [pose(t, *p, 1.0)];
-            pilot.tick(&input(t, &poses), field, scene);
+            pilot.tick(&TickInput::flying(t, &poses), field, scene);
         }
         t += 0.01;
     }
@@ -140,7 +129,7 @@ fn swarm_tick(c: &mut Criterion) {
                         let poses = [pose(t, *p, 1.0)];
                         let input = TickInput {
                             velocity_filter: Some(&filter),
-                            ..input(t, &poses)
+                            ..TickInput::flying(t, &poses)
                         };
                         let out = pilot.tick(&input, &field, &scene);
                         bytes += out.setpoint.map_or(0, |s| s.encode().to_bytes().len());

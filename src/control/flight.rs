@@ -294,6 +294,21 @@ pub struct TickInput<'a> {
     pub velocity_filter: Option<&'a dyn VelocityFilter>,
 }
 
+impl<'a> TickInput<'a> {
+    /// A tick at `now_s` with `poses` and nothing else to say: no battery or link
+    /// reading, the operator letting it fly, no velocity filter.
+    pub fn flying(now_s: f64, poses: &'a [MocapPose]) -> Self {
+        Self {
+            now_s,
+            poses,
+            battery_v: None,
+            link_silent_s: None,
+            operator: OperatorRequest::Fly,
+            velocity_filter: None,
+        }
+    }
+}
+
 /// What one tick hands on.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TickOutput {

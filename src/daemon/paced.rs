@@ -898,6 +898,7 @@ pub async fn fly(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::link::session::test_setpoint as setpoint;
 
     /// A link that keeps what it was sent, failing on packets that start with `0xFF`.
     struct Kept(Arc<Mutex<Vec<Vec<u8>>>>);
@@ -931,17 +932,6 @@ mod tests {
             sent,
             runtime,
         )
-    }
-
-    fn setpoint(thrust: u16) -> Vec<u8> {
-        Setpoint::RateThrust {
-            roll_rate_deg_s: 0.0,
-            pitch_rate_deg_s: 0.0,
-            yaw_rate_deg_s: 0.0,
-            thrust,
-        }
-        .encode()
-        .to_bytes()
     }
 
     #[test]

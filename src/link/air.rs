@@ -210,16 +210,22 @@ impl UdpAir {
     }
 }
 
+/// Waits until [`AIR_MIN_PERIOD`] after the transaction started at `last_start`, then
+/// marks the next one started: one transaction a USB frame.
+pub(crate) fn pace_transaction(last_start: &mut Option<Instant>) {
+    if let Some(last) = *last_start {
+        let next = last + AIR_MIN_PERIOD;
+        let now = Instant::now();
+        if next > now {
+            std::thread::sleep(next - now);
+        }
+    }
+    *last_start = Some(Instant::now());
+}
+
 impl Transceiver for UdpAir {
     fn transact(&mut self, packet: &[u8]) -> Result<Option<Vec<u8>>, LinkError> {
-        if let Some(last) = self.last_start {
-            let next = last + AIR_MIN_PERIOD;
-            let now = Instant::now();
-            if next > now {
-                std::thread::sleep(next - now);
-            }
-        }
-        self.last_start = Some(Instant::now());
+        pace_transaction(&mut self.last_start);
         self.seq = (self.seq + 1) & AIR_SEQ_MASK;
         let seq = self.seq;
         let datagram = encode_request(seq, packet).map_err(io)?;

@@ -33,7 +33,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 
 use super::{lock, Clock, Shared, EARLY_CONSOLE_PACKETS, USB_ERROR_BACKOFF_S};
-use crate::link::air::{UdpAir, AIR_MIN_PERIOD};
+use crate::link::air::{pace_transaction, UdpAir};
 use crate::link::crtp::{Packet as CrtpPacket, PORT_CONSOLE};
 use crate::link::driver::{Driver, Transceiver};
 use crate::link::LinkError;
@@ -105,14 +105,7 @@ impl Transceiver for AirSet {
             .current
             .and_then(|i| self.airs.get_mut(i))
             .ok_or_else(|| LinkError::Io("emulated dongle not tuned".into()))?;
-        if let Some(last) = self.last_start {
-            let next = last + AIR_MIN_PERIOD;
-            let now = Instant::now();
-            if next > now {
-                std::thread::sleep(next - now);
-            }
-        }
-        self.last_start = Some(Instant::now());
+        pace_transaction(&mut self.last_start);
         air.1.transact(packet)
     }
 }
