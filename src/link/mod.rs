@@ -109,8 +109,9 @@ pub struct LinkStats {
 /// lock-step runner and the daemon's link task.
 pub trait Link: Send {
     /// Sends one CRTP packet (header + payload) at `now_s` on the flight clock. Returns
-    /// at once, never waiting on the transport (a queue slot, a non-blocking datagram):
-    /// the paced daemon's control loop calls it on its deadline thread.
+    /// at once, never waiting on the transport (a queue slot, a non-blocking datagram;
+    /// in the SITL, at most the world's lock while it takes a physics step): the paced
+    /// daemon's control loop calls it on its deadline thread.
     fn send(&mut self, now_s: f64, packet: &[u8]) -> Result<(), LinkError>;
     /// Every packet from the drone that has arrived by `now_s`.
     fn receive(&mut self, now_s: f64) -> Result<Vec<Vec<u8>>, LinkError>;
