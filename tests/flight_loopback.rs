@@ -487,6 +487,8 @@ fn paced_crossing(links: Links) {
             d["min_clearance_m"].as_f64().expect("number") >= 0.05,
             "{d}"
         );
+        // Each drone's own link carried its flight, on a shared dongle too.
+        assert!(d["link"]["sent"].as_u64().expect("count") > 1000, "{d}");
         // As for one drone: a loaded host may stall a process past the stale limit.
         for f in failsafes_of(d) {
             assert!(f.starts_with("mocap stale"), "{}: {f}", d["name"]);

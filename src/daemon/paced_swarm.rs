@@ -409,13 +409,7 @@ pub async fn fly_swarm(
         if let Some(reason) = d.retired {
             flight.failsafes.push(reason);
         }
-        summaries.push(DroneSummary {
-            name: d.name,
-            reached_goal: flight.reached_goal,
-            min_clearance_m: flight.min_clearance_m,
-            failsafes: flight.failsafes.clone(),
-            flight,
-        });
+        summaries.push(DroneSummary::of(d.name, flight));
     }
     drop(tasks);
     Ok(SwarmSummary {

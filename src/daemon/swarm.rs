@@ -19,6 +19,7 @@ use crate::control::{ControlConfig, FlightPhase, Mission, OperatorRequest, Pilot
 use crate::field::NavigationField;
 use crate::link::crtp;
 use crate::link::params::ParamSetting;
+use crate::link::LinkStats;
 use crate::mocap::MocapPose;
 use crate::scene::{ClearanceMap, Scene};
 use crate::sim::{MocapFrame, Sitl};
@@ -132,9 +133,27 @@ pub struct DroneSummary {
     pub min_clearance_m: f64,
     /// Every failsafe that fired, in order.
     pub failsafes: Vec<String>,
+    /// Its link's figures at the end ([`FlightSummary::link`]): packets, losses, link
+    /// quality, setpoint latency; per drone, so drones sharing a Crazyradio show what
+    /// each got of it.
+    pub link: LinkStats,
     /// Its whole summary (not written to `--summary-json`; the record has it).
     #[serde(skip)]
     pub flight: FlightSummary,
+}
+
+impl DroneSummary {
+    /// Drone `name`'s line of the swarm summary, from its flight's summary.
+    pub fn of(name: String, flight: FlightSummary) -> Self {
+        Self {
+            name,
+            reached_goal: flight.reached_goal,
+            min_clearance_m: flight.min_clearance_m,
+            failsafes: flight.failsafes.clone(),
+            link: flight.link,
+            flight,
+        }
+    }
 }
 
 /// How a swarm flight went.
@@ -327,13 +346,7 @@ pub fn run_swarm_lockstep(
                 .zip(&plan.drones)
                 .map(|(d, spec)| {
                     let flight = d.finish(now);
-                    DroneSummary {
-                        name: spec.name.clone(),
-                        reached_goal: flight.reached_goal,
-                        min_clearance_m: flight.min_clearance_m,
-                        failsafes: flight.failsafes.clone(),
-                        flight,
-                    }
+                    DroneSummary::of(spec.name.clone(), flight)
                 })
                 .collect();
             return Ok(SwarmSummary {
