@@ -82,7 +82,7 @@ fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<SwarmRun, CliErro
     }
     if swarm.radio.poses == crate::swarm::PoseDelivery::PackedBroadcast {
         return Err(CliError::input(format!(
-            "{}: radio.poses: \"packed-broadcast\" needs the drones on one shared Crazyradio, which the paced swarm does not have yet (each drone has its own link): use \"unicast\" or --fast",
+            "{}: radio.poses: \"packed-broadcast\" is not flown over real links yet (the paced swarm forwards each drone's pose on its own link, drones on one Crazyradio included): use \"unicast\" or --fast",
             swarm.source
         )));
     }

@@ -62,7 +62,7 @@ impl Deadlines {
     }
 
     /// As [`Self::wait`], and runs `warm` once, with the deadline, when the sleep ends and
-    /// the spin begins (a late tick is not warmed). What `warm` does must have no effect
+    /// the spin begins (a late tick, or one whose sleep overran it, is not warmed). What `warm` does must have no effect
     /// but on the caches: it runs [`SPIN_BEFORE`] before the deadline, and a `warm` that
     /// takes longer makes the tick late.
     pub fn wait_warming(&mut self, warm: impl FnOnce(Instant)) -> Tick {
@@ -80,8 +80,11 @@ impl Deadlines {
             }
             if let Some(sleep) = (due - now).checked_sub(SPIN_BEFORE) {
                 std::thread::sleep(sleep);
-                if let Some(warm) = warm.take() {
-                    warm(due);
+                // A sleep that overran the deadline leaves no time to warm.
+                if Instant::now() < due {
+                    if let Some(warm) = warm.take() {
+                        warm(due);
+                    }
                 }
             }
             while Instant::now() < due {
@@ -242,26 +245,33 @@ mod tests {
     }
 
     #[test]
-    fn the_warm_up_runs_once_before_its_deadline_and_at_most_once_after_late_ticks() {
+    fn the_warm_up_runs_at_most_once_a_tick_and_only_before_its_deadline() {
         let period = Duration::from_millis(5);
         let mut d = Deadlines::new(period);
-        let mut warmed = Vec::new();
-        let tick = d.wait_warming(|due| warmed.push((Instant::now(), due)));
-        assert_eq!(warmed.len(), 1);
-        let (at, due) = warmed[0];
-        assert_eq!(due, tick.due);
-        assert!(at < due, "warmed before the deadline");
-        assert!(Instant::now() >= due);
+        let mut warmed_ticks = 0;
+        for _ in 0..20 {
+            let mut warmed = Vec::new();
+            let tick = d.wait_warming(|due| warmed.push((Instant::now(), due)));
+            assert!(Instant::now() >= tick.due);
+            assert!(warmed.len() <= 1, "once a tick");
+            for (at, due) in warmed {
+                assert_eq!(due, tick.due);
+                assert!(at < due, "warmed before the deadline");
+                warmed_ticks += 1;
+            }
+        }
+        // A loaded host may oversleep a deadline now and then, never all of them.
+        assert!(warmed_ticks > 0, "no tick warmed");
 
-        // Asleep past the next deadlines: the late tick is skipped, the one after it
-        // is warmed at most once, before its deadline (not when it is too close to sleep).
-        std::thread::sleep(period * 2);
+        // Asleep past the next deadlines: the late ticks are skipped, not warmed.
+        let before = d.wait();
+        std::thread::sleep(period * 3);
         let mut calls = 0;
         let late = d.wait_warming(|due| {
             calls += 1;
             assert!(Instant::now() < due);
         });
-        assert!(late.k > tick.k + 1);
+        assert!(late.k > before.k + 1);
         assert!(calls <= 1);
     }
 

@@ -407,17 +407,23 @@ mod tests {
         let second = join_air(&key, b);
         assert!(lock_hubs().contains_key(&key), "one thread for both");
         let start = Instant::now();
-        std::thread::sleep(Duration::from_millis(200));
-        let (na, nb) = (
+        let (a0, b0) = (
             a_count.load(Ordering::Relaxed),
             b_count.load(Ordering::Relaxed),
         );
+        wait_until("both links on the air", || {
+            a_count.load(Ordering::Relaxed) >= a0 + 30 && b_count.load(Ordering::Relaxed) >= b0 + 30
+        });
         let elapsed_ms = start.elapsed().as_secs_f64() * 1e3;
+        let (na, nb) = (
+            a_count.load(Ordering::Relaxed) - a0,
+            b_count.load(Ordering::Relaxed) - b0,
+        );
         // Each link polls on its own; the dongle's schedule is shared: at most one
-        // transaction a millisecond in all, and neither link starved.
-        assert!(na > 20 && nb > 20, "both on the air: {na} and {nb}");
+        // transaction a millisecond in all (a request counted before the wait began may
+        // land inside it), and neither link starved.
         assert!(
-            (na + nb) as f64 <= elapsed_ms + 20.0,
+            (na + nb) as f64 <= elapsed_ms + 3.0,
             "{} transactions in {elapsed_ms:.0} ms",
             na + nb
         );
