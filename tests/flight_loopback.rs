@@ -357,6 +357,9 @@ enum Links {
     RadioEach,
     /// The same, every drone on one emulated dongle (`?dongle=0`).
     RadioShared,
+    /// As [`Links::RadioShared`], the poses in packed broadcasts (`[radio] poses =
+    /// "packed-broadcast"`), each simulator on address `E7E7E7E7` + its id.
+    RadioSharedPacked,
 }
 
 /// One `groundstation sitl` process per drone of `drones` (name, start, goal) in case1,
@@ -394,6 +397,8 @@ fn swarm_processes_with(
                 .args(["--crtp", &format!("127.0.0.1:{crtp}")])
                 .args(["--air", &format!("127.0.0.1:{air}")])
                 .args(["--vicon", &format!("127.0.0.1:{vicon}")])
+                // Its packed-pose id: the swarm file's default for drone i, i + 1.
+                .args(["--radio-address", &format!("E7E7E7E7{:02X}", i + 1)])
                 .args(extra(i))
                 .current_dir(dir)
                 .stdout(Stdio::null())
@@ -404,12 +409,17 @@ fn swarm_processes_with(
         let uri = match links {
             Links::Udp => format!("udp://127.0.0.1:{crtp}"),
             Links::RadioEach => format!("radio+udp://127.0.0.1:{air}"),
-            Links::RadioShared => format!("radio+udp://127.0.0.1:{air}?dongle=0"),
+            Links::RadioShared | Links::RadioSharedPacked => {
+                format!("radio+udp://127.0.0.1:{air}?dongle=0")
+            }
         };
         swarm.push_str(&format!(
             "[[drone]]\nname = \"{name}\"\nuri = \"{uri}\"\nstart = [{}, {}]\ngoal = [{}, {}]\n\n",
             start[0], start[1], goal[0], goal[1]
         ));
+    }
+    if links == Links::RadioSharedPacked {
+        swarm.push_str("[radio]\nposes = \"packed-broadcast\"\n");
     }
     let file = dir.join("swarm.toml");
     std::fs::write(&file, swarm).expect("swarm file");
@@ -522,6 +532,12 @@ fn a_paced_swarm_crosses_case1_over_one_crazyradio_link_per_drone() {
 #[test]
 fn a_paced_swarm_crosses_case1_with_both_drones_on_one_crazyradio() {
     paced_crossing(Links::RadioShared);
+}
+
+#[cfg(feature = "radio")]
+#[test]
+fn a_paced_swarm_on_one_crazyradio_crosses_case1_on_packed_broadcast_poses() {
+    paced_crossing(Links::RadioSharedPacked);
 }
 
 /// A drone whose simulator dies in cruise (its link and its mocap object gone at once)

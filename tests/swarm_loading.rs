@@ -269,6 +269,33 @@ fn fly_refuses_the_swarm_combinations_it_does_not_fly() {
     );
     let line = assert_bad_input(&out, "a paced swarm on one NatNet rigid body");
     assert!(line.contains("mocap_object"), "{line}");
+    let packed = dir.path().join("packed.toml");
+    std::fs::write(
+        &packed,
+        format!(
+            "{}\n[radio]\nposes = \"packed-broadcast\"\n",
+            std::fs::read_to_string(&radio).expect("swarm file")
+        ),
+    )
+    .expect("write");
+    let packed = packed.display().to_string();
+    let out = groundstation(
+        &[
+            "fly",
+            "--scene",
+            "case1",
+            "--swarm",
+            &packed,
+            "--mocap",
+            "vicon://127.0.0.1:51001",
+        ],
+        dir.path(),
+    );
+    let line = assert_bad_input(&out, "packed broadcast poses over udp links");
+    assert!(
+        line.contains("drone[0].uri") && line.contains("radio://"),
+        "{line}"
+    );
     assert!(
         !dir.path().join("logs").exists(),
         "nothing is written on bad input"

@@ -80,10 +80,16 @@ fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<SwarmRun, CliErro
             swarm.source, d.name
         )));
     }
-    if swarm.radio.poses == crate::swarm::PoseDelivery::PackedBroadcast {
+    let packed = swarm.radio.poses == crate::swarm::PoseDelivery::PackedBroadcast;
+    if let Some((i, d)) = swarm
+        .drones
+        .iter()
+        .enumerate()
+        .find(|(i, _)| packed && !matches!(links[*i], LinkUri::Radio(_)))
+    {
         return Err(CliError::input(format!(
-            "{}: radio.poses: \"packed-broadcast\" is not flown over real links yet (the paced swarm forwards each drone's pose on its own link, drones on one Crazyradio included): use \"unicast\" or --fast",
-            swarm.source
+            "{}: drone[{i}].uri (drone \"{}\"): radio.poses = \"packed-broadcast\" broadcasts on a Crazyradio: every drone needs a radio:// or radio+udp:// link (or use \"unicast\")",
+            swarm.source, d.name
         )));
     }
     let Some(uri) = opts.mocap.as_deref() else {

@@ -145,6 +145,19 @@ struct SitlArgs {
     /// Seed of the simulated faults.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// The simulated Crazyflie's radio address, 10 hex digits (default E7E7E7E7E7): its
+    /// last byte is the id it takes its pose by from a swarm's packed broadcasts.
+    #[arg(long, value_parser = parse_radio_address)]
+    radio_address: Option<u64>,
+}
+
+/// A radio address of 10 hex digits, as a Crazyradio URI spells it.
+fn parse_radio_address(text: &str) -> Result<u64, String> {
+    let hex = text.trim_start_matches("0x");
+    if hex.len() != 10 {
+        return Err(format!("{text:?}: expected 10 hex digits (E7E7E7E701)"));
+    }
+    u64::from_str_radix(hex, 16).map_err(|_| format!("{text:?}: expected 10 hex digits"))
 }
 
 #[derive(Debug, Subcommand)]
@@ -578,6 +591,9 @@ fn sitl(args: SitlArgs) -> Result<(), CliError> {
         seed: args.seed,
         initial_position_m: [start[0], start[1], 0.0],
         object_name: args.object.clone(),
+        radio_address: args
+            .radio_address
+            .unwrap_or(crate::sim::DEFAULT_RADIO_ADDRESS),
         ..crate::sim::SimConfig::default()
     };
     let air = args

@@ -29,6 +29,7 @@ use super::paced::{
 };
 use super::pacer::{thread_cpu_time_s, Deadlines};
 use super::summary::SummaryBuilder;
+use super::swarm::tick_broadcasts;
 use super::tick::{rehearse, TickFrame, TickTiming};
 use super::{
     DroneSummary, FlyError, Interrupts, PacketRules, Record, SwarmPlan, SwarmSummary, TickPackets,
@@ -36,14 +37,48 @@ use super::{
 use crate::control::{FailsafeReason, FlightPhase, Pilot};
 use crate::field::NavigationField;
 use crate::link::uplink::Uplink;
-use crate::link::{LinkStats, LinkUri};
+use crate::link::{LinkStats, LinkUri, RadioEndpoint};
 use crate::mocap::{MocapError, MocapPose, MocapSource, MocapStats, MocapUri, SenderFilter};
 use crate::scene::ClearanceMap;
-use crate::swarm::{neighbours_of, DroneState};
+use crate::swarm::{neighbours_of, DroneState, PoseDelivery};
 
 /// The time left before a deadline under which no more drones are rehearsed
 /// ([`rehearse`]): a rehearsal takes 5–20 µs when cold.
 const WARM_MARGIN: Duration = Duration::from_micros(100);
+
+/// The drones that hear one broadcast, by channel: the Crazyradio links of `links` on
+/// one dongle and one channel and rate (`radio://N/CH/RATE/…`), or on one emulated
+/// dongle (`radio+udp://…?dongle=N`); a `radio+udp://` link without `dongle=` hears only
+/// its own; a link of another kind hears none.
+fn broadcast_channels(links: &[LinkUri]) -> Vec<Vec<usize>> {
+    /// Where a broadcast is heard.
+    #[derive(PartialEq)]
+    enum Heard {
+        /// Dongle `N` on one channel and rate.
+        Radio(usize, u8, u8),
+        /// Emulated dongle `N`.
+        Emulated(usize),
+        /// Drone `i`'s own emulated dongle.
+        Own(usize),
+    }
+    let mut groups: Vec<(Heard, Vec<usize>)> = Vec::new();
+    for (i, uri) in links.iter().enumerate() {
+        let LinkUri::Radio(text) = uri else { continue };
+        let key = match RadioEndpoint::parse(text) {
+            Ok(RadioEndpoint::Dongle(t)) => Heard::Radio(t.dongle, t.channel, t.datarate),
+            Ok(RadioEndpoint::Udp {
+                dongle: Some(n), ..
+            }) => Heard::Emulated(n),
+            Ok(RadioEndpoint::Udp { dongle: None, .. }) => Heard::Own(i),
+            Err(_) => continue,
+        };
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, members)) => members.push(i),
+            None => groups.push((key, vec![i])),
+        }
+    }
+    groups.into_iter().map(|(_, members)| members).collect()
+}
 
 /// Where a paced swarm's links and mocap are.
 #[derive(Debug, Clone)]
@@ -155,7 +190,11 @@ async fn open_drone(
         Arc::new(Mutex::new(open_link(&d.plan, uri, None).await.map_err(
             |e| FlyError::Other(format!("drone {}: {e}", d.name)),
         )?));
-    let rules = PacketRules::new(&**lock(&link), &d.plan.control.failsafe);
+    let mut rules = PacketRules::new(&**lock(&link), &d.plan.control.failsafe);
+    if plan.radio.poses == PoseDelivery::PackedBroadcast {
+        // Its pose goes out in the swarm's packed broadcasts instead.
+        rules.forwards_ext_pose = false;
+    }
     let uplink = Arc::new(Uplink::new());
     let (stats_tx, stats_rx) = watch::channel(LinkStats::default());
     let (console_tx, console_rx) = mpsc::unbounded_channel();
@@ -244,6 +283,7 @@ pub async fn fly_swarm(
     )
     .await?;
     tasks.push(&mocap);
+    let channels = broadcast_channels(&endpoints.links);
     let mut drones = Vec::with_capacity(n);
     for (i, uri) in endpoints.links.iter().enumerate() {
         drones.push(open_drone(&plan, i, uri, clock, &mut tasks).await?);
@@ -293,6 +333,16 @@ pub async fn fly_swarm(
             min_separation_m = min_separation_m.min(least_distance_m(&states));
             let presses = interrupts.presses();
             let operator = interrupts.request();
+            for group in &channels {
+                let batch = tick_broadcasts(&plan, operator, group.iter().copied(), |i| {
+                    drones[i].poses.last()
+                });
+                // Any live link of the channel puts them on the air for all of it.
+                let poster = group.iter().find(|&&i| drones[i].retired.is_none());
+                if let (false, Some(&i)) = (batch.is_empty(), poster) {
+                    lock(&drones[i].link.link).broadcast(batch);
+                }
+            }
             for (i, d) in drones.iter_mut().enumerate() {
                 if d.retired.is_some() {
                     continue;
@@ -418,4 +468,30 @@ pub async fn fly_swarm(
         min_separation_m,
         separation_from_truth: false,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_broadcast_is_heard_by_the_drones_of_one_dongle_and_channel() {
+        let links: Vec<LinkUri> = [
+            "radio://0/80/2M/E7E7E7E701",
+            "radio://0/80/2M/E7E7E7E702",
+            "radio://0/90/2M/E7E7E7E703",
+            "radio://1/80/2M/E7E7E7E704",
+            "udp://127.0.0.1:19850",
+            "radio+udp://127.0.0.1:19851?dongle=0",
+            "radio+udp://127.0.0.1:19852?dongle=0",
+            "radio+udp://127.0.0.1:19853",
+        ]
+        .iter()
+        .map(|u| u.parse().expect("uri"))
+        .collect();
+        assert_eq!(
+            broadcast_channels(&links),
+            vec![vec![0, 1], vec![2], vec![3], vec![5, 6], vec![7]]
+        );
+    }
 }

@@ -242,23 +242,37 @@ fn least_separation_m(drones: &[LockstepDrone]) -> f64 {
     least
 }
 
-/// The packed-broadcast packets of one tick: each drone's newest pose under its id, two
-/// drones a packet. A drone with no pose this tick is left out; a pose the packed form
-/// cannot carry (beyond ±32.767 m) is left out too, and that drone's pilot sees its mocap
-/// as usual, so its failsafes decide.
-fn packed_poses(plan: &SwarmPlan, poses: &[Vec<MocapPose>]) -> Vec<Vec<u8>> {
-    let items: Vec<crtp::PackedPoseItem> = plan
-        .drones
-        .iter()
-        .zip(poses)
-        .filter_map(|(d, poses)| {
-            crtp::PackedPoseItem::new(d.radio_id, &super::ext_pose(poses.last()?)).ok()
-        })
-        .collect();
-    crtp::ext_pose_packed(&items)
-        .iter()
-        .map(crtp::Packet::to_bytes)
-        .collect()
+/// The broadcasts of one tick to the drones `members` (indices into the plan), in the
+/// order they go out: the supervisor's emergency stop when the operator asks for the
+/// motors to stop and the file says so, then, with packed poses, each member's newest
+/// pose (`newest(i)`) under its id, two drones a packet. A drone with no pose this tick
+/// is left out; a pose the packed form cannot carry (beyond ±32.767 m) is left out too,
+/// and that drone's pilot sees its mocap as usual, so its failsafes decide.
+pub(super) fn tick_broadcasts<'p>(
+    plan: &SwarmPlan,
+    operator: OperatorRequest,
+    members: impl IntoIterator<Item = usize>,
+    newest: impl Fn(usize) -> Option<&'p MocapPose>,
+) -> Vec<Vec<u8>> {
+    let mut out = Vec::new();
+    if operator == OperatorRequest::StopMotors && plan.radio.broadcast_estop {
+        out.push(crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes());
+    }
+    if plan.radio.poses == PoseDelivery::PackedBroadcast {
+        let items: Vec<crtp::PackedPoseItem> = members
+            .into_iter()
+            .filter_map(|i| {
+                let pose = super::ext_pose(newest(i)?);
+                crtp::PackedPoseItem::new(plan.drones[i].radio_id, &pose).ok()
+            })
+            .collect();
+        out.extend(
+            crtp::ext_pose_packed(&items)
+                .iter()
+                .map(crtp::Packet::to_bytes),
+        );
+    }
+    out
 }
 
 /// Flies `plan` lock-step in the SITL, drone `i` on `fields[i]`, all in `room`.
@@ -306,14 +320,7 @@ pub fn run_swarm_lockstep(
             .as_ref()
             .map_or(OperatorRequest::Fly, Interrupts::request);
         let poses: Vec<Vec<MocapPose>> = drones.iter_mut().map(|d| d.poses(&frames)).collect();
-        let mut broadcasts = Vec::new();
-        if operator == OperatorRequest::StopMotors && plan.radio.broadcast_estop {
-            broadcasts
-                .push(crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes());
-        }
-        if packed {
-            broadcasts.extend(packed_poses(plan, &poses));
-        }
+        let broadcasts = tick_broadcasts(plan, operator, 0..poses.len(), |i| poses[i].last());
         for packet in &broadcasts {
             for d in &drones {
                 d.broadcast(packet);

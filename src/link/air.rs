@@ -10,7 +10,10 @@
 //!   dongle would put on the air (1 to [`AIR_MAX_PACKET`] bytes, CRTP header first);
 //! * reply: `[status, ack payload…]`, `status` = the request's `seq`, with bit 7
 //!   ([`AIR_ACKED`]) set when an ack came (its payload, possibly empty, follows) and
-//!   clear when none did (nothing follows).
+//!   clear when none did (nothing follows);
+//! * broadcast: `[0x80, packet…]` ([`AIR_BROADCAST`]), a packet to the Crazyflies'
+//!   broadcast address ([`BROADCAST_ADDRESS`]) with acks off: one try, never answered
+//!   (the nRF51 acks no broadcast, `esb.c`).
 //!
 //! The client waits [`AIR_REPLY_TIMEOUT_MS`] for the reply with its `seq`, and sends the
 //! same datagram again, up to [`AIR_TRIES`] in all, as the nRF24 retransmits a packet
@@ -34,6 +37,13 @@ use super::LinkError;
 
 /// Reply status bit: an ack came.
 pub const AIR_ACKED: u8 = 0x80;
+/// Request bit: a broadcast (no ack, no reply); the other bits are zero.
+pub const AIR_BROADCAST: u8 = 0x80;
+/// The radio address every Crazyflie 2.x also listens on, for broadcasts: the nRF51's
+/// logical address 1, prefix `0xFF` (`PREFIX0` byte 1) on base `0xE7E7E7E7` (`BASE1`),
+/// acked never (crazyflie2-nrf-firmware, `src/esb.c`, `esbInit`: "local address 1 is
+/// used for broadcasts"; "broadcast => no ack").
+pub const BROADCAST_ADDRESS: [u8; 5] = [0xFF, 0xE7, 0xE7, 0xE7, 0xE7];
 /// The sequence number's bits in the request's and the reply's first byte.
 pub const AIR_SEQ_MASK: u8 = 0x7F;
 /// Most bytes the nRF24 carries in one packet or ack (nRF24LU1+ datasheet, 32-byte
@@ -60,6 +70,9 @@ pub enum AirError {
     /// A reply with a payload although it says no ack, or one too long.
     #[error("malformed air reply: {0}")]
     Reply(&'static str),
+    /// A broadcast where a transaction was expected.
+    #[error("a broadcast, not a transaction")]
+    Broadcast,
 }
 
 /// The request datagram of transaction `seq` (taken modulo 128) carrying `packet`.
@@ -73,13 +86,53 @@ pub fn encode_request(seq: u8, packet: &[u8]) -> Result<Vec<u8>, AirError> {
     Ok(out)
 }
 
-/// A request datagram's sequence number and packet.
+/// A request datagram's sequence number and packet (a broadcast is refused: see
+/// [`decode_air`]).
 pub fn decode_request(datagram: &[u8]) -> Result<(u8, &[u8]), AirError> {
+    match decode_air(datagram)? {
+        AirRequest::Transaction { seq, packet } => Ok((seq, packet)),
+        AirRequest::Broadcast(_) => Err(AirError::Broadcast),
+    }
+}
+
+/// The broadcast datagram carrying `packet`.
+pub fn encode_broadcast(packet: &[u8]) -> Result<Vec<u8>, AirError> {
+    if packet.is_empty() || packet.len() > AIR_MAX_PACKET {
+        return Err(AirError::PacketLength(packet.len()));
+    }
+    let mut out = Vec::with_capacity(1 + packet.len());
+    out.push(AIR_BROADCAST);
+    out.extend_from_slice(packet);
+    Ok(out)
+}
+
+/// What a datagram to the air asks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AirRequest<'a> {
+    /// A transaction `seq` (answered).
+    Transaction {
+        /// Its sequence number.
+        seq: u8,
+        /// The packet.
+        packet: &'a [u8],
+    },
+    /// A broadcast (never answered).
+    Broadcast(&'a [u8]),
+}
+
+/// A datagram to the air: a transaction or a broadcast.
+pub fn decode_air(datagram: &[u8]) -> Result<AirRequest<'_>, AirError> {
     let (&first, packet) = datagram.split_first().ok_or(AirError::Empty)?;
     if packet.is_empty() || packet.len() > AIR_MAX_PACKET {
         return Err(AirError::PacketLength(packet.len()));
     }
-    Ok((first & AIR_SEQ_MASK, packet))
+    if first & AIR_BROADCAST != 0 {
+        return Ok(AirRequest::Broadcast(packet));
+    }
+    Ok(AirRequest::Transaction {
+        seq: first & AIR_SEQ_MASK,
+        packet,
+    })
 }
 
 /// The reply datagram to request `seq`: the ack's payload, `None` when no ack came.
@@ -125,6 +178,8 @@ pub struct AirStats {
     pub retries: u64,
     /// Late or foreign datagrams dropped.
     pub dropped: u64,
+    /// Broadcasts sent.
+    pub broadcasts: u64,
 }
 
 /// The Crazyradio's place taken by a UDP socket to `groundstation sitl --air`.
@@ -223,6 +278,21 @@ pub(crate) fn pace_transaction(last_start: &mut Option<Instant>) {
     *last_start = Some(Instant::now());
 }
 
+impl UdpAir {
+    /// Puts `packet` on the broadcast address: one datagram, no reply waited for. Not
+    /// paced here: one broadcast reaches every drone on the channel at once, so the
+    /// emulated dongle paces it once for all its drones.
+    pub fn broadcast(&mut self, packet: &[u8]) -> Result<(), LinkError> {
+        let datagram = encode_broadcast(packet).map_err(io)?;
+        self.stats.broadcasts += 1;
+        match self.socket.send(&datagram) {
+            Ok(_) => Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => Ok(()),
+            Err(e) => Err(io(e)),
+        }
+    }
+}
+
 impl Transceiver for UdpAir {
     fn transact(&mut self, packet: &[u8]) -> Result<Option<Vec<u8>>, LinkError> {
         pace_transaction(&mut self.last_start);
@@ -273,6 +343,28 @@ mod tests {
         );
         assert_eq!(decode_reply(&[0x87]).unwrap(), (7, Some(&[][..])));
         assert_eq!(decode_reply(&[7]).unwrap(), (7, None));
+    }
+
+    #[test]
+    fn a_broadcast_frames_apart_from_every_transaction() {
+        let b = encode_broadcast(&[0x61, 1, 2]).unwrap();
+        assert_eq!(b, vec![0x80, 0x61, 1, 2]);
+        assert_eq!(
+            decode_air(&b).unwrap(),
+            AirRequest::Broadcast(&[0x61, 1, 2])
+        );
+        assert_eq!(decode_request(&b), Err(AirError::Broadcast));
+        for seq in 0..=AIR_SEQ_MASK {
+            let t = encode_request(seq, &[0x30]).unwrap();
+            assert_eq!(
+                decode_air(&t).unwrap(),
+                AirRequest::Transaction {
+                    seq,
+                    packet: &[0x30]
+                }
+            );
+        }
+        assert!(encode_broadcast(&[]).is_err());
     }
 
     #[test]

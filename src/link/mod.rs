@@ -127,6 +127,13 @@ pub trait Link: Send {
     fn console_lines(&mut self) -> Vec<String> {
         Vec::new()
     }
+    /// Puts `packets` on the broadcast address of this link's channel, heard by every
+    /// Crazyflie there (no ack, one try), replacing a batch not yet sent; false where the
+    /// link cannot broadcast (only a Crazyradio can).
+    fn broadcast(&mut self, packets: Vec<Vec<u8>>) -> bool {
+        let _ = packets;
+        false
+    }
 }
 
 /// Which transport a `--uri` names.

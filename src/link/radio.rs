@@ -89,16 +89,41 @@ impl SharedTransceiver for Dongle {
             return Err(LinkError::Io("a Crazyradio tuned to a UDP air".into()));
         };
         // crazyradio skips each USB transfer when the value is the one it last set.
+        self.on_channel(*channel, *datarate)?;
+        self.0.set_address(address).map_err(io)?;
+        self.0.set_ack_enable(true).map_err(io)
+    }
+
+    fn broadcast(&mut self, like: &Tuning, packet: &[u8]) -> Result<(), LinkError> {
+        let Tuning::Radio {
+            channel, datarate, ..
+        } = like
+        else {
+            return Err(LinkError::Io("a Crazyradio tuned to a UDP air".into()));
+        };
+        self.on_channel(*channel, *datarate)?;
         self.0
-            .set_channel(Channel::from_number(*channel).map_err(io)?)
+            .set_address(&super::air::BROADCAST_ADDRESS)
+            .map_err(io)?;
+        // As crazyswarm's broadcaster does: acks off, or the dongle would retry a
+        // packet that nobody acks.
+        self.0.set_ack_enable(false).map_err(io)?;
+        self.0.send_packet_no_ack(packet).map_err(io)
+    }
+}
+
+impl Dongle {
+    /// Channel `channel` (0–125) at data rate `datarate` (0 = 250K, 1 = 1M, 2 = 2M).
+    fn on_channel(&mut self, channel: u8, datarate: u8) -> Result<(), LinkError> {
+        self.0
+            .set_channel(Channel::from_number(channel).map_err(io)?)
             .map_err(io)?;
         let rate = match datarate {
             0 => Datarate::Dr250K,
             1 => Datarate::Dr1M,
             _ => Datarate::Dr2M,
         };
-        self.0.set_datarate(rate).map_err(io)?;
-        self.0.set_address(address).map_err(io)
+        self.0.set_datarate(rate).map_err(io)
     }
 }
 
@@ -122,6 +147,9 @@ struct Shared {
     /// Console packets that came before crazyflie-lib read (the boot lines, printed as
     /// the link comes up, arrive during the parameter push), handed to it first.
     early_console: Vec<Vec<u8>>,
+    /// The newest batch of broadcasts to put on this link's channel before its next
+    /// transaction (latest-only: a batch not yet sent is replaced, never queued).
+    broadcasts: Option<Vec<Vec<u8>>>,
 }
 
 impl Shared {
@@ -136,6 +164,7 @@ impl Shared {
             console: Vec::new(),
             lib_tx: None,
             early_console: Vec::new(),
+            broadcasts: None,
         }
     }
 }
@@ -490,5 +519,10 @@ impl Link for RadioLink {
 
     fn console_lines(&mut self) -> Vec<String> {
         std::mem::take(&mut lock(&self.shared).console)
+    }
+
+    fn broadcast(&mut self, packets: Vec<Vec<u8>>) -> bool {
+        lock(&self.shared).broadcasts = Some(packets);
+        true
     }
 }

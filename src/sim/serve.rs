@@ -26,7 +26,7 @@ use tokio::net::UdpSocket;
 use tokio::time::{Instant, MissedTickBehavior};
 
 use super::{MocapFrame, SimConfig, SimError, Sitl};
-use crate::link::air::{decode_request, encode_reply};
+use crate::link::air::{decode_air, encode_reply, AirRequest};
 use crate::link::crtp::NULL_PACKET_HEADER;
 use crate::mocap::natnet::{
     encode_frame, encode_model_definitions, NatNetError, NatNetRigidBody,
@@ -135,8 +135,14 @@ pub async fn serve_socket(
                 let (n, from) = received?;
                 sitl.advance_to(sim_now(start));
                 // Datagrams outside the framing are not transactions: ignored.
-                let Ok((seq, packet)) = decode_request(&air_buf[..n]) else {
-                    continue;
+                let (seq, packet) = match decode_air(&air_buf[..n]) {
+                    Ok(AirRequest::Transaction { seq, packet }) => (seq, packet),
+                    // Heard on the broadcast address: taken, never acked.
+                    Ok(AirRequest::Broadcast(packet)) => {
+                        sitl.broadcast_crtp(packet);
+                        continue;
+                    }
+                    Err(_) => continue,
                 };
                 let reply = match &last_air {
                     Some((to, s, reply)) if *to == from && *s == seq => Ok(reply.clone()),
@@ -374,6 +380,14 @@ mod tests {
         let first = transact(4, &[0xFF]).await;
         assert_eq!(transact(4, &[0xFF]).await, first);
         assert_eq!(first.and_then(|p| p.first().map(|h| h >> 4)), Some(0x0D));
+        // A broadcast is taken and never answered; transactions go on as before.
+        let broadcast = crate::link::air::encode_broadcast(&[0xFF]).expect("frames");
+        client.send_to(&broadcast, air_addr).await.expect("send");
+        let mut quiet = [0u8; 64];
+        let silent =
+            tokio::time::timeout(Duration::from_millis(100), client.recv_from(&mut quiet)).await;
+        assert!(silent.is_err(), "a broadcast gets no reply");
+        assert!(transact(5, &[0xFF]).await.is_some());
         server.abort();
     }
 }

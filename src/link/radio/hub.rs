@@ -56,6 +56,9 @@ pub(super) enum Tuning {
 pub(super) trait SharedTransceiver: Transceiver + Send {
     /// Points the next transactions at `tuning`.
     fn tune(&mut self, tuning: &Tuning) -> Result<(), LinkError>;
+    /// Puts `packet` on the broadcast address ([`crate::link::air::BROADCAST_ADDRESS`]) of the channel
+    /// `like` is on, acks off: one try, heard by every Crazyflie there.
+    fn broadcast(&mut self, like: &Tuning, packet: &[u8]) -> Result<(), LinkError>;
 }
 
 /// Which dongle a link is on.
@@ -111,6 +114,15 @@ impl Transceiver for AirSet {
 }
 
 impl SharedTransceiver for AirSet {
+    fn broadcast(&mut self, _like: &Tuning, packet: &[u8]) -> Result<(), LinkError> {
+        // One transmission on the air, heard by every drone on the emulated dongle.
+        pace_transaction(&mut self.last_start);
+        for (_, air) in &mut self.airs {
+            air.broadcast(packet)?;
+        }
+        Ok(())
+    }
+
     fn tune(&mut self, tuning: &Tuning) -> Result<(), LinkError> {
         let Tuning::Air(addr) = tuning else {
             return Err(LinkError::Io("an emulated dongle tuned to a radio".into()));
@@ -220,7 +232,19 @@ impl Slot {
             std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
             return;
         }
-        let bytes = lock(&self.shared).driver.next_transmission(now);
+        let (bytes, broadcasts) = {
+            let mut s = lock(&self.shared);
+            (s.driver.next_transmission(now), s.broadcasts.take())
+        };
+        for packet in broadcasts.iter().flatten() {
+            if radio.broadcast(&self.tuning, packet).is_err() {
+                lock(&self.shared).usb_errors += 1;
+            }
+        }
+        if !broadcasts.is_none_or(|b| b.is_empty()) && radio.tune(&self.tuning).is_err() {
+            lock(&self.shared).usb_errors += 1;
+            return;
+        }
         let Some(bytes) = bytes else {
             // Dead: open a new connection (crazyflie-link itself never does).
             match Driver::connect(now, self.timeout_s, self.safelink, radio) {
@@ -347,11 +371,23 @@ fn run_hub(
 #[allow(clippy::unwrap_used)] // tests may unwrap
 mod tests {
     use super::*;
-    use crate::link::air::{decode_request, encode_reply};
+    use crate::link::air::{decode_air, encode_reply, AirRequest};
     use std::net::UdpSocket;
 
-    /// A drone's air that acks everything with an empty payload and counts requests.
+    /// A drone's air that acks every transaction with an empty payload and counts them.
     fn acking_air() -> (SocketAddr, Arc<AtomicU64>, Arc<AtomicBool>) {
+        let (addr, count, done, _) = listening_air();
+        (addr, count, done)
+    }
+
+    /// [`acking_air`], also keeping the broadcasts it hears.
+    #[allow(clippy::type_complexity)] // a test fixture's handles
+    fn listening_air() -> (
+        SocketAddr,
+        Arc<AtomicU64>,
+        Arc<AtomicBool>,
+        Arc<Mutex<Vec<Vec<u8>>>>,
+    ) {
         let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
         socket
             .set_read_timeout(Some(Duration::from_millis(20)))
@@ -361,18 +397,23 @@ mod tests {
             Arc::new(AtomicU64::new(0)),
             Arc::new(AtomicBool::new(false)),
         );
-        let (c, d) = (count.clone(), done.clone());
+        let heard = Arc::new(Mutex::new(Vec::new()));
+        let (c, d, h) = (count.clone(), done.clone(), heard.clone());
         std::thread::spawn(move || {
             let mut buf = [0u8; 64];
             while !d.load(Ordering::Relaxed) {
                 if let Ok((n, from)) = socket.recv_from(&mut buf) {
-                    let (seq, _) = decode_request(&buf[..n]).unwrap();
-                    c.fetch_add(1, Ordering::Relaxed);
-                    let _ = socket.send_to(&encode_reply(seq, Some(&[])).unwrap(), from);
+                    match decode_air(&buf[..n]).unwrap() {
+                        AirRequest::Transaction { seq, .. } => {
+                            c.fetch_add(1, Ordering::Relaxed);
+                            let _ = socket.send_to(&encode_reply(seq, Some(&[])).unwrap(), from);
+                        }
+                        AirRequest::Broadcast(packet) => h.lock().unwrap().push(packet.to_vec()),
+                    }
                 }
             }
         });
-        (addr, count, done)
+        (addr, count, done, heard)
     }
 
     fn join_air(key: &HubKey, air: SocketAddr) -> Joined {
@@ -452,6 +493,40 @@ mod tests {
         assert!(lock_hubs().contains_key(&key));
         again.stop.store(true, Ordering::Relaxed);
         wait_until("and stops it", || !lock_hubs().contains_key(&key));
+        a_done.store(true, Ordering::Relaxed);
+        b_done.store(true, Ordering::Relaxed);
+    }
+
+    #[test]
+    fn a_broadcast_one_link_posts_reaches_every_drone_on_its_dongle_once() {
+        let key = HubKey::Air(9002);
+        let (a, _, a_done, a_heard) = listening_air();
+        let (b, _, b_done, b_heard) = listening_air();
+        let first = join_air(&key, a);
+        let second = join_air(&key, b);
+        let batch = vec![vec![0x61, 9, 1], vec![0x61, 9, 2]];
+        lock(&first.shared).broadcasts = Some(batch.clone());
+        wait_until("both drones hear the batch", || {
+            a_heard.lock().unwrap().len() >= 2 && b_heard.lock().unwrap().len() >= 2
+        });
+        std::thread::sleep(Duration::from_millis(30));
+        assert_eq!(*a_heard.lock().unwrap(), batch, "once, in order");
+        assert_eq!(*b_heard.lock().unwrap(), batch, "the other drone too");
+        // A batch not yet sent is replaced, not queued: only the newest goes out.
+        {
+            let mut s = lock(&second.shared);
+            s.broadcasts = Some(vec![vec![0x61, 9, 3]]);
+            s.broadcasts = Some(vec![vec![0x61, 9, 4]]);
+        }
+        wait_until("the newest batch heard", || {
+            a_heard.lock().unwrap().len() >= 3
+        });
+        std::thread::sleep(Duration::from_millis(30));
+        assert_eq!(a_heard.lock().unwrap()[2..], [vec![0x61, 9, 4]]);
+        for j in [&first, &second] {
+            j.stop.store(true, Ordering::Relaxed);
+        }
+        wait_until("the thread stops", || !lock_hubs().contains_key(&key));
         a_done.store(true, Ordering::Relaxed);
         b_done.store(true, Ordering::Relaxed);
     }
