@@ -14,7 +14,7 @@
 use serde::Serialize;
 
 use super::lockstep::LockstepDrone;
-use super::{FlightPlan, FlightSummary, FlyError, Interrupts, Record};
+use super::{FlightPlan, FlightSummary, FlyError, Interrupts, JitterSummary, Record};
 use crate::control::{ControlConfig, FlightPhase, Mission, OperatorRequest, Pilot, ReferenceMode};
 use crate::field::NavigationField;
 use crate::link::crtp;
@@ -137,6 +137,9 @@ pub struct DroneSummary {
     /// quality, setpoint latency; per drone, so drones sharing a Crazyradio show what
     /// each got of it.
     pub link: LinkStats,
+    /// Its ticks' timing in a paced flight ([`FlightSummary::jitter`]): lateness, and the
+    /// compute from its tick's start to its packets handed to its link.
+    pub jitter: Option<JitterSummary>,
     /// Its whole summary (not written to `--summary-json`; the record has it).
     #[serde(skip)]
     pub flight: FlightSummary,
@@ -151,6 +154,7 @@ impl DroneSummary {
             min_clearance_m: flight.min_clearance_m,
             failsafes: flight.failsafes.clone(),
             link: flight.link,
+            jitter: flight.jitter,
             flight,
         }
     }
