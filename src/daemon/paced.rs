@@ -9,6 +9,12 @@
 //! the panic message. When the link task is gone the control loop drives the link itself
 //! (it lives behind a mutex for this); when the control step panics twice the motors stop.
 //! The in-process SITL is the world, not a ground-station task: it keeps running.
+//!
+//! The loop's own tick stays short: it waits for its deadlines on its own thread and
+//! rehearses the coming tick in the spin before each ([`super::pacer`],
+//! [`super::tick::rehearse`]), and it sends its packets straight to the link when the
+//! link task is not holding it, waking no other thread ([`LinkPath::send_tick`]); the
+//! link task reads the drone, keeps the link's health and sends what the loop left it.
 
 use std::panic::AssertUnwindSafe;
 use std::sync::{Arc, Mutex, MutexGuard};

@@ -63,7 +63,7 @@ impl Deadlines {
 
     /// As [`Self::wait`], and runs `warm` once, with the deadline, when the sleep ends and
     /// the spin begins (a late tick, or one whose sleep overran it, is not warmed). What `warm` does must have no effect
-    /// but on the caches: it runs [`SPIN_BEFORE`] before the deadline, and a `warm` that
+    /// but on the caches: it runs 300 µs before the deadline, and a `warm` that
     /// takes longer makes the tick late.
     pub fn wait_warming(&mut self, warm: impl FnOnce(Instant)) -> Tick {
         let mut warm = Some(warm);
