@@ -354,10 +354,10 @@ impl LinkPath {
     /// waits on the transport; only on the task's hold of it, which it skips.
     pub(super) fn send_tick(&mut self, now_s: f64, setpoint: Vec<u8>, extra: Vec<Vec<u8>>) -> bool {
         let has_setpoint = !setpoint.is_empty();
-        let packets = std::iter::once(setpoint)
-            .filter(|b| !b.is_empty())
-            .chain(extra);
         if self.task_alive {
+            let packets = std::iter::once(setpoint)
+                .filter(|b| !b.is_empty())
+                .chain(extra);
             if let Ok(mut link) = self.link.try_lock() {
                 if self.uplink.is_empty() {
                     for bytes in packets {
@@ -371,12 +371,9 @@ impl LinkPath {
             return self.uplink.put_all(packets) || !has_setpoint;
         }
         let mut link = lock(&self.link);
-        let mut sent = true;
-        for (k, bytes) in packets.enumerate() {
-            let ok = link.send(now_s, &bytes).is_ok();
-            if k == 0 && has_setpoint {
-                sent = ok;
-            }
+        let sent = !has_setpoint || link.send(now_s, &setpoint).is_ok();
+        for p in &extra {
+            let _ = link.send(now_s, p);
         }
         sent
     }
@@ -740,7 +737,6 @@ pub async fn fly(
     let mut done_at: Option<f64> = None;
     let mut mocap_alive = true;
     let mut poses = Vec::new();
-    let mut last_stats = LinkStats::default();
     let control = async {
         loop {
             let scheduled = pacer
@@ -748,7 +744,7 @@ pub async fn fly(
                     rehearse(
                         &pilot.pilot,
                         clock.at_s(due),
-                        last_stats,
+                        *stats_rx.borrow(),
                         interrupts.request(),
                         (field.as_ref(), room.as_ref()),
                         rules,
@@ -840,7 +836,6 @@ pub async fn fly(
                     .map(|_| &mut emit as &mut dyn FnMut(Record)),
             );
             let stats = frame.stats;
-            last_stats = stats;
             if endpoints.status_lines {
                 for e in &out.events {
                     eprintln!("{e}");

@@ -77,11 +77,16 @@ pub enum AirError {
 
 /// The request datagram of transaction `seq` (taken modulo 128) carrying `packet`.
 pub fn encode_request(seq: u8, packet: &[u8]) -> Result<Vec<u8>, AirError> {
+    framed(seq & AIR_SEQ_MASK, packet)
+}
+
+/// `first` then `packet` (1 to [`AIR_MAX_PACKET`] bytes).
+fn framed(first: u8, packet: &[u8]) -> Result<Vec<u8>, AirError> {
     if packet.is_empty() || packet.len() > AIR_MAX_PACKET {
         return Err(AirError::PacketLength(packet.len()));
     }
     let mut out = Vec::with_capacity(1 + packet.len());
-    out.push(seq & AIR_SEQ_MASK);
+    out.push(first);
     out.extend_from_slice(packet);
     Ok(out)
 }
@@ -97,13 +102,7 @@ pub fn decode_request(datagram: &[u8]) -> Result<(u8, &[u8]), AirError> {
 
 /// The broadcast datagram carrying `packet`.
 pub fn encode_broadcast(packet: &[u8]) -> Result<Vec<u8>, AirError> {
-    if packet.is_empty() || packet.len() > AIR_MAX_PACKET {
-        return Err(AirError::PacketLength(packet.len()));
-    }
-    let mut out = Vec::with_capacity(1 + packet.len());
-    out.push(AIR_BROADCAST);
-    out.extend_from_slice(packet);
-    Ok(out)
+    framed(AIR_BROADCAST, packet)
 }
 
 /// What a datagram to the air asks.
@@ -220,6 +219,19 @@ impl UdpAir {
         self.stats
     }
 
+    /// Puts `packet` on the broadcast address: one datagram, no reply waited for. Not
+    /// paced here: one broadcast reaches every drone on the channel at once, so the
+    /// emulated dongle paces it once for all its drones.
+    pub fn broadcast(&mut self, packet: &[u8]) -> Result<(), LinkError> {
+        let datagram = encode_broadcast(packet).map_err(io)?;
+        self.stats.broadcasts += 1;
+        match self.socket.send(&datagram) {
+            Ok(_) => Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => Ok(()),
+            Err(e) => Err(io(e)),
+        }
+    }
+
     /// Waits for the reply to `seq` until `deadline`: `Some(ack)` when it came (`ack`
     /// `None`: it says no ack), `None` when none came in time.
     #[allow(clippy::option_option)] // no reply vs. a reply that says no ack
@@ -276,21 +288,6 @@ pub(crate) fn pace_transaction(last_start: &mut Option<Instant>) {
         }
     }
     *last_start = Some(Instant::now());
-}
-
-impl UdpAir {
-    /// Puts `packet` on the broadcast address: one datagram, no reply waited for. Not
-    /// paced here: one broadcast reaches every drone on the channel at once, so the
-    /// emulated dongle paces it once for all its drones.
-    pub fn broadcast(&mut self, packet: &[u8]) -> Result<(), LinkError> {
-        let datagram = encode_broadcast(packet).map_err(io)?;
-        self.stats.broadcasts += 1;
-        match self.socket.send(&datagram) {
-            Ok(_) => Ok(()),
-            Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => Ok(()),
-            Err(e) => Err(io(e)),
-        }
-    }
 }
 
 impl Transceiver for UdpAir {

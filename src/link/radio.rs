@@ -41,7 +41,7 @@ use super::driver::{Driver, Transceiver};
 use super::params::{push_params_cached, ParamSetting, PushReport, PushTiming};
 use super::session::SessionError;
 use super::toc_cache::{DiskTocCache, TocCacheStats};
-use super::{Link, LinkError, LinkStats, RadioEndpoint, RadioTarget};
+use super::{Link, LinkError, LinkStats, RadioEndpoint};
 
 /// Telemetry log period, ms (log blocks run at 10–2550 ms).
 const TELEMETRY_LOG_PERIOD_MS: u64 = 100;
@@ -80,28 +80,14 @@ impl Transceiver for Dongle {
 
 impl SharedTransceiver for Dongle {
     fn tune(&mut self, tuning: &Tuning) -> Result<(), LinkError> {
-        let Tuning::Radio {
-            channel,
-            datarate,
-            address,
-        } = tuning
-        else {
-            return Err(LinkError::Io("a Crazyradio tuned to a UDP air".into()));
-        };
         // crazyradio skips each USB transfer when the value is the one it last set.
-        self.on_channel(*channel, *datarate)?;
-        self.0.set_address(address).map_err(io)?;
+        let address = self.on_channel_of(tuning)?;
+        self.0.set_address(&address).map_err(io)?;
         self.0.set_ack_enable(true).map_err(io)
     }
 
     fn broadcast(&mut self, like: &Tuning, packet: &[u8]) -> Result<(), LinkError> {
-        let Tuning::Radio {
-            channel, datarate, ..
-        } = like
-        else {
-            return Err(LinkError::Io("a Crazyradio tuned to a UDP air".into()));
-        };
-        self.on_channel(*channel, *datarate)?;
+        self.on_channel_of(like)?;
         self.0
             .set_address(&super::air::BROADCAST_ADDRESS)
             .map_err(io)?;
@@ -113,8 +99,16 @@ impl SharedTransceiver for Dongle {
 }
 
 impl Dongle {
-    /// Channel `channel` (0–125) at data rate `datarate` (0 = 250K, 1 = 1M, 2 = 2M).
-    fn on_channel(&mut self, channel: u8, datarate: u8) -> Result<(), LinkError> {
+    /// Tunes to `tuning`'s channel and data rate (0 = 250K, 1 = 1M, 2 = 2M); its address.
+    fn on_channel_of(&mut self, tuning: &Tuning) -> Result<[u8; 5], LinkError> {
+        let &Tuning::Radio {
+            channel,
+            datarate,
+            address,
+        } = tuning
+        else {
+            return Err(LinkError::Io("a Crazyradio tuned to a UDP air".into()));
+        };
         self.0
             .set_channel(Channel::from_number(channel).map_err(io)?)
             .map_err(io)?;
@@ -123,7 +117,8 @@ impl Dongle {
             1 => Datarate::Dr1M,
             _ => Datarate::Dr2M,
         };
-        self.0.set_datarate(rate).map_err(io)
+        self.0.set_datarate(rate).map_err(io)?;
+        Ok(address)
     }
 }
 
@@ -277,20 +272,10 @@ impl Drop for RadioLink {
     }
 }
 
-/// Opens and configures the dongle `target` names.
-fn open_dongle(target: &RadioTarget) -> Result<Dongle, LinkError> {
-    let mut radio = Crazyradio::open_nth(target.dongle).map_err(io)?;
-    radio
-        .set_channel(Channel::from_number(target.channel).map_err(io)?)
-        .map_err(io)?;
-    let rate = match target.datarate {
-        0 => Datarate::Dr250K,
-        1 => Datarate::Dr1M,
-        _ => Datarate::Dr2M,
-    };
-    radio.set_datarate(rate).map_err(io)?;
-    radio.set_address(&target.address).map_err(io)?;
-    Ok(Dongle(radio))
+/// Opens Crazyradio number `dongle`; the hub tunes it to each link before its first
+/// transaction ([`SharedTransceiver::tune`]).
+fn open_dongle(dongle: usize) -> Result<Dongle, LinkError> {
+    Crazyradio::open_nth(dongle).map(Dongle).map_err(io)
 }
 
 impl RadioLink {
@@ -316,7 +301,9 @@ impl RadioLink {
         let joined = tokio::task::spawn_blocking(move || match endpoint {
             RadioEndpoint::Dongle(target) => hub::join(
                 HubKey::Dongle(target.dongle),
-                move || open_dongle(&target).map(|d| Box::new(d) as Box<dyn SharedTransceiver>),
+                move || {
+                    open_dongle(target.dongle).map(|d| Box::new(d) as Box<dyn SharedTransceiver>)
+                },
                 join,
             ),
             RadioEndpoint::Udp { dongle, .. } => {

@@ -226,25 +226,20 @@ struct Slot {
 impl Slot {
     /// This link's next transaction (or, its connection dead, a new connection).
     fn transact_once(&self, radio: &mut dyn SharedTransceiver) {
-        let now = self.clock.now_s();
-        if radio.tune(&self.tuning).is_err() {
-            lock(&self.shared).usb_errors += 1;
-            std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
-            return;
-        }
-        let (bytes, broadcasts) = {
-            let mut s = lock(&self.shared);
-            (s.driver.next_transmission(now), s.broadcasts.take())
-        };
+        // The broadcasts waiting first (on this link's channel), then its transaction.
+        let broadcasts = lock(&self.shared).broadcasts.take();
         for packet in broadcasts.iter().flatten() {
             if radio.broadcast(&self.tuning, packet).is_err() {
                 lock(&self.shared).usb_errors += 1;
             }
         }
-        if !broadcasts.is_none_or(|b| b.is_empty()) && radio.tune(&self.tuning).is_err() {
+        if radio.tune(&self.tuning).is_err() {
             lock(&self.shared).usb_errors += 1;
+            std::thread::sleep(Duration::from_secs_f64(USB_ERROR_BACKOFF_S));
             return;
         }
+        let now = self.clock.now_s();
+        let bytes = lock(&self.shared).driver.next_transmission(now);
         let Some(bytes) = bytes else {
             // Dead: open a new connection (crazyflie-link itself never does).
             match Driver::connect(now, self.timeout_s, self.safelink, radio) {
