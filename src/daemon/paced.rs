@@ -269,7 +269,7 @@ async fn spawn_socket_mocap(
 /// The link shared by the link task and, once that is gone, the control loop.
 pub(super) type SharedLink = Arc<Mutex<Box<dyn Link>>>;
 
-pub(super) fn spawn_link(
+fn spawn_link(
     link: SharedLink,
     clock: Clock,
     uplink: Arc<Uplink>,
@@ -328,6 +328,34 @@ pub(super) struct LinkPath {
 }
 
 impl LinkPath {
+    /// Starts the link task over `link` (`tamper`: the test hook it runs, see
+    /// [`PacedHooks::tamper_link`]), kept in `tasks`: the path, and the task's link stats
+    /// and console lines.
+    pub(super) fn start(
+        link: SharedLink,
+        clock: Clock,
+        tamper: Option<LinkTamper>,
+        tasks: &mut Tasks,
+    ) -> (
+        Self,
+        watch::Receiver<LinkStats>,
+        mpsc::UnboundedReceiver<String>,
+    ) {
+        let uplink = Arc::new(Uplink::new());
+        let (stats_tx, stats_rx) = watch::channel(LinkStats::default());
+        let (console_tx, console_rx) = mpsc::unbounded_channel();
+        let task = spawn_link(
+            link.clone(),
+            clock,
+            uplink.clone(),
+            stats_tx,
+            console_tx,
+            tamper,
+        );
+        tasks.push(&task);
+        (Self::new(link, uplink, task), stats_rx, console_rx)
+    }
+
     /// The path over `link`, whose task `task` reads `uplink`.
     pub(super) fn new(
         link: SharedLink,
@@ -696,19 +724,8 @@ pub async fn fly(
         open_link(&plan, &endpoints.link, sitl.as_ref()).await?,
     ));
     let rules = PacketRules::new(&**lock(&link), &plan.control.failsafe);
-    let uplink = Arc::new(Uplink::new());
-    let (stats_tx, stats_rx) = watch::channel(LinkStats::default());
-    let (console_tx, mut console_rx) = mpsc::unbounded_channel();
-    let link_task = spawn_link(
-        link.clone(),
-        clock,
-        uplink.clone(),
-        stats_tx,
-        console_tx,
-        endpoints.hooks.tamper_link.clone(),
-    );
-    tasks.push(&link_task);
-    let mut link = LinkPath::new(link, uplink, link_task);
+    let (mut link, stats_rx, mut console_rx) =
+        LinkPath::start(link, clock, endpoints.hooks.tamper_link.clone(), &mut tasks);
     let interrupts = endpoints.hooks.interrupts.clone();
     tasks.push(&spawn_ctrl_c(interrupts.clone()));
     let mut recorder_alive = records.is_some();

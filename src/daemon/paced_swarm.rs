@@ -24,8 +24,8 @@ use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 
 use super::paced::{
-    lock, mocap_socket, on_deadline_thread, open_link, spawn_ctrl_c, spawn_link, status_line,
-    Clock, GuardedPilot, LinkPath, SharedLink, Tasks, AFTER_DONE_S, MOCAP_CHANNEL, STATUS_PERIOD_S,
+    lock, mocap_socket, on_deadline_thread, open_link, spawn_ctrl_c, status_line, Clock,
+    GuardedPilot, LinkPath, SharedLink, Tasks, AFTER_DONE_S, MOCAP_CHANNEL, STATUS_PERIOD_S,
 };
 use super::pacer::{thread_cpu_time_s, Deadlines};
 use super::summary::SummaryBuilder;
@@ -36,7 +36,6 @@ use super::{
 };
 use crate::control::{FailsafeReason, FlightPhase, Pilot};
 use crate::field::NavigationField;
-use crate::link::uplink::Uplink;
 use crate::link::{LinkStats, LinkUri, RadioEndpoint};
 use crate::mocap::{MocapError, MocapPose, MocapSource, MocapStats, MocapUri, SenderFilter};
 use crate::scene::ClearanceMap;
@@ -195,25 +194,14 @@ async fn open_drone(
         // Its pose goes out in the swarm's packed broadcasts instead.
         rules.forwards_ext_pose = false;
     }
-    let uplink = Arc::new(Uplink::new());
-    let (stats_tx, stats_rx) = watch::channel(LinkStats::default());
-    let (console_tx, console_rx) = mpsc::unbounded_channel();
-    let task = spawn_link(
-        link.clone(),
-        clock,
-        uplink.clone(),
-        stats_tx,
-        console_tx,
-        None,
-    );
-    tasks.push(&task);
+    let (link, stats_rx, console_rx) = LinkPath::start(link, clock, None, tasks);
     Ok(PacedDrone {
         name: d.name.clone(),
         pilot: GuardedPilot {
             pilot: Pilot::new(d.plan.control.clone(), d.plan.mission)?,
             control_panics: 0,
         },
-        link: LinkPath::new(link, uplink, task),
+        link,
         rules,
         stats_rx,
         console_rx,
