@@ -32,6 +32,7 @@ mod flight_off_centre_goals;
 mod flight_planned_rooms;
 mod flight_radio_link;
 mod flight_random_starts;
+mod flight_ros2;
 mod flight_soak;
 mod flight_stations;
 mod flight_swarm;

@@ -20,6 +20,9 @@
 //! in one) or [`Station::publish`] and [`Station::poll`] (real time: each station's
 //! newest tick, aged by when it arrived).
 
+pub mod ros2;
+#[cfg(feature = "zenoh")]
+pub mod ros2_mirror;
 #[cfg(feature = "zenoh")]
 pub mod zenoh;
 

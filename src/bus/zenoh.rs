@@ -46,7 +46,7 @@ pub struct ZenohConfig {
 impl ZenohConfig {
     /// Zenoh's configuration: the file (or Zenoh's defaults) in peer mode, with the
     /// endpoints given, and multicast scouting off when any is given.
-    fn zenoh(&self) -> Result<zenoh::Config, BusError> {
+    pub(super) fn zenoh(&self) -> Result<zenoh::Config, BusError> {
         let bad = |what: &str, e: zenoh::Error| BusError::Transport(format!("{what}: {e}"));
         let mut config = match &self.config_file {
             Some(path) => zenoh::Config::from_file(path)

@@ -6,11 +6,14 @@
 //!
 //! With `--rerun [TARGET]` the record stream also goes, through its own bounded queue
 //! and thread, to a rerun viewer or an `.rrd` file as the flight goes
-//! ([`crate::record::LiveRerun`]); the MCAP record is written either way.
+//! ([`crate::record::LiveRerun`]); the MCAP record is written either way. With
+//! `--ros2 [ENDPOINT]` the drone's pose, goal and state go out as ROS 2 topics
+//! (`super::ros2`), the same way.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use super::ros2::Ros2Mirror;
 use super::{
     choice, current_field, load_model, load_scene, parse_point_arg, write_parent, CliError,
 };
@@ -96,6 +99,19 @@ pub(super) struct FlyOptions {
     #[arg(long, value_name = "TARGET", num_args = 0..=1,
           default_missing_value = crate::record::DEFAULT_VIEWER_URL)]
     pub(super) rerun: Option<String>,
+    /// Also publish every drone's pose, goal and flight state as ROS 2 topics, as
+    /// rmw_zenoh publishes them (`/PREFIX/DRONE/pose`, `…/goal`, `…/state`): connect to
+    /// this Zenoh endpoint (default, without a value: tcp/localhost:7447, where `ros2 run
+    /// rmw_zenoh_cpp rmw_zenohd` listens). A build with `--features zenoh`.
+    #[arg(long, value_name = "ENDPOINT", num_args = 0..=1,
+          default_missing_value = "tcp/localhost:7447")]
+    pub(super) ros2: Option<String>,
+    /// With --ros2: the ROS domain (default: $ROS_DOMAIN_ID, else 0).
+    #[arg(long, requires = "ros2")]
+    pub(super) ros2_domain: Option<u32>,
+    /// With --ros2: the first name of every topic.
+    #[arg(long, requires = "ros2", default_value = "groundstation")]
+    pub(super) ros2_prefix: String,
     /// Accept mocap datagrams (Vicon or NatNet) only from this sender, `IP` or `IP:PORT`; others are
     /// dropped and counted in the summary (default: any sender).
     #[arg(long, value_parser = crate::mocap::parse_sender)]
@@ -238,6 +254,15 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
             "--fast: only the in-process SITL link can run unpaced",
         ));
     }
+    let ros2 = super::ros2::plan(
+        &opts,
+        "groundstation",
+        vec![super::ros2::drone(
+            &opts.mocap_object,
+            scene.goal,
+            scene.flight.height_m,
+        )],
+    )?;
     let field = current_field(&scene, &PlanOptions::default(), model.as_ref())?;
     let mission = crate::control::Mission {
         goal: scene.goal,
@@ -264,9 +289,17 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         Some(target) => LiveRerun::start(target, &meta, &field, &scene).map_err(CliError::input)?,
         None => None,
     };
+    let ros2 = super::ros2::start(ros2)?;
     let recorder = Recorder::start(&log_path, meta).map_err(CliError::failure)?;
     let summary = if opts.fast {
-        fly_lockstep(&plan, &field, &scene, &recorder, live.as_ref())?
+        fly_lockstep(
+            &plan,
+            &field,
+            &scene,
+            &recorder,
+            live.as_ref(),
+            ros2.as_ref(),
+        )?
     } else {
         let endpoints = Endpoints {
             link,
@@ -275,10 +308,21 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
             status_lines: true,
             hooks: crate::daemon::PacedHooks::default(),
         };
-        fly_paced(plan, endpoints, field, &scene, &recorder, live.as_ref())?
+        fly_paced(
+            plan,
+            endpoints,
+            field,
+            &scene,
+            &recorder,
+            live.as_ref(),
+            ros2.as_ref(),
+        )?
     };
     let stats = recorder.finish().map_err(CliError::failure)?;
     eprintln!("{stats}");
+    if let Some(mirror) = ros2 {
+        eprintln!("{}", mirror.finish());
+    }
     // The flight's outcome is the MCAP's and the summary's; a live view that failed
     // on the way is reported, not made the flight's failure.
     match live.map(LiveRerun::finish) {
@@ -317,11 +361,16 @@ fn fly_lockstep(
     scene: &Scene,
     recorder: &RecorderHandle,
     live: Option<&LiveRerun>,
+    ros2: Option<&Ros2Mirror>,
 ) -> Result<FlightSummary, CliError> {
     let sink = recorder.sink();
+    let ros2 = ros2.map(Ros2Mirror::feed);
     let mut on_record = |r: &Record| {
         if let Some(live) = live {
             live.push(r.clone());
+        }
+        if let Some(feed) = &ros2 {
+            feed.push(0, r);
         }
         sink.push(r.clone());
     };
@@ -341,15 +390,17 @@ fn fly_paced(
     scene: &Scene,
     recorder: &RecorderHandle,
     live: Option<&LiveRerun>,
+    ros2: Option<&Ros2Mirror>,
 ) -> Result<FlightSummary, CliError> {
     let runtime = tokio::runtime::Runtime::new().map_err(CliError::failure)?;
     let field: Arc<dyn NavigationField> = Arc::new(field);
     let room: Arc<dyn crate::scene::ClearanceMap> = Arc::new(scene.clone());
     let (tx, rx) = tokio::sync::broadcast::channel(4096);
     let live_forward = live.map(|l| l.forward_broadcast(tx.subscribe()));
+    let ros2_forward = ros2.map(|m| m.forward_broadcast(tx.subscribe()));
     let forward = recorder.sink().forward_broadcast(rx);
     let result = runtime.block_on(crate::daemon::fly(plan, endpoints, field, room, Some(tx)));
-    if let Some(f) = live_forward {
+    for f in live_forward.into_iter().chain(ros2_forward) {
         let _ = f.join();
     }
     if let Err(payload) = forward.join() {

@@ -209,6 +209,60 @@ fn drone_field_path(record: &Path, name: &str) -> std::path::PathBuf {
     record.with_file_name(format!("{stem}-{name}.field"))
 }
 
+/// `--ros2` for this process's drones, as node `groundstation` (on a shared mission,
+/// `groundstation_<station>`, so that each station is its own node).
+fn ros2_plan(
+    opts: &FlyOptions,
+    bus: Option<&Station>,
+    plan: &SwarmPlan,
+) -> Result<Option<super::ros2::Ros2Plan>, CliError> {
+    let node = match bus {
+        Some(b) => format!("groundstation_{}", b.name()),
+        None => "groundstation".to_string(),
+    };
+    let mirrored = plan
+        .drones
+        .iter()
+        .map(|d| super::ros2::drone(&d.name, d.plan.mission.goal, d.plan.mission.height_m))
+        .collect();
+    super::ros2::plan(opts, &node, mirrored)
+}
+
+/// The mission record's metadata: the scene's, and each drone's run (its field saved
+/// beside the record at `path`).
+fn mission_metadata(
+    scene: &Scene,
+    plan: &SwarmPlan,
+    fields: &[Field],
+    path: &Path,
+    opts: &FlyOptions,
+) -> Result<RunMetadata, CliError> {
+    let mut mission = RunMetadata::new(&scene.name).with_scene(scene);
+    mission.git_revision = RunMetadata::detect_git_revision();
+    mission.seed = opts.seed;
+    mission.drones = plan
+        .drones
+        .iter()
+        .zip(fields)
+        .map(|(d, field)| {
+            let mut run = run_metadata(scene, field, &d.plan, opts, true);
+            // Each drone's field is planned for its own goal: saved beside the record
+            // (`<record>-<name>.field`) for the review, not the scene's field file.
+            let field_path = drone_field_path(path, &d.name);
+            field.save(&field_path).map_err(CliError::failure)?;
+            run.field_file = Some(field_path.display().to_string());
+            if let Some(outline) = run.scene.as_mut() {
+                outline.goal = d.plan.mission.goal;
+            }
+            Ok(MissionDrone {
+                name: d.name.clone(),
+                run,
+            })
+        })
+        .collect::<Result<_, CliError>>()?;
+    Ok(mission)
+}
+
 /// Runs `fly --swarm`: exit 0 when every drone reached its goal, 1 otherwise.
 pub(super) fn fly_swarm(
     opts: &FlyOptions,
@@ -230,6 +284,7 @@ pub(super) fn fly_swarm(
     let model = load_model(model)?;
     let (control, params) = flight_config(opts)?;
     let plan = SwarmPlan::new(&scene, &swarm, &control, &params, opts.seed).station_part(&own);
+    let ros2 = ros2_plan(opts, bus.as_ref(), &plan)?;
     let start = std::time::Instant::now();
     let fields = plan_fields(
         &scene,
@@ -254,29 +309,9 @@ pub(super) fn fly_swarm(
         now,
     );
     write_parent(&path)?;
-    let mut mission = RunMetadata::new(&scene.name).with_scene(&scene);
-    mission.git_revision = RunMetadata::detect_git_revision();
-    mission.seed = opts.seed;
-    mission.drones = plan
-        .drones
-        .iter()
-        .zip(&fields)
-        .map(|(d, field)| {
-            let mut run = run_metadata(&scene, field, &d.plan, opts, true);
-            // Each drone's field is planned for its own goal: saved beside the record
-            // (`<record>-<name>.field`) for the review, not the scene's field file.
-            let field_path = drone_field_path(&path, &d.name);
-            field.save(&field_path).map_err(CliError::failure)?;
-            run.field_file = Some(field_path.display().to_string());
-            if let Some(outline) = run.scene.as_mut() {
-                outline.goal = d.plan.mission.goal;
-            }
-            Ok(MissionDrone {
-                name: d.name.clone(),
-                run,
-            })
-        })
-        .collect::<Result<_, CliError>>()?;
+    let mission = mission_metadata(&scene, &plan, &fields, &path, opts)?;
+    let ros2 = super::ros2::start(ros2)?;
+    let feed = ros2.as_ref().map(super::ros2::Ros2Mirror::feed);
     let recorder = Recorder::start(&path, mission).map_err(CliError::failure)?;
     let sinks: Vec<_> = (0..plan.drones.len())
         .map(|i| recorder.sink().for_drone(i))
@@ -284,8 +319,15 @@ pub(super) fn fly_swarm(
     let summary = match run {
         SwarmRun::Lockstep => {
             // Lock-step: the simulated clock may run ahead of the writer, so wait for
-            // room rather than drop.
-            let mut on_record = |i: usize, r: &Record| sinks[i].push_waiting(r.clone());
+            // room rather than drop. (The feed ends with this arm, so that the mirror's
+            // queue closes.)
+            let lockstep_feed = feed;
+            let mut on_record = |i: usize, r: &Record| {
+                if let Some(f) = &lockstep_feed {
+                    f.push(i, r);
+                }
+                sinks[i].push_waiting(r.clone());
+            };
             let hooks = SwarmHooks {
                 on_record: Some(&mut on_record),
                 bus: bus.as_mut(),
@@ -298,7 +340,12 @@ pub(super) fn fly_swarm(
         SwarmRun::Paced(links, mocap, natnet_ids) => {
             // Real time: a record the writer has no room for is dropped and counted,
             // never waited for.
-            let records = Box::new(move |i: usize, r: Record| sinks[i].push(r));
+            let records = Box::new(move |i: usize, r: Record| {
+                if let Some(f) = &feed {
+                    f.push(i, &r);
+                }
+                sinks[i].push(r);
+            });
             let endpoints = SwarmEndpoints {
                 links,
                 mocap,
@@ -312,6 +359,9 @@ pub(super) fn fly_swarm(
     };
     let stats = recorder.finish().map_err(CliError::failure)?;
     eprintln!("{stats}");
+    if let Some(mirror) = ros2 {
+        eprintln!("{}", mirror.finish());
+    }
     let failure = format!(
         "{}: not every drone of {} reached its goal",
         scene.name, swarm.source

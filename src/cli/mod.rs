@@ -14,6 +14,7 @@ mod fly;
 mod fly_swarm;
 #[cfg(feature = "learn")]
 mod learn;
+mod ros2;
 mod timing;
 
 use crate::fem::Variant;
