@@ -192,42 +192,87 @@ impl HalfPlane {
 /// the exact solution of the two-variable QP, by enumerating its active sets (none, one,
 /// two). When no velocity satisfies them all, the candidate that least violates the first
 /// `hard` constraints, then has the smallest worst violation, then is the nearest.
+///
+/// The QP is strictly convex, so when it is feasible its solution is the nearest
+/// feasible candidate: a candidate is checked (one pass over the constraints, stopping
+/// at the first it violates) only when it is nearer than the best found so far. This
+/// picks the same candidate, in the same order, as scoring every one against every
+/// constraint, at a fraction of the work; only an infeasible set is scored in full.
 pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane], hard: usize) -> [f64; 2] {
     let v0 = Vector2::from(preferred);
-    let hard = hard.min(constraints.len());
-    // Unit normals once, so that a candidate's violation of each is one dot product.
-    let unit: Vec<(Vector2<f64>, f64)> = constraints
+    let (norms, unit) = unit_normals(constraints);
+    let feasible = |v: &Vector2<f64>| unit.iter().all(|(a, b)| b - a.dot(v) <= FEASIBLE_TOLERANCE);
+    let mut nearest: Option<(f64, Vector2<f64>)> = None;
+    let consider = |nearest: &mut Option<(f64, Vector2<f64>)>, v: Vector2<f64>| {
+        let d = (v - v0).norm_squared();
+        if v.iter().all(|x| x.is_finite())
+            && nearest.is_none_or(|(best, _)| d < best)
+            && feasible(&v)
+        {
+            *nearest = Some((d, v));
+        }
+    };
+    consider(&mut nearest, v0);
+    consider(&mut nearest, Vector2::zeros());
+    // Each line's squared distance from v0: a point on two lines is no nearer than
+    // either, so a pair whose farther line is clearly farther than the best is skipped
+    // (the margin keeps rounding from skipping what full scoring would pick).
+    let mut line_d2 = Vec::with_capacity(constraints.len());
+    for c in constraints {
+        let a = Vector2::from(c.normal);
+        let n2 = a.norm_squared();
+        let r = c.bound - a.dot(&v0);
+        if n2 > 0.0 {
+            consider(&mut nearest, v0 + a * (r / n2));
+            line_d2.push(r * r / n2);
+        } else {
+            line_d2.push(f64::INFINITY);
+        }
+    }
+    for (k, c) in constraints.iter().enumerate() {
+        for (l, d) in constraints.iter().enumerate().skip(k + 1) {
+            let far = line_d2[k].max(line_d2[l]);
+            if nearest.is_some_and(|(best, _)| far > best * (1.0 + 1e-9)) {
+                continue;
+            }
+            if let Some(v) = intersection(c, d, norms[k] * norms[l]) {
+                consider(&mut nearest, v);
+            }
+        }
+    }
+    if let Some((_, v)) = nearest {
+        return [v.x, v.y];
+    }
+    least_violating(v0, constraints, hard)
+}
+
+/// The normals' lengths, and each constraint with its normal made unit (so that a
+/// candidate's violation of each is one dot product).
+#[allow(clippy::type_complexity)] // two parallel lists
+fn unit_normals(constraints: &[HalfPlane]) -> (Vec<f64>, Vec<(Vector2<f64>, f64)>) {
+    let norms: Vec<f64> = constraints
         .iter()
-        .map(|c| {
-            let a = Vector2::from(c.normal);
-            let n = a.norm();
+        .map(|c| Vector2::from(c.normal).norm())
+        .collect();
+    let unit = constraints
+        .iter()
+        .zip(&norms)
+        .map(|(c, &n)| {
             if n > 0.0 {
-                (a / n, c.bound / n)
+                (Vector2::from(c.normal) / n, c.bound / n)
             } else {
                 (Vector2::zeros(), c.bound)
             }
         })
         .collect();
-    let mut candidates = vec![v0, Vector2::zeros()];
-    for c in constraints {
-        let a = Vector2::from(c.normal);
-        let n2 = a.norm_squared();
-        if n2 > 0.0 {
-            candidates.push(v0 + a * ((c.bound - a.dot(&v0)) / n2));
-        }
-    }
-    for (k, c) in constraints.iter().enumerate() {
-        for d in &constraints[k + 1..] {
-            let (a, b) = (c.normal, d.normal);
-            let det = a[0] * b[1] - a[1] * b[0];
-            if det.abs() > 1e-12 * (a[0].hypot(a[1]) * b[0].hypot(b[1])).max(1e-300) {
-                candidates.push(Vector2::new(
-                    (c.bound * b[1] - d.bound * a[1]) / det,
-                    (a[0] * d.bound - b[0] * c.bound) / det,
-                ));
-            }
-        }
-    }
+    (norms, unit)
+}
+
+/// Every candidate scored against every constraint: the least violation of the first
+/// `hard`, then of all, then the nearest (the answer when feasible, too).
+fn least_violating(v0: Vector2<f64>, constraints: &[HalfPlane], hard: usize) -> [f64; 2] {
+    let (norms, unit) = unit_normals(constraints);
+    let hard = hard.min(constraints.len());
     let worst = |cs: &[(Vector2<f64>, f64)], v: &Vector2<f64>| {
         let w = cs.iter().map(|(a, b)| b - a.dot(v)).fold(0.0, f64::max);
         if w <= FEASIBLE_TOLERANCE {
@@ -239,17 +284,52 @@ pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane], hard: us
     let (hard, all) = (&unit[..hard], unit.as_slice());
     let mut best = v0;
     let mut best_key = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
-    for v in candidates
-        .iter()
-        .filter(|v| v.iter().all(|x| x.is_finite()))
-    {
-        let key = (worst(hard, v), worst(all, v), (v - v0).norm_squared());
+    for v in candidates(v0, constraints, &norms) {
+        let key = (worst(hard, &v), worst(all, &v), (v - v0).norm_squared());
         if key < best_key {
             best_key = key;
-            best = *v;
+            best = v;
         }
     }
     [best.x, best.y]
+}
+
+/// Where the lines of `c` and `d` cross (`norms`: the product of their normals'
+/// lengths), unless they are parallel.
+fn intersection(c: &HalfPlane, d: &HalfPlane, norms: f64) -> Option<Vector2<f64>> {
+    let (a, b) = (c.normal, d.normal);
+    let det = a[0] * b[1] - a[1] * b[0];
+    (det.abs() > 1e-12 * norms.max(1e-300)).then(|| {
+        Vector2::new(
+            (c.bound * b[1] - d.bound * a[1]) / det,
+            (a[0] * d.bound - b[0] * c.bound) / det,
+        )
+    })
+}
+
+/// The QP's candidates, finite ones only: `v0` itself, zero, `v0` projected onto each
+/// constraint's line, and each pair of lines' intersection (`norms`: the normals' lengths).
+fn candidates<'c>(
+    v0: Vector2<f64>,
+    constraints: &'c [HalfPlane],
+    norms: &'c [f64],
+) -> impl Iterator<Item = Vector2<f64>> + 'c {
+    let projections = constraints.iter().filter_map(move |c| {
+        let a = Vector2::from(c.normal);
+        let n2 = a.norm_squared();
+        (n2 > 0.0).then(|| v0 + a * ((c.bound - a.dot(&v0)) / n2))
+    });
+    let pairs = constraints.iter().enumerate().flat_map(move |(k, c)| {
+        constraints[k + 1..]
+            .iter()
+            .zip(&norms[k + 1..])
+            .filter_map(move |(d, &nd)| intersection(c, d, norms[k] * nd))
+    });
+    [v0, Vector2::zeros()]
+        .into_iter()
+        .chain(projections)
+        .chain(pairs)
+        .filter(|v| v.iter().all(|x| x.is_finite()))
 }
 
 /// The separation filter of one drone for one tick: its neighbours, the room and the
@@ -590,6 +670,23 @@ mod tests {
             if x >= 0.9 {
                 prop_assert!(v[0] <= 1e-7, "deeper into the band: {v:?}");
             }
+        }
+
+        /// The pruned search gives the same bits as scoring every candidate against
+        /// every constraint, feasible or not (random sets, some infeasible).
+        #[test]
+        fn the_pruned_search_picks_the_candidate_that_full_scoring_picks(
+            preferred in point(),
+            cs in proptest::collection::vec((point(), -2.0f64..2.0), 0..12),
+            hard in 0usize..2,
+        ) {
+            let constraints: Vec<HalfPlane> = cs
+                .iter()
+                .map(|(n, b)| HalfPlane { normal: *n, bound: *b })
+                .collect();
+            let fast = project_velocity(preferred, &constraints, hard);
+            let full = least_violating(Vector2::from(preferred), &constraints, hard);
+            prop_assert_eq!(fast.map(f64::to_bits), full.map(f64::to_bits));
         }
 
         /// The QP's answer is optimal: no feasible candidate nearby is closer to the
