@@ -129,6 +129,67 @@ fn two_ground_stations_on_zenoh_fly_the_eight_drone_crossing_exactly_as_one_proc
         .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
         .count();
     assert_eq!(records, 3, "one record per process");
+    merged_records_match_one_process(dir.path());
+}
+
+/// Merged, the two stations' records in `dir/logs` are the mission's one record: every
+/// drone's estimates as the one process recorded them.
+#[cfg(feature = "zenoh")]
+fn merged_records_match_one_process(dir: &Path) {
+    let logs: Vec<std::path::PathBuf> = std::fs::read_dir(dir.join("logs"))
+        .expect("logs")
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    let named = |suffix: &str| {
+        logs.iter()
+            .find(|p| p.to_string_lossy().ends_with(suffix))
+            .unwrap_or_else(|| panic!("no record *{suffix} in {logs:?}"))
+            .clone()
+    };
+    let (east, west, whole) = (
+        named("-east.mcap"),
+        named("-west.mcap"),
+        named("-swarm8.mcap"),
+    );
+    let merged = dir.join("mission.mcap");
+    let out = Command::new(env!("CARGO_BIN_EXE_groundstation"))
+        .args([
+            "merge".as_ref(),
+            east.as_os_str(),
+            west.as_os_str(),
+            "--out".as_ref(),
+            merged.as_os_str(),
+        ])
+        .output()
+        .expect("merge runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let estimates = |log: &groundstation::record::FlightLog| -> Vec<groundstation::record::Record> {
+        log.records
+            .iter()
+            .filter(|r| matches!(r, groundstation::record::Record::Estimate { .. }))
+            .cloned()
+            .collect()
+    };
+    let mut mission = groundstation::record::read_mission(&merged).expect("merged reads");
+    let mut one = groundstation::record::read_mission(&whole).expect("one reads");
+    mission.sort_by(|a, b| a.0.cmp(&b.0));
+    one.sort_by(|a, b| a.0.cmp(&b.0));
+    assert_eq!(mission.len(), 8);
+    for ((name, log), (same, whole_log)) in mission.iter().zip(&one) {
+        assert_eq!(name, same);
+        let (a, b) = (estimates(log), estimates(whole_log));
+        assert!(!a.is_empty(), "{name}: no estimates");
+        assert_eq!(
+            a, b,
+            "{name}: the merged estimates differ from one process's"
+        );
+    }
 }
 
 #[cfg(feature = "zenoh")]

@@ -453,6 +453,14 @@ fn check_mission_record(record: &Path, dir: &Path) {
     for name in ["cf1", "cf4"] {
         assert!(stdout.contains(&format!("== drone {name}")), "{stdout}");
     }
+    // Each drone's goal error is to its own goal, not to the scene's.
+    let errors: Vec<f64> = stdout
+        .lines()
+        .filter_map(|l| l.trim().strip_prefix("goal error"))
+        .map(|v| v.trim().trim_end_matches(" m").parse().expect("a distance"))
+        .collect();
+    assert_eq!(errors.len(), 4, "{stdout}");
+    assert!(errors.iter().all(|e| *e < 0.15), "{errors:?}\n{stdout}");
     assert!(dir.join("plots").read_dir().expect("plots").any(|e| e
         .expect("entry")
         .file_name()

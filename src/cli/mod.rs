@@ -97,6 +97,16 @@ enum Command {
         #[arg(long)]
         drone: Option<String>,
     },
+    /// Join the records of a mission's ground stations (`fly --swarm --station`) into
+    /// one mission record with every drone's channels.
+    Merge {
+        /// The stations' mission records (`logs/<run>-<station>.mcap`).
+        #[arg(required = true, num_args = 2..)]
+        records: Vec<PathBuf>,
+        /// The mission record to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -473,6 +483,11 @@ fn run(cli: Cli) -> Result<(), CliError> {
                     Err(e) => return Err(CliError::input(e)),
                 },
             }
+            Ok(())
+        }
+        Command::Merge { records, out } => {
+            let summary = crate::record::merge_missions(&records, &out).map_err(CliError::input)?;
+            println!("{summary}");
             Ok(())
         }
         Command::Scene(SceneCommand::Check { scene }) => check_scene(&scene),

@@ -20,6 +20,7 @@
 
 mod live;
 mod mcap;
+mod merge;
 mod replay;
 mod report;
 #[cfg(feature = "rerun")]
@@ -34,6 +35,7 @@ use thiserror::Error;
 
 pub use self::live::{LiveRerun, LiveStats, LoggedCounts, RerunTarget, DEFAULT_VIEWER_URL};
 pub use self::mcap::{RecordSink, RecordStats, Recorder, RecorderHandle, RecorderOptions, Topic};
+pub use self::merge::{merge_missions, MergeSummary};
 pub use self::replay::{
     read_drone, read_flight, read_flight_bytes, read_mission, replay, FlightLog, ReplaySummary,
     TickAssembler, TickRow,
@@ -116,6 +118,14 @@ pub enum RecordError {
         /// The drones it holds.
         drones: Vec<String>,
         /// What was asked of it.
+        reason: String,
+    },
+    /// Records that cannot be joined into one mission record.
+    #[error("{path}: cannot merge: {reason}")]
+    Merge {
+        /// The record at fault.
+        path: PathBuf,
+        /// Why.
         reason: String,
     },
     /// The rerun recording could not be written or read back.

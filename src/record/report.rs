@@ -270,7 +270,9 @@ fn figures(
     let (takeoff, done) = (at(FlightPhase::TakingOff), at(FlightPhase::Done));
     let last_t = rows.last().map_or(0.0, |r| r.t_s);
     let duration_s = takeoff.map_or(0.0, |t0| done.unwrap_or(last_t) - t0);
-    let goal = scene.map(|s| s.goal).or(outline.map(|o| o.goal));
+    // The record's own goal first: a mission drone's outline holds its goal, the scene
+    // file the scene's.
+    let goal = outline.map(|o| o.goal).or(scene.map(|s| s.goal));
     // As the daemon: the position of the tick before the hover at the goal ended, or
     // the last one.
     let position_before = |t: f64| {
