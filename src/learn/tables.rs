@@ -28,11 +28,6 @@ use crate::fem::Variant;
 use crate::model::UnlearnedPde;
 use crate::model::{CoefficientModel, ModelError, NeuralModel};
 
-/// The depth channel's feature name.
-const DEPTH_FEATURE: &str = "poisson_depth";
-/// The prefix of the HKS channels' feature names.
-const HKS_PREFIX: &str = "hks_";
-
 /// A row of the tables.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -472,22 +467,26 @@ impl Stages {
     }
 }
 
-/// The feature sets of the ablation below the full one: depth; depth + HKS.
+/// The feature sets of the ablation below the full one: depth; depth + HKS (in the
+/// form the datasets' columns are: `poisson_depth` and `hks_*`, or `depth_m` and
+/// `hks_local_*`).
 fn ablation_sets(names: &[String]) -> Result<Vec<(&'static str, Vec<String>)>, LearnError> {
-    if !names.iter().any(|n| n == DEPTH_FEATURE) {
+    let (hks, depth) = crate::features::FeatureVariant::of_names(names).column_stems();
+    if !names.iter().any(|n| n == depth) {
         return Err(LearnError::Config {
             key: "feature_ablation",
-            reason: format!("the datasets have no `{DEPTH_FEATURE}` feature"),
+            reason: format!("the datasets have no `{depth}` feature"),
         });
     }
+    let prefix = format!("{hks}_");
     let mut with_hks: Vec<String> = names
         .iter()
-        .filter(|n| n.starts_with(HKS_PREFIX))
+        .filter(|n| n.starts_with(&prefix))
         .cloned()
         .collect();
-    with_hks.push(DEPTH_FEATURE.to_string());
+    with_hks.push(depth.to_string());
     Ok(vec![
-        ("depth", vec![DEPTH_FEATURE.to_string()]),
+        ("depth", vec![depth.to_string()]),
         ("depth + HKS", with_hks),
     ])
 }
@@ -844,5 +843,44 @@ fn csv_field(s: &str) -> String {
         format!("\"{}\"", s.replace('"', "\"\""))
     } else {
         s.to_string()
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)] // tests may unwrap
+mod tests {
+    use super::ablation_sets;
+
+    fn names(list: &[&str]) -> Vec<String> {
+        list.iter().map(|s| (*s).to_string()).collect()
+    }
+
+    #[test]
+    fn the_ablation_sets_follow_the_form_of_the_datasets_columns() {
+        let paper = ablation_sets(&names(&[
+            "hks_0",
+            "hks_1",
+            "poisson_depth",
+            "goal",
+            "align",
+        ]))
+        .unwrap();
+        assert_eq!(paper[0].1, names(&["poisson_depth"]));
+        assert_eq!(paper[1].1, names(&["hks_0", "hks_1", "poisson_depth"]));
+        let local = ablation_sets(&names(&[
+            "hks_local_0",
+            "hks_local_1",
+            "depth_m",
+            "goal",
+            "align",
+        ]))
+        .unwrap();
+        assert_eq!(local[0].1, names(&["depth_m"]));
+        assert_eq!(
+            local[1].1,
+            names(&["hks_local_0", "hks_local_1", "depth_m"])
+        );
+        let e = ablation_sets(&names(&["goal", "align"])).unwrap_err();
+        assert!(e.to_string().contains("poisson_depth"), "{e}");
     }
 }

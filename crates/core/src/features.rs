@@ -182,6 +182,14 @@ impl FeatureVariant {
         *self == Self::Paper
     }
 
+    /// The stem of its HKS columns (`<stem>_<j>`) and the name of its depth column.
+    pub fn column_stems(&self) -> (&'static str, &'static str) {
+        match self {
+            Self::Paper => ("hks", "poisson_depth"),
+            Self::Local => ("hks_local", "depth_m"),
+        }
+    }
+
     /// The form whose columns `names` are: local when any is a local column.
     pub fn of_names<S: AsRef<str>>(names: &[S]) -> Self {
         let local = names.iter().any(|n| {
@@ -371,10 +379,7 @@ impl FeatureOptions {
     /// [`FeatureVariant::Local`] `hks_local_0 … hks_local_{T−1}`, `depth_m`, `goal`,
     /// `align`.
     pub fn names(&self) -> Vec<String> {
-        let (hks, depth) = match self.variant {
-            FeatureVariant::Paper => ("hks", "poisson_depth"),
-            FeatureVariant::Local => ("hks_local", "depth_m"),
-        };
+        let (hks, depth) = self.variant.column_stems();
         (0..self.hks_times)
             .map(|j| format!("{hks}_{j}"))
             .chain([depth, "goal", "align"].map(String::from))
