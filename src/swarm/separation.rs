@@ -219,14 +219,12 @@ pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane], hard: us
     // (the margin keeps rounding from skipping what full scoring would pick).
     let mut line_d2 = Vec::with_capacity(constraints.len());
     for c in constraints {
-        let a = Vector2::from(c.normal);
-        let n2 = a.norm_squared();
-        let r = c.bound - a.dot(&v0);
-        if n2 > 0.0 {
-            consider(&mut nearest, v0 + a * (r / n2));
-            line_d2.push(r * r / n2);
-        } else {
-            line_d2.push(f64::INFINITY);
+        match projection(v0, c) {
+            Some((v, d2)) => {
+                consider(&mut nearest, v);
+                line_d2.push(d2);
+            }
+            None => line_d2.push(f64::INFINITY),
         }
     }
     for (k, c) in constraints.iter().enumerate() {
@@ -243,7 +241,16 @@ pub fn project_velocity(preferred: [f64; 2], constraints: &[HalfPlane], hard: us
     if let Some((_, v)) = nearest {
         return [v.x, v.y];
     }
-    least_violating(v0, constraints, hard)
+    least_violating(v0, constraints, hard, &norms, &unit)
+}
+
+/// `v0` projected onto the line of `c`, and its squared distance from `v0`; `None` for
+/// a zero normal.
+fn projection(v0: Vector2<f64>, c: &HalfPlane) -> Option<(Vector2<f64>, f64)> {
+    let a = Vector2::from(c.normal);
+    let n2 = a.norm_squared();
+    let r = c.bound - a.dot(&v0);
+    (n2 > 0.0).then(|| (v0 + a * (r / n2), r * r / n2))
 }
 
 /// The normals' lengths, and each constraint with its normal made unit (so that a
@@ -269,9 +276,15 @@ fn unit_normals(constraints: &[HalfPlane]) -> (Vec<f64>, Vec<(Vector2<f64>, f64)
 }
 
 /// Every candidate scored against every constraint: the least violation of the first
-/// `hard`, then of all, then the nearest (the answer when feasible, too).
-fn least_violating(v0: Vector2<f64>, constraints: &[HalfPlane], hard: usize) -> [f64; 2] {
-    let (norms, unit) = unit_normals(constraints);
+/// `hard`, then of all, then the nearest (the answer when feasible, too); `norms` and
+/// `unit` are [`unit_normals`] of `constraints`.
+fn least_violating(
+    v0: Vector2<f64>,
+    constraints: &[HalfPlane],
+    hard: usize,
+    norms: &[f64],
+    unit: &[(Vector2<f64>, f64)],
+) -> [f64; 2] {
     let hard = hard.min(constraints.len());
     let worst = |cs: &[(Vector2<f64>, f64)], v: &Vector2<f64>| {
         let w = cs.iter().map(|(a, b)| b - a.dot(v)).fold(0.0, f64::max);
@@ -281,10 +294,10 @@ fn least_violating(v0: Vector2<f64>, constraints: &[HalfPlane], hard: usize) -> 
             w
         }
     };
-    let (hard, all) = (&unit[..hard], unit.as_slice());
+    let (hard, all) = (&unit[..hard], unit);
     let mut best = v0;
     let mut best_key = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
-    for v in candidates(v0, constraints, &norms) {
+    for v in candidates(v0, constraints, norms) {
         let key = (worst(hard, &v), worst(all, &v), (v - v0).norm_squared());
         if key < best_key {
             best_key = key;
@@ -314,11 +327,9 @@ fn candidates<'c>(
     constraints: &'c [HalfPlane],
     norms: &'c [f64],
 ) -> impl Iterator<Item = Vector2<f64>> + 'c {
-    let projections = constraints.iter().filter_map(move |c| {
-        let a = Vector2::from(c.normal);
-        let n2 = a.norm_squared();
-        (n2 > 0.0).then(|| v0 + a * ((c.bound - a.dot(&v0)) / n2))
-    });
+    let projections = constraints
+        .iter()
+        .filter_map(move |c| projection(v0, c).map(|(v, _)| v));
     let pairs = constraints.iter().enumerate().flat_map(move |(k, c)| {
         constraints[k + 1..]
             .iter()
@@ -685,7 +696,8 @@ mod tests {
                 .map(|(n, b)| HalfPlane { normal: *n, bound: *b })
                 .collect();
             let fast = project_velocity(preferred, &constraints, hard);
-            let full = least_violating(Vector2::from(preferred), &constraints, hard);
+            let (norms, unit) = unit_normals(&constraints);
+            let full = least_violating(Vector2::from(preferred), &constraints, hard, &norms, &unit);
             prop_assert_eq!(fast.map(f64::to_bits), full.map(f64::to_bits));
         }
 
