@@ -15,7 +15,8 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{read_mission, replay, MissionDrone, RecordError, Recorder, RunMetadata};
+use super::replay::read_mission_with_metadata;
+use super::{RecordError, Recorder, RunMetadata};
 
 /// What [`merge_missions`] wrote.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,15 +61,13 @@ pub fn merge_missions(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary, Re
         if path == out {
             return Err(refuse(path, "it is also the output".into()));
         }
-        let meta = replay(path)?
-            .metadata
-            .filter(|m| !m.drones.is_empty())
-            .ok_or_else(|| {
-                refuse(
-                    path,
-                    "not a mission record (no drones in its run metadata)".into(),
-                )
-            })?;
+        let (meta, logs) = read_mission_with_metadata(path)?;
+        let meta = meta.filter(|m| !m.drones.is_empty()).ok_or_else(|| {
+            refuse(
+                path,
+                "not a mission record (no drones in its run metadata)".into(),
+            )
+        })?;
         if let Some(m) = &merged {
             if m.scene_name != meta.scene_name {
                 return Err(refuse(
@@ -82,8 +81,7 @@ pub fn merge_missions(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary, Re
                 ));
             }
         }
-        let runs: Vec<MissionDrone> = meta.drones.clone();
-        for d in &runs {
+        for d in &meta.drones {
             if let Some((_, other)) = owner.iter().find(|(n, _)| *n == d.name) {
                 return Err(refuse(
                     path,
@@ -92,14 +90,9 @@ pub fn merge_missions(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary, Re
             }
             owner.push((d.name.clone(), path.clone()));
         }
-        let mut logs = read_mission(path)?;
-        for d in runs {
-            let records = logs
-                .iter_mut()
-                .find(|(n, _)| *n == d.name)
-                .map(|(_, log)| std::mem::take(&mut log.records))
-                .unwrap_or_default();
-            flights.push((d, records));
+        // The flights come in the order of the metadata's drones.
+        for (d, (_, log)) in meta.drones.iter().zip(logs) {
+            flights.push((d.clone(), log.records));
         }
         let m = merged.get_or_insert_with(|| RunMetadata {
             drones: Vec::new(),
@@ -109,20 +102,22 @@ pub fn merge_missions(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary, Re
     }
     let mut meta = merged.ok_or_else(|| refuse(first, "nothing read".into()))?;
     meta.command_line = std::env::args().collect();
-    meta.drones = flights.iter().map(|(d, _)| d.clone()).collect();
+    let (drones, records): (Vec<_>, Vec<_>) = flights.into_iter().unzip();
+    let names = drones.iter().map(|d| d.name.clone()).collect();
+    meta.drones = drones;
     let recorder = Recorder::start(out, meta)?;
     let sink = recorder.sink();
-    for (i, (_, records)) in flights.iter().enumerate() {
+    for (i, records) in records.into_iter().enumerate() {
         let sink = sink.for_drone(i);
         for r in records {
-            sink.push_waiting(r.clone());
+            sink.push_waiting(r);
         }
     }
     drop(sink);
     let stats = recorder.finish()?;
     Ok(MergeSummary {
         out: out.to_path_buf(),
-        drones: flights.into_iter().map(|(d, _)| d.name).collect(),
+        drones: names,
         records: stats.records_written,
         inputs: inputs.len(),
     })
@@ -134,6 +129,7 @@ mod tests {
     use super::*;
     use crate::control::StateEstimate;
     use crate::record::Record;
+    use crate::record::{read_mission, replay, MissionDrone};
 
     /// A mission record at `path` of `drones`, each with three estimates.
     fn station_record(path: &Path, scene: &str, drones: &[&str], start_unix_ns: u64) {

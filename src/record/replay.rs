@@ -482,29 +482,35 @@ pub fn read_drone(path: &Path, name: Option<&str>) -> Result<FlightLog, RecordEr
 /// Every drone's flight in `path`, in the mission's order, as [`read_drone`] gives each;
 /// a one-drone file is one flight named by its scene.
 pub fn read_mission(path: &Path) -> Result<Vec<(String, FlightLog)>, RecordError> {
+    read_mission_with_metadata(path).map(|(_, flights)| flights)
+}
+
+/// Each drone's name and flight, in the mission's order.
+pub(super) type Flights = Vec<(String, FlightLog)>;
+
+/// [`read_mission`], with the file's own run metadata (a mission's: its drones in the
+/// order of the flights), from one read of the file.
+pub(super) fn read_mission_with_metadata(
+    path: &Path,
+) -> Result<(Option<RunMetadata>, Flights), RecordError> {
     let buf = std::fs::read(path).map_err(|e| RecordError::io(path, e))?;
     let (log, mut by_drone) = walk_file(&buf, path)?;
-    let Some(meta) = log
-        .summary
-        .metadata
-        .clone()
-        .filter(|m| !m.drones.is_empty())
-    else {
-        let name = log
-            .summary
-            .metadata
+    let file_meta = log.summary.metadata.clone();
+    let Some(meta) = file_meta.as_ref().filter(|m| !m.drones.is_empty()) else {
+        let name = file_meta
             .as_ref()
             .map_or(String::new(), |m| m.scene_name.clone());
-        return Ok(vec![(name, log)]);
+        return Ok((file_meta, vec![(name, log)]));
     };
-    Ok(meta
+    let flights = meta
         .drones
         .iter()
         .map(|d| {
             let records = by_drone.remove(&d.name).unwrap_or_default();
             (d.name.clone(), drone_log(&log, records, &d.name))
         })
-        .collect())
+        .collect();
+    Ok((file_meta, flights))
 }
 
 impl FlightLog {
