@@ -42,10 +42,7 @@ mod live {
 
     #[test]
     fn a_swarm_flown_with_ros2_is_seen_over_zenoh_as_rmw_zenoh_publishes_it() {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .expect("a free port")
-            .port();
+        let port = crate::sitl_support::free_tcp_port();
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let mut config = zenoh::Config::default();
         config

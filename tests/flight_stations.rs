@@ -20,15 +20,6 @@ fn repo(path: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
 }
 
-/// A free loopback TCP port (bound, read, released).
-#[cfg(feature = "zenoh")]
-fn free_tcp_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free port")
-}
-
 /// Reads the summary JSON `path` written by `out`'s run.
 #[cfg(feature = "zenoh")]
 fn summary(out: &Output, path: &Path) -> serde_json::Value {
@@ -77,7 +68,7 @@ fn two_ground_stations_on_zenoh_fly_the_eight_drone_crossing_exactly_as_one_proc
         .expect("runs");
     let one = summary(&out, &one_json);
     assert_eq!(one["reached_goal"], true, "{one}");
-    let endpoint = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let endpoint = format!("tcp/127.0.0.1:{}", crate::sitl_support::free_tcp_port());
     let stations: Vec<_> = [("east", "--zenoh-listen"), ("west", "--zenoh-connect")]
         .into_iter()
         .map(|(name, how)| {
@@ -223,7 +214,7 @@ fn two_paced_stations_each_with_its_own_mocap_keep_their_drones_apart_over_zenoh
     let file = dir.path().join("stations.toml");
     std::fs::write(&file, swarm).expect("swarm file");
     std::thread::sleep(std::time::Duration::from_millis(500));
-    let endpoint = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let endpoint = format!("tcp/127.0.0.1:{}", crate::sitl_support::free_tcp_port());
     let stations: Vec<_> = drones
         .iter()
         .zip(&vicons)

@@ -13,6 +13,14 @@ pub fn free_port() -> u16 {
         .expect("a free port")
 }
 
+/// A free loopback TCP port (bound, read, released), for Zenoh endpoints.
+pub fn free_tcp_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
+}
+
 /// Kills the simulator process however the test ends.
 pub struct Killed(pub std::process::Child);
 
