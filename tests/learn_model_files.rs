@@ -136,14 +136,21 @@ fn every_shipped_model_loads_and_names_its_family_training_set() {
         assert!(meta.steps >= 1500, "{family}: {} steps", meta.steps);
         assert_eq!(meta.objective, Objective::Eikonal, "{family}");
     }
-    // The rooms network on the local features reads their columns, and says so.
+    // The networks on the local features read their columns, and say so: rooms, and
+    // square on its 0.07 m meshes (`results/square-10k-local-fine/`).
     use groundstation::model::CoefficientModel;
-    let local = NeuralModel::load(&models.join("rooms-local.safetensors"))
-        .unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(local.metadata().training_data, "rooms-train-dbce089ac40d");
-    assert_eq!(
-        local.feature_variant(),
-        groundstation::features::FeatureVariant::Local
-    );
-    assert_eq!(local.metadata().steps, 10_000);
+    for (file, data) in [
+        ("rooms-local", "rooms-train-dbce089ac40d"),
+        ("square-local", "square-train-1cf1361f2eab"),
+    ] {
+        let local = NeuralModel::load(&models.join(format!("{file}.safetensors")))
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(local.metadata().training_data, data, "{file}");
+        assert_eq!(
+            local.feature_variant(),
+            groundstation::features::FeatureVariant::Local,
+            "{file}"
+        );
+        assert_eq!(local.metadata().steps, 10_000, "{file}");
+    }
 }

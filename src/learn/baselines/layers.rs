@@ -177,10 +177,40 @@ pub(crate) struct Mlp {
 
 impl Mlp {
     pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self.layers.first() {
+            None => Ok(x.clone()),
+            Some(first) => self.forward_from_product(&x.matmul(first.weight.as_tensor())?),
+        }
+    }
+
+    /// Rows `start..start + len` of the first layer's weight: the part of `x W` that reads
+    /// columns `start..start + len` of `x`. A layer over concatenated inputs `[a, b]` is
+    /// `a W_a + b W_b`, so each part can be multiplied where it is cheapest (per node
+    /// rather than per edge, say) and the products summed for
+    /// [`Mlp::forward_from_product`].
+    pub(crate) fn first_weight_rows(
+        &self,
+        start: usize,
+        len: usize,
+    ) -> candle_core::Result<Tensor> {
+        self.layers
+            .first()
+            .ok_or_else(|| candle_core::Error::Msg("an MLP without layers".into()))?
+            .weight
+            .as_tensor()
+            .narrow(0, start, len)
+    }
+
+    /// The network from its first layer's product `x W` on (the bias, then the rest).
+    pub(crate) fn forward_from_product(&self, product: &Tensor) -> candle_core::Result<Tensor> {
         let last = self.layers.len().saturating_sub(1);
-        let mut h = x.clone();
+        let mut h = product.clone();
         for (l, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(&h)?;
+            h = if l == 0 {
+                h.broadcast_add(layer.bias.as_tensor())?
+            } else {
+                layer.forward(&h)?
+            };
             if l < last {
                 h = h.silu()?;
             }
