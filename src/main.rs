@@ -23,14 +23,13 @@ unsafe extern "C" {
 }
 
 /// Freed memory stays committed for the life of the process. With the default delay a
-/// training step's tensors (a GNN batch allocates ~1.8 GB and frees it at the end of the
-/// step) went back to the kernel and came back as fresh pages it had to zero: 37 % of
-/// `perf`'s samples of GNN training on maze were the kernel's `clear_page`, and a step
-/// took 3.4–4.5 s of CPU with the default against 1.7–1.8 s without the purge. Neural-NF
-/// training reuses its buffers and is unchanged. The process's footprint stays at its
-/// peak instead. `MIMALLOC_PURGE_DELAY` in the
-/// environment still decides, and an option that does not read back as the documented
-/// default (another mimalloc layout) is left alone.
+/// GNN training step's tensors (the process peaks at 1.8 GB on maze) went back to the
+/// kernel and came back as fresh pages it had to zero: 37 % of `perf`'s samples of GNN
+/// training on maze were the kernel's `clear_page`, and a step took 3.4–4.5 s of CPU
+/// with the default against 1.7–1.8 s without the purge. Neural-NF training reuses its
+/// buffers and is unchanged. The process's footprint stays at its peak instead.
+/// `MIMALLOC_PURGE_DELAY` in the environment still decides, and an option that does not
+/// read back as [`MI_PURGE_DELAY_DEFAULT_MS`] (another mimalloc layout) is left alone.
 fn keep_freed_memory() {
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
         return;
@@ -56,7 +55,7 @@ mod tests {
     /// Fails when a mimalloc upgrade moves the option or its default, which would leave
     /// [`keep_freed_memory`] doing nothing.
     #[test]
-    fn the_purge_delay_option_is_where_and_what_mimalloc_documents() {
+    fn the_purge_delay_option_has_the_index_and_default_of_mimallocs_sources() {
         if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
             return;
         }
