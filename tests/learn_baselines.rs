@@ -4,7 +4,9 @@
 //! on four samples must lower it; a model file must predict exactly what the model in
 //! memory predicts; the mesh GNN only ever combines node states through mean aggregation
 //! over mesh edges, so renumbering the nodes must permute its prediction and change
-//! nothing else; and the tables must run end to end and name every row.
+//! nothing else; a training cut off and continued from its checkpoint must take the
+//! steps the uninterrupted one takes; and the tables must run end to end, name every
+//! row, and continue the models of a cut-off run.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -240,6 +242,112 @@ fn the_gnn_permutes_its_prediction_when_the_nodes_are_renumbered() {
             after[new]
         );
     }
+}
+
+#[test]
+fn a_baseline_continued_from_its_checkpoint_takes_the_steps_of_the_uninterrupted_run() {
+    let data = train_set();
+    let dir = tempfile::tempdir().expect("tmp");
+    for kind in BaselineKind::ALL {
+        let opts = |steps, checkpoint: &str, resume| BaselineOptions {
+            kind,
+            config: small(),
+            steps,
+            batch_size: 2,
+            learning_rate: 3e-3,
+            seed: 7,
+            checkpoint: Some(dir.path().join(format!("{kind}-{checkpoint}"))),
+            checkpoint_every: 5,
+            resume,
+            ..BaselineOptions::default()
+        };
+        let straight = train_baseline(&opts(24, "straight", false), &data).expect("straight");
+        // Cut off after 12 steps (checkpoints at 5, 10 and the end), then continued.
+        let first = train_baseline(&opts(12, "cut", false), &data).expect("first part");
+        assert_eq!(first.resumed_at, 0);
+        let rest = train_baseline(&opts(24, "cut", true), &data).expect("the rest");
+        assert_eq!(rest.resumed_at, 12, "{kind}");
+        assert_eq!(rest.losses.len(), 24);
+        assert_eq!(rest.model.metadata().steps, 24);
+        assert_eq!(rest.losses[..12], straight.losses[..12], "{kind}");
+        // Adam's moments are kept in F32, so the continued steps agree to about that.
+        for (step, (a, b)) in rest.losses.iter().zip(&straight.losses).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * b.abs(),
+                "{kind} step {step}: continued {a} vs straight {b}"
+            );
+        }
+        for s in &data.samples {
+            let (a, b) = (
+                rest.model.values(s).expect("continued"),
+                straight.model.values(s).expect("straight"),
+            );
+            // The loss removes the best constant from V, so nothing holds the constant
+            // (Adam walks it on rounding noise): compare the predictions up to it.
+            let offset = a.iter().zip(&b).map(|(x, y)| x - y).sum::<f64>() / a.len() as f64;
+            let spread = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for (x, y) in a.iter().zip(&b) {
+                assert!(
+                    (x - offset - y).abs() <= 1e-3 * spread,
+                    "{kind}: {x} − {offset} vs {y}"
+                );
+            }
+        }
+        // With nothing to continue from, `resume` starts from the beginning.
+        let fresh = train_baseline(&opts(3, "none", true), &data).expect("fresh");
+        assert_eq!(fresh.resumed_at, 0);
+        // Another learning rate is another run: refused, naming the setting.
+        let err = train_baseline(
+            &BaselineOptions {
+                learning_rate: 1e-3,
+                ..opts(24, "cut", true)
+            },
+            &data,
+        )
+        .expect_err("another rate");
+        assert!(err.to_string().contains("learning rate"), "{kind}: {err}");
+    }
+}
+
+#[test]
+fn tables_with_reuse_continue_the_models_of_a_shorter_run_from_their_checkpoints() {
+    let [train, test, ood] = splits().clone();
+    let dir = tempfile::tempdir().expect("tmp");
+    let opts = |steps, out: &str, reuse_models| TablesOptions {
+        train: train.clone(),
+        test: test.clone(),
+        ood: ood.clone(),
+        models: vec![TableModel::NeuralNf, TableModel::PointNet],
+        feature_ablation: false,
+        steps,
+        batch_size: 2,
+        seed: 1,
+        baseline: small(),
+        out: dir.path().join(out),
+        progress: false,
+        reuse_models,
+        ..TablesOptions::default()
+    };
+    let straight = run_tables(&opts(10, "straight", false)).expect("straight");
+    run_tables(&opts(6, "cut", false)).expect("first part");
+    let continued = run_tables(&opts(10, "cut", true)).expect("continued");
+    for model in ["Neural-NF", "PointNet"] {
+        let (a, b) = (
+            continued.row(model).expect("continued row"),
+            straight.row(model).expect("straight row"),
+        );
+        let (x, y) = (a.ood.relative_l2_pct.mean, b.ood.relative_l2_pct.mean);
+        assert!(
+            (x - y).abs() <= 1e-3 * y,
+            "{model}: continued {x} % vs straight {y} %"
+        );
+    }
+    let saved =
+        BaselineModel::load(&dir.path().join("cut/models/pointnet.safetensors")).expect("pointnet");
+    assert_eq!(saved.metadata().steps, 10);
+    let saved =
+        NeuralModel::load(&dir.path().join("cut/models/neural-nf.safetensors")).expect("neural-nf");
+    assert_eq!(saved.metadata().steps, 10);
 }
 
 #[test]

@@ -1,7 +1,8 @@
 //! A short training run on a tiny generated dataset must lower the loss (the gradient
 //! through the solve points downhill and Adam follows it), must write a model that
 //! loads back and scores the data better than the untrained start, and a run resumed
-//! from its checkpoint must take the same steps as the uninterrupted one.
+//! from its checkpoint must take the same steps as the uninterrupted one (and one with
+//! other settings must be refused).
 
 use groundstation::fem::Variant;
 use groundstation::learn::{
@@ -87,13 +88,50 @@ fn short_training_lowers_the_loss_and_resumes_exactly() {
     let resumed = train(&TrainOptions {
         steps: 60,
         resume: true,
-        ..half
+        ..half.clone()
     })
     .expect("second half");
     assert_eq!(resumed.steps_this_run, 20);
     assert_eq!(resumed.losses.len(), 60);
     for (a, b) in resumed.losses.iter().zip(&report.losses) {
         assert!((a - b).abs() <= 1e-4 * b.abs(), "resumed {a} vs {b}");
+    }
+
+    // A checkpoint made with other settings is refused, naming the setting.
+    for (other, word) in [
+        (
+            TrainOptions {
+                learning_rate: 1e-3,
+                ..resumed_options(&half)
+            },
+            "learning rate",
+        ),
+        (
+            TrainOptions {
+                temperature_m: 0.05,
+                ..resumed_options(&half)
+            },
+            "temperature",
+        ),
+        (
+            TrainOptions {
+                steps: 50,
+                ..resumed_options(&half)
+            },
+            "past the 50",
+        ),
+    ] {
+        let err = train(&other).expect_err("other settings");
+        assert!(err.to_string().contains(word), "{err} should name {word}");
+    }
+}
+
+/// `half` continued to 80 steps from its checkpoint.
+fn resumed_options(half: &TrainOptions) -> TrainOptions {
+    TrainOptions {
+        steps: 80,
+        resume: true,
+        ..half.clone()
     }
 }
 

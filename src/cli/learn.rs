@@ -245,7 +245,8 @@ pub(super) struct EvalArgs {
     #[arg(long, value_parser = choice::<LrSchedule>(), conflicts_with = "scene")]
     lr_schedule: Option<LrSchedule>,
     /// Tables: reuse models already trained into `<out>/models` for these splits and
-    /// steps (an interrupted run resumes model by model).
+    /// steps, and continue a training that was cut off from its last checkpoint (every
+    /// 250 steps) when it was made with the same settings.
     #[arg(long)]
     reuse: bool,
     /// Scene files (or shipped scene names) to score zero-shot against their exact geodesic.

@@ -10,6 +10,7 @@
 //! `manifest.json` and one postcard file per sample ([`dataset`]).
 
 pub mod baselines;
+mod checkpoint;
 mod dataset;
 mod eval;
 mod generate;

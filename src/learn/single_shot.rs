@@ -463,6 +463,7 @@ fn trained_model(
                     progress: false,
                     command,
                     anchor: opts.anchor,
+                    ..BaselineOptions::default()
                 },
                 train,
             )?;

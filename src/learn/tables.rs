@@ -15,18 +15,21 @@
 use std::path::{Path, PathBuf};
 
 use super::baselines::{
-    train_baseline, BaselineConfig, BaselineKind, BaselineModel, BaselineOptions,
+    self, train_baseline, BaselineConfig, BaselineKind, BaselineModel, BaselineOptions,
 };
 use super::dataset::{Dataset, Sample};
 use super::eval::{
     evaluate_values, policy_smoothness, EvalReport, SolvedValues, Summary, ValueModel,
 };
 use super::gradient::{Anchor, LossWeights};
-use super::train::{train_on, LrSchedule, TrainOptions};
+use super::train::{resume_point, train_on, LrSchedule, TrainOptions};
 use super::{write_file, LearnError};
 use crate::fem::Variant;
 use crate::model::UnlearnedPde;
 use crate::model::{CoefficientModel, ModelError, NeuralModel};
+
+/// Steps between the checkpoints of every model the tables train.
+pub const CHECKPOINT_EVERY: usize = 250;
 
 /// A row of the tables.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -153,8 +156,10 @@ pub struct TablesOptions {
     /// Show a progress bar (terminal) or log lines (otherwise); default true.
     pub progress: bool,
     /// Load a model already in `out/models/` instead of training it again, when its
-    /// metadata says it was trained on this training split for `steps` steps (so an
-    /// interrupted run resumes model by model); default false.
+    /// metadata says it was trained on this training split for `steps` steps, and
+    /// continue a model whose training was cut off from its last checkpoint (every
+    /// [`CHECKPOINT_EVERY`] steps, in `out/models/<model>.safetensors.checkpoint/`) when
+    /// that was made with these settings; default false.
     pub reuse_models: bool,
 }
 
@@ -205,9 +210,16 @@ impl TablesOptions {
             learning_rate: self.learning_rate,
             seed: self.seed,
             name: None,
-            progress: false,
+            progress: self.progress,
             command: format!("tables: {}", self.command_line()),
             anchor: self.anchor,
+            checkpoint: Some(
+                self.out
+                    .join("models")
+                    .join(format!("{kind}.safetensors.checkpoint")),
+            ),
+            checkpoint_every: CHECKPOINT_EVERY,
+            resume: false,
         }
     }
 
@@ -231,11 +243,11 @@ impl TablesOptions {
             learning_rate: self.learning_rate,
             lr_schedule: self.lr_schedule,
             seed: self.seed,
-            checkpoint_every: 0,
+            checkpoint_every: CHECKPOINT_EVERY,
             resume: false,
             out,
             name: Some(name.to_string()),
-            progress: false,
+            progress: self.progress,
             command: format!("tables: {}", self.command_line()),
         }
     }
@@ -420,9 +432,24 @@ pub(crate) struct Stages {
     log: bool,
     /// Prefix of the log lines (the run's name).
     run: &'static str,
+    /// Stages started, and in all (for the log lines).
+    started: std::cell::Cell<usize>,
+    total: usize,
 }
 
 impl Stages {
+    /// Progress over `total` stages of the run called `run`, as log lines only: for
+    /// runs whose stages show their own progress bars (a training's steps).
+    pub(crate) fn lines(enabled: bool, total: usize, run: &'static str) -> Self {
+        Self {
+            bar: None,
+            log: enabled,
+            run,
+            started: std::cell::Cell::new(0),
+            total,
+        }
+    }
+
     /// Progress over `total` stages of the run called `run`.
     pub(crate) fn new(enabled: bool, total: usize, run: &'static str) -> Self {
         use std::io::IsTerminal;
@@ -440,16 +467,42 @@ impl Stages {
             bar,
             log: enabled && !terminal,
             run,
+            started: std::cell::Cell::new(0),
+            total,
         }
     }
 
     /// Announces the stage about to run.
     pub(crate) fn start(&self, what: &str) {
+        self.started.set(self.started.get() + 1);
         if let Some(bar) = &self.bar {
             bar.set_message(what.to_string());
         } else if self.log {
-            eprintln!("{}: {what}", self.run);
+            eprintln!(
+                "{} [{}/{}]: {what}",
+                self.run,
+                self.started.get(),
+                self.total
+            );
         }
+    }
+
+    /// Says what becomes of the checkpoint of the model `what` (a resume point from
+    /// `resume_point`): whether its training continues from it (the answer), or starts
+    /// over because it was made with other settings.
+    pub(crate) fn checkpoint(&self, what: &str, point: Result<Option<usize>, LearnError>) -> bool {
+        let (line, resume) = match point {
+            Ok(None) => return false,
+            Ok(Some(step)) => (format!("{what} continues from step {step}"), true),
+            Err(why) => (format!("{what} starts over: {why}"), false),
+        };
+        let line = format!("{}: {line}", self.run);
+        if let Some(bar) = &self.bar {
+            bar.println(line);
+        } else if self.log {
+            eprintln!("{line}");
+        }
+        resume
     }
 
     /// Counts the stage as done.
@@ -496,6 +549,7 @@ fn neural_model(
     opts: &TablesOptions,
     splits: &Splits,
     file: &str,
+    stages: &Stages,
 ) -> Result<NeuralModel, LearnError> {
     match &opts.neural_model {
         Some(path) => Ok(NeuralModel::load(path)?),
@@ -514,10 +568,10 @@ fn neural_model(
                 }
             }
             let name = format!("{}-{file}", splits.train.manifest.family);
-            let report = train_on(
-                &opts.train_options(&splits.train, out, &name),
-                &splits.train,
-            )?;
+            let mut train = opts.train_options(&splits.train, out, &name);
+            train.resume =
+                opts.reuse_models && stages.checkpoint(file, resume_point(&train, &splits.train));
+            let report = train_on(&train, &splits.train)?;
             Ok(NeuralModel::load(&report.model)?)
         }
     }
@@ -529,6 +583,7 @@ fn baseline_model(
     opts: &TablesOptions,
     splits: &Splits,
     kind: BaselineKind,
+    stages: &Stages,
 ) -> Result<BaselineModel, LearnError> {
     let path = opts.out.join("models").join(format!("{kind}.safetensors"));
     if opts.reuse_models && path.exists() {
@@ -542,7 +597,13 @@ fn baseline_model(
             return Ok(model);
         }
     }
-    let trained = train_baseline(&opts.baseline_options(kind), &splits.train)?;
+    let mut options = opts.baseline_options(kind);
+    options.resume = opts.reuse_models
+        && stages.checkpoint(
+            kind.name(),
+            baselines::resume_point(&options, &splits.train),
+        );
+    let trained = train_baseline(&options, &splits.train)?;
     trained.model.save(&path)?;
     Ok(trained.model)
 }
@@ -553,7 +614,9 @@ pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
     opts.validate()?;
     let splits = Splits::load(opts)?;
     let ablation = opts.feature_ablation && opts.models.contains(&TableModel::NeuralNf);
-    let stages = Stages::new(
+    // Each training shows its steps (a bar on a terminal, log lines otherwise), so the
+    // stages are lines between them.
+    let stages = Stages::lines(
         opts.progress,
         opts.models.len() + if ablation { 2 } else { 0 },
         "tables",
@@ -562,7 +625,10 @@ pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
     for &which in &opts.models {
         stages.start(which.label());
         let row = match which.baseline() {
-            Some(kind) => splits.row(which.label(), &baseline_model(opts, &splits, kind)?),
+            Some(kind) => splits.row(
+                which.label(),
+                &baseline_model(opts, &splits, kind, &stages)?,
+            ),
             None if which == TableModel::Unlearned => splits.row(
                 which.label(),
                 &SolvedValues {
@@ -574,7 +640,7 @@ pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
                 },
             ),
             None => {
-                let model = neural_model(opts, &splits, "neural-nf")?;
+                let model = neural_model(opts, &splits, "neural-nf", &stages)?;
                 // A given file may read a feature subset: score it on that subset.
                 let own = splits.select(&model.metadata().features)?;
                 own.row(
@@ -602,6 +668,7 @@ pub fn run_tables(opts: &TablesOptions) -> Result<Tables, LearnError> {
                 },
                 &narrowed,
                 &file,
+                &stages,
             )?;
             let solved = SolvedValues {
                 model: &model,

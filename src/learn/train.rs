@@ -25,6 +25,7 @@ use rand::seq::index::sample as sample_indices;
 use rand::SeedableRng;
 use rayon::prelude::*;
 
+use super::checkpoint::{self, CheckpointState};
 use super::dataset::{Dataset, Sample};
 use super::gradient::{sample_gradient, LossWeights, SampleGradient};
 use super::network::{tensor_error, CoefficientNet, TrainingNet};
@@ -32,7 +33,7 @@ use super::{write_file, LearnError};
 use crate::factor::MeshSystem;
 use crate::fem::Variant;
 use crate::model::mlp::{Mlp, MlpWorkspace, Real};
-use crate::model::neural::{corrupt_model, safetensors_bytes};
+use crate::model::neural::corrupt_model;
 use crate::model::{ModelMetadata, NamedTensor, NeuralModel, Normalisation};
 use crate::solve::{GoalCondition, SolveError, Solver};
 use crate::targets::Objective;
@@ -565,7 +566,7 @@ impl Adam {
     }
 
     /// Moments as named F32 tensors, for the checkpoint.
-    fn moments(&self) -> Vec<NamedTensor> {
+    pub(crate) fn moments(&self) -> Vec<NamedTensor> {
         let mut out = Vec::new();
         for (which, list) in [("m", &self.m), ("v", &self.v)] {
             for (i, (t, shape)) in list.iter().zip(&self.shapes).enumerate() {
@@ -576,7 +577,7 @@ impl Adam {
         out
     }
 
-    fn restore(&mut self, path: &Path, step: usize) -> Result<(), LearnError> {
+    pub(crate) fn restore(&mut self, path: &Path, step: usize) -> Result<(), LearnError> {
         let bytes = super::read_file(path)?;
         let corrupt = |reason: String| LearnError::from(corrupt_model(path, reason));
         let st =
@@ -619,6 +620,16 @@ impl VarAdam {
         }
     }
 
+    /// Adam's moments, for a checkpoint.
+    pub(crate) fn moments(&self) -> Vec<NamedTensor> {
+        self.adam.moments()
+    }
+
+    /// Adam's moments from a checkpoint's optimiser file, `step` steps in.
+    pub(crate) fn restore(&mut self, path: &Path, step: usize) -> Result<(), LearnError> {
+        self.adam.restore(path, step)
+    }
+
     pub(crate) fn step(&mut self, grads: &GradStore) -> Result<(), LearnError> {
         let flat = |t: &Tensor| {
             t.flatten_all()
@@ -649,18 +660,6 @@ impl VarAdam {
         }
         Ok(())
     }
-}
-
-/// The checkpoint's own metadata.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CheckpointState {
-    step: usize,
-    losses: Vec<f64>,
-    seed: u64,
-    batch_size: usize,
-    learning_rate: f64,
-    dataset_id: String,
 }
 
 /// The `batch_size` distinct sample indices of step `step` (with-replacement across
@@ -734,11 +733,11 @@ pub fn train_on(opts: &TrainOptions, dataset: &Dataset) -> Result<TrainReport, L
     let mut adam = new_adam(&net);
     let mut losses: Vec<f64> = Vec::new();
     let checkpoint = opts.checkpoint_dir();
-    if opts.resume && checkpoint.join("model.safetensors").exists() {
-        let (restored, state) = load_checkpoint(&checkpoint, &dataset.manifest.id)?;
+    if opts.resume && checkpoint::exists(&checkpoint) {
+        let (restored, state) = load_checkpoint(opts, dataset, &metadata)?;
         net = restored;
         adam = new_adam(&net);
-        adam.restore(&checkpoint.join("optimizer.safetensors"), state.step)?;
+        adam.restore(&checkpoint.join(checkpoint::OPTIMIZER_FILE), state.step)?;
         losses = state.losses;
     }
     let start_step = losses.len();
@@ -848,52 +847,61 @@ fn save_checkpoint(
         steps: losses.len(),
         ..metadata.clone()
     })?;
-    model.save(&dir.join("model.safetensors"))?;
-    let state = CheckpointState {
-        step: losses.len(),
-        losses: losses.to_vec(),
-        seed: opts.seed,
-        batch_size: opts.batch_size,
-        learning_rate: opts.learning_rate,
-        dataset_id: dataset.manifest.id.clone(),
-    };
-    let json = serde_json::to_string(&state)
-        .map_err(|e| LearnError::Tensor(format!("checkpoint state: {e}")))?;
-    let bytes = safetensors_bytes(&adam.moments(), "checkpoint", json)?;
-    write_file(&dir.join("optimizer.safetensors"), &bytes)
+    checkpoint::write(
+        dir,
+        &model.to_bytes()?,
+        &adam.moments(),
+        &run_state(opts, dataset, losses),
+    )
 }
 
+/// The checkpoint state of a run of `opts` on `dataset` after `losses`.
+fn run_state(opts: &TrainOptions, dataset: &Dataset, losses: &[f64]) -> CheckpointState {
+    CheckpointState::after(
+        losses,
+        dataset,
+        (opts.seed, opts.batch_size, opts.learning_rate),
+        opts.steps,
+        opts.lr_schedule.describe(),
+    )
+}
+
+/// The network and state of the checkpoint beside `opts.out`, when a run of `opts` on
+/// `dataset` (whose model would have `metadata`) may continue from it.
 fn load_checkpoint(
-    dir: &Path,
-    dataset_id: &str,
+    opts: &TrainOptions,
+    dataset: &Dataset,
+    metadata: &ModelMetadata,
 ) -> Result<(TrainingNet<f32>, CheckpointState), LearnError> {
-    let model = NeuralModel::load(&dir.join("model.safetensors"))?;
-    let path = dir.join("optimizer.safetensors");
-    let bytes = std::fs::read(&path).map_err(|source| LearnError::Io {
-        path: path.display().to_string(),
-        source,
+    let dir = opts.checkpoint_dir();
+    let (bytes, state) = checkpoint::read(&dir, &run_state(opts, dataset, &[]), |b, p| {
+        Ok(NeuralModel::from_bytes(b, p)?.metadata().steps)
     })?;
-    let corrupt = |reason: String| LearnError::from(corrupt_model(&path, reason));
-    let (_, header) =
-        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
-    let json = header
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("checkpoint"))
-        .ok_or_else(|| corrupt("no checkpoint state".into()))?;
-    let state: CheckpointState =
-        serde_json::from_str(json).map_err(|e| corrupt(format!("checkpoint state: {e}")))?;
-    if state.dataset_id != dataset_id {
-        return Err(LearnError::Config {
-            key: "resume",
-            reason: format!(
-                "the checkpoint in {} was trained on dataset {}, not {dataset_id}",
-                dir.display(),
-                state.dataset_id
-            ),
-        });
-    }
+    let model = NeuralModel::from_bytes(&bytes, &dir.join(checkpoint::MODEL_FILE))?;
+    let saved = model.metadata();
+    let differs = [
+        ("features", saved.features != metadata.features),
+        ("operator variant", saved.variant != metadata.variant),
+        ("temperature", saved.temperature_m != metadata.temperature_m),
+        ("objective", saved.objective != metadata.objective),
+        ("loss", saved.loss != metadata.loss),
+    ];
+    checkpoint::same_model_settings(&dir, &differs)?;
     Ok((TrainingNet::from_model(&model)?, state))
+}
+
+/// The step a run of `opts` on `dataset` would continue from with `resume`: `None`
+/// when there is no checkpoint beside `opts.out`, an error (naming why) when there is
+/// one it cannot continue from.
+pub(crate) fn resume_point(
+    opts: &TrainOptions,
+    dataset: &Dataset,
+) -> Result<Option<usize>, LearnError> {
+    if !checkpoint::exists(&opts.checkpoint_dir()) {
+        return Ok(None);
+    }
+    let (_, state) = load_checkpoint(opts, dataset, &initial_metadata(opts, dataset))?;
+    Ok(Some(state.step))
 }
 
 /// A progress bar on a terminal, log lines on stderr otherwise, nothing when disabled.
@@ -932,7 +940,7 @@ impl Progress {
         if let Some(bar) = &self.bar {
             bar.set_position(done as u64);
             bar.set_message(format!("{loss:.5}"));
-        } else if self.log && (done.is_multiple_of(10) || done == self.total) {
+        } else if self.log && (done.is_multiple_of(self.log_every()) || done == self.total) {
             let elapsed = self.started.elapsed().as_secs_f64();
             let rate = elapsed / (done - self.first).max(1) as f64;
             let eta = rate * (self.total - done) as f64;
@@ -949,6 +957,11 @@ impl Progress {
         if let Some(bar) = &self.bar {
             bar.finish();
         }
+    }
+
+    /// Steps between log lines: every 10, or every 1 % of a longer run.
+    fn log_every(&self) -> usize {
+        (self.total / 100).max(10)
     }
 }
 

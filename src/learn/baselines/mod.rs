@@ -15,7 +15,9 @@
 //! L2 error under the lumped mass with the best additive constant removed, here on every
 //! node (there is no solver trust mask without a solve), by Adam on batches drawn as
 //! `train` draws them, seeded. Inputs are standardised by statistics of the training set
-//! stored in the metadata.
+//! stored in the metadata. With a checkpoint directory a training writes its model, Adam's
+//! moments and its losses there as it goes ([`super::checkpoint`]), and continues from them
+//! when asked to resume.
 
 mod deeponet;
 mod gnn;
@@ -24,12 +26,13 @@ mod intrinsic;
 mod layers;
 mod pointnet;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
 use rayon::prelude::*;
 
+use super::checkpoint::{self, CheckpointState};
 use super::dataset::{Dataset, Sample};
 use super::eval::ValueModel;
 use super::gradient::Anchor;
@@ -151,6 +154,14 @@ pub struct BaselineOptions {
     pub command: String,
     /// The constant the loss removes from `V` (`gradient::Anchor`); default the best one.
     pub anchor: Anchor,
+    /// Checkpoint directory (`super::checkpoint`); default none (no checkpoints).
+    pub checkpoint: Option<PathBuf>,
+    /// Write a checkpoint every this many steps, and at the end (0: only at the end);
+    /// default 250. Only with a [`BaselineOptions::checkpoint`] directory.
+    pub checkpoint_every: usize,
+    /// Continue from the checkpoint when there is one (refused, naming the setting, when
+    /// it was made with other settings); default false.
+    pub resume: bool,
 }
 
 impl Default for BaselineOptions {
@@ -166,6 +177,9 @@ impl Default for BaselineOptions {
             progress: false,
             command: String::new(),
             anchor: Anchor::BestConstant,
+            checkpoint: None,
+            checkpoint_every: 250,
+            resume: false,
         }
     }
 }
@@ -656,16 +670,60 @@ pub struct BaselineTraining {
     pub model: BaselineModel,
     /// Batch-mean loss of every step.
     pub losses: Vec<f64>,
-    /// Mean wall time per step, milliseconds.
+    /// Mean wall time per step taken by this call, milliseconds.
     pub step_ms: f64,
+    /// The step the run continued from (0: from the start).
+    pub resumed_at: usize,
 }
 
-/// Trains a direct predictor of `opts.kind` on `dataset` (module docs).
+/// Trains a direct predictor of `opts.kind` on `dataset` (module docs), from the
+/// checkpoint when `opts.resume` finds one.
 pub fn train_baseline(
     opts: &BaselineOptions,
     dataset: &Dataset,
 ) -> Result<BaselineTraining, LearnError> {
     opts.validate()?;
+    let mut model = fresh_model(opts, dataset)?;
+    let mut losses = Vec::new();
+    let mut restored = None;
+    if let Some(dir) = opts.checkpoint.as_deref().filter(|_| opts.resume) {
+        if checkpoint::exists(dir) {
+            let (saved, state) = load_checkpoint(dir, opts, dataset, &model.metadata)?;
+            // The saved weights under this run's metadata (the same but for the
+            // revision and command that made them).
+            model = BaselineModel {
+                metadata: model.metadata,
+                ..saved
+            };
+            restored = Some(state.step);
+            losses = state.losses;
+        }
+    }
+    let vars: Vec<Var> = model.vars.iter().map(|(_, v)| v.clone()).collect();
+    let mut adam = VarAdam::new(vars, opts.learning_rate);
+    if let (Some(step), Some(dir)) = (restored, &opts.checkpoint) {
+        adam.restore(&dir.join(checkpoint::OPTIMIZER_FILE), step)?;
+    }
+    let prepared = dataset
+        .samples
+        .par_iter()
+        .map(|s| model.prepare(s))
+        .collect::<Result<Vec<_>, _>>()?;
+    let resumed_at = losses.len();
+    let started = Instant::now();
+    fit(&mut model, &prepared, opts, dataset, &mut adam, &mut losses)?;
+    let step_ms = started.elapsed().as_secs_f64() * 1e3 / (losses.len() - resumed_at).max(1) as f64;
+    model.metadata.steps = losses.len();
+    Ok(BaselineTraining {
+        model,
+        losses,
+        step_ms,
+        resumed_at,
+    })
+}
+
+/// A freshly initialised model of `opts` measured on `dataset`, with its metadata.
+fn fresh_model(opts: &BaselineOptions, dataset: &Dataset) -> Result<BaselineModel, LearnError> {
     let mut model = BaselineModel::untrained(opts.kind, &opts.config, &dataset.samples, opts.seed)?;
     model.metadata.training_data = dataset.manifest.id.clone();
     model.metadata.command = opts.command.clone();
@@ -674,34 +732,87 @@ pub fn train_baseline(
         .name
         .clone()
         .unwrap_or_else(|| dataset.manifest.family.to_string());
-    let prepared = dataset
-        .samples
-        .par_iter()
-        .map(|s| model.prepare(s))
-        .collect::<Result<Vec<_>, _>>()?;
-    let started = Instant::now();
-    let losses = fit(&model, &prepared, opts)?;
-    let step_ms = started.elapsed().as_secs_f64() * 1e3 / losses.len().max(1) as f64;
-    model.metadata.steps = losses.len();
-    Ok(BaselineTraining {
-        model,
+    Ok(model)
+}
+
+/// The checkpoint state of a run of `opts` on `dataset` after `losses`.
+fn run_state(opts: &BaselineOptions, dataset: &Dataset, losses: &[f64]) -> CheckpointState {
+    CheckpointState::after(
         losses,
-        step_ms,
-    })
+        dataset,
+        (opts.seed, opts.batch_size, opts.learning_rate),
+        opts.steps,
+        String::new(),
+    )
+}
+
+/// The model and state of the checkpoint in `dir`, when a run of `opts` on `dataset`
+/// (whose fresh model has `metadata`) may continue from it.
+fn load_checkpoint(
+    dir: &Path,
+    opts: &BaselineOptions,
+    dataset: &Dataset,
+    metadata: &BaselineMetadata,
+) -> Result<(BaselineModel, CheckpointState), LearnError> {
+    let (bytes, state) = checkpoint::read(dir, &run_state(opts, dataset, &[]), |b, p| {
+        Ok(BaselineModel::from_bytes(b, p)?.metadata.steps)
+    })?;
+    let model = BaselineModel::from_bytes(&bytes, &dir.join(checkpoint::MODEL_FILE))?;
+    let saved = &model.metadata;
+    let differs = [
+        ("architecture", saved.kind != metadata.kind),
+        ("network size", saved.config != metadata.config),
+        ("inputs", saved.inputs != metadata.inputs),
+        (
+            "input standardisation",
+            saved.normalisation != metadata.normalisation,
+        ),
+        ("loss anchor", saved.anchor != metadata.anchor),
+    ];
+    checkpoint::same_model_settings(dir, &differs)?;
+    Ok((model, state))
+}
+
+/// The step a run of `opts` on `dataset` would continue from with `resume`: `None`
+/// when there is no checkpoint, an error (naming why) when there is one it cannot
+/// continue from.
+pub(crate) fn resume_point(
+    opts: &BaselineOptions,
+    dataset: &Dataset,
+) -> Result<Option<usize>, LearnError> {
+    let Some(dir) = opts.checkpoint.as_deref().filter(|d| checkpoint::exists(d)) else {
+        return Ok(None);
+    };
+    let fresh = fresh_model(opts, dataset)?;
+    let (_, state) = load_checkpoint(dir, opts, dataset, &fresh.metadata)?;
+    Ok(Some(state.step))
 }
 
 /// The training loop every direct predictor shares: per step, the batch-mean loss of
-/// `opts.batch_size` samples drawn as `train` draws them, one backward pass, one Adam step.
+/// `opts.batch_size` samples drawn as `train` draws them, one backward pass, one Adam
+/// step; from `losses.len()` steps on, checkpointed as `opts` asks.
 fn fit(
-    model: &BaselineModel,
+    model: &mut BaselineModel,
     prepared: &[Prepared],
     opts: &BaselineOptions,
-) -> Result<Vec<f64>, LearnError> {
-    let vars: Vec<Var> = model.vars.iter().map(|(_, v)| v.clone()).collect();
-    let mut adam = VarAdam::new(vars, opts.learning_rate);
-    let progress = Progress::new(opts.progress, opts.steps, 0);
-    let mut losses = Vec::with_capacity(opts.steps);
-    for step in 0..opts.steps {
+    dataset: &Dataset,
+    adam: &mut VarAdam,
+    losses: &mut Vec<f64>,
+) -> Result<(), LearnError> {
+    let progress = Progress::new(opts.progress, opts.steps, losses.len());
+    let save = |model: &mut BaselineModel, adam: &VarAdam, losses: &[f64]| match &opts.checkpoint {
+        Some(dir) => {
+            model.metadata.steps = losses.len();
+            checkpoint::write(
+                dir,
+                &model.to_bytes()?,
+                &adam.moments(),
+                &run_state(opts, dataset, losses),
+            )
+        }
+        None => Ok(()),
+    };
+    for step in losses.len()..opts.steps {
         let batch = draw_batch(opts.seed, step, prepared.len(), opts.batch_size);
         let scale = 1.0 / batch.len() as f64;
         let mut total: Option<Tensor> = None;
@@ -723,9 +834,13 @@ fn fit(
             step + 1,
             mean_of(&losses[losses.len().saturating_sub(50)..]),
         );
+        let done = step + 1;
+        if opts.checkpoint_every > 0 && done.is_multiple_of(opts.checkpoint_every) {
+            save(model, adam, losses)?;
+        }
     }
     progress.finish();
-    Ok(losses)
+    save(model, adam, losses)
 }
 
 #[cfg(test)]
