@@ -12,7 +12,7 @@
 //! trainer). Used by `train` ([`super::train`]) and by the direct predictors
 //! ([`super::baselines`]), so the hours-long trainings of `eval --dataset` resume too.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use super::{read_file, write_file, LearnError};
 use crate::model::neural::{corrupt_model, safetensors_bytes};
@@ -150,14 +150,28 @@ pub(crate) fn write(
     )
 }
 
-/// Reads the checkpoint in `dir`: the model file's bytes and the state, after checking
-/// that a run with `asked`'s settings may continue from it and that the model, whose
-/// step count `model_steps` reads from its bytes, is at the state's step.
-pub(crate) fn read(
+/// A checkpoint read back by [`read`].
+#[derive(Debug)]
+pub(crate) struct Checkpoint<M> {
+    /// The model, as its trainer parsed it.
+    pub(crate) model: M,
+    /// Where the run stood.
+    pub(crate) state: CheckpointState,
+    /// The bytes of [`OPTIMIZER_FILE`], for Adam's `restore`.
+    pub(crate) optimizer: Vec<u8>,
+    /// Its path, for the errors of `restore`.
+    pub(crate) optimizer_path: PathBuf,
+}
+
+/// Reads the checkpoint in `dir`, each file once: the model as `parse` makes it from the
+/// model file's bytes (with the step count its metadata records), the state and the
+/// optimiser file, after checking that a run with `asked`'s settings may continue from
+/// it and that the model is at the state's step.
+pub(crate) fn read<M>(
     dir: &Path,
     asked: &CheckpointState,
-    model_steps: impl FnOnce(&[u8], &Path) -> Result<usize, LearnError>,
-) -> Result<(Vec<u8>, CheckpointState), LearnError> {
+    parse: impl FnOnce(&[u8], &Path) -> Result<(M, usize), LearnError>,
+) -> Result<Checkpoint<M>, LearnError> {
     let path = dir.join(OPTIMIZER_FILE);
     let bytes = read_file(&path)?;
     let corrupt = |reason: String| LearnError::from(corrupt_model(&path, reason));
@@ -182,8 +196,7 @@ pub(crate) fn read(
         return Err(refuse(reason));
     }
     let model_path = dir.join(MODEL_FILE);
-    let model = read_file(&model_path)?;
-    let at = model_steps(&model, &model_path)?;
+    let (model, at) = parse(&read_file(&model_path)?, &model_path)?;
     if at != state.step {
         return Err(refuse(format!(
             "its model is at step {at} and its optimiser at step {} (a run stopped \
@@ -191,7 +204,12 @@ pub(crate) fn read(
             state.step
         )));
     }
-    Ok((model, state))
+    Ok(Checkpoint {
+        model,
+        state,
+        optimizer: bytes,
+        optimizer_path: path,
+    })
 }
 
 /// Refuses to continue from the checkpoint in `dir` when one of the model's `settings`
@@ -307,10 +325,11 @@ mod tests {
     fn a_checkpoint_torn_between_its_two_writes_is_refused() {
         let dir = tempfile::tempdir().expect("tmp");
         write(dir.path(), b"model", &[], &state(40)).expect("write");
-        let (bytes, read_back) = read(dir.path(), &state(0), |_, _| Ok(40)).expect("read");
-        assert_eq!(bytes, b"model");
-        assert_eq!(read_back, state(40));
-        let err = read(dir.path(), &state(0), |_, _| Ok(60)).expect_err("torn");
+        let read_back =
+            read(dir.path(), &state(0), |bytes, _| Ok((bytes.to_vec(), 40))).expect("read");
+        assert_eq!(read_back.model, b"model");
+        assert_eq!(read_back.state, state(40));
+        let err = read(dir.path(), &state(0), |_, _| Ok(((), 60))).expect_err("torn");
         assert!(err.to_string().contains("step 60"), "{err}");
     }
 }

@@ -466,9 +466,7 @@ impl Stages {
         Self {
             bar,
             log: enabled && !terminal,
-            run,
-            started: std::cell::Cell::new(0),
-            total,
+            ..Self::lines(enabled, total, run)
         }
     }
 

@@ -25,7 +25,7 @@ use rand::seq::index::sample as sample_indices;
 use rand::SeedableRng;
 use rayon::prelude::*;
 
-use super::checkpoint::{self, CheckpointState};
+use super::checkpoint::{self, Checkpoint, CheckpointState};
 use super::dataset::{Dataset, Sample};
 use super::gradient::{sample_gradient, LossWeights, SampleGradient};
 use super::network::{tensor_error, CoefficientNet, TrainingNet};
@@ -577,11 +577,17 @@ impl Adam {
         out
     }
 
-    pub(crate) fn restore(&mut self, path: &Path, step: usize) -> Result<(), LearnError> {
-        let bytes = super::read_file(path)?;
+    /// The moments of a checkpoint's optimiser file (`bytes`, read from `path`), `step`
+    /// steps in.
+    pub(crate) fn restore(
+        &mut self,
+        bytes: &[u8],
+        path: &Path,
+        step: usize,
+    ) -> Result<(), LearnError> {
         let corrupt = |reason: String| LearnError::from(corrupt_model(path, reason));
         let st =
-            safetensors::SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
+            safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupt(e.to_string()))?;
         for (which, list) in [("m", &mut self.m), ("v", &mut self.v)] {
             for (i, (t, shape)) in list.iter_mut().zip(&self.shapes).enumerate() {
                 let name = format!("{which}.{i}");
@@ -626,8 +632,13 @@ impl VarAdam {
     }
 
     /// Adam's moments from a checkpoint's optimiser file, `step` steps in.
-    pub(crate) fn restore(&mut self, path: &Path, step: usize) -> Result<(), LearnError> {
-        self.adam.restore(path, step)
+    pub(crate) fn restore(
+        &mut self,
+        bytes: &[u8],
+        path: &Path,
+        step: usize,
+    ) -> Result<(), LearnError> {
+        self.adam.restore(bytes, path, step)
     }
 
     pub(crate) fn step(&mut self, grads: &GradStore) -> Result<(), LearnError> {
@@ -734,11 +745,11 @@ pub fn train_on(opts: &TrainOptions, dataset: &Dataset) -> Result<TrainReport, L
     let mut losses: Vec<f64> = Vec::new();
     let checkpoint = opts.checkpoint_dir();
     if opts.resume && checkpoint::exists(&checkpoint) {
-        let (restored, state) = load_checkpoint(opts, dataset, &metadata)?;
-        net = restored;
+        let saved = load_checkpoint(opts, dataset, &metadata)?;
+        net = saved.model;
         adam = new_adam(&net);
-        adam.restore(&checkpoint.join(checkpoint::OPTIMIZER_FILE), state.step)?;
-        losses = state.losses;
+        adam.restore(&saved.optimizer, &saved.optimizer_path, saved.state.step)?;
+        losses = saved.state.losses;
     }
     let start_step = losses.len();
     let progress = Progress::new(opts.progress, opts.steps, start_step);
@@ -866,19 +877,20 @@ fn run_state(opts: &TrainOptions, dataset: &Dataset, losses: &[f64]) -> Checkpoi
     )
 }
 
-/// The network and state of the checkpoint beside `opts.out`, when a run of `opts` on
-/// `dataset` (whose model would have `metadata`) may continue from it.
+/// The checkpoint beside `opts.out` (its network on the training path), when a run of
+/// `opts` on `dataset` (whose model would have `metadata`) may continue from it.
 fn load_checkpoint(
     opts: &TrainOptions,
     dataset: &Dataset,
     metadata: &ModelMetadata,
-) -> Result<(TrainingNet<f32>, CheckpointState), LearnError> {
+) -> Result<Checkpoint<TrainingNet<f32>>, LearnError> {
     let dir = opts.checkpoint_dir();
-    let (bytes, state) = checkpoint::read(&dir, &run_state(opts, dataset, &[]), |b, p| {
-        Ok(NeuralModel::from_bytes(b, p)?.metadata().steps)
+    let read = checkpoint::read(&dir, &run_state(opts, dataset, &[]), |b, p| {
+        let model = NeuralModel::from_bytes(b, p)?;
+        let steps = model.metadata().steps;
+        Ok((model, steps))
     })?;
-    let model = NeuralModel::from_bytes(&bytes, &dir.join(checkpoint::MODEL_FILE))?;
-    let saved = model.metadata();
+    let saved = read.model.metadata();
     let differs = [
         ("features", saved.features != metadata.features),
         ("operator variant", saved.variant != metadata.variant),
@@ -887,7 +899,12 @@ fn load_checkpoint(
         ("loss", saved.loss != metadata.loss),
     ];
     checkpoint::same_model_settings(&dir, &differs)?;
-    Ok((TrainingNet::from_model(&model)?, state))
+    Ok(Checkpoint {
+        model: TrainingNet::from_model(&read.model)?,
+        state: read.state,
+        optimizer: read.optimizer,
+        optimizer_path: read.optimizer_path,
+    })
 }
 
 /// The step a run of `opts` on `dataset` would continue from with `resume`: `None`
@@ -900,8 +917,8 @@ pub(crate) fn resume_point(
     if !checkpoint::exists(&opts.checkpoint_dir()) {
         return Ok(None);
     }
-    let (_, state) = load_checkpoint(opts, dataset, &initial_metadata(opts, dataset))?;
-    Ok(Some(state.step))
+    let saved = load_checkpoint(opts, dataset, &initial_metadata(opts, dataset))?;
+    Ok(Some(saved.state.step))
 }
 
 /// A progress bar on a terminal, log lines on stderr otherwise, nothing when disabled.

@@ -32,7 +32,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor, Var};
 use rayon::prelude::*;
 
-use super::checkpoint::{self, CheckpointState};
+use super::checkpoint::{self, Checkpoint, CheckpointState};
 use super::dataset::{Dataset, Sample};
 use super::eval::ValueModel;
 use super::gradient::Anchor;
@@ -685,24 +685,24 @@ pub fn train_baseline(
     opts.validate()?;
     let mut model = fresh_model(opts, dataset)?;
     let mut losses = Vec::new();
-    let mut restored = None;
+    let mut optimizer = None;
     if let Some(dir) = opts.checkpoint.as_deref().filter(|_| opts.resume) {
         if checkpoint::exists(dir) {
-            let (saved, state) = load_checkpoint(dir, opts, dataset, &model.metadata)?;
+            let saved = load_checkpoint(dir, opts, dataset, &model.metadata)?;
             // The saved weights under this run's metadata (the same but for the
             // revision and command that made them).
             model = BaselineModel {
                 metadata: model.metadata,
-                ..saved
+                ..saved.model
             };
-            restored = Some(state.step);
-            losses = state.losses;
+            losses = saved.state.losses;
+            optimizer = Some((saved.optimizer, saved.optimizer_path));
         }
     }
     let vars: Vec<Var> = model.vars.iter().map(|(_, v)| v.clone()).collect();
     let mut adam = VarAdam::new(vars, opts.learning_rate);
-    if let (Some(step), Some(dir)) = (restored, &opts.checkpoint) {
-        adam.restore(&dir.join(checkpoint::OPTIMIZER_FILE), step)?;
+    if let Some((bytes, path)) = &optimizer {
+        adam.restore(bytes, path, losses.len())?;
     }
     let prepared = dataset
         .samples
@@ -746,19 +746,20 @@ fn run_state(opts: &BaselineOptions, dataset: &Dataset, losses: &[f64]) -> Check
     )
 }
 
-/// The model and state of the checkpoint in `dir`, when a run of `opts` on `dataset`
-/// (whose fresh model has `metadata`) may continue from it.
+/// The checkpoint in `dir`, when a run of `opts` on `dataset` (whose fresh model has
+/// `metadata`) may continue from it.
 fn load_checkpoint(
     dir: &Path,
     opts: &BaselineOptions,
     dataset: &Dataset,
     metadata: &BaselineMetadata,
-) -> Result<(BaselineModel, CheckpointState), LearnError> {
-    let (bytes, state) = checkpoint::read(dir, &run_state(opts, dataset, &[]), |b, p| {
-        Ok(BaselineModel::from_bytes(b, p)?.metadata.steps)
+) -> Result<Checkpoint<BaselineModel>, LearnError> {
+    let read = checkpoint::read(dir, &run_state(opts, dataset, &[]), |b, p| {
+        let model = BaselineModel::from_bytes(b, p)?;
+        let steps = model.metadata.steps;
+        Ok((model, steps))
     })?;
-    let model = BaselineModel::from_bytes(&bytes, &dir.join(checkpoint::MODEL_FILE))?;
-    let saved = &model.metadata;
+    let saved = &read.model.metadata;
     let differs = [
         ("architecture", saved.kind != metadata.kind),
         ("network size", saved.config != metadata.config),
@@ -770,7 +771,7 @@ fn load_checkpoint(
         ("loss anchor", saved.anchor != metadata.anchor),
     ];
     checkpoint::same_model_settings(dir, &differs)?;
-    Ok((model, state))
+    Ok(read)
 }
 
 /// The step a run of `opts` on `dataset` would continue from with `resume`: `None`
@@ -784,8 +785,8 @@ pub(crate) fn resume_point(
         return Ok(None);
     };
     let fresh = fresh_model(opts, dataset)?;
-    let (_, state) = load_checkpoint(dir, opts, dataset, &fresh.metadata)?;
-    Ok(Some(state.step))
+    let saved = load_checkpoint(dir, opts, dataset, &fresh.metadata)?;
+    Ok(Some(saved.state.step))
 }
 
 /// The training loop every direct predictor shares: per step, the batch-mean loss of
@@ -834,8 +835,12 @@ fn fit(
             step + 1,
             mean_of(&losses[losses.len().saturating_sub(50)..]),
         );
+        // The last step's checkpoint is the one written after the loop.
         let done = step + 1;
-        if opts.checkpoint_every > 0 && done.is_multiple_of(opts.checkpoint_every) {
+        if opts.checkpoint_every > 0
+            && done.is_multiple_of(opts.checkpoint_every)
+            && done < opts.steps
+        {
             save(model, adam, losses)?;
         }
     }
