@@ -164,9 +164,37 @@ pub(crate) struct Linear {
 
 impl Linear {
     pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        x.matmul(self.weight.as_tensor())?
-            .broadcast_add(self.bias.as_tensor())
+        add_bias(&x.matmul(self.weight.as_tensor())?, &self.bias, None)
     }
+
+    /// `x W + w b` with a weight `w` per row (`N × 1`): the layer applied to rows that
+    /// are weighted sums `x = Σ wₖ yₖ` of inputs, equal to `Σ wₖ (yₖ W + b)`.
+    pub(crate) fn forward_weighted_bias(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        add_bias(
+            &x.matmul(self.weight.as_tensor())?,
+            &self.bias,
+            Some(weight),
+        )
+    }
+}
+
+/// `x + w bᵀ`: the bias `b` (`F`) added to every row of `x` (`N × F`), row `i` scaled by
+/// `wᵢ` (`w` is `N × 1`; all ones when `None`). Written as a matrix product rather than a
+/// broadcast so that the bias's gradient `wᵀ ∂x` is one matrix product too: candle sums a
+/// broadcast's gradient over the rows element by element, through its generic strided
+/// reduction, and that took 13 % of a GNN training step (`perf`, maze, 12 steps).
+fn add_bias(x: &Tensor, bias: &Var, weight: Option<&Tensor>) -> candle_core::Result<Tensor> {
+    let bias = bias.as_tensor();
+    let row = bias.reshape((1, bias.elem_count()))?;
+    let spread = match weight {
+        Some(w) => w.matmul(&row)?,
+        None => Tensor::ones((x.dim(0)?, 1), x.dtype(), x.device())?.matmul(&row)?,
+    };
+    x + spread
 }
 
 /// Dense layers with SiLU between them (none after the last).
@@ -203,19 +231,36 @@ impl Mlp {
 
     /// The network from its first layer's product `x W` on (the bias, then the rest).
     pub(crate) fn forward_from_product(&self, product: &Tensor) -> candle_core::Result<Tensor> {
-        let last = self.layers.len().saturating_sub(1);
-        let mut h = product.clone();
-        for (l, layer) in self.layers.iter().enumerate() {
-            h = if l == 0 {
-                h.broadcast_add(layer.bias.as_tensor())?
-            } else {
-                layer.forward(&h)?
-            };
-            if l < last {
-                h = h.silu()?;
+        match self.layers.as_slice() {
+            [first] => add_bias(product, &first.bias, None),
+            _ => {
+                let (hidden, last) = self.hidden_from_product(product)?;
+                last.forward(&hidden)
             }
         }
-        Ok(h)
+    }
+
+    /// The network from its first layer's product `x W` up to the input of its last
+    /// layer, and that last layer (which [`Linear::forward`] then applies). The last
+    /// layer is affine, so it can be applied after a mean over rows instead of before
+    /// it ([`Linear::forward_weighted_bias`]).
+    pub(crate) fn hidden_from_product<'a>(
+        &'a self,
+        product: &Tensor,
+    ) -> candle_core::Result<(Tensor, &'a Linear)> {
+        let (first, last) = match self.layers.as_slice() {
+            [first, .., last] => (first, last),
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "an MLP needs at least two layers to split off its last".into(),
+                ))
+            }
+        };
+        let mut h = add_bias(product, &first.bias, None)?.silu()?;
+        for layer in &self.layers[1..self.layers.len() - 1] {
+            h = layer.forward(&h)?.silu()?;
+        }
+        Ok((h, last))
     }
 }
 
@@ -251,6 +296,45 @@ mod tests {
             .and_then(|t| t.to_vec2::<f32>())
             .expect("b");
         assert_eq!(a, b);
+    }
+
+    #[test]
+    fn the_bias_as_a_product_has_the_broadcasts_value_and_gradient() {
+        let cpu = &Device::Cpu;
+        let x = Tensor::new(&[[0.3f32, -1.0], [1.0, 0.5], [-0.2, 2.0]], cpu).expect("x");
+        let w = Tensor::new(&[[1.0f32], [0.0], [0.25]], cpu).expect("w");
+        let b = Var::new(&[0.7f32, -1.3], cpu).expect("b");
+        // Loss Σ (x + w bᵀ)², against the same through broadcasts.
+        let ours = add_bias(&x, &b, Some(&w)).expect("ours");
+        let broadcast = x
+            .broadcast_add(&w.broadcast_mul(b.as_tensor()).expect("wb"))
+            .expect("broadcast");
+        assert_eq!(
+            ours.to_vec2::<f32>().expect("ours"),
+            broadcast.to_vec2::<f32>().expect("broadcast")
+        );
+        let grad = |t: &Tensor| {
+            let grads = t.sqr().and_then(|s| s.sum_all()).and_then(|l| l.backward());
+            grads
+                .expect("backward")
+                .get(&b)
+                .expect("grad")
+                .to_vec1::<f32>()
+        };
+        let (got, want) = (grad(&ours).expect("got"), grad(&broadcast).expect("want"));
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (g - w).abs() <= 1e-6 * w.abs().max(1.0),
+                "{got:?} vs {want:?}"
+            );
+        }
+        // Without weights every row gets the bias once.
+        let plain = add_bias(&x, &b, None).expect("plain");
+        let want = x.broadcast_add(b.as_tensor()).expect("want");
+        assert_eq!(
+            plain.to_vec2::<f32>().expect("plain"),
+            want.to_vec2::<f32>().expect("want")
+        );
     }
 
     #[test]

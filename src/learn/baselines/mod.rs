@@ -258,6 +258,9 @@ pub(crate) struct Graph {
     geometry: Tensor,
     /// `1 / in-degree` per node (`N × 1`).
     inv_degree: Tensor,
+    /// `in-degree / in-degree` per node (`N × 1`): 1, or 0 for a node no edge reaches
+    /// (whose mean message is 0).
+    reached: Tensor,
 }
 
 impl Graph {
@@ -281,6 +284,10 @@ impl Graph {
             .iter()
             .map(|&d| if d > 0.0 { 1.0 / d } else { 0.0 })
             .collect();
+        let reached: Vec<f32> = degree
+            .iter()
+            .map(|&d| if d > 0.0 { 1.0 } else { 0.0 })
+            .collect();
         let cpu = Device::Cpu;
         let n = inv.len();
         Ok(Self {
@@ -289,6 +296,7 @@ impl Graph {
             geometry: Tensor::from_vec(geometry, (edges, gnn::EDGE_INPUTS), &cpu)
                 .map_err(tensor_error)?,
             inv_degree: Tensor::from_vec(inv, (n, 1), &cpu).map_err(tensor_error)?,
+            reached: Tensor::from_vec(reached, (n, 1), &cpu).map_err(tensor_error)?,
         })
     }
 }
