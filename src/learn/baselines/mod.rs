@@ -258,8 +258,8 @@ pub(crate) struct Graph {
     geometry: Tensor,
     /// `1 / in-degree` per node (`N × 1`).
     inv_degree: Tensor,
-    /// `in-degree / in-degree` per node (`N × 1`): 1, or 0 for a node no edge reaches
-    /// (whose mean message is 0).
+    /// Per node (`N × 1`): 1 where some edge arrives, 0 for a node no edge reaches
+    /// (whose mean message is 0, so its message bias must not count).
     reached: Tensor,
 }
 
