@@ -43,8 +43,21 @@ fn keep_freed_memory() {
     }
 }
 
+/// Candle's element-wise kernels run on the calling thread unless `CANDLE_NUM_THREADS`
+/// says otherwise. Every training here is parallel over the samples of a batch on the
+/// rayon pool, and candle's own pool (one spinning worker per core but one, with one
+/// call at a time) only contends with it: 30 GNN steps on maze on 2 cores took 583–659
+/// ms a step with candle's pool against 283–391 ms without it (`models/README.md`).
+/// Set before any thread starts, since candle reads the variable when its pool is made.
+fn candle_on_the_calling_thread() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 fn main() -> std::process::ExitCode {
     keep_freed_memory();
+    candle_on_the_calling_thread();
     groundstation::cli::main()
 }
 

@@ -5,7 +5,8 @@
 //! memory predicts; the mesh GNN only ever combines node states through mean aggregation
 //! over mesh edges, so renumbering the nodes must permute its prediction and change
 //! nothing else; a training cut off and continued from its checkpoint must take the
-//! steps the uninterrupted one takes; and the tables must run end to end, name every
+//! steps the uninterrupted one takes, and a training on several threads the steps of
+//! one on a single thread; and the tables must run end to end, name every
 //! row, and continue the models of a cut-off run.
 
 use std::path::{Path, PathBuf};
@@ -241,6 +242,38 @@ fn the_gnn_permutes_its_prediction_when_the_nodes_are_renumbered() {
             before[old],
             after[new]
         );
+    }
+}
+
+#[test]
+fn a_baseline_trains_the_same_on_one_thread_and_on_several() {
+    let data = train_set();
+    for kind in BaselineKind::ALL {
+        let opts = BaselineOptions {
+            kind,
+            config: small(),
+            steps: 6,
+            batch_size: 4,
+            learning_rate: 3e-3,
+            seed: 3,
+            ..BaselineOptions::default()
+        };
+        let on = |threads| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool")
+                .install(|| train_baseline(&opts, &data).expect("train"))
+        };
+        let (one, several) = (on(1), on(3));
+        assert_eq!(one.losses, several.losses, "{kind}");
+        for s in &data.samples {
+            assert_eq!(
+                one.model.values(s).expect("one"),
+                several.model.values(s).expect("several"),
+                "{kind}"
+            );
+        }
     }
 }
 

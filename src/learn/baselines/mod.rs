@@ -29,6 +29,7 @@ mod pointnet;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use rayon::prelude::*;
 
@@ -632,6 +633,33 @@ fn scalar(t: &Tensor) -> Result<f64, LearnError> {
         .map_err(tensor_error)
 }
 
+/// The batch's loss and gradient from its samples' (each already divided by the batch
+/// size): the sum over the samples, taken in batch order, for every variable of `vars`.
+fn batch_sum(
+    per_sample: Vec<(f64, GradStore)>,
+    vars: &[(String, Var)],
+) -> Result<(f64, GradStore), LearnError> {
+    let mut samples = per_sample.into_iter();
+    let (mut loss, mut total) = samples
+        .next()
+        .ok_or_else(|| LearnError::DegenerateSample("an empty batch".into()))?;
+    for (sample_loss, grads) in samples {
+        loss += sample_loss;
+        for (_, var) in vars {
+            let var = var.as_tensor();
+            let Some(grad) = grads.get(var) else {
+                continue;
+            };
+            let sum = match total.remove(var) {
+                Some(acc) => (acc + grad).map_err(tensor_error)?,
+                None => grad.clone(),
+            };
+            total.insert(var, sum);
+        }
+    }
+    Ok((loss, total))
+}
+
 /// The branch standardisation with one mean and one deviation shared by all SDF columns
 /// (the goal's two columns keep their own). Per grid point, a point that is (nearly)
 /// always at the same wall distance in training would get a deviation near the 1e-8
@@ -798,8 +826,11 @@ pub(crate) fn resume_point(
 }
 
 /// The training loop every direct predictor shares: per step, the batch-mean loss of
-/// `opts.batch_size` samples drawn as `train` draws them, one backward pass, one Adam
-/// step; from `losses.len()` steps on, checkpointed as `opts` asks.
+/// `opts.batch_size` samples drawn as `train` draws them, one Adam step; from
+/// `losses.len()` steps on, checkpointed as `opts` asks. Each sample's loss and gradient
+/// are taken on its own (a backward pass per sample, in parallel over the batch on the
+/// rayon pool, as Neural-NF's training takes its solves) and summed in batch order, so
+/// a step does not depend on the number of threads.
 fn fit(
     model: &mut BaselineModel,
     prepared: &[Prepared],
@@ -824,21 +855,21 @@ fn fit(
     for step in losses.len()..opts.steps {
         let batch = draw_batch(opts.seed, step, prepared.len(), opts.batch_size);
         let scale = 1.0 / batch.len() as f64;
-        let mut total: Option<Tensor> = None;
-        for &i in &batch {
-            let loss = model.loss_tensor(&prepared[i])?;
-            total = Some(match total {
-                None => loss,
-                Some(t) => (t + loss).map_err(tensor_error)?,
-            });
-        }
-        let mean = total
-            .ok_or_else(|| LearnError::DegenerateSample("an empty batch".into()))?
-            .affine(scale, 0.0)
-            .map_err(tensor_error)?;
-        let grads = mean.backward().map_err(tensor_error)?;
+        let net: &BaselineModel = model;
+        let per_sample = batch
+            .par_iter()
+            .map(|&i| {
+                let loss = net
+                    .loss_tensor(&prepared[i])?
+                    .affine(scale, 0.0)
+                    .map_err(tensor_error)?;
+                let grads = loss.backward().map_err(tensor_error)?;
+                Ok((scalar(&loss)?, grads))
+            })
+            .collect::<Result<Vec<_>, LearnError>>()?;
+        let (mean, grads) = batch_sum(per_sample, &model.vars)?;
         adam.step(&grads)?;
-        losses.push(scalar(&mean)?);
+        losses.push(mean);
         progress.tick(
             step + 1,
             mean_of(&losses[losses.len().saturating_sub(50)..]),
@@ -892,6 +923,44 @@ mod tests {
         let shifted: Vec<f64> = value.iter().map(|v| v + 2.5).collect();
         let again = scalar(&relative_loss(&t(&shifted), &p).expect("loss")).expect("scalar");
         assert!((again - want).abs() < 1e-5 * want, "{again} vs {want}");
+    }
+
+    #[test]
+    fn the_samples_gradients_summed_are_the_gradient_of_the_summed_loss() {
+        let var = |v: &[f32]| Var::from_vec(v.to_vec(), v.len(), &Device::Cpu).expect("var");
+        let vars = vec![
+            ("a".to_string(), var(&[0.5, -1.0, 2.0])),
+            ("b".to_string(), var(&[1.5, 0.25, -0.75])),
+        ];
+        let (a, b) = (vars[0].1.as_tensor(), vars[1].1.as_tensor());
+        // Three samples' losses; the second does not read `b`, so its store lacks it.
+        let losses = [
+            (a * b).and_then(|t| t.sum_all()).expect("l0"),
+            a.sqr().and_then(|t| t.sum_all()).expect("l1"),
+            (a.exp().expect("exp") + b.sqr().expect("sqr"))
+                .and_then(|t| t.sum_all())
+                .expect("l2"),
+        ];
+        let per_sample = losses
+            .iter()
+            .map(|l| (scalar(l).expect("scalar"), l.backward().expect("backward")))
+            .collect();
+        let (loss, grads) = batch_sum(per_sample, &vars).expect("sum");
+        let whole = (&losses[0] + &losses[1])
+            .and_then(|t| t + &losses[2])
+            .expect("whole");
+        assert!((loss - scalar(&whole).expect("scalar")).abs() < 1e-5);
+        let want = whole.backward().expect("backward");
+        for (name, v) in &vars {
+            let got = grads.get(v.as_tensor()).expect("summed").to_vec1::<f32>();
+            let expected = want.get(v.as_tensor()).expect("whole").to_vec1::<f32>();
+            for (g, e) in got.expect("got").iter().zip(expected.expect("want")) {
+                assert!(
+                    (g - e).abs() <= 1e-5 * e.abs().max(1.0),
+                    "{name}: {g} vs {e}"
+                );
+            }
+        }
     }
 
     #[test]
