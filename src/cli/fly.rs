@@ -116,6 +116,11 @@ pub(super) struct FlyOptions {
     /// dropped and counted in the summary (default: any sender).
     #[arg(long, value_parser = crate::mocap::parse_sender)]
     pub(super) mocap_source: Option<crate::mocap::SenderFilter>,
+    /// The real firmware in the loop (`--firmware CF2_BINARY`): started in this process
+    /// on loopback and flown over UDP CRTP and a Vicon stream, as `groundstation sitl
+    /// --firmware` is.
+    #[command(flatten)]
+    pub(super) firmware: super::native::FirmwareArgs,
 }
 
 /// Reads `path` and parses it with `parse`; any failure is bad input naming the file.
@@ -239,16 +244,54 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         None => None,
     };
     let (control, params) = flight_config(&opts)?;
-    let link: LinkUri = match &opts.uri {
+    let firmware = match &opts.firmware.firmware {
+        Some(binary) => {
+            let refused = [
+                (opts.uri.is_some(), "--uri"),
+                (opts.mocap.is_some(), "--mocap"),
+                (opts.fast, "--fast"),
+            ];
+            if let Some((_, flag)) = refused.iter().find(|(given, _)| *given) {
+                return Err(CliError::input(format!(
+                    "{flag}: not with --firmware (the firmware in the loop is flown over its own loopback link and mocap, in real time)"
+                )));
+            }
+            let start = start_point(&opts, &scene, true)?;
+            let cfg = crate::sim::SimConfig {
+                seed: opts.seed,
+                initial_position_m: [start[0], start[1], 0.0],
+                object_name: opts.mocap_object.clone(),
+                ..crate::sim::SimConfig::default()
+            };
+            Some(super::native::InProcess::start(
+                cfg,
+                &opts.firmware,
+                binary,
+            )?)
+        }
+        None => None,
+    };
+    let uri = firmware
+        .as_ref()
+        .map(|f| f.uri.clone())
+        .or(opts.uri.clone());
+    let link: LinkUri = match &uri {
         Some(uri) => uri.parse().map_err(CliError::input)?,
         None => LinkUri::sitl(),
     };
-    let mocap = match &opts.mocap {
+    let mocap_uri = firmware
+        .as_ref()
+        .map(|f| f.mocap.clone())
+        .or(opts.mocap.clone());
+    let mocap = match &mocap_uri {
         Some(uri) => Some(mocap_source(uri)?),
         None => None,
     };
     let sitl = link.is_sitl();
-    let start = start_point(&opts, &scene, sitl)?;
+    let start = match &firmware {
+        Some(_) => start_point(&opts, &scene, true)?,
+        None => start_point(&opts, &scene, sitl)?,
+    };
     if opts.fast && !sitl {
         return Err(CliError::input(
             "--fast: only the in-process SITL link can run unpaced",
@@ -318,6 +361,9 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
             ros2.as_ref(),
         )?
     };
+    if let Some(firmware) = firmware {
+        firmware.finish();
+    }
     let stats = recorder.finish().map_err(CliError::failure)?;
     eprintln!("{stats}");
     if let Some(mirror) = ros2 {

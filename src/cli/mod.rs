@@ -14,6 +14,7 @@ mod fly;
 mod fly_swarm;
 #[cfg(feature = "learn")]
 mod learn;
+mod native;
 mod ros2;
 mod timing;
 
@@ -162,6 +163,8 @@ struct SitlArgs {
     /// last byte is the id it takes its pose by from a swarm's packed broadcasts.
     #[arg(long, value_parser = parse_radio_address)]
     radio_address: Option<u64>,
+    #[command(flatten)]
+    firmware: native::FirmwareArgs,
 }
 
 /// A radio address of 10 hex digits, as a Crazyradio URI spells it.
@@ -614,6 +617,20 @@ fn sitl(args: SitlArgs) -> Result<(), CliError> {
             .unwrap_or(crate::sim::DEFAULT_RADIO_ADDRESS),
         ..crate::sim::SimConfig::default()
     };
+    if let Some(binary) = &args.firmware.firmware {
+        let refused = [
+            (args.air.is_some(), "--air"),
+            (args.natnet.is_some(), "--natnet"),
+            (args.natnet_command.is_some(), "--natnet-command"),
+            (args.speed != 1.0, "--speed"),
+        ];
+        if let Some((_, flag)) = refused.iter().find(|(given, _)| *given) {
+            return Err(CliError::input(format!(
+                "{flag}: not with --firmware (the firmware runs in real time and answers CRTP over UDP, with a Vicon stream)"
+            )));
+        }
+        return native::serve(cfg, &args.firmware, binary, args.crtp, args.vicon);
+    }
     let air = args
         .air
         .map(|a| format!(", Crazyradio air on radio+udp://{a}"))

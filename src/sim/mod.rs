@@ -21,6 +21,7 @@ mod firmware;
 pub mod hlc;
 pub mod link;
 mod mocap;
+pub mod native;
 mod pid;
 mod position;
 mod quad;
