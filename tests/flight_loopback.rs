@@ -5,9 +5,12 @@
 //! out the CRTP datagrams for 1 s or 3 s in cruise it must land clear of every wall, and
 //! killed in cruise it must leave the drone landed, clear and locked.
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 
-use crate::sitl_support::{assert_reached_the_goal, fly_case1, sitl_process, Killed};
+use crate::sitl_support::{
+    assert_reached_the_goal, fly_case1, fly_through_a_blackout, kill_in_cruise, sitl_process,
+    Killed,
+};
 
 #[test]
 fn flies_case1_over_udp_crtp_and_vicon_udp_against_the_sitl_process() {
@@ -102,175 +105,20 @@ fn groundstation_stop_refuses_the_in_process_simulator() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("udp://"));
 }
 
-/// A UDP proxy between `fly` and the SITL process that drops every datagram, both ways,
-/// for `blackout_s`, starting `after_s` after the first setpoint with thrust (cruise).
-fn blackout_proxy(
-    sitl: std::net::SocketAddr,
-    after_s: f64,
-    blackout_s: f64,
-) -> (
-    std::net::SocketAddr,
-    std::sync::Arc<std::sync::atomic::AtomicBool>,
-) {
-    use groundstation::link::crtp::{Decoded, Packet, Setpoint};
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::time::{Duration, Instant};
-    let front = std::net::UdpSocket::bind("127.0.0.1:0").expect("proxy front");
-    let back = std::net::UdpSocket::bind("127.0.0.1:0").expect("proxy back");
-    back.connect(sitl).expect("to the sitl");
-    let addr = front.local_addr().expect("addr");
-    for s in [&front, &back] {
-        s.set_nonblocking(true).expect("nonblocking");
-    }
-    let stop = std::sync::Arc::new(AtomicBool::new(false));
-    let done = stop.clone();
-    std::thread::spawn(move || {
-        let mut client = None;
-        let mut flying_since: Option<Instant> = None;
-        let mut buf = [0u8; 64];
-        while !done.load(Ordering::Relaxed) {
-            let dark = flying_since.is_some_and(|t| {
-                let s = t.elapsed().as_secs_f64();
-                s >= after_s && s < after_s + blackout_s
-            });
-            let mut idle = true;
-            while let Ok((n, from)) = front.recv_from(&mut buf) {
-                idle = false;
-                client = Some(from);
-                let thrust = matches!(
-                    Packet::decode(&buf[..n]),
-                    Ok(Decoded::Setpoint(Setpoint::RateThrust { thrust, .. })) if thrust > 0
-                );
-                if thrust && flying_since.is_none() {
-                    flying_since = Some(Instant::now());
-                }
-                if !dark {
-                    let _ = back.send(&buf[..n]);
-                }
-            }
-            while let Ok(n) = back.recv(&mut buf) {
-                idle = false;
-                if let (false, Some(c)) = (dark, client) {
-                    let _ = front.send_to(&buf[..n], c);
-                }
-            }
-            if idle {
-                std::thread::sleep(Duration::from_micros(100));
-            }
-        }
-    });
-    (addr, stop)
-}
-
-/// Flies case1 with `fly` through a [`blackout_proxy`] dark for `blackout_s` from 7 s
-/// after the first thrust (2 s climb, 1 s settle, then ~4 s of cruise), the SITL
-/// process's Vicon stream straight (mocap sees it all), and checks that it ends as every
-/// blackout must: a radio-silence failsafe, clear of every wall by a robot radius, taken
-/// back by the ground when the link returns, landed and over.
-fn fly_through_a_blackout(blackout_s: f64) {
-    assert!(blackout_s > 0.5, "past the ground's resume window");
+#[test]
+fn a_one_second_blackout_through_real_sockets_ends_landed_clear_of_every_wall() {
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
     let (_sitl, crtp, vicon) = sitl_process(bin, dir.path(), &[]);
-    let crtp_addr = format!("127.0.0.1:{crtp}").parse().expect("addr");
-    let (proxy, stop) = blackout_proxy(crtp_addr, 7.0, blackout_s);
-    let summary = dir.path().join("summary.json");
-    let out = Command::new(bin)
-        .args(["fly", "--scene", "case1"])
-        .args(["--uri", &format!("udp://{proxy}")])
-        .args(["--mocap", &format!("vicon://127.0.0.1:{vicon}")])
-        .args(["--summary-json", summary.to_str().expect("utf-8")])
-        .current_dir(dir.path())
-        .output()
-        .expect("fly runs");
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap_or_else(|_| {
-            panic!(
-                "no summary:\n{}\n{}",
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            )
-        }))
-        .expect("json");
-    let failsafes = json["failsafes"].as_array().expect("failsafes listed");
-    assert!(
-        failsafes
-            .iter()
-            .any(|f| f.as_str().is_some_and(|f| f.starts_with("radio silent"))),
-        "{json}"
-    );
-    // The on-board app stopped it; mocap (not through the proxy) saw it all.
-    assert!(
-        json["min_clearance_m"].as_f64().expect("number") >= 0.05,
-        "{json}"
-    );
-    // Back while the app still has it in the air (its stop, 0.5 s hover and 0.3 m/s
-    // descent take longer than 3 s): the ground lands it under mocap from where it is,
-    // never resuming the mission past `radio_resume_within_s`.
-    let events = json["events"].as_array().expect("events");
-    let taken_back: Vec<_> = events
-        .iter()
-        .filter(|e| e["from"] == "RadioLost" && e["cause"] == "Recovered")
-        .collect();
-    assert!(
-        !taken_back.is_empty() && taken_back.iter().all(|e| e["to"] == "Landing"),
-        "{json}"
-    );
-    assert!(events.last().is_some_and(|e| e["to"] == "Done"), "{json}");
-}
-
-#[test]
-fn a_one_second_blackout_through_real_sockets_ends_landed_clear_of_every_wall() {
-    fly_through_a_blackout(1.0);
+    fly_through_a_blackout(bin, dir.path(), crtp, vicon, 1.0);
 }
 
 #[test]
 fn a_three_second_blackout_through_real_sockets_ends_landed_clear_of_every_wall() {
-    fly_through_a_blackout(3.0);
-}
-
-/// What the SITL process's Vicon stream showed after the ground station died: per frame,
-/// its time on the mocap's own clock (frame number at 120 Hz, from the first frame seen)
-/// and the position.
-fn watch_vicon(port: u16, for_s: f64) -> Vec<(f64, [f64; 3])> {
-    use std::time::{Duration, Instant};
-    let socket = std::net::UdpSocket::bind(("127.0.0.1", port)).expect("the dead fly's port");
-    socket
-        .set_read_timeout(Some(Duration::from_millis(50)))
-        .expect("timeout");
-    let start = Instant::now();
-    let mut seen = Vec::new();
-    let mut first = None;
-    let mut buf = [0u8; 1024];
-    while start.elapsed().as_secs_f64() < for_s {
-        if let Ok(n) = socket.recv(&mut buf) {
-            if let Ok(d) = groundstation::mocap::vicon::parse_datagram(&buf[..n]) {
-                if let Some(o) = d.objects.first() {
-                    let f0 = *first.get_or_insert(d.frame_number);
-                    seen.push((
-                        f64::from(d.frame_number.wrapping_sub(f0)) / 120.0,
-                        o.translation_mm.map(|mm| mm / 1000.0),
-                    ));
-                }
-            }
-        }
-    }
-    seen
-}
-
-/// The SITL process's supervisor state bitfield, asked over its CRTP socket as
-/// `groundstation stop` asks it.
-fn supervisor_state(crtp: u16) -> Option<u16> {
-    use groundstation::link::params::{supervisor_state, PushTiming};
-    use groundstation::link::udp::UdpLink;
-    let mut link = UdpLink::connect(([127, 0, 0, 1], crtp).into()).ok()?;
-    let start = std::time::Instant::now();
-    let mut wait = || {
-        std::thread::sleep(std::time::Duration::from_millis(1));
-        start.elapsed().as_secs_f64()
-    };
-    supervisor_state(&mut link, &mut wait, PushTiming::default()).ok()
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (_sitl, crtp, vicon) = sitl_process(bin, dir.path(), &[]);
+    fly_through_a_blackout(bin, dir.path(), crtp, vicon, 3.0);
 }
 
 #[test]
@@ -279,73 +127,10 @@ fn a_ground_station_killed_in_cruise_leaves_the_drone_landed_clear_and_locked() 
     // on-board app hands over 150 ms into the silence and feeds the e-stop watchdog while
     // it stops and lands the drone; once it has landed the watchdog runs out and locks
     // the supervisor: a drone left by its ground station ends on the floor and stays there.
-    use std::io::BufRead;
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
     let (_sitl, crtp, vicon) = sitl_process(bin, dir.path(), &[]);
-    let mut fly = Killed(
-        Command::new(bin)
-            .args(["fly", "--scene", "case1"])
-            .args(["--uri", &format!("udp://127.0.0.1:{crtp}")])
-            .args(["--mocap", &format!("vicon://127.0.0.1:{vicon}")])
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("fly starts"),
-    );
-    let stderr = fly.0.stderr.take().expect("stderr");
-    let mut following = false;
-    for line in std::io::BufReader::new(stderr).lines() {
-        let line = line.expect("utf-8 status");
-        if line.contains("→ Following") {
-            following = true;
-            break;
-        }
-    }
-    assert!(following, "fly never started following");
-    std::thread::sleep(std::time::Duration::from_millis(1000));
-    fly.0.kill().expect("kill -9");
-    let _ = fly.0.wait();
-    let seen = watch_vicon(vicon, 9.0);
-    assert!(seen.len() > 500, "{} Vicon frames", seen.len());
-    let height_at = |t: f64| {
-        seen.iter()
-            .find(|(ts, _)| *ts >= t)
-            .map_or(f64::NAN, |(_, p)| p[2])
-    };
-    assert!(
-        height_at(1.2) > 0.5,
-        "cut in the air: z = {}",
-        height_at(1.2)
-    );
-    let end = seen.last().expect("frames").1;
-    assert!(end[2] < 0.05, "not on the floor after 9 s: {end:?}");
-    // A landing, not a fall: the descent over any 0.1 s stays below 1 m/s (a fall from
-    // 1 m ends at 4.4 m/s).
-    let fastest = seen
-        .windows(13)
-        .map(|w| (w[0].1[2] - w[12].1[2]) / (w[12].0 - w[0].0))
-        .fold(0.0, f64::max);
-    let profile: Vec<String> = seen
-        .iter()
-        .step_by(12)
-        .map(|(t, p)| format!("{t:.1}:{:.3}", p[2]))
-        .collect();
-    assert!(fastest < 1.0, "descended at {fastest:.2} m/s: {profile:?}");
-    let case1 = groundstation::scene::Scene::load(
-        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml"),
-    )
-    .expect("case1");
-    use groundstation::scene::ClearanceMap;
-    let least = seen
-        .iter()
-        .map(|(_, p)| case1.clearance_m([p[0], p[1]]))
-        .fold(f64::INFINITY, f64::min);
-    assert!(least >= 0.05, "came within {least:.3} m of a wall");
-    let info = supervisor_state(crtp).expect("the supervisor answers");
-    let locked = groundstation::link::crtp::supervisor_bits::LOCKED;
-    assert!(info & locked != 0, "not locked: {info:#06x}");
+    kill_in_cruise(bin, dir.path(), crtp, vicon);
 }
 
 /// How a swarm's drones are linked to the ground station.

@@ -26,6 +26,7 @@ mod flight_crash_safety;
 mod flight_dead_reckoning;
 mod flight_failsafes;
 mod flight_fault_matrix;
+mod flight_firmware;
 mod flight_loopback;
 mod flight_natnet;
 mod flight_off_centre_goals;
