@@ -334,7 +334,7 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
     };
     let ros2 = super::ros2::start(ros2)?;
     let recorder = Recorder::start(&log_path, meta).map_err(CliError::failure)?;
-    let summary = if opts.fast {
+    let mut summary = if opts.fast {
         fly_lockstep(
             &plan,
             &field,
@@ -361,8 +361,20 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
             ros2.as_ref(),
         )?
     };
-    if let Some(firmware) = firmware {
-        firmware.finish();
+    if let Some(report) = firmware.and_then(super::native::InProcess::finish) {
+        // The physics ran in this process: judge the flight by the true track, as the
+        // in-process SITL's flights are.
+        use crate::scene::ClearanceMap;
+        let least = report
+            .truth_track
+            .iter()
+            .map(|(_, p)| scene.clearance_m([p[0], p[1]]))
+            .fold(f64::INFINITY, f64::min);
+        if least.is_finite() {
+            summary.min_clearance_m = least;
+            summary.from_truth = true;
+        }
+        summary.crashed = Some(report.crashed);
     }
     let stats = recorder.finish().map_err(CliError::failure)?;
     eprintln!("{stats}");

@@ -184,11 +184,17 @@ impl InProcess {
         })
     }
 
-    /// Stops the firmware; prints what the physics loop measured.
-    pub(super) fn finish(self) {
+    /// Stops the firmware; prints what the physics loop measured and returns it.
+    pub(super) fn finish(self) -> Option<LoopReport> {
         match self.sitl.stop() {
-            Ok(r) => eprintln!("{}", report_line(&r)),
-            Err(e) => eprintln!("warning: firmware in the loop: {e}"),
+            Ok(r) => {
+                eprintln!("{}", report_line(&r));
+                Some(r)
+            }
+            Err(e) => {
+                eprintln!("warning: firmware in the loop: {e}");
+                None
+            }
         }
     }
 }

@@ -415,6 +415,12 @@ impl Firmware {
                 vec![protocol_version_reply(self.protocol_version).to_bytes()]
             }
             Decoded::Other(p) if p.port() == crtp::PORT_SUPERVISOR => self.on_supervisor(now_s, &p),
+            Decoded::Other(p) if p.port() == crtp::PORT_LINK => link_service(&p),
+            Decoded::Other(p)
+                if p.port() == crtp::PORT_PARAM && p.channel() == crtp::CHANNEL_PARAM_READ =>
+            {
+                vec![self.on_param_read(&p)]
+            }
             Decoded::Other(p) if telemetry::serves(p.port()) => self.telemetry.receive(now_s, &p),
             Decoded::Null | Decoded::Other(_) => Vec::new(),
             Decoded::Setpoint(sp) => {
@@ -646,6 +652,26 @@ impl Firmware {
             yaw: axis(yaw_rate_mode, if yaw_rate_mode { -yaw } else { yaw }),
             thrust: thrust_out,
         }
+    }
+
+    /// A parameter read (`param_logic.c`, `paramReadProcess`): `[id u16, 0, value]`, or
+    /// `[id u16, ENOENT]` for an id the table does not have.
+    fn on_param_read(&self, p: &Packet) -> Vec<u8> {
+        let (lo, hi) = match p.payload() {
+            [lo, hi, ..] => (*lo, *hi),
+            _ => (0xFF, 0xFF),
+        };
+        let mut data = vec![lo, hi];
+        match self.params.get(usize::from(u16::from_le_bytes([lo, hi]))) {
+            Some(param) => {
+                data.push(0);
+                data.extend_from_slice(&param.value);
+            }
+            None => data.push(PARAM_NOT_FOUND),
+        }
+        Packet::new(p.port(), p.channel(), data)
+            .map(|r| r.to_bytes())
+            .unwrap_or_default()
     }
 
     fn on_param_write(&mut self, id: u16, value: &[u8], request: &[u8]) -> Vec<u8> {
@@ -1034,6 +1060,28 @@ fn toc_crc(params: &[Param]) -> u32 {
     !crc
 }
 
+/// The link service (`crtpservice.c`, port 15): channel 0 echoes the packet, channel 1
+/// ("source") answers 30 bytes that start with "Bitcraze Crazyflie" and are zero after
+/// it, the answer a standard client (cflib's `platformservice.py`) waits for before it
+/// asks anything else; channel 2 ("sink") and the rest are dropped.
+fn link_service(p: &Packet) -> Vec<Vec<u8>> {
+    const SOURCE_MAGIC: &[u8] = b"Bitcraze Crazyflie";
+    let reply = match p.channel() {
+        LINK_CHANNEL_ECHO => Packet::new(p.port(), p.channel(), p.payload().to_vec()),
+        LINK_CHANNEL_SOURCE => {
+            let mut data = vec![0u8; crtp::CRTP_MAX_DATA_SIZE];
+            data[..SOURCE_MAGIC.len()].copy_from_slice(SOURCE_MAGIC);
+            Packet::new(p.port(), p.channel(), data)
+        }
+        _ => return Vec::new(),
+    };
+    reply.map(|r| vec![r.to_bytes()]).unwrap_or_default()
+}
+
+/// Link-service channels (`crtpservice.c`, `LinkNbr`).
+const LINK_CHANNEL_ECHO: u8 = 0;
+const LINK_CHANNEL_SOURCE: u8 = 1;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1175,5 +1223,35 @@ mod tests {
         assert_eq!(fw.param_u8(P_STAB_PITCH), 0);
         let bad = crtp::param_write(99, crtp::ParamValue::U8(0)).to_bytes();
         assert_eq!(fw.receive(0.0, &bad)[0][3], PARAM_NOT_FOUND);
+    }
+
+    #[test]
+    fn the_link_service_answers_a_standard_clients_source_request_and_echoes() {
+        let mut fw = Firmware::with_options(CRTP_PROTOCOL_VERSION, true, false);
+        // cflib sets the two link bits of the header: port 15, channel 1 is 0xFD.
+        let reply = fw.receive(0.0, &[0xFD, 0x00]);
+        assert_eq!(reply.len(), 1, "{reply:?}");
+        let r = &reply[0];
+        assert_eq!((r[0] >> 4, r[0] & 0x03), (0x0F, 1));
+        assert_eq!(r.len(), 31);
+        assert_eq!(&r[1..19], b"Bitcraze Crazyflie");
+        assert!(r[19..].iter().all(|&b| b == 0));
+        let echo = fw.receive(0.0, &[0xF0, 1, 2, 3]);
+        assert_eq!(echo, vec![vec![0xF0, 1, 2, 3]]);
+        assert!(
+            fw.receive(0.0, &[0xF2, 9]).is_empty(),
+            "the sink answers nothing"
+        );
+    }
+
+    #[test]
+    fn a_parameter_read_answers_its_value_and_an_unknown_id_enoent() {
+        let mut fw = Firmware::with_options(CRTP_PROTOCOL_VERSION, true, false);
+        let value = fw.params[0].value.clone();
+        let reply = fw.receive(0.0, &[0x21, 0, 0]);
+        assert_eq!(reply[0][..4], [0x21, 0, 0, 0]);
+        assert_eq!(reply[0][4..], value[..]);
+        let unknown = fw.receive(0.0, &[0x21, 0xFF, 0x7F]);
+        assert_eq!(unknown, vec![vec![0x21, 0xFF, 0x7F, PARAM_NOT_FOUND]]);
     }
 }

@@ -363,8 +363,11 @@ impl NativeOptions {
 /// Where the server streams the mocap.
 pub type MocapSink = Box<dyn FnMut(&MocapFrame) + Send>;
 
-/// What the loop measured of itself.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+/// Steps between two samples of [`LoopReport::truth_track`] (50 Hz).
+const TRACK_EVERY_STEPS: u64 = 20;
+
+/// What the loop measured of itself, and the true track.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct LoopReport {
     /// Physics steps run (IMU samples sent).
     pub steps: u64,
@@ -384,6 +387,11 @@ pub struct LoopReport {
     pub realtime: bool,
     /// Simulated time when the firmware reported its gyro calibrated, s.
     pub calibrated_s: Option<f64>,
+    /// The true position at 50 Hz: (simulated time s, position m).
+    #[serde(skip)]
+    pub truth_track: Vec<(f64, [f64; 3])>,
+    /// Whether the body hit the floor too fast or tipped over.
+    pub crashed: bool,
 }
 
 /// A running firmware process and the physics loop that drives it.
@@ -528,34 +536,63 @@ fn spawn_firmware(options: &NativeOptions, port: u16) -> Result<Child, NativeErr
         }
         None => (Stdio::null(), Stdio::null()),
     };
-    let child = Command::new(&options.binary)
+    // Its standard output is a file: line-buffered through coreutils' stdbuf where there
+    // is one, so a killed firmware's console is not lost in its stdio buffer.
+    let mut command = match (&options.console, which("stdbuf")) {
+        (Some(_), Some(stdbuf)) => {
+            let mut c = Command::new(stdbuf);
+            c.args(["-oL", "-eL"]).arg(&options.binary);
+            c
+        }
+        _ => Command::new(&options.binary),
+    };
+    command
         .arg(port.to_string())
         .arg("127.0.0.1")
         .stdin(Stdio::null())
         .stdout(stdout)
-        .stderr(stderr)
-        .spawn()
-        .map_err(spawn_error)?;
-    if options.realtime {
-        raise_priority(child.id());
-    }
-    Ok(child)
+        .stderr(stderr);
+    tie_to_parent(&mut command, options.realtime);
+    command.spawn().map_err(spawn_error)
 }
 
-/// Nice −10 for the firmware's threads, where the OS allows it (root, or `CAP_SYS_NICE`).
-/// Not `SCHED_FIFO`: the POSIX port's tick and idle threads would then compete with
-/// the physics loop on a two-core machine.
+/// `name` on the `PATH`, if it is there.
+fn which(name: &str) -> Option<PathBuf> {
+    std::env::var_os("PATH").and_then(|paths| {
+        std::env::split_paths(&paths)
+            .map(|dir| dir.join(name))
+            .find(|p| p.is_file())
+    })
+}
+
+/// The firmware dies with the thread that started it (`PR_SET_PDEATHSIG`), however this
+/// process ends (a SIGKILL too: nothing of ours would run to stop it, and a firmware
+/// left behind keeps half a core busy); with `raise`, its threads run at nice −10 where
+/// the OS allows it (root, or `CAP_SYS_NICE`). Not `SCHED_FIFO`: the POSIX port's tick
+/// and idle threads would then compete with the physics loop on a two-core machine.
 #[cfg(target_os = "linux")]
 #[allow(unsafe_code)]
-fn raise_priority(pid: u32) {
-    // SAFETY: setpriority takes plain integers; an error leaves the priority as it was.
+fn tie_to_parent(command: &mut Command, raise: bool) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: between fork and exec the closure makes two system calls with plain
+    // integer arguments (async-signal-safe) and allocates nothing.
     unsafe {
-        let _ = libc::setpriority(libc::PRIO_PROCESS, pid, -10);
+        command.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if raise {
+                // Inherited by every thread the firmware starts; refused without the
+                // privilege, which leaves the priority as it was.
+                let _ = libc::setpriority(libc::PRIO_PROCESS, 0, -10);
+            }
+            Ok(())
+        });
     }
 }
 
 #[cfg(not(target_os = "linux"))]
-fn raise_priority(_pid: u32) {}
+fn tie_to_parent(_command: &mut Command, _raise: bool) {}
 
 /// Waits for the firmware's `0xF3` and answers it; the firmware's address, or `None`
 /// after [`HANDSHAKE_TIMEOUT`].
@@ -609,6 +646,7 @@ fn run(
     let mut buf = [0u8; MAX_DATAGRAM];
     let mut k: u64 = 0;
     while !stop.load(Ordering::Relaxed) {
+        report.crashed = physics.crashed();
         if report.steps.is_multiple_of(100) {
             if let Some(status) = child.try_wait()? {
                 return Err(NativeError::Exited { status });
@@ -637,6 +675,10 @@ fn run(
             let sample = physics.step();
             k += 1;
             report.steps += 1;
+            if report.steps.is_multiple_of(TRACK_EVERY_STEPS) {
+                let p = physics.truth().position_m;
+                report.truth_track.push((physics.time_s(), [p.x, p.y, p.z]));
+            }
             send(
                 &ends.firmware,
                 &encode_imu(sim_port, &sample),
