@@ -35,6 +35,8 @@ struct Flight {
     path: Vec<(f64, [f64; 3])>,
     watchdog: Vec<WatchdogLevel>,
     locked: bool,
+    /// The supervisor's state at the last tick.
+    supervisor: groundstation::sim::supervisor::SupervisorState,
     /// When the supervisor's emergency-stop watchdog stopped the motors, s.
     estop_tripped_s: Option<f64>,
 }
@@ -50,6 +52,7 @@ fn fly(
     let mut path = Vec::new();
     let mut watchdog = Vec::new();
     let mut locked = false;
+    let mut supervisor = groundstation::sim::supervisor::SupervisorState::ReadyToFly;
     let mut estop_tripped_s = None;
     let mut on_tick = |sitl: &groundstation::sim::Sitl,
                        _out: &groundstation::control::TickOutput| {
@@ -59,6 +62,7 @@ fn fly(
             watchdog.push(fw.watchdog);
         }
         locked = fw.locked;
+        supervisor = fw.supervisor;
         estop_tripped_s = fw.estop_watchdog_tripped_s;
     };
     let mut tamper = tamper;
@@ -79,6 +83,7 @@ fn fly(
         path,
         watchdog,
         locked,
+        supervisor,
         estop_tripped_s,
     }
 }
@@ -286,9 +291,14 @@ fn with_the_failsafe_app_radio_loss_for_good_stops_and_lands_on_board() {
         position_at(&f, cut - 0.05)[2] < 0.05,
         "the e-stop watchdog ran out at {cut:.2} s, before touchdown"
     );
+    // On its way to the lock (free fall, then locked at the next 25 Hz tick) when the
+    // flight ends: a reboot before the next flight.
+    use groundstation::sim::supervisor::SupervisorState as S;
     assert!(
-        f.locked,
-        "locked on the floor: a reboot before the next flight"
+        matches!(f.supervisor, S::ExceptFreeFall | S::Locked),
+        "{:?} at the end (e-stop watchdog out at {cut:.2} s, the flight ran to {:.2} s)",
+        f.supervisor,
+        f.path.last().map_or(0.0, |p| p.0)
     );
     landed_safely(&f);
     // It landed within a brake distance of where the link went: the app's handover
@@ -464,7 +474,8 @@ fn a_locked_drone_is_refused_before_anything_is_written() {
     let mut link = SitlLink::new(sitl.clone());
     let stop = supervisor_command(SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes();
     link.send(0.0, &stop).expect("sent");
-    sitl.lock().expect("sitl").advance_to(0.01);
+    // Two of the supervisor's 25 Hz ticks: free fall, then locked.
+    sitl.lock().expect("sitl").advance_to(0.1);
     assert!(sitl.lock().expect("sitl").firmware().locked);
     let params = parse_params(DEFAULT_PARAMS_TOML).expect("shipped params");
     let mut wait = || {

@@ -10,57 +10,11 @@
 //! `GS_FIRMWARE_BIN=<path> cargo test --test main flight_firmware -- --ignored --test-threads=1`
 //! (`.ci/run` does both). They fly in real time: one at a time.
 
-use std::io::BufRead;
-use std::process::{Command, Stdio};
-use std::time::Duration;
+use std::process::Command;
 
 use crate::sitl_support::{
-    assert_reached_the_goal, fly_through_a_blackout, free_port, kill_in_cruise, Killed,
+    assert_reached_the_goal, firmware_sitl, fly_through_a_blackout, kill_in_cruise,
 };
-
-/// The native firmware binary named by `GS_FIRMWARE_BIN`.
-fn firmware_bin() -> String {
-    std::env::var("GS_FIRMWARE_BIN").unwrap_or_else(|_| {
-        panic!("GS_FIRMWARE_BIN is not set: build the native firmware with firmware-config/build.sh sitl and point it at the binary")
-    })
-}
-
-/// `groundstation sitl --scene SCENE --firmware …` on free loopback ports, waited for
-/// until the firmware has found its gyro bias ("ready to fly"); the process and its CRTP
-/// and Vicon ports.
-fn firmware_sitl(bin: &str, dir: &std::path::Path, scene: &str) -> (Killed, u16, u16) {
-    let (crtp, vicon) = (free_port(), free_port());
-    let mut child = Killed(
-        Command::new(bin)
-            .args(["sitl", "--scene", scene, "--firmware", &firmware_bin()])
-            .args(["--crtp", &format!("127.0.0.1:{crtp}")])
-            .args(["--vicon", &format!("127.0.0.1:{vicon}")])
-            .current_dir(dir)
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("sitl --firmware starts"),
-    );
-    let stderr = child.0.stderr.take().expect("stderr");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stderr)
-            .lines()
-            .map_while(Result::ok)
-        {
-            let _ = tx.send(line);
-        }
-    });
-    let mut said = Vec::new();
-    loop {
-        match rx.recv_timeout(Duration::from_secs(20)) {
-            Ok(line) if line.contains("ready to fly") => break,
-            Ok(line) => said.push(line),
-            Err(_) => panic!("the firmware never got ready:\n{}", said.join("\n")),
-        }
-    }
-    (child, crtp, vicon)
-}
 
 fn fly_on_the_firmware(scene: &str, mode: &str) -> serde_json::Value {
     let bin = env!("CARGO_BIN_EXE_groundstation");
@@ -138,4 +92,183 @@ fn on_the_real_firmware_a_ground_station_killed_in_cruise_leaves_the_drone_lande
     let dir = tempfile::tempdir().expect("tempdir");
     let (_sitl, crtp, vicon) = firmware_sitl(bin, dir.path(), "case1");
     kill_in_cruise(bin, dir.path(), crtp, vicon);
+}
+
+/// Starts of case1 for the fault cells (the scene's own first).
+const FAULT_STARTS: [[f64; 2]; 5] = [
+    [-1.6, -1.1],
+    [-1.6, 1.1],
+    [-1.7, 0.0],
+    [0.0, -1.2],
+    [-1.2, -0.4],
+];
+
+/// A fault of the matrix below.
+#[derive(Debug, Clone, Copy)]
+enum Fault {
+    /// Every CRTP datagram dropped both ways for this long, 7 s after the first thrust.
+    Blackout(f64),
+    /// The same, for good.
+    BlackoutForGood,
+    /// `fly` killed (SIGKILL) a second into following.
+    GroundKilled,
+    /// The Vicon stream cut for good 3 s after the drone first reached 0.9 m.
+    MocapLost,
+    /// Two Ctrl-C a second into following: the operator's latching emergency stop.
+    EmergencyStop,
+}
+
+/// The supervisor's bits over `crtp`, asked until they show `bit` or 3 s pass.
+fn supervisor_bits_within(crtp: u16, bit: u16) -> Option<u16> {
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(3);
+    let mut last = None;
+    while std::time::Instant::now() < until {
+        last = crate::sitl_support::supervisor_state(crtp);
+        if last.is_some_and(|b| b & bit != 0) {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    last
+}
+
+/// `fly` against `crtp` / `mocap`, signalled `signals` (e.g. `["-INT", "-INT"]`) one
+/// second into following, 0.3 s apart; returns once it has exited.
+fn fly_and_signal(bin: &str, dir: &std::path::Path, crtp: u16, mocap: u16, signals: &[&str]) {
+    use std::io::BufRead;
+    let mut fly = crate::sitl_support::Killed(
+        Command::new(bin)
+            .args(["fly", "--scene", "case1"])
+            .args(["--uri", &format!("udp://127.0.0.1:{crtp}")])
+            .args(["--mocap", &format!("vicon://127.0.0.1:{mocap}")])
+            .current_dir(dir)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("fly starts"),
+    );
+    let stderr = fly.0.stderr.take().expect("stderr");
+    let mut lines = std::io::BufReader::new(stderr)
+        .lines()
+        .map_while(Result::ok);
+    assert!(
+        lines.any(|l| l.contains("→ Following")),
+        "fly never started following"
+    );
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    for signal in signals {
+        let _ = Command::new("kill")
+            .args([*signal, fly.0.id().to_string().as_str()])
+            .status();
+        std::thread::sleep(std::time::Duration::from_millis(300));
+    }
+    // Drain its output so it never blocks on a full pipe, then wait for it.
+    for _ in lines {}
+    let _ = fly.0.wait();
+}
+
+/// One fault cell from `start`: flies it with the Vicon stream recorded, and checks the
+/// end the README's fault table writes down for it. Returns a line for the table.
+fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
+    use crate::sitl_support::{
+        assert_a_blackout_ended_as_it_must, blackout_flight, firmware_sitl_with, free_port,
+        landing_excursion,
+    };
+    use groundstation::link::crtp::supervisor_bits::LOCKED;
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let start_arg = format!("--start={},{}", start[0], start[1]);
+    let (_sitl, crtp, vicon) = firmware_sitl_with(bin, dir.path(), "case1", &[&start_arg]);
+    let to = free_port();
+    let cut_after = matches!(fault, Fault::MocapLost).then_some(3.0);
+    let (track, stop, _cut) = crate::sitl_support::vicon_tee_with_cut(vicon, to, cut_after);
+    let case1 = groundstation::scene::Scene::load(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml"),
+    )
+    .expect("case1");
+    let mut notes = String::new();
+    match fault {
+        Fault::Blackout(s) => {
+            let json = blackout_flight(bin, dir.path(), crtp, to, s);
+            assert_a_blackout_ended_as_it_must(&json);
+        }
+        Fault::BlackoutForGood => {
+            let json = blackout_flight(bin, dir.path(), crtp, to, 1e6);
+            let failsafes = json["failsafes"].to_string();
+            assert!(failsafes.contains("radio silent"), "{json}");
+        }
+        Fault::GroundKilled => fly_and_signal(bin, dir.path(), crtp, to, &["-KILL"]),
+        Fault::EmergencyStop => fly_and_signal(bin, dir.path(), crtp, to, &["-INT", "-INT"]),
+        Fault::MocapLost => {
+            // The tee forwards until the cut; the track goes on being recorded.
+            let summary = dir.path().join("summary.json");
+            let _ = Command::new(bin)
+                .args(["fly", "--scene", "case1"])
+                .args(["--uri", &format!("udp://127.0.0.1:{crtp}")])
+                .args(["--mocap", &format!("vicon://127.0.0.1:{to}")])
+                .args(["--summary-json", summary.to_str().expect("utf-8")])
+                .current_dir(dir.path())
+                .output()
+                .expect("fly runs");
+            let json: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary"))
+                    .expect("json");
+            let failsafes = json["failsafes"].to_string();
+            assert!(failsafes.contains("mocap"), "{json}");
+            notes = json["events"]
+                .as_array()
+                .map(|e| {
+                    e.iter()
+                        .map(|e| e["to"].to_string())
+                        .collect::<Vec<_>>()
+                        .join("→")
+                })
+                .unwrap_or_default();
+        }
+    }
+    // Where every cell ends: on the floor, clear of every wall, locked (the e-stop
+    // watchdog runs out after the ground stops feeding it, or the stop latched).
+    let bits = supervisor_bits_within(crtp, LOCKED);
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let track = track.lock().expect("track").clone();
+    let (excursion, least) = landing_excursion(&track, &case1, 0.35);
+    let end = track.last().map_or([f64::NAN; 3], |t| t.1);
+    let line = format!(
+        "{fault:?} from ({:.1}, {:.1}): end z {:.3} m, least clearance {least:.3} m, landing excursion {excursion:.3} m, supervisor {}{}",
+        start[0],
+        start[1],
+        end[2],
+        bits.map_or("silent".into(), |b| format!("{b:#06x}")),
+        if notes.is_empty() { String::new() } else { format!(", {notes}") }
+    );
+    println!("{line}");
+    assert!(end[2] < 0.05, "not on the floor: {line}");
+    assert!(least >= 0.05, "within a robot radius of a wall: {line}");
+    assert!(bits.is_some_and(|b| b & LOCKED != 0), "not locked: {line}");
+    line
+}
+
+/// Every fault cell of the README's table on the real firmware with the app, from five
+/// starts each (`GS_STARTS=N` for fewer): a measurement, run by hand,
+/// `GS_FIRMWARE_BIN=… cargo test --test main flight_firmware::every_fault -- --ignored --nocapture`.
+#[test]
+#[ignore = "a measurement: 6 faults × 5 starts on the real firmware, about 15 minutes"]
+fn every_fault_cell_on_the_real_firmware_ends_where_the_table_says() {
+    let n: usize = std::env::var("GS_STARTS").map_or(5, |s| s.parse().expect("GS_STARTS"));
+    let faults = [
+        Fault::Blackout(1.0),
+        Fault::Blackout(3.0),
+        Fault::BlackoutForGood,
+        Fault::GroundKilled,
+        Fault::MocapLost,
+        Fault::EmergencyStop,
+    ];
+    let mut lines = Vec::new();
+    for fault in faults {
+        for start in FAULT_STARTS.iter().take(n) {
+            lines.push(fault_cell(fault, *start));
+        }
+    }
+    println!("{}", lines.join("\n"));
 }

@@ -121,6 +121,65 @@ fn a_three_second_blackout_through_real_sockets_ends_landed_clear_of_every_wall(
     fly_through_a_blackout(bin, dir.path(), crtp, vicon, 3.0);
 }
 
+/// The landing after a radio blackout, judged by the true track over many runs: each
+/// run flies case1 through a 3 s socket blackout in cruise (seed = run number) with the
+/// Vicon stream recorded on its way to `fly`, and every run's landing must stay within
+/// 0.10 m horizontally below 0.35 m and never come within a robot radius of a wall. A
+/// measurement, run by hand (about 30 s a run):
+/// `cargo test --test main flight_loopback::after_a_three_second -- --ignored --nocapture`
+/// (`GS_RUNS=N` for another count; `GS_FIRMWARE_BIN=…` flies the real firmware instead).
+#[test]
+#[ignore = "a measurement: 40 real-time flights, about 20 minutes"]
+fn after_a_three_second_socket_blackout_the_landing_never_skids() {
+    let bin = env!("CARGO_BIN_EXE_groundstation");
+    let runs: u64 = std::env::var("GS_RUNS").map_or(40, |r| r.parse().expect("GS_RUNS: a count"));
+    let case1 = groundstation::scene::Scene::load(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/case1.toml"),
+    )
+    .expect("case1");
+    let mut worst = Vec::new();
+    for run in 0..runs {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let seed = run.to_string();
+        let (_sitl, crtp, vicon) = match std::env::var("GS_FIRMWARE_BIN") {
+            Ok(_) => crate::sitl_support::firmware_sitl(bin, dir.path(), "case1"),
+            Err(_) => sitl_process(bin, dir.path(), &["--seed", &seed]),
+        };
+        let to = crate::sitl_support::free_port();
+        let (track, stop) = crate::sitl_support::vicon_tee(vicon, to);
+        let json = crate::sitl_support::blackout_flight(bin, dir.path(), crtp, to, 3.0);
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let track = track.lock().expect("track").clone();
+        let (excursion, least) = crate::sitl_support::landing_excursion(&track, &case1, 0.35);
+        let events: Vec<String> = json["events"]
+            .as_array()
+            .map(|e| {
+                e.iter()
+                    .map(|e| format!("{}→{}", e["from"], e["to"]).replace('"', ""))
+                    .collect()
+            })
+            .unwrap_or_default();
+        println!(
+            "run {run:2}: lateral excursion below 0.35 m {excursion:.3} m, least clearance {least:.3} m, {} frames; {}",
+            track.len(),
+            events.join(" ")
+        );
+        worst.push((run, excursion, least));
+    }
+    let skids: Vec<_> = worst.iter().filter(|(_, e, _)| *e > 0.10).collect();
+    let contacts: Vec<_> = worst.iter().filter(|(_, _, l)| *l < 0.05).collect();
+    let max = worst.iter().map(|w| w.1).fold(0.0, f64::max);
+    println!(
+        "{runs} runs: {} over 0.10 m (largest {max:.3} m), {} within a robot radius of a wall",
+        skids.len(),
+        contacts.len()
+    );
+    assert!(
+        skids.is_empty() && contacts.is_empty(),
+        "{skids:?} {contacts:?}"
+    );
+}
+
 #[test]
 fn a_ground_station_killed_in_cruise_leaves_the_drone_landed_clear_and_locked() {
     // `fly` is killed (SIGKILL: nothing of it runs after) a second into following. The

@@ -70,6 +70,7 @@ mod record_rerun_live;
 mod record_sitl;
 mod regressions_fuzz;
 mod scene_loading;
+mod sim_differential;
 mod sim_dynamics;
 mod solve_guarantees;
 mod swarm_loading;

@@ -211,7 +211,8 @@ fn watchdog_levels_out_after_half_a_second_and_cuts_after_two() {
     assert!((mean - f64::from(hover)).abs() < 2.0, "motors {pwm:?}");
     assert!(!sim.firmware().locked);
 
-    sim.advance_to(last_sent_s + 2.05);
+    // Seen at the supervisor's first 25 Hz tick past 2 s: free fall, locked one tick on.
+    sim.advance_to(last_sent_s + 2.1);
     assert_eq!(sim.firmware().watchdog, WatchdogLevel::Shutdown);
     assert!(sim.firmware().locked);
     assert_eq!(sim.firmware().motor_pwm, [0; 4]);
@@ -465,7 +466,7 @@ fn battery_sags_under_load_and_discharges() {
 }
 
 #[test]
-fn tipping_over_in_a_crash_trips_the_tumble_lock() {
+fn tipping_over_in_flight_is_a_crash_the_supervisor_stops_the_motors_for() {
     let cfg = airborne(0.5);
     let weak = (cfg.quad.hover_thrust_command() * 0.3) as u16;
     let mut sim = Sitl::new(cfg);
@@ -476,8 +477,15 @@ fn tipping_over_in_a_crash_trips_the_tumble_lock() {
     sim.advance_to(3.0);
     assert!(sim.crashed());
     assert!(sim.truth().tilt_rad() > std::f64::consts::FRAC_PI_2);
-    assert!(sim.firmware().tumbled && sim.firmware().locked);
-    assert_eq!(sim.firmware().motor_pwm, [0; 4]);
+    // A tumble in flight is the supervisor's Crashed state (a recovery request clears
+    // it once upright), not its lock (`supervisor_state_machine.c`, `transitionsFlying`).
+    let fw = sim.firmware();
+    assert!(fw.tumbled && fw.crashed && !fw.locked, "{fw:?}");
+    assert_eq!(
+        fw.supervisor,
+        groundstation::sim::supervisor::SupervisorState::Crashed
+    );
+    assert_eq!(fw.motor_pwm, [0; 4]);
 }
 
 #[test]

@@ -539,15 +539,34 @@ pub(super) async fn open_link(
             return Err(FlyError::Other("the SITL link needs the SITL".into()))
         }
         (LinkUri::Udp(addr), _) => {
+            // The push goes through the TOC cache, as the radio link's does: a Crazyflie
+            // (or a firmware in the loop) met before is not asked for its TOC again.
             let addr = *addr;
+            let params = plan.params.clone();
             let link = tokio::task::spawn_blocking(move || {
                 let mut link = UdpLink::connect(addr)?;
                 link.probe(UDP_PROBE_TIMEOUT_S)?;
+                if !params.is_empty() {
+                    let cache = crate::link::toc_cache::DiskTocCache::from_env();
+                    let start = Instant::now();
+                    let mut wait = || {
+                        std::thread::sleep(Duration::from_millis(1));
+                        start.elapsed().as_secs_f64()
+                    };
+                    crate::link::params::push_params_cached(
+                        &mut link,
+                        &params,
+                        &mut wait,
+                        PushTiming::default(),
+                        Some(&cache),
+                    )?;
+                    link.set_toc_cache(cache);
+                }
                 Ok::<_, LinkError>(link)
             })
             .await
             .map_err(|e| FlyError::Other(e.to_string()))??;
-            Box::new(link)
+            return Ok(Box::new(link));
         }
         #[cfg(feature = "radio")]
         (LinkUri::Radio(uri), _) => {

@@ -335,6 +335,9 @@ pub const CHANNEL_SUPERVISOR_INFO: u8 = 0;
 pub const CHANNEL_SUPERVISOR_COMMAND: u8 = 1;
 /// `CMD_ARM_SYSTEM`: byte 1 non-zero arms; reply `[0x81, success, is_armed]`.
 pub const SUPERVISOR_ARM: u8 = 0x01;
+/// `CMD_RECOVER_SYSTEM`: clears a crash unless still tumbled; reply `[0x82, success,
+/// !is_crashed]`.
+pub const SUPERVISOR_RECOVER: u8 = 0x02;
 /// `CMD_EMERGENCY_STOP`: no reply; latches until reboot (supervisor → Locked).
 pub const SUPERVISOR_EMERGENCY_STOP: u8 = 0x03;
 /// `CMD_EMERGENCY_STOP_WATCHDOG`: no reply; the first one arms the supervisor's
@@ -368,6 +371,12 @@ pub mod supervisor_bits {
     pub const LOCKED: u16 = 1 << 6;
     /// Crashed.
     pub const CRASHED: u16 = 1 << 7;
+    /// The high-level commander is flying the drone (landing too).
+    pub const HL_ACTIVE: u16 = 1 << 8;
+    /// The high-level commander's trajectory has finished (or it has none).
+    pub const HL_FINISHED: u16 = 1 << 9;
+    /// The high-level commander is disabled.
+    pub const HL_DISABLED: u16 = 1 << 10;
 }
 
 /// A supervisor command (port 9, channel 1).

@@ -332,14 +332,26 @@ pub fn emergency_stop(
         let now = wait();
         link.send(now, &stop)?;
     }
-    let state = supervisor_state(link, wait, timing)?;
+    // The supervisor acts on it at its next 25 Hz tick and locks one tick later; a
+    // landed drone only once its 3 s landing timeout has reset it.
+    let since = wait();
+    let mut state = supervisor_state(link, wait, timing)?;
+    while state & crtp::supervisor_bits::LOCKED == 0 && wait() - since < EMERGENCY_STOP_CONFIRM_S {
+        let asked = wait();
+        while wait() - asked < PREFLIGHT_POLL_S {}
+        state = supervisor_state(link, wait, timing)?;
+    }
     if state & crtp::supervisor_bits::LOCKED == 0 {
         return Err(LinkError::Io(format!(
-            "emergency stop sent, but the supervisor does not report locked (state bits {state:#06x})"
+            "emergency stop sent, but the supervisor did not report locked within {EMERGENCY_STOP_CONFIRM_S} s (state bits {state:#06x})"
         )));
     }
     Ok(state)
 }
+
+/// How long `emergency_stop` waits for the lock to show, s: a landed supervisor takes
+/// the stop only after its 3 s landing timeout (`supervisor_state_machine.c`).
+const EMERGENCY_STOP_CONFIRM_S: f64 = 4.0;
 
 /// Sends of the emergency stop, one per `wait`.
 const EMERGENCY_STOP_SENDS: usize = 5;
@@ -349,7 +361,25 @@ const EMERGENCY_STOP_SENDS: usize = 5;
 /// arming request (CF2.1 Brushless, Bolt) gets it, and is refused if arming fails.
 fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
     use crtp::supervisor_bits as bit;
-    let state = ex.supervisor_state()?;
+    // A Crazyflie just started has not run its supervisor yet (the stabilizer waits for
+    // the gyro calibration, about a second at rest) and then needs three of its 25 Hz
+    // ticks to pass its checks and arm: until one of these bits shows, it is still
+    // getting ready, and is asked again.
+    let settled = bit::CAN_ARM | bit::ARMED | bit::LOCKED | bit::CRASHED | bit::TUMBLED;
+    let since = (ex.wait)();
+    let mut state = ex.supervisor_state()?;
+    while state & settled == 0 && (ex.wait)() - since < PREFLIGHT_WAIT_S {
+        let asked = (ex.wait)();
+        while (ex.wait)() - asked < PREFLIGHT_POLL_S {}
+        state = ex.supervisor_state()?;
+    }
+    if state & settled == 0 {
+        return Err(LinkError::CannotFly {
+            reason: format!(
+                "its pre-flight checks did not pass within {PREFLIGHT_WAIT_S} s (supervisor state bits {state:#06x}: sensors still calibrating? keep it still and level); nothing was written to it"
+            ),
+        });
+    }
     let refuse = |reason: &str| {
         Err(LinkError::CannotFly {
             reason: format!(
@@ -378,6 +408,11 @@ fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
     }
     Ok(())
 }
+
+/// How long a drone still in its pre-flight checks is waited for, s.
+const PREFLIGHT_WAIT_S: f64 = 5.0;
+/// How often it is asked meanwhile, s.
+const PREFLIGHT_POLL_S: f64 = 0.1;
 
 /// Checks the drone (its CRTP protocol version, then its supervisor: locked, crashed,
 /// not armed) before anything is written, then downloads the TOC and writes

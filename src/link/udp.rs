@@ -24,6 +24,8 @@ pub struct UdpLink {
     last_probe_s: f64,
     buffer: [u8; MAX_DATAGRAM],
     downlink: DownlinkReader,
+    /// The TOC cache the connect's parameter push used, for its counts.
+    toc_cache: Option<super::toc_cache::DiskTocCache>,
 }
 
 impl UdpLink {
@@ -45,7 +47,14 @@ impl UdpLink {
             last_probe_s: f64::NEG_INFINITY,
             buffer: [0; MAX_DATAGRAM],
             downlink: DownlinkReader::new(),
+            toc_cache: None,
         })
+    }
+
+    /// Reports the counts of `cache` (the one the connect's parameter push used) in
+    /// [`LinkStats::toc_cache`].
+    pub fn set_toc_cache(&mut self, cache: super::toc_cache::DiskTocCache) {
+        self.toc_cache = Some(cache);
     }
 
     /// Waits (blocking, up to `timeout_s`) for the peer to answer a probe.
@@ -134,6 +143,10 @@ impl Link for UdpLink {
         LinkStats {
             silent_s: self.last_rx_s.map(|t| (now_s - t).max(0.0)),
             supervisor_info: self.downlink.supervisor_info(),
+            toc_cache: self
+                .toc_cache
+                .as_ref()
+                .map(super::toc_cache::DiskTocCache::stats),
             ..self.stats
         }
     }

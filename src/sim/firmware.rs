@@ -16,7 +16,12 @@
 //! `controller_pid.c`, `attitude_pid_controller.c`, `pid.c`,
 //! `power_distribution_quadrotor.c`, `param_logic.c`, `platform_defaults_cf2.h`,
 //! `commander.c`, `stabilizer.c`. The attitude and rate loops run on the true attitude
-//! and rates (a mocap-fed attitude estimate); the position loops on the estimate.
+//! and rates (a mocap-fed attitude estimate); the position loops on the estimate. The
+//! supervisor is the firmware's state machine at its 25 Hz ([`super::supervisor`]): it
+//! levels a stale setpoint out only in flight, locks on an emergency stop from any state
+//! but Landed, and puts a drone that tumbles in flight in Crashed. The differential test
+//! (`tests/sim_differential.rs`) runs the same scenarios on the real firmware and
+//! compares the answers.
 
 use crate::link::crtp::{
     self, protocol_version_reply, Decoded, ExtPose, ExtPosition, Packet, ParamToc, Setpoint,
@@ -32,6 +37,7 @@ use super::hlc::{FullState, Planner, PlannerState, StartState};
 use super::pid::Pid;
 use super::position::{PositionController, POSITION_RATE_HZ};
 use super::quad::BodyState;
+use super::supervisor::{Conditions, Supervisor, SupervisorState};
 use super::telemetry::{self, LogSample, Telemetry};
 
 /// The CRTP protocol version the emulated firmware reports (`crtp.h`,
@@ -102,12 +108,15 @@ pub enum WatchdogLevel {
 /// The firmware state tests and tools may inspect.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FirmwareState {
+    /// The supervisor's state ([`super::supervisor`]).
+    pub supervisor: SupervisorState,
     /// Supervisor locked: motors stay off until a reboot (a new [`super::Sitl`]).
     pub locked: bool,
-    /// The supervisor's tumble check fired (tipped over at rest). Here it also sets
-    /// `locked`; the real supervisor enters its Crashed state, which a crash-recovery
-    /// request (not emulated) can leave.
+    /// The supervisor's tumble check holds (tilted past 60° for 1 s, or upside down).
     pub tumbled: bool,
+    /// The supervisor's crashed flag: set on a tumble in flight (state Crashed, motors
+    /// off), cleared by a crash-recovery request once no longer tumbled.
+    pub crashed: bool,
     /// Legacy RPYT thrust lock: set until one RPYT packet with thrust 0 arrives.
     pub thrust_locked: bool,
     /// Watchdog level at the last control step.
@@ -120,7 +129,9 @@ pub struct FirmwareState {
     pub setpoints_stop_notified: bool,
     /// Motor commands M1..M4 at the last control step (0..=65535).
     pub motor_pwm: [u16; 4],
-    /// Whether any motor ran within the last 2 s (`supervisor.c`, `isFlyingCheck`).
+    /// Whether the supervisor says it flies (`supervisorIsFlying`: Flying or
+    /// WarningLevelOut; it enters Flying once a motor runs, and leaves it for Landed 2 s
+    /// after the last one stopped).
     pub flying: bool,
     /// The newest external pose and its arrival time, s.
     pub ext_pose: Option<(f64, ExtPose)>,
@@ -146,14 +157,16 @@ pub struct FirmwareState {
     pub estimate_position_m: [f64; 3],
     /// Armed (auto-armed at boot unless the platform requires an arming request).
     pub armed: bool,
-    /// An emergency stop came (latched: the supervisor is locked).
+    /// An emergency stop was requested (latched until a reboot; it locks the
+    /// supervisor from any state but Landed, and from Landed once its landing timeout
+    /// resets it).
     pub emergency_stopped: bool,
     /// The newest notification of the emergency-stop watchdog (the ground's
     /// `CMD_EMERGENCY_STOP_WATCHDOG`, or the failsafe app's), s; `None` while it was never
     /// armed.
     pub estop_watchdog_fed_s: Option<f64>,
-    /// When the emergency-stop watchdog ran out and stopped the motors, s (latched: the
-    /// supervisor is locked).
+    /// When the supervisor first saw the emergency-stop watchdog run out, s (from then
+    /// on it raises an emergency stop at every tick until fed again).
     pub estop_watchdog_tripped_s: Option<f64>,
 }
 
@@ -299,6 +312,10 @@ pub(crate) struct Firmware {
     radio_id: u8,
     /// The log, memory and console ports ([`super::telemetry`]).
     telemetry: Telemetry,
+    /// The supervisor's state machine, ticked at 25 Hz.
+    supervisor: Supervisor,
+    /// Time of the newest control step or packet, s.
+    now_s: f64,
 }
 
 impl Firmware {
@@ -318,8 +335,10 @@ impl Firmware {
         Self {
             protocol_version,
             state: FirmwareState {
+                supervisor: SupervisorState::PreFlChecksNotPassed,
                 locked: false,
                 tumbled: false,
+                crashed: false,
                 thrust_locked: true,
                 watchdog: WatchdogLevel::Fresh,
                 last_setpoint_age_s: None,
@@ -337,7 +356,7 @@ impl Firmware {
                 app_phase: AppPhase::Watching,
                 app_handovers: 0,
                 estimate_position_m: [0.0; 3],
-                armed: !requires_arming,
+                armed: false,
                 emergency_stopped: false,
                 estop_watchdog_fed_s: None,
                 estop_watchdog_tripped_s: None,
@@ -363,7 +382,24 @@ impl Firmware {
             requires_arming,
             telemetry: Telemetry::new(with_app, requires_arming),
             radio_id: (super::DEFAULT_RADIO_ADDRESS & 0xFF) as u8,
+            supervisor: Supervisor::started(!requires_arming, false),
+            now_s: 0.0,
         }
+        .synced()
+    }
+
+    /// The state fields brought in line with the supervisor.
+    fn synced(mut self) -> Self {
+        self.sync_supervisor();
+        self
+    }
+
+    /// The same firmware on a drone that starts in the air, as if it had been flying:
+    /// the supervisor in Flying, the motors counted as running.
+    pub(crate) fn airborne(mut self) -> Self {
+        self.supervisor = Supervisor::started(!self.requires_arming, true);
+        self.last_motor_on_s = Some(0.0);
+        self.synced()
     }
 
     /// The same firmware on a Crazyflie whose radio address is `address`.
@@ -386,7 +422,7 @@ impl Firmware {
             battery_v,
             supervisor_info,
             can_fly: supervisor_info & crtp::supervisor_bits::CAN_FLY != 0,
-            flying: st.flying && !st.locked,
+            flying: st.flying,
             tumbled: st.tumbled,
             locked: st.locked,
             estimate_m: st.estimate_position_m,
@@ -398,6 +434,7 @@ impl Firmware {
 
     /// Handles one packet arriving at `now_s`; returns reply packets (drone → ground).
     pub(crate) fn receive(&mut self, now_s: f64, bytes: &[u8]) -> Vec<Vec<u8>> {
+        self.now_s = self.now_s.max(now_s);
         let decoded = match Packet::decode(bytes) {
             Ok(d) => d,
             Err(_) => {
@@ -460,17 +497,19 @@ impl Firmware {
     /// `supervisor.info` and the answer to `CMD_GET_STATE_BITFIELD`).
     fn supervisor_info(&self) -> u16 {
         use crtp::supervisor_bits as bit;
-        let st = &self.state;
-        let usable = !st.locked && !st.tumbled;
+        let sup = &self.supervisor;
+        let planner = self.planner.state();
         [
-            (usable && !st.armed, bit::CAN_ARM),
-            (st.armed, bit::ARMED),
+            (sup.can_arm(), bit::CAN_ARM),
+            (sup.armed(), bit::ARMED),
             (!self.requires_arming, bit::AUTO_ARM),
-            (usable && st.armed, bit::CAN_FLY),
-            (st.flying && !st.locked, bit::FLYING),
-            (st.tumbled, bit::TUMBLED),
-            (st.locked, bit::LOCKED),
-            (st.tumbled, bit::CRASHED),
+            (sup.can_fly(), bit::CAN_FLY),
+            (sup.is_flying(), bit::FLYING),
+            (self.state.tumbled, bit::TUMBLED),
+            (sup.state() == SupervisorState::Locked, bit::LOCKED),
+            (sup.crashed(), bit::CRASHED),
+            (planner != PlannerState::Idle, bit::HL_ACTIVE),
+            (self.planner.is_finished(self.now_s), bit::HL_FINISHED),
         ]
         .iter()
         .filter(|(on, _)| *on)
@@ -497,24 +536,32 @@ impl Firmware {
             (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_ARM, arm, ..]) => {
                 // Arming is granted from "pre-flight checks passed" only; disarming always
                 // (`supervisorRequestArming`).
-                let want = *arm != 0;
-                let ok = !want || (!self.state.locked && !self.state.tumbled);
-                if ok {
-                    self.state.armed = want;
-                }
+                let ok = self.supervisor.request_arming(*arm != 0);
+                self.sync_supervisor();
                 reply(
                     crtp::CHANNEL_SUPERVISOR_COMMAND,
                     vec![
                         crtp::SUPERVISOR_RESPONSE | crtp::SUPERVISOR_ARM,
                         u8::from(ok),
-                        u8::from(self.state.armed),
+                        u8::from(self.supervisor.armed()),
+                    ],
+                )
+            }
+            (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_RECOVER, ..]) => {
+                let ok = self.supervisor.request_crash_recovery(self.state.tumbled);
+                self.sync_supervisor();
+                reply(
+                    crtp::CHANNEL_SUPERVISOR_COMMAND,
+                    vec![
+                        crtp::SUPERVISOR_RESPONSE | crtp::SUPERVISOR_RECOVER,
+                        u8::from(ok),
+                        u8::from(!self.supervisor.crashed()),
                     ],
                 )
             }
             (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_EMERGENCY_STOP, ..]) => {
-                // Emergency stop → exception free fall → locked, until a reboot.
+                // Latched until a reboot; the supervisor acts on it at its next tick.
                 self.state.emergency_stopped = true;
-                self.state.locked = true;
                 Vec::new()
             }
             (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_EMERGENCY_STOP_WATCHDOG, ..]) => {
@@ -763,14 +810,9 @@ impl Firmware {
         body: &BodyState,
         acc_g: &Vector3<f64>,
     ) -> [u16; 4] {
-        if self.tumble_check(now_s, acc_g) {
-            self.state.tumbled = true;
-            self.state.locked = true;
-        }
+        self.now_s = self.now_s.max(now_s);
+        self.state.tumbled = self.tumble_check(now_s, acc_g);
         let dt = 1.0 / CONTROL_RATE_HZ;
-        self.state.flying = self
-            .last_motor_on_s
-            .is_some_and(|t| now_s - t < FLYING_HYSTERESIS_S);
         self.estimator
             .predict(dt, &body.attitude, acc_g, self.state.flying);
         self.state.estimate_position_m = self.estimator.position_m().into();
@@ -781,7 +823,6 @@ impl Firmware {
             self.run_app(now_s, body);
             self.run_high_level(now_s);
         }
-        self.estop_watchdog_check(now_s);
         let age = self.command_time_s.map(|t| now_s - t);
         self.state.last_setpoint_age_s = age;
         self.state.watchdog = match age {
@@ -789,23 +830,23 @@ impl Firmware {
             Some(a) if a > WATCHDOG_LEVEL_OUT_S => WatchdogLevel::LevelOut,
             _ => WatchdogLevel::Fresh,
         };
-        if self.state.watchdog == WatchdogLevel::Shutdown && self.state.flying {
-            // Flying → exception free fall → locked (`supervisor_state_machine.c`).
-            self.state.locked = true;
+        if self.supervisor.due(now_s) {
+            self.supervisor_tick(now_s);
         }
-        let mut command = match self.state.watchdog {
-            WatchdogLevel::Fresh => self.command,
-            // `supervisorOverrideSetpoint`, `supervisorStateWarningLevelOut`.
-            WatchdogLevel::LevelOut => Command {
+        // `supervisorOverrideSetpoint`: levelled out in WarningLevelOut, the null
+        // setpoint wherever the motors may not run, the command as it is elsewhere.
+        let mut command = if self.supervisor.levels_out() {
+            Command {
                 roll: AxisMode::Abs(0.0),
                 pitch: AxisMode::Abs(0.0),
                 yaw: AxisMode::Velocity(0.0),
                 thrust: self.command.thrust,
-            },
-            WatchdogLevel::Shutdown => Command::NULL,
+            }
+        } else {
+            self.command
         };
-        match (self.high_level, self.state.watchdog) {
-            (Some(sp), WatchdogLevel::Fresh) if !self.state.locked => {
+        match self.high_level {
+            Some(sp) if self.supervisor.can_fly() && !self.supervisor.levels_out() => {
                 if !self.position_mode {
                     // `controllerPidReinitialize` on the change of setpoint modes.
                     self.position
@@ -831,8 +872,8 @@ impl Firmware {
             }
             _ => self.position_mode = false,
         }
-        if self.state.locked || !self.state.armed {
-            // `supervisorAreMotorsAllowedToRun`: not while locked or disarmed.
+        if !self.supervisor.motors_allowed() {
+            // `supervisorAreMotorsAllowedToRun`.
             command = Command::NULL;
         }
         let pwm = self.pid_controller(&command, body, dt);
@@ -844,20 +885,58 @@ impl Firmware {
     }
 
     /// The emergency-stop watchdog (`supervisor.c`, `checkEmergencyStopWatchdog`): once
-    /// armed by a first notification, a step at or past the timeout since the newest one
-    /// is an emergency stop: exception free fall, then locked until a reboot, whether the
-    /// drone flies or not.
-    fn estop_watchdog_check(&mut self, now_s: f64) {
+    /// armed by a first notification, a tick at or past the timeout since the newest one
+    /// raises an emergency stop (not latched: a notification lowers it again, but the
+    /// states it leads to lock).
+    fn estop_watchdog_expired(&mut self, now_s: f64) -> bool {
         let Some(fed_s) = self.state.estop_watchdog_fed_s else {
-            return;
+            return false;
         };
-        if self.state.estop_watchdog_tripped_s.is_none()
-            && now_s >= fed_s + crtp::EMERGENCY_STOP_WATCHDOG_TIMEOUT_S
-        {
+        let expired = now_s >= fed_s + crtp::EMERGENCY_STOP_WATCHDOG_TIMEOUT_S;
+        if expired && self.state.estop_watchdog_tripped_s.is_none() {
             self.state.estop_watchdog_tripped_s = Some(now_s);
-            self.state.emergency_stopped = true;
-            self.state.locked = true;
         }
+        expired
+    }
+
+    /// One 25 Hz tick of the supervisor (`supervisorUpdate`): the conditions, the
+    /// transition, and the console line the firmware prints for it.
+    fn supervisor_tick(&mut self, now_s: f64) {
+        let age = self.state.last_setpoint_age_s.unwrap_or(0.0);
+        let estop = self.estop_watchdog_expired(now_s) || self.state.emergency_stopped;
+        let c = Conditions {
+            // `isFlyingCheck`: a motor above idle within the last 2 s.
+            is_flying: self
+                .last_motor_on_s
+                .is_some_and(|t| now_s - t < FLYING_HYSTERESIS_S),
+            is_tumbled: self.state.tumbled,
+            wdt_warning: age > WATCHDOG_LEVEL_OUT_S,
+            wdt_timeout: age > WATCHDOG_SHUTDOWN_S,
+            emergency_stop: estop,
+            ..Conditions::default()
+        };
+        if let Some((_, to)) = self.supervisor.tick(now_s, c) {
+            let line = match to {
+                SupervisorState::ExceptFreeFall => Some("free falling!"),
+                SupervisorState::Locked => Some("Locked, reboot required"),
+                SupervisorState::Crashed => Some("Crashed, recovery required"),
+                _ => None,
+            };
+            if let Some(line) = line {
+                self.telemetry.print("SUP", line);
+            }
+        }
+        self.sync_supervisor();
+    }
+
+    /// The state fields that mirror the supervisor.
+    fn sync_supervisor(&mut self) {
+        let sup = &self.supervisor;
+        self.state.supervisor = sup.state();
+        self.state.locked = sup.state() == SupervisorState::Locked;
+        self.state.crashed = sup.crashed();
+        self.state.armed = sup.armed();
+        self.state.flying = sup.is_flying();
     }
 
     /// One 100 Hz cycle of the failsafe app (`appMain`'s loop), and what it asks for.
@@ -872,7 +951,7 @@ impl Firmware {
             now_ms: (now_s * 1000.0).round() as u32,
             inactivity_ms: (inactivity_s * 1000.0).round() as u32,
             ground_in_control: self.state.commander_priority == PRIORITY_CRTP,
-            flying: self.state.flying && !self.state.locked,
+            flying: self.supervisor.is_flying(),
             position_m: self.estimator.position_m(),
             velocity_m_s: self.estimator.velocity_m_s(),
             yaw_rad: yaw,
@@ -912,7 +991,7 @@ impl Firmware {
     /// One 100 Hz tick of the high-level commander (`crtpCommanderHighLevelGetSetpoint`
     /// then `commanderSetSetpoint` at its priority, as `stabilizerTask` runs them).
     fn run_high_level(&mut self, now_s: f64) {
-        if self.state.locked {
+        if !self.supervisor.can_fly() {
             // `crtpCommanderBlock(!supervisorCanFly())` stops a flying planner.
             self.planner.stop();
             return;
@@ -1134,13 +1213,26 @@ mod tests {
         assert!(!fw.state().locked, "fed again in time");
         run(&mut fw, 4.98, 5.1);
         let st = fw.state();
-        assert!(st.locked && st.emergency_stopped, "{st:?}");
+        assert!(st.locked && !st.emergency_stopped, "{st:?}");
+        // Seen at the supervisor's first 25 Hz tick past the timeout.
         let tripped = st.estop_watchdog_tripped_s.expect("tripped");
-        assert!((tripped - 4.99).abs() < 2.0 * dt, "{tripped}");
+        let tick = super::super::supervisor::SUPERVISOR_PERIOD_S;
+        assert!((4.99..4.99 + tick + dt).contains(&tripped), "{tripped}");
         // Latched: a late notification does not unlock it.
         fw.receive(5.1, &feed);
         run(&mut fw, 5.1, 5.2);
         assert!(fw.state().locked);
+        // The supervisor said so on the console, as the firmware prints it.
+        let console: String = fw
+            .telemetry_step(5.2, 4.0)
+            .iter()
+            .filter(|p| p[0] >> 4 == crtp::PORT_CONSOLE)
+            .map(|p| String::from_utf8_lossy(&p[1..]).into_owned())
+            .collect();
+        assert!(
+            console.contains("SUP: free falling!\nSUP: Locked, reboot required\n"),
+            "{console}"
+        );
     }
 
     #[test]

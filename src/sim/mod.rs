@@ -27,6 +27,7 @@ mod position;
 mod quad;
 mod radio;
 pub mod serve;
+pub mod supervisor;
 mod telemetry;
 
 use nalgebra::Vector3;
@@ -261,12 +262,19 @@ impl Sitl {
             motor_cmd_n: [0.0; 4],
             accel_g: Vector3::z(),
             battery: quad::Battery::new(&cfg.quad),
-            firmware: firmware::Firmware::with_options(
-                cfg.protocol_version,
-                cfg.onboard_app,
-                cfg.requires_arming,
-            )
-            .with_radio_address(cfg.radio_address),
+            firmware: {
+                let fw = firmware::Firmware::with_options(
+                    cfg.protocol_version,
+                    cfg.onboard_app,
+                    cfg.requires_arming,
+                )
+                .with_radio_address(cfg.radio_address);
+                if cfg.initial_position_m[2] > 0.0 {
+                    fw.airborne()
+                } else {
+                    fw
+                }
+            },
             uplink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_UPLINK),
             downlink: radio::RadioChannel::new(cfg.radio.clone(), cfg.seed, STREAM_DOWNLINK),
             air: radio::CrazyradioAir::new(cfg.radio.clone(), cfg.seed, STREAM_AIR),

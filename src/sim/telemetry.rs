@@ -592,18 +592,12 @@ impl Telemetry {
         out
     }
 
-    /// `supervisor.c`'s transition lines, from the change since the last step.
+    /// `supervisor.c`'s "Ready to fly" line, from the change since the last step.
     fn supervisor_lines(&mut self, s: &LogSample) {
         let before = self.previous.replace(*s);
         let was = |f: fn(&LogSample) -> bool| before.as_ref().is_some_and(f);
-        if s.tumbled && !was(|p| p.tumbled) {
-            self.print("SUP", "Crashed, recovery required");
-        } else if s.locked && !was(|p| p.locked) {
-            // The emulation's locks come through free fall (an emergency stop, the
-            // watchdog's cut in flight).
-            self.print("SUP", "free falling!");
-            self.print("SUP", "Locked, reboot required");
-        }
+        // The free-fall, lock and crash lines come with the supervisor's transitions
+        // (`Firmware::supervisor_tick`).
         if self.requires_arming && s.can_fly && !was(|p| p.can_fly) {
             // Printed only where the platform does not arm itself.
             self.print("SUP", "Ready to fly");
@@ -912,12 +906,5 @@ mod tests {
             text.contains("GSFS: link-loss failsafe: hands over after"),
             "{text}"
         );
-        s.locked = true;
-        let text: String = t
-            .step(0.004, &s)
-            .iter()
-            .map(|b| String::from_utf8_lossy(&b[1..]).into_owned())
-            .collect();
-        assert_eq!(text, "SUP: free falling!\nSUP: Locked, reboot required\n");
     }
 }

@@ -190,19 +190,15 @@ pub fn blackout_proxy(
     (addr, stop)
 }
 
-/// Flies case1 with `fly` against the SITL process on `crtp` / `vicon` through a
-/// [`blackout_proxy`] dark for `blackout_s` from 7 s
-/// after the first thrust (2 s climb, 1 s settle, then ~4 s of cruise), the SITL
-/// process's Vicon stream straight (mocap sees it all), and checks that it ends as every
-/// blackout must: a radio-silence failsafe, clear of every wall by a robot radius, taken
-/// back by the ground when the link returns, landed and over.
-pub fn fly_through_a_blackout(
+/// `fly` through a [`blackout_proxy`] dark for `blackout_s` from 7 s after the first
+/// thrust, against the SITL process on `crtp`, with its mocap on `vicon`; the summary.
+pub fn blackout_flight(
     bin: &str,
     dir: &std::path::Path,
     crtp: u16,
     vicon: u16,
     blackout_s: f64,
-) {
+) -> serde_json::Value {
     assert!(blackout_s > 0.5, "past the ground's resume window");
     let crtp_addr = format!("127.0.0.1:{crtp}").parse().expect("addr");
     let (proxy, stop) = blackout_proxy(crtp_addr, 7.0, blackout_s);
@@ -225,6 +221,30 @@ pub fn fly_through_a_blackout(
             )
         }))
         .expect("json");
+    json
+}
+
+/// Flies case1 with `fly` against the SITL process on `crtp` / `vicon` through a
+/// [`blackout_proxy`] dark for `blackout_s` from 7 s
+/// after the first thrust (2 s climb, 1 s settle, then ~4 s of cruise), the SITL
+/// process's Vicon stream straight (mocap sees it all), and checks that it ends as every
+/// blackout must: a radio-silence failsafe, clear of every wall by a robot radius, taken
+/// back by the ground when the link returns, landed and over.
+pub fn fly_through_a_blackout(
+    bin: &str,
+    dir: &std::path::Path,
+    crtp: u16,
+    vicon: u16,
+    blackout_s: f64,
+) {
+    let json = blackout_flight(bin, dir, crtp, vicon, blackout_s);
+    assert_a_blackout_ended_as_it_must(&json);
+}
+
+/// What every blackout must end as: a radio-silence failsafe, clear of every wall by a
+/// robot radius, taken back by the ground into a landing when the link returns, over.
+pub fn assert_a_blackout_ended_as_it_must(json: &serde_json::Value) {
+    let json = json.clone();
     let failsafes = json["failsafes"].as_array().expect("failsafes listed");
     assert!(
         failsafes
@@ -363,4 +383,160 @@ pub fn kill_in_cruise(bin: &str, dir: &std::path::Path, crtp: u16, vicon: u16) {
     let info = supervisor_state(crtp).expect("the supervisor answers");
     let locked = groundstation::link::crtp::supervisor_bits::LOCKED;
     assert!(info & locked != 0, "not locked: {info:#06x}");
+}
+
+/// The true track, as the SITL process's Vicon stream shows it, recorded on its way to
+/// `fly`: bound on `from` (where the SITL sends), forwarded to `to` (where `fly`
+/// listens). Each sample: time on the mocap's clock (frame number at 120 Hz) and
+/// position, m. Runs until `stop`.
+pub fn vicon_tee(
+    from: u16,
+    to: u16,
+) -> (
+    std::sync::Arc<std::sync::Mutex<Vec<(f64, [f64; 3])>>>,
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+) {
+    let (track, stop, _) = vicon_tee_with_cut(from, to, None);
+    (track, stop)
+}
+
+/// [`vicon_tee`] that stops forwarding (the track goes on) `cut_after_s` after the drone
+/// first reached 0.9 m, when given; the third handle says whether it has cut.
+pub fn vicon_tee_with_cut(
+    from: u16,
+    to: u16,
+    cut_after_s: Option<f64>,
+) -> (
+    std::sync::Arc<std::sync::Mutex<Vec<(f64, [f64; 3])>>>,
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::{Arc, Mutex};
+    let socket = std::net::UdpSocket::bind(("127.0.0.1", from)).expect("the tee's port");
+    socket
+        .set_read_timeout(Some(std::time::Duration::from_millis(20)))
+        .expect("timeout");
+    let track = Arc::new(Mutex::new(Vec::new()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let cut = Arc::new(AtomicBool::new(false));
+    let (t, done, cutting) = (track.clone(), stop.clone(), cut.clone());
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 1024];
+        let mut first = None;
+        let mut cruise_s: Option<f64> = None;
+        while !done.load(Ordering::Relaxed) {
+            let Ok(n) = socket.recv(&mut buf) else {
+                continue;
+            };
+            if !cutting.load(Ordering::Relaxed) {
+                let _ = socket.send_to(&buf[..n], ("127.0.0.1", to));
+            }
+            if let Ok(d) = groundstation::mocap::vicon::parse_datagram(&buf[..n]) {
+                if let Some(o) = d.objects.first() {
+                    let f0 = *first.get_or_insert(d.frame_number);
+                    let sample = (
+                        f64::from(d.frame_number.wrapping_sub(f0)) / 120.0,
+                        o.translation_mm.map(|mm| mm / 1000.0),
+                    );
+                    if sample.1[2] > 0.9 && cruise_s.is_none() {
+                        cruise_s = Some(sample.0);
+                    }
+                    if let (Some(after), Some(c)) = (cut_after_s, cruise_s) {
+                        if sample.0 >= c + after {
+                            cutting.store(true, Ordering::Relaxed);
+                        }
+                    }
+                    if let Ok(mut t) = t.lock() {
+                        t.push(sample);
+                    }
+                }
+            }
+        }
+    });
+    (track, stop, cut)
+}
+
+/// Of a true track, the landing after a blackout: the largest horizontal distance, m,
+/// between any two frames below `below_m` that come after the drone first climbed above
+/// 0.5 m (the final descent and touchdown, whoever flew them), and the track's least
+/// clearance in `scene`, m.
+pub fn landing_excursion(
+    track: &[(f64, [f64; 3])],
+    scene: &groundstation::scene::Scene,
+    below_m: f64,
+) -> (f64, f64) {
+    use groundstation::scene::ClearanceMap;
+    let airborne = track
+        .iter()
+        .position(|(_, p)| p[2] > 0.5)
+        .unwrap_or(track.len());
+    let low: Vec<[f64; 3]> = track[airborne..]
+        .iter()
+        .map(|(_, p)| *p)
+        .filter(|p| p[2] < below_m)
+        .collect();
+    let mut excursion: f64 = 0.0;
+    for a in &low {
+        for b in &low {
+            excursion = excursion.max((a[0] - b[0]).hypot(a[1] - b[1]));
+        }
+    }
+    let least = track
+        .iter()
+        .map(|(_, p)| scene.clearance_m([p[0], p[1]]))
+        .fold(f64::INFINITY, f64::min);
+    (excursion, least)
+}
+
+/// The native firmware binary named by `GS_FIRMWARE_BIN`.
+pub fn firmware_bin() -> String {
+    std::env::var("GS_FIRMWARE_BIN").unwrap_or_else(|_| {
+        panic!("GS_FIRMWARE_BIN is not set: build the native firmware with firmware-config/build.sh sitl and point it at the binary")
+    })
+}
+
+/// `groundstation sitl --scene SCENE --firmware …` on free loopback ports, waited for
+/// until the firmware has found its gyro bias ("ready to fly"); the process and its CRTP
+/// and Vicon ports.
+pub fn firmware_sitl(bin: &str, dir: &std::path::Path, scene: &str) -> (Killed, u16, u16) {
+    firmware_sitl_with(bin, dir, scene, &[])
+}
+
+/// [`firmware_sitl`] with `extra` arguments (a start, a seed).
+pub fn firmware_sitl_with(
+    bin: &str,
+    dir: &std::path::Path,
+    scene: &str,
+    extra: &[&str],
+) -> (Killed, u16, u16) {
+    let (crtp, vicon) = (free_port(), free_port());
+    let mut child = Killed(
+        Command::new(bin)
+            .args(["sitl", "--scene", scene, "--firmware", &firmware_bin()])
+            .args(extra)
+            .args(["--crtp", &format!("127.0.0.1:{crtp}")])
+            .args(["--vicon", &format!("127.0.0.1:{vicon}")])
+            .current_dir(dir)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("sitl --firmware starts"),
+    );
+    let stderr = child.0.stderr.take().expect("stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufRead::lines(std::io::BufReader::new(stderr)).map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let mut said = Vec::new();
+    loop {
+        match rx.recv_timeout(std::time::Duration::from_secs(20)) {
+            Ok(line) if line.contains("ready to fly") => break,
+            Ok(line) => said.push(line),
+            Err(_) => panic!("the firmware never got ready:\n{}", said.join("\n")),
+        }
+    }
+    (child, crtp, vicon)
 }
