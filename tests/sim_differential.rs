@@ -44,13 +44,49 @@ pub const KNOWN_DIFFERENCES: &[(&str, &str)] = &[
         "the native build has no power module (pm_stm32f4.c is hardware-only): no battery reading at all",
     ),
     (
+        "stabilizer.estimator after writing 1",
+        "the native port's CMake forces ESTIMATOR=Kalman: the firmware switches back and the parameter reads 2",
+    ),
+    (
         "stabilizer.estimator at boot",
         "the emulation boots with the complementary estimator's id 0 (auto); the native port's CMake forces ESTIMATOR=Kalman (2) at build time",
     ),
 ];
 
+/// The emulation's TOC entries (`src/sim/firmware.rs` `default_params`, `telemetry.rs`):
+/// each must be on the firmware, of the same type.
+const EMULATED_ENTRIES: &[(&str, &str)] = &[
+    ("param", "stabilizer.controller"),
+    ("param", "stabilizer.estimator"),
+    ("param", "locSrv.extPosStdDev"),
+    ("param", "locSrv.extQuatStdDev"),
+    ("param", "flightmode.stabModeRoll"),
+    ("param", "flightmode.stabModePitch"),
+    ("param", "flightmode.stabModeYaw"),
+    ("param", "commander.enHighLevel"),
+    ("param", "gsfs.enable"),
+    ("param", "gsfs.handoverMs"),
+    ("param", "gsfs.hoverMs"),
+    ("param", "gsfs.brakeAcc"),
+    ("param", "gsfs.minStop"),
+    ("param", "gsfs.landVel"),
+    ("param", "gsfs.minHeight"),
+    ("log", "stateEstimate.x"),
+    ("log", "stateEstimate.y"),
+    ("log", "stateEstimate.z"),
+    ("log", "sys.canfly"),
+    ("log", "sys.isFlying"),
+    ("log", "sys.isTumbled"),
+    ("log", "supervisor.info"),
+    ("log", "gsfs.phase"),
+    ("log", "gsfs.handovers"),
+];
+
 /// One side of the comparison: CRTP in, CRTP out, time passing.
 trait Peer {
+    /// Time since the peer started, s (simulated for the emulation, the wall clock for
+    /// the firmware, whose clock that is).
+    fn now(&self) -> f64;
     /// Sends one CRTP packet.
     fn send(&mut self, packet: &[u8]);
     /// Lets `dt_s` pass; the packets that came meanwhile.
@@ -61,6 +97,9 @@ trait Peer {
 struct Emulation(Sitl);
 
 impl Peer for Emulation {
+    fn now(&self) -> f64 {
+        self.0.time_s()
+    }
     fn send(&mut self, packet: &[u8]) {
         self.0.send_crtp(packet);
     }
@@ -79,9 +118,13 @@ impl Peer for Emulation {
 struct Native {
     _sitl: NativeSitl,
     socket: UdpSocket,
+    start: Instant,
 }
 
 impl Peer for Native {
+    fn now(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
     fn send(&mut self, packet: &[u8]) {
         self.socket.send(packet).expect("send");
     }
@@ -121,15 +164,21 @@ fn native() -> Native {
         Box::new(|_| {}),
     )
     .expect("the firmware starts");
-    assert!(
-        sitl.wait_calibrated(Duration::from_secs(15)),
-        "no gyro calibration"
-    );
+    if !sitl.wait_calibrated(Duration::from_secs(15)) {
+        let why = sitl.stop().map(|r| {
+            format!(
+                "{} steps, {} motor packets, {} late wake-ups",
+                r.steps, r.motor_packets, r.late_wakeups
+            )
+        });
+        panic!("no gyro calibration: {why:?}");
+    }
     let socket = UdpSocket::bind("127.0.0.1:0").expect("bind");
     socket.connect(addr).expect("connect");
     Native {
         _sitl: sitl,
         socket,
+        start: Instant::now(),
     }
 }
 
@@ -156,19 +205,26 @@ fn watch(
     for_s: f64,
     each: &mut dyn FnMut(&mut dyn Peer, f64),
 ) -> Vec<(f64, u16)> {
-    let mut t = 0.0;
+    let t0 = peer.now();
     let mut seen: Vec<(f64, u16)> = Vec::new();
-    while t < for_s {
+    loop {
+        let t = peer.now() - t0;
+        if t >= for_s {
+            return seen;
+        }
         each(peer, t);
         if let Some(bits) = bitfield(peer) {
+            let t = peer.now() - t0;
             if seen.last().is_none_or(|(_, b)| *b != bits) {
                 seen.push((t, bits));
             }
         }
-        peer.wait(0.03);
-        t += 0.04;
+        let next = t + 0.04;
+        let left = next - (peer.now() - t0);
+        if left > 0.0 {
+            peer.wait(left);
+        }
     }
-    seen
 }
 
 const LOCKED: u16 = 0x40;
@@ -238,20 +294,22 @@ fn facts(peer: &mut dyn Peer) -> BTreeMap<String, String> {
     log_facts(peer, &mut f);
     // Motors running on the floor (thrust above idle, below the weight), then silence:
     // flying, levelled out past 0.5 s, locked past 2 s.
+    let mut last_sent = 0.0;
     let seen = watch(peer, 3.2, &mut |p, t| {
         if t < 0.5 {
             p.send(&setpoint(12_000));
+            last_sent = t;
         }
     });
     f.insert(
         "setpoints stop while flying: flying after".into(),
         delay(first_with(&seen, FLYING)),
     );
-    let stop_s = 0.5;
     f.insert(
         "setpoints stop while flying: locked after the last".into(),
-        delay(first_with(&seen, LOCKED).map(|t| t - stop_s)),
+        delay(first_with(&seen, LOCKED).map(|t| t - last_sent)),
     );
+    println!("  flying then silent: {seen:04x?}");
     f.insert(
         "setpoints stop while flying: final bits".into(),
         format!("{:#06x}", seen.last().map_or(0xFFFF, |s| s.1)),
@@ -263,16 +321,16 @@ fn facts(peer: &mut dyn Peer) -> BTreeMap<String, String> {
 fn estop_watchdog_facts(peer: &mut dyn Peer) -> BTreeMap<String, String> {
     let mut f = BTreeMap::new();
     peer.wait(0.3);
-    let mut fed = false;
-    let seen = watch(peer, 1.6, &mut |p, _| {
-        if !fed {
+    let mut fed = None;
+    let seen = watch(peer, 1.6, &mut |p, t| {
+        if fed.is_none() {
             p.send(&[SUPERVISOR_COMMAND, 0x04]);
-            fed = true;
+            fed = Some(t);
         }
     });
     f.insert(
         "e-stop watchdog fed once while ready: locked after".into(),
-        delay(first_with(&seen, LOCKED)),
+        delay(first_with(&seen, LOCKED).zip(fed).map(|(l, f)| l - f)),
     );
     // Locked: arming is refused.
     peer.send(&[SUPERVISOR_COMMAND, 0x01, 0x01]);
@@ -309,6 +367,7 @@ fn landed_estop_facts(peer: &mut dyn Peer) -> BTreeMap<String, String> {
         "landed after motors stop".into(),
         delay(landed.map(|t| t - 0.4)),
     );
+    println!("  landed, then fed once: {seen:04x?}");
     f.insert(
         "e-stop watchdog fed once while landed: locked after landing".into(),
         delay(first_with(&seen, LOCKED).zip(landed).map(|(l, d)| l - d)),
@@ -335,8 +394,17 @@ fn toc_facts(peer: &mut dyn Peer, f: &mut BTreeMap<String, String>) {
         });
         f.insert(format!("{name} TOC size"), count.to_string());
         f.insert(format!("{name} TOC CRC"), format!("{crc:#010x}"));
+        let names = toc_names(peer, header, count);
+        // Every entry the emulation has must exist on the firmware with its type.
+        for entry in EMULATED_ENTRIES.iter().filter(|(t, _)| *t == name) {
+            f.insert(
+                format!("{name} {} type", entry.1),
+                names
+                    .get(entry.1)
+                    .map_or("absent".into(), |(_, t)| format!("{t:#04x}")),
+            );
+        }
         if name == "log" {
-            let names = toc_names(peer, header, count);
             f.insert(
                 "pm.vbat in the log TOC".into(),
                 names.contains_key("pm.vbat").to_string(),
@@ -444,9 +512,11 @@ fn log_facts(peer: &mut dyn Peer, f: &mut BTreeMap<String, String>) {
     let [lo, hi] = id.to_le_bytes();
     // Reset, then create block 7 (`log.c` v2: [CREATE_BLOCK_V2, block, fetch << 4 |
     // storage type (u16: 2), id u16]), start it at 10 × 10 ms.
+    // The answer's command and error bytes (a reset's block byte is whatever the
+    // request's buffer held on the firmware).
     let control = |peer: &mut dyn Peer, request: &[u8]| {
-        ask(peer, request, |p| p.len() >= 3 && p[1] == request[1])
-            .map(|p| format!("{:02x?}", &p[1..]))
+        ask(peer, request, |p| p.len() >= 4 && p[1] == request[1])
+            .map(|p| format!("{:02x?}", [p[1], p[3]]))
     };
     f.insert(
         "log reset".into(),

@@ -76,6 +76,9 @@ const STEPS_PER_100_HZ: u64 = (CONTROL_RATE_HZ / POSITION_RATE_HZ) as u64;
 const PARAM_NOT_FOUND: u8 = 2;
 /// Parameter type bytes (`param.h`).
 const PARAM_UINT8: u8 = 0x08;
+/// Type flag of a parameter the firmware declares with `PARAM_ADD_CORE` (`param.h`,
+/// `PARAM_CORE`): every firmware parameter of the emulated table is one, the app's are not.
+const PARAM_CORE: u8 = 0x20;
 const PARAM_FLOAT: u8 = 0x06;
 const PARAM_UINT16: u8 = 0x09;
 
@@ -222,6 +225,9 @@ fn default_params(with_app: bool) -> Vec<Param> {
         // stored; the emulation always runs its Kalman stand-in.
         u8p("stabilizer", "estimator", 0),
     ];
+    for p in &mut params {
+        p.type_byte |= PARAM_CORE;
+    }
     if with_app {
         // The failsafe app's group (`firmware-config/app_failsafe/src/app_failsafe.c`).
         params.extend([
