@@ -53,21 +53,28 @@ python3 - "$out" <<'EOF'
 import json, pathlib, sys
 rows = {}
 for path in sorted(pathlib.Path(sys.argv[1]).glob("*.json")):
-    scene, mode, start, brain, r = path.stem.split("-")
+    parts = path.stem.split("-")
+    scene, mode, brain, r = parts[0], parts[1], parts[-2], parts[-1]
+    start = "-".join(parts[2:-2]).replace("_", ", ")
     d = json.loads(path.read_text())
-    truth = d.get("from_truth") or {}
-    rows.setdefault((scene, mode, start.replace("_", ", "), r), {})[brain] = d
+    rows.setdefault((scene, mode, start, r), {})[brain] = d
 def cell(d):
     if d is None:
         return "—"
-    clear = (d.get("from_truth") or {}).get("min_clearance_m", d.get("min_clearance_m"))
     ok = "" if d.get("reached_goal") else " **not reached**"
+    truth = "" if d.get("from_truth") else " (est.)"
     return (f"{d['goal_error_m']:.3f} / {d['tracking_rms_m']:.3f} / "
-            f"{clear:.3f} / {d['duration_s']:.1f}{ok}")
-print("| scene | mode | start | emulation: goal err / RMS / clearance m / time s | real firmware: same | RMS ratio |")
+            f"{d['min_clearance_m']:.3f}{truth} / {d['duration_s']:.1f}{ok}")
+print("| scene | mode | start | emulation: goal error / tracking RMS / least clearance (m) / time (s) | real firmware: the same | RMS ratio |")
 print("|---|---|---|---|---|---|")
+ratios = []
 for (scene, mode, start, r), b in sorted(rows.items()):
     e, f = b.get("emulation"), b.get("firmware")
-    ratio = f"{f['tracking_rms_m'] / e['tracking_rms_m']:.2f}" if e and f and e["tracking_rms_m"] > 0 else "—"
+    ratio = "—"
+    if e and f and e["tracking_rms_m"] > 0:
+        ratios.append(f["tracking_rms_m"] / e["tracking_rms_m"])
+        ratio = f"{ratios[-1]:.2f}"
     print(f"| {scene} | {mode} | ({start}) | {cell(e)} | {cell(f)} | {ratio} |")
+if ratios:
+    print(f"\nRMS ratio firmware / emulation: median {sorted(ratios)[len(ratios)//2]:.2f}, max {max(ratios):.2f} over {len(ratios)} pairs")
 EOF

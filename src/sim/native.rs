@@ -318,6 +318,14 @@ pub enum NativeError {
         /// The binary.
         path: PathBuf,
     },
+    /// The firmware never found its gyro bias, however often it was started.
+    #[error("firmware {path}: no gyro calibration in {attempts} starts (is the physics loop starved of CPU?)")]
+    NoCalibration {
+        /// The binary.
+        path: PathBuf,
+        /// Starts tried.
+        attempts: u32,
+    },
     /// The firmware process ended while the server ran.
     #[error("firmware process ended ({status})")]
     Exited {
@@ -362,6 +370,14 @@ impl NativeOptions {
 
 /// Where the server streams the mocap.
 pub type MocapSink = Box<dyn FnMut(&MocapFrame) + Send>;
+
+/// The sink, shared by the starts of one server.
+type SharedSink = Arc<std::sync::Mutex<MocapSink>>;
+
+/// Starts of a firmware that does not calibrate, at most.
+pub const START_ATTEMPTS: u32 = 3;
+/// How long a start waits for the gyro calibration (about 1.03 s when it comes).
+const CALIBRATION_TIMEOUT: Duration = Duration::from_secs(4);
 
 /// Steps between two samples of [`LoopReport::truth_track`] (50 Hz).
 const TRACK_EVERY_STEPS: u64 = 20;
@@ -411,8 +427,13 @@ impl std::fmt::Debug for NativeSitl {
 
 impl NativeSitl {
     /// Starts the firmware and the physics loop: the ground's CRTP is answered on
-    /// `crtp` (already bound), mocap frames go to `mocap`. Returns once the firmware
-    /// has shaken hands.
+    /// `crtp` (already bound), mocap frames go to `mocap`. Returns once the firmware has
+    /// found its gyro bias (about 1 s of still samples) and is ready to fly.
+    ///
+    /// One boot in about ten of the native build never gets there (its stabilizer never
+    /// starts: no motor packet, no calibration; seen here 1 of 8 and 1 of 9 starts, with
+    /// and without a console file, loaded or not): such a firmware is stopped and started
+    /// again, up to [`START_ATTEMPTS`] times, with a warning on standard error.
     pub fn start(
         cfg: SimConfig,
         imu: ImuModel,
@@ -421,6 +442,40 @@ impl NativeSitl {
         mocap: MocapSink,
     ) -> Result<Self, NativeError> {
         cfg.validate()?;
+        let mocap = Arc::new(std::sync::Mutex::new(mocap));
+        for attempt in 1..=START_ATTEMPTS {
+            let sitl = Self::start_once(
+                cfg.clone(),
+                imu.clone(),
+                options.clone(),
+                crtp.try_clone()?,
+                mocap.clone(),
+            )?;
+            if sitl.wait_calibrated(CALIBRATION_TIMEOUT) {
+                return Ok(sitl);
+            }
+            let report = sitl.stop()?;
+            eprintln!(
+                "warning: firmware {}: no gyro calibration {} s after its start ({} IMU samples sent, {} motor packets back): started it again ({attempt} of {START_ATTEMPTS})",
+                options.binary.display(),
+                CALIBRATION_TIMEOUT.as_secs(),
+                report.steps,
+                report.motor_packets
+            );
+        }
+        Err(NativeError::NoCalibration {
+            path: options.binary,
+            attempts: START_ATTEMPTS,
+        })
+    }
+
+    fn start_once(
+        cfg: SimConfig,
+        imu: ImuModel,
+        options: NativeOptions,
+        crtp: UdpSocket,
+        mocap: SharedSink,
+    ) -> Result<Self, NativeError> {
         let firmware_socket = UdpSocket::bind(("127.0.0.1", 0))?;
         let port = firmware_socket.local_addr()?.port();
         let mut child = spawn_firmware(&options, port)?;
@@ -624,7 +679,7 @@ struct Ends {
     crtp: UdpSocket,
     /// Whoever sent the ground's latest datagram.
     ground: Option<SocketAddr>,
-    mocap: MocapSink,
+    mocap: SharedSink,
 }
 
 /// The physics loop: every millisecond, the datagrams that came, one physics step (more
@@ -684,8 +739,15 @@ fn run(
                 &encode_imu(sim_port, &sample),
                 ends.firmware_addr,
             )?;
-            for frame in physics.poll_mocap() {
-                (ends.mocap)(&frame);
+            let frames = physics.poll_mocap();
+            if !frames.is_empty() {
+                let mut sink = ends
+                    .mocap
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner);
+                for frame in &frames {
+                    (sink)(frame);
+                }
             }
         }
         if calibrated.load(Ordering::Relaxed) && report.calibrated_s.is_none() {
