@@ -16,7 +16,7 @@ use crate::sitl_support::{
     assert_reached_the_goal, firmware_sitl, fly_through_a_blackout, kill_in_cruise,
 };
 
-fn fly_on_the_firmware(scene: &str, mode: &str) -> serde_json::Value {
+fn fly_on_the_firmware(scene: &str, mode: &str, toc_cache: &std::path::Path) -> serde_json::Value {
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
     let (_sitl, crtp, vicon) = firmware_sitl(bin, dir.path(), scene);
@@ -26,6 +26,7 @@ fn fly_on_the_firmware(scene: &str, mode: &str) -> serde_json::Value {
         .args(["--uri", &format!("udp://127.0.0.1:{crtp}")])
         .args(["--mocap", &format!("vicon://127.0.0.1:{vicon}")])
         .args(["--summary-json", summary.to_str().expect("utf-8")])
+        .env("GROUNDSTATION_TOC_CACHE", toc_cache)
         .current_dir(dir.path())
         .output()
         .expect("fly runs");
@@ -66,14 +67,27 @@ fn assert_a_clean_flight(json: &serde_json::Value) {
 
 #[test]
 #[ignore = "needs the native firmware: GS_FIRMWARE_BIN=$(firmware-config/build.sh sitl)"]
-fn the_real_firmware_flies_case1_in_trajectory_mode_over_udp_and_vicon() {
-    assert_a_clean_flight(&fly_on_the_firmware("case1", "trajectory"));
-}
-
-#[test]
-#[ignore = "needs the native firmware: GS_FIRMWARE_BIN=$(firmware-config/build.sh sitl)"]
-fn the_real_firmware_flies_case2_in_reactive_mode_over_udp_and_vicon() {
-    assert_a_clean_flight(&fly_on_the_firmware("case2", "reactive"));
+fn the_real_firmware_flies_case1_and_case2_and_its_toc_comes_from_the_cache_the_second_time() {
+    // Each flight is a fresh firmware (the e-stop watchdog locks the first once its
+    // ground station has gone); the second finds the first's TOC, by its CRC, on disk.
+    let cache = tempfile::tempdir().expect("tempdir");
+    let first = fly_on_the_firmware("case1", "trajectory", cache.path());
+    assert_a_clean_flight(&first);
+    assert_eq!(
+        first["link"]["toc_cache"]["misses"].as_u64(),
+        Some(1),
+        "{first}"
+    );
+    let second = fly_on_the_firmware("case2", "reactive", cache.path());
+    assert_a_clean_flight(&second);
+    assert_eq!(
+        (
+            second["link"]["toc_cache"]["hits"].as_u64(),
+            second["link"]["toc_cache"]["misses"].as_u64()
+        ),
+        (Some(1), Some(0)),
+        "{second}"
+    );
 }
 
 #[test]
