@@ -77,7 +77,7 @@ key="$(
   {
     echo "$target $fw_id"
     [ -z "$patch" ] || sha256sum < "$patch"
-    find "$here/app_failsafe" "$here/sitl" -type f | sort | xargs sha256sum
+    (cd "$here" && find app_failsafe sitl -type f | sort | xargs sha256sum)
     sha256sum < "$0"
   } | sha256sum | cut -c1-16
 )"

@@ -132,9 +132,10 @@ enum Fault {
     EmergencyStop,
 }
 
-/// The supervisor's bits over `crtp`, asked until they show `bit` or 3 s pass.
+/// The supervisor's bits over `crtp`, asked until they show `bit` or 10 s pass (a
+/// drone left to the app lands for about 4.5 s and locks 1 s later).
 fn supervisor_bits_within(crtp: u16, bit: u16) -> Option<u16> {
-    let until = std::time::Instant::now() + std::time::Duration::from_secs(3);
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(10);
     let mut last = None;
     while std::time::Instant::now() < until {
         last = crate::sitl_support::supervisor_state(crtp);
@@ -264,22 +265,30 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
 }
 
 /// Every fault cell of the README's table on the real firmware with the app, from five
-/// starts each (`GS_STARTS=N` for fewer): a measurement, run by hand,
+/// starts each (`GS_STARTS=N` for fewer; `GS_FAULTS=killed,mocap` for some of the
+/// cells: blackout1, blackout3, forgood, killed, mocap, estop): a measurement, run by hand,
 /// `GS_FIRMWARE_BIN=… cargo test --test main flight_firmware::every_fault -- --ignored --nocapture`.
 #[test]
 #[ignore = "a measurement: 6 faults × 5 starts on the real firmware, about 15 minutes"]
 fn every_fault_cell_on_the_real_firmware_ends_where_the_table_says() {
     let n: usize = std::env::var("GS_STARTS").map_or(5, |s| s.parse().expect("GS_STARTS"));
     let faults = [
-        Fault::Blackout(1.0),
-        Fault::Blackout(3.0),
-        Fault::BlackoutForGood,
-        Fault::GroundKilled,
-        Fault::MocapLost,
-        Fault::EmergencyStop,
+        ("blackout1", Fault::Blackout(1.0)),
+        ("blackout3", Fault::Blackout(3.0)),
+        ("forgood", Fault::BlackoutForGood),
+        ("killed", Fault::GroundKilled),
+        ("mocap", Fault::MocapLost),
+        ("estop", Fault::EmergencyStop),
     ];
+    let chosen = std::env::var("GS_FAULTS").ok();
     let mut lines = Vec::new();
-    for fault in faults {
+    for (name, fault) in faults {
+        if chosen
+            .as_ref()
+            .is_some_and(|c| !c.split(',').any(|n| n == name))
+        {
+            continue;
+        }
         for start in FAULT_STARTS.iter().take(n) {
             lines.push(fault_cell(fault, *start));
         }

@@ -315,6 +315,10 @@ pub fn supervisor_state(crtp: u16) -> Option<u16> {
     supervisor_state(&mut link, &mut wait, PushTiming::default()).ok()
 }
 
+/// The height above the floor within which a landing on the drone's own estimate, with
+/// no pose since the ground died, may end in a drop, m.
+pub const BLIND_TOUCHDOWN_ALLOWANCE_M: f64 = 0.15;
+
 /// Kills `fly` (SIGKILL) a second into following case1 against `sitl` (its CRTP and
 /// Vicon ports) and checks, from the Vicon stream and the supervisor, that the drone
 /// ends landed, clear of every wall and locked.
@@ -358,10 +362,14 @@ pub fn kill_in_cruise(bin: &str, dir: &std::path::Path, crtp: u16, vicon: u16) {
     );
     let end = seen.last().expect("frames").1;
     assert!(end[2] < 0.05, "not on the floor after 9 s: {end:?}");
-    // A landing, not a fall: the descent over any 0.1 s stays below 1 m/s (a fall from
-    // 1 m ends at 4.4 m/s).
+    // A landing, not a fall: above the last 0.15 m the descent over any 0.1 s stays
+    // below 1 m/s (a fall from 1 m ends at 4.4 m/s). The app lands on the drone's own
+    // estimate, which has had no pose since the ground died: on the real firmware its
+    // landing trajectory has ended (motors off) up to 0.09 m above the floor, a drop
+    // the last 0.15 m allow.
     let fastest = seen
         .windows(13)
+        .filter(|w| w[0].1[2] > BLIND_TOUCHDOWN_ALLOWANCE_M)
         .map(|w| (w[0].1[2] - w[12].1[2]) / (w[12].0 - w[0].0))
         .fold(0.0, f64::max);
     let profile: Vec<String> = seen
