@@ -245,14 +245,17 @@ fn setpoint(thrust: u16) -> Vec<u8> {
     .to_bytes()
 }
 
-/// A delay as a fact: two delays within [`DELAY_TOLERANCE_S`] of each other (the
-/// supervisor's 40 ms tick and the 40 ms sampling, on both sides) are the same fact.
+/// A delay as a fact: two delays within [`DELAY_TOLERANCE_S`] of each other are the
+/// same fact.
 fn delay(t: Option<f64>) -> String {
     t.map_or("never".into(), |t| format!("≈{t:.2} s"))
 }
 
-/// See [`delay`].
-const DELAY_TOLERANCE_S: f64 = 0.13;
+/// See [`delay`]: the supervisor's 25 Hz tick and the 40 ms sampling on each side, and
+/// the firmware's supervisor ticking with its IMU-paced stabilizer, which slips on a
+/// loaded host (0.21 s seen with a cargo build beside it; 0.06 s alone). The behaviours
+/// it tells apart differ by 0.5 s or more.
+const DELAY_TOLERANCE_S: f64 = 0.25;
 
 /// Whether two facts are the same: equal text, or delays within the tolerance.
 fn same(a: &str, b: &str) -> bool {
@@ -530,19 +533,25 @@ fn log_facts(peer: &mut dyn Peer, f: &mut BTreeMap<String, String>) {
         "log start block".into(),
         format!("{:?}", control(peer, &[0x51, 0x03, 7, 10])),
     );
-    let data = peer
+    // The period as the firmware's own timestamps give it (the median interval between
+    // consecutive samples), robust to a loaded host delaying or losing a packet.
+    let stamps: Vec<u32> = peer
         .wait(2.0)
         .into_iter()
         .filter(|p| p.first().map(|h| h & 0xF3) == Some(0x52) && p.get(1) == Some(&7))
-        .count();
-    // 20 expected; ±1 for where the window falls.
+        .filter_map(|p| (p.len() >= 5).then(|| u32::from_le_bytes([p[2], p[3], p[4], 0])))
+        .collect();
+    let mut intervals: Vec<u32> = stamps.windows(2).map(|w| w[1].wrapping_sub(w[0])).collect();
+    intervals.sort_unstable();
     f.insert(
-        "log block samples in 2 s".into(),
-        if (19..=21).contains(&data) {
-            "20 ± 1".to_string()
-        } else {
-            data.to_string()
-        },
+        "log block period (median of its timestamps)".into(),
+        intervals
+            .get(intervals.len() / 2)
+            .map_or("no samples".into(), |ms| format!("{ms} ms")),
+    );
+    f.insert(
+        "log block samples in 2 s, at least 15".into(),
+        (stamps.len() >= 15).to_string(),
     );
     f.insert(
         "log stop block".into(),
