@@ -127,7 +127,8 @@ fn a_three_second_blackout_through_real_sockets_ends_landed_clear_of_every_wall(
 /// 0.10 m horizontally below 0.35 m and never come within a robot radius of a wall. A
 /// measurement, run by hand (about 30 s a run):
 /// `cargo test --test main flight_loopback::after_a_three_second -- --ignored --nocapture`
-/// (`GS_RUNS=N` for another count; `GS_FIRMWARE_BIN=…` flies the real firmware instead).
+/// (`GS_RUNS=N` for another count; `GS_BLACKOUT_AFTER_S=S` to start the blackout S s
+/// after the first thrust instead of 7; `GS_FIRMWARE_BIN=…` flies the real firmware).
 #[test]
 #[ignore = "a measurement: 40 real-time flights, about 20 minutes"]
 fn after_a_three_second_socket_blackout_the_landing_never_skids() {

@@ -201,7 +201,13 @@ pub fn blackout_flight(
 ) -> serde_json::Value {
     assert!(blackout_s > 0.5, "past the ground's resume window");
     let crtp_addr = format!("127.0.0.1:{crtp}").parse().expect("addr");
-    let (proxy, stop) = blackout_proxy(crtp_addr, 7.0, blackout_s);
+    // `GS_BLACKOUT_AFTER_S` moves the blackout's start (s after the first thrust) for
+    // the measurements run by hand; 7 s (cruise) otherwise.
+    let after_s = std::env::var("GS_BLACKOUT_AFTER_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(7.0);
+    let (proxy, stop) = blackout_proxy(crtp_addr, after_s, blackout_s);
     let summary = dir.join("summary.json");
     let out = Command::new(bin)
         .args(["fly", "--scene", "case1"])
