@@ -288,10 +288,7 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         None => None,
     };
     let sitl = link.is_sitl();
-    let start = match &firmware {
-        Some(_) => start_point(&opts, &scene, true)?,
-        None => start_point(&opts, &scene, sitl)?,
-    };
+    let start = start_point(&opts, &scene, sitl || firmware.is_some())?;
     if opts.fast && !sitl {
         return Err(CliError::input(
             "--fast: only the in-process SITL link can run unpaced",

@@ -34,7 +34,7 @@ use super::{
 use crate::control::{FailsafeReason, FlightEvent, FlightPhase, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
 use crate::link::crtp::Setpoint;
-use crate::link::params::{push_params, PushTiming};
+use crate::link::params::{push_params_cached, PushTiming};
 use crate::link::udp::UdpLink;
 use crate::link::uplink::Uplink;
 use crate::link::{Link, LinkError, LinkStats, LinkUri};
@@ -530,6 +530,7 @@ pub(super) async fn open_link(
     uri: &LinkUri,
     sitl: Option<&Arc<Mutex<Sitl>>>,
 ) -> Result<Box<dyn Link>, FlyError> {
+    let mut toc_cache = None;
     let mut link: Box<dyn Link> = match (uri, sitl) {
         (LinkUri::Sitl { timeout_ms }, Some(sitl)) => Box::new(SitlLink::with_timeout(
             sitl.clone(),
@@ -539,34 +540,21 @@ pub(super) async fn open_link(
             return Err(FlyError::Other("the SITL link needs the SITL".into()))
         }
         (LinkUri::Udp(addr), _) => {
-            // The push goes through the TOC cache, as the radio link's does: a Crazyflie
-            // (or a firmware in the loop) met before is not asked for its TOC again.
+            // The push below goes through the TOC cache, as the radio link's does: a
+            // Crazyflie (or a firmware in the loop) met before is not asked for its TOC
+            // again; the link reports the cache's counts.
             let addr = *addr;
-            let params = plan.params.clone();
+            let cache = crate::link::toc_cache::DiskTocCache::from_env();
+            toc_cache = Some(cache.clone());
             let link = tokio::task::spawn_blocking(move || {
                 let mut link = UdpLink::connect(addr)?;
                 link.probe(UDP_PROBE_TIMEOUT_S)?;
-                if !params.is_empty() {
-                    let cache = crate::link::toc_cache::DiskTocCache::from_env();
-                    let start = Instant::now();
-                    let mut wait = || {
-                        std::thread::sleep(Duration::from_millis(1));
-                        start.elapsed().as_secs_f64()
-                    };
-                    crate::link::params::push_params_cached(
-                        &mut link,
-                        &params,
-                        &mut wait,
-                        PushTiming::default(),
-                        Some(&cache),
-                    )?;
-                    link.set_toc_cache(cache);
-                }
+                link.set_toc_cache(cache);
                 Ok::<_, LinkError>(link)
             })
             .await
             .map_err(|e| FlyError::Other(e.to_string()))??;
-            return Ok(Box::new(link));
+            Box::new(link)
         }
         #[cfg(feature = "radio")]
         (LinkUri::Radio(uri), _) => {
@@ -588,7 +576,14 @@ pub(super) async fn open_link(
                 std::thread::sleep(Duration::from_millis(1));
                 start.elapsed().as_secs_f64()
             };
-            push_params(link.as_mut(), &params, &mut wait, PushTiming::default()).map(|_| link)
+            push_params_cached(
+                link.as_mut(),
+                &params,
+                &mut wait,
+                PushTiming::default(),
+                toc_cache.as_ref(),
+            )
+            .map(|_| link)
         })
         .await
         .map_err(|e| FlyError::Other(e.to_string()))??;

@@ -255,6 +255,23 @@ impl<'a> Exchanger<'a> {
         )
     }
 
+    /// The supervisor's state bitfield, asked every [`SUPERVISOR_POLL_S`] until `done`
+    /// holds of it or `within_s` has passed; the last answer either way.
+    fn supervisor_state_until(
+        &mut self,
+        done: impl Fn(u16) -> bool,
+        within_s: f64,
+    ) -> Result<u16, LinkError> {
+        let since = (self.wait)();
+        let mut state = self.supervisor_state()?;
+        while !done(state) && (self.wait)() - since < within_s {
+            let asked = (self.wait)();
+            while (self.wait)() - asked < SUPERVISOR_POLL_S {}
+            state = self.supervisor_state()?;
+        }
+        Ok(state)
+    }
+
     /// Sends `request` until `accept` picks a reply out of the incoming packets. `wait`
     /// lets time pass (sleeps, or advances a simulator) and returns the new time.
     fn exchange<T>(
@@ -334,13 +351,10 @@ pub fn emergency_stop(
     }
     // The supervisor acts on it at its next 25 Hz tick and locks one tick later; a
     // landed drone only once its 3 s landing timeout has reset it.
-    let since = wait();
-    let mut state = supervisor_state(link, wait, timing)?;
-    while state & crtp::supervisor_bits::LOCKED == 0 && wait() - since < EMERGENCY_STOP_CONFIRM_S {
-        let asked = wait();
-        while wait() - asked < PREFLIGHT_POLL_S {}
-        state = supervisor_state(link, wait, timing)?;
-    }
+    let state = Exchanger::new(link, wait, timing).supervisor_state_until(
+        |state| state & crtp::supervisor_bits::LOCKED != 0,
+        EMERGENCY_STOP_CONFIRM_S,
+    )?;
     if state & crtp::supervisor_bits::LOCKED == 0 {
         return Err(LinkError::Io(format!(
             "emergency stop sent, but the supervisor did not report locked within {EMERGENCY_STOP_CONFIRM_S} s (state bits {state:#06x})"
@@ -366,13 +380,7 @@ fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
     // ticks to pass its checks and arm: until one of these bits shows, it is still
     // getting ready, and is asked again.
     let settled = bit::CAN_ARM | bit::ARMED | bit::LOCKED | bit::CRASHED | bit::TUMBLED;
-    let since = (ex.wait)();
-    let mut state = ex.supervisor_state()?;
-    while state & settled == 0 && (ex.wait)() - since < PREFLIGHT_WAIT_S {
-        let asked = (ex.wait)();
-        while (ex.wait)() - asked < PREFLIGHT_POLL_S {}
-        state = ex.supervisor_state()?;
-    }
+    let state = ex.supervisor_state_until(|state| state & settled != 0, PREFLIGHT_WAIT_S)?;
     if state & settled == 0 {
         return Err(LinkError::CannotFly {
             reason: format!(
@@ -411,8 +419,8 @@ fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
 
 /// How long a drone still in its pre-flight checks is waited for, s.
 const PREFLIGHT_WAIT_S: f64 = 5.0;
-/// How often it is asked meanwhile, s.
-const PREFLIGHT_POLL_S: f64 = 0.1;
+/// How often the supervisor's state is asked while it is waited for, s.
+const SUPERVISOR_POLL_S: f64 = 0.1;
 
 /// Checks the drone (its CRTP protocol version, then its supervisor: locked, crashed,
 /// not armed) before anything is written, then downloads the TOC and writes

@@ -33,7 +33,7 @@
 
 use std::io::ErrorKind;
 use std::net::{SocketAddr, UdpSocket};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -240,11 +240,6 @@ impl Physics {
     /// The firmware's newest motor command.
     pub fn set_motors(&mut self, pwm: [u16; 4]) {
         self.pwm = pwm;
-    }
-
-    /// The motor command in force.
-    pub fn motors(&self) -> [u16; 4] {
-        self.pwm
     }
 
     /// One physics step under the motor command in force; the IMU sample it ends with.
@@ -830,20 +825,6 @@ fn send(socket: &UdpSocket, bytes: &[u8], to: SocketAddr) -> Result<(), NativeEr
         }
         Err(e) => Err(e.into()),
     }
-}
-
-/// The newest native firmware binary under `dir` (`firmware-config/sitl/build.sh`
-/// writes `target/firmware/<key>/cf2`).
-pub fn find_built(dir: &Path) -> Option<PathBuf> {
-    let mut found: Vec<(std::time::SystemTime, PathBuf)> = std::fs::read_dir(dir)
-        .ok()?
-        .filter_map(Result::ok)
-        .map(|e| e.path().join("cf2"))
-        .filter(|p| p.is_file())
-        .filter_map(|p| Some((p.metadata().ok()?.modified().ok()?, p)))
-        .collect();
-    found.sort();
-    found.pop().map(|(_, p)| p)
 }
 
 #[cfg(test)]

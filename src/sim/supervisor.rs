@@ -177,7 +177,7 @@ impl Supervisor {
     }
 
     /// The conditions that depend on the supervisor's own memory, added to `c`.
-    pub fn own_conditions(&self, now_s: f64, mut c: Conditions) -> Conditions {
+    fn own_conditions(&self, now_s: f64, mut c: Conditions) -> Conditions {
         c.armed = self.armed;
         c.crashed = self.crashed;
         c.preflight_timeout = self.state == SupervisorState::ReadyToFly
