@@ -399,3 +399,60 @@ proptest! {
         prop_assert_eq!(item.id, id);
     }
 }
+
+#[test]
+fn safety_requests_take_the_supervisor_port_from_protocol_12_and_the_older_paths_before() {
+    use groundstation::link::crtp::{parse_arm_reply, Packet, SafetyPaths};
+    // Header byte: port << 4 | channel (the reserved bits 0x0C, which cflib sets, the
+    // firmware ignores).
+    let on = |paths: SafetyPaths| {
+        [
+            paths.arming_request(true).to_bytes(),
+            paths.emergency_stop().to_bytes(),
+            paths.emergency_stop_watchdog().to_bytes(),
+        ]
+    };
+    // 2026.04 and later (protocol 12, `crtp_supervisor.h`): port 9, channel 1.
+    assert_eq!(SafetyPaths::for_protocol(12), SafetyPaths::Supervisor);
+    assert_eq!(SafetyPaths::for_protocol(13), SafetyPaths::Supervisor);
+    assert_eq!(
+        on(SafetyPaths::Supervisor),
+        [vec![0x91, 0x01, 0x01], vec![0x91, 0x03], vec![0x91, 0x04]]
+    );
+    // Before it (2025.12 speaks 10, CrazySim's fork 7): arming on the platform port
+    // (13, channel 0, `platformservice.c`), the stop and its watchdog as localization
+    // generic types 3 and 4 (port 6, channel 1, `crtp_localization_service.h`).
+    for version in [7, 10, 11] {
+        assert_eq!(SafetyPaths::for_protocol(version), SafetyPaths::Legacy);
+    }
+    assert_eq!(
+        on(SafetyPaths::Legacy),
+        [vec![0xD0, 0x01, 0x01], vec![0x61, 0x03], vec![0x61, 0x04]]
+    );
+    assert_eq!(
+        SafetyPaths::Legacy.arming_request(false).to_bytes(),
+        vec![0xD0, 0x01, 0x00]
+    );
+    // Nothing known yet: the supervisor port.
+    assert_eq!(SafetyPaths::of(None), SafetyPaths::Supervisor);
+    assert!(SafetyPaths::is_watchdog_notification(&[0x61, 0x04]));
+    assert!(SafetyPaths::is_watchdog_notification(&[0x91, 0x04]));
+    assert!(
+        SafetyPaths::is_watchdog_notification(&[0x9D, 0x04]),
+        "reserved bits set"
+    );
+    assert!(!SafetyPaths::is_watchdog_notification(&[0x61, 0x03]));
+    // The arming answers of each generation: 2a18fc2's supervisor and platform ports
+    // `[cmd, success, is_armed]`; protocol 7's platform port `[0x01, success]`.
+    let reply = |bytes: &[u8]| parse_arm_reply(&Packet::from_bytes(bytes).expect("packet"));
+    assert_eq!(reply(&[0x9D, 0x81, 0x00, 0x01]), Some(true));
+    assert_eq!(reply(&[0x9D, 0x81, 0x01, 0x00]), Some(false));
+    assert_eq!(reply(&[0xDC, 0x01, 0x00, 0x01]), Some(true));
+    assert_eq!(reply(&[0xDC, 0x01, 0x01]), Some(true));
+    assert_eq!(reply(&[0xDC, 0x01, 0x00]), Some(false));
+    assert_eq!(
+        reply(&[0xDD, 0x01, 0x01]),
+        None,
+        "a version answer is no arming answer"
+    );
+}

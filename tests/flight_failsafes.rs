@@ -224,8 +224,16 @@ fn a_nan_pose_lands_under_mocap_where_it_struck() {
 
 /// A permanent blackout in cruise on stock firmware (no failsafe app).
 fn stock_firmware_blackout(estop_watchdog: bool) -> Flight {
+    stock_firmware_blackout_on(estop_watchdog, groundstation::sim::CRTP_PROTOCOL_VERSION)
+}
+
+/// [`stock_firmware_blackout`] on a firmware that speaks CRTP protocol `version`.
+fn stock_firmware_blackout_on(estop_watchdog: bool, version: i32) -> Flight {
     let mut plan = plan(ReferenceMode::Trajectory);
     plan.sim.onboard_app = false;
+    plan.sim.protocol_version = version;
+    // The push reads the protocol version, which picks the watchdog's path.
+    plan.params = parse_params(DEFAULT_PARAMS_TOML).expect("shipped params");
     plan.control.failsafe.estop_watchdog = estop_watchdog;
     plan.sim.radio.burst_losses = vec![TimeWindow::from_on(FAULT_AT_S)];
     let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
@@ -252,6 +260,23 @@ fn on_stock_firmware_a_dead_ground_is_cut_by_the_estop_watchdog_after_one_second
         "cut at {cut:.3} s"
     );
     assert!(position_at(&f, cut)[2] > 0.5, "it was flying when cut");
+}
+
+#[test]
+fn a_firmware_older_than_the_supervisor_port_gets_its_estop_watchdog_by_the_localization_port() {
+    // Protocol 10 (releases 2025.09 and 2025.12) has no supervisor port: the ground feeds
+    // the watchdog as localization type 4, and the cut comes 1 s after the last one, as
+    // on 2026.08.
+    // Fed on port 9, it would never have been armed, and the drone would fly on to the
+    // commander's 2 s cut.
+    let f = stock_firmware_blackout_on(true, 10);
+    let cut = f
+        .estop_tripped_s
+        .expect("the e-stop watchdog cut the motors");
+    assert!(
+        (FAULT_AT_S + 0.98..FAULT_AT_S + 1.03).contains(&cut),
+        "cut at {cut:.3} s"
+    );
 }
 
 #[test]
@@ -284,9 +309,14 @@ fn with_the_failsafe_app_radio_loss_for_good_stops_and_lands_on_board() {
     // lands, so that one runs out only after touchdown, with the motors already off.
     assert_eq!(f.watchdog, vec![WatchdogLevel::Fresh], "{}", f.summary);
     assert_eq!(f.summary.final_motor_pwm, Some([0; 4]));
-    let cut = f
-        .estop_tripped_s
-        .expect("the flight runs on past touchdown: the e-stop watchdog runs out");
+    let cut = f.estop_tripped_s.unwrap_or_else(|| {
+        panic!(
+            "the flight runs on past touchdown: the e-stop watchdog runs out ({:?} at {:.2} s)\n{}",
+            f.supervisor,
+            f.path.last().map_or(0.0, |p| p.0),
+            f.summary
+        )
+    });
     assert!(
         position_at(&f, cut - 0.05)[2] < 0.05,
         "the e-stop watchdog ran out at {cut:.2} s, before touchdown"

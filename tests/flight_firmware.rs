@@ -258,6 +258,17 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
         if notes.is_empty() { String::new() } else { format!(", {notes}") }
     );
     println!("{line}");
+    // `GS_KEEP_DIR=1` keeps each cell's folder (its flight record under logs/) with the
+    // true track beside it, `track.csv` (t s, x, y, z m), for a look at a failed cell.
+    if std::env::var_os("GS_KEEP_DIR").is_some() {
+        let csv: String = track
+            .iter()
+            .map(|(t, p)| format!("{t:.3},{:.4},{:.4},{:.4}\n", p[0], p[1], p[2]))
+            .collect();
+        let kept = dir.keep();
+        std::fs::write(kept.join("track.csv"), csv).expect("track.csv");
+        println!("kept {}", kept.display());
+    }
     assert!(end[2] < 0.05, "not on the floor: {line}");
     assert!(least >= 0.05, "within a robot radius of a wall: {line}");
     assert!(bits.is_some_and(|b| b & LOCKED != 0), "not locked: {line}");

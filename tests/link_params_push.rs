@@ -68,19 +68,53 @@ fn a_crazyradio_turns_the_same_loss_into_delay_and_needs_no_request_again() {
 
 #[test]
 fn refuses_a_firmware_of_another_protocol_before_writing_anything() {
-    let err = push_through(RadioFaults::default(), 10).expect_err("protocol 10 is refused");
+    // The links of our own fly back to release 2025.09 (protocol 10, the manual
+    // setpoint's), not before: CrazySim's fork (7) would ignore every setpoint.
+    let err = push_through(RadioFaults::default(), 7).expect_err("protocol 7 is refused");
     assert!(
         matches!(
             err,
             LinkError::ProtocolVersion {
-                found: 10,
-                min: 12,
+                found: 7,
+                min: 10,
                 max: 13
             }
         ),
         "{err}"
     );
     assert!(err.to_string().contains("nothing was written"), "{err}");
+}
+
+#[test]
+fn a_firmware_older_than_the_supervisor_port_is_armed_on_the_platform_port_and_pushed() {
+    use groundstation::link::crtp::SafetyPaths;
+    use groundstation::link::Link;
+    for (version, paths) in [(10, SafetyPaths::Legacy), (12, SafetyPaths::Supervisor)] {
+        let cfg = SimConfig {
+            protocol_version: version,
+            ..SimConfig::default()
+        };
+        let sitl = Arc::new(Mutex::new(Sitl::new(cfg)));
+        let mut link = SitlLink::new(sitl.clone());
+        assert_eq!(
+            link.safety_paths(),
+            SafetyPaths::Supervisor,
+            "until it is known"
+        );
+        let mut t = 0.0;
+        let mut wait = || {
+            t += 0.001;
+            if let Ok(mut s) = sitl.lock() {
+                s.advance_to(t);
+            }
+            t
+        };
+        let settings = parse_params(DEFAULT_PARAMS_TOML).expect("known names");
+        let report =
+            push_params(&mut link, &settings, &mut wait, PushTiming::default()).expect("pushed");
+        assert_eq!(report.protocol_version, version);
+        assert_eq!(link.safety_paths(), paths, "protocol {version}");
+    }
 }
 
 #[test]

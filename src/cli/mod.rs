@@ -244,9 +244,14 @@ fn emergency_stop(uri: &str) -> Result<(), CliError> {
         }
     }
     .map_err(CliError::failure)?;
-    println!(
-        "emergency stop latched: the supervisor reports locked (state bits {state:#06x}); reboot the Crazyflie to fly it again"
-    );
+    match state {
+        Some(state) => println!(
+            "emergency stop latched: the supervisor reports locked (state bits {state:#06x}); reboot the Crazyflie to fly it again"
+        ),
+        None => println!(
+            "emergency stop sent by the older path (localization port): this firmware predates the supervisor port and cannot confirm the lock; reboot the Crazyflie to fly it again"
+        ),
+    }
     Ok(())
 }
 

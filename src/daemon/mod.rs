@@ -194,6 +194,9 @@ pub(crate) struct PacketRules {
     pub(crate) forwards_ext_pose: bool,
     /// Keep the supervisor's emergency-stop watchdog fed (`failsafe.estop_watchdog`).
     pub(crate) estop_watchdog: bool,
+    /// By which paths the drone takes the emergency stop and its watchdog (its link
+    /// knows its protocol version once the push has read it).
+    pub(crate) safety: crate::link::crtp::SafetyPaths,
 }
 
 impl PacketRules {
@@ -202,6 +205,7 @@ impl PacketRules {
         Self {
             forwards_ext_pose: link.forwards_ext_pose(),
             estop_watchdog: failsafe.estop_watchdog,
+            safety: link.safety_paths(),
         }
     }
 }
@@ -210,7 +214,8 @@ impl PacketRules {
 pub(crate) struct TickPackets {
     /// The setpoint's bytes; empty while the radio is lost (the stream stops).
     pub(crate) setpoint: Vec<u8>,
-    /// Then: the supervisor's emergency stop (port 9, `CMD_EMERGENCY_STOP`) when this
+    /// Then: the supervisor's emergency stop (port 9, `CMD_EMERGENCY_STOP`, or its older
+    /// path for a firmware without that port, [`crate::link::crtp::SafetyPaths`]) when this
     /// tick is the operator's abort (it latches on board: the supervisor locks until a
     /// reboot, so the motors stay off whatever setpoint arrives after it); the newest
     /// pose as external pose (`locSrv` generic type 8) when the link forwards poses; and,
@@ -227,7 +232,6 @@ pub(crate) fn tick_packets(
     poses: &[MocapPose],
     rules: PacketRules,
 ) -> TickPackets {
-    use crate::link::crtp;
     let setpoint = out
         .setpoint
         .map_or_else(Vec::new, |s| s.encode().to_bytes());
@@ -237,15 +241,13 @@ pub(crate) fn tick_packets(
         .iter()
         .any(|e| e.cause == crate::control::EventCause::AbortRequested)
     {
-        extra.push(crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes());
+        extra.push(rules.safety.emergency_stop().to_bytes());
     }
     if let Some(p) = poses.last().filter(|_| rules.forwards_ext_pose) {
         extra.push(ext_pose(p).encode().to_bytes());
     }
     if rules.estop_watchdog && out.phase != crate::control::FlightPhase::WaitingForMocap {
-        extra.push(
-            crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP_WATCHDOG, &[]).to_bytes(),
-        );
+        extra.push(rules.safety.emergency_stop_watchdog().to_bytes());
     }
     TickPackets { setpoint, extra }
 }

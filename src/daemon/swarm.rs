@@ -354,7 +354,9 @@ pub(super) fn tick_broadcasts<'p>(
 ) -> Vec<Vec<u8>> {
     let mut out = Vec::new();
     if operator == OperatorRequest::StopMotors && plan.radio.broadcast_estop {
-        out.push(crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes());
+        // Only a Crazyradio broadcasts, and crazyflie-lib flies only firmware with the
+        // supervisor port: that port's stop.
+        out.push(crtp::SafetyPaths::Supervisor.emergency_stop().to_bytes());
     }
     if plan.radio.poses == PoseDelivery::PackedBroadcast {
         let items: Vec<crtp::PackedPoseItem> = members

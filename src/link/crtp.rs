@@ -408,14 +408,127 @@ pub fn parse_supervisor_state(packet: &Packet) -> Option<u16> {
     }
 }
 
-/// Whether the supervisor reply `packet` answers an arming request, and armed.
+/// Whether `packet` answers an arming request (the supervisor's `[0x81, success,
+/// is_armed]`, the platform port's `[0x01, success, is_armed]`, or an older platform
+/// port's `[0x01, success]`), and armed (or, from the last, whether it succeeded).
 pub fn parse_arm_reply(packet: &Packet) -> Option<bool> {
-    if packet.port() != PORT_SUPERVISOR || packet.channel() != CHANNEL_SUPERVISOR_COMMAND {
-        return None;
-    }
-    match packet.payload() {
-        [r, _success, armed, ..] if *r == SUPERVISOR_RESPONSE | SUPERVISOR_ARM => Some(*armed != 0),
+    match (packet.port(), packet.channel(), packet.payload()) {
+        (PORT_SUPERVISOR, CHANNEL_SUPERVISOR_COMMAND, [r, _success, armed, ..])
+            if *r == SUPERVISOR_RESPONSE | SUPERVISOR_ARM =>
+        {
+            Some(*armed != 0)
+        }
+        (PORT_PLATFORM, CHANNEL_PLATFORM_COMMAND, [PLATFORM_ARM_SYSTEM, _, armed, ..])
+        | (PORT_PLATFORM, CHANNEL_PLATFORM_COMMAND, [PLATFORM_ARM_SYSTEM, armed]) => {
+            Some(*armed != 0)
+        }
         _ => None,
+    }
+}
+
+/// Platform port channel of the platform commands (`platformservice.c`, `platformCommand`).
+pub const CHANNEL_PLATFORM_COMMAND: u8 = 0;
+/// Platform command `armSystem`: `[0x01, arm]`, reply `[0x01, success, is_armed]`
+/// (`platformservice.c`, `platformCommandProcess`; "deprecated: moved to crtp_supervisor"
+/// at 2a18fc2, still answered there). Before the supervisor port (2025.12, protocol 10;
+/// CrazySim's fork 6a4d2d0, protocol 7) the reply is `[0x01, success]`: `p->size = 2`
+/// drops the armed byte it wrote; the fork's SITL build echoes the request unchanged.
+pub const PLATFORM_ARM_SYSTEM: u8 = 0x01;
+/// Localization generic type `EMERGENCY_STOP` (`crtp_localization_service.h`): the
+/// older path of the supervisor's emergency stop, no reply.
+pub const LOC_TYPE_EMERGENCY_STOP: u8 = 3;
+/// Localization generic type `EMERGENCY_STOP_WATCHDOG` (`crtp_localization_service.h`):
+/// the older path of the emergency-stop watchdog's notification, no reply.
+pub const LOC_TYPE_EMERGENCY_STOP_WATCHDOG: u8 = 4;
+/// The first CRTP protocol version whose firmware takes the safety requests on the
+/// supervisor port (port 9): the port came with protocol 11 (bitcraze/crazyflie-firmware
+/// 578a53f and b4b3698, 2025-11-19) and took the emergency stop and its watchdog with 12
+/// (5821eb0, 2026-02-24); no release spoke 11 (2025.12 speaks 10, 2026.04 12). Older
+/// firmware takes arming on the platform port and the emergency stop and its watchdog
+/// as localization messages.
+pub const SUPERVISOR_PORT_SINCE_PROTOCOL: i32 = 12;
+
+/// By which paths a firmware takes the safety requests (arming, the emergency stop, the
+/// emergency-stop watchdog): its supervisor port, or the older ones that a firmware
+/// predating that port (protocol < [`SUPERVISOR_PORT_SINCE_PROTOCOL`], e.g. CrazySim's
+/// fork at protocol 7) has. Firmware 2026.08 still accepts the older paths (each marked
+/// "deprecated: use CRTP_PORT_SUPERVISOR"), but an older firmware reads port 9 as
+/// something else (CrazySim's fork: its simulator packets), so each drone gets the paths
+/// its protocol version says it has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SafetyPaths {
+    /// The supervisor port (port 9): arming, state bits, e-stop and its watchdog.
+    #[default]
+    Supervisor,
+    /// The older paths: arming on the platform port (13, channel 0), the e-stop and its
+    /// watchdog as localization generic types 3 and 4 (port 6, channel 1); no state bits.
+    Legacy,
+}
+
+impl SafetyPaths {
+    /// The paths a firmware reporting CRTP protocol `version` has.
+    pub fn for_protocol(version: i32) -> Self {
+        if version >= SUPERVISOR_PORT_SINCE_PROTOCOL {
+            Self::Supervisor
+        } else {
+            Self::Legacy
+        }
+    }
+
+    /// The paths of a drone whose protocol `version` is known, the supervisor port's
+    /// until it is.
+    pub fn of(version: Option<i32>) -> Self {
+        version.map_or(Self::Supervisor, Self::for_protocol)
+    }
+
+    /// The emergency stop (latches until a reboot; no reply on either path).
+    pub fn emergency_stop(self) -> Packet {
+        match self {
+            Self::Supervisor => supervisor_command(SUPERVISOR_EMERGENCY_STOP, &[]),
+            Self::Legacy => Packet::known(
+                PORT_LOCALIZATION,
+                CHANNEL_LOC_GENERIC,
+                vec![LOC_TYPE_EMERGENCY_STOP],
+            ),
+        }
+    }
+
+    /// The emergency-stop watchdog's notification (the first arms the watchdog).
+    pub fn emergency_stop_watchdog(self) -> Packet {
+        match self {
+            Self::Supervisor => supervisor_command(SUPERVISOR_EMERGENCY_STOP_WATCHDOG, &[]),
+            Self::Legacy => Packet::known(
+                PORT_LOCALIZATION,
+                CHANNEL_LOC_GENERIC,
+                vec![LOC_TYPE_EMERGENCY_STOP_WATCHDOG],
+            ),
+        }
+    }
+
+    /// The arming (`arm`) or disarming request; [`parse_arm_reply`] reads either answer.
+    pub fn arming_request(self, arm: bool) -> Packet {
+        match self {
+            Self::Supervisor => supervisor_command(SUPERVISOR_ARM, &[u8::from(arm)]),
+            Self::Legacy => Packet::known(
+                PORT_PLATFORM,
+                CHANNEL_PLATFORM_COMMAND,
+                vec![PLATFORM_ARM_SYSTEM, u8::from(arm)],
+            ),
+        }
+    }
+
+    /// Whether `packet` is the emergency-stop watchdog's notification on either path
+    /// (the header's reserved bits aside).
+    pub fn is_watchdog_notification(packet: &[u8]) -> bool {
+        let Ok(p) = Packet::from_bytes(packet) else {
+            return false;
+        };
+        [Self::Supervisor, Self::Legacy].iter().any(|paths| {
+            let n = paths.emergency_stop_watchdog();
+            (n.port(), n.channel(), n.payload().first())
+                == (p.port(), p.channel(), p.payload().first())
+        })
     }
 }
 

@@ -7,8 +7,11 @@
 //! sends raw text, up to 30 bytes a packet, lines ending in `\n`; `console.c`) and the
 //! newest supervisor state bitfield (`supervisor.info`), which it asks for itself every
 //! [`SUPERVISOR_POLL_PERIOD_S`] with the supervisor port's `CMD_GET_STATE_BITFIELD`
-//! ([`DownlinkReader::poll_due`]), as a Crazyflie answers it. The radio link reads the
-//! same two through crazyflie-lib instead: the console subsystem and a log block.
+//! ([`DownlinkReader::poll_due`]), as a Crazyflie answers it, unless the drone's
+//! protocol version, once noted, says its firmware predates that port (an older firmware
+//! reads port 9 as something else: CrazySim's fork as its simulator's packets). The radio
+//! link reads the same two through crazyflie-lib instead: the console subsystem and a log
+//! block.
 
 use super::crtp::{self, Packet, PORT_CONSOLE};
 
@@ -25,6 +28,7 @@ pub struct DownlinkReader {
     lines: Vec<String>,
     supervisor_info: Option<u16>,
     last_poll_s: Option<f64>,
+    protocol_version: Option<i32>,
 }
 
 impl DownlinkReader {
@@ -62,8 +66,24 @@ impl DownlinkReader {
         }
     }
 
-    /// The supervisor state request, when one is due at `now_s`.
+    /// Notes the drone's CRTP protocol version (its link's
+    /// [`super::Link::note_protocol_version`]).
+    pub fn note_protocol_version(&mut self, version: i32) {
+        self.protocol_version = Some(version);
+    }
+
+    /// The drone's safety paths by its noted protocol version (the supervisor port's
+    /// until one is noted).
+    pub fn safety_paths(&self) -> crtp::SafetyPaths {
+        crtp::SafetyPaths::of(self.protocol_version)
+    }
+
+    /// The supervisor state request, when one is due at `now_s` (never to a firmware
+    /// without the supervisor port).
     pub fn poll_due(&mut self, now_s: f64) -> Option<Vec<u8>> {
+        if self.safety_paths() == crtp::SafetyPaths::Legacy {
+            return None;
+        }
         let due = self
             .last_poll_s
             .is_none_or(|t| now_s - t >= SUPERVISOR_POLL_PERIOD_S || now_s < t);

@@ -56,8 +56,10 @@ pub enum LinkError {
     Closed,
     /// The drone speaks a CRTP protocol version this ground station does not.
     #[error(
-        "the Crazyflie speaks CRTP protocol {found}; this ground station (crazyflie-lib 0.8.2) \
-         speaks {min}-{max}: update its firmware (release 2026.04 or later); nothing was written to it"
+        "the Crazyflie speaks CRTP protocol {found}; this link speaks {min}-{max} (the radio \
+         crazyflie-lib 0.8.2's 12-13, firmware 2026.04 or later; UDP and the SITL from 10, \
+         release 2025.09, the first with the manual setpoint our rate commands need): update \
+         its firmware; nothing was written to it"
     )]
     ProtocolVersion {
         /// What the drone reported.
@@ -121,6 +123,23 @@ pub trait Link: Send {
     /// Crazyflies with an onboard estimator).
     fn forwards_ext_pose(&self) -> bool {
         false
+    }
+    /// The CRTP protocol versions a drone on this link may speak: crazyflie-lib 0.8.2's
+    /// ([`params::SUPPORTED_PROTOCOL_VERSIONS`]) where it takes the link over after the
+    /// push (the radio); links of our own also fly older firmware, down to
+    /// [`params::OLDEST_PROTOCOL_VERSION`], by its [`crtp::SafetyPaths::Legacy`].
+    fn protocol_versions(&self) -> std::ops::RangeInclusive<i32> {
+        params::SUPPORTED_PROTOCOL_VERSIONS
+    }
+    /// Notes the drone's CRTP protocol version (the parameter push reads it before
+    /// anything else), which decides its [`Link::safety_paths`].
+    fn note_protocol_version(&mut self, version: i32) {
+        let _ = version;
+    }
+    /// By which paths the drone takes arming and the emergency stop and its watchdog:
+    /// the supervisor port, unless a noted protocol version predates it.
+    fn safety_paths(&self) -> crtp::SafetyPaths {
+        crtp::SafetyPaths::Supervisor
     }
     /// Console lines the drone printed since the last call (links that read the console
     /// port; empty for the others).

@@ -191,6 +191,17 @@ fn kind_of(value: ParamValue) -> ParamKind {
 /// `MAX_SUPPORTED_PROTOCOL_VERSION`; it refuses others at connect, after our push would
 /// already have written parameters, so the push checks first).
 pub const SUPPORTED_PROTOCOL_VERSIONS: std::ops::RangeInclusive<i32> = 12..=13;
+/// The oldest CRTP protocol version flown, on the links of our own (UDP, the in-process
+/// SITL): release 2025.09, the first with the generic "manual" setpoint (type 11,
+/// bitcraze/crazyflie-firmware f45d6bc, 2025-04-01) that carries the ground's rate and
+/// angle commands, each packet saying which. Older firmware (CrazySim's fork at 7 has
+/// setpoint types 0–7 only) would take them for nothing, and stay on the floor: it is
+/// refused. Firmware older than [`crtp::SUPERVISOR_PORT_SINCE_PROTOCOL`] (2025.09 and
+/// 2025.12 speak 10) is armed and stopped by the older paths
+/// ([`crtp::SafetyPaths::Legacy`]).
+pub const OLDEST_PROTOCOL_VERSION: i32 = 10;
+/// The CRTP protocol versions the links of our own speak.
+pub const OWN_LINK_PROTOCOL_VERSIONS: std::ops::RangeInclusive<i32> = OLDEST_PROTOCOL_VERSION..=13;
 
 /// How a push went.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -335,19 +346,31 @@ pub fn supervisor_state(
     Exchanger::new(link, wait, timing).supervisor_state()
 }
 
-/// Latches the drone's emergency stop (`groundstation stop`): sends the supervisor's
-/// `CMD_EMERGENCY_STOP` a few times (it has no reply; the firmware takes the first and
-/// stays locked until a reboot), then asks the state to confirm the lock. Returns the
-/// state bits.
+/// Latches the drone's emergency stop (`groundstation stop`): asks its protocol version
+/// (which says by which path it takes the stop), sends the stop a few times (it has no
+/// reply; the firmware takes the first and stays locked until a reboot), then asks the
+/// supervisor's state to confirm the lock. Returns the state bits; `None` from a firmware
+/// older than the supervisor port, which has no state to ask (the stop went by the
+/// localization port's older path).
 pub fn emergency_stop(
     link: &mut dyn Link,
     wait: &mut dyn FnMut() -> f64,
     timing: PushTiming,
-) -> Result<u16, LinkError> {
-    let stop = crtp::supervisor_command(crtp::SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes();
+) -> Result<Option<u16>, LinkError> {
+    let version = Exchanger::new(link, wait, timing).ask(
+        &crtp::protocol_version_request(),
+        "CRTP protocol version",
+        crtp::parse_protocol_version,
+    )?;
+    link.note_protocol_version(version);
+    let paths = crtp::SafetyPaths::for_protocol(version);
+    let stop = paths.emergency_stop().to_bytes();
     for _ in 0..EMERGENCY_STOP_SENDS {
         let now = wait();
         link.send(now, &stop)?;
+    }
+    if paths == crtp::SafetyPaths::Legacy {
+        return Ok(None);
     }
     // The supervisor acts on it at its next 25 Hz tick and locks one tick later; a
     // landed drone only once its 3 s landing timeout has reset it.
@@ -360,7 +383,7 @@ pub fn emergency_stop(
             "emergency stop sent, but the supervisor did not report locked within {EMERGENCY_STOP_CONFIRM_S} s (state bits {state:#06x})"
         )));
     }
-    Ok(state)
+    Ok(Some(state))
 }
 
 /// How long `emergency_stop` waits for the lock to show, s: a landed supervisor takes
@@ -406,13 +429,34 @@ fn check_supervisor(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
             return refuse("not armed although it arms itself");
         }
         let armed = ex.ask(
-            &crtp::supervisor_command(crtp::SUPERVISOR_ARM, &[1]),
+            &crtp::SafetyPaths::Supervisor.arming_request(true),
             "arming request",
             crtp::parse_arm_reply,
         )?;
         if !armed {
             return refuse("the arming request was refused");
         }
+    }
+    Ok(())
+}
+
+/// A firmware without the supervisor port has no state bits to ask: it is asked to arm
+/// on the platform port, again every [`SUPERVISOR_POLL_S`] while it refuses (it grants
+/// arming only once its pre-flight checks pass, `supervisorRequestArming`; one that is
+/// armed already says yes), for up to [`PREFLIGHT_WAIT_S`]. A locked or crashed one
+/// shows only once it is told to fly.
+fn arm_by_the_platform_port(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
+    let request = crtp::SafetyPaths::Legacy.arming_request(true);
+    let what = "arming request (platform port)";
+    let since = (ex.wait)();
+    while !ex.ask(&request, what, crtp::parse_arm_reply)? {
+        if (ex.wait)() - since >= PREFLIGHT_WAIT_S {
+            return Err(LinkError::CannotFly {
+                reason: format!("it refused to arm for {PREFLIGHT_WAIT_S} s (a firmware older than the supervisor port, asked on the platform port: sensors still calibrating? keep it still and level); nothing was written to it"),
+            });
+        }
+        let asked = (ex.wait)();
+        while (ex.wait)() - asked < SUPERVISOR_POLL_S {}
     }
     Ok(())
 }
@@ -503,6 +547,33 @@ fn toc_from_cache(text: &str) -> Option<ParamTocMap> {
     Some(toc)
 }
 
+/// The checks a push makes before anything is written: the drone's CRTP protocol
+/// version, which the link notes (it decides the drone's [`crtp::SafetyPaths`]; a flight
+/// with nothing to push assumes the supervisor port's), then its supervisor (locked,
+/// crashed, not armed), or its arming on the platform port where it has no supervisor
+/// port. Returns the protocol version.
+fn check_before_writing(ex: &mut Exchanger<'_>) -> Result<i32, LinkError> {
+    let protocol_version = ex.ask(
+        &crtp::protocol_version_request(),
+        "CRTP protocol version",
+        crtp::parse_protocol_version,
+    )?;
+    let spoken = ex.link.protocol_versions();
+    if !spoken.contains(&protocol_version) {
+        return Err(LinkError::ProtocolVersion {
+            found: protocol_version,
+            min: *spoken.start(),
+            max: *spoken.end(),
+        });
+    }
+    ex.link.note_protocol_version(protocol_version);
+    match crtp::SafetyPaths::for_protocol(protocol_version) {
+        crtp::SafetyPaths::Supervisor => check_supervisor(ex)?,
+        crtp::SafetyPaths::Legacy => arm_by_the_platform_port(ex)?,
+    }
+    Ok(protocol_version)
+}
+
 /// [`push_params`] with the parameter TOC looked up in `cache` by its CRC first, and
 /// stored there after a download, in crazyflie-lib's format (so crazyflie-lib, asked
 /// next on the same connection, finds it too).
@@ -514,19 +585,7 @@ pub fn push_params_cached(
     cache: Option<&DiskTocCache>,
 ) -> Result<PushReport, LinkError> {
     let mut ex = Exchanger::new(link, wait, timing);
-    let protocol_version = ex.ask(
-        &crtp::protocol_version_request(),
-        "CRTP protocol version",
-        crtp::parse_protocol_version,
-    )?;
-    if !SUPPORTED_PROTOCOL_VERSIONS.contains(&protocol_version) {
-        return Err(LinkError::ProtocolVersion {
-            found: protocol_version,
-            min: *SUPPORTED_PROTOCOL_VERSIONS.start(),
-            max: *SUPPORTED_PROTOCOL_VERSIONS.end(),
-        });
-    }
-    check_supervisor(&mut ex)?;
+    let protocol_version = check_before_writing(&mut ex)?;
     let (count, crc) = ex.toc(ParamToc::GetInfo, "param TOC info", &mut |d| match d {
         Decoded::ParamToc(ParamToc::Info { count, crc }) => Some((*count, *crc)),
         _ => None,

@@ -28,9 +28,8 @@
 use std::collections::VecDeque;
 
 use super::crtp::{
-    CHANNEL_GENERIC_SETPOINT, CHANNEL_LOC_EXT_POSITION, CHANNEL_LOC_GENERIC,
-    CHANNEL_SUPERVISOR_COMMAND, LOC_TYPE_EXT_POSE, NULL_PACKET_HEADER, PORT_LOCALIZATION,
-    PORT_SETPOINT, PORT_SETPOINT_GENERIC, PORT_SUPERVISOR, SUPERVISOR_EMERGENCY_STOP_WATCHDOG,
+    SafetyPaths, CHANNEL_GENERIC_SETPOINT, CHANNEL_LOC_EXT_POSITION, CHANNEL_LOC_GENERIC,
+    LOC_TYPE_EXT_POSE, NULL_PACKET_HEADER, PORT_LOCALIZATION, PORT_SETPOINT, PORT_SETPOINT_GENERIC,
 };
 
 /// crazyflie-link's link timeout when the URI sets none, s (`parse_uri`: 1000 ms).
@@ -84,11 +83,7 @@ impl Lane {
             {
                 Self::ExtPose
             }
-            (PORT_SUPERVISOR, CHANNEL_SUPERVISOR_COMMAND)
-                if packet.get(1) == Some(&SUPERVISOR_EMERGENCY_STOP_WATCHDOG) =>
-            {
-                Self::Keepalive
-            }
+            _ if SafetyPaths::is_watchdog_notification(packet) => Self::Keepalive,
             _ => Self::Control,
         }
     }
@@ -416,17 +411,18 @@ mod tests {
             .to_bytes();
         assert_eq!(Lane::of(&notify), Lane::Control);
         assert_eq!(Lane::of(&[]), Lane::Control);
-        use crate::link::crtp::{supervisor_command, SUPERVISOR_EMERGENCY_STOP};
-        let keepalive = supervisor_command(SUPERVISOR_EMERGENCY_STOP_WATCHDOG, &[]).to_bytes();
-        assert_eq!(Lane::of(&keepalive), Lane::Keepalive);
-        let estop = supervisor_command(SUPERVISOR_EMERGENCY_STOP, &[]).to_bytes();
-        assert_eq!(Lane::of(&estop), Lane::Control);
+        // Both paths of the watchdog's notification are keep-alives; the stops are not.
+        for paths in [SafetyPaths::Supervisor, SafetyPaths::Legacy] {
+            let keepalive = paths.emergency_stop_watchdog().to_bytes();
+            assert_eq!(Lane::of(&keepalive), Lane::Keepalive);
+            let estop = paths.emergency_stop().to_bytes();
+            assert_eq!(Lane::of(&estop), Lane::Control);
+        }
     }
 
     #[test]
     fn keepalives_are_latest_only_and_go_after_the_stream() {
-        use crate::link::crtp::supervisor_command;
-        let keepalive = supervisor_command(SUPERVISOR_EMERGENCY_STOP_WATCHDOG, &[]).to_bytes();
+        let keepalive = SafetyPaths::Supervisor.emergency_stop_watchdog().to_bytes();
         let mut s = RadioSession::open(0.0, DEFAULT_LINK_TIMEOUT_S);
         s.queue(0.0, keepalive.clone()).expect("alive");
         s.queue(0.0, keepalive.clone()).expect("alive");

@@ -67,6 +67,7 @@ impl UdpLink {
             while start.elapsed().as_secs_f64() < until {
                 if let Ok(n) = self.socket.recv(&mut self.buffer) {
                     if n >= 1 && self.buffer[0] == NULL_PACKET_HEADER {
+                        self.ask_protocol_version(start, timeout_s)?;
                         return Ok(());
                     }
                 }
@@ -74,6 +75,38 @@ impl UdpLink {
             }
         }
         Err(LinkError::Timeout("an answer to the UDP probe".into()))
+    }
+
+    /// Asks the peer's CRTP protocol version before anything else goes to it (its
+    /// supervisor polls included: a firmware older than the supervisor port must never
+    /// get them), until `timeout_s` after `start`; a peer that does not answer is taken
+    /// to have the supervisor port (the push asks again, and refuses it then).
+    fn ask_protocol_version(
+        &mut self,
+        start: std::time::Instant,
+        timeout_s: f64,
+    ) -> Result<(), LinkError> {
+        let request = super::crtp::protocol_version_request().to_bytes();
+        let mut next_ask = 0.0;
+        while start.elapsed().as_secs_f64() < timeout_s {
+            let now = start.elapsed().as_secs_f64();
+            if now >= next_ask {
+                self.send_raw(&request)?;
+                next_ask = now + 0.05;
+            }
+            if let Ok(n) = self.socket.recv(&mut self.buffer) {
+                let version = super::crtp::Packet::from_bytes(&self.buffer[..n])
+                    .ok()
+                    .and_then(|p| super::crtp::parse_protocol_version(&p));
+                if let Some(version) = version {
+                    self.downlink.note_protocol_version(version);
+                    return Ok(());
+                }
+            } else {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+        }
+        Ok(())
     }
 
     fn send_raw(&mut self, bytes: &[u8]) -> Result<(), LinkError> {
@@ -137,6 +170,20 @@ impl Link for UdpLink {
     fn forwards_ext_pose(&self) -> bool {
         // A SITL (or any Crazyflie behind a UDP bridge) runs its estimator on them.
         true
+    }
+
+    fn protocol_versions(&self) -> std::ops::RangeInclusive<i32> {
+        // A firmware behind UDP (CrazySim's fork, an older release in the loop) is ours
+        // to speak to, not crazyflie-lib's.
+        super::params::OWN_LINK_PROTOCOL_VERSIONS
+    }
+
+    fn note_protocol_version(&mut self, version: i32) {
+        self.downlink.note_protocol_version(version);
+    }
+
+    fn safety_paths(&self) -> super::crtp::SafetyPaths {
+        self.downlink.safety_paths()
     }
 
     fn stats(&self, now_s: f64) -> LinkStats {

@@ -457,7 +457,35 @@ impl Firmware {
             {
                 vec![protocol_version_reply(self.protocol_version).to_bytes()]
             }
-            Decoded::Other(p) if p.port() == crtp::PORT_SUPERVISOR => self.on_supervisor(now_s, &p),
+            // A firmware older than the supervisor port has no handler there (CrazySim's
+            // fork reads port 9 as its simulator's): nothing happens, nothing answers.
+            Decoded::Other(p) if p.port() == crtp::PORT_SUPERVISOR => {
+                if self.safety_paths() == crtp::SafetyPaths::Supervisor {
+                    self.on_supervisor(now_s, &p)
+                } else {
+                    Vec::new()
+                }
+            }
+            Decoded::Other(p)
+                if p.port() == PORT_PLATFORM && p.channel() == crtp::CHANNEL_PLATFORM_COMMAND =>
+            {
+                self.on_platform_command(&p)
+            }
+            Decoded::Other(p)
+                if p.port() == crtp::PORT_LOCALIZATION
+                    && p.channel() == crtp::CHANNEL_LOC_GENERIC =>
+            {
+                // The older paths of the stop and its watchdog, still taken by 2026.08
+                // (`crtp_localization_service.c`: "deprecated: use CRTP_PORT_SUPERVISOR").
+                match p.payload().first() {
+                    Some(&crtp::LOC_TYPE_EMERGENCY_STOP) => self.emergency_stop(),
+                    Some(&crtp::LOC_TYPE_EMERGENCY_STOP_WATCHDOG) => {
+                        self.feed_estop_watchdog(now_s)
+                    }
+                    _ => {}
+                }
+                Vec::new()
+            }
             Decoded::Other(p) if p.port() == crtp::PORT_LINK => link_service(&p),
             Decoded::Other(p)
                 if p.port() == crtp::PORT_PARAM && p.channel() == crtp::CHANNEL_PARAM_READ =>
@@ -540,10 +568,7 @@ impl Firmware {
                 reply(crtp::CHANNEL_SUPERVISOR_INFO, payload)
             }
             (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_ARM, arm, ..]) => {
-                // Arming is granted from "pre-flight checks passed" only; disarming always
-                // (`supervisorRequestArming`).
-                let ok = self.supervisor.request_arming(*arm != 0);
-                self.sync_supervisor();
+                let ok = self.request_arming(*arm != 0);
                 reply(
                     crtp::CHANNEL_SUPERVISOR_COMMAND,
                     vec![
@@ -566,17 +591,57 @@ impl Firmware {
                 )
             }
             (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_EMERGENCY_STOP, ..]) => {
-                // Latched until a reboot; the supervisor acts on it at its next tick.
-                self.state.emergency_stopped = true;
+                self.emergency_stop();
                 Vec::new()
             }
             (crtp::CHANNEL_SUPERVISOR_COMMAND, [crtp::SUPERVISOR_EMERGENCY_STOP_WATCHDOG, ..]) => {
-                // `emergencyStopWatchdogNotificationTick = xTaskGetTickCount()`, no reply.
-                self.state.estop_watchdog_fed_s = Some(now_s);
+                self.feed_estop_watchdog(now_s);
                 Vec::new()
             }
             _ => Vec::new(),
         }
+    }
+
+    /// By which paths this firmware takes the safety requests (its protocol version's).
+    fn safety_paths(&self) -> crtp::SafetyPaths {
+        crtp::SafetyPaths::for_protocol(self.protocol_version)
+    }
+
+    /// Arming is granted from "pre-flight checks passed" only; disarming always
+    /// (`supervisorRequestArming`). Returns whether it was granted.
+    fn request_arming(&mut self, arm: bool) -> bool {
+        let ok = self.supervisor.request_arming(arm);
+        self.sync_supervisor();
+        ok
+    }
+
+    /// The emergency stop: latched until a reboot; the supervisor acts on it at its next
+    /// tick.
+    fn emergency_stop(&mut self) {
+        self.state.emergency_stopped = true;
+    }
+
+    /// `emergencyStopWatchdogNotificationTick = xTaskGetTickCount()`, no reply.
+    fn feed_estop_watchdog(&mut self, now_s: f64) {
+        self.state.estop_watchdog_fed_s = Some(now_s);
+    }
+
+    /// The platform port's commands (`platformservice.c`, `platformCommandProcess`): only
+    /// `armSystem` is emulated, answered `[0x01, success, is_armed]` as 2026.08 does, or
+    /// `[0x01, success]` as firmware before the supervisor port does (2025.12 sets
+    /// `p->size = 2` after writing both bytes).
+    fn on_platform_command(&mut self, p: &Packet) -> Vec<Vec<u8>> {
+        let [crtp::PLATFORM_ARM_SYSTEM, arm, ..] = p.payload() else {
+            return Vec::new();
+        };
+        let ok = self.request_arming(*arm != 0);
+        let mut payload = vec![crtp::PLATFORM_ARM_SYSTEM, u8::from(ok)];
+        if self.safety_paths() == crtp::SafetyPaths::Supervisor {
+            payload.push(u8::from(self.supervisor.armed()));
+        }
+        Packet::new(PORT_PLATFORM, crtp::CHANNEL_PLATFORM_COMMAND, payload)
+            .map(|p| vec![p.to_bytes()])
+            .unwrap_or_default()
     }
 
     /// An external position into the estimator, trusted as `locSrv.extPosStdDev` says.

@@ -80,6 +80,19 @@ impl Link for SitlLink {
         true
     }
 
+    fn protocol_versions(&self) -> std::ops::RangeInclusive<i32> {
+        // The emulation may play an older firmware (`SimConfig::protocol_version`).
+        crate::link::params::OWN_LINK_PROTOCOL_VERSIONS
+    }
+
+    fn note_protocol_version(&mut self, version: i32) {
+        self.downlink.note_protocol_version(version);
+    }
+
+    fn safety_paths(&self) -> crate::link::crtp::SafetyPaths {
+        self.downlink.safety_paths()
+    }
+
     fn stats(&self, now_s: f64) -> LinkStats {
         LinkStats {
             supervisor_info: self.downlink.supervisor_info(),
