@@ -39,6 +39,8 @@ struct Flight {
     supervisor: groundstation::sim::supervisor::SupervisorState,
     /// When the supervisor's emergency-stop watchdog stopped the motors, s.
     estop_tripped_s: Option<f64>,
+    /// Packets the emulated firmware could not decode (a NaN external pose among them).
+    packets_rejected: u64,
 }
 
 #[allow(clippy::type_complexity)] // one optional callback
@@ -54,6 +56,7 @@ fn fly(
     let mut locked = false;
     let mut supervisor = groundstation::sim::supervisor::SupervisorState::ReadyToFly;
     let mut estop_tripped_s = None;
+    let mut packets_rejected = 0;
     let mut on_tick = |sitl: &groundstation::sim::Sitl,
                        _out: &groundstation::control::TickOutput| {
         path.push((sitl.time_s(), sitl.truth().position_m.into()));
@@ -64,6 +67,7 @@ fn fly(
         locked = fw.locked;
         supervisor = fw.supervisor;
         estop_tripped_s = fw.estop_watchdog_tripped_s;
+        packets_rejected = fw.packets_rejected;
     };
     let mut tamper = tamper;
     let mut tamper_local = |t: f64, poses: &mut Vec<MocapPose>| {
@@ -85,6 +89,7 @@ fn fly(
         locked,
         supervisor,
         estop_tripped_s,
+        packets_rejected,
     }
 }
 
@@ -219,6 +224,9 @@ fn a_nan_pose_lands_under_mocap_where_it_struck() {
     let f = tampered_flight(|p| p.position_m[1] = f64::NAN);
     let e = failsafe_event(&f.summary, |r| *r == FailsafeReason::PoseNotFinite);
     assert_eq!(e.to, FlightPhase::Landing);
+    // The rejected pose never reached the drone's estimator (a real Kalman filter would
+    // have taken the NaN; the emulation's decoder refuses it and counts it).
+    assert_eq!(f.packets_rejected, 0);
     landed_near_the_fault(&f);
 }
 

@@ -586,10 +586,13 @@ fn compare(emulated: &BTreeMap<String, String>, real: &BTreeMap<String, String>)
     failures
 }
 
+/// A scripted scenario: what it found out of a peer, as named facts.
+type Scenario = fn(&mut dyn Peer) -> BTreeMap<String, String>;
+
 #[test]
 #[ignore = "needs the native firmware: GS_FIRMWARE_BIN=$(firmware-config/build.sh sitl)"]
 fn the_emulation_answers_the_scripted_scenarios_as_the_real_firmware_does() {
-    let scenarios: [(&str, fn(&mut dyn Peer) -> BTreeMap<String, String>); 3] = [
+    let scenarios: [(&str, Scenario); 3] = [
         ("tables, setpoints, parameters, log blocks", facts),
         ("the e-stop watchdog on the floor", estop_watchdog_facts),
         ("the e-stop watchdog after a landing", landed_estop_facts),

@@ -244,33 +244,7 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         None => None,
     };
     let (control, params) = flight_config(&opts)?;
-    let firmware = match &opts.firmware.firmware {
-        Some(binary) => {
-            let refused = [
-                (opts.uri.is_some(), "--uri"),
-                (opts.mocap.is_some(), "--mocap"),
-                (opts.fast, "--fast"),
-            ];
-            if let Some((_, flag)) = refused.iter().find(|(given, _)| *given) {
-                return Err(CliError::input(format!(
-                    "{flag}: not with --firmware (the firmware in the loop is flown over its own loopback link and mocap, in real time)"
-                )));
-            }
-            let start = start_point(&opts, &scene, true)?;
-            let cfg = crate::sim::SimConfig {
-                seed: opts.seed,
-                initial_position_m: [start[0], start[1], 0.0],
-                object_name: opts.mocap_object.clone(),
-                ..crate::sim::SimConfig::default()
-            };
-            Some(super::native::InProcess::start(
-                cfg,
-                &opts.firmware,
-                binary,
-            )?)
-        }
-        None => None,
-    };
+    let firmware = start_firmware(&opts, &scene)?;
     let uri = firmware
         .as_ref()
         .map(|f| f.uri.clone())
@@ -304,19 +278,7 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         )],
     )?;
     let field = current_field(&scene, &PlanOptions::default(), model.as_ref())?;
-    let mission = crate::control::Mission {
-        goal: scene.goal,
-        height_m: scene.flight.height_m,
-        max_speed_m_s: scene.flight.max_speed_m_s,
-        robot_radius_m: scene.flight.robot_radius_m,
-        mode: opts.mode,
-    };
-    let mut plan = FlightPlan::new(mission, start);
-    plan.control = control;
-    plan.params = params;
-    plan.sim.seed = opts.seed;
-    plan.mocap_object = opts.mocap_object.clone();
-    plan.sim.object_name = opts.mocap_object.clone();
+    let plan = flight_plan(&opts, &scene, start, control, params);
     // Every flight writes a complete record to logs/ (finalized on exit and on Ctrl-C).
     let log_path = crate::record::default_log_path(
         Path::new("logs"),
@@ -359,34 +321,105 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
         )?
     };
     if let Some(report) = firmware.and_then(super::native::InProcess::finish) {
-        // The physics ran in this process: judge the flight by the true track, as the
-        // in-process SITL's flights are.
-        use crate::scene::ClearanceMap;
-        let least = report
-            .truth_track
-            .iter()
-            .map(|(_, p)| scene.clearance_m([p[0], p[1]]))
-            .fold(f64::INFINITY, f64::min);
-        if least.is_finite() {
-            summary.min_clearance_m = least;
-            summary.from_truth = true;
-        }
-        summary.crashed = Some(report.crashed);
+        judge_by_truth(&mut summary, &report, &scene);
     }
+    close_outputs(recorder, ros2, live)?;
+    let failure = format!("{}: the flight did not reach the goal", scene.name);
+    conclude(&summary, summary.reached_goal, &opts, failure)
+}
+
+/// The flight of one drone over `scene` from `start`, as `opts` ask for it.
+fn flight_plan(
+    opts: &FlyOptions,
+    scene: &crate::scene::Scene,
+    start: [f64; 2],
+    control: crate::control::ControlConfig,
+    params: Vec<crate::link::params::ParamSetting>,
+) -> FlightPlan {
+    let mission = crate::control::Mission {
+        goal: scene.goal,
+        height_m: scene.flight.height_m,
+        max_speed_m_s: scene.flight.max_speed_m_s,
+        robot_radius_m: scene.flight.robot_radius_m,
+        mode: opts.mode,
+    };
+    let mut plan = FlightPlan::new(mission, start);
+    plan.control = control;
+    plan.params = params;
+    plan.sim.seed = opts.seed;
+    plan.mocap_object = opts.mocap_object.clone();
+    plan.sim.object_name = opts.mocap_object.clone();
+    plan
+}
+
+/// The real firmware in the loop of `--firmware`, started (with its physics server) from
+/// the scene's start, or `None` without the flag; the flags it cannot fly with refused.
+fn start_firmware(
+    opts: &FlyOptions,
+    scene: &crate::scene::Scene,
+) -> Result<Option<super::native::InProcess>, CliError> {
+    let Some(binary) = &opts.firmware.firmware else {
+        return Ok(None);
+    };
+    let refused = [
+        (opts.uri.is_some(), "--uri"),
+        (opts.mocap.is_some(), "--mocap"),
+        (opts.fast, "--fast"),
+    ];
+    if let Some((_, flag)) = refused.iter().find(|(given, _)| *given) {
+        return Err(CliError::input(format!(
+            "{flag}: not with --firmware (the firmware in the loop is flown over its own loopback link and mocap, in real time)"
+        )));
+    }
+    let start = start_point(opts, scene, true)?;
+    let cfg = crate::sim::SimConfig {
+        seed: opts.seed,
+        initial_position_m: [start[0], start[1], 0.0],
+        object_name: opts.mocap_object.clone(),
+        ..crate::sim::SimConfig::default()
+    };
+    super::native::InProcess::start(cfg, &opts.firmware, binary).map(Some)
+}
+
+/// The physics of a firmware flight ran in this process: the flight is judged by the true
+/// track, as the in-process SITL's flights are.
+fn judge_by_truth(
+    summary: &mut crate::daemon::FlightSummary,
+    report: &crate::sim::native::LoopReport,
+    scene: &crate::scene::Scene,
+) {
+    use crate::scene::ClearanceMap;
+    let least = report
+        .truth_track
+        .iter()
+        .map(|(_, p)| scene.clearance_m([p[0], p[1]]))
+        .fold(f64::INFINITY, f64::min);
+    if least.is_finite() {
+        summary.min_clearance_m = least;
+        summary.from_truth = true;
+    }
+    summary.crashed = Some(report.crashed);
+}
+
+/// Finalizes the record, the ROS 2 mirror and the live view, reporting each. The
+/// flight's outcome is the MCAP's and the summary's; a live view that failed on the way
+/// is reported, not made the flight's failure.
+fn close_outputs(
+    recorder: RecorderHandle,
+    ros2: Option<super::ros2::Ros2Mirror>,
+    live: Option<LiveRerun>,
+) -> Result<(), CliError> {
     let stats = recorder.finish().map_err(CliError::failure)?;
     eprintln!("{stats}");
     if let Some(mirror) = ros2 {
         eprintln!("{}", mirror.finish());
     }
-    // The flight's outcome is the MCAP's and the summary's; a live view that failed
-    // on the way is reported, not made the flight's failure.
     match live.map(LiveRerun::finish) {
         Some(Ok(live_stats)) => eprintln!("{live_stats}"),
         Some(Err(e)) => eprintln!("warning: {e}"),
         None => {}
     }
-    let failure = format!("{}: the flight did not reach the goal", scene.name);
-    conclude(&summary, summary.reached_goal, &opts, failure)
+    Ok(())
 }
 
 /// Prints `summary`, writes it to `--summary-json` when asked, and fails with `failure`

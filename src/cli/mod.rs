@@ -657,24 +657,7 @@ fn sitl(args: SitlArgs) -> Result<(), CliError> {
             version: args.natnet_version,
             up: args.natnet_up,
         });
-    let natnet_line = natnet
-        .as_ref()
-        .map(|t| {
-            let to: Vec<String> = t
-                .addr
-                .map(|a| a.to_string())
-                .into_iter()
-                .chain(t.unicast.as_ref().map(|_| "unicast clients".to_string()))
-                .collect();
-            format!(
-                ", NatNet {} stream (rigid body {}, {:?}-up) to {}",
-                t.version,
-                t.rigid_body_id,
-                t.up,
-                to.join(" and ")
-            )
-        })
-        .unwrap_or_default();
+    let natnet_line = natnet.as_ref().map(natnet_line).unwrap_or_default();
     eprintln!(
         "simulated Crazyflie at ({:.2}, {:.2}): CRTP on udp://{}{air}, Vicon stream to {}{natnet_line}",
         start[0], start[1], args.crtp, args.vicon
@@ -707,6 +690,23 @@ fn sitl(args: SitlArgs) -> Result<(), CliError> {
             _ = tokio::signal::ctrl_c() => Ok(()),
         }
     })
+}
+
+/// The start-up line's words for the SITL's NatNet stream `t`.
+fn natnet_line(t: &crate::sim::serve::NatNetTarget) -> String {
+    let to: Vec<String> = t
+        .addr
+        .map(|a| a.to_string())
+        .into_iter()
+        .chain(t.unicast.as_ref().map(|_| "unicast clients".to_string()))
+        .collect();
+    format!(
+        ", NatNet {} stream (rigid body {}, {:?}-up) to {}",
+        t.version,
+        t.rigid_body_id,
+        t.up,
+        to.join(" and ")
+    )
 }
 
 fn check_scene(arg: &str) -> Result<(), CliError> {

@@ -207,6 +207,33 @@ pub struct FailsafeConfig {
     /// go of it, also after a normal landing, and must be power-cycled before the next
     /// flight. Default true.
     pub estop_watchdog: bool,
+    /// How the drone is flown while mocap is stale, lost or untrusted (the hold, and the
+    /// landing in place). Default [`BlindFlight::GroundAngle`].
+    pub blind_flight: BlindFlight,
+}
+
+/// Who flies the drone while the ground cannot see it. Measured on the real firmware
+/// (2a18fc2, mocap cut in cruise, README "Faults on the real firmware"): the ground's
+/// angle mode ended as written in 17 of 20 cells (two flew out of the arena, one came
+/// within 0.018 m of a wall), its landings within 0.033 m of where they began; the
+/// drone's own estimate in 6 of 7 (one flew out), drifting up to 0.16 m while landing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BlindFlight {
+    /// The ground, on its own dead reckoning: angle-mode setpoints from its estimator's
+    /// prediction with the commanded acceleration, the angle loop's lag
+    /// ([`EstimatorConfig::attitude_lag_s`]) and drag. The drone levels itself on its
+    /// IMU; the horizontal motion is open loop, so a flight model that differs from the
+    /// drone's drifts unseen.
+    #[default]
+    GroundAngle,
+    /// The drone, on its own estimate: the ground streams position setpoints (generic
+    /// type 7: the hold point, then a descent below the floor), which the firmware's
+    /// position and velocity loops fly on its Kalman filter, run on the IMU alone since
+    /// the last forwarded pose. For a drone with its own position sensing (a Flow or
+    /// Lighthouse deck) this is the better choice; on mocap alone the filter's estimate
+    /// drifts through the landing.
+    Onboard,
 }
 
 impl Default for FailsafeConfig {
@@ -224,6 +251,7 @@ impl Default for FailsafeConfig {
             radio_resume_within_s: 0.5,
             brake_hover_s: 3.0,
             estop_watchdog: true,
+            blind_flight: BlindFlight::GroundAngle,
         }
     }
 }

@@ -10,7 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::config::ControlConfig;
+use super::config::{BlindFlight, ControlConfig};
 use super::controller::{ControlOutput, Controller};
 use super::estimator::{Estimator, PoseRejection, StateEstimate};
 use super::reference::{
@@ -608,7 +608,11 @@ impl Pilot {
             estimate,
             reference,
             control,
-            dead_reckoning: dead_reckoning && control.is_some(),
+            dead_reckoning: dead_reckoning
+                && matches!(
+                    setpoint,
+                    Some(Setpoint::AttitudeThrust { .. } | Setpoint::Position { .. })
+                ),
             field: field_q,
             clearance_m,
             poses_used,
@@ -1139,6 +1143,22 @@ impl Pilot {
         nalgebra::Vector3::new(k[0] * v[0], k[1] * v[1], k[2] * v[2])
     }
 
+    /// Blind flight on the drone's own estimate ([`BlindFlight::Onboard`]): the reference's
+    /// position as a position setpoint, which the firmware's position loops fly on its
+    /// Kalman filter. The ground predicts the drone as those loops would move it, for its
+    /// own bookkeeping (when a landing in place is over).
+    #[allow(clippy::cast_possible_truncation)] // the setpoint carries f32
+    fn onboard_blind(&mut self, e: &StateEstimate, r: &RefPoint) -> Setpoint {
+        self.dead_reckoned_axis = None;
+        let accel = onboard_response(e, r);
+        self.estimator.set_input(e.t_s, accel, [0.0; 3]);
+        let (_, _, yaw) = e.world_from_body().euler_angles();
+        Setpoint::Position {
+            position_m: r.position_m.map(|v| v as f32),
+            yaw_deg: yaw.to_degrees() as f32,
+        }
+    }
+
     /// The setpoint for this tick.
     fn command(
         &mut self,
@@ -1156,6 +1176,9 @@ impl Pilot {
         let (Some(e), Some(r)) = (estimate, reference) else {
             return (idle, None);
         };
+        if dead_reckoning && self.config.failsafe.blind_flight == BlindFlight::Onboard {
+            return (self.onboard_blind(e, r), None);
+        }
         let integrate = !dead_reckoning && self.phase != FlightPhase::TakingOff;
         let out = self.controller.update(e, r, dt, integrate);
         let c = self.controller.config();
@@ -1202,4 +1225,25 @@ impl Pilot {
             )
         }
     }
+}
+
+/// Gain of the firmware's position loops, 1/s (`PID_POS_X_KP` = `_Y_` = `_Z_` = 2,
+/// `platform_defaults_cf2.h`), and the velocity they command at most, m/s
+/// (`PID_POS_VEL_*_MAX` 1 m/s × `velMaxOverhead` 1.1).
+const ONBOARD_POSITION_GAIN_PER_S: f64 = 2.0;
+const ONBOARD_VELOCITY_LIMIT_M_S: f64 = 1.1;
+/// Time constants with which the firmware's velocity loops reach a commanded velocity, s:
+/// horizontally `PID_VEL_X_KP` = 25 deg per m/s of error, g·tan 25° ≈ 4.6 m/s² per m/s;
+/// vertically 25 × `thrustScale` 1000 PWM per m/s, ≈ 0.18 N over 4 motors at 0.12 N per
+/// 65535, ≈ 6.3 m/s² per m/s on 0.029 kg.
+const ONBOARD_VELOCITY_TIME_S: [f64; 3] = [0.22, 0.22, 0.16];
+
+/// The acceleration the firmware's position and velocity loops give the drone at the
+/// estimate `e` towards the reference `r` (no feed-forward: position mode).
+fn onboard_response(e: &StateEstimate, r: &RefPoint) -> [f64; 3] {
+    std::array::from_fn(|i| {
+        let v_cmd = (ONBOARD_POSITION_GAIN_PER_S * (r.position_m[i] - e.position_m[i]))
+            .clamp(-ONBOARD_VELOCITY_LIMIT_M_S, ONBOARD_VELOCITY_LIMIT_M_S);
+        (v_cmd - e.velocity_m_s[i]) / ONBOARD_VELOCITY_TIME_S[i]
+    })
 }

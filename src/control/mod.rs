@@ -16,8 +16,8 @@ mod flight;
 mod reference;
 
 pub use config::{
-    ControlConfig, ControllerConfig, EstimatorConfig, FailsafeConfig, MocapConfig, PhaseConfig,
-    ReferenceConfig,
+    BlindFlight, ControlConfig, ControllerConfig, EstimatorConfig, FailsafeConfig, MocapConfig,
+    PhaseConfig, ReferenceConfig,
 };
 pub use controller::{thrust_n_to_command, ControlOutput, Controller};
 pub use estimator::{Estimator, PoseRejection, StateEstimate};

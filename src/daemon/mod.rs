@@ -218,7 +218,7 @@ pub(crate) struct TickPackets {
     /// path for a firmware without that port, [`crate::link::crtp::SafetyPaths`]) when this
     /// tick is the operator's abort (it latches on board: the supervisor locks until a
     /// reboot, so the motors stay off whatever setpoint arrives after it); the newest
-    /// pose as external pose (`locSrv` generic type 8) when the link forwards poses; and,
+    /// pose the pilot used as external pose (`locSrv` generic type 8) when the link forwards poses; and,
     /// from the first tick that commands the drone, the emergency-stop watchdog's
     /// notification (`CMD_EMERGENCY_STOP_WATCHDOG`), every tick, radio lost or not: the
     /// ground station is alive.
@@ -227,11 +227,7 @@ pub(crate) struct TickPackets {
 
 /// The packets of one tick's output (see [`TickPackets`]).
 #[allow(clippy::cast_possible_truncation)] // the external pose carries f32
-pub(crate) fn tick_packets(
-    out: &crate::control::TickOutput,
-    poses: &[MocapPose],
-    rules: PacketRules,
-) -> TickPackets {
+pub(crate) fn tick_packets(out: &crate::control::TickOutput, rules: PacketRules) -> TickPackets {
     let setpoint = out
         .setpoint
         .map_or_else(Vec::new, |s| s.encode().to_bytes());
@@ -243,7 +239,9 @@ pub(crate) fn tick_packets(
     {
         extra.push(rules.safety.emergency_stop().to_bytes());
     }
-    if let Some(p) = poses.last().filter(|_| rules.forwards_ext_pose) {
+    // Only a pose the pilot took: a rejected one (a jump, a NaN, a frozen tracker's
+    // repeat, anything once mocap is untrusted) would mislead the drone's estimator too.
+    if let Some(p) = out.poses_used.last().filter(|_| rules.forwards_ext_pose) {
         extra.push(ext_pose(p).encode().to_bytes());
     }
     if rules.estop_watchdog && out.phase != crate::control::FlightPhase::WaitingForMocap {

@@ -74,7 +74,7 @@ impl<'a> TickFrame<'a> {
 
     /// The packets of the pilot's output, in the order they go out.
     pub(super) fn packets(&self, out: &TickOutput, rules: PacketRules) -> TickPackets {
-        tick_packets(out, self.poses, rules)
+        tick_packets(out, rules)
     }
 
     /// Takes what the tick did into `summary` and, when `emit` is given, into the record

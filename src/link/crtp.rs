@@ -125,6 +125,8 @@ pub const RPYT_MAX_THRUST: u16 = 60000;
 
 /// Payload length of `struct manualPacket_s` plus the type byte.
 const MANUAL_LEN: usize = 1 + 4 * 3 + 2 + 1;
+/// Payload length of `struct positionPacket_s` plus the type byte.
+const POSITION_LEN: usize = 1 + 4 * 4;
 /// Payload length of `struct CommanderCrtpLegacyValues` (`crtp_commander_rpyt.c`).
 const RPYT_LEN: usize = 4 * 3 + 2;
 /// Payload length of `struct notifySetpointsStopPacket` plus the meta-command byte.
@@ -618,6 +620,16 @@ pub enum Setpoint {
         /// Thrust (locked until a 0, < 1000 → 0, clamped at 60000 by the firmware).
         thrust: u16,
     },
+    /// Generic "position" (type 7, `struct positionPacket_s {float x, y, z, yaw}`): an
+    /// absolute position and yaw in the world frame, which the firmware's position and
+    /// velocity loops fly on its own state estimate (`positionDecoder`: every axis
+    /// `modeAbs`).
+    Position {
+        /// Position, m (world frame).
+        position_m: [f32; 3],
+        /// Yaw, deg.
+        yaw_deg: f32,
+    },
     /// Generic "stop": all setpoint fields zero, motors stop.
     Stop,
     /// notifySetpointsStop meta-command: hands priority back to the high-level commander.
@@ -664,6 +676,18 @@ impl Setpoint {
                 let mut w = Writer::with_capacity(RPYT_LEN);
                 w.f32(roll).f32(pitch).f32(yaw).u16(thrust);
                 Packet::known(PORT_SETPOINT, CHANNEL_RPYT, w.0)
+            }
+            Self::Position {
+                position_m: [x, y, z],
+                yaw_deg,
+            } => {
+                let mut w = Writer::with_capacity(POSITION_LEN);
+                w.u8(GENERIC_TYPE_POSITION)
+                    .f32(x)
+                    .f32(y)
+                    .f32(z)
+                    .f32(yaw_deg);
+                Packet::known(PORT_SETPOINT_GENERIC, CHANNEL_GENERIC_SETPOINT, w.0)
             }
             Self::Stop => Packet::known(
                 PORT_SETPOINT_GENERIC,
@@ -991,6 +1015,20 @@ fn decode_generic(p: &[u8]) -> Result<Setpoint, CrtpError> {
                     yaw_rate_deg_s: yaw_rate,
                     thrust,
                 }
+            })
+        }
+        GENERIC_TYPE_POSITION => {
+            let mut r = Reader::exact(p, POSITION_LEN, "position setpoint")?;
+            r.skip(1);
+            let position_m = [r.f32(), r.f32(), r.f32()];
+            let yaw_deg = r.f32();
+            finite(
+                "position setpoint",
+                &[position_m[0], position_m[1], position_m[2], yaw_deg],
+            )?;
+            Ok(Setpoint::Position {
+                position_m,
+                yaw_deg,
             })
         }
         other => Err(CrtpError::UnknownType {

@@ -303,6 +303,8 @@ pub(crate) struct Firmware {
     /// The planner's newest setpoint while the high-level commander holds the commander
     /// (`None`: the low-level command, or the idle planner's null setpoint, is in force).
     high_level: Option<FullState>,
+    /// The ground's streamed position setpoint (generic type 7), while it is the newest.
+    streamed_position: Option<FullState>,
     /// Whether the last control step ran the position loops (mode changes reset them).
     position_mode: bool,
     planner: Planner,
@@ -378,6 +380,7 @@ impl Firmware {
             tumble_start_s: None,
             steps: 0,
             high_level: None,
+            streamed_position: None,
             position_mode: false,
             planner: Planner::default(),
             position: PositionController::default(),
@@ -710,6 +713,21 @@ impl Firmware {
                 yaw,
                 thrust,
             } => self.legacy_command(roll, pitch, yaw, thrust),
+            Setpoint::Position {
+                position_m,
+                yaw_deg,
+            } => {
+                // `positionDecoder`: the position loops take it from their next 100 Hz
+                // tick; the attitude loop keeps the last command until then.
+                self.streamed_position = Some(FullState {
+                    position_m: Vector3::from(position_m.map(f64::from)),
+                    velocity_m_s: Vector3::zeros(),
+                    acceleration_m_s2: Vector3::zeros(),
+                    yaw_rad: f64::from(yaw_deg).to_radians(),
+                });
+                self.take_commander(now_s, sp, self.command);
+                return;
+            }
             Setpoint::Stop => Command::NULL,
             Setpoint::NotifyStop { .. } => {
                 self.state.setpoints_stop_notified = true;
@@ -717,8 +735,14 @@ impl Firmware {
                 return;
             }
         };
-        // `commanderSetSetpoint` at `COMMANDER_PRIORITY_CRTP`: it takes the commander and
-        // stops the high-level planner.
+        self.streamed_position = None;
+        self.take_commander(now_s, sp, command);
+    }
+
+    /// `commanderSetSetpoint` at `COMMANDER_PRIORITY_CRTP`: the ground's setpoint `sp`
+    /// (as `command` for the attitude loop) takes the commander and stops the high-level
+    /// planner.
+    fn take_commander(&mut self, now_s: f64, sp: Setpoint, command: Command) {
         self.state.commander_priority = PRIORITY_CRTP;
         self.planner.stop();
         self.high_level = None;
@@ -916,7 +940,9 @@ impl Firmware {
         } else {
             self.command
         };
-        match self.high_level {
+        // The high-level planner's setpoint, or the ground's streamed position: both go
+        // through the position loops on the on-board estimate.
+        match self.high_level.or(self.streamed_position) {
             Some(sp) if self.supervisor.can_fly() && !self.supervisor.levels_out() => {
                 if !self.position_mode {
                     // `controllerPidReinitialize` on the change of setpoint modes.

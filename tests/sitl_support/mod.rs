@@ -399,32 +399,23 @@ pub fn kill_in_cruise(bin: &str, dir: &std::path::Path, crtp: u16, vicon: u16) {
     assert!(info & locked != 0, "not locked: {info:#06x}");
 }
 
+/// A true track as [`vicon_tee`] records it: (time s, position m) samples.
+pub type Track = std::sync::Arc<std::sync::Mutex<Vec<(f64, [f64; 3])>>>;
+/// A flag shared with a helper thread (stop it, or it says what it did).
+pub type Flag = std::sync::Arc<std::sync::atomic::AtomicBool>;
+
 /// The true track, as the SITL process's Vicon stream shows it, recorded on its way to
 /// `fly`: bound on `from` (where the SITL sends), forwarded to `to` (where `fly`
 /// listens). Each sample: time on the mocap's clock (frame number at 120 Hz) and
 /// position, m. Runs until `stop`.
-pub fn vicon_tee(
-    from: u16,
-    to: u16,
-) -> (
-    std::sync::Arc<std::sync::Mutex<Vec<(f64, [f64; 3])>>>,
-    std::sync::Arc<std::sync::atomic::AtomicBool>,
-) {
+pub fn vicon_tee(from: u16, to: u16) -> (Track, Flag) {
     let (track, stop, _) = vicon_tee_with_cut(from, to, None);
     (track, stop)
 }
 
 /// [`vicon_tee`] that stops forwarding (the track goes on) `cut_after_s` after the drone
 /// first reached 0.9 m, when given; the third handle says whether it has cut.
-pub fn vicon_tee_with_cut(
-    from: u16,
-    to: u16,
-    cut_after_s: Option<f64>,
-) -> (
-    std::sync::Arc<std::sync::Mutex<Vec<(f64, [f64; 3])>>>,
-    std::sync::Arc<std::sync::atomic::AtomicBool>,
-    std::sync::Arc<std::sync::atomic::AtomicBool>,
-) {
+pub fn vicon_tee_with_cut(from: u16, to: u16, cut_after_s: Option<f64>) -> (Track, Flag, Flag) {
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::{Arc, Mutex};
     let socket = std::net::UdpSocket::bind(("127.0.0.1", from)).expect("the tee's port");
