@@ -110,6 +110,16 @@ fn least_clearance(flights: &[Blind]) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// Every blind landing in `room` stayed a robot radius from every obstacle.
+fn assert_clear_of_obstacles(room: &Room, flights: &[Blind]) {
+    let clearance = least_clearance(flights);
+    assert!(
+        clearance >= room.shipped.scene.flight.robot_radius_m,
+        "{}: a blind landing came within {clearance} m of an obstacle",
+        room.shipped.scene.name
+    );
+}
+
 #[test]
 fn modelling_the_angle_loop_lag_keeps_blind_landings_on_their_prediction_and_off_obstacles() {
     let default_lag = groundstation::control::EstimatorConfig::default().attitude_lag_s;
@@ -144,11 +154,7 @@ fn modelling_the_angle_loop_lag_keeps_blind_landings_on_their_prediction_and_off
             "{}: the lag model does not help: {lagged} vs {instant}",
             room.shipped.scene.name
         );
-        assert!(
-            clearance >= room.shipped.scene.flight.robot_radius_m,
-            "{}: a blind landing came within {clearance} m of an obstacle",
-            room.shipped.scene.name
-        );
+        assert_clear_of_obstacles(&room, &flights);
     }
 }
 
@@ -173,10 +179,6 @@ fn on_its_own_estimate_the_drone_lands_near_where_mocap_went_and_off_obstacles()
             "{}: {drift} {worst}",
             room.shipped.scene.name
         );
-        assert!(
-            clearance >= room.shipped.scene.flight.robot_radius_m,
-            "{}: a blind landing came within {clearance} m of an obstacle",
-            room.shipped.scene.name
-        );
+        assert_clear_of_obstacles(&room, &flights);
     }
 }

@@ -260,6 +260,13 @@ fn on_stock_firmware_a_dead_ground_is_cut_by_the_estop_watchdog_after_one_second
     // motors 1 s later, in the air, where the commander's watchdog would only have
     // levelled out (0.5 s) and cut at 2 s.
     let f = stock_firmware_blackout(true);
+    let cut = cut_a_second_after_the_fault(&f);
+    assert!(position_at(&f, cut)[2] > 0.5, "it was flying when cut");
+}
+
+/// When the e-stop watchdog of `f` stopped the motors: 1 s after the last notification,
+/// which got through just before the fault.
+fn cut_a_second_after_the_fault(f: &Flight) -> f64 {
     let cut = f
         .estop_tripped_s
         .expect("the e-stop watchdog cut the motors");
@@ -267,7 +274,7 @@ fn on_stock_firmware_a_dead_ground_is_cut_by_the_estop_watchdog_after_one_second
         (FAULT_AT_S + 0.98..FAULT_AT_S + 1.03).contains(&cut),
         "cut at {cut:.3} s"
     );
-    assert!(position_at(&f, cut)[2] > 0.5, "it was flying when cut");
+    cut
 }
 
 #[test]
@@ -277,14 +284,7 @@ fn a_firmware_older_than_the_supervisor_port_gets_its_estop_watchdog_by_the_loca
     // on 2026.08.
     // Fed on port 9, it would never have been armed, and the drone would fly on to the
     // commander's 2 s cut.
-    let f = stock_firmware_blackout_on(true, 10);
-    let cut = f
-        .estop_tripped_s
-        .expect("the e-stop watchdog cut the motors");
-    assert!(
-        (FAULT_AT_S + 0.98..FAULT_AT_S + 1.03).contains(&cut),
-        "cut at {cut:.3} s"
-    );
+    cut_a_second_after_the_fault(&stock_firmware_blackout_on(true, 10));
 }
 
 #[test]
@@ -534,9 +534,15 @@ fn a_locked_drone_is_refused_before_anything_is_written() {
 fn a_platform_that_needs_arming_is_armed_on_connect_and_flies() {
     let mut plan = plan(ReferenceMode::Trajectory);
     plan.sim.requires_arming = true;
-    // Without the arming request its motors never run.
+    // Without the arming request its motors never run: the take-off ends on the floor,
+    // and the ground stops there instead of flying its reference away.
     let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
     assert!(!f.summary.reached_goal);
+    let e = failsafe_event(
+        &f.summary,
+        |r| matches!(r, FailsafeReason::NoLiftOff { height_m } if *height_m < 0.05),
+    );
+    assert_eq!(e.to, FlightPhase::Done);
     plan.params = parse_params(DEFAULT_PARAMS_TOML).expect("shipped params");
     let f = fly(&plan, &Room::empty(), &Room::empty(), None, None);
     assert!(f.summary.reached_goal, "{}", f.summary);

@@ -269,6 +269,10 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
         std::fs::write(kept.join("track.csv"), csv).expect("track.csv");
         println!("kept {}", kept.display());
     }
+    // `GS_NO_ASSERT=1` runs every cell to the end, for the table.
+    if std::env::var_os("GS_NO_ASSERT").is_some() {
+        return line;
+    }
     assert!(end[2] < 0.05, "not on the floor: {line}");
     assert!(least >= 0.05, "within a robot radius of a wall: {line}");
     assert!(bits.is_some_and(|b| b & LOCKED != 0), "not locked: {line}");
@@ -277,7 +281,9 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
 
 /// Every fault cell of the README's table on the real firmware with the app, from five
 /// starts each (`GS_STARTS=N` for fewer; `GS_FAULTS=killed,mocap` for some of the
-/// cells: blackout1, blackout3, forgood, killed, mocap, estop): a measurement, run by hand,
+/// cells: blackout1, blackout3, forgood, killed, mocap, estop; `GS_KEEP_DIR=1` keeps each
+/// cell's record and true track, `GS_NO_ASSERT=1` runs on past a failed cell): a
+/// measurement, run by hand,
 /// `GS_FIRMWARE_BIN=… cargo test --test main flight_firmware::every_fault -- --ignored --nocapture`.
 #[test]
 #[ignore = "a measurement: 6 faults × 5 starts on the real firmware, about 15 minutes"]

@@ -13,6 +13,11 @@ use groundstation::sim::{RadioFaults, SimConfig, Sitl, SitlLink};
 /// Pushes the parameters of `text` to a SITL made from `cfg`, the flight clock advancing
 /// 1 ms per wait.
 fn push_to(cfg: SimConfig, text: &str) -> Result<PushReport, LinkError> {
+    push_over(cfg, text).map(|(report, _)| report)
+}
+
+/// [`push_to`], with the link it pushed over.
+fn push_over(cfg: SimConfig, text: &str) -> Result<(PushReport, SitlLink), LinkError> {
     let sitl = Arc::new(Mutex::new(Sitl::new(cfg)));
     let mut link = SitlLink::new(sitl.clone());
     let mut t = 0.0;
@@ -26,7 +31,7 @@ fn push_to(cfg: SimConfig, text: &str) -> Result<PushReport, LinkError> {
     let settings = parse_params(text).expect("known names");
     let report = push_params(&mut link, &settings, &mut wait, PushTiming::default())?;
     assert_eq!(report.written.len(), settings.len());
-    Ok(report)
+    Ok((report, link))
 }
 
 /// Pushes the shipped parameters to a SITL with `radio` faults.
@@ -89,29 +94,18 @@ fn refuses_a_firmware_of_another_protocol_before_writing_anything() {
 fn a_firmware_older_than_the_supervisor_port_is_armed_on_the_platform_port_and_pushed() {
     use groundstation::link::crtp::SafetyPaths;
     use groundstation::link::Link;
+    let fresh = SitlLink::new(Arc::new(Mutex::new(Sitl::new(SimConfig::default()))));
+    assert_eq!(
+        fresh.safety_paths(),
+        SafetyPaths::Supervisor,
+        "until it is known"
+    );
     for (version, paths) in [(10, SafetyPaths::Legacy), (12, SafetyPaths::Supervisor)] {
         let cfg = SimConfig {
             protocol_version: version,
             ..SimConfig::default()
         };
-        let sitl = Arc::new(Mutex::new(Sitl::new(cfg)));
-        let mut link = SitlLink::new(sitl.clone());
-        assert_eq!(
-            link.safety_paths(),
-            SafetyPaths::Supervisor,
-            "until it is known"
-        );
-        let mut t = 0.0;
-        let mut wait = || {
-            t += 0.001;
-            if let Ok(mut s) = sitl.lock() {
-                s.advance_to(t);
-            }
-            t
-        };
-        let settings = parse_params(DEFAULT_PARAMS_TOML).expect("known names");
-        let report =
-            push_params(&mut link, &settings, &mut wait, PushTiming::default()).expect("pushed");
+        let (report, link) = push_over(cfg, DEFAULT_PARAMS_TOML).expect("pushed");
         assert_eq!(report.protocol_version, version);
         assert_eq!(link.safety_paths(), paths, "protocol {version}");
     }

@@ -87,7 +87,7 @@ pub(super) struct FlyOptions {
     /// Controller configuration TOML (default: built-in defaults, see config/control.toml).
     #[arg(long)]
     pub(super) control_config: Option<PathBuf>,
-    /// Parameter file pushed on connect (default: the shipped firmware-config/params.toml).
+    /// Parameter file pushed on connect (default: the shipped firmware-config/params.toml, built into the binary).
     #[arg(long)]
     pub(super) params: Option<PathBuf>,
     /// Name of the tracked object in the Vicon stream (a NatNet stream's rigid body is
@@ -149,10 +149,15 @@ pub(super) fn flight_config(
         Some(path) => read_config(path, ControlConfig::from_toml_str)?,
         None => ControlConfig::default(),
     };
-    let params_path = opts.params.clone().unwrap_or_else(|| {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware-config/params.toml")
-    });
-    let params = read_config(&params_path, crate::link::params::parse_params)?;
+    // The shipped parameters are built into the binary, so an installed or copied
+    // `groundstation` finds them without its checkout.
+    let params = match &opts.params {
+        Some(path) => read_config(path, crate::link::params::parse_params)?,
+        None => crate::link::params::parse_params(crate::link::params::DEFAULT_PARAMS_TOML)
+            .map_err(|e| {
+                CliError::failure(format!("the built-in firmware-config/params.toml: {e}"))
+            })?,
+    };
     Ok((control, params))
 }
 

@@ -43,6 +43,9 @@ const BLIND_LANDING_OVERSHOOT_M: f64 = 0.3;
 const BLIND_DESCENT_M_S: f64 = 0.25;
 /// Time to reach the steady descent speed, s.
 const DESCENT_RAMP_S: f64 = 0.5;
+/// At the end of the take-off move, the vehicle must have reached this fraction of the
+/// flight height (under fresh mocap), or the flight stops.
+const NO_LIFT_OFF_FRACTION: f64 = 0.5;
 /// Shortest take-off or landing move, s.
 const MIN_VERTICAL_MOVE_S: f64 = 1.0;
 /// Identical consecutive poses while airborne after which further repeats are refused
@@ -168,6 +171,13 @@ pub enum FailsafeReason {
         /// Voltage, V.
         voltage_v: f64,
     },
+    /// The take-off ended with the vehicle far below the flight height (motors that do
+    /// not run, a firmware that ignores the setpoints, a wrong thrust map): it is not
+    /// flown on.
+    NoLiftOff {
+        /// Height the vehicle reached, m.
+        height_m: f64,
+    },
     /// The flight lasted longer than allowed.
     FlightTimeout,
 }
@@ -176,6 +186,10 @@ impl std::fmt::Display for FailsafeReason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Self::MocapStale { age_s } => write!(f, "mocap stale ({age_s:.3} s): hold"),
+            Self::NoLiftOff { height_m } => write!(
+                f,
+                "the take-off ended at {height_m:.3} m, far below the flight height: motors stopped"
+            ),
             Self::MocapLost { age_s } => write!(f, "mocap lost ({age_s:.3} s): land in place"),
             Self::PoseJump { jump_m } => write!(f, "pose jumped {jump_m:.3} m: land"),
             Self::PoseNotFinite => write!(f, "pose not finite: land"),
@@ -948,6 +962,22 @@ impl Pilot {
                 self.transition(now, FlightPhase::TakingOff, EventCause::Sequence, events);
             }
             FlightPhase::TakingOff if self.vertical.is_some_and(|v| v.finished(now)) => {
+                // Under fresh mocap a drone below half its flight height after the whole
+                // take-off move is not flying as commanded: stop, do not fly it on.
+                let reached = estimate.map(|e| e.position_m[2]);
+                if let Some(height_m) = reached.filter(|z| {
+                    staleness == Staleness::Fresh
+                        && self.mocap_trusted
+                        && *z < NO_LIFT_OFF_FRACTION * self.mission.height_m
+                }) {
+                    self.transition(
+                        now,
+                        FlightPhase::Done,
+                        EventCause::Failsafe(FailsafeReason::NoLiftOff { height_m }),
+                        events,
+                    );
+                    return;
+                }
                 self.hold_point = self
                     .vertical
                     .map_or(self.hold_point, |v| v.sample(now).position_m);

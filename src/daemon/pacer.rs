@@ -145,7 +145,6 @@ pub struct Pacer {
 
 /// Asks for `SCHED_FIFO` on the calling thread; whether the OS granted it.
 #[cfg(target_os = "linux")]
-#[allow(unsafe_code)]
 pub fn ask_realtime() -> bool {
     let param = libc::sched_param {
         sched_priority: RT_PRIORITY,
@@ -163,7 +162,6 @@ pub fn ask_realtime() -> bool {
 /// The CPU time the calling thread has used, s (`CLOCK_THREAD_CPUTIME_ID`): what a
 /// stretch of code costs, without the time the thread waited or was preempted.
 #[cfg(unix)]
-#[allow(unsafe_code)]
 pub fn thread_cpu_time_s() -> Option<f64> {
     let mut ts = libc::timespec {
         tv_sec: 0,

@@ -621,7 +621,6 @@ fn which(name: &str) -> Option<PathBuf> {
 /// the OS allows it (root, or `CAP_SYS_NICE`). Not `SCHED_FIFO`: the POSIX port's tick
 /// and idle threads would then compete with the physics loop on a two-core machine.
 #[cfg(target_os = "linux")]
-#[allow(unsafe_code)]
 fn tie_to_parent(command: &mut Command, raise: bool) {
     use std::os::unix::process::CommandExt;
     // SAFETY: between fork and exec the closure makes two system calls with plain
