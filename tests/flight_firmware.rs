@@ -248,9 +248,10 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let track = track.lock().expect("track").clone();
     let (excursion, least) = landing_excursion(&track, &case1, 0.35);
+    let touchdown = crate::sitl_support::touchdown_speed(&track);
     let end = track.last().map_or([f64::NAN; 3], |t| t.1);
     let line = format!(
-        "{fault:?} from ({:.1}, {:.1}): end z {:.3} m, least clearance {least:.3} m, landing excursion {excursion:.3} m, supervisor {}{}",
+        "{fault:?} from ({:.1}, {:.1}): end z {:.3} m, touchdown {touchdown:.2} m/s, least clearance {least:.3} m, landing excursion {excursion:.3} m, supervisor {}{}",
         start[0],
         start[1],
         end[2],
@@ -274,6 +275,11 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
         return line;
     }
     assert!(end[2] < 0.05, "not on the floor: {line}");
+    // On the floor is not landed: a drop from more than ~0.1 m is a crash, except where
+    // the table writes one down (the latching e-stop stops the motors in the air).
+    if !matches!(fault, Fault::EmergencyStop) {
+        assert!(touchdown < 1.5, "it fell to the floor: {line}");
+    }
     assert!(least >= 0.05, "within a robot radius of a wall: {line}");
     assert!(bits.is_some_and(|b| b & LOCKED != 0), "not locked: {line}");
     line

@@ -213,18 +213,23 @@ pub struct FailsafeConfig {
 }
 
 /// Who flies the drone while the ground cannot see it. Measured on the real firmware
-/// (2a18fc2, mocap cut in cruise, README "Faults on the real firmware"): the ground's
-/// angle mode ended as written in 17 of 20 cells (two flew out of the arena, one came
-/// within 0.018 m of a wall), its landings within 0.033 m of where they began; the
-/// drone's own estimate in 6 of 7 (one flew out), drifting up to 0.16 m while landing.
+/// (2a18fc2, mocap cut in cruise, README "Faults on the real firmware"): with the ground's
+/// angle mode and the drone holding the height, 15 of 15 cells touched down at
+/// 0.26–0.30 m/s and 14 clear of every wall (one drifted 0.465 m onto an obstacle); the
+/// drone's own estimate ended as written in 6 of 7, drifting up to 0.16 m while landing
+/// (its Kalman filter's horizontal velocity drifts once the poses stop, measured beside the
+/// truth with cflib: 0.07 m/s after a brake from cruise).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BlindFlight {
-    /// The ground, on its own dead reckoning: angle-mode setpoints from its estimator's
-    /// prediction with the commanded acceleration, the angle loop's lag
-    /// ([`EstimatorConfig::attitude_lag_s`]) and drag. The drone levels itself on its
-    /// IMU; the horizontal motion is open loop, so a flight model that differs from the
-    /// drone's drifts unseen.
+    /// The ground horizontally, the drone vertically: roll and pitch from the ground's
+    /// dead reckoning (its estimator's prediction with the commanded acceleration, the
+    /// angle loop's lag [`EstimatorConfig::attitude_lag_s`] and drag), and the height as
+    /// a zDistance setpoint (generic type 9) that the firmware holds on its own estimate,
+    /// whose z stays within millimetres on the thrust-axis accelerometer. The horizontal
+    /// motion is open loop, so a flight model that differs from the drone's drifts
+    /// unseen. (With the thrust sent open loop as well, the real firmware's blind
+    /// landings climbed to 1.2 m and fell 1.2 m when the ground cut them.)
     #[default]
     GroundAngle,
     /// The drone, on its own estimate: the ground streams position setpoints (generic

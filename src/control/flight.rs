@@ -625,7 +625,11 @@ impl Pilot {
             dead_reckoning: dead_reckoning
                 && matches!(
                     setpoint,
-                    Some(Setpoint::AttitudeThrust { .. } | Setpoint::Position { .. })
+                    Some(
+                        Setpoint::AttitudeThrust { .. }
+                            | Setpoint::AttitudeHeight { .. }
+                            | Setpoint::Position { .. }
+                    )
                 ),
             field: field_q,
             clearance_m,
@@ -1226,19 +1230,25 @@ impl Pilot {
                 .unwrap_or_else(|| e.world_from_body() * nalgebra::Vector3::z());
             let axis = (axis + (commanded_axis - axis) * blend).normalize();
             self.dead_reckoned_axis = Some(axis);
-            // The integrator makes up for a real deficit (mass, thrust map): it is not
-            // acceleration the vehicle gets.
-            let deficit = nalgebra::Vector3::new(0.0, 0.0, g + self.controller.integral_z_m_s2());
-            let accel = axis * (thrust_n / c.mass_kg) - deficit - self.drag(e);
+            // The height is the drone's to hold, on its own estimate (zDistance): its
+            // Kalman filter keeps z within millimetres on the thrust-axis accelerometer,
+            // where a thrust sent open loop through the ground's thrust map drifts (on
+            // the real firmware, blind landings climbed to 1.2 m and fell when cut). The
+            // vertical prediction is its z loops' response; the horizontal one the tilt
+            // at the thrust that gives that vertical acceleration.
+            let a_z = onboard_response(e, r)[2];
+            let tilt = axis.xy() / axis.z.max(0.5);
+            let accel =
+                nalgebra::Vector3::new(tilt.x * (g + a_z), tilt.y * (g + a_z), a_z) - self.drag(e);
             self.estimator
                 .set_input(e.t_s, [accel.x, accel.y, accel.z], [0.0; 3]);
             let [roll, pitch, _] = out.attitude_rpy_rad;
-            let setpoint = Setpoint::AttitudeThrust {
+            let setpoint = Setpoint::AttitudeHeight {
                 roll_deg: roll.to_degrees() as f32,
                 // Firmware pitch is positive nose-up: the negated right-handed pitch.
                 pitch_deg: (-pitch).to_degrees() as f32,
                 yaw_rate_deg_s: 0.0,
-                thrust: self.controller.thrust_command(thrust_n),
+                z_m: r.position_m[2] as f32,
             };
             (setpoint, Some(ControlOutput { thrust_n, ..out }))
         } else {

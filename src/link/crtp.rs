@@ -125,7 +125,8 @@ pub const RPYT_MAX_THRUST: u16 = 60000;
 
 /// Payload length of `struct manualPacket_s` plus the type byte.
 const MANUAL_LEN: usize = 1 + 4 * 3 + 2 + 1;
-/// Payload length of `struct positionPacket_s` plus the type byte.
+/// Payload length of `struct positionPacket_s` (and of `struct zDistancePacket_s`) plus
+/// the type byte.
 const POSITION_LEN: usize = 1 + 4 * 4;
 /// Payload length of `struct CommanderCrtpLegacyValues` (`crtp_commander_rpyt.c`).
 const RPYT_LEN: usize = 4 * 3 + 2;
@@ -630,6 +631,21 @@ pub enum Setpoint {
         /// Yaw, deg.
         yaw_deg: f32,
     },
+    /// Generic "zDistance" (type 9, `struct zDistancePacket_s {float roll, pitch,
+    /// yawrate, zDistance}`): roll and pitch angles (pitch positive nose-up) and a yaw
+    /// rate as in [`Setpoint::AttitudeThrust`], and instead of a thrust an absolute height
+    /// in the world frame, which the firmware's z loops hold on its own estimate
+    /// (`zDistanceDecoder`: `mode.z = modeAbs`).
+    AttitudeHeight {
+        /// Roll angle, deg.
+        roll_deg: f32,
+        /// Pitch angle, positive nose-up, deg.
+        pitch_deg: f32,
+        /// Yaw rate, deg/s.
+        yaw_rate_deg_s: f32,
+        /// Height, m.
+        z_m: f32,
+    },
     /// Generic "stop": all setpoint fields zero, motors stop.
     Stop,
     /// notifySetpointsStop meta-command: hands priority back to the high-level commander.
@@ -687,6 +703,20 @@ impl Setpoint {
                     .f32(y)
                     .f32(z)
                     .f32(yaw_deg);
+                Packet::known(PORT_SETPOINT_GENERIC, CHANNEL_GENERIC_SETPOINT, w.0)
+            }
+            Self::AttitudeHeight {
+                roll_deg,
+                pitch_deg,
+                yaw_rate_deg_s,
+                z_m,
+            } => {
+                let mut w = Writer::with_capacity(POSITION_LEN);
+                w.u8(GENERIC_TYPE_Z_DISTANCE)
+                    .f32(roll_deg)
+                    .f32(pitch_deg)
+                    .f32(yaw_rate_deg_s)
+                    .f32(z_m);
                 Packet::known(PORT_SETPOINT_GENERIC, CHANNEL_GENERIC_SETPOINT, w.0)
             }
             Self::Stop => Packet::known(
@@ -1015,6 +1045,21 @@ fn decode_generic(p: &[u8]) -> Result<Setpoint, CrtpError> {
                     yaw_rate_deg_s: yaw_rate,
                     thrust,
                 }
+            })
+        }
+        GENERIC_TYPE_Z_DISTANCE => {
+            let mut r = Reader::exact(p, POSITION_LEN, "zDistance setpoint")?;
+            r.skip(1);
+            let (roll_deg, pitch_deg, yaw_rate_deg_s, z_m) = (r.f32(), r.f32(), r.f32(), r.f32());
+            finite(
+                "zDistance setpoint",
+                &[roll_deg, pitch_deg, yaw_rate_deg_s, z_m],
+            )?;
+            Ok(Setpoint::AttitudeHeight {
+                roll_deg,
+                pitch_deg,
+                yaw_rate_deg_s,
+                z_m,
             })
         }
         GENERIC_TYPE_POSITION => {

@@ -305,6 +305,9 @@ pub(crate) struct Firmware {
     high_level: Option<FullState>,
     /// The ground's streamed position setpoint (generic type 7), while it is the newest.
     streamed_position: Option<FullState>,
+    /// The height of the ground's streamed zDistance setpoint (generic type 9), while it
+    /// is the newest: the z loops hold it under the ground's roll and pitch.
+    streamed_height: Option<f64>,
     /// Whether the last control step ran the position loops (mode changes reset them).
     position_mode: bool,
     planner: Planner,
@@ -381,6 +384,7 @@ impl Firmware {
             steps: 0,
             high_level: None,
             streamed_position: None,
+            streamed_height: None,
             position_mode: false,
             planner: Planner::default(),
             position: PositionController::default(),
@@ -719,6 +723,7 @@ impl Firmware {
             } => {
                 // `positionDecoder`: the position loops take it from their next 100 Hz
                 // tick; the attitude loop keeps the last command until then.
+                self.streamed_height = None;
                 self.streamed_position = Some(FullState {
                     position_m: Vector3::from(position_m.map(f64::from)),
                     velocity_m_s: Vector3::zeros(),
@@ -726,6 +731,25 @@ impl Firmware {
                     yaw_rad: f64::from(yaw_deg).to_radians(),
                 });
                 self.take_commander(now_s, sp, self.command);
+                return;
+            }
+            Setpoint::AttitudeHeight {
+                roll_deg,
+                pitch_deg,
+                yaw_rate_deg_s,
+                z_m,
+            } => {
+                // `zDistanceDecoder`: the z loops hold the height from their next 100 Hz
+                // tick; roll, pitch and the yaw rate are the ground's at once.
+                self.streamed_height = Some(f64::from(z_m));
+                let command = Command {
+                    roll: AxisMode::Abs(f64::from(roll_deg)),
+                    pitch: AxisMode::Abs(f64::from(pitch_deg)),
+                    yaw: AxisMode::Velocity(f64::from(yaw_rate_deg_s)),
+                    thrust: self.command.thrust,
+                };
+                self.streamed_position = None;
+                self.take_commander(now_s, sp, command);
                 return;
             }
             Setpoint::Stop => Command::NULL,
@@ -736,6 +760,7 @@ impl Firmware {
             }
         };
         self.streamed_position = None;
+        self.streamed_height = None;
         self.take_commander(now_s, sp, command);
     }
 
@@ -964,6 +989,37 @@ impl Firmware {
                         yaw: AxisMode::Abs(out.yaw_deg),
                         thrust: out.thrust,
                     };
+                }
+                command = self.command;
+            }
+            None if self.streamed_height.is_some()
+                && self.supervisor.can_fly()
+                && !self.supervisor.levels_out() =>
+            {
+                // The position loops on z alone (x and y held where the estimate is, so
+                // their PIDs see no error); the attitude is the ground's.
+                if !self.position_mode {
+                    self.position
+                        .reset(&self.estimator.position_m(), &self.estimator.velocity_m_s());
+                    self.position_mode = true;
+                }
+                if tick_100_hz {
+                    let (_, _, yaw) = body.attitude.euler_angles();
+                    let mut hold = self.estimator.position_m();
+                    hold.z = self.streamed_height.unwrap_or(hold.z);
+                    let target = FullState {
+                        position_m: hold,
+                        velocity_m_s: Vector3::zeros(),
+                        acceleration_m_s2: Vector3::zeros(),
+                        yaw_rad: yaw,
+                    };
+                    let out = self.position.step(
+                        &target,
+                        &self.estimator.position_m(),
+                        &self.estimator.velocity_m_s(),
+                        yaw,
+                    );
+                    self.command.thrust = out.thrust;
                 }
                 command = self.command;
             }

@@ -494,6 +494,22 @@ pub fn landing_excursion(
     (excursion, least)
 }
 
+/// Of a true track, how fast the drone met the floor: the largest downward speed, m/s,
+/// over 50 ms (six frames at 120 Hz) while below 0.3 m, after it first climbed above
+/// 0.5 m. A landing comes down at its 0.25–0.4 m/s; a cut 0.1 m up hits at 1.4 m/s; a
+/// cut at flight height at 4–5 m/s.
+pub fn touchdown_speed(track: &[(f64, [f64; 3])]) -> f64 {
+    let airborne = track
+        .iter()
+        .position(|(_, p)| p[2] > 0.5)
+        .unwrap_or(track.len());
+    track[airborne..]
+        .windows(7)
+        .filter(|w| w[6].1[2] < 0.3)
+        .map(|w| (w[0].1[2] - w[6].1[2]) / (w[6].0 - w[0].0).max(1e-6))
+        .fold(0.0, f64::max)
+}
+
 /// The native firmware binary named by `GS_FIRMWARE_BIN`.
 pub fn firmware_bin() -> String {
     std::env::var("GS_FIRMWARE_BIN").unwrap_or_else(|_| {
