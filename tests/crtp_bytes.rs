@@ -456,3 +456,35 @@ fn safety_requests_take_the_supervisor_port_from_protocol_12_and_the_older_paths
         "a version answer is no arming answer"
     );
 }
+
+#[test]
+fn position_and_zdistance_setpoints_are_generic_types_7_and_9_with_four_floats() {
+    // `crtp_commander_generic.c`: `struct positionPacket_s {float x, y, z, yaw}` and
+    // `struct zDistancePacket_s {float roll, pitch, yawrate, zDistance}`, packed, LE.
+    let position = Setpoint::Position {
+        position_m: [1.0, -2.0, 0.5],
+        yaw_deg: 90.0,
+    };
+    let mut expected = vec![0x70, 7];
+    expected.extend(le(&[1.0, -2.0, 0.5, 90.0]));
+    assert_eq!(position.encode().to_bytes(), expected);
+    let height = Setpoint::AttitudeHeight {
+        roll_deg: 3.0,
+        pitch_deg: -4.0,
+        yaw_rate_deg_s: 0.0,
+        z_m: 0.75,
+    };
+    let mut expected = vec![0x70, 9];
+    expected.extend(le(&[3.0, -4.0, 0.0, 0.75]));
+    assert_eq!(height.encode().to_bytes(), expected);
+    for sp in [position, height] {
+        assert_eq!(
+            Packet::decode(&sp.encode().to_bytes()),
+            Ok(Decoded::Setpoint(sp))
+        );
+    }
+    // A NaN height is refused, as every setpoint's non-finite field.
+    let mut nan = vec![0x70, 9];
+    nan.extend(le(&[0.0, 0.0, 0.0, f32::NAN]));
+    assert!(Packet::decode(&nan).is_err());
+}
