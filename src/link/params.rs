@@ -276,11 +276,28 @@ impl<'a> Exchanger<'a> {
         let since = (self.wait)();
         let mut state = self.supervisor_state()?;
         while !done(state) && (self.wait)() - since < within_s {
-            let asked = (self.wait)();
-            while (self.wait)() - asked < SUPERVISOR_POLL_S {}
+            self.pause(SUPERVISOR_POLL_S);
             state = self.supervisor_state()?;
         }
         Ok(state)
+    }
+
+    /// Lets `s` seconds pass on the exchange's clock.
+    fn pause(&mut self, s: f64) {
+        let from = (self.wait)();
+        while (self.wait)() - from < s {}
+    }
+
+    /// The drone's CRTP protocol version, asked and noted on the link (it decides the
+    /// drone's [`crtp::SafetyPaths`]).
+    fn protocol_version(&mut self) -> Result<i32, LinkError> {
+        let version = self.ask(
+            &crtp::protocol_version_request(),
+            "CRTP protocol version",
+            crtp::parse_protocol_version,
+        )?;
+        self.link.note_protocol_version(version);
+        Ok(version)
     }
 
     /// Sends `request` until `accept` picks a reply out of the incoming packets. `wait`
@@ -357,12 +374,7 @@ pub fn emergency_stop(
     wait: &mut dyn FnMut() -> f64,
     timing: PushTiming,
 ) -> Result<Option<u16>, LinkError> {
-    let version = Exchanger::new(link, wait, timing).ask(
-        &crtp::protocol_version_request(),
-        "CRTP protocol version",
-        crtp::parse_protocol_version,
-    )?;
-    link.note_protocol_version(version);
+    let version = Exchanger::new(link, wait, timing).protocol_version()?;
     let paths = crtp::SafetyPaths::for_protocol(version);
     let stop = paths.emergency_stop().to_bytes();
     for _ in 0..EMERGENCY_STOP_SENDS {
@@ -455,8 +467,7 @@ fn arm_by_the_platform_port(ex: &mut Exchanger<'_>) -> Result<(), LinkError> {
                 reason: format!("it refused to arm for {PREFLIGHT_WAIT_S} s (a firmware older than the supervisor port, asked on the platform port: sensors still calibrating? keep it still and level); nothing was written to it"),
             });
         }
-        let asked = (ex.wait)();
-        while (ex.wait)() - asked < SUPERVISOR_POLL_S {}
+        ex.pause(SUPERVISOR_POLL_S);
     }
     Ok(())
 }
@@ -548,16 +559,12 @@ fn toc_from_cache(text: &str) -> Option<ParamTocMap> {
 }
 
 /// The checks a push makes before anything is written: the drone's CRTP protocol
-/// version, which the link notes (it decides the drone's [`crtp::SafetyPaths`]; a flight
+/// version, which the link notes (even a refused one; it decides the drone's [`crtp::SafetyPaths`]; a flight
 /// with nothing to push assumes the supervisor port's), then its supervisor (locked,
 /// crashed, not armed), or its arming on the platform port where it has no supervisor
 /// port. Returns the protocol version.
 fn check_before_writing(ex: &mut Exchanger<'_>) -> Result<i32, LinkError> {
-    let protocol_version = ex.ask(
-        &crtp::protocol_version_request(),
-        "CRTP protocol version",
-        crtp::parse_protocol_version,
-    )?;
+    let protocol_version = ex.protocol_version()?;
     let spoken = ex.link.protocol_versions();
     if !spoken.contains(&protocol_version) {
         return Err(LinkError::ProtocolVersion {
@@ -566,7 +573,6 @@ fn check_before_writing(ex: &mut Exchanger<'_>) -> Result<i32, LinkError> {
             max: *spoken.end(),
         });
     }
-    ex.link.note_protocol_version(protocol_version);
     match crtp::SafetyPaths::for_protocol(protocol_version) {
         crtp::SafetyPaths::Supervisor => check_supervisor(ex)?,
         crtp::SafetyPaths::Legacy => arm_by_the_platform_port(ex)?,

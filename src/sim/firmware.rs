@@ -284,6 +284,15 @@ impl Command {
     }
 }
 
+/// What the position loops fly toward: an absolute position (the high-level planner's
+/// setpoint, or a streamed generic position, type 7), or a height alone under the
+/// ground's roll and pitch (a streamed zDistance, type 9: `mode.z = modeAbs`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum LoopTarget {
+    Position(FullState),
+    Height(f64),
+}
+
 /// The emulated firmware.
 #[derive(Debug, Clone)]
 pub(crate) struct Firmware {
@@ -303,11 +312,8 @@ pub(crate) struct Firmware {
     /// The planner's newest setpoint while the high-level commander holds the commander
     /// (`None`: the low-level command, or the idle planner's null setpoint, is in force).
     high_level: Option<FullState>,
-    /// The ground's streamed position setpoint (generic type 7), while it is the newest.
-    streamed_position: Option<FullState>,
-    /// The height of the ground's streamed zDistance setpoint (generic type 9), while it
-    /// is the newest: the z loops hold it under the ground's roll and pitch.
-    streamed_height: Option<f64>,
+    /// The target of the ground's newest setpoint where the position loops fly it.
+    streamed: Option<LoopTarget>,
     /// Whether the last control step ran the position loops (mode changes reset them).
     position_mode: bool,
     planner: Planner,
@@ -383,8 +389,7 @@ impl Firmware {
             tumble_start_s: None,
             steps: 0,
             high_level: None,
-            streamed_position: None,
-            streamed_height: None,
+            streamed: None,
             position_mode: false,
             planner: Planner::default(),
             position: PositionController::default(),
@@ -723,13 +728,12 @@ impl Firmware {
             } => {
                 // `positionDecoder`: the position loops take it from their next 100 Hz
                 // tick; the attitude loop keeps the last command until then.
-                self.streamed_height = None;
-                self.streamed_position = Some(FullState {
+                self.streamed = Some(LoopTarget::Position(FullState {
                     position_m: Vector3::from(position_m.map(f64::from)),
                     velocity_m_s: Vector3::zeros(),
                     acceleration_m_s2: Vector3::zeros(),
                     yaw_rad: f64::from(yaw_deg).to_radians(),
-                });
+                }));
                 self.take_commander(now_s, sp, self.command);
                 return;
             }
@@ -741,14 +745,13 @@ impl Firmware {
             } => {
                 // `zDistanceDecoder`: the z loops hold the height from their next 100 Hz
                 // tick; roll, pitch and the yaw rate are the ground's at once.
-                self.streamed_height = Some(f64::from(z_m));
+                self.streamed = Some(LoopTarget::Height(f64::from(z_m)));
                 let command = Command {
                     roll: AxisMode::Abs(f64::from(roll_deg)),
                     pitch: AxisMode::Abs(f64::from(pitch_deg)),
                     yaw: AxisMode::Velocity(f64::from(yaw_rate_deg_s)),
                     thrust: self.command.thrust,
                 };
-                self.streamed_position = None;
                 self.take_commander(now_s, sp, command);
                 return;
             }
@@ -759,8 +762,7 @@ impl Firmware {
                 return;
             }
         };
-        self.streamed_position = None;
-        self.streamed_height = None;
+        self.streamed = None;
         self.take_commander(now_s, sp, command);
     }
 
@@ -965,10 +967,10 @@ impl Firmware {
         } else {
             self.command
         };
-        // The high-level planner's setpoint, or the ground's streamed position: both go
-        // through the position loops on the on-board estimate.
-        match self.high_level.or(self.streamed_position) {
-            Some(sp) if self.supervisor.can_fly() && !self.supervisor.levels_out() => {
+        // The high-level planner's setpoint, or the ground's streamed position or height:
+        // each goes through the position loops on the on-board estimate.
+        match self.high_level.map(LoopTarget::Position).or(self.streamed) {
+            Some(target) if self.supervisor.can_fly() && !self.supervisor.levels_out() => {
                 if !self.position_mode {
                     // `controllerPidReinitialize` on the change of setpoint modes.
                     self.position
@@ -977,49 +979,40 @@ impl Firmware {
                 }
                 if tick_100_hz {
                     let (_, _, yaw) = body.attitude.euler_angles();
+                    let sp = match target {
+                        LoopTarget::Position(sp) => sp,
+                        // The z loops alone: x and y held where the estimate is, so their
+                        // PIDs see no error.
+                        LoopTarget::Height(z) => FullState {
+                            position_m: Vector3::new(
+                                self.estimator.position_m().x,
+                                self.estimator.position_m().y,
+                                z,
+                            ),
+                            velocity_m_s: Vector3::zeros(),
+                            acceleration_m_s2: Vector3::zeros(),
+                            yaw_rad: yaw,
+                        },
+                    };
                     let out = self.position.step(
                         &sp,
                         &self.estimator.position_m(),
                         &self.estimator.velocity_m_s(),
                         yaw,
                     );
-                    self.command = Command {
-                        roll: AxisMode::Abs(out.roll_deg),
-                        pitch: AxisMode::Abs(out.pitch_deg),
-                        yaw: AxisMode::Abs(out.yaw_deg),
-                        thrust: out.thrust,
+                    self.command = match target {
+                        LoopTarget::Position(_) => Command {
+                            roll: AxisMode::Abs(out.roll_deg),
+                            pitch: AxisMode::Abs(out.pitch_deg),
+                            yaw: AxisMode::Abs(out.yaw_deg),
+                            thrust: out.thrust,
+                        },
+                        // The attitude is the ground's.
+                        LoopTarget::Height(_) => Command {
+                            thrust: out.thrust,
+                            ..self.command
+                        },
                     };
-                }
-                command = self.command;
-            }
-            None if self.streamed_height.is_some()
-                && self.supervisor.can_fly()
-                && !self.supervisor.levels_out() =>
-            {
-                // The position loops on z alone (x and y held where the estimate is, so
-                // their PIDs see no error); the attitude is the ground's.
-                if !self.position_mode {
-                    self.position
-                        .reset(&self.estimator.position_m(), &self.estimator.velocity_m_s());
-                    self.position_mode = true;
-                }
-                if tick_100_hz {
-                    let (_, _, yaw) = body.attitude.euler_angles();
-                    let mut hold = self.estimator.position_m();
-                    hold.z = self.streamed_height.unwrap_or(hold.z);
-                    let target = FullState {
-                        position_m: hold,
-                        velocity_m_s: Vector3::zeros(),
-                        acceleration_m_s2: Vector3::zeros(),
-                        yaw_rad: yaw,
-                    };
-                    let out = self.position.step(
-                        &target,
-                        &self.estimator.position_m(),
-                        &self.estimator.velocity_m_s(),
-                        yaw,
-                    );
-                    self.command.thrust = out.thrust;
                 }
                 command = self.command;
             }
