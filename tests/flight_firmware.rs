@@ -193,7 +193,14 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
     let bin = env!("CARGO_BIN_EXE_groundstation");
     let dir = tempfile::tempdir().expect("tempdir");
     let start_arg = format!("--start={},{}", start[0], start[1]);
-    let (_sitl, crtp, vicon) = firmware_sitl_with(bin, dir.path(), "case1", &[&start_arg]);
+    // `GS_SEED=N` draws other sensor noise and gyro bias (the flights are otherwise
+    // repeatable: the physics steps in lock-step with the firmware).
+    let seed_arg = format!(
+        "--seed={}",
+        std::env::var("GS_SEED").unwrap_or_else(|_| "0".into())
+    );
+    let (_sitl, crtp, vicon) =
+        firmware_sitl_with(bin, dir.path(), "case1", &[&start_arg, &seed_arg]);
     let to = free_port();
     let cut_after = matches!(fault, Fault::MocapLost).then_some(3.0);
     let (track, stop, _cut) = crate::sitl_support::vicon_tee_with_cut(vicon, to, cut_after);
@@ -287,7 +294,8 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
 
 /// Every fault cell of the README's table on the real firmware with the app, from five
 /// starts each (`GS_STARTS=N` for fewer; `GS_FAULTS=killed,mocap` for some of the
-/// cells: blackout1, blackout3, forgood, killed, mocap, estop; `GS_KEEP_DIR=1` keeps each
+/// cells: blackout1, blackout3, forgood, killed, mocap, estop; `GS_SEED=N` for other
+/// sensor noise; `GS_KEEP_DIR=1` keeps each
 /// cell's record and true track, `GS_NO_ASSERT=1` runs on past a failed cell): a
 /// measurement, run by hand,
 /// `GS_FIRMWARE_BIN=… cargo test --test main flight_firmware::every_fault -- --ignored --nocapture`.

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{BlindFlight, ControlConfig};
 use super::controller::{ControlOutput, Controller};
+use super::descent::Descent;
 use super::estimator::{Estimator, PoseRejection, StateEstimate};
 use super::reference::{
     arrived_at_goal, min_jerk, min_jerk_duration, policy_stalls_at, Reactive, RefPoint,
@@ -38,11 +39,17 @@ const RADIO_LOST_FLOOR_MARGIN_M: f64 = 0.03;
 const LANDING_GRACE_S: f64 = 2.0;
 /// A landing in place on dead reckoning aims this far below the floor, m.
 const BLIND_LANDING_OVERSHOOT_M: f64 = 0.3;
-/// Steady descent speed of a landing in place, m/s (well below the 1 m/s at which
-/// touching the floor damages a Crazyflie).
+/// Touchdown speed of a landing in place, m/s (well below the 1 m/s at which touching
+/// the floor damages a Crazyflie), flown below [`BLIND_SLOW_BELOW_M`].
 const BLIND_DESCENT_M_S: f64 = 0.25;
-/// Time to reach the steady descent speed, s.
-const DESCENT_RAMP_S: f64 = 0.5;
+/// Speed of a landing in place while high, m/s: the less time blind, the less drift.
+const BLIND_FAST_DESCENT_M_S: f64 = 0.5;
+/// Reference height below which a landing in place slows to its touchdown speed, m (the
+/// firmware's z loop, gain 2/s, trails a 0.5 m/s reference by 0.25 m and needs ~1 s to
+/// settle on the slower one).
+const BLIND_SLOW_BELOW_M: f64 = 0.35;
+/// Rate at which a landing in place changes its speed, m/s².
+const BLIND_DESCENT_ACCEL_M_S2: f64 = 1.0;
 /// At the end of the take-off move, the vehicle must have reached this fraction of the
 /// flight height (under fresh mocap), or the flight stops.
 const NO_LIFT_OFF_FRACTION: f64 = 0.5;
@@ -353,8 +360,8 @@ pub struct TickOutput {
 }
 
 /// A vertical move (take-off or landing) above a fixed point: minimum-jerk between two
-/// heights, or (`descent_m_s`) a steady descent that never slows, for landing on a
-/// dead-reckoned estimate that cannot tell where the floor is.
+/// heights, or (`descent`) a descent that never stops, for landing on a dead-reckoned
+/// estimate that cannot tell where the floor is.
 #[derive(Debug, Clone, Copy)]
 struct VerticalMove {
     xy: Point2,
@@ -362,7 +369,7 @@ struct VerticalMove {
     z1: f64,
     t0_s: f64,
     duration_s: f64,
-    descent_m_s: Option<f64>,
+    descent: Option<Descent>,
 }
 
 impl VerticalMove {
@@ -374,31 +381,32 @@ impl VerticalMove {
             z1,
             t0_s,
             duration_s,
-            descent_m_s: None,
+            descent: None,
         }
     }
 
-    fn steady_descent(xy: Point2, z0: f64, z1: f64, t0_s: f64, speed: f64) -> Self {
-        let duration_s = 0.5 * DESCENT_RAMP_S + (z0 - z1).max(0.0) / speed;
+    /// The blind landing's descent from `z0`; its duration ends when it passes `z1`.
+    fn blind_descent(xy: Point2, z0: f64, z1: f64, t0_s: f64) -> Self {
+        let descent = Descent::new(
+            z0,
+            BLIND_SLOW_BELOW_M,
+            BLIND_FAST_DESCENT_M_S,
+            BLIND_DESCENT_M_S,
+            BLIND_DESCENT_ACCEL_M_S2,
+        );
         Self {
             xy,
             z0,
             z1,
             t0_s,
-            duration_s,
-            descent_m_s: Some(speed),
+            duration_s: descent.time_to(z1),
+            descent: Some(descent),
         }
     }
 
     fn sample(&self, t_s: f64) -> RefPoint {
-        if let Some(speed) = self.descent_m_s {
-            let t = (t_s - self.t0_s).max(0.0);
-            let (z, vz, az) = if t < DESCENT_RAMP_S {
-                let a = speed / DESCENT_RAMP_S;
-                (self.z0 - 0.5 * a * t * t, -a * t, -a)
-            } else {
-                (self.z0 - speed * (t - 0.5 * DESCENT_RAMP_S), -speed, 0.0)
-            };
+        if let Some(descent) = self.descent {
+            let (z, vz, az) = descent.sample(t_s - self.t0_s);
             return RefPoint {
                 position_m: [self.xy[0], self.xy[1], z],
                 velocity_m_s: [0.0, 0.0, vz],
@@ -703,12 +711,11 @@ impl Pilot {
         let p = e.map_or([0.0, 0.0, 0.0], |e| e.position_m);
         // Dead reckoning drifts: aim below the floor so the descent goes on until the
         // floor stops it, and cut only when even that target is reached or time is up.
-        self.vertical = Some(VerticalMove::steady_descent(
+        self.vertical = Some(VerticalMove::blind_descent(
             [p[0], p[1]],
             p[2],
             -BLIND_LANDING_OVERSHOOT_M,
             now,
-            BLIND_DESCENT_M_S,
         ));
         self.transition(now, FlightPhase::LandingInPlace, cause, events);
     }
@@ -1008,7 +1015,7 @@ impl Pilot {
                 };
                 let low = estimate.is_some_and(|e| e.position_m[2] <= touchdown);
                 let late = now > v.t0_s + v.duration_s + LANDING_GRACE_S
-                    || (v.descent_m_s.is_some() && v.finished(now));
+                    || (v.descent.is_some() && v.finished(now));
                 if (low && now >= v.t0_s + 0.5 * v.duration_s) || late {
                     self.transition(now, FlightPhase::Done, EventCause::Sequence, events);
                 }

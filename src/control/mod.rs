@@ -11,6 +11,7 @@
 
 mod config;
 mod controller;
+mod descent;
 mod estimator;
 mod flight;
 mod reference;
