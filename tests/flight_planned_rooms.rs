@@ -1,5 +1,5 @@
 //! The product's main job: flying the paper's two rooms and the four zero-shot rooms on
-//! the fields `fly` plans for them (the shipped default model, `plan::default_model_path`),
+//! the fields `fly` plans for them (the shipped default model, `plan::shipped_model`),
 //! from 50 random collision-free starts each, in both reference modes, under the issue's
 //! fault model (mocap noise 1 mm, 10 ms latency, 5 % radio loss). Every flight must reach
 //! the goal within 0.1 m, keep the drone centre at least one robot radius from every true

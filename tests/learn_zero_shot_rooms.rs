@@ -7,9 +7,9 @@
 
 use groundstation::features::FeatureOptions;
 use groundstation::fem::Variant;
-use groundstation::learn::{evaluate_scenes, NeuralModel};
+use groundstation::learn::evaluate_scenes;
 use groundstation::model::UnlearnedPde;
-use groundstation::plan::default_model_path;
+use groundstation::plan::shipped_model;
 use groundstation::scene::Scene;
 
 const ROOMS: [&str; 6] = ["case1", "case2", "forest", "u-trap", "door", "slalom"];
@@ -21,7 +21,7 @@ fn the_default_model_stays_within_eight_percent_on_every_unseen_room() {
         .iter()
         .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("shipped scene"))
         .collect();
-    let model = NeuralModel::load(&default_model_path()).expect("shipped model");
+    let model = shipped_model().expect("shipped model");
     let features = FeatureOptions::default();
     let variant = model.metadata().variant;
     let learned = evaluate_scenes(&model, &scenes, None, variant, &features).expect("scores");

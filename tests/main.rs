@@ -17,6 +17,7 @@ mod cli_bad_input;
 mod cli_learn;
 mod cli_plan;
 mod cli_scene;
+mod cli_standalone;
 mod crtp_bytes;
 mod eigen_spectrum;
 mod features_invariance;

@@ -237,3 +237,18 @@ fn a_goal_only_replan_gives_the_field_a_fresh_plan_gives() {
         }
     }
 }
+
+#[test]
+fn the_model_compiled_into_the_binary_is_the_shipped_default_file() {
+    let file = std::fs::read(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join(groundstation::plan::DEFAULT_MODEL_FILE),
+    )
+    .expect("models/rooms.safetensors");
+    assert!(
+        file == groundstation::plan::DEFAULT_MODEL_BYTES,
+        "rebuild after retraining the default model"
+    );
+    let model = groundstation::plan::shipped_model().expect("parses");
+    assert!(groundstation::model::CoefficientModel::id(&model).starts_with("neural-nf:rooms:"));
+}

@@ -436,3 +436,17 @@ fn without_a_start_a_split_free_space_is_accepted() {
     let text = text.replace("start = [-1.1, -1.1]\n", "");
     Scene::from_toml_str(&text, "split").expect("valid without a start");
 }
+
+#[test]
+fn the_scenes_compiled_into_the_binary_are_the_shipped_files() {
+    for name in groundstation::scene::SHIPPED_SCENES {
+        let file = std::fs::read_to_string(shipped(name)).expect("readable");
+        let text = groundstation::scene::shipped_scene_text(name).expect("compiled in");
+        assert_eq!(text, file, "{name}");
+        let scene = Scene::shipped(name).expect("shipped").expect("valid");
+        let loaded = Scene::load(&shipped(name)).expect("loads");
+        assert_eq!(scene.sha256, loaded.sha256, "{name}");
+        assert_eq!(scene.source, format!("{name} (shipped)"));
+    }
+    assert!(Scene::shipped("no-such-room").is_none());
+}

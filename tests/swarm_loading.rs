@@ -476,3 +476,42 @@ fn check_mission_record(record: &Path, dir: &Path) {
         "{line}"
     );
 }
+
+#[test]
+fn the_swarms_compiled_into_the_binary_are_the_shipped_files_and_load() {
+    let mut files: Vec<String> =
+        std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("swarms"))
+            .expect("swarms/")
+            .filter_map(|e| {
+                e.ok()?
+                    .file_name()
+                    .into_string()
+                    .ok()?
+                    .strip_suffix(".toml")
+                    .map(str::to_string)
+            })
+            .collect();
+    files.sort();
+    let mut listed: Vec<String> = groundstation::swarm::SHIPPED_SWARMS
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    listed.sort();
+    assert_eq!(files, listed);
+    for name in groundstation::swarm::SHIPPED_SWARMS {
+        let file =
+            std::fs::read_to_string(shipped_swarm(&format!("{name}.toml"))).expect("readable");
+        assert_eq!(
+            groundstation::swarm::shipped_swarm_text(name),
+            Some(file.as_str()),
+            "{name}"
+        );
+        let scene_name = name.split('-').next().expect("scene prefix");
+        let scene = Scene::shipped(scene_name)
+            .expect("its scene")
+            .expect("valid");
+        Swarm::shipped(name, &scene)
+            .expect("shipped")
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+}

@@ -29,7 +29,7 @@ use crate::scene::{Point2, Scene};
 /// The options of `groundstation fly`.
 #[derive(Debug, Clone, clap::Args)]
 pub(super) struct FlyOptions {
-    /// Scene name (in scenes/) or path to a scene file.
+    /// Scene file, or the name of a shipped scene (case1, case2, …; ./scenes/NAME.toml wins).
     #[arg(long)]
     pub(super) scene: String,
     /// How the reference is made from the field.
@@ -52,8 +52,8 @@ pub(super) struct FlyOptions {
     /// Run the SITL lock-step, as fast as possible (SITL link only).
     #[arg(long)]
     pub(super) fast: bool,
-    /// Fly several drones in the scene's room: a swarm file (path, or a name in
-    /// swarms/). Needs --fast and `uri = "sitl"` for every drone.
+    /// Fly several drones in the scene's room: a swarm file, or the name of a shipped
+    /// swarm (./swarms/NAME.toml wins). Needs --fast and `uri = "sitl"` for every drone.
     #[arg(long)]
     pub(super) swarm: Option<String>,
     /// With --swarm: fly only this ground station's drones (those whose `station` it

@@ -13,7 +13,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use super::fly::{conclude, flight_config, mocap_source, run_metadata, FlyOptions};
-use super::{load_model, load_scene, resolve_named_path, write_parent, CliError};
+use super::{load_model, load_scene, resolve_named, write_parent, CliError, Named};
 use crate::bus::{BusTransport, Station, StationConfig};
 use crate::daemon::{fly_swarm as fly_paced_swarm, run_swarm_lockstep, SwarmEndpoints};
 use crate::daemon::{SwarmHooks, SwarmPlan, SwarmSummary};
@@ -263,6 +263,21 @@ fn mission_metadata(
     Ok(mission)
 }
 
+/// Loads `--swarm` (a file, or a shipped swarm by name) against `scene`.
+fn load_swarm(arg: &str, scene: &crate::scene::Scene) -> Result<Swarm, CliError> {
+    match resolve_named(arg, "swarms") {
+        Named::File(path) => Swarm::load(&path, scene).map_err(CliError::input),
+        Named::Shipped(name) => Swarm::shipped(&name, scene)
+            .ok_or_else(|| {
+                CliError::input(format!(
+                    "--swarm {name}: no such file, and no shipped swarm of that name ({})",
+                    crate::swarm::SHIPPED_SWARMS.join(", ")
+                ))
+            })?
+            .map_err(CliError::input),
+    }
+}
+
 /// Runs `fly --swarm`: exit 0 when every drone reached its goal, 1 otherwise.
 pub(super) fn fly_swarm(
     opts: &FlyOptions,
@@ -270,8 +285,7 @@ pub(super) fn fly_swarm(
     model: Option<&ModelChoice>,
 ) -> Result<(), CliError> {
     let scene = load_scene(&opts.scene)?;
-    let swarm =
-        Swarm::load(&resolve_named_path(swarm_arg, "swarms"), &scene).map_err(CliError::input)?;
+    let swarm = load_swarm(swarm_arg, &scene)?;
     let station = open_station(opts, &swarm)?;
     let own: Vec<usize> = match &station {
         Some((_, own)) => own.clone(),

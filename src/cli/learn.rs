@@ -121,7 +121,8 @@ pub(super) struct DatasetBuildArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// `streets` only: directory of the Moving AI street maps
-    /// (default: $GROUNDSTATION_STREET_MAPS, else ../shared/data/street-maps).
+    /// (default: $GROUNDSTATION_STREET_MAPS, else the platform data directory's
+    /// groundstation/street-maps, else ../shared/data/street-maps from here).
     #[arg(long)]
     maps: Option<PathBuf>,
     /// Rebuild even when a matching dataset is on disk.
@@ -317,8 +318,12 @@ impl LoadedModel {
                 model: choice.load().map_err(CliError::input)?,
                 variant: Variant::Diagonal,
             }),
-            ModelChoice::File(path) => {
-                let net = NeuralModel::load(path).map_err(CliError::input)?;
+            ModelChoice::Shipped | ModelChoice::File(_) => {
+                let net = match choice {
+                    ModelChoice::File(path) => NeuralModel::load(path),
+                    _ => crate::plan::shipped_model(),
+                }
+                .map_err(CliError::input)?;
                 let variant = net.metadata().variant;
                 Ok(Self {
                     model: Box::new(net),

@@ -438,7 +438,7 @@ fn load_model(choice: Option<&ModelChoice>) -> Result<Box<dyn CoefficientModel>,
         ModelChoice::File(_) | ModelChoice::UnlearnedAt(_) => {
             CliError::input(format!("--model: {e}"))
         }
-        ModelChoice::Unlearned => CliError::failure(e),
+        ModelChoice::Unlearned | ModelChoice::Shipped => CliError::failure(e),
     })
 }
 
@@ -792,31 +792,43 @@ fn scene_name_from(path: &Path) -> String {
     }
 }
 
-/// Resolves `--scene`: an existing path, else a shipped scene name under `scenes/`
-/// (relative to the working directory, then to the package's own directory).
-pub fn resolve_scene_path(arg: &str) -> PathBuf {
-    resolve_named_path(arg, "scenes")
+/// A name on the command line: a file to read, or a name shipped with the binary.
+pub(crate) enum Named {
+    /// A path given, or `DIR/NAME.toml` found in the working directory (a user's own
+    /// copy there wins over the shipped one).
+    File(PathBuf),
+    /// No such file: the shipped one of this name, if any.
+    Shipped(String),
 }
 
-/// A path, or the name of a file shipped in `dir` (`dir/NAME.toml`, here, else in the
-/// source tree).
-pub(crate) fn resolve_named_path(arg: &str, dir: &str) -> PathBuf {
+/// Resolves `--scene` or `--swarm`: an existing path, anything that looks like a path,
+/// `dir/NAME.toml` in the working directory, else the name of a shipped file.
+pub(crate) fn resolve_named(arg: &str, dir: &str) -> Named {
     let direct = PathBuf::from(arg);
     if direct.exists() || arg.ends_with(".toml") || arg.contains('/') {
-        return direct;
+        return Named::File(direct);
     }
     let local = Path::new(dir).join(format!("{arg}.toml"));
     if local.exists() {
-        return local;
+        return Named::File(local);
     }
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join(dir)
-        .join(format!("{arg}.toml"))
+    Named::Shipped(arg.to_string())
 }
 
-/// Loads a scene named on the command line; a failure is bad input.
+/// Loads a scene named on the command line (a file, or a shipped scene by name); a
+/// failure is bad input.
 pub fn load_scene(arg: &str) -> Result<Scene, CliError> {
-    Scene::load(&resolve_scene_path(arg)).map_err(CliError::input)
+    match resolve_named(arg, "scenes") {
+        Named::File(path) => Scene::load(&path).map_err(CliError::input),
+        Named::Shipped(name) => Scene::shipped(&name)
+            .ok_or_else(|| {
+                CliError::input(format!(
+                    "--scene {name}: no such file, and no shipped scene of that name ({})",
+                    crate::scene::SHIPPED_SCENES.join(", ")
+                ))
+            })?
+            .map_err(CliError::input),
+    }
 }
 
 /// Default field path for a scene: `logs/<scene>.field`.

@@ -271,14 +271,19 @@ pub fn street_maps(split: Split) -> &'static [&'static str] {
     }
 }
 
-/// `$GROUNDSTATION_STREET_MAPS` when set, else `../shared/data/street-maps` beside the
-/// package directory.
+/// Where the street maps are when `--maps` does not say: `$GROUNDSTATION_STREET_MAPS`
+/// when set; else the platform data directory's `groundstation/street-maps`
+/// (`dirs::data_dir`: `$XDG_DATA_HOME` or `~/.local/share` on Linux) when it exists; else
+/// `../shared/data/street-maps` from the working directory (this workspace's layout, where
+/// the README's commands run in the clone). Never a path compiled into the binary.
 pub fn default_street_maps_dir() -> PathBuf {
-    std::env::var_os(STREET_MAPS_ENV)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/street-maps")
-        })
+    if let Some(dir) = std::env::var_os(STREET_MAPS_ENV) {
+        return PathBuf::from(dir);
+    }
+    dirs::data_dir()
+        .map(|d| d.join("groundstation/street-maps"))
+        .filter(|d| d.is_dir())
+        .unwrap_or_else(|| PathBuf::from("../shared/data/street-maps"))
 }
 
 /// A street map read from disk.

@@ -682,11 +682,16 @@ pub(crate) fn draw_batch(seed: u64, step: usize, count: usize, batch_size: usize
     sample_indices(&mut rng, count, batch_size.min(count)).into_vec()
 }
 
-/// `git describe --always --dirty`, or "unknown".
+/// The revision that trains: `$GROUNDSTATION_GIT_REVISION` as it was at build time, else
+/// `git describe --always --dirty` of the working directory (the checkout the README's
+/// commands run in), else "unknown". As a flight record's, it never reads the source
+/// tree's path, which a copied binary does not have.
 pub(crate) fn git_revision() -> String {
+    if let Some(rev) = option_env!("GROUNDSTATION_GIT_REVISION") {
+        return rev.to_string();
+    }
     std::process::Command::new("git")
         .args(["describe", "--always", "--dirty"])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .ok()
         .filter(|o| o.status.success())

@@ -169,7 +169,40 @@ pub fn is_plain_name(name: &str) -> bool {
 /// Longest object name a Vicon frame carries, bytes (its name field less the NUL).
 const MAX_NAME_BYTES: usize = crate::mocap::vicon::NAME_LEN - 1;
 
+/// The swarm files shipped in `swarms/` (`--swarm NAME` finds them by these names).
+pub const SHIPPED_SWARMS: [&str; 7] = [
+    "case1-swarm4",
+    "case1-swarm8",
+    "case1-swarm8-stations",
+    "case1-swarm16",
+    "case2-swarm4",
+    "case2-swarm8",
+    "case2-swarm16",
+];
+
+/// The text of each of [`SHIPPED_SWARMS`], compiled into the binary so that a copy of it
+/// away from its source tree still flies them by name.
+pub fn shipped_swarm_text(name: &str) -> Option<&'static str> {
+    Some(match name {
+        "case1-swarm4" => include_str!("../../swarms/case1-swarm4.toml"),
+        "case1-swarm8" => include_str!("../../swarms/case1-swarm8.toml"),
+        "case1-swarm8-stations" => include_str!("../../swarms/case1-swarm8-stations.toml"),
+        "case1-swarm16" => include_str!("../../swarms/case1-swarm16.toml"),
+        "case2-swarm4" => include_str!("../../swarms/case2-swarm4.toml"),
+        "case2-swarm8" => include_str!("../../swarms/case2-swarm8.toml"),
+        "case2-swarm16" => include_str!("../../swarms/case2-swarm16.toml"),
+        _ => return None,
+    })
+}
+
 impl Swarm {
+    /// The shipped swarm `name` ([`SHIPPED_SWARMS`]) checked against `scene`; `None` for
+    /// any other name. Its source is `NAME (shipped)`.
+    pub fn shipped(name: &str, scene: &Scene) -> Option<Result<Self, SwarmError>> {
+        shipped_swarm_text(name)
+            .map(|text| Self::from_toml_str(text, &format!("{name} (shipped)"), scene))
+    }
+
     /// Reads `path` and checks it against `scene`.
     pub fn load(path: &Path, scene: &Scene) -> Result<Self, SwarmError> {
         let file = path.display().to_string();

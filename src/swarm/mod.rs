@@ -13,7 +13,9 @@ mod separation;
 
 use thiserror::Error;
 
-pub use file::{is_plain_name, DroneSpec, PoseDelivery, RadioConfig, Swarm};
+pub use file::{
+    is_plain_name, shipped_swarm_text, DroneSpec, PoseDelivery, RadioConfig, Swarm, SHIPPED_SWARMS,
+};
 pub use separation::{
     neighbours_of, project_velocity, DroneState, HalfPlane, Neighbour, SeparationConfig,
     SeparationFilter,

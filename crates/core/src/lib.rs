@@ -9,8 +9,6 @@
 //! here, runs optimised even in the dev profile the README's commands use. Nothing in it
 //! knows about flight, links, plotting or the command line.
 
-use std::path::{Path, PathBuf};
-
 pub mod eigen;
 pub mod factor;
 pub mod features;
@@ -23,17 +21,6 @@ pub mod plan;
 pub mod scene;
 pub mod solve;
 pub mod targets;
-
-/// The repository's root directory, where `scenes/` and `models/` live: two levels above
-/// this crate's manifest (`crates/core`).
-pub fn repository_dir() -> PathBuf {
-    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
-    manifest
-        .parent()
-        .and_then(Path::parent)
-        .unwrap_or(manifest)
-        .to_path_buf()
-}
 
 /// A closed set of named options (an operator variant, a goal mode, an objective): what a
 /// command-line front end needs to offer them, without this crate knowing the front end.

@@ -13,7 +13,7 @@
 pub mod mlp;
 pub mod neural;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
@@ -250,22 +250,21 @@ impl CoefficientModel for UnlearnedPde {
     }
 }
 
-/// The shipped default coefficient model of `plan` and `fly`, relative to the package
-/// directory: the Neural-NF network trained on the `rooms` family, which meets the
+/// The shipped default coefficient model of `plan` and `fly`, as it lies in the
+/// repository: the Neural-NF network trained on the `rooms` family, which meets the
 /// zero-shot target on every shipped unseen room where the `flight` family's model misses
 /// it on the rooms with interior corners (`models/README.md`).
 pub const DEFAULT_MODEL_FILE: &str = "models/rooms.safetensors";
 
-/// The default model file as an absolute path: [`DEFAULT_MODEL_FILE`] under the
-/// repository ([`crate::repository_dir`]), so that `plan` and `fly` find it from any
-/// directory.
-pub fn default_model_path() -> PathBuf {
-    crate::repository_dir().join(DEFAULT_MODEL_FILE)
-}
+/// The bytes of [`DEFAULT_MODEL_FILE`], compiled into the binary (207 kB), so that a copy
+/// of it away from its source tree plans with the default model.
+pub const DEFAULT_MODEL_BYTES: &[u8] = include_bytes!("../../../models/rooms.safetensors");
 
 /// Which coefficient model plans a field (`--model unlearned|unlearned:ε|PATH`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum ModelChoice {
+    /// The shipped default network ([`DEFAULT_MODEL_BYTES`], compiled in).
+    Shipped,
     /// The unlearned PDE with its default constants (k = 1, c = 4, ε = 1 m).
     Unlearned,
     /// The unlearned PDE re-baselined at temperature ε, metres
@@ -276,9 +275,9 @@ pub enum ModelChoice {
 }
 
 impl Default for ModelChoice {
-    /// The shipped default model ([`default_model_path`]).
+    /// The shipped default model ([`DEFAULT_MODEL_BYTES`]).
     fn default() -> Self {
-        Self::File(default_model_path())
+        Self::Shipped
     }
 }
 
@@ -307,6 +306,7 @@ impl std::fmt::Display for ModelChoice {
         match self {
             Self::Unlearned => f.write_str("unlearned"),
             Self::UnlearnedAt(t) => write!(f, "unlearned:{t}"),
+            Self::Shipped => write!(f, "{DEFAULT_MODEL_FILE} (shipped)"),
             Self::File(path) => write!(f, "{}", path.display()),
         }
     }
@@ -323,9 +323,15 @@ impl ModelChoice {
                 model.validate()?;
                 Box::new(model)
             }
+            Self::Shipped => Box::new(shipped_model()?),
             Self::File(path) => Box::new(NeuralModel::load(path)?),
         })
     }
+}
+
+/// The shipped default network, parsed from the bytes compiled in.
+pub fn shipped_model() -> Result<NeuralModel, ModelError> {
+    NeuralModel::from_bytes(DEFAULT_MODEL_BYTES, Path::new(DEFAULT_MODEL_FILE))
 }
 
 #[cfg(test)]

@@ -19,7 +19,7 @@ use crate::features::{FeatureError, FeatureOptions, GeometryFeatures};
 use crate::fem::Variant;
 use crate::field::{Field, FieldError, FieldProvenance};
 use crate::mesh::{Mesh, MeshError, MeshOptions, MeshQuality};
-pub use crate::model::{default_model_path, ModelChoice, DEFAULT_MODEL_FILE};
+pub use crate::model::{shipped_model, ModelChoice, DEFAULT_MODEL_BYTES, DEFAULT_MODEL_FILE};
 use crate::model::{CoefficientModel, ModelError, UnlearnedPde};
 use crate::scene::{Goal, Scene};
 use crate::solve::{GoalCondition, SolveError, Solver};
@@ -411,10 +411,7 @@ radius = 0.15
             "m/x.safetensors".parse(),
             Ok(ModelChoice::File("m/x.safetensors".into()))
         );
-        assert_eq!(
-            ModelChoice::default(),
-            ModelChoice::File(default_model_path())
-        );
+        assert_eq!(ModelChoice::default(), ModelChoice::Shipped);
     }
 
     #[test]

@@ -68,6 +68,23 @@ pub const SHIPPED_SCENES: [&str; 9] = [
     "slalom",
 ];
 
+/// The text of each of [`SHIPPED_SCENES`], compiled into the binary so that a copy of it
+/// away from its source tree still finds them by name.
+pub fn shipped_scene_text(name: &str) -> Option<&'static str> {
+    Some(match name {
+        "case1" => include_str!("../../../scenes/case1.toml"),
+        "case2" => include_str!("../../../scenes/case2.toml"),
+        "train-circle-rect-1" => include_str!("../../../scenes/train-circle-rect-1.toml"),
+        "train-circle-rect-2" => include_str!("../../../scenes/train-circle-rect-2.toml"),
+        "train-circle-rect-3" => include_str!("../../../scenes/train-circle-rect-3.toml"),
+        "forest" => include_str!("../../../scenes/forest.toml"),
+        "u-trap" => include_str!("../../../scenes/u-trap.toml"),
+        "door" => include_str!("../../../scenes/door.toml"),
+        "slalom" => include_str!("../../../scenes/slalom.toml"),
+        _ => return None,
+    })
+}
+
 /// One flight room, validated: every rule of `scene-format.md` holds.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Scene {
@@ -230,6 +247,12 @@ impl Scene {
         Ok(scene)
     }
 
+    /// The shipped scene `name` ([`SHIPPED_SCENES`]) from the text compiled into the
+    /// binary; `None` for any other name. Its [`Scene::source`] is `NAME (shipped)`.
+    pub fn shipped(name: &str) -> Option<Result<Scene, SceneError>> {
+        shipped_scene_text(name).map(|text| Self::from_toml_str(text, &format!("{name} (shipped)")))
+    }
+
     /// Checks every rule of `scene-format.md` that is not about the TOML keys
     /// themselves; errors name [`Scene::source`] and the TOML key.
     pub fn validate(&self) -> Result<(), SceneError> {
@@ -368,8 +391,9 @@ mod tests {
     use geo::Area;
 
     fn case1() -> Scene {
-        let path = crate::repository_dir().join("scenes/case1.toml");
-        Scene::load(&path).expect("case1 ships")
+        Scene::shipped("case1")
+            .expect("case1 ships")
+            .expect("valid")
     }
 
     #[test]
@@ -409,9 +433,8 @@ mod tests {
 
     #[test]
     fn transformed_scene_moves_every_coordinate_rigidly() {
-        let dir = crate::repository_dir().join("scenes");
         for name in ["case2", "train-circle-rect-1"] {
-            let scene = Scene::load(&dir.join(format!("{name}.toml"))).expect("ships");
+            let scene = Scene::shipped(name).expect("ships").expect("valid");
             let (angle, shift) = (0.7, [3.0, -1.5]);
             let moved = scene.transformed(angle, shift);
             moved.validate().expect("still valid");

@@ -239,10 +239,9 @@ mod tests {
     use crate::scene::ClearanceMap;
 
     fn shipped() -> Vec<Scene> {
-        let dir = crate::repository_dir().join("scenes");
         crate::scene::SHIPPED_SCENES
             .iter()
-            .map(|n| Scene::load(&dir.join(format!("{n}.toml"))).expect("ships"))
+            .map(|n| Scene::shipped(n).expect("ships").expect("valid"))
             .collect()
     }
 
