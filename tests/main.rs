@@ -13,6 +13,7 @@ mod sitl_support;
 mod targets_support;
 
 mod cli_bad_input;
+mod cli_fly_flags;
 #[cfg(feature = "learn")]
 mod cli_learn;
 mod cli_plan;

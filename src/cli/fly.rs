@@ -32,29 +32,30 @@ pub(super) struct FlyOptions {
     /// Scene file, or the name of a shipped scene (case1, case2, …; ./scenes/NAME.toml wins).
     #[arg(long)]
     pub(super) scene: String,
-    /// How the reference is made from the field.
-    #[arg(long, value_parser = choice::<ReferenceMode>(), default_value_t = ReferenceMode::Trajectory)]
+    /// How the reference is made from the field (a swarm flies reactive, always).
+    #[arg(long, value_parser = choice::<ReferenceMode>(), default_value_t = ReferenceMode::Trajectory,
+          conflicts_with = "swarm")]
     pub(super) mode: ReferenceMode,
     /// Link: `sitl` (default), `udp://HOST:PORT`, `radio://DONGLE/CHANNEL/RATE/ADDRESS` or
     /// `radio+udp://HOST:PORT` (the radio link with a `groundstation sitl --air` socket
     /// in the dongle's place).
-    #[arg(long)]
-    pub(super) uri: Option<String>,
+    #[arg(long, value_parser = parse_link_uri, conflicts_with_all = ["swarm", "firmware"])]
+    pub(super) uri: Option<LinkUri>,
     /// Mocap: `vicon://BIND:PORT`, or `natnet://HOST[:PORT]?id=N[&version=4.1][&iface=IP]`
     /// (OptiTrack NatNet; a multicast HOST is joined; default 239.255.42.99:1511; with
     /// `&unicast&server=IP`, Motive's unicast stream, asked for and kept alive on its
     /// command port); default: the SITL's own mocap.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "firmware")]
     pub(super) mocap: Option<String>,
     /// Start position `x,y` (m) of the simulated drone (default: the scene's).
-    #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true)]
+    #[arg(long, value_parser = parse_point_arg, allow_hyphen_values = true, conflicts_with = "swarm")]
     pub(super) start: Option<Point2>,
     /// Run the SITL lock-step, as fast as possible (SITL link only).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "firmware")]
     pub(super) fast: bool,
     /// Fly several drones in the scene's room: a swarm file, or the name of a shipped
     /// swarm (./swarms/NAME.toml wins). Needs --fast and `uri = "sitl"` for every drone.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "firmware")]
     pub(super) swarm: Option<String>,
     /// With --swarm: fly only this ground station's drones (those whose `station` it
     /// is) and share the mission with the swarm file's other stations over the mission
@@ -92,13 +93,13 @@ pub(super) struct FlyOptions {
     pub(super) params: Option<PathBuf>,
     /// Name of the tracked object in the Vicon stream (a NatNet stream's rigid body is
     /// chosen by `natnet://…?id=N`).
-    #[arg(long, default_value = DEFAULT_MOCAP_OBJECT)]
+    #[arg(long, default_value = DEFAULT_MOCAP_OBJECT, conflicts_with = "swarm")]
     pub(super) mocap_object: String,
     /// Also send the flight to rerun as it flies: a viewer's gRPC URL (default, without
     /// a value: rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd.
-    #[arg(long, value_name = "TARGET", num_args = 0..=1,
-          default_missing_value = crate::record::DEFAULT_VIEWER_URL)]
-    pub(super) rerun: Option<String>,
+    #[arg(long, value_name = "TARGET", num_args = 0..=1, value_parser = RerunTarget::parse,
+          default_missing_value = crate::record::DEFAULT_VIEWER_URL, conflicts_with = "swarm")]
+    pub(super) rerun: Option<RerunTarget>,
     /// Also publish every drone's pose, goal and flight state as ROS 2 topics, as
     /// rmw_zenoh publishes them (`/PREFIX/DRONE/pose`, `…/goal`, `…/state`): connect to
     /// this Zenoh endpoint (default, without a value: tcp/localhost:7447, where `ros2 run
@@ -121,6 +122,12 @@ pub(super) struct FlyOptions {
     /// --firmware` is.
     #[command(flatten)]
     pub(super) firmware: super::native::FirmwareArgs,
+}
+
+/// `--uri`, parsed when the command line is (a typo is refused before anything starts).
+fn parse_link_uri(text: &str) -> Result<LinkUri, String> {
+    text.parse()
+        .map_err(|e: crate::link::LinkError| e.to_string())
 }
 
 /// Reads `path` and parses it with `parse`; any failure is bad input naming the file.
@@ -244,19 +251,13 @@ pub(super) fn fly(opts: FlyOptions, model: Option<&ModelChoice>) -> Result<(), C
     }
     let scene = load_scene(&opts.scene)?;
     let model = load_model(model)?;
-    let rerun_target = match &opts.rerun {
-        Some(text) => Some(RerunTarget::parse(text).map_err(CliError::input)?),
-        None => None,
-    };
+    let rerun_target = opts.rerun.clone();
     let (control, params) = flight_config(&opts)?;
     let firmware = start_firmware(&opts, &scene)?;
-    let uri = firmware
-        .as_ref()
-        .map(|f| f.uri.clone())
-        .or(opts.uri.clone());
-    let link: LinkUri = match &uri {
-        Some(uri) => uri.parse().map_err(CliError::input)?,
-        None => LinkUri::sitl(),
+    let link: LinkUri = match (&firmware, &opts.uri) {
+        (Some(f), _) => f.uri.parse().map_err(CliError::input)?,
+        (None, Some(uri)) => uri.clone(),
+        (None, None) => LinkUri::sitl(),
     };
     let mocap_uri = firmware
         .as_ref()
@@ -366,16 +367,8 @@ fn start_firmware(
     let Some(binary) = &opts.firmware.firmware else {
         return Ok(None);
     };
-    let refused = [
-        (opts.uri.is_some(), "--uri"),
-        (opts.mocap.is_some(), "--mocap"),
-        (opts.fast, "--fast"),
-    ];
-    if let Some((_, flag)) = refused.iter().find(|(given, _)| *given) {
-        return Err(CliError::input(format!(
-            "{flag}: not with --firmware (the firmware in the loop is flown over its own loopback link and mocap, in real time)"
-        )));
-    }
+    // `--uri`, `--mocap` and `--fast` are refused beside it by the command line: the
+    // firmware in the loop is flown over its own loopback link and mocap, in real time.
     let start = start_point(opts, scene, true)?;
     let cfg = crate::sim::SimConfig {
         seed: opts.seed,

@@ -36,16 +36,9 @@ enum SwarmRun {
 
 /// Refuses what the swarm runners do not fly, naming the option or the drone.
 fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<SwarmRun, CliError> {
-    for (flag, given) in [
-        ("--uri", opts.uri.is_some()),
-        ("--start", opts.start.is_some()),
-    ] {
-        if given {
-            return Err(CliError::input(format!(
-                "{flag}: not with --swarm: the swarm file gives each drone's link and start"
-            )));
-        }
-    }
+    // `--uri`, `--start`, `--mocap-object`, `--mode` and `--rerun` are refused beside
+    // `--swarm` by the command line: the swarm file gives each drone's link, start and
+    // object, a swarm flies reactive, and its record is reviewed with `replay`.
     let links: Vec<LinkUri> = swarm
         .drones
         .iter()
