@@ -4,70 +4,54 @@
 
 use crate::cli_support::{assert_bad_input, groundstation};
 
-/// The illegal pairs: (the flag given, its value or none, the flag it cannot go with,
-/// that flag's value or none, why).
-const ILLEGAL: [(&str, Option<&str>, &str, Option<&str>, &str); 9] = [
+/// A flag with its value, if it takes one.
+type Flag = (&'static str, Option<&'static str>);
+
+/// The illegal pairs: (the flag given, the flag it cannot go with, why).
+const ILLEGAL: [(Flag, Flag, &str); 9] = [
     (
-        "--swarm",
-        Some("case1-swarm4"),
-        "--uri",
-        Some("udp://127.0.0.1:19850"),
+        ("--swarm", Some("case1-swarm4")),
+        ("--uri", Some("udp://127.0.0.1:19850")),
         "each drone's link is in the swarm file",
     ),
     (
-        "--swarm",
-        Some("case1-swarm4"),
-        "--start",
-        Some("0,0"),
+        ("--swarm", Some("case1-swarm4")),
+        ("--start", Some("0,0")),
         "each drone's start is in the swarm file",
     ),
     (
-        "--swarm",
-        Some("case1-swarm4"),
-        "--mocap-object",
-        Some("cf9"),
+        ("--swarm", Some("case1-swarm4")),
+        ("--mocap-object", Some("cf9")),
         "each drone's object is in the swarm file",
     ),
     (
-        "--swarm",
-        Some("case1-swarm4"),
-        "--mode",
-        Some("trajectory"),
+        ("--swarm", Some("case1-swarm4")),
+        ("--mode", Some("trajectory")),
         "a swarm flies reactive",
     ),
     (
-        "--swarm",
-        Some("case1-swarm4"),
-        "--rerun",
-        Some("x.rrd"),
+        ("--swarm", Some("case1-swarm4")),
+        ("--rerun", Some("x.rrd")),
         "a swarm's record is reviewed with replay",
     ),
     (
-        "--firmware",
-        Some("cf2"),
-        "--uri",
-        Some("udp://127.0.0.1:19850"),
+        ("--firmware", Some("cf2")),
+        ("--uri", Some("udp://127.0.0.1:19850")),
         "the firmware has its own loopback link",
     ),
     (
-        "--firmware",
-        Some("cf2"),
-        "--mocap",
-        Some("vicon://0.0.0.0:51001"),
+        ("--firmware", Some("cf2")),
+        ("--mocap", Some("vicon://0.0.0.0:51001")),
         "the firmware has its own mocap",
     ),
     (
-        "--firmware",
-        Some("cf2"),
-        "--fast",
-        None,
+        ("--firmware", Some("cf2")),
+        ("--fast", None),
         "the firmware runs in real time",
     ),
     (
-        "--firmware",
-        Some("cf2"),
-        "--swarm",
-        Some("case1-swarm4"),
+        ("--firmware", Some("cf2")),
+        ("--swarm", Some("case1-swarm4")),
         "the firmware flies one drone",
     ),
 ];
@@ -75,7 +59,7 @@ const ILLEGAL: [(&str, Option<&str>, &str, Option<&str>, &str); 9] = [
 #[test]
 fn every_illegal_pair_of_fly_flags_is_refused_in_one_line_naming_both() {
     let dir = tempfile::tempdir().expect("tempdir");
-    for (a, a_value, b, b_value, why) in ILLEGAL {
+    for ((a, a_value), (b, b_value), why) in ILLEGAL {
         let mut args = vec!["fly", "--scene", "case1", a];
         args.extend(a_value);
         args.push(b);
@@ -84,7 +68,10 @@ fn every_illegal_pair_of_fly_flags_is_refused_in_one_line_naming_both() {
         let line = assert_bad_input(&out, &format!("{a} with {b} ({why})"));
         if b == "--rerun" && !cfg!(feature = "rerun") {
             // A build without rerun refuses any --rerun first, when it parses the value.
-            assert!(line.contains("--rerun") && line.contains("--features rerun"), "{line}");
+            assert!(
+                line.contains("--rerun") && line.contains("--features rerun"),
+                "{line}"
+            );
             continue;
         }
         assert!(line.contains(a) && line.contains(b), "{a} with {b}: {line}");

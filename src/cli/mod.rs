@@ -49,7 +49,7 @@ enum Command {
     #[command(subcommand)]
     Scene(SceneCommand),
     /// Fly a scene: plans the field if it is missing or stale, then flies it (SITL by default).
-    Fly(FlyArgs),
+    Fly(Box<FlyArgs>),
     /// Build learning datasets (meshes, features, targets); export or time a training batch.
     #[cfg(feature = "learn")]
     #[command(subcommand)]
@@ -463,7 +463,10 @@ fn run(cli: Cli) -> Result<(), CliError> {
             repeats,
             json,
         }) => timing::time_field(&field, repeats, json),
-        Command::Fly(args) => fly::fly(args.opts, args.model.as_ref()),
+        Command::Fly(args) => {
+            let args = *args;
+            fly::fly(args.opts, args.model.as_ref())
+        }
         Command::Sitl(args) => sitl(args),
         Command::Stop { uri } => emergency_stop(&uri),
         Command::Replay {
