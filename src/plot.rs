@@ -131,12 +131,15 @@ pub fn render_field_png(
         reason: e.to_string(),
     };
     let (min, max) = bounds(&scene.arena);
-    let margin_px = 30u32;
+    // Left: the y axis's labels; right: the colour bar of V; bottom: the x axis's labels.
+    let margin_px = 56u32;
+    let right_px = 96u32;
+    let bottom_px = 46u32;
     let top_px = 50u32;
-    let plot_w = opts.width_px.max(200) - 2 * margin_px;
+    let plot_w = opts.width_px.max(300) - margin_px - right_px;
     let scale = plot_w as f64 / (max[0] - min[0]);
     let plot_h = ((max[1] - min[1]) * scale).ceil() as u32;
-    let (w, h) = (plot_w + 2 * margin_px, plot_h + top_px + margin_px);
+    let (w, h) = (plot_w + margin_px + right_px, plot_h + top_px + bottom_px);
     let view = View {
         min,
         scale,
@@ -193,42 +196,178 @@ pub fn render_field_png(
         }
     }
 
+    // The colour bar's gradient, V = 0 at the bottom to the largest V at the top.
+    let bar_x = margin_px + plot_w + 24;
+    for y in top_px..top_px + plot_h {
+        let s = 1.0 - f64::from(y - top_px) / f64::from(plot_h.max(2) - 1);
+        let c = ViridisRGB.get_color(s);
+        for x in bar_x..bar_x + COLOUR_BAR_WIDTH_PX {
+            let i = ((y * w + x) * 3) as usize;
+            buf[i..i + 3].copy_from_slice(&[c.0, c.1, c.2]);
+        }
+    }
+
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         draw_vectors(&root, field, scene, &view, opts).map_err(|e| err(&e))?;
+        let frame = Frame {
+            view,
+            max,
+            plot_w,
+            bar_x,
+            vmax,
+        };
+        draw_axes(&root, &frame, font_available()).map_err(|e| err(&e))?;
         if font_available() {
-            let eps = field.provenance().temperature_m;
-            let law = if eps == 1.0 {
-                "V = -ln z".to_string()
-            } else {
-                format!("V = -{eps} ln z")
-            };
-            let title = format!(
-                "{}: {law} ({}, {}), {} nodes; max V {:.2} m",
-                scene.name,
-                field.provenance().model_id,
-                field.provenance().variant,
-                field.mesh().node_count(),
-                vmax
-            );
-            root.draw(&Text::new(
-                title,
-                (margin_px as i32, 14),
-                ("sans-serif", 18).into_font(),
-            ))
-            .map_err(|e| err(&e))?;
-            let legend =
-                "colour: V (low = dark); lines: policy streamlines; green: start; red: goal";
-            root.draw(&Text::new(
-                legend,
-                (margin_px as i32, 34),
-                ("sans-serif", 13).into_font(),
-            ))
-            .map_err(|e| err(&e))?;
+            draw_title(&root, field, scene, margin_px as i32, vmax).map_err(|e| err(&e))?;
         }
         root.present().map_err(|e| err(&e))?;
     }
     image::save_buffer(path, &buf, w, h, image::ColorType::Rgb8).map_err(|e| err(&e))
+}
+
+/// The title (scene, law, model, mesh, largest V) and the legend line above the plot.
+fn draw_title<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    field: &Field,
+    scene: &Scene,
+    left_px: i32,
+    vmax: f64,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    let eps = field.provenance().temperature_m;
+    let law = if eps == 1.0 {
+        "V = -ln z".to_string()
+    } else {
+        format!("V = -{eps} ln z")
+    };
+    let title = format!(
+        "{}: {law} ({}, {}), {} nodes; max V {:.2} m",
+        scene.name,
+        field.provenance().model_id,
+        field.provenance().variant,
+        field.mesh().node_count(),
+        vmax
+    );
+    root.draw(&Text::new(
+        title,
+        (left_px, 14),
+        ("sans-serif", 18).into_font(),
+    ))?;
+    let legend = "colour: V, m (bar, right); lines: policy streamlines; green: start; red: goal; axes in metres";
+    root.draw(&Text::new(
+        legend,
+        (left_px, 34),
+        ("sans-serif", 13).into_font(),
+    ))
+}
+
+/// Width of the colour bar of V, pixels.
+const COLOUR_BAR_WIDTH_PX: u32 = 18;
+
+/// Where the plot and its colour bar lie in the picture.
+struct Frame {
+    view: View,
+    /// The arena's upper corner, m.
+    max: Point2,
+    plot_w: u32,
+    /// Left edge of the colour bar, pixels.
+    bar_x: u32,
+    /// V at the top of the colour bar, m.
+    vmax: f64,
+}
+
+/// A round tick spacing (1, 2 or 5 × a power of ten) giving about `target` ticks over
+/// `span`.
+fn tick_step(span: f64, target: f64) -> f64 {
+    let raw = (span / target.max(1.0)).max(f64::MIN_POSITIVE);
+    let decade = 10f64.powf(raw.log10().floor());
+    [1.0, 2.0, 5.0, 10.0]
+        .into_iter()
+        .map(|m| m * decade)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * decade)
+}
+
+/// The multiples of `step` within `[lo, hi]` (a hair of slack at both ends).
+fn ticks(lo: f64, hi: f64, step: f64) -> Vec<f64> {
+    let first = (lo / step - 1e-9).ceil() as i64;
+    let last = (hi / step + 1e-9).floor() as i64;
+    (first..=last).map(|k| k as f64 * step).collect()
+}
+
+/// A tick's label: as many decimals as the step needs.
+fn tick_label(value: f64, step: f64) -> String {
+    let decimals = (-step.log10().floor()).max(0.0) as usize;
+    format!("{:.*}", decimals, value + 0.0)
+}
+
+/// The x and y axes in metres (a frame with ticks, labelled when a font is there) and the
+/// colour bar's frame, ticks and labels.
+fn draw_axes<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    frame: &Frame,
+    text: bool,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    let view = &frame.view;
+    let (x0, y0) = view.px(view.min);
+    let (x1, y1) = view.px(frame.max);
+    root.draw(&Rectangle::new([(x0, y1), (x1, y0)], BLACK.stroke_width(1)))?;
+    use plotters::style::text_anchor::{HPos, Pos, VPos};
+    let font = ("sans-serif", 13).into_font().color(&BLACK);
+    let centred = font.pos(Pos::new(HPos::Center, VPos::Top));
+    let right_aligned = font.pos(Pos::new(HPos::Right, VPos::Center));
+    let left_aligned = font.pos(Pos::new(HPos::Left, VPos::Center));
+    let span = (frame.max[0] - view.min[0]).max(frame.max[1] - view.min[1]);
+    let step = tick_step(span, 8.0);
+    for x in ticks(view.min[0], frame.max[0], step) {
+        let (px, _) = view.px([x, view.min[1]]);
+        root.draw(&PathElement::new(vec![(px, y0), (px, y0 + 5)], BLACK))?;
+        if text {
+            root.draw(&Text::new(
+                tick_label(x, step),
+                (px, y0 + 7),
+                centred.clone(),
+            ))?;
+        }
+    }
+    for y in ticks(view.min[1], frame.max[1], step) {
+        let (_, py) = view.px([view.min[0], y]);
+        root.draw(&PathElement::new(vec![(x0 - 5, py), (x0, py)], BLACK))?;
+        if text {
+            root.draw(&Text::new(
+                tick_label(y, step),
+                (x0 - 8, py),
+                right_aligned.clone(),
+            ))?;
+        }
+    }
+    let bar = (
+        frame.bar_x as i32,
+        frame.bar_x as i32 + COLOUR_BAR_WIDTH_PX as i32,
+    );
+    root.draw(&Rectangle::new(
+        [(bar.0, y1), (bar.1, y0)],
+        BLACK.stroke_width(1),
+    ))?;
+    let v_step = tick_step(frame.vmax, 5.0);
+    for v in ticks(0.0, frame.vmax, v_step) {
+        let py = y0 - ((v / frame.vmax) * f64::from(y0 - y1)).round() as i32;
+        root.draw(&PathElement::new(vec![(bar.1, py), (bar.1 + 4, py)], BLACK))?;
+        if text {
+            root.draw(&Text::new(
+                tick_label(v, v_step),
+                (bar.1 + 6, py),
+                left_aligned.clone(),
+            ))?;
+        }
+    }
+    if text {
+        let mid_x = x0 + frame.plot_w as i32 / 2;
+        root.draw(&Text::new("x (m)", (mid_x, y0 + 24), centred.clone()))?;
+        root.draw(&Text::new("y (m)", (4, y1 - 16), font.clone()))?;
+        root.draw(&Text::new("V (m)", (bar.0 - 4, y1 - 16), font))?;
+    }
+    Ok(())
 }
 
 fn draw_vectors<DB: DrawingBackend>(
@@ -329,4 +468,34 @@ pub fn bounds(points: &[Point2]) -> (Point2, Point2) {
         }
     }
     (min, max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tick_steps_are_round_and_give_about_the_asked_count() {
+        assert_eq!(tick_step(4.0, 8.0), 0.5);
+        assert_eq!(tick_step(3.0, 8.0), 0.5);
+        assert_eq!(tick_step(10.0, 8.0), 2.0);
+        assert_eq!(tick_step(0.9, 5.0), 0.2);
+        for span in [0.013, 0.7, 3.3, 47.0, 900.0] {
+            let step = tick_step(span, 8.0);
+            let count = span / step;
+            assert!(
+                (3.0..=8.0).contains(&count),
+                "{span}: step {step}, {count} ticks"
+            );
+        }
+    }
+
+    #[test]
+    fn ticks_are_the_multiples_of_the_step_inside_the_range() {
+        assert_eq!(ticks(-2.0, 2.0, 1.0), vec![-2.0, -1.0, 0.0, 1.0, 2.0]);
+        assert_eq!(ticks(-1.9, 0.3, 0.5), vec![-1.5, -1.0, -0.5, 0.0]);
+        assert_eq!(tick_label(-0.5, 0.5), "-0.5");
+        assert_eq!(tick_label(2.0, 1.0), "2");
+        assert_eq!(tick_label(-0.0, 0.5), "0.0");
+    }
 }

@@ -241,9 +241,14 @@ fn report_log(
     })
 }
 
-/// The run's scene file, if it is still there with the same hash.
+/// The run's scene, if it is still there with the same hash: its file, or, for a scene
+/// the binary carries (source `NAME (shipped)`), the shipped one.
 pub(crate) fn load_scene(file: Option<&str>, sha256: Option<&str>) -> Option<Scene> {
-    let scene = Scene::load(Path::new(file?)).ok()?;
+    let file = file?;
+    let scene = match file.strip_suffix(" (shipped)") {
+        Some(name) => Scene::shipped(name)?.ok()?,
+        None => Scene::load(Path::new(file)).ok()?,
+    };
     (sha256.is_none_or(|h| h == scene.sha256)).then_some(scene)
 }
 
@@ -553,10 +558,25 @@ fn room_chart<'p>(
         .clamp(200, 2 * TOP_DOWN_PX);
     let root = BitMapBackend::new(path, (TOP_DOWN_PX, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .margin(10)
+    let text = crate::plot::font_available();
+    let mut builder = ChartBuilder::on(&root);
+    builder.margin(10);
+    if text {
+        builder.x_label_area_size(36).y_label_area_size(48);
+    }
+    let mut chart = builder
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(|e| err(&e))?;
+    if text {
+        // Axes in metres; no grid, so the room reads as it is.
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("x (m)")
+            .y_desc("y (m)")
+            .draw()
+            .map_err(|e| err(&e))?;
+    }
     draw(&mut chart)?;
     root.present().map_err(|e| err(&e))
 }
@@ -652,4 +672,19 @@ fn draw_flight(
         .draw_series(LineSeries::new(pts(flown), RED.stroke_width(2)))
         .map_err(|e| err(&e))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_record_of_a_shipped_scene_finds_it_again_while_the_hash_matches() {
+        let case1 = Scene::shipped("case1").expect("ships").expect("valid");
+        let found = load_scene(Some(&case1.source), Some(&case1.sha256)).expect("found");
+        assert_eq!(found.sha256, case1.sha256);
+        assert!(load_scene(Some(&case1.source), Some("0000")).is_none());
+        assert!(load_scene(Some("no-such-room (shipped)"), None).is_none());
+        assert!(load_scene(Some("/no/such/file.toml"), None).is_none());
+    }
 }
