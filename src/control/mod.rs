@@ -14,6 +14,8 @@ mod controller;
 mod descent;
 mod estimator;
 mod flight;
+#[cfg(test)]
+mod flight_tests;
 mod reference;
 
 pub use config::{
