@@ -56,23 +56,46 @@ struct Conditions {
     stuck: bool,
 }
 
-/// A case: its name, what goes wrong at time t, the phases it must go through after the
-/// start (`WaitingForMocap`), and the failsafe reason's name it must show, if any.
-struct Case {
-    name: &'static str,
-    script: fn(f64) -> Conditions,
-    phases: &'static [FlightPhase],
-    failsafe: Option<&'static str>,
+/// What goes wrong, from [`FAULT_S`] on (in cruise: following from ~6.3 s, at the goal
+/// ~12 s).
+#[derive(Debug, Clone, Copy)]
+enum Fault {
+    None,
+    MocapLost,
+    /// Mocap silent this long, s.
+    MocapGap(f64),
+    MocapFrozen,
+    /// One pose 1 m off.
+    MocapJump,
+    /// The link silent this long, s.
+    RadioSilent(f64),
+    LowBattery,
+    Operator(OperatorRequest),
+    /// From the start: the motors never lift the drone.
+    NoLiftOff,
 }
 
-/// The fault time of every case: in cruise (following from ~6.3 s, to the goal ~12 s).
 const FAULT_S: f64 = 8.0;
 
-fn after(t: f64, from: f64, c: Conditions) -> Conditions {
-    if t >= from {
+impl Fault {
+    /// The conditions at time `t`.
+    fn at(self, t: f64) -> Conditions {
+        let on = t >= FAULT_S;
+        let within = |d: f64| (FAULT_S..FAULT_S + d).contains(&t);
+        let mut c = Conditions::default();
+        match self {
+            Self::None => {}
+            Self::MocapLost => c.mocap_silent = on,
+            Self::MocapGap(d) => c.mocap_silent = within(d),
+            Self::MocapFrozen => c.mocap_frozen = on,
+            Self::MocapJump => c.mocap_offset_m = if within(0.011) { 1.0 } else { 0.0 },
+            Self::RadioSilent(d) => c.link_silent_since_s = within(d).then_some(FAULT_S),
+            Self::LowBattery => c.battery_v = on.then_some(3.0),
+            Self::Operator(request) if on => c.operator = request,
+            Self::Operator(_) => {}
+            Self::NoLiftOff => c.stuck = true,
+        }
         c
-    } else {
-        Conditions::default()
     }
 }
 
@@ -81,188 +104,62 @@ use FlightPhase::{
     TakingOff, Unlocking,
 };
 
-const NORMAL: &[FlightPhase] = &[
-    Unlocking,
-    TakingOff,
-    Settling,
-    Following,
-    HoveringAtGoal,
-    Landing,
-    Done,
+/// Up to cruise.
+const UP: [FlightPhase; 4] = [Unlocking, TakingOff, Settling, Following];
+
+/// The table: the fault, the phases after cruise (all but the no-lift-off case start
+/// with [`UP`]), the failsafe reason's name it must show, if any.
+const CASES: [(Fault, &[FlightPhase], Option<&str>); 11] = [
+    (Fault::None, &[HoveringAtGoal, Landing, Done], None),
+    (
+        Fault::MocapLost,
+        &[Holding, LandingInPlace, Done],
+        Some("MocapLost"),
+    ),
+    (
+        Fault::MocapGap(0.3),
+        &[Holding, Following, HoveringAtGoal, Landing, Done],
+        Some("MocapStale"),
+    ),
+    (
+        Fault::MocapFrozen,
+        &[Holding, LandingInPlace, Done],
+        Some("MocapFrozen"),
+    ),
+    (Fault::MocapJump, &[Landing, Done], Some("PoseJump")),
+    (
+        Fault::RadioSilent(0.3),
+        &[
+            RadioLost,
+            Settling,
+            Following,
+            HoveringAtGoal,
+            Landing,
+            Done,
+        ],
+        Some("RadioLost"),
+    ),
+    (
+        Fault::RadioSilent(2.0),
+        &[RadioLost, Landing, Done],
+        Some("RadioLost"),
+    ),
+    (Fault::LowBattery, &[Landing, Done], Some("LowBattery")),
+    (
+        Fault::Operator(OperatorRequest::Land),
+        &[Landing, Done],
+        None,
+    ),
+    (Fault::Operator(OperatorRequest::StopMotors), &[Done], None),
+    (Fault::NoLiftOff, &[], Some("NoLiftOff")),
 ];
 
-fn cases() -> Vec<Case> {
-    vec![
-        Case {
-            name: "a clean flight",
-            script: |_| Conditions::default(),
-            phases: NORMAL,
-            failsafe: None,
-        },
-        Case {
-            name: "mocap lost for good in cruise",
-            script: |t| {
-                after(
-                    t,
-                    FAULT_S,
-                    Conditions {
-                        mocap_silent: true,
-                        ..Conditions::default()
-                    },
-                )
-            },
-            phases: &[
-                Unlocking,
-                TakingOff,
-                Settling,
-                Following,
-                Holding,
-                LandingInPlace,
-                Done,
-            ],
-            failsafe: Some("MocapLost"),
-        },
-        Case {
-            name: "mocap gone 0.3 s in cruise",
-            script: |t| Conditions {
-                mocap_silent: (FAULT_S..FAULT_S + 0.3).contains(&t),
-                ..Conditions::default()
-            },
-            phases: &[
-                Unlocking,
-                TakingOff,
-                Settling,
-                Following,
-                Holding,
-                Following,
-                HoveringAtGoal,
-                Landing,
-                Done,
-            ],
-            failsafe: Some("MocapStale"),
-        },
-        Case {
-            name: "a frozen tracker in cruise",
-            script: |t| {
-                after(
-                    t,
-                    FAULT_S,
-                    Conditions {
-                        mocap_frozen: true,
-                        ..Conditions::default()
-                    },
-                )
-            },
-            phases: &[
-                Unlocking,
-                TakingOff,
-                Settling,
-                Following,
-                Holding,
-                LandingInPlace,
-                Done,
-            ],
-            failsafe: Some("MocapFrozen"),
-        },
-        Case {
-            name: "a tracker jump in cruise",
-            script: |t| Conditions {
-                mocap_offset_m: if (FAULT_S..FAULT_S + 0.011).contains(&t) {
-                    1.0
-                } else {
-                    0.0
-                },
-                ..Conditions::default()
-            },
-            phases: &[Unlocking, TakingOff, Settling, Following, Landing, Done],
-            failsafe: Some("PoseJump"),
-        },
-        Case {
-            name: "the radio silent 0.3 s in cruise",
-            script: |t| Conditions {
-                link_silent_since_s: (FAULT_S..FAULT_S + 0.3).contains(&t).then_some(FAULT_S),
-                ..Conditions::default()
-            },
-            phases: &[
-                Unlocking,
-                TakingOff,
-                Settling,
-                Following,
-                RadioLost,
-                Settling,
-                Following,
-                HoveringAtGoal,
-                Landing,
-                Done,
-            ],
-            failsafe: Some("RadioLost"),
-        },
-        Case {
-            name: "the radio silent 2 s in cruise",
-            script: |t| Conditions {
-                link_silent_since_s: (FAULT_S..FAULT_S + 2.0).contains(&t).then_some(FAULT_S),
-                ..Conditions::default()
-            },
-            phases: &[
-                Unlocking, TakingOff, Settling, Following, RadioLost, Landing, Done,
-            ],
-            failsafe: Some("RadioLost"),
-        },
-        Case {
-            name: "a low battery in cruise",
-            script: |t| {
-                after(
-                    t,
-                    FAULT_S,
-                    Conditions {
-                        battery_v: Some(3.0),
-                        ..Conditions::default()
-                    },
-                )
-            },
-            phases: &[Unlocking, TakingOff, Settling, Following, Landing, Done],
-            failsafe: Some("LowBattery"),
-        },
-        Case {
-            name: "the operator asks to land in cruise",
-            script: |t| {
-                after(
-                    t,
-                    FAULT_S,
-                    Conditions {
-                        operator: OperatorRequest::Land,
-                        ..Conditions::default()
-                    },
-                )
-            },
-            phases: &[Unlocking, TakingOff, Settling, Following, Landing, Done],
-            failsafe: None,
-        },
-        Case {
-            name: "the operator stops the motors in cruise",
-            script: |t| {
-                after(
-                    t,
-                    FAULT_S,
-                    Conditions {
-                        operator: OperatorRequest::StopMotors,
-                        ..Conditions::default()
-                    },
-                )
-            },
-            phases: &[Unlocking, TakingOff, Settling, Following, Done],
-            failsafe: None,
-        },
-        Case {
-            name: "a drone that never lifts off",
-            script: |_| Conditions {
-                stuck: true,
-                ..Conditions::default()
-            },
-            phases: &[Unlocking, TakingOff, Done],
-            failsafe: Some("NoLiftOff"),
-        },
-    ]
+/// The phases a case must pass through, in order.
+fn expected_phases(fault: Fault, after_cruise: &[FlightPhase]) -> Vec<FlightPhase> {
+    match fault {
+        Fault::NoLiftOff => vec![Unlocking, TakingOff, Done],
+        _ => UP.iter().chain(after_cruise).copied().collect(),
+    }
 }
 
 /// What a case's flight went through: the phases entered, the failsafe reasons shown,
@@ -273,7 +170,7 @@ struct Flown {
     end_m: [f64; 3],
 }
 
-fn fly(script: fn(f64) -> Conditions) -> Flown {
+fn fly(fault: Fault) -> Flown {
     let mission = Mission {
         goal: Goal {
             position: [2.0, 0.0],
@@ -298,7 +195,7 @@ fn fly(script: fn(f64) -> Conditions) -> Flown {
     let dt = 0.01;
     for tick in 0..6000u32 {
         let t = f64::from(tick) * dt;
-        let c = script(t);
+        let c = fault.at(t);
         let pose = MocapPose {
             t_valid_s: t,
             frame_number: tick,
@@ -364,23 +261,24 @@ fn failsafe_name(reason: &FailsafeReason) -> String {
 #[test]
 fn every_fault_goes_through_the_phases_its_table_row_names() {
     let mut wrong = Vec::new();
-    for case in cases() {
-        let flown = fly(case.script);
-        if flown.phases != case.phases {
+    for (fault, after_cruise, failsafe) in CASES {
+        let flown = fly(fault);
+        let expected = expected_phases(fault, after_cruise);
+        if flown.phases != expected {
             wrong.push(format!(
-                "{}: {:?}, expected {:?}",
-                case.name, flown.phases, case.phases
+                "{fault:?}: {:?}, expected {expected:?}",
+                flown.phases
             ));
         }
-        if let Some(reason) = case.failsafe {
-            if !flown.failsafes.iter().any(|f| f == reason) {
-                wrong.push(format!(
-                    "{}: failsafes {:?}, expected {reason}",
-                    case.name, flown.failsafes
-                ));
+        match failsafe {
+            Some(reason) if !flown.failsafes.iter().any(|f| f == reason) => wrong.push(format!(
+                "{fault:?}: failsafes {:?}, expected {reason}",
+                flown.failsafes
+            )),
+            None if !flown.failsafes.is_empty() => {
+                wrong.push(format!("{fault:?}: failsafes {:?}", flown.failsafes));
             }
-        } else if !flown.failsafes.is_empty() {
-            wrong.push(format!("{}: failsafes {:?}", case.name, flown.failsafes));
+            _ => {}
         }
     }
     assert!(wrong.is_empty(), "\n{}", wrong.join("\n"));
@@ -388,19 +286,17 @@ fn every_fault_goes_through_the_phases_its_table_row_names() {
 
 #[test]
 fn a_flight_ends_on_the_floor_and_only_a_clean_one_at_the_goal() {
-    for case in cases() {
-        let flown = fly(case.script);
-        let stops_in_the_air = case.name.contains("stops the motors");
-        if !stops_in_the_air {
+    for (fault, after_cruise, _) in CASES {
+        let flown = fly(fault);
+        if !matches!(fault, Fault::Operator(OperatorRequest::StopMotors)) {
             assert!(
                 flown.end_m[2] < 0.05,
-                "{}: ends at {:?}",
-                case.name,
+                "{fault:?}: ends at {:?}",
                 flown.end_m
             );
         }
         let at_goal = (flown.end_m[0] - 2.0).hypot(flown.end_m[1]) < 0.1;
-        let should = case.phases.contains(&HoveringAtGoal);
-        assert_eq!(at_goal, should, "{}: ends at {:?}", case.name, flown.end_m);
+        let should = after_cruise.contains(&HoveringAtGoal);
+        assert_eq!(at_goal, should, "{fault:?}: ends at {:?}", flown.end_m);
     }
 }
