@@ -12,7 +12,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use super::fly::{conclude, flight_config, mocap_source, run_metadata, FlyOptions};
+use super::fly_options::{conclude, flight_config, mocap_source, run_metadata, FlyOptions};
 use super::{load_model, load_scene, resolve_named, write_parent, CliError, Named};
 use crate::bus::{BusTransport, Station, StationConfig};
 use crate::daemon::{fly_swarm as fly_paced_swarm, run_swarm_lockstep, SwarmEndpoints};
@@ -101,8 +101,8 @@ fn check_supported(opts: &FlyOptions, swarm: &Swarm) -> Result<SwarmRun, CliErro
     let ids = crate::mocap::rigid_body_ids(
         &stream,
         &names,
-        super::fly::MODEL_DEFINITIONS_TRIES,
-        super::fly::MODEL_DEFINITIONS_TIMEOUT,
+        super::fly_options::MODEL_DEFINITIONS_TRIES,
+        super::fly_options::MODEL_DEFINITIONS_TIMEOUT,
     )
     .map_err(CliError::input)?;
     for ((d, name), id) in swarm.drones.iter().zip(&names).zip(&ids) {

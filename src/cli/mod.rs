@@ -11,6 +11,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod fly;
+mod fly_options;
 mod fly_swarm;
 #[cfg(feature = "learn")]
 mod learn;
@@ -285,7 +286,7 @@ fn parse_crop(text: &str) -> Result<[usize; 4], String> {
 #[derive(Debug, clap::Args)]
 struct FlyArgs {
     #[command(flatten)]
-    opts: fly::FlyOptions,
+    opts: fly_options::FlyOptions,
     /// Coefficient model when the field must be planned: `unlearned`, `unlearned:ε`
     /// (k = c = 1 at temperature ε metres) or a .safetensors file (default: the shipped
     /// models/rooms.safetensors).

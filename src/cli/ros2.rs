@@ -3,7 +3,7 @@
 //! refused with one line, and the types below are empty, so the flight code reads the
 //! same in both builds.
 
-use super::fly::FlyOptions;
+use super::fly_options::FlyOptions;
 use super::CliError;
 use crate::bus::ros2::{self, MirroredDrone};
 

@@ -16,7 +16,7 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 
-use super::{RecordError, RunMetadata};
+use super::{LoggedCounts, RecordError, RunMetadata};
 use crate::field::Field;
 use crate::record::Record;
 use crate::scene::Scene;
@@ -82,17 +82,6 @@ impl std::str::FromStr for RerunTarget {
     fn from_str(text: &str) -> Result<Self, String> {
         Self::parse(text)
     }
-}
-
-/// What a live view logged.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct LoggedCounts {
-    /// Records taken in.
-    pub records: u64,
-    /// Ticks (rows of records sharing a stamp) logged on the timeline.
-    pub ticks: usize,
-    /// Drone poses (body transforms) logged.
-    pub poses: usize,
 }
 
 /// What [`LiveRerun::finish`] reports.

@@ -33,7 +33,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use self::live::{LiveRerun, LiveStats, LoggedCounts, RerunTarget, DEFAULT_VIEWER_URL};
+pub use self::live::{LiveRerun, LiveStats, RerunTarget, DEFAULT_VIEWER_URL};
 pub use self::mcap::{RecordSink, RecordStats, Recorder, RecorderHandle, RecorderOptions, Topic};
 pub use self::merge::{merge_missions, MergeSummary};
 pub use self::replay::{
@@ -44,6 +44,17 @@ pub use self::report::{report, report_drone, report_mission, MissionReport, Repo
 pub(crate) use self::stream::tick_records;
 pub use self::stream::{JitterSummary, Record, TruthSample};
 use crate::scene::{Goal, Point2, Scene};
+
+/// What a rerun logger logged: a live view (`fly --rerun`) or `replay --rrd`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LoggedCounts {
+    /// Records taken in.
+    pub records: u64,
+    /// Ticks (rows of records sharing a stamp) logged on the timeline.
+    pub ticks: usize,
+    /// Drone poses (body transforms) logged.
+    pub poses: usize,
+}
 
 /// Name of the MCAP metadata record describing the run.
 pub const RUN_METADATA_NAME: &str = "groundstation.run";

@@ -31,9 +31,9 @@ use rerun::{
     Transform3D,
 };
 
-use super::live::LoggedCounts;
 use super::replay::{FlightLog, TickAssembler, TickRow};
 use super::report::load_scene;
+use super::LoggedCounts;
 use super::{RecordError, SceneOutline};
 use crate::control::EventCause;
 use crate::field::Field;

@@ -18,8 +18,63 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use super::neural::{softplus, Normalisation, COEFFICIENT_FLOOR};
 use super::ModelError;
+
+/// Lower bound added to both softplus heads, so `k, c ≥ 1e-3` whatever the weights.
+pub const COEFFICIENT_FLOOR: f64 = 1e-3;
+/// Smallest standard deviation used to standardise a feature (a constant feature is
+/// centred, not blown up).
+pub(crate) const MIN_FEATURE_STD: f64 = 1e-8;
+
+/// Per-feature standardisation `x' = (x − mean) / std`, measured on the training set.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Normalisation {
+    /// Mean of each feature column.
+    pub mean: Vec<f64>,
+    /// Standard deviation of each feature column (at least 1e-8).
+    pub std: Vec<f64>,
+}
+
+impl Normalisation {
+    /// The identity standardisation for `inputs` features.
+    pub fn identity(inputs: usize) -> Self {
+        Self {
+            mean: vec![0.0; inputs],
+            std: vec![1.0; inputs],
+        }
+    }
+
+    /// Mean and standard deviation of each column over all rows of the row-major
+    /// matrices `blocks` (each `rows × cols`).
+    pub fn measure<'a>(cols: usize, blocks: impl IntoIterator<Item = &'a [f64]>) -> Self {
+        let mut sum = vec![0.0; cols];
+        let mut sum2 = vec![0.0; cols];
+        let mut count = 0usize;
+        for block in blocks {
+            for row in block.chunks_exact(cols) {
+                for (j, &x) in row.iter().enumerate() {
+                    sum[j] += x;
+                    sum2[j] += x * x;
+                }
+                count += 1;
+            }
+        }
+        let n = count.max(1) as f64;
+        let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+        let std = sum2
+            .iter()
+            .zip(&mean)
+            .map(|(s2, m)| (s2 / n - m * m).max(0.0).sqrt().max(MIN_FEATURE_STD))
+            .collect();
+        Self { mean, std }
+    }
+}
+
+/// `softplus(x) = max(x, 0) + ln(1 + e^{−|x|})`, stable for large |x|.
+pub fn softplus(x: f64) -> f64 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
 
 /// Elements per parallel chunk of the element-wise passes.
 const CHUNK: usize = 1 << 14;

@@ -20,6 +20,7 @@ use std::path::Path;
 use faer::Par;
 use sha2::{Digest, Sha256};
 
+pub use super::mlp::{softplus, Normalisation, COEFFICIENT_FLOOR};
 use super::mlp::{Layer, Mlp, MlpWorkspace};
 use super::{CoefficientModel, Coefficients, ModelError};
 use crate::features::Features;
@@ -30,8 +31,6 @@ use crate::targets::Objective;
 pub const HIDDEN_WIDTH: usize = 128;
 /// Number of hidden layers (paper, appendix E).
 pub const HIDDEN_LAYERS: usize = 4;
-/// Lower bound added to both softplus heads, so `k, c ≥ 1e-3` whatever the weights.
-pub const COEFFICIENT_FLOOR: f64 = 1e-3;
 /// The safetensors header key that holds the JSON metadata.
 pub const METADATA_KEY: &str = "groundstation";
 /// The value of [`ModelMetadata::format`] this build reads and writes.
@@ -39,58 +38,9 @@ pub const MODEL_FORMAT: &str = "groundstation-neural-nf/1";
 /// A named F32 tensor as stored in a file: `(name, shape, values)`.
 pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
 
-/// Smallest standard deviation used to standardise a feature (a constant feature is
-/// centred, not blown up).
-const MIN_FEATURE_STD: f64 = 1e-8;
-
 /// Feature rows evaluated per GEMM block: large enough for the GEMM to run at speed,
 /// small enough that the hidden activations stay in cache.
 const ROWS_PER_BLOCK: usize = 2048;
-
-/// Per-feature standardisation `x' = (x − mean) / std`, measured on the training set.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Normalisation {
-    /// Mean of each feature column.
-    pub mean: Vec<f64>,
-    /// Standard deviation of each feature column (at least 1e-8).
-    pub std: Vec<f64>,
-}
-
-impl Normalisation {
-    /// The identity standardisation for `inputs` features.
-    pub fn identity(inputs: usize) -> Self {
-        Self {
-            mean: vec![0.0; inputs],
-            std: vec![1.0; inputs],
-        }
-    }
-
-    /// Mean and standard deviation of each column over all rows of the row-major
-    /// matrices `blocks` (each `rows × cols`).
-    pub fn measure<'a>(cols: usize, blocks: impl IntoIterator<Item = &'a [f64]>) -> Self {
-        let mut sum = vec![0.0; cols];
-        let mut sum2 = vec![0.0; cols];
-        let mut count = 0usize;
-        for block in blocks {
-            for row in block.chunks_exact(cols) {
-                for (j, &x) in row.iter().enumerate() {
-                    sum[j] += x;
-                    sum2[j] += x * x;
-                }
-                count += 1;
-            }
-        }
-        let n = count.max(1) as f64;
-        let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
-        let std = sum2
-            .iter()
-            .zip(&mean)
-            .map(|(s2, m)| (s2 / n - m * m).max(0.0).sqrt().max(MIN_FEATURE_STD))
-            .collect();
-        Self { mean, std }
-    }
-}
 
 /// What a model file says about itself (the JSON under [`METADATA_KEY`]).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -147,11 +97,6 @@ pub fn layer_widths(inputs: usize) -> Vec<usize> {
     widths.extend(std::iter::repeat_n(HIDDEN_WIDTH, HIDDEN_LAYERS));
     widths.push(2);
     widths
-}
-
-/// `softplus(x) = max(x, 0) + ln(1 + e^{−|x|})`, stable for large |x|.
-pub fn softplus(x: f64) -> f64 {
-    x.max(0.0) + (-x.abs()).exp().ln_1p()
 }
 
 /// A trained coefficient network with its metadata: the `neural-nf` model of `plan`.
@@ -670,7 +615,7 @@ mod tests {
         let n = Normalisation::measure(2, [&a[..], &b[..]]);
         assert!((n.mean[0] - 3.0).abs() < 1e-12);
         assert!((n.std[0] - (8.0f64 / 3.0).sqrt()).abs() < 1e-12);
-        assert_eq!(n.std[1], MIN_FEATURE_STD);
+        assert_eq!(n.std[1], super::super::mlp::MIN_FEATURE_STD);
     }
 
     #[test]
