@@ -2,7 +2,7 @@
 # Flies the same starts on the emulation (the in-process SITL, paced) and on the real
 # firmware in the loop (`fly --firmware`), case1 and case2, both reference modes, and
 # prints one markdown table of goal error, tracking RMS, least true clearance and flight
-# time per flight (the README's "The real firmware in the loop" table).
+# time per flight (the table of docs/firmware.md, "Flights on the real firmware beside the emulation").
 #
 #   firmware-config/compare-flights.sh [--firmware CF2_BINARY] [--out DIR] [--repeats N]
 #

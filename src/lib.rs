@@ -3,7 +3,7 @@
 //!
 //! A value travels scene → mesh → fem → features → model → solve → field at planning
 //! time, and mocap → control → link at flight time, with `sim` standing in for the
-//! outside world. Each stage is a module named after it; see the README for the map.
+//! outside world. Each stage is a module named after it; see the README ("Where the code is") and docs/architecture.md for the map.
 
 // The planning stages live in `groundstation-core` (crates/core, compiled at opt-level 3
 // in every profile); they are re-exported here under their own names.

@@ -48,7 +48,7 @@ fn assert_a_clean_flight(json: &serde_json::Value) {
         json["min_clearance_m"].as_f64().expect("number") >= 0.05,
         "{json}"
     );
-    // The emulation tracks case1 / case2 at 0.02–0.03 m RMS (README, "The real firmware
+    // The emulation tracks case1 / case2 at 0.02–0.03 m RMS (docs/firmware.md, "The real firmware
     // in the loop"); 1.5× the larger with room for a loaded host.
     assert!(
         json["tracking_rms_m"].as_f64().expect("number") <= 0.06,
@@ -183,7 +183,7 @@ fn fly_and_signal(bin: &str, dir: &std::path::Path, crtp: u16, mocap: u16, signa
 }
 
 /// One fault cell from `start`: flies it with the Vicon stream recorded, and checks the
-/// end the README's fault table writes down for it. Returns a line for the table.
+/// end the fault table of docs/firmware.md writes down for it. Returns a line for the table.
 fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
     use crate::sitl_support::{
         assert_a_blackout_ended_as_it_must, blackout_flight, firmware_sitl_with, free_port,
@@ -292,7 +292,7 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
     line
 }
 
-/// Every fault cell of the README's table on the real firmware with the app, from five
+/// Every fault cell of the table in docs/firmware.md on the real firmware with the app, from five
 /// starts each (`GS_STARTS=N` for fewer; `GS_FAULTS=killed,mocap` for some of the
 /// cells: blackout1, blackout3, forgood, killed, mocap, estop; `GS_SEED=N` for other
 /// sensor noise; `GS_KEEP_DIR=1` keeps each

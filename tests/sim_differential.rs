@@ -6,7 +6,7 @@
 //!
 //! Each scenario reduces what it saw to named facts (a supervisor state bitfield, a delay
 //! to a bit, a reply's bytes, a count). A fact that differs between the two must be in
-//! [`KNOWN_DIFFERENCES`] with its cause (the README shows the list): a difference not on
+//! [`KNOWN_DIFFERENCES`] with its cause (docs/firmware.md shows the list): a difference not on
 //! it fails the test, and so does a listed one that no longer differs (the list must stay
 //! true). Run with the firmware built:
 //! `GS_FIRMWARE_BIN=$(firmware-config/build.sh sitl) cargo test --test main sim_differential -- --ignored --nocapture`
@@ -20,7 +20,7 @@ use groundstation::link::crtp::Setpoint;
 use groundstation::sim::native::{ImuModel, NativeOptions, NativeSitl};
 use groundstation::sim::{SimConfig, Sitl};
 
-/// Facts that differ on purpose: (fact, cause). The README's "The emulation beside the
+/// Facts that differ on purpose: (fact, cause). docs/firmware.md's "The emulation beside the
 /// firmware" lists them.
 pub const KNOWN_DIFFERENCES: &[(&str, &str)] = &[
     (

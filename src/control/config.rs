@@ -213,7 +213,7 @@ pub struct FailsafeConfig {
 }
 
 /// Who flies the drone while the ground cannot see it. Measured on the real firmware
-/// (2a18fc2, mocap cut in cruise, README "Faults on the real firmware"): with the ground's
+/// (2a18fc2, mocap cut in cruise, docs/firmware.md, "Faults on the real firmware"): with the ground's
 /// angle mode and the drone holding the height, 15 of 15 cells touched down at
 /// 0.26–0.30 m/s and 14 clear of every wall (one drifted 0.465 m onto an obstacle); the
 /// drone's own estimate ended as written in 6 of 7, drifting up to 0.16 m while landing

@@ -104,7 +104,7 @@ impl ViconDatagram {
 /// `R = Rx(rx) · Ry(ry) · Rz(rz)` (rotate about x, then the new y, then the new z; the
 /// SDK's source, v1.8.0), so that is the default. Third-party stream receivers differ, so
 /// check it on the real system before the first flight (rotate the object 90° about each
-/// axis and compare the logged attitude): the README's first-flight checklist says how.
+/// axis and compare the logged attitude): docs/hardware.md, "First real flight", says how.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum EulerConvention {

@@ -1,7 +1,7 @@
 //! The swarm file: one `[[drone]]` table per drone (name, link, mocap object, start,
 //! goal, optional flight settings) and an optional `[separation]` table, TOML, read
 //! with serde (`deny_unknown_fields`) and checked against its scene ([`Swarm::validate`]);
-//! every failure is one line naming the file, the key and the reason (README, "Swarm").
+//! every failure is one line naming the file, the key and the reason (docs/swarm.md).
 
 use std::path::Path;
 
