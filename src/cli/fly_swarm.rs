@@ -13,7 +13,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use super::fly_options::{conclude, flight_config, mocap_source, run_metadata, FlyOptions};
-use super::{load_model, load_scene, resolve_named, write_parent, CliError, Named};
+use super::{load_model, load_named, load_scene, write_parent, CliError};
 use crate::bus::{BusTransport, Station, StationConfig};
 use crate::daemon::{fly_swarm as fly_paced_swarm, run_swarm_lockstep, SwarmEndpoints};
 use crate::daemon::{SwarmHooks, SwarmPlan, SwarmSummary};
@@ -258,17 +258,12 @@ fn mission_metadata(
 
 /// Loads `--swarm` (a file, or a shipped swarm by name) against `scene`.
 fn load_swarm(arg: &str, scene: &crate::scene::Scene) -> Result<Swarm, CliError> {
-    match resolve_named(arg, "swarms") {
-        Named::File(path) => Swarm::load(&path, scene).map_err(CliError::input),
-        Named::Shipped(name) => Swarm::shipped(&name, scene)
-            .ok_or_else(|| {
-                CliError::input(format!(
-                    "--swarm {name}: no such file, and no shipped swarm of that name ({})",
-                    crate::swarm::SHIPPED_SWARMS.join(", ")
-                ))
-            })?
-            .map_err(CliError::input),
-    }
+    load_named(
+        arg,
+        ("--swarm", "swarms", &crate::swarm::SHIPPED_SWARMS),
+        |path| Swarm::load(path, scene),
+        |name| Swarm::shipped(name, scene),
+    )
 }
 
 /// Runs `fly --swarm`: exit 0 when every drone reached its goal, 1 otherwise.

@@ -797,7 +797,7 @@ fn scene_name_from(path: &Path) -> String {
 }
 
 /// A name on the command line: a file to read, or a name shipped with the binary.
-pub(crate) enum Named {
+enum Named {
     /// A path given, or `DIR/NAME.toml` found in the working directory (a user's own
     /// copy there wins over the shipped one).
     File(PathBuf),
@@ -807,7 +807,7 @@ pub(crate) enum Named {
 
 /// Resolves `--scene` or `--swarm`: an existing path, anything that looks like a path,
 /// `dir/NAME.toml` in the working directory, else the name of a shipped file.
-pub(crate) fn resolve_named(arg: &str, dir: &str) -> Named {
+fn resolve_named(arg: &str, dir: &str) -> Named {
     let direct = PathBuf::from(arg);
     if direct.exists() || arg.ends_with(".toml") || arg.contains('/') {
         return Named::File(direct);
@@ -822,13 +822,30 @@ pub(crate) fn resolve_named(arg: &str, dir: &str) -> Named {
 /// Loads a scene named on the command line (a file, or a shipped scene by name); a
 /// failure is bad input.
 pub fn load_scene(arg: &str) -> Result<Scene, CliError> {
-    match resolve_named(arg, "scenes") {
-        Named::File(path) => Scene::load(&path).map_err(CliError::input),
-        Named::Shipped(name) => Scene::shipped(&name)
+    load_named(
+        arg,
+        ("--scene", "scenes", &crate::scene::SHIPPED_SCENES),
+        Scene::load,
+        Scene::shipped,
+    )
+}
+
+/// Loads `arg` of `flag` (a name looked up in `dir`, with its `shipped` names): the file
+/// by `load`, else the shipped one by `shipped`; a failure, or a name that is neither,
+/// is bad input in one line.
+pub(crate) fn load_named<T, E: std::fmt::Display>(
+    arg: &str,
+    (flag, dir, shipped_names): (&str, &str, &[&str]),
+    load: impl FnOnce(&Path) -> Result<T, E>,
+    shipped: impl FnOnce(&str) -> Option<Result<T, E>>,
+) -> Result<T, CliError> {
+    match resolve_named(arg, dir) {
+        Named::File(path) => load(&path).map_err(CliError::input),
+        Named::Shipped(name) => shipped(&name)
             .ok_or_else(|| {
                 CliError::input(format!(
-                    "--scene {name}: no such file, and no shipped scene of that name ({})",
-                    crate::scene::SHIPPED_SCENES.join(", ")
+                    "{flag} {name}: no such file, and nothing shipped of that name ({})",
+                    shipped_names.join(", ")
                 ))
             })?
             .map_err(CliError::input),
