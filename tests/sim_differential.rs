@@ -185,17 +185,13 @@ fn native() -> Native {
 const SUPERVISOR_INFO: u8 = 0x90;
 const SUPERVISOR_COMMAND: u8 = 0x91;
 
-/// The supervisor's state bitfield, asked as `groundstation stop` asks it.
+/// The supervisor's state bitfield, asked as `groundstation stop` asks it (again, up to
+/// three times, when a loaded host leaves a request unanswered for 100 ms).
 fn bitfield(peer: &mut dyn Peer) -> Option<u16> {
-    peer.send(&[SUPERVISOR_INFO, 0x0C]);
-    for _ in 0..10 {
-        for p in peer.wait(0.01) {
-            if let [SUPERVISOR_INFO, 0x8C, lo, hi] = p[..] {
-                return Some(u16::from_le_bytes([lo, hi]));
-            }
-        }
-    }
-    None
+    let reply = ask(peer, &[SUPERVISOR_INFO, 0x0C], |p| {
+        p.len() == 4 && p[1] == 0x8C
+    })?;
+    Some(u16::from_le_bytes([reply[2], reply[3]]))
 }
 
 /// The bitfield sampled every 40 ms for `for_s` while `each` runs before every sample
@@ -336,11 +332,9 @@ fn estop_watchdog_facts(peer: &mut dyn Peer) -> BTreeMap<String, String> {
         delay(first_with(&seen, LOCKED).zip(fed).map(|(l, f)| l - f)),
     );
     // Locked: arming is refused.
-    peer.send(&[SUPERVISOR_COMMAND, 0x01, 0x01]);
-    let reply = peer
-        .wait(0.1)
-        .into_iter()
-        .find(|p| p.first() == Some(&SUPERVISOR_COMMAND) && p.get(1) == Some(&0x81));
+    let reply = ask(peer, &[SUPERVISOR_COMMAND, 0x01, 0x01], |p| {
+        p.get(1) == Some(&0x81)
+    });
     f.insert("arming while locked: reply".into(), format!("{reply:02x?}"));
     f
 }
@@ -376,11 +370,9 @@ fn landed_estop_facts(peer: &mut dyn Peer) -> BTreeMap<String, String> {
         delay(first_with(&seen, LOCKED).zip(landed).map(|(l, d)| l - d)),
     );
     // The crash-recovery request with nothing crashed: granted, not crashed.
-    peer.send(&[SUPERVISOR_COMMAND, 0x02]);
-    let reply = peer
-        .wait(0.1)
-        .into_iter()
-        .find(|p| p.first() == Some(&SUPERVISOR_COMMAND) && p.get(1) == Some(&0x82));
+    let reply = ask(peer, &[SUPERVISOR_COMMAND, 0x02], |p| {
+        p.get(1) == Some(&0x82)
+    });
     f.insert("crash recovery: reply".into(), format!("{reply:02x?}"));
     f
 }

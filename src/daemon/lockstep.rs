@@ -7,7 +7,10 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use super::summary::SummaryBuilder;
 use super::tick::TickFrame;
-use super::{FlightPlan, FlightSummary, FlyError, Interrupts, PacketRules, SimPoses, TickPackets};
+use super::{
+    FlightPlan, FlightSummary, FlyError, Interrupts, PacketRules, SimPoses, TickPackets,
+    AFTER_DONE_S,
+};
 use crate::control::{FlightPhase, OperatorRequest, Pilot, TickOutput, VelocityFilter};
 use crate::field::NavigationField;
 use crate::link::params::{push_params, PushTiming};
@@ -20,8 +23,6 @@ use crate::sim::SitlLink;
 
 /// Simulated time stepped while waiting for parameter replies, s.
 const PARAM_WAIT_STEP_S: f64 = 0.001;
-/// Ticks run after the flight is done, so the simulator shows where it ended, s.
-const AFTER_DONE_S: f64 = 0.5;
 
 /// Optional observers and fault injectors of a lock-step run.
 #[derive(Default)]

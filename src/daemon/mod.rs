@@ -46,6 +46,11 @@ use crate::sim::{MocapFrame, SimConfig, SimError};
 /// Default name of the tracked object.
 pub const DEFAULT_MOCAP_OBJECT: &str = "cf1";
 
+/// Every runner, lock-step or paced, one drone or a swarm, ticks on this long after the
+/// flight is done, so the record and the simulator show where it ended, s (the lock-step
+/// runners used 0.5, the paced ones 0.3).
+pub(crate) const AFTER_DONE_S: f64 = 0.5;
+
 /// What can stop a flight from being flown.
 #[derive(Debug, Error)]
 pub enum FlyError {

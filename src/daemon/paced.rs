@@ -29,7 +29,7 @@ use super::summary::SummaryBuilder;
 use super::tick::{rehearse, TickFrame, TickTiming};
 use super::{
     panic_message, FlightPlan, FlightSummary, FlyError, Interrupts, PacketRules, SimPoses,
-    TickPackets,
+    TickPackets, AFTER_DONE_S,
 };
 use crate::control::{FailsafeReason, FlightEvent, FlightPhase, Pilot, TickInput, TickOutput};
 use crate::field::NavigationField;
@@ -50,8 +50,6 @@ const SIM_PERIOD_S: f64 = 0.001;
 const LINK_POLL_PERIOD_S: f64 = 0.005;
 /// Period of the status lines on stderr, s.
 pub(super) const STATUS_PERIOD_S: f64 = 1.0;
-/// Keep ticking this long after the flight is done, s.
-pub(super) const AFTER_DONE_S: f64 = 0.3;
 /// Stop packets sent when the daemon exits.
 const FINAL_STOP_PACKETS: usize = 5;
 /// Capacity of the channel from the mocap task.

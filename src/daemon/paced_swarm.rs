@@ -25,7 +25,7 @@ use tokio::task::JoinHandle;
 
 use super::paced::{
     lock, on_deadline_thread, open_link, spawn_ctrl_c, status_line, Clock, GuardedPilot, LinkPath,
-    MocapReceiver, SharedLink, Tasks, AFTER_DONE_S, MOCAP_CHANNEL, STATUS_PERIOD_S,
+    MocapReceiver, SharedLink, Tasks, MOCAP_CHANNEL, STATUS_PERIOD_S,
 };
 use super::pacer::{thread_cpu_time_s, Deadlines};
 use super::summary::SummaryBuilder;
@@ -33,6 +33,7 @@ use super::swarm::{least_distance_m, tick_broadcasts, FleetView};
 use super::tick::{rehearse, TickFrame, TickTiming};
 use super::{
     DroneSummary, FlyError, Interrupts, PacketRules, Record, SwarmPlan, SwarmSummary, TickPackets,
+    AFTER_DONE_S,
 };
 use crate::bus::{PeerDrone, Station, StationTick};
 use crate::control::OperatorRequest;
