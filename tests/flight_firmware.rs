@@ -199,8 +199,14 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
         "--seed={}",
         std::env::var("GS_SEED").unwrap_or_else(|_| "0".into())
     );
-    let (_sitl, crtp, vicon) =
-        firmware_sitl_with(bin, dir.path(), "case1", &[&start_arg, &seed_arg]);
+    // With `GS_KEEP_DIR=1` the firmware's console goes to the cell's `console.txt` too.
+    let console = dir.path().join("console.txt");
+    let console_arg = format!("--firmware-console={}", console.display());
+    let mut sitl_args = vec![start_arg.as_str(), seed_arg.as_str()];
+    if std::env::var_os("GS_KEEP_DIR").is_some() {
+        sitl_args.push(&console_arg);
+    }
+    let (_sitl, crtp, vicon) = firmware_sitl_with(bin, dir.path(), "case1", &sitl_args);
     let to = free_port();
     let cut_after = matches!(fault, Fault::MocapLost).then_some(3.0);
     let (track, stop, _cut) = crate::sitl_support::vicon_tee_with_cut(vicon, to, cut_after);
