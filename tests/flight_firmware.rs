@@ -199,14 +199,16 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
         "--seed={}",
         std::env::var("GS_SEED").unwrap_or_else(|_| "0".into())
     );
-    // With `GS_KEEP_DIR=1` the firmware's console goes to the cell's `console.txt` too.
+    // The firmware's console, kept with the cell (`GS_KEEP_DIR=1`): its loop-rate
+    // warnings say whether the host kept the lock-step physics in real time.
     let console = dir.path().join("console.txt");
     let console_arg = format!("--firmware-console={}", console.display());
-    let mut sitl_args = vec![start_arg.as_str(), seed_arg.as_str()];
-    if std::env::var_os("GS_KEEP_DIR").is_some() {
-        sitl_args.push(&console_arg);
-    }
-    let (_sitl, crtp, vicon) = firmware_sitl_with(bin, dir.path(), "case1", &sitl_args);
+    let (_sitl, crtp, vicon) = firmware_sitl_with(
+        bin,
+        dir.path(),
+        "case1",
+        &[&start_arg, &seed_arg, &console_arg],
+    );
     let to = free_port();
     let cut_after = matches!(fault, Fault::MocapLost).then_some(3.0);
     let (track, stop, _cut) = crate::sitl_support::vicon_tee_with_cut(vicon, to, cut_after);
@@ -263,8 +265,9 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
     let (excursion, least) = landing_excursion(&track, &case1, 0.35);
     let touchdown = crate::sitl_support::touchdown_speed(&track);
     let end = track.last().map_or([f64::NAN; 3], |t| t.1);
+    let slow_loops = firmware_rate_warnings(&console);
     let line = format!(
-        "{fault:?} from ({:.1}, {:.1}): end z {:.3} m, touchdown {touchdown:.2} m/s, least clearance {least:.3} m, landing excursion {excursion:.3} m, supervisor {}{}",
+        "{fault:?} from ({:.1}, {:.1}): end z {:.3} m, touchdown {touchdown:.2} m/s, least clearance {least:.3} m, landing excursion {excursion:.3} m, supervisor {}, firmware loop-rate warnings {slow_loops}{}",
         start[0],
         start[1],
         end[2],
@@ -275,13 +278,7 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
     // `GS_KEEP_DIR=1` keeps each cell's folder (its flight record under logs/) with the
     // true track beside it, `track.csv` (t s, x, y, z m), for a look at a failed cell.
     if std::env::var_os("GS_KEEP_DIR").is_some() {
-        let csv: String = track
-            .iter()
-            .map(|(t, p)| format!("{t:.3},{:.4},{:.4},{:.4}\n", p[0], p[1], p[2]))
-            .collect();
-        let kept = dir.keep();
-        std::fs::write(kept.join("track.csv"), csv).expect("track.csv");
-        println!("kept {}", kept.display());
+        keep_cell(dir, &track);
     }
     // `GS_NO_ASSERT=1` runs every cell to the end, for the table.
     if std::env::var_os("GS_NO_ASSERT").is_some() {
@@ -296,6 +293,31 @@ fn fault_cell(fault: Fault, start: [f64; 2]) -> String {
     assert!(least >= 0.05, "within a robot radius of a wall: {line}");
     assert!(bits.is_some_and(|b| b & LOCKED != 0), "not locked: {line}");
     line
+}
+
+/// Keeps a cell's folder (its record under logs/, the firmware's console) and writes its
+/// true track beside it, `track.csv` (t s, x, y, z m).
+fn keep_cell(dir: tempfile::TempDir, track: &[(f64, [f64; 3])]) {
+    let csv: String = track
+        .iter()
+        .map(|(t, p)| format!("{t:.3},{:.4},{:.4},{:.4}\n", p[0], p[1], p[2]))
+        .collect();
+    let kept = dir.keep();
+    std::fs::write(kept.join("track.csv"), csv).expect("track.csv");
+    println!("kept {}", kept.display());
+}
+
+/// The firmware's own warnings that its stabilizer or Kalman loop ran off rate, in its
+/// console: one at start-up is usual (its first second); many mean the host did not keep
+/// the lock-step physics in real time, and the firmware, whose clock is the wall clock,
+/// integrated its estimate on the wrong time base (seen right after a cargo build: loops
+/// at 733–879 Hz, 10–15 warnings, one cell flown 7 m out of the arena on that estimate).
+fn firmware_rate_warnings(console: &std::path::Path) -> usize {
+    std::fs::read_to_string(console).map_or(0, |text| {
+        text.lines()
+            .filter(|l| l.contains("rate off") || l.contains("rate is off"))
+            .count()
+    })
 }
 
 /// Every fault cell of the table in docs/firmware.md on the real firmware with the app, from five
