@@ -308,10 +308,10 @@ fn keep_cell(dir: tempfile::TempDir, track: &[(f64, [f64; 3])]) {
 }
 
 /// The firmware's own warnings that its stabilizer or Kalman loop ran off rate, in its
-/// console: one at start-up is usual (its first second); many mean the host did not keep
-/// the lock-step physics in real time, and the firmware, whose clock is the wall clock,
-/// integrated its estimate on the wrong time base (seen right after a cargo build: loops
-/// at 733–879 Hz, 10–15 warnings, one cell flown 7 m out of the arena on that estimate).
+/// console: one at start-up is usual. Many mean the physics server did not deliver its
+/// 1 000 IMU samples a second, and the firmware, whose clock is the wall clock, may have
+/// integrated its estimate on the wrong time base (docs/firmware.md: of 15 killed-ground
+/// runs with 1–15 warnings, the one whose loop ran at 756 Hz flew 7 m out of the arena).
 fn firmware_rate_warnings(console: &std::path::Path) -> usize {
     std::fs::read_to_string(console).map_or(0, |text| {
         text.lines()
