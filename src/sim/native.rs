@@ -76,6 +76,8 @@ const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 /// Most physics steps the loop runs back to back to catch up after a late wake-up; a
 /// longer stall is dropped from simulated time (and counted in [`LoopReport`]).
 const MAX_CATCH_UP_STEPS: u64 = 20;
+/// Dropped steps between two warnings that the physics fell behind real time.
+const STEPS_PER_WARNING: u64 = 1000;
 /// Largest datagram read (a CRTP packet is at most 31 bytes).
 const MAX_DATAGRAM: usize = 64;
 /// Random stream ids of the IMU (the mocap's is the emulation's, so the same seed gives
@@ -718,7 +720,23 @@ fn run(
             report.max_lateness_s = report.max_lateness_s.max(lateness);
         }
         if behind > MAX_CATCH_UP_STEPS {
-            report.dropped_steps += behind - MAX_CATCH_UP_STEPS;
+            let dropped = behind - MAX_CATCH_UP_STEPS;
+            // Said as it happens (the first time, then once per second of simulated time
+            // lost): the firmware's clock is the wall clock, so from here its estimate
+            // integrates on a time base the physics did not keep, and the flight measures
+            // the host more than the flight stack.
+            if report.dropped_steps / STEPS_PER_WARNING
+                != (report.dropped_steps + dropped) / STEPS_PER_WARNING
+                || report.dropped_steps == 0
+            {
+                eprintln!(
+                    "warning: the physics fell {:.0} ms behind real time at {:.2} s ({} steps dropped so far): the firmware's estimate may be off",
+                    behind as f64 * 1e3 / PHYSICS_RATE_HZ,
+                    physics.time_s(),
+                    report.dropped_steps + dropped
+                );
+            }
+            report.dropped_steps += dropped;
         }
         for _ in 0..behind.min(MAX_CATCH_UP_STEPS) {
             let sample = physics.step();
