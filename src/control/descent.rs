@@ -17,12 +17,28 @@
 pub(crate) struct Descent {
     z0: f64,
     accel_m_s2: f64,
-    /// The speed reached after the first segment, m/s (the fast speed, or less when the
-    /// descent starts too low to reach it).
-    peak_m_s: f64,
-    slow_m_s: f64,
-    /// Durations of the speed-up, the fast run and the slow-down, s.
+    /// Durations of the speed-up, the fast run and the slow-down, s (the speed-up ends at
+    /// the fast speed, or less when the descent starts too low to reach it).
     segments_s: [f64; 3],
+}
+
+/// One constant-acceleration piece of a [`Descent`]: from `t0_s`, at height `z0` and
+/// vertical speed `v0`, for `duration_s` (the last for ever) at `accel_m_s2`.
+#[derive(Debug, Clone, Copy)]
+struct Segment {
+    t0_s: f64,
+    z0: f64,
+    v0: f64,
+    duration_s: f64,
+    accel_m_s2: f64,
+}
+
+impl Segment {
+    /// Height and speed `dt` into the segment.
+    fn at(&self, dt: f64) -> (f64, f64) {
+        let a = self.accel_m_s2;
+        (self.z0 + self.v0 * dt + 0.5 * a * dt * dt, self.v0 + a * dt)
+    }
 }
 
 impl Descent {
@@ -48,62 +64,77 @@ impl Descent {
         Self {
             z0,
             accel_m_s2: a,
-            peak_m_s: peak,
-            slow_m_s,
             segments_s: [up_s, fast_s, down_s],
         }
+    }
+
+    /// The speed-up, the fast run, the slow-down and the slow run for ever.
+    fn segments(&self) -> [Segment; 4] {
+        let a = self.accel_m_s2;
+        let mut at = Segment {
+            t0_s: 0.0,
+            z0: self.z0,
+            v0: 0.0,
+            duration_s: self.segments_s[0],
+            accel_m_s2: -a,
+        };
+        let durations = [self.segments_s[1], self.segments_s[2], f64::INFINITY];
+        let accels = [0.0, a, 0.0];
+        let mut out = [at; 4];
+        for (i, (duration_s, accel_m_s2)) in durations.into_iter().zip(accels).enumerate() {
+            let (z0, v0) = at.at(at.duration_s);
+            at = Segment {
+                t0_s: at.t0_s + at.duration_s,
+                z0,
+                v0,
+                duration_s,
+                accel_m_s2,
+            };
+            out[i + 1] = at;
+        }
+        out
     }
 
     /// Height, vertical velocity and vertical acceleration `t_s` after the start (before
     /// it, the start at rest).
     pub(crate) fn sample(&self, t_s: f64) -> (f64, f64, f64) {
-        let mut t = t_s.max(0.0);
-        let (mut z, mut v) = (self.z0, 0.0);
-        let accels = [-self.accel_m_s2, 0.0, self.accel_m_s2];
-        for (duration, a) in self.segments_s.into_iter().zip(accels) {
-            if t <= duration {
-                return (z + v * t + 0.5 * a * t * t, v + a * t, a);
-            }
-            z += v * duration + 0.5 * a * duration * duration;
-            v += a * duration;
-            t -= duration;
-        }
-        (z - self.slow_m_s * t, -self.slow_m_s, 0.0)
+        let t = t_s.max(0.0);
+        let segments = self.segments();
+        let s = segments
+            .iter()
+            .find(|s| t <= s.t0_s + s.duration_s)
+            .unwrap_or(&segments[3]);
+        let (z, v) = s.at(t - s.t0_s);
+        (z, v, s.accel_m_s2)
     }
 
     /// When the height reaches `z1`, s after the start (0 when it starts below).
     pub(crate) fn time_to(&self, z1: f64) -> f64 {
-        let mut t0 = 0.0;
-        let mut z = self.z0;
-        let mut v: f64 = 0.0;
-        let accels = [-self.accel_m_s2, 0.0, self.accel_m_s2];
-        if z1 >= z {
+        if z1 >= self.z0 {
             return 0.0;
         }
-        for (duration, a) in self.segments_s.into_iter().zip(accels) {
-            let z_end = z + v * duration + 0.5 * a * duration * duration;
-            if z_end <= z1 {
-                // Solve z + v t + a t²/2 = z1 for the first t ≥ 0 (v ≤ 0, the height falls).
-                let t = if a.abs() < 1e-12 {
-                    (z1 - z) / v
-                } else {
-                    let disc = (v * v + 2.0 * a * (z1 - z)).max(0.0);
-                    (-v - disc.sqrt()) / a
-                };
-                let t = if t.is_finite() && t >= 0.0 { t } else { 0.0 };
-                return t0 + t.min(duration);
-            }
-            t0 += duration;
-            z = z_end;
-            v += a * duration;
-        }
-        t0 + (z - z1) / self.slow_m_s
+        let segments = self.segments();
+        // The height only falls, and the last segment falls for ever: some segment ends
+        // at or below `z1`.
+        let s = segments
+            .iter()
+            .find(|s| s.duration_s.is_infinite() || s.at(s.duration_s).0 <= z1)
+            .unwrap_or(&segments[3]);
+        // Solve z0 + v0 t + a t²/2 = z1 for the first t ≥ 0 (v0 ≤ 0).
+        let (a, v, dz) = (s.accel_m_s2, s.v0, z1 - s.z0);
+        let t = if a.abs() < 1e-12 {
+            dz / v
+        } else {
+            (-v - (v * v + 2.0 * a * dz).max(0.0).sqrt()) / a
+        };
+        let t = if t.is_finite() && t >= 0.0 { t } else { 0.0 };
+        s.t0_s + t.min(s.duration_s)
     }
 
-    /// The speed of the fast run, m/s.
+    /// The speed at the end of the speed-up, m/s.
     #[cfg(test)]
     fn peak_m_s(&self) -> f64 {
-        self.peak_m_s
+        self.segments_s[0] * self.accel_m_s2
     }
 }
 
