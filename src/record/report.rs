@@ -245,7 +245,7 @@ fn report_log(
 /// the binary carries (source `NAME (shipped)`), the shipped one.
 pub(crate) fn load_scene(file: Option<&str>, sha256: Option<&str>) -> Option<Scene> {
     let file = file?;
-    let scene = match file.strip_suffix(" (shipped)") {
+    let scene = match crate::scene::shipped_name(file) {
         Some(name) => Scene::shipped(name)?.ok()?,
         None => Scene::load(Path::new(file)).ok()?,
     };

@@ -200,7 +200,7 @@ impl Swarm {
     /// any other name. Its source is `NAME (shipped)`.
     pub fn shipped(name: &str, scene: &Scene) -> Option<Result<Self, SwarmError>> {
         shipped_swarm_text(name)
-            .map(|text| Self::from_toml_str(text, &format!("{name} (shipped)"), scene))
+            .map(|text| Self::from_toml_str(text, &crate::scene::shipped_source(name), scene))
     }
 
     /// Reads `path` and checks it against `scene`.

@@ -306,7 +306,7 @@ impl std::fmt::Display for ModelChoice {
         match self {
             Self::Unlearned => f.write_str("unlearned"),
             Self::UnlearnedAt(t) => write!(f, "unlearned:{t}"),
-            Self::Shipped => write!(f, "{DEFAULT_MODEL_FILE} (shipped)"),
+            Self::Shipped => f.write_str(&crate::scene::shipped_source(DEFAULT_MODEL_FILE)),
             Self::File(path) => write!(f, "{}", path.display()),
         }
     }

@@ -68,6 +68,19 @@ pub const SHIPPED_SCENES: [&str; 9] = [
     "slalom",
 ];
 
+/// The source name of a file the binary carries (a shipped scene or swarm): `NAME
+/// (shipped)`, as records and errors show it.
+pub fn shipped_source(name: &str) -> String {
+    format!("{name}{SHIPPED_SUFFIX}")
+}
+
+/// The name in a [`shipped_source`], or `None` for a file's path.
+pub fn shipped_name(source: &str) -> Option<&str> {
+    source.strip_suffix(SHIPPED_SUFFIX)
+}
+
+const SHIPPED_SUFFIX: &str = " (shipped)";
+
 /// The text of each of [`SHIPPED_SCENES`], compiled into the binary so that a copy of it
 /// away from its source tree still finds them by name.
 pub fn shipped_scene_text(name: &str) -> Option<&'static str> {
@@ -250,7 +263,7 @@ impl Scene {
     /// The shipped scene `name` ([`SHIPPED_SCENES`]) from the text compiled into the
     /// binary; `None` for any other name. Its [`Scene::source`] is `NAME (shipped)`.
     pub fn shipped(name: &str) -> Option<Result<Scene, SceneError>> {
-        shipped_scene_text(name).map(|text| Self::from_toml_str(text, &format!("{name} (shipped)")))
+        shipped_scene_text(name).map(|text| Self::from_toml_str(text, &shipped_source(name)))
     }
 
     /// Checks every rule of `scene-format.md` that is not about the TOML keys
