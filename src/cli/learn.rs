@@ -318,19 +318,19 @@ impl LoadedModel {
                 model: choice.load().map_err(CliError::input)?,
                 variant: Variant::Diagonal,
             }),
-            ModelChoice::Shipped | ModelChoice::File(_) => {
-                let net = match choice {
-                    ModelChoice::File(path) => NeuralModel::load(path),
-                    _ => crate::plan::shipped_model(),
-                }
-                .map_err(CliError::input)?;
-                let variant = net.metadata().variant;
-                Ok(Self {
-                    model: Box::new(net),
-                    variant,
-                })
-            }
+            ModelChoice::Shipped => Self::network(crate::plan::shipped_model()),
+            ModelChoice::File(path) => Self::network(NeuralModel::load(path)),
         }
+    }
+
+    /// A loaded network, solved with the variant it was trained with.
+    fn network(net: Result<NeuralModel, crate::model::ModelError>) -> Result<Self, CliError> {
+        let net = net.map_err(CliError::input)?;
+        let variant = net.metadata().variant;
+        Ok(Self {
+            model: Box::new(net),
+            variant,
+        })
     }
 }
 
