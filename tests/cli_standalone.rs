@@ -57,11 +57,7 @@ fn a_copied_binary_has_no_source_path_and_flies_case1_from_an_empty_directory() 
     )
     .expect("json");
     assert_eq!(summary["reached_goal"], true, "{summary}");
-    let records: Vec<_> = std::fs::read_dir(run_dir.join("logs"))
-        .expect("logs/")
-        .filter_map(Result::ok)
-        .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
-        .collect();
+    let records = crate::cli_support::flight_records(&run_dir);
     assert_eq!(records.len(), 1, "one flight record under logs/");
 }
 

@@ -355,11 +355,7 @@ fn paced_crossing(links: Links) {
         "{json}"
     );
     assert!(stdout.contains("(estimates)"), "{stdout}");
-    let logs: Vec<_> = std::fs::read_dir(dir.path().join("logs"))
-        .expect("logs")
-        .filter_map(Result::ok)
-        .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
-        .collect();
+    let logs = crate::cli_support::flight_records(dir.path());
     assert_eq!(logs.len(), 1, "one mission record");
 }
 

@@ -114,11 +114,7 @@ fn two_ground_stations_on_zenoh_fly_the_eight_drone_crossing_exactly_as_one_proc
     flown.sort();
     assert_eq!(flown, (1..=8).map(|i| format!("cf{i}")).collect::<Vec<_>>());
     // Each station recorded its own drones, in its own mission record.
-    let records = std::fs::read_dir(dir.path().join("logs"))
-        .expect("logs")
-        .filter_map(Result::ok)
-        .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
-        .count();
+    let records = crate::cli_support::flight_records(dir.path()).len();
     assert_eq!(records, 3, "one record per process");
     merged_records_match_one_process(dir.path());
 }
@@ -127,12 +123,7 @@ fn two_ground_stations_on_zenoh_fly_the_eight_drone_crossing_exactly_as_one_proc
 /// drone's estimates as the one process recorded them.
 #[cfg(feature = "zenoh")]
 fn merged_records_match_one_process(dir: &Path) {
-    let logs: Vec<std::path::PathBuf> = std::fs::read_dir(dir.join("logs"))
-        .expect("logs")
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-        .collect();
+    let logs = crate::cli_support::flight_records(dir);
     let named = |suffix: &str| {
         logs.iter()
             .find(|p| p.to_string_lossy().ends_with(suffix))

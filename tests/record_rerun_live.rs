@@ -46,11 +46,7 @@ mod with_rerun {
 
     /// The one flight record under `dir/logs/`.
     fn the_mcap(dir: &Path) -> PathBuf {
-        let logs: Vec<PathBuf> = std::fs::read_dir(dir.join("logs"))
-            .expect("logs/ written")
-            .map(|e| e.expect("entry").path())
-            .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-            .collect();
+        let logs = cli_support::flight_records(dir);
         assert_eq!(logs.len(), 1, "{logs:?}");
         logs[0].clone()
     }

@@ -271,10 +271,9 @@ fn writes_the_fuzz_seed_corpus() {
     // The coarse seed mesh may keep the flight from the goal (exit 1); its record is a
     // real one either way, failsafe events included.
     assert!(matches!(out.status.code(), Some(0 | 1)), "{out:?}");
-    let log = std::fs::read_dir(dir.path().join("logs"))
-        .expect("logs written")
-        .map(|e| e.expect("entry").path())
-        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
+    let log = crate::cli_support::flight_records(dir.path())
+        .into_iter()
+        .next()
         .expect("a record");
     // Its first records, written again by the recorder: a complete record small enough
     // for the fuzzer to mutate quickly.

@@ -2,8 +2,19 @@
 //! answer must have: exit code 2 and a single line on stderr.
 #![allow(dead_code)] // each test binary uses its own part
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+
+/// The flight records (`.mcap`) a run in `dir` wrote under `dir/logs/`, sorted.
+pub fn flight_records(dir: &Path) -> Vec<PathBuf> {
+    let mut records: Vec<PathBuf> = std::fs::read_dir(dir.join("logs"))
+        .expect("logs/ written")
+        .map(|e| e.expect("entry").path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    records.sort();
+    records
+}
 
 /// Runs the binary with `args` in `cwd`.
 pub fn groundstation(args: &[&str], cwd: &Path) -> Output {
